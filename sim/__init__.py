@@ -1,0 +1,25 @@
+"""The 8-DOF vehicle model for rollover studies (ISO 8855 axes; spec: shared/spec/vehicle-model.md).
+
+States u, v, r, roll angle and rate, four wheel spins (plus the path); Dugoff combined-slip
+tires; load transfer with wheel lift; brake actuator; NHTSA maneuvers; Froude similitude.
+"""
+from .brake import BrakeActuator
+from .maneuvers import (Maneuver, ManeuverDriver, build_maneuver, delta_03g, fishhook, jturn,
+                        slowly_increasing_steer, steady_turn)
+from .metrics import ltr_estimate, ltr_from_normal_forces, static_stability_factor
+from .model import Inputs, Model, Outputs
+from .params import (G_MPS2, WHEELS, ParameterError, VehicleParams, load_car, load_params, load_preset,
+                     params_from_dict, params_to_dict, params_to_toml, preset_names)
+from .simulate import SIGNALS, Result, simulate, simulate_batch, simulate_inputs
+from .similitude import (car_speed_mps, compare_pi_groups, full_scale_speed_mps, mismatched_groups,
+                         pi_groups, scale_maneuver, scale_params)
+
+__all__ = [
+    "BrakeActuator", "Maneuver", "ManeuverDriver", "build_maneuver", "delta_03g", "fishhook", "jturn",
+    "slowly_increasing_steer", "steady_turn", "ltr_estimate", "ltr_from_normal_forces",
+    "static_stability_factor", "Inputs", "Model", "Outputs", "G_MPS2", "WHEELS", "ParameterError",
+    "VehicleParams", "load_car", "load_params", "load_preset", "params_from_dict", "params_to_dict",
+    "params_to_toml", "preset_names", "SIGNALS", "Result", "simulate", "simulate_batch",
+    "simulate_inputs", "car_speed_mps", "compare_pi_groups", "full_scale_speed_mps",
+    "mismatched_groups", "pi_groups", "scale_maneuver", "scale_params",
+]

@@ -1,0 +1,408 @@
+"""Vehicle parameter sets: frozen dataclasses in SI units, loaded from TOML with validation.
+
+Every numeric field carries its physical dimension (length, mass, time exponents) in its
+metadata, so that similitude scaling (sim.similitude) is one generic rule, not a list.
+"""
+from __future__ import annotations
+
+import dataclasses
+import math
+import tomllib
+from dataclasses import dataclass, field
+from importlib import resources
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+G_MPS2 = 9.81
+WHEELS = ("fl", "fr", "rl", "rr")
+
+
+class ParameterError(ValueError):
+    """A parameter file or value is invalid; the message names the key."""
+
+
+def q(dim: tuple[int | float, int | float, int | float], *, sign: str = "positive",
+      default: float | None = None, doc: str = ""):
+    """A physical quantity field with dimension (L, M, T) exponents; sign: positive, nonneg or any."""
+    meta = {"dim": dim, "sign": sign, "doc": doc}
+    if default is None:
+        return field(metadata=meta)
+    return field(default=default, metadata=meta)
+
+
+LENGTH, MASS, TIME = (1, 0, 0), (0, 1, 0), (0, 0, 1)
+NONE = (0, 0, 0)
+INERTIA = (2, 1, 0)
+TORQUE = (2, 1, -2)            # also roll stiffness N·m/rad
+ROLL_DAMPING = (2, 1, -1)      # N·m·s/rad
+FORCE = (1, 1, -2)             # also cornering / longitudinal stiffness
+SPEED = (1, 0, -1)
+RATE = (0, 0, -1)
+TORQUE_RATE = (2, 1, -3)
+INV_SPEED = (-1, 0, 1)
+AREA = (2, 0, 0)
+DENSITY = (-3, 1, 0)
+
+
+@dataclass(frozen=True)
+class MassParams:
+    total_kg: float = q(MASS, doc="total mass m")
+    sprung_kg: float = q(MASS, doc="sprung mass m_s")
+    unsprung_front_kg: float = q(MASS, doc="unsprung mass of the front axle m_uf")
+    unsprung_rear_kg: float = q(MASS, doc="unsprung mass of the rear axle m_ur")
+
+
+@dataclass(frozen=True)
+class GeometryParams:
+    cg_to_front_axle_m: float = q(LENGTH, doc="l_f, total CG to front axle")
+    cg_to_rear_axle_m: float = q(LENGTH, doc="l_r, total CG to rear axle")
+    track_front_m: float = q(LENGTH)
+    track_rear_m: float = q(LENGTH)
+    cg_height_m: float = q(LENGTH, doc="total CG height h_cg")
+    sprung_cg_height_m: float = q(LENGTH, doc="sprung CG height above ground h_s")
+    roll_axis_height_front_m: float = q(LENGTH, sign="any", doc="front roll centre height h_Rf")
+    roll_axis_height_rear_m: float = q(LENGTH, sign="any", doc="rear roll centre height h_Rr")
+    unsprung_cg_height_front_m: float = q(LENGTH)
+    unsprung_cg_height_rear_m: float = q(LENGTH)
+
+    @property
+    def wheelbase_m(self) -> float:
+        return self.cg_to_front_axle_m + self.cg_to_rear_axle_m
+
+    @property
+    def lf_m(self) -> float:
+        return self.cg_to_front_axle_m
+
+    @property
+    def lr_m(self) -> float:
+        return self.cg_to_rear_axle_m
+
+    @property
+    def track_mean_m(self) -> float:
+        return 0.5 * (self.track_front_m + self.track_rear_m)
+
+    @property
+    def roll_axis_height_m(self) -> float:
+        """Roll-axis height at the sprung-CG station, h_R = (h_Rf l_r + h_Rr l_f) / L."""
+        return (self.roll_axis_height_front_m * self.lr_m
+                + self.roll_axis_height_rear_m * self.lf_m) / self.wheelbase_m
+
+    @property
+    def sprung_cg_above_roll_axis_m(self) -> float:
+        """h = h_s - h_R, the roll moment arm."""
+        return self.sprung_cg_height_m - self.roll_axis_height_m
+
+
+@dataclass(frozen=True)
+class InertiaParams:
+    roll_sprung_kgm2: float = q(INERTIA, doc="I_xs, sprung roll inertia about its own CG")
+    yaw_kgm2: float = q(INERTIA, doc="I_z, total yaw inertia")
+    roll_yaw_product_kgm2: float = q(INERTIA, sign="any", default=0.0, doc="I_xz")
+
+
+@dataclass(frozen=True)
+class SuspensionParams:
+    roll_stiffness_front_Nm_per_rad: float = q(TORQUE)
+    roll_stiffness_rear_Nm_per_rad: float = q(TORQUE)
+    roll_damping_front_Nms_per_rad: float = q(ROLL_DAMPING)
+    roll_damping_rear_Nms_per_rad: float = q(ROLL_DAMPING)
+
+    @property
+    def roll_stiffness_Nm_per_rad(self) -> float:
+        return self.roll_stiffness_front_Nm_per_rad + self.roll_stiffness_rear_Nm_per_rad
+
+    @property
+    def roll_damping_Nms_per_rad(self) -> float:
+        return self.roll_damping_front_Nms_per_rad + self.roll_damping_rear_Nms_per_rad
+
+
+@dataclass(frozen=True)
+class WheelParams:
+    radius_m: float = q(LENGTH, doc="effective rolling radius R_w")
+    inertia_kgm2: float = q(INERTIA, doc="spin inertia I_w of one wheel")
+    rolling_resistance: float = q(NONE, sign="nonneg", default=0.0, doc="f_rr")
+    brake_sign_rate_radps: float = q(RATE, default=1.0,
+                                     doc="omega_eps of sgn(omega) ~ tanh(omega/omega_eps)")
+
+
+@dataclass(frozen=True)
+class TireParams:
+    mu: float = q(NONE, doc="peak road friction")
+    cornering_stiffness_front_N_per_rad: float = q(FORCE, doc="C_alpha per front tire")
+    cornering_stiffness_rear_N_per_rad: float = q(FORCE, doc="C_alpha per rear tire")
+    longitudinal_stiffness_front_N: float = q(FORCE, doc="C_x per front tire")
+    longitudinal_stiffness_rear_N: float = q(FORCE, doc="C_x per rear tire")
+    load_sensitivity: float = q(NONE, sign="nonneg", default=0.0,
+                                doc="kappa in C(Fz) = C0 (Fz/Fz0)(1 - kappa (Fz/Fz0 - 1))")
+    friction_speed_decay_s_per_m: float = q(INV_SPEED, sign="nonneg", default=0.0,
+                                            doc="epsilon_r in mu = mu0 (1 - epsilon_r V_s)")
+    slip_speed_floor_mps: float = q(SPEED, default=0.5,
+                                    doc="v_eps, the slip-ratio denominator floor")
+
+
+@dataclass(frozen=True)
+class BrakeParams:
+    time_constant_s: float = q(TIME, doc="first-order lag tau_b")
+    rate_limit_Nm_per_s: float = q(TORQUE_RATE)
+    torque_max_front_Nm: float = q(TORQUE)
+    torque_max_rear_Nm: float = q(TORQUE)
+    delay_s: float = q(TIME, sign="nonneg", default=0.0, doc="pure transport delay")
+    pwm_duty_points: tuple[float, ...] = (0.0, 1.0)
+    pwm_torque_fraction_points: tuple[float, ...] = (0.0, 1.0)
+
+    @property
+    def torque_max_Nm(self) -> np.ndarray:
+        """Per-wheel torque limit in WHEELS order."""
+        f, r = self.torque_max_front_Nm, self.torque_max_rear_Nm
+        return np.array([f, f, r, r])
+
+    def duty_to_torque_Nm(self, duty) -> np.ndarray:
+        """Brake PWM duty (0..1, per wheel) to torque command via the car's calibration map."""
+        frac = np.interp(np.clip(duty, 0.0, 1.0), self.pwm_duty_points,
+                         self.pwm_torque_fraction_points)
+        return frac * self.torque_max_Nm
+
+    def torque_to_duty(self, torque_Nm) -> np.ndarray:
+        """Inverse of duty_to_torque_Nm: the smallest duty giving the torque (0 for none)."""
+        frac = np.clip(np.asarray(torque_Nm, dtype=float) / self.torque_max_Nm, 0.0, 1.0)
+        duty_pts = np.asarray(self.pwm_duty_points)
+        frac_pts = np.asarray(self.pwm_torque_fraction_points)
+        start = int(np.flatnonzero(frac_pts <= 0.0)[-1])   # end of the deadband
+        duty = np.interp(frac, frac_pts[start:], duty_pts[start:])
+        return np.where(frac > 0.0, duty, 0.0)
+
+
+@dataclass(frozen=True)
+class SteeringParams:
+    ratio: float = q(NONE, doc="handwheel angle / road-wheel angle i_s")
+    max_road_wheel_rad: float = q(NONE, default=0.6)
+    max_rate_radps: float = q(RATE, default=10.0, doc="road-wheel servo rate limit")
+
+
+@dataclass(frozen=True)
+class AeroParams:
+    drag_area_m2: float = q(AREA, sign="nonneg", default=0.0, doc="C_d A")
+    air_density_kgpm3: float = q(DENSITY, default=1.2)
+
+
+@dataclass(frozen=True)
+class IntegrationParams:
+    max_step_s: float = q(TIME, doc="largest stable RK4 step (spec 1.5)")
+
+
+@dataclass(frozen=True)
+class ScaleParams:
+    """Where this car stands against its full-size target (spec 8.3, 11.1)."""
+    reference: str = "self"
+    length_ratio: float = q(NONE, default=1.0, doc="lambda_L")
+    mass_ratio: float = q(NONE, default=1.0, doc="lambda_m")
+
+    @property
+    def time_ratio(self) -> float:
+        """Froude time scale sqrt(lambda_L)."""
+        return math.sqrt(self.length_ratio)
+
+
+@dataclass(frozen=True)
+class VehicleParams:
+    name: str
+    mass: MassParams
+    geometry: GeometryParams
+    inertia: InertiaParams
+    suspension: SuspensionParams
+    wheel: WheelParams
+    tire: TireParams
+    brake: BrakeParams
+    steering: SteeringParams
+    integration: IntegrationParams
+    aero: AeroParams = AeroParams()
+    scale: ScaleParams = ScaleParams()
+    description: str = ""
+
+    @property
+    def ssf(self) -> float:
+        """Static stability factor t / (2 h_cg), mean track."""
+        return self.geometry.track_mean_m / (2.0 * self.geometry.cg_height_m)
+
+    @property
+    def unsprung_kg(self) -> float:
+        return self.mass.unsprung_front_kg + self.mass.unsprung_rear_kg
+
+    @property
+    def static_normal_force_N(self) -> np.ndarray:
+        """Per-wheel static load in WHEELS order."""
+        g = self.geometry
+        front = self.mass.total_kg * G_MPS2 * g.lr_m / (2 * g.wheelbase_m)
+        rear = self.mass.total_kg * G_MPS2 * g.lf_m / (2 * g.wheelbase_m)
+        return np.array([front, front, rear, rear])
+
+    @property
+    def roll_gradient_rad_per_mps2(self) -> float:
+        """Steady roll per unit lateral acceleration, m_s h / (K_phi - m_s g h)."""
+        msh = self.mass.sprung_kg * self.geometry.sprung_cg_above_roll_axis_m
+        return msh / (self.suspension.roll_stiffness_Nm_per_rad - msh * G_MPS2)
+
+    @property
+    def roll_natural_frequency_hz(self) -> float:
+        ms, h = self.mass.sprung_kg, self.geometry.sprung_cg_above_roll_axis_m
+        k = self.suspension.roll_stiffness_Nm_per_rad - ms * G_MPS2 * h
+        return math.sqrt(k / (self.inertia.roll_sprung_kgm2 + ms * h * h)) / (2 * math.pi)
+
+    @property
+    def roll_damping_ratio(self) -> float:
+        ms, h = self.mass.sprung_kg, self.geometry.sprung_cg_above_roll_axis_m
+        k = self.suspension.roll_stiffness_Nm_per_rad - ms * G_MPS2 * h
+        return self.suspension.roll_damping_Nms_per_rad / (
+            2 * math.sqrt(k * (self.inertia.roll_sprung_kgm2 + ms * h * h)))
+
+
+_SECTION_TYPES = {
+    "mass": MassParams, "geometry": GeometryParams, "inertia": InertiaParams,
+    "suspension": SuspensionParams, "wheel": WheelParams, "tire": TireParams,
+    "brake": BrakeParams, "steering": SteeringParams, "integration": IntegrationParams,
+    "aero": AeroParams, "scale": ScaleParams,
+}
+_OPTIONAL_SECTIONS = {"aero", "scale"}
+
+
+def _build_section(name: str, cls, table: Any, source: str):
+    if not isinstance(table, dict):
+        raise ParameterError(f"{source}: [{name}] must be a table, got {type(table).__name__}")
+    known = {f.name: f for f in dataclasses.fields(cls)}
+    unknown = sorted(set(table) - set(known))
+    if unknown:
+        raise ParameterError(f"{source}: unknown key {name}.{unknown[0]}; "
+                             f"expected one of {', '.join(sorted(known))}")
+    values = {}
+    for key, f in known.items():
+        has_default = (f.default is not dataclasses.MISSING
+                       or f.default_factory is not dataclasses.MISSING)
+        if key not in table:
+            if not has_default:
+                raise ParameterError(f"{source}: missing key {name}.{key}"
+                                     + (f" ({f.metadata['doc']})" if f.metadata.get("doc") else ""))
+            continue
+        value = table[key]
+        if f.type in ("float", float):
+            if isinstance(value, bool) or not isinstance(value, (int, float)):
+                raise ParameterError(f"{source}: {name}.{key} must be a number, got {value!r}")
+            value = float(value)
+            if not math.isfinite(value):
+                raise ParameterError(f"{source}: {name}.{key} must be finite, got {value}")
+            sign = f.metadata.get("sign", "any")
+            if sign == "positive" and value <= 0:
+                raise ParameterError(f"{source}: {name}.{key} must be positive, got {value}")
+            if sign == "nonneg" and value < 0:
+                raise ParameterError(f"{source}: {name}.{key} must not be negative, got {value}")
+        elif f.type.startswith("tuple"):
+            if not isinstance(value, list) or not all(
+                    isinstance(v, (int, float)) and not isinstance(v, bool) for v in value):
+                raise ParameterError(f"{source}: {name}.{key} must be a list of numbers")
+            value = tuple(float(v) for v in value)
+        elif f.type in ("str", str):
+            if not isinstance(value, str):
+                raise ParameterError(f"{source}: {name}.{key} must be a string")
+        values[key] = value
+    return cls(**values)
+
+
+def params_from_dict(data: dict, source: str = "<dict>") -> VehicleParams:
+    """Build and validate a VehicleParams from a TOML-shaped dict."""
+    allowed = set(_SECTION_TYPES) | {"name", "description"}
+    unknown = sorted(set(data) - allowed)
+    if unknown:
+        raise ParameterError(f"{source}: unknown key {unknown[0]}; expected sections "
+                             f"{', '.join(sorted(_SECTION_TYPES))}")
+    if not isinstance(data.get("name"), str):
+        raise ParameterError(f"{source}: missing key name (a string naming the car)")
+    sections = {}
+    for name, cls in _SECTION_TYPES.items():
+        if name not in data:
+            if name in _OPTIONAL_SECTIONS:
+                continue
+            raise ParameterError(f"{source}: missing section [{name}]")
+        sections[name] = _build_section(name, cls, data[name], source)
+    params = VehicleParams(name=data["name"], description=str(data.get("description", "")),
+                           **sections)
+    validate(params, source)
+    return params
+
+
+def validate(p: VehicleParams, source: str = "<params>") -> None:
+    """Cross-field checks: mass balance, CG heights, SSF, roll stability, brake map."""
+    m = p.mass
+    parts = m.sprung_kg + m.unsprung_front_kg + m.unsprung_rear_kg
+    if abs(parts - m.total_kg) > 1e-3 * m.total_kg:
+        raise ParameterError(f"{source}: mass.total_kg = {m.total_kg} but sprung + unsprung = {parts:.6g}")
+    g = p.geometry
+    if not g.sprung_cg_height_m > g.roll_axis_height_m:
+        raise ParameterError(f"{source}: geometry.sprung_cg_height_m must lie above the roll axis "
+                             f"({g.sprung_cg_height_m} <= {g.roll_axis_height_m:.4g})")
+    if not 0.3 <= p.ssf <= 3.0:
+        raise ParameterError(f"{source}: geometry.track / (2 geometry.cg_height_m) gives SSF "
+                             f"{p.ssf:.3g}; expected 0.3..3 (check track and CG height units)")
+    ms_g_h = m.sprung_kg * G_MPS2 * g.sprung_cg_above_roll_axis_m
+    if p.suspension.roll_stiffness_Nm_per_rad <= ms_g_h:
+        raise ParameterError(f"{source}: suspension roll stiffness {p.suspension.roll_stiffness_Nm_per_rad:.4g} "
+                             f"N·m/rad must exceed m_s g h = {ms_g_h:.4g} (else the body falls over)")
+    if not 0 < p.tire.mu <= 3:
+        raise ParameterError(f"{source}: tire.mu = {p.tire.mu}; expected 0 < mu <= 3")
+    d, f = p.brake.pwm_duty_points, p.brake.pwm_torque_fraction_points
+    if len(d) != len(f) or len(d) < 2:
+        raise ParameterError(f"{source}: brake.pwm_duty_points and brake.pwm_torque_fraction_points "
+                             "must be lists of equal length >= 2")
+    if np.any(np.diff(d) <= 0) or d[0] != 0.0 or d[-1] != 1.0:
+        raise ParameterError(f"{source}: brake.pwm_duty_points must increase from 0 to 1")
+    if np.any(np.diff(f) < 0) or f[0] != 0.0 or f[-1] != 1.0:
+        raise ParameterError(f"{source}: brake.pwm_torque_fraction_points must not decrease, from 0 to 1")
+
+
+def load_params(path: str | Path) -> VehicleParams:
+    """Load a car from a TOML file."""
+    path = Path(path)
+    try:
+        data = tomllib.loads(path.read_text())
+    except FileNotFoundError:
+        raise ParameterError(f"car file {path} does not exist") from None
+    except tomllib.TOMLDecodeError as exc:
+        raise ParameterError(f"{path}: not valid TOML: {exc}") from None
+    return params_from_dict(data, str(path))
+
+
+def preset_names() -> list[str]:
+    return sorted(p.name[:-5] for p in resources.files("sim.presets").iterdir()
+                  if p.name.endswith(".toml"))
+
+
+def load_preset(name: str) -> VehicleParams:
+    """Load a shipped car ("suv", "scale10", ...)."""
+    res = resources.files("sim.presets") / f"{name}.toml"
+    if not res.is_file():
+        raise ParameterError(f"unknown car preset {name!r}; expected one of {', '.join(preset_names())}")
+    return params_from_dict(tomllib.loads(res.read_text()), f"preset {name}")
+
+
+def load_car(spec: str) -> VehicleParams:
+    """A preset name or a path to a TOML file (the CLI's --car)."""
+    if spec.endswith(".toml") or "/" in spec:
+        return load_params(spec)
+    return load_preset(spec)
+
+
+def params_to_dict(p: VehicleParams) -> dict:
+    """The TOML-shaped dict of a parameter set (inverse of params_from_dict)."""
+    out: dict[str, Any] = {"name": p.name}
+    if p.description:
+        out["description"] = p.description
+    for name in _SECTION_TYPES:
+        sec = getattr(p, name)
+        out[name] = {f.name: (list(v) if isinstance(v := getattr(sec, f.name), tuple) else v)
+                     for f in dataclasses.fields(sec)}
+    return out
+
+
+def params_to_toml(p: VehicleParams) -> str:
+    import tomli_w
+    return tomli_w.dumps(params_to_dict(p))

@@ -1,0 +1,1 @@
+"""Shipped car parameter sets (TOML), read with sim.load_preset."""

@@ -1,0 +1,38 @@
+"""Dugoff combined-slip tire in the robust form (spec 2.1): no singularity at lock, |F| <= mu Fz."""
+from __future__ import annotations
+
+import math
+
+from numba import njit
+
+
+@njit(cache=True, inline="always")
+def dugoff(fz_N, sigma, alpha_rad, cx_N, calpha_N_per_rad, mu0, kappa, fz0_N,
+           eps_r_s_per_m, vwx_mps):
+    """Wheel-frame (Fx, Fy) of one tire; Rajamani signs (sigma < 0 braking, alpha > 0 gives Fy > 0)."""
+    if fz_N <= 0.0:
+        return 0.0, 0.0
+    if kappa != 0.0:
+        load = fz_N / fz0_N
+        scale = load * (1.0 - kappa * (load - 1.0))
+        if scale < 0.0:
+            scale = 0.0
+        cx_N = cx_N * scale
+        calpha_N_per_rad = calpha_N_per_rad * scale
+    tan_a = math.tan(alpha_rad)
+    mu = mu0
+    if eps_r_s_per_m != 0.0:
+        mu = mu0 * (1.0 - eps_r_s_per_m * abs(vwx_mps) * math.sqrt(sigma * sigma + tan_a * tan_a))
+        if mu < 0.0:
+            mu = 0.0
+    sx = cx_N * sigma
+    sy = calpha_N_per_rad * tan_a
+    d = math.sqrt(sx * sx + sy * sy)
+    if d == 0.0:
+        return 0.0, 0.0
+    lam = mu * fz_N * (1.0 + sigma) / (2.0 * d)
+    if lam >= 1.0:
+        # linear region: 1 + sigma >= 2 d / (mu Fz) > 0 here
+        return sx / (1.0 + sigma), sy / (1.0 + sigma)
+    k = mu * fz_N * (1.0 - 0.5 * lam) / d
+    return k * sx, k * sy
