@@ -1,0 +1,258 @@
+"""Encode and decode the car's CAN frames by name, with clamping, rolling counter and CRC.
+
+    from firmware_proto.codec import Codec, Transmitter, FrameError
+
+    codec = Codec()                                   # the packaged car.dbc
+    tx = Transmitter(codec)                           # one rolling counter per frame
+    msg = tx.message("BRAKE_CMD", {"brake_duty_fl": 0.3, "brake_duty_fr": 0.0,
+                                   "brake_duty_rl": 0.0, "brake_duty_rr": 0.0})
+    bus.send(msg)                                     # an 11-bit standard frame
+    try:
+        frame = codec.decode(received)                # -> Decoded(name, values, counter)
+    except FrameError as exc:                         # exc.fault says why (a Fault)
+        ...
+
+`encode` takes physical values (SI units, as in the DBC) for every application signal of the
+frame (all signals but `crc` and `counter`), clamps them to the DBC limits, rounds them to the
+signal's resolution half away from zero (as the generated C code does with `--use-round`) and
+packs them with cantools. `decode` checks the ID, length, CRC and signal ranges and raises a
+`FrameError` naming the fault; it does not track counters, `rx_check.RxChecker` does that.
+Enumerated signals travel as integers; `CarState`, `RigCommand` and `RigState` are IntEnums
+built from the DBC's value tables.
+"""
+from __future__ import annotations
+
+import enum
+import math
+from collections.abc import Mapping
+from dataclasses import dataclass
+from types import MappingProxyType
+
+import can
+from cantools.database.can import Database
+from cantools.database.can import Message as DbcMessage
+
+from firmware_proto import database, e2e
+
+E2E_SIGNALS = ("crc", "counter")
+
+
+class Fault(str, enum.Enum):
+    """Why a received frame was rejected."""
+
+    UNKNOWN_ID = "unknown_id"
+    WRONG_LENGTH = "wrong_length"
+    BAD_CRC = "bad_crc"
+    OUT_OF_RANGE = "out_of_range"
+    COUNTER_REPEATED = "counter_repeated"
+    COUNTER_JUMP = "counter_jump"
+
+
+class FrameError(ValueError):
+    """A received frame that must not be acted on; `fault` says why, `frame` names it if known."""
+
+    def __init__(self, fault: Fault, detail: str, frame: str | None = None, frame_id: int | None = None):
+        self.fault = fault
+        self.frame = frame
+        self.frame_id = frame_id
+        where = frame if frame is not None else (f"ID 0x{frame_id:03X}" if frame_id is not None else "frame")
+        super().__init__(f"{where}: {fault.value}: {detail}")
+
+
+@dataclass(frozen=True)
+class FrameSpec:
+    """What the DBC says about one frame."""
+
+    name: str
+    frame_id: int
+    length: int
+    period_s: float | None  # cyclic frames; None for event frames
+    min_interval_s: float | None  # event frames: the shortest allowed gap (GenMsgDelayTime)
+    data_id: int
+    sender: str
+    signals: tuple[str, ...]  # application signals, without crc and counter
+
+    @property
+    def max_rate_hz(self) -> float:
+        """The highest rate the frame can appear at on the bus."""
+        interval = self.period_s if self.period_s is not None else self.min_interval_s
+        if not interval:
+            raise ValueError(f"frame {self.name} has neither GenMsgCycleTime nor GenMsgDelayTime")
+        return 1.0 / interval
+
+
+@dataclass(frozen=True)
+class Decoded:
+    """A received frame that passed ID, length, CRC and range checks."""
+
+    name: str
+    values: Mapping[str, float]  # physical values of the application signals
+    counter: int
+
+
+def _attribute(message: DbcMessage, name: str) -> int | None:
+    """A DBC message attribute's value, or None if the message does not set it."""
+    attributes = message.dbc.attributes if message.dbc is not None else {}
+    attr = attributes.get(name)
+    return None if attr is None else attr.value
+
+
+def _spec_of(message: DbcMessage) -> FrameSpec:
+    """The FrameSpec of a cantools message, checking the E2E layout the codec relies on."""
+    names = [s.name for s in message.signals]
+    crc_sig, counter_sig = (message.get_signal_by_name(n) if n in names else None for n in E2E_SIGNALS)
+    if crc_sig is None or counter_sig is None or (crc_sig.start, crc_sig.length) != (0, 8) \
+            or (counter_sig.start, counter_sig.length) != (8, 4):
+        raise ValueError(f"frame {message.name}: expected signals crc at bit 0 (8 bits) and counter "
+                         f"at bit 8 (4 bits) for E2E protection")
+    data_id = _attribute(message, "E2EDataID")
+    if data_id is None:
+        raise ValueError(f"frame {message.name}: missing DBC attribute E2EDataID")
+    if message.is_extended_frame:
+        raise ValueError(f"frame {message.name}: expected an 11-bit standard ID")
+    delay_ms = _attribute(message, "GenMsgDelayTime")
+    return FrameSpec(
+        name=message.name,
+        frame_id=message.frame_id,
+        length=message.length,
+        period_s=message.cycle_time / 1000.0 if message.cycle_time else None,
+        min_interval_s=delay_ms / 1000.0 if delay_ms else None,
+        data_id=int(data_id),
+        sender=message.senders[0] if message.senders else "",
+        signals=tuple(n for n in names if n not in E2E_SIGNALS),
+    )
+
+
+def quantise(value: float, scale: float, offset: float) -> float:
+    """`value` rounded to the signal's resolution, half away from zero, like C's round()."""
+    raw = (value - offset) / scale
+    return math.copysign(math.floor(abs(raw) + 0.5), raw) * scale + offset
+
+
+class Codec:
+    """Frame encoder and decoder over one cantools database (the packaged car.dbc by default)."""
+
+    def __init__(self, db: Database | None = None):
+        self.db = db if db is not None else database()
+        self._messages = {m.name: m for m in self.db.messages}
+        self._specs = {m.name: _spec_of(m) for m in self.db.messages}
+        self._by_id = {m.frame_id: m for m in self.db.messages}
+        data_ids = [s.data_id for s in self._specs.values()]
+        if len(set(data_ids)) != len(data_ids):
+            raise ValueError("every frame needs its own E2EDataID")
+
+    @property
+    def specs(self) -> tuple[FrameSpec, ...]:
+        """All frames, in DBC order."""
+        return tuple(self._specs.values())
+
+    def spec(self, name: str) -> FrameSpec:
+        """The FrameSpec of the frame `name`."""
+        try:
+            return self._specs[name]
+        except KeyError:
+            raise KeyError(f"unknown frame {name!r}; expected one of {sorted(self._specs)}") from None
+
+    def sent_by(self, node: str) -> tuple[FrameSpec, ...]:
+        """The frames that node `node` ("RIG" or "CAR") transmits."""
+        return tuple(s for s in self._specs.values() if s.sender == node)
+
+    def limits(self, name: str, signal: str) -> tuple[float, float]:
+        """(minimum, maximum) of a signal, from the DBC."""
+        sig = self._messages[self.spec(name).name].get_signal_by_name(signal)
+        return float(sig.minimum), float(sig.maximum)
+
+    def clamp(self, name: str, values: Mapping[str, float]) -> dict[str, float]:
+        """Every application signal of the frame clamped to its DBC limits and quantised."""
+        spec = self.spec(name)
+        missing = [s for s in spec.signals if s not in values]
+        extra = [s for s in values if s not in spec.signals]
+        if missing or extra:
+            raise ValueError(f"frame {name}: missing signals {missing}, unknown signals {extra}; "
+                             f"expected exactly {list(spec.signals)}")
+        message = self._messages[name]
+        out = {}
+        for sig_name in spec.signals:
+            value = float(values[sig_name])
+            if math.isnan(value):
+                raise ValueError(f"frame {name}: signal {sig_name} is NaN")
+            sig = message.get_signal_by_name(sig_name)
+            value = min(max(value, sig.minimum), sig.maximum)
+            out[sig_name] = quantise(value, sig.scale, sig.offset)
+        return out
+
+    def encode(self, name: str, values: Mapping[str, float], counter: int) -> can.Message:
+        """A protected standard CAN frame from physical values (clamped) and a 4-bit counter."""
+        spec = self.spec(name)
+        if not 0 <= counter < e2e.COUNTER_MODULO:
+            raise ValueError(f"frame {name}: counter must be 0..15, got {counter}")
+        signals = self.clamp(name, values)
+        signals.update(crc=0, counter=counter)
+        data = self._messages[name].encode(signals, scaling=True, strict=True)
+        data = e2e.apply_crc(data, spec.data_id)
+        return can.Message(arbitration_id=spec.frame_id, is_extended_id=False, dlc=spec.length, data=data)
+
+    def decode(self, msg: can.Message) -> Decoded:
+        """Check and decode a received frame; raises FrameError on any fault but the counter's."""
+        if msg.is_extended_id or msg.is_error_frame or msg.is_remote_frame or msg.is_fd:
+            kind = "extended" if msg.is_extended_id else "error/remote/FD"
+            raise FrameError(Fault.UNKNOWN_ID, f"expected a classic 11-bit data frame, got {kind}",
+                             frame_id=msg.arbitration_id)
+        message = self._by_id.get(msg.arbitration_id)
+        if message is None:
+            raise FrameError(Fault.UNKNOWN_ID, "not in the DBC", frame_id=msg.arbitration_id)
+        spec = self._specs[message.name]
+        data = bytes(msg.data)
+        if len(data) != spec.length or msg.dlc != spec.length:
+            raise FrameError(Fault.WRONG_LENGTH, f"expected {spec.length} bytes, got dlc {msg.dlc} "
+                             f"with {len(data)} bytes", spec.name, spec.frame_id)
+        if not e2e.crc_ok(data, spec.data_id):
+            raise FrameError(Fault.BAD_CRC, f"CRC 0x{data[0]:02X}, expected "
+                             f"0x{e2e.crc(data, spec.data_id):02X}", spec.name, spec.frame_id)
+        decoded = message.decode(data, decode_choices=False, scaling=True)
+        for sig in message.signals:
+            value = decoded[sig.name]
+            tolerance = abs(sig.scale) * 1e-6
+            if not sig.minimum - tolerance <= value <= sig.maximum + tolerance:
+                raise FrameError(Fault.OUT_OF_RANGE, f"signal {sig.name} = {value}, expected "
+                                 f"{sig.minimum}..{sig.maximum}", spec.name, spec.frame_id)
+        values = {n: decoded[n] for n in spec.signals}
+        return Decoded(spec.name, MappingProxyType(values), int(decoded["counter"]))
+
+    def choices(self, name: str, signal: str) -> dict[str, int]:
+        """Value table of an enumerated signal: {choice name: number}."""
+        sig = self._messages[self.spec(name).name].get_signal_by_name(signal)
+        if not sig.choices:
+            raise ValueError(f"signal {name}.{signal} has no value table")
+        return {str(label): int(number) for number, label in sig.choices.items()}
+
+
+class Transmitter:
+    """Encodes frames for one sending node, keeping each frame's rolling counter."""
+
+    def __init__(self, codec: Codec):
+        self.codec = codec
+        self._counters: dict[str, int] = {}
+
+    def message(self, name: str, values: Mapping[str, float]) -> can.Message:
+        """The next protected frame `name` (counter advances by one per call)."""
+        counter = self._counters.get(name, 0)
+        msg = self.codec.encode(name, values, counter)
+        self._counters[name] = e2e.next_counter(counter)
+        return msg
+
+    def send(self, bus: can.BusABC, name: str, values: Mapping[str, float]) -> can.Message:
+        """Encode the next frame `name` and send it on `bus`."""
+        msg = self.message(name, values)
+        bus.send(msg)
+        return msg
+
+
+def _dbc_enum(cls_name: str, frame: str, signal: str) -> type[enum.IntEnum]:
+    """An IntEnum made from a DBC value table, so the names live in the DBC only."""
+    return enum.IntEnum(cls_name, Codec().choices(frame, signal), module=__name__)
+
+
+CarState = _dbc_enum("CarState", "CAR_STATUS", "state")
+RigCommand = _dbc_enum("RigCommand", "RIG_COMMAND", "command")
+RigState = _dbc_enum("RigState", "RIG_HEARTBEAT", "rig_state")
