@@ -1,0 +1,156 @@
+"""8-DOF model behaviour: the unit tests of spec 11.3 and the magnitudes of spec 10."""
+import math
+from dataclasses import replace
+
+import numpy as np
+import pytest
+
+import sim
+
+KPH = 1 / 3.6
+
+
+@pytest.fixture(scope="module")
+def suv():
+    return sim.load_preset("suv")
+
+
+@pytest.fixture(scope="module")
+def hw03(suv):
+    return sim.delta_03g(suv)
+
+
+def settle(params, speed_mps, steer_rad, duration_s=8.0):
+    """The last sample of a steady turn with the speed held."""
+    res = sim.simulate(params, sim.steady_turn(params, speed_mps, steer_rad, duration_s),
+                       stop_at_two_wheel_lift=False)
+    return res, -1
+
+
+def test_zero_input_straight_coast_keeps_speed(suv):
+    model = sim.Model(suv)
+    x = model.initial_state(13.0)
+    for _ in range(2000):
+        x = model.step(x, sim.Inputs(), 0.001)
+    y = model.outputs(x)
+    assert y.speed_mps == pytest.approx(13.0, abs=1e-9)
+    assert abs(y.roll_rad) < 1e-12 and abs(y.yaw_rate_radps) < 1e-12
+    np.testing.assert_allclose(y.normal_force_N, suv.static_normal_force_N, rtol=1e-9)
+
+
+def test_step_substeps_match_fine_steps(suv):
+    model = sim.Model(suv)
+    u = sim.Inputs(steer_rad=0.05)
+    x_coarse = model.step(model.initial_state(12.0), u, 0.004)
+    x_fine = model.initial_state(12.0)
+    for _ in range(4):
+        x_fine = model.step(x_fine, u, 0.001)
+    np.testing.assert_allclose(x_coarse, x_fine, rtol=1e-12, atol=1e-12)
+
+
+@pytest.mark.parametrize("maneuver", ["jturn", "fishhook"])
+def test_mirror_symmetry(suv, hw03, maneuver):
+    left = sim.simulate(suv, sim.build_maneuver(maneuver, suv, 50 * KPH, handwheel_03g_rad=hw03))
+    right = sim.simulate(suv, sim.build_maneuver(maneuver, suv, 50 * KPH, handwheel_03g_rad=hw03,
+                                                 direction=-1))
+    for name in ("lateral_velocity_mps", "yaw_rate_radps", "roll_rad", "roll_rate_radps", "ltr", "ay_mps2"):
+        np.testing.assert_allclose(right[name], -left[name], atol=1e-9 * np.abs(left[name]).max())
+    np.testing.assert_allclose(right["speed_mps"], left["speed_mps"], rtol=1e-10)
+    np.testing.assert_allclose(right["normal_force_fl_N"], left["normal_force_fr_N"], rtol=1e-9)
+
+
+def test_steady_roll_equals_the_roll_gradient(suv):
+    res, k = settle(suv, 50 * KPH, 0.05)
+    ay = res["ay_mps2"][k]
+    assert 0.3 * sim.G_MPS2 < ay < 0.7 * sim.G_MPS2
+    assert res["roll_rad"][k] == pytest.approx(suv.roll_gradient_rad_per_mps2 * ay, rel=0.01)
+
+
+@pytest.mark.parametrize("roll_axis_m", [0.0, 0.25])
+def test_steady_ltr_equals_the_ay_roll_estimate(suv, roll_axis_m):
+    g = suv.geometry
+    car = replace(suv, geometry=replace(g, track_rear_m=g.track_front_m,
+                                        roll_axis_height_front_m=roll_axis_m,
+                                        roll_axis_height_rear_m=roll_axis_m))
+    res, k = settle(car, 50 * KPH, 0.05)
+    estimate = sim.ltr_estimate(car, res["ay_mps2"][k], res["roll_rad"][k])
+    assert res["ltr"][k] > 0.3
+    assert res["ltr"][k] == pytest.approx(estimate, rel=0.01)
+
+
+def test_yaw_rate_gain_matches_the_linear_bicycle_at_0p1g(suv):
+    u = 50 * KPH
+    g, m = suv.geometry, suv.mass.total_kg
+    wb = g.wheelbase_m
+    k_us = (m * sim.G_MPS2 * g.lr_m / wb / (2 * suv.tire.cornering_stiffness_front_N_per_rad)
+            - m * sim.G_MPS2 * g.lf_m / wb / (2 * suv.tire.cornering_stiffness_rear_N_per_rad))
+    delta = (wb + k_us * u * u / sim.G_MPS2) * 0.1 * sim.G_MPS2 / u ** 2
+    res, k = settle(suv, u, delta)
+    assert res["ay_mps2"][k] / sim.G_MPS2 == pytest.approx(0.1, rel=0.05)
+    bicycle_gain = u / (wb + k_us * u * u / sim.G_MPS2)
+    assert res["yaw_rate_radps"][k] / delta == pytest.approx(bicycle_gain, rel=0.05)
+
+
+def test_locked_wheels_stay_finite_and_slide_at_mu_g(suv):
+    man = sim.Maneuver(name="brake", kind="ramp_hold", speed_mps=15.0, duration_s=1.0,
+                       amplitude_rad=0.0, hold_s=1e9)
+    n = int(round(man.duration_s / 0.001)) + 1
+    res = sim.simulate(suv, man, brake_command_Nm=np.full((n, 4), 1e5))
+    assert np.all(np.isfinite(res.data))
+    slip = res.wheel("slip_ratio_{w}")[-1]
+    assert np.all(slip < -0.9)                              # locked
+    assert -res["ax_mps2"][-1] == pytest.approx(suv.tire.mu * sim.G_MPS2, rel=0.1)
+    assert np.all(res.wheel("wheel_speed_{w}_radps") > -1.0)
+
+
+def test_wheel_lift_is_clipped_flagged_and_stops_the_run(suv):
+    man = replace(sim.fishhook(suv, 80 * KPH, handwheel_03g_rad=0.0), amplitude_rad=math.radians(15))
+    res = sim.simulate(suv, man)
+    pk = res.peaks()
+    assert pk["two_wheel_lift"] and pk["wheel_lift"]
+    assert pk["wheel_lift_time_s"] <= pk["two_wheel_lift_time_s"]
+    assert res.t_s[-1] == pytest.approx(pk["two_wheel_lift_time_s"])
+    assert np.all(res.wheel("normal_force_{w}_N") >= 0.0)
+    assert np.all(np.abs(res["ltr"]) <= 1.0 + 1e-12)
+    lifted = res.wheel("wheel_lifted_{w}")[-1] > 0
+    assert np.all(res.wheel("tire_fy_{w}_N")[-1][lifted] == 0.0)
+
+
+def test_delta_03g_and_fishhook_timing_match_the_check_model(suv, hw03):
+    assert math.degrees(hw03) == pytest.approx(16.6, abs=0.4)
+    res = sim.simulate(suv, sim.fishhook(suv, 50 * KPH, handwheel_03g_rad=hw03))
+    after_start = res.peaks()["countersteer_time_s"] - 0.5
+    assert 0.30 <= after_start <= 0.40
+    assert np.abs(res["drive_torque_fl_Nm"][res.t_s > 0.5]).max() == 0.0   # throttle off
+
+
+@pytest.mark.parametrize("maneuver, kph, roll_deg, ltr", [
+    ("jturn", 40, 3.61, 0.76), ("jturn", 50, 4.22, 0.88),
+    ("fishhook", 40, 3.41, 0.73), ("fishhook", 50, 3.93, 0.83),
+])
+def test_open_loop_peaks_land_in_spec_magnitudes(suv, hw03, maneuver, kph, roll_deg, ltr):
+    pk = sim.simulate(suv, sim.build_maneuver(maneuver, suv, kph * KPH, handwheel_03g_rad=hw03)).peaks()
+    roll = math.degrees(pk["peak_roll_rad"])
+    assert 3.0 <= roll <= 6.0
+    if kph == 50:
+        assert 0.7 <= pk["peak_abs_ltr"] <= 1.0
+    # the independent check model of spec 10.2, within 5 %
+    assert roll == pytest.approx(roll_deg, rel=0.05)
+    assert pk["peak_abs_ltr"] == pytest.approx(ltr, rel=0.05)
+    assert not pk["wheel_lift"]
+
+
+def test_brake_actuator_lag_rate_saturation_delay():
+    b = replace(sim.load_preset("suv").brake, delay_s=0.02)
+    act = sim.BrakeActuator(b, 0.001)
+    out = [act.step(np.array([5000.0, 0.0, -10.0, 500.0])) for _ in range(1000)]
+    out = np.array(out)
+    assert np.all(out[:20] == 0.0)                                # transport delay
+    assert out[-1, 0] == pytest.approx(b.torque_max_front_Nm, rel=1e-4)   # saturation
+    assert np.all(out[:, 0] <= b.torque_max_front_Nm)
+    assert out[-1, 1] == 0.0 and out[-1, 2] == 0.0                # never negative
+    assert np.max(np.diff(out[:, 0])) <= b.rate_limit_Nm_per_s * 0.001 + 1e-9
+    k63 = np.argmax(out[:, 3] >= 500 * (1 - math.exp(-1)))        # first-order lag
+    assert (k63 - 20) * 0.001 == pytest.approx(b.time_constant_s, abs=0.002)
+    act.reset()
+    assert np.all(act.torque_Nm == 0.0)
