@@ -1,0 +1,109 @@
+"""`rig sim`: one open-loop NHTSA maneuver on the 8-DOF model, peaks printed, series saved."""
+from __future__ import annotations
+
+import argparse
+import json
+import math
+from pathlib import Path
+
+import sim
+from rig.cli import CliError
+
+
+def register(sub) -> None:
+    p = sub.add_parser("sim", help="simulate a J-turn or fishhook on the 8-DOF model",
+                       description="Run one NHTSA maneuver open loop and print its peaks.")
+    add_car_arguments(p)
+    p.add_argument("--maneuver", choices=sorted(sim.maneuvers.MANEUVERS), default="fishhook")
+    p.add_argument("--direction", choices=("left", "right"), default="left", help="first steer direction")
+    p.add_argument("--dt-ms", type=float, default=None, help="integration step (default: the car's stable step)")
+    p.add_argument("--out", type=Path, default=None, help="write series.csv and peaks.json here")
+    p.set_defaults(func=run)
+
+
+def add_car_arguments(p: argparse.ArgumentParser) -> None:
+    """--car, --speed-kph and --speed-basis, shared by the commands that run a maneuver."""
+    p.add_argument("--car", default="suv", help=f"preset ({', '.join(sim.preset_names())}) or a car TOML file")
+    p.add_argument("--speed-kph", type=float, default=50.0, help="entry speed")
+    p.add_argument("--speed-basis", choices=("auto", "car", "full-scale"), default="auto",
+                   help="whether --speed-kph is the car's own speed or the full-scale-equivalent "
+                        "(Froude) speed; auto: full-scale for a scaled car")
+
+
+def load_car(spec: str) -> sim.VehicleParams:
+    try:
+        return sim.load_car(spec)
+    except sim.ParameterError as exc:
+        raise CliError(str(exc)) from None
+
+
+def resolve_speed(car: sim.VehicleParams, speed_kph: float, basis: str) -> tuple[float, str]:
+    """The car's entry speed in m/s and a sentence saying how it was read."""
+    if not speed_kph > 0:
+        raise CliError(f"--speed-kph must be positive, got {speed_kph}")
+    scaled = car.scale.length_ratio != 1.0
+    if basis == "auto":
+        basis = "full-scale" if scaled else "car"
+    if basis == "full-scale":
+        speed = sim.car_speed_mps(car, speed_kph / 3.6)
+        note = (f"{speed_kph:g} km/h full-scale equivalent = {speed * 3.6:.2f} km/h on {car.name} "
+                f"(Froude, lambda_L = {car.scale.length_ratio:g})") if scaled else f"{speed_kph:g} km/h"
+    else:
+        speed = speed_kph / 3.6
+        note = f"{speed_kph:g} km/h on {car.name}"
+        if scaled:
+            note += f" (= {sim.full_scale_speed_mps(car, speed) * 3.6:.1f} km/h full-scale equivalent)"
+    return speed, note
+
+
+def peak_rows(pk: dict, car: sim.VehicleParams) -> list[tuple[str, str]]:
+    """Human-readable peak table (degrees and g at the edge)."""
+    ts = car.scale.time_ratio
+    rows = [
+        ("peak roll angle", f"{math.degrees(pk['peak_roll_rad']):.2f} deg"),
+        ("peak roll rate", f"{math.degrees(pk['peak_roll_rate_radps']):.1f} deg/s"),
+        ("peak lateral acceleration", f"{pk['peak_ay_mps2'] / sim.G_MPS2:.3f} g"),
+        ("peak yaw rate", f"{math.degrees(pk['peak_yaw_rate_radps']):.1f} deg/s"),
+        ("peak |LTR|", f"{pk['peak_abs_ltr']:.3f}"),
+        ("wheel lift", "yes" if pk["wheel_lift"] else "no"),
+        ("two-wheel lift", f"yes at {pk['two_wheel_lift_time_s']:.3f} s" if pk["two_wheel_lift"] else "no"),
+        ("speed lost", f"{pk['speed_lost_mps'] * 3.6:.2f} km/h"),
+    ]
+    if ts != 1.0:
+        rows.insert(2, ("  full-scale equivalent", f"{math.degrees(pk['peak_roll_rate_radps']) * ts:.1f} deg/s"))
+    return rows
+
+
+def print_table(title: str, rows: list[tuple[str, str]]) -> None:
+    width = max(len(k) for k, _ in rows)
+    print(title)
+    for k, v in rows:
+        print(f"  {k:<{width}}  {v}")
+
+
+def run(args) -> int:
+    car = load_car(args.car)
+    speed, note = resolve_speed(car, args.speed_kph, args.speed_basis)
+    hw = sim.delta_03g(car)
+    man = sim.build_maneuver(args.maneuver, car, speed, direction=1 if args.direction == "left" else -1,
+                             handwheel_03g_rad=hw)
+    dt = args.dt_ms / 1000 if args.dt_ms else None
+    try:
+        res = sim.simulate(car, man, dt_s=dt)
+    except ValueError as exc:
+        raise CliError(str(exc)) from None
+    pk = res.peaks()
+    print(f"{args.maneuver} on {car.name}: entry speed {note}")
+    print(f"  delta_0.3g = {math.degrees(hw):.2f} deg handwheel (steering ratio {car.steering.ratio:g}), "
+          f"amplitude {math.degrees(man.amplitude_rad):.2f} deg road wheel, dt = {res.dt_s * 1000:.4g} ms")
+    if pk["countersteer_time_s"] is not None:
+        print(f"  countersteer at {pk['countersteer_time_s'] - man.start_s:.3f} s after the first steer")
+    print_table("peaks:", peak_rows(pk, car))
+    if args.out:
+        args.out.mkdir(parents=True, exist_ok=True)
+        res.to_csv(args.out / "series.csv")
+        res.peaks_to_json(args.out / "peaks.json", extra={
+            "speed_mps": speed, "speed_note": note, "handwheel_03g_rad": hw,
+            "amplitude_rad": man.amplitude_rad, "direction": man.direction})
+        print(f"wrote {args.out / 'series.csv'} and {args.out / 'peaks.json'}")
+    return 0
