@@ -123,10 +123,18 @@ def _spec_of(message: DbcMessage) -> FrameSpec:
     )
 
 
+def round_half_away(x: float) -> float:
+    """x rounded to an integer, halves away from zero: exactly C's round() (Python's round() goes to even)."""
+    magnitude = abs(x)
+    whole = math.floor(magnitude)
+    if magnitude - whole >= 0.5:
+        whole += 1
+    return math.copysign(whole, x)
+
+
 def quantise(value: float, scale: float, offset: float) -> float:
-    """`value` rounded to the signal's resolution, half away from zero, like C's round()."""
-    raw = (value - offset) / scale
-    return math.copysign(math.floor(abs(raw) + 0.5), raw) * scale + offset
+    """`value` on the signal's resolution grid, rounded as the generated C code rounds."""
+    return round_half_away((value - offset) / scale) * scale + offset
 
 
 class Codec:

@@ -1,0 +1,136 @@
+"""The generated C code: reproducible from the DBC, compiles with gcc, and agrees with the Python codec."""
+from __future__ import annotations
+
+import shutil
+import subprocess
+import sys
+import zlib
+from pathlib import Path
+
+import numpy as np
+import pytest
+from cantools.database.can.c_source import camel_to_snake_case
+
+from firmware_proto import codegen
+from firmware_proto.codec import Codec
+
+CODEC = Codec()
+GCC = shutil.which("gcc")
+needs_gcc = pytest.mark.skipif(GCC is None, reason="gcc not installed")
+CFLAGS = ["-std=c99", "-Wall", "-Wextra", "-Werror", "-pedantic", "-O1"]
+
+
+def _app_signals(name):
+    return [s for s in CODEC.db.get_message_by_name(name).signals if s.name not in ("crc", "counter")]
+
+
+def _vectors(name, count=25):
+    """Physical values inside the limits: the limits, zero, half-LSB points, and seeded random values."""
+    sigs = _app_signals(name)
+    rng = np.random.default_rng(zlib.crc32(name.encode()))
+    rows = [{s.name: s.minimum for s in sigs}, {s.name: s.maximum for s in sigs},
+            {s.name: min(max(0.0, s.minimum), s.maximum) for s in sigs}]
+    for k in (0.5, 2.5, 4.5, -2.5):  # between two raw values: truncation, half-even and half-away differ
+        rows.append({s.name: min(max(k * s.scale, s.minimum), s.maximum - s.scale) for s in sigs})
+    while len(rows) < count:
+        rows.append({s.name: float(rng.uniform(s.minimum, s.maximum)) for s in sigs})
+    return rows
+
+
+def _harness(cases) -> str:
+    """C source: for each case pack+protect the physical values, and unpack+check the Python bytes."""
+    lines = ['#include <stdio.h>', '#include "car.h"', '#include "car_e2e.h"', "",
+             "static void hex(int i, const uint8_t *b, int n) {",
+             '    printf("E %d ", i); for (int k = 0; k < n; k++) printf("%02x", b[k]); printf("\\n");', "}",
+             "", "int main(void) {"]
+    for i, (name, counter, values, py_bytes) in enumerate(cases):
+        msg = camel_to_snake_case(name)
+        prefix = f"car_{msg}"
+        ids = f"CAR_{name}_E2E_DATA_ID"
+        lines.append("    {")
+        lines.append(f"        struct {prefix}_t m; uint8_t b[8] = {{0}}; int n;")
+        lines.append(f"        {prefix}_init(&m);")
+        lines.append(f"        m.counter = {prefix}_counter_encode({counter}.0);")
+        for sig, value in values.items():
+            lines.append(f"        m.{camel_to_snake_case(sig)} = {prefix}_{camel_to_snake_case(sig)}_encode({value!r});")
+        lines.append(f"        n = {prefix}_pack(b, &m, sizeof(b));")
+        lines.append(f"        if (n < 0 || car_e2e_protect(b, (size_t)n, {ids}) != 0) return 1;")
+        lines.append(f"        hex({i}, b, n);")
+        data = ", ".join(f"0x{x:02x}" for x in py_bytes)
+        lines.append(f"        const uint8_t p[] = {{{data}}}; struct {prefix}_t d;")
+        lines.append(f"        if ({prefix}_unpack(&d, p, sizeof(p)) != 0) return 2;")
+        lines.append(f'        printf("D {i} %d %d", car_e2e_crc_ok(p, sizeof(p), {ids}), (int)d.counter);')
+        for sig in values:
+            s = camel_to_snake_case(sig)
+            lines.append(f'        printf(" %.17g", {prefix}_{s}_decode(d.{s}));')
+        lines.append('        printf("\\n");')
+        lines.append("    }")
+    lines += ["    return 0;", "}", ""]
+    return "\n".join(lines)
+
+
+def test_committed_c_matches_the_dbc():
+    assert codegen.stale_sources() == [], "run: python -m firmware_proto.codegen"
+
+
+def test_one_command_regenerates_identical_files(tmp_path):
+    for out in (tmp_path / "a", tmp_path / "b"):
+        done = subprocess.run([sys.executable, "-m", "firmware_proto.codegen", "--out", str(out)],
+                              capture_output=True, text=True, check=True)
+        assert "wrote" in done.stdout
+    for name in codegen.generate_sources():
+        assert (tmp_path / "a" / name).read_bytes() == (tmp_path / "b" / name).read_bytes()
+        assert (tmp_path / "a" / name).read_bytes() == (codegen.C_DIR / name).read_bytes()
+    (tmp_path / "a" / "car.c").write_text("stale")
+    check = subprocess.run([sys.executable, "-m", "firmware_proto.codegen", "--out", str(tmp_path / "a"),
+                            "--check"], capture_output=True, text=True)
+    assert check.returncode == 1 and "car.c" in check.stderr
+
+
+def test_generated_code_uses_rounding():
+    assert "round(value / 0.001)" in codegen.generate_sources()["car.c"]
+
+
+@needs_gcc
+def test_c_compiles_and_agrees_with_python(tmp_path):
+    cases = []
+    for spec in CODEC.specs:
+        for k, values in enumerate(_vectors(spec.name)):
+            counter = (3 * k + 1) % 16
+            py = CODEC.encode(spec.name, values, counter)
+            cases.append((spec.name, counter, values, bytes(py.data)))
+    (tmp_path / "harness.c").write_text(_harness(cases))
+    exe = tmp_path / "harness"
+    c_dir = codegen.C_DIR
+    subprocess.run([GCC, *CFLAGS, "-I", str(c_dir), str(c_dir / "car.c"), str(c_dir / "car_e2e.c"),
+                    str(tmp_path / "harness.c"), "-o", str(exe), "-lm"], check=True, capture_output=True, text=True)
+    out = subprocess.run([str(exe)], check=True, capture_output=True, text=True).stdout.splitlines()
+    encoded = {int(line.split()[1]): bytes.fromhex(line.split()[2]) for line in out if line.startswith("E ")}
+    decoded = {int(line.split()[1]): line.split()[2:] for line in out if line.startswith("D ")}
+    assert len(encoded) == len(decoded) == len(cases)
+    for i, (name, counter, values, py_bytes) in enumerate(cases):
+        assert encoded[i] == py_bytes, f"{name} case {i}: C {encoded[i].hex()} Python {py_bytes.hex()}"
+        crc_ok, c_counter, *c_values = decoded[i]
+        assert crc_ok == "1" and int(c_counter) == counter
+        py_values = CODEC.decode(CODEC.encode(name, values, counter)).values
+        for sig, c_value in zip(values, c_values):
+            assert float(c_value) == py_values[sig], f"{name}.{sig} case {i}"
+
+
+@needs_gcc
+def test_c_crc_rejects_a_corrupted_frame(tmp_path):
+    msg = CODEC.encode("BRAKE_CMD", {f"brake_duty_{w}": 0.5 for w in ("fl", "fr", "rl", "rr")}, 2)
+    good = ", ".join(f"0x{x:02x}" for x in msg.data)
+    bad_data = bytearray(msg.data)
+    bad_data[4] ^= 0x01
+    bad = ", ".join(f"0x{x:02x}" for x in bad_data)
+    (tmp_path / "t.c").write_text(
+        '#include <stdio.h>\n#include "car_e2e.h"\nint main(void) {\n'
+        f"    const uint8_t g[] = {{{good}}}; const uint8_t b[] = {{{bad}}};\n"
+        '    printf("%d %d %d\\n", car_e2e_crc_ok(g, sizeof(g), CAR_BRAKE_CMD_E2E_DATA_ID),\n'
+        "           car_e2e_crc_ok(b, sizeof(b), CAR_BRAKE_CMD_E2E_DATA_ID),\n"
+        "           car_e2e_crc_ok(g, sizeof(g), CAR_IMU_GYRO_E2E_DATA_ID));\n    return 0;\n}\n")
+    c_dir = codegen.C_DIR
+    subprocess.run([GCC, *CFLAGS, "-I", str(c_dir), str(c_dir / "car_e2e.c"), str(tmp_path / "t.c"), "-o",
+                    str(tmp_path / "t")], check=True, capture_output=True)
+    assert subprocess.run([str(tmp_path / "t")], capture_output=True, text=True).stdout.split() == ["1", "0", "0"]
