@@ -1,0 +1,93 @@
+"""Estimator on synthetic sensor data: noise, bias, quantisation, latency; no model states inside."""
+import math
+from types import SimpleNamespace
+
+import numpy as np
+import pytest
+
+import sim
+from rig.estimation import EstimatorConfig, Estimator, calibrate, roll_inertia_ltr_per_radps2
+from rig.sil import SensorConfig, SensorModel
+
+DT = 1e-3
+SUV = sim.load_preset("suv")
+HALF_TRACK = 0.5 * np.array([SUV.geometry.track_front_m] * 2 + [SUV.geometry.track_rear_m] * 2)
+SIDE = np.array([1.0, -1.0, 1.0, -1.0])
+
+
+def truth(t, speed=13.9, slip=(0.0, 0.0, 0.0, 0.0), wobble=0.3):
+    """A synthetic turn: yaw rate and roll build up smoothly, consistent kinematics (a_y = u r)."""
+    ramp = 0.5 * (1.0 - math.cos(math.pi * min(max(t - 1.0, 0.0), 1.0)))
+    swing = wobble * math.sin(2 * math.pi * 1.5 * t) * (t > 1.0)
+    r = 0.5 * ramp
+    roll = math.radians(3.5) * (ramp + swing)
+    p = math.radians(3.5) * (0.5 * math.pi * math.sin(math.pi * min(max(t - 1.0, 0.0), 1.0)) * (1 < t < 2)
+                             + wobble * 2 * math.pi * 1.5 * math.cos(2 * math.pi * 1.5 * t) * (t > 1.0))
+    v_wheel = speed - SIDE * r * HALF_TRACK
+    omega = v_wheel * (1.0 + np.asarray(slip)) / SUV.wheel.radius_m
+    return SimpleNamespace(roll_rad=roll, roll_rate_radps=p, yaw_rate_radps=r, ax_mps2=0.0, ay_mps2=speed * r,
+                           wheel_speed_radps=omega)
+
+
+def run(sensors: SensorConfig, duration_s=4.0, config=EstimatorConfig(), **kw):
+    model = SensorModel(sensors, DT, seed=3)
+    bias_frames = [model.frame(truth(0.0, **kw)) for _ in range(1000)]
+    est = Estimator(SUV, config, calibrate(bias_frames))
+    rows = []
+    for k in range(int(duration_s / DT)):
+        y = truth(k * DT, **kw)
+        rows.append((y, est.update(model.frame(y), DT)))
+    return rows
+
+
+def test_roll_and_rate_from_noisy_biased_quantised_late_imu():
+    rows = run(SensorConfig())
+    roll_err = max(abs(e.roll_rad - y.roll_rad) for y, e in rows)
+    # latency 2 ms at up to ~30 deg/s gives ~0.06 deg by itself
+    assert math.degrees(roll_err) < 0.15
+    rate_err = np.array([e.roll_rate_radps - y.roll_rate_radps for y, e in rows])
+    assert math.degrees(np.sqrt(np.mean(rate_err ** 2))) < 0.3
+
+
+def test_gyro_bias_is_tracked_without_calibration():
+    sensors = SensorConfig(gyro_bias_radps=(math.radians(0.5), 0.0, 0.0), accel_bias_mps2=(0.0, 0.0, 0.0))
+    model = SensorModel(sensors, DT, seed=1)
+    est = Estimator(SUV, EstimatorConfig(roll_fusion_tau_s=0.5, bias_tau_s=2.0))
+    still = truth(0.0)
+    for _ in range(20000):
+        e = est.update(model.frame(still), DT)
+    assert e.gyro_bias_radps == pytest.approx(math.radians(0.5), rel=0.05)
+    assert abs(math.degrees(e.roll_rad)) < 0.05
+
+
+def test_speed_ignores_braked_wheels_and_slip_is_estimated():
+    slip = (0.0, -0.12, 0.0, -0.06)  # outer (right) wheels braked in the left turn
+    rows = run(SensorConfig(), slip=slip)
+    y, e = rows[-1]
+    assert e.speed_mps == pytest.approx(13.9, rel=0.005)
+    assert e.slip_ratio[[1, 3]] == pytest.approx([-0.12, -0.06], abs=0.01)
+    assert e.slip_ratio[[0, 2]] == pytest.approx([0.0, 0.0], abs=0.01)
+
+
+def test_ltr_estimate_is_spec_52_in_steady_state():
+    rows = run(SensorConfig(), duration_s=3.0, wobble=0.0)
+    y, e = rows[-1]
+    assert abs(e.roll_accel_radps2) < 0.2
+    assert e.ltr == pytest.approx(float(sim.ltr_estimate(SUV, y.ay_mps2, y.roll_rad)), abs=0.02)
+    assert e.ltr > 0.5  # left turn loads the right wheels
+
+
+def test_roll_inertia_term_matches_model_parameters():
+    # 2 I_eff / (m g t) with I_eff from spec 9.1 values: ~533 kg m^2 for the SUV
+    assert roll_inertia_ltr_per_radps2(SUV) == pytest.approx(2 * 533.4 / (1478.9 * 9.81 * SUV.geometry.track_mean_m),
+                                                             rel=1e-3)
+
+
+def test_calibration_needs_frames():
+    with pytest.raises(ValueError, match="calibration"):
+        calibrate([])
+
+
+def test_bad_config_rejected():
+    with pytest.raises(ValueError, match="roll_fusion_tau_s"):
+        EstimatorConfig(roll_fusion_tau_s=0.0)
