@@ -29,7 +29,7 @@ AXM, AYM = 12, 13                                # frame accelerations of the pr
 NX = 14
 
 # ---- per-evaluation outputs ----------------------------------------------------------------
-A_FZ, A_FXW, A_FYW, A_SIG, A_ALPHA = 0, 4, 8, 12, 16
+A_FZ, A_FXW, A_FYW, A_SIG, A_TANA = 0, 4, 8, 12, 16      # A_TANA: tan(slip angle)
 A_AXCG, A_AYCG, A_LTR, A_LTRF, A_LTRR, A_LIFT, A_AXF, A_AYF = 20, 21, 22, 23, 24, 25, 29, 30
 NAUX = 31
 NWS = max(NX, NAUX)              # width of the RK4 workspace rows
@@ -100,33 +100,37 @@ def eval_dynamics(x, delta, tb, td, P, dx, aux):
     sum_fy = 0.0
     sum_mz = 0.0
     rw, veps = P[RW], P[VEPS]
+    cd_f, sd_f, td_f = math.cos(delta), math.sin(delta), math.tan(delta)
+    moving = u > 0.2 * veps
     for i in range(4):
         front = i < 2
         xi = lf if front else -lr
         yi = 0.5 * (tf if front else tr) * (1.0 if i % 2 == 0 else -1.0)
-        di = delta if front else 0.0
+        cd, sd, tan_d = (cd_f, sd_f, td_f) if front else (1.0, 0.0, 0.0)
         cx = P[CXF] if front else P[CXR]
         ca = P[CAF] if front else P[CAR]
         fz0 = P[FZ0F] if front else P[FZ0R]
         fz = aux[A_FZ + i]
-        cd, sd = math.cos(di), math.sin(di)
         vx = u - r * yi
         vy = v + xi * r
         vwx = vx * cd + vy * sd
-        alpha = di - math.atan(vy / max(vx, veps)) if u > 0.2 * veps else 0.0
+        # alpha = delta - atan(vy / vx), via tan(a - b) so the tire needs no atan/tan pair
+        tan_b = vy / max(vx, veps) if moving else tan_d
+        tan_a = (tan_d - tan_b) / (1.0 + tan_d * tan_b)
         om = x[OM + i]
         sigma = (rw * om - vwx) / max(abs(vwx), abs(rw * om), veps)
-        fxw, fyw = dugoff(fz, sigma, alpha, cx, ca, P[MU], P[KAPPA], fz0, P[EPSR], vwx)
+        fxw, fyw = dugoff(fz, sigma, tan_a, cx, ca, P[MU], P[KAPPA], fz0, P[EPSR], vwx)
         fxb = fxw * cd - fyw * sd
         fyb = fxw * sd + fyw * cd
         sum_fx += fxb
         sum_fy += fyb
         sum_mz += xi * fyb - yi * fxb
-        dx[OM + i] = (td[i] - tb[i] * math.tanh(om / P[WEPS]) - rw * fxw - rw * P[FRR] * fz) / P[IW]
+        brake = tb[i] * math.tanh(om / P[WEPS]) if tb[i] != 0.0 else 0.0
+        dx[OM + i] = (td[i] - brake - rw * fxw - rw * P[FRR] * fz) / P[IW]
         aux[A_FXW + i] = fxw
         aux[A_FYW + i] = fyw
         aux[A_SIG + i] = sigma
-        aux[A_ALPHA + i] = alpha
+        aux[A_TANA + i] = tan_a            # tan(alpha); sim.simulate converts to the angle
         aux[A_LIFT + i] = 1.0 if fz <= 0.0 else 0.0
 
     drag = P[DRAG] * u * abs(u)

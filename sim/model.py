@@ -85,7 +85,7 @@ class Model:
             wheel_speed_radps=state[K.OM:K.OM + 4].copy(),
             normal_force_N=a[K.A_FZ:K.A_FZ + 4].copy(),
             slip_ratio=a[K.A_SIG:K.A_SIG + 4].copy(),
-            slip_angle_rad=a[K.A_ALPHA:K.A_ALPHA + 4].copy(),
+            slip_angle_rad=np.arctan(a[K.A_TANA:K.A_TANA + 4]),
             ltr=a[K.A_LTR], ltr_front=a[K.A_LTRF], ltr_rear=a[K.A_LTRR],
             wheel_lifted=a[K.A_LIFT:K.A_LIFT + 4] > 0,
             x_m=state[K.XE], y_m=state[K.YE], yaw_rad=state[K.PSI],

@@ -21,7 +21,7 @@ _WHEEL_COLS = [
     ("tire_fx_{w}_N", K.REC_AUX + K.A_FXW, "N"),
     ("tire_fy_{w}_N", K.REC_AUX + K.A_FYW, "N"),
     ("slip_ratio_{w}", K.REC_AUX + K.A_SIG, "1"),
-    ("slip_angle_{w}_rad", K.REC_AUX + K.A_ALPHA, "rad"),
+    ("slip_angle_{w}_rad", K.REC_AUX + K.A_TANA, "rad"),
     ("wheel_lifted_{w}", K.REC_AUX + K.A_LIFT, "1"),
 ]
 _SCALAR_COLS = [
@@ -140,7 +140,14 @@ def simulate(params: VehicleParams, maneuver: Maneuver, dt_s: float | None = Non
     pk = np.zeros(K.NPK)
     k_rec, _ = K.run_one(P, maneuver.pack(), x0, dt, n, np.zeros(0), brake, np.zeros((0, 4)),
                          True, rec, 1, pk, stop_at_two_wheel_lift)
-    return Result(params, maneuver, dt, rec[:k_rec], pk)
+    return Result(params, maneuver, dt, _angles(rec[:k_rec]), pk)
+
+
+def _angles(rec: np.ndarray) -> np.ndarray:
+    """The kernel records tan(slip angle); the series carry the angle."""
+    cols = slice(K.REC_AUX + K.A_TANA, K.REC_AUX + K.A_TANA + 4)
+    rec[:, cols] = np.arctan(rec[:, cols])
+    return rec
 
 
 def _steps_until_ay(P, maneuver, x0, dt, n, ay_limit):
@@ -193,7 +200,7 @@ def simulate_inputs(params: VehicleParams, t_s: np.ndarray, steer_rad: np.ndarra
     pk = np.zeros(K.NPK)
     k_rec, _ = K.run_one(K.pack_params(params), man.pack(), _initial_state(params, speed0_mps), dt, n,
                          steer, brake, drive, through_actuator, rec, 1, pk, False)
-    rec = rec[:k_rec]
+    rec = _angles(rec[:k_rec])
     rec[:, K.REC_T] += grid[0]
     return Result(params, man, dt, rec, pk)
 

@@ -7,9 +7,10 @@ from numba import njit
 
 
 @njit(cache=True, inline="always")
-def dugoff(fz_N, sigma, alpha_rad, cx_N, calpha_N_per_rad, mu0, kappa, fz0_N,
+def dugoff(fz_N, sigma, tan_alpha, cx_N, calpha_N_per_rad, mu0, kappa, fz0_N,
            eps_r_s_per_m, vwx_mps):
-    """Wheel-frame (Fx, Fy) of one tire; Rajamani signs (sigma < 0 braking, alpha > 0 gives Fy > 0)."""
+    """Wheel-frame (Fx, Fy) of one tire from slip ratio and tan(slip angle); Rajamani signs
+    (sigma < 0 braking, alpha > 0 gives Fy > 0)."""
     if fz_N <= 0.0:
         return 0.0, 0.0
     if kappa != 0.0:
@@ -19,7 +20,7 @@ def dugoff(fz_N, sigma, alpha_rad, cx_N, calpha_N_per_rad, mu0, kappa, fz0_N,
             scale = 0.0
         cx_N = cx_N * scale
         calpha_N_per_rad = calpha_N_per_rad * scale
-    tan_a = math.tan(alpha_rad)
+    tan_a = tan_alpha
     mu = mu0
     if eps_r_s_per_m != 0.0:
         mu = mu0 * (1.0 - eps_r_s_per_m * abs(vwx_mps) * math.sqrt(sigma * sigma + tan_a * tan_a))

@@ -12,13 +12,13 @@ CX, CA, FZ = 86500.0, 85000.0, 3877.0
 @given(sigma=st.floats(-1.0, 1.0), alpha=st.floats(-1.2, 1.2), fz=st.floats(0.0, 2e4),
        mu=st.floats(0.1, 1.5), kappa=st.floats(0.0, 0.3))
 def test_resultant_never_exceeds_friction_circle(sigma, alpha, fz, mu, kappa):
-    fx, fy = dugoff(fz, sigma, alpha, CX, CA, mu, kappa, FZ, 0.0, 10.0)
+    fx, fy = dugoff(fz, sigma, math.tan(alpha), CX, CA, mu, kappa, FZ, 0.0, 10.0)
     assert math.isfinite(fx) and math.isfinite(fy)
     assert math.hypot(fx, fy) <= mu * fz * (1 + 1e-9) + 1e-9
 
 
 def test_locked_wheel_gives_finite_sliding_force():
-    fx, fy = dugoff(FZ, -1.0, 0.05, CX, CA, 1.0, 0.0, FZ, 0.0, 10.0)
+    fx, fy = dugoff(FZ, -1.0, math.tan(0.05), CX, CA, 1.0, 0.0, FZ, 0.0, 10.0)
     assert math.isfinite(fx) and math.isfinite(fy)
     assert fx < 0 and fy > 0
     assert math.hypot(fx, fy) <= FZ * (1 + 1e-12)
@@ -26,17 +26,17 @@ def test_locked_wheel_gives_finite_sliding_force():
 
 def test_no_slip_no_force_and_no_load_no_force():
     assert dugoff(FZ, 0.0, 0.0, CX, CA, 1.0, 0.0, FZ, 0.0, 10.0) == (0.0, 0.0)
-    assert dugoff(0.0, -0.2, 0.1, CX, CA, 1.0, 0.0, FZ, 0.0, 10.0) == (0.0, 0.0)
+    assert dugoff(0.0, -0.2, math.tan(0.1), CX, CA, 1.0, 0.0, FZ, 0.0, 10.0) == (0.0, 0.0)
 
 
 def test_linear_region_and_signs():
-    fx, fy = dugoff(FZ, 0.0, 0.005, CX, CA, 1.0, 0.0, FZ, 0.0, 10.0)
+    fx, fy = dugoff(FZ, 0.0, math.tan(0.005), CX, CA, 1.0, 0.0, FZ, 0.0, 10.0)
     assert fy == __import__("pytest").approx(CA * math.tan(0.005))
     fx, _ = dugoff(FZ, -0.01, 0.0, CX, CA, 1.0, 0.0, FZ, 0.0, 10.0)
     assert fx == __import__("pytest").approx(CX * -0.01 / 0.99)
 
 
 def test_speed_dependent_friction_lowers_the_limit():
-    slow = dugoff(FZ, -0.5, 0.2, CX, CA, 1.0, 0.0, FZ, 0.02, 1.0)
-    fast = dugoff(FZ, -0.5, 0.2, CX, CA, 1.0, 0.0, FZ, 0.02, 20.0)
+    slow = dugoff(FZ, -0.5, math.tan(0.2), CX, CA, 1.0, 0.0, FZ, 0.02, 1.0)
+    fast = dugoff(FZ, -0.5, math.tan(0.2), CX, CA, 1.0, 0.0, FZ, 0.02, 20.0)
     assert math.hypot(*fast) < math.hypot(*slow)
