@@ -204,6 +204,10 @@ class RxChecker:
         return (track.latest is not None and track.last_ok and track.errors < self.max_errors
                 and not track.timed_out(t_s))
 
+    def timed_out(self, name: str, t_s: float) -> bool:
+        """True if no frame `name` was accepted within its timeout before t_s (or ever)."""
+        return self._track(name).timed_out(t_s)
+
     def latest(self, name: str) -> Decoded | None:
         """The latest accepted frame `name`, however old."""
         return self._track(name).latest

@@ -1,0 +1,256 @@
+"""The car firmware logic: boot, arming, watchdogs, E-stop, and never acting on a bad frame."""
+from __future__ import annotations
+
+import can
+import pytest
+
+from firmware_proto.codec import CarState, Codec, RigCommand, Transmitter
+from firmware_proto.config import ConfigError, from_mapping
+from firmware_proto.firmware import RELEASED, Firmware, FirmwareConfig
+
+CODEC = Codec()
+
+
+class Rig:
+    """A scripted rig feeding one Firmware with frames at chosen times."""
+
+    def __init__(self, fw: Firmware):
+        self.fw = fw
+        self.tx = Transmitter(CODEC)
+
+    def send(self, name, values, t_s):
+        return self.fw.receive(self.tx.message(name, values), t_s)
+
+    def heartbeat(self, t_s, estop=0):
+        return self.send("RIG_HEARTBEAT", {"rig_state": 1, "estop": estop}, t_s)
+
+    def brake(self, t_s, duty=(0.0, 0.0, 0.0, 0.0)):
+        return self.send("BRAKE_CMD", dict(zip(("brake_duty_fl", "brake_duty_fr", "brake_duty_rl",
+                                                "brake_duty_rr"), duty)), t_s)
+
+    def drive(self, t_s, steer=0.0, throttle=0.0):
+        return self.send("DRIVE_CMD", {"steer_cmd_rad": steer, "throttle": throttle}, t_s)
+
+    def command(self, t_s, command):
+        return self.send("RIG_COMMAND", {"command": int(command)}, t_s)
+
+    def streams(self, t_s, duty=(0.0, 0.0, 0.0, 0.0)):
+        self.heartbeat(t_s)
+        self.brake(t_s, duty)
+        self.drive(t_s, 0.1, 0.2)
+
+
+def booted(config=FirmwareConfig()) -> tuple[Firmware, Rig]:
+    fw = Firmware(config, CODEC, start_s=0.0)
+    fw.update(config.boot_time_s)
+    return fw, Rig(fw)
+
+
+def armed(config=FirmwareConfig(), t_s=0.1):
+    fw, rig = booted(config)
+    rig.streams(t_s)
+    rig.command(t_s, RigCommand.ARM)
+    assert fw.state == CarState.ARMED, fw.arm_refused
+    return fw, rig
+
+
+def test_boots_then_disarmed_with_everything_released():
+    fw = Firmware(FirmwareConfig(boot_time_s=0.05), CODEC, start_s=1.0)
+    assert fw.update(1.03) == RELEASED and fw.state == CarState.BOOT
+    fw.update(1.05)
+    assert fw.state == CarState.DISARMED
+    assert fw.transitions[-1].reason == "boot complete"
+
+
+def test_arm_needs_a_rig_heartbeat():
+    fw, rig = booted()
+    rig.brake(0.1)
+    rig.drive(0.1)
+    rig.command(0.1, RigCommand.ARM)
+    assert fw.state == CarState.DISARMED
+    assert "RIG_HEARTBEAT" in fw.arm_refused and fw.faults(0.1)["fault_arm_refused"]
+
+
+def test_arm_needs_fresh_commands():
+    fw, rig = booted()
+    rig.streams(0.1)
+    rig.heartbeat(0.2)
+    rig.command(0.2, RigCommand.ARM)  # brake and drive commands are 100 ms old
+    assert fw.state == CarState.DISARMED and "BRAKE_CMD" in fw.arm_refused
+
+
+def test_arm_refused_during_boot():
+    fw = Firmware(FirmwareConfig(boot_time_s=0.5), CODEC)
+    rig = Rig(fw)
+    rig.streams(0.1)
+    rig.command(0.1, RigCommand.ARM)
+    assert fw.state == CarState.BOOT and "BOOT" in fw.arm_refused
+
+
+def test_armed_demand_follows_the_commands():
+    fw, rig = armed()
+    rig.brake(0.101, (0.5, 0.0, 0.25, 1.0))
+    demand = fw.update(0.101)
+    assert demand.brake_duty == pytest.approx((0.5, 0.0, 0.25, 1.0))
+    assert demand.steer_rad == pytest.approx(0.1) and demand.throttle == pytest.approx(0.2)
+    assert not fw.faults(0.101)["fault_arm_refused"]
+
+
+def test_refuses_to_brake_when_disarmed():
+    fw, rig = booted()
+    for k in range(20):
+        t = 0.1 + k * 0.001
+        rig.streams(t, duty=(1.0, 1.0, 1.0, 1.0))
+        assert fw.update(t) == RELEASED
+    assert fw.state == CarState.DISARMED
+    rig.command(0.12, RigCommand.ARM)
+    rig.brake(0.121, (1.0, 1.0, 1.0, 1.0))
+    assert fw.update(0.121).brake_duty == (1.0, 1.0, 1.0, 1.0)
+    rig.command(0.122, RigCommand.DISARM)
+    rig.brake(0.123, (1.0, 1.0, 1.0, 1.0))
+    assert fw.state == CarState.DISARMED and fw.update(0.123) == RELEASED
+
+
+@pytest.mark.parametrize("timeout_s", [0.020, 0.005])
+def test_watchdog_releases_the_brakes_within_its_timeout(timeout_s):
+    fw, rig = armed(FirmwareConfig(brake_timeout_s=timeout_s))
+    t_last = 0.2
+    for k in range(101):  # brake commands at 1 kHz, with heartbeat and drive kept alive
+        t = 0.1 + k * 0.001
+        rig.brake(t, (0.8, 0.8, 0.0, 0.0))
+        if k % 5 == 0:
+            rig.drive(t, 0.0, 0.0)
+        if k % 10 == 0:
+            rig.heartbeat(t)
+        fw.update(t)
+    assert fw.update(t_last + timeout_s - 0.0005).brake_duty == (0.8, 0.8, 0.0, 0.0)
+    assert fw.state == CarState.ARMED
+    assert fw.update(t_last + timeout_s + 0.0005) == RELEASED
+    assert fw.state == CarState.FAILSAFE
+    assert fw.transitions[-1].reason == "timeout of BRAKE_CMD"
+    rig.brake(t_last + 0.03, (0.8, 0.8, 0.0, 0.0))  # commands resume: still fail-safe, cause latched
+    assert fw.update(t_last + 0.03) == RELEASED
+    assert fw.faults(t_last + 0.03)["fault_brake_cmd_timeout"]
+    rig.command(t_last + 0.031, RigCommand.ARM)
+    assert fw.state == CarState.FAILSAFE and "FAILSAFE" in fw.arm_refused
+    rig.command(t_last + 0.032, RigCommand.DISARM)
+    assert fw.state == CarState.DISARMED and not fw.faults(t_last + 0.032)["fault_brake_cmd_timeout"]
+
+
+@pytest.mark.parametrize("lost, timeout_s", [("RIG_HEARTBEAT", 0.100), ("DRIVE_CMD", 0.050)])
+def test_heartbeat_or_drive_loss_goes_fail_safe(lost, timeout_s):
+    fw, rig = armed()  # every stream last sent at 0.1 s
+    for k in range(1, 121):
+        t = 0.1 + k * 0.001
+        rig.brake(t)
+        if lost != "DRIVE_CMD" and k % 5 == 0:
+            rig.drive(t)
+        if lost != "RIG_HEARTBEAT" and k % 10 == 0:
+            rig.heartbeat(t)
+        fw.update(t)
+    assert fw.state == CarState.FAILSAFE
+    last = fw.transitions[-1]
+    assert last.reason == f"timeout of {lost}"
+    assert 0.1 + timeout_s - 1e-9 <= last.t_s <= 0.1 + timeout_s + 0.0011
+    flag = {"RIG_HEARTBEAT": "fault_rig_heartbeat_timeout", "DRIVE_CMD": "fault_drive_cmd_timeout"}[lost]
+    faults = fw.faults(0.22)
+    assert faults[flag] and not faults["fault_brake_cmd_timeout"]
+
+
+def _corrupt(msg: can.Message) -> can.Message:
+    data = bytearray(msg.data)
+    data[0] ^= 0x5A
+    return can.Message(arbitration_id=msg.arbitration_id, is_extended_id=False, dlc=msg.dlc, data=bytes(data))
+
+
+def test_bad_crc_command_is_rejected_counted_never_acted_on():
+    fw, rig = armed()
+    fw.status_values(0.1, 7.4)
+    bad = _corrupt(rig.tx.message("BRAKE_CMD", {"brake_duty_fl": 1.0, "brake_duty_fr": 1.0,
+                                                "brake_duty_rl": 1.0, "brake_duty_rr": 1.0}))
+    assert not fw.receive(bad, 0.101).ok
+    assert fw.update(0.101).brake_duty == (0.0, 0.0, 0.0, 0.0)
+    assert fw.diag_values()["rejected_crc"] == 1
+    status = fw.status_values(0.101, 7.4)
+    assert status["fault_frame_rejected"] == 1.0
+    assert fw.status_values(0.102, 7.4)["fault_frame_rejected"] == 0.0
+    bad_cmd = _corrupt(rig.tx.message("RIG_COMMAND", {"command": int(RigCommand.DISARM)}))
+    fw.receive(bad_cmd, 0.102)
+    assert fw.state == CarState.ARMED
+
+
+def test_replayed_frame_is_rejected_never_acted_on():
+    fw, rig = armed()
+    rig.brake(0.101, (0.3, 0.3, 0.3, 0.3))
+    stale = CODEC.encode("BRAKE_CMD", {"brake_duty_fl": 1.0, "brake_duty_fr": 1.0, "brake_duty_rl": 1.0,
+                                       "brake_duty_rr": 1.0}, fw.rx.latest("BRAKE_CMD").counter)
+    assert fw.receive(stale, 0.102).fault.value == "counter_repeated"
+    assert fw.update(0.102).brake_duty == pytest.approx((0.3, 0.3, 0.3, 0.3))
+    assert fw.diag_values()["rejected_counter"] == 1
+    disarm = CODEC.encode("RIG_COMMAND", {"command": int(RigCommand.DISARM)}, 0)  # ARM used counter 0
+    fw.receive(disarm, 0.103)
+    assert fw.state == CarState.ARMED
+
+
+def test_estop_by_command_latches_until_clear():
+    fw, rig = armed()
+    rig.command(0.101, RigCommand.ESTOP)
+    assert fw.state == CarState.ESTOP and fw.update(0.101) == RELEASED
+    rig.streams(0.102)
+    rig.command(0.102, RigCommand.ARM)
+    rig.command(0.103, RigCommand.DISARM)
+    assert fw.state == CarState.ESTOP
+    rig.command(0.104, RigCommand.CLEAR)
+    assert fw.state == CarState.DISARMED
+    rig.command(0.105, RigCommand.ARM)
+    assert fw.state == CarState.ARMED
+
+
+def test_estop_by_heartbeat_bit_blocks_clear_while_set():
+    fw, rig = armed()
+    rig.heartbeat(0.101, estop=1)
+    assert fw.state == CarState.ESTOP and fw.faults(0.101)["fault_estop_requested"]
+    rig.command(0.102, RigCommand.CLEAR)
+    assert fw.state == CarState.ESTOP
+    rig.heartbeat(0.103, estop=0)
+    rig.command(0.104, RigCommand.CLEAR)
+    assert fw.state == CarState.DISARMED
+
+
+def test_estop_during_boot():
+    fw = Firmware(FirmwareConfig(boot_time_s=0.5), CODEC)
+    Rig(fw).command(0.1, RigCommand.ESTOP)
+    fw.update(0.6)
+    assert fw.state == CarState.ESTOP
+
+
+def test_status_and_diag_encode_as_dbc_frames():
+    fw, rig = armed(FirmwareConfig(version=(1, 2, 3), low_battery_V=6.6))
+    status = CODEC.decode(CODEC.encode("CAR_STATUS", fw.status_values(0.1, 6.0), 0)).values
+    assert status["state"] == CarState.ARMED and status["fault_low_battery"] == 1
+    assert status["battery_V"] == pytest.approx(6.0)
+    diag = CODEC.decode(CODEC.encode("CAR_DIAG", fw.diag_values(), 0)).values
+    assert (diag["fw_major"], diag["fw_minor"], diag["fw_patch"]) == (1, 2, 3)
+
+
+def test_diag_counters_saturate():
+    fw, rig = booted()
+    bad = _corrupt(rig.tx.message("BRAKE_CMD", {"brake_duty_fl": 0, "brake_duty_fr": 0, "brake_duty_rl": 0,
+                                                "brake_duty_rr": 0}))
+    for k in range(4100):
+        fw.receive(bad, 0.1)
+    assert fw.diag_values()["rejected_crc"] == 4095
+
+
+def test_config_is_validated():
+    with pytest.raises(ConfigError, match="brake_timeout_s: expected > 0 s"):
+        FirmwareConfig(brake_timeout_s=0.0)
+    with pytest.raises(ConfigError, match="version"):
+        FirmwareConfig(version=(16, 0, 0))
+    with pytest.raises(ConfigError, match="unknown key\\(s\\) \\['watchdog'\\]"):
+        from_mapping(FirmwareConfig, {"watchdog": 1.0}, "fw.toml")
+    with pytest.raises(ConfigError, match="fw.toml.brake_timeout_s: expected a number"):
+        from_mapping(FirmwareConfig, {"brake_timeout_s": "fast"}, "fw.toml")
+    cfg = from_mapping(FirmwareConfig, {"brake_timeout_s": 0.03, "version": [1, 0, 0]}, "fw.toml")
+    assert cfg.brake_timeout_s == 0.03 and cfg.version == (1, 0, 0)
+    assert cfg.scaled(0.5).brake_timeout_s == pytest.approx(0.06)
