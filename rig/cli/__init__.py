@@ -10,7 +10,7 @@ import argparse
 import importlib
 import sys
 
-COMMANDS = ("sim", "demo")
+COMMANDS = ("sim", "demo", "sil")
 
 
 def build_parser() -> argparse.ArgumentParser:
