@@ -78,8 +78,14 @@ def _clip_axle(left, right):
 
 
 @njit(cache=True)
-def eval_dynamics(x, delta, tb, td, P, dx, aux):
-    """State derivative dx and outputs aux at state x for road-wheel angle delta and torques."""
+def steer_trig(delta):
+    """(cos, sin, tan) of the front road-wheel angle."""
+    return math.cos(delta), math.sin(delta), math.tan(delta)
+
+
+@njit(cache=True)
+def eval_dynamics(x, steer, tb, td, P, dx, aux):
+    """State derivative dx and outputs aux at state x; steer = steer_trig(road-wheel angle)."""
     u, v, r, phi, p = x[U], x[V], x[R], x[PHI], x[PR]
     m, ms, g = P[M], P[MS], P[GRAV]
     lf, lr, tf, tr, h = P[LF], P[LR], P[TF], P[TR], P[H]
@@ -100,8 +106,9 @@ def eval_dynamics(x, delta, tb, td, P, dx, aux):
     sum_fy = 0.0
     sum_mz = 0.0
     rw, veps = P[RW], P[VEPS]
-    cd_f, sd_f, td_f = math.cos(delta), math.sin(delta), math.tan(delta)
+    cd_f, sd_f, td_f = steer[0], steer[1], steer[2]
     moving = u > 0.2 * veps
+    inv_iw = 1.0 / P[IW]
     for i in range(4):
         front = i < 2
         xi = lf if front else -lr
@@ -116,7 +123,7 @@ def eval_dynamics(x, delta, tb, td, P, dx, aux):
         vwx = vx * cd + vy * sd
         # alpha = delta - atan(vy / vx), via tan(a - b) so the tire needs no atan/tan pair
         tan_b = vy / max(vx, veps) if moving else tan_d
-        tan_a = (tan_d - tan_b) / (1.0 + tan_d * tan_b)
+        tan_a = (tan_d - tan_b) / (1.0 + tan_d * tan_b) if front else -tan_b
         om = x[OM + i]
         sigma = (rw * om - vwx) / max(abs(vwx), abs(rw * om), veps)
         fxw, fyw = dugoff(fz, sigma, tan_a, cx, ca, P[MU], P[KAPPA], fz0, P[EPSR], vwx)
@@ -126,7 +133,7 @@ def eval_dynamics(x, delta, tb, td, P, dx, aux):
         sum_fy += fyb
         sum_mz += xi * fyb - yi * fxb
         brake = tb[i] * math.tanh(om / P[WEPS]) if tb[i] != 0.0 else 0.0
-        dx[OM + i] = (td[i] - brake - rw * fxw - rw * P[FRR] * fz) / P[IW]
+        dx[OM + i] = (td[i] - brake - rw * fxw - rw * P[FRR] * fz) * inv_iw
         aux[A_FXW + i] = fxw
         aux[A_FYW + i] = fyw
         aux[A_SIG + i] = sigma
@@ -170,16 +177,17 @@ def rk4_step(x, delta, tb, td, P, dt, ws, aux, out):
     """
     k1, k2, k3, k4, xt = ws[0], ws[1], ws[2], ws[3], ws[4]
     scratch = ws[5]                 # NAUX wide: outputs of the inner stages, discarded
-    eval_dynamics(x, delta, tb, td, P, k1, aux)
+    steer = steer_trig(delta)       # the road-wheel angle is held over the step
+    eval_dynamics(x, steer, tb, td, P, k1, aux)
     for j in range(NX):
         xt[j] = x[j] + 0.5 * dt * k1[j]
-    eval_dynamics(xt, delta, tb, td, P, k2, scratch)
+    eval_dynamics(xt, steer, tb, td, P, k2, scratch)
     for j in range(NX):
         xt[j] = x[j] + 0.5 * dt * k2[j]
-    eval_dynamics(xt, delta, tb, td, P, k3, scratch)
+    eval_dynamics(xt, steer, tb, td, P, k3, scratch)
     for j in range(NX):
         xt[j] = x[j] + dt * k3[j]
-    eval_dynamics(xt, delta, tb, td, P, k4, scratch)
+    eval_dynamics(xt, steer, tb, td, P, k4, scratch)
     for j in range(NX):
         out[j] = x[j] + dt / 6.0 * (k1[j] + 2.0 * k2[j] + 2.0 * k3[j] + k4[j])
     out[AXM] = aux[A_AXF]
@@ -205,7 +213,7 @@ def step_substeps(x, delta, tb, td, P, dt, out):
 def outputs_at(x, delta, tb, td, P):
     dx = np.empty(NX)
     aux = np.empty(NAUX)
-    eval_dynamics(x, delta, tb, td, P, dx, aux)
+    eval_dynamics(x, steer_trig(delta), tb, td, P, dx, aux)
     return dx, aux
 
 

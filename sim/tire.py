@@ -31,9 +31,11 @@ def dugoff(fz_N, sigma, tan_alpha, cx_N, calpha_N_per_rad, mu0, kappa, fz0_N,
     d = math.sqrt(sx * sx + sy * sy)
     if d == 0.0:
         return 0.0, 0.0
-    lam = mu * fz_N * (1.0 + sigma) / (2.0 * d)
+    inv_d = 1.0 / d
+    lam = 0.5 * mu * fz_N * (1.0 + sigma) * inv_d
     if lam >= 1.0:
         # linear region: 1 + sigma >= 2 d / (mu Fz) > 0 here
-        return sx / (1.0 + sigma), sy / (1.0 + sigma)
-    k = mu * fz_N * (1.0 - 0.5 * lam) / d
+        k = 1.0 / (1.0 + sigma)
+    else:
+        k = mu * fz_N * (1.0 - 0.5 * lam) * inv_d
     return k * sx, k * sy
