@@ -10,7 +10,7 @@ import argparse
 import importlib
 import sys
 
-COMMANDS = ("sim", "demo", "sil")
+COMMANDS = ("sim", "demo", "sil", "tune")
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -1,0 +1,85 @@
+"""`rig tune`: Ziegler-Nichols gains for the rollover PIDs, from the linearised model; printed and saved."""
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+from pathlib import Path
+
+import tomli_w
+
+import sim
+from rig.cli import CliError
+from rig.cli.sim_cmd import load_car
+from rig.control.config import ConfigError, load_config
+from rig.control.tuning import LOOPS, ZN_RULES, steady_cornering, tune
+
+
+def register(sub) -> None:
+    p = sub.add_parser("tune", help="Ziegler-Nichols tuning of the PID laws against the model",
+                       description="Linearise the model around a steady left turn, find the ultimate gain and "
+                                   "period of the brake-torque -> roll / LTR loop, apply a ZN rule, detune.")
+    p.add_argument("--car", default="suv", help=f"preset ({', '.join(sim.preset_names())}) or a car TOML file")
+    p.add_argument("--rule", choices=sorted(ZN_RULES), default="zn-pid")
+    p.add_argument("--loop", choices=(*LOOPS, "both"), default="both")
+    p.add_argument("--speed-kph", type=float, default=50.0, help="cornering speed, full-scale equivalent")
+    p.add_argument("--ay-g", type=float, default=0.5, help="steady lateral acceleration of the operating point")
+    p.add_argument("--detune", type=float, default=0.5, help="factor on the ZN gains (1 = plain ZN)")
+    p.add_argument("--config", type=Path, default=None, help="controller TOML to start from (thresholds, filters)")
+    p.add_argument("--out", type=Path, default=None,
+                   help="controller TOML to write (default runs/tune/CAR-RULE.toml; a .json with K_u, T_u beside)")
+    p.set_defaults(func=run)
+
+
+def run(args) -> int:
+    car = load_car(args.car)
+    if not (args.speed_kph > 0 and 0 < args.ay_g < 1.2 and 0 < args.detune <= 1.0):
+        raise CliError("--speed-kph must be > 0, --ay-g in (0, 1.2), --detune in (0, 1]")
+    try:
+        config = load_config(args.config).for_car(car)
+    except ConfigError as exc:
+        raise CliError(str(exc)) from None
+    speed = sim.car_speed_mps(car, args.speed_kph / 3.6)
+    point = steady_cornering(car, speed, args.ay_g * sim.G_MPS2)
+    print(f"{car.name}: steady left turn at {point.speed_mps * 3.6:.2f} km/h, a_y = {point.ay_mps2 / sim.G_MPS2:.3f} g, "
+          f"road wheel {math.degrees(point.steer_rad):.2f} deg; rule {args.rule}, detune x{args.detune:g}")
+    loops = LOOPS if args.loop == "both" else (args.loop,)
+    results, changes = {}, {}
+    for loop in loops:
+        try:
+            r = tune(car, config, loop, args.rule, point=point, detune=args.detune)
+        except ValueError as exc:
+            raise CliError(f"{loop} loop: {exc}") from None
+        unit = "N·m per unit LTR" if loop == "ltr" else "N·m/rad"
+        g = r.gains
+        print(f"  {loop:4s} loop: K_u = {r.ultimate_gain:.5g} {unit}, T_u = {r.ultimate_period_s:.4g} s -> "
+              f"K_p = {g.kp:.4g}, K_i = {g.ki:.4g}, K_d = {g.kd:.4g}")
+        results[loop] = {"ultimate_gain": r.ultimate_gain, "ultimate_period_s": r.ultimate_period_s,
+                         "kp": g.kp, "ki": g.ki, "kd": g.kd, "unit": unit}
+        changes["pid_ltr" if loop == "ltr" else "pid_roll"] = g
+    tuned = dataclasses.replace(config, **changes)
+    out = args.out or Path("runs/tune") / f"{car.name}-{args.rule}.toml"
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(f"# rig tune --car {args.car} --rule {args.rule} --detune {args.detune:g} "
+                   f"(at {args.speed_kph:g} km/h full-scale equivalent, {args.ay_g:g} g)\n" + config_to_toml(tuned))
+    out.with_suffix(".json").write_text(json.dumps(
+        {"car": car.name, "rule": args.rule, "detune": args.detune, "speed_mps": point.speed_mps,
+         "ay_mps2": point.ay_mps2, "steer_rad": point.steer_rad, "loops": results}, indent=2) + "\n")
+    print(f"wrote {out} and {out.with_suffix('.json')} (use with: rig sil --config {out})")
+    return 0
+
+
+def config_to_toml(config) -> str:
+    """A controller config as the TOML that load_config reads back (degrees at the edge)."""
+    def section(obj, degrees=()):
+        d = dataclasses.asdict(obj)
+        for field, key in degrees:
+            d[key] = math.degrees(d.pop(field))
+        return {k: v for k, v in d.items() if not (isinstance(v, float) and math.isinf(v))}
+    return tomli_w.dumps({
+        "reference_car": config.reference_car, "rate_hz": config.rate_hz,
+        "pid_ltr": section(config.pid_ltr),
+        "pid_roll": section(config.pid_roll, [("threshold", "threshold_deg")]),
+        "fuzzy": section(config.fuzzy, [("roll_ref_rad", "roll_ref_deg"), ("roll_norm_rad", "roll_norm_deg"),
+                                        ("roll_rate_norm_radps", "roll_rate_norm_dps")]),
+        "allocation": section(config.allocation), "estimator": section(config.estimator)})
