@@ -1,0 +1,49 @@
+"""Shared pytest setup: tests marked `socketcan` run only where a SocketCAN interface is up."""
+import functools
+import os
+import socket
+
+import pytest
+
+VCAN_HINT = "run them in the QEMU guest: make test-vcan (tests/vcan/README.md)"
+
+
+def in_ci() -> bool:
+    """True under CI (CI=true), where a missing prerequisite must fail, not skip."""
+    return os.environ.get("CI", "").strip().lower() in {"1", "true", "yes"}
+
+
+def socketcan_channel() -> str:
+    """Name of the SocketCAN interface the tests use (VCAN_CHANNEL, default vcan0)."""
+    return os.environ.get("VCAN_CHANNEL", "vcan0")
+
+
+@functools.cache
+def socketcan_unavailable(channel: str) -> str | None:
+    """Why a raw CAN socket cannot be bound to `channel`, or None when it can."""
+    if not hasattr(socket, "AF_CAN"):
+        return "this Python has no AF_CAN sockets"
+    try:
+        with socket.socket(socket.AF_CAN, socket.SOCK_RAW, socket.CAN_RAW) as sock:
+            sock.bind((channel,))
+    except OSError as exc:
+        return f"no SocketCAN interface {channel!r} here ({exc.strerror or exc})"
+    return None
+
+
+def pytest_runtest_setup(item: pytest.Item) -> None:
+    """Skip (or under CI fail) a `socketcan` test when its interface is not up."""
+    if item.get_closest_marker("socketcan") is None:
+        return
+    reason = socketcan_unavailable(socketcan_channel())
+    if reason is None:
+        return
+    if in_ci():
+        pytest.fail(f"CI must run SocketCAN tests, but {reason}; {VCAN_HINT}", pytrace=False)
+    pytest.skip(f"{reason}; {VCAN_HINT}")
+
+
+@pytest.fixture(scope="session")
+def vcan_channel() -> str:
+    """The SocketCAN interface for `socketcan` tests (checked up by the marker's setup)."""
+    return socketcan_channel()
