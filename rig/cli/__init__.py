@@ -10,7 +10,7 @@ import argparse
 import importlib
 import sys
 
-COMMANDS = ("sim", "demo", "sil", "tune")
+COMMANDS = ("sim", "demo", "sil", "tune", "emulate")
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -1,0 +1,183 @@
+"""The emulated car: firmware, actuators, 8-DOF plant and sensors on a CAN bus, in real time.
+
+    car = EmulatedCar(sim.load_preset("scale10"), EmulatorConfig())
+    stats = run(bus, car, stop_event)          # until stop_event is set (or duration_s)
+
+`EmulatedCar` is clock-free and deterministic: `receive(msg, t_s)` hands a frame to the firmware,
+`tick()` advances everything by one plant step and returns the frames due. Each tick: firmware
+update (watchdogs, demand) -> brakes, servo, drive -> plant step -> sensors record -> due frames.
+`run` locks the ticks to a monotonic clock (sim time = wall time since start), waiting for frames
+on the bus between ticks; if it falls more than max_lag_s behind it re-anchors and counts an overrun.
+
+`rate_scale` scales every rate of the contract (plant ticks, frame rates) and stretches every
+timeout by its inverse, so the car can run slower inside an emulated guest; the rig on the other
+end must use the same scale. Tick rate = plant_rate_hz * rate_scale; every frame period must be
+a whole number of ticks.
+"""
+from __future__ import annotations
+
+import math
+import threading
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+
+import can
+import numpy as np
+
+import sim
+from firmware_proto.actuators import Brakes, Drive, SteeringServo
+from firmware_proto.codec import CarState, Codec, FrameSpec, Transmitter
+from firmware_proto.config import ConfigError, load_toml, require
+from firmware_proto.firmware import Firmware, FirmwareConfig
+from firmware_proto.rx_check import RxResult
+from firmware_proto.sensors import FRAME_SIGNALS, SensorConfig, Sensors
+
+
+class PlantDiverged(RuntimeError):
+    """The plant state became non-finite (the car rolled over beyond the model's reach)."""
+
+
+@dataclass(frozen=True)
+class EmulatorConfig:
+    """Rates, start speed, drive strength and lag tolerance of the emulated car; firmware and sensors."""
+
+    plant_rate_hz: float = 1000.0
+    rate_scale: float = 1.0
+    initial_speed_mps: float = 0.0
+    drive_max_accel_mps2: float = 3.0
+    max_lag_s: float = 0.05
+    firmware: FirmwareConfig = FirmwareConfig()
+    sensors: SensorConfig = SensorConfig()
+
+    def __post_init__(self):
+        require(self.plant_rate_hz > 0, "plant_rate_hz", "> 0 Hz", self.plant_rate_hz)
+        require(0 < self.rate_scale <= 1, "rate_scale", "0 < rate_scale <= 1", self.rate_scale)
+        require(self.initial_speed_mps >= 0, "initial_speed_mps", ">= 0 m/s", self.initial_speed_mps)
+        require(self.drive_max_accel_mps2 >= 0, "drive_max_accel_mps2", ">= 0 m/s^2", self.drive_max_accel_mps2)
+        require(self.max_lag_s > 0, "max_lag_s", "> 0 s", self.max_lag_s)
+
+    @classmethod
+    def load(cls, path: str | Path) -> EmulatorConfig:
+        """From a TOML file with optional [firmware] and [sensors] (and [sensors.accel], ...) tables."""
+        return load_toml(cls, path)
+
+
+@dataclass(frozen=True)
+class RunStats:
+    """What a real-time run did."""
+
+    ticks: int
+    sim_time_s: float
+    frames_sent: int
+    frames_received: int
+    frames_rejected: int
+    send_errors: int
+    overruns: int
+    max_lag_s: float
+    state: CarState
+
+
+class EmulatedCar:
+    """Firmware + actuators + plant + sensors of one car, advanced one fixed tick at a time."""
+
+    def __init__(self, params: sim.VehicleParams, config: EmulatorConfig = EmulatorConfig(),
+                 codec: Codec | None = None):
+        self.params = params
+        self.config = config
+        self.codec = codec if codec is not None else Codec()
+        self.tick_rate_hz = config.plant_rate_hz * config.rate_scale
+        self.dt_s = 1.0 / self.tick_rate_hz
+        self.firmware = Firmware(config.firmware.scaled(config.rate_scale), self.codec, start_s=0.0)
+        self.brakes = Brakes(params.brake, self.dt_s)
+        self.servo = SteeringServo(params.steering, self.dt_s)
+        self.drive = Drive(params, config.drive_max_accel_mps2)
+        self.sensors = Sensors(config.sensors)
+        self.model = sim.Model(params)
+        self.tx = Transmitter(self.codec)
+        self.schedule = [(spec, self._period_ticks(spec)) for spec in self.codec.sent_by("CAR")]
+        self.ticks = 0
+        self.t_s = 0.0
+        self.state = self.model.initial_state(config.initial_speed_mps)
+        self.inputs = sim.Inputs()
+        self.outputs = self.model.outputs(self.state, self.inputs)
+        self.sensors.record(0.0, self.outputs, self.servo.angle_rad)
+        self._warm_up()
+
+    def _warm_up(self) -> None:
+        """Pay the one-off costs (numba kernels, cantools codecs) now rather than in the first ticks."""
+        self.model.step(self.state, self.inputs, self.dt_s)
+        self.brakes.step(np.zeros(4))  # a zero command leaves a released brake released
+        for spec, _ in self.schedule:
+            self.codec.decode(self.codec.encode(spec.name, dict.fromkeys(spec.signals, 0.0), 0))
+
+    def _period_ticks(self, spec: FrameSpec) -> int:
+        """A frame's period in ticks (scaled rates), which must be a whole number >= 1."""
+        ticks = spec.period_s / self.config.rate_scale * self.tick_rate_hz
+        if ticks < 1 - 1e-9 or abs(ticks - round(ticks)) > 1e-6:
+            raise ConfigError(f"frame {spec.name}: period {spec.period_s / self.config.rate_scale:g} s is not a "
+                              f"whole number of plant ticks at {self.tick_rate_hz:g} Hz; expected plant_rate_hz "
+                              f"to be a multiple of every frame rate")
+        return int(round(ticks))
+
+    def receive(self, msg: can.Message, t_s: float) -> RxResult:
+        """Hand a received frame to the firmware at car time t_s."""
+        return self.firmware.receive(msg, t_s)
+
+    def tick(self) -> list[can.Message]:
+        """Advance one plant step; returns the frames the car sends at the new time."""
+        demand = self.firmware.update(self.t_s)
+        torque = self.brakes.step(demand.brake_duty)
+        steer = self.servo.step(demand.steer_rad)
+        inputs = sim.Inputs(steer_rad=steer, brake_torque_Nm=torque, drive_torque_Nm=self.drive.torque_Nm(demand.throttle))
+        state = self.model.step(self.state, inputs, self.dt_s)
+        if not np.all(np.isfinite(state)):
+            raise PlantDiverged(f"plant state became non-finite at t = {self.t_s:.3f} s "
+                                f"(roll {math.degrees(self.outputs.roll_rad):.1f} deg before)")
+        self.state, self.inputs = state, inputs
+        self.ticks += 1
+        self.t_s = self.ticks * self.dt_s
+        self.outputs = self.model.outputs(state, inputs)
+        self.sensors.record(self.t_s, self.outputs, steer)
+        return [self._frame(spec.name) for spec, period in self.schedule if self.ticks % period == 0]
+
+    def _frame(self, name: str) -> can.Message:
+        """The next frame `name` with the current measured or status values."""
+        if name in FRAME_SIGNALS:
+            values = self.sensors.values(name, self.t_s)
+        elif name == "CAR_STATUS":
+            values = self.firmware.status_values(self.t_s, self.sensors.battery_V(self.t_s))
+        elif name == "CAR_DIAG":
+            values = self.firmware.diag_values()
+        else:
+            raise KeyError(f"the emulated car has no source for frame {name}")
+        return self.tx.message(name, values)
+
+
+def run(bus: can.BusABC, car: EmulatedCar, stop_event: threading.Event, *, duration_s: float | None = None,
+        clock: Callable[[], float] = time.monotonic) -> RunStats:
+    """Run `car` on `bus` in real time until stop_event is set or duration_s of car time has passed."""
+    t0 = clock()
+    sent = received = send_errors = overruns = 0
+    max_lag = 0.0
+    while not stop_event.is_set() and (duration_s is None or car.t_s < duration_s - 1e-9):
+        deadline = t0 + car.t_s + car.dt_s
+        while (remaining := deadline - clock()) > 0:
+            msg = bus.recv(timeout=remaining)
+            if msg is not None:
+                received += 1
+                car.receive(msg, clock() - t0)
+        for msg in car.tick():
+            try:
+                bus.send(msg)
+                sent += 1
+            except can.CanError:
+                send_errors += 1
+        lag = clock() - (t0 + car.t_s)
+        max_lag = max(max_lag, lag)
+        if lag > car.config.max_lag_s:
+            t0 += lag
+            overruns += 1
+    return RunStats(car.ticks, car.t_s, sent, received, car.firmware.rx.totals().rejected, send_errors, overruns,
+                    max_lag, car.firmware.state)

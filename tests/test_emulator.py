@@ -1,0 +1,285 @@
+"""The emulated car: frame rates, arming, braking and the watchdog, stepped and in real time on a virtual bus."""
+from __future__ import annotations
+
+import collections
+import dataclasses
+import threading
+import time
+import uuid
+
+import can
+import numpy as np
+import pytest
+
+import sim
+from firmware_proto.codec import CarState, Codec, RigCommand, Transmitter
+from firmware_proto.config import ConfigError
+from firmware_proto.emulator import EmulatedCar, EmulatorConfig, run
+from firmware_proto.firmware import FirmwareConfig
+from firmware_proto.rx_check import RxChecker
+from firmware_proto.sensors import SensorConfig
+from rig.cli import main as rig_main
+
+CODEC = Codec()
+PARAMS = sim.load_preset("scale10")
+DUTIES = ("brake_duty_fl", "brake_duty_fr", "brake_duty_rl", "brake_duty_rr")
+
+
+class SteppedRig:
+    """A scripted rig talking to an EmulatedCar tick by tick, in car time (no wall clock)."""
+
+    def __init__(self, car: EmulatedCar):
+        self.car = car
+        self.tx = Transmitter(CODEC)
+        self.rx = RxChecker(CODEC, receiver="RIG")
+        self.received = collections.Counter()
+        self.last = {}
+
+    def send(self, name, values):
+        self.car.receive(self.tx.message(name, values), self.car.t_s)
+
+    def tick(self, brake=None, drive=True, heartbeat=True, command=None):
+        """One car tick; brake=None sends no BRAKE_CMD, else its duty on all wheels."""
+        k = self.car.ticks
+        if heartbeat and k % 10 == 0:
+            self.send("RIG_HEARTBEAT", {"rig_state": 2, "estop": 0})
+        if drive and k % 5 == 0:
+            self.send("DRIVE_CMD", {"steer_cmd_rad": 0.0, "throttle": 0.0})
+        if brake is not None:
+            self.send("BRAKE_CMD", dict.fromkeys(DUTIES, brake))
+        if command is not None:
+            self.send("RIG_COMMAND", {"command": int(command)})
+        for msg in self.car.tick():
+            result = self.rx.check(msg, self.car.t_s)
+            assert result.ok, result.detail
+            self.received[result.name] += 1
+            self.last[result.name] = result.decoded.values
+
+
+def stepped_car(**config) -> tuple[EmulatedCar, SteppedRig]:
+    config.setdefault("sensors", SensorConfig.ideal())
+    car = EmulatedCar(PARAMS, EmulatorConfig(**config), CODEC)
+    return car, SteppedRig(car)
+
+
+def arm(rig: SteppedRig, ticks=100):
+    for k in range(ticks):
+        rig.tick(brake=0.0, command=RigCommand.ARM if k == ticks - 1 else None)
+    assert rig.car.firmware.state == CarState.ARMED, rig.car.firmware.arm_refused
+
+
+def test_frames_at_their_dbc_rates_in_sequence():
+    car, rig = stepped_car()
+    for _ in range(1000):
+        rig.tick()
+    expected = {s.name: round(1.0 / s.period_s) for s in CODEC.sent_by("CAR")}
+    assert dict(rig.received) == expected
+    assert expected["IMU_ACCEL"] == 1000 and expected["WHEEL_SPEED"] == 200
+    assert rig.rx.totals().rejected == 0 and rig.rx.totals().lost == 0
+    assert rig.last["CAR_STATUS"]["state"] == CarState.DISARMED
+    assert rig.last["IMU_ACCEL"]["accel_z_mps2"] == pytest.approx(sim.G_MPS2, abs=0.005)
+    assert rig.last["CAR_DIAG"]["fw_minor"] == 1
+
+
+def test_disarmed_car_does_not_brake():
+    car, rig = stepped_car(initial_speed_mps=3.0)
+    for _ in range(300):
+        rig.tick(brake=1.0)
+    assert car.firmware.state == CarState.DISARMED
+    assert np.all(car.inputs.brake_torque_Nm == 0.0)
+    assert car.outputs.speed_mps == pytest.approx(3.0, abs=1e-6)
+
+
+def test_armed_braking_decelerates_and_the_watchdog_releases_within_its_timeout():
+    car, rig = stepped_car(initial_speed_mps=4.0)
+    arm(rig)
+    for _ in range(150):
+        rig.tick(brake=0.4)
+    assert car.inputs.brake_torque_Nm.min() > 0.2 * PARAMS.brake.torque_max_rear_Nm
+    assert rig.last["IMU_ACCEL"]["accel_x_mps2"] < -2.0
+    assert car.outputs.speed_mps < 3.7
+    t_last = car.t_s - car.dt_s  # the last BRAKE_CMD went in before this tick
+    timeout = car.firmware.config.brake_timeout_s
+    while car.firmware.state == CarState.ARMED:
+        rig.tick(brake=None)
+        assert car.t_s < t_last + 0.05, "watchdog never fired"
+    assert car.firmware.state == CarState.FAILSAFE
+    assert timeout <= car.t_s - t_last <= timeout + 2 * car.dt_s
+    peak = car.inputs.brake_torque_Nm.copy()
+    for _ in range(150):
+        rig.tick(brake=None)
+    assert np.all(car.inputs.brake_torque_Nm < 0.01 * peak)  # released (first-order decay, tau 25 ms)
+    assert abs(rig.last["IMU_ACCEL"]["accel_x_mps2"]) < 0.1
+    assert rig.last["CAR_STATUS"]["state"] == CarState.FAILSAFE
+    assert rig.last["CAR_STATUS"]["fault_brake_cmd_timeout"] == 1
+
+
+def test_steering_command_goes_through_the_rate_limited_servo():
+    car, rig = stepped_car(initial_speed_mps=3.0)
+    arm(rig)
+    for k in range(200):
+        if k % 5 == 0:
+            rig.send("DRIVE_CMD", {"steer_cmd_rad": 1.0, "throttle": 0.0})
+        rig.tick(brake=0.0, drive=False)
+        if k == 49:
+            assert car.inputs.steer_rad == pytest.approx(50 * PARAMS.steering.max_rate_radps * car.dt_s, rel=0.05)
+    assert car.inputs.steer_rad == pytest.approx(PARAMS.steering.max_road_wheel_rad)
+    assert rig.last["STEER_MEAS"]["steer_angle_rad"] == pytest.approx(0.6, abs=1e-4)
+    assert rig.last["IMU_GYRO"]["gyro_z_radps"] > 0.5  # turning left
+
+
+def test_throttle_accelerates():
+    car, rig = stepped_car(initial_speed_mps=1.0, drive_max_accel_mps2=3.0)
+    arm(rig)
+    for k in range(300):
+        if k % 5 == 0:
+            rig.send("DRIVE_CMD", {"steer_cmd_rad": 0.0, "throttle": 1.0})
+        rig.tick(brake=0.0, drive=False)
+    assert car.outputs.speed_mps == pytest.approx(1.0 + 3.0 * 0.3, rel=0.1)
+
+
+def test_rate_scale_slows_every_rate_and_stretches_the_watchdog():
+    car, rig = stepped_car(rate_scale=0.1)
+    assert car.dt_s == pytest.approx(0.01)
+    assert car.firmware.config.brake_timeout_s == pytest.approx(0.2)
+    for _ in range(100):  # one second
+        car.tick()
+    counts = collections.Counter(CODEC.decode(m).name for _ in range(100) for m in car.tick())
+    assert counts["IMU_ACCEL"] == 100 and counts["WHEEL_SPEED"] == 20 and counts["CAR_DIAG"] == 1
+
+
+def test_frame_periods_must_be_whole_ticks():
+    with pytest.raises(ConfigError, match="not a whole number of plant ticks"):
+        EmulatedCar(PARAMS, EmulatorConfig(plant_rate_hz=300.0))
+
+
+def test_config_from_toml_with_nested_tables(tmp_path):
+    path = tmp_path / "emu.toml"
+    path.write_text('initial_speed_mps = 2.0\n[firmware]\nbrake_timeout_s = 0.03\n'
+                    '[sensors]\nseed = 7\n[sensors.gyro]\nnoise_std = 0.01\nbias = [0.001]\n')
+    config = EmulatorConfig.load(path)
+    assert config.initial_speed_mps == 2.0 and config.firmware.brake_timeout_s == 0.03
+    assert config.sensors.seed == 7 and config.sensors.gyro.bias == (0.001,)
+    path.write_text("[firmware]\nbrake_timeout = 0.03\n")
+    with pytest.raises(ConfigError, match="firmware: unknown key\\(s\\) \\['brake_timeout'\\]"):
+        EmulatorConfig.load(path)
+    with pytest.raises(ConfigError, match="rate_scale"):
+        EmulatorConfig(rate_scale=2.0)
+    with pytest.raises(ConfigError, match="no such file"):
+        EmulatorConfig.load(tmp_path / "missing.toml")
+
+
+class LiveRig:
+    """A scripted rig on a real-time bus: keeps its streams at their DBC rates while it waits."""
+
+    def __init__(self, bus: can.BusABC):
+        self.bus = bus
+        self.tx = Transmitter(CODEC)
+        self.rx = RxChecker(CODEC, receiver="RIG")
+        self.t0 = time.monotonic()
+        self.brake = 0.0
+        self.send_brake = True
+        self.due = {"RIG_HEARTBEAT": 0.0, "DRIVE_CMD": 0.0, "BRAKE_CMD": 0.0}
+        self.periods = {n: CODEC.spec(n).period_s for n in self.due}
+        self.imu_times = []
+        self.status = None
+        self.accel = None
+
+    def now(self) -> float:
+        return time.monotonic() - self.t0
+
+    def pump(self):
+        t = self.now()
+        for name, due in self.due.items():
+            if t >= due:
+                self.due[name] = max(due + self.periods[name], t)
+                if name == "BRAKE_CMD" and not self.send_brake:
+                    continue
+                values = {"RIG_HEARTBEAT": {"rig_state": 2, "estop": 0},
+                          "DRIVE_CMD": {"steer_cmd_rad": 0.0, "throttle": 0.0},
+                          "BRAKE_CMD": dict.fromkeys(DUTIES, self.brake)}[name]
+                self.tx.send(self.bus, name, values)
+        while (msg := self.bus.recv(timeout=0.0)) is not None:
+            result = self.rx.check(msg, self.now())
+            if result.name == "IMU_ACCEL":
+                self.imu_times.append(self.now())
+                self.accel = result.decoded.values["accel_x_mps2"] if result.ok else None
+            elif result.name == "CAR_STATUS" and result.ok:
+                self.status = result.decoded.values
+
+    def wait(self, condition, timeout_s):
+        end = self.now() + timeout_s
+        while self.now() < end:
+            self.pump()
+            if condition():
+                return self.now()
+            time.sleep(0.0003)
+        raise AssertionError(f"condition not met within {timeout_s} s; status {self.status}")
+
+    def command(self, command):
+        self.tx.send(self.bus, "RIG_COMMAND", {"command": int(command)})
+
+
+def test_emulated_car_in_real_time_on_a_virtual_bus():
+    channel = f"test-emulator-{uuid.uuid4().hex}"
+    timeout_s = 0.05  # relaxed for a shared CPU; the 20 ms default is checked tick-exactly above
+    config = EmulatorConfig(initial_speed_mps=4.0, sensors=SensorConfig.ideal(),
+                            firmware=FirmwareConfig(brake_timeout_s=timeout_s))
+    car = EmulatedCar(PARAMS, config, CODEC)
+    stop = threading.Event()
+    result = {}
+    with can.Bus(interface="virtual", channel=channel) as car_bus, \
+            can.Bus(interface="virtual", channel=channel) as rig_bus:
+        thread = threading.Thread(target=lambda: result.update(stats=run(car_bus, car, stop)), daemon=True)
+        thread.start()
+        try:
+            rig = LiveRig(rig_bus)
+            rig.wait(lambda: rig.status is not None and rig.status["state"] == CarState.DISARMED, 2.0)
+            rig.wait(lambda: False if rig.now() < 0.15 else True, 1.0)  # let the streams become fresh
+            rig.command(RigCommand.ARM)
+            rig.wait(lambda: rig.status["state"] == CarState.ARMED, 1.0)
+            rig.brake = 0.4
+            rig.wait(lambda: rig.accel is not None and rig.accel < -2.0, 1.0)
+            assert car.inputs.brake_torque_Nm.min() > 0.0
+            rig.send_brake = False
+            t_stop = rig.now()
+            t_fail = rig.wait(lambda: rig.status["state"] == CarState.FAILSAFE, 1.0)
+            assert rig.status["fault_brake_cmd_timeout"] == 1
+            assert t_fail - t_stop < timeout_s + 0.1  # + CAR_STATUS period and scheduling slack
+            rig.wait(lambda: rig.accel is not None and abs(rig.accel) < 0.2, 1.0)
+            assert np.all(car.inputs.brake_torque_Nm < 0.05 * PARAMS.brake.torque_max_Nm)
+            window = [t for t in rig.imu_times if t > rig.imu_times[0] + 0.1]
+            rate = (len(window) - 1) / (window[-1] - window[0])
+            assert rate == pytest.approx(1000.0, rel=0.15)
+            assert rig.rx.totals().rejected == 0
+        finally:
+            stop.set()
+            thread.join(timeout=5.0)
+    stats = result["stats"]
+    assert stats.frames_rejected == 0 and stats.send_errors == 0
+    assert stats.frames_sent > 0 and stats.frames_received > 0
+    assert stats.state == CarState.FAILSAFE
+
+
+def test_cli_emulate_runs_for_a_duration_on_a_virtual_bus(capsys):
+    channel = f"test-cli-{uuid.uuid4().hex}"
+    with can.Bus(interface="virtual", channel=channel) as listener:
+        code = rig_main(["emulate", "--bus", f"virtual:{channel}", "--car", "scale10", "--duration-s", "0.3"])
+        names = collections.Counter()
+        while (msg := listener.recv(timeout=0.0)) is not None:
+            names[CODEC.decode(msg).name] += 1
+    assert code == 0
+    assert names["CAR_STATUS"] == pytest.approx(30, abs=1) and names["IMU_ACCEL"] == pytest.approx(300, abs=3)
+    assert "ticks" in capsys.readouterr().out
+
+
+@pytest.mark.parametrize("argv, message", [
+    (["--bus", "nosuchbus:x"], "unknown CAN interface 'nosuchbus'"),
+    (["--bus", "virtual"], "--bus: expected INTERFACE:CHANNEL"),
+    (["--interface", "virtual"], "--channel"),
+    (["--bus", "virtual:x", "--car", "nosuchcar"], "nosuchcar"),
+    (["--bus", "virtual:x", "--rate-scale", "3"], "rate_scale"),
+])
+def test_cli_emulate_bad_input_is_a_clear_error(argv, message, capsys):
+    assert rig_main(["emulate", *argv, "--duration-s", "0.01"]) == 2
+    assert message in capsys.readouterr().err
