@@ -41,7 +41,7 @@ class PidGains:
         """Time constant of the first-order filter on the measurement's derivative."""
         return (self.kd / self.kp) / self.derivative_filter_n if self.kd > 0.0 else 0.0
 
-    def scaled(self, gain: float = 1.0, time: float = 1.0, **changes) -> "PidGains":
+    def scaled(self, gain: float = 1.0, time: float = 1.0) -> "PidGains":
         """Gains with output scaled by `gain` and time by `time` (K_i ~ 1/time, K_d ~ time), for similitude."""
         fields = dict(self.__dict__)
         fields.update(
@@ -52,7 +52,6 @@ class PidGains:
             output_max=self.output_max * gain,
             integral_bleed_tau_s=self.integral_bleed_tau_s * time,
         )
-        fields.update(changes)
         return PidGains(**fields)
 
 
