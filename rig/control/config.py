@@ -9,7 +9,6 @@ from importlib import resources
 from pathlib import Path
 from typing import Any
 
-import sim
 from rig.control.allocation import AllocationConfig
 from rig.control.pid import PidGains
 from rig.estimation import EstimatorConfig
@@ -124,9 +123,8 @@ def config_from_dict(data: dict, source: str = "<dict>") -> ControllerConfig:
         raise ConfigError(f"{source}: " + "; ".join(
             part for part in (unknown and f"unknown key(s) {', '.join(unknown)}",
                               missing and f"missing key(s) {', '.join(missing)}") if part))
-    if data["reference_car"] not in sim.preset_names():
-        raise ConfigError(f"{source}: reference_car {data['reference_car']!r} is not a preset; "
-                          f"expected one of {', '.join(sim.preset_names())}")
+    if not (isinstance(data["reference_car"], str) and data["reference_car"]):
+        raise ConfigError(f"{source}: reference_car must be the name of the car the settings were designed on")
     built = {name: _section(cls, data[name], name, source) for name, cls in sections.items()}
     rate = data["rate_hz"]
     if isinstance(rate, bool) or not isinstance(rate, (int, float)):
