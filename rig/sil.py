@@ -14,7 +14,6 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 import sim
-from sim import kernel as sim_kernel
 from rig.control.config import ControllerConfig, load_config
 from rig.control.controller import RolloverController
 from rig.estimation import G_MPS2, SensorFrame, calibrate
@@ -163,7 +162,6 @@ def run_sil(params, maneuver, controller: str, config: ControllerConfig | None =
     model = sim.Model(params)
     actuator = sim.BrakeActuator(params.brake, dt_plant)
     driver = maneuver.driver()
-    packed_maneuver = maneuver.pack()
     sensor = SensorModel(sensors or SensorConfig.for_car(params), period, seed)
     ctrl = RolloverController(params, controller, config)
 
@@ -176,7 +174,6 @@ def run_sil(params, maneuver, controller: str, config: ControllerConfig | None =
     n_ticks = int(math.floor(maneuver.duration_s * rate + 1e-9)) + 1
     rec: dict[str, list] = {name: [] for name in SERIES}
     lift_time = None
-    drive = np.zeros(4)
     for k in range(n_ticks):
         t = k * period
         y = model.outputs(x, inputs)
@@ -189,11 +186,8 @@ def run_sil(params, maneuver, controller: str, config: ControllerConfig | None =
                 break
         command = params.brake.duty_to_torque_Nm(tick.command.duty)
         for _ in range(substeps):
-            steer, throttle = driver.update(t, x[sim_kernel.PR], dt_plant)
-            if throttle:
-                sim_kernel.cruise_torque(model.packed, packed_maneuver, x[sim_kernel.U], drive)
-            else:
-                drive[:] = 0.0
+            steer, throttle = driver.update(t, model.roll_rate_radps(x), dt_plant)
+            drive = model.cruise_torque_Nm(x, maneuver) if throttle else np.zeros(4)
             inputs = sim.Inputs(steer_rad=steer, brake_torque_Nm=actuator.step(command), drive_torque_Nm=drive)
             x = model.step(x, inputs, dt_plant)
             t += dt_plant

@@ -7,7 +7,7 @@ from .brake import BrakeActuator
 from .maneuvers import (Maneuver, ManeuverDriver, build_maneuver, delta_03g, fishhook, jturn,
                         slowly_increasing_steer, steady_turn)
 from .metrics import ltr_estimate, ltr_from_normal_forces, static_stability_factor
-from .model import Inputs, Model, Outputs
+from .model import DYNAMIC_STATES, STATE_INDEX, Inputs, Model, Outputs
 from .params import (G_MPS2, WHEELS, ParameterError, VehicleParams, load_car, load_params, load_preset,
                      params_from_dict, params_to_dict, params_to_toml, preset_names)
 from .simulate import SIGNALS, Result, simulate, simulate_batch, simulate_inputs
@@ -17,7 +17,7 @@ from .similitude import (car_speed_mps, compare_pi_groups, full_scale_speed_mps,
 __all__ = [
     "BrakeActuator", "Maneuver", "ManeuverDriver", "build_maneuver", "delta_03g", "fishhook", "jturn",
     "slowly_increasing_steer", "steady_turn", "ltr_estimate", "ltr_from_normal_forces",
-    "static_stability_factor", "Inputs", "Model", "Outputs", "G_MPS2", "WHEELS", "ParameterError",
+    "static_stability_factor", "DYNAMIC_STATES", "STATE_INDEX", "Inputs", "Model", "Outputs", "G_MPS2", "WHEELS", "ParameterError",
     "VehicleParams", "load_car", "load_params", "load_preset", "params_from_dict", "params_to_dict",
     "params_to_toml", "preset_names", "SIGNALS", "Result", "simulate", "simulate_batch",
     "simulate_inputs", "car_speed_mps", "compare_pi_groups", "full_scale_speed_mps",

@@ -6,7 +6,8 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from . import kernel as K
-from .params import VehicleParams
+from .maneuvers import Maneuver
+from .params import WHEELS, VehicleParams
 
 
 @dataclass(frozen=True)
@@ -48,6 +49,14 @@ class Outputs:
     roll_accel_radps2: float
 
 
+# Where each quantity sits in the state vector; the path (x, y, yaw) feeds nothing back.
+STATE_INDEX = {"speed_mps": K.U, "lateral_velocity_mps": K.V, "yaw_rate_radps": K.R, "roll_rad": K.PHI,
+               "roll_rate_radps": K.PR, **{f"wheel_speed_{w}_radps": K.OM + i for i, w in enumerate(WHEELS)},
+               "x_m": K.XE, "y_m": K.YE, "yaw_rad": K.PSI,
+               "ax_frame_prev_mps2": K.AXM, "ay_frame_prev_mps2": K.AYM}
+DYNAMIC_STATES = np.array([i for name, i in STATE_INDEX.items() if name not in ("x_m", "y_m", "yaw_rad")])
+
+
 class Model:
     """An 8-DOF vehicle: `step(state, inputs, dt_s)` is a pure function of its arguments."""
 
@@ -62,6 +71,20 @@ class Model:
         x[K.U] = speed_mps
         x[K.OM:K.OM + 4] = speed_mps / self.params.wheel.radius_m
         return x
+
+    @staticmethod
+    def speed_mps(state: np.ndarray) -> float:
+        return float(state[K.U])
+
+    @staticmethod
+    def roll_rate_radps(state: np.ndarray) -> float:
+        return float(state[K.PR])
+
+    def cruise_torque_Nm(self, state: np.ndarray, maneuver: Maneuver) -> np.ndarray:
+        """Per-wheel drive torque that holds the maneuver's entry speed (its throttle-on phase)."""
+        td = np.zeros(4)
+        K.cruise_torque(self.packed, maneuver.pack(), float(state[K.U]), td)
+        return td
 
     def step(self, state: np.ndarray, inputs: Inputs, dt_s: float) -> np.ndarray:
         """The state after dt_s, with equal RK4 sub-steps no longer than the stable step."""

@@ -18,16 +18,13 @@ import numpy as np
 from scipy.optimize import brentq
 
 import sim
-from sim import kernel as sim_kernel
 from rig.control.config import ControllerConfig
 from rig.control.pid import PidGains
 
 # ZN closed-loop rules: (K_p / K_u, T_i / T_u, T_d / T_u); T_i = inf means no integral.
 ZN_RULES = {"zn-p": (0.5, math.inf, 0.0), "zn-pi": (0.45, 1.0 / 1.2, 0.0), "zn-pid": (0.6, 0.5, 0.125)}
 LOOPS = ("ltr", "roll")
-# Dynamic states of the kernel's state vector (the path X, Y, psi feeds nothing back).
-_DYNAMIC = np.array([sim_kernel.U, sim_kernel.V, sim_kernel.R, sim_kernel.PHI, sim_kernel.PR,
-                     *range(sim_kernel.OM, sim_kernel.OM + 4), sim_kernel.AXM, sim_kernel.AYM])
+_DYNAMIC = sim.DYNAMIC_STATES
 
 
 @dataclass(frozen=True)
@@ -89,15 +86,15 @@ def steady_cornering(params, speed_mps: float, ay_target_mps2: float, settle_s: 
     steer = ay_target_mps2 * params.geometry.wheelbase_m / speed_mps ** 2
     for _ in range(iterations):
         maneuver = sim.steady_turn(params, speed_mps, steer, duration_s=settle)
-        packed, driver = maneuver.pack(), maneuver.driver()
-        x, drive = model.initial_state(speed_mps), np.zeros(4)
+        driver = maneuver.driver()
+        x = model.initial_state(speed_mps)
         for k in range(int(round(settle / dt))):
-            delta, _ = driver.update(k * dt, x[sim_kernel.PR], dt)
-            sim_kernel.cruise_torque(model.packed, packed, x[sim_kernel.U], drive)
+            delta, _ = driver.update(k * dt, model.roll_rate_radps(x), dt)
+            drive = model.cruise_torque_Nm(x, maneuver)
             x = model.step(x, sim.Inputs(steer_rad=delta, drive_torque_Nm=drive), dt)
         ay = model.outputs(x, sim.Inputs(steer_rad=steer)).ay_mps2
         steer *= ay_target_mps2 / ay
-    return OperatingPoint(state=x, steer_rad=float(delta), speed_mps=float(x[sim_kernel.U]), ay_mps2=float(ay))
+    return OperatingPoint(state=x, steer_rad=float(delta), speed_mps=model.speed_mps(x), ay_mps2=float(ay))
 
 
 def linearise(params, point: OperatingPoint, loop: str, rear_share: float, sensor_latency_s: float,
