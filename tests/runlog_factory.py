@@ -1,0 +1,230 @@
+"""Test data: run directories (per the rig-run/1 contract) of an emulated car with known parameters.
+
+    run_dir = make_run(tmp_path / "run1", true_params=perturbed(car, roll_stiffness=1.2), seed=1)
+
+The car is the 8-DOF model (sim.simulate) driven by a maneuver and a brake-duty schedule; its
+sensors read the truth as the CAN contract describes (IMU at the sprung CG rolling with the body,
+body-axis specific force and rate), with latency, bias and white noise, and every frame goes on
+the log encoded by firmware_proto's codec (counter and CRC) at its DBC rate, with a little
+timestamp jitter. The rig's own frames (BRAKE_CMD, DRIVE_CMD, RIG_HEARTBEAT) are logged with
+is_rx=False. run.json names the nominal car, so a validation compares the nominal model with
+what the perturbed car did. Faults can be injected (bad CRCs, repeated counters, a cut last line).
+"""
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+import math
+from dataclasses import dataclass, replace
+from pathlib import Path
+
+import can
+import numpy as np
+
+import firmware_proto
+import sim
+from firmware_proto.codec import Codec, Transmitter
+
+T0_EPOCH_S = 1_700_000_000.0
+HANDWHEEL_03G_RAD = 0.29  # NHTSA delta_0.3g of scale10 (sim.delta_03g gives 0.289), fixed to keep tests fast
+
+
+@dataclass(frozen=True)
+class Noise:
+    """Sensor error model of the emulated car (SI units); defaults are a MEMS IMU and hall encoders."""
+
+    accel_std: float = 0.02
+    gyro_std: float = 0.0015
+    gyro_bias_radps: tuple[float, float, float] = (0.004, -0.002, 0.003)
+    wheel_std: float = 0.2
+    steer_std: float = 0.001
+    imu_latency_s: float = 0.001
+    wheel_latency_s: float = 0.0025
+    jitter_s: float = 50e-6
+
+    @classmethod
+    def none(cls) -> Noise:
+        return cls(0.0, 0.0, (0.0, 0.0, 0.0), 0.0, 0.0, 0.0, 0.0, 0.0)
+
+
+def perturbed(params: sim.VehicleParams, *, roll_stiffness: float = 1.0, roll_damping: float = 1.0,
+              c_alpha_front: float = 1.0, c_alpha_rear: float = 1.0, name: str | None = None) -> sim.VehicleParams:
+    """The car with parameters multiplied by the given factors (the 'true' car of a test)."""
+    s, t = params.suspension, params.tire
+    sus = replace(s, roll_stiffness_front_Nm_per_rad=s.roll_stiffness_front_Nm_per_rad * roll_stiffness,
+                  roll_stiffness_rear_Nm_per_rad=s.roll_stiffness_rear_Nm_per_rad * roll_stiffness,
+                  roll_damping_front_Nms_per_rad=s.roll_damping_front_Nms_per_rad * roll_damping,
+                  roll_damping_rear_Nms_per_rad=s.roll_damping_rear_Nms_per_rad * roll_damping)
+    tire = replace(t, cornering_stiffness_front_N_per_rad=t.cornering_stiffness_front_N_per_rad * c_alpha_front,
+                   cornering_stiffness_rear_N_per_rad=t.cornering_stiffness_rear_N_per_rad * c_alpha_rear)
+    return replace(params, name=name or params.name, suspension=sus, tire=tire)
+
+
+def default_maneuver(params: sim.VehicleParams, speed_mps: float = 4.39) -> sim.Maneuver:
+    """A left fishhook at the given entry speed (about 50 km/h full-scale on scale10)."""
+    return sim.fishhook(params, speed_mps, handwheel_03g_rad=HANDWHEEL_03G_RAD)
+
+
+def default_brake(t_s: np.ndarray) -> np.ndarray:
+    """A brake-duty schedule (n, 4): outside-front pulses like an active-braking controller's."""
+    duty = np.zeros((t_s.size, 4))
+    duty[(t_s > 0.35) & (t_s < 0.6), 1] = 0.45  # fr during the first turn (left)
+    duty[(t_s > 0.85) & (t_s < 1.25), 0] = 0.6  # fl after the countersteer
+    duty[(t_s > 0.9) & (t_s < 1.1), 2] = 0.3
+    return duty
+
+
+def _delayed(values: np.ndarray, t_grid: np.ndarray, t_frames: np.ndarray, latency_s: float) -> np.ndarray:
+    """The truth latency_s before each frame time (held at the first sample before the start)."""
+    idx = np.searchsorted(t_grid, t_frames - latency_s + 1e-9, side="right") - 1
+    return values[np.clip(idx, 0, t_grid.size - 1)]
+
+
+def make_run(run_dir: str | Path, *, true_params: sim.VehicleParams | None = None,
+             nominal_params: sim.VehicleParams | None = None, maneuver: sim.Maneuver | None = None,
+             brake_schedule=default_brake, noise: Noise = Noise(), seed: int = 0, dt_s: float = 0.00025,
+             t0_epoch_s: float = T0_EPOCH_S, bad_crc_frames: int = 0, repeated_frames: int = 0,
+             cut_last_line: bool = False, blf: bool = False, write_run_json: bool = True) -> Path:
+    """Write run_dir/frames.log (and .blf) and run.json for one emulated run; returns run_dir."""
+    nominal = nominal_params or sim.load_preset("scale10")
+    true = true_params or nominal
+    man = maneuver or default_maneuver(nominal)
+    rng = np.random.default_rng(seed)
+    codec = Codec()
+    period = {s.name: s.period_s for s in codec.specs}
+
+    n_steps = int(round(man.duration_s / dt_s)) + 1
+    t_grid = np.arange(n_steps) * dt_s
+    brake_period = period["BRAKE_CMD"]
+    t_brake = np.arange(0.0, man.duration_s + 1e-12, brake_period)
+    duty = np.round(np.clip(brake_schedule(t_brake), 0, 1) / 0.001) * 0.001  # the DBC's resolution
+    step_duty = duty[np.clip(np.floor(t_grid / brake_period + 1e-9).astype(int), 0, t_brake.size - 1)]
+    res = sim.simulate(true, man, dt_s=dt_s, stop_at_two_wheel_lift=False,
+                       brake_command_Nm=true.brake.duty_to_torque_Nm(step_duty))
+    t_grid = res.t_s
+
+    phi, ay, ax, p, r = (res[k] for k in ("roll_rad", "ay_mps2", "ax_mps2", "roll_rate_radps", "yaw_rate_radps"))
+    g = sim.G_MPS2
+    accel = np.stack([ax, ay * np.cos(phi) + g * np.sin(phi), -ay * np.sin(phi) + g * np.cos(phi)], 1)
+    gyro = np.stack([p, r * np.sin(phi), r * np.cos(phi)], 1)
+    wheel = res.wheel("wheel_speed_{w}_radps")
+    steer = res["steer_rad"]
+
+    events: list[tuple[float, str, dict, bool]] = []
+
+    def cyclic(name: str, values_at, is_rx: bool, jitter: bool = True):
+        t_frames = np.arange(0.0, t_grid[-1] + 1e-12, period[name])
+        rows = values_at(t_frames)
+        jit = rng.uniform(0, noise.jitter_s, t_frames.size) if jitter and noise.jitter_s else 0.0
+        for t, ts, row in zip(t_frames, t_frames + jit, rows):
+            events.append((float(ts), name, row, is_rx))
+
+    def imu(t_f):
+        a = _delayed(accel, t_grid, t_f, noise.imu_latency_s) + rng.normal(0, noise.accel_std, (t_f.size, 3))
+        return [dict(zip(("accel_x_mps2", "accel_y_mps2", "accel_z_mps2"), v)) for v in a]
+
+    def gyr(t_f):
+        w = (_delayed(gyro, t_grid, t_f, noise.imu_latency_s) + np.asarray(noise.gyro_bias_radps)
+             + rng.normal(0, noise.gyro_std, (t_f.size, 3)))
+        return [dict(zip(("gyro_x_radps", "gyro_y_radps", "gyro_z_radps"), v)) for v in w]
+
+    def whl(t_f):
+        w = _delayed(wheel, t_grid, t_f, noise.wheel_latency_s) + rng.normal(0, noise.wheel_std, (t_f.size, 4))
+        return [{f"wheel_speed_{k}_radps": v for k, v in zip(sim.WHEELS, row)} for row in w]
+
+    def stm(t_f):
+        s = _delayed(steer, t_grid, t_f, 0.0) + rng.normal(0, noise.steer_std, t_f.size)
+        return [{"steer_angle_rad": v} for v in s]
+
+    def brk(t_f):
+        d = duty[np.clip(np.round(t_f / brake_period).astype(int), 0, t_brake.size - 1)]
+        return [{f"brake_duty_{k}": v for k, v in zip(sim.WHEELS, row)} for row in d]
+
+    def drv(t_f):
+        return [{"steer_cmd_rad": v, "throttle": 0.0} for v in _delayed(steer, t_grid, t_f, 0.0)]
+
+    cyclic("IMU_ACCEL", imu, True)
+    cyclic("IMU_GYRO", gyr, True)
+    cyclic("WHEEL_SPEED", whl, True)
+    cyclic("STEER_MEAS", stm, True)
+    cyclic("CAR_STATUS", lambda t_f: [{"state": 2, "battery_V": 7.4, **{f: 0 for f in (
+        "fault_brake_cmd_timeout", "fault_drive_cmd_timeout", "fault_rig_heartbeat_timeout", "fault_frame_rejected",
+        "fault_low_battery", "fault_estop_requested", "fault_arm_refused")}} for _ in t_f], True)
+    cyclic("BRAKE_CMD", brk, False, jitter=False)
+    cyclic("DRIVE_CMD", drv, False, jitter=False)
+    cyclic("RIG_HEARTBEAT", lambda t_f: [{"rig_state": 2, "estop": 0} for _ in t_f], False, jitter=False)
+    events.sort(key=lambda e: e[0])
+
+    tx = {True: Transmitter(codec), False: Transmitter(codec)}
+    messages = []
+    for ts, name, values, is_rx in events:
+        msg = tx[is_rx].message(name, values)
+        msg.timestamp = t0_epoch_s + ts
+        msg.is_rx = is_rx
+        msg.channel = "vcan0"
+        messages.append(msg)
+    messages = _inject_faults(messages, rng, bad_crc_frames, repeated_frames)
+
+    run_dir = Path(run_dir)
+    run_dir.mkdir(parents=True, exist_ok=True)
+    log_path = run_dir / "frames.log"
+    with can.CanutilsLogWriter(str(log_path), channel="vcan0") as writer:
+        for msg in messages:
+            writer.on_message_received(msg)
+    if cut_last_line:
+        text = log_path.read_text()
+        log_path.write_text(text[: len(text) - 12])  # a crash in the middle of writing the last frame
+    if blf:
+        with can.BLFWriter(str(run_dir / "frames.blf")) as writer:
+            for msg in messages:
+                writer.on_message_received(msg)
+    if write_run_json:
+        _write_run_json(run_dir, nominal, man, t0_epoch_s, blf, true)
+    return run_dir
+
+
+def _inject_faults(messages: list[can.Message], rng, bad_crc: int, repeated: int) -> list[can.Message]:
+    """Corrupt the payload of `bad_crc` IMU_GYRO frames and duplicate `repeated` of them (same counter)."""
+    gyro_idx = [i for i, m in enumerate(messages) if m.arbitration_id == 0x101]
+    picks = rng.choice(gyro_idx[10:-10], size=bad_crc + repeated, replace=False)
+    for i in picks[:bad_crc]:
+        data = bytearray(messages[i].data)
+        data[3] ^= 0x10
+        messages[i].data = data
+    out = list(messages)
+    for i in sorted(picks[bad_crc:], reverse=True):
+        dup = can.Message(timestamp=messages[i].timestamp + 1e-5, arbitration_id=messages[i].arbitration_id,
+                          is_extended_id=False, dlc=messages[i].dlc, data=bytes(messages[i].data), is_rx=True,
+                          channel="vcan0")
+        out.insert(i + 1, dup)
+    return out
+
+
+def _write_run_json(run_dir: Path, nominal: sim.VehicleParams, man: sim.Maneuver, t0_epoch_s: float, blf: bool,
+                    true: sim.VehicleParams) -> None:
+    dbc_path = Path(firmware_proto.__file__).parent / firmware_proto.DBC_NAME
+    doc = {
+        "schema": "rig-run/1", "status": "complete",
+        "started_utc": "2023-11-14T22:13:20Z", "ended_utc": "2023-11-14T22:13:24Z",
+        "t0_epoch_s": t0_epoch_s,
+        "config": {"bus": {"interface": "virtual", "channel": "vcan0", "bitrate": 1_000_000}, "rate_hz": 1000,
+                   "controller": {"name": "scripted-brake"}, "maneuver": dataclasses.asdict(man),
+                   "speed_note": f"{man.speed_mps * 3.6:.2f} km/h"},
+        "car": {"name": nominal.name, "params": sim.params_to_dict(nominal)},
+        "dbc": {"file": "car.dbc", "sha256": hashlib.sha256(dbc_path.read_bytes()).hexdigest()},
+        "software": {"rig": "test-factory"},
+        "timing": {}, "safety": [], "frames": {},
+        "files": {"frames_log": "frames.log", **({"frames_blf": "frames.blf"} if blf else {})},
+        "test_truth": {"params": sim.params_to_dict(true)},
+    }
+    (run_dir / "run.json").write_text(json.dumps(_no_nan(doc), indent=2, allow_nan=False) + "\n")
+
+
+def _no_nan(obj):
+    """JSON-safe copy: NaN floats become null."""
+    if isinstance(obj, dict):
+        return {k: _no_nan(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [_no_nan(v) for v in obj]
+    return None if isinstance(obj, float) and math.isnan(obj) else obj

@@ -1,0 +1,105 @@
+"""One run from log to scores: read, decode and check, measure, re-simulate, align, score."""
+from __future__ import annotations
+
+import time
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+
+import numpy as np
+from scipy import signal as sps
+
+import sim
+
+from .align import Alignment, xcorr_offset
+from .config import ValidationConfig
+from .decode import DecodedLog, LogDecoder
+from .logs import read_log
+from .measured import Measured, measure
+from .resim import Simulated, resimulate
+from .rundir import RunSource
+from .scores import ChannelScore, check_pass, score_channel
+
+
+@dataclass(frozen=True)
+class RunAnalysis:
+    """Everything a report says about one run."""
+
+    source: RunSource
+    decoded: DecodedLog
+    measured: Measured
+    simulated: Simulated
+    alignment: Alignment
+    scores: Mapping[str, ChannelScore]
+    series: Mapping[str, tuple[np.ndarray, np.ndarray, np.ndarray]]  # channel -> (grid, measured, simulated) as scored
+    filtered_hz: Mapping[str, float]  # channel -> low-pass corner applied before scoring (0: none)
+    passed: bool
+    failures: list[str]
+    timings_s: dict[str, float] = field(default_factory=dict)
+
+
+
+def _grid(t_s: np.ndarray, resample_hz: float) -> np.ndarray:
+    if resample_hz <= 0:
+        return t_s
+    n = int(np.floor((t_s[-1] - t_s[0]) * resample_hz + 1e-9)) + 1
+    return t_s[0] + np.arange(n) / resample_hz
+
+
+def lowpass(x: np.ndarray, corner_hz: float, rate_hz: float) -> np.ndarray:
+    """Zero-phase 2nd-order Butterworth low-pass (applied to both sides alike before scoring)."""
+    b, a = sps.butter(2, corner_hz, fs=rate_hz)
+    return sps.filtfilt(b, a, x)
+
+
+def scored_series(measured: Measured, simulated: Simulated, name: str, offset_s: float,
+                  config: ValidationConfig) -> tuple[np.ndarray, np.ndarray, np.ndarray, float]:
+    """(grid, measured, simulated, corner_hz) of one channel as it is scored."""
+    ch = measured[name]
+    grid = _grid(ch.t_s, config.scoring.resample_hz)
+    m = np.interp(grid, ch.t_s, ch.values)
+    s = simulated.sample(name, grid, offset_s)
+    rate = 1.0 / float(np.mean(np.diff(grid)))
+    corner = config.scoring.lowpass_hz
+    if 0 < corner < 0.45 * rate and grid.size > 15:
+        return grid, lowpass(m, corner, rate), lowpass(s, corner, rate), corner
+    return grid, m, s, 0.0
+
+
+def analyse(source: RunSource, config: ValidationConfig, reference: str = "car",
+            params: sim.VehicleParams | None = None, decoded: DecodedLog | None = None,
+            measured: Measured | None = None) -> RunAnalysis:
+    """Analyse one run; `params` overrides the model parameters, `decoded`/`measured` reuse earlier work."""
+    timings = {}
+    t = time.perf_counter()
+    if decoded is None:
+        decoder = LogDecoder(source.dbc, max_delta_counter=config.decode.max_delta_counter,
+                             timeout_periods=config.decode.timeout_periods)
+        decoded = decoder.decode(read_log(source.log_path))
+    timings["read_decode"] = time.perf_counter() - t
+    t = time.perf_counter()
+    if measured is None:
+        periods = {m.name: (m.cycle_time / 1000.0 if m.cycle_time else None) for m in source.dbc.messages}
+        measured = measure(decoded, source.car, periods, t0_epoch_s=source.t0_epoch_s,
+                           maneuver_start_s=source.maneuver.start_s if source.maneuver else None,
+                           window_s=(config.window.start_s, config.window.end_s), roll_method=config.roll.method,
+                           fusion_time_constant_s=config.roll.fusion_time_constant_s,
+                           bias_margin_s=config.roll.bias_margin_s)
+    timings["measure"] = time.perf_counter() - t
+    t = time.perf_counter()
+    simulated = resimulate(source.car, measured, reference, params)
+    timings["resimulate"] = time.perf_counter() - t
+    align_ch = measured[config.align.channel]
+    alignment = xcorr_offset(align_ch.values, simulated.sample(config.align.channel, align_ch.t_s),
+                             1.0 / align_ch.rate_hz, config.align.max_lag_s, config.align.channel)
+    if not config.align.apply:
+        alignment = Alignment(0.0, alignment.correlation, alignment.channel)
+    t = time.perf_counter()
+    scores, series, corners = {}, {}, {}
+    for name in config.channels.report:
+        grid, m, s, corners[name] = scored_series(measured, simulated, name, alignment.offset_s, config)
+        series[name] = (grid, m, s)
+        scores[name] = score_channel(name, measured[name].unit, grid, m, s, config.iso18571)
+    timings["score"] = time.perf_counter() - t
+    passed, failures = check_pass(scores, config.channels.key, config.pass_rules)
+    return RunAnalysis(source, decoded, measured, simulated, alignment, scores, series, corners, passed, failures,
+                       timings)

@@ -1,0 +1,187 @@
+"""Read any CAN log python-can reads (candump `.log`, `.asc`, `.blf`) into arrays grouped by frame ID.
+
+    log = read_log("runs/.../frames.log")
+    imu = log.frames[0x100]            # FrameArrays: t_s (N,), data (N, 8) uint8, dlc (N,), is_rx (N,)
+    log.skipped                        # {"truncated_lines": 1, "error_frames": 0, ...}
+
+python-can parses the file; this module adds the bookkeeping a crashed or damaged run needs: a
+text log whose last line is cut short (no newline, as a crash or pulled cable leaves it) is read
+up to that line and the cut line is counted; any other unreadable line or record raises LogError
+naming the file and the line (text logs) or the frame index (binary logs). Only classic data
+frames with 11-bit IDs are kept; error, remote, extended-ID and FD frames are counted and skipped.
+"""
+from __future__ import annotations
+
+from collections.abc import Iterator, Mapping
+from dataclasses import dataclass
+from pathlib import Path
+from types import MappingProxyType
+
+import can
+import numpy as np
+
+TEXT_SUFFIXES = (".log", ".asc")
+SUFFIXES = (".log", ".asc", ".blf")
+SKIP_KINDS = ("truncated_lines", "error_frames", "remote_frames", "extended_id", "fd_frames")
+
+
+class LogError(ValueError):
+    """A log that cannot be read as expected; the message names the file and where."""
+
+
+@dataclass(frozen=True)
+class FrameArrays:
+    """All frames of one ID in log order: times, payloads padded to 8 bytes, lengths, direction."""
+
+    frame_id: int
+    t_s: np.ndarray  # (N,) float64, the log's timestamps (epoch seconds for a rig run)
+    data: np.ndarray  # (N, 8) uint8, zero-padded past dlc
+    dlc: np.ndarray  # (N,) uint8
+    is_rx: np.ndarray  # (N,) bool; frames the logging node sent are False
+
+    def __len__(self) -> int:
+        return int(self.t_s.size)
+
+
+@dataclass(frozen=True)
+class CanLog:
+    """A whole log grouped by frame ID, with counts of what was skipped and why."""
+
+    path: Path
+    frames: Mapping[int, FrameArrays]
+    skipped: Mapping[str, int]
+
+    @property
+    def n_frames(self) -> int:
+        """Classic data frames kept."""
+        return sum(len(f) for f in self.frames.values())
+
+    @property
+    def t_range_s(self) -> tuple[float, float]:
+        """(first, last) timestamp over all kept frames."""
+        firsts = [f.t_s[0] for f in self.frames.values() if len(f)]
+        lasts = [f.t_s[-1] for f in self.frames.values() if len(f)]
+        if not firsts:
+            raise LogError(f"{self.path}: no CAN data frames")
+        return float(min(firsts)), float(max(lasts))
+
+
+class _CountingLines:
+    """A text file seen line by line by python-can's reader, counting lines so errors can name them."""
+
+    def __init__(self, lines: list[str]):
+        self._lines = lines
+        self.line_no = 0  # 1-based number of the line last handed out
+
+    def __iter__(self) -> Iterator[str]:
+        return self
+
+    def __next__(self) -> str:
+        if self.line_no >= len(self._lines):
+            raise StopIteration
+        self.line_no += 1
+        return self._lines[self.line_no - 1]
+
+    def readline(self) -> str:
+        return next(self, "")
+
+    def close(self) -> None:
+        pass
+
+
+class _Collector:
+    """Accumulates kept frames and skip counts while a reader streams messages."""
+
+    def __init__(self):
+        self.t: list[float] = []
+        self.ids: list[int] = []
+        self.dlc: list[int] = []
+        self.rx: list[bool] = []
+        self.payload = bytearray()
+        self.skipped = dict.fromkeys(SKIP_KINDS, 0)
+
+    def add(self, msg: can.Message) -> None:
+        if msg.is_error_frame:
+            self.skipped["error_frames"] += 1
+        elif msg.is_remote_frame:
+            self.skipped["remote_frames"] += 1
+        elif msg.is_extended_id:
+            self.skipped["extended_id"] += 1
+        elif msg.is_fd or len(msg.data) > 8:
+            self.skipped["fd_frames"] += 1
+        else:
+            data = bytes(msg.data)
+            self.t.append(float(msg.timestamp))
+            self.ids.append(int(msg.arbitration_id))
+            self.dlc.append(len(data))
+            self.rx.append(bool(msg.is_rx))
+            self.payload += data.ljust(8, b"\0")
+
+    def result(self, path: Path) -> CanLog:
+        t = np.asarray(self.t, dtype=np.float64)
+        ids = np.asarray(self.ids, dtype=np.int64)
+        data = np.frombuffer(bytes(self.payload), dtype=np.uint8).reshape(-1, 8)
+        dlc = np.asarray(self.dlc, dtype=np.uint8)
+        rx = np.asarray(self.rx, dtype=bool)
+        frames = {}
+        for fid in np.unique(ids):
+            sel = np.flatnonzero(ids == fid)
+            sel = sel[np.argsort(t[sel], kind="stable")]
+            frames[int(fid)] = FrameArrays(int(fid), t[sel], np.ascontiguousarray(data[sel]), dlc[sel], rx[sel])
+        return CanLog(path, MappingProxyType(frames), MappingProxyType(dict(self.skipped)))
+
+
+def read_log(path: str | Path) -> CanLog:
+    """Read a candump .log, .asc or .blf file into per-ID arrays (see the module docstring)."""
+    path = Path(path)
+    suffix = path.suffix.lower()
+    if suffix not in SUFFIXES:
+        raise LogError(f"{path}: unsupported log format {suffix!r}; expected one of {', '.join(SUFFIXES)}")
+    if not path.is_file():
+        raise LogError(f"{path}: log file does not exist")
+    collector = _Collector()
+    if suffix in TEXT_SUFFIXES:
+        _read_text(path, suffix, collector)
+    else:
+        _read_binary(path, collector)
+    return collector.result(path)
+
+
+def _read_text(path: Path, suffix: str, collector: _Collector) -> None:
+    """Stream a text log through python-can, resuming after nothing: any bad line but a cut last one is fatal."""
+    raw = path.read_bytes()
+    try:
+        text = raw.decode("utf-8")
+    except UnicodeDecodeError as exc:
+        line = raw[:exc.start].count(b"\n") + 1
+        raise LogError(f"{path}: line {line}: not UTF-8 text; expected a {suffix} CAN log") from None
+    lines = text.splitlines(keepends=True)
+    if lines and not lines[-1].endswith(("\n", "\r")):
+        lines.pop()  # cut short by a crash: everything before it is whole
+        collector.skipped["truncated_lines"] += 1
+    counter = _CountingLines(lines)
+    reader_cls = can.CanutilsLogReader if suffix == ".log" else can.ASCReader
+    try:
+        reader = reader_cls(counter)  # type: ignore[arg-type]
+        for msg in reader:
+            collector.add(msg)
+    except Exception as exc:  # python-can raises ValueError, IndexError, ... on a malformed line
+        bad = lines[counter.line_no - 1].rstrip("\r\n") if counter.line_no else ""
+        expected = ("'(timestamp) channel ID#DATA [R|T]' (candump -L)" if suffix == ".log"
+                    else "a Vector ASC record")
+        raise LogError(f"{path}: line {counter.line_no}: cannot parse {bad[:80]!r} "
+                       f"({type(exc).__name__}: {exc}); expected {expected}") from None
+
+
+def _read_binary(path: Path, collector: _Collector) -> None:
+    """Stream a BLF log through python-can; a damaged object raises LogError with the frame index."""
+    count = 0
+    try:
+        with can.BLFReader(str(path)) as reader:
+            for msg in reader:
+                collector.add(msg)
+                count += 1
+    except Exception as exc:
+        raise LogError(f"{path}: unreadable BLF data after frame {count} ({type(exc).__name__}: {exc}); "
+                       f"expected a complete BLF file (frames.blf is written only when a run closes cleanly)") \
+            from None

@@ -1,0 +1,404 @@
+"""Validation reports: a logged run (or several repeats) in; HTML, Markdown, scores.json and an .rrd out.
+
+    paths = make_report(["runs/2024..._fishhook_pid"], "report/")
+    paths["html"], paths["markdown"], paths["scores"], paths["rrd"], paths["plots"]
+
+Layout of out_dir: report.html (self-contained, plots inlined as PNG), report.md (the same
+tables, plots from plots/), plots/*.png, scores.json (SI units), report.rrd (measured under
+/measured/<channel>, simulated under /simulated/<channel>, with /<run label> appended when there
+are several runs; one timeline "time" in seconds since t = 0; a blueprint with one time-series
+view per channel). Angles and rates are shown in degrees at this edge only.
+"""
+from __future__ import annotations
+
+import base64
+import dataclasses
+import datetime as dt
+import html
+import json
+import math
+from collections.abc import Sequence
+from pathlib import Path
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+import rerun as rr  # noqa: E402
+import rerun.blueprint as rrb  # noqa: E402
+
+import sim  # noqa: E402
+
+from .analysis import RunAnalysis, analyse  # noqa: E402
+from .config import ValidationConfig, load_config  # noqa: E402
+from .iso18571 import band_half_width  # noqa: E402
+from .rundir import load_source  # noqa: E402
+from .scores import summarise  # noqa: E402
+
+SCHEMA = "rig-validation/1"
+DEG = 180.0 / math.pi
+DISPLAY = {"roll_rad": ("deg", DEG), "roll_rate_radps": ("deg/s", DEG), "yaw_rate_radps": ("deg/s", DEG)}
+TITLES = {"roll_rad": "roll angle", "roll_rate_radps": "roll rate", "ay_mps2": "lateral acceleration",
+          "yaw_rate_radps": "yaw rate", "ltr_est": "LTR estimate",
+          **{f"wheel_speed_{w}_radps": f"wheel speed {w}" for w in sim.WHEELS}}
+
+
+def display(channel: str, unit: str) -> tuple[str, float]:
+    """(unit shown, factor from SI) of a channel."""
+    return DISPLAY.get(channel, (unit, 1.0))
+
+
+def analyse_runs(run_dirs: Sequence[str | Path], config: ValidationConfig, car: sim.VehicleParams | None = None,
+                 dbc: str | Path | None = None, reference: str = "car") -> list[RunAnalysis]:
+    """Analyse every run; labels are made unique."""
+    analyses = [analyse(load_source(d, car, dbc), config, reference) for d in run_dirs]
+    seen: dict[str, int] = {}
+    out = []
+    for a in analyses:
+        label = a.source.label
+        seen[label] = seen.get(label, 0) + 1
+        if seen[label] > 1:
+            a = dataclasses.replace(a, source=dataclasses.replace(a.source, label=f"{label}_{seen[label]}"))
+        out.append(a)
+    return out
+
+
+def make_report(run_dirs: Sequence[str | Path], out_dir: str | Path, config: ValidationConfig | None = None,
+                car: sim.VehicleParams | None = None, dbc: str | Path | None = None,
+                reference: str = "car") -> dict:
+    """Analyse the runs and write the report files; returns their paths."""
+    if not run_dirs:
+        raise ValueError("make_report needs at least one run directory or log")
+    config = config or load_config()
+    analyses = analyse_runs(run_dirs, config, car, dbc, reference)
+    out = Path(out_dir)
+    (out / "plots").mkdir(parents=True, exist_ok=True)
+    doc = scores_document(analyses, config, reference)
+    plots = write_plots(analyses, config, out / "plots")
+    paths = {"scores": out / "scores.json", "html": out / "report.html", "markdown": out / "report.md",
+             "rrd": out / "report.rrd", "plots": plots}
+    paths["scores"].write_text(json.dumps(doc, indent=2, allow_nan=False, default=_json_default) + "\n")
+    paths["markdown"].write_text(markdown(doc, plots, out))
+    paths["html"].write_text(html_report(doc, plots))
+    write_rrd(analyses, config, paths["rrd"])
+    return paths
+
+
+def _json_default(obj):
+    if isinstance(obj, (np.floating, np.integer, np.bool_)):
+        return obj.item()
+    if isinstance(obj, Path):
+        return str(obj)
+    if isinstance(obj, tuple):
+        return list(obj)
+    raise TypeError(type(obj).__name__)
+
+
+def _finite(x: float) -> float | None:
+    return float(x) if math.isfinite(x) else None
+
+
+def scoring_notes(a: RunAnalysis, config: ValidationConfig) -> dict:
+    """Per channel: the grid, resampling, filter and DTW band the scores were computed with."""
+    notes = {}
+    for name, sc in a.scores.items():
+        native = a.measured[name].rate_hz
+        n_shift = sc.n_samples - abs(sc.iso.shift_samples)
+        notes[name] = {
+            "native_rate_hz": native, "scored_rate_hz": sc.rate_hz, "n_samples": sc.n_samples,
+            "resampling": ("none: the frame's DBC rate, frames interpolated linearly onto a uniform grid"
+                           if config.scoring.resample_hz <= 0 else
+                           f"linear onto a uniform {config.scoring.resample_hz:g} Hz grid"),
+            "lowpass_hz": a.filtered_hz[name],
+            "dtw_band_samples": sc.iso.band_samples, "dtw_band_s": sc.iso.band_samples / sc.rate_hz,
+            "dtw_band_fraction": sc.iso.band_samples / max(n_shift, 1),
+            "dtw_band_rule": (f"Sakoe-Chiba half-width {config.iso18571.band_fraction:g} x N, at most "
+                              f"{config.iso18571.max_band_samples} samples "
+                              f"(= {band_half_width(n_shift, config.iso18571)} here)"),
+        }
+    return notes
+
+
+def run_document(a: RunAnalysis, config: ValidationConfig) -> dict:
+    """The scores.json entry of one run."""
+    m = a.measured
+    scores = {}
+    for name, sc in a.scores.items():
+        d = sc.as_dict()
+        d["nrmse"] = _finite(d["nrmse"])
+        d["iso18571"]["e_magnitude"] = _finite(d["iso18571"]["e_magnitude"])
+        d["iso18571"]["e_slope"] = _finite(d["iso18571"]["e_slope"])
+        d["key"] = name in config.channels.key
+        scores[name] = d
+    return {
+        "label": a.source.label, "log": str(a.source.log_path), "status": a.source.status,
+        "car": a.source.car.name, "model": a.simulated.params.name, "reference": a.simulated.reference,
+        "maneuver": a.source.maneuver.name if a.source.maneuver else None,
+        "window_s": [m.t_start_s, m.t_end_s], "steer_onset_s": m.steer_onset_s,
+        "entry_speed_mps": m.inputs.speed0_mps, "roll_method": m.roll_method, "roll_bias_radps": m.roll_bias_radps,
+        "alignment": dataclasses.asdict(a.alignment), "frames": a.decoded.drop_summary(),
+        "scores": scores, "scoring": scoring_notes(a, config), "passed": a.passed, "failures": a.failures,
+        "timings_s": a.timings_s,
+    }
+
+
+def scores_document(analyses: Sequence[RunAnalysis], config: ValidationConfig, reference: str) -> dict:
+    """The whole scores.json."""
+    runs = [run_document(a, config) for a in analyses]
+    doc = {
+        "schema": SCHEMA, "generated_utc": dt.datetime.now(dt.timezone.utc).strftime("%Y-%m-%dT%H:%M:%SZ"),
+        "reference": reference, "key_channels": list(config.channels.key),
+        "pass_rules": dataclasses.asdict(config.pass_rules), "config": dataclasses.asdict(config),
+        "runs": runs, "passed": all(r["passed"] for r in runs),
+    }
+    if len(analyses) > 1:
+        doc["summary"] = summarise([a.scores for a in analyses])
+    if reference == "full-scale":
+        car = analyses[0].source.car
+        doc["similitude"] = {"reference": car.scale.reference, "length_ratio": car.scale.length_ratio,
+                             "mass_ratio": car.scale.mass_ratio,
+                             "mismatched_pi_groups": sim.mismatched_groups(car, analyses[0].simulated.params)}
+    return doc
+
+
+# ---- plots ---------------------------------------------------------------------------------------
+
+def _plot_channel(a: RunAnalysis, name: str, config: ValidationConfig, path: Path) -> Path:
+    grid, m, s = a.series[name]
+    unit, k = display(name, a.measured[name].unit)
+    norm = float(np.max(np.abs(m)))
+    inner, outer = config.iso18571.a0 * norm, config.iso18571.b0 * norm
+    fig, (ax, ax_err) = plt.subplots(2, 1, figsize=(8, 4.6), sharex=True, gridspec_kw={"height_ratios": [3, 1.3]})
+    ax.fill_between(grid, (m - outer) * k, (m + outer) * k, color="0.92", label="ISO outer corridor")
+    ax.fill_between(grid, (m - inner) * k, (m + inner) * k, color="0.78", label="ISO inner corridor")
+    ax.plot(grid, m * k, color="C0", lw=1.0, label="measured")
+    ax.plot(grid, s * k, color="C3", lw=1.0, ls="--", label="simulated")
+    sc = a.scores[name]
+    ax.set_title(f"{TITLES.get(name, name)} - {a.source.label}: R = {sc.iso.overall:.3f} ({sc.iso.grade})", fontsize=10)
+    ax.set_ylabel(unit)
+    ax.legend(fontsize=7, loc="best")
+    ax.grid(alpha=0.3)
+    ax_err.plot(grid, (s - m) * k, color="C2", lw=0.8)
+    ax_err.axhline(0, color="0.5", lw=0.6)
+    ax_err.set_ylabel(f"sim - meas [{unit}]", fontsize=8)
+    ax_err.set_xlabel("time since t0 [s]")
+    ax_err.grid(alpha=0.3)
+    fig.tight_layout()
+    fig.savefig(path, dpi=90)
+    plt.close(fig)
+    return path
+
+
+def _plot_corridor(analyses: Sequence[RunAnalysis], name: str, path: Path) -> Path:
+    """Repeated runs: every measured run, their mean +/- 2 sigma, and the simulations' mean."""
+    grid = analyses[0].series[name][0]
+    meas = np.stack([np.interp(grid, a.series[name][0], a.series[name][1]) for a in analyses])
+    simu = np.stack([np.interp(grid, a.series[name][0], a.series[name][2]) for a in analyses])
+    unit, k = display(name, analyses[0].measured[name].unit)
+    mean, std = meas.mean(0), meas.std(0, ddof=1)
+    fig, ax = plt.subplots(figsize=(8, 3.6))
+    ax.fill_between(grid, (mean - 2 * std) * k, (mean + 2 * std) * k, color="C0", alpha=0.2,
+                    label="measured mean +/- 2 sigma")
+    for i, row in enumerate(meas):
+        ax.plot(grid, row * k, color="C0", lw=0.5, alpha=0.6, label="measured runs" if i == 0 else None)
+    ax.plot(grid, mean * k, color="C0", lw=1.2, label="measured mean")
+    ax.plot(grid, simu.mean(0) * k, color="C3", lw=1.2, ls="--", label="simulated mean")
+    ax.set_title(f"{TITLES.get(name, name)}: {len(analyses)} runs", fontsize=10)
+    ax.set_xlabel("time since t0 [s]")
+    ax.set_ylabel(unit)
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(path, dpi=90)
+    plt.close(fig)
+    return path
+
+
+def write_plots(analyses: Sequence[RunAnalysis], config: ValidationConfig, plot_dir: Path) -> list[Path]:
+    """All plots: per run and channel, and corridors over repeated runs."""
+    paths = []
+    for i, a in enumerate(analyses):
+        for name in config.channels.report:
+            paths.append(_plot_channel(a, name, config, plot_dir / f"run{i + 1}_{name}.png"))
+    if len(analyses) > 1:
+        for name in config.channels.report:
+            paths.append(_plot_corridor(analyses, name, plot_dir / f"corridor_{name}.png"))
+    return paths
+
+
+# ---- text ----------------------------------------------------------------------------------------
+
+def _fmt(x, digits: int = 4) -> str:
+    if x is None:
+        return "-"
+    if isinstance(x, bool):
+        return "yes" if x else "no"
+    if isinstance(x, (int, np.integer)):
+        return str(x)
+    return f"{x:.{digits}g}"
+
+
+SCORE_COLUMNS = ("channel", "unit", "RMSE", "NRMSE", "peak meas", "peak sim", "peak t err [s]", "r",
+                 "Z", "E_P", "E_M", "E_S", "R", "grade")
+
+
+def score_rows(run: dict) -> list[list[str]]:
+    """Rows of one run's score table, in display units."""
+    rows = []
+    for name, sc in run["scores"].items():
+        unit, k = display(name, sc["unit"])
+        iso = sc["iso18571"]
+        rows.append([name + (" *" if sc["key"] else ""), unit, _fmt(sc["rmse"] * k), _fmt(sc["nrmse"], 3),
+                     _fmt(sc["peak_measured"] * k), _fmt(sc["peak_simulated"] * k), _fmt(sc["peak_time_error_s"], 3),
+                     _fmt(sc["pearson_r"], 4), _fmt(iso["corridor"], 3), _fmt(iso["phase"], 3),
+                     _fmt(iso["magnitude"], 3), _fmt(iso["slope"], 3), _fmt(iso["overall"], 3), iso["grade"]])
+    return rows
+
+
+def summary_rows(doc: dict) -> list[list[str]]:
+    rows = []
+    for name, figs in doc["summary"].items():
+        unit, k = display(name, doc["runs"][0]["scores"][name]["unit"])
+        r, rm = figs["iso_overall"], figs["rmse"]
+        rows.append([name, unit, _fmt(rm["mean"] * k), _fmt(rm["std"] * k), _fmt(r["mean"], 3), _fmt(r["std"], 3),
+                     _fmt(r["min"], 3), _fmt(figs["pearson_r"]["mean"], 4), _fmt(figs["peak_time_error_s"]["mean"], 3)])
+    return rows
+
+
+SUMMARY_COLUMNS = ("channel", "unit", "RMSE mean", "RMSE std", "R mean", "R std", "R min", "r mean", "peak t err mean [s]")
+
+
+def _run_facts(run: dict) -> list[tuple[str, str]]:
+    fr = run["frames"]["total"]
+    drops = ", ".join(f"{k} {fr[k]}" for k in ("wrong_length", "bad_crc", "out_of_range", "counter_repeated",
+                                                "counter_jump") if fr[k]) or "none"
+    skipped = ", ".join(f"{k} {v}" for k, v in run["frames"]["log_skipped"].items() if v) or "none"
+    return [
+        ("log", run["log"]), ("status", run["status"]), ("car file", run["car"]),
+        ("model", f"{run['model']} ({'car parameters' if run['reference'] == 'car' else 'full-size reference, Froude-scaled'})"),
+        ("maneuver", str(run["maneuver"])),
+        ("window", f"{run['window_s'][0]:.3f} .. {run['window_s'][1]:.3f} s, first steer at {run['steer_onset_s']:.3f} s"),
+        ("entry speed", f"{run['entry_speed_mps'] * 3.6:.2f} km/h"),
+        ("roll estimate", f"{run['roll_method']}, gyro bias {run['roll_bias_radps'] * DEG:.3f} deg/s"),
+        ("alignment", f"offset {run['alignment']['offset_s'] * 1e3:.2f} ms on {run['alignment']['channel']} "
+                      f"(correlation {run['alignment']['correlation']:.4f}); simulation moved later by it"),
+        ("frames", f"{fr['received']} received, {fr['accepted']} accepted; dropped: {drops}; "
+                   f"unknown IDs {fr['unknown_id']}; log lines skipped: {skipped}"),
+        ("verdict", "PASS" if run["passed"] else "FAIL: " + "; ".join(run["failures"])),
+    ]
+
+
+def _scoring_sentence(run: dict) -> str:
+    parts = []
+    for name, n in run["scoring"].items():
+        filt = f", low-pass {n['lowpass_hz']:g} Hz" if n["lowpass_hz"] else ""
+        parts.append(f"{name}: {n['n_samples']} samples at {n['scored_rate_hz']:.0f} Hz{filt}, "
+                     f"DTW band +/-{n['dtw_band_samples']} samples ({n['dtw_band_s'] * 1e3:.0f} ms)")
+    first = next(iter(run["scoring"].values()))
+    return (f"Resampling: {first['resampling']}. Band: {first['dtw_band_rule'].split(' (')[0]}. "
+            + "; ".join(parts) + ".")
+
+
+def _md_table(columns, rows) -> str:
+    lines = ["| " + " | ".join(columns) + " |", "|" + "---|" * len(columns)]
+    lines += ["| " + " | ".join(r) + " |" for r in rows]
+    return "\n".join(lines)
+
+
+def markdown(doc: dict, plots: Sequence[Path], out_dir: Path) -> str:
+    """The report in Markdown; plots referenced relative to out_dir."""
+    lines = [f"# Sim-vs-measured validation ({len(doc['runs'])} run{'s' if len(doc['runs']) > 1 else ''})", "",
+             f"Generated {doc['generated_utc']}. Verdict: **{'PASS' if doc['passed'] else 'FAIL'}** "
+             f"(rule: every key channel * at ISO/TS 18571 grade {doc['pass_rules']['min_grade']} or better"
+             + (f", NRMSE <= {doc['pass_rules']['max_nrmse']}" if doc['pass_rules']['max_nrmse'] is not None else "")
+             + (f", r >= {doc['pass_rules']['min_pearson_r']}" if doc['pass_rules']['min_pearson_r'] is not None else "")
+             + ").", ""]
+    if "similitude" in doc:
+        s = doc["similitude"]
+        lines += [f"Model: {s['reference']} scaled by lambda_L = {s['length_ratio']:g}, lambda_m = {s['mass_ratio']:.4g}; "
+                  f"Pi groups that differ from the car by more than 5 %: {', '.join(s['mismatched_pi_groups']) or 'none'}.", ""]
+    if "summary" in doc:
+        lines += ["## Repeated runs", "", _md_table(SUMMARY_COLUMNS, summary_rows(doc)), ""]
+        lines += [f"![{p.stem}]({p.relative_to(out_dir)})" for p in plots if p.stem.startswith("corridor_")] + [""]
+    for i, run in enumerate(doc["runs"]):
+        lines += [f"## Run {i + 1}: {run['label']}", ""]
+        lines += [f"- **{k}**: {v}" for k, v in _run_facts(run)] + [""]
+        lines += [_md_table(SCORE_COLUMNS, score_rows(run)), "", _scoring_sentence(run), ""]
+        lines += [f"![{p.stem}]({p.relative_to(out_dir)})" for p in plots if p.stem.startswith(f"run{i + 1}_")] + [""]
+    return "\n".join(lines)
+
+
+def _html_table(columns, rows) -> str:
+    head = "".join(f"<th>{html.escape(c)}</th>" for c in columns)
+    body = "".join("<tr>" + "".join(f"<td>{html.escape(str(v))}</td>" for v in r) + "</tr>" for r in rows)
+    return f"<table><thead><tr>{head}</tr></thead><tbody>{body}</tbody></table>"
+
+
+def _img(path: Path) -> str:
+    data = base64.b64encode(path.read_bytes()).decode("ascii")
+    return f'<img alt="{html.escape(path.stem)}" src="data:image/png;base64,{data}">'
+
+
+def html_report(doc: dict, plots: Sequence[Path]) -> str:
+    """The report as one self-contained HTML page (plots inlined)."""
+    verdict = "PASS" if doc["passed"] else "FAIL"
+    parts = [f"<h1>Sim-vs-measured validation</h1><p>Generated {doc['generated_utc']}. Verdict: "
+             f"<b class='{verdict.lower()}'>{verdict}</b> (every key channel * at ISO/TS 18571 grade "
+             f"{html.escape(doc['pass_rules']['min_grade'])} or better).</p>"]
+    if "similitude" in doc:
+        s = doc["similitude"]
+        parts.append(f"<p>Model: {html.escape(s['reference'])} Froude-scaled (lambda_L = {s['length_ratio']:g}, "
+                     f"lambda_m = {s['mass_ratio']:.4g}); mismatched Pi groups: "
+                     f"{html.escape(', '.join(s['mismatched_pi_groups']) or 'none')}.</p>")
+    if "summary" in doc:
+        parts.append("<h2>Repeated runs</h2>" + _html_table(SUMMARY_COLUMNS, summary_rows(doc)))
+        parts += [_img(p) for p in plots if p.stem.startswith("corridor_")]
+    for i, run in enumerate(doc["runs"]):
+        parts.append(f"<h2>Run {i + 1}: {html.escape(run['label'])}</h2><ul>"
+                     + "".join(f"<li><b>{html.escape(k)}</b>: {html.escape(v)}</li>" for k, v in _run_facts(run))
+                     + "</ul>")
+        parts.append(_html_table(SCORE_COLUMNS, score_rows(run)))
+        parts.append(f"<p class='note'>{html.escape(_scoring_sentence(run))}</p>")
+        parts += [_img(p) for p in plots if p.stem.startswith(f"run{i + 1}_")]
+    style = ("body{font-family:sans-serif;max-width:1100px;margin:auto;padding:1em}"
+             "table{border-collapse:collapse;font-size:12px}td,th{border:1px solid #bbb;padding:2px 6px;text-align:right}"
+             "img{max-width:100%;display:block;margin:8px 0}.pass{color:#080}.fail{color:#b00}.note{font-size:12px}")
+    return (f"<!DOCTYPE html><html><head><meta charset='utf-8'><title>Validation report</title>"
+            f"<style>{style}</style></head><body>{''.join(parts)}</body></html>\n")
+
+
+# ---- rerun -----------------------------------------------------------------------------------------
+
+def entity_paths(channel: str, label: str | None) -> tuple[str, str]:
+    """(/measured/<channel>[/<label>], /simulated/<channel>[/<label>])."""
+    suffix = f"/{label}" if label else ""
+    return f"/measured/{channel}{suffix}", f"/simulated/{channel}{suffix}"
+
+
+def blueprint(channels: Sequence[str]) -> rrb.Blueprint:
+    """One time-series view per channel, measured and simulated together."""
+    views = [rrb.TimeSeriesView(origin="/", contents=[f"/measured/{c}/**", f"/simulated/{c}/**"],
+                                name=TITLES.get(c, c)) for c in channels]
+    return rrb.Blueprint(rrb.Grid(*views), collapse_panels=True)
+
+
+def write_rrd(analyses: Sequence[RunAnalysis], config: ValidationConfig, path: Path) -> Path:
+    """Measured and simulated signals of every run on one timeline, with the per-channel blueprint."""
+    rec = rr.RecordingStream("rig_validation_report")
+    channels = list(config.channels.report)
+    rec.save(str(path), default_blueprint=blueprint(channels))
+    several = len(analyses) > 1
+    for a in analyses:
+        label = a.source.label if several else None
+        for name in channels:
+            meas_path, sim_path = entity_paths(name, label)
+            ch = a.measured[name]
+            rec.send_columns(meas_path, indexes=[rr.TimeColumn("time", duration=ch.t_s)],
+                             columns=rr.Scalars.columns(scalars=ch.values))
+            t_sim = a.simulated.t_s + a.alignment.offset_s
+            rec.send_columns(sim_path, indexes=[rr.TimeColumn("time", duration=t_sim)],
+                             columns=rr.Scalars.columns(scalars=a.simulated.series[name]))
+    rec.flush()
+    rec.disconnect()
+    return path

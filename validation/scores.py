@@ -1,0 +1,112 @@
+"""Per-channel agreement of simulation with measurement, and the configured pass rules.
+
+Per channel: RMSE, NRMSE (RMSE over the measured range), the peak (largest |value|, with its
+sign) and its time on both sides, the peak-time error (simulated minus measured), Pearson r and
+the ISO/TS 18571 rating. Repeated runs are summarised by the mean, standard deviation and
+minimum of every figure over the runs.
+"""
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
+
+import numpy as np
+
+from . import iso18571
+from .config import PassConfig
+
+FIGURES = ("rmse", "nrmse", "peak_measured", "peak_simulated", "peak_time_error_s", "pearson_r",
+           "iso_corridor", "iso_phase", "iso_magnitude", "iso_slope", "iso_overall")
+
+
+@dataclass(frozen=True)
+class ChannelScore:
+    """How well one simulated channel matches its measurement."""
+
+    channel: str
+    unit: str
+    n_samples: int
+    rate_hz: float
+    rmse: float
+    nrmse: float
+    peak_measured: float
+    peak_simulated: float
+    peak_time_measured_s: float
+    peak_time_simulated_s: float
+    pearson_r: float
+    iso: iso18571.Rating
+
+    @property
+    def peak_time_error_s(self) -> float:
+        return self.peak_time_simulated_s - self.peak_time_measured_s
+
+    def figure(self, name: str) -> float:
+        """A figure by its FIGURES name."""
+        if name.startswith("iso_"):
+            return float(getattr(self.iso, name[4:]))
+        return float(getattr(self, name))
+
+    def as_dict(self) -> dict:
+        out = {k: getattr(self, k) for k in ("channel", "unit", "n_samples", "rate_hz", "rmse", "nrmse",
+                                             "peak_measured", "peak_simulated", "peak_time_measured_s",
+                                             "peak_time_simulated_s", "peak_time_error_s", "pearson_r")}
+        out["iso18571"] = self.iso.as_dict()
+        return out
+
+
+def _peak(t_s: np.ndarray, x: np.ndarray) -> tuple[float, float]:
+    k = int(np.argmax(np.abs(x)))
+    return float(x[k]), float(t_s[k])
+
+
+def pearson(a: np.ndarray, b: np.ndarray) -> float:
+    """Pearson r, 0 when either signal is constant."""
+    a = a - a.mean()
+    b = b - b.mean()
+    denom = math.sqrt(float(np.sum(a * a) * np.sum(b * b)))
+    return float(np.sum(a * b) / denom) if denom > 0 else 0.0
+
+
+def score_channel(channel: str, unit: str, t_s: np.ndarray, measured: np.ndarray, simulated: np.ndarray,
+                  iso_params: iso18571.IsoParams = iso18571.IsoParams()) -> ChannelScore:
+    """All figures of one channel on one uniform grid t_s."""
+    t_s, m, s = (np.asarray(a, float) for a in (t_s, measured, simulated))
+    if not (t_s.shape == m.shape == s.shape):
+        raise ValueError(f"{channel}: time, measured and simulated differ in shape")
+    dt = float(np.mean(np.diff(t_s)))
+    err = s - m
+    rmse = float(np.sqrt(np.mean(err * err)))
+    span = float(np.max(m) - np.min(m))
+    pm, tm = _peak(t_s, m)
+    ps, tp = _peak(t_s, s)
+    return ChannelScore(channel, unit, int(t_s.size), 1.0 / dt, rmse, rmse / span if span > 0 else math.inf,
+                        pm, ps, tm, tp, pearson(m, s), iso18571.rate(m, s, dt, iso_params))
+
+
+def check_pass(scores: Mapping[str, ChannelScore], key: Sequence[str], rules: PassConfig) -> tuple[bool, list[str]]:
+    """Whether every key channel meets the rules, and a sentence per failure."""
+    floor = iso18571.GRADE_ORDER.index(rules.min_grade)
+    failures = []
+    for name in key:
+        sc = scores[name]
+        if iso18571.GRADE_ORDER.index(sc.iso.grade) > floor:
+            failures.append(f"{name}: ISO/TS 18571 grade {sc.iso.grade} (R = {sc.iso.overall:.3f}), "
+                            f"needs {rules.min_grade} or better")
+        if rules.max_nrmse is not None and not sc.nrmse <= rules.max_nrmse:
+            failures.append(f"{name}: NRMSE {sc.nrmse:.3f} above {rules.max_nrmse:g}")
+        if rules.min_pearson_r is not None and not sc.pearson_r >= rules.min_pearson_r:
+            failures.append(f"{name}: Pearson r {sc.pearson_r:.3f} below {rules.min_pearson_r:g}")
+    return not failures, failures
+
+
+def summarise(runs: Sequence[Mapping[str, ChannelScore]]) -> dict[str, dict[str, dict[str, float]]]:
+    """channel -> figure -> {mean, std, min, max} over repeated runs (std with ddof=1 for 2+ runs)."""
+    out: dict[str, dict[str, dict[str, float]]] = {}
+    for channel in runs[0]:
+        out[channel] = {}
+        for fig in FIGURES:
+            v = np.array([r[channel].figure(fig) for r in runs if channel in r])
+            out[channel][fig] = {"mean": float(np.mean(v)), "std": float(np.std(v, ddof=1)) if v.size > 1 else 0.0,
+                                 "min": float(np.min(v)), "max": float(np.max(v))}
+    return out
