@@ -49,16 +49,24 @@ class Noise:
 
 
 def perturbed(params: sim.VehicleParams, *, roll_stiffness: float = 1.0, roll_damping: float = 1.0,
-              c_alpha_front: float = 1.0, c_alpha_rear: float = 1.0, name: str | None = None) -> sim.VehicleParams:
-    """The car with parameters multiplied by the given factors (the 'true' car of a test)."""
-    s, t = params.suspension, params.tire
+              c_alpha_front: float = 1.0, c_alpha_rear: float = 1.0, cg_height: float = 1.0,
+              name: str | None = None) -> sim.VehicleParams:
+    """The car with parameters multiplied by the given factors (the 'true' car of a test).
+
+    Roll stiffness and damping scale front and rear alike; a CG height change moves the sprung
+    mass by the change times m / m_s (the sprung mass carries it).
+    """
+    s, t, g = params.suspension, params.tire, params.geometry
     sus = replace(s, roll_stiffness_front_Nm_per_rad=s.roll_stiffness_front_Nm_per_rad * roll_stiffness,
                   roll_stiffness_rear_Nm_per_rad=s.roll_stiffness_rear_Nm_per_rad * roll_stiffness,
                   roll_damping_front_Nms_per_rad=s.roll_damping_front_Nms_per_rad * roll_damping,
                   roll_damping_rear_Nms_per_rad=s.roll_damping_rear_Nms_per_rad * roll_damping)
     tire = replace(t, cornering_stiffness_front_N_per_rad=t.cornering_stiffness_front_N_per_rad * c_alpha_front,
                    cornering_stiffness_rear_N_per_rad=t.cornering_stiffness_rear_N_per_rad * c_alpha_rear)
-    return replace(params, name=name or params.name, suspension=sus, tire=tire)
+    dh = g.cg_height_m * (cg_height - 1.0)
+    geo = replace(g, cg_height_m=g.cg_height_m + dh,
+                  sprung_cg_height_m=g.sprung_cg_height_m + dh * params.mass.total_kg / params.mass.sprung_kg)
+    return replace(params, name=name or params.name, suspension=sus, tire=tire, geometry=geo)
 
 
 def default_maneuver(params: sim.VehicleParams, speed_mps: float = 4.39) -> sim.Maneuver:

@@ -10,7 +10,7 @@ import argparse
 import importlib
 import sys
 
-COMMANDS = ("sim", "demo", "sil", "tune", "emulate")
+COMMANDS = ("sim", "demo", "sil", "tune", "emulate", "report", "identify")
 
 
 def build_parser() -> argparse.ArgumentParser:

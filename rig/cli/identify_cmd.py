@@ -1,0 +1,53 @@
+"""`rig identify`: fit the car's uncertain parameters to logged runs and write an updated car file."""
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+from rig.cli import CliError
+from rig.cli.report_cmd import add_source_arguments, load_inputs, user_errors
+
+
+def register(sub) -> None:
+    from validation.identify import DEFAULT_PARAMETERS, PARAMETERS
+    p = sub.add_parser("identify", help="fit roll stiffness and damping, cornering stiffnesses and CG height to runs",
+                       description="Least-squares fit of the 8-DOF model to one or more runs; prints estimates "
+                                   "with 95 % confidence intervals and the scores before and after.")
+    add_source_arguments(p)
+    p.add_argument("--params", default=",".join(DEFAULT_PARAMETERS),
+                   help=f"comma-separated parameters to fit, of: {', '.join(PARAMETERS)}")
+    p.add_argument("--out", type=Path, default=None,
+                   help="updated car TOML to write (default: <car>_identified.toml here)")
+    p.set_defaults(func=run)
+
+
+def run(args) -> int:
+    import sim
+    from validation.identify import PARAMETERS, identify
+    names = tuple(n.strip() for n in args.params.split(",") if n.strip())
+    unknown = [n for n in names if n not in PARAMETERS]
+    if unknown or not names:
+        raise CliError(f"--params: unknown parameter {unknown[0] if unknown else '(none)'}; "
+                       f"expected some of {', '.join(PARAMETERS)}")
+    config, car = load_inputs(args)
+    try:
+        result = identify(args.runs, names, config=config, car=car, dbc=args.dbc)
+    except user_errors() as exc:
+        raise CliError(str(exc)) from None
+    except ValueError as exc:
+        raise CliError(str(exc)) from None
+    print(f"fit: {result.message} ({result.n_evaluations} model runs, {result.n_residuals} residuals); "
+          f"cost {result.cost_before:.4g} -> {result.cost_after:.4g}")
+    for e in result.estimates.values():
+        print(f"  {e.name:<15} {e.nominal:10.5g} -> {e.value:10.5g} {e.unit:<10} (x{e.factor:.3f}), "
+              f"95 % CI {e.ci95[0]:.5g} .. {e.ci95[1]:.5g}")
+    print(f"  time offset      {result.offset_s * 1e3:.3f} ms (95 % CI {result.offset_ci95_s[0] * 1e3:.3f} .. "
+          f"{result.offset_ci95_s[1] * 1e3:.3f} ms)")
+    for row in result.score_table():
+        print(f"  {row['run']}: {row['channel']:<22} R {row['R_before']:.3f} ({row['grade_before']}) -> "
+              f"{row['R_after']:.3f} ({row['grade_after']})")
+    out = args.out or Path(f"{result.nominal.name}_identified.toml")
+    out.write_text(sim.params_to_toml(result.params))
+    out.with_suffix(".json").write_text(json.dumps(result.as_dict(), indent=2) + "\n")
+    print(f"wrote {out} and {out.with_suffix('.json')}")
+    return 0

@@ -1,0 +1,72 @@
+"""`rig report`: sim-vs-measured validation report of one or more logged runs."""
+from __future__ import annotations
+
+from pathlib import Path
+
+from rig.cli import CliError
+
+
+def register(sub) -> None:
+    p = sub.add_parser("report", help="validate the 8-DOF model against logged runs (HTML, Markdown, JSON, rrd)",
+                       description="Re-simulate each run with its measured inputs and score the model per channel "
+                                   "(RMSE, peaks, Pearson r, ISO/TS 18571). Several runs of one test give means, "
+                                   "spreads and corridor plots.")
+    add_source_arguments(p)
+    p.add_argument("--out", type=Path, default=Path("report"), help="output directory (default: ./report)")
+    p.add_argument("--reference", choices=("car", "full-scale"), default="car",
+                   help="model parameters: the car's own, or its full-size reference Froude-scaled to it")
+    p.set_defaults(func=run)
+
+
+def add_source_arguments(p) -> None:
+    """RUN positional arguments and --car, --dbc, --config, shared with `rig identify`."""
+    p.add_argument("runs", nargs="+", metavar="RUN", type=Path,
+                   help="run directory (run.json + frames.log) or a CAN log (.log, .asc, .blf; needs --car)")
+    p.add_argument("--car", default=None, help="car preset or TOML file (default: the car in run.json)")
+    p.add_argument("--dbc", type=Path, default=None, help="DBC file (default: the packaged car.dbc)")
+    p.add_argument("--config", type=Path, default=None, help="validation settings TOML (default: validation/defaults.toml)")
+
+
+def load_inputs(args):
+    """(config, car or None) from the shared arguments, with user errors as CliError."""
+    import sim
+    from validation.config import ConfigError, load_config
+    try:
+        config = load_config(args.config)
+        car = sim.load_car(args.car) if args.car else None
+    except (ConfigError, sim.ParameterError) as exc:
+        raise CliError(str(exc)) from None
+    return config, car
+
+
+def user_errors():
+    """The exception types that mean bad input rather than a bug."""
+    from validation.logs import LogError
+    from validation.measured import MeasurementError
+    from validation.rundir import RunError
+    return LogError, MeasurementError, RunError
+
+
+def run(args) -> int:
+    from validation.report import make_report
+    config, car = load_inputs(args)
+    try:
+        paths = make_report(args.runs, args.out, config=config, car=car, dbc=args.dbc, reference=args.reference)
+    except user_errors() as exc:
+        raise CliError(str(exc)) from None
+    except ValueError as exc:
+        raise CliError(str(exc)) from None
+    import json
+    doc = json.loads(paths["scores"].read_text())
+    for run_doc in doc["runs"]:
+        print(f"{run_doc['label']}: {'PASS' if run_doc['passed'] else 'FAIL'} "
+              f"(offset {run_doc['alignment']['offset_s'] * 1e3:.2f} ms)")
+        for name, sc in run_doc["scores"].items():
+            mark = "*" if sc["key"] else " "
+            iso = sc["iso18571"]
+            print(f"  {mark} {name:<22} R = {iso['overall']:.3f} {iso['grade']:<9} r = {sc['pearson_r']:.4f}  "
+                  f"NRMSE = {sc['nrmse'] if sc['nrmse'] is None else round(sc['nrmse'], 4)}")
+        for failure in run_doc["failures"]:
+            print(f"    {failure}")
+    print(f"wrote {paths['html']}, {paths['markdown']}, {paths['scores']}, {paths['rrd']}")
+    return 0 if doc["passed"] else 1
