@@ -51,11 +51,11 @@ class LineReader:
         return line
 
 
-def parse_candump_line(line: str) -> Frame:
-    """Parse candump -L's '(time) iface ID#DATA'; an 8-digit ID is an extended one."""
-    _, _, frame = line.split()
+def parse_candump_line(line: str) -> tuple[float, Frame]:
+    """Parse candump -L's '(time_s) iface ID#DATA'; an 8-digit ID is an extended one."""
+    stamp, _, frame = line.split()
     ident, _, payload = frame.partition("#")
-    return int(ident, 16), len(ident) == 8, bytes.fromhex(payload)
+    return float(stamp.strip("()")), (int(ident, 16), len(ident) == 8, bytes.fromhex(payload))
 
 
 def frame_of(msg: can.Message) -> Frame:
@@ -132,8 +132,10 @@ def test_two_processes_and_can_utils_share_the_frames(vcan_channel, candump):
     assert done == f"DONE {len(requests) + 1}"
 
     dump.expect(lambda line: line.endswith(f" {STOP_ID:03X}#"), 10, "the stop frame in candump")
-    on_bus = [parse_candump_line(line) for line in dump.seen]
-    on_bus = [frame for frame in on_bus if frame[0] != PROBE_ID]
+    # One frame reaches the sockets one after another, so on two CPUs a quick answer can overtake it on
+    # its way to candump; the kernel's receive timestamps keep the order the frames were sent in.
+    on_bus = sorted(parse_candump_line(line) for line in dump.seen)
+    on_bus = [frame for _, frame in on_bus if frame[0] != PROBE_ID]
     expected = [f for req in requests for f in (req, expected_reply(req))]
     expected += [from_cansend, expected_reply(from_cansend), (STOP_ID, False, b"")]
     assert on_bus == expected
