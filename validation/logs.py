@@ -178,9 +178,16 @@ def _read_binary(path: Path, collector: _Collector) -> None:
     count = 0
     try:
         with can.BLFReader(str(path)) as reader:
+            actual = path.stat().st_size
+            if reader.file_size and actual < reader.file_size:
+                raise LogError(f"{path}: truncated BLF file: {actual} bytes of the {reader.file_size} its header "
+                               f"declares; expected a complete BLF file (frames.blf is written only when a run "
+                               f"closes cleanly; read frames.log instead)")
             for msg in reader:
                 collector.add(msg)
                 count += 1
+    except LogError:
+        raise
     except Exception as exc:
         raise LogError(f"{path}: unreadable BLF data after frame {count} ({type(exc).__name__}: {exc}); "
                        f"expected a complete BLF file (frames.blf is written only when a run closes cleanly)") \

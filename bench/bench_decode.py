@@ -1,0 +1,152 @@
+"""Benchmark: vectorised DBC decoding vs cantools frame by frame, and the banded DTW of the ISO rating.
+
+    .venv/bin/python bench/bench_decode.py [--frames 200000]
+
+1. Decoding: the same frames (IMU_GYRO and WHEEL_SPEED with valid counters and CRCs) decoded by
+   cantools one by one (the baseline) and by validation.decode, with and without the E2E checks
+   (firmware_proto.e2e.crc_ok per frame in the baseline); both results are checked equal.
+2. DTW: the ISO/TS 18571 rating of a 10 s channel at 1 kHz (10,000 samples, Sakoe-Chiba band
+   of 10 % = 1,000 samples) against a naive full-matrix DTW (compiled too, O(N^2) time and
+   memory) measured at smaller sizes and extrapolated by N^2.
+"""
+from __future__ import annotations
+
+import argparse
+import time
+
+import numba
+import numpy as np
+
+import firmware_proto
+from firmware_proto import e2e
+from firmware_proto.codec import Codec
+from validation import iso18571
+from validation.decode import LogDecoder, MessageDecoder, e2e_crc
+from validation.logs import CanLog, FrameArrays
+
+
+def frames_for(codec: Codec, name: str, n: int, rng) -> np.ndarray:
+    """(n, 8) payloads of frame `name`: random signal bits, rolling counter, valid CRC."""
+    spec = codec.spec(name)
+    data = rng.integers(0, 256, (n, 8), dtype=np.uint8)
+    data[:, spec.length:] = 0
+    data[:, 1] = (data[:, 1] & 0xF0) | (np.arange(n) % 16).astype(np.uint8)
+    data[:, 0] = e2e_crc(data, spec.length, spec.data_id)
+    for i in rng.choice(n, 200, replace=False):  # the vectorised CRC agrees with firmware_proto.e2e
+        assert e2e.crc_ok(bytes(data[i, :spec.length]), spec.data_id)
+    return data
+
+
+def best_of(fn, repeat: int = 3) -> float:
+    times = []
+    for _ in range(repeat):
+        t = time.perf_counter()
+        fn()
+        times.append(time.perf_counter() - t)
+    return min(times)
+
+
+def bench_decode(n: int) -> None:
+    rng = np.random.default_rng(0)
+    db = firmware_proto.database()
+    codec = Codec(db)
+    names = ("IMU_GYRO", "WHEEL_SPEED")
+    data = {name: frames_for(codec, name, n // 2, rng) for name in names}
+    messages = {name: db.get_message_by_name(name) for name in names}
+    payloads = {name: [bytes(row[:messages[name].length]) for row in data[name]] for name in names}
+
+    def cantools_decode():
+        return {name: [messages[name].decode(p, decode_choices=False) for p in payloads[name]] for name in names}
+
+    def cantools_checked():
+        out = {}
+        for name in names:
+            data_id = codec.spec(name).data_id
+            out[name] = [messages[name].decode(p, decode_choices=False) for p in payloads[name]
+                         if e2e.crc_ok(p, data_id)]
+        return out
+
+    decoders = {name: MessageDecoder(messages[name]) for name in names}
+
+    def vector_decode():
+        return {name: decoders[name].decode(data[name]) for name in names}
+
+    t_s = np.arange(n // 2) * 1e-3
+    log = CanLog("bench", {messages[name].frame_id: FrameArrays(
+        messages[name].frame_id, t_s, data[name], np.full(n // 2, messages[name].length, np.uint8),
+        np.ones(n // 2, bool)) for name in names}, {})
+    log_decoder = LogDecoder(db)
+    log_decoder.decode(log)  # compile the counter check
+
+    def vector_checked():
+        return log_decoder.decode(log)
+
+    ref = cantools_decode()
+    vec = vector_decode()
+    checked = vector_checked()
+    for name in names:
+        for sig in ref[name][0]:
+            a = np.array([d[sig] for d in ref[name]])
+            assert np.allclose(vec[name][sig], a, rtol=0, atol=1e-12), (name, sig)
+            if sig not in ("crc", "counter"):
+                assert np.allclose(checked[name][sig], a, rtol=0, atol=1e-12), (name, sig)
+        assert checked[name].t_s.size == n // 2, checked[name].dropped
+
+    t_ct = best_of(cantools_decode, 1)
+    t_ctc = best_of(cantools_checked, 1)
+    t_v = best_of(vector_decode)
+    t_vc = best_of(vector_checked)
+    print(f"decoding {n} frames ({', '.join(names)}), results checked equal:")
+    print(f"  cantools, frame by frame            {n / t_ct / 1e6:8.3f} M frames/s   (baseline)")
+    print(f"  vectorised (numpy words)            {n / t_v / 1e6:8.3f} M frames/s   x{t_ct / t_v:.0f} the baseline")
+    print(f"  cantools + e2e.crc_ok per frame     {n / t_ctc / 1e6:8.3f} M frames/s   (baseline with checks)")
+    print(f"  vectorised + CRC, range, counter    {n / t_vc / 1e6:8.3f} M frames/s   x{t_ctc / t_vc:.0f} the checked baseline")
+
+
+@numba.njit(cache=True)
+def naive_dtw(x, y):
+    """Full-matrix DTW distance (squared differences, symmetric steps): O(N^2) time and memory."""
+    n, m = x.size, y.size
+    d = np.full((n + 1, m + 1), np.inf)
+    d[0, 0] = 0.0
+    for i in range(1, n + 1):
+        for j in range(1, m + 1):
+            c = (x[i - 1] - y[j - 1]) ** 2
+            d[i, j] = c + min(d[i - 1, j - 1], d[i - 1, j], d[i, j - 1])
+    return d[n, m]
+
+
+def bench_dtw() -> None:
+    t = np.arange(10_000) * 1e-3
+    ref = np.sin(2 * np.pi * 0.6 * t) * np.exp(-0.15 * t) + 0.2 * np.sin(2 * np.pi * 3.1 * t)
+    sim = 1.04 * np.interp(t - 0.012, t, ref)
+    p = iso18571.IsoParams()
+    iso18571.rate(ref[:100], sim[:100], 1e-3, p)  # compile
+    t_rate = best_of(lambda: iso18571.rate(ref, sim, 1e-3, p))
+    r = iso18571.rate(ref, sim, 1e-3, p)
+    band = r.band_samples
+    mem_band = r.n_samples * (2 * band + 1) / 1e6
+    naive_dtw(ref[:50], sim[:50])
+    sizes = (1000, 2000, 4000)
+    times = [best_of(lambda k=k: naive_dtw(ref[:k], sim[:k]), 1) for k in sizes]
+    per_cell = times[-1] / sizes[-1] ** 2
+    t_naive_10k = per_cell * 1e8
+    print(f"ISO/TS 18571 rating of a 10 s channel at 1 kHz ({r.n_samples} samples):")
+    print(f"  whole rating (corridor, phase, banded DTW, slope): {t_rate * 1e3:.0f} ms; "
+          f"band +/-{band} samples ({band / 1000:.2f} s), step table {mem_band:.0f} MB; R = {r.overall:.3f}")
+    for k, tk in zip(sizes, times):
+        print(f"  naive full-matrix DTW, N = {k:5d}: {tk * 1e3:8.1f} ms, matrix {8 * (k + 1) ** 2 / 1e6:6.0f} MB")
+    print(f"  naive at N = 10000 (extrapolated by N^2): {t_naive_10k:.2f} s and {8 * 10001 ** 2 / 1e6:.0f} MB; "
+          f"the whole banded rating is x{t_naive_10k / t_rate:.1f} faster")
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--frames", type=int, default=200_000)
+    args = ap.parse_args()
+    bench_decode(args.frames)
+    bench_dtw()
+
+
+if __name__ == "__main__":
+    main()
