@@ -1,0 +1,301 @@
+"""`rig run`: one HIL run of the fixed-rate loop against the real car or an emulated car on a CAN bus."""
+from __future__ import annotations
+
+import argparse
+import contextlib
+import dataclasses
+import signal
+import threading
+import tomllib
+import typing
+from pathlib import Path
+
+import sim
+from rig.busconfig import BusConfig, BusConfigError, BusOpenError
+from rig.cli import CliError, sim_cmd
+from rig.control.config import ConfigError, load_config
+from rig.control.laws import LAW_NAMES
+from rig.loop import LoopConfig, StopFlag
+from rig.scheduler import RealtimeRequest
+from rig.session import RunSpec, SessionConfig
+from rig import session as session_mod
+from rig.timing import describe
+
+MANEUVERS = ("fishhook", "jturn", "human")
+
+
+def register(sub) -> None:
+    p = sub.add_parser("run", help="run the HIL loop against a car on a CAN bus (real or emulated)",
+                       description="Connect to the car, calibrate, arm, drive the maneuver at the scaled speed with "
+                                   "the controller closed over CAN, disarm; everything recorded in a run directory. "
+                                   "Ctrl-C or SIGTERM stops (disarm), SIGQUIT (Ctrl-\\) is an E-stop.")
+    add_bus_arguments(p)
+    sim_cmd.add_car_arguments(p)
+    p.set_defaults(car="scale10")
+    p.add_argument("--maneuver", choices=MANEUVERS, default="fishhook",
+                   help="scripted NHTSA maneuver, or `human`: follow a human driver and only brake")
+    p.add_argument("--direction", choices=("left", "right"), default="left", help="first steer direction")
+    p.add_argument("--duration-s", type=float, default=None,
+                   help="maneuver length (default: the maneuver's own; human: until Ctrl-C)")
+    add_loop_arguments(p)
+    p.add_argument("--emulate", action="store_true",
+                   help="also run the emulated car (firmware_proto.emulator) in this process on the same bus")
+    p.add_argument("--report", action="store_true", help="write the validation report of the run afterwards")
+    p.set_defaults(func=main)
+
+
+def add_bus_arguments(p: argparse.ArgumentParser) -> None:
+    """--bus, --bus-config, --bitrate, --filter, --bus-option."""
+    g = p.add_argument_group("CAN bus")
+    g.add_argument("--bus", metavar="INTERFACE:CHANNEL", default=None,
+                   help="e.g. socketcan:can0, socketcan:vcan0, slcan:/dev/ttyACM0@115200, virtual:rig "
+                        "(default virtual:rig, or the --config file's [bus])")
+    g.add_argument("--bitrate", type=int, default=None, help="bit/s, for interfaces that set it")
+    g.add_argument("--filter", action="append", default=[], metavar="ID:MASK",
+                   help="receive filter, hex or decimal (repeatable); default: every frame")
+    g.add_argument("--bus-option", action="append", default=[], metavar="KEY=VALUE",
+                   help="extra python-can interface argument, e.g. sleep_after_open=0 (repeatable)")
+
+
+def add_loop_arguments(p: argparse.ArgumentParser) -> None:
+    """Controller, loop timing, realtime, record and telemetry options shared by run and demo."""
+    p.add_argument("--controller", choices=LAW_NAMES, default="pid-ltr")
+    p.add_argument("--controller-config", type=Path, default=None,
+                   help="controller TOML (default: the shipped settings, scaled to the car)")
+    p.add_argument("--config", type=Path, default=None,
+                   help="TOML with optional [bus], [loop] (with [loop.realtime], [loop.budget]) and [session] tables")
+    g = p.add_argument_group("loop timing")
+    g.add_argument("--rate-hz", type=float, default=None, help="loop rate (default 1000 x rate scale)")
+    g.add_argument("--rate-scale", type=float, default=None,
+                   help="the car's rate scale (frame rates x scale, timeouts / scale), e.g. 0.25 in a slow guest")
+    g.add_argument("--spin-us", type=float, default=None, help="spin this long before each deadline (default 250)")
+    g.add_argument("--phase-guard-us", type=float, default=None,
+                   help="tick this long after the car's IMU frames arrive (default 300)")
+    g.add_argument("--no-phase-lock", action="store_true", help="free-running deadline grid")
+    g.add_argument("--rt-priority", type=int, default=None, help="SCHED_FIFO priority 1..99 where permitted (0: off)")
+    g.add_argument("--cpu", type=int, default=None, help="pin the loop thread to this CPU")
+    g.add_argument("--max-p99-lateness-us", type=float, default=None, help="timing budget (default half a period)")
+    g.add_argument("--max-p99-latency-us", type=float, default=None,
+                   help="timing budget of the sensor-to-brake latency (default one period)")
+    g.add_argument("--max-overrun-fraction", type=float, default=None, help="timing budget (default 0.01)")
+    g = p.add_argument_group("record")
+    g.add_argument("--runs-dir", type=Path, default=Path("runs"), help="where run directories go (default runs/)")
+    g.add_argument("--rerun-connect", metavar="URL", default=None,
+                   help="also stream to a running Rerun viewer, e.g. rerun+http://127.0.0.1:9876/proxy")
+    g.add_argument("--rerun-serve", metavar="PORT", type=int, default=None,
+                   help="host a gRPC server on 127.0.0.1:PORT for a viewer to connect to")
+
+
+def _int(text: str, what: str) -> int:
+    try:
+        return int(text, 0)
+    except ValueError:
+        raise CliError(f"{what}: expected an integer (decimal or 0x hex), got {text!r}") from None
+
+
+def _option_value(text: str):
+    for convert in (int, float):
+        with contextlib.suppress(ValueError):
+            return convert(text)
+    return {"true": True, "false": False}.get(text.lower(), text)
+
+
+def read_config_file(path: Path | None) -> dict:
+    """The --config TOML as a dict (empty without a file)."""
+    if path is None:
+        return {}
+    try:
+        data = tomllib.loads(path.read_text(encoding="utf-8"))
+    except OSError as exc:
+        raise CliError(f"--config {path}: {exc.strerror or exc}") from None
+    except tomllib.TOMLDecodeError as exc:
+        raise CliError(f"--config {path}: not valid TOML ({exc})") from None
+    unknown = sorted(set(data) - {"bus", "loop", "session"})
+    if unknown:
+        raise CliError(f"--config {path}: unknown table(s) {unknown}; expected bus, loop, session")
+    return data
+
+
+def dataclass_from_table(cls, table: dict, where: str):
+    """A frozen dataclass from a TOML table (nested tables for dataclass fields), naming any bad key."""
+    if not isinstance(table, dict):
+        raise CliError(f"{where}: expected a table, got {table!r}")
+    hints = typing.get_type_hints(cls)
+    fields = {f.name: f for f in dataclasses.fields(cls)}
+    unknown = sorted(set(table) - set(fields))
+    if unknown:
+        raise CliError(f"{where}: unknown key(s) {unknown}; expected some of {sorted(fields)}")
+    values = {}
+    for key, value in table.items():
+        hint = hints[key]
+        if dataclasses.is_dataclass(hint):
+            values[key] = dataclass_from_table(hint, value, f"{where}.{key}")
+        elif isinstance(value, bool) != (hint is bool) or not isinstance(value, (int, float, bool)):
+            raise CliError(f"{where}.{key}: expected {getattr(hint, '__name__', hint)}, got {value!r}")
+        else:
+            values[key] = float(value) if hint in (float, float | None) and not isinstance(value, bool) else value
+    try:
+        return cls(**values)
+    except (ValueError, TypeError) as exc:
+        raise CliError(f"{where}: {exc}") from None
+
+
+def bus_config(args, file_cfg: dict) -> BusConfig:
+    """The bus from --bus (or the config file's [bus], or virtual:rig) and the bus options."""
+    try:
+        if args.bus is None and "bus" in file_cfg:
+            base = BusConfig.from_mapping(file_cfg["bus"], f"{args.config}: [bus]")
+        else:
+            base = BusConfig.parse(args.bus or "virtual:rig")
+        filters = list(base.filters)
+        for item in args.filter:
+            can_id, sep, mask = item.partition(":")
+            filters.append((_int(can_id, "--filter"), _int(mask, "--filter") if sep else 0x7FF))
+        options = dict(base.options)
+        for item in args.bus_option:
+            key, sep, value = item.partition("=")
+            if not sep or not key:
+                raise CliError(f"--bus-option: expected KEY=VALUE, got {item!r}")
+            options[key] = _option_value(value)
+        return dataclasses.replace(base, bitrate=args.bitrate if args.bitrate is not None else base.bitrate,
+                                   filters=tuple(filters), options=tuple(sorted(options.items())))
+    except BusConfigError as exc:
+        raise CliError(str(exc)) from None
+
+
+def loop_config(args, file_cfg: dict) -> LoopConfig:
+    """LoopConfig: the config file's [loop], then the command-line overrides."""
+    base = dataclass_from_table(LoopConfig, file_cfg.get("loop", {}), "[loop]")
+    scale = args.rate_scale if args.rate_scale is not None else base.rate_scale
+    changes = {"rate_scale": scale}
+    if args.rate_hz is not None:
+        changes["rate_hz"] = args.rate_hz
+    elif "rate_hz" not in file_cfg.get("loop", {}):
+        changes["rate_hz"] = 1000.0 * scale
+    if args.spin_us is not None:
+        changes["spin_s"] = args.spin_us * 1e-6
+    if args.phase_guard_us is not None:
+        changes["phase_guard_s"] = args.phase_guard_us * 1e-6
+    if args.no_phase_lock:
+        changes["phase_lock"] = False
+    rt = base.realtime
+    if args.rt_priority is not None or args.cpu is not None:
+        try:
+            rt = RealtimeRequest(priority=args.rt_priority if args.rt_priority is not None else rt.priority,
+                                 cpu=args.cpu if args.cpu is not None else rt.cpu)
+        except ValueError as exc:
+            raise CliError(str(exc)) from None
+    budget = base.budget
+    overrides = {k: v for k, v in (("max_p99_wake_lateness_s", _us(args.max_p99_lateness_us)),
+                                   ("max_p99_latency_s", _us(args.max_p99_latency_us)),
+                                   ("max_overrun_fraction", args.max_overrun_fraction)) if v is not None}
+    try:
+        budget = dataclasses.replace(budget, **overrides)
+        # spin and guard defaults are for 1 kHz: keep them inside a slower or faster period
+        period = 1.0 / changes.get("rate_hz", base.rate_hz)
+        if "spin_s" not in changes and "spin_s" not in file_cfg.get("loop", {}):
+            changes["spin_s"] = min(base.spin_s, 0.25 * period)
+        if "phase_guard_s" not in changes and "phase_guard_s" not in file_cfg.get("loop", {}):
+            changes["phase_guard_s"] = min(base.phase_guard_s, 0.3 * period)
+        return dataclasses.replace(base, realtime=rt, budget=budget, **changes)
+    except ValueError as exc:
+        raise CliError(str(exc)) from None
+
+
+def _us(value: float | None) -> float | None:
+    return None if value is None else value * 1e-6
+
+
+def build_spec(args) -> RunSpec:
+    """The run's full specification from the command line (and --config)."""
+    file_cfg = read_config_file(args.config)
+    bus = bus_config(args, file_cfg)
+    loop = loop_config(args, file_cfg)
+    session = dataclass_from_table(SessionConfig, file_cfg.get("session", {}), "[session]")
+    car = sim_cmd.load_car(args.car)
+    try:
+        controller_config = load_config(args.controller_config)
+        controller_config.for_car(car)
+    except ConfigError as exc:
+        raise CliError(str(exc)) from None
+    if args.duration_s is not None and not args.duration_s > 0:
+        raise CliError(f"--duration-s must be positive, got {args.duration_s}")
+    if args.maneuver == "human":
+        maneuver, note = None, "human driver"
+    else:
+        speed, note = sim_cmd.resolve_speed(car, args.speed_kph, args.speed_basis)
+        kwargs = {"direction": 1 if args.direction == "left" else -1, "handwheel_03g_rad": sim.delta_03g(car)}
+        if args.duration_s is not None:
+            kwargs["duration_s"] = args.duration_s
+        maneuver = sim.build_maneuver(args.maneuver, car, speed, **kwargs)
+    return RunSpec(bus=bus, car=car, maneuver=maneuver, controller=args.controller,
+                   controller_config=controller_config, loop=loop, session=session, runs_dir=args.runs_dir,
+                   speed_note=note, duration_s=args.duration_s, rerun_connect=args.rerun_connect,
+                   rerun_serve_port=args.rerun_serve)
+
+
+@contextlib.contextmanager
+def signals_to(stop: StopFlag):
+    """SIGINT/SIGTERM ask the loop to stop and disarm, SIGQUIT to E-stop (main thread only)."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    handlers = {signal.SIGINT: lambda *_: stop.set("interrupted (Ctrl-C)"),
+                signal.SIGTERM: lambda *_: stop.set("terminated (SIGTERM)"),
+                signal.SIGQUIT: lambda *_: stop.set("E-stop requested (SIGQUIT)", estop=True)}
+    previous = {sig: signal.signal(sig, handler) for sig, handler in handlers.items()}
+    try:
+        yield
+    finally:
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
+
+
+def execute(spec: RunSpec, stop: StopFlag | None = None, emulate: bool = False,
+            emulator_speed_mps: float | None = None) -> session_mod.Outcome:
+    """Run one spec (with an in-process emulated car if asked), mapping bus errors to CliError."""
+    from rig.cli.demo_cmd import emulated_car
+    stop = stop or StopFlag()
+    try:
+        bus = spec.bus.open()
+    except BusOpenError as exc:
+        raise CliError(str(exc)) from None
+    try:
+        car_rt = dataclasses.replace(spec.loop.realtime, cpu=None)
+        car_ctx = emulated_car(spec.car, spec.bus, spec.loop.rate_scale, emulator_speed_mps, realtime=car_rt) \
+            if emulate else contextlib.nullcontext()
+        with car_ctx as car, signals_to(stop):
+            outcome = session_mod.run(spec, bus=bus, stop=stop)
+        if car is not None and car.error is not None:
+            outcome.emulator_error = car.error
+            print(f"the emulated car stopped: {type(car.error).__name__}: {car.error}")
+        return outcome
+    finally:
+        bus.shutdown()
+
+
+def print_outcome(outcome: session_mod.Outcome) -> None:
+    """Status, timing and where the run is."""
+    r = outcome.result
+    print(f"run {r.status}: {r.ticks} ticks at {outcome.metadata['config']['rate_hz']:g} Hz, car {r.car_state}")
+    for line in describe(r.timing):
+        print("  " + line)
+    rejected = {k: v for k, v in r.frames["rejected"].items() if v}
+    print(f"  frames rx {sum(r.frames['rx'].values())}, tx {sum(r.frames['tx'].values())}, "
+          f"rejected {rejected or 'none'}")
+    for event in r.safety:
+        print(f"  safety: {event['event']}: {event['detail']}")
+    print(f"run directory: {outcome.run_dir}")
+    print(f"  rerun recording: {outcome.run_dir / 'run.rrd'}")
+
+
+def main(args) -> int:
+    spec = build_spec(args)
+    speed = spec.maneuver.speed_mps if spec.maneuver is not None else 0.0
+    outcome = execute(spec, emulate=args.emulate, emulator_speed_mps=speed)
+    print_outcome(outcome)
+    if args.report:
+        from rig.cli.demo_cmd import validation_report
+        validation_report([outcome.run_dir], outcome.run_dir / "report")
+    return 0 if outcome.result.ok and outcome.result.timing["budget"]["within_budget"] else 1
+

@@ -1,0 +1,452 @@
+"""The record of a run: a run directory per /work/notes/rundir.md, written so a crash leaves it readable.
+
+    runs/<UTC yyyymmddTHHMMSS>_<car>_<maneuver>_<controller>/
+      run.json     written at start ("status": "running"), rewritten atomically at the end
+      frames.log   every frame received and sent, candump -L format (python-can CanutilsLogWriter),
+                   epoch timestamps derived from the monotonic clock; flushed at least every 100 ms
+      frames.blf   the same frames as BLF, converted from frames.log when the run closes
+      trace.arrow  the per-tick trace, Arrow IPC stream, one record batch per ~100 ms
+      run.rrd      Rerun recording (rig.telemetry)
+
+`RunRecorder` owns the files; the loop hands it frames as they pass and trace batches when full.
+"""
+from __future__ import annotations
+
+import contextlib
+import datetime as dt
+import fcntl
+import importlib.metadata
+import json
+import os
+import pickle
+import platform
+import re
+import signal
+import struct
+import subprocess
+import sys
+import termios
+from collections import deque
+from multiprocessing.connection import Connection
+from collections.abc import Mapping
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import can
+import numpy as np
+import pyarrow as pa
+
+import sim
+
+SCHEMA = "rig-run/1"
+FILES = {"frames_log": "frames.log", "frames_blf": "frames.blf", "trace": "trace.arrow", "rrd": "run.rrd"}
+WHEELS = sim.WHEELS
+
+
+def _wheel(prefix: str, suffix: str) -> list[str]:
+    return [f"{prefix}_{w}{suffix}" for w in WHEELS]
+
+
+# Per-tick trace columns: name -> Arrow type. Phases are dictionary-encoded strings.
+SESSION_PHASES = ("connect", "calibrate", "arm", "approach", "maneuver", "stop", "done")
+MANEUVER_PHASES = ("none", "wait", "ramp", "dwell", "countersteer", "hold", "return", "done")
+_F, _B = pa.float64(), pa.bool_()
+_DICT = pa.dictionary(pa.int8(), pa.string())
+TRACE_COLUMNS: dict[str, pa.DataType] = {
+    "tick": pa.int64(), "t_s": _F, "t_mono_s": _F,
+    "wake_lateness_s": _F, "compute_s": _F, "overrun": _B, "skipped_deadlines": pa.int32(),
+    "sensor_age_s": _F, "sensor_to_brake_s": _F,
+    "phase": _DICT, "maneuver_phase": _DICT, "car_state": pa.int8(),
+    "sensors_valid": _B, "sensors_fresh": _B, "controller_active": _B, "brakes_released_by_safety": _B,
+    "rx_frames": pa.int16(), "rx_rejected": pa.int16(),
+    "gyro_x_radps": _F, "gyro_y_radps": _F, "gyro_z_radps": _F,
+    "accel_x_mps2": _F, "accel_y_mps2": _F, "accel_z_mps2": _F,
+    **{n: _F for n in _wheel("wheel_speed", "_radps")}, "steer_meas_rad": _F,
+    "roll_est_rad": _F, "roll_rate_est_radps": _F, "yaw_rate_est_radps": _F, "ay_est_mps2": _F,
+    "speed_est_mps": _F, "ltr_est": _F,
+    "brake_request_Nm": _F,  # signed: > 0 asks for the right (outer in a left turn) side
+    **{n: _F for n in _wheel("brake_torque_cmd", "_Nm")}, **{n: _F for n in _wheel("brake_duty", "")},
+    "steer_cmd_rad": _F, "throttle_cmd": _F, "speed_target_mps": _F,
+}
+DICTIONARIES = {"phase": SESSION_PHASES, "maneuver_phase": MANEUVER_PHASES}
+TRACE_SCHEMA = pa.schema([pa.field(name, typ) for name, typ in TRACE_COLUMNS.items()],
+                         metadata={"schema": SCHEMA, "units": "SI; names carry the unit"})
+
+
+class TraceBuffer:
+    """Preallocated columns for one batch of ticks; the loop fills a row per tick."""
+
+    def __init__(self, rows: int):
+        self.rows = rows
+        self.n = 0
+        self.columns = {name: np.zeros(rows, dtype=_numpy_type(typ)) for name, typ in TRACE_COLUMNS.items()}
+
+    @property
+    def full(self) -> bool:
+        return self.n >= self.rows
+
+    def take(self) -> dict[str, np.ndarray]:
+        """The filled rows (views), and a fresh buffer for the next batch."""
+        out = {name: col[: self.n] for name, col in self.columns.items()}
+        self.columns = {name: np.zeros(self.rows, dtype=col.dtype) for name, col in self.columns.items()}
+        self.n = 0
+        return out
+
+
+def _numpy_type(typ: pa.DataType):
+    if pa.types.is_dictionary(typ):
+        return np.int8
+    return typ.to_pandas_dtype()
+
+
+def record_batch(columns: Mapping[str, np.ndarray]) -> pa.RecordBatch:
+    """An Arrow record batch of the trace schema from numpy columns (dictionary columns as codes)."""
+    arrays = []
+    for field in TRACE_SCHEMA:
+        col = columns[field.name]
+        if field.name in DICTIONARIES:
+            arrays.append(pa.DictionaryArray.from_arrays(pa.array(col, pa.int8()), _DICTIONARY_ARRAYS[field.name]))
+        else:
+            arrays.append(pa.array(col, field.type))
+    return pa.RecordBatch.from_arrays(arrays, schema=TRACE_SCHEMA)
+
+
+_DICTIONARY_ARRAYS = {name: pa.array(values, pa.string()) for name, values in DICTIONARIES.items()}
+
+
+def warm_up_arrow() -> None:
+    """Build and write one batch in memory: the first of each costs 10-20 ms, too much inside the loop."""
+    buffer = TraceBuffer(1)
+    buffer.n = 1
+    sink = pa.BufferOutputStream()
+    with pa.ipc.new_stream(sink, TRACE_SCHEMA) as writer:
+        writer.write_batch(record_batch(buffer.columns))
+
+
+def read_trace(path: str | Path) -> pa.Table:
+    """Every complete batch of a trace.arrow stream (a truncated tail is dropped, not an error)."""
+    batches = []
+    if os.path.getsize(path) == 0:  # the writer had not written its first batch (the schema goes with it)
+        return TRACE_SCHEMA.empty_table()
+    with pa.OSFile(str(path), "rb") as f:
+        try:
+            reader = pa.ipc.open_stream(f)
+        except pa.ArrowInvalid as exc:
+            raise ValueError(f"{path}: not an Arrow IPC stream ({exc})") from None
+        schema = reader.schema
+        while True:
+            try:
+                batches.append(reader.read_next_batch())
+            except StopIteration:
+                break
+            except (pa.ArrowInvalid, OSError):
+                break  # a crash mid-batch: everything before it is kept
+    return pa.Table.from_batches(batches, schema=schema)
+
+
+def utc_stamp(t: dt.datetime) -> str:
+    return t.strftime("%Y%m%dT%H%M%S")
+
+
+def _slug(text: str) -> str:
+    return re.sub(r"[^A-Za-z0-9.-]+", "-", text).strip("-") or "x"
+
+
+def create_run_dir(root: str | Path, started: dt.datetime, car: str, maneuver: str, controller: str) -> Path:
+    """A new runs/<UTC>_<car>_<maneuver>_<controller>/ directory (suffixed -2, -3, ... if taken)."""
+    base = f"{utc_stamp(started)}_{_slug(car)}_{_slug(maneuver)}_{_slug(controller)}"
+    root = Path(root)
+    root.mkdir(parents=True, exist_ok=True)
+    for n in range(1, 1000):
+        path = root / (base if n == 1 else f"{base}-{n}")
+        try:
+            path.mkdir()
+            return path
+        except FileExistsError:
+            continue
+    raise FileExistsError(f"{root}: too many runs named {base}")
+
+
+def write_json_atomic(path: Path, data: Mapping[str, Any]) -> None:
+    """Write JSON to a temporary file and rename it over `path` (readers never see half a file)."""
+    tmp = path.with_name(path.name + ".tmp")
+    with open(tmp, "w", encoding="utf-8") as f:
+        json.dump(data, f, indent=2, default=_json_default)
+        f.write("\n")
+        f.flush()
+        os.fsync(f.fileno())
+    os.replace(tmp, path)
+
+
+def _json_default(obj: Any):
+    if isinstance(obj, np.generic):
+        return obj.item()
+    if isinstance(obj, np.ndarray):
+        return obj.tolist()
+    if isinstance(obj, Path):
+        return str(obj)
+    raise TypeError(f"not JSON serialisable: {type(obj).__name__}")
+
+
+def software_versions() -> dict[str, str]:
+    """Versions of the rig and the libraries a run depends on."""
+    out = {"python": platform.python_version()}
+    for key, dist in (("rig", "rollover-hil-rig"), ("numpy", "numpy"), ("python-can", "python-can"),
+                      ("cantools", "cantools"), ("rerun-sdk", "rerun-sdk"), ("pyarrow", "pyarrow"),
+                      ("numba", "numba")):
+        try:
+            out[key] = importlib.metadata.version(dist)
+        except importlib.metadata.PackageNotFoundError:
+            out[key] = "not installed"
+    return out
+
+
+def log_channel_name(channel: str) -> str:
+    """A channel token candump and can-utils accept (an interface-like name) for the log's lines."""
+    return channel if re.fullmatch(r"[A-Za-z][A-Za-z0-9_-]{0,14}", channel) else "can0"
+
+
+@dataclass(frozen=True)
+class Clock0:
+    """The run's time origin: one monotonic instant and the epoch time read at it."""
+
+    mono_ns: int
+    epoch_s: float
+
+    def epoch(self, t_mono_ns: int) -> float:
+        """Epoch seconds of a monotonic instant (monotonic-derived, never steps)."""
+        return self.epoch_s + (t_mono_ns - self.mono_ns) * 1e-9
+
+
+class BatchWriter:
+    """A child process that appends trace batches to trace.arrow and sends them to Rerun (rig.telemetry).
+
+    The loop's only cost per batch is one pickle and one pipe write (~0.1 ms): Arrow and Rerun encoding
+    run in another interpreter, never holding the loop's GIL. The pipe holds 1 MiB (~2 s of batches);
+    when it is full a batch waits in the loop's process and is retried, never blocking the loop. If the
+    loop's process dies, the child sees the pipe close and still closes both files cleanly.
+    """
+
+    PIPE_BYTES = 1 << 20
+
+    def __init__(self, trace_path: Path, telemetry: Mapping[str, Any] | None, start_timeout_s: float = 60.0):
+        data_r, data_w = os.pipe()
+        report_r, report_w = os.pipe()
+        with contextlib.suppress(OSError):
+            fcntl.fcntl(data_w, fcntl.F_SETPIPE_SZ, self.PIPE_BYTES)
+        self.pipe_bytes = fcntl.fcntl(data_w, fcntl.F_GETPIPE_SZ)
+        args = json.dumps({"data_fd": data_r, "report_fd": report_w, "trace_path": str(trace_path),
+                           "telemetry": dict(telemetry or {})})
+        # a fresh interpreter (not multiprocessing, whose spawn re-runs the caller's main script)
+        self.process = subprocess.Popen([sys.executable, "-c", "import rig.record as r; r.writer_main()", args],
+                                        pass_fds=(data_r, report_w), stdin=subprocess.DEVNULL)
+        os.close(data_r)
+        os.close(report_w)
+        self._writer = Connection(data_w, readable=False)
+        self._report_reader = Connection(report_r, writable=False)
+        self.pending: deque[bytes] = deque()
+        self.sent = 0
+        if not self._report_reader.poll(start_timeout_s):
+            self.process.kill()
+            raise RuntimeError(f"the record writer process did not start within {start_timeout_s:g} s")
+        try:
+            ready = self._report_reader.recv()
+        except EOFError:
+            raise RuntimeError(f"the record writer process exited at start (code {self.process.wait()})") from None
+        if "error" in ready:
+            raise RuntimeError(f"the record writer process failed to start: {ready['error']}")
+        self.serve_uri = ready.get("serve_uri")
+
+    def _space(self) -> int:
+        unread = struct.unpack("i", fcntl.ioctl(self._writer.fileno(), termios.FIONREAD, b"\0\0\0\0"))[0]
+        return self.pipe_bytes - unread
+
+    def send(self, columns: Mapping[str, np.ndarray]) -> None:
+        """Queue one batch for the child (sent now if the pipe has room)."""
+        self.pending.append(pickle.dumps(dict(columns), protocol=pickle.HIGHEST_PROTOCOL))
+        self.pump()
+
+    def pump(self) -> int:
+        """Send waiting batches while the pipe has room for them; returns how many are still waiting."""
+        while self.pending and self._space() >= len(self.pending[0]) + 16:
+            self._writer.send_bytes(self.pending.popleft())
+            self.sent += 1
+        return len(self.pending)
+
+    def close(self, timeout_s: float = 30.0) -> dict:
+        """Send what is left, tell the child to finish, and return its report (rows, errors)."""
+        report: dict = {"errors": []}
+        try:
+            for payload in self.pending:
+                self._writer.send_bytes(payload)
+                self.sent += 1
+            self.pending.clear()
+            self._writer.send_bytes(b"")
+        except OSError as exc:
+            report["errors"].append(f"record writer pipe: {exc}")
+        finally:
+            self._writer.close()
+        if self._report_reader.poll(timeout_s):
+            with contextlib.suppress(EOFError, OSError):
+                report = self._report_reader.recv()
+        else:
+            report["errors"].append(f"the record writer did not finish within {timeout_s:g} s")
+        try:
+            self.process.wait(timeout=5.0)
+        except subprocess.TimeoutExpired:
+            self.process.kill()
+        self._report_reader.close()
+        return report
+
+
+def writer_main() -> None:
+    """Entry point of the record writer process (arguments as JSON in argv[1])."""
+    args = json.loads(sys.argv[1])
+    _write_batches(Connection(args["data_fd"], writable=False), Connection(args["report_fd"], readable=False),
+                   args["trace_path"], args["telemetry"])
+
+
+def _write_batches(reader, report, trace_path: str, telemetry: dict) -> None:
+    """The record writer process: batches from `reader` to trace.arrow and Rerun until EOF or b""."""
+    signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C is the loop's to handle; this process ends at EOF
+    with contextlib.suppress(OSError):
+        os.nice(5)
+    errors: list[str] = []
+    rows = 0
+    try:
+        trace_file = pa.OSFile(trace_path, "wb")
+        trace = pa.ipc.new_stream(trace_file, TRACE_SCHEMA)
+        tel = None
+        if telemetry:
+            from rig.telemetry import Telemetry
+            tel = Telemetry(**telemetry)
+        warm_up_arrow()
+    except Exception as exc:  # noqa: BLE001 - reported to the parent, which refuses to start the run
+        report.send({"error": f"{type(exc).__name__}: {exc}"})
+        return
+    report.send({"ready": True, "serve_uri": tel.serve_uri if tel else None})
+    while True:
+        try:
+            payload = reader.recv_bytes()
+        except (EOFError, OSError):
+            break  # the loop's process is gone: close the files as they are
+        if not payload:
+            break
+        columns = pickle.loads(payload)
+        try:
+            trace.write_batch(record_batch(columns))
+            trace_file.flush()
+            rows += len(columns["tick"])
+        except (OSError, pa.ArrowException) as exc:
+            errors.append(f"trace.arrow: {exc}")
+        if tel is not None:
+            try:
+                tel.send_now(columns)
+            except Exception as exc:  # noqa: BLE001 - Rerun trouble must not stop the trace
+                errors.append(f"rerun: {type(exc).__name__}: {exc}")
+    for what, closer in (("trace.arrow", trace.close), ("trace.arrow", trace_file.close),
+                         ("rerun", tel.close if tel else None)):
+        if closer is None:
+            continue
+        try:
+            closer()
+        except Exception as exc:  # noqa: BLE001
+            errors.append(f"closing {what}: {exc}")
+    with contextlib.suppress(OSError):
+        report.send({"trace_rows": rows, "errors": errors[:20]})
+
+
+class RunRecorder:
+    """One run directory: frames.log as frames pass, trace and Rerun via a BatchWriter, run.json."""
+
+    def __init__(self, run_dir: Path, channel: str, clock0: Clock0, metadata: Mapping[str, Any],
+                 telemetry: Mapping[str, Any] | None = None):
+        """`telemetry`: keyword arguments of rig.telemetry.Telemetry besides the path (None: no run.rrd)."""
+        self.dir = Path(run_dir)
+        self.clock0 = clock0
+        self.channel = log_channel_name(channel)
+        files = dict(FILES)
+        if telemetry is None:
+            files.pop("rrd")
+        self.metadata = {"schema": SCHEMA, "status": "running", **metadata, "files": files}
+        self.frames_written = 0
+        self._closed = False
+        write_json_atomic(self.path("run.json"), self.metadata)
+        self._log_file = open(self.path(FILES["frames_log"]), "w", encoding="ascii", buffering=1 << 16)
+        self._log = can.CanutilsLogWriter(self._log_file, channel=self.channel)
+        tel = None if telemetry is None else {"rrd_path": str(self.path(FILES["rrd"])), "epoch0_s": clock0.epoch_s,
+                                              **telemetry}
+        self.writer = BatchWriter(self.path(FILES["trace"]), tel)
+
+    def path(self, name: str) -> Path:
+        return self.dir / name
+
+    def log_frame(self, msg: can.Message, t_mono_ns: int, is_rx: bool) -> None:
+        """Append one frame with its epoch timestamp (from the monotonic instant it passed the rig)."""
+        msg.timestamp = self.clock0.epoch(t_mono_ns)
+        msg.is_rx = is_rx
+        msg.channel = self.channel
+        self._log.on_message_received(msg)
+        self.frames_written += 1
+
+    def flush_frames(self) -> None:
+        """Push buffered log lines to the OS (survives the process dying)."""
+        self._log_file.flush()
+
+    def write_trace(self, columns: Mapping[str, np.ndarray]) -> None:
+        """Hand one batch of trace rows to the writer process."""
+        self.writer.send(columns)
+
+    def close(self, status: str, final: Mapping[str, Any], convert_blf: bool = True) -> dict:
+        """Close the files, convert frames.log to BLF, rewrite run.json with the status; returns it."""
+        if self._closed:
+            return self.metadata
+        self._closed = True
+        errors = []
+        for closer in (self._log_file.flush, self._log_file.close):
+            try:
+                closer()
+            except (OSError, ValueError) as exc:
+                errors.append(f"frames.log: {exc}")
+        writer_report = self.writer.close()
+        errors.extend(writer_report.get("errors", []))
+        files = dict(self.metadata["files"])
+        extra = {}
+        if convert_blf:
+            try:
+                extra["frames_blf_count"] = convert_log_to_blf(self.path(FILES["frames_log"]),
+                                                               self.path(FILES["frames_blf"]))
+            except (OSError, ValueError, can.CanError) as exc:
+                errors.append(f"BLF conversion: {exc}")
+                files.pop("frames_blf", None)
+        else:
+            files.pop("frames_blf", None)
+        self.metadata.update(final)
+        self.metadata.update(extra, status=status, files=files, frames_logged=self.frames_written,
+                             trace_rows=writer_report.get("trace_rows"))
+        if errors:
+            self.metadata["record_errors"] = errors
+        write_json_atomic(self.path("run.json"), self.metadata)
+        return self.metadata
+
+
+def convert_log_to_blf(log_path: Path, blf_path: Path) -> int:
+    """Copy every frame of a candump .log into a BLF file (python-can); returns the frame count."""
+    n = 0
+    with can.BLFWriter(str(blf_path)) as writer:
+        for msg in can.CanutilsLogReader(str(log_path)):
+            writer.on_message_received(msg)
+            n += 1
+    return n
+
+
+def read_frames(path: str | Path) -> list[can.Message]:
+    """Every frame of a .log/.blf/.asc file (python-can LogReader)."""
+    return list(can.LogReader(str(path)))
+
+
+def run_json(run_dir: str | Path) -> dict:
+    """The run.json of a run directory."""
+    return json.loads((Path(run_dir) / "run.json").read_text(encoding="utf-8"))
+

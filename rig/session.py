@@ -1,0 +1,321 @@
+"""One rig run end to end: connect to the car, calibrate the IMU, arm, reach the entry speed, drive the
+maneuver with the controller closed, disarm, and leave a complete run directory.
+
+    spec = RunSpec(bus=BusConfig.parse("virtual:rig"), car=sim.load_preset("scale10"),
+                   maneuver=sim.fishhook(car, speed_mps), controller="pid-ltr")
+    outcome = run(spec)                 # -> Outcome(run_dir, result: LoopResult, metadata: run.json)
+
+`Session` is the per-tick program of the loop (rig.loop.Program): phases connect -> calibrate -> arm ->
+approach -> maneuver -> stop. The maneuver's steering comes from sim.ManeuverDriver, fed with the
+estimated roll rate (the fishhook countersteers on it); the throttle holds the entry speed with a PI law
+on the estimated speed while the maneuver says so. `maneuver=None` follows a human driver: the rig sends
+no DRIVE_CMD and only brakes (the car's firmware must then take steering and throttle from its radio).
+"""
+from __future__ import annotations
+
+import dataclasses
+import datetime as dt
+import hashlib
+import math
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import can
+
+import firmware_proto
+import sim
+from firmware_proto.codec import CarState, RigCommand, RigState
+from rig.busconfig import BusConfig
+from rig.control.config import ControllerConfig, load_config
+from rig.control.controller import RolloverController
+from rig.estimation import calibrate
+from rig.loop import LoopConfig, LoopResult, RigLoop, SessionAbort, StopFlag, TickPlan, TickView
+from rig.record import Clock0, RunRecorder, create_run_dir, software_versions
+from rig.scheduler import now_ns
+
+
+@dataclass(frozen=True)
+class SessionConfig:
+    """Phase timeouts and the speed-hold law; times at full scale are Froude-scaled to the car."""
+
+    connect_timeout_s: float = 2.0
+    calibration_full_scale_s: float = 1.0  # level, straight IMU calibration (x sqrt(lambda_L) on the car)
+    arm_timeout_s: float = 0.5
+    approach_timeout_s: float = 15.0
+    speed_tolerance: float = 0.02  # fraction of the entry speed
+    settle_full_scale_s: float = 0.3  # within tolerance this long before t = 0
+    speed_gain_full_scale_per_s: float = 2.0  # speed error to commanded acceleration
+    speed_integral_full_scale_s: float = 1.0
+    throttle_per_mps2: float = 1.0 / 3.0  # ESC: throttle fraction per m/s^2 (the car's drive strength)
+    stop_timeout_s: float = 0.3
+
+    def __post_init__(self) -> None:
+        for f in dataclasses.fields(self):
+            value = getattr(self, f.name)
+            if not (math.isfinite(value) and value > 0):
+                raise ValueError(f"session {f.name} must be > 0, got {value!r}")
+
+
+class SpeedHold:
+    """PI throttle on the estimated speed, clamped to 0..1 with a conditional-integration anti-windup."""
+
+    def __init__(self, gain_per_s: float, integral_s: float, throttle_per_mps2: float):
+        self.kp = gain_per_s * throttle_per_mps2
+        self.ki = self.kp / integral_s
+        self.integral = 0.0
+
+    def update(self, target_mps: float, speed_mps: float, dt_s: float) -> float:
+        error = target_mps - speed_mps
+        if not math.isfinite(error):
+            return 0.0
+        raw = self.kp * error + self.integral
+        if 0.0 < raw < 1.0 or (raw >= 1.0 and error < 0) or (raw <= 0.0 and error > 0):
+            self.integral += self.ki * error * dt_s
+        return min(max(raw, 0.0), 1.0)
+
+
+class Session:
+    """The loop's program for one run (see the module docstring)."""
+
+    def __init__(self, params: sim.VehicleParams, controller: RolloverController, maneuver: sim.Maneuver | None,
+                 config: SessionConfig = SessionConfig(), duration_s: float | None = None):
+        self.params = params
+        self.controller = controller
+        self.maneuver = maneuver
+        self.config = config
+        self.duration_s = duration_s if duration_s is not None else (maneuver.duration_s if maneuver else math.inf)
+        ts = params.scale.time_ratio
+        self.calibration_s = config.calibration_full_scale_s * ts
+        self.settle_s = config.settle_full_scale_s * ts
+        self.hold = SpeedHold(config.speed_gain_full_scale_per_s / ts, config.speed_integral_full_scale_s * ts,
+                              config.throttle_per_mps2)
+        self.driver = maneuver.driver() if maneuver is not None else None
+        self.phase = "connect"
+        self.phase_start_ns: int | None = None
+        self.calibration: list = []
+        self.arm_sent_ns: int | None = None
+        self.arm_refusals = 0
+        self.settled_since_ns: int | None = None
+        self.t0_ns: int | None = None
+        self.bias = None
+
+    @property
+    def target_mps(self) -> float:
+        return self.maneuver.speed_mps if self.maneuver is not None else math.nan
+
+    def _enter(self, phase: str, view: TickView) -> None:
+        self.phase, self.phase_start_ns = phase, view.deadline_ns
+
+    def _in_phase_s(self, view: TickView) -> float:
+        return (view.deadline_ns - self.phase_start_ns) * 1e-9
+
+    def plan(self, view: TickView) -> TickPlan:
+        if self.phase_start_ns is None:
+            self.phase_start_ns = view.deadline_ns
+        return getattr(self, f"_{self.phase}")(view)
+
+    def _connect(self, view: TickView) -> TickPlan:
+        state = view.car_state
+        if state == CarState.ESTOP:
+            raise SessionAbort("the car is in E-stop: clear it at the car (RIG_COMMAND CLEAR) before a run")
+        if state == CarState.DISARMED and view.sensors_valid:
+            self._enter("calibrate", view)
+        elif self._in_phase_s(view) > self.config.connect_timeout_s:
+            raise SessionAbort(f"no car on the bus: no valid CAR_STATUS (state DISARMED) and sensor frames within "
+                               f"{self.config.connect_timeout_s:g} s (car state: "
+                               f"{state.name if state is not None else 'never heard'}, sensors valid: "
+                               f"{view.sensors_valid})")
+        command = {CarState.FAILSAFE: RigCommand.CLEAR, CarState.ARMED: RigCommand.DISARM}.get(state)
+        return TickPlan(phase="connect", command=command, send_drive=self.driver is not None)
+
+    def _calibrate(self, view: TickView) -> TickPlan:
+        if view.fresh and view.frame is not None and view.sensors_valid:
+            self.calibration.append(view.frame)
+        if self._in_phase_s(view) >= self.calibration_s and self.calibration:
+            self.bias = calibrate(self.calibration)
+            self.controller.reset(self.bias)
+            self._enter("arm", view)
+        return TickPlan(phase="calibrate", send_drive=self.driver is not None)
+
+    def _arm(self, view: TickView) -> TickPlan:
+        if view.car_state == CarState.ARMED:
+            self._enter("approach" if self.driver is not None else "maneuver", view)
+            if self.driver is None:
+                self.t0_ns = view.deadline_ns
+                return TickPlan(phase="maneuver", rig_state=RigState.RUNNING, controller_active=True,
+                                start_maneuver=True, send_drive=False)
+            return self._approach(view)
+        status = view.car_status or {}
+        command = None
+        if self.arm_sent_ns is None or view.deadline_ns - self.arm_sent_ns > 0.1e9 * self.params.scale.time_ratio:
+            if self.arm_sent_ns is not None and status.get("fault_arm_refused"):
+                self.arm_refusals += 1
+            if self.arm_refusals >= 3 or self._in_phase_s(view) > self.config.arm_timeout_s:
+                flags = sorted(k for k, v in status.items() if k.startswith("fault_") and v)
+                hint = (" (the reference firmware needs DRIVE_CMD to arm: a human-driver run needs a car that takes "
+                        "steering and throttle from its radio)" if self.driver is None else "")
+                raise SessionAbort(f"the car did not arm within {self.config.arm_timeout_s:g} s: state "
+                                   f"{view.car_state.name if view.car_state is not None else 'unknown'}, "
+                                   f"faults {flags or 'none'}{hint}")
+            command, self.arm_sent_ns = RigCommand.ARM, view.deadline_ns
+        return TickPlan(phase="arm", rig_state=RigState.READY, command=command, send_drive=self.driver is not None)
+
+    def _check_armed(self, view: TickView) -> None:
+        if view.car_state != CarState.ARMED:
+            status = view.car_status or {}
+            flags = sorted(k for k, v in status.items() if k.startswith("fault_") and v)
+            raise SessionAbort(f"the car left ARMED during the {self.phase}: state "
+                               f"{view.car_state.name if view.car_state is not None else 'unknown'}, "
+                               f"faults {flags or 'none'}")
+
+    def _approach(self, view: TickView) -> TickPlan:
+        self._check_armed(view)
+        target = self.target_mps
+        throttle = self.hold.update(target, view.speed_mps, view.period_s)
+        if abs(view.speed_mps - target) <= self.config.speed_tolerance * target:
+            if self.settled_since_ns is None:
+                self.settled_since_ns = view.deadline_ns
+            if (view.deadline_ns - self.settled_since_ns) * 1e-9 >= self.settle_s:
+                self.t0_ns = view.deadline_ns
+                self._enter("maneuver", view)
+                plan = self._maneuver(view)
+                return dataclasses.replace(plan, start_maneuver=True)
+        else:
+            self.settled_since_ns = None
+        if self._in_phase_s(view) > self.config.approach_timeout_s:
+            raise SessionAbort(f"did not reach the entry speed {target * 3.6:.2f} km/h within "
+                               f"{self.config.approach_timeout_s:g} s (at {view.speed_mps * 3.6:.2f} km/h)")
+        return TickPlan(phase="approach", throttle=throttle, rig_state=RigState.READY, controller_active=True,
+                        speed_target_mps=target)
+
+    def _maneuver(self, view: TickView) -> TickPlan:
+        self._check_armed(view)
+        t = (view.deadline_ns - self.t0_ns) * 1e-9
+        if t >= self.duration_s:
+            self._enter("stop", view)
+            return self._stop(view)
+        if self.driver is None:
+            return TickPlan(phase="maneuver", rig_state=RigState.RUNNING, controller_active=True, send_drive=False)
+        roll_rate = view.estimate.roll_rate_radps if view.estimate is not None else 0.0
+        steer, hold = self.driver.update(t, roll_rate, view.period_s)
+        throttle = self.hold.update(self.target_mps, view.speed_mps, view.period_s) if hold else 0.0
+        return TickPlan(phase="maneuver", steer_rad=steer, throttle=throttle, controller_active=True,
+                        rig_state=RigState.RUNNING, maneuver_phase=self.driver.phase,
+                        speed_target_mps=self.target_mps if hold else math.nan)
+
+    def _stop(self, view: TickView) -> TickPlan:
+        done = view.car_state in (CarState.DISARMED, CarState.BOOT)
+        if self._in_phase_s(view) > self.config.stop_timeout_s:
+            raise SessionAbort(f"the car did not confirm DISARM within {self.config.stop_timeout_s:g} s "
+                               f"(state {view.car_state.name if view.car_state is not None else 'unknown'})")
+        command = RigCommand.DISARM if view.car_state == CarState.ARMED else None
+        return TickPlan(phase="stop" if not done else "done", command=command, rig_state=RigState.IDLE,
+                        done=done, send_drive=self.driver is not None)
+
+
+# ---- a whole run ---------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class RunSpec:
+    """Everything a run needs; `controller_config` None loads the shipped settings scaled to the car."""
+
+    bus: BusConfig
+    car: sim.VehicleParams
+    maneuver: sim.Maneuver | None
+    controller: str = "pid-ltr"
+    controller_config: ControllerConfig | None = None
+    loop: LoopConfig = LoopConfig()
+    session: SessionConfig = SessionConfig()
+    runs_dir: Path = Path("runs")
+    speed_note: str = ""
+    duration_s: float | None = None
+    rerun_connect: str | None = None
+    rerun_serve_port: int | None = None
+    extra: dict = field(default_factory=dict)
+
+
+@dataclass
+class Outcome:
+    """Where a run went and how it ended."""
+
+    run_dir: Path
+    result: LoopResult
+    metadata: dict
+    emulator_error: BaseException | None = None  # set by callers that ran an emulated car alongside
+
+
+def _dbc_sha256() -> str:
+    return hashlib.sha256(firmware_proto.dbc_text().encode("utf-8")).hexdigest()
+
+
+def metadata(spec: RunSpec, controller_config: ControllerConfig, started: dt.datetime) -> dict:
+    """run.json contents known at the start of a run."""
+    man = spec.maneuver
+    return {
+        "started_utc": started.isoformat(timespec="milliseconds").replace("+00:00", "Z"),
+        "ended_utc": None,
+        "t0_epoch_s": None,
+        "config": {
+            "bus": spec.bus.to_dict(),
+            "rate_hz": spec.loop.rate_hz,
+            "loop": spec.loop.to_dict(),
+            "session": dataclasses.asdict(spec.session),
+            "controller": {"name": spec.controller, **dataclasses.asdict(controller_config)},
+            "maneuver": dataclasses.asdict(man) if man is not None else None,
+            "driver": "scripted" if man is not None else "human",
+            "speed_note": spec.speed_note,
+            **spec.extra,
+        },
+        "car": {"name": spec.car.name, "params": sim.params_to_dict(spec.car)},
+        "dbc": {"file": firmware_proto.DBC_NAME, "sha256": _dbc_sha256()},
+        "software": software_versions(),
+    }
+
+
+def run(spec: RunSpec, bus: can.BusABC | None = None, stop: StopFlag | None = None) -> Outcome:
+    """One run on `bus` (opened from spec.bus and shut down here when None); returns where it was recorded."""
+    config = (spec.controller_config or load_config()).for_car(spec.car)
+    controller = RolloverController(spec.car, spec.controller, config)
+    started = dt.datetime.now(dt.timezone.utc)
+    maneuver_name = spec.maneuver.name if spec.maneuver is not None else "human"
+    run_dir = create_run_dir(spec.runs_dir, started, spec.car.name, maneuver_name, spec.controller)
+    own_bus = bus is None
+    bus = spec.bus.open() if own_bus else bus
+    try:
+        clock0 = Clock0(now_ns(), dt.datetime.now(dt.timezone.utc).timestamp())
+        telemetry = {"recording_id": run_dir.name, "connect": spec.rerun_connect, "serve_port": spec.rerun_serve_port,
+                     "static_text": {"config/car": "```toml\n" + sim.params_to_toml(spec.car) + "\n```"}}
+        recorder = RunRecorder(run_dir, spec.bus.channel, clock0, metadata(spec, config, started), telemetry)
+        if recorder.writer.serve_uri:
+            print(f"rerun: connect a viewer to {recorder.writer.serve_uri}", flush=True)
+        loop = RigLoop(bus, spec.car, controller, spec.loop, recorder=recorder, stop=stop)
+        session = Session(spec.car, controller, spec.maneuver, spec.session, spec.duration_s)
+        result = loop.run(session)
+        final = {
+            "ended_utc": dt.datetime.now(dt.timezone.utc).isoformat(timespec="milliseconds").replace("+00:00", "Z"),
+            "t0_epoch_s": clock0.epoch(result.t0_mono_ns) if result.t0_mono_ns is not None else None,
+            "t0_mono_s": (result.t0_mono_ns - clock0.mono_ns) * 1e-9 if result.t0_mono_ns is not None else None,
+            "timing": result.timing,
+            "safety": result.safety,
+            "safety_ok": not any(e["event"] != "sensors_recovered" for e in result.safety),
+            "frames": result.frames,
+            "car_state_at_end": result.car_state,
+            "realtime": result.realtime,
+            "phase_lock": result.phase_lock,
+            "ticks": result.ticks,
+            "imu_bias": _bias_dict(session.bias),
+        }
+        meta = recorder.close(result.status, final)
+    finally:
+        if own_bus:
+            bus.shutdown()
+    if result.error is not None:
+        raise result.error
+    return Outcome(run_dir, result, meta)
+
+
+def _bias_dict(bias) -> dict | None:
+    if bias is None:
+        return None
+    return {"gyro_radps": [float(v) for v in bias.gyro_radps], "accel_mps2": [float(v) for v in bias.accel_mps2]}

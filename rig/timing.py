@@ -1,0 +1,137 @@
+"""Timing of a fixed-rate run: the per-tick figures the loop records, their summary and the budget verdict.
+
+Per tick (columns of the trace): wake lateness (wake - deadline), compute (wake to the last command
+frame sent), sensor age at use (newest sensor frame's arrival to the controller step), sensor-frame-to-
+brake-frame latency (that arrival to the BRAKE_CMD send), overrun (the tick ended after the next
+deadline) and deadlines skipped before the tick. `summarize` turns them into percentiles, counts and
+the longest run of consecutive overruns, and says whether the run kept its `TimingBudget`.
+"""
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping
+from dataclasses import asdict, dataclass
+
+import numpy as np
+
+PERCENTILES = (50, 90, 99, 99.9)
+
+
+@dataclass(frozen=True)
+class TimingBudget:
+    """Limits a run must keep; None for a limit in seconds means the default fraction of the period."""
+
+    max_p99_wake_lateness_s: float | None = None  # default: 0.5 period
+    max_p99_latency_s: float | None = None  # sensor frame to brake frame; default: 1 period
+    max_overrun_fraction: float = 0.01
+    max_consecutive_overruns: int = 5
+
+    def __post_init__(self) -> None:
+        for name in ("max_p99_wake_lateness_s", "max_p99_latency_s"):
+            value = getattr(self, name)
+            if value is not None and not (math.isfinite(value) and value > 0):
+                raise ValueError(f"timing budget {name} must be > 0 s, got {value!r}")
+        if not 0 <= self.max_overrun_fraction <= 1:
+            raise ValueError(f"timing budget max_overrun_fraction must be in [0, 1], got {self.max_overrun_fraction!r}")
+        if self.max_consecutive_overruns < 0:
+            raise ValueError(f"timing budget max_consecutive_overruns must be >= 0, got {self.max_consecutive_overruns}")
+
+    def resolved(self, period_s: float) -> dict[str, float]:
+        """The limits in seconds and counts for a loop of this period."""
+        return {
+            "max_p99_wake_lateness_s": self.max_p99_wake_lateness_s or 0.5 * period_s,
+            "max_p99_latency_s": self.max_p99_latency_s or 1.0 * period_s,
+            "max_overrun_fraction": self.max_overrun_fraction,
+            "max_consecutive_overruns": self.max_consecutive_overruns,
+        }
+
+
+def distribution(values: np.ndarray) -> dict[str, float | int | None]:
+    """Count, mean, percentiles and max of the finite values (None when there are none)."""
+    v = np.asarray(values, dtype=float)
+    v = v[np.isfinite(v)]
+    out: dict[str, float | int | None] = {"n": int(v.size)}
+    if v.size == 0:
+        out.update({"mean": None, **{f"p{p:g}": None for p in PERCENTILES}, "max": None})
+        return out
+    out["mean"] = float(v.mean())
+    for p, q in zip(PERCENTILES, np.percentile(v, PERCENTILES)):
+        out[f"p{p:g}"] = float(q)
+    out["max"] = float(v.max())
+    return out
+
+
+def longest_run(flags: np.ndarray) -> int:
+    """Length of the longest run of consecutive True values."""
+    f = np.asarray(flags, dtype=bool)
+    if not f.any():
+        return 0
+    edges = np.diff(np.concatenate([[0], f.view(np.int8), [0]]))
+    return int((np.flatnonzero(edges == -1) - np.flatnonzero(edges == 1)).max())
+
+
+def summarize(trace: Mapping[str, np.ndarray], period_s: float, budget: TimingBudget = TimingBudget()) -> dict:
+    """The timing summary of a run from its per-tick columns, with the budget verdict."""
+    lateness = np.asarray(trace["wake_lateness_s"], dtype=float)
+    overrun = np.asarray(trace["overrun"], dtype=bool)
+    skipped = np.asarray(trace["skipped_deadlines"], dtype=np.int64)
+    ticks = int(lateness.size)
+    summary = {
+        "ticks": ticks,
+        "period_s": period_s,
+        "rate_hz": 1.0 / period_s,
+        "wake_lateness_s": distribution(lateness),
+        "compute_s": distribution(trace["compute_s"]),
+        "sensor_age_s": distribution(trace["sensor_age_s"]),
+        "sensor_to_brake_latency_s": distribution(trace["sensor_to_brake_s"]),
+        "overruns": int(overrun.sum()),
+        "overrun_fraction": float(overrun.mean()) if ticks else 0.0,
+        "longest_overrun_run": longest_run(overrun),
+        "wakeups_later_than_period": int((lateness > period_s).sum()),
+        "skipped_deadlines": int(skipped.sum()),
+        "overrun_policy": "skip: at most one late tick, older deadlines dropped and counted",
+    }
+    if "t_mono_s" in trace and ticks > 1:
+        t = np.asarray(trace["t_mono_s"], dtype=float)
+        summary["achieved_rate_hz"] = float((ticks - 1) / (t[-1] - t[0])) if t[-1] > t[0] else None
+    limits = budget.resolved(period_s)
+    summary["budget"] = {"limits": limits, **verdict(summary, limits)}
+    return summary
+
+
+def verdict(summary: Mapping, limits: Mapping[str, float]) -> dict:
+    """Whether the summary keeps the limits, and a sentence for every limit it broke."""
+    broken = []
+    late = summary["wake_lateness_s"]["p99"]
+    if late is not None and late > limits["max_p99_wake_lateness_s"]:
+        broken.append(f"p99 wake lateness {late * 1e6:.0f} us > {limits['max_p99_wake_lateness_s'] * 1e6:.0f} us")
+    lat = summary["sensor_to_brake_latency_s"]["p99"]
+    if lat is not None and lat > limits["max_p99_latency_s"]:
+        broken.append(f"p99 sensor-to-brake latency {lat * 1e6:.0f} us > {limits['max_p99_latency_s'] * 1e6:.0f} us")
+    if summary["overrun_fraction"] > limits["max_overrun_fraction"]:
+        broken.append(f"overruns {summary['overrun_fraction']:.2%} of ticks > {limits['max_overrun_fraction']:.2%}")
+    if summary["longest_overrun_run"] > limits["max_consecutive_overruns"]:
+        broken.append(f"{summary['longest_overrun_run']} consecutive overruns > {limits['max_consecutive_overruns']}")
+    return {"within_budget": not broken, "broken": broken}
+
+
+def budget_to_dict(budget: TimingBudget) -> dict:
+    """JSON-able budget as configured (None = default fraction of the period)."""
+    return asdict(budget)
+
+
+def describe(summary: Mapping) -> list[str]:
+    """A few human-readable lines of a timing summary (microseconds at the edge)."""
+    def us(d: Mapping, key: str) -> str:
+        v = d.get(key)
+        return "-" if v is None else f"{v * 1e6:.0f}"
+    lines = []
+    for key, label in (("wake_lateness_s", "wake lateness"), ("compute_s", "compute"),
+                       ("sensor_age_s", "sensor age at use"), ("sensor_to_brake_latency_s", "sensor->brake latency")):
+        d = summary[key]
+        lines.append(f"{label:<22} p50 {us(d, 'p50'):>6}  p99 {us(d, 'p99'):>6}  max {us(d, 'max'):>7} us")
+    lines.append(f"{'overruns':<22} {summary['overruns']} of {summary['ticks']} ticks "
+                 f"(longest run {summary['longest_overrun_run']}), {summary['skipped_deadlines']} deadlines skipped")
+    b = summary["budget"]
+    lines.append("timing budget kept" if b["within_budget"] else "TIMING BUDGET BROKEN: " + "; ".join(b["broken"]))
+    return lines
