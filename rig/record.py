@@ -37,11 +37,9 @@ import can
 import numpy as np
 import pyarrow as pa
 
-import sim
-
 SCHEMA = "rig-run/1"
 FILES = {"frames_log": "frames.log", "frames_blf": "frames.blf", "trace": "trace.arrow", "rrd": "run.rrd"}
-WHEELS = sim.WHEELS
+WHEELS = ("fl", "fr", "rl", "rr")  # sim.WHEELS, spelled out so the record writer process need not import sim
 
 
 def _wheel(prefix: str, suffix: str) -> list[str]:
@@ -432,10 +430,12 @@ class RunRecorder:
 
 
 def convert_log_to_blf(log_path: Path, blf_path: Path) -> int:
-    """Copy every frame of a candump .log into a BLF file (python-can); returns the frame count."""
+    """Copy every frame of a candump .log into a BLF file (python-can) on BLF channel 1 (a run has one
+    bus; python-can would otherwise take the channel number from the interface name's digits)."""
     n = 0
     with can.BLFWriter(str(blf_path)) as writer:
         for msg in can.CanutilsLogReader(str(log_path)):
+            msg.channel = 0
             writer.on_message_received(msg)
             n += 1
     return n

@@ -15,9 +15,7 @@ import numpy as np
 
 import rerun as rr
 
-import sim
-
-W = sim.WHEELS
+from rig.record import WHEELS as W
 # entity -> (trace columns, series names); one plot per entity, SI units in the path.
 ENTITIES: dict[str, tuple[tuple[str, ...], tuple[str, ...]]] = {
     "measured/imu/accel_mps2": (("accel_x_mps2", "accel_y_mps2", "accel_z_mps2"), ("x", "y", "z")),

@@ -166,6 +166,12 @@ def test_truncated_trace_keeps_complete_batches(tmp_path):
     assert read_trace(path).num_rows == 20
 
 
+def test_trace_wheel_order_is_the_models():
+    import sim
+    from rig.record import WHEELS
+    assert WHEELS == sim.WHEELS
+
+
 def test_atomic_json_and_unique_run_dirs(tmp_path):
     write_json_atomic(tmp_path / "run.json", {"a": np.float64(1.5), "b": np.arange(2)})
     assert json.loads((tmp_path / "run.json").read_text()) == {"a": 1.5, "b": [0, 1]}
