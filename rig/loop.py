@@ -59,7 +59,7 @@ class LoopConfig:
     phase_lock: bool = True
     phase_guard_s: float = 300e-6
     stale_ticks: int = 5
-    car_lost_s: float = 0.25
+    car_lost_s: float = 0.25  # at rate scale 1 (stretched by 1 / rate_scale, like every timeout)
     batch_s: float = 0.1
     max_rx_per_tick: int = 64
     shutdown_s: float = 0.1
@@ -219,7 +219,7 @@ class RigLoop:
         self.every = {name: self._every(name) for name in ("DRIVE_CMD", "RIG_HEARTBEAT")}
         self.command_interval_ns = round(self.codec.spec("RIG_COMMAND").min_interval_s / config.rate_scale * 1e9)
         self.stale_limit_ns = round(config.stale_ticks * max(self.period_s, self.imu_period_s) * 1e9)
-        self.car_lost_ns = round(config.car_lost_s * 1e9)
+        self.car_lost_ns = round(config.car_lost_s / config.rate_scale * 1e9)
         lock_ok = config.phase_lock and abs(self.imu_period_s * config.rate_hz - 1.0) < 0.01
         self.phase_lock = PhaseLock(self.period_ns, round(config.phase_guard_s * 1e9)) if lock_ok else None
         self.batch_rows = max(1, round(config.batch_s * config.rate_hz))
@@ -504,7 +504,8 @@ class RigLoop:
         program = Disarm(estop=self.stop.estop)
         try:
             deadlines.advance(now_ns())
-            self._run_program(program, deadlines, max_ticks=max(2, round(self.config.shutdown_s * self.config.rate_hz)))
+            ticks = round(self.config.shutdown_s / self.config.rate_scale * self.config.rate_hz)
+            self._run_program(program, deadlines, max_ticks=max(2, ticks))
         except KeyboardInterrupt:
             pass
         except (can.CanError, OSError) as exc:

@@ -78,8 +78,10 @@ class Session:
     """The loop's program for one run (see the module docstring)."""
 
     def __init__(self, params: sim.VehicleParams, controller: RolloverController, maneuver: sim.Maneuver | None,
-                 config: SessionConfig = SessionConfig(), duration_s: float | None = None):
+                 config: SessionConfig = SessionConfig(), duration_s: float | None = None, rate_scale: float = 1.0):
+        """`rate_scale` is the contract's (rig.loop.LoopConfig): the phase timeouts stretch by its inverse."""
         self.params = params
+        self.stretch = 1.0 / rate_scale
         self.controller = controller
         self.maneuver = maneuver
         self.config = config
@@ -120,9 +122,9 @@ class Session:
             raise SessionAbort("the car is in E-stop: clear it at the car (RIG_COMMAND CLEAR) before a run")
         if state == CarState.DISARMED and view.sensors_valid:
             self._enter("calibrate", view)
-        elif self._in_phase_s(view) > self.config.connect_timeout_s:
+        elif self._in_phase_s(view) > self.config.connect_timeout_s * self.stretch:
             raise SessionAbort(f"no car on the bus: no valid CAR_STATUS (state DISARMED) and sensor frames within "
-                               f"{self.config.connect_timeout_s:g} s (car state: "
+                               f"{self.config.connect_timeout_s * self.stretch:g} s (car state: "
                                f"{state.name if state is not None else 'never heard'}, sensors valid: "
                                f"{view.sensors_valid})")
         command = {CarState.FAILSAFE: RigCommand.CLEAR, CarState.ARMED: RigCommand.DISARM}.get(state)
@@ -147,14 +149,14 @@ class Session:
             return self._approach(view)
         status = view.car_status or {}
         command = None
-        if self.arm_sent_ns is None or view.deadline_ns - self.arm_sent_ns > 0.1e9 * self.params.scale.time_ratio:
+        if self.arm_sent_ns is None or view.deadline_ns - self.arm_sent_ns > 0.05e9 * self.stretch:
             if self.arm_sent_ns is not None and status.get("fault_arm_refused"):
                 self.arm_refusals += 1
-            if self.arm_refusals >= 3 or self._in_phase_s(view) > self.config.arm_timeout_s:
+            if self.arm_refusals >= 3 or self._in_phase_s(view) > self.config.arm_timeout_s * self.stretch:
                 flags = sorted(k for k, v in status.items() if k.startswith("fault_") and v)
                 hint = (" (the reference firmware needs DRIVE_CMD to arm: a human-driver run needs a car that takes "
                         "steering and throttle from its radio)" if self.driver is None else "")
-                raise SessionAbort(f"the car did not arm within {self.config.arm_timeout_s:g} s: state "
+                raise SessionAbort(f"the car did not arm within {self.config.arm_timeout_s * self.stretch:g} s: state "
                                    f"{view.car_state.name if view.car_state is not None else 'unknown'}, "
                                    f"faults {flags or 'none'}{hint}")
             command, self.arm_sent_ns = RigCommand.ARM, view.deadline_ns
@@ -205,8 +207,8 @@ class Session:
 
     def _stop(self, view: TickView) -> TickPlan:
         done = view.car_state in (CarState.DISARMED, CarState.BOOT)
-        if self._in_phase_s(view) > self.config.stop_timeout_s:
-            raise SessionAbort(f"the car did not confirm DISARM within {self.config.stop_timeout_s:g} s "
+        if self._in_phase_s(view) > self.config.stop_timeout_s * self.stretch:
+            raise SessionAbort(f"the car did not confirm DISARM within {self.config.stop_timeout_s * self.stretch:g} s "
                                f"(state {view.car_state.name if view.car_state is not None else 'unknown'})")
         command = RigCommand.DISARM if view.car_state == CarState.ARMED else None
         return TickPlan(phase="stop" if not done else "done", command=command, rig_state=RigState.IDLE,
@@ -290,7 +292,7 @@ def run(spec: RunSpec, bus: can.BusABC | None = None, stop: StopFlag | None = No
         if recorder.writer.serve_uri:
             print(f"rerun: connect a viewer to {recorder.writer.serve_uri}", flush=True)
         loop = RigLoop(bus, spec.car, controller, spec.loop, recorder=recorder, stop=stop)
-        session = Session(spec.car, controller, spec.maneuver, spec.session, spec.duration_s)
+        session = Session(spec.car, controller, spec.maneuver, spec.session, spec.duration_s, spec.loop.rate_scale)
         result = loop.run(session)
         final = {
             "ended_utc": dt.datetime.now(dt.timezone.utc).isoformat(timespec="milliseconds").replace("+00:00", "Z"),

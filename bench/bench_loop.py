@@ -1,0 +1,347 @@
+"""Timing of the rig's fixed-rate loop against C cyclictest, measured at the same rate in the same run.
+
+The loop runs the whole pipeline (receive and check frames, estimator, controller, allocation, send
+BRAKE/DRIVE/heartbeat, record frames.log, trace.arrow and run.rrd) against a car on the bus, while
+cyclictest (Debian's rt-tests) measures the machine's own wake-up latency concurrently at the same
+period and scheduling policy. Printed: wake lateness p50/p99/max of both and the ratio, the loop's
+overruns against cyclictest's wake-ups later than one period, and the loop's sensor-frame-to-brake-frame
+latency. Targets: p99 lateness <= 1.5x cyclictest's, overruns <= 1.5x cyclictest's late wake-ups,
+p99 sensor-to-brake < 1 ms on the virtual bus.
+
+Cars: `emulated` (firmware_proto.emulator: firmware, 8-DOF plant, sensors, in a thread of this process:
+the demo's set-up), `firmware` (the car's firmware logic with constant sensor frames, a light stand-in
+that leaves the loop most of the interpreter), or `external` (a car already on --bus, e.g. `rig emulate`
+in another process on socketcan:vcan0). `--strategies` first prints the wait strategies measured here.
+
+    .venv/bin/python bench/bench_loop.py --seconds 60                 # 1 kHz, both in-process cars
+    .venv/bin/python bench/bench_loop.py --seconds 5 --car firmware   # a quick trial
+    .venv/bin/python bench/bench_loop.py --strategies --seconds 0
+    (guest) python bench/bench_loop.py --bus socketcan:vcan0 --car external --rate-scale 0.25 --seconds 20
+
+cyclictest: `apt-get install rt-tests` (the script says so if it is missing).
+"""
+from __future__ import annotations
+
+import argparse
+import math
+import os
+import re
+import select
+import shutil
+import socket
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+import uuid
+from pathlib import Path
+
+import can
+import numpy as np
+
+import sim
+from firmware_proto.codec import Codec
+from firmware_proto.firmware import Firmware, FirmwareConfig
+from rig import session
+from rig.busconfig import BusConfig
+from rig.cli.demo_cmd import emulated_car
+from rig.loop import LoopConfig
+from rig.scheduler import RealtimeRequest, now_ns, set_timer_slack
+
+
+# ---- cyclictest ------------------------------------------------------------------------------------
+
+def cyclictest_command(period_us: int, seconds: float, priority: int, max_us: int = 100_000) -> list[str]:
+    exe = shutil.which("cyclictest")
+    if exe is None:
+        sys.exit("cyclictest not found: install Debian's rt-tests (apt-get install -y rt-tests) and run again")
+    cmd = [exe, "-q", "-t1", f"-i{period_us}", f"-D{max(1, math.ceil(seconds))}s", f"-h{max_us}"]
+    if priority:
+        cmd.append(f"-p{priority}")
+    return cmd
+
+
+def parse_histogram(text: str, period_us: int) -> dict:
+    """p50/p99/max latency (s) and wake-ups later than one period from cyclictest's -h output."""
+    latency, counts = [], []
+    overflows = 0
+    for line in text.splitlines():
+        m = re.match(r"^(\d+)\s+(\d+)\s*$", line)
+        if m:
+            latency.append(int(m.group(1)))
+            counts.append(int(m.group(2)))
+        elif line.startswith("# Histogram Overflows"):
+            overflows = int(line.split(":")[1].split()[0])
+    lat, cnt = np.asarray(latency), np.asarray(counts)
+    max_m = re.search(r"# Max Latencies:\s*(\d+)", text)
+    total = int(cnt.sum()) + overflows
+    if total == 0:
+        raise RuntimeError(f"cyclictest printed no histogram:\n{text[-2000:]}")
+    cum = np.cumsum(cnt)
+
+    def pct(p: float) -> float:
+        i = np.searchsorted(cum, p / 100 * total)
+        return float(lat[i]) * 1e-6 if i < lat.size else math.inf
+
+    return {"n": total, "p50": pct(50), "p99": pct(99),
+            "max": int(max_m.group(1)) * 1e-6 if max_m else float(lat[cnt > 0].max()) * 1e-6,
+            "later_than_period": int(cnt[lat > period_us].sum()) + overflows}
+
+
+class Cyclictest:
+    """cyclictest running alongside, for `seconds`."""
+
+    def __init__(self, period_us: int, seconds: float, priority: int):
+        self.period_us = period_us
+        self.proc = subprocess.Popen(cyclictest_command(period_us, seconds, priority), stdout=subprocess.PIPE,
+                                     stderr=subprocess.STDOUT, text=True)
+
+    def result(self) -> dict:
+        out, _ = self.proc.communicate(timeout=600)
+        return parse_histogram(out, self.period_us)
+
+
+# ---- a light car: the firmware logic with constant sensor frames ------------------------------------
+
+class FirmwareCar:
+    """The car's firmware state machine on the bus, sending pre-encoded constant sensor frames."""
+
+    def __init__(self, bus_config: BusConfig, params: sim.VehicleParams, speed_mps: float, rate_scale: float,
+                 realtime: RealtimeRequest):
+        self.bus = bus_config.open()
+        self.codec = Codec()
+        self.fw = Firmware(FirmwareConfig().scaled(rate_scale), self.codec)
+        self.dt_ns = round(1e6 / rate_scale)
+        w = speed_mps / params.wheel.radius_m
+        values = {"IMU_ACCEL": {"accel_x_mps2": 0.0, "accel_y_mps2": 0.0, "accel_z_mps2": 9.81},
+                  "IMU_GYRO": {"gyro_x_radps": 0.0, "gyro_y_radps": 0.0, "gyro_z_radps": 0.0},
+                  "WHEEL_SPEED": {f"wheel_speed_{k}_radps": w for k in sim.WHEELS},
+                  "STEER_MEAS": {"steer_angle_rad": 0.0}}
+        self.frames = {n: [self.codec.encode(n, v, c) for c in range(16)] for n, v in values.items()}
+        self.every = {s.name: round(s.period_s * 1000) for s in self.codec.sent_by("CAR")}
+        self.realtime = realtime
+        self.stop = threading.Event()
+        self.thread = threading.Thread(target=self._run, daemon=True)
+
+    def _run(self) -> None:
+        from rig.scheduler import apply_realtime
+        apply_realtime(self.realtime)
+        t0 = now_ns()
+        k, counters = 0, {}
+        while not self.stop.is_set():
+            k += 1
+            deadline = t0 + k * self.dt_ns
+            while (left := deadline - now_ns()) > 0:
+                msg = self.bus.recv(timeout=left * 1e-9)
+                if msg is not None:
+                    self.fw.receive(msg, (now_ns() - t0) * 1e-9)
+            t = (now_ns() - t0) * 1e-9
+            self.fw.update(t)
+            for name, every in self.every.items():
+                if k % every:
+                    continue
+                c = counters.get(name, 0)
+                counters[name] = (c + 1) % 16
+                if name in self.frames:
+                    msg = self.frames[name][c]
+                elif name == "CAR_STATUS":
+                    msg = self.codec.encode(name, self.fw.status_values(t, 7.4), c)
+                else:
+                    msg = self.codec.encode(name, self.fw.diag_values(), c)
+                self.bus.send(msg)
+
+    def __enter__(self):
+        self.thread.start()
+        return self
+
+    def __exit__(self, *exc):
+        self.stop.set()
+        self.thread.join(timeout=5)
+        self.bus.shutdown()
+
+
+# ---- one measured loop run -----------------------------------------------------------------------
+
+def loop_run(args, car_kind: str) -> tuple[dict, dict, Path]:
+    """Run the loop against the car with cyclictest alongside; returns (loop timing, cyclictest, run dir)."""
+    params = sim.load_preset("scale10")
+    speed = sim.car_speed_mps(params, 50 / 3.6)
+    rate_hz = args.rate_hz or 1000.0 * args.rate_scale
+    bus_cfg = BusConfig.parse(args.bus or f"virtual:bench-{uuid.uuid4().hex[:8]}")
+    rt = RealtimeRequest(priority=args.rt_priority)
+    loop_cfg = LoopConfig(rate_hz=rate_hz, rate_scale=args.rate_scale, spin_s=args.spin_us * 1e-6,
+                          phase_guard_s=min(args.phase_guard_us * 1e-6, 0.5 / rate_hz), realtime=rt)
+    # a long steady cornering at the entry speed, speed held, the controller closed throughout
+    maneuver = sim.steady_turn(params, speed, steer_rad=0.03, duration_s=args.seconds)
+    runs_dir = Path(args.runs_dir or tempfile.mkdtemp(prefix="bench_loop_"))
+    spec = session.RunSpec(bus=bus_cfg, car=params, maneuver=maneuver, controller=args.controller, loop=loop_cfg,
+                           runs_dir=runs_dir)
+    if car_kind == "emulated":
+        car_ctx = emulated_car(params, bus_cfg, args.rate_scale, speed, realtime=rt)
+    elif car_kind == "firmware":
+        car_ctx = FirmwareCar(bus_cfg, params, speed, args.rate_scale, rt)
+    else:
+        car_ctx = _Nothing()
+    bus = bus_cfg.open()
+    try:
+        with car_ctx:
+            time.sleep(0.3)
+            lead_s = 3.0  # writer start, connect, calibrate, approach before the maneuver
+            cyc = Cyclictest(round(1e6 / rate_hz), args.seconds + lead_s, args.rt_priority)
+            outcome = session.run(spec, bus=bus)
+            cyc_result = cyc.result()
+    finally:
+        bus.shutdown()
+    return outcome.result.timing | {"status": outcome.result.status}, cyc_result, outcome.run_dir
+
+
+class _Nothing:
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        return None
+
+
+def report(name: str, timing: dict, cyc: dict, period_s: float) -> bool:
+    """Print the figures with their ratios; True if every target is met."""
+    late, lat = timing["wake_lateness_s"], timing["sensor_to_brake_latency_s"]
+    r99 = late["p99"] / cyc["p99"] if cyc["p99"] else math.inf
+    ro = timing["overruns"] / max(cyc["later_than_period"], 1)
+    print(f"\n== loop with the {name} car: {timing['ticks']} ticks at {timing['rate_hz']:g} Hz "
+          f"(achieved {timing.get('achieved_rate_hz') or float('nan'):.1f} Hz), run {timing['status']}")
+    print(f"  {'':28s} {'loop':>10s} {'cyclictest':>11s} {'ratio':>7s}  target")
+    print(f"  {'wake lateness p50':28s} {late['p50'] * 1e6:9.1f}us {cyc['p50'] * 1e6:10.1f}us "
+          f"{late['p50'] / cyc['p50'] if cyc['p50'] else math.inf:7.2f}")
+    print(f"  {'wake lateness p99':28s} {late['p99'] * 1e6:9.1f}us {cyc['p99'] * 1e6:10.1f}us {r99:7.2f}  <= 1.5")
+    print(f"  {'wake lateness max':28s} {late['max'] * 1e6:9.1f}us {cyc['max'] * 1e6:10.1f}us "
+          f"{late['max'] / cyc['max'] if cyc['max'] else math.inf:7.2f}")
+    print(f"  {'overruns / late wake-ups':28s} {timing['overruns']:10d} {cyc['later_than_period']:11d} {ro:7.2f}"
+          f"  <= 1.5   (cyclictest: wake-ups later than one period, of {cyc['n']})")
+    print(f"  {'longest overrun run':28s} {timing['longest_overrun_run']:10d}")
+    print(f"  {'skipped deadlines':28s} {timing['skipped_deadlines']:10d}")
+    print(f"  {'compute p50 / p99':28s} {timing['compute_s']['p50'] * 1e6:9.1f}us {timing['compute_s']['p99'] * 1e6:9.1f}us")
+    print(f"  {'sensor age at use p50/p99':28s} {timing['sensor_age_s']['p50'] * 1e6:9.1f}us "
+          f"{timing['sensor_age_s']['p99'] * 1e6:9.1f}us")
+    print(f"  {'sensor->brake p50 / p99':28s} {lat['p50'] * 1e6:9.1f}us {lat['p99'] * 1e6:9.1f}us "
+          f"ratio to 1 ms {lat['p99'] / 1e-3:.2f}  < 1.0")
+    ok = r99 <= 1.5 and ro <= 1.5 and lat["p99"] < 1e-3
+    print(f"  targets {'met' if ok else 'NOT met'}")
+    return ok
+
+
+# ---- wait strategies -----------------------------------------------------------------------------
+
+def _work(us: float) -> None:
+    end = time.perf_counter() + us * 1e-6
+    while time.perf_counter() < end:
+        pass
+
+
+def strategy_lateness(kind: str, period_ns: int, n: int, work_us: float, spin_ns: int) -> dict:
+    """Wake lateness of one wait strategy over n periods with work_us of work per tick."""
+    a, b = socket.socketpair()
+    vbus = can.Bus(interface="virtual", channel=f"strategy-{uuid.uuid4().hex[:6]}")
+    late = np.zeros(n)
+    start = now_ns()
+    deadline = start + period_ns
+    for k in range(n):
+        if kind == "sleep(period) after work":
+            _work(work_us)
+            time.sleep(period_ns * 1e-9)
+            continue
+        rem = deadline - now_ns()
+        if kind == "sleep to deadline":
+            if rem > 0:
+                time.sleep(rem * 1e-9)
+        elif kind == "select to deadline":
+            if rem > 0:
+                select.select([a], [], [], rem * 1e-9)
+        elif kind == "poll to deadline":
+            p = select.poll()
+            p.register(a, select.POLLIN)
+            if rem > 0:
+                p.poll(rem * 1e-6)
+        elif kind == "epoll to deadline":
+            with select.epoll() as e:
+                e.register(a, select.EPOLLIN)
+                if rem > 0:
+                    e.poll(rem * 1e-9)
+        elif kind == "select, then spin":
+            if rem > spin_ns:
+                select.select([a], [], [], (rem - spin_ns) * 1e-9)
+            while now_ns() < deadline:
+                pass
+        elif kind == "bus recv, then spin (virtual)":
+            if rem > spin_ns:
+                vbus.recv(timeout=(rem - spin_ns) * 1e-9)
+            while now_ns() < deadline:
+                pass
+        late[k] = now_ns() - deadline
+        _work(work_us)
+        deadline += period_ns
+    elapsed = (now_ns() - start) * 1e-9
+    vbus.shutdown()
+    a.close()
+    b.close()
+    return {"rate_hz": n / elapsed, "p50": np.percentile(late, 50) * 1e-9, "p99": np.percentile(late, 99) * 1e-9,
+            "max": late.max() * 1e-9, "late_over_period": int((late > period_ns).sum())}
+
+
+def strategies(args) -> None:
+    period_ns = round(1e9 / (args.rate_hz or 1000.0))
+    n = int(args.strategy_seconds * 1e9 / period_ns)
+    kinds = ["sleep(period) after work", "sleep to deadline", "select to deadline", "poll to deadline",
+             "epoll to deadline", "select, then spin", "bus recv, then spin (virtual)"]
+    print(f"wait strategies at {1e9 / period_ns:g} Hz, {n} ticks each, {args.strategy_work_us:g} us of work per "
+          f"tick, spin {args.spin_us:g} us, SCHED_{'FIFO %d' % args.rt_priority if args.rt_priority else 'OTHER'}")
+    from rig.scheduler import apply_realtime, restore_scheduling
+    for slack in (False, True):
+        if slack:
+            set_timer_slack(1)
+        apply_realtime(RealtimeRequest(priority=args.rt_priority)) if args.rt_priority else None
+        cyc = Cyclictest(period_ns // 1000, len(kinds) * args.strategy_seconds + 1, args.rt_priority)
+        rows = {k: strategy_lateness(k, period_ns, n, args.strategy_work_us, round(args.spin_us * 1e3)) for k in kinds}
+        c = cyc.result()
+        restore_scheduling()
+        print(f"\n  timer slack {'1 ns' if slack else 'default (50 us)'}; cyclictest alongside: "
+              f"p50 {c['p50'] * 1e6:.0f} us, p99 {c['p99'] * 1e6:.0f} us, {c['later_than_period']} late")
+        print(f"  {'strategy':32s} {'rate Hz':>9s} {'p50 us':>8s} {'p99 us':>8s} {'max us':>8s} {'>period':>8s}"
+              f" {'p99 / cyclictest':>17s}")
+        for k, r in rows.items():
+            print(f"  {k:32s} {r['rate_hz']:9.1f} {r['p50'] * 1e6:8.1f} {r['p99'] * 1e6:8.1f} {r['max'] * 1e6:8.0f} "
+                  f"{r['late_over_period']:8d} {r['p99'] / c['p99'] if c['p99'] else math.inf:17.2f}")
+
+
+def main() -> int:
+    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    p.add_argument("--seconds", type=float, default=60.0, help="length of each measured loop run (0: none)")
+    p.add_argument("--car", choices=("emulated", "firmware", "both", "external"), default="both")
+    p.add_argument("--bus", default=None, help="default: a fresh virtual channel")
+    p.add_argument("--rate-hz", type=float, default=None, help="default 1000 x rate scale")
+    p.add_argument("--rate-scale", type=float, default=1.0)
+    p.add_argument("--rt-priority", type=int, default=50 if os.geteuid() == 0 else 0,
+                   help="SCHED_FIFO priority of the loop, the car thread and cyclictest (0: SCHED_OTHER for all)")
+    p.add_argument("--spin-us", type=float, default=250.0)
+    p.add_argument("--phase-guard-us", type=float, default=300.0)
+    p.add_argument("--controller", default="pid-ltr")
+    p.add_argument("--runs-dir", default=None)
+    p.add_argument("--strategies", action="store_true", help="first measure the wait strategies")
+    p.add_argument("--strategy-seconds", type=float, default=5.0)
+    p.add_argument("--strategy-work-us", type=float, default=150.0)
+    args = p.parse_args()
+    if args.strategies:
+        strategies(args)
+    ok = True
+    if args.seconds > 0:
+        kinds = ("emulated", "firmware") if args.car == "both" else (args.car,)
+        for kind in kinds:
+            timing, cyc, run_dir = loop_run(args, kind)
+            ok &= report(kind, timing, cyc, 1.0 / timing["rate_hz"])
+            print(f"  run directory: {run_dir}")
+    return 0 if ok else 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,177 @@
+"""HIL across processes on real SocketCAN (vcan0, in the QEMU guest: make test-vcan).
+
+`rig emulate` (the emulated car) and `rig run` (the loop) are separate processes on vcan0, at rate scale
+0.25 (every rate of the contract x 0.25, every timeout x 4) because the guest runs under TCG. Functional
+checks only: both runs complete, closed loop lowers the peak roll, and a loop process killed with
+SIGKILL while braking is caught by the car's own brake watchdog; the killed run's record stays readable.
+"""
+import json
+import os
+import signal
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import can
+import numpy as np
+import pytest
+
+from firmware_proto.codec import CarState, Codec
+
+pytestmark = pytest.mark.socketcan
+
+RATE_SCALE = 0.25
+SPEED_KPH_FULL_SCALE = 50.0
+START_TIMEOUT_S = 240  # Python, numba and cantools imports take tens of seconds under TCG
+REPO = Path(__file__).resolve().parents[1]
+
+
+def rig(*args: str) -> list[str]:
+    return [sys.executable, "-m", "rig.cli", *args]
+
+
+class BusWatch:
+    """Every frame on the channel with its kernel timestamp, decoded where the DBC knows it."""
+
+    def __init__(self, channel: str):
+        self.bus = can.Bus(interface="socketcan", channel=channel, receive_own_messages=False)
+        self.codec = Codec()
+        self.frames: list[tuple[float, str, dict]] = []
+        self.lock = threading.Lock()
+        self.stop = threading.Event()
+        self.thread = threading.Thread(target=self._run, daemon=True)
+        self.thread.start()
+
+    def _run(self):
+        while not self.stop.is_set():
+            msg = self.bus.recv(timeout=0.2)
+            if msg is None:
+                continue
+            try:
+                d = self.codec.decode(msg)
+            except ValueError:
+                continue
+            with self.lock:
+                self.frames.append((msg.timestamp, d.name, dict(d.values)))
+
+    def snapshot(self):
+        with self.lock:
+            return sorted(self.frames, key=lambda f: f[0])
+
+    def wait_for(self, predicate, timeout_s: float, what: str):
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline:
+            for frame in self.snapshot():
+                if predicate(frame):
+                    return frame
+            time.sleep(0.1)
+        pytest.fail(f"no {what} on the bus within {timeout_s} s")
+
+    def close(self):
+        self.stop.set()
+        self.thread.join(timeout=2)
+        self.bus.shutdown()
+
+
+@pytest.fixture(scope="module")
+def watch(vcan_channel):
+    w = BusWatch(vcan_channel)
+    yield w
+    w.close()
+
+
+@pytest.fixture(scope="module")
+def emulator(vcan_channel, watch, tmp_path_factory):
+    """`rig emulate` on vcan0, rolling at the entry speed, for all the tests of this module."""
+    import sim
+    car = sim.load_preset("scale10")
+    speed_kph = sim.car_speed_mps(car, SPEED_KPH_FULL_SCALE / 3.6) * 3.6
+    log = tmp_path_factory.mktemp("emulator") / "emulate.out"
+    with open(log, "w") as out:
+        proc = subprocess.Popen(rig("emulate", "--bus", f"socketcan:{vcan_channel}", "--car", "scale10",
+                                    "--rate-scale", str(RATE_SCALE), "--speed-kph", f"{speed_kph:.3f}"),
+                                stdout=out, stderr=subprocess.STDOUT, cwd=REPO)
+    try:
+        watch.wait_for(lambda f: f[1] == "CAR_STATUS", START_TIMEOUT_S, "CAR_STATUS from `rig emulate`")
+        yield proc
+    finally:
+        proc.send_signal(signal.SIGINT)
+        try:
+            proc.wait(timeout=60)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+
+
+def start_run(channel: str, runs_dir: Path, controller: str, duration_s: float) -> subprocess.Popen:
+    return subprocess.Popen(
+        rig("run", "--bus", f"socketcan:{channel}", "--car", "scale10", "--maneuver", "fishhook",
+            "--speed-kph", str(SPEED_KPH_FULL_SCALE), "--controller", controller, "--rate-scale", str(RATE_SCALE),
+            "--duration-s", str(duration_s), "--rt-priority", "10", "--runs-dir", str(runs_dir)),
+        stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, cwd=REPO)
+
+
+def only_run_dir(runs_dir: Path) -> Path:
+    dirs = [d for d in runs_dir.iterdir() if (d / "run.json").exists()]
+    assert len(dirs) == 1, dirs
+    return dirs[0]
+
+
+def peak_roll(run_dir: Path) -> float:
+    from rig.record import read_trace
+    t = read_trace(run_dir / "trace.arrow")
+    phase = np.asarray(t.column("phase").to_pylist())
+    roll = t.column("roll_est_rad").to_numpy(zero_copy_only=False)
+    return float(np.nanmax(np.abs(roll[phase == "maneuver"])))
+
+
+def test_loop_and_emulated_car_as_processes_over_vcan(emulator, vcan_channel, tmp_path):
+    dirs = {}
+    for controller in ("none", "pid-ltr"):
+        runs = tmp_path / controller
+        proc = start_run(vcan_channel, runs, controller, duration_s=1.0)
+        out, _ = proc.communicate(timeout=START_TIMEOUT_S + 120)
+        run_dir = only_run_dir(runs)
+        meta = json.loads((run_dir / "run.json").read_text())
+        assert meta["status"] == "complete", out
+        assert proc.returncode in (0, 1), out  # 1: the timing budget broke, which TCG cannot keep
+        assert meta["config"]["bus"]["interface"] == "socketcan" and meta["frames"]["rx"]["IMU_GYRO"] > 100
+        assert sum(meta["frames"]["rejected"].values()) == 0
+        from rig.record import read_frames
+        assert len(read_frames(run_dir / "frames.log")) == len(read_frames(run_dir / "frames.blf"))
+        dirs[controller] = run_dir
+    assert peak_roll(dirs["pid-ltr"]) < 0.95 * peak_roll(dirs["none"])
+    assert emulator.poll() is None
+
+
+def test_killing_the_loop_process_makes_the_car_release_its_brakes(emulator, watch, vcan_channel, tmp_path):
+    started = time.time()
+    proc = start_run(vcan_channel, tmp_path, "pid-ltr", duration_s=3.0)
+    try:
+        watch.wait_for(lambda f: f[0] > started and f[1] == "BRAKE_CMD" and max(f[2].values()) > 0.05,
+                       START_TIMEOUT_S, "a braking BRAKE_CMD from the loop")
+        proc.send_signal(signal.SIGKILL)  # the loop dies mid-braking, no chance to disarm
+        proc.wait(timeout=30)
+        failsafe = watch.wait_for(lambda f: f[1] == "CAR_STATUS" and f[0] > started
+                                  and int(f[2]["state"]) == CarState.FAILSAFE, 60, "CAR_STATUS in FAILSAFE")
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    frames = watch.snapshot()
+    last_brake = max(t for t, name, _ in frames if name == "BRAKE_CMD" and t <= failsafe[0])
+    assert failsafe[2]["fault_brake_cmd_timeout"] == 1.0
+    # the watchdog (20 ms / rate scale) fired, seen at the next CAR_STATUS (10 ms / rate scale), give or
+    # take the emulated car's own lag under TCG
+    timeout_s, status_period_s = 0.020 / RATE_SCALE, 0.010 / RATE_SCALE
+    assert failsafe[0] - last_brake <= timeout_s + status_period_s + 0.1
+    # the killed run's record is readable up to the kill
+    run_dir = only_run_dir(tmp_path)
+    meta = json.loads((run_dir / "run.json").read_text())
+    assert meta["status"] == "running"  # it never closed: the process was killed
+    from rig.record import read_frames, read_trace
+    log = read_frames(run_dir / "frames.log")
+    assert log and log[-1].timestamp > last_brake - 0.5
+    trace = read_trace(run_dir / "trace.arrow")
+    assert trace.num_rows > 0 and "maneuver" in trace.column("phase").to_pylist()
+    assert os.path.getsize(run_dir / "run.rrd") > 0
