@@ -145,6 +145,9 @@ class Codec:
         self._messages = {m.name: m for m in self.db.messages}
         self._specs = {m.name: _spec_of(m) for m in self.db.messages}
         self._by_id = {m.frame_id: m for m in self.db.messages}
+        self._layouts = {m.name: tuple((sig.name, float(sig.minimum), float(sig.maximum), sig.scale, sig.offset)
+                                       for sig in m.signals if sig.name not in E2E_SIGNALS)
+                         for m in self.db.messages}
         data_ids = [s.data_id for s in self._specs.values()]
         if len(set(data_ids)) != len(data_ids):
             raise ValueError("every frame needs its own E2EDataID")
@@ -178,15 +181,12 @@ class Codec:
         if missing or extra:
             raise ValueError(f"frame {name}: missing signals {missing}, unknown signals {extra}; "
                              f"expected exactly {list(spec.signals)}")
-        message = self._messages[name]
         out = {}
-        for sig_name in spec.signals:
+        for sig_name, minimum, maximum, scale, offset in self._layouts[name]:
             value = float(values[sig_name])
             if math.isnan(value):
                 raise ValueError(f"frame {name}: signal {sig_name} is NaN")
-            sig = message.get_signal_by_name(sig_name)
-            value = min(max(value, sig.minimum), sig.maximum)
-            out[sig_name] = quantise(value, sig.scale, sig.offset)
+            out[sig_name] = quantise(min(max(value, minimum), maximum), scale, offset)
         return out
 
     def encode(self, name: str, values: Mapping[str, float], counter: int) -> can.Message:
@@ -196,7 +196,8 @@ class Codec:
             raise ValueError(f"frame {name}: counter must be 0..15, got {counter}")
         signals = self.clamp(name, values)
         signals.update(crc=0, counter=counter)
-        data = self._messages[name].encode(signals, scaling=True, strict=True)
+        # clamp() has checked the signal set and ranges, which is all strict mode would add
+        data = self._messages[name].encode(signals, scaling=True, strict=False)
         data = e2e.apply_crc(data, spec.data_id)
         return can.Message(arbitration_id=spec.frame_id, is_extended_id=False, dlc=spec.length, data=data)
 

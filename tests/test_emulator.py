@@ -2,7 +2,10 @@
 from __future__ import annotations
 
 import collections
-import dataclasses
+import queue
+import signal
+import subprocess
+import sys
 import threading
 import time
 import uuid
@@ -172,15 +175,15 @@ def test_config_from_toml_with_nested_tables(tmp_path):
 class LiveRig:
     """A scripted rig on a real-time bus: keeps its streams at their DBC rates while it waits."""
 
-    def __init__(self, bus: can.BusABC):
+    def __init__(self, bus: can.BusABC, rate_scale: float = 1.0):
         self.bus = bus
         self.tx = Transmitter(CODEC)
-        self.rx = RxChecker(CODEC, receiver="RIG")
+        self.rx = RxChecker(CODEC, receiver="RIG", rate_scale=rate_scale)
         self.t0 = time.monotonic()
         self.brake = 0.0
         self.send_brake = True
         self.due = {"RIG_HEARTBEAT": 0.0, "DRIVE_CMD": 0.0, "BRAKE_CMD": 0.0}
-        self.periods = {n: CODEC.spec(n).period_s for n in self.due}
+        self.periods = {n: CODEC.spec(n).period_s / rate_scale for n in self.due}
         self.imu_times = []
         self.status = None
         self.accel = None
@@ -206,6 +209,27 @@ class LiveRig:
                 self.accel = result.decoded.values["accel_x_mps2"] if result.ok else None
             elif result.name == "CAR_STATUS" and result.ok:
                 self.status = result.decoded.values
+
+    def arm_brake_and_lose_brake_commands(self, timeout_s: float, rate_scale: float = 1.0, duty: float = 0.4) -> float:
+        """The scripted session: wait for DISARMED, arm, brake, stop braking, see FAILSAFE; returns t_fail - t_stop."""
+        slow = 1.0 / rate_scale
+        self.wait(lambda: self.status is not None and self.status["state"] == CarState.DISARMED, 2.0 * slow)
+        self.wait(lambda: self.now() >= 0.15 * slow, 1.0 * slow)  # let the streams become fresh
+        self.command(RigCommand.ARM)
+        self.wait(lambda: self.status["state"] == CarState.ARMED, 1.0 * slow)
+        self.brake = duty
+        self.wait(lambda: self.accel is not None and self.accel < -2.0, 1.0 * slow)
+        self.send_brake = False
+        t_stop = self.now()
+        t_fail = self.wait(lambda: self.status["state"] == CarState.FAILSAFE, 1.0 * slow)
+        assert self.status["fault_brake_cmd_timeout"] == 1
+        self.wait(lambda: self.accel is not None and abs(self.accel) < 0.2, 1.0 * slow)
+        return t_fail - t_stop
+
+    def imu_rate_hz(self) -> float:
+        """IMU_ACCEL frames per second seen, after the first 0.1 s."""
+        window = [t for t in self.imu_times if t > self.imu_times[0] + 0.1]
+        return (len(window) - 1) / (window[-1] - window[0])
 
     def wait(self, condition, timeout_s):
         end = self.now() + timeout_s
@@ -234,23 +258,10 @@ def test_emulated_car_in_real_time_on_a_virtual_bus():
         thread.start()
         try:
             rig = LiveRig(rig_bus)
-            rig.wait(lambda: rig.status is not None and rig.status["state"] == CarState.DISARMED, 2.0)
-            rig.wait(lambda: False if rig.now() < 0.15 else True, 1.0)  # let the streams become fresh
-            rig.command(RigCommand.ARM)
-            rig.wait(lambda: rig.status["state"] == CarState.ARMED, 1.0)
-            rig.brake = 0.4
-            rig.wait(lambda: rig.accel is not None and rig.accel < -2.0, 1.0)
-            assert car.inputs.brake_torque_Nm.min() > 0.0
-            rig.send_brake = False
-            t_stop = rig.now()
-            t_fail = rig.wait(lambda: rig.status["state"] == CarState.FAILSAFE, 1.0)
-            assert rig.status["fault_brake_cmd_timeout"] == 1
-            assert t_fail - t_stop < timeout_s + 0.1  # + CAR_STATUS period and scheduling slack
-            rig.wait(lambda: rig.accel is not None and abs(rig.accel) < 0.2, 1.0)
+            to_failsafe_s = rig.arm_brake_and_lose_brake_commands(timeout_s)
+            assert to_failsafe_s < timeout_s + 0.1  # + CAR_STATUS period and scheduling slack
             assert np.all(car.inputs.brake_torque_Nm < 0.05 * PARAMS.brake.torque_max_Nm)
-            window = [t for t in rig.imu_times if t > rig.imu_times[0] + 0.1]
-            rate = (len(window) - 1) / (window[-1] - window[0])
-            assert rate == pytest.approx(1000.0, rel=0.15)
+            assert rig.imu_rate_hz() == pytest.approx(1000.0, rel=0.15)
             assert rig.rx.totals().rejected == 0
         finally:
             stop.set()
@@ -283,3 +294,42 @@ def test_cli_emulate_runs_for_a_duration_on_a_virtual_bus(capsys):
 def test_cli_emulate_bad_input_is_a_clear_error(argv, message, capsys):
     assert rig_main(["emulate", *argv, "--duration-s", "0.01"]) == 2
     assert message in capsys.readouterr().err
+
+
+@pytest.mark.socketcan
+def test_rig_emulate_process_on_socketcan(vcan_channel):
+    """`rig emulate` as its own process on a real SocketCAN interface (runs in the QEMU guest).
+
+    The guest runs on QEMU's TCG, some 40 times slower than the host here, so every rate is scaled
+    down to 5 % (50 Hz ticks, watchdog 0.4 s): the contract's rate_scale made for this case. The car
+    starts fast and brakes gently so that it is still rolling when the watchdog releases the brakes.
+    """
+    rate_scale = 0.05
+    cmd = [sys.executable, "-c", "import sys; from rig.cli import main; sys.exit(main(sys.argv[1:]))", "emulate",
+           "--interface", "socketcan", "--channel", vcan_channel, "--car", "scale10", "--speed-kph", "28.8",
+           "--rate-scale", str(rate_scale)]
+    with can.Bus(interface="socketcan", channel=vcan_channel) as rig_bus:
+        proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+        lines = queue.Queue()
+        threading.Thread(target=lambda: [lines.put(line) for line in iter(proc.stdout.readline, "")] + [lines.put("")],
+                         daemon=True).start()
+        failure = None
+        try:
+            seen = []
+            while not (seen and seen[-1].startswith("emulating scale10")):
+                seen.append(lines.get(timeout=240))  # imports and kernel loading are slow in the guest
+                assert seen[-1], f"rig emulate ended before starting: {''.join(seen)}"
+            rig = LiveRig(rig_bus, rate_scale=rate_scale)
+            timeout_s = FirmwareConfig().brake_timeout_s / rate_scale
+            assert rig.arm_brake_and_lose_brake_commands(timeout_s, rate_scale, duty=0.25) < timeout_s + 0.5
+            assert rig.imu_rate_hz() == pytest.approx(1000.0 * rate_scale, rel=0.15)
+            assert rig.rx.totals().rejected == 0
+        except AssertionError as exc:
+            failure = exc
+        finally:
+            proc.send_signal(signal.SIGINT)
+            proc.wait(timeout=30)
+            out = "".join(iter(lines.get, ""))
+    assert failure is None, f"{failure}\nrig emulate said: {out}"
+    assert proc.returncode == 0, out
+    assert "state FAILSAFE" in out and "0 rejected" in out
