@@ -194,18 +194,47 @@ def rk4_step(x, delta, tb, td, P, dt, ws, aux, out):
     out[AYM] = aux[A_AYF]
 
 
+RK4_STABLE = 1.5    # h * |lambda| kept below this (RK4's real-axis limit is 2.78; margin for load sensitivity)
+
+
+@njit(cache=True)
+def stable_step(x, tb, P):
+    """The largest RK4 step the stiff wheel-spin modes allow now (spec 1.5).
+
+    A wheel's eigenvalue is about -(R_w^2 C_x / max(|v_x|, |R_w omega|, v_eps) + T_b sech^2(omega/omega_eps)
+    / omega_eps) / I_w: it grows as the car slows and as a braked wheel nears lock.
+    """
+    rw, veps, weps = P[RW], P[VEPS], P[WEPS]
+    lam = 0.0
+    for i in range(4):
+        om = x[OM + i]
+        cx = P[CXF] if i < 2 else P[CXR]
+        li = rw * rw * cx / max(abs(x[U]), abs(rw * om), veps)
+        if tb[i] != 0.0:
+            th = math.tanh(om / weps)
+            li += tb[i] * (1.0 - th * th) / weps
+        lam = max(lam, li)
+    lam /= P[IW]
+    return min(P[MAXSTEP], RK4_STABLE / lam) if lam > 0.0 else P[MAXSTEP]
+
+
+@njit(cache=True)
+def advance(x, delta, tb, td, P, dt, ws, aux, scratch, out):
+    """Advance x by dt in equal RK4 sub-steps no longer than stable_step; aux gets the outputs at x."""
+    n = max(1, int(math.ceil(dt / stable_step(x, tb, P) - 1e-9)))
+    h = dt / n
+    rk4_step(x, delta, tb, td, P, h, ws, aux, out)
+    for _ in range(1, n):
+        rk4_step(out, delta, tb, td, P, h, ws, scratch, out)   # in place: each out[j] reads only x[j]
+
+
 @njit(cache=True)
 def step_substeps(x, delta, tb, td, P, dt, out):
-    """Advance x by dt with as many equal RK4 sub-steps as the stable step asks; aux at x returned."""
-    n = max(1, int(math.ceil(dt / P[MAXSTEP] - 1e-9)))
-    h = dt / n
+    """Model.step: advance x by dt into out; returns the outputs at x."""
     ws = np.empty((6, NWS))
     aux = np.empty(NAUX)
     scratch = np.empty(NAUX)
-    cur = x.copy()
-    for k in range(n):
-        rk4_step(cur, delta, tb, td, P, h, ws, scratch if k else aux, out)
-        cur[:] = out
+    advance(x, delta, tb, td, P, dt, ws, aux, scratch, out)
     return aux
 
 
@@ -322,6 +351,7 @@ def run_one(P, Mp, x0, dt, n_steps, steer_in, brake_in, drive_in, use_actuator,
     out = np.empty(NX)
     ws = np.empty((6, NWS))
     aux = np.empty(NAUX)
+    scratch = np.empty(NAUX)
     tb = np.zeros(4)
     td = np.zeros(4)
     cmd = np.zeros(4)
@@ -359,7 +389,7 @@ def run_one(P, Mp, x0, dt, n_steps, steer_in, brake_in, drive_in, use_actuator,
             cruise_torque(P, Mp, x[U], td)
         else:
             td[:] = 0.0
-        rk4_step(x, delta, tb, td, P, dt, ws, aux, out)
+        advance(x, delta, tb, td, P, dt, ws, aux, scratch, out)
         # aux now holds the outputs at (t, x)
         peaks[PK_PHI] = max(peaks[PK_PHI], abs(x[PHI]))
         peaks[PK_P] = max(peaks[PK_P], abs(x[PR]))

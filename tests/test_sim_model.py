@@ -154,3 +154,17 @@ def test_brake_actuator_lag_rate_saturation_delay():
     assert (k63 - 20) * 0.001 == pytest.approx(b.time_constant_s, abs=0.002)
     act.reset()
     assert np.all(act.torque_Nm == 0.0)
+
+
+def test_braking_to_rest_then_releasing_leaves_the_car_at_rest():
+    """Near standstill the wheel-spin mode is far stiffer than at speed (spec 1.5); the step adapts."""
+    car = sim.load_preset("scale10")
+    model, act = sim.Model(car), sim.BrakeActuator(car.brake, 0.001)
+    x = model.initial_state(1.0)
+    for k in range(3000):
+        tb = act.step(0.3 * car.brake.torque_max_Nm if k < 500 else np.zeros(4))
+        x = model.step(x, sim.Inputs(brake_torque_Nm=tb), 0.001)
+    y = model.outputs(x)
+    assert abs(y.speed_mps) < 1e-3
+    assert abs(y.ax_mps2) < 1e-3
+    assert np.all(np.abs(y.wheel_speed_radps) < 0.05)
