@@ -169,18 +169,20 @@ def loop_run(args, car_kind: str) -> tuple[dict, dict, Path]:
     speed = sim.car_speed_mps(params, 50 / 3.6)
     rate_hz = args.rate_hz or 1000.0 * args.rate_scale
     bus_cfg = BusConfig.parse(args.bus or f"virtual:bench-{uuid.uuid4().hex[:8]}")
-    rt = RealtimeRequest(priority=args.rt_priority)
+    rt = RealtimeRequest(priority=args.rt_priority, cpu=args.cpu)
+    car_rt = RealtimeRequest(priority=args.rt_priority, cpu=args.car_cpu)
     loop_cfg = LoopConfig(rate_hz=rate_hz, rate_scale=args.rate_scale, spin_s=args.spin_us * 1e-6,
-                          phase_guard_s=min(args.phase_guard_us * 1e-6, 0.5 / rate_hz), realtime=rt)
+                          phase_guard_s=min(args.phase_guard_us * 1e-6, 0.5 / rate_hz),
+                          phase_quantile=args.phase_quantile, realtime=rt)
     # a long steady cornering at the entry speed, speed held, the controller closed throughout
     maneuver = sim.steady_turn(params, speed, steer_rad=0.03, duration_s=args.seconds)
     runs_dir = Path(args.runs_dir or tempfile.mkdtemp(prefix="bench_loop_"))
     spec = session.RunSpec(bus=bus_cfg, car=params, maneuver=maneuver, controller=args.controller, loop=loop_cfg,
                            runs_dir=runs_dir)
     if car_kind == "emulated":
-        car_ctx = emulated_car(params, bus_cfg, args.rate_scale, speed, realtime=rt)
+        car_ctx = emulated_car(params, bus_cfg, args.rate_scale, speed, realtime=car_rt)
     elif car_kind == "firmware":
-        car_ctx = FirmwareCar(bus_cfg, params, speed, args.rate_scale, rt)
+        car_ctx = FirmwareCar(bus_cfg, params, speed, args.rate_scale, car_rt)
     else:
         car_ctx = _Nothing()
     bus = bus_cfg.open()
@@ -228,6 +230,9 @@ def report(name: str, timing: dict, cyc: dict, period_s: float) -> bool:
           f"ratio to 1 ms {lat['p99'] / 1e-3:.2f}  < 1.0")
     ok = r99 <= 1.5 and ro <= 1.5 and lat["p99"] < 1e-3
     print(f"  targets {'met' if ok else 'NOT met'}")
+    print(f"  summary: car={name} late_p99_us={late['p99'] * 1e6:.0f} cyclictest_p99_us={cyc['p99'] * 1e6:.0f} "
+          f"overruns={timing['overruns']} cyclictest_late={cyc['later_than_period']} "
+          f"latency_p99_us={lat['p99'] * 1e6:.0f} status={timing['status'].split(':')[0]}")
     return ok
 
 
@@ -323,8 +328,11 @@ def main() -> int:
     p.add_argument("--rate-scale", type=float, default=1.0)
     p.add_argument("--rt-priority", type=int, default=50 if os.geteuid() == 0 else 0,
                    help="SCHED_FIFO priority of the loop, the car thread and cyclictest (0: SCHED_OTHER for all)")
+    p.add_argument("--cpu", type=int, default=None, help="pin the loop thread to this CPU")
+    p.add_argument("--car-cpu", type=int, default=None, help="pin the in-process car's thread to this CPU")
     p.add_argument("--spin-us", type=float, default=250.0)
-    p.add_argument("--phase-guard-us", type=float, default=300.0)
+    p.add_argument("--phase-guard-us", type=float, default=150.0)
+    p.add_argument("--phase-quantile", type=float, default=0.99)
     p.add_argument("--controller", default="pid-ltr")
     p.add_argument("--runs-dir", default=None)
     p.add_argument("--strategies", action="store_true", help="first measure the wait strategies")

@@ -57,7 +57,8 @@ class LoopConfig:
     rate_scale: float = 1.0  # the car's rate scale: frame rates x scale, timeouts / scale
     spin_s: float = 250e-6
     phase_lock: bool = True
-    phase_guard_s: float = 300e-6
+    phase_guard_s: float = 150e-6
+    phase_quantile: float = 0.99  # the tick comes phase_guard_s after this quantile of the IMU arrivals
     stale_ticks: int = 5
     car_lost_s: float = 0.25  # at rate scale 1 (stretched by 1 / rate_scale, like every timeout)
     batch_s: float = 0.1
@@ -76,6 +77,8 @@ class LoopConfig:
                              f"{self.spin_s!r} (a spin of the whole period starves the CPU, and SCHED_FIFO throttles it)")
         if not 0 <= self.phase_guard_s < 1.0 / self.rate_hz:
             raise ValueError(f"loop phase_guard_s must be in [0, one period), got {self.phase_guard_s!r}")
+        if not 0 < self.phase_quantile < 1:
+            raise ValueError(f"loop phase_quantile must be in (0, 1), got {self.phase_quantile!r}")
         if self.stale_ticks < 1 or self.max_rx_per_tick < 1:
             raise ValueError("loop stale_ticks and max_rx_per_tick must be >= 1")
         for name in ("car_lost_s", "batch_s", "shutdown_s"):
@@ -192,7 +195,7 @@ class _Arrivals:
         self.values: dict[str, Mapping[str, float]] = {}
         self.counter: dict[str, int] = {}
         self.arrival_ns: dict[str, int] = {}
-        self.new_gyro = False
+        self.new = {name: False for name in IMU_FRAMES}  # a frame since the last controller step
         self.newest_imu_ns = 0
 
 
@@ -221,7 +224,8 @@ class RigLoop:
         self.stale_limit_ns = round(config.stale_ticks * max(self.period_s, self.imu_period_s) * 1e9)
         self.car_lost_ns = round(config.car_lost_s / config.rate_scale * 1e9)
         lock_ok = config.phase_lock and abs(self.imu_period_s * config.rate_hz - 1.0) < 0.01
-        self.phase_lock = PhaseLock(self.period_ns, round(config.phase_guard_s * 1e9)) if lock_ok else None
+        self.phase_lock = PhaseLock(self.period_ns, round(config.phase_guard_s * 1e9),
+                                    quantile=config.phase_quantile) if lock_ok else None
         self.batch_rows = max(1, round(config.batch_s * config.rate_hz))
         self.jobs = SlackJobs(max_defer_ns=round(0.5 * config.batch_s * 1e9))
         self.tx_counts: dict[str, int] = {}
@@ -242,6 +246,9 @@ class RigLoop:
         self.tick = 0
         self.last_step: Tick | None = None
         self.last_step_imu_ns = 0
+        self.last_frame: SensorFrame | None = None
+        self.steps_this_tick = 0
+        self.step_age_s = math.nan
         self.last_gyro_counter: int | None = None
         self.last_gyro_ns = 0
         self.stale_since_ns: int | None = None
@@ -270,10 +277,11 @@ class RigLoop:
         a.counter[name] = result.decoded.counter
         a.arrival_ns[name] = t_ns
         self.last_car_frame_ns = t_ns
-        if name == "IMU_GYRO":
-            a.new_gyro = True
         if name in IMU_FRAMES:
+            a.new[name] = True
             a.newest_imu_ns = max(a.newest_imu_ns, t_ns)
+            if a.new["IMU_GYRO"] and a.new["IMU_ACCEL"]:
+                self._step(t_ns)  # the sample is complete: compute now, while waiting for the deadline
         elif name == "CAR_STATUS":
             self.car_status = result.decoded.values
             self.car_state = CarState(int(result.decoded.values["state"]))
@@ -296,6 +304,23 @@ class RigLoop:
             gyro_radps=np.array([gyr["gyro_x_radps"], gyr["gyro_y_radps"], gyr["gyro_z_radps"]]),
             accel_mps2=np.array([acc["accel_x_mps2"], acc["accel_y_mps2"], acc["accel_z_mps2"]]),
             wheel_speed_radps=np.array([whl[f"wheel_speed_{w}_radps"] for w in sim.WHEELS]))
+
+    def _step(self, t_ns: int) -> None:
+        """One controller step on the newest IMU sample (estimator, law, allocation), if the data is valid."""
+        a = self.arrivals
+        t_s = (t_ns - self.clock0_ns) * 1e-9
+        if not all(self.rx.valid(n, t_s) for n in SENSOR_FRAMES):
+            return
+        frame = self._sensor_frame()
+        if frame is None:
+            return
+        start = now_ns()
+        self.last_step = self.controller.step(frame, self._sample_dt_s(a.arrival_ns["IMU_GYRO"]))
+        self.last_step_imu_ns = a.newest_imu_ns
+        self.last_frame = frame
+        self.step_age_s = (start - a.newest_imu_ns) * 1e-9
+        self.steps_this_tick += 1
+        a.new = dict.fromkeys(a.new, False)
 
     def _sample_dt_s(self, t_ns: int) -> float:
         """Time since the previous IMU sample the controller used: counter steps x the sample period."""
@@ -358,16 +383,13 @@ class RigLoop:
         a = self.arrivals
         t_rel_s = (deadline - self.clock0_ns) * 1e-9
         valid = all(self.rx.valid(n, (wake - self.clock0_ns) * 1e-9) for n in SENSOR_FRAMES)
-        fresh = a.new_gyro
-        frame = self._sensor_frame() if fresh else None
-        age = math.nan
-        if frame is not None and valid:
-            step_t = now_ns()
-            age = (step_t - a.newest_imu_ns) * 1e-9
-            self.last_step = self.controller.step(frame, self._sample_dt_s(a.arrival_ns["IMU_GYRO"]))
-            self.last_step_imu_ns = a.newest_imu_ns
-        a.new_gyro = False
-        released = self._safety(wake, valid, fresh and frame is not None)
+        if a.new["IMU_GYRO"]:
+            self._step(wake)  # an IMU_GYRO without its IMU_ACCEL: step on the newest accelerometer frame
+        fresh = self.steps_this_tick > 0
+        frame = self.last_frame if fresh else None
+        age = self.step_age_s if fresh else math.nan
+        self.steps_this_tick = 0
+        released = self._safety(wake, valid, fresh)
         est = self.last_step.estimate if self.last_step is not None else None
         view = TickView(self.tick, deadline, t_rel_s, self.period_s, self.car_state, self.car_status, valid,
                         fresh, frame, est, est.speed_mps if est is not None else math.nan)
@@ -475,8 +497,16 @@ class RigLoop:
                 deadlines.shift(self.phase_lock.observe(newest, deadlines.deadline_ns))
             self._skipped_now = deadlines.advance(now_ns())
 
+    def _discard_backlog(self) -> int:
+        """Drop frames queued before the run started (they belong to no tick of it); returns how many."""
+        n = 0
+        while self.bus.recv(timeout=0.0) is not None:
+            n += 1
+        return n
+
     def run(self, program: Program) -> LoopResult:
         """Run the program to its end (or until stopped), then shut down safely and close the record."""
+        self.discarded_before_start = self._discard_backlog()
         realtime = scheduler.apply_realtime(self.config.realtime)
         scheduler.freeze_heap()
         deadlines = self.deadlines = Deadlines(self.period_ns, now_ns() + self.period_ns)
@@ -512,9 +542,9 @@ class RigLoop:
             return f"{status}; bus error while disarming: {exc}" if status == "complete" else status
         except SessionAbort:
             pass  # the car is gone: nothing left to disarm
-        if self.car_state not in (CarState.DISARMED, CarState.ESTOP, CarState.BOOT, CarState.FAILSAFE):
-            self._event(now_ns(), "disarm_unconfirmed", f"car state after shutdown: "
-                        f"{self.car_state.name if self.car_state is not None else 'unknown'}")
+        if self.car_state is not None and self.car_state not in (CarState.DISARMED, CarState.ESTOP, CarState.BOOT,
+                                                                 CarState.FAILSAFE):
+            self._event(now_ns(), "disarm_unconfirmed", f"car state after shutdown: {self.car_state.name}")
         return status
 
     def _result(self, status: str, error: BaseException | None, realtime: dict) -> LoopResult:
@@ -537,6 +567,7 @@ class RigLoop:
             "rejected": {k: getattr(totals, k) for k in ("bad_crc", "wrong_length", "out_of_range",
                                                          "counter_repeated", "counter_jump", "unknown_id")},
             "lost": totals.lost, "timeouts": totals.timeouts,
+            "discarded_before_start": self.discarded_before_start,
         }
         lock = {"enabled": self.phase_lock is not None, "shifted_us": self.deadlines.shifted_ns * 1e-3,
                 "acquisitions": self.phase_lock.acquisitions if self.phase_lock else 0,

@@ -15,8 +15,9 @@ Measured on this 2-core VM (bench/bench_loop.py --strategies prints the table ag
 
 Overrun policy: deadlines never queue up. When a tick ends after the next deadline, the next tick runs
 at once (late); deadlines more than one period in the past are skipped and counted, never run in a burst.
-Phase lock: the deadline grid can be slewed so each tick starts `guard` after the car's sensor frames
-arrive (sensor-synchronous control: a free-running phase would add up to one period of latency).
+Phase lock: the deadline grid is slewed so each tick starts `guard` after 99 % of the car's sensor frames
+have arrived (sensor-synchronous control: a free-running phase adds up to one period of latency, and a
+lock on the median misses the fresh sample on every other late frame).
 """
 from __future__ import annotations
 
@@ -126,13 +127,16 @@ class Deadlines:
 
 def wait_until(deadline_ns: int, bus: can.BusABC, on_frame: Callable[[can.Message, int], None],
                spin_ns: int, clock: Callable[[], int] = now_ns) -> None:
-    """Receive frames (stamped on arrival) until spin_ns before the deadline, then spin to it."""
+    """Receive frames (stamped on arrival) until spin_ns before the deadline, then spin to it, still
+    polling the bus so a frame that lands in the spin is stamped when it lands, not at the tick."""
     while (remaining := deadline_ns - clock() - spin_ns) > 0:
         msg = bus.recv(timeout=remaining * 1e-9)
         if msg is not None:
             on_frame(msg, clock())
     while clock() < deadline_ns:
-        pass
+        msg = bus.recv(timeout=0.0)
+        if msg is not None:
+            on_frame(msg, clock())
 
 
 class PhaseLock:
@@ -143,7 +147,7 @@ class PhaseLock:
     quantile estimate slews the grid by at most `step_ns` per sample (clock drift between car and rig).
     """
 
-    def __init__(self, period_ns: int, guard_ns: int, quantile: float = 0.9, step_ns: int = 2000,
+    def __init__(self, period_ns: int, guard_ns: int, quantile: float = 0.99, step_ns: int = 10_000,
                  acquire_samples: int = 50, reacquire_after: int = 25):
         if not 0 < quantile < 1 or guard_ns < 0 or step_ns < 0 or acquire_samples < 1:
             raise ValueError("phase lock needs 0 < quantile < 1, guard_ns >= 0, step_ns >= 0, acquire_samples >= 1")

@@ -21,6 +21,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import can
+import numpy as np
 
 import firmware_proto
 import sim
@@ -28,7 +29,7 @@ from firmware_proto.codec import CarState, RigCommand, RigState
 from rig.busconfig import BusConfig
 from rig.control.config import ControllerConfig, load_config
 from rig.control.controller import RolloverController
-from rig.estimation import calibrate
+from rig.estimation import SensorFrame, calibrate
 from rig.loop import LoopConfig, LoopResult, RigLoop, SessionAbort, StopFlag, TickPlan, TickView
 from rig.record import Clock0, RunRecorder, create_run_dir, software_versions
 from rig.scheduler import now_ns
@@ -100,6 +101,14 @@ class Session:
         self.settled_since_ns: int | None = None
         self.t0_ns: int | None = None
         self.bias = None
+
+    def warm_up(self) -> None:
+        """Compile or load every kernel a tick will call (the first maneuver step cost 0.27 s here) on
+        throw-away copies, so no tick pays for it."""
+        if self.maneuver is not None:
+            self.maneuver.driver().update(0.0, 0.0, 1e-3)
+        spare = RolloverController(self.params, self.controller.law.name, self.controller.config)
+        spare.step(SensorFrame(np.zeros(3), np.array([0.0, 0.0, 9.81]), np.zeros(4)), 1e-3)
 
     @property
     def target_mps(self) -> float:
@@ -293,6 +302,7 @@ def run(spec: RunSpec, bus: can.BusABC | None = None, stop: StopFlag | None = No
             print(f"rerun: connect a viewer to {recorder.writer.serve_uri}", flush=True)
         loop = RigLoop(bus, spec.car, controller, spec.loop, recorder=recorder, stop=stop)
         session = Session(spec.car, controller, spec.maneuver, spec.session, spec.duration_s, spec.loop.rate_scale)
+        session.warm_up()
         result = loop.run(session)
         final = {
             "ended_utc": dt.datetime.now(dt.timezone.utc).isoformat(timespec="milliseconds").replace("+00:00", "Z"),

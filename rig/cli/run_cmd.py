@@ -22,6 +22,7 @@ from rig import session as session_mod
 from rig.timing import describe
 
 MANEUVERS = ("fishhook", "jturn", "human")
+DEFAULT_RT_PRIORITY = 50
 
 
 def register(sub) -> None:
@@ -70,9 +71,11 @@ def add_loop_arguments(p: argparse.ArgumentParser) -> None:
                    help="the car's rate scale (frame rates x scale, timeouts / scale), e.g. 0.25 in a slow guest")
     g.add_argument("--spin-us", type=float, default=None, help="spin this long before each deadline (default 250)")
     g.add_argument("--phase-guard-us", type=float, default=None,
-                   help="tick this long after the car's IMU frames arrive (default 300)")
+                   help="tick this long after (nearly) all of the car's IMU frames arrived (default 150)")
     g.add_argument("--no-phase-lock", action="store_true", help="free-running deadline grid")
-    g.add_argument("--rt-priority", type=int, default=None, help="SCHED_FIFO priority 1..99 where permitted (0: off)")
+    g.add_argument("--rt-priority", type=int, default=None,
+                   help=f"SCHED_FIFO priority 1..99 of the loop thread where permitted, 0: off "
+                        f"(default {DEFAULT_RT_PRIORITY}; refused without the privilege, and recorded so)")
     g.add_argument("--cpu", type=int, default=None, help="pin the loop thread to this CPU")
     g.add_argument("--max-p99-lateness-us", type=float, default=None, help="timing budget (default half a period)")
     g.add_argument("--max-p99-latency-us", type=float, default=None,
@@ -179,6 +182,8 @@ def loop_config(args, file_cfg: dict) -> LoopConfig:
     if args.no_phase_lock:
         changes["phase_lock"] = False
     rt = base.realtime
+    if "realtime" not in file_cfg.get("loop", {}):
+        rt = RealtimeRequest(priority=DEFAULT_RT_PRIORITY)
     if args.rt_priority is not None or args.cpu is not None:
         try:
             rt = RealtimeRequest(priority=args.rt_priority if args.rt_priority is not None else rt.priority,
