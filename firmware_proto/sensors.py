@@ -1,17 +1,23 @@
 """The car's sensors: what its IMU, wheel encoders, steering feedback and battery monitor report.
 
-Truth comes from sim.Outputs. The IMU sits at the sprung CG and rolls with the body: it reads
-specific force (gravity included, z about +9.81 at rest) and angular rate in body axes, so at roll
-phi: f = (ax, ay cos phi + g sin phi, -ay sin phi + g cos phi) and w = (p, r sin phi, r cos phi),
-where ax, ay are the CG accelerations of the yaw frame. Each channel group then gets, in this
-order: latency (the value of latency_s ago), bias, white Gaussian noise from one seeded RNG, and
-quantisation to the sensor's own resolution (the DBC adds its own on the bus).
+Truth comes from sim.Outputs (or any object with the same fields, one value or one per sample). The
+IMU sits at the sprung CG and rolls with the body: it reads specific force (gravity included, z about
++9.81 at rest) and angular rate in body axes, so at roll phi: f = (ax, ay cos phi + g sin phi,
+-ay sin phi + g cos phi) and w = (p, r sin phi, r cos phi), where ax, ay are the CG accelerations of
+the yaw frame. Each channel group then gets, in this order: latency (the latest truth sampled at or
+before latency_s ago), bias, white Gaussian noise from a seeded RNG, and quantisation to the sensor's
+own resolution (the DBC adds its own on the bus).
+
+Two paths share that error model: `Sensors` streams (record truth every plant step, read a frame when
+it is due: the emulated car, the rig's SIL) and `measure_series` applies a ChannelModel to a whole
+recorded series at once (synthetic logs). `SensorConfig.scaled` moves a sensor set to another Froude
+scale.
 """
 from __future__ import annotations
 
 import math
 from collections import deque
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
@@ -25,6 +31,8 @@ FRAME_SIGNALS = {
     "WHEEL_SPEED": ("wheel_speed", WHEEL_SIGNALS),
     "STEER_MEAS": ("steer", ("steer_angle_rad",)),
 }
+CHANNEL_SIZES = {"accel": 3, "gyro": 3, "wheel_speed": 4, "steer": 1, "battery": 1}
+_TIME_TOLERANCE_S = 1e-9  # a sample stamped this close after the cutoff still counts as due
 
 
 @dataclass(frozen=True)
@@ -40,6 +48,18 @@ class ChannelModel:
         require(self.noise_std >= 0, "noise_std", ">= 0", self.noise_std)
         require(self.resolution >= 0, "resolution", ">= 0", self.resolution)
         require(self.latency_s >= 0, "latency_s", ">= 0 s", self.latency_s)
+
+    def bias_vector(self, size: int) -> np.ndarray:
+        """The bias of each of `size` axes."""
+        bias = np.asarray(self.bias, dtype=float)
+        if bias.size not in (0, 1, size):
+            raise ValueError(f"bias has {bias.size} values, expected 0, 1 or {size}")
+        return np.broadcast_to(bias if bias.size else 0.0, (size,)).copy()
+
+    def scaled(self, value_factor: float, time_factor: float) -> ChannelModel:
+        """The same sensor with noise, bias and resolution times value_factor and latency times time_factor."""
+        return ChannelModel(noise_std=self.noise_std * value_factor, bias=tuple(b * value_factor for b in self.bias),
+                            resolution=self.resolution * value_factor, latency_s=self.latency_s * time_factor)
 
 
 @dataclass(frozen=True)
@@ -63,25 +83,60 @@ class SensorConfig:
         none = ChannelModel()
         return cls(accel=none, gyro=none, wheel_speed=none, steer=none, battery=none, battery_V=battery_V)
 
+    def scaled(self, length_ratio: float) -> SensorConfig:
+        """The Froude-similar sensors: latencies x sqrt(lambda_L), angular rates / sqrt, accelerations, angles kept."""
+        require(length_ratio > 0, "length_ratio", "> 0", length_ratio)
+        t = math.sqrt(length_ratio)
+        return replace(self, accel=self.accel.scaled(1.0, t), gyro=self.gyro.scaled(1.0 / t, t),
+                       wheel_speed=self.wheel_speed.scaled(1.0 / t, t), steer=self.steer.scaled(1.0, t),
+                       battery=self.battery.scaled(1.0, t))
 
-def imu_truth(outputs: sim.Outputs, gravity_mps2: float = sim.G_MPS2) -> tuple[np.ndarray, np.ndarray]:
-    """(specific force, angular rate) in body axes of an IMU at the sprung CG."""
-    s, c = math.sin(outputs.roll_rad), math.cos(outputs.roll_rad)
-    ay, r = outputs.ay_mps2, outputs.yaw_rate_radps
-    accel = np.array([outputs.ax_mps2, ay * c + gravity_mps2 * s, -ay * s + gravity_mps2 * c])
-    gyro = np.array([outputs.roll_rate_radps, r * s, r * c])
+
+def imu_truth(truth, gravity_mps2: float = sim.G_MPS2) -> tuple[np.ndarray, np.ndarray]:
+    """(specific force, angular rate) in body axes of an IMU at the sprung CG: (3,) each, or (n, 3) for series."""
+    s, c = np.sin(truth.roll_rad), np.cos(truth.roll_rad)
+    ay, r = truth.ay_mps2, truth.yaw_rate_radps
+    zero = 0.0 * s  # gives ax and p the shape of the roll series (np.broadcast_to costs 3x more per call)
+    accel = np.array([truth.ax_mps2 + zero, ay * c + gravity_mps2 * s, -ay * s + gravity_mps2 * c]).T
+    gyro = np.array([truth.roll_rate_radps + zero, r * s, r * c]).T
     return accel, gyro
+
+
+def _cutoff_s(t_read_s, latency_s: float):
+    """Latest sample time a reading at t_read_s may show: latency_s earlier (within the time tolerance)."""
+    return np.asarray(t_read_s, dtype=float) - latency_s + _TIME_TOLERANCE_S
+
+
+def delayed(t_s: np.ndarray, values: np.ndarray, t_read_s: np.ndarray, latency_s: float) -> np.ndarray:
+    """Per reading time, the latest of values (sampled at sorted t_s) at least latency_s old (else the first)."""
+    idx = np.searchsorted(t_s, _cutoff_s(t_read_s, latency_s), side="right") - 1
+    return np.asarray(values)[np.clip(idx, 0, len(t_s) - 1)]
+
+
+def _corrupt(model: ChannelModel, value: np.ndarray, bias: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+    """Bias, white noise (one draw per value, in order) and quantisation of delayed truth."""
+    value = value + bias
+    if model.noise_std > 0:
+        value = value + rng.normal(0.0, model.noise_std, value.shape)
+    if model.resolution > 0:
+        value = np.round(value / model.resolution) * model.resolution
+    return value
+
+
+def measure_series(model: ChannelModel, t_s: np.ndarray, truth: np.ndarray, t_read_s: np.ndarray,
+                   rng: np.random.Generator) -> np.ndarray:
+    """What a sensor reports at each of t_read_s, from truth (n,) or (n, axes) sampled at sorted t_s."""
+    truth = np.asarray(truth, dtype=float)
+    bias = model.bias_vector(int(np.prod(truth.shape[1:]))).reshape(truth.shape[1:])
+    return _corrupt(model, delayed(t_s, truth, t_read_s, model.latency_s), bias, rng)
 
 
 class _Channel:
     """One sensor group: a delay line of truth values, then bias, noise and quantisation."""
 
     def __init__(self, model: ChannelModel, size: int, rng: np.random.Generator):
-        bias = np.asarray(model.bias, dtype=float)
-        if bias.size not in (0, 1, size):
-            raise ValueError(f"bias has {bias.size} values, expected 0, 1 or {size}")
         self.model = model
-        self.bias = np.broadcast_to(bias if bias.size else 0.0, (size,)).copy()
+        self.bias = model.bias_vector(size)
         self.rng = rng
         self.size = size
         self.history: deque[tuple[float, np.ndarray]] = deque()
@@ -90,17 +145,12 @@ class _Channel:
         self.history.append((t_s, np.asarray(truth, dtype=float).reshape(self.size)))
 
     def read(self, t_s: float) -> np.ndarray:
-        cutoff = t_s - self.model.latency_s + 1e-9
-        while len(self.history) > 1 and self.history[1][0] <= cutoff:
-            self.history.popleft()
         if not self.history:
             raise RuntimeError("sensor read before any truth was recorded")
-        value = self.history[0][1] + self.bias
-        if self.model.noise_std > 0:
-            value = value + self.rng.normal(0.0, self.model.noise_std, self.size)
-        if self.model.resolution > 0:
-            value = np.round(value / self.model.resolution) * self.model.resolution
-        return value
+        cutoff = _cutoff_s(t_s, self.model.latency_s)
+        while len(self.history) > 1 and self.history[1][0] <= cutoff:
+            self.history.popleft()  # what delayed() would pick, keeping only what later reads can still need
+        return _corrupt(self.model, self.history[0][1], self.bias, self.rng)
 
 
 class Sensors:
@@ -110,8 +160,7 @@ class Sensors:
         self.config = config
         self.gravity_mps2 = gravity_mps2
         rng = np.random.default_rng(config.seed)
-        sizes = {"accel": 3, "gyro": 3, "wheel_speed": 4, "steer": 1, "battery": 1}
-        self.channels = {name: _Channel(getattr(config, name), n, rng) for name, n in sizes.items()}
+        self.channels = {name: _Channel(getattr(config, name), n, rng) for name, n in CHANNEL_SIZES.items()}
 
     def record(self, t_s: float, outputs: sim.Outputs, steer_angle_rad: float) -> None:
         """Store the truth at t_s: plant outputs and the servo's actual road-wheel angle."""
@@ -123,14 +172,20 @@ class Sensors:
         ch["steer"].record(t_s, np.array([steer_angle_rad]))
         ch["battery"].record(t_s, np.array([self.config.battery_V]))
 
+    def read(self, channel: str, t_s: float) -> np.ndarray:
+        """Measured values of one channel group (accel, gyro, wheel_speed, steer, battery) at t_s."""
+        if channel not in self.channels:
+            raise KeyError(f"{channel} is not a sensor channel; expected one of {sorted(CHANNEL_SIZES)}")
+        return self.channels[channel].read(t_s)
+
     def values(self, frame: str, t_s: float) -> dict[str, float]:
         """Measured signal values of a sensor frame (IMU_ACCEL, IMU_GYRO, WHEEL_SPEED, STEER_MEAS)."""
         try:
             channel, signals = FRAME_SIGNALS[frame]
         except KeyError:
             raise KeyError(f"{frame} is not a sensor frame; expected one of {sorted(FRAME_SIGNALS)}") from None
-        return dict(zip(signals, (float(v) for v in self.channels[channel].read(t_s))))
+        return dict(zip(signals, (float(v) for v in self.read(channel, t_s))))
 
     def battery_V(self, t_s: float) -> float:
         """Measured battery voltage."""
-        return float(self.channels["battery"].read(t_s)[0])
+        return float(self.read("battery", t_s)[0])

@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+from types import SimpleNamespace
 
 import numpy as np
 import pytest
@@ -10,7 +11,7 @@ import pytest
 import sim
 from firmware_proto.actuators import Brakes, Drive, SteeringServo
 from firmware_proto.config import ConfigError
-from firmware_proto.sensors import ChannelModel, SensorConfig, Sensors, imu_truth
+from firmware_proto.sensors import ChannelModel, SensorConfig, Sensors, imu_truth, measure_series
 
 PARAMS = sim.load_preset("scale10")
 MODEL = sim.Model(PARAMS)
@@ -34,6 +35,58 @@ def test_imu_on_a_rolled_body_sees_gravity_and_yaw_in_body_axes():
     assert accel[2] == pytest.approx(-5.0 * math.sin(0.1) + sim.G_MPS2 * math.cos(0.1))
     assert np.linalg.norm(gyro) == pytest.approx(math.hypot(rolled.roll_rate_radps, 1.5))
     assert gyro[2] == pytest.approx(1.5 * math.cos(0.1))
+
+
+def test_imu_truth_of_a_series_is_the_truth_of_each_sample():
+    n = 7
+    series = SimpleNamespace(roll_rad=np.linspace(-0.2, 0.3, n), roll_rate_radps=np.linspace(1.0, -1.0, n),
+                             yaw_rate_radps=np.linspace(0.0, 2.0, n), ax_mps2=np.linspace(-3.0, 1.0, n),
+                             ay_mps2=np.linspace(6.0, -4.0, n))
+    accel, gyro = imu_truth(series)
+    assert accel.shape == gyro.shape == (n, 3)
+    for i in range(n):
+        one = imu_truth(SimpleNamespace(**{k: float(v[i]) for k, v in vars(series).items()}))
+        assert accel[i] == pytest.approx(one[0], rel=1e-15) and gyro[i] == pytest.approx(one[1], rel=1e-15)
+
+
+def test_whole_series_path_matches_the_streaming_sensors_sample_for_sample():
+    gyro = ChannelModel(noise_std=0.01, bias=(0.02, -0.01, 0.005), resolution=0.002, latency_s=0.0023)
+    config = dataclasses.replace(SensorConfig.ideal(), gyro=gyro, seed=7)
+    dt, n = 0.00025, 2000
+    t = np.arange(n) * dt
+    truth = SimpleNamespace(roll_rad=0.1 * np.sin(9 * t), roll_rate_radps=0.9 * np.cos(9 * t),
+                            yaw_rate_radps=np.sin(4 * t), ax_mps2=np.zeros(n), ay_mps2=3 * np.sin(4 * t))
+    t_read = t[::4]  # frames at 1 kHz, plant at 4 kHz, latency not a whole number of steps
+    sensors, streamed = Sensors(config), []
+    for k in range(n):
+        sensors.record(t[k], SimpleNamespace(**{f: float(v[k]) for f, v in vars(truth).items()},
+                                             wheel_speed_radps=np.zeros(4)), 0.0)
+        if k % 4 == 0:
+            streamed.append(sensors.read("gyro", t[k]))
+    series = measure_series(gyro, t, imu_truth(truth)[1], t_read, np.random.default_rng(7))
+    assert np.array_equal(series, np.array(streamed))
+    rate = imu_truth(truth)[1]
+    ideal = measure_series(ChannelModel(latency_s=gyro.latency_s), t, rate, t_read, np.random.default_rng(0))
+    shift = np.argmin([np.abs(ideal[40:] - rate[160 - s:n - s:4]).max() for s in range(12)])
+    assert shift == 10  # 2.3 ms shows as the sample 2.5 ms old: the latest one at or before 2.3 ms ago
+
+
+def test_froude_scaling_of_the_sensors():
+    lam = 0.1
+    config = SensorConfig(gyro=ChannelModel(noise_std=0.01, bias=(0.02, 0.0, -0.01), resolution=0.004,
+                                            latency_s=0.002))
+    small = config.scaled(lam)
+    t = math.sqrt(lam)
+    assert small.gyro.noise_std == pytest.approx(0.01 / t) and small.gyro.resolution == pytest.approx(0.004 / t)
+    assert small.gyro.bias == pytest.approx((0.02 / t, 0.0, -0.01 / t))
+    assert small.gyro.latency_s == pytest.approx(0.002 * t)
+    assert small.wheel_speed.noise_std == pytest.approx(config.wheel_speed.noise_std / t)
+    assert small.wheel_speed.latency_s == pytest.approx(config.wheel_speed.latency_s * t)
+    assert small.accel.noise_std == config.accel.noise_std and small.accel.resolution == config.accel.resolution
+    assert small.accel.latency_s == pytest.approx(config.accel.latency_s * t)
+    assert small.steer.noise_std == config.steer.noise_std and small.seed == config.seed
+    with pytest.raises(ConfigError, match="length_ratio"):
+        config.scaled(0.0)
 
 
 def test_noise_bias_and_quantisation_statistics():
