@@ -15,7 +15,8 @@ from rig.control.controller import RolloverController
 from rig.control.fuzzy import FuzzySurface, mamdani
 from rig.control.pid import Pid
 from rig.estimation import Estimator
-from rig.sil import SensorConfig, SensorModel
+from firmware_proto.sensors import Sensors
+from rig.sil import REFERENCE_SENSORS, sense
 
 
 def per_call_us(fn, calls: int) -> float:
@@ -34,7 +35,7 @@ def main() -> None:
     config = load_config()
     model = sim.Model(params)
     y = model.outputs(model.initial_state(13.9), sim.Inputs(steer_rad=0.05))
-    frame = SensorModel(SensorConfig(), 1e-3, seed=0).frame(y)
+    frame = sense(Sensors(REFERENCE_SENSORS), 0.0, y)
     surface = FuzzySurface(config.fuzzy.surface_points)
     pid = Pid(config.pid_ltr)
     estimator = Estimator(params, config.estimator)

@@ -1,19 +1,21 @@
 """Software-in-the-loop: the rollover controller at its own rate around the 8-DOF simulation.
 
-The controller sees only modelled sensors (IMU on the sprung mass and wheel encoders with noise, bias,
-quantisation and latency, seeded) and commands PWM duties that the car turns into torque through its
-calibration map and the brake actuator model. The plant runs at its own stable step between ticks.
+The controller sees only modelled sensors: the car's sensor model (firmware_proto.sensors: IMU on the
+sprung mass and wheel encoders with latency, bias, seeded noise and quantisation) with the reference
+sensors below, Froude-scaled to the car. It is calibrated on a level, straight warm-up before the
+maneuver, and commands PWM duties that the car turns into torque through its calibration map and the
+brake actuator model. The plant runs at its own stable step between ticks.
 """
 from __future__ import annotations
 
 import math
-from collections import deque
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 from scipy.spatial import cKDTree
 
 import sim
+from firmware_proto.sensors import ChannelModel, SensorConfig, Sensors
 from rig.control.config import ControllerConfig, load_config
 from rig.control.controller import RolloverController
 from rig.estimation import G_MPS2, SensorFrame, calibrate
@@ -21,78 +23,27 @@ from rig.estimation import G_MPS2, SensorFrame, calibrate
 KPH = 3.6
 
 
-@dataclass(frozen=True)
-class SensorConfig:
-    """Sensor imperfections at full (reference-car) scale; `scaled` moves them to another Froude scale."""
-
-    gyro_noise_radps: float = math.radians(0.05)
-    gyro_bias_radps: tuple[float, float, float] = (math.radians(0.4), math.radians(-0.3), math.radians(0.25))
-    gyro_lsb_radps: float = math.radians(250.0 / 32768.0)
-    accel_noise_mps2: float = 0.03
-    accel_bias_mps2: tuple[float, float, float] = (0.05, -0.08, 0.06)
-    accel_lsb_mps2: float = 8.0 * G_MPS2 / 32768.0
-    wheel_noise_radps: float = 0.02
-    wheel_lsb_radps: float = 0.01
-    imu_latency_s: float = 0.002
-    wheel_latency_s: float = 0.005
-    calibration_s: float = 1.0
-
-    def scaled(self, length_ratio: float) -> "SensorConfig":
-        """The Froude-similar sensors: times x sqrt(lambda_L), angular rates / sqrt, accelerations kept."""
-        t = math.sqrt(length_ratio)
-        return SensorConfig(
-            gyro_noise_radps=self.gyro_noise_radps / t,
-            gyro_bias_radps=tuple(b / t for b in self.gyro_bias_radps),
-            gyro_lsb_radps=self.gyro_lsb_radps / t,
-            accel_noise_mps2=self.accel_noise_mps2, accel_bias_mps2=self.accel_bias_mps2,
-            accel_lsb_mps2=self.accel_lsb_mps2,
-            wheel_noise_radps=self.wheel_noise_radps / t, wheel_lsb_radps=self.wheel_lsb_radps / t,
-            imu_latency_s=self.imu_latency_s * t, wheel_latency_s=self.wheel_latency_s * t,
-            calibration_s=self.calibration_s * t,
-        )
-
-    @classmethod
-    def for_car(cls, params) -> "SensorConfig":
-        """The reference sensors moved to the car's declared scale."""
-        return cls().scaled(params.scale.length_ratio)
+# The SIL's sensors at full (reference-car) scale: a 16-bit MEMS IMU (+-250 deg/s, +-8 g) with offsets, and wheel
+# encoders; `sil_sensors` moves them to a car's scale. The SIL reads the IMU and the encoders only.
+REFERENCE_SENSORS = SensorConfig(
+    accel=ChannelModel(noise_std=0.03, bias=(0.05, -0.08, 0.06), resolution=8.0 * G_MPS2 / 32768.0, latency_s=0.002),
+    gyro=ChannelModel(noise_std=math.radians(0.05), bias=(math.radians(0.4), math.radians(-0.3), math.radians(0.25)),
+                      resolution=math.radians(250.0 / 32768.0), latency_s=0.002),
+    wheel_speed=ChannelModel(noise_std=0.02, resolution=0.01, latency_s=0.005),
+)
+CALIBRATION_FULL_SCALE_S = 1.0  # level, straight IMU calibration before the maneuver (x sqrt(lambda_L) on the car)
 
 
-def _quantise(x: np.ndarray, lsb: float) -> np.ndarray:
-    return np.round(x / lsb) * lsb
+def sil_sensors(params) -> SensorConfig:
+    """The reference sensors moved to the car's declared Froude scale."""
+    return REFERENCE_SENSORS.scaled(params.scale.length_ratio)
 
 
-class SensorModel:
-    """Turns model outputs into the delayed, noisy, biased, quantised frames the car's sensors give."""
-
-    def __init__(self, config: SensorConfig, period_s: float, seed: int = 0) -> None:
-        self.config = config
-        self.rng = np.random.default_rng(seed)
-        self._imu = deque(maxlen=int(round(config.imu_latency_s / period_s)) + 1)
-        self._wheel = deque(maxlen=int(round(config.wheel_latency_s / period_s)) + 1)
-
-    @staticmethod
-    def ideal_imu(truth) -> tuple[np.ndarray, np.ndarray]:
-        """Body-frame gyro and specific force of an IMU on the rolled sprung mass (no imperfections)."""
-        s, c = math.sin(truth.roll_rad), math.cos(truth.roll_rad)
-        r, ay = truth.yaw_rate_radps, truth.ay_mps2
-        gyro = np.array([truth.roll_rate_radps, s * r, c * r])
-        accel = np.array([truth.ax_mps2, c * ay + s * G_MPS2, -s * ay + c * G_MPS2])
-        return gyro, accel
-
-    def frame(self, truth) -> SensorFrame:
-        """Sample the sensors now; returns what arrives at the controller (latency applied)."""
-        c, rng = self.config, self.rng
-        gyro, accel = self.ideal_imu(truth)
-        gyro = _quantise(gyro + np.asarray(c.gyro_bias_radps) + rng.normal(0.0, c.gyro_noise_radps, 3),
-                         c.gyro_lsb_radps)
-        accel = _quantise(accel + np.asarray(c.accel_bias_mps2) + rng.normal(0.0, c.accel_noise_mps2, 3),
-                          c.accel_lsb_mps2)
-        wheel = _quantise(np.asarray(truth.wheel_speed_radps) + rng.normal(0.0, c.wheel_noise_radps, 4),
-                          c.wheel_lsb_radps)
-        self._imu.append((gyro, accel))
-        self._wheel.append(wheel)
-        (gyro_d, accel_d), wheel_d = self._imu[0], self._wheel[0]
-        return SensorFrame(gyro_radps=gyro_d, accel_mps2=accel_d, wheel_speed_radps=wheel_d)
+def sense(sensors: Sensors, t_s: float, truth, steer_rad: float = 0.0) -> SensorFrame:
+    """Record the truth at t_s and return what the IMU and wheel encoders deliver to the controller then."""
+    sensors.record(t_s, truth, steer_rad)
+    return SensorFrame(gyro_radps=sensors.read("gyro", t_s), accel_mps2=sensors.read("accel", t_s),
+                       wheel_speed_radps=sensors.read("wheel_speed", t_s))
 
 
 # Recorded per controller tick: name -> unit. Per-wheel signals are (n, 4) in WHEELS order.
@@ -153,7 +104,10 @@ def path_deviation_m(run: SilRun, baseline: SilRun) -> float:
 def run_sil(params, maneuver, controller: str, config: ControllerConfig | None = None,
             sensors: SensorConfig | None = None, seed: int = 0, rate_hz: float | None = None,
             stop_at_two_wheel_lift: bool = True) -> SilRun:
-    """Close the named controller around the model for one maneuver; returns the recorded run."""
+    """Close the named controller around the model for one maneuver; returns the recorded run.
+
+    sensors defaults to sil_sensors(params); seed is the sensor-noise seed (it replaces sensors.seed).
+    """
     config = (config or load_config()).for_car(params)
     rate = float(rate_hz if rate_hz is not None else config.rate_hz)
     period = 1.0 / rate
@@ -162,14 +116,14 @@ def run_sil(params, maneuver, controller: str, config: ControllerConfig | None =
     model = sim.Model(params)
     actuator = sim.BrakeActuator(params.brake, dt_plant)
     driver = maneuver.driver()
-    sensor = SensorModel(sensors or SensorConfig.for_car(params), period, seed)
+    sensor = Sensors(replace(sensors or sil_sensors(params), seed=seed))
     ctrl = RolloverController(params, controller, config)
 
     x = model.initial_state(maneuver.speed_mps)
     inputs = sim.Inputs()
     rolling = model.outputs(x, inputs)
-    warmup = [sensor.frame(rolling) for _ in range(max(1, int(round(sensor.config.calibration_s * rate))))]
-    ctrl.reset(calibrate(warmup))
+    n_calibration = max(1, int(round(CALIBRATION_FULL_SCALE_S * params.scale.time_ratio * rate)))
+    ctrl.reset(calibrate([sense(sensor, (k - n_calibration) * period, rolling) for k in range(n_calibration)]))
 
     n_ticks = int(math.floor(maneuver.duration_s * rate + 1e-9)) + 1
     rec: dict[str, list] = {name: [] for name in SERIES}
@@ -177,7 +131,7 @@ def run_sil(params, maneuver, controller: str, config: ControllerConfig | None =
     for k in range(n_ticks):
         t = k * period
         y = model.outputs(x, inputs)
-        tick = ctrl.step(sensor.frame(y), period)
+        tick = ctrl.step(sense(sensor, t, y, inputs.steer_rad), period)
         _record(rec, t, inputs, y, tick, actuator.torque_Nm)
         lifted = y.wheel_lifted
         if (lifted[0] and lifted[2]) or (lifted[1] and lifted[3]):

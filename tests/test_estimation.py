@@ -1,4 +1,5 @@
 """Estimator on synthetic sensor data: noise, bias, quantisation, latency; no model states inside."""
+import dataclasses
 import math
 from types import SimpleNamespace
 
@@ -7,7 +8,8 @@ import pytest
 
 import sim
 from rig.estimation import EstimatorConfig, Estimator, calibrate, roll_inertia_ltr_per_radps2
-from rig.sil import SensorConfig, SensorModel
+from firmware_proto.sensors import SensorConfig, Sensors
+from rig.sil import REFERENCE_SENSORS, sense
 
 DT = 1e-3
 SUV = sim.load_preset("suv")
@@ -30,18 +32,18 @@ def truth(t, speed=13.9, slip=(0.0, 0.0, 0.0, 0.0), wobble=0.3):
 
 
 def run(sensors: SensorConfig, duration_s=4.0, config=EstimatorConfig(), **kw):
-    model = SensorModel(sensors, DT, seed=3)
-    bias_frames = [model.frame(truth(0.0, **kw)) for _ in range(1000)]
+    model = Sensors(dataclasses.replace(sensors, seed=3))
+    bias_frames = [sense(model, (k - 1000) * DT, truth(0.0, **kw)) for k in range(1000)]
     est = Estimator(SUV, config, calibrate(bias_frames))
     rows = []
     for k in range(int(duration_s / DT)):
         y = truth(k * DT, **kw)
-        rows.append((y, est.update(model.frame(y), DT)))
+        rows.append((y, est.update(sense(model, k * DT, y), DT)))
     return rows
 
 
 def test_roll_and_rate_from_noisy_biased_quantised_late_imu():
-    rows = run(SensorConfig())
+    rows = run(REFERENCE_SENSORS)
     roll_err = max(abs(e.roll_rad - y.roll_rad) for y, e in rows)
     # latency 2 ms at up to ~30 deg/s gives ~0.06 deg by itself
     assert math.degrees(roll_err) < 0.15
@@ -50,19 +52,20 @@ def test_roll_and_rate_from_noisy_biased_quantised_late_imu():
 
 
 def test_gyro_bias_is_tracked_without_calibration():
-    sensors = SensorConfig(gyro_bias_radps=(math.radians(0.5), 0.0, 0.0), accel_bias_mps2=(0.0, 0.0, 0.0))
-    model = SensorModel(sensors, DT, seed=1)
+    ref = REFERENCE_SENSORS
+    model = Sensors(dataclasses.replace(ref, gyro=dataclasses.replace(ref.gyro, bias=(math.radians(0.5), 0.0, 0.0)),
+                                        accel=dataclasses.replace(ref.accel, bias=()), seed=1))
     est = Estimator(SUV, EstimatorConfig(roll_fusion_tau_s=0.5, bias_tau_s=2.0))
     still = truth(0.0)
-    for _ in range(20000):
-        e = est.update(model.frame(still), DT)
+    for k in range(20000):
+        e = est.update(sense(model, k * DT, still), DT)
     assert e.gyro_bias_radps == pytest.approx(math.radians(0.5), rel=0.05)
     assert abs(math.degrees(e.roll_rad)) < 0.05
 
 
 def test_speed_ignores_braked_wheels_and_slip_is_estimated():
     slip = (0.0, -0.12, 0.0, -0.06)  # outer (right) wheels braked in the left turn
-    rows = run(SensorConfig(), slip=slip)
+    rows = run(REFERENCE_SENSORS, slip=slip)
     y, e = rows[-1]
     assert e.speed_mps == pytest.approx(13.9, rel=0.005)
     assert e.slip_ratio[[1, 3]] == pytest.approx([-0.12, -0.06], abs=0.01)
@@ -70,7 +73,7 @@ def test_speed_ignores_braked_wheels_and_slip_is_estimated():
 
 
 def test_ltr_estimate_is_spec_52_in_steady_state():
-    rows = run(SensorConfig(), duration_s=3.0, wobble=0.0)
+    rows = run(REFERENCE_SENSORS, duration_s=3.0, wobble=0.0)
     y, e = rows[-1]
     assert abs(e.roll_accel_radps2) < 0.2
     assert e.ltr == pytest.approx(float(sim.ltr_estimate(SUV, y.ay_mps2, y.roll_rad)), abs=0.02)

@@ -11,7 +11,8 @@ import sim
 from rig.control.allocation import AllocationConfig, BrakeAllocator, BrakeRequest
 from rig.control.config import ConfigError, config_from_dict, load_config
 from rig.estimation import Estimator, calibrate
-from rig.sil import SensorConfig, SensorModel, run_sil
+from firmware_proto.sensors import Sensors
+from rig.sil import REFERENCE_SENSORS, sense, run_sil
 from rig.sil_study import dimensionless
 
 SUV = sim.load_preset("suv")
@@ -52,17 +53,17 @@ def _brake_straight(allocation: AllocationConfig, seconds: float = 1.5) -> float
     """Full torque request on the right wheels in a straight line; returns the lowest true slip ratio."""
     dt = 1e-3
     model, act = sim.Model(SUV), sim.BrakeActuator(SUV.brake, dt)
-    sensors = SensorModel(SensorConfig(), dt, seed=2)
+    sensors = Sensors(dataclasses.replace(REFERENCE_SENSORS, seed=2))
     alloc = BrakeAllocator(SUV.brake, allocation)
     x = model.initial_state(50 / 3.6)
     y = model.outputs(x)
-    est = Estimator(SUV, load_config().estimator, calibrate([sensors.frame(y) for _ in range(200)]))
+    est = Estimator(SUV, load_config().estimator, calibrate([sense(sensors, (k - 200) * dt, y) for k in range(200)]))
     lowest = 0.0
     inputs = sim.Inputs()
-    for _ in range(int(seconds / dt)):
+    for k in range(int(seconds / dt)):
         y = model.outputs(x, inputs)
         lowest = min(lowest, float(np.min(y.slip_ratio)))
-        e = est.update(sensors.frame(y), dt)
+        e = est.update(sense(sensors, k * dt, y), dt)
         torque = alloc.torques(BrakeRequest(1e4, +1), e.slip_ratio)
         inputs = sim.Inputs(brake_torque_Nm=act.step(torque))
         x = model.step(x, inputs, dt)

@@ -20,6 +20,7 @@ from scipy.optimize import brentq
 import sim
 from rig.control.config import ControllerConfig
 from rig.control.pid import PidGains
+from rig.sil import sil_sensors
 
 # ZN closed-loop rules: (K_p / K_u, T_i / T_u, T_d / T_u); T_i = inf means no integral.
 ZN_RULES = {"zn-p": (0.5, math.inf, 0.0), "zn-pi": (0.45, 1.0 / 1.2, 0.0), "zn-pid": (0.6, 0.5, 0.125)}
@@ -192,10 +193,13 @@ def zn_gains(rule: str, ultimate_gain: float, ultimate_period_s: float, detune: 
 def tune(params, config: ControllerConfig, loop: str, rule: str = "zn-pid", speed_mps: float | None = None,
          ay_mps2: float = 0.5 * sim.G_MPS2, detune: float = 0.5, sensor_latency_s: float | None = None,
          point: OperatingPoint | None = None) -> ZnResult:
-    """ZN gains for one loop of `params` (config already at the car's scale: thresholds, filters)."""
+    """ZN gains for one loop of `params` (config already at the car's scale: thresholds, filters).
+
+    sensor_latency_s defaults to the IMU latency of the SIL's sensors on this car.
+    """
     speed = speed_mps if speed_mps is not None else sim.car_speed_mps(params, 50.0 / 3.6)
     point = point or steady_cornering(params, speed, ay_mps2)
-    latency = sensor_latency_s if sensor_latency_s is not None else 0.002 * params.scale.time_ratio
+    latency = sensor_latency_s if sensor_latency_s is not None else sil_sensors(params).gyro.latency_s
     filt = config.estimator.accel_filter_tau_s if loop == "ltr" else 0.0
     lin = linearise(params, point, loop, config.allocation.rear_share, latency, filt)
     k_u, t_u = ultimate(lin)
