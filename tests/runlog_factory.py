@@ -3,8 +3,8 @@
     run_dir = make_run(tmp_path / "run1", true_params=perturbed(car, roll_stiffness=1.2), seed=1)
 
 The car is the 8-DOF model (sim.simulate) driven by a maneuver and a brake-duty schedule; its
-sensors read the truth as the CAN contract describes (IMU at the sprung CG rolling with the body,
-body-axis specific force and rate), with latency, bias and white noise, and every frame goes on
+sensors are firmware_proto.sensors' model applied to the whole series at once (IMU at the sprung CG
+rolling with the body, latency, bias, white noise; SENSORS by default), and every frame goes on
 the log encoded by firmware_proto's codec (counter and CRC) at its DBC rate, with a little
 timestamp jitter. The rig's own frames (BRAKE_CMD, DRIVE_CMD, RIG_HEARTBEAT) are logged with
 is_rx=False. run.json names the nominal car, so a validation compares the nominal model with
@@ -16,8 +16,9 @@ import dataclasses
 import hashlib
 import json
 import math
-from dataclasses import dataclass, replace
+from dataclasses import replace
 from pathlib import Path
+from types import SimpleNamespace
 
 import can
 import numpy as np
@@ -25,27 +26,20 @@ import numpy as np
 import firmware_proto
 import sim
 from firmware_proto.codec import Codec, Transmitter
+from firmware_proto.sensors import FRAME_SIGNALS, ChannelModel, SensorConfig, delayed, imu_truth, measure_series
 
 T0_EPOCH_S = 1_700_000_000.0
 HANDWHEEL_03G_RAD = 0.29  # NHTSA delta_0.3g of scale10 (sim.delta_03g gives 0.289), fixed to keep tests fast
 
 
-@dataclass(frozen=True)
-class Noise:
-    """Sensor error model of the emulated car (SI units); defaults are a MEMS IMU and hall encoders."""
-
-    accel_std: float = 0.02
-    gyro_std: float = 0.0015
-    gyro_bias_radps: tuple[float, float, float] = (0.004, -0.002, 0.003)
-    wheel_std: float = 0.2
-    steer_std: float = 0.001
-    imu_latency_s: float = 0.001
-    wheel_latency_s: float = 0.0025
-    jitter_s: float = 50e-6
-
-    @classmethod
-    def none(cls) -> Noise:
-        return cls(0.0, 0.0, (0.0, 0.0, 0.0), 0.0, 0.0, 0.0, 0.0, 0.0)
+# The factory car's sensors: an uncalibrated gyro offset, no quantisation of their own (the DBC quantises).
+SENSORS = SensorConfig(
+    accel=ChannelModel(noise_std=0.02, latency_s=0.001),
+    gyro=ChannelModel(noise_std=0.0015, bias=(0.004, -0.002, 0.003), latency_s=0.001),
+    wheel_speed=ChannelModel(noise_std=0.2, latency_s=0.0025),
+    steer=ChannelModel(noise_std=0.001),
+)
+IMU_TRUTH = ("roll_rad", "roll_rate_radps", "yaw_rate_radps", "ax_mps2", "ay_mps2")
 
 
 def perturbed(params: sim.VehicleParams, *, roll_stiffness: float = 1.0, roll_damping: float = 1.0,
@@ -83,18 +77,15 @@ def default_brake(t_s: np.ndarray) -> np.ndarray:
     return duty
 
 
-def _delayed(values: np.ndarray, t_grid: np.ndarray, t_frames: np.ndarray, latency_s: float) -> np.ndarray:
-    """The truth latency_s before each frame time (held at the first sample before the start)."""
-    idx = np.searchsorted(t_grid, t_frames - latency_s + 1e-9, side="right") - 1
-    return values[np.clip(idx, 0, t_grid.size - 1)]
-
-
 def make_run(run_dir: str | Path, *, true_params: sim.VehicleParams | None = None,
              nominal_params: sim.VehicleParams | None = None, maneuver: sim.Maneuver | None = None,
-             brake_schedule=default_brake, noise: Noise = Noise(), seed: int = 0, dt_s: float = 0.00025,
-             t0_epoch_s: float = T0_EPOCH_S, bad_crc_frames: int = 0, repeated_frames: int = 0,
+             brake_schedule=default_brake, sensors: SensorConfig = SENSORS, jitter_s: float = 50e-6, seed: int = 0,
+             dt_s: float = 0.00025, t0_epoch_s: float = T0_EPOCH_S, bad_crc_frames: int = 0, repeated_frames: int = 0,
              cut_last_line: bool = False, blf: bool = False, write_run_json: bool = True) -> Path:
-    """Write run_dir/frames.log (and .blf) and run.json for one emulated run; returns run_dir."""
+    """Write run_dir/frames.log (and .blf) and run.json for one emulated run; returns run_dir.
+
+    One RNG seeded by `seed` draws the sensor noise, the timestamp jitter and the faults (sensors.seed is unused).
+    """
     nominal = nominal_params or sim.load_preset("scale10")
     true = true_params or nominal
     man = maneuver or default_maneuver(nominal)
@@ -112,50 +103,36 @@ def make_run(run_dir: str | Path, *, true_params: sim.VehicleParams | None = Non
                        brake_command_Nm=true.brake.duty_to_torque_Nm(step_duty))
     t_grid = res.t_s
 
-    phi, ay, ax, p, r = (res[k] for k in ("roll_rad", "ay_mps2", "ax_mps2", "roll_rate_radps", "yaw_rate_radps"))
-    g = sim.G_MPS2
-    accel = np.stack([ax, ay * np.cos(phi) + g * np.sin(phi), -ay * np.sin(phi) + g * np.cos(phi)], 1)
-    gyro = np.stack([p, r * np.sin(phi), r * np.cos(phi)], 1)
-    wheel = res.wheel("wheel_speed_{w}_radps")
+    accel, gyro = imu_truth(SimpleNamespace(**{k: res[k] for k in IMU_TRUTH}))
     steer = res["steer_rad"]
+    truth = {"accel": accel, "gyro": gyro, "wheel_speed": res.wheel("wheel_speed_{w}_radps"), "steer": steer[:, None]}
 
     events: list[tuple[float, str, dict, bool]] = []
 
     def cyclic(name: str, values_at, is_rx: bool, jitter: bool = True):
         t_frames = np.arange(0.0, t_grid[-1] + 1e-12, period[name])
         rows = values_at(t_frames)
-        jit = rng.uniform(0, noise.jitter_s, t_frames.size) if jitter and noise.jitter_s else 0.0
+        jit = rng.uniform(0, jitter_s, t_frames.size) if jitter and jitter_s else 0.0
         for t, ts, row in zip(t_frames, t_frames + jit, rows):
             events.append((float(ts), name, row, is_rx))
 
-    def imu(t_f):
-        a = _delayed(accel, t_grid, t_f, noise.imu_latency_s) + rng.normal(0, noise.accel_std, (t_f.size, 3))
-        return [dict(zip(("accel_x_mps2", "accel_y_mps2", "accel_z_mps2"), v)) for v in a]
+    def sensed(frame: str):
+        channel, signals = FRAME_SIGNALS[frame]
 
-    def gyr(t_f):
-        w = (_delayed(gyro, t_grid, t_f, noise.imu_latency_s) + np.asarray(noise.gyro_bias_radps)
-             + rng.normal(0, noise.gyro_std, (t_f.size, 3)))
-        return [dict(zip(("gyro_x_radps", "gyro_y_radps", "gyro_z_radps"), v)) for v in w]
-
-    def whl(t_f):
-        w = _delayed(wheel, t_grid, t_f, noise.wheel_latency_s) + rng.normal(0, noise.wheel_std, (t_f.size, 4))
-        return [{f"wheel_speed_{k}_radps": v for k, v in zip(sim.WHEELS, row)} for row in w]
-
-    def stm(t_f):
-        s = _delayed(steer, t_grid, t_f, 0.0) + rng.normal(0, noise.steer_std, t_f.size)
-        return [{"steer_angle_rad": v} for v in s]
+        def values_at(t_f):
+            rows = measure_series(getattr(sensors, channel), t_grid, truth[channel], t_f, rng)
+            return [dict(zip(signals, row)) for row in rows]
+        return values_at
 
     def brk(t_f):
         d = duty[np.clip(np.round(t_f / brake_period).astype(int), 0, t_brake.size - 1)]
         return [{f"brake_duty_{k}": v for k, v in zip(sim.WHEELS, row)} for row in d]
 
     def drv(t_f):
-        return [{"steer_cmd_rad": v, "throttle": 0.0} for v in _delayed(steer, t_grid, t_f, 0.0)]
+        return [{"steer_cmd_rad": v, "throttle": 0.0} for v in delayed(t_grid, steer, t_f, 0.0)]
 
-    cyclic("IMU_ACCEL", imu, True)
-    cyclic("IMU_GYRO", gyr, True)
-    cyclic("WHEEL_SPEED", whl, True)
-    cyclic("STEER_MEAS", stm, True)
+    for frame in FRAME_SIGNALS:
+        cyclic(frame, sensed(frame), True)
     cyclic("CAR_STATUS", lambda t_f: [{"state": 2, "battery_V": 7.4, **{f: 0 for f in (
         "fault_brake_cmd_timeout", "fault_drive_cmd_timeout", "fault_rig_heartbeat_timeout", "fault_frame_rejected",
         "fault_low_battery", "fault_estop_requested", "fault_arm_refused")}} for _ in t_f], True)

@@ -5,8 +5,9 @@ import json
 import pytest
 
 import sim
+from firmware_proto.sensors import ChannelModel
 from rig.cli import main as rig_main
-from runlog_factory import Noise, make_run, perturbed
+from runlog_factory import SENSORS, make_run, perturbed
 from validation.identify import PARAMETERS, identify
 
 FITTED = ("roll_stiffness", "c_alpha_front", "c_alpha_rear", "cg_height")
@@ -17,8 +18,8 @@ FACTORS = {"roll_stiffness": 1.2, "c_alpha_front": 0.9, "c_alpha_rear": 1.1, "cg
 def truth_and_run(tmp_path_factory):
     car = sim.load_preset("scale10")
     true = perturbed(car, **FACTORS)
-    noise = dataclasses.replace(Noise(), steer_std=0.0003)  # a 12-bit servo feedback
-    return true, make_run(tmp_path_factory.mktemp("ident") / "run", seed=0, true_params=true, noise=noise)
+    sensors = dataclasses.replace(SENSORS, steer=ChannelModel(noise_std=0.0003))  # a 12-bit servo feedback
+    return true, make_run(tmp_path_factory.mktemp("ident") / "run", seed=0, true_params=true, sensors=sensors)
 
 
 def test_identification_recovers_the_true_parameters(truth_and_run):
