@@ -29,10 +29,10 @@ import numpy as np
 import sim
 from firmware_proto.actuators import Brakes, Drive, SteeringServo
 from firmware_proto.codec import CarState, Codec, FrameSpec, Transmitter
-from firmware_proto.config import ConfigError, load_toml, require
 from firmware_proto.firmware import Firmware, FirmwareConfig
 from firmware_proto.rx_check import RxResult
 from firmware_proto.sensors import FRAME_SIGNALS, SensorConfig, Sensors
+from sim.config import ConfigError, load_toml, require
 
 
 class PlantDiverged(RuntimeError):
@@ -61,7 +61,7 @@ class EmulatorConfig:
     @classmethod
     def load(cls, path: str | Path) -> EmulatorConfig:
         """From a TOML file with optional [firmware] and [sensors] (and [sensors.accel], ...) tables."""
-        return load_toml(cls, path)
+        return load_toml(cls, path, what="emulator config file")
 
 
 @dataclass(frozen=True)

@@ -24,8 +24,8 @@ from dataclasses import dataclass, replace
 import can
 
 from firmware_proto.codec import CarState, Codec, RigCommand
-from firmware_proto.config import require
 from firmware_proto.rx_check import RxChecker, RxResult
+from sim.config import require
 
 COMMAND_FRAMES = ("BRAKE_CMD", "DRIVE_CMD", "RIG_HEARTBEAT")
 DIAG_MAX = 4095  # the 12-bit counters of CAR_DIAG saturate here

@@ -4,20 +4,21 @@ States u, v, r, roll angle and rate, four wheel spins (plus the path); Dugoff co
 tires; load transfer with wheel lift; brake actuator; NHTSA maneuvers; Froude similitude.
 """
 from .brake import BrakeActuator
+from .config import ConfigError
 from .maneuvers import (Maneuver, ManeuverDriver, build_maneuver, delta_03g, fishhook, jturn,
                         slowly_increasing_steer, steady_turn)
 from .metrics import ltr_estimate, ltr_from_normal_forces, static_stability_factor
 from .model import DYNAMIC_STATES, STATE_INDEX, Inputs, Model, Outputs
-from .params import (G_MPS2, WHEELS, ParameterError, VehicleParams, load_car, load_params, load_preset,
+from .params import (G_MPS2, WHEELS, VehicleParams, load_car, load_params, load_preset,
                      params_from_dict, params_to_dict, params_to_toml, preset_names)
 from .simulate import SIGNALS, Result, simulate, simulate_batch, simulate_inputs
 from .similitude import (car_speed_mps, compare_pi_groups, full_scale_speed_mps, mismatched_groups,
                          pi_groups, scale_maneuver, scale_params)
 
 __all__ = [
-    "BrakeActuator", "Maneuver", "ManeuverDriver", "build_maneuver", "delta_03g", "fishhook", "jturn",
+    "BrakeActuator", "ConfigError", "Maneuver", "ManeuverDriver", "build_maneuver", "delta_03g", "fishhook", "jturn",
     "slowly_increasing_steer", "steady_turn", "ltr_estimate", "ltr_from_normal_forces",
-    "static_stability_factor", "DYNAMIC_STATES", "STATE_INDEX", "Inputs", "Model", "Outputs", "G_MPS2", "WHEELS", "ParameterError",
+    "static_stability_factor", "DYNAMIC_STATES", "STATE_INDEX", "Inputs", "Model", "Outputs", "G_MPS2", "WHEELS",
     "VehicleParams", "load_car", "load_params", "load_preset", "params_from_dict", "params_to_dict",
     "params_to_toml", "preset_names", "SIGNALS", "Result", "simulate", "simulate_batch",
     "simulate_inputs", "car_speed_mps", "compare_pi_groups", "full_scale_speed_mps",

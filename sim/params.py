@@ -7,7 +7,6 @@ from __future__ import annotations
 
 import dataclasses
 import math
-import tomllib
 from dataclasses import dataclass, field
 from importlib import resources
 from pathlib import Path
@@ -15,18 +14,31 @@ from typing import Any
 
 import numpy as np
 
+from .config import ConfigError, from_mapping, load_resource, load_toml
+
 G_MPS2 = 9.81
 WHEELS = ("fl", "fr", "rl", "rr")
 
 
-class ParameterError(ValueError):
-    """A parameter file or value is invalid; the message names the key."""
+def _sign_check(sign: str):
+    """The loader's check of a number field: finite, and positive / not negative / any sign."""
+    def check(value: float) -> str | None:
+        if not math.isfinite(value):
+            return "must be finite"
+        if sign == "positive" and value <= 0:
+            return "must be positive"
+        if sign == "nonneg" and value < 0:
+            return "must not be negative"
+        return None
+    return check
 
 
 def q(dim: tuple[int | float, int | float, int | float], *, sign: str = "positive",
       default: float | None = None, doc: str = ""):
     """A physical quantity field with dimension (L, M, T) exponents; sign: positive, nonneg or any."""
-    meta = {"dim": dim, "sign": sign, "doc": doc}
+    if sign not in ("positive", "nonneg", "any"):
+        raise ValueError(f"sign must be positive, nonneg or any, got {sign!r}")
+    meta = {"dim": dim, "check": _sign_check(sign), "doc": doc}
     if default is None:
         return field(metadata=meta)
     return field(default=default, metadata=meta)
@@ -207,7 +219,7 @@ class ScaleParams:
 
 @dataclass(frozen=True)
 class VehicleParams:
-    name: str
+    name: str = field(metadata={"doc": "a string naming the car"})
     mass: MassParams
     geometry: GeometryParams
     inertia: InertiaParams
@@ -258,74 +270,9 @@ class VehicleParams:
             2 * math.sqrt(k * (self.inertia.roll_sprung_kgm2 + ms * h * h)))
 
 
-_SECTION_TYPES = {
-    "mass": MassParams, "geometry": GeometryParams, "inertia": InertiaParams,
-    "suspension": SuspensionParams, "wheel": WheelParams, "tire": TireParams,
-    "brake": BrakeParams, "steering": SteeringParams, "integration": IntegrationParams,
-    "aero": AeroParams, "scale": ScaleParams,
-}
-_OPTIONAL_SECTIONS = {"aero", "scale"}
-
-
-def _build_section(name: str, cls, table: Any, source: str):
-    if not isinstance(table, dict):
-        raise ParameterError(f"{source}: [{name}] must be a table, got {type(table).__name__}")
-    known = {f.name: f for f in dataclasses.fields(cls)}
-    unknown = sorted(set(table) - set(known))
-    if unknown:
-        raise ParameterError(f"{source}: unknown key {name}.{unknown[0]}; "
-                             f"expected one of {', '.join(sorted(known))}")
-    values = {}
-    for key, f in known.items():
-        has_default = (f.default is not dataclasses.MISSING
-                       or f.default_factory is not dataclasses.MISSING)
-        if key not in table:
-            if not has_default:
-                raise ParameterError(f"{source}: missing key {name}.{key}"
-                                     + (f" ({f.metadata['doc']})" if f.metadata.get("doc") else ""))
-            continue
-        value = table[key]
-        if f.type in ("float", float):
-            if isinstance(value, bool) or not isinstance(value, (int, float)):
-                raise ParameterError(f"{source}: {name}.{key} must be a number, got {value!r}")
-            value = float(value)
-            if not math.isfinite(value):
-                raise ParameterError(f"{source}: {name}.{key} must be finite, got {value}")
-            sign = f.metadata.get("sign", "any")
-            if sign == "positive" and value <= 0:
-                raise ParameterError(f"{source}: {name}.{key} must be positive, got {value}")
-            if sign == "nonneg" and value < 0:
-                raise ParameterError(f"{source}: {name}.{key} must not be negative, got {value}")
-        elif f.type.startswith("tuple"):
-            if not isinstance(value, list) or not all(
-                    isinstance(v, (int, float)) and not isinstance(v, bool) for v in value):
-                raise ParameterError(f"{source}: {name}.{key} must be a list of numbers")
-            value = tuple(float(v) for v in value)
-        elif f.type in ("str", str):
-            if not isinstance(value, str):
-                raise ParameterError(f"{source}: {name}.{key} must be a string")
-        values[key] = value
-    return cls(**values)
-
-
 def params_from_dict(data: dict, source: str = "<dict>") -> VehicleParams:
     """Build and validate a VehicleParams from a TOML-shaped dict."""
-    allowed = set(_SECTION_TYPES) | {"name", "description"}
-    unknown = sorted(set(data) - allowed)
-    if unknown:
-        raise ParameterError(f"{source}: unknown key {unknown[0]}; expected sections "
-                             f"{', '.join(sorted(_SECTION_TYPES))}")
-    if not isinstance(data.get("name"), str):
-        raise ParameterError(f"{source}: missing key name (a string naming the car)")
-    sections = {}
-    for name, cls in _SECTION_TYPES.items():
-        if name not in data:
-            if name in _OPTIONAL_SECTIONS:
-                continue
-            raise ParameterError(f"{source}: missing section [{name}]")
-        sections[name] = _build_section(name, cls, data[name], source)
-    params = VehicleParams(name=data["name"], description=str(data.get("description", "")),
-                           **sections)
+    params = from_mapping(VehicleParams, data, source)
     validate(params, source)
     return params
 
@@ -335,40 +282,33 @@ def validate(p: VehicleParams, source: str = "<params>") -> None:
     m = p.mass
     parts = m.sprung_kg + m.unsprung_front_kg + m.unsprung_rear_kg
     if abs(parts - m.total_kg) > 1e-3 * m.total_kg:
-        raise ParameterError(f"{source}: mass.total_kg = {m.total_kg} but sprung + unsprung = {parts:.6g}")
+        raise ConfigError(f"{source}: mass.total_kg = {m.total_kg} but sprung + unsprung = {parts:.6g}")
     g = p.geometry
     if not g.sprung_cg_height_m > g.roll_axis_height_m:
-        raise ParameterError(f"{source}: geometry.sprung_cg_height_m must lie above the roll axis "
-                             f"({g.sprung_cg_height_m} <= {g.roll_axis_height_m:.4g})")
+        raise ConfigError(f"{source}: geometry.sprung_cg_height_m must lie above the roll axis "
+                          f"({g.sprung_cg_height_m} <= {g.roll_axis_height_m:.4g})")
     if not 0.3 <= p.ssf <= 3.0:
-        raise ParameterError(f"{source}: geometry.track / (2 geometry.cg_height_m) gives SSF "
-                             f"{p.ssf:.3g}; expected 0.3..3 (check track and CG height units)")
+        raise ConfigError(f"{source}: geometry.track / (2 geometry.cg_height_m) gives SSF "
+                          f"{p.ssf:.3g}; expected 0.3..3 (check track and CG height units)")
     ms_g_h = m.sprung_kg * G_MPS2 * g.sprung_cg_above_roll_axis_m
     if p.suspension.roll_stiffness_Nm_per_rad <= ms_g_h:
-        raise ParameterError(f"{source}: suspension roll stiffness {p.suspension.roll_stiffness_Nm_per_rad:.4g} "
-                             f"N·m/rad must exceed m_s g h = {ms_g_h:.4g} (else the body falls over)")
+        raise ConfigError(f"{source}: suspension roll stiffness {p.suspension.roll_stiffness_Nm_per_rad:.4g} "
+                          f"N·m/rad must exceed m_s g h = {ms_g_h:.4g} (else the body falls over)")
     if not 0 < p.tire.mu <= 3:
-        raise ParameterError(f"{source}: tire.mu = {p.tire.mu}; expected 0 < mu <= 3")
+        raise ConfigError(f"{source}: tire.mu = {p.tire.mu}; expected 0 < mu <= 3")
     d, f = p.brake.pwm_duty_points, p.brake.pwm_torque_fraction_points
     if len(d) != len(f) or len(d) < 2:
-        raise ParameterError(f"{source}: brake.pwm_duty_points and brake.pwm_torque_fraction_points "
-                             "must be lists of equal length >= 2")
+        raise ConfigError(f"{source}: brake.pwm_duty_points and brake.pwm_torque_fraction_points "
+                          "must be lists of equal length >= 2")
     if np.any(np.diff(d) <= 0) or d[0] != 0.0 or d[-1] != 1.0:
-        raise ParameterError(f"{source}: brake.pwm_duty_points must increase from 0 to 1")
+        raise ConfigError(f"{source}: brake.pwm_duty_points must increase from 0 to 1")
     if np.any(np.diff(f) < 0) or f[0] != 0.0 or f[-1] != 1.0:
-        raise ParameterError(f"{source}: brake.pwm_torque_fraction_points must not decrease, from 0 to 1")
+        raise ConfigError(f"{source}: brake.pwm_torque_fraction_points must not decrease, from 0 to 1")
 
 
 def load_params(path: str | Path) -> VehicleParams:
     """Load a car from a TOML file."""
-    path = Path(path)
-    try:
-        data = tomllib.loads(path.read_text())
-    except FileNotFoundError:
-        raise ParameterError(f"car file {path} does not exist") from None
-    except tomllib.TOMLDecodeError as exc:
-        raise ParameterError(f"{path}: not valid TOML: {exc}") from None
-    return params_from_dict(data, str(path))
+    return load_toml(params_from_dict, path, what="car file")
 
 
 def preset_names() -> list[str]:
@@ -378,10 +318,9 @@ def preset_names() -> list[str]:
 
 def load_preset(name: str) -> VehicleParams:
     """Load a shipped car ("suv", "scale10", ...)."""
-    res = resources.files("sim.presets") / f"{name}.toml"
-    if not res.is_file():
-        raise ParameterError(f"unknown car preset {name!r}; expected one of {', '.join(preset_names())}")
-    return params_from_dict(tomllib.loads(res.read_text()), f"preset {name}")
+    if name not in preset_names():
+        raise ConfigError(f"unknown car preset {name!r}; expected one of {', '.join(preset_names())}")
+    return load_resource(params_from_dict, "sim.presets", f"{name}.toml")
 
 
 def load_car(spec: str) -> VehicleParams:
@@ -396,10 +335,11 @@ def params_to_dict(p: VehicleParams) -> dict:
     out: dict[str, Any] = {"name": p.name}
     if p.description:
         out["description"] = p.description
-    for name in _SECTION_TYPES:
-        sec = getattr(p, name)
-        out[name] = {f.name: (list(v) if isinstance(v := getattr(sec, f.name), tuple) else v)
-                     for f in dataclasses.fields(sec)}
+    for section in dataclasses.fields(p):
+        sec = getattr(p, section.name)
+        if dataclasses.is_dataclass(sec):
+            out[section.name] = {f.name: (list(v) if isinstance(v := getattr(sec, f.name), tuple) else v)
+                                 for f in dataclasses.fields(sec)}
     return out
 
 

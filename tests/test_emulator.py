@@ -16,12 +16,12 @@ import pytest
 
 import sim
 from firmware_proto.codec import CarState, Codec, RigCommand, Transmitter
-from firmware_proto.config import ConfigError
 from firmware_proto.emulator import EmulatedCar, EmulatorConfig, run
 from firmware_proto.firmware import FirmwareConfig
 from firmware_proto.rx_check import RxChecker
 from firmware_proto.sensors import SensorConfig
 from rig.cli import main as rig_main
+from sim.config import ConfigError
 
 CODEC = Codec()
 PARAMS = sim.load_preset("scale10")
@@ -164,11 +164,11 @@ def test_config_from_toml_with_nested_tables(tmp_path):
     assert config.initial_speed_mps == 2.0 and config.firmware.brake_timeout_s == 0.03
     assert config.sensors.seed == 7 and config.sensors.gyro.bias == (0.001,)
     path.write_text("[firmware]\nbrake_timeout = 0.03\n")
-    with pytest.raises(ConfigError, match="firmware: unknown key\\(s\\) \\['brake_timeout'\\]"):
+    with pytest.raises(ConfigError, match=r"emu.toml: unknown key firmware.brake_timeout; expected one of .*brake_timeout_s"):
         EmulatorConfig.load(path)
     with pytest.raises(ConfigError, match="rate_scale"):
         EmulatorConfig(rate_scale=2.0)
-    with pytest.raises(ConfigError, match="no such file"):
+    with pytest.raises(ConfigError, match=r"emulator config file .*missing.toml does not exist"):
         EmulatorConfig.load(tmp_path / "missing.toml")
 
 

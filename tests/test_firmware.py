@@ -5,8 +5,8 @@ import can
 import pytest
 
 from firmware_proto.codec import CarState, Codec, RigCommand, Transmitter
-from firmware_proto.config import ConfigError, from_mapping
 from firmware_proto.firmware import RELEASED, Firmware, FirmwareConfig
+from sim.config import ConfigError, from_mapping
 
 CODEC = Codec()
 
@@ -247,9 +247,9 @@ def test_config_is_validated():
         FirmwareConfig(brake_timeout_s=0.0)
     with pytest.raises(ConfigError, match="version"):
         FirmwareConfig(version=(16, 0, 0))
-    with pytest.raises(ConfigError, match="unknown key\\(s\\) \\['watchdog'\\]"):
+    with pytest.raises(ConfigError, match=r"fw.toml: unknown key watchdog; expected one of .*brake_timeout_s"):
         from_mapping(FirmwareConfig, {"watchdog": 1.0}, "fw.toml")
-    with pytest.raises(ConfigError, match="fw.toml.brake_timeout_s: expected a number"):
+    with pytest.raises(ConfigError, match="fw.toml: brake_timeout_s must be a number, got 'fast'"):
         from_mapping(FirmwareConfig, {"brake_timeout_s": "fast"}, "fw.toml")
     cfg = from_mapping(FirmwareConfig, {"brake_timeout_s": 0.03, "version": [1, 0, 0]}, "fw.toml")
     assert cfg.brake_timeout_s == 0.03 and cfg.version == (1, 0, 0)

@@ -10,8 +10,8 @@ import pytest
 
 import sim
 from firmware_proto.actuators import Brakes, Drive, SteeringServo
-from firmware_proto.config import ConfigError
 from firmware_proto.sensors import ChannelModel, SensorConfig, Sensors, imu_truth, measure_series
+from sim.config import ConfigError
 
 PARAMS = sim.load_preset("scale10")
 MODEL = sim.Model(PARAMS)

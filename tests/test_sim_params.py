@@ -7,7 +7,8 @@ import numpy as np
 import pytest
 
 import sim
-from sim.params import ParameterError, params_to_dict, params_to_toml
+from sim.config import ConfigError
+from sim.params import params_to_dict, params_to_toml
 from sim.similitude import scale_params
 
 
@@ -56,18 +57,18 @@ def test_toml_round_trip(tmp_path):
 def test_bad_parameters_name_the_key(mutate, message):
     d = suv_dict()
     mutate(d)
-    with pytest.raises(ParameterError, match=re.escape(message)):
+    with pytest.raises(ConfigError, match=re.escape(message)):
         sim.params_from_dict(d, "car.toml")
 
 
 def test_unknown_preset_and_missing_file(tmp_path):
-    with pytest.raises(ParameterError, match="unknown car preset 'nope'"):
+    with pytest.raises(ConfigError, match="unknown car preset 'nope'"):
         sim.load_car("nope")
-    with pytest.raises(ParameterError, match="does not exist"):
+    with pytest.raises(ConfigError, match="does not exist"):
         sim.load_car(str(tmp_path / "missing.toml"))
     bad = tmp_path / "bad.toml"
     bad.write_text("name = \n")
-    with pytest.raises(ParameterError, match="not valid TOML"):
+    with pytest.raises(ConfigError, match="not valid TOML"):
         sim.load_car(str(bad))
 
 

@@ -56,7 +56,7 @@ def _car_from(doc: dict, where: str) -> sim.VehicleParams:
         return sim.params_from_dict(doc["car"]["params"], f"{where} car.params")
     except (KeyError, TypeError):
         raise RunError(f"{where}: missing car.params (sim.params_to_dict of the car)") from None
-    except sim.ParameterError as exc:
+    except sim.ConfigError as exc:
         raise RunError(str(exc)) from None
 
 

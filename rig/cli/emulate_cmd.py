@@ -10,7 +10,6 @@ from pathlib import Path
 import can
 
 import sim
-from firmware_proto.config import ConfigError
 from firmware_proto.emulator import EmulatedCar, EmulatorConfig, PlantDiverged, run
 from rig.cli import CliError
 
@@ -63,7 +62,7 @@ def emulator_config(args: argparse.Namespace) -> EmulatorConfig:
         if args.speed_kph is not None:
             overrides["initial_speed_mps"] = args.speed_kph / 3.6
         return dataclasses.replace(config, **overrides)
-    except ConfigError as exc:
+    except sim.ConfigError as exc:
         raise CliError(str(exc)) from None
 
 
@@ -72,11 +71,11 @@ def main(args: argparse.Namespace) -> int:
     config = emulator_config(args)
     try:
         params = sim.load_car(args.car)
-    except sim.ParameterError as exc:
+    except sim.ConfigError as exc:
         raise CliError(str(exc)) from None
     try:
         car = EmulatedCar(params, config)
-    except ConfigError as exc:
+    except sim.ConfigError as exc:
         raise CliError(str(exc)) from None
     try:
         bus = can.Bus(**bus_kwargs)

@@ -33,7 +33,7 @@ def add_car_arguments(p: argparse.ArgumentParser) -> None:
 def load_car(spec: str) -> sim.VehicleParams:
     try:
         return sim.load_car(spec)
-    except sim.ParameterError as exc:
+    except sim.ConfigError as exc:
         raise CliError(str(exc)) from None
 
 

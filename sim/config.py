@@ -1,0 +1,149 @@
+"""Frozen-dataclass settings from TOML: every key checked, every error naming the file, key and what was expected.
+
+    params = from_mapping(Cls, tomllib.loads(text), "car.toml")   # or load_toml(Cls, "car.toml", what="car file")
+
+`from_mapping` walks a TOML-shaped dict into the frozen dataclass `Cls`: unknown keys are refused
+and missing required ones reported (with their dotted path), values are checked against the field's
+type hint (bool, int, float, str, `X | None`, `tuple[X, ...]`, a nested dataclass from a sub-table),
+ints become floats where a float is wanted, and the class's own `__post_init__` range errors
+(ValueError) come back as ConfigError with the source and table. Field metadata may add:
+  "key":   the TOML key when it differs from the field name (e.g. "pass", a Python keyword);
+  "doc":   what the field is, quoted when it is missing;
+  "check": a callable(value) -> None when fine, else a phrase like "must be positive".
+"""
+from __future__ import annotations
+
+import dataclasses
+import functools
+import tomllib
+import types
+import typing
+from collections.abc import Callable, Mapping
+from importlib import resources
+from pathlib import Path
+from typing import Any, TypeVar
+
+T = TypeVar("T")
+Builder = Callable[[dict, str], T]  # (TOML-shaped dict, source) -> settings
+
+_EXPECTED = {bool: "true or false", int: "an integer", float: "a number", str: "a string"}
+_PLURAL = {bool: "true/false values", int: "integers", float: "numbers", str: "strings"}
+
+
+class ConfigError(ValueError):
+    """A settings file or value that cannot be used; the message names the file, the key and what was expected."""
+
+
+def require(condition: bool, what: str, expected: str, got: Any) -> None:
+    """Raise ConfigError('what: expected ..., got ...') unless condition holds (for __post_init__ checks)."""
+    if not condition:
+        raise ConfigError(f"{what}: expected {expected}, got {got!r}")
+
+
+@functools.cache
+def _fields(cls: type) -> dict[str, tuple[dataclasses.Field, Any]]:
+    """TOML key -> (field, resolved type hint) of the dataclass cls's init fields."""
+    hints = typing.get_type_hints(cls)
+    return {f.metadata.get("key", f.name): (f, hints[f.name]) for f in dataclasses.fields(cls) if f.init}
+
+
+def _join(prefix: str, key: str) -> str:
+    return f"{prefix}.{key}" if prefix else key
+
+
+def _required(f: dataclasses.Field) -> bool:
+    return f.default is dataclasses.MISSING and f.default_factory is dataclasses.MISSING
+
+
+def _optional_base(hint: Any) -> Any:
+    """X of `X | None` (TOML has no null, so an optional key is just one that may be left out), else hint."""
+    if typing.get_origin(hint) in (typing.Union, types.UnionType):
+        args = [a for a in typing.get_args(hint) if a is not type(None)]
+        if len(args) == 1:
+            return args[0]
+    return hint
+
+
+def _missing_message(missing: list[tuple[str, dataclasses.Field, Any]]) -> str:
+    """'missing key a.b (doc)', 'missing section [c]', 'missing keys a.b, [c]'."""
+    items = [f"[{path}]" if dataclasses.is_dataclass(_optional_base(hint))
+             else path + (f" ({f.metadata['doc']})" if f.metadata.get("doc") else "")
+             for path, f, hint in missing]
+    word = "section" if all(i.startswith("[") for i in items) else "key"
+    return f"missing {word}{'s' if len(items) > 1 else ''} {', '.join(items)}"
+
+
+def coerce(value: Any, hint: Any, source: str, path: str) -> Any:
+    """value checked against the type hint (and converted: int to float, list to tuple, table to dataclass)."""
+    hint = _optional_base(hint)
+    if dataclasses.is_dataclass(hint):
+        return from_mapping(hint, value, source, path)
+    if typing.get_origin(hint) is tuple:
+        item, *rest = typing.get_args(hint)
+        if rest != [Ellipsis]:
+            raise TypeError(f"{path}: unsupported setting type {hint!r}; expected tuple[X, ...]")
+        if not isinstance(value, (list, tuple)):
+            raise ConfigError(f"{source}: {path} must be a list of {_PLURAL.get(item, 'tables')}, got {value!r}")
+        return tuple(coerce(v, item, source, f"{path}[{i}]") for i, v in enumerate(value))
+    if hint not in _EXPECTED:
+        raise TypeError(f"{path}: unsupported setting type {hint!r}")
+    ok = (isinstance(value, (int, float) if hint is float else hint)
+          and (hint is bool or not isinstance(value, bool)))
+    if not ok:
+        raise ConfigError(f"{source}: {path} must be {_EXPECTED[hint]}, got {value!r}")
+    return float(value) if hint is float else value
+
+
+def from_mapping(cls: type[T], data: Any, source: str = "<config>", prefix: str = "") -> T:
+    """An instance of the frozen dataclass cls from a TOML table; prefix is the table's dotted path in source."""
+    if not isinstance(data, Mapping):
+        where = f"[{prefix}]" if prefix else "the document"
+        raise ConfigError(f"{source}: {where} must be a table, got {type(data).__name__} {data!r}")
+    fields = _fields(cls)
+    unknown = [k for k in data if k not in fields]
+    if unknown:
+        raise ConfigError(f"{source}: unknown key{'s' if len(unknown) > 1 else ''} "
+                          f"{', '.join(_join(prefix, k) for k in unknown)}; expected one of {', '.join(sorted(fields))}")
+    missing = [(_join(prefix, k), f, hint) for k, (f, hint) in fields.items() if k not in data and _required(f)]
+    if missing:
+        raise ConfigError(f"{source}: {_missing_message(missing)}")
+    values = {}
+    for key, value in data.items():
+        f, hint = fields[key]
+        path = _join(prefix, key)
+        values[f.name] = value = coerce(value, hint, source, path)
+        problem = f.metadata["check"](value) if "check" in f.metadata else None
+        if problem:
+            raise ConfigError(f"{source}: {path} {problem}, got {value!r}")
+    try:
+        return cls(**values)
+    except ValueError as exc:  # the class's own range checks (ConfigError included)
+        raise ConfigError(f"{source}: [{prefix}] {exc}" if prefix else f"{source}: {exc}") from None
+
+
+def _build(build: type[T] | Builder, text: str, source: str) -> T:
+    try:
+        data = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError(f"{source}: not valid TOML: {exc}") from None
+    if dataclasses.is_dataclass(build):
+        return from_mapping(build, data, source)
+    return build(data, source)
+
+
+def load_toml(build: type[T] | Builder, path: str | Path, what: str = "settings file") -> T:
+    """Settings from a TOML file: build is a frozen dataclass or a builder(data, source); what names the file kind."""
+    path = Path(path)
+    try:
+        text = path.read_text(encoding="utf-8")
+    except FileNotFoundError:
+        raise ConfigError(f"{what} {path} does not exist") from None
+    except (OSError, UnicodeDecodeError) as exc:
+        raise ConfigError(f"cannot read {what} {path}: {getattr(exc, 'strerror', None) or exc}") from None
+    return _build(build, text, str(path))
+
+
+def load_resource(build: type[T] | Builder, package: str, name: str) -> T:
+    """Settings shipped as the TOML file name inside package (read through importlib.resources, so from a wheel too)."""
+    text = resources.files(package).joinpath(name).read_text(encoding="utf-8")
+    return _build(build, text, f"{package.replace('.', '/')}/{name}")
