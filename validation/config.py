@@ -6,19 +6,13 @@ cross-correlation alignment; [decode] the E2E counter rule; [roll] the offline r
 """
 from __future__ import annotations
 
-import dataclasses
-import tomllib
-import typing
 from dataclasses import dataclass, field
-from importlib import resources
 from pathlib import Path
+
+from sim.config import ConfigError, from_mapping, load_resource, load_toml
 
 from .iso18571 import GRADE_ORDER, IsoParams
 from .measured import CHANNELS, ROLL_METHODS
-
-
-class ConfigError(ValueError):
-    """A configuration file or value is invalid; the message names the key."""
 
 
 @dataclass(frozen=True)
@@ -69,7 +63,7 @@ class ScoringConfig:
 @dataclass(frozen=True)
 class ValidationConfig:
     channels: ChannelsConfig = field(default_factory=ChannelsConfig)
-    pass_rules: PassConfig = field(default_factory=PassConfig)
+    pass_rules: PassConfig = field(default_factory=PassConfig, metadata={"key": "pass"})
     align: AlignConfig = field(default_factory=AlignConfig)
     decode: DecodeConfig = field(default_factory=DecodeConfig)
     roll: RollConfig = field(default_factory=RollConfig)
@@ -78,61 +72,9 @@ class ValidationConfig:
     iso18571: IsoParams = field(default_factory=IsoParams)
 
 
-_SECTIONS = {"channels": "channels", "pass": "pass_rules", "align": "align", "decode": "decode",
-             "roll": "roll", "window": "window", "scoring": "scoring", "iso18571": "iso18571"}
-
-
-def _value(section: str, key: str, value, hint, source: str):
-    where = f"{source}: {section}.{key}"
-    optional = typing.get_origin(hint) is typing.Union or type(None) in typing.get_args(hint)
-    base = next((a for a in typing.get_args(hint) if a is not type(None)), hint) if optional else hint
-    if base is float:
-        if isinstance(value, bool) or not isinstance(value, (int, float)):
-            raise ConfigError(f"{where} must be a number, got {value!r}")
-        return float(value)
-    if base is int:
-        if isinstance(value, bool) or not isinstance(value, int):
-            raise ConfigError(f"{where} must be an integer, got {value!r}")
-        return value
-    if base is bool:
-        if not isinstance(value, bool):
-            raise ConfigError(f"{where} must be true or false, got {value!r}")
-        return value
-    if base is str:
-        if not isinstance(value, str):
-            raise ConfigError(f"{where} must be a string, got {value!r}")
-        return value
-    if typing.get_origin(base) is tuple:
-        if not isinstance(value, list) or not all(isinstance(v, str) for v in value):
-            raise ConfigError(f"{where} must be a list of strings, got {value!r}")
-        return tuple(value)
-    raise ConfigError(f"{where}: unsupported setting type {hint}")
-
-
-def _section(name: str, cls, table, source: str):
-    if not isinstance(table, dict):
-        raise ConfigError(f"{source}: [{name}] must be a table")
-    hints = typing.get_type_hints(cls)
-    known = {f.name for f in dataclasses.fields(cls)}
-    unknown = sorted(set(table) - known)
-    if unknown:
-        raise ConfigError(f"{source}: unknown key {name}.{unknown[0]}; expected one of {', '.join(sorted(known))}")
-    values = {k: _value(name, k, v, hints[k], source) for k, v in table.items()}
-    try:
-        return cls(**values)
-    except ValueError as exc:
-        raise ConfigError(f"{source}: {exc}") from None
-
-
 def config_from_dict(data: dict, source: str = "<config>") -> ValidationConfig:
     """Build and check a ValidationConfig from a TOML-shaped dict (missing keys take defaults)."""
-    unknown = sorted(set(data) - set(_SECTIONS))
-    if unknown:
-        raise ConfigError(f"{source}: unknown section [{unknown[0]}]; expected {', '.join(_SECTIONS)}")
-    hints = typing.get_type_hints(ValidationConfig)
-    sections = {attr: _section(name, hints[attr], data[name], source) for name, attr in _SECTIONS.items()
-                if name in data}
-    cfg = ValidationConfig(**sections)
+    cfg = from_mapping(ValidationConfig, data, source)
     _check(cfg, source)
     return cfg
 
@@ -169,15 +111,5 @@ def _check(cfg: ValidationConfig, source: str) -> None:
 def load_config(path: str | Path | None = None) -> ValidationConfig:
     """The packaged defaults.toml, or the TOML file at `path`."""
     if path is None:
-        text, source = resources.files("validation").joinpath("defaults.toml").read_text(), "validation/defaults.toml"
-    else:
-        path = Path(path)
-        try:
-            text, source = path.read_text(), str(path)
-        except FileNotFoundError:
-            raise ConfigError(f"config file {path} does not exist") from None
-    try:
-        data = tomllib.loads(text)
-    except tomllib.TOMLDecodeError as exc:
-        raise ConfigError(f"{source}: not valid TOML: {exc}") from None
-    return config_from_dict(data, source)
+        return load_resource(config_from_dict, "validation", "defaults.toml")
+    return load_toml(config_from_dict, path, what="validation settings file")

@@ -30,11 +30,11 @@ def add_source_arguments(p) -> None:
 def load_inputs(args):
     """(config, car or None) from the shared arguments, with user errors as CliError."""
     import sim
-    from validation.config import ConfigError, load_config
+    from validation.config import load_config
     try:
         config = load_config(args.config)
         car = sim.load_car(args.car) if args.car else None
-    except (ConfigError, sim.ParameterError) as exc:
+    except sim.ConfigError as exc:
         raise CliError(str(exc)) from None
     return config, car
 
