@@ -88,16 +88,16 @@ def test_controller_file_errors_name_the_field(tmp_path):
     text = (resources.files("rig.control") / "defaults.toml").read_text()
     bad = tmp_path / "c.toml"
     bad.write_text(text.replace("kp = 2.0e4\n", ""))
-    with pytest.raises(ConfigError, match=r"missing field\(s\) pid_ltr.kp"):
+    with pytest.raises(ConfigError, match="missing key pid_ltr.kp"):
         load_config(bad)
-    with pytest.raises(ConfigError, match="cannot read controller file"):
+    with pytest.raises(ConfigError, match=r"controller file .*absent.toml does not exist"):
         load_config(tmp_path / "absent.toml")
     doc = tomllib.loads(text)
     doc["allocation"]["rear_share"] = 2.0
     with pytest.raises(ConfigError, match=r"\[allocation\] allocation rear_share must be in \[0, 1\]"):
         config_from_dict(doc)
     doc["allocation"]["rear_share"], doc["fuzzy"]["roll_norm"] = 0.5, 5.0
-    with pytest.raises(ConfigError, match="unknown field.*fuzzy.roll_norm"):
+    with pytest.raises(ConfigError, match="unknown key fuzzy.roll_norm; expected one of"):
         config_from_dict(doc)
 
 

@@ -3,15 +3,14 @@ from __future__ import annotations
 
 import dataclasses
 import math
-import tomllib
+import typing
 from dataclasses import dataclass
-from importlib import resources
 from pathlib import Path
-from typing import Any
 
 from rig.control.allocation import AllocationConfig
 from rig.control.pid import PidGains
 from rig.estimation import EstimatorConfig
+from sim.config import ConfigError, coerce, from_mapping, load_resource, load_toml
 
 # TOML keys given in degrees at the edge, and the SI field each one fills.
 _DEGREE_KEYS = {
@@ -20,10 +19,6 @@ _DEGREE_KEYS = {
     "roll_norm_deg": ("roll_norm_rad", math.radians),
     "roll_rate_norm_dps": ("roll_rate_norm_radps", math.radians),
 }
-
-
-class ConfigError(ValueError):
-    """A controller file that is missing a field, has an unknown one, or a value out of range."""
 
 
 @dataclass(frozen=True)
@@ -85,67 +80,34 @@ def similitude_ratios(params, reference_car: str) -> tuple[float, float]:
     return params.scale.length_ratio, params.scale.mass_ratio
 
 
-def _section(cls, table: Any, name: str, source: str):
-    """Build one frozen dataclass from a TOML table, naming the file and field on any problem."""
-    if not isinstance(table, dict):
-        raise ConfigError(f"{source}: [{name}] must be a table")
-    values: dict[str, Any] = {}
-    for key, value in table.items():
-        field_name, convert = _DEGREE_KEYS.get(key, (key, None))
-        if isinstance(value, bool) or not isinstance(value, (int, float)):
-            raise ConfigError(f"{source}: {name}.{key} must be a number, got {value!r}")
-        values[field_name] = convert(value) if convert else value
-    fields = {f.name: f for f in dataclasses.fields(cls)}
-    unknown = sorted(set(values) - set(fields))
-    if unknown:
-        raise ConfigError(f"{source}: unknown field(s) {', '.join(f'{name}.{k}' for k in unknown)}; "
-                          f"expected {', '.join(sorted(fields))}")
-    missing = [k for k, f in fields.items() if k not in values
-               and f.default is dataclasses.MISSING and f.default_factory is dataclasses.MISSING]
-    if missing:
-        raise ConfigError(f"{source}: missing field(s) {', '.join(f'{name}.{k}' for k in missing)}")
-    for key, f in fields.items():
-        if key in values and f.type in ("float", float):
-            values[key] = float(values[key])
-    try:
-        return cls(**values)
-    except ValueError as exc:
-        raise ConfigError(f"{source}: [{name}] {exc}") from None
+def _si_keys(data: dict, source: str) -> dict:
+    """The document with each degree key turned into the SI field it fills, in the sections that have that field."""
+    hints = typing.get_type_hints(ControllerConfig)
+    out = dict(data)
+    for name, table in data.items():
+        cls = hints.get(name)
+        if not (dataclasses.is_dataclass(cls) and isinstance(table, dict)):
+            continue
+        fields = {f.name for f in dataclasses.fields(cls)}
+        out[name] = table = dict(table)
+        for key, (field_name, convert) in _DEGREE_KEYS.items():
+            if key in table and field_name in fields:
+                if field_name in table:
+                    raise ConfigError(f"{source}: {name}.{key} and {name}.{field_name} both given; expected one")
+                table[field_name] = convert(coerce(table.pop(key), float, source, f"{name}.{key}"))
+    return out
 
 
 def config_from_dict(data: dict, source: str = "<dict>") -> ControllerConfig:
     """Validate a TOML-shaped dict into a ControllerConfig."""
-    sections = {"pid_ltr": PidGains, "pid_roll": PidGains, "fuzzy": FuzzyConfig,
-                "allocation": AllocationConfig, "estimator": EstimatorConfig}
-    expected = {"reference_car", "rate_hz", *sections}
-    unknown, missing = sorted(set(data) - expected), sorted(expected - set(data))
-    if unknown or missing:
-        raise ConfigError(f"{source}: " + "; ".join(
-            part for part in (unknown and f"unknown key(s) {', '.join(unknown)}",
-                              missing and f"missing key(s) {', '.join(missing)}") if part))
-    if not (isinstance(data["reference_car"], str) and data["reference_car"]):
+    config = from_mapping(ControllerConfig, _si_keys(data, source), source)
+    if not config.reference_car:
         raise ConfigError(f"{source}: reference_car must be the name of the car the settings were designed on")
-    built = {name: _section(cls, data[name], name, source) for name, cls in sections.items()}
-    rate = data["rate_hz"]
-    if isinstance(rate, bool) or not isinstance(rate, (int, float)):
-        raise ConfigError(f"{source}: rate_hz must be a number, got {rate!r}")
-    try:
-        return ControllerConfig(reference_car=data["reference_car"], rate_hz=float(rate), **built)
-    except ValueError as exc:
-        raise ConfigError(f"{source}: {exc}") from None
+    return config
 
 
 def load_config(path: str | Path | None = None) -> ControllerConfig:
     """Load a controller file (the shipped SUV reference settings when path is None)."""
     if path is None:
-        text, source = (resources.files("rig.control") / "defaults.toml").read_text(), "rig/control/defaults.toml"
-    else:
-        try:
-            text, source = Path(path).read_text(), str(path)
-        except OSError as exc:
-            raise ConfigError(f"cannot read controller file {path}: {exc.strerror}") from None
-    try:
-        data = tomllib.loads(text)
-    except tomllib.TOMLDecodeError as exc:
-        raise ConfigError(f"{source}: not valid TOML: {exc}") from None
-    return config_from_dict(data, source)
+        return load_resource(config_from_dict, "rig.control", "defaults.toml")
+    return load_toml(config_from_dict, path, what="controller file")
