@@ -33,6 +33,30 @@ def test_bus_config_parses_and_names_bad_fields():
         BusConfig.from_mapping({"interface": "virtual", "chanel": "x"})
 
 
+def test_run_config_file_tables_are_checked_key_by_key(tmp_path):
+    import argparse
+    from rig.cli import CliError, run_cmd
+    parser = argparse.ArgumentParser()
+    run_cmd.register(parser.add_subparsers())
+    path = tmp_path / "rig.toml"
+    path.write_text("[loop]\nrate_hz = 500\n[loop.budget]\nmax_overrun_fraction = 0.02\n[session]\narm_timeout_s = 1\n")
+    args = parser.parse_args(["run", "--config", str(path)])
+    cfg = run_cmd.read_config_file(path)
+    loop = run_cmd.loop_config(args, cfg)
+    assert loop.rate_hz == 500.0 and loop.budget.max_overrun_fraction == 0.02 and loop.spin_s <= 0.25 / 500
+    assert run_cmd.config_table(run_cmd.SessionConfig, cfg, "session", path).arm_timeout_s == 1.0
+    for text, message in (("[loop]\nrate_hz = -1\n", "rate_hz must be > 0"),
+                          ("[loop]\nspn_s = 1e-4\n", "unknown key loop.spn_s"),
+                          ("[loop]\nphase_lock = 1\n", "loop.phase_lock must be true or false"),
+                          ("[session]\narm_timeout_s = 'x'\n", "session.arm_timeout_s must be a number"),
+                          ("[lop]\n", "unknown table")):
+        path.write_text(text)
+        with pytest.raises(CliError, match=message):
+            cfg = run_cmd.read_config_file(path)
+            run_cmd.loop_config(args, cfg)
+            run_cmd.config_table(run_cmd.SessionConfig, cfg, "session", path)
+
+
 def test_bus_that_cannot_open_names_interface_and_channel():
     with pytest.raises(BusOpenError, match="interface='slcan' channel='/nonexistent/tty@115200'"):
         BusConfig.parse("slcan:/nonexistent/tty@115200", options={"sleep_after_open": 0}).open()

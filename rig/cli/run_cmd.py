@@ -7,13 +7,13 @@ import dataclasses
 import signal
 import threading
 import tomllib
-import typing
 from pathlib import Path
 
 import sim
+from sim.config import ConfigError, from_mapping
 from rig.busconfig import BusConfig, BusConfigError, BusOpenError
 from rig.cli import CliError, sim_cmd
-from rig.control.config import ConfigError, load_config
+from rig.control.config import load_config
 from rig.control.laws import LAW_NAMES
 from rig.loop import LoopConfig, StopFlag
 from rig.scheduler import RealtimeRequest
@@ -119,28 +119,12 @@ def read_config_file(path: Path | None) -> dict:
     return data
 
 
-def dataclass_from_table(cls, table: dict, where: str):
-    """A frozen dataclass from a TOML table (nested tables for dataclass fields), naming any bad key."""
-    if not isinstance(table, dict):
-        raise CliError(f"{where}: expected a table, got {table!r}")
-    hints = typing.get_type_hints(cls)
-    fields = {f.name: f for f in dataclasses.fields(cls)}
-    unknown = sorted(set(table) - set(fields))
-    if unknown:
-        raise CliError(f"{where}: unknown key(s) {unknown}; expected some of {sorted(fields)}")
-    values = {}
-    for key, value in table.items():
-        hint = hints[key]
-        if dataclasses.is_dataclass(hint):
-            values[key] = dataclass_from_table(hint, value, f"{where}.{key}")
-        elif isinstance(value, bool) != (hint is bool) or not isinstance(value, (int, float, bool)):
-            raise CliError(f"{where}.{key}: expected {getattr(hint, '__name__', hint)}, got {value!r}")
-        else:
-            values[key] = float(value) if hint in (float, float | None) and not isinstance(value, bool) else value
+def config_table(cls, file_cfg: dict, name: str, source: Path | None):
+    """The frozen dataclass cls from the --config file's [name] table (defaults without one), bad keys named."""
     try:
-        return cls(**values)
-    except (ValueError, TypeError) as exc:
-        raise CliError(f"{where}: {exc}") from None
+        return from_mapping(cls, file_cfg.get(name, {}), f"--config {source}" if source else "--config", name)
+    except ConfigError as exc:
+        raise CliError(str(exc)) from None
 
 
 def bus_config(args, file_cfg: dict) -> BusConfig:
@@ -168,7 +152,7 @@ def bus_config(args, file_cfg: dict) -> BusConfig:
 
 def loop_config(args, file_cfg: dict) -> LoopConfig:
     """LoopConfig: the config file's [loop], then the command-line overrides."""
-    base = dataclass_from_table(LoopConfig, file_cfg.get("loop", {}), "[loop]")
+    base = config_table(LoopConfig, file_cfg, "loop", args.config)
     scale = args.rate_scale if args.rate_scale is not None else base.rate_scale
     changes = {"rate_scale": scale}
     if args.rate_hz is not None:
@@ -216,7 +200,7 @@ def build_spec(args) -> RunSpec:
     file_cfg = read_config_file(args.config)
     bus = bus_config(args, file_cfg)
     loop = loop_config(args, file_cfg)
-    session = dataclass_from_table(SessionConfig, file_cfg.get("session", {}), "[session]")
+    session = config_table(SessionConfig, file_cfg, "session", args.config)
     car = sim_cmd.load_car(args.car)
     try:
         controller_config = load_config(args.controller_config)
