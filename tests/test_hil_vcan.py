@@ -1,10 +1,11 @@
 """HIL across processes on real SocketCAN (vcan0, in the QEMU guest: make test-vcan).
 
 `rig emulate` (the emulated car) and `rig run` (the loop) are separate processes on vcan0, at rate scale
-0.25 (every rate of the contract x 0.25, every timeout x 4) because the guest runs under TCG. Functional
-checks only: both runs complete, closed loop lowers the peak roll, and a loop process killed with
+0.1 (every rate of the contract x 0.1, every timeout x 10; 0.05 for the watchdog test) because the guest
+runs under TCG, where one tick of the emulated car costs several milliseconds. Functional checks only: both runs complete, closed loop lowers the peak roll, and a loop process killed with
 SIGKILL while braking is caught by the car's own brake watchdog; the killed run's record stays readable.
 """
+import contextlib
 import json
 import os
 import signal
@@ -22,7 +23,8 @@ from firmware_proto.codec import CarState, Codec
 
 pytestmark = pytest.mark.socketcan
 
-RATE_SCALE = 0.25
+RATE_SCALE = 0.1
+KILL_RATE_SCALE = 0.05  # the brake watchdog test: twice the headroom for a starved guest
 SPEED_KPH_FULL_SCALE = 50.0
 START_TIMEOUT_S = 240  # Python, numba and cantools imports take tens of seconds under TCG
 REPO = Path(__file__).resolve().parents[1]
@@ -33,10 +35,11 @@ def rig(*args: str) -> list[str]:
 
 
 class BusWatch:
-    """Every frame on the channel with its kernel timestamp, decoded where the DBC knows it."""
+    """BRAKE_CMD and CAR_STATUS frames on the channel (kernel-filtered), decoded, with kernel timestamps."""
 
     def __init__(self, channel: str):
-        self.bus = can.Bus(interface="socketcan", channel=channel, receive_own_messages=False)
+        self.bus = can.Bus(interface="socketcan", channel=channel, receive_own_messages=False,
+                           can_filters=[{"can_id": 0x020, "can_mask": 0x7FF}, {"can_id": 0x200, "can_mask": 0x7FF}])
         self.codec = Codec()
         self.frames: list[tuple[float, str, dict]] = []
         self.lock = threading.Lock()
@@ -60,14 +63,15 @@ class BusWatch:
         with self.lock:
             return sorted(self.frames, key=lambda f: f[0])
 
-    def wait_for(self, predicate, timeout_s: float, what: str):
+    def wait_for(self, predicate, timeout_s: float, what: str, context=lambda: ""):
+        """The first frame satisfying predicate; fails after timeout_s with context() (a process's output)."""
         deadline = time.monotonic() + timeout_s
         while time.monotonic() < deadline:
             for frame in self.snapshot():
                 if predicate(frame):
                     return frame
             time.sleep(0.1)
-        pytest.fail(f"no {what} on the bus within {timeout_s} s")
+        pytest.fail(f"no {what} on the bus within {timeout_s} s\n{context()}")
 
     def close(self):
         self.stop.set()
@@ -82,19 +86,21 @@ def watch(vcan_channel):
     w.close()
 
 
-@pytest.fixture(scope="module")
-def emulator(vcan_channel, watch, tmp_path_factory):
-    """`rig emulate` on vcan0, rolling at the entry speed, for all the tests of this module."""
+@contextlib.contextmanager
+def running_emulator(channel: str, watch: BusWatch, rate_scale: float, log: Path):
+    """`rig emulate` on the channel at rate_scale, rolling at the entry speed, until the block ends."""
     import sim
     car = sim.load_preset("scale10")
     speed_kph = sim.car_speed_mps(car, SPEED_KPH_FULL_SCALE / 3.6) * 3.6
-    log = tmp_path_factory.mktemp("emulator") / "emulate.out"
+    started = time.time()
     with open(log, "w") as out:
-        proc = subprocess.Popen(rig("emulate", "--bus", f"socketcan:{vcan_channel}", "--car", "scale10",
-                                    "--rate-scale", str(RATE_SCALE), "--speed-kph", f"{speed_kph:.3f}"),
+        proc = subprocess.Popen(rig("emulate", "--bus", f"socketcan:{channel}", "--car", "scale10",
+                                    "--rate-scale", str(rate_scale), "--speed-kph", f"{speed_kph:.3f}"),
                                 stdout=out, stderr=subprocess.STDOUT, cwd=REPO)
+    proc.log_path = log
     try:
-        watch.wait_for(lambda f: f[1] == "CAR_STATUS", START_TIMEOUT_S, "CAR_STATUS from `rig emulate`")
+        watch.wait_for(lambda f: f[0] > started and f[1] == "CAR_STATUS", START_TIMEOUT_S,
+                       "CAR_STATUS from `rig emulate`", lambda: log.read_text())
         yield proc
     finally:
         proc.send_signal(signal.SIGINT)
@@ -104,12 +110,20 @@ def emulator(vcan_channel, watch, tmp_path_factory):
             proc.kill()
 
 
-def start_run(channel: str, runs_dir: Path, controller: str, duration_s: float) -> subprocess.Popen:
-    return subprocess.Popen(
-        rig("run", "--bus", f"socketcan:{channel}", "--car", "scale10", "--maneuver", "fishhook",
-            "--speed-kph", str(SPEED_KPH_FULL_SCALE), "--controller", controller, "--rate-scale", str(RATE_SCALE),
-            "--duration-s", str(duration_s), "--rt-priority", "10", "--runs-dir", str(runs_dir)),
-        stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, cwd=REPO)
+def start_run(channel: str, runs_dir: Path, controller: str, duration_s: float,
+              rate_scale: float = RATE_SCALE) -> subprocess.Popen:
+    """`rig run` in its own process; its output goes to runs_dir/rig-run.out (read it with run_output)."""
+    runs_dir.mkdir(parents=True, exist_ok=True)
+    with open(runs_dir / "rig-run.out", "w") as out:
+        return subprocess.Popen(
+            rig("run", "--bus", f"socketcan:{channel}", "--car", "scale10", "--maneuver", "fishhook",
+                "--speed-kph", str(SPEED_KPH_FULL_SCALE), "--controller", controller, "--rate-scale", str(rate_scale),
+                "--duration-s", str(duration_s), "--rt-priority", "10", "--runs-dir", str(runs_dir)),
+            stdout=out, stderr=subprocess.STDOUT, cwd=REPO)
+
+
+def run_output(runs_dir: Path) -> str:
+    return (runs_dir / "rig-run.out").read_text(errors="replace")
 
 
 def only_run_dir(runs_dir: Path) -> Path:
@@ -126,12 +140,18 @@ def peak_roll(run_dir: Path) -> float:
     return float(np.nanmax(np.abs(roll[phase == "maneuver"])))
 
 
-def test_loop_and_emulated_car_as_processes_over_vcan(emulator, vcan_channel, tmp_path):
+def test_loop_and_emulated_car_as_processes_over_vcan(watch, vcan_channel, tmp_path):
+    with running_emulator(vcan_channel, watch, RATE_SCALE, tmp_path / "emulate.out") as emulator:
+        run_both_controllers(emulator, vcan_channel, tmp_path)
+
+
+def run_both_controllers(emulator, vcan_channel: str, tmp_path: Path) -> None:
     dirs = {}
     for controller in ("none", "pid-ltr"):
         runs = tmp_path / controller
         proc = start_run(vcan_channel, runs, controller, duration_s=1.0)
-        out, _ = proc.communicate(timeout=START_TIMEOUT_S + 120)
+        proc.wait(timeout=START_TIMEOUT_S + 120)
+        out = run_output(runs)
         run_dir = only_run_dir(runs)
         meta = json.loads((run_dir / "run.json").read_text())
         assert meta["status"] == "complete", out
@@ -141,19 +161,26 @@ def test_loop_and_emulated_car_as_processes_over_vcan(emulator, vcan_channel, tm
         from rig.record import read_frames
         assert len(read_frames(run_dir / "frames.log")) == len(read_frames(run_dir / "frames.blf"))
         dirs[controller] = run_dir
-    assert peak_roll(dirs["pid-ltr"]) < 0.95 * peak_roll(dirs["none"])
+    assert peak_roll(dirs["pid-ltr"]) < 0.97 * peak_roll(dirs["none"])  # SIL at 100 Hz: -10 %
     assert emulator.poll() is None
 
 
-def test_killing_the_loop_process_makes_the_car_release_its_brakes(emulator, watch, vcan_channel, tmp_path):
+def test_killing_the_loop_process_makes_the_car_release_its_brakes(watch, vcan_channel, tmp_path):
+    with running_emulator(vcan_channel, watch, KILL_RATE_SCALE, tmp_path / "emulate.out") as emulator:
+        kill_while_braking(emulator, watch, vcan_channel, tmp_path / "runs")
+
+
+def kill_while_braking(emulator, watch: BusWatch, vcan_channel: str, runs: Path) -> None:
     started = time.time()
-    proc = start_run(vcan_channel, tmp_path, "pid-ltr", duration_s=3.0)
+    proc = start_run(vcan_channel, runs, "pid-ltr", duration_s=3.0, rate_scale=KILL_RATE_SCALE)
     try:
         watch.wait_for(lambda f: f[0] > started and f[1] == "BRAKE_CMD" and max(f[2].values()) > 0.05,
-                       START_TIMEOUT_S, "a braking BRAKE_CMD from the loop")
+                       START_TIMEOUT_S, "a braking BRAKE_CMD from the loop",
+                       lambda: f"rig run:\n{run_output(runs)}\nrig emulate:\n{emulator.log_path.read_text()[-3000:]}")
         proc.send_signal(signal.SIGKILL)  # the loop dies mid-braking, no chance to disarm
+        killed = time.time()
         proc.wait(timeout=30)
-        failsafe = watch.wait_for(lambda f: f[1] == "CAR_STATUS" and f[0] > started
+        failsafe = watch.wait_for(lambda f: f[1] == "CAR_STATUS" and f[0] > killed - 0.05
                                   and int(f[2]["state"]) == CarState.FAILSAFE, 60, "CAR_STATUS in FAILSAFE")
     finally:
         if proc.poll() is None:
@@ -162,11 +189,13 @@ def test_killing_the_loop_process_makes_the_car_release_its_brakes(emulator, wat
     last_brake = max(t for t, name, _ in frames if name == "BRAKE_CMD" and t <= failsafe[0])
     assert failsafe[2]["fault_brake_cmd_timeout"] == 1.0
     # the watchdog (20 ms / rate scale) fired, seen at the next CAR_STATUS (10 ms / rate scale), give or
-    # take the emulated car's own lag under TCG
-    timeout_s, status_period_s = 0.020 / RATE_SCALE, 0.010 / RATE_SCALE
-    assert failsafe[0] - last_brake <= timeout_s + status_period_s + 0.1
+    # take the emulated car's lag behind its receive queue under TCG (0.25 s seen). Its timing to the
+    # tick is tested on the host (test_firmware, test_hil_virtual's pulled bus); here: it fires, in time.
+    timeout_s, status_period_s, tcg_lag_s = 0.020 / KILL_RATE_SCALE, 0.010 / KILL_RATE_SCALE, 0.5
+    released_after_s = failsafe[0] - last_brake
+    assert timeout_s <= released_after_s + 0.01 <= timeout_s + status_period_s + tcg_lag_s, released_after_s
     # the killed run's record is readable up to the kill
-    run_dir = only_run_dir(tmp_path)
+    run_dir = only_run_dir(runs)
     meta = json.loads((run_dir / "run.json").read_text())
     assert meta["status"] == "running"  # it never closed: the process was killed
     from rig.record import read_frames, read_trace

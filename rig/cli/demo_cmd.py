@@ -4,8 +4,6 @@ then the validation report (sim vs measured) of both runs."""
 from __future__ import annotations
 
 import contextlib
-import importlib
-import importlib.util
 import math
 import threading
 import uuid
@@ -73,22 +71,10 @@ def emulated_car(params: sim.VehicleParams, bus_config: BusConfig, rate_scale: f
         bus.shutdown()
 
 
-def validation_report(run_dirs: list[Path], out_dir: Path) -> dict | None:
-    """validation.report.make_report(run_dirs, out_dir) if the validation package provides it."""
-    if importlib.util.find_spec("validation") is None:
-        print("validation report: the validation package is not installed; skipped")
-        return None
-    try:
-        module = importlib.import_module("validation.report")
-    except ImportError as exc:
-        print(f"validation report: cannot import validation.report ({exc}); skipped")
-        return None
-    make_report = getattr(module, "make_report", None)
-    if make_report is None:
-        print("validation report: validation.report has no make_report yet; skipped")
-        return None
-    paths = make_report([str(d) for d in run_dirs], str(out_dir))
-    return paths
+def validation_report(run_dirs: list[Path], out_dir: Path) -> dict:
+    """The sim-vs-measured report of the runs (validation.report.make_report): paths of html, markdown, rrd."""
+    from validation.report import make_report
+    return make_report([str(d) for d in run_dirs], str(out_dir))
 
 
 def maneuver_peaks(run_dir: Path) -> dict:
@@ -169,13 +155,14 @@ def main(args) -> int:
     print("\nfishhook at 50 km/h-equivalent, open loop vs closed loop (the rig's own measurements):")
     print_rows(comparison_rows(outcomes))
     run_dirs = [o.run_dir for o in outcomes.values()]
-    report = None
+    report, report_error = None, None
     if not args.no_report:
         out = Path(args.runs_dir) / f"report_{run_dirs[-1].name}"
         try:
             report = validation_report(run_dirs, out)
-        except Exception as exc:  # noqa: BLE001 - the runs are recorded whatever the report does
-            print(f"validation report failed: {type(exc).__name__}: {exc}")
+        except Exception as exc:  # noqa: BLE001 - the runs are recorded whatever the report does; fail below
+            report_error = f"{type(exc).__name__}: {exc}"
+            print(f"validation report failed: {report_error}")
     print("\nrun directories:")
     for d in run_dirs:
         print(f"  {d}   (rerun: {d / 'run.rrd'})")
@@ -183,4 +170,6 @@ def main(args) -> int:
         print(f"report: {report['html']}  (markdown {report['markdown']}, rerun {report['rrd']})")
     if not all(o.result.ok for o in outcomes.values()):
         raise CliError("a demo run did not complete: " + "; ".join(o.result.status for o in outcomes.values()))
+    if report_error:
+        raise CliError(f"the validation report failed: {report_error}")
     return 0
