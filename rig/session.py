@@ -58,7 +58,11 @@ class SessionConfig:
 
 
 class SpeedHold:
-    """PI throttle on the estimated speed, clamped to 0..1 with a conditional-integration anti-windup."""
+    """PI throttle on the estimated speed, clamped to -1..1 with a conditional-integration anti-windup.
+
+    Negative throttle is the ESC's drag brake: a car entering faster than the target (or still rolling
+    fast from the last run) slows to it instead of coasting past the approach timeout.
+    """
 
     def __init__(self, gain_per_s: float, integral_s: float, throttle_per_mps2: float):
         self.kp = gain_per_s * throttle_per_mps2
@@ -70,9 +74,9 @@ class SpeedHold:
         if not math.isfinite(error):
             return 0.0
         raw = self.kp * error + self.integral
-        if 0.0 < raw < 1.0 or (raw >= 1.0 and error < 0) or (raw <= 0.0 and error > 0):
+        if -1.0 < raw < 1.0 or (raw >= 1.0 and error < 0) or (raw <= -1.0 and error > 0):
             self.integral += self.ki * error * dt_s
-        return min(max(raw, 0.0), 1.0)
+        return min(max(raw, -1.0), 1.0)
 
 
 class Session:

@@ -2,7 +2,9 @@
 
 `rig emulate` (the emulated car) and `rig run` (the loop) are separate processes on vcan0, at rate scale
 0.1 (every rate of the contract x 0.1, every timeout x 10; 0.05 for the watchdog test) because the guest
-runs under TCG, where one tick of the emulated car costs several milliseconds. Functional checks only: both runs complete, closed loop lowers the peak roll, and a loop process killed with
+runs under TCG, where one tick of the emulated car costs several milliseconds and the loop's process can
+stall for 200 ms. The closed vs open loop test also relaxes the car's watchdogs (brake 50 ms instead of
+20 ms at full rate): a slower loop rate would control the 5 Hz roll mode too late to show the effect. Functional checks only: both runs complete, closed loop lowers the peak roll, and a loop process killed with
 SIGKILL while braking is caught by the car's own brake watchdog; the killed run's record stays readable.
 """
 import contextlib
@@ -87,14 +89,18 @@ def watch(vcan_channel):
 
 
 @contextlib.contextmanager
-def running_emulator(channel: str, watch: BusWatch, rate_scale: float, log: Path):
+def running_emulator(channel: str, watch: BusWatch, rate_scale: float, log: Path, config_toml: str = ""):
     """`rig emulate` on the channel at rate_scale, rolling at the entry speed, until the block ends."""
     import sim
     car = sim.load_preset("scale10")
     speed_kph = sim.car_speed_mps(car, SPEED_KPH_FULL_SCALE / 3.6) * 3.6
+    config = []
+    if config_toml:
+        (log.parent / "emulator.toml").write_text(config_toml)
+        config = ["--config", str(log.parent / "emulator.toml")]
     started = time.time()
     with open(log, "w") as out:
-        proc = subprocess.Popen(rig("emulate", "--bus", f"socketcan:{channel}", "--car", "scale10",
+        proc = subprocess.Popen(rig("emulate", "--bus", f"socketcan:{channel}", "--car", "scale10", *config,
                                     "--rate-scale", str(rate_scale), "--speed-kph", f"{speed_kph:.3f}"),
                                 stdout=out, stderr=subprocess.STDOUT, cwd=REPO)
     proc.log_path = log
@@ -141,7 +147,8 @@ def peak_roll(run_dir: Path) -> float:
 
 
 def test_loop_and_emulated_car_as_processes_over_vcan(watch, vcan_channel, tmp_path):
-    with running_emulator(vcan_channel, watch, RATE_SCALE, tmp_path / "emulate.out") as emulator:
+    relaxed = "[firmware]\nbrake_timeout_s = 0.05\ndrive_timeout_s = 0.1\nheartbeat_timeout_s = 0.2\n"
+    with running_emulator(vcan_channel, watch, RATE_SCALE, tmp_path / "emulate.out", relaxed) as emulator:
         run_both_controllers(emulator, vcan_channel, tmp_path)
 
 

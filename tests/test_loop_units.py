@@ -216,3 +216,15 @@ def test_log_to_blf_round_trips_every_frame(tmp_path):
     assert [m.arbitration_id for m in back] == [0x100 + k % 3 for k in range(50)]
     assert back[7].data == bytes([7, 1, 2]) and back[7].timestamp == pytest.approx(1.7e9 + 7e-3, abs=1e-5)
     assert os.path.getsize(tmp_path / "frames.blf") > 0
+
+
+def test_speed_hold_reaches_the_target_from_above_and_below():
+    from rig.session import SpeedHold
+    dt_s, accel_per_throttle = 0.001, 3.0  # the emulated car's drive: 3 m/s^2 at full throttle, no drag
+    for start_mps in (3.0, 5.5):
+        hold, speed = SpeedHold(gain_per_s=6.3, integral_s=0.32, throttle_per_mps2=1 / 3), start_mps
+        for _ in range(3000):
+            throttle = hold.update(4.39, speed, dt_s)
+            assert -1.0 <= throttle <= 1.0
+            speed += accel_per_throttle * throttle * dt_s
+        assert abs(speed - 4.39) < 0.02 * 4.39, (start_mps, speed)
