@@ -93,7 +93,8 @@ class Session:
         self.duration_s = duration_s if duration_s is not None else (maneuver.duration_s if maneuver else math.inf)
         ts = params.scale.time_ratio
         self.calibration_s = config.calibration_full_scale_s * ts
-        self.settle_s = config.settle_full_scale_s * ts
+        # the speed hold acts through DRIVE_CMD at its (scaled) rate: at a lower rate it settles slower
+        self.settle_s = config.settle_full_scale_s * ts * self.stretch
         self.hold = SpeedHold(config.speed_gain_full_scale_per_s / ts, config.speed_integral_full_scale_s * ts,
                               config.throttle_per_mps2)
         self.driver = maneuver.driver() if maneuver is not None else None

@@ -138,6 +138,22 @@ def only_run_dir(runs_dir: Path) -> Path:
     return dirs[0]
 
 
+def run_summary(run_dir: Path) -> str:
+    """Ticks per phase, steering, speed and roll of a run: what a failed comparison needs to be read."""
+    from rig.record import read_trace
+    t = read_trace(run_dir / "trace.arrow")
+    phase = np.asarray(t.column("phase").to_pylist())
+    col = lambda name: t.column(name).to_numpy(zero_copy_only=False)  # noqa: E731
+    lines = [f"{run_dir.name}: {json.loads((run_dir / 'run.json').read_text())['status']}"]
+    for name in dict.fromkeys(phase):
+        m = phase == name
+        lines.append(f"  {name}: {m.sum()} ticks, |steer| max {np.degrees(np.nanmax(np.abs(col('steer_cmd_rad')[m]))):.2f} deg, "
+                     f"speed {np.nanmin(col('speed_est_mps')[m]) * 3.6:.2f}..{np.nanmax(col('speed_est_mps')[m]) * 3.6:.2f} "
+                     f"km/h, |roll| max {np.degrees(np.nanmax(np.abs(col('roll_est_rad')[m]))):.2f} deg, "
+                     f"throttle {np.nanmin(col('throttle_cmd')[m]):.2f}..{np.nanmax(col('throttle_cmd')[m]):.2f}")
+    return "\n".join(lines)
+
+
 def peak_roll(run_dir: Path) -> float:
     from rig.record import read_trace
     t = read_trace(run_dir / "trace.arrow")
@@ -168,7 +184,8 @@ def run_both_controllers(emulator, vcan_channel: str, tmp_path: Path) -> None:
         from rig.record import read_frames
         assert len(read_frames(run_dir / "frames.log")) == len(read_frames(run_dir / "frames.blf"))
         dirs[controller] = run_dir
-    assert peak_roll(dirs["pid-ltr"]) < 0.97 * peak_roll(dirs["none"])  # SIL at 100 Hz: -10 %
+    assert peak_roll(dirs["pid-ltr"]) < 0.97 * peak_roll(dirs["none"]), \
+        "\n".join(run_summary(d) for d in dirs.values())  # -13 % on the host at 100 Hz
     assert emulator.poll() is None
 
 
