@@ -125,22 +125,30 @@ class EmulatedCar:
         """Hand a received frame to the firmware at car time t_s."""
         return self.firmware.receive(msg, t_s)
 
-    def tick(self) -> list[can.Message]:
-        """Advance one plant step; returns the frames the car sends at the new time."""
+    def tick(self, steps: int = 1) -> list[can.Message]:
+        """Advance `steps` plant ticks under one firmware decision; returns the frames due at the new time.
+
+        A car that fell behind real time catches up in one call (the plant in one integration, each frame
+        due in the span sent once, at the new time): its dynamics keep to the clock, it never bursts frames.
+        """
+        if steps < 1:
+            raise ValueError(f"steps must be >= 1, got {steps}")
         demand = self.firmware.update(self.t_s)
-        torque = self.brakes.step(demand.brake_duty)
-        steer = self.servo.step(demand.steer_rad)
+        for _ in range(steps):
+            torque = self.brakes.step(demand.brake_duty)
+            steer = self.servo.step(demand.steer_rad)
         inputs = sim.Inputs(steer_rad=steer, brake_torque_Nm=torque, drive_torque_Nm=self.drive.torque_Nm(demand.throttle))
-        state = self.model.step(self.state, inputs, self.dt_s)
+        state = self.model.step(self.state, inputs, steps * self.dt_s)
         if not np.all(np.isfinite(state)):
             raise PlantDiverged(f"plant state became non-finite at t = {self.t_s:.3f} s "
                                 f"(roll {math.degrees(self.outputs.roll_rad):.1f} deg before)")
+        before = self.ticks
         self.state, self.inputs = state, inputs
-        self.ticks += 1
+        self.ticks += steps
         self.t_s = self.ticks * self.dt_s
         self.outputs = self.model.outputs(state, inputs)
         self.sensors.record(self.t_s, self.outputs, steer)
-        return [self._frame(spec.name) for spec, period in self.schedule if self.ticks % period == 0]
+        return [self._frame(spec.name) for spec, period in self.schedule if self.ticks // period > before // period]
 
     def _frame(self, name: str) -> can.Message:
         """The next frame `name` with the current measured or status values."""
@@ -155,6 +163,10 @@ class EmulatedCar:
         return self.tx.message(name, values)
 
 
+MAX_RX_PER_TICK = 256  # frames handled after a missed deadline, so a flood cannot stall the plant
+MAX_CATCH_UP_TICKS = 16  # a later car gives up the lost time (an overrun) instead of one long step
+
+
 def run(bus: can.BusABC, car: EmulatedCar, stop_event: threading.Event, *, duration_s: float | None = None,
         clock: Callable[[], float] = time.monotonic) -> RunStats:
     """Run `car` on `bus` in real time until stop_event is set or duration_s of car time has passed."""
@@ -163,12 +175,25 @@ def run(bus: can.BusABC, car: EmulatedCar, stop_event: threading.Event, *, durat
     max_lag = 0.0
     while not stop_event.is_set() and (duration_s is None or car.t_s < duration_s - 1e-9):
         deadline = t0 + car.t_s + car.dt_s
-        while (remaining := deadline - clock()) > 0:
-            msg = bus.recv(timeout=remaining)
-            if msg is not None:
-                received += 1
-                car.receive(msg, clock() - t0)
-        for msg in car.tick():
+        late_rx = 0
+        while True:  # receive until the deadline; when late, still drain what has arrived (bounded)
+            remaining = deadline - clock()
+            if remaining <= 0:
+                if late_rx >= MAX_RX_PER_TICK:
+                    break
+                late_rx += 1
+            msg = bus.recv(timeout=max(remaining, 0.0))
+            if msg is None:
+                if clock() >= deadline:
+                    break
+                continue
+            received += 1
+            car.receive(msg, clock() - t0)
+        due = int((clock() - t0 - car.t_s) / car.dt_s)  # whole ticks the clock has passed
+        steps = min(max(due, 1), MAX_CATCH_UP_TICKS)
+        if duration_s is not None:
+            steps = max(1, min(steps, round((duration_s - car.t_s) / car.dt_s)))
+        for msg in car.tick(steps):
             try:
                 bus.send(msg)
                 sent += 1

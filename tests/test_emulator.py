@@ -84,6 +84,20 @@ def test_frames_at_their_dbc_rates_in_sequence():
     assert rig.last["CAR_DIAG"]["fw_minor"] == 1
 
 
+def test_a_late_car_catches_up_in_one_step_and_sends_each_due_frame_once():
+    steady = EmulatedCar(PARAMS, EmulatorConfig(sensors=SensorConfig.ideal(), initial_speed_mps=3.0), CODEC)
+    late = EmulatedCar(PARAMS, EmulatorConfig(sensors=SensorConfig.ideal(), initial_speed_mps=3.0), CODEC)
+    for _ in range(7):
+        steady.tick()
+    frames = late.tick(7)  # 7 ticks of 1 ms: IMU frames due at every tick, WHEEL_SPEED (5 ms) once in the span
+    assert late.ticks == steady.ticks == 7 and late.t_s == pytest.approx(steady.t_s)
+    np.testing.assert_allclose(late.state, steady.state, rtol=1e-6, atol=1e-9)
+    names = [CODEC.db.get_message_by_frame_id(m.arbitration_id).name for m in frames]
+    assert len(names) == len(set(names)) and {"IMU_ACCEL", "IMU_GYRO", "WHEEL_SPEED"} <= set(names)
+    with pytest.raises(ValueError, match="steps must be >= 1"):
+        late.tick(0)
+
+
 def test_disarmed_car_does_not_brake():
     car, rig = stepped_car(initial_speed_mps=3.0)
     for _ in range(300):

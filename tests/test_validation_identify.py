@@ -49,3 +49,11 @@ def test_rig_identify_writes_a_loadable_car_file(truth_and_run, tmp_path, capsys
         summary["parameters"]["roll_stiffness"]["value"])
     assert "95 % CI" in capsys.readouterr().out
     assert rig_main(["identify", str(run), "--params", "wheelbase"]) == 2
+
+
+def test_identify_help_names_every_fittable_parameter(capsys):
+    from validation.identify import PARAMETERS
+    with pytest.raises(SystemExit):
+        rig_main(["identify", "--help"])
+    help_text = " ".join(capsys.readouterr().out.split())
+    assert all(name in help_text for name in PARAMETERS)

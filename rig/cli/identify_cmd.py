@@ -9,13 +9,15 @@ from rig.cli.report_cmd import add_source_arguments, load_inputs, user_errors
 
 
 def register(sub) -> None:
-    from validation.identify import DEFAULT_PARAMETERS, PARAMETERS
+    # validation.identify is imported when the command runs: it pulls in scipy, which costs seconds to
+    # import (tens of seconds in the vcan guest) in every `rig` process otherwise
     p = sub.add_parser("identify", help="fit roll stiffness and damping, cornering stiffnesses and CG height to runs",
                        description="Least-squares fit of the 8-DOF model to one or more runs; prints estimates "
                                    "with 95 % confidence intervals and the scores before and after.")
     add_source_arguments(p)
-    p.add_argument("--params", default=",".join(DEFAULT_PARAMETERS),
-                   help=f"comma-separated parameters to fit, of: {', '.join(PARAMETERS)}")
+    p.add_argument("--params", default=None,
+                   help="comma-separated parameters to fit (default: all of roll_stiffness, roll_damping, "
+                        "c_alpha_front, c_alpha_rear, cg_height; an unknown name lists what can be fitted)")
     p.add_argument("--out", type=Path, default=None,
                    help="updated car TOML to write (default: <car>_identified.toml here)")
     p.set_defaults(func=run)
@@ -23,8 +25,8 @@ def register(sub) -> None:
 
 def run(args) -> int:
     import sim
-    from validation.identify import PARAMETERS, identify
-    names = tuple(n.strip() for n in args.params.split(",") if n.strip())
+    from validation.identify import DEFAULT_PARAMETERS, PARAMETERS, identify
+    names = DEFAULT_PARAMETERS if args.params is None else tuple(n.strip() for n in args.params.split(",") if n.strip())
     unknown = [n for n in names if n not in PARAMETERS]
     if unknown or not names:
         raise CliError(f"--params: unknown parameter {unknown[0] if unknown else '(none)'}; "
