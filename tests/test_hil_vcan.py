@@ -75,6 +75,21 @@ class BusWatch:
             time.sleep(0.1)
         pytest.fail(f"no {what} on the bus within {timeout_s} s\n{context()}")
 
+    def wait_until_steady(self, name: str, period_s: float, timeout_s: float, window_s: float = 5.0):
+        """Wait until frame `name` has come at >= 95 % of its rate for window_s: the sender keeps real time.
+
+        A process just started in the guest competes with its own late imports and page-cache misses
+        for a while; a run started then sees a car in slow motion.
+        """
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline:
+            now = time.time()
+            n = sum(1 for t, frame_name, _ in self.snapshot() if frame_name == name and t > now - window_s)
+            if n >= 0.95 * window_s / period_s:
+                return
+            time.sleep(0.5)
+        pytest.fail(f"{name} never kept 95 % of its rate ({1 / period_s:g} Hz) for {window_s:g} s")
+
     def close(self):
         self.stop.set()
         self.thread.join(timeout=2)
@@ -107,6 +122,7 @@ def running_emulator(channel: str, watch: BusWatch, rate_scale: float, log: Path
     try:
         watch.wait_for(lambda f: f[0] > started and f[1] == "CAR_STATUS", START_TIMEOUT_S,
                        "CAR_STATUS from `rig emulate`", lambda: log.read_text())
+        watch.wait_until_steady("CAR_STATUS", Codec().spec("CAR_STATUS").period_s / rate_scale, START_TIMEOUT_S)
         yield proc
     finally:
         proc.send_signal(signal.SIGINT)
