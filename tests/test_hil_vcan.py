@@ -3,9 +3,10 @@
 `rig emulate` (the emulated car) and `rig run` (the loop) are separate processes on vcan0, at rate scale
 0.1 (every rate of the contract x 0.1, every timeout x 10; 0.05 for the watchdog test) because the guest
 runs under TCG, where one tick of the emulated car costs several milliseconds and the loop's process can
-stall for 200 ms. The closed vs open loop test also relaxes the car's watchdogs (brake 50 ms instead of
-20 ms at full rate): a slower loop rate would control the 5 Hz roll mode too late to show the effect. Functional checks only: both runs complete, the closed loop brakes over the wire, and a loop process killed with
-SIGKILL while braking is caught by the car's own brake watchdog; the killed run's record stays readable.
+stall for 200 ms. The closed vs open loop test therefore relaxes the car's watchdogs (brake 50 ms instead
+of 20 ms at full rate), or such a stall would put the car in fail-safe mid-run; the watchdog test keeps
+them. Functional checks only: both runs complete, the closed loop brakes over the wire, and a loop process
+killed with SIGKILL while braking is caught by the car's own brake watchdog; the killed run's record stays readable.
 """
 import contextlib
 import json
