@@ -6,7 +6,8 @@ runs under TCG, where one tick of the emulated car costs several milliseconds an
 stall for 200 ms. The closed vs open loop test therefore relaxes the car's watchdogs (brake 50 ms instead
 of 20 ms at full rate), or such a stall would put the car in fail-safe mid-run; the watchdog test keeps
 them. Functional checks only: both runs complete, the closed loop brakes over the wire, and a loop process
-killed with SIGKILL while braking is caught by the car's own brake watchdog; the killed run's record stays readable.
+killed with SIGKILL while braking is caught by the car's own brake watchdog; the killed run's record
+stays readable.
 """
 import contextlib
 import json
