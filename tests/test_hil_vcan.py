@@ -32,6 +32,8 @@ KILL_RATE_SCALE = 0.05  # the brake watchdog test: twice the headroom for a star
 SPEED_KPH_FULL_SCALE = 50.0
 START_TIMEOUT_S = 240  # Python, numba and cantools imports take tens of seconds under TCG
 REPO = Path(__file__).resolve().parents[1]
+CODEC = Codec()
+WATCHED = ("BRAKE_CMD", "CAR_STATUS")
 
 
 def rig(*args: str) -> list[str]:
@@ -43,8 +45,8 @@ class BusWatch:
 
     def __init__(self, channel: str):
         self.bus = can.Bus(interface="socketcan", channel=channel, receive_own_messages=False,
-                           can_filters=[{"can_id": 0x020, "can_mask": 0x7FF}, {"can_id": 0x200, "can_mask": 0x7FF}])
-        self.codec = Codec()
+                           can_filters=[{"can_id": CODEC.spec(n).frame_id, "can_mask": 0x7FF} for n in WATCHED])
+        self.codec = CODEC
         self.frames: list[tuple[float, str, dict]] = []
         self.lock = threading.Lock()
         self.stop = threading.Event()
@@ -124,7 +126,7 @@ def running_emulator(channel: str, watch: BusWatch, rate_scale: float, log: Path
     try:
         watch.wait_for(lambda f: f[0] > started and f[1] == "CAR_STATUS", START_TIMEOUT_S,
                        "CAR_STATUS from `rig emulate`", lambda: log.read_text())
-        watch.wait_until_steady("CAR_STATUS", Codec().spec("CAR_STATUS").period_s / rate_scale, START_TIMEOUT_S)
+        watch.wait_until_steady("CAR_STATUS", CODEC.spec("CAR_STATUS").period_s / rate_scale, START_TIMEOUT_S)
         yield proc
     finally:
         proc.send_signal(signal.SIGINT)
@@ -175,9 +177,8 @@ def run_summary(run_dir: Path) -> str:
 def max_brake_duty(run_dir: Path) -> float:
     """The largest brake duty the rig sent in the run's BRAKE_CMD frames (decoded from frames.log)."""
     from rig.record import read_frames
-    codec = Codec()
-    brake_id = codec.spec("BRAKE_CMD").frame_id
-    duties = [max(codec.decode(m).values.values()) for m in read_frames(run_dir / "frames.log")
+    brake_id = CODEC.spec("BRAKE_CMD").frame_id
+    duties = [max(CODEC.decode(m).values.values()) for m in read_frames(run_dir / "frames.log")
               if m.arbitration_id == brake_id]
     assert duties, f"no BRAKE_CMD in {run_dir / 'frames.log'}"
     return max(duties)
