@@ -46,6 +46,7 @@ class Fault(str, enum.Enum):
     OUT_OF_RANGE = "out_of_range"
     COUNTER_REPEATED = "counter_repeated"
     COUNTER_JUMP = "counter_jump"
+    NOT_VALID = "not_valid"  # intact and in sequence, but the frame's supervision is not VALID (rx_check)
 
 
 class FrameError(ValueError):

@@ -89,7 +89,7 @@ class EmulatedCar:
         self.codec = codec if codec is not None else Codec()
         self.tick_rate_hz = config.plant_rate_hz * config.rate_scale
         self.dt_s = 1.0 / self.tick_rate_hz
-        self.firmware = Firmware(config.firmware.scaled(config.rate_scale), self.codec, start_s=0.0)
+        self.firmware = Firmware(config.firmware, self.codec, start_s=0.0, rate_scale=config.rate_scale)
         self.brakes = Brakes(params.brake, self.dt_s)
         self.servo = SteeringServo(params.steering, self.dt_s)
         self.drive = Drive(params, config.drive_max_accel_mps2)

@@ -1,39 +1,58 @@
-"""The car firmware's behaviour: state machine, arming, watchdogs, frame rejection (pure logic).
+"""The car firmware's behaviour: state machine, arming, watchdogs, error budget, session token (pure logic).
 
 Driven by a clock value passed in (seconds, monotonic), never the wall clock:
 
     fw = Firmware(FirmwareConfig(), start_s=0.0)
-    fw.receive(msg, t_s)            # every received frame; only accepted frames are acted on
+    fw.receive(msg, t_s)            # every received frame; only new valid data is acted on
     demand = fw.update(t_s)         # once per control tick: what the actuators must do now
     fw.status_values(t_s, battery_V), fw.diag_values()   # payloads of CAR_STATUS and CAR_DIAG
 
-States (CAR_STATUS.state): BOOT -> DISARMED after boot_time_s. DISARMED -> ARMED on an ARM
-command while the rig heartbeat, BRAKE_CMD and DRIVE_CMD are all valid (fresh, in sequence,
-clean recent history: rx_check) and no E-stop is requested (otherwise the ARM is refused and fault_arm_refused set). ARMED -> FAILSAFE when
-BRAKE_CMD is older than brake_timeout_s (the watchdog), DRIVE_CMD older than drive_timeout_s or
-the heartbeat older than heartbeat_timeout_s; the causes stay latched until the state is left.
-FAILSAFE -> DISARMED on DISARM or CLEAR. Any state -> ESTOP on an ESTOP command or a heartbeat
-with estop = 1; ESTOP -> DISARMED only on CLEAR while no heartbeat requests E-stop. Outside
-ARMED every brake is released, throttle is zero and the steering is centred.
+Frames go through rx_check.RxChecker (the E2E machine of firmware_proto.e2e): a frame is new valid
+data only when intact, its counter new (never a repeat) and its supervision VALID. The watchdogs
+are fed by new valid data only.
+
+States (CAR_STATUS.state): BOOT -> DISARMED after boot_time_s. DISARMED -> ARMED on a new valid
+ARM carrying the current session token while the rig heartbeat, BRAKE_CMD and DRIVE_CMD are all
+valid and no E-stop is requested (otherwise the ARM is refused, fault_arm_refused set and the token
+changed). ARMED -> FAILSAFE when BRAKE_CMD has had no new valid frame for brake_timeout_s (the
+watchdog), DRIVE_CMD for drive_timeout_s, the heartbeat for heartbeat_timeout_s, or when more than
+error_budget of the last error_window BRAKE_CMD frames were invalid (fault_brake_cmd_invalid); the
+causes stay latched until the state is left. FAILSAFE -> DISARMED on DISARM or CLEAR. Any state ->
+ESTOP on an ESTOP command or a heartbeat with estop = 1 (any intact frame, a repeat included:
+stopping is the safe side); ESTOP -> DISARMED only on CLEAR (new, current token) while no heartbeat
+requests E-stop. Outside ARMED every brake is released, throttle is zero and the steering is centred.
+
+The session token (CAR_STATUS.session_token, 1..65535) changes on every state change and every
+refused ARM or CLEAR, so a rig session learns it from CAR_STATUS and an old ARM replayed later
+(by an adapter's cyclic buffer, a stale process, a log replay) never arms the car; a new rig
+session needs no counter resync with the car.
 """
 from __future__ import annotations
 
+import random
 from collections import deque
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 
 import can
 
 from firmware_proto.codec import CarState, Codec, RigCommand
+from firmware_proto.e2e import SMState, SupervisionConfig
 from firmware_proto.rx_check import RxChecker, RxResult
 from sim.config import require
 
 COMMAND_FRAMES = ("BRAKE_CMD", "DRIVE_CMD", "RIG_HEARTBEAT")
 DIAG_MAX = 4095  # the 12-bit counters of CAR_DIAG saturate here
+TOKEN_MAX = 0xFFFF
+BRAKE_INVALID = "BRAKE_CMD invalid"  # the latched cause of an error-budget fail-safe
 
 
 @dataclass(frozen=True)
 class FirmwareConfig:
-    """Watchdog times, boot time, battery threshold and version of the car firmware."""
+    """Watchdog times, error budget, boot time, battery threshold and version of the car firmware.
+
+    Times are at rate scale 1 (the contract's rates); Firmware stretches them by 1 / rate_scale.
+    Every value is bounded, each bound with its physical reason (see __post_init__).
+    """
 
     brake_timeout_s: float = 0.020
     drive_timeout_s: float = 0.050
@@ -41,22 +60,47 @@ class FirmwareConfig:
     boot_time_s: float = 0.050
     low_battery_V: float = 6.6  # 2S LiPo at 3.3 V per cell
     max_delta_counter: int = 1
+    error_window: int = 20  # BRAKE_CMD frames in the supervision window (20 ms at 1 kHz)
+    error_budget: int = 4  # more invalid BRAKE_CMD frames than this in the window: fail-safe
     version: tuple[int, ...] = (0, 1, 0)
 
     def __post_init__(self):
-        for name in ("brake_timeout_s", "drive_timeout_s", "heartbeat_timeout_s"):
-            require(getattr(self, name) > 0, name, "> 0 s", getattr(self, name))
-        require(self.boot_time_s >= 0, "boot_time_s", ">= 0 s", self.boot_time_s)
-        require(1 <= self.max_delta_counter <= 15, "max_delta_counter", "1..15", self.max_delta_counter)
+        _bounded(self.brake_timeout_s, "brake_timeout_s", 0.003, 0.100, "s",
+                 "at least 3 BRAKE_CMD periods (1 ms), so one late frame does not trip it; at most 100 ms, a fifth "
+                 "of the 1/10 car's roll-up time (peak roll ~0.5 s after steer onset)")
+        _bounded(self.drive_timeout_s, "drive_timeout_s", 0.010, 0.200, "s",
+                 "at least 2 DRIVE_CMD periods (5 ms); at most 200 ms, about 1 m of travel at the car's top speed")
+        _bounded(self.heartbeat_timeout_s, "heartbeat_timeout_s", 0.020, 0.500, "s",
+                 "at least 2 RIG_HEARTBEAT periods (10 ms); at most 500 ms, the longest a dead rig may go unnoticed")
+        _bounded(self.boot_time_s, "boot_time_s", 0.0, 5.0, "s", "a microcontroller boots in well under 5 s")
+        _bounded(self.low_battery_V, "low_battery_V", 6.0, 8.4, "V",
+                 "a 2S LiPo: 3.0 V per cell is its damage limit, 4.2 V per cell is full")
+        _bounded(self.max_delta_counter, "max_delta_counter", 1, 3, "",
+                 "BRAKE_CMD at 1 kHz: beyond 3, more than 2 ms of lost brake commands would pass as new data",
+                 integer=True)
+        _bounded(self.error_window, "error_window", 4, 100, "frames",
+                 "at least 4 statuses to judge; at most 100 BRAKE_CMD frames = 100 ms, the watchdog's upper bound",
+                 integer=True)
+        _bounded(self.error_budget, "error_budget", 0, (self.error_window - 1) // 2, "frames",
+                 f"under half the window of {self.error_window}: a sender alternating two frames makes every other "
+                 f"status an error", integer=True)
         require(len(self.version) == 3 and 0 <= self.version[0] <= 15
                 and all(0 <= v <= 63 for v in self.version[1:]), "version",
                 "[major 0..15, minor 0..63, patch 0..63]", self.version)
 
-    def scaled(self, rate_scale: float) -> FirmwareConfig:
-        """The same firmware with its timeouts stretched for frame rates scaled by rate_scale."""
-        return replace(self, brake_timeout_s=self.brake_timeout_s / rate_scale,
-                       drive_timeout_s=self.drive_timeout_s / rate_scale,
-                       heartbeat_timeout_s=self.heartbeat_timeout_s / rate_scale)
+    def supervision(self) -> SupervisionConfig:
+        """The E2E supervision of the car's received frames: this window and budget, strict INIT."""
+        return SupervisionConfig(max_delta_counter=self.max_delta_counter, window_size=self.error_window,
+                                 min_ok_init=2, max_error_init=0, max_error_valid=self.error_budget,
+                                 min_ok_invalid=max(1, self.error_window // 2),
+                                 max_error_invalid=min(1, self.error_budget))
+
+
+def _bounded(value, key: str, low: float, high: float, unit: str, why: str, integer: bool = False) -> None:
+    """ConfigError naming key, value and range (with its reason) unless low <= value <= high."""
+    kind = "an integer " if integer else ""
+    ok = (isinstance(value, int) and not isinstance(value, bool)) if integer else isinstance(value, (int, float))
+    require(ok and low <= value <= high, key, f"{kind}{low:g}..{high:g}{' ' + unit if unit else ''} ({why})", value)
 
 
 @dataclass(frozen=True)
@@ -85,66 +129,88 @@ class Firmware:
     """The car's firmware logic over one RxChecker; call receive() per frame and update() per tick."""
 
     def __init__(self, config: FirmwareConfig = FirmwareConfig(), codec: Codec | None = None,
-                 start_s: float = 0.0):
+                 start_s: float = 0.0, *, rate_scale: float = 1.0, token_seed: int | None = None):
+        """`rate_scale` stretches the watchdogs by its inverse; `token_seed` fixes the session tokens (tests)."""
+        require(0 < rate_scale <= 1, "rate_scale", "0 < rate_scale <= 1", rate_scale)
         self.config = config
         self.codec = codec if codec is not None else Codec()
-        self.rx = RxChecker(self.codec, receiver="CAR", max_delta_counter=config.max_delta_counter,
-                            timeouts_s={"BRAKE_CMD": config.brake_timeout_s,
-                                        "DRIVE_CMD": config.drive_timeout_s,
-                                        "RIG_HEARTBEAT": config.heartbeat_timeout_s})
+        self.brake_timeout_s = config.brake_timeout_s / rate_scale
+        self.drive_timeout_s = config.drive_timeout_s / rate_scale
+        self.heartbeat_timeout_s = config.heartbeat_timeout_s / rate_scale
+        self.rx = RxChecker(self.codec, receiver="CAR", supervision=config.supervision(), rate_scale=rate_scale,
+                            timeouts_s={"BRAKE_CMD": self.brake_timeout_s, "DRIVE_CMD": self.drive_timeout_s,
+                                        "RIG_HEARTBEAT": self.heartbeat_timeout_s})
         self.start_s = start_s
         self.state = CarState.BOOT
         self.transitions: deque[Transition] = deque(maxlen=256)
         self.latched: frozenset[str] = frozenset()  # failsafe causes, kept until FAILSAFE is left
         self.arm_refused = ""  # why the latest ARM was refused ("" if it was not)
         self._rejected_at_status = 0
+        self._random = random.Random(token_seed)
+        self.token = 0
+        self._new_token()
+
+    def _new_token(self) -> None:
+        """A session token 1..65535 other than the current one."""
+        old = self.token
+        while self.token in (0, old):
+            self.token = self._random.randint(1, TOKEN_MAX)
 
     def _go(self, new: CarState, t_s: float, reason: str) -> None:
         if new != self.state:
             self.transitions.append(Transition(t_s, self.state, new, reason))
             self.latched = frozenset()
             self.state = new
+            self._new_token()
 
     def _estop_requested(self) -> bool:
         beat = self.rx.latest("RIG_HEARTBEAT")
         return beat is not None and int(beat.values["estop"]) == 1
 
     def _stale(self, t_s: float) -> list[str]:
-        """Command frames that are not fresh at t_s."""
+        """Command frames without new valid data within their timeout at t_s."""
         return [name for name in COMMAND_FRAMES if self.rx.timed_out(name, t_s)]
 
     def receive(self, msg: can.Message, t_s: float) -> RxResult:
-        """Check a received frame and act on it if it was accepted."""
+        """Check a received frame and act on it as its kind allows."""
         result = self.rx.check(msg, t_s)
-        if not result.ok:
+        intact = result.intact
+        if intact is None:
             return result
-        if result.name == "RIG_HEARTBEAT" and int(result.decoded.values["estop"]) == 1:
+        if result.name == "RIG_HEARTBEAT" and int(intact.values["estop"]) == 1:
             self._go(CarState.ESTOP, t_s, "heartbeat estop bit")
         elif result.name == "RIG_COMMAND":
-            self._command(RigCommand(int(result.decoded.values["command"])), t_s)
+            self._command(RigCommand(int(intact.values["command"])), int(intact.values["session_token"]),
+                          result.ok, t_s)
         return result
 
-    def _command(self, command: RigCommand, t_s: float) -> None:
-        """Apply one accepted rig command."""
+    def _command(self, command: RigCommand, token: int, new: bool, t_s: float) -> None:
+        """Apply one intact rig command: ESTOP and DISARM always, ARM and CLEAR if new with the current token."""
         if command == RigCommand.ESTOP:
             self._go(CarState.ESTOP, t_s, "ESTOP command")
-        elif command == RigCommand.CLEAR:
-            if self.state == CarState.ESTOP and not self._estop_requested():
-                self._go(CarState.DISARMED, t_s, "CLEAR command")
-            elif self.state == CarState.FAILSAFE:
-                self._go(CarState.DISARMED, t_s, "CLEAR command")
         elif command == RigCommand.DISARM:
             if self.state in (CarState.ARMED, CarState.FAILSAFE):
                 self._go(CarState.DISARMED, t_s, "DISARM command")
+        elif command == RigCommand.CLEAR:
+            if self.state not in (CarState.ESTOP, CarState.FAILSAFE):
+                return
+            if not new or token != self.token:
+                self._new_token()
+            elif self.state == CarState.FAILSAFE or not self._estop_requested():
+                self._go(CarState.DISARMED, t_s, "CLEAR command")
         elif command == RigCommand.ARM:
-            self._arm(t_s)
+            self._arm(token, new, t_s)
 
-    def _arm(self, t_s: float) -> None:
-        """Arm if allowed, else record why not."""
+    def _arm(self, token: int, new: bool, t_s: float) -> None:
+        """Arm if allowed, else record why not and change the token."""
         if self.state == CarState.ARMED:
             return
         invalid = [name for name in COMMAND_FRAMES if not self.rx.valid(name, t_s)]
-        if self.state != CarState.DISARMED:
+        if not new:
+            self.arm_refused = "repeated RIG_COMMAND"
+        elif token != self.token:
+            self.arm_refused = f"session token {token}, expected the car's current {self.token}"
+        elif self.state != CarState.DISARMED:
             self.arm_refused = f"state is {self.state.name}, expected DISARMED"
         elif self._estop_requested():
             self.arm_refused = "heartbeat requests E-stop"
@@ -153,16 +219,24 @@ class Firmware:
         else:
             self.arm_refused = ""
             self._go(CarState.ARMED, t_s, "ARM command")
+            return
+        self._new_token()
 
     def update(self, t_s: float) -> Demand:
-        """Run the boot timer and watchdogs at t_s and return the actuator demand."""
+        """Run the boot timer, watchdogs and error budget at t_s and return the actuator demand."""
         if self.state == CarState.BOOT and t_s - self.start_s >= self.config.boot_time_s:
             self._go(CarState.DISARMED, t_s, "boot complete")
         if self.state == CarState.ARMED:
-            stale = self._stale(t_s)
-            if stale:
-                self._go(CarState.FAILSAFE, t_s, f"timeout of {', '.join(stale)}")
-                self.latched = frozenset(stale)
+            causes = self._stale(t_s)
+            reason = f"timeout of {', '.join(causes)}" if causes else ""
+            if self.rx.state("BRAKE_CMD") == SMState.INVALID:
+                counts = self.rx.status("BRAKE_CMD", t_s).counts
+                reason = "; ".join(filter(None, [reason, f"more than {self.config.error_budget} invalid BRAKE_CMD in "
+                                                 f"{self.config.error_window} frames ({counts.rejected} rejected)"]))
+                causes.append(BRAKE_INVALID)
+            if causes:
+                self._go(CarState.FAILSAFE, t_s, reason)
+                self.latched = frozenset(causes)
         if self.state != CarState.ARMED:
             return RELEASED
         brake = self.rx.latest("BRAKE_CMD").values
@@ -179,13 +253,14 @@ class Firmware:
             "fault_rig_heartbeat_timeout": "RIG_HEARTBEAT" in stale,
             "fault_estop_requested": self._estop_requested() or self.state == CarState.ESTOP,
             "fault_arm_refused": bool(self.arm_refused),
+            "fault_brake_cmd_invalid": BRAKE_INVALID in stale or self.rx.state("BRAKE_CMD") == SMState.INVALID,
         }
 
     def status_values(self, t_s: float, battery_V: float) -> dict[str, float]:
         """CAR_STATUS payload at t_s; marks the rejected-frame count as reported."""
         rejected = self.rx.totals().rejected
         values = {name: float(flag) for name, flag in self.faults(t_s).items()}
-        values.update(state=int(self.state), battery_V=battery_V,
+        values.update(state=int(self.state), battery_V=battery_V, session_token=self.token,
                       fault_frame_rejected=float(rejected > self._rejected_at_status),
                       fault_low_battery=float(battery_V < self.config.low_battery_V))
         self._rejected_at_status = rejected
@@ -199,5 +274,6 @@ class Firmware:
             "fw_major": major, "fw_minor": minor, "fw_patch": patch,
             "rejected_crc": min(totals.bad_crc, DIAG_MAX),
             "rejected_counter": min(totals.counter_repeated + totals.counter_jump, DIAG_MAX),
-            "rejected_other": min(totals.wrong_length + totals.unknown_id + totals.out_of_range, DIAG_MAX),
+            "rejected_other": min(totals.wrong_length + totals.unknown_id + totals.out_of_range + totals.not_valid,
+                                  DIAG_MAX),
         }

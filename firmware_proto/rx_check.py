@@ -1,31 +1,42 @@
-"""Receive-side checks per frame: CRC, counter, length, range and timeout, and per-frame validity.
+"""Receive-side checks per frame: integrity, E2E check status, supervision state, timeout, gaps.
 
-In the spirit of opendbc's RX checks. One RxChecker serves one receiving node:
+One RxChecker serves one receiving node (the rig, or the car's firmware):
 
     rx = RxChecker(codec, receiver="RIG")        # tracks the frames the CAR sends
     result = rx.check(msg, t_s)                  # t_s: the receiver's monotonic clock
-    if result.ok:
-        use(result.decoded.values)               # never act on a frame that is not ok
-    rx.valid("IMU_ACCEL", t_s)                   # fresh, in sequence, recent history clean
+    if result.ok:                                # new, valid data: the only thing to act on or feed a watchdog
+        use(result.decoded.values)
+    rx.valid("IMU_ACCEL", t_s)                   # supervision VALID and new data within the timeout
 
-A frame is rejected (and counted) for an unknown or unexpected ID, a wrong length, a bad CRC,
-an out-of-range value, a repeated counter (stuck or replayed) or a counter that jumps by more
-than `max_delta_counter`. After a rejected jump the checker resynchronises on that frame, so the
-next in-sequence frame is accepted. A frame is timed out when no accepted frame arrived for
-`timeout_periods` of its DBC period; the first frame after a timeout is accepted whatever its
-counter. A frame is valid when it has been seen, is not timed out, its latest frame was
-accepted and fewer than `max_errors` net rejections are outstanding (each rejection adds one,
-each accepted frame takes one off).
+Each frame goes through the machine defined once in firmware_proto.e2e: the codec's integrity
+checks (ID, length, CRC over the payload and the frame's data ID, DBC ranges) give ERROR, else the
+counter against the previous one gives OK, OKSOMELOST (1 < delta <= max_delta_counter), REPEATED
+(delta 0) or WRONGSEQUENCE (a larger delta; the reference moves to that counter). A cyclic frame's
+status feeds its supervision state machine (NODATA, INIT, VALID, INVALID over a window of statuses);
+the frame is new valid data (`result.ok`) only when its status is OK or OKSOMELOST and the machine is
+VALID after it. No new valid data for a frame's timeout (`timeout_periods` DBC periods, stretched by
+1 / rate_scale) makes it not valid (the watchdog's and "car lost"'s input); silence (no frame of
+the ID at all) for the timeout resets the machine to NODATA at the next frame, keeping the counter
+reference: a repeated counter is never new data, however long the silence before it, and a sender
+that keeps sending bad frames stays INVALID until its window is clean. An event frame (no DBC
+period, RIG_COMMAND) has no timeout and no window: it is ok unless ERROR or REPEATED, and the
+receiver's own rules (the car's session token) decide what it may do. Every interval between two
+new valid frames of a cyclic frame longer than GAP_PERIODS periods is recorded as a gap (start, length).
+validation.decode runs the same machine, compiled, over whole logs.
 """
 from __future__ import annotations
 
 from collections.abc import Iterable, Mapping
-from dataclasses import dataclass, fields
+from dataclasses import dataclass, field, fields
 
 import can
 
 from firmware_proto import e2e
 from firmware_proto.codec import Codec, Decoded, Fault, FrameError
+from firmware_proto.e2e import SMState, Status, Supervision, SupervisionConfig
+
+GAP_PERIODS = 3.0  # an interval between new valid frames longer than this many periods is a gap
+MAX_GAPS = 4096  # gaps kept per frame (the count goes on)
 
 
 @dataclass(frozen=True)
@@ -33,13 +44,16 @@ class RxResult:
     """Outcome of checking one received frame."""
 
     name: str | None  # None for an unknown ID
-    fault: Fault | None  # None when accepted
+    fault: Fault | None  # None when the frame is new valid data
     detail: str
-    decoded: Decoded | None  # only when accepted
+    decoded: Decoded | None  # only when ok (new valid data)
+    status: Status = Status.ERROR
+    state: SMState = SMState.NODATA  # supervision state after this frame (cyclic frames)
+    intact: Decoded | None = None  # the frame's content whenever its integrity was good (status not ERROR)
 
     @property
     def ok(self) -> bool:
-        """True if the frame was accepted and may be acted on."""
+        """True if the frame is new valid data and may be acted on."""
         return self.fault is None
 
 
@@ -54,19 +68,30 @@ class RxCounts:
     counter_repeated: int = 0
     counter_jump: int = 0
     unknown_id: int = 0
-    lost: int = 0  # frames skipped by accepted counter jumps (max_delta_counter > 1)
-    timeouts: int = 0  # gaps longer than the timeout seen at the next frame
+    not_valid: int = 0  # good status but supervision not VALID (starting up, or recovering from errors)
+    lost: int = 0  # frames skipped by tolerated counter jumps (OKSOMELOST)
+    timeouts: int = 0  # supervision resets after no new valid data for the timeout
+    gaps: int = 0  # intervals between new valid frames longer than GAP_PERIODS periods
+
+    REJECTIONS = ("bad_crc", "wrong_length", "out_of_range", "counter_repeated", "counter_jump", "unknown_id")
 
     @property
     def rejected(self) -> int:
-        """All rejected frames."""
-        return (self.bad_crc + self.wrong_length + self.out_of_range + self.counter_repeated
-                + self.counter_jump + self.unknown_id)
+        """All frames rejected for a fault (not_valid ones are intact and in sequence: counted apart)."""
+        return sum(getattr(self, name) for name in self.REJECTIONS)
 
     def add(self, other: RxCounts) -> None:
         """Add another count into this one."""
         for f in fields(self):
             setattr(self, f.name, getattr(self, f.name) + getattr(other, f.name))
+
+
+@dataclass(frozen=True)
+class Gap:
+    """An interval without new valid data of one frame."""
+
+    start_s: float  # the last new valid frame before it
+    length_s: float
 
 
 @dataclass(frozen=True)
@@ -77,21 +102,27 @@ class FrameStatus:
     valid: bool
     seen: bool
     timed_out: bool
-    age_s: float | None  # since the latest accepted frame
+    age_s: float | None  # since the latest new valid frame
     counts: RxCounts
+    state: SMState = SMState.NODATA
+    status: Status = Status.NONEWDATA  # the latest frame's, NONEWDATA when timed out or none yet
+    gaps: tuple[Gap, ...] = field(default=())
 
 
 class _Track:
     """Mutable reception state of one frame."""
 
-    def __init__(self, timeout_s: float | None):
+    def __init__(self, timeout_s: float | None, period_s: float | None, supervision: SupervisionConfig):
         self.timeout_s = timeout_s
+        self.gap_s = None if period_s is None else GAP_PERIODS * period_s
         self.counts = RxCounts()
-        self.last_counter: int | None = None
+        self.sm = Supervision(supervision) if timeout_s is not None else None
+        self.reference = e2e.NO_REFERENCE
         self.last_ok_s: float | None = None
-        self.last_ok = False
-        self.errors = 0
+        self.last_frame_s: float | None = None  # the latest frame of this ID, whatever its status
+        self.last_status = Status.NONEWDATA
         self.latest: Decoded | None = None
+        self.gaps: list[Gap] = []
 
     def timed_out(self, t_s: float) -> bool:
         return self.timeout_s is not None and (self.last_ok_s is None or t_s - self.last_ok_s > self.timeout_s)
@@ -104,33 +135,41 @@ _FAULT_FIELD = {
     Fault.COUNTER_REPEATED: "counter_repeated",
     Fault.COUNTER_JUMP: "counter_jump",
     Fault.UNKNOWN_ID: "unknown_id",
+    Fault.NOT_VALID: "not_valid",
 }
 
 
 class RxChecker:
-    """Per-frame integrity and freshness tracker for the frames one node receives."""
+    """Per-frame integrity, sequence and freshness tracker for the frames one node receives."""
 
     def __init__(self, codec: Codec, receiver: str | None = None, frames: Iterable[str] | None = None, *,
                  timeout_periods: float = 10.0, timeouts_s: Mapping[str, float] | None = None,
-                 max_delta_counter: int = 1, max_errors: int = 5, rate_scale: float = 1.0):
-        """Track `frames`, or all frames not sent by `receiver`; timeouts_s overrides per frame."""
-        if not 1 <= max_delta_counter < e2e.COUNTER_MODULO:
-            raise ValueError(f"max_delta_counter must be 1..15, got {max_delta_counter}")
-        if timeout_periods <= 0 or rate_scale <= 0 or max_errors < 1:
-            raise ValueError("timeout_periods and rate_scale must be > 0 and max_errors >= 1")
+                 max_delta_counter: int | None = None, supervision: SupervisionConfig | None = None,
+                 rate_scale: float = 1.0):
+        """Track `frames`, or all frames not sent by `receiver`; timeouts_s overrides per frame.
+
+        `max_delta_counter`, when given, overrides the one in `supervision` (default SupervisionConfig()).
+        """
+        sup = supervision if supervision is not None else SupervisionConfig()
+        if max_delta_counter is not None and max_delta_counter != sup.max_delta_counter:
+            from dataclasses import replace
+            sup = replace(sup, max_delta_counter=max_delta_counter)
+        if not (timeout_periods > 0 and rate_scale > 0):
+            raise ValueError(f"timeout_periods and rate_scale must be > 0, got {timeout_periods!r}, {rate_scale!r}")
         self.codec = codec
+        self.supervision = sup
+        self.max_delta_counter = sup.max_delta_counter
         names = list(frames) if frames is not None else [s.name for s in codec.specs if s.sender != receiver]
         overrides = dict(timeouts_s or {})
         unknown = [n for n in overrides if n not in names]
         if unknown:
             raise ValueError(f"timeouts_s names frames not tracked: {unknown}; tracked: {names}")
-        self.max_delta_counter = max_delta_counter
-        self.max_errors = max_errors
         self._tracks: dict[str, _Track] = {}
         for name in names:
             period = codec.spec(name).period_s
-            default = None if period is None else timeout_periods * period / rate_scale
-            self._tracks[name] = _Track(overrides.get(name, default))
+            scaled = None if period is None else period / rate_scale
+            default = None if scaled is None else timeout_periods * scaled
+            self._tracks[name] = _Track(overrides.get(name, default) if scaled is not None else None, scaled, sup)
         self._unknown = RxCounts()
 
     @property
@@ -143,7 +182,7 @@ class RxChecker:
         return self._track(name).timeout_s
 
     def check(self, msg: can.Message, t_s: float) -> RxResult:
-        """Check one received frame at receiver time t_s, update the tracking, say whether to use it."""
+        """Check one received frame at receiver time t_s, update the tracking, say whether it is new valid data."""
         try:
             decoded = self.codec.decode(msg)
         except FrameError as exc:
@@ -153,39 +192,70 @@ class RxChecker:
             if track is None:
                 self._unknown.unknown_id += 1
                 return RxResult(None, exc.fault, str(exc), None)
-            return self._reject(exc.frame, track, exc.fault, str(exc))
+            self._expire(track, t_s)
+            return self._reject(exc.frame, track, exc.fault, str(exc), Status.ERROR, None, t_s)
         track = self._tracks.get(decoded.name)
         if track is None:
             return self._unknown_frame(decoded.name, f"{decoded.name} is not received by this node")
-        if track.last_ok_s is not None and track.timed_out(t_s):
-            track.counts.timeouts += 1
-            track.last_counter = None
-        if track.last_counter is not None:
-            delta = e2e.counter_delta(track.last_counter, decoded.counter)
-            if delta == 0:
-                return self._reject(decoded.name, track, Fault.COUNTER_REPEATED,
-                                    f"{decoded.name}: counter {decoded.counter} repeated")
-            if delta > self.max_delta_counter:
-                track.last_counter = decoded.counter
-                return self._reject(decoded.name, track, Fault.COUNTER_JUMP,
-                                    f"{decoded.name}: counter jumped by {delta} to {decoded.counter}, "
-                                    f"expected at most {self.max_delta_counter}")
-            track.counts.lost += delta - 1
-        track.last_counter = decoded.counter
+        self._expire(track, t_s)
+        status = e2e.counter_status(track.reference, decoded.counter, self.max_delta_counter)
+        previous = track.reference
+        if status != Status.REPEATED:
+            track.reference = decoded.counter
+        if status == Status.REPEATED:
+            return self._reject(decoded.name, track, Fault.COUNTER_REPEATED,
+                                f"{decoded.name}: counter {decoded.counter} repeated", status, decoded, t_s)
+        if status == Status.WRONGSEQUENCE and track.sm is not None:
+            return self._reject(decoded.name, track, Fault.COUNTER_JUMP,
+                                f"{decoded.name}: counter jumped by {e2e.counter_delta(previous, decoded.counter)} "
+                                f"to {decoded.counter}, expected at most {self.max_delta_counter}", status, decoded, t_s)
+        if track.sm is not None:
+            state = self._supervise(track, status, t_s)
+            if state != SMState.VALID:
+                track.last_status = status
+                track.counts.not_valid += 1
+                return RxResult(decoded.name, Fault.NOT_VALID, f"{decoded.name}: supervision {state.name}, not "
+                                f"VALID", None, status, state, decoded)
+            if status == Status.OKSOMELOST:
+                track.counts.lost += e2e.counter_delta(previous, decoded.counter) - 1
+            if track.last_ok_s is not None and t_s - track.last_ok_s > track.gap_s:
+                track.counts.gaps += 1
+                if len(track.gaps) < MAX_GAPS:
+                    track.gaps.append(Gap(track.last_ok_s, t_s - track.last_ok_s))
+        else:
+            state = SMState.VALID
+            if status == Status.OKSOMELOST:
+                track.counts.lost += e2e.counter_delta(previous, decoded.counter) - 1
+        track.last_status = status
         track.last_ok_s = t_s
-        track.last_ok = True
-        track.errors = max(0, track.errors - 1)
         track.latest = decoded
         track.counts.accepted += 1
-        return RxResult(decoded.name, None, "", decoded)
+        return RxResult(decoded.name, None, "", decoded, status, state, decoded)
 
-    def _reject(self, name: str, track: _Track, fault: Fault, detail: str) -> RxResult:
-        """Count a rejected frame of a tracked frame."""
-        field = _FAULT_FIELD[fault]
-        setattr(track.counts, field, getattr(track.counts, field) + 1)
-        track.errors = min(track.errors + 1, self.max_errors)
-        track.last_ok = False
-        return RxResult(name, fault, detail, None)
+    @staticmethod
+    def _supervise(track: _Track, status: Status, t_s: float) -> SMState:
+        """Feed a status to the frame's supervision (event frames have none: always VALID)."""
+        return track.sm.add(status) if track.sm is not None else SMState.VALID
+
+    @staticmethod
+    def _expire(track: _Track, t_s: float) -> None:
+        """A cyclic frame silent (no frame of its ID at all) for its timeout goes back to NODATA, keeping its
+        counter reference; then notes this frame's time."""
+        sm = track.sm
+        if sm is not None and sm.state != SMState.NODATA and track.last_frame_s is not None \
+                and t_s - track.last_frame_s > track.timeout_s:
+            sm.reset()
+            track.counts.timeouts += 1
+        track.last_frame_s = t_s
+
+    def _reject(self, name: str, track: _Track, fault: Fault, detail: str, status: Status,
+                intact: Decoded | None, t_s: float) -> RxResult:
+        """Count a rejected frame of a tracked frame and feed its status to the supervision."""
+        field_name = _FAULT_FIELD[fault]
+        setattr(track.counts, field_name, getattr(track.counts, field_name) + 1)
+        state = self._supervise(track, status, t_s)
+        track.last_status = status
+        return RxResult(name, fault, detail, None, status, state, intact)
 
     def _unknown_frame(self, name: str, detail: str) -> RxResult:
         """Count a frame of the DBC that this node does not receive (another node masquerading)."""
@@ -199,29 +269,39 @@ class RxChecker:
             raise KeyError(f"frame {name!r} is not tracked; tracked: {list(self._tracks)}") from None
 
     def valid(self, name: str, t_s: float) -> bool:
-        """True if the frame is fresh, its latest frame was accepted and its recent history is clean."""
+        """Cyclic frame: supervision VALID and new valid data within the timeout. Event frame: latest one ok."""
         track = self._track(name)
-        return (track.latest is not None and track.last_ok and track.errors < self.max_errors
-                and not track.timed_out(t_s))
+        if track.sm is None:
+            return track.latest is not None and track.last_status not in (Status.ERROR, Status.REPEATED)
+        return track.sm.state == SMState.VALID and not track.timed_out(t_s)
 
     def timed_out(self, name: str, t_s: float) -> bool:
-        """True if no frame `name` was accepted within its timeout before t_s (or ever)."""
+        """True if no new valid frame `name` arrived within its timeout before t_s (or ever)."""
         return self._track(name).timed_out(t_s)
 
     def latest(self, name: str) -> Decoded | None:
-        """The latest accepted frame `name`, however old."""
+        """The latest new valid frame `name`, however old."""
         return self._track(name).latest
 
     def fresh(self, name: str, t_s: float) -> Decoded | None:
-        """The latest accepted frame `name` if the frame is valid at t_s, else None."""
+        """The latest new valid frame `name` if the frame is valid at t_s, else None."""
         return self._track(name).latest if self.valid(name, t_s) else None
+
+    def state(self, name: str) -> SMState:
+        """Supervision state of a cyclic frame (VALID for an event frame)."""
+        sm = self._track(name).sm
+        return sm.state if sm is not None else SMState.VALID
 
     def status(self, name: str, t_s: float) -> FrameStatus:
         """Snapshot of a frame's reception at t_s."""
         track = self._track(name)
         age = None if track.last_ok_s is None else t_s - track.last_ok_s
         counts = RxCounts(**{f.name: getattr(track.counts, f.name) for f in fields(RxCounts)})
-        return FrameStatus(name, self.valid(name, t_s), track.latest is not None, track.timed_out(t_s), age, counts)
+        timed_out = track.timed_out(t_s)
+        last = Status.NONEWDATA if (timed_out and track.sm is not None) or track.latest is None and \
+            track.last_status == Status.NONEWDATA else track.last_status
+        return FrameStatus(name, self.valid(name, t_s), track.latest is not None, timed_out, age, counts,
+                           self.state(name), last, tuple(track.gaps))
 
     def totals(self) -> RxCounts:
         """Counts summed over all tracked frames plus frames with unknown or unexpected IDs."""

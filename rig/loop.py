@@ -28,8 +28,8 @@ import can
 import numpy as np
 
 import sim
-from firmware_proto.codec import CarState, Codec, RigCommand, RigState, Transmitter
-from firmware_proto.rx_check import RxChecker
+from firmware_proto.codec import CarState, Codec, Fault, RigCommand, RigState, Transmitter
+from firmware_proto.rx_check import RxChecker, RxCounts
 from rig import scheduler
 from rig.control.controller import RolloverController, Tick
 from rig.estimation import SensorFrame
@@ -269,7 +269,7 @@ class RigLoop:
         self.rx_this_tick += 1
         result = self.rx.check(msg, (t_ns - self.clock0_ns) * 1e-9)
         if not result.ok:
-            self.rejected_this_tick += 1
+            self.rejected_this_tick += result.fault is not Fault.NOT_VALID  # intact, supervision not VALID yet
             return
         name = result.name
         a = self.arrivals
@@ -404,7 +404,8 @@ class RigLoop:
         if plan.send_drive and self.tick % self.every["DRIVE_CMD"] == 0:
             self._send("DRIVE_CMD", {"steer_cmd_rad": plan.steer_rad, "throttle": plan.throttle})
         if self.pending_command is not None and wake - self.last_command_ns >= self.command_interval_ns:
-            self.last_command_ns = self._send("RIG_COMMAND", {"command": self.pending_command})
+            token = self.car_status["session_token"] if self.car_status is not None else 0  # echoed: see firmware
+            self.last_command_ns = self._send("RIG_COMMAND", {"command": self.pending_command, "session_token": token})
             self.pending_command = None
         if self.tick % self.every["RIG_HEARTBEAT"] == 0:
             self._send("RIG_HEARTBEAT", {"rig_state": int(plan.rig_state), "estop": float(self.stop.estop)})
@@ -564,8 +565,8 @@ class RigLoop:
         frames = {
             "rx": {n: self.rx.status(n, 0.0).counts.accepted for n in self.rx.frames},
             "tx": dict(self.tx_counts),
-            "rejected": {k: getattr(totals, k) for k in ("bad_crc", "wrong_length", "out_of_range",
-                                                         "counter_repeated", "counter_jump", "unknown_id")},
+            "rejected": {k: getattr(totals, k) for k in RxCounts.REJECTIONS},
+            "not_valid": totals.not_valid, "gaps": totals.gaps,
             "lost": totals.lost, "timeouts": totals.timeouts,
             "discarded_before_start": self.discarded_before_start,
         }

@@ -133,9 +133,10 @@ def make_run(run_dir: str | Path, *, true_params: sim.VehicleParams | None = Non
 
     for frame in FRAME_SIGNALS:
         cyclic(frame, sensed(frame), True)
-    cyclic("CAR_STATUS", lambda t_f: [{"state": 2, "battery_V": 7.4, **{f: 0 for f in (
+    cyclic("CAR_STATUS", lambda t_f: [{"state": 2, "battery_V": 7.4, "session_token": 1, **{f: 0 for f in (
         "fault_brake_cmd_timeout", "fault_drive_cmd_timeout", "fault_rig_heartbeat_timeout", "fault_frame_rejected",
-        "fault_low_battery", "fault_estop_requested", "fault_arm_refused")}} for _ in t_f], True)
+        "fault_low_battery", "fault_estop_requested", "fault_arm_refused", "fault_brake_cmd_invalid")}}
+        for _ in t_f], True)
     cyclic("BRAKE_CMD", brk, False, jitter=False)
     cyclic("DRIVE_CMD", drv, False, jitter=False)
     cyclic("RIG_HEARTBEAT", lambda t_f: [{"rig_state": 2, "estop": 0} for _ in t_f], False, jitter=False)

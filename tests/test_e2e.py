@@ -48,7 +48,7 @@ def test_short_payloads_and_bad_data_ids_are_refused():
 
 @pytest.mark.parametrize("name", ["BRAKE_CMD", "IMU_ACCEL", "RIG_COMMAND", "CAR_DIAG"])
 def test_every_single_bit_flip_is_detected(name):
-    values = {"BRAKE_CMD": BRAKE, "IMU_ACCEL": ACCEL, "RIG_COMMAND": {"command": 1},
+    values = {"BRAKE_CMD": BRAKE, "IMU_ACCEL": ACCEL, "RIG_COMMAND": {"command": 1, "session_token": 0xBEEF},
               "CAR_DIAG": {"fw_major": 1, "fw_minor": 2, "fw_patch": 3, "rejected_crc": 4,
                            "rejected_counter": 5, "rejected_other": 6}}[name]
     msg = CODEC.encode(name, values, 9)

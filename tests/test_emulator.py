@@ -15,7 +15,7 @@ import numpy as np
 import pytest
 
 import sim
-from firmware_proto.codec import CarState, Codec, RigCommand, Transmitter
+from firmware_proto.codec import CarState, Codec, Fault, RigCommand, Transmitter
 from firmware_proto.emulator import EmulatedCar, EmulatorConfig, run
 from firmware_proto.firmware import FirmwareConfig
 from firmware_proto.rx_check import RxChecker
@@ -51,12 +51,17 @@ class SteppedRig:
         if brake is not None:
             self.send("BRAKE_CMD", dict.fromkeys(DUTIES, brake))
         if command is not None:
-            self.send("RIG_COMMAND", {"command": int(command)})
+            self.send("RIG_COMMAND", {"command": int(command), "session_token": self.token()})
         for msg in self.car.tick():
             result = self.rx.check(msg, self.car.t_s)
-            assert result.ok, result.detail
+            assert result.ok or result.fault is Fault.NOT_VALID, result.detail  # NOT_VALID: a frame's first two
             self.received[result.name] += 1
-            self.last[result.name] = result.decoded.values
+            if result.ok:
+                self.last[result.name] = result.decoded.values
+
+    def token(self) -> int:
+        """The car's session token, from its latest CAR_STATUS (what a RIG_COMMAND must echo)."""
+        return int(self.last["CAR_STATUS"]["session_token"]) if "CAR_STATUS" in self.last else 0
 
 
 def stepped_car(**config) -> tuple[EmulatedCar, SteppedRig]:
@@ -116,7 +121,7 @@ def test_armed_braking_decelerates_and_the_watchdog_releases_within_its_timeout(
     assert rig.last["IMU_ACCEL"]["accel_x_mps2"] < -2.0
     assert car.outputs.speed_mps < 3.7
     t_last = car.t_s - car.dt_s  # the last BRAKE_CMD went in before this tick
-    timeout = car.firmware.config.brake_timeout_s
+    timeout = car.firmware.brake_timeout_s
     while car.firmware.state == CarState.ARMED:
         rig.tick(brake=None)
         assert car.t_s < t_last + 0.05, "watchdog never fired"
@@ -158,7 +163,7 @@ def test_throttle_accelerates():
 def test_rate_scale_slows_every_rate_and_stretches_the_watchdog():
     car, rig = stepped_car(rate_scale=0.1)
     assert car.dt_s == pytest.approx(0.01)
-    assert car.firmware.config.brake_timeout_s == pytest.approx(0.2)
+    assert car.firmware.brake_timeout_s == pytest.approx(0.2)
     for _ in range(100):  # one second
         car.tick()
     counts = collections.Counter(CODEC.decode(m).name for _ in range(100) for m in car.tick())
@@ -255,7 +260,8 @@ class LiveRig:
         raise AssertionError(f"condition not met within {timeout_s} s; status {self.status}")
 
     def command(self, command):
-        self.tx.send(self.bus, "RIG_COMMAND", {"command": int(command)})
+        token = int(self.status["session_token"]) if self.status is not None else 0
+        self.tx.send(self.bus, "RIG_COMMAND", {"command": int(command), "session_token": token})
 
 
 def test_emulated_car_in_real_time_on_a_virtual_bus():

@@ -31,13 +31,18 @@ class Rig:
     def drive(self, t_s, steer=0.0, throttle=0.0):
         return self.send("DRIVE_CMD", {"steer_cmd_rad": steer, "throttle": throttle}, t_s)
 
-    def command(self, t_s, command):
-        return self.send("RIG_COMMAND", {"command": int(command)}, t_s)
+    def command(self, t_s, command, token=None):
+        """A RIG_COMMAND echoing the car's current session token (as the rig reads it from CAR_STATUS)."""
+        token = self.fw.token if token is None else token
+        return self.send("RIG_COMMAND", {"command": int(command), "session_token": token}, t_s)
 
-    def streams(self, t_s, duty=(0.0, 0.0, 0.0, 0.0)):
-        self.heartbeat(t_s)
-        self.brake(t_s, duty)
-        self.drive(t_s, 0.1, 0.2)
+    def streams(self, t_s, duty=(0.0, 0.0, 0.0, 0.0), frames=3):
+        """Heartbeat, brake and drive commands: `frames` of each (3 take a supervision from NODATA to VALID)."""
+        for k in range(frames):
+            t = t_s - (frames - 1 - k) * 1e-4
+            self.heartbeat(t)
+            self.brake(t, duty)
+            self.drive(t, 0.1, 0.2)
 
 
 def booted(config=FirmwareConfig()) -> tuple[Firmware, Rig]:
@@ -128,7 +133,8 @@ def test_watchdog_releases_the_brakes_within_its_timeout(timeout_s):
     assert fw.update(t_last + timeout_s + 0.0005) == RELEASED
     assert fw.state == CarState.FAILSAFE
     assert fw.transitions[-1].reason == "timeout of BRAKE_CMD"
-    rig.brake(t_last + 0.03, (0.8, 0.8, 0.0, 0.0))  # commands resume: still fail-safe, cause latched
+    for dt in (0.028, 0.029, 0.03):  # commands resume (NODATA -> INIT -> VALID): still fail-safe, cause latched
+        rig.brake(t_last + dt, (0.8, 0.8, 0.0, 0.0))
     assert fw.update(t_last + 0.03) == RELEASED
     assert fw.faults(t_last + 0.03)["fault_brake_cmd_timeout"]
     rig.command(t_last + 0.031, RigCommand.ARM)
@@ -174,7 +180,7 @@ def test_bad_crc_command_is_rejected_counted_never_acted_on():
     status = fw.status_values(0.101, 7.4)
     assert status["fault_frame_rejected"] == 1.0
     assert fw.status_values(0.102, 7.4)["fault_frame_rejected"] == 0.0
-    bad_cmd = _corrupt(rig.tx.message("RIG_COMMAND", {"command": int(RigCommand.DISARM)}))
+    bad_cmd = _corrupt(rig.tx.message("RIG_COMMAND", {"command": int(RigCommand.DISARM), "session_token": 0}))
     fw.receive(bad_cmd, 0.102)
     assert fw.state == CarState.ARMED
 
@@ -187,9 +193,10 @@ def test_replayed_frame_is_rejected_never_acted_on():
     assert fw.receive(stale, 0.102).fault.value == "counter_repeated"
     assert fw.update(0.102).brake_duty == pytest.approx((0.3, 0.3, 0.3, 0.3))
     assert fw.diag_values()["rejected_counter"] == 1
-    disarm = CODEC.encode("RIG_COMMAND", {"command": int(RigCommand.DISARM)}, 0)  # ARM used counter 0
+    # an intact DISARM is acted on even when repeated (stopping is the safe side)
+    disarm = CODEC.encode("RIG_COMMAND", {"command": int(RigCommand.DISARM), "session_token": 0}, 0)
     fw.receive(disarm, 0.103)
-    assert fw.state == CarState.ARMED
+    assert fw.state == CarState.DISARMED
 
 
 def test_estop_by_command_latches_until_clear():
@@ -243,7 +250,7 @@ def test_diag_counters_saturate():
 
 
 def test_config_is_validated():
-    with pytest.raises(ConfigError, match="brake_timeout_s: expected > 0 s"):
+    with pytest.raises(ConfigError, match=r"brake_timeout_s: expected 0.003..0.1 s \(at least 3 BRAKE_CMD"):
         FirmwareConfig(brake_timeout_s=0.0)
     with pytest.raises(ConfigError, match="version"):
         FirmwareConfig(version=(16, 0, 0))
@@ -253,4 +260,160 @@ def test_config_is_validated():
         from_mapping(FirmwareConfig, {"brake_timeout_s": "fast"}, "fw.toml")
     cfg = from_mapping(FirmwareConfig, {"brake_timeout_s": 0.03, "version": [1, 0, 0]}, "fw.toml")
     assert cfg.brake_timeout_s == 0.03 and cfg.version == (1, 0, 0)
-    assert cfg.scaled(0.5).brake_timeout_s == pytest.approx(0.06)
+    assert Firmware(cfg, CODEC, rate_scale=0.5).brake_timeout_s == pytest.approx(0.06)
+
+
+@pytest.mark.parametrize("key, value, expected", [
+    ("brake_timeout_s", float("inf"), r"brake_timeout_s: expected 0.003..0.1 s .*got inf"),
+    ("brake_timeout_s", float("nan"), r"brake_timeout_s: expected 0.003..0.1 s .*got nan"),
+    ("brake_timeout_s", 0.101, r"brake_timeout_s: expected 0.003..0.1 s .*got 0.101"),
+    ("brake_timeout_s", 0.002, r"brake_timeout_s: .*got 0.002"),
+    ("drive_timeout_s", 1.0, r"drive_timeout_s: expected 0.01..0.2 s .*got 1.0"),
+    ("heartbeat_timeout_s", 1e9, r"heartbeat_timeout_s: expected 0.02..0.5 s .*got 1000000000.0"),
+    ("boot_time_s", -1.0, r"boot_time_s: expected 0..5 s"),
+    ("low_battery_V", 3.0, r"low_battery_V: expected 6..8.4 V \(a 2S LiPo"),
+    ("max_delta_counter", 8, r"max_delta_counter: expected an integer 1..3"),
+    ("error_window", 1000, r"error_window: expected an integer 4..100 frames"),
+    ("error_budget", 10, r"error_budget: expected an integer 0..9 frames \(under half the window of 20"),
+    ("error_budget", -1, r"error_budget: expected an integer 0..9"),
+])
+def test_every_firmware_setting_is_bounded_with_its_reason(key, value, expected, tmp_path):
+    """issue 10: `[firmware] brake_timeout_s = inf` turned the watchdog off."""
+    with pytest.raises(ConfigError, match=expected):
+        from_mapping(FirmwareConfig, {key: value}, "fw.toml")
+    from firmware_proto.emulator import EmulatorConfig
+    path = tmp_path / "car.toml"
+    literal = {float("inf"): "inf", }.get(value, repr(value)) if not (isinstance(value, float) and value != value) \
+        else "nan"
+    path.write_text(f"[firmware]\n{key} = {literal}\n")
+    with pytest.raises(ConfigError, match=f"car.toml.*{expected}"):
+        EmulatorConfig.load(path)
+
+
+def _keep_alive(rig: Rig, t_s: float, k: int) -> None:
+    if k % 5 == 0:
+        rig.drive(t_s)
+    if k % 10 == 0:
+        rig.heartbeat(t_s)
+
+
+def test_finding_a_brake_cmd_repeated_every_1ms_cannot_keep_the_car_braking():
+    """issue 10: the same BRAKE_CMD re-sent every 1 ms (an adapter's cyclic buffer) kept the car ARMED at full
+    brake for 2.7 s. Now the repeats are never new data: the watchdog fires brake_timeout_s after the last new one."""
+    fw, rig = armed()
+    full = (1.0, 1.0, 1.0, 1.0)
+    rig.brake(0.101, full)
+    frozen = rig.tx.codec.encode("BRAKE_CMD", dict(zip(("brake_duty_fl", "brake_duty_fr", "brake_duty_rl",
+                                                        "brake_duty_rr"), full)), fw.rx.latest("BRAKE_CMD").counter)
+    released_at = None
+    for k in range(1, 2700):
+        t = 0.101 + k * 0.001
+        fw.receive(frozen, t)
+        _keep_alive(rig, t, k)
+        if fw.update(t) == RELEASED and released_at is None:
+            released_at = t
+    assert released_at is not None and released_at - 0.101 <= fw.brake_timeout_s + 0.001 + 1e-9
+    assert fw.state == CarState.FAILSAFE and fw.faults(2.8)["fault_brake_cmd_timeout"]
+
+
+def test_finding_an_armed_car_with_90_percent_bad_crc_brake_commands_fails_safe():
+    """issue 10: an armed car ignored its error budget (the same condition refuses ARM)."""
+    fw, rig = armed()
+    released_at = None
+    for k in range(1, 200):
+        t = 0.1 + k * 0.001
+        msg = rig.tx.message("BRAKE_CMD", {"brake_duty_fl": 0.5, "brake_duty_fr": 0.5, "brake_duty_rl": 0.0,
+                                           "brake_duty_rr": 0.0})
+        fw.receive(msg if k % 10 == 0 else _corrupt(msg), t)
+        _keep_alive(rig, t, k)
+        if fw.update(t) == RELEASED and released_at is None:
+            released_at = t
+    assert fw.state == CarState.FAILSAFE
+    assert released_at - 0.1 <= (fw.config.error_budget + 1) * 0.001 + 1e-9  # the 5th bad frame in the window
+    assert "invalid BRAKE_CMD" in fw.transitions[-1].reason
+    status = fw.status_values(0.3, 7.4)
+    assert status["fault_brake_cmd_invalid"] == 1.0
+    assert CODEC.decode(CODEC.encode("CAR_STATUS", status, 0)).values["fault_brake_cmd_invalid"] == 1
+
+
+def test_error_budget_tolerates_isolated_bad_frames():
+    fw, rig = armed()
+    for k in range(1, 300):
+        t = 0.1 + k * 0.001
+        msg = rig.tx.message("BRAKE_CMD", {"brake_duty_fl": 0.5, "brake_duty_fr": 0.5, "brake_duty_rl": 0.0,
+                                           "brake_duty_rr": 0.0})
+        # 1 frame in 10 hit: its CRC fails and the next one's counter jumps by 2 (max_delta_counter 1), so 4
+        # errors in every window of 20 statuses: just within the budget of 4
+        fw.receive(_corrupt(msg) if k % 10 == 0 else msg, t)
+        _keep_alive(rig, t, k)
+        fw.update(t)
+    assert fw.state == CarState.ARMED
+
+
+def test_a_replayed_old_arm_never_arms_the_car():
+    fw, rig = booted()
+    rig.streams(0.1)
+    token = fw.token
+    rig.command(0.1, RigCommand.ARM)
+    assert fw.state == CarState.ARMED
+    rig.command(0.101, RigCommand.DISARM)
+    rig.streams(0.2)
+    for counter in range(16):  # the old ARM replayed with every counter: none is a repeat for long
+        old = CODEC.encode("RIG_COMMAND", {"command": int(RigCommand.ARM), "session_token": token}, counter)
+        fw.receive(old, 0.2)
+        assert fw.state == CarState.DISARMED
+    assert "session token" in fw.arm_refused
+    rig.command(0.201, RigCommand.ARM)  # the rig's new ARM, with the current token: arms
+    assert fw.state == CarState.ARMED
+
+
+def test_a_new_rig_session_arms_a_car_left_running_without_resync():
+    """issue 10: the car left running dropped a new session's first command as a counter jump."""
+    fw, rig = armed()
+    for c in range(7):  # the old session's commands moved the car's RIG_COMMAND counter reference
+        rig.command(0.1, RigCommand.NONE)
+    rig.command(0.101, RigCommand.DISARM)
+    new = Rig(fw)  # a new rig process: its counters start at 0
+    new.streams(0.3)
+    new.command(0.3, RigCommand.ARM)
+    assert fw.state == CarState.ARMED, fw.arm_refused
+
+
+def test_a_stray_command_never_makes_the_car_drop_the_next_estop():
+    """issue 10: one stray RIG_COMMAND made the car drop the rig's next ESTOP (a counter jump)."""
+    fw, rig = armed()
+    stray = CODEC.encode("RIG_COMMAND", {"command": int(RigCommand.NONE), "session_token": 0}, 9)
+    fw.receive(stray, 0.1005)
+    rig.command(0.101, RigCommand.ESTOP)
+    assert fw.state == CarState.ESTOP
+
+
+def test_arm_and_clear_need_the_current_token_and_a_new_frame():
+    fw, rig = booted()
+    rig.streams(0.1)
+    token = fw.token
+    rig.command(0.1, RigCommand.ARM, token=token ^ 1)
+    assert fw.state == CarState.DISARMED and "session token" in fw.arm_refused and fw.token != token
+    repeated = CODEC.encode("RIG_COMMAND", {"command": int(RigCommand.ARM), "session_token": fw.token},
+                            fw.rx._track("RIG_COMMAND").reference)
+    fw.receive(repeated, 0.1)
+    assert fw.state == CarState.DISARMED and fw.arm_refused == "repeated RIG_COMMAND"
+    rig.command(0.1, RigCommand.ARM)
+    assert fw.state == CarState.ARMED
+    rig.command(0.101, RigCommand.ESTOP)
+    rig.command(0.102, RigCommand.CLEAR, token=0)
+    assert fw.state == CarState.ESTOP
+    rig.command(0.103, RigCommand.CLEAR)
+    assert fw.state == CarState.DISARMED
+
+
+def test_token_changes_on_every_state_change_and_is_published():
+    fw, rig = booted()
+    seen = {fw.token}
+    rig.streams(0.1)
+    rig.command(0.1, RigCommand.ARM)
+    seen.add(fw.token)
+    rig.command(0.101, RigCommand.DISARM)
+    seen.add(fw.token)
+    assert len(seen) == 3 and 0 not in seen
+    assert fw.status_values(0.2, 7.4)["session_token"] == fw.token

@@ -290,7 +290,7 @@ def test_pulled_bus_leaves_a_readable_record_and_the_car_watchdog_releases_the_b
     trace = read_trace(out.run_dir / "trace.arrow")
     assert trace.num_rows == meta["ticks"] and "maneuver" in trace.column("phase").to_pylist()
     # the car's own watchdog caught the rig that went silent, within its timeout, and released the brakes
-    timeout_s = worker.car.firmware.config.brake_timeout_s
+    timeout_s = worker.car.firmware.brake_timeout_s
     assert seen["torque_before_Nm"] > 0.05
     failsafe = [tr for tr in seen["transitions"] if tr.new == CarState.FAILSAFE]
     assert failsafe and "BRAKE_CMD" in failsafe[0].reason
