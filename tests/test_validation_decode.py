@@ -1,12 +1,16 @@
 """validation.decode: vectorised DBC decoding equals cantools; E2E drops equal firmware_proto.rx_check's."""
+import can
 import cantools
 import numpy as np
 import pytest
 
 import firmware_proto
 from firmware_proto import e2e
-from firmware_proto.codec import Codec
+from firmware_proto.codec import Codec, Fault
 from firmware_proto.rx_check import RxChecker
+from fault_streams import FAULT_KINDS, fault_stream, write_log
+from firmware_proto.e2e import Status
+from hypothesis import HealthCheck, given, settings, strategies as st
 from runlog_factory import make_run
 from validation.decode import LogDecoder, MessageDecoder, e2e_crc
 from validation.logs import read_log
@@ -56,7 +60,6 @@ def test_drops_equal_rx_checker_on_the_same_frames(tmp_path):
     decoded = LogDecoder(firmware_proto.database()).decode(log)
     codec = Codec()
     checker = RxChecker(codec, frames=[s.name for s in codec.specs])
-    import can
     for msg in can.LogReader(str(run / "frames.log")):
         checker.check(msg, msg.timestamp)
     for spec in codec.specs:
@@ -72,16 +75,111 @@ def test_drops_equal_rx_checker_on_the_same_frames(tmp_path):
     assert decoded.drop_summary()["total"]["bad_crc"] == 4
 
 
+def test_crc_table_comes_from_the_published_parameters():
+    """CRC-8/AUTOSAR: poly 0x2F, init 0xFF, xorout 0xFF, check value 0xDF for "123456789" (AUTOSAR SWS CRC)."""
+    data = np.frombuffer(b"\x00" + b"1234567", np.uint8).reshape(1, 8)
+    assert int(e2e_crc(data, 8, ord("8"))[0]) == e2e.crc(b"\x00" + b"1234567", ord("8"))
+    assert e2e.crc(b"\x00" + b"12345678", ord("9")) == 0xDF  # the profile's own check value
+    assert sorted(e2e.crc8_table()) == list(range(256))  # a permutation: see test_e2e's data ID proof
+
+
+def _stream_vs_log(msgs, tmp_path, name="s"):
+    """(per-ID streaming results, DecodedLog, checker) of the same frames through RxChecker and LogDecoder."""
+    path = tmp_path / f"{name}.log"
+    write_log(msgs, path)
+    codec = Codec()
+    checker = RxChecker(codec, frames=[s.name for s in codec.specs])
+    per_id: dict[str, list] = {}
+    for msg in can.LogReader(str(path)):
+        result = checker.check(msg, msg.timestamp)
+        if result.name is not None and result.fault is not Fault.UNKNOWN_ID:
+            per_id.setdefault(result.name, []).append(result)
+    return per_id, LogDecoder(firmware_proto.database()).decode(read_log(path)), checker
+
+
+def _assert_agree(per_id, decoded, checker):
+    for name, results in per_id.items():
+        ours = decoded[name]
+        assert [int(r.status) for r in results] == [int(x) for x in ours.status], name
+        assert [r.ok for r in results] == list(ours.accepted), name
+        theirs = checker.status(name, 0.0)
+        assert ours.t_s.size == theirs.counts.accepted, name
+        for reason in ("bad_crc", "wrong_length", "out_of_range", "counter_repeated", "counter_jump", "not_valid"):
+            assert ours.dropped[reason] == getattr(theirs.counts, reason), (name, reason)
+        assert (ours.lost, ours.timeouts) == (theirs.counts.lost, theirs.counts.timeouts), name
+        flat = lambda gaps: [x for g in gaps for x in (g.start_s, g.length_s)]  # noqa: E731
+        assert flat(ours.gaps) == pytest.approx(flat(theirs.gaps), abs=1e-9), name
+    unknown = sum(decoded.unknown_ids.values()) + sum(decoded.log.skipped[k] for k in
+                                                      ("extended_id", "error_frames", "remote_frames"))
+    assert unknown == checker.totals().unknown_id
+
+
+def test_streaming_and_vectorised_receivers_agree_on_every_fault_kind(tmp_path):
+    ops = [k for k in FAULT_KINDS for _ in range(6)]
+    np.random.default_rng(1).shuffle(ops)
+    msgs = fault_stream(ops, seed=11)
+    per_id, decoded, checker = _stream_vs_log(msgs, tmp_path)
+    _assert_agree(per_id, decoded, checker)
+    statuses = {Status(int(x)) for name in per_id for x in decoded[name].status}
+    assert statuses >= {Status.OK, Status.REPEATED, Status.WRONGSEQUENCE, Status.ERROR}
+    totals = checker.totals()
+    assert totals.bad_crc and totals.wrong_length and totals.counter_repeated and totals.counter_jump
+    assert totals.timeouts and totals.gaps and totals.unknown_id and totals.not_valid
+
+
+@settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(ops=st.lists(st.sampled_from(FAULT_KINDS), max_size=40), seed=st.integers(0, 2**16))
+def test_property_streaming_and_vectorised_receivers_agree_frame_by_frame(ops, seed, tmp_path):
+    per_id, decoded, checker = _stream_vs_log(fault_stream(ops, seed), tmp_path, f"p{seed}")
+    _assert_agree(per_id, decoded, checker)
+
+
+def test_differential_check_catches_a_decoder_that_resets_its_counter_on_timeout(tmp_path, monkeypatch):
+    """The broken variant: the old rule (any counter accepted after a timeout) must fail the differential check."""
+    import validation.decode as dec
+    real = dec.run_machine
+
+    def forgetful(intact, counter, t_s, timeout_s, gap_s, supervision):
+        status, ok, state, g0, g1, lost, timeouts, nv = real(intact, counter, t_s, timeout_s, gap_s, supervision)
+        if timeout_s:  # accept the first intact frame after every silence longer than the timeout
+            late = np.flatnonzero(np.diff(t_s) > timeout_s) + 1
+            ok = ok.copy()
+            ok[late[intact[late]]] = True
+        return status, ok, state, g0, g1, lost, timeouts, nv
+
+    monkeypatch.setattr(dec, "run_machine", forgetful)
+    per_id, decoded, checker = _stream_vs_log(fault_stream(["stuck", "timeout", "stuck", "timeout"] * 4, seed=5),
+                                              tmp_path)
+    with pytest.raises(AssertionError):
+        _assert_agree(per_id, decoded, checker)
+
+
+def test_finding_a_deleted_stretch_of_imu_frames_is_a_reported_gap(tmp_path):
+    """issue 10: 1,387 IMU frames deleted from a log and the decoder said lost = 0 (it reset after the timeout)."""
+    run = make_run(tmp_path / "gap", seed=3)
+    msgs = list(can.LogReader(str(run / "frames.log")))
+    t0 = msgs[0].timestamp
+    kept = [m for m in msgs if not (m.arbitration_id in (0x100, 0x101) and 1.0 <= m.timestamp - t0 < 1.7)]
+    write_log(kept, tmp_path / "cut.log")
+    decoded = LogDecoder(firmware_proto.database()).decode(read_log(tmp_path / "cut.log"))
+    for name in ("IMU_ACCEL", "IMU_GYRO"):
+        gyro = decoded[name]
+        assert gyro.max_gap_s == pytest.approx(0.7, abs=0.01)
+        longest = decoded.drop_summary()["per_message"][name]["longest_gaps"][0]
+        assert longest["start_s"] - t0 == pytest.approx(1.0, abs=0.002)
+
+
 def test_a_short_frame_is_dropped_as_wrong_length():
     db = firmware_proto.database()
     codec = Codec(db)
     msg = codec.encode("STEER_MEAS", {"steer_angle_rad": 0.1}, 0)
     from validation.logs import CanLog, FrameArrays
-    data = np.zeros((2, 8), np.uint8)
-    data[0, :4] = np.frombuffer(bytes(msg.data), np.uint8)
-    data[1, :4] = data[0, :4]
-    log = CanLog("mem", {0x120: FrameArrays(0x120, np.array([0.0, 0.005]), data, np.array([4, 3], np.uint8),
-                                            np.ones(2, bool))}, {})
+    data = np.zeros((5, 8), np.uint8)
+    for k in range(5):
+        data[k, :4] = np.frombuffer(bytes(codec.encode("STEER_MEAS", {"steer_angle_rad": 0.1}, k).data), np.uint8)
+    log = CanLog("mem", {0x120: FrameArrays(0x120, np.arange(5) * 0.005, data, np.array([4, 4, 4, 3, 4], np.uint8),
+                                            np.ones(5, bool))}, {})
     out = LogDecoder(db).decode(log)["STEER_MEAS"]
-    assert out.dropped["wrong_length"] == 1 and out.t_s.size == 1
+    assert out.dropped["wrong_length"] == 1 and out.dropped["not_valid"] == 2 and out.t_s.size == 1
+    assert list(out.status) == [Status.OK, Status.OK, Status.OK, Status.ERROR, Status.WRONGSEQUENCE]
     assert out["steer_angle_rad"][0] == pytest.approx(0.1)

@@ -16,11 +16,11 @@ accepted. Every drop is counted by reason.
 """
 from __future__ import annotations
 
+import dataclasses
 from collections.abc import Mapping
 from dataclasses import dataclass
 from types import MappingProxyType
 
-import crccheck.crc
 import numba
 import numpy as np
 from cantools.database.can import Database
@@ -28,12 +28,13 @@ from cantools.database.can import Message as DbcMessage
 
 from firmware_proto import e2e
 from firmware_proto.codec import Codec, Fault
+from firmware_proto.e2e import SMState, Status, SupervisionConfig
+from firmware_proto.rx_check import GAP_PERIODS, Gap
 
 from .logs import CanLog
 
 DROP_REASONS = (Fault.WRONG_LENGTH.value, Fault.BAD_CRC.value, Fault.OUT_OF_RANGE.value,
-                Fault.COUNTER_REPEATED.value, Fault.COUNTER_JUMP.value)
-_OK, _REPEATED, _JUMP = 0, 1, 2
+                Fault.COUNTER_REPEATED.value, Fault.COUNTER_JUMP.value, Fault.NOT_VALID.value)
 
 
 @dataclass(frozen=True)
@@ -102,49 +103,135 @@ def payload_words(data: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return le, be
 
 
-def _crc_table() -> np.ndarray:
-    """One-byte update table of the AUTOSAR CRC-8 (register in, register out), from crccheck."""
-    crc = crccheck.crc.Crc8Autosar
-    # calc(x) with init 0 is reg_out ^ xor_output for a single byte x: undo the output XOR
-    return np.array([crc.calc(bytes([v]), initvalue=0) ^ crc._xor_output for v in range(256)], dtype=np.uint8)
-
-
-_CRC_TABLE = _crc_table()
+_CRC_TABLE = np.array(e2e.crc8_table(e2e.CRC8_POLY), dtype=np.uint8)  # CRC-8/AUTOSAR from its published parameters
 
 
 def e2e_crc(data: np.ndarray, length: int, data_id: int) -> np.ndarray:
     """CRC-8 of bytes 1..length-1 and the data ID for every row of an (N, 8) payload array."""
-    reg = np.full(data.shape[0], crccheck.crc.Crc8Autosar._initvalue, dtype=np.uint8)
+    reg = np.full(data.shape[0], e2e.CRC8_INIT, dtype=np.uint8)
     for col in range(1, length):
         reg = _CRC_TABLE[reg ^ data[:, col]]
     reg = _CRC_TABLE[reg ^ np.uint8(data_id)]
-    return reg ^ np.uint8(crccheck.crc.Crc8Autosar._xor_output)
+    return reg ^ np.uint8(e2e.CRC8_XOR_OUT)
+
+
+MAX_GAPS_REPORTED = 10  # per message, longest first, in drop_summary
+_OK, _SOMELOST, _REPEATED, _WRONGSEQ, _ERROR = (int(Status.OK), int(Status.OKSOMELOST), int(Status.REPEATED),
+                                                int(Status.WRONGSEQUENCE), int(Status.ERROR))
+_NODATA, _INIT, _VALID, _INVALID = int(SMState.NODATA), int(SMState.INIT), int(SMState.VALID), int(SMState.INVALID)
 
 
 @numba.njit(cache=True)
-def _counter_codes(counter, t_s, timeout_s, max_delta, modulo):
-    """RxChecker's counter rule over one frame's checked frames: 0 ok, 1 repeated, 2 jump."""
+def _e2e_machine(intact, counter, t_s, timeout_s, gap_s, max_delta, window_size, min_ok_init, max_error_init,
+                 max_error_valid, min_ok_invalid, max_error_invalid):
+    """firmware_proto.rx_check.RxChecker's machine (firmware_proto.e2e: check status, supervision, timeout,
+    gaps) over one frame's frames in arrival order, compiled. timeout_s <= 0: an event frame (no supervision).
+
+    Returns per frame (status, ok, state) and (gap starts, gap lengths, lost, timeouts, not_valid)."""
     n = counter.size
-    codes = np.zeros(n, np.int8)
-    last = -1
-    last_ok_t = np.nan
+    status = np.empty(n, np.int8)
+    ok = np.zeros(n, np.bool_)
+    state_out = np.empty(n, np.int8)
+    gap_start = np.empty(n, np.float64)
+    gap_len = np.empty(n, np.float64)
+    n_gaps = 0
+    window = np.full(window_size, -1, np.int8)
+    top = 0
+    ok_count = 0
+    err_count = 0
+    state = _NODATA
+    cyclic = timeout_s > 0
+    ref = -1
+    last_frame = np.nan
+    last_ok = np.nan
     lost = 0
+    timeouts = 0
+    not_valid = 0
     for i in range(n):
-        if last >= 0 and timeout_s > 0 and t_s[i] - last_ok_t > timeout_s:
-            last = -1
-        if last >= 0:
-            delta = (counter[i] - last) % modulo
+        t = t_s[i]
+        if cyclic and state != _NODATA and not np.isnan(last_frame) and t - last_frame > timeout_s:
+            state = _NODATA
+            window[:] = -1
+            top = 0
+            ok_count = 0
+            err_count = 0
+            timeouts += 1
+        last_frame = t
+        delta = 0
+        if not intact[i]:
+            st = _ERROR
+        elif ref < 0:
+            st = _OK
+        else:
+            delta = (counter[i] - ref) % 16
             if delta == 0:
-                codes[i] = _REPEATED
+                st = _REPEATED
+            elif delta == 1:
+                st = _OK
+            elif delta <= max_delta:
+                st = _SOMELOST
+            else:
+                st = _WRONGSEQ
+        if intact[i] and st != _REPEATED:
+            ref = counter[i]
+        status[i] = st
+        if not cyclic:
+            state_out[i] = _VALID
+            if st == _OK or st == _SOMELOST or st == _WRONGSEQ:
+                ok[i] = True
+                if st == _SOMELOST:
+                    lost += delta - 1
+            continue
+        # the supervision state machine (firmware_proto.e2e.Supervision.add)
+        if state == _NODATA:
+            if st == _OK or st == _SOMELOST or st == _WRONGSEQ:
+                state = _INIT
+        else:
+            old = window[top]
+            if old == _OK or old == _SOMELOST:
+                ok_count -= 1
+            elif old == _ERROR or old == _REPEATED or old == _WRONGSEQ:
+                err_count -= 1
+            window[top] = st
+            top = (top + 1) % window_size
+            if st == _OK or st == _SOMELOST:
+                ok_count += 1
+            elif st == _ERROR or st == _REPEATED or st == _WRONGSEQ:
+                err_count += 1
+            if state == _INIT:
+                if err_count > max_error_init:
+                    state = _INVALID
+                elif ok_count >= min_ok_init:
+                    state = _VALID
+            elif state == _VALID:
+                if err_count > max_error_valid:
+                    state = _INVALID
+            elif ok_count >= min_ok_invalid and err_count <= max_error_invalid:
+                state = _VALID
+        state_out[i] = state
+        if st == _OK or st == _SOMELOST:
+            if state != _VALID:
+                not_valid += 1
                 continue
-            if delta > max_delta:
-                last = counter[i]
-                codes[i] = _JUMP
-                continue
-            lost += delta - 1
-        last = counter[i]
-        last_ok_t = t_s[i]
-    return codes, lost
+            ok[i] = True
+            if st == _SOMELOST:
+                lost += delta - 1
+            if not np.isnan(last_ok) and t - last_ok > gap_s:
+                gap_start[n_gaps] = last_ok
+                gap_len[n_gaps] = t - last_ok
+                n_gaps += 1
+            last_ok = t
+    return status, ok, state_out, gap_start[:n_gaps].copy(), gap_len[:n_gaps].copy(), lost, timeouts, not_valid
+
+
+def run_machine(intact: np.ndarray, counter: np.ndarray, t_s: np.ndarray, timeout_s: float | None,
+                gap_s: float | None, supervision: SupervisionConfig):
+    """The compiled receive machine over one frame's frames (see _e2e_machine); timeout_s None: an event frame."""
+    c = supervision
+    return _e2e_machine(np.ascontiguousarray(intact, dtype=np.bool_), np.ascontiguousarray(counter, dtype=np.int64),
+                        np.ascontiguousarray(t_s, dtype=np.float64), timeout_s or 0.0, gap_s or 0.0,
+                        c.max_delta_counter, c.window_size, c.min_ok_init, c.max_error_init, c.max_error_valid,
+                        c.min_ok_invalid, c.max_error_invalid)
 
 
 @dataclass(frozen=True)
@@ -160,6 +247,15 @@ class DecodedFrames:
     received: int  # frames of this ID in the log
     dropped: Mapping[str, int]  # reason -> count
     lost: int  # frames missing between accepted ones (counter gaps that were accepted)
+    gaps: tuple[Gap, ...] = ()  # intervals between accepted frames longer than GAP_PERIODS periods
+    status: np.ndarray | None = None  # per received frame of this ID (file order): firmware_proto.e2e.Status
+    accepted: np.ndarray | None = None  # per received frame: True where it was new valid data
+    timeouts: int = 0
+
+    @property
+    def max_gap_s(self) -> float:
+        """The longest gap (0 when none)."""
+        return max((g.length_s for g in self.gaps), default=0.0)
 
     def __getitem__(self, signal: str) -> np.ndarray:
         try:
@@ -194,12 +290,18 @@ class MessageDecoder:
 class LogDecoder:
     """Decodes and checks a CanLog with one DBC (E2E layout as firmware_proto.codec requires)."""
 
-    def __init__(self, db: Database, *, max_delta_counter: int = 1, timeout_periods: float = 10.0):
-        if not 1 <= max_delta_counter < e2e.COUNTER_MODULO:
-            raise ValueError(f"max_delta_counter must be 1..15, got {max_delta_counter}")
+    def __init__(self, db: Database, *, max_delta_counter: int = 1, timeout_periods: float = 10.0,
+                 supervision: SupervisionConfig | None = None, rate_scale: float = 1.0):
+        """The rig's receiver settings by default (RxChecker's); rate_scale: the run's (periods / rate_scale)."""
+        sup = supervision if supervision is not None else SupervisionConfig()
+        self.supervision = dataclasses.replace(sup, max_delta_counter=max_delta_counter)
+        if not (timeout_periods > 0 and 0 < rate_scale <= 1):
+            raise ValueError(f"timeout_periods must be > 0 and rate_scale in (0, 1], got {timeout_periods!r}, "
+                             f"{rate_scale!r}")
         self.codec = Codec(db)
         self.max_delta_counter = max_delta_counter
         self.timeout_periods = timeout_periods
+        self.rate_scale = rate_scale
         self._by_id = {m.frame_id: (m, MessageDecoder(m)) for m in db.messages}
 
     def decode(self, log: CanLog, check_e2e: bool = True) -> DecodedLog:
@@ -233,18 +335,24 @@ class LogDecoder:
             dropped[Fault.OUT_OF_RANGE.value] = int((keep & ~in_range).sum())
             keep &= in_range
         counter = (frames.data[:, e2e.COUNTER_BYTE] & 0x0F).astype(np.int64)
-        lost = 0
-        if check_e2e:
-            idx = np.flatnonzero(keep)
-            timeout = self.timeout_periods * spec.period_s if spec.period_s else 0.0
-            codes, lost = _counter_codes(counter[idx], frames.t_s[idx], timeout, self.max_delta_counter,
-                                         e2e.COUNTER_MODULO)
-            dropped[Fault.COUNTER_REPEATED.value] = int((codes == _REPEATED).sum())
-            dropped[Fault.COUNTER_JUMP.value] = int((codes == _JUMP).sum())
-            keep[idx[codes != _OK]] = False
+        if not check_e2e:
+            signal_values = {name: v[keep] for name, v in values.items() if name not in ("crc", "counter")}
+            return DecodedFrames(message.name, message.frame_id, frames.t_s[keep], MappingProxyType(signal_values),
+                                 counter[keep], frames.is_rx[keep], n, MappingProxyType(dropped), 0)
+        period = spec.period_s / self.rate_scale if spec.period_s else None
+        timeout = self.timeout_periods * period if period else None
+        gap = GAP_PERIODS * period if period else None
+        status, accepted, _state, g0, g1, lost, timeouts, not_valid = run_machine(
+            keep, counter, frames.t_s, timeout, gap, self.supervision)
+        dropped[Fault.COUNTER_REPEATED.value] = int((status == _REPEATED).sum())
+        dropped[Fault.COUNTER_JUMP.value] = int((status == _WRONGSEQ).sum()) if timeout else 0
+        dropped[Fault.NOT_VALID.value] = int(not_valid)
+        keep = accepted
         signal_values = {name: v[keep] for name, v in values.items() if name not in ("crc", "counter")}
+        gaps = tuple(Gap(float(a), float(b)) for a, b in zip(g0, g1))
         return DecodedFrames(message.name, message.frame_id, frames.t_s[keep], MappingProxyType(signal_values),
-                             counter[keep], frames.is_rx[keep], n, MappingProxyType(dropped), int(lost))
+                             counter[keep], frames.is_rx[keep], n, MappingProxyType(dropped), int(lost), gaps,
+                             status, accepted, int(timeouts))
 
 
 @dataclass(frozen=True)
@@ -267,7 +375,12 @@ class DecodedLog:
     def drop_summary(self) -> dict:
         """Received and dropped counts per message and in total, for reports."""
         per = {name: {"received": m.received, "accepted": int(m.t_s.size), "lost": m.lost,
-                      **{k: v for k, v in m.dropped.items()}} for name, m in self.messages.items()}
-        total = {k: sum(p[k] for p in per.values()) for k in ("received", "accepted", "lost", *DROP_REASONS)}
+                      **{k: v for k, v in m.dropped.items()}, "timeouts": m.timeouts, "gaps": len(m.gaps),
+                      "max_gap_s": m.max_gap_s,
+                      "longest_gaps": [{"start_s": g.start_s, "length_s": g.length_s}
+                                       for g in sorted(m.gaps, key=lambda g: -g.length_s)[:MAX_GAPS_REPORTED]]}
+               for name, m in self.messages.items()}
+        total = {k: sum(p[k] for p in per.values())
+                 for k in ("received", "accepted", "lost", *DROP_REASONS, "timeouts", "gaps")}
         total["unknown_id"] = sum(self.unknown_ids.values())
         return {"per_message": per, "total": total, "log_skipped": dict(self.log.skipped)}
