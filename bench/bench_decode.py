@@ -4,7 +4,8 @@
 
 1. Decoding: the same frames (IMU_GYRO and WHEEL_SPEED with valid counters and CRCs) decoded by
    cantools one by one (the baseline) and by validation.decode, with and without the E2E checks
-   (firmware_proto.e2e.crc_ok per frame in the baseline); both results are checked equal.
+   (firmware_proto.e2e.crc_ok per frame in the baseline; the checked decoder runs the whole E2E receive
+   machine: check status, supervision, timeouts, gaps); both results are checked equal.
 2. DTW: the ISO/TS 18571 rating of a 10 s channel at 1 kHz (10,000 samples, Sakoe-Chiba band
    of 10 % = 1,000 samples) against a naive full-matrix DTW (compiled too, O(N^2) time and
    memory) measured at smaller sizes and extrapolated by N^2.
@@ -88,9 +89,9 @@ def bench_decode(n: int) -> None:
         for sig in ref[name][0]:
             a = np.array([d[sig] for d in ref[name]])
             assert np.allclose(vec[name][sig], a, rtol=0, atol=1e-12), (name, sig)
-            if sig not in ("crc", "counter"):
-                assert np.allclose(checked[name][sig], a, rtol=0, atol=1e-12), (name, sig)
-        assert checked[name].t_s.size == n // 2, checked[name].dropped
+            if sig not in ("crc", "counter"):  # the first two take the supervision from NODATA to VALID
+                assert np.allclose(checked[name][sig], a[2:], rtol=0, atol=1e-12), (name, sig)
+        assert checked[name].t_s.size == n // 2 - 2, checked[name].dropped
 
     t_ct = best_of(cantools_decode, 1)
     t_ctc = best_of(cantools_checked, 1)

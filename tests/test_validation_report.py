@@ -1,5 +1,6 @@
 """validation.report and rig report: a logged run in, scores and report files out."""
 import json
+import re
 
 import numpy as np
 import pytest
@@ -128,3 +129,28 @@ def test_config_errors_name_the_key(tmp_path):
         config_from_dict({"iso18571": {"band_fraction": "wide"}})
     with pytest.raises(RunError, match="no frames.log or frames.blf"):
         load_source(tmp_path)
+
+
+def test_finding_a_log_with_imu_frames_deleted_fails_the_verdict_and_shows_the_gap(tmp_path, runs):
+    """issue 10: 0.7 s of IMU frames deleted from a 3.5 s run and `rig report` said PASS, lost = 0."""
+    import can
+
+    from fault_streams import write_log
+    run = make_run(tmp_path / "cut", seed=20)
+    msgs = list(can.LogReader(str(run / "frames.log")))
+    t0 = json.loads((run / "run.json").read_text())["t0_epoch_s"]
+    kept = [m for m in msgs if not (m.arbitration_id in (0x100, 0x101) and 1.0 <= m.timestamp - t0 < 1.7)]
+    assert len(msgs) - len(kept) > 1300
+    write_log(kept, run / "frames.log")
+    a = analyse(load_source(run), load_config())
+    assert not a.passed
+    gap = [f for f in a.failures if f.startswith("IMU_ACCEL") or f.startswith("IMU_GYRO")]
+    assert len(gap) == 2 and re.search(r"longest 70\d\.\d ms from t = (0\.99\d|1\.00\d) s", gap[0]), a.failures
+    lenient = analyse(load_source(run), config_from_dict({"pass": {"max_gap_s": 0.8}}))
+    assert not any("gap" in f for f in lenient.failures)
+    doc_dir = tmp_path / "rep"
+    make_report([run], doc_dir)
+    md = next(doc_dir.glob("*.md")).read_text()
+    assert re.search(r"IMU_GYRO 1 \(longest 70\d\.\d ms", md) and "FAIL" in md
+    with pytest.raises(ConfigError, match="pass.max_gap_s"):
+        config_from_dict({"pass": {"max_gap_s": 0.0}})

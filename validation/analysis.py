@@ -14,7 +14,7 @@ from .align import Alignment, xcorr_offset
 from .config import ValidationConfig
 from .decode import DecodedLog, LogDecoder
 from .logs import read_log
-from .measured import Measured, measure
+from .measured import CHANNEL_FRAMES, Measured, measure
 from .resim import Simulated, resimulate
 from .rundir import RunSource
 from .scores import ChannelScore, check_pass, score_channel
@@ -65,6 +65,24 @@ def scored_series(measured: Measured, simulated: Simulated, name: str, offset_s:
     return grid, m, s, 0.0
 
 
+def gap_failures(decoded: DecodedLog, measured: Measured, key, max_gap_s: float,
+                 t0_epoch_s: float | None) -> list[str]:
+    """A sentence per frame behind a key channel with a gap longer than max_gap_s inside the scored window."""
+    t0 = float(t0_epoch_s) if t0_epoch_s is not None else float(decoded.log.t_range_s[0])
+    frames = sorted({f for name in key for f in CHANNEL_FRAMES[name]})
+    out = []
+    for name in frames:
+        inside = [(max(g.start_s - t0, measured.t_start_s), min(g.start_s + g.length_s - t0, measured.t_end_s))
+                  for g in decoded[name].gaps]
+        inside = [(a, b) for a, b in inside if b - a > max_gap_s]
+        if inside:
+            a, b = max(inside, key=lambda ab: ab[1] - ab[0])
+            users = ", ".join(n for n in key if name in CHANNEL_FRAMES[n])
+            out.append(f"{name} ({users}): {len(inside)} gap(s) longer than {max_gap_s * 1e3:g} ms in the scored "
+                       f"window, the longest {(b - a) * 1e3:.1f} ms from t = {a:.3f} s")
+    return out
+
+
 def analyse(source: RunSource, config: ValidationConfig, reference: str = "car",
             params: sim.VehicleParams | None = None, decoded: DecodedLog | None = None,
             measured: Measured | None = None) -> RunAnalysis:
@@ -101,5 +119,7 @@ def analyse(source: RunSource, config: ValidationConfig, reference: str = "car",
         scores[name] = score_channel(name, measured[name].unit, grid, m, s, config.iso18571)
     timings["score"] = time.perf_counter() - t
     passed, failures = check_pass(scores, config.channels.key, config.pass_rules)
+    failures += gap_failures(decoded, measured, config.channels.key, config.pass_rules.max_gap_s, source.t0_epoch_s)
+    passed = not failures
     return RunAnalysis(source, decoded, measured, simulated, alignment, scores, series, corners, passed, failures,
                        timings)

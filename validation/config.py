@@ -26,6 +26,7 @@ class PassConfig:
     min_grade: str = "good"  # every key channel at this ISO/TS 18571 grade or better
     max_nrmse: float | None = None  # every key channel at most this NRMSE
     min_pearson_r: float | None = None  # every key channel at least this r
+    max_gap_s: float = 0.05  # no frame a key channel is made from may have a longer gap in the scored window
 
 
 @dataclass(frozen=True)
@@ -89,6 +90,8 @@ def _check(cfg: ValidationConfig, source: str) -> None:
         raise ConfigError(f"{source}: channels.key channel {missing[0]!r} must also be in channels.report")
     if cfg.pass_rules.min_grade not in GRADE_ORDER:
         raise ConfigError(f"{source}: pass.min_grade {cfg.pass_rules.min_grade!r}; expected one of {', '.join(GRADE_ORDER)}")
+    if not 0 < cfg.pass_rules.max_gap_s <= 10.0:
+        raise ConfigError(f"{source}: pass.max_gap_s: expected 0 < max_gap_s <= 10 s, got {cfg.pass_rules.max_gap_s!r}")
     if cfg.align.channel not in CHANNELS:
         raise ConfigError(f"{source}: align.channel {cfg.align.channel!r}; expected one of {', '.join(CHANNELS)}")
     if not cfg.align.max_lag_s > 0:

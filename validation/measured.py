@@ -30,6 +30,9 @@ CHANNELS = ("roll_rad", "roll_rate_radps", "ay_mps2", "yaw_rate_radps", *WHEEL_C
 UNITS = {"roll_rad": "rad", "roll_rate_radps": "rad/s", "ay_mps2": "m/s^2", "yaw_rate_radps": "rad/s",
          **{w: "rad/s" for w in WHEEL_CHANNELS}, "ltr_est": "1"}
 ROLL_METHODS = ("gyro", "fused")
+_IMU = ("IMU_GYRO", "IMU_ACCEL")  # roll, ay, yaw rate and LTR all use both (through the roll estimate)
+CHANNEL_FRAMES = {**{c: _IMU for c in ("roll_rad", "roll_rate_radps", "ay_mps2", "yaw_rate_radps", "ltr_est")},
+                  **{w: ("WHEEL_SPEED",) for w in WHEEL_CHANNELS}}  # the frames each channel is computed from
 STEER_ONSET_RAD = 0.01  # a steer this far from its initial value marks the maneuver's start
 
 

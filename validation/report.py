@@ -272,7 +272,7 @@ SUMMARY_COLUMNS = ("channel", "unit", "RMSE mean", "RMSE std", "R mean", "R std"
 def _run_facts(run: dict) -> list[tuple[str, str]]:
     fr = run["frames"]["total"]
     drops = ", ".join(f"{k} {fr[k]}" for k in ("wrong_length", "bad_crc", "out_of_range", "counter_repeated",
-                                                "counter_jump") if fr[k]) or "none"
+                                                "counter_jump", "not_valid") if fr[k]) or "none"
     skipped = ", ".join(f"{k} {v}" for k, v in run["frames"]["log_skipped"].items() if v) or "none"
     return [
         ("log", run["log"]), ("status", run["status"]), ("car file", run["car"]),
@@ -285,8 +285,16 @@ def _run_facts(run: dict) -> list[tuple[str, str]]:
                       f"(correlation {run['alignment']['correlation']:.4f}); simulation moved later by it"),
         ("frames", f"{fr['received']} received, {fr['accepted']} accepted; dropped: {drops}; "
                    f"unknown IDs {fr['unknown_id']}; log lines skipped: {skipped}"),
+        ("gaps", _gaps_sentence(run["frames"]["per_message"])),
         ("verdict", "PASS" if run["passed"] else "FAIL: " + "; ".join(run["failures"])),
     ]
+
+
+def _gaps_sentence(per_message: dict) -> str:
+    """Per frame with gaps: how many, and the longest (start in log time, length)."""
+    parts = [f"{name} {m['gaps']} (longest {m['max_gap_s'] * 1e3:.1f} ms at {m['longest_gaps'][0]['start_s']:.3f} s)"
+             for name, m in per_message.items() if m.get("gaps")]
+    return "; ".join(parts) or "none"
 
 
 def _scoring_sentence(run: dict) -> str:
