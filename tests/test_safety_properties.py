@@ -16,7 +16,7 @@ from dataclasses import dataclass, field
 
 import can
 import pytest
-from hypothesis import HealthCheck, find, given, settings, strategies as st
+from hypothesis import HealthCheck, Phase, given, settings, strategies as st
 
 from firmware_proto import e2e
 from firmware_proto.codec import CarState, Codec, RigCommand
@@ -26,7 +26,7 @@ from firmware_proto.firmware import Firmware, FirmwareConfig
 CODEC = Codec()
 TICK_S = 0.001
 DUTIES = ("brake_duty_fl", "brake_duty_fr", "brake_duty_rl", "brake_duty_rr")
-ACTIONS = ("brake", "brake", "brake", "brake_repeat", "brake_repeat", "brake_corrupt", "brake_jump", "drive",
+ACTIONS = ("brake", "brake", "brake", "brake_repeat", "brake_stuck", "brake_corrupt", "brake_jump", "drive",
            "beat", "beat", "beat_repeat", "beat_estop", "arm", "arm", "arm_old", "command_replay", "disarm",
            "estop", "clear", "clear_old", "silence", "keepalive", "keepalive")
 SCENARIOS = st.lists(st.tuples(st.sampled_from(ACTIONS), st.integers(0, 1000)), min_size=30, max_size=200)
@@ -134,6 +134,12 @@ class Scenario:
     def do_brake_repeat(self, p):
         if "BRAKE_CMD" in self.last_sent:
             self.send(self.last_sent["BRAKE_CMD"])
+
+    def do_brake_stuck(self, p):
+        """An adapter's cyclic buffer: the last BRAKE_CMD again every tick for up to 40 ms."""
+        for _ in range(p % 40):
+            self.do_brake_repeat(p)
+            self.tick()
 
     def do_brake_corrupt(self, p):
         self.send(_corrupt(self.frame("BRAKE_CMD", dict.fromkeys(DUTIES, 1.0))))
@@ -255,24 +261,39 @@ def _broken(cls) -> Firmware:
     return fw
 
 
-SEARCH = settings(max_examples=2000, deadline=None, database=None, suppress_health_check=list(HealthCheck))
+class Caught(Exception):
+    """A generated scenario on which a broken firmware violated the property."""
+
+
+def search(make_firmware, violation: str, context=contextlib.nullcontext) -> list:
+    """The first generated scenario (no shrinking: the search only has to show one exists) that violates."""
+    found = []
+
+    @settings(max_examples=1000, deadline=None, database=None, phases=[Phase.generate],
+              suppress_health_check=list(HealthCheck))
+    @given(SCENARIOS)
+    def run(actions):
+        if any(violation in v for v in Scenario(make_firmware()).run(actions)):
+            found.append(actions)
+            raise Caught(actions)
+
+    with context(), pytest.raises(Caught):
+        run()
+    return found[0]
 
 
 def test_broken_variant_repeats_accepted_is_caught_by_the_brake_invariant():
-    with repeats_accepted():
-        found = find(SCENARIOS, lambda a: any("braking" in v for v in Scenario(healthy()).run(a)), settings=SEARCH)
-    assert any(action == "brake_repeat" for action, _ in found)
+    found = search(healthy, "braking", repeats_accepted)
+    assert any(action in ("brake_repeat", "brake_stuck") for action, _ in found)
 
 
 def test_broken_variant_token_ignored_is_caught_by_the_arm_invariant():
-    found = find(SCENARIOS, lambda a: any("current token" in v for v in Scenario(_broken(TokenIgnored)).run(a)),
-                 settings=SEARCH)
+    found = search(lambda: _broken(TokenIgnored), "current token")
     assert any(action in ("arm_old", "command_replay") for action, _ in found)
 
 
 def test_broken_variant_disarm_leaving_estop_is_caught_by_the_estop_invariant():
-    found = find(SCENARIOS, lambda a: any("left ESTOP" in v for v in Scenario(_broken(DisarmLeavesEstop)).run(a)),
-                 settings=SEARCH)
+    found = search(lambda: _broken(DisarmLeavesEstop), "left ESTOP")
     assert any(action == "disarm" for action, _ in found)
 
 
