@@ -1,0 +1,150 @@
+"""Real time: a sender that repeats one BRAKE_CMD frame every period (an adapter's cyclic-send buffer, a hung
+sender) never keeps the car braking; the car fails safe within its watchdog and stays safe.
+
+Reproduces issue 10's first finding (the emulated car stayed ARMED at full brake torque for the whole 2.7 s run)
+on python-can's virtual bus, and on SocketCAN vcan in the QEMU guest (`make test-vcan`; every rate scaled to 5 %
+there, as in tests/test_hil_vcan.py, because TCG runs the guest some 40 times slower).
+"""
+from __future__ import annotations
+
+import threading
+import time
+import uuid
+
+import can
+import numpy as np
+import pytest
+
+import sim
+from firmware_proto.codec import CarState, Codec, RigCommand, Transmitter
+from firmware_proto.emulator import EmulatedCar, EmulatorConfig, run
+from firmware_proto.sensors import SensorConfig
+
+CODEC = Codec()
+PARAMS = sim.load_preset("scale10")
+DUTIES = ("brake_duty_fl", "brake_duty_fr", "brake_duty_rl", "brake_duty_rr")
+REPEAT_S = 2.7  # as long as the run of the finding
+
+
+class Sender:
+    """The rig's side: heartbeat, DRIVE_CMD and BRAKE_CMD at their (scaled) rates; can freeze BRAKE_CMD."""
+
+    def __init__(self, bus: can.BusABC, rate_scale: float):
+        self.bus, self.tx = bus, Transmitter(CODEC)
+        self.t0 = time.monotonic()
+        self.periods = {n: CODEC.spec(n).period_s / rate_scale for n in ("RIG_HEARTBEAT", "DRIVE_CMD", "BRAKE_CMD")}
+        self.due = dict.fromkeys(self.periods, 0.0)
+        self.brake = 0.0
+        self.frozen: can.Message | None = None  # the BRAKE_CMD repeated as is
+        self.last_brake: can.Message | None = None
+        self.status = None
+        self.states: list[tuple[float, int]] = []
+
+    def now(self) -> float:
+        return time.monotonic() - self.t0
+
+    def pump(self) -> None:
+        t = self.now()
+        for name, due in self.due.items():
+            if t < due:
+                continue
+            self.due[name] = max(due + self.periods[name], t)
+            if name == "BRAKE_CMD":
+                msg = self.frozen or self.tx.message(name, dict.fromkeys(DUTIES, self.brake))
+                self.last_brake = msg
+                self.bus.send(msg)
+            else:
+                values = {"RIG_HEARTBEAT": {"rig_state": 2, "estop": 0},
+                          "DRIVE_CMD": {"steer_cmd_rad": 0.0, "throttle": 0.0}}[name]
+                self.tx.send(self.bus, name, values)
+        while (msg := self.bus.recv(timeout=0.0)) is not None:
+            if msg.arbitration_id == CODEC.spec("CAR_STATUS").frame_id:
+                self.status = CODEC.decode(msg).values
+                self.states.append((self.now(), int(self.status["state"])))
+
+    def wait(self, condition, timeout_s: float, what: str) -> float:
+        end = self.now() + timeout_s
+        while self.now() < end:
+            self.pump()
+            if condition():
+                return self.now()
+            time.sleep(0.0002)
+        raise AssertionError(f"{what} not within {timeout_s:g} s; last CAR_STATUS {self.status}")
+
+    def command(self, command: RigCommand) -> None:
+        token = int(self.status["session_token"]) if self.status else 0
+        self.tx.send(self.bus, "RIG_COMMAND", {"command": int(command), "session_token": token})
+
+
+def repeated_brake_cmd(car_bus: can.BusABC, rig_bus: can.BusABC, rate_scale: float) -> dict:
+    """Arm, brake at full duty, then repeat the last BRAKE_CMD every period for REPEAT_S; measure the fail-safe."""
+    config = EmulatorConfig(rate_scale=rate_scale, initial_speed_mps=4.0, sensors=SensorConfig.ideal())
+    car = EmulatedCar(PARAMS, config, CODEC)
+    stop = threading.Event()
+    out: dict = {}
+    thread = threading.Thread(target=lambda: out.update(stats=run(car_bus, car, stop)), daemon=True)
+    thread.start()
+    slow = 1.0 / rate_scale
+    try:
+        rig = Sender(rig_bus, rate_scale)
+        rig.wait(lambda: rig.status is not None and rig.status["state"] == CarState.DISARMED, 60.0, "car DISARMED")
+        started = rig.now()
+        rig.wait(lambda: rig.now() > started + 0.1 * slow, 1.0 * slow, "streams")  # valid heartbeat and commands
+        rig.command(RigCommand.ARM)
+        rig.wait(lambda: rig.status["state"] == CarState.ARMED, 1.0 * slow, "car ARMED")
+        rig.brake = 1.0
+        rig.wait(lambda: car.brakes.torque_Nm.min() > 0.5 * PARAMS.brake.torque_max_rear_Nm, 2.0 * slow,
+                 "full brake torque")
+        rig.frozen = rig.last_brake  # from now on the same frame, byte for byte, every BRAKE_CMD period
+        t_freeze = rig.now()
+        t_fail = rig.wait(lambda: rig.status["state"] == CarState.FAILSAFE, 1.0 * slow, "CAR_STATUS FAILSAFE")
+        rig.wait(lambda: rig.now() > t_freeze + REPEAT_S, REPEAT_S + 1.0, "the repeats")
+        fw = car.firmware
+        failsafe = [tr for tr in fw.transitions if tr.new == CarState.FAILSAFE]
+        out.update(
+            seen_failsafe_s=t_fail - t_freeze, failsafe=failsafe,
+            age_at_failsafe_s=fw.rx.status("BRAKE_CMD", failsafe[0].t_s).age_s if failsafe else None,
+            armed_after=[s for t, s in rig.states if t > t_fail and s == CarState.ARMED],
+            torque_end_Nm=float(car.brakes.torque_Nm.max()), watchdog_s=fw.brake_timeout_s, tick_s=car.dt_s,
+            status_period_s=CODEC.spec("CAR_STATUS").period_s * slow, repeats=fw.rx.totals().counter_repeated,
+            state_end=fw.state, brake_period_s=rig.periods["BRAKE_CMD"])
+        print(f"repeated BRAKE_CMD: fail-safe at {out['age_at_failsafe_s'] * 1e3:.1f} ms after the last new frame "
+              f"(car clock; watchdog {fw.brake_timeout_s * 1e3:g} ms), seen on the bus after "
+              f"{out['seen_failsafe_s'] * 1e3:.1f} ms; {out['repeats']} repeats refused; {failsafe[0].reason}")
+    finally:
+        stop.set()
+        thread.join(timeout=10)
+    return out
+
+
+def check(m: dict, slack_s: float) -> None:
+    """The car failed safe within its watchdog (its own clock) and stayed released; seen on the bus in time."""
+    assert m["failsafe"], "the car never failed safe"
+    first = m["failsafe"][0]
+    assert "BRAKE_CMD" in first.reason, first
+    # in the car's own clock: at most the watchdog (+ one tick, + the catch-up ticks of a late car) after the
+    # last new valid BRAKE_CMD; with repeats the error budget fires first (5 repeats: 5 periods)
+    lag = m["stats"].max_lag_s
+    assert m["age_at_failsafe_s"] <= m["watchdog_s"] + m["tick_s"] + lag + 1e-9, (m["age_at_failsafe_s"], lag)
+    assert m["seen_failsafe_s"] <= m["watchdog_s"] + m["status_period_s"] + slack_s, m["seen_failsafe_s"]
+    assert m["armed_after"] == [] and m["state_end"] == CarState.FAILSAFE
+    assert m["torque_end_Nm"] < 0.01 * PARAMS.brake.torque_max_rear_Nm
+    # the repeats reached the car and were refused (a loaded host sends fewer than one per period: not the point)
+    assert m["repeats"] >= 100
+
+
+def test_a_brake_cmd_repeated_every_1ms_fails_safe_within_the_watchdog_on_the_virtual_bus():
+    channel = f"repeat-{uuid.uuid4().hex[:8]}"
+    with can.Bus(interface="virtual", channel=channel) as car_bus, \
+            can.Bus(interface="virtual", channel=channel) as rig_bus:
+        m = repeated_brake_cmd(car_bus, rig_bus, rate_scale=1.0)
+    check(m, slack_s=0.25)  # the CAR_STATUS that shows it, on a loaded 2-core machine
+    assert np.isfinite(m["age_at_failsafe_s"])
+
+
+@pytest.mark.socketcan
+def test_a_brake_cmd_repeated_every_period_fails_safe_within_the_watchdog_on_vcan(vcan_channel):
+    with can.Bus(interface="socketcan", channel=vcan_channel) as car_bus, \
+            can.Bus(interface="socketcan", channel=vcan_channel) as rig_bus:
+        m = repeated_brake_cmd(car_bus, rig_bus, rate_scale=0.05)
+    check(m, slack_s=1.0)  # TCG
