@@ -4,7 +4,16 @@ The CRC is AUTOSAR's CRC-8 (polynomial 0x2F, init and final XOR 0xFF) over paylo
 1..DLC-1 followed by the frame's 8-bit data ID (the DBC attribute `E2EDataID`), computed by
 `cantools.autosar.end_to_end`. Unlike profile 2 proper, each frame has one data ID rather than
 a list indexed by the counter. The counter occupies the low nibble of byte 1; it is packed by
-cantools like any other signal (signal `counter` in the DBC), this module only reads it.
+cantools like any other signal (signal `counter` in the DBC), this module only reads it. Because
+the data ID is the CRC's last input and the CRC-8 byte table is a permutation, the same bytes under
+two data IDs always have two different CRCs: a frame of one ID never passes as another.
+
+The receive side is defined here once: `counter_status` gives each intact frame a check status in
+the spirit of profile 2/22 (OK, OKSOMELOST, REPEATED, WRONGSEQUENCE; ERROR for a failed integrity
+check, NONEWDATA for silence), and `Supervision` is the E2E supervision state machine (NODATA,
+INIT, VALID, INVALID) over a window of those statuses. rx_check.RxChecker runs them per frame for
+the rig and the car firmware; validation.decode runs a compiled twin over logs (a differential test
+ties the two). `crc8_table` builds the CRC from its published parameters for vectorised use.
 """
 from __future__ import annotations
 

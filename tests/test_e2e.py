@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import can
 import pytest
+from hypothesis import given, settings, strategies as st
 
 from firmware_proto import e2e
 from firmware_proto.codec import Codec, Fault, FrameError
@@ -96,3 +97,29 @@ def test_raw_value_beyond_the_dbc_limit_is_refused_even_with_a_good_crc():
     bad = can.Message(arbitration_id=message.frame_id, is_extended_id=False, dlc=7, data=data)
     with pytest.raises(FrameError, match="brake_duty_fl = 1.023"):
         CODEC.decode(bad)
+
+
+def test_a_frame_of_one_id_can_never_pass_as_another():
+    """Profile 2's DataIDList idea, per frame: the data ID is the CRC's last input byte. The CRC-8 byte table is a
+    permutation, so for the same bytes 1..n two different data IDs always give two different CRCs: a payload
+    re-labelled with another ID of the same length fails its CRC, whatever it holds (other lengths fail DLC)."""
+    table = e2e.crc8_table()
+    assert sorted(table) == list(range(256))
+    specs = CODEC.specs
+    assert len({s.data_id for s in specs}) == len(specs)
+    for a in specs:
+        for b in specs:
+            if a.name == b.name or a.length != b.length:
+                continue
+            # the CRCs differ for every register value before the data ID byte: reg ^ id_a != reg ^ id_b
+            assert all(table[reg ^ a.data_id] != table[reg ^ b.data_id] for reg in range(256)), (a.name, b.name)
+
+
+@settings(max_examples=300, deadline=None)
+@given(payload=st.binary(min_size=8, max_size=8), pair=st.sampled_from(
+    [(a.name, b.name) for a in CODEC.specs for b in CODEC.specs if a.name != b.name]))
+def test_property_a_payload_under_another_id_is_always_refused(payload, pair):
+    a, b = CODEC.spec(pair[0]), CODEC.spec(pair[1])
+    data = e2e.apply_crc(payload[:a.length], a.data_id)  # a good frame of a, CRC and all
+    msg = can.Message(arbitration_id=b.frame_id, is_extended_id=False, dlc=a.length, data=data)
+    assert _fault(msg) in (Fault.BAD_CRC, Fault.WRONG_LENGTH)
