@@ -134,3 +134,60 @@ def test_c_crc_rejects_a_corrupted_frame(tmp_path):
     subprocess.run([GCC, *CFLAGS, "-I", str(c_dir), str(c_dir / "car_e2e.c"), str(tmp_path / "t.c"), "-o",
                     str(tmp_path / "t")], check=True, capture_output=True)
     assert subprocess.run([str(tmp_path / "t")], capture_output=True, text=True).stdout.split() == ["1", "0", "0"]
+
+
+@needs_gcc
+def test_c_receive_machine_agrees_with_python(tmp_path):
+    """car_e2e_check and the C supervision state machine against firmware_proto.e2e, on generated sequences."""
+    from firmware_proto import e2e
+    from firmware_proto.e2e import Supervision, SupervisionConfig
+
+    rng = np.random.default_rng(17)
+    spec = CODEC.spec("BRAKE_CMD")
+    frames = []
+    counter = 0
+    for _ in range(1500):
+        kind = rng.choice(["good", "good", "good", "repeat", "jump", "crc", "short"])
+        if kind == "good":
+            counter = (counter + 1) % 16
+        elif kind == "jump":
+            counter = (counter + int(rng.integers(2, 16))) % 16
+        msg = CODEC.encode("BRAKE_CMD", {f"brake_duty_{w}": 0.5 for w in ("fl", "fr", "rl", "rr")}, counter)
+        data = bytearray(msg.data)
+        if kind == "crc":
+            data[3] ^= 0x08
+        frames.append(bytes(data[:5]) if kind == "short" else bytes(data))
+    configs = [SupervisionConfig(), SupervisionConfig(max_delta_counter=3, window_size=8, min_ok_init=3,
+                                                      max_error_init=1, max_error_valid=3, min_ok_invalid=4,
+                                                      max_error_invalid=1)]
+    lines = ['#include <stdio.h>', '#include "car_e2e.h"', "int main(void) {", "    uint8_t f[8];"]
+    for ci, c in enumerate(configs):
+        lines += [f"    {{ car_e2e_sm_config_t c = {{{c.window_size}, {c.min_ok_init}, {c.max_error_init}, "
+                  f"{c.max_error_valid}, {c.min_ok_invalid}, {c.max_error_invalid}}}; car_e2e_sm_t sm; "
+                  f"uint8_t ref = CAR_E2E_NO_REFERENCE; car_e2e_sm_reset(&sm);"]
+        for data in frames:
+            init = ", ".join(f"0x{b:02x}" for b in data)
+            lines.append(f"      {{ const uint8_t p[] = {{{init}}}; car_e2e_status_t s = car_e2e_check(p, sizeof(p), "
+                         f"{spec.length}, CAR_BRAKE_CMD_E2E_DATA_ID, {c.max_delta_counter}, &ref); "
+                         f'printf("{ci} %d %d\\n", (int)s, (int)car_e2e_sm_add(&sm, &c, s)); }}')
+        lines.append("    }")
+    lines += ["    (void)f;", "    return 0;", "}", ""]
+    (tmp_path / "m.c").write_text("\n".join(lines))
+    c_dir = codegen.C_DIR
+    subprocess.run([GCC, *CFLAGS, "-I", str(c_dir), str(c_dir / "car_e2e.c"), str(tmp_path / "m.c"), "-o",
+                    str(tmp_path / "m")], check=True, capture_output=True, text=True)
+    out = subprocess.run([str(tmp_path / "m")], check=True, capture_output=True, text=True).stdout.split("\n")
+    got = [tuple(map(int, line.split())) for line in out if line]
+    want = []
+    for ci, c in enumerate(configs):
+        sm, ref = Supervision(c), e2e.NO_REFERENCE
+        for data in frames:
+            if len(data) != spec.length or not e2e.crc_ok(data, spec.data_id):
+                status = e2e.Status.ERROR
+            else:
+                status = e2e.counter_status(ref, e2e.counter(data), c.max_delta_counter)
+                if status != e2e.Status.REPEATED:
+                    ref = e2e.counter(data)
+            want.append((ci, int(status), int(sm.add(status))))
+    assert got == want
+    assert {s for _, s, _ in want} >= {0, 2, 3, 5} and {st for *_, st in want} >= {1, 2, 3}
