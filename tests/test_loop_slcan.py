@@ -8,6 +8,7 @@ import tty
 import pytest
 
 from firmware_proto.codec import Codec, Transmitter
+from firmware_proto.e2e import Status
 from firmware_proto.rx_check import RxChecker
 from rig.busconfig import BusConfig
 
@@ -75,9 +76,9 @@ def test_slcan_bus_from_port_at_baud_sends_and_receives_car_frames():
         fake.send_frame(gyro.arbitration_id, bytes(gyro.data))
         msg = bus.recv(timeout=5.0)
         assert msg is not None and msg.arbitration_id == 0x101
-        result = RxChecker(codec, receiver="RIG").check(msg, 0.0)
-        assert result.ok and result.decoded.values["gyro_x_radps"] == pytest.approx(0.5)
-        assert result.decoded.values["gyro_z_radps"] == pytest.approx(-0.25)
+        result = RxChecker(codec, receiver="RIG").check(msg, 0.0)  # intact and in sequence (the first frame:
+        assert result.status is Status.OK and result.intact.values["gyro_x_radps"] == pytest.approx(0.5)  # INIT)
+        assert result.intact.values["gyro_z_radps"] == pytest.approx(-0.25)
     finally:
         bus.shutdown()
         fake.close()
