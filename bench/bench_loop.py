@@ -45,7 +45,7 @@ from firmware_proto.codec import Codec
 from firmware_proto.firmware import Firmware, FirmwareConfig
 from rig import session
 from rig.busconfig import BusConfig
-from rig.cli.demo_cmd import emulated_car
+from rig.harness import emulated_car
 from rig.loop import LoopConfig
 from rig.scheduler import RealtimeRequest, now_ns, set_timer_slack
 

@@ -33,7 +33,8 @@ from firmware_proto.rx_check import RxChecker
 from rig import scheduler
 from rig.control.controller import RolloverController, Tick
 from rig.estimation import SensorFrame
-from rig.record import DICTIONARIES, RunRecorder, TraceBuffer
+from rig.record import RunRecorder
+from rig.trace_schema import DICTIONARIES, TraceBuffer
 from rig.scheduler import Deadlines, PhaseLock, RealtimeRequest, SlackJobs, now_ns
 from rig.timing import TimingBudget, summarize
 

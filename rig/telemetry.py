@@ -15,7 +15,8 @@ import numpy as np
 
 import rerun as rr
 
-from rig.record import WHEELS as W
+from rig.trace_schema import WHEELS as W
+
 # entity -> (trace columns, series names); one plot per entity, SI units in the path.
 ENTITIES: dict[str, tuple[tuple[str, ...], tuple[str, ...]]] = {
     "measured/imu/accel_mps2": (("accel_x_mps2", "accel_y_mps2", "accel_z_mps2"), ("x", "y", "z")),

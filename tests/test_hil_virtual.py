@@ -21,7 +21,8 @@ import sim
 from firmware_proto.codec import CarState, Codec, Transmitter
 from firmware_proto import e2e
 from rig.busconfig import BusConfig
-from rig.cli.demo_cmd import emulated_car, maneuver_peaks
+from rig.demo import maneuver_peaks
+from rig.harness import emulated_car
 from rig.control.config import load_config
 from rig.control.controller import RolloverController
 from rig.loop import LoopConfig, RigLoop, StopFlag

@@ -1,23 +1,15 @@
-"""`rig demo`: the embedded default job. The emulated 1/10 car and the rig's loop on a virtual CAN bus in
-this process, a fishhook at the 50 km/h-equivalent speed without and with control, a comparison table,
-then the validation report (sim vs measured) of both runs."""
+"""`rig demo`: the embedded default job. The emulated 1/10 car (rig.harness) and the rig's loop, a fishhook
+at the 50 km/h-equivalent speed without and with control, a comparison table, then the validation report
+(sim vs measured) of both runs (rig.demo). This module parses and prints."""
 from __future__ import annotations
 
-import contextlib
 import math
-import threading
 import uuid
 from pathlib import Path
 
-import numpy as np
-
-import sim
-from firmware_proto.emulator import EmulatedCar, EmulatorConfig, run as run_emulator
-from rig.busconfig import BusConfig
 from rig.cli import CliError, run_cmd
+from rig.demo import maneuver_peaks, validation_report
 from rig.loop import StopFlag
-from rig.record import read_trace
-from rig.scheduler import RealtimeRequest, apply_realtime
 from rig.session import RunSpec
 from rig.timing import describe
 
@@ -33,67 +25,6 @@ def register(sub) -> None:
     p.set_defaults(runs_dir=Path("runs/demo"))
     p.add_argument("--no-report", action="store_true", help="skip the sim-vs-measured report")
     p.set_defaults(func=main)
-
-
-class EmulatedCarThread:
-    """The emulated car running in a thread on its own connection to a bus; `error` if it died."""
-
-    def __init__(self, car: EmulatedCar, bus, stop: threading.Event, realtime: RealtimeRequest = RealtimeRequest()):
-        self.car, self.bus, self.stop, self.realtime = car, bus, stop, realtime
-        self.error: BaseException | None = None
-        self.stats = None
-        self.thread = threading.Thread(target=self._run, name="emulated-car", daemon=True)
-
-    def _run(self) -> None:
-        self.realtime_report = apply_realtime(self.realtime)
-        try:
-            self.stats = run_emulator(self.bus, self.car, self.stop)
-        except BaseException as exc:  # noqa: BLE001 - reported by the caller (e.g. the plant diverged)
-            self.error = exc
-
-
-@contextlib.contextmanager
-def emulated_car(params: sim.VehicleParams, bus_config: BusConfig, rate_scale: float = 1.0,
-                 speed_mps: float | None = None, realtime: RealtimeRequest = RealtimeRequest(), **config):
-    """Run the emulated car (firmware_proto.emulator) in a thread on the bus for the duration of the block."""
-    emu_config = EmulatorConfig(rate_scale=rate_scale, initial_speed_mps=speed_mps or 0.0, **config)
-    car = EmulatedCar(params, emu_config)
-    car.model.step(car.state, car.inputs, car.dt_s)  # compile/load the plant kernel before the clock starts
-    bus = bus_config.open()
-    stop = threading.Event()
-    worker = EmulatedCarThread(car, bus, stop, realtime)
-    worker.thread.start()
-    try:
-        yield worker
-    finally:
-        stop.set()
-        worker.thread.join(timeout=5.0)
-        bus.shutdown()
-
-
-def validation_report(run_dirs: list[Path], out_dir: Path) -> dict:
-    """The sim-vs-measured report of the runs (validation.report.make_report): paths of html, markdown, rrd."""
-    from validation.report import make_report
-    return make_report([str(d) for d in run_dirs], str(out_dir))
-
-
-def maneuver_peaks(run_dir: Path) -> dict:
-    """Peaks of the rig's measured estimates over the maneuver phase of a run."""
-    table = read_trace(run_dir / "trace.arrow")
-    phase = np.asarray(table.column("phase").to_pylist())
-    sel = phase == "maneuver"
-    if not sel.any():
-        return {"peak_roll_rad": math.nan, "peak_abs_ltr": math.nan, "peak_roll_rate_radps": math.nan,
-                "speed_lost_mps": math.nan, "peak_brake_torque_Nm": math.nan}
-    col = {n: table.column(n).to_numpy(zero_copy_only=False)[sel] for n in
-           ("roll_est_rad", "ltr_est", "roll_rate_est_radps", "speed_est_mps", *(
-               f"brake_torque_cmd_{w}_Nm" for w in sim.WHEELS))}
-    torque = np.column_stack([col[f"brake_torque_cmd_{w}_Nm"] for w in sim.WHEELS])
-    return {"peak_roll_rad": float(np.nanmax(np.abs(col["roll_est_rad"]))),
-            "peak_abs_ltr": float(np.nanmax(np.abs(col["ltr_est"]))),
-            "peak_roll_rate_radps": float(np.nanmax(np.abs(col["roll_rate_est_radps"]))),
-            "speed_lost_mps": float(col["speed_est_mps"][0] - col["speed_est_mps"][-1]),
-            "peak_brake_torque_Nm": float(np.nanmax(torque))}
 
 
 def comparison_rows(outcomes: dict) -> list[tuple[str, ...]]:

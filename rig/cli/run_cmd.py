@@ -18,7 +18,8 @@ from rig.control.laws import LAW_NAMES
 from rig.loop import LoopConfig, StopFlag
 from rig.scheduler import RealtimeRequest
 from rig.session import RunSpec, SessionConfig
-from rig import session as session_mod
+from rig import harness, session as session_mod
+from rig.demo import validation_report
 from rig.timing import describe
 
 MANEUVERS = ("fishhook", "jturn", "human")
@@ -242,25 +243,16 @@ def signals_to(stop: StopFlag):
 
 def execute(spec: RunSpec, stop: StopFlag | None = None, emulate: bool = False,
             emulator_speed_mps: float | None = None) -> session_mod.Outcome:
-    """Run one spec (with an in-process emulated car if asked), mapping bus errors to CliError."""
-    from rig.cli.demo_cmd import emulated_car
+    """Run one spec (with the emulated car beside it if asked), mapping bus errors to CliError."""
     stop = stop or StopFlag()
     try:
-        bus = spec.bus.open()
+        outcome = harness.run_with_car(spec, stop, emulate=emulate, car_speed_mps=emulator_speed_mps,
+                                       signals=lambda: signals_to(stop))
     except BusOpenError as exc:
         raise CliError(str(exc)) from None
-    try:
-        car_rt = dataclasses.replace(spec.loop.realtime, cpu=None)
-        car_ctx = emulated_car(spec.car, spec.bus, spec.loop.rate_scale, emulator_speed_mps, realtime=car_rt) \
-            if emulate else contextlib.nullcontext()
-        with car_ctx as car, signals_to(stop):
-            outcome = session_mod.run(spec, bus=bus, stop=stop)
-        if car is not None and car.error is not None:
-            outcome.emulator_error = car.error
-            print(f"the emulated car stopped: {type(car.error).__name__}: {car.error}")
-        return outcome
-    finally:
-        bus.shutdown()
+    if outcome.emulator_error is not None:
+        print(f"the emulated car stopped: {type(outcome.emulator_error).__name__}: {outcome.emulator_error}")
+    return outcome
 
 
 def print_outcome(outcome: session_mod.Outcome) -> None:
@@ -284,7 +276,6 @@ def main(args) -> int:
     outcome = execute(spec, emulate=args.emulate, emulator_speed_mps=speed)
     print_outcome(outcome)
     if args.report:
-        from rig.cli.demo_cmd import validation_report
         validation_report([outcome.run_dir], outcome.run_dir / "report")
     return 0 if outcome.result.ok and outcome.result.timing["budget"]["within_budget"] else 1
 

@@ -1,0 +1,95 @@
+"""The per-tick trace's schema: its columns (name -> Arrow type), phase dictionaries, the preallocated
+batch the loop fills and the Arrow record batch the writer appends to trace.arrow.
+
+Imported by the loop (it fills rows), the record writer process (it writes batches) and rig.telemetry
+(it plots columns); it imports neither of them, nor sim, so the writer process stays light.
+"""
+from __future__ import annotations
+
+from collections.abc import Mapping
+
+import numpy as np
+import pyarrow as pa
+
+SCHEMA = "rig-run/1"  # the run format version, also stamped in trace.arrow's schema metadata
+WHEELS = ("fl", "fr", "rl", "rr")  # sim.WHEELS, spelled out so the record writer process need not import sim
+
+
+def _wheel(prefix: str, suffix: str) -> list[str]:
+    return [f"{prefix}_{w}{suffix}" for w in WHEELS]
+
+
+# Per-tick trace columns: name -> Arrow type. Phases are dictionary-encoded strings.
+SESSION_PHASES = ("connect", "calibrate", "arm", "approach", "maneuver", "stop", "done")
+MANEUVER_PHASES = ("none", "wait", "ramp", "dwell", "countersteer", "hold", "return", "done")
+_F, _B = pa.float64(), pa.bool_()
+_DICT = pa.dictionary(pa.int8(), pa.string())
+TRACE_COLUMNS: dict[str, pa.DataType] = {
+    "tick": pa.int64(), "t_s": _F, "t_mono_s": _F,
+    "wake_lateness_s": _F, "compute_s": _F, "overrun": _B, "skipped_deadlines": pa.int32(),
+    "sensor_age_s": _F, "sensor_to_brake_s": _F,
+    "phase": _DICT, "maneuver_phase": _DICT, "car_state": pa.int8(),
+    "sensors_valid": _B, "sensors_fresh": _B, "controller_active": _B, "brakes_released_by_safety": _B,
+    "rx_frames": pa.int16(), "rx_rejected": pa.int16(),
+    "gyro_x_radps": _F, "gyro_y_radps": _F, "gyro_z_radps": _F,
+    "accel_x_mps2": _F, "accel_y_mps2": _F, "accel_z_mps2": _F,
+    **{n: _F for n in _wheel("wheel_speed", "_radps")}, "steer_meas_rad": _F,
+    "roll_est_rad": _F, "roll_rate_est_radps": _F, "yaw_rate_est_radps": _F, "ay_est_mps2": _F,
+    "speed_est_mps": _F, "ltr_est": _F,
+    "brake_request_Nm": _F,  # signed: > 0 asks for the right (outer in a left turn) side
+    **{n: _F for n in _wheel("brake_torque_cmd", "_Nm")}, **{n: _F for n in _wheel("brake_duty", "")},
+    "steer_cmd_rad": _F, "throttle_cmd": _F, "speed_target_mps": _F,
+}
+DICTIONARIES = {"phase": SESSION_PHASES, "maneuver_phase": MANEUVER_PHASES}
+TRACE_SCHEMA = pa.schema([pa.field(name, typ) for name, typ in TRACE_COLUMNS.items()],
+                         metadata={"schema": SCHEMA, "units": "SI; names carry the unit"})
+
+
+class TraceBuffer:
+    """Preallocated columns for one batch of ticks; the loop fills a row per tick."""
+
+    def __init__(self, rows: int):
+        self.rows = rows
+        self.n = 0
+        self.columns = {name: np.zeros(rows, dtype=_numpy_type(typ)) for name, typ in TRACE_COLUMNS.items()}
+
+    @property
+    def full(self) -> bool:
+        return self.n >= self.rows
+
+    def take(self) -> dict[str, np.ndarray]:
+        """The filled rows (views), and a fresh buffer for the next batch."""
+        out = {name: col[: self.n] for name, col in self.columns.items()}
+        self.columns = {name: np.zeros(self.rows, dtype=col.dtype) for name, col in self.columns.items()}
+        self.n = 0
+        return out
+
+
+def _numpy_type(typ: pa.DataType):
+    if pa.types.is_dictionary(typ):
+        return np.int8
+    return typ.to_pandas_dtype()
+
+
+def record_batch(columns: Mapping[str, np.ndarray]) -> pa.RecordBatch:
+    """An Arrow record batch of the trace schema from numpy columns (dictionary columns as codes)."""
+    arrays = []
+    for field in TRACE_SCHEMA:
+        col = columns[field.name]
+        if field.name in DICTIONARIES:
+            arrays.append(pa.DictionaryArray.from_arrays(pa.array(col, pa.int8()), _DICTIONARY_ARRAYS[field.name]))
+        else:
+            arrays.append(pa.array(col, field.type))
+    return pa.RecordBatch.from_arrays(arrays, schema=TRACE_SCHEMA)
+
+
+_DICTIONARY_ARRAYS = {name: pa.array(values, pa.string()) for name, values in DICTIONARIES.items()}
+
+
+def warm_up_arrow() -> None:
+    """Build and write one batch in memory: the first of each costs 10-20 ms, too much inside the loop."""
+    buffer = TraceBuffer(1)
+    buffer.n = 1
+    sink = pa.BufferOutputStream()
+    with pa.ipc.new_stream(sink, TRACE_SCHEMA) as writer:
+        writer.write_batch(record_batch(buffer.columns))
