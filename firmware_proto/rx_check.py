@@ -27,7 +27,7 @@ validation.decode runs the same machine, compiled, over whole logs.
 from __future__ import annotations
 
 from collections.abc import Iterable, Mapping
-from dataclasses import dataclass, field, fields
+from dataclasses import dataclass, field, fields, replace
 
 import can
 
@@ -152,7 +152,6 @@ class RxChecker:
         """
         sup = supervision if supervision is not None else SupervisionConfig()
         if max_delta_counter is not None and max_delta_counter != sup.max_delta_counter:
-            from dataclasses import replace
             sup = replace(sup, max_delta_counter=max_delta_counter)
         if not (timeout_periods > 0 and rate_scale > 0):
             raise ValueError(f"timeout_periods and rate_scale must be > 0, got {timeout_periods!r}, {rate_scale!r}")
@@ -298,8 +297,7 @@ class RxChecker:
         age = None if track.last_ok_s is None else t_s - track.last_ok_s
         counts = RxCounts(**{f.name: getattr(track.counts, f.name) for f in fields(RxCounts)})
         timed_out = track.timed_out(t_s)
-        last = Status.NONEWDATA if (timed_out and track.sm is not None) or track.latest is None and \
-            track.last_status == Status.NONEWDATA else track.last_status
+        last = Status.NONEWDATA if timed_out and track.sm is not None else track.last_status
         return FrameStatus(name, self.valid(name, t_s), track.latest is not None, timed_out, age, counts,
                            self.state(name), last, tuple(track.gaps))
 
