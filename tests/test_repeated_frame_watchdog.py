@@ -129,8 +129,9 @@ def check(m: dict, slack_s: float) -> None:
     assert m["seen_failsafe_s"] <= m["watchdog_s"] + m["status_period_s"] + slack_s, m["seen_failsafe_s"]
     assert m["armed_after"] == [] and m["state_end"] == CarState.FAILSAFE
     assert m["torque_end_Nm"] < 0.01 * PARAMS.brake.torque_max_rear_Nm
-    # the repeats reached the car and were refused (a loaded host sends fewer than one per period: not the point)
-    assert m["repeats"] >= 100
+    # the repeats reached the car and were refused, many times the error budget (a loaded host, or TCG, sends
+    # fewer than one per period: 1,048-1,289 of 2,700 on a loaded host, 77 of 135 in the guest)
+    assert m["repeats"] >= 20
 
 
 def test_a_brake_cmd_repeated_every_1ms_fails_safe_within_the_watchdog_on_the_virtual_bus():
