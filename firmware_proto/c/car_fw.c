@@ -1,0 +1,705 @@
+/**
+ * @file car_fw.c
+ *
+ * @brief The car's firmware core (see car_fw.h). Each block names the Python it ports.
+ */
+
+#include <string.h>
+
+#include "car_e2e.h"
+#include "car_fw.h"
+
+#define STATE_BOOT CAR_CAR_STATUS_STATE_BOOT_CHOICE
+#define STATE_DISARMED CAR_CAR_STATUS_STATE_DISARMED_CHOICE
+#define STATE_ARMED CAR_CAR_STATUS_STATE_ARMED_CHOICE
+#define STATE_FAILSAFE CAR_CAR_STATUS_STATE_FAILSAFE_CHOICE
+#define STATE_ESTOP CAR_CAR_STATUS_STATE_ESTOP_CHOICE
+
+#define NO_REFERENCE (-1)
+
+/* ---- settings (FirmwareConfig.__post_init__, the integer bounds) ----------------------------------- */
+
+int car_fw_config_check(const car_fw_config_t *c)
+{
+    if (c->brake_timeout == 0u || c->drive_timeout == 0u || c->heartbeat_timeout == 0u) {
+        return -1;
+    }
+    if (c->max_delta_counter < 1u || c->max_delta_counter > 3u) {
+        return -2;
+    }
+    if (c->error_window < 4u || c->error_window > CAR_FW_WINDOW_MAX) {
+        return -3;
+    }
+    if (c->error_budget > (c->error_window - 1u) / 2u) {
+        return -4;
+    }
+    if (c->version[0] > 15u || c->version[1] > 63u || c->version[2] > 63u) {
+        return -5;
+    }
+    return 0;
+}
+
+/* ---- E2E supervision (e2e.Supervision, with FirmwareConfig.supervision()'s window) ------------------ */
+
+static bool is_new_data(int status)
+{
+    return status == CAR_FW_STATUS_OK || status == CAR_FW_STATUS_OKSOMELOST;
+}
+
+static bool is_error(int status)
+{
+    return status == CAR_FW_STATUS_ERROR || status == CAR_FW_STATUS_REPEATED ||
+           status == CAR_FW_STATUS_WRONGSEQUENCE;
+}
+
+static void sm_reset(car_fw_supervision_t *sm)
+{
+    sm->state = CAR_FW_SM_NODATA;
+    memset(sm->window, -1, sizeof(sm->window));
+    sm->top = 0u;
+    sm->ok_count = 0u;
+    sm->error_count = 0u;
+}
+
+static int sm_add(car_fw_supervision_t *sm, const car_fw_config_t *c, int status)
+{
+    const uint8_t min_ok_init = 2u;
+    const uint8_t max_error_init = 0u;
+    const uint8_t max_error_valid = c->error_budget;
+    const uint8_t min_ok_invalid = (uint8_t)(c->error_window / 2u > 1u ? c->error_window / 2u : 1u);
+    const uint8_t max_error_invalid = (uint8_t)(c->error_budget < 1u ? c->error_budget : 1u);
+    int old;
+
+    if (sm->state == CAR_FW_SM_NODATA) {
+        if (is_new_data(status) || status == CAR_FW_STATUS_WRONGSEQUENCE) {
+            sm->state = CAR_FW_SM_INIT;
+        }
+        return sm->state;
+    }
+    old = sm->window[sm->top];
+    if (is_new_data(old)) {
+        sm->ok_count--;
+    } else if (is_error(old)) {
+        sm->error_count--;
+    }
+    sm->window[sm->top] = (int8_t)status;
+    sm->top = (uint8_t)((sm->top + 1u) % c->error_window);
+    if (is_new_data(status)) {
+        sm->ok_count++;
+    } else if (is_error(status)) {
+        sm->error_count++;
+    }
+    if (sm->state == CAR_FW_SM_INIT) {
+        if (sm->error_count > max_error_init) {
+            sm->state = CAR_FW_SM_INVALID;
+        } else if (sm->ok_count >= min_ok_init) {
+            sm->state = CAR_FW_SM_VALID;
+        }
+    } else if (sm->state == CAR_FW_SM_VALID) {
+        if (sm->error_count > max_error_valid) {
+            sm->state = CAR_FW_SM_INVALID;
+        }
+    } else if (sm->ok_count >= min_ok_invalid && sm->error_count <= max_error_invalid) {
+        sm->state = CAR_FW_SM_VALID;
+    }
+    return sm->state;
+}
+
+/* ---- receive checks (rx_check.RxChecker) ------------------------------------------------------------ */
+
+static bool timed_out(const car_fw_track_t *t, uint64_t now)
+{
+    return t->cyclic && (!t->has_ok || now - t->last_ok > t->timeout);
+}
+
+bool car_fw_rx_timed_out(const car_fw_t *fw, int rx, uint64_t now)
+{
+    return timed_out(&fw->rx[rx], now);
+}
+
+bool car_fw_rx_valid(const car_fw_t *fw, int rx, uint64_t now)
+{
+    const car_fw_track_t *t = &fw->rx[rx];
+
+    if (!t->cyclic) {
+        return t->has_latest && t->last_status != CAR_FW_STATUS_ERROR &&
+               t->last_status != CAR_FW_STATUS_REPEATED;
+    }
+    return t->sm.state == CAR_FW_SM_VALID && !timed_out(t, now);
+}
+
+int car_fw_rx_state(const car_fw_t *fw, int rx)
+{
+    return fw->rx[rx].cyclic ? fw->rx[rx].sm.state : CAR_FW_SM_VALID;
+}
+
+/* A cyclic frame silent for its timeout goes back to NODATA, keeping its counter reference (_expire). */
+static void expire(car_fw_track_t *t, uint64_t now)
+{
+    if (t->cyclic && t->sm.state != CAR_FW_SM_NODATA && t->has_frame && now - t->last_frame > t->timeout) {
+        sm_reset(&t->sm);
+    }
+    t->last_frame = now;
+    t->has_frame = true;
+}
+
+static int supervise(car_fw_t *fw, car_fw_track_t *t, int status)
+{
+    return t->cyclic ? sm_add(&t->sm, &fw->config, status) : CAR_FW_SM_VALID;
+}
+
+static void count_fault(car_fw_counts_t *c, int fault)
+{
+    switch (fault) {
+    case CAR_FW_FAULT_WRONG_LENGTH: c->wrong_length++; break;
+    case CAR_FW_FAULT_BAD_CRC: c->bad_crc++; break;
+    case CAR_FW_FAULT_OUT_OF_RANGE: c->out_of_range++; break;
+    case CAR_FW_FAULT_COUNTER_REPEATED: c->counter_repeated++; break;
+    case CAR_FW_FAULT_COUNTER_JUMP: c->counter_jump++; break;
+    default: break;
+    }
+}
+
+static int reject(car_fw_t *fw, car_fw_track_t *t, int fault, int status)
+{
+    count_fault(&t->counts, fault);
+    (void)supervise(fw, t, status);
+    t->last_status = (uint8_t)status;
+    return fault;
+}
+
+static int counter_status(int reference, uint8_t counter, uint8_t max_delta)
+{
+    uint8_t delta;
+
+    if (reference == NO_REFERENCE) {
+        return CAR_FW_STATUS_OK;
+    }
+    delta = car_e2e_counter_delta((uint8_t)reference, counter);
+    if (delta == 0u) {
+        return CAR_FW_STATUS_REPEATED;
+    }
+    if (delta == 1u) {
+        return CAR_FW_STATUS_OK;
+    }
+    return delta <= max_delta ? CAR_FW_STATUS_OKSOMELOST : CAR_FW_STATUS_WRONGSEQUENCE;
+}
+
+/* Decoded received frames, raw: the scratch union of one check. */
+typedef union {
+    struct car_rig_command_t command;
+    struct car_brake_cmd_t brake;
+    struct car_drive_cmd_t drive;
+    struct car_rig_heartbeat_t heartbeat;
+} rx_frame_t;
+
+static int rx_index(uint32_t id)
+{
+    switch (id) {
+    case CAR_RIG_COMMAND_FRAME_ID: return CAR_FW_RX_RIG_COMMAND;
+    case CAR_BRAKE_CMD_FRAME_ID: return CAR_FW_RX_BRAKE_CMD;
+    case CAR_DRIVE_CMD_FRAME_ID: return CAR_FW_RX_DRIVE_CMD;
+    case CAR_RIG_HEARTBEAT_FRAME_ID: return CAR_FW_RX_RIG_HEARTBEAT;
+    default: return -1;
+    }
+}
+
+static const uint8_t RX_LENGTH[CAR_FW_RX_COUNT] = {
+    CAR_RIG_COMMAND_LENGTH, CAR_BRAKE_CMD_LENGTH, CAR_DRIVE_CMD_LENGTH, CAR_RIG_HEARTBEAT_LENGTH};
+static const uint8_t RX_DATA_ID[CAR_FW_RX_COUNT] = {
+    CAR_RIG_COMMAND_E2E_DATA_ID, CAR_BRAKE_CMD_E2E_DATA_ID, CAR_DRIVE_CMD_E2E_DATA_ID,
+    CAR_RIG_HEARTBEAT_E2E_DATA_ID};
+
+/* Unpack and range-check (Codec.decode after the CRC); false if a signal is outside its DBC range. */
+static bool unpack_in_range(int rx, const uint8_t *data, rx_frame_t *f, uint8_t *counter)
+{
+    switch (rx) {
+    case CAR_FW_RX_RIG_COMMAND:
+        (void)car_rig_command_unpack(&f->command, data, CAR_RIG_COMMAND_LENGTH);
+        *counter = f->command.counter;
+        return car_rig_command_command_is_in_range(f->command.command) &&
+               car_rig_command_session_token_is_in_range(f->command.session_token);
+    case CAR_FW_RX_BRAKE_CMD:
+        (void)car_brake_cmd_unpack(&f->brake, data, CAR_BRAKE_CMD_LENGTH);
+        *counter = f->brake.counter;
+        return car_brake_cmd_brake_duty_fl_is_in_range(f->brake.brake_duty_fl) &&
+               car_brake_cmd_brake_duty_fr_is_in_range(f->brake.brake_duty_fr) &&
+               car_brake_cmd_brake_duty_rl_is_in_range(f->brake.brake_duty_rl) &&
+               car_brake_cmd_brake_duty_rr_is_in_range(f->brake.brake_duty_rr);
+    case CAR_FW_RX_DRIVE_CMD:
+        (void)car_drive_cmd_unpack(&f->drive, data, CAR_DRIVE_CMD_LENGTH);
+        *counter = f->drive.counter;
+        return car_drive_cmd_steer_cmd_rad_is_in_range(f->drive.steer_cmd_rad) &&
+               car_drive_cmd_throttle_is_in_range(f->drive.throttle);
+    default:
+        (void)car_rig_heartbeat_unpack(&f->heartbeat, data, CAR_RIG_HEARTBEAT_LENGTH);
+        *counter = f->heartbeat.counter;
+        return car_rig_heartbeat_rig_state_is_in_range(f->heartbeat.rig_state) &&
+               car_rig_heartbeat_estop_is_in_range(f->heartbeat.estop);
+    }
+}
+
+static void keep_latest(car_fw_t *fw, int rx, const rx_frame_t *f)
+{
+    switch (rx) {
+    case CAR_FW_RX_RIG_COMMAND: fw->command = f->command; break;
+    case CAR_FW_RX_BRAKE_CMD: fw->brake = f->brake; break;
+    case CAR_FW_RX_DRIVE_CMD: fw->drive = f->drive; break;
+    default: fw->heartbeat = f->heartbeat; break;
+    }
+}
+
+/* RxChecker.check: the fault of one frame (0 = new valid data); *intact tells whether its integrity
+ * was good (status not ERROR), and f then holds its content. */
+static int rx_check(car_fw_t *fw, const car_can_frame_t *frame, uint64_t now, int *rx_out, bool *intact,
+                    rx_frame_t *f)
+{
+    int rx = rx_index(frame->id);
+    car_fw_track_t *t;
+    uint8_t counter = 0u;
+    int status;
+
+    *intact = false;
+    *rx_out = rx;
+    if (frame->flags != 0u || rx < 0) {
+        fw->unknown_id++;
+        return CAR_FW_FAULT_UNKNOWN_ID;
+    }
+    t = &fw->rx[rx];
+    expire(t, now);
+    if (frame->dlc != RX_LENGTH[rx]) {
+        return reject(fw, t, CAR_FW_FAULT_WRONG_LENGTH, CAR_FW_STATUS_ERROR);
+    }
+    if (!car_e2e_crc_ok(frame->data, frame->dlc, RX_DATA_ID[rx])) {
+        return reject(fw, t, CAR_FW_FAULT_BAD_CRC, CAR_FW_STATUS_ERROR);
+    }
+    if (!unpack_in_range(rx, frame->data, f, &counter)) {
+        return reject(fw, t, CAR_FW_FAULT_OUT_OF_RANGE, CAR_FW_STATUS_ERROR);
+    }
+    *intact = true;
+    status = counter_status(t->reference, counter, fw->config.max_delta_counter);
+    if (status == CAR_FW_STATUS_REPEATED) {
+        return reject(fw, t, CAR_FW_FAULT_COUNTER_REPEATED, status);
+    }
+    t->reference = (int8_t)counter;
+    if (status == CAR_FW_STATUS_WRONGSEQUENCE && t->cyclic) {
+        return reject(fw, t, CAR_FW_FAULT_COUNTER_JUMP, status);
+    }
+    if (t->cyclic && sm_add(&t->sm, &fw->config, status) != CAR_FW_SM_VALID) {
+        t->last_status = (uint8_t)status;
+        t->counts.not_valid++;
+        return CAR_FW_FAULT_NOT_VALID;
+    }
+    t->last_status = (uint8_t)status;
+    t->last_ok = now;
+    t->has_ok = true;
+    t->has_latest = true;
+    keep_latest(fw, rx, f);
+    t->counts.accepted++;
+    return CAR_FW_FAULT_NONE;
+}
+
+static car_fw_counts_t totals(const car_fw_t *fw)
+{
+    car_fw_counts_t sum;
+    int i;
+
+    memset(&sum, 0, sizeof(sum));
+    for (i = 0; i < CAR_FW_RX_COUNT; i++) {
+        const car_fw_counts_t *c = &fw->rx[i].counts;
+        sum.accepted += c->accepted;
+        sum.bad_crc += c->bad_crc;
+        sum.wrong_length += c->wrong_length;
+        sum.out_of_range += c->out_of_range;
+        sum.counter_repeated += c->counter_repeated;
+        sum.counter_jump += c->counter_jump;
+        sum.not_valid += c->not_valid;
+    }
+    return sum;
+}
+
+uint32_t car_fw_rejected(const car_fw_t *fw)
+{
+    car_fw_counts_t s = totals(fw);
+
+    return s.bad_crc + s.wrong_length + s.out_of_range + s.counter_repeated + s.counter_jump + fw->unknown_id;
+}
+
+/* ---- the state machine (firmware.Firmware) ---------------------------------------------------------- */
+
+static void new_token(car_fw_t *fw)
+{
+    uint16_t old = fw->token;
+
+    while (fw->token == 0u || fw->token == old) {
+        fw->token = car_hal_random16(fw->hal);
+    }
+}
+
+static void go(car_fw_t *fw, uint8_t state)
+{
+    if (state != fw->state) {
+        fw->transitions++;
+        fw->latched = 0u;
+        fw->state = state;
+        new_token(fw);
+    }
+}
+
+static bool estop_requested(const car_fw_t *fw)
+{
+    return fw->rx[CAR_FW_RX_RIG_HEARTBEAT].has_latest && fw->heartbeat.estop == 1u;
+}
+
+static uint8_t stale(const car_fw_t *fw, uint64_t now)
+{
+    uint8_t causes = 0u;
+
+    if (timed_out(&fw->rx[CAR_FW_RX_BRAKE_CMD], now)) {
+        causes |= CAR_FW_CAUSE_BRAKE_TIMEOUT;
+    }
+    if (timed_out(&fw->rx[CAR_FW_RX_DRIVE_CMD], now)) {
+        causes |= CAR_FW_CAUSE_DRIVE_TIMEOUT;
+    }
+    if (timed_out(&fw->rx[CAR_FW_RX_RIG_HEARTBEAT], now)) {
+        causes |= CAR_FW_CAUSE_HEARTBEAT_TIMEOUT;
+    }
+    return causes;
+}
+
+static void arm(car_fw_t *fw, uint16_t token, bool is_new, uint64_t now)
+{
+    bool all_valid = car_fw_rx_valid(fw, CAR_FW_RX_BRAKE_CMD, now) &&
+                     car_fw_rx_valid(fw, CAR_FW_RX_DRIVE_CMD, now) &&
+                     car_fw_rx_valid(fw, CAR_FW_RX_RIG_HEARTBEAT, now);
+
+    if (fw->state == STATE_ARMED) {
+        return;
+    }
+    if (!is_new) {
+        fw->arm_refused = CAR_FW_ARM_REPEATED;
+    } else if (token != fw->token) {
+        fw->arm_refused = CAR_FW_ARM_TOKEN;
+    } else if (fw->state != STATE_DISARMED) {
+        fw->arm_refused = CAR_FW_ARM_STATE;
+    } else if (estop_requested(fw)) {
+        fw->arm_refused = CAR_FW_ARM_ESTOP;
+    } else if (!all_valid) {
+        fw->arm_refused = CAR_FW_ARM_INVALID;
+    } else {
+        fw->arm_refused = CAR_FW_ARM_OK;
+        go(fw, STATE_ARMED);
+        return;
+    }
+    new_token(fw);
+}
+
+static void command(car_fw_t *fw, uint8_t cmd, uint16_t token, bool is_new, uint64_t now)
+{
+    switch (cmd) {
+    case CAR_RIG_COMMAND_COMMAND_ESTOP_CHOICE:
+        go(fw, STATE_ESTOP);
+        break;
+    case CAR_RIG_COMMAND_COMMAND_DISARM_CHOICE:
+        if (fw->state == STATE_ARMED || fw->state == STATE_FAILSAFE) {
+            go(fw, STATE_DISARMED);
+        }
+        break;
+    case CAR_RIG_COMMAND_COMMAND_CLEAR_CHOICE:
+        if (fw->state != STATE_ESTOP && fw->state != STATE_FAILSAFE) {
+            break;
+        }
+        if (!is_new || token != fw->token) {
+            new_token(fw);
+        } else if (fw->state == STATE_FAILSAFE || !estop_requested(fw)) {
+            go(fw, STATE_DISARMED);
+        }
+        break;
+    case CAR_RIG_COMMAND_COMMAND_ARM_CHOICE:
+        arm(fw, token, is_new, now);
+        break;
+    default:
+        break;
+    }
+}
+
+int car_fw_receive(car_fw_t *fw, const car_can_frame_t *frame, uint64_t now)
+{
+    rx_frame_t f;
+    bool intact;
+    int rx;
+    int fault = rx_check(fw, frame, now, &rx, &intact, &f);
+
+    if (!intact) {
+        return fault;
+    }
+    if (rx == CAR_FW_RX_RIG_HEARTBEAT && f.heartbeat.estop == 1u) {
+        go(fw, STATE_ESTOP);
+    } else if (rx == CAR_FW_RX_RIG_COMMAND) {
+        command(fw, f.command.command, f.command.session_token, fault == CAR_FW_FAULT_NONE, now);
+    }
+    return fault;
+}
+
+void car_fw_update(car_fw_t *fw, uint64_t now, car_fw_demand_t *demand)
+{
+    if (fw->state == STATE_BOOT && now - fw->start >= fw->config.boot_time) {
+        go(fw, STATE_DISARMED);
+    }
+    if (fw->state == STATE_ARMED) {
+        uint8_t causes = stale(fw, now);
+#ifdef CAR_FW_BROKEN_IGNORE_BUDGET /* a deliberately broken build: the differential test must catch it */
+        if (0) {
+#else
+        if (fw->rx[CAR_FW_RX_BRAKE_CMD].sm.state == CAR_FW_SM_INVALID) {
+#endif
+            causes |= CAR_FW_CAUSE_BRAKE_INVALID;
+        }
+        if (causes != 0u) {
+            go(fw, STATE_FAILSAFE);
+            fw->latched = causes;
+        }
+    }
+    if (fw->state != STATE_ARMED) {
+        memset(demand, 0, sizeof(*demand));
+        return;
+    }
+    demand->brake_duty[0] = fw->brake.brake_duty_fl;
+    demand->brake_duty[1] = fw->brake.brake_duty_fr;
+    demand->brake_duty[2] = fw->brake.brake_duty_rl;
+    demand->brake_duty[3] = fw->brake.brake_duty_rr;
+    demand->steer_raw = fw->drive.steer_cmd_rad;
+    demand->throttle_raw = fw->drive.throttle;
+}
+
+/* ---- the frames the car sends (EmulatedCar._frame, Firmware.status_values / diag_values) ------------ */
+
+static int16_t clamp16(int32_t value, int32_t low, int32_t high)
+{
+    return (int16_t)(value < low ? low : (value > high ? high : value));
+}
+
+/* Raw limits of the sensor signals (car.dbc): 14-bit accel and gyro, 13-bit wheel speed, steer +-1.5 rad. */
+#define ACCEL_MIN (-8192)
+#define ACCEL_MAX (8191)
+#define WHEEL_MIN (-4096)
+#define WHEEL_MAX (4095)
+#define STEER_MIN (-15000)
+#define STEER_MAX (15000)
+#define BATTERY_MAX (1023)
+
+static uint16_t saturate_diag(uint32_t value)
+{
+    return (uint16_t)(value > CAR_FW_DIAG_MAX ? CAR_FW_DIAG_MAX : value);
+}
+
+static int pack_status(car_fw_t *fw, uint64_t now, int32_t battery, uint8_t *data)
+{
+    struct car_car_status_t m;
+    uint8_t causes = (uint8_t)(stale(fw, now) | fw->latched);
+    uint32_t rejected = car_fw_rejected(fw);
+    int32_t battery_raw = battery < 0 ? 0 : (battery > BATTERY_MAX ? BATTERY_MAX : battery);
+
+    (void)car_car_status_init(&m);
+    m.state = fw->state;
+    m.fault_brake_cmd_timeout = (causes & CAR_FW_CAUSE_BRAKE_TIMEOUT) != 0u;
+    m.fault_drive_cmd_timeout = (causes & CAR_FW_CAUSE_DRIVE_TIMEOUT) != 0u;
+    m.fault_rig_heartbeat_timeout = (causes & CAR_FW_CAUSE_HEARTBEAT_TIMEOUT) != 0u;
+    m.fault_estop_requested = estop_requested(fw) || fw->state == STATE_ESTOP;
+    m.fault_arm_refused = fw->arm_refused != CAR_FW_ARM_OK;
+    m.fault_brake_cmd_invalid = (causes & CAR_FW_CAUSE_BRAKE_INVALID) != 0u ||
+                                fw->rx[CAR_FW_RX_BRAKE_CMD].sm.state == CAR_FW_SM_INVALID;
+    m.fault_frame_rejected = rejected != fw->rejected_at_status;
+    m.fault_low_battery = battery_raw < (int32_t)fw->config.low_battery_raw;
+    m.battery_v = (uint16_t)battery_raw;
+    m.session_token = fw->token;
+    m.counter = fw->tx_counter[CAR_FW_TX_CAR_STATUS];
+    fw->rejected_at_status = rejected;
+    return car_car_status_pack(data, &m, 8u);
+}
+
+static int pack_diag(car_fw_t *fw, uint8_t *data)
+{
+    struct car_car_diag_t m;
+    car_fw_counts_t s = totals(fw);
+
+    (void)car_car_diag_init(&m);
+    m.counter = fw->tx_counter[CAR_FW_TX_CAR_DIAG];
+    m.fw_major = fw->config.version[0];
+    m.fw_minor = fw->config.version[1];
+    m.fw_patch = fw->config.version[2];
+    m.rejected_crc = saturate_diag(s.bad_crc);
+    m.rejected_counter = saturate_diag(s.counter_repeated + s.counter_jump);
+    m.rejected_other = saturate_diag(s.wrong_length + fw->unknown_id + s.out_of_range + s.not_valid);
+    return car_car_diag_pack(data, &m, 8u);
+}
+
+static int pack_sensor(car_fw_t *fw, int tx, const car_fw_sensors_t *s, uint8_t *data)
+{
+    uint8_t counter = fw->tx_counter[tx];
+
+    switch (tx) {
+    case CAR_FW_TX_IMU_ACCEL: {
+        struct car_imu_accel_t m;
+        (void)car_imu_accel_init(&m);
+        m.counter = counter;
+        m.accel_x_mps2 = clamp16(s->accel[0], ACCEL_MIN, ACCEL_MAX);
+        m.accel_y_mps2 = clamp16(s->accel[1], ACCEL_MIN, ACCEL_MAX);
+        m.accel_z_mps2 = clamp16(s->accel[2], ACCEL_MIN, ACCEL_MAX);
+        return car_imu_accel_pack(data, &m, 8u);
+    }
+    case CAR_FW_TX_IMU_GYRO: {
+        struct car_imu_gyro_t m;
+        (void)car_imu_gyro_init(&m);
+        m.counter = counter;
+        m.gyro_x_radps = clamp16(s->gyro[0], ACCEL_MIN, ACCEL_MAX);
+        m.gyro_y_radps = clamp16(s->gyro[1], ACCEL_MIN, ACCEL_MAX);
+        m.gyro_z_radps = clamp16(s->gyro[2], ACCEL_MIN, ACCEL_MAX);
+        return car_imu_gyro_pack(data, &m, 8u);
+    }
+    case CAR_FW_TX_WHEEL_SPEED: {
+        struct car_wheel_speed_t m;
+        (void)car_wheel_speed_init(&m);
+        m.counter = counter;
+        m.wheel_speed_fl_radps = clamp16(s->wheel_speed[0], WHEEL_MIN, WHEEL_MAX);
+        m.wheel_speed_fr_radps = clamp16(s->wheel_speed[1], WHEEL_MIN, WHEEL_MAX);
+        m.wheel_speed_rl_radps = clamp16(s->wheel_speed[2], WHEEL_MIN, WHEEL_MAX);
+        m.wheel_speed_rr_radps = clamp16(s->wheel_speed[3], WHEEL_MIN, WHEEL_MAX);
+        return car_wheel_speed_pack(data, &m, 8u);
+    }
+    default: {
+        struct car_steer_meas_t m;
+        (void)car_steer_meas_init(&m);
+        m.counter = counter;
+        m.steer_angle_rad = clamp16(s->steer, STEER_MIN, STEER_MAX);
+        return car_steer_meas_pack(data, &m, 8u);
+    }
+    }
+}
+
+static const uint32_t TX_ID[CAR_FW_TX_COUNT] = {
+    CAR_IMU_ACCEL_FRAME_ID, CAR_IMU_GYRO_FRAME_ID, CAR_WHEEL_SPEED_FRAME_ID, CAR_STEER_MEAS_FRAME_ID,
+    CAR_CAR_STATUS_FRAME_ID, CAR_CAR_DIAG_FRAME_ID};
+static const uint8_t TX_DATA_ID[CAR_FW_TX_COUNT] = {
+    CAR_IMU_ACCEL_E2E_DATA_ID, CAR_IMU_GYRO_E2E_DATA_ID, CAR_WHEEL_SPEED_E2E_DATA_ID,
+    CAR_STEER_MEAS_E2E_DATA_ID, CAR_CAR_STATUS_E2E_DATA_ID, CAR_CAR_DIAG_E2E_DATA_ID};
+
+void car_fw_frame(car_fw_t *fw, int tx, uint64_t now, const car_fw_sensors_t *sensors, car_can_frame_t *out)
+{
+    int length;
+
+    memset(out, 0, sizeof(*out));
+    if (tx == CAR_FW_TX_CAR_STATUS) {
+        length = pack_status(fw, now, sensors != NULL ? sensors->battery : 0, out->data);
+    } else if (tx == CAR_FW_TX_CAR_DIAG) {
+        length = pack_diag(fw, out->data);
+    } else {
+        length = pack_sensor(fw, tx, sensors, out->data);
+    }
+    out->id = TX_ID[tx];
+    out->dlc = (uint8_t)length;
+    (void)car_e2e_protect(out->data, (size_t)length, TX_DATA_ID[tx]);
+    fw->tx_counter[tx] = (uint8_t)((fw->tx_counter[tx] + 1u) & 0x0Fu);
+}
+
+/* ---- lifecycle and the board's tick -------------------------------------------------------------------- */
+
+int car_fw_init(car_fw_t *fw, const car_fw_config_t *config, uint64_t now, void *hal)
+{
+    int check = car_fw_config_check(config);
+    int i;
+
+    memset(fw, 0, sizeof(*fw));
+    fw->config = *config;
+    fw->hal = hal;
+    fw->start = now;
+    fw->now = now;
+    fw->last_hal_us = (uint32_t)now;
+    fw->state = STATE_BOOT;
+    for (i = 0; i < CAR_FW_RX_COUNT; i++) {
+        car_fw_track_t *t = &fw->rx[i];
+        t->cyclic = i != CAR_FW_RX_RIG_COMMAND;
+        t->reference = NO_REFERENCE;
+        t->last_status = CAR_FW_STATUS_NONEWDATA;
+        sm_reset(&t->sm);
+    }
+    fw->rx[CAR_FW_RX_BRAKE_CMD].timeout = config->brake_timeout;
+    fw->rx[CAR_FW_RX_DRIVE_CMD].timeout = config->drive_timeout;
+    fw->rx[CAR_FW_RX_RIG_HEARTBEAT].timeout = config->heartbeat_timeout;
+    for (i = 0; i < CAR_FW_TX_COUNT; i++) {
+        fw->tx_slot[i] = config->tx_period[i] != 0u ? now / config->tx_period[i] : 0u;
+    }
+    new_token(fw);
+    return check;
+}
+
+void car_fw_step(car_fw_t *fw)
+{
+    uint32_t hal_us = car_hal_time_us(fw->hal);
+    car_can_frame_t frame;
+    car_fw_demand_t demand;
+    car_fw_sensors_t sensors;
+    bool have_sensors = false;
+    int tx;
+
+    fw->now += (uint32_t)(hal_us - fw->last_hal_us); /* wrap-safe: the 32-bit difference */
+    fw->last_hal_us = hal_us;
+    while (car_hal_can_receive(fw->hal, &frame)) {
+        (void)car_fw_receive(fw, &frame, fw->now);
+    }
+    car_fw_update(fw, fw->now, &demand);
+    car_hal_brake_pwm(fw->hal, demand.brake_duty);
+    car_hal_steer_drive(fw->hal, demand.steer_raw, demand.throttle_raw);
+    for (tx = 0; tx < CAR_FW_TX_COUNT; tx++) {
+        uint64_t period = fw->config.tx_period[tx];
+        if (period == 0u || fw->now / period <= fw->tx_slot[tx]) {
+            continue;
+        }
+        fw->tx_slot[tx] = fw->now / period;
+        if (!have_sensors) {
+            car_hal_read_imu(fw->hal, sensors.accel, sensors.gyro);
+            car_hal_read_wheel_speed(fw->hal, sensors.wheel_speed);
+            car_hal_read_steer_battery(fw->hal, &sensors.steer, &sensors.battery);
+            have_sensors = true;
+        }
+        car_fw_frame(fw, tx, fw->now, &sensors, &frame);
+        if (!car_hal_can_send(fw->hal, &frame)) {
+            fw->send_errors++;
+        }
+    }
+}
+
+int car_fw_state(const car_fw_t *fw)
+{
+    return fw->state;
+}
+
+uint16_t car_fw_token(const car_fw_t *fw)
+{
+    return fw->token;
+}
+
+size_t car_fw_sizeof(void)
+{
+    return sizeof(car_fw_t);
+}
+
+void car_fw_counts(const car_fw_t *fw, int rx, car_fw_counts_t *out)
+{
+    *out = fw->rx[rx].counts;
+}
+
+uint32_t car_fw_unknown(const car_fw_t *fw)
+{
+    return fw->unknown_id;
+}
+
+int car_fw_latched(const car_fw_t *fw)
+{
+    return fw->latched;
+}
+
+int car_fw_arm_refused(const car_fw_t *fw)
+{
+    return fw->arm_refused;
+}

@@ -1,0 +1,238 @@
+/**
+ * @file car_fw.h
+ *
+ * @brief The car's firmware core in C99: a port of firmware_proto/firmware.py, rx_check.py and e2e.py.
+ *
+ * State machine (BOOT, DISARMED, ARMED, FAILSAFE, ESTOP), arming rules with the session token, watchdogs of
+ * BRAKE_CMD / DRIVE_CMD / RIG_HEARTBEAT, E-stop, the E2E receive checks (per-frame check status feeding the
+ * supervision state machine NODATA / INIT / VALID / INVALID over a window), the error-budget fail-safe,
+ * the per-wheel brake PWM demand, and the frames the car sends (CAR_STATUS, CAR_DIAG, the sensor frames).
+ * The Python reference is the specification; tests/test_c_firmware.py drives both side by side and
+ * compares states, demands and every sent frame bit for bit.
+ *
+ * No heap, no OS, fixed-size state (sizeof(car_fw_t), about 0.5 KiB), no floating point: every value is an
+ * integer in its DBC signal's raw units, every time an unsigned 64-bit count of HAL time units
+ * (microseconds on a board). The generated car.c's encode/decode helpers (double) are not called; a
+ * board build with -ffunction-sections -Wl,--gc-sections drops them (the ARM build checks no soft-float
+ * routine is linked). The core reaches hardware only through car_hal.h.
+ *
+ *     car_fw_t fw;                       // static storage
+ *     car_fw_init(&fw, &config, car_hal_time_us(NULL), NULL);
+ *     for (;;) { wait_for_tick(); car_fw_step(&fw); }   // at the tick rate, e.g. 1 kHz
+ *
+ * The finer calls (car_fw_receive, car_fw_update, car_fw_frame) take the time explicitly; the host build
+ * and the emulated car use them.
+ */
+
+#ifndef CAR_FW_H
+#define CAR_FW_H
+
+#ifdef __cplusplus
+extern "C" {
+#endif
+
+#include <stdbool.h>
+#include <stddef.h>
+#include <stdint.h>
+
+#include "car.h"
+#include "car_hal.h"
+
+#define CAR_FW_WINDOW_MAX (100u) /* largest error_window (FirmwareConfig's bound) */
+#define CAR_FW_DIAG_MAX (4095u)  /* CAR_DIAG's 12-bit counters saturate here */
+
+/** Check status of one received frame (firmware_proto.e2e.Status). */
+enum car_fw_status {
+    CAR_FW_STATUS_OK = 0,
+    CAR_FW_STATUS_OKSOMELOST = 1,
+    CAR_FW_STATUS_REPEATED = 2,
+    CAR_FW_STATUS_WRONGSEQUENCE = 3,
+    CAR_FW_STATUS_NONEWDATA = 4,
+    CAR_FW_STATUS_ERROR = 5
+};
+
+/** Supervision state of one frame (firmware_proto.e2e.SMState). */
+enum car_fw_sm {
+    CAR_FW_SM_NODATA = 0,
+    CAR_FW_SM_INIT = 1,
+    CAR_FW_SM_VALID = 2,
+    CAR_FW_SM_INVALID = 3
+};
+
+/** Why a received frame was not new valid data (firmware_proto.codec.Fault); 0 = new valid data. */
+enum car_fw_fault {
+    CAR_FW_FAULT_NONE = 0,
+    CAR_FW_FAULT_UNKNOWN_ID,
+    CAR_FW_FAULT_WRONG_LENGTH,
+    CAR_FW_FAULT_BAD_CRC,
+    CAR_FW_FAULT_OUT_OF_RANGE,
+    CAR_FW_FAULT_COUNTER_REPEATED,
+    CAR_FW_FAULT_COUNTER_JUMP,
+    CAR_FW_FAULT_NOT_VALID
+};
+
+/** Why the latest ARM was refused (Firmware.arm_refused); 0 = it was not. */
+enum car_fw_arm_refused {
+    CAR_FW_ARM_OK = 0,
+    CAR_FW_ARM_REPEATED,       /* a repeated RIG_COMMAND */
+    CAR_FW_ARM_TOKEN,          /* not the car's current session token */
+    CAR_FW_ARM_STATE,          /* not DISARMED */
+    CAR_FW_ARM_ESTOP,          /* the heartbeat requests E-stop */
+    CAR_FW_ARM_INVALID         /* a command frame is not valid */
+};
+
+/** The received frames, in car.dbc order. */
+enum car_fw_rx {
+    CAR_FW_RX_RIG_COMMAND = 0,
+    CAR_FW_RX_BRAKE_CMD,
+    CAR_FW_RX_DRIVE_CMD,
+    CAR_FW_RX_RIG_HEARTBEAT,
+    CAR_FW_RX_COUNT
+};
+
+/** The sent frames, in car.dbc order. */
+enum car_fw_tx {
+    CAR_FW_TX_IMU_ACCEL = 0,
+    CAR_FW_TX_IMU_GYRO,
+    CAR_FW_TX_WHEEL_SPEED,
+    CAR_FW_TX_STEER_MEAS,
+    CAR_FW_TX_CAR_STATUS,
+    CAR_FW_TX_CAR_DIAG,
+    CAR_FW_TX_COUNT
+};
+
+/** Latched fail-safe causes (Firmware.latched). */
+#define CAR_FW_CAUSE_BRAKE_TIMEOUT (1u)
+#define CAR_FW_CAUSE_DRIVE_TIMEOUT (2u)
+#define CAR_FW_CAUSE_HEARTBEAT_TIMEOUT (4u)
+#define CAR_FW_CAUSE_BRAKE_INVALID (8u)
+
+/** Settings (FirmwareConfig with times in HAL units, already divided by the rate scale). */
+typedef struct {
+    uint64_t brake_timeout;
+    uint64_t drive_timeout;
+    uint64_t heartbeat_timeout;
+    uint64_t boot_time;
+    uint64_t tx_period[CAR_FW_TX_COUNT]; /* car_fw_step's send schedule; 0 = never sent by car_fw_step */
+    uint16_t low_battery_raw;            /* battery below this raw value (0.02 V) is low */
+    uint8_t max_delta_counter;           /* 1..3 */
+    uint8_t error_window;                /* 4..CAR_FW_WINDOW_MAX */
+    uint8_t error_budget;                /* 0..(error_window - 1) / 2 */
+    uint8_t version[3];                  /* major 0..15, minor 0..63, patch 0..63 */
+} car_fw_config_t;
+
+/** Counts of one received frame (RxCounts, the part the firmware reports). */
+typedef struct {
+    uint32_t accepted;
+    uint32_t bad_crc;
+    uint32_t wrong_length;
+    uint32_t out_of_range;
+    uint32_t counter_repeated;
+    uint32_t counter_jump;
+    uint32_t not_valid;
+} car_fw_counts_t;
+
+/** The E2E supervision of one cyclic frame (e2e.Supervision). */
+typedef struct {
+    int8_t window[CAR_FW_WINDOW_MAX]; /* statuses, -1 = empty */
+    uint8_t top;
+    uint8_t ok_count;
+    uint8_t error_count;
+    uint8_t state; /* enum car_fw_sm */
+} car_fw_supervision_t;
+
+/** Reception state of one frame (rx_check._Track). */
+typedef struct {
+    car_fw_supervision_t sm; /* unused for the event frame RIG_COMMAND */
+    car_fw_counts_t counts;
+    uint64_t timeout;      /* 0 for the event frame */
+    uint64_t last_ok;      /* valid if has_ok */
+    uint64_t last_frame;   /* valid if has_frame */
+    int8_t reference;      /* counter reference, -1 = none yet */
+    uint8_t last_status;   /* enum car_fw_status */
+    bool has_ok;
+    bool has_frame;
+    bool has_latest;
+    bool cyclic;
+} car_fw_track_t;
+
+/** What the actuators must do (Firmware.Demand), in raw DBC units. */
+typedef struct {
+    uint16_t brake_duty[4]; /* fl, fr, rl, rr, 0..1000 */
+    int16_t steer_raw;      /* 0.0001 rad */
+    int16_t throttle_raw;   /* 0.001 */
+} car_fw_demand_t;
+
+/** Sensor readings in raw DBC units (clamped to the DBC ranges when packed). */
+typedef struct {
+    int32_t accel[3];
+    int32_t gyro[3];
+    int32_t wheel_speed[4];
+    int32_t steer;
+    int32_t battery;
+} car_fw_sensors_t;
+
+/** The whole firmware state: allocate statically. */
+typedef struct {
+    car_fw_config_t config;
+    car_fw_track_t rx[CAR_FW_RX_COUNT];
+    uint32_t unknown_id;
+    struct car_rig_command_t command;  /* latest new valid frames, raw */
+    struct car_brake_cmd_t brake;
+    struct car_drive_cmd_t drive;
+    struct car_rig_heartbeat_t heartbeat;
+    uint64_t start;
+    uint64_t now;           /* car_fw_step's extended clock */
+    uint32_t last_hal_us;
+    uint32_t rejected_at_status;
+    uint32_t send_errors;
+    uint64_t tx_slot[CAR_FW_TX_COUNT];
+    uint8_t tx_counter[CAR_FW_TX_COUNT];
+    uint8_t state;          /* CAR_CAR_STATUS_STATE_*_CHOICE */
+    uint8_t latched;        /* CAR_FW_CAUSE_* */
+    uint8_t arm_refused;    /* enum car_fw_arm_refused */
+    uint8_t transitions;    /* state changes, modulo 256 */
+    uint16_t token;
+    void *hal;
+} car_fw_t;
+
+/** 0 if the settings are within FirmwareConfig's bounds, else a negative number naming the first bad one:
+ *  -1 timeouts, -2 max_delta_counter, -3 error_window, -4 error_budget, -5 version. */
+int car_fw_config_check(const car_fw_config_t *config);
+
+/** Start in BOOT at time `now` (boot_time later DISARMED); `hal` is passed to every car_hal_* call.
+ *  Returns car_fw_config_check(config); the state is only usable when it is 0. */
+int car_fw_init(car_fw_t *fw, const car_fw_config_t *config, uint64_t now, void *hal);
+
+/** Check one received frame at `now` and act on it as its kind allows; returns its enum car_fw_fault. */
+int car_fw_receive(car_fw_t *fw, const car_can_frame_t *frame, uint64_t now);
+
+/** Boot timer, watchdogs and error budget at `now`; writes the actuator demand. */
+void car_fw_update(car_fw_t *fw, uint64_t now, car_fw_demand_t *demand);
+
+/** The next frame `tx` (enum car_fw_tx) at `now`: payload, counter and CRC. CAR_STATUS marks the
+ *  rejected-frame count as reported. Sensor frames use `sensors` (NULL allowed for the others). */
+void car_fw_frame(car_fw_t *fw, int tx, uint64_t now, const car_fw_sensors_t *sensors, car_can_frame_t *out);
+
+/** One firmware tick on a board: read the clock, drain the CAN receive queue, update, drive the PWMs,
+ *  send the frames whose period has come round. */
+void car_fw_step(car_fw_t *fw);
+
+/* Inspection (tests, the host build, a debugger). */
+int car_fw_state(const car_fw_t *fw);
+uint16_t car_fw_token(const car_fw_t *fw);
+int car_fw_rx_state(const car_fw_t *fw, int rx);
+bool car_fw_rx_valid(const car_fw_t *fw, int rx, uint64_t now);
+bool car_fw_rx_timed_out(const car_fw_t *fw, int rx, uint64_t now);
+uint32_t car_fw_rejected(const car_fw_t *fw);
+void car_fw_counts(const car_fw_t *fw, int rx, car_fw_counts_t *out);
+uint32_t car_fw_unknown(const car_fw_t *fw);
+int car_fw_latched(const car_fw_t *fw);
+int car_fw_arm_refused(const car_fw_t *fw);
+size_t car_fw_sizeof(void);
+
+#ifdef __cplusplus
+}
+#endif
+
+#endif
