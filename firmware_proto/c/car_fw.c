@@ -176,9 +176,11 @@ static int counter_status(int reference, uint8_t counter, uint8_t max_delta)
         return CAR_FW_STATUS_OK;
     }
     delta = car_e2e_counter_delta((uint8_t)reference, counter);
+#ifndef CAR_FW_BROKEN_REPEAT_IS_NEW /* a deliberately broken build: the differential test must catch it */
     if (delta == 0u) {
         return CAR_FW_STATUS_REPEATED;
     }
+#endif
     if (delta == 1u) {
         return CAR_FW_STATUS_OK;
     }

@@ -1,0 +1,157 @@
+"""The C firmware core (firmware_proto/c/car_fw.c) against the Python reference, frame by frame and bit for bit.
+
+Seeded op streams and hypothesis-generated ones drive firmware.Firmware and the C core side by side
+(tests/firmware_pair.py): states, tokens, arm refusals, latched causes, supervision states, demands and
+every sent frame must agree. The streams must cover the fault matrix (asserted), and two deliberately
+broken C builds (-D flags that drop one rule each) must be caught.
+"""
+from __future__ import annotations
+
+import ctypes
+import random
+
+import pytest
+from hypothesis import HealthCheck, given, settings, strategies as st
+
+from firmware_proto import cfirmware
+from firmware_proto.cfirmware import CFirmware, CompilerMissing
+from firmware_proto.codec import CarState, Codec, RigCommand, Transmitter
+from firmware_proto.firmware import FirmwareConfig
+
+import firmware_pair as fp
+
+pytestmark = pytest.mark.skipif(cfirmware.shutil.which("cc") is None and cfirmware.shutil.which("gcc") is None,
+                                reason="no C compiler")
+
+# The fault matrix: what the streams must have exercised, in both implementations at once.
+MATRIX = {"state BOOT", "state DISARMED", "state ARMED", "state FAILSAFE", "state ESTOP", "braking",
+          "fault none", "fault bad_crc", "fault wrong_length", "fault out_of_range", "fault counter_repeated",
+          "fault counter_jump", "fault unknown_id", "fault not_valid",
+          "latched BRAKE_CMD", "latched DRIVE_CMD", "latched RIG_HEARTBEAT", "latched BRAKE_CMD invalid",
+          "arm refused 1", "arm refused 2", "arm refused 3", "arm refused 5",
+          *(f"sent {name}" for name in fp.TX)}
+# arm refused 4 ("heartbeat requests E-stop" while DISARMED) cannot happen in the reference: a new valid
+# heartbeat with estop = 1 sends the car to ESTOP, and CLEAR leaves ESTOP only when no heartbeat requests it.
+SEEDS = range(12)
+
+
+def scenario(pair: fp.Pair) -> None:
+    """Arm, brake, spend the error budget, clear, E-stop by heartbeat, clear with a stale then the current token."""
+    for op in [("cycle", 60, 1049, 7), ("command", 1, "stale", False), ("command", 1, "current", False),
+               ("command", 1, "current", True), ("cycle", 5, 1049, 7), ("burst", "crc", 6, 1049),
+               ("command", 4, "current", False), ("cycle", 3, 1049, 7), ("command", 1, "current", False),
+               ("cycle", 3, 1049, 3), ("wait_to", "RIG_HEARTBEAT", 0), ("wait_to", "RIG_HEARTBEAT", 1),
+               ("command", 2, "random", False), ("estop_beat",), ("command", 4, "stale", False),
+               ("command", 4, "current", False), ("cycle", 3, 1049, 7), ("command", 4, "current", False),
+               ("command", 1, "current", False), ("fault", "RIG_COMMAND", "repeat", 0), ("wait", 30000)]:
+        pair.apply(op)
+
+
+def test_scenario_agrees_and_arms():
+    pair = fp.Pair(fp.exact(FirmwareConfig()), seed=5)
+    scenario(pair)
+    assert {"state ARMED", "latched BRAKE_CMD invalid", "state ESTOP", "braking"} <= pair.seen
+
+
+def test_seeded_streams_agree_over_the_fault_matrix():
+    seen: set[str] = set()
+    pair = fp.Pair(fp.exact(FirmwareConfig()), seed=5)
+    scenario(pair)
+    seen |= pair.seen
+    for seed in SEEDS:
+        seen |= fp.run_stream(seed, 300).seen
+    assert MATRIX <= seen, f"not covered: {sorted(MATRIX - seen)}"
+
+
+@settings(max_examples=150, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(config_seed=st.integers(0, 2**32 - 1), token_seed=st.integers(0, 2**16),
+       ops=st.lists(st.integers(0, 2**32 - 1), min_size=1, max_size=60))
+def test_generated_streams_agree(config_seed, token_seed, ops):
+    pair = fp.Pair(fp.random_config(random.Random(config_seed)), seed=token_seed, rng_seed=config_seed)
+    pair.apply(("cycle", 40, 1049, 7))
+    pair.apply(("command", 1, "current", False))
+    for op_seed in ops:
+        pair.apply(fp.random_op(random.Random(op_seed)))
+
+
+@pytest.mark.parametrize("flag, rule", [("CAR_FW_BROKEN_IGNORE_BUDGET", "the error budget"),
+                                        ("CAR_FW_BROKEN_REPEAT_IS_NEW", "a repeated counter is never new data")])
+def test_a_broken_build_is_caught(flag, rule):
+    """A C build without one rule differs from the reference in the same streams (else the test proves nothing)."""
+    pair = fp.Pair(fp.exact(FirmwareConfig()), seed=5, defines=(flag,))
+    with pytest.raises(fp.Mismatch):
+        scenario(pair)
+        for seed in SEEDS:
+            fp.run_stream(seed, 300, defines=(flag,))
+
+
+def test_step_sends_each_frame_at_its_period_through_the_hal():
+    """car_fw_step, the board's tick: drains the receive queue, drives the PWMs, sends frames on schedule."""
+    fw = CFirmware(FirmwareConfig(boot_time_s=0.0), token_seed=1)
+    lib, host = fw.lib, fw.host
+    tx = Transmitter(Codec())
+    sent = []
+    for ms in range(1, 201):
+        lib.car_host_set_time(host, ms * 1000)
+        for name, values in (("BRAKE_CMD", {"brake_duty_fl": 0.25, "brake_duty_fr": 0.5, "brake_duty_rl": 0.0,
+                                            "brake_duty_rr": 1.0}),
+                             ("DRIVE_CMD", {"steer_cmd_rad": -0.2, "throttle": 0.3}),
+                             ("RIG_HEARTBEAT", {"rig_state": 2, "estop": 0})):
+            lib.car_host_push_rx(host, ctypes.byref(cfirmware.to_c_frame(tx.message(name, values))))
+        if ms == 50:
+            cmd = tx.message("RIG_COMMAND", {"command": int(RigCommand.ARM), "session_token": fw.token})
+            lib.car_host_push_rx(host, ctypes.byref(cfirmware.to_c_frame(cmd)))
+        lib.car_fw_step(fw.state_buf)
+        frame = cfirmware.CanFrame()
+        while lib.car_host_pop_tx(host, ctypes.byref(frame)):
+            sent.append((ms, frame.id, cfirmware.from_c_frame(frame)))
+    assert fw.state == CarState.ARMED
+    brake = (ctypes.c_uint16 * 4)()
+    steer, throttle = ctypes.c_int16(), ctypes.c_int16()
+    lib.car_host_outputs(host, brake, ctypes.byref(steer), ctypes.byref(throttle))
+    assert list(brake) == [250, 500, 0, 1000] and (steer.value, throttle.value) == (-2000, 300)
+    codec = Codec()
+    for spec in codec.sent_by("CAR"):
+        times = [ms for ms, fid, _ in sent if fid == spec.frame_id]
+        period_ms = round(spec.period_s * 1000)
+        assert times == list(range(period_ms, 201, period_ms)), spec.name
+    decoded = [codec.decode(msg) for _, _, msg in sent]  # CRC, length and ranges as the rig checks them
+    status = [d for d in decoded if d.name == "CAR_STATUS"]
+    assert [d.counter for d in status] == [k % 16 for k in range(len(status))]
+    assert status[-1].values["state"] == int(CarState.ARMED) and status[-1].values["session_token"] == fw.token
+    assert lib.car_host_random_starved(host) == 0
+
+
+def test_sent_frames_decode_and_clamp():
+    fw = CFirmware(token_seed=2)
+    codec = Codec()
+    big = {"accel_x_mps2": 100.0, "accel_y_mps2": -100.0, "accel_z_mps2": 9.81}
+    msg = fw.frame("IMU_ACCEL", 0.001, big)
+    values = codec.decode(msg).values
+    assert values["accel_x_mps2"] == pytest.approx(40.955) and values["accel_y_mps2"] == pytest.approx(-40.96)
+    assert values["accel_z_mps2"] == pytest.approx(9.81)
+    status = codec.decode(fw.frame("CAR_STATUS", 0.001, battery_V=6.5)).values
+    assert status["fault_low_battery"] == 1 and status["session_token"] == fw.token
+
+
+@pytest.mark.parametrize("field, value", [("error_window", 3), ("error_window", 101), ("max_delta_counter", 0),
+                                          ("max_delta_counter", 4), ("brake_timeout", 0)])
+def test_c_config_check_rejects_out_of_bounds(field, value):
+    config = cfirmware.c_config(FirmwareConfig(), Codec())
+    setattr(config, field, value)
+    assert cfirmware.library().car_fw_config_check(ctypes.byref(config)) < 0
+
+
+def test_error_budget_bound_in_c():
+    config = cfirmware.c_config(FirmwareConfig(error_window=20, error_budget=9), Codec())
+    assert cfirmware.library().car_fw_config_check(ctypes.byref(config)) == 0
+    config.error_budget = 10
+    assert cfirmware.library().car_fw_config_check(ctypes.byref(config)) == -4
+
+
+def test_no_compiler_is_one_clear_error(monkeypatch, tmp_path):
+    monkeypatch.setenv("CC", "no-such-cc")
+    monkeypatch.setenv("RIG_FIRMWARE_CACHE", str(tmp_path))
+    with pytest.raises(CompilerMissing, match=r"no C compiler 'no-such-cc' on PATH; expected cc or gcc") as info:
+        cfirmware.build(("A_FRESH_BUILD",))
+    assert "\n" not in str(info.value)
