@@ -13,6 +13,10 @@ on the bus between ticks; if it falls more than max_lag_s behind it re-anchors a
 timeout by its inverse, so the car can run slower inside an emulated guest; the rig on the other
 end must use the same scale. Tick rate = plant_rate_hz * rate_scale; every frame period must be
 a whole number of ticks.
+
+`firmware_core` picks the firmware: "python" (firmware.Firmware, the reference) or "c" (the C core of
+firmware_proto/c/car_fw.c through firmware_proto.cfirmware, built on first use): the same frames in, the
+same decisions and frames out (tests/test_c_firmware.py), so the car on the bus runs what is flashed.
 """
 from __future__ import annotations
 
@@ -28,11 +32,14 @@ import numpy as np
 
 import sim
 from firmware_proto.actuators import Brakes, Drive, SteeringServo
-from firmware_proto.codec import CarState, Codec, FrameSpec, Transmitter
+from firmware_proto.codec import CarState, Codec, Fault, FrameSpec, Transmitter
 from firmware_proto.firmware import Firmware, FirmwareConfig
 from firmware_proto.rx_check import RxResult
 from firmware_proto.sensors import FRAME_SIGNALS, SensorConfig, Sensors
 from sim.config import ConfigError, load_toml, require
+
+
+FIRMWARE_CORES = ("python", "c")
 
 
 class PlantDiverged(RuntimeError):
@@ -48,6 +55,7 @@ class EmulatorConfig:
     initial_speed_mps: float = 0.0
     drive_max_accel_mps2: float = 3.0
     max_lag_s: float = 0.05
+    firmware_core: str = "python"
     firmware: FirmwareConfig = FirmwareConfig()
     sensors: SensorConfig = SensorConfig()
 
@@ -57,6 +65,7 @@ class EmulatorConfig:
         require(self.initial_speed_mps >= 0, "initial_speed_mps", ">= 0 m/s", self.initial_speed_mps)
         require(self.drive_max_accel_mps2 >= 0, "drive_max_accel_mps2", ">= 0 m/s^2", self.drive_max_accel_mps2)
         require(self.max_lag_s > 0, "max_lag_s", "> 0 s", self.max_lag_s)
+        require(self.firmware_core in FIRMWARE_CORES, "firmware_core", " or ".join(FIRMWARE_CORES), self.firmware_core)
 
     @classmethod
     def load(cls, path: str | Path) -> EmulatorConfig:
@@ -89,7 +98,12 @@ class EmulatedCar:
         self.codec = codec if codec is not None else Codec()
         self.tick_rate_hz = config.plant_rate_hz * config.rate_scale
         self.dt_s = 1.0 / self.tick_rate_hz
-        self.firmware = Firmware(config.firmware, self.codec, start_s=0.0, rate_scale=config.rate_scale)
+        self.c_core = config.firmware_core == "c"
+        if self.c_core:
+            from firmware_proto.cfirmware import CFirmware  # builds the host library on first use
+            self.firmware = CFirmware(config.firmware, self.codec, start_s=0.0, rate_scale=config.rate_scale)
+        else:
+            self.firmware = Firmware(config.firmware, self.codec, start_s=0.0, rate_scale=config.rate_scale)
         self.brakes = Brakes(params.brake, self.dt_s)
         self.servo = SteeringServo(params.steering, self.dt_s)
         self.drive = Drive(params, config.drive_max_accel_mps2)
@@ -121,8 +135,8 @@ class EmulatedCar:
                               f"to be a multiple of every frame rate")
         return int(round(ticks))
 
-    def receive(self, msg: can.Message, t_s: float) -> RxResult:
-        """Hand a received frame to the firmware at car time t_s."""
+    def receive(self, msg: can.Message, t_s: float) -> RxResult | Fault | None:
+        """Hand a received frame to the firmware at car time t_s (the C core returns only the fault)."""
         return self.firmware.receive(msg, t_s)
 
     def tick(self, steps: int = 1) -> list[can.Message]:
@@ -152,6 +166,14 @@ class EmulatedCar:
 
     def _frame(self, name: str) -> can.Message:
         """The next frame `name` with the current measured or status values."""
+        if self.c_core:  # the C core packs its own frames, from the readings in raw units
+            if name in FRAME_SIGNALS:
+                return self.firmware.frame(name, self.t_s, self.sensors.values(name, self.t_s))
+            if name == "CAR_STATUS":
+                return self.firmware.frame(name, self.t_s, battery_V=self.sensors.battery_V(self.t_s))
+            if name == "CAR_DIAG":
+                return self.firmware.frame(name, self.t_s)
+            raise KeyError(f"the emulated car has no source for frame {name}")
         if name in FRAME_SIGNALS:
             values = self.sensors.values(name, self.t_s)
         elif name == "CAR_STATUS":

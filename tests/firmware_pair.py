@@ -177,6 +177,18 @@ class Pair:
                     self.feed(self.good(name), f"good {name}")
             self.update()
 
+    def op_ahead(self, n: int, ahead: int, mask: int) -> None:
+        """n rounds of good frames stamped `ahead` units after the update that follows them (a receive clock
+        running ahead of the tick clock, as in the emulated car), one ms apart."""
+        for _ in range(n):
+            self.advance(1049)
+            self.t += ahead
+            for i, name in enumerate(CYCLIC):
+                if mask & (1 << i):
+                    self.feed(self.good(name), f"good {name} stamped {ahead} ahead")
+            self.t -= ahead
+            self.update()
+
     def op_command(self, command: int, token_kind: str, repeat: bool) -> None:
         if repeat and "RIG_COMMAND" in self.last:
             self.feed(self.last["RIG_COMMAND"], "repeated RIG_COMMAND")
@@ -259,8 +271,10 @@ class Pair:
 
 def random_op(r: random.Random) -> tuple:
     """One op, weighted so that a stream arms the car and then breaks it in every way."""
-    kind = r.choices(("cycle", "command", "fault", "burst", "wait", "wait_to", "send", "estop_beat", "update"),
-                     weights=(30, 14, 20, 6, 4, 5, 10, 2, 3))[0]
+    kind = r.choices(("cycle", "command", "fault", "burst", "wait", "wait_to", "send", "estop_beat", "update",
+                      "ahead"), weights=(30, 14, 20, 6, 4, 5, 10, 2, 3, 4))[0]
+    if kind == "ahead":
+        return ("ahead", r.randint(1, 30), r.randint(1, 2000), r.choice((7, 7, r.randrange(8))))
     if kind == "burst":
         return ("burst", r.choice(("crc", "repeat", "jump", "dlc", "range")), r.randint(3, 12), r.randint(500, 2000))
     if kind == "cycle":

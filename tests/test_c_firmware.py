@@ -155,3 +155,58 @@ def test_no_compiler_is_one_clear_error(monkeypatch, tmp_path):
     with pytest.raises(CompilerMissing, match=r"no C compiler 'no-such-cc' on PATH; expected cc or gcc") as info:
         cfirmware.build(("A_FRESH_BUILD",))
     assert "\n" not in str(info.value)
+
+
+def _script_run(core: str, ticks: int = 400):
+    """The emulated car (ideal sensors) with the given firmware core, under a scripted rig: frames per tick."""
+    from firmware_proto.emulator import EmulatedCar, EmulatorConfig
+    from firmware_proto.rx_check import RxChecker
+    from firmware_proto.sensors import SensorConfig
+    import sim
+
+    codec = Codec()
+    # a watchdog of 20.5 ms, not a whole number of 1 ms ticks: at an exact multiple the reference's float seconds
+    # (ticks * dt_s) decide "> timeout" by rounding noise (0.319 - 0.299 > 0.020 in binary), the C core's integers
+    # do not; the differential test (exact time units) compares the boundary itself
+    config = EmulatorConfig(sensors=SensorConfig.ideal(), initial_speed_mps=4.0, firmware_core=core,
+                            firmware=FirmwareConfig(brake_timeout_s=0.0205))
+    car = EmulatedCar(sim.load_preset("scale10"), config, codec)
+    tx, rx = Transmitter(codec), RxChecker(codec, receiver="RIG")
+    token, out = 0, []
+    for k in range(ticks):
+        if k % 10 == 0:
+            car.receive(tx.message("RIG_HEARTBEAT", {"rig_state": 2, "estop": 0}), car.t_s)
+        if k % 5 == 0:
+            car.receive(tx.message("DRIVE_CMD", {"steer_cmd_rad": 0.05, "throttle": 0.0}), car.t_s)
+        if k < 300:
+            car.receive(tx.message("BRAKE_CMD", dict.fromkeys(("brake_duty_fl", "brake_duty_fr", "brake_duty_rl",
+                                                                "brake_duty_rr"), 0.4)), car.t_s)
+        if k == 100:
+            car.receive(tx.message("RIG_COMMAND", {"command": int(RigCommand.ARM), "session_token": token}), car.t_s)
+        frames = car.tick()
+        for msg in frames:
+            result = rx.check(msg, car.t_s)
+            if result.ok and result.name == "CAR_STATUS":
+                token = int(result.decoded.values["session_token"])
+        out.append(frames)
+    return car, out
+
+
+def test_the_emulated_car_runs_the_c_core_like_the_reference():
+    """Same script, both cores: the same states, brake torques and frames (CAR_STATUS up to its random token)."""
+    py_car, py_frames = _script_run("python")
+    c_car, c_frames = _script_run("c")
+    assert isinstance(c_car.firmware, CFirmware)
+    assert [t.new for t in c_car.firmware.transitions] == [t.new for t in py_car.firmware.transitions] == \
+        [CarState.DISARMED, CarState.ARMED, CarState.FAILSAFE]
+    assert c_car.brakes.torque_Nm.max() < 0.01 and c_car.outputs.speed_mps < 3.9
+    codec = Codec()
+    for a_tick, b_tick in zip(py_frames, c_frames):
+        assert [m.arbitration_id for m in a_tick] == [m.arbitration_id for m in b_tick]
+        for a, b in zip(a_tick, b_tick):
+            if a.arbitration_id == codec.spec("CAR_STATUS").frame_id:
+                va, vb = dict(codec.decode(a).values), dict(codec.decode(b).values)
+                va.pop("session_token"), vb.pop("session_token")
+                assert va == vb
+            else:
+                assert bytes(a.data) == bytes(b.data)

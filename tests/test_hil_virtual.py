@@ -78,7 +78,8 @@ class FlakyBus:
         self.bus.shutdown()
 
 
-def hil_run(tmp_path, car, maneuver, controller="pid-ltr", during=None, loop=None, stop=None, bus_wrapper=None):
+def hil_run(tmp_path, car, maneuver, controller="pid-ltr", during=None, loop=None, stop=None, bus_wrapper=None,
+            firmware_core="python"):
     """One in-process HIL run; `during(worker, bus)` runs in a thread alongside. Returns (outcome, worker)."""
     bus_cfg = BusConfig.parse(f"virtual:hil-{uuid.uuid4().hex[:8]}")
     spec = session.RunSpec(bus=bus_cfg, car=car, maneuver=maneuver, controller=controller,
@@ -87,7 +88,7 @@ def hil_run(tmp_path, car, maneuver, controller="pid-ltr", during=None, loop=Non
     bus = bus_wrapper(raw) if bus_wrapper else raw
     try:
         with emulated_car(car, bus_cfg, RATE_SCALE, maneuver.speed_mps,
-                          realtime=RealtimeRequest(priority=10)) as worker:
+                          realtime=RealtimeRequest(priority=10), firmware_core=firmware_core) as worker:
             helper = None
             if during is not None:
                 helper = threading.Thread(target=during, args=(worker, bus), daemon=True)
@@ -127,6 +128,19 @@ def test_closed_loop_fishhook_lowers_peak_roll_against_open_loop(open_and_closed
     assert p1["peak_roll_rad"] < 0.93 * p0["peak_roll_rad"]
     assert p1["peak_abs_ltr"] < 0.93 * p0["peak_abs_ltr"]
     assert p0["peak_brake_torque_Nm"] == 0.0 and p1["peak_brake_torque_Nm"] > 0.1
+
+
+@pytest.mark.skipif(shutil.which("cc") is None and shutil.which("gcc") is None, reason="no C compiler")
+def test_closed_loop_fishhook_with_the_c_firmware_core(tmp_path, open_and_closed, car, fishhook):
+    """The same closed loop against the car running the C core (firmware_proto/c/car_fw.c): armed, braked, safe."""
+    out, worker = hil_run(tmp_path, car, fishhook, "pid-ltr", firmware_core="c")
+    assert type(worker.car.firmware).__name__ == "CFirmware"
+    assert out.result.status == "complete", out.result.status
+    p0, p1 = maneuver_peaks(open_and_closed["none"].run_dir), maneuver_peaks(out.run_dir)
+    assert p1["peak_brake_torque_Nm"] > 0.1
+    assert p1["peak_roll_rad"] < 0.93 * p0["peak_roll_rad"] and p1["peak_abs_ltr"] < 0.93 * p0["peak_abs_ltr"]
+    assert [t.new for t in worker.car.firmware.transitions][:2] == [CarState.DISARMED, CarState.ARMED]
+    assert worker.car.firmware.state == CarState.DISARMED and worker.car.brakes.torque_Nm.max() < 0.05
 
 
 def test_run_directory_has_every_file_readable(open_and_closed):

@@ -107,9 +107,17 @@ static int sm_add(car_fw_supervision_t *sm, const car_fw_config_t *c, int status
 
 /* ---- receive checks (rx_check.RxChecker) ------------------------------------------------------------ */
 
+/* now - then, negative when `then` is later: the finer calls may see a frame stamped after the tick that
+ * follows it (the host's receive clock runs ahead of the tick clock), and the reference then counts the
+ * frame as fresh. A board's car_fw_step never goes back in time. */
+static int64_t elapsed(uint64_t now, uint64_t then)
+{
+    return now >= then ? (int64_t)(now - then) : -(int64_t)(then - now);
+}
+
 static bool timed_out(const car_fw_track_t *t, uint64_t now)
 {
-    return t->cyclic && (!t->has_ok || now - t->last_ok > t->timeout);
+    return t->cyclic && (!t->has_ok || elapsed(now, t->last_ok) > (int64_t)t->timeout);
 }
 
 bool car_fw_rx_timed_out(const car_fw_t *fw, int rx, uint64_t now)
@@ -136,7 +144,8 @@ int car_fw_rx_state(const car_fw_t *fw, int rx)
 /* A cyclic frame silent for its timeout goes back to NODATA, keeping its counter reference (_expire). */
 static void expire(car_fw_track_t *t, uint64_t now)
 {
-    if (t->cyclic && t->sm.state != CAR_FW_SM_NODATA && t->has_frame && now - t->last_frame > t->timeout) {
+    if (t->cyclic && t->sm.state != CAR_FW_SM_NODATA && t->has_frame &&
+        elapsed(now, t->last_frame) > (int64_t)t->timeout) {
         sm_reset(&t->sm);
     }
     t->last_frame = now;
@@ -445,7 +454,7 @@ int car_fw_receive(car_fw_t *fw, const car_can_frame_t *frame, uint64_t now)
 
 void car_fw_update(car_fw_t *fw, uint64_t now, car_fw_demand_t *demand)
 {
-    if (fw->state == STATE_BOOT && now - fw->start >= fw->config.boot_time) {
+    if (fw->state == STATE_BOOT && elapsed(now, fw->start) >= (int64_t)fw->config.boot_time) {
         go(fw, STATE_DISARMED);
     }
     if (fw->state == STATE_ARMED) {

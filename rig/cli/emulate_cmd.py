@@ -28,6 +28,8 @@ def register(sub) -> None:
     p.add_argument("--rate-scale", type=float, default=None,
                    help="scale every rate (and stretch every timeout) by this factor, e.g. 0.1 in a slow guest")
     p.add_argument("--speed-kph", type=float, default=None, help="initial speed of the car itself (default 0)")
+    p.add_argument("--firmware", choices=("python", "c"), default=None,
+                   help="the car firmware: the Python reference or the C core that is flashed (default python)")
     p.add_argument("--duration-s", type=float, default=None, help="stop after this car time (default: until Ctrl-C)")
     p.set_defaults(func=main)
 
@@ -59,6 +61,8 @@ def emulator_config(args: argparse.Namespace) -> EmulatorConfig:
         overrides = {}
         if args.rate_scale is not None:
             overrides["rate_scale"] = args.rate_scale
+        if args.firmware is not None:
+            overrides["firmware_core"] = args.firmware
         if args.speed_kph is not None:
             overrides["initial_speed_mps"] = args.speed_kph / 3.6
         return dataclasses.replace(config, **overrides)
@@ -84,7 +88,8 @@ def main(args: argparse.Namespace) -> int:
     stop = threading.Event()
     restore = _stop_on_signals(stop)
     where = f"{bus_kwargs['interface']}:{bus_kwargs['channel']}"
-    print(f"emulating {params.name} on {where}: {car.tick_rate_hz:g} Hz ticks, rate scale {config.rate_scale:g}, "
+    print(f"emulating {params.name} on {where}: {config.firmware_core} firmware, {car.tick_rate_hz:g} Hz ticks, "
+          f"rate scale {config.rate_scale:g}, "
           f"{'for %g s' % args.duration_s if args.duration_s else 'until Ctrl-C'}", flush=True)
     try:
         stats = run(bus, car, stop, duration_s=args.duration_s)
