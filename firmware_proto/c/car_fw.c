@@ -638,7 +638,7 @@ int car_fw_init(car_fw_t *fw, const car_fw_config_t *config, uint64_t now, void 
     fw->rx[CAR_FW_RX_DRIVE_CMD].timeout = config->drive_timeout;
     fw->rx[CAR_FW_RX_RIG_HEARTBEAT].timeout = config->heartbeat_timeout;
     for (i = 0; i < CAR_FW_TX_COUNT; i++) {
-        fw->tx_slot[i] = config->tx_period[i] != 0u ? now / config->tx_period[i] : 0u;
+        fw->tx_next[i] = config->tx_period[i] != 0u ? (now / config->tx_period[i] + 1u) * config->tx_period[i] : 0u;
     }
     new_token(fw);
     return check;
@@ -663,10 +663,13 @@ void car_fw_step(car_fw_t *fw)
     car_hal_steer_drive(fw->hal, demand.steer_raw, demand.throttle_raw);
     for (tx = 0; tx < CAR_FW_TX_COUNT; tx++) {
         uint64_t period = fw->config.tx_period[tx];
-        if (period == 0u || fw->now / period <= fw->tx_slot[tx]) {
+        if (period == 0u || fw->now < fw->tx_next[tx]) {
             continue;
         }
-        fw->tx_slot[tx] = fw->now / period;
+        /* due once per period slot: the next due time is the first multiple of the period after now
+         * (one addition per send; a division only after a stall longer than a period) */
+        fw->tx_next[tx] = fw->now - fw->tx_next[tx] < period ? fw->tx_next[tx] + period
+                                                             : (fw->now / period + 1u) * period;
         if (!have_sensors) {
             car_hal_read_imu(fw->hal, sensors.accel, sensors.gyro);
             car_hal_read_wheel_speed(fw->hal, sensors.wheel_speed);

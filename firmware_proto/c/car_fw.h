@@ -186,7 +186,7 @@ typedef struct {
     uint32_t last_hal_us;
     uint32_t rejected_at_status;
     uint32_t send_errors;
-    uint64_t tx_slot[CAR_FW_TX_COUNT];
+    uint64_t tx_next[CAR_FW_TX_COUNT]; /* car_fw_step's next due time of each sent frame */
     uint8_t tx_counter[CAR_FW_TX_COUNT];
     uint8_t state;          /* CAR_CAR_STATUS_STATE_*_CHOICE */
     uint8_t latched;        /* CAR_FW_CAUSE_* */

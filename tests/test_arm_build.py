@@ -1,0 +1,36 @@
+"""The firmware core and the STM32F405 example port build for Cortex-M4 with Debian's gcc-arm-none-eabi.
+
+-Wall -Wextra -Werror -Os; prints arm-none-eabi-size (flash = text + data, RAM = data + bss including the
+2 KiB stack reserve) and checks that no soft-float routine is linked: the core uses no floating point.
+CI installs the toolchain (firmware_proto/c/board/install-deps, from .ci/run); elsewhere the test skips.
+"""
+from __future__ import annotations
+
+import shutil
+import subprocess
+from pathlib import Path
+
+import pytest
+
+BOARD = Path(__file__).resolve().parent.parent / "firmware_proto" / "c" / "board" / "stm32f4"
+TOOLS = ("arm-none-eabi-gcc", "arm-none-eabi-size", "arm-none-eabi-nm", "make")
+missing = [t for t in TOOLS if shutil.which(t) is None]
+pytestmark = pytest.mark.skipif(bool(missing), reason=f"no {', '.join(missing)} (firmware_proto/c/board/install-deps)")
+FLASH_BUDGET = 16 * 1024  # bytes: the core, codec and port fit in the smallest STM32F4's 128 KiB many times over
+RAM_BUDGET = 8 * 1024
+
+
+def test_stm32f4_port_builds_and_fits(tmp_path):
+    done = subprocess.run(["make", "-s", "-C", str(BOARD), f"OUT={tmp_path}", "size"], capture_output=True,
+                          text=True)
+    assert done.returncode == 0, done.stdout + done.stderr
+    elf = tmp_path / "car_fw_stm32f4.elf"
+    text, data, bss = (int(v) for v in done.stdout.strip().splitlines()[-1].split()[:3])
+    print(f"\nSTM32F405 build (-Os, Cortex-M4): flash {text + data} B, RAM {data + bss} B "
+          f"(text {text}, data {data}, bss {bss})")
+    assert 0 < text + data < FLASH_BUDGET and data + bss < RAM_BUDGET
+    symbols = subprocess.run(["arm-none-eabi-nm", str(elf)], capture_output=True, text=True, check=True).stdout
+    float_routines = [line.split()[-1] for line in symbols.splitlines()
+                      if line.split()[-1].startswith(("__aeabi_d", "__aeabi_f", "__aeabi_i2d", "__aeabi_ui2d"))]
+    assert float_routines == [], f"soft-float routines linked: {float_routines}"
+    assert " car_fw_step" in symbols and " CAN1_RX0_IRQHandler" in symbols
