@@ -34,3 +34,26 @@ def test_stm32f4_port_builds_and_fits(tmp_path):
                       if line.split()[-1].startswith(("__aeabi_d", "__aeabi_f", "__aeabi_i2d", "__aeabi_ui2d"))]
     assert float_routines == [], f"soft-float routines linked: {float_routines}"
     assert " car_fw_step" in symbols and " CAN1_RX0_IRQHandler" in symbols
+
+
+QEMU_TICK = BOARD.parent / "qemu_tick"
+
+
+@pytest.mark.skipif(shutil.which("qemu-system-arm") is None, reason="no qemu-system-arm (firmware_proto/c/board/"
+                                                                    "install-deps)")
+def test_instructions_per_tick_on_an_emulated_cortex_m4(tmp_path):
+    """car_fw_step's instruction count per tick (qemu -icount: SysTick counts instructions, calibrated)."""
+    done = subprocess.run(["make", "-s", "-C", str(QEMU_TICK), f"OUT={tmp_path}", "run"], capture_output=True,
+                          text=True, timeout=300)
+    assert done.returncode == 0, done.stdout + done.stderr
+    lines = dict(line.split(": ", 1) for line in done.stdout.splitlines() if ": " in line)
+    print("\n" + done.stdout)
+    calibration = int(lines["calibration"].split(" = ")[1].split()[0])
+    assert 2000 * 25.6 <= calibration <= 2000 * 25.6 + 200  # 25 MHz SysTick at 2^10 ns per instruction
+    assert done.stdout.count("state 3,") == 1  # the scripted rig's silence ended in FAILSAFE
+    insns = {key: int(lines[key].split()[0]) for key in lines if key.startswith("tick ")}
+    burst = insns["tick burst (k=200, 16 frames in, all 6 frames out)"]
+    typical = insns["tick typical (k=151, BRAKE_CMD in, IMU_ACCEL and IMU_GYRO out)"]
+    worst = int(lines["tick worst"].split()[0])
+    assert 0 < typical < burst <= worst
+    assert worst < 42_000  # a quarter of the 1 ms tick at 168 MHz, even at 1 instruction per cycle

@@ -3,9 +3,11 @@
  *
  * @brief An example board port of car_hal.h: STM32F405/407 (Cortex-M4), register level, no vendor HAL.
  *
- * Clocks: the reset HSI (16 MHz) runs the core and buses; the PLL runs only to give the RNG its 48 MHz.
+ * Clocks: HSI 16 MHz -> PLL: core 168 MHz, APB1 42 MHz (its timers 84 MHz), RNG 48 MHz. The clock matters:
+ * a tick with 16 received frames and all six sent costs about 16 300 instructions (measured on an emulated
+ * Cortex-M4, board/qemu_tick), about 0.1 ms here, but more than the whole 1 ms tick at the reset 16 MHz.
  * Time: TIM2 (32 bit) free-running at 1 MHz. Tick: SysTick at 1 kHz wakes main(), which calls car_fw_step().
- * CAN: bxCAN1 on PB8 (RX) / PB9 (TX), 1 Mbit/s (16 MHz / 1, 1 + 13 + 2 time quanta, sample point 87.5 %),
+ * CAN: bxCAN1 on PB8 (RX) / PB9 (TX), 1 Mbit/s (42 MHz / 3, 1 + 11 + 2 time quanta, sample point 85.7 %),
  * one filter bank accepting every standard ID into FIFO 0 (the core rejects what it does not receive);
  * the FIFO 0 interrupt copies each frame into a single-producer single-consumer ring that
  * car_hal_can_receive() drains (the interrupt writes only the head, the main loop only the tail).
@@ -25,6 +27,8 @@
 #define RCC_BASE 0x40023800u
 #define RCC_CR REG(RCC_BASE + 0x00u)
 #define RCC_PLLCFGR REG(RCC_BASE + 0x04u)
+#define RCC_CFGR REG(RCC_BASE + 0x08u)
+#define FLASH_ACR REG(0x40023C00u)
 #define RCC_AHB1ENR REG(RCC_BASE + 0x30u)
 #define RCC_AHB2ENR REG(RCC_BASE + 0x34u)
 #define RCC_APB1ENR REG(RCC_BASE + 0x40u)
@@ -79,7 +83,8 @@
 #define NVIC_ISER0 REG(0xE000E100u)
 #define CAN1_RX0_IRQ 20u
 
-#define CORE_HZ 16000000u
+#define CORE_HZ 168000000u
+#define APB1_TIMER_HZ 84000000u
 #define RX_RING 64u /* power of two; at 1 Mbit/s at most ~16 frames arrive per 1 ms tick */
 
 /* ---- sensors: written by the board's IMU and encoder drivers (not part of this example) ---------------- */
@@ -168,8 +173,8 @@ bool car_hal_can_send(void *ctx, const car_can_frame_t *frame)
     return true;
 }
 
-#define BRAKE_ARR (CORE_HZ / 20000u - 1u) /* 20 kHz, 800 counts */
-#define SERVO_PSC (16u - 1u)              /* 1 MHz */
+#define BRAKE_ARR (APB1_TIMER_HZ / 20000u - 1u) /* 20 kHz, 4200 counts */
+#define SERVO_PSC (APB1_TIMER_HZ / 1000000u - 1u) /* 1 MHz */
 #define SERVO_ARR (20000u - 1u)           /* 50 Hz */
 
 void car_hal_brake_pwm(void *ctx, const uint16_t duty_permille[4])
@@ -246,17 +251,21 @@ static void gpio_af(uint32_t base, uint32_t pin, uint32_t af)
 
 static void board_init(void)
 {
-    /* PLL from HSI for the RNG only: 16 MHz / 16 * 336 = 336 MHz VCO, / 7 = 48 MHz (PLLQ) */
-    RCC_PLLCFGR = 16u | (336u << 6) | (1u << 16) | (7u << 24);
+    /* PLL from HSI: 16 MHz / 8 * 168 = 336 MHz VCO, / 2 = 168 MHz core (PLLP), / 7 = 48 MHz RNG (PLLQ) */
+    RCC_PLLCFGR = 8u | (168u << 6) | (0u << 16) | (7u << 24);
     RCC_CR |= 1u << 24;
     while ((RCC_CR & (1u << 25)) == 0u) {
+    }
+    FLASH_ACR = 5u | (7u << 8);                       /* 5 wait states at 168 MHz, caches and prefetch */
+    RCC_CFGR = (5u << 10) | (4u << 13) | 2u;          /* APB1 / 4 = 42 MHz, APB2 / 2 = 84 MHz, SYSCLK = PLL */
+    while ((RCC_CFGR & (3u << 2)) != (2u << 2)) {
     }
     RCC_AHB1ENR |= 3u;        /* GPIOA, GPIOB */
     RCC_AHB2ENR |= 1u << 6;   /* RNG */
     RCC_APB1ENR |= 7u | (1u << 25); /* TIM2, TIM3, TIM4, CAN1 */
     RNG_CR = 1u << 2;
 
-    TIM_PSC(TIM2_BASE) = CORE_HZ / 1000000u - 1u; /* 1 MHz, 32-bit free-running */
+    TIM_PSC(TIM2_BASE) = APB1_TIMER_HZ / 1000000u - 1u; /* 1 MHz, 32-bit free-running */
     TIM_ARR(TIM2_BASE) = 0xFFFFFFFFu;
     TIM_EGR(TIM2_BASE) = 1u;
     TIM_CR1(TIM2_BASE) = 1u;
@@ -288,7 +297,7 @@ static void board_init(void)
     CAN_MCR = 1u; /* INRQ: initialisation mode */
     while ((CAN_MSR & 1u) == 0u) {
     }
-    CAN_BTR = (1u << 20) | (12u << 16) | 0u; /* TS2 = 2 tq, TS1 = 13 tq, BRP = 1, SJW = 1 */
+    CAN_BTR = (1u << 20) | (10u << 16) | 2u; /* TS2 = 2 tq, TS1 = 11 tq, BRP = 3, SJW = 1 */
     CAN_FMR |= 1u;                            /* filter init */
     CAN_FS1R |= 1u;
     CAN_F0R1 = 0u;
