@@ -15,7 +15,6 @@
 #define STATE_FAILSAFE CAR_CAR_STATUS_STATE_FAILSAFE_CHOICE
 #define STATE_ESTOP CAR_CAR_STATUS_STATE_ESTOP_CHOICE
 
-#define NO_REFERENCE (-1)
 
 /* ---- settings (FirmwareConfig.__post_init__, the integer bounds) ----------------------------------- */
 
@@ -37,72 +36,6 @@ int car_fw_config_check(const car_fw_config_t *c)
         return -5;
     }
     return 0;
-}
-
-/* ---- E2E supervision (e2e.Supervision, with FirmwareConfig.supervision()'s window) ------------------ */
-
-static bool is_new_data(int status)
-{
-    return status == CAR_FW_STATUS_OK || status == CAR_FW_STATUS_OKSOMELOST;
-}
-
-static bool is_error(int status)
-{
-    return status == CAR_FW_STATUS_ERROR || status == CAR_FW_STATUS_REPEATED ||
-           status == CAR_FW_STATUS_WRONGSEQUENCE;
-}
-
-static void sm_reset(car_fw_supervision_t *sm)
-{
-    sm->state = CAR_FW_SM_NODATA;
-    memset(sm->window, -1, sizeof(sm->window));
-    sm->top = 0u;
-    sm->ok_count = 0u;
-    sm->error_count = 0u;
-}
-
-static int sm_add(car_fw_supervision_t *sm, const car_fw_config_t *c, int status)
-{
-    const uint8_t min_ok_init = 2u;
-    const uint8_t max_error_init = 0u;
-    const uint8_t max_error_valid = c->error_budget;
-    const uint8_t min_ok_invalid = (uint8_t)(c->error_window / 2u > 1u ? c->error_window / 2u : 1u);
-    const uint8_t max_error_invalid = (uint8_t)(c->error_budget < 1u ? c->error_budget : 1u);
-    int old;
-
-    if (sm->state == CAR_FW_SM_NODATA) {
-        if (is_new_data(status) || status == CAR_FW_STATUS_WRONGSEQUENCE) {
-            sm->state = CAR_FW_SM_INIT;
-        }
-        return sm->state;
-    }
-    old = sm->window[sm->top];
-    if (is_new_data(old)) {
-        sm->ok_count--;
-    } else if (is_error(old)) {
-        sm->error_count--;
-    }
-    sm->window[sm->top] = (int8_t)status;
-    sm->top = (uint8_t)((sm->top + 1u) % c->error_window);
-    if (is_new_data(status)) {
-        sm->ok_count++;
-    } else if (is_error(status)) {
-        sm->error_count++;
-    }
-    if (sm->state == CAR_FW_SM_INIT) {
-        if (sm->error_count > max_error_init) {
-            sm->state = CAR_FW_SM_INVALID;
-        } else if (sm->ok_count >= min_ok_init) {
-            sm->state = CAR_FW_SM_VALID;
-        }
-    } else if (sm->state == CAR_FW_SM_VALID) {
-        if (sm->error_count > max_error_valid) {
-            sm->state = CAR_FW_SM_INVALID;
-        }
-    } else if (sm->ok_count >= min_ok_invalid && sm->error_count <= max_error_invalid) {
-        sm->state = CAR_FW_SM_VALID;
-    }
-    return sm->state;
 }
 
 /* ---- receive checks (rx_check.RxChecker) ------------------------------------------------------------ */
@@ -130,31 +63,31 @@ bool car_fw_rx_valid(const car_fw_t *fw, int rx, uint64_t now)
     const car_fw_track_t *t = &fw->rx[rx];
 
     if (!t->cyclic) {
-        return t->has_latest && t->last_status != CAR_FW_STATUS_ERROR &&
-               t->last_status != CAR_FW_STATUS_REPEATED;
+        return t->has_latest && t->last_status != CAR_E2E_ERROR &&
+               t->last_status != CAR_E2E_REPEATED;
     }
-    return t->sm.state == CAR_FW_SM_VALID && !timed_out(t, now);
+    return t->sm.state == CAR_E2E_VALID && !timed_out(t, now);
 }
 
 int car_fw_rx_state(const car_fw_t *fw, int rx)
 {
-    return fw->rx[rx].cyclic ? fw->rx[rx].sm.state : CAR_FW_SM_VALID;
+    return fw->rx[rx].cyclic ? fw->rx[rx].sm.state : CAR_E2E_VALID;
 }
 
 /* A cyclic frame silent for its timeout goes back to NODATA, keeping its counter reference (_expire). */
 static void expire(car_fw_track_t *t, uint64_t now)
 {
-    if (t->cyclic && t->sm.state != CAR_FW_SM_NODATA && t->has_frame &&
+    if (t->cyclic && t->sm.state != CAR_E2E_NODATA && t->has_frame &&
         elapsed(now, t->last_frame) > (int64_t)t->timeout) {
-        sm_reset(&t->sm);
+        car_e2e_sm_reset(&t->sm);
     }
     t->last_frame = now;
     t->has_frame = true;
 }
 
-static int supervise(car_fw_t *fw, car_fw_track_t *t, int status)
+static int supervise(car_fw_t *fw, car_fw_track_t *t, car_e2e_status_t status)
 {
-    return t->cyclic ? sm_add(&t->sm, &fw->config, status) : CAR_FW_SM_VALID;
+    return t->cyclic ? (int)car_e2e_sm_add(&t->sm, &fw->supervision, status) : (int)CAR_E2E_VALID;
 }
 
 static void count_fault(car_fw_counts_t *c, int fault)
@@ -169,31 +102,12 @@ static void count_fault(car_fw_counts_t *c, int fault)
     }
 }
 
-static int reject(car_fw_t *fw, car_fw_track_t *t, int fault, int status)
+static int reject(car_fw_t *fw, car_fw_track_t *t, int fault, car_e2e_status_t status)
 {
     count_fault(&t->counts, fault);
     (void)supervise(fw, t, status);
     t->last_status = (uint8_t)status;
     return fault;
-}
-
-static int counter_status(int reference, uint8_t counter, uint8_t max_delta)
-{
-    uint8_t delta;
-
-    if (reference == NO_REFERENCE) {
-        return CAR_FW_STATUS_OK;
-    }
-    delta = car_e2e_counter_delta((uint8_t)reference, counter);
-#ifndef CAR_FW_BROKEN_REPEAT_IS_NEW /* a deliberately broken build: the differential test must catch it */
-    if (delta == 0u) {
-        return CAR_FW_STATUS_REPEATED;
-    }
-#endif
-    if (delta == 1u) {
-        return CAR_FW_STATUS_OK;
-    }
-    return delta <= max_delta ? CAR_FW_STATUS_OKSOMELOST : CAR_FW_STATUS_WRONGSEQUENCE;
 }
 
 /* Decoded received frames, raw: the scratch union of one check. */
@@ -268,7 +182,8 @@ static int rx_check(car_fw_t *fw, const car_can_frame_t *frame, uint64_t now, in
     int rx = rx_index(frame->id);
     car_fw_track_t *t;
     uint8_t counter = 0u;
-    int status;
+    uint8_t reference;
+    car_e2e_status_t status;
 
     *intact = false;
     *rx_out = rx;
@@ -278,25 +193,31 @@ static int rx_check(car_fw_t *fw, const car_can_frame_t *frame, uint64_t now, in
     }
     t = &fw->rx[rx];
     expire(t, now);
-    if (frame->dlc != RX_LENGTH[rx]) {
-        return reject(fw, t, CAR_FW_FAULT_WRONG_LENGTH, CAR_FW_STATUS_ERROR);
-    }
-    if (!car_e2e_crc_ok(frame->data, frame->dlc, RX_DATA_ID[rx])) {
-        return reject(fw, t, CAR_FW_FAULT_BAD_CRC, CAR_FW_STATUS_ERROR);
+    /* length and CRC, then the counter, by car_e2e_check; the reference moves only once the ranges are good */
+    reference = t->reference;
+    status = car_e2e_check(frame->data, frame->dlc, RX_LENGTH[rx], RX_DATA_ID[rx], fw->config.max_delta_counter,
+                           &reference);
+    if (status == CAR_E2E_ERROR) {
+        return reject(fw, t, frame->dlc != RX_LENGTH[rx] ? CAR_FW_FAULT_WRONG_LENGTH : CAR_FW_FAULT_BAD_CRC,
+                      CAR_E2E_ERROR);
     }
     if (!unpack_in_range(rx, frame->data, f, &counter)) {
-        return reject(fw, t, CAR_FW_FAULT_OUT_OF_RANGE, CAR_FW_STATUS_ERROR);
+        return reject(fw, t, CAR_FW_FAULT_OUT_OF_RANGE, CAR_E2E_ERROR);
     }
     *intact = true;
-    status = counter_status(t->reference, counter, fw->config.max_delta_counter);
-    if (status == CAR_FW_STATUS_REPEATED) {
+#ifdef CAR_FW_BROKEN_REPEAT_IS_NEW /* a deliberately broken build: the differential test must catch it */
+    if (status == CAR_E2E_REPEATED) {
+        status = CAR_E2E_OK;
+    }
+#endif
+    if (status == CAR_E2E_REPEATED) {
         return reject(fw, t, CAR_FW_FAULT_COUNTER_REPEATED, status);
     }
-    t->reference = (int8_t)counter;
-    if (status == CAR_FW_STATUS_WRONGSEQUENCE && t->cyclic) {
+    t->reference = reference;
+    if (status == CAR_E2E_WRONGSEQUENCE && t->cyclic) {
         return reject(fw, t, CAR_FW_FAULT_COUNTER_JUMP, status);
     }
-    if (t->cyclic && sm_add(&t->sm, &fw->config, status) != CAR_FW_SM_VALID) {
+    if (t->cyclic && car_e2e_sm_add(&t->sm, &fw->supervision, status) != CAR_E2E_VALID) {
         t->last_status = (uint8_t)status;
         t->counts.not_valid++;
         return CAR_FW_FAULT_NOT_VALID;
@@ -462,7 +383,7 @@ void car_fw_update(car_fw_t *fw, uint64_t now, car_fw_demand_t *demand)
 #ifdef CAR_FW_BROKEN_IGNORE_BUDGET /* a deliberately broken build: the differential test must catch it */
         if (0) {
 #else
-        if (fw->rx[CAR_FW_RX_BRAKE_CMD].sm.state == CAR_FW_SM_INVALID) {
+        if (fw->rx[CAR_FW_RX_BRAKE_CMD].sm.state == CAR_E2E_INVALID) {
 #endif
             causes |= CAR_FW_CAUSE_BRAKE_INVALID;
         }
@@ -519,7 +440,7 @@ static int pack_status(car_fw_t *fw, uint64_t now, int32_t battery, uint8_t *dat
     m.fault_estop_requested = estop_requested(fw) || fw->state == STATE_ESTOP;
     m.fault_arm_refused = fw->arm_refused != CAR_FW_ARM_OK;
     m.fault_brake_cmd_invalid = (causes & CAR_FW_CAUSE_BRAKE_INVALID) != 0u ||
-                                fw->rx[CAR_FW_RX_BRAKE_CMD].sm.state == CAR_FW_SM_INVALID;
+                                fw->rx[CAR_FW_RX_BRAKE_CMD].sm.state == CAR_E2E_INVALID;
     m.fault_frame_rejected = rejected != fw->rejected_at_status;
     m.fault_low_battery = battery_raw < (int32_t)fw->config.low_battery_raw;
     m.battery_v = (uint16_t)battery_raw;
@@ -627,12 +548,18 @@ int car_fw_init(car_fw_t *fw, const car_fw_config_t *config, uint64_t now, void 
     fw->now = now;
     fw->last_hal_us = (uint32_t)now;
     fw->state = STATE_BOOT;
+    fw->supervision.window_size = config->error_window;
+    fw->supervision.min_ok_init = 2u;
+    fw->supervision.max_error_init = 0u;
+    fw->supervision.max_error_valid = config->error_budget;
+    fw->supervision.min_ok_invalid = (uint8_t)(config->error_window / 2u > 1u ? config->error_window / 2u : 1u);
+    fw->supervision.max_error_invalid = (uint8_t)(config->error_budget < 1u ? config->error_budget : 1u);
     for (i = 0; i < CAR_FW_RX_COUNT; i++) {
         car_fw_track_t *t = &fw->rx[i];
         t->cyclic = i != CAR_FW_RX_RIG_COMMAND;
-        t->reference = NO_REFERENCE;
-        t->last_status = CAR_FW_STATUS_NONEWDATA;
-        sm_reset(&t->sm);
+        t->reference = CAR_E2E_NO_REFERENCE;
+        t->last_status = CAR_E2E_NONEWDATA;
+        car_e2e_sm_reset(&t->sm);
     }
     fw->rx[CAR_FW_RX_BRAKE_CMD].timeout = config->brake_timeout;
     fw->rx[CAR_FW_RX_DRIVE_CMD].timeout = config->drive_timeout;

@@ -10,7 +10,7 @@
  * The Python reference is the specification; tests/test_c_firmware.py drives both side by side and
  * compares states, demands and every sent frame bit for bit.
  *
- * No heap, no OS, fixed-size state (sizeof(car_fw_t), about 0.5 KiB), no floating point: every value is an
+ * No heap, no OS, fixed-size state (sizeof(car_fw_t), 896 bytes on Cortex-M4), no floating point: every value is an
  * integer in its DBC signal's raw units, every time an unsigned 64-bit count of HAL time units
  * (microseconds on a board). The generated car.c's encode/decode helpers (double) are not called; a
  * board build with -ffunction-sections -Wl,--gc-sections drops them (the ARM build checks no soft-float
@@ -36,28 +36,14 @@ extern "C" {
 #include <stdint.h>
 
 #include "car.h"
+#include "car_e2e.h"
 #include "car_hal.h"
 
-#define CAR_FW_WINDOW_MAX (100u) /* largest error_window (FirmwareConfig's bound) */
+#define CAR_FW_WINDOW_MAX CAR_E2E_WINDOW_MAX /* largest error_window (FirmwareConfig's bound) */
 #define CAR_FW_DIAG_MAX (4095u)  /* CAR_DIAG's 12-bit counters saturate here */
 
-/** Check status of one received frame (firmware_proto.e2e.Status). */
-enum car_fw_status {
-    CAR_FW_STATUS_OK = 0,
-    CAR_FW_STATUS_OKSOMELOST = 1,
-    CAR_FW_STATUS_REPEATED = 2,
-    CAR_FW_STATUS_WRONGSEQUENCE = 3,
-    CAR_FW_STATUS_NONEWDATA = 4,
-    CAR_FW_STATUS_ERROR = 5
-};
-
-/** Supervision state of one frame (firmware_proto.e2e.SMState). */
-enum car_fw_sm {
-    CAR_FW_SM_NODATA = 0,
-    CAR_FW_SM_INIT = 1,
-    CAR_FW_SM_VALID = 2,
-    CAR_FW_SM_INVALID = 3
-};
+/* Check statuses (CAR_E2E_OK .. CAR_E2E_ERROR) and supervision states (CAR_E2E_NODATA .. CAR_E2E_INVALID)
+ * are car_e2e.h's: the one C receive machine of firmware_proto/e2e.py, which this core runs per frame. */
 
 /** Why a received frame was not new valid data (firmware_proto.codec.Fault); 0 = new valid data. */
 enum car_fw_fault {
@@ -132,24 +118,15 @@ typedef struct {
     uint32_t not_valid;
 } car_fw_counts_t;
 
-/** The E2E supervision of one cyclic frame (e2e.Supervision). */
-typedef struct {
-    int8_t window[CAR_FW_WINDOW_MAX]; /* statuses, -1 = empty */
-    uint8_t top;
-    uint8_t ok_count;
-    uint8_t error_count;
-    uint8_t state; /* enum car_fw_sm */
-} car_fw_supervision_t;
-
 /** Reception state of one frame (rx_check._Track). */
 typedef struct {
-    car_fw_supervision_t sm; /* unused for the event frame RIG_COMMAND */
+    car_e2e_sm_t sm;         /* unused for the event frame RIG_COMMAND */
     car_fw_counts_t counts;
     uint64_t timeout;      /* 0 for the event frame */
     uint64_t last_ok;      /* valid if has_ok */
     uint64_t last_frame;   /* valid if has_frame */
-    int8_t reference;      /* counter reference, -1 = none yet */
-    uint8_t last_status;   /* enum car_fw_status */
+    uint8_t reference;     /* counter reference, CAR_E2E_NO_REFERENCE = none yet */
+    uint8_t last_status;   /* car_e2e_status_t */
     bool has_ok;
     bool has_frame;
     bool has_latest;
@@ -175,6 +152,7 @@ typedef struct {
 /** The whole firmware state: allocate statically. */
 typedef struct {
     car_fw_config_t config;
+    car_e2e_sm_config_t supervision; /* FirmwareConfig.supervision(): this window and budget, strict INIT */
     car_fw_track_t rx[CAR_FW_RX_COUNT];
     uint32_t unknown_id;
     struct car_rig_command_t command;  /* latest new valid frames, raw */

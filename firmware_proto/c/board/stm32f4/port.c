@@ -4,7 +4,7 @@
  * @brief An example board port of car_hal.h: STM32F405/407 (Cortex-M4), register level, no vendor HAL.
  *
  * Clocks: HSI 16 MHz -> PLL: core 168 MHz, APB1 42 MHz (its timers 84 MHz), RNG 48 MHz. The clock matters:
- * a tick with 16 received frames and all six sent costs about 16 300 instructions (measured on an emulated
+ * a tick with 16 received frames and all six sent costs about 16 500 instructions (measured on an emulated
  * Cortex-M4, board/qemu_tick), about 0.1 ms here, but more than the whole 1 ms tick at the reset 16 MHz.
  * Time: TIM2 (32 bit) free-running at 1 MHz. Tick: SysTick at 1 kHz wakes main(), which calls car_fw_step().
  * CAN: bxCAN1 on PB8 (RX) / PB9 (TX), 1 Mbit/s (42 MHz / 3, 1 + 11 + 2 time quanta, sample point 85.7 %),
