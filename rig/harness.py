@@ -61,14 +61,16 @@ def emulated_car(params: sim.VehicleParams, bus_config: BusConfig, rate_scale: f
 
 
 def run_with_car(spec: session_mod.RunSpec, stop: StopFlag | None = None, emulate: bool = False,
-                 car_speed_mps: float | None = None, signals=contextlib.nullcontext) -> session_mod.Outcome:
+                 car_speed_mps: float | None = None, signals=contextlib.nullcontext,
+                 firmware_core: str = "python") -> session_mod.Outcome:
     """One run of `spec` on its bus, with the emulated car beside it if asked (`signals`: a context
     manager that routes the process's signals to `stop` for the run). Raises BusOpenError."""
     stop = stop or StopFlag()
     bus = spec.bus.open()
     try:
         car_rt = dataclasses.replace(spec.loop.realtime, cpu=None)
-        car_ctx = emulated_car(spec.car, spec.bus, spec.loop.rate_scale, car_speed_mps, realtime=car_rt) \
+        car_ctx = emulated_car(spec.car, spec.bus, spec.loop.rate_scale, car_speed_mps, realtime=car_rt,
+                               firmware_core=firmware_core) \
             if emulate else contextlib.nullcontext()
         with car_ctx as car, signals():
             outcome = session_mod.run(spec, bus=bus, stop=stop)

@@ -76,7 +76,8 @@ def main(args) -> int:
         print(f"fishhook on the emulated {spec.car.name}, {spec.speed_note}, controller {name}, "
               f"loop at {spec.loop.rate_hz:g} Hz on {spec.bus.name} ...", flush=True)
         stop = StopFlag()
-        outcome = run_cmd.execute(spec, stop, emulate=True, emulator_speed_mps=spec.maneuver.speed_mps)
+        outcome = run_cmd.execute(spec, stop, emulate=True, emulator_speed_mps=spec.maneuver.speed_mps,
+                                  firmware_core=args.firmware)
         outcomes[name] = outcome
         print(f"  {outcome.result.status}")
         for line in describe(outcome.result.timing):

@@ -62,6 +62,8 @@ def add_bus_arguments(p: argparse.ArgumentParser) -> None:
 def add_loop_arguments(p: argparse.ArgumentParser) -> None:
     """Controller, loop timing, realtime, record and telemetry options shared by run and demo."""
     p.add_argument("--controller", choices=LAW_NAMES, default="pid-ltr")
+    p.add_argument("--firmware", choices=("python", "c"), default="python",
+                   help="the emulated car's firmware: the Python reference or the C core (firmware_proto/c)")
     p.add_argument("--controller-config", type=Path, default=None,
                    help="controller TOML (default: the shipped settings, scaled to the car)")
     p.add_argument("--config", type=Path, default=None,
@@ -242,13 +244,13 @@ def signals_to(stop: StopFlag):
 
 
 def execute(spec: RunSpec, stop: StopFlag | None = None, emulate: bool = False,
-            emulator_speed_mps: float | None = None) -> session_mod.Outcome:
+            emulator_speed_mps: float | None = None, firmware_core: str = "python") -> session_mod.Outcome:
     """Run one spec (with the emulated car beside it if asked), mapping bus errors to CliError."""
     stop = stop or StopFlag()
     try:
         outcome = harness.run_with_car(spec, stop, emulate=emulate, car_speed_mps=emulator_speed_mps,
-                                       signals=lambda: signals_to(stop))
-    except BusOpenError as exc:
+                                       signals=lambda: signals_to(stop), firmware_core=firmware_core)
+    except (BusOpenError, ConfigError) as exc:  # ConfigError: the emulated car's (e.g. no C compiler)
         raise CliError(str(exc)) from None
     if outcome.emulator_error is not None:
         print(f"the emulated car stopped: {type(outcome.emulator_error).__name__}: {outcome.emulator_error}")
@@ -273,7 +275,7 @@ def print_outcome(outcome: session_mod.Outcome) -> None:
 def main(args) -> int:
     spec = build_spec(args)
     speed = spec.maneuver.speed_mps if spec.maneuver is not None else 0.0
-    outcome = execute(spec, emulate=args.emulate, emulator_speed_mps=speed)
+    outcome = execute(spec, emulate=args.emulate, emulator_speed_mps=speed, firmware_core=args.firmware)
     print_outcome(outcome)
     if args.report:
         validation_report([outcome.run_dir], outcome.run_dir / "report")
