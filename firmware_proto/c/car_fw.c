@@ -135,30 +135,27 @@ static const uint8_t RX_DATA_ID[CAR_FW_RX_COUNT] = {
     CAR_RIG_COMMAND_E2E_DATA_ID, CAR_BRAKE_CMD_E2E_DATA_ID, CAR_DRIVE_CMD_E2E_DATA_ID,
     CAR_RIG_HEARTBEAT_E2E_DATA_ID};
 
-/* Unpack and range-check (Codec.decode after the CRC); false if a signal is outside its DBC range. */
-static bool unpack_in_range(int rx, const uint8_t *data, rx_frame_t *f, uint8_t *counter)
+/* Unpack and range-check (Codec.decode after the CRC); false if a signal is outside its DBC range. The
+ * counter was read by car_e2e_check. */
+static bool unpack_in_range(int rx, const uint8_t *data, rx_frame_t *f)
 {
     switch (rx) {
     case CAR_FW_RX_RIG_COMMAND:
         (void)car_rig_command_unpack(&f->command, data, CAR_RIG_COMMAND_LENGTH);
-        *counter = f->command.counter;
         return car_rig_command_command_is_in_range(f->command.command) &&
                car_rig_command_session_token_is_in_range(f->command.session_token);
     case CAR_FW_RX_BRAKE_CMD:
         (void)car_brake_cmd_unpack(&f->brake, data, CAR_BRAKE_CMD_LENGTH);
-        *counter = f->brake.counter;
         return car_brake_cmd_brake_duty_fl_is_in_range(f->brake.brake_duty_fl) &&
                car_brake_cmd_brake_duty_fr_is_in_range(f->brake.brake_duty_fr) &&
                car_brake_cmd_brake_duty_rl_is_in_range(f->brake.brake_duty_rl) &&
                car_brake_cmd_brake_duty_rr_is_in_range(f->brake.brake_duty_rr);
     case CAR_FW_RX_DRIVE_CMD:
         (void)car_drive_cmd_unpack(&f->drive, data, CAR_DRIVE_CMD_LENGTH);
-        *counter = f->drive.counter;
         return car_drive_cmd_steer_cmd_rad_is_in_range(f->drive.steer_cmd_rad) &&
                car_drive_cmd_throttle_is_in_range(f->drive.throttle);
     default:
         (void)car_rig_heartbeat_unpack(&f->heartbeat, data, CAR_RIG_HEARTBEAT_LENGTH);
-        *counter = f->heartbeat.counter;
         return car_rig_heartbeat_rig_state_is_in_range(f->heartbeat.rig_state) &&
                car_rig_heartbeat_estop_is_in_range(f->heartbeat.estop);
     }
@@ -181,7 +178,6 @@ static int rx_check(car_fw_t *fw, const car_can_frame_t *frame, uint64_t now, in
 {
     int rx = rx_index(frame->id);
     car_fw_track_t *t;
-    uint8_t counter = 0u;
     uint8_t reference;
     car_e2e_status_t status;
 
@@ -201,7 +197,7 @@ static int rx_check(car_fw_t *fw, const car_can_frame_t *frame, uint64_t now, in
         return reject(fw, t, frame->dlc != RX_LENGTH[rx] ? CAR_FW_FAULT_WRONG_LENGTH : CAR_FW_FAULT_BAD_CRC,
                       CAR_E2E_ERROR);
     }
-    if (!unpack_in_range(rx, frame->data, f, &counter)) {
+    if (!unpack_in_range(rx, frame->data, f)) {
         return reject(fw, t, CAR_FW_FAULT_OUT_OF_RANGE, CAR_E2E_ERROR);
     }
     *intact = true;
