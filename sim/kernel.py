@@ -198,30 +198,43 @@ RK4_STABLE = 1.5    # h * |lambda| kept below this (RK4's real-axis limit is 2.7
 
 
 @njit(cache=True)
-def stable_step(x, tb, P):
-    """The largest RK4 step the stiff wheel-spin modes allow now (spec 1.5).
+def stable_step(x, tb, td, P, dt):
+    """The largest RK4 step the stiff wheel-spin modes allow anywhere in the next dt (spec 1.5).
 
     A wheel's eigenvalue is about -(R_w^2 C_x / max(|v_x|, |R_w omega|, v_eps) + T_b sech^2(omega/omega_eps)
-    / omega_eps) / I_w: it grows as the car slows and as a braked wheel nears lock.
+    / omega_eps) / I_w: it grows as the car slows and as a braked wheel nears lock. Judged at the step's
+    start alone it misses a wheel that locks within the step (a brake far above mu F_z R_w takes omega
+    through zero in one step; RK4 then settles on a false equilibrium, a half-locked wheel). So omega is
+    bounded over the whole step: |d omega/dt| <= (|T_d| + T_b + R_w (mu + f_rr) F_z,axle) / I_w, with the
+    axle's total load bounding the wheel's (a_x is held over the step), and the stiffness is taken at the
+    smallest |omega| the wheel can reach.
     """
-    rw, veps, weps = P[RW], P[VEPS], P[WEPS]
+    rw, veps, weps, iw = P[RW], P[VEPS], P[WEPS], P[IW]
+    wb = P[LF] + P[LR]
+    dfx = P[M] * x[AXM] * P[HCG] / wb                    # twice the per-wheel transfer of eval_dynamics
+    axle_f = max(P[M] * P[GRAV] * P[LR] / wb - dfx, 0.0)
+    axle_r = max(P[M] * P[GRAV] * P[LF] / wb + dfx, 0.0)
     lam = 0.0
     for i in range(4):
         om = x[OM + i]
-        cx = P[CXF] if i < 2 else P[CXR]
-        li = rw * rw * cx / max(abs(x[U]), abs(rw * om), veps)
+        front = i < 2
+        cx = P[CXF] if front else P[CXR]
+        fz_max = axle_f if front else axle_r
+        reach = dt * (abs(td[i]) + tb[i] + rw * (P[MU] + P[FRR]) * fz_max) / iw
+        om_min = max(abs(om) - reach, 0.0)
+        li = rw * rw * cx / max(abs(x[U]), rw * om_min, veps)
         if tb[i] != 0.0:
-            th = math.tanh(om / weps)
+            th = math.tanh(om_min / weps)
             li += tb[i] * (1.0 - th * th) / weps
         lam = max(lam, li)
-    lam /= P[IW]
+    lam /= iw
     return min(P[MAXSTEP], RK4_STABLE / lam) if lam > 0.0 else P[MAXSTEP]
 
 
 @njit(cache=True)
 def advance(x, delta, tb, td, P, dt, ws, aux, scratch, out):
     """Advance x by dt in equal RK4 sub-steps no longer than stable_step; aux gets the outputs at x."""
-    n = max(1, int(math.ceil(dt / stable_step(x, tb, P) - 1e-9)))
+    n = max(1, int(math.ceil(dt / stable_step(x, tb, td, P, dt) - 1e-9)))
     h = dt / n
     rk4_step(x, delta, tb, td, P, h, ws, aux, out)
     for _ in range(1, n):

@@ -1,4 +1,5 @@
 """8-DOF model behaviour: the unit tests of spec 11.3 and the magnitudes of spec 10."""
+import itertools
 import math
 from dataclasses import replace
 
@@ -168,3 +169,50 @@ def test_braking_to_rest_then_releasing_leaves_the_car_at_rest():
     assert abs(y.speed_mps) < 1e-3
     assert abs(y.ax_mps2) < 1e-3
     assert np.all(np.abs(y.wheel_speed_radps) < 0.05)
+
+
+def _straight_brake(car, torque_Nm, dt_s, seconds=0.5, speed_mps=15.0):
+    """Delivered torque (no actuator) on all four wheels from speed_mps; the state at `seconds`."""
+    t = np.array([0.0, seconds])
+    res = sim.simulate_inputs(car, t, np.zeros(2), speed_mps, brake_torque_Nm=np.tile(torque_Nm, (2, 1)),
+                              dt_s=dt_s)
+    return res.wheel("wheel_speed_{w}_radps")[-1], res.wheel("slip_ratio_{w}")[-1], res["speed_mps"][-1]
+
+
+BRAKE_SCALES = np.linspace(1.0, 10.0, 37)
+
+
+@pytest.mark.parametrize("preset", ["suv", "scale10"])
+def test_locked_wheel_state_does_not_depend_on_the_step(preset):
+    """Brake torque up to 10x the preset maximum: the locked wheel at the car's max step equals a 50x finer step."""
+    car = sim.load_preset(preset)
+    coarse_dt = car.integration.max_step_s
+    for scale, wheels in itertools.product(BRAKE_SCALES, ([1.0, 1.0, 1.0, 1.0], [0.0, 1.0, 0.0, 0.0])):
+        torque = scale * car.brake.torque_max_Nm * np.array(wheels)
+        om_c, sig_c, u_c = _straight_brake(car, torque, coarse_dt)
+        om_f, sig_f, u_f = _straight_brake(car, torque, coarse_dt / 50)
+        assert np.all(sig_f[torque > 0] < -0.95), scale          # really locked
+        np.testing.assert_allclose(om_c, om_f, rtol=0.01, err_msg=f"{scale}x {wheels}")
+        np.testing.assert_allclose(sig_c, sig_f, rtol=0.01, err_msg=f"{scale}x {wheels}")
+        assert u_c == pytest.approx(u_f, rel=1e-3)
+
+
+def test_step_choice_judged_only_at_the_step_start_makes_a_half_locked_wheel():
+    """The broken variant the test above guards against: stiffness judged at the step's start (dt = 0 reach)."""
+    from sim import kernel as K
+    car = sim.load_preset("suv")
+    P = K.pack_params(car)
+    ws, aux, out = np.empty((6, K.NWS)), np.empty(K.NAUX), np.empty(K.NX)
+    dt = 0.001
+    wrong = 0
+    for scale in (4.33, 5.0, 6.67):                     # the front-right wheel alone (issue 13's case)
+        tb = np.array([0.0, scale * car.brake.torque_max_front_Nm, 0.0, 0.0])
+        x = sim.Model(car).initial_state(15.0)
+        for _ in range(500):
+            n = max(1, int(math.ceil(dt / K.stable_step(x, tb, np.zeros(4), P, 0.0) - 1e-9)))
+            for _ in range(n):
+                K.rk4_step(x, 0.0, tb, np.zeros(4), P, dt / n, ws, aux, out)
+                x = out.copy()
+        om_ok = _straight_brake(car, tb, dt / 50)[0]
+        wrong += not np.allclose(x[K.OM:K.OM + 4], om_ok, rtol=0.01)
+    assert wrong >= 2
