@@ -147,7 +147,8 @@ class TireParams:
     longitudinal_stiffness_front_N: float = q(FORCE, doc="C_x per front tire")
     longitudinal_stiffness_rear_N: float = q(FORCE, doc="C_x per rear tire")
     load_sensitivity: float = q(NONE, sign="nonneg", default=0.0,
-                                doc="kappa in C(Fz) = C0 (Fz/Fz0)(1 - kappa (Fz/Fz0 - 1))")
+                                doc="kappa in C(Fz) = C0 (Fz/Fz0)(1 - kappa (Fz/Fz0 - 1)); "
+                                    "0 gives stiffness proportional to load")
     friction_speed_decay_s_per_m: float = q(INV_SPEED, sign="nonneg", default=0.0,
                                             doc="epsilon_r in mu = mu0 (1 - epsilon_r V_s)")
     slip_speed_floor_mps: float = q(SPEED, default=0.5,

@@ -13,13 +13,14 @@ def dugoff(fz_N, sigma, tan_alpha, cx_N, calpha_N_per_rad, mu0, kappa, fz0_N,
     (sigma < 0 braking, alpha > 0 gives Fy > 0)."""
     if fz_N <= 0.0:
         return 0.0, 0.0
-    if kappa != 0.0:
-        load = fz_N / fz0_N
-        scale = load * (1.0 - kappa * (load - 1.0))
-        if scale < 0.0:
-            scale = 0.0
-        cx_N = cx_N * scale
-        calpha_N_per_rad = calpha_N_per_rad * scale
+    # load sensitivity C(Fz) = C0 (Fz/Fz0)(1 - kappa (Fz/Fz0 - 1)) for every kappa: kappa = 0 is the limit of
+    # small kappa (stiffness proportional to load), not a switch back to constant stiffness (issue 13)
+    load = fz_N / fz0_N
+    scale = load * (1.0 - kappa * (load - 1.0))
+    if scale < 0.0:
+        scale = 0.0
+    cx_N = cx_N * scale
+    calpha_N_per_rad = calpha_N_per_rad * scale
     tan_a = tan_alpha
     mu = mu0
     if eps_r_s_per_m != 0.0:

@@ -216,3 +216,11 @@ def test_step_choice_judged_only_at_the_step_start_makes_a_half_locked_wheel():
         om_ok = _straight_brake(car, tb, dt / 50)[0]
         wrong += not np.allclose(x[K.OM:K.OM + 4], om_ok, rtol=0.01)
     assert wrong >= 2
+
+
+def test_roll_peak_is_continuous_in_load_sensitivity_at_zero(suv, hw03):
+    """SUV 50 km/h fishhook: kappa = 0 and 1e-6 give the same roll peak within 0.1 % (was 3.70 vs 4.13 deg)."""
+    man = sim.fishhook(suv, 50 * KPH, handwheel_03g_rad=hw03)
+    roll = [sim.simulate(replace(suv, tire=replace(suv.tire, load_sensitivity=k)), man).peaks()["peak_roll_rad"]
+            for k in (0.0, 1e-6)]
+    assert roll[0] == pytest.approx(roll[1], rel=1e-3)

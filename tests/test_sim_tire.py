@@ -40,3 +40,13 @@ def test_speed_dependent_friction_lowers_the_limit():
     slow = dugoff(FZ, -0.5, math.tan(0.2), CX, CA, 1.0, 0.0, FZ, 0.02, 1.0)
     fast = dugoff(FZ, -0.5, math.tan(0.2), CX, CA, 1.0, 0.0, FZ, 0.02, 20.0)
     assert math.hypot(*fast) < math.hypot(*slow)
+
+
+@settings(max_examples=200, deadline=None)
+@given(sigma=st.floats(-1.0, 1.0), alpha=st.floats(-1.2, 1.2), load=st.floats(0.0, 3.0))
+def test_kappa_zero_is_the_limit_of_small_kappa(sigma, alpha, load):
+    """C(Fz) = C0 (Fz/Fz0)(1 - kappa (Fz/Fz0 - 1)) holds at kappa = 0 too (no switch to constant stiffness)."""
+    at_zero = dugoff(load * FZ, sigma, math.tan(alpha), CX, CA, 1.0, 0.0, FZ, 0.0, 10.0)
+    near_zero = dugoff(load * FZ, sigma, math.tan(alpha), CX, CA, 1.0, 1e-9, FZ, 0.0, 10.0)
+    for a, b in zip(at_zero, near_zero):
+        assert a == __import__("pytest").approx(b, rel=1e-6, abs=1e-6)
