@@ -20,7 +20,8 @@ IXS, IZ, IXZ, KPF, KPR, CPF, CPR, RW, IW, FRR, WEPS = range(14, 25)
 MU, CAF, CAR, CXF, CXR, KAPPA, EPSR, VEPS, DRAG, FZ0F, FZ0R = range(25, 36)
 MINV = 36                       # 9 entries, row-major inverse of the (v, r, p) mass matrix
 TAUB, RATEB, TBMF, TBMR, DELAYB, MAXSTEP, GRAV = range(45, 52)
-NP = 52
+HSLIP = 52                      # height above the roll axis of the point whose lateral velocity the tires see
+NP = 53
 
 # ---- state vector --------------------------------------------------------------------------
 U, V, R, PHI, PR, OM = 0, 1, 2, 3, 4, 5         # OM..OM+3: wheel spins fl, fr, rl, rr
@@ -64,6 +65,7 @@ def pack_params(p: VehicleParams) -> np.ndarray:
                                               b.torque_max_front_Nm, b.torque_max_rear_Nm, b.delay_s)
     out[MAXSTEP] = p.integration.max_step_s
     out[GRAV] = G_MPS2
+    out[HSLIP] = g.tire_slip_point_above_roll_axis_m
     return out
 
 
@@ -119,7 +121,7 @@ def eval_dynamics(x, steer, tb, td, P, dx, aux):
         fz0 = P[FZ0F] if front else P[FZ0R]
         fz = aux[A_FZ + i]
         vx = u - r * yi
-        vy = v + xi * r
+        vy = v + xi * r - P[HSLIP] * p      # HSLIP = 0: the tires see the roll axis's (ground's) velocity
         vwx = vx * cd + vy * sd
         # alpha = delta - atan(vy / vx), via tan(a - b) so the tire needs no atan/tan pair
         tan_b = vy / max(vx, veps) if moving else tan_d

@@ -78,6 +78,11 @@ class GeometryParams:
     roll_axis_height_rear_m: float = q(LENGTH, sign="any", doc="rear roll centre height h_Rr")
     unsprung_cg_height_front_m: float = q(LENGTH)
     unsprung_cg_height_rear_m: float = q(LENGTH)
+    tire_slip_point_above_roll_axis_m: float = q(
+        LENGTH, sign="any", default=0.0,
+        doc="z_t, height above the roll axis of the body point whose lateral velocity v - z_t p enters the "
+            "slip angles; 0 (the 8-DOF's own kinematics, spec 4.1) unless reproducing CommonRoad's multi-body "
+            "model, whose tires see the sprung CG (z_t = h; sim/README.md, 'The roll mode')")
 
     @property
     def wheelbase_m(self) -> float:
