@@ -4,7 +4,7 @@ For a before/after figure on a noisy machine: `git archive <base> sim | tar -x -
 DIR/sim_base (its imports are relative), then
     .venv/bin/python bench/bench_sim_ab.py DIR [--rounds 15]
 Each round times one 10 s SUV fishhook at dt = 1 ms, one 1/10-car fishhook at its step and one SUV lock
-(brake 10x the preset maximum, 1 s) with each package in turn; the ratio new / base is taken round by round
+(brake 10x the preset maximum, 1 s) with each package in turn (which goes first alternates); the ratio new / base is taken round by round
 and its median printed, with each package's median us/step.
 """
 from __future__ import annotations
@@ -45,9 +45,10 @@ def main() -> None:
     for fn, _ in list(new_cases.values()) + list(base_cases.values()):
         fn()                                               # compile / load the caches
     times = {k: ([], []) for k in new_cases}
-    for _ in range(args.rounds):
+    for k in range(args.rounds):
         for label in new_cases:
-            for side, table in ((0, new_cases), (1, base_cases)):
+            order = ((0, new_cases), (1, base_cases)) if k % 2 == 0 else ((1, base_cases), (0, new_cases))
+            for side, table in order:                     # alternate which goes first
                 fn, steps = table[label]
                 t0 = time.perf_counter()
                 fn()
