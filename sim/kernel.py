@@ -12,7 +12,6 @@ import numpy as np
 from numba import njit, prange
 
 from .params import G_MPS2, VehicleParams
-from .tire import dugoff
 
 # ---- packed vehicle parameters -------------------------------------------------------------
 M, MS, MUF, MUR, LF, LR, TF, TR, HCG, H, HRF, HRR, HUF, HUR = range(14)
@@ -67,6 +66,46 @@ def pack_params(p: VehicleParams) -> np.ndarray:
     out[GRAV] = G_MPS2
     out[HSLIP] = g.tire_slip_point_above_roll_axis_m
     return out
+
+
+# ---- tire (spec 2.1) ----------------------------------------------------------------------------
+# Dugoff lives here, not in its own module, because numba inlines it into the cached kernels below and a
+# cached function is invalidated only by changes to its own file: an edit to a separate tire module left
+# stale machine code in __pycache__ (seen in issue 13). sim.tire re-exports it.
+@njit(cache=True, inline="always")
+def dugoff(fz_N, sigma, tan_alpha, cx_N, calpha_N_per_rad, mu0, kappa, fz0_N,
+           eps_r_s_per_m, vwx_mps):
+    """Wheel-frame (Fx, Fy) of one tire from slip ratio and tan(slip angle); Rajamani signs
+    (sigma < 0 braking, alpha > 0 gives Fy > 0)."""
+    if fz_N <= 0.0:
+        return 0.0, 0.0
+    # load sensitivity C(Fz) = C0 (Fz/Fz0)(1 - kappa (Fz/Fz0 - 1)) for every kappa: kappa = 0 is the limit of
+    # small kappa (stiffness proportional to load), not a switch back to constant stiffness (issue 13)
+    load = fz_N / fz0_N
+    scale = load * (1.0 - kappa * (load - 1.0))
+    if scale < 0.0:
+        scale = 0.0
+    cx_N = cx_N * scale
+    calpha_N_per_rad = calpha_N_per_rad * scale
+    tan_a = tan_alpha
+    mu = mu0
+    if eps_r_s_per_m != 0.0:
+        mu = mu0 * (1.0 - eps_r_s_per_m * abs(vwx_mps) * math.sqrt(sigma * sigma + tan_a * tan_a))
+        if mu < 0.0:
+            mu = 0.0
+    sx = cx_N * sigma
+    sy = calpha_N_per_rad * tan_a
+    d = math.sqrt(sx * sx + sy * sy)
+    if d == 0.0:
+        return 0.0, 0.0
+    inv_d = 1.0 / d
+    lam = 0.5 * mu * fz_N * (1.0 + sigma) * inv_d
+    if lam >= 1.0:
+        # linear region: 1 + sigma >= 2 d / (mu Fz) > 0 here
+        k = 1.0 / (1.0 + sigma)
+    else:
+        k = mu * fz_N * (1.0 - 0.5 * lam) * inv_d
+    return k * sx, k * sy
 
 
 @njit(cache=True)
