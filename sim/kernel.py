@@ -12,7 +12,6 @@ import numpy as np
 from numba import njit, prange
 
 from .params import G_MPS2, VehicleParams
-from .tire import dugoff
 
 # ---- packed vehicle parameters -------------------------------------------------------------
 M, MS, MUF, MUR, LF, LR, TF, TR, HCG, H, HRF, HRR, HUF, HUR = range(14)
@@ -20,7 +19,8 @@ IXS, IZ, IXZ, KPF, KPR, CPF, CPR, RW, IW, FRR, WEPS = range(14, 25)
 MU, CAF, CAR, CXF, CXR, KAPPA, EPSR, VEPS, DRAG, FZ0F, FZ0R = range(25, 36)
 MINV = 36                       # 9 entries, row-major inverse of the (v, r, p) mass matrix
 TAUB, RATEB, TBMF, TBMR, DELAYB, MAXSTEP, GRAV = range(45, 52)
-NP = 52
+HSLIP = 52                      # height above the roll axis of the point whose lateral velocity the tires see
+NP = 53
 
 # ---- state vector --------------------------------------------------------------------------
 U, V, R, PHI, PR, OM = 0, 1, 2, 3, 4, 5         # OM..OM+3: wheel spins fl, fr, rl, rr
@@ -64,7 +64,48 @@ def pack_params(p: VehicleParams) -> np.ndarray:
                                               b.torque_max_front_Nm, b.torque_max_rear_Nm, b.delay_s)
     out[MAXSTEP] = p.integration.max_step_s
     out[GRAV] = G_MPS2
+    out[HSLIP] = g.tire_slip_point_above_roll_axis_m
     return out
+
+
+# ---- tire (spec 2.1) ----------------------------------------------------------------------------
+# Dugoff lives here, not in its own module, because numba inlines it into the cached kernels below and a
+# cached function is invalidated only by changes to its own file: an edit to a separate tire module left
+# stale machine code in __pycache__ (seen in issue 13). sim.tire re-exports it.
+@njit(cache=True, inline="always")
+def dugoff(fz_N, sigma, tan_alpha, cx_N, calpha_N_per_rad, mu0, kappa, fz0_N,
+           eps_r_s_per_m, vwx_mps):
+    """Wheel-frame (Fx, Fy) of one tire from slip ratio and tan(slip angle); Rajamani signs
+    (sigma < 0 braking, alpha > 0 gives Fy > 0)."""
+    if fz_N <= 0.0:
+        return 0.0, 0.0
+    # load sensitivity C(Fz) = C0 (Fz/Fz0)(1 - kappa (Fz/Fz0 - 1)) for every kappa: kappa = 0 is the limit of
+    # small kappa (stiffness proportional to load), not a switch back to constant stiffness (issue 13)
+    load = fz_N / fz0_N
+    scale = load * (1.0 - kappa * (load - 1.0))
+    if scale < 0.0:
+        scale = 0.0
+    cx_N = cx_N * scale
+    calpha_N_per_rad = calpha_N_per_rad * scale
+    tan_a = tan_alpha
+    mu = mu0
+    if eps_r_s_per_m != 0.0:
+        mu = mu0 * (1.0 - eps_r_s_per_m * abs(vwx_mps) * math.sqrt(sigma * sigma + tan_a * tan_a))
+        if mu < 0.0:
+            mu = 0.0
+    sx = cx_N * sigma
+    sy = calpha_N_per_rad * tan_a
+    d = math.sqrt(sx * sx + sy * sy)
+    if d == 0.0:
+        return 0.0, 0.0
+    inv_d = 1.0 / d
+    lam = 0.5 * mu * fz_N * (1.0 + sigma) * inv_d
+    if lam >= 1.0:
+        # linear region: 1 + sigma >= 2 d / (mu Fz) > 0 here
+        k = 1.0 / (1.0 + sigma)
+    else:
+        k = mu * fz_N * (1.0 - 0.5 * lam) * inv_d
+    return k * sx, k * sy
 
 
 @njit(cache=True)
@@ -119,7 +160,7 @@ def eval_dynamics(x, steer, tb, td, P, dx, aux):
         fz0 = P[FZ0F] if front else P[FZ0R]
         fz = aux[A_FZ + i]
         vx = u - r * yi
-        vy = v + xi * r
+        vy = v + xi * r - P[HSLIP] * p      # HSLIP = 0: the tires see the roll axis's (ground's) velocity
         vwx = vx * cd + vy * sd
         # alpha = delta - atan(vy / vx), via tan(a - b) so the tire needs no atan/tan pair
         tan_b = vy / max(vx, veps) if moving else tan_d
@@ -198,30 +239,43 @@ RK4_STABLE = 1.5    # h * |lambda| kept below this (RK4's real-axis limit is 2.7
 
 
 @njit(cache=True)
-def stable_step(x, tb, P):
-    """The largest RK4 step the stiff wheel-spin modes allow now (spec 1.5).
+def stable_step(x, tb, td, P, dt):
+    """The largest RK4 step the stiff wheel-spin modes allow anywhere in the next dt (spec 1.5).
 
     A wheel's eigenvalue is about -(R_w^2 C_x / max(|v_x|, |R_w omega|, v_eps) + T_b sech^2(omega/omega_eps)
-    / omega_eps) / I_w: it grows as the car slows and as a braked wheel nears lock.
+    / omega_eps) / I_w: it grows as the car slows and as a braked wheel nears lock. Judged at the step's
+    start alone it misses a wheel that locks within the step (a brake far above mu F_z R_w takes omega
+    through zero in one step; RK4 then settles on a false equilibrium, a half-locked wheel). So omega is
+    bounded over the whole step: |d omega/dt| <= (|T_d| + T_b + R_w (mu + f_rr) F_z,axle) / I_w, with the
+    axle's total load bounding the wheel's (a_x is held over the step), and the stiffness is taken at the
+    smallest |omega| the wheel can reach.
     """
-    rw, veps, weps = P[RW], P[VEPS], P[WEPS]
+    rw, veps, weps, iw = P[RW], P[VEPS], P[WEPS], P[IW]
+    wb = P[LF] + P[LR]
+    dfx = P[M] * x[AXM] * P[HCG] / wb                    # twice the per-wheel transfer of eval_dynamics
+    axle_f = max(P[M] * P[GRAV] * P[LR] / wb - dfx, 0.0)
+    axle_r = max(P[M] * P[GRAV] * P[LF] / wb + dfx, 0.0)
     lam = 0.0
     for i in range(4):
         om = x[OM + i]
-        cx = P[CXF] if i < 2 else P[CXR]
-        li = rw * rw * cx / max(abs(x[U]), abs(rw * om), veps)
+        front = i < 2
+        cx = P[CXF] if front else P[CXR]
+        fz_max = axle_f if front else axle_r
+        reach = dt * (abs(td[i]) + tb[i] + rw * (P[MU] + P[FRR]) * fz_max) / iw
+        om_min = max(abs(om) - reach, 0.0)
+        li = rw * rw * cx / max(abs(x[U]), rw * om_min, veps)
         if tb[i] != 0.0:
-            th = math.tanh(om / weps)
+            th = math.tanh(om_min / weps)
             li += tb[i] * (1.0 - th * th) / weps
         lam = max(lam, li)
-    lam /= P[IW]
+    lam /= iw
     return min(P[MAXSTEP], RK4_STABLE / lam) if lam > 0.0 else P[MAXSTEP]
 
 
 @njit(cache=True)
 def advance(x, delta, tb, td, P, dt, ws, aux, scratch, out):
     """Advance x by dt in equal RK4 sub-steps no longer than stable_step; aux gets the outputs at x."""
-    n = max(1, int(math.ceil(dt / stable_step(x, tb, P) - 1e-9)))
+    n = max(1, int(math.ceil(dt / stable_step(x, tb, td, P, dt) - 1e-9)))
     h = dt / n
     rk4_step(x, delta, tb, td, P, h, ws, aux, out)
     for _ in range(1, n):
