@@ -32,6 +32,7 @@ import can
 from cantools.database.can import Database
 from cantools.database.can import Message as DbcMessage
 
+import sim
 from firmware_proto import database, e2e
 
 E2E_SIGNALS = ("crc", "counter")
@@ -48,7 +49,7 @@ class Fault(str, enum.Enum):
     COUNTER_JUMP = "counter_jump"
 
 
-class FrameError(ValueError):
+class FrameError(sim.InputError, ValueError):
     """A received frame that must not be acted on; `fault` says why, `frame` names it if known."""
 
     def __init__(self, fault: Fault, detail: str, frame: str | None = None, frame_id: int | None = None):

@@ -35,7 +35,7 @@ from firmware_proto.sensors import FRAME_SIGNALS, SensorConfig, Sensors
 from sim.config import ConfigError, load_toml, require
 
 
-class PlantDiverged(RuntimeError):
+class PlantDiverged(sim.RunFailed, RuntimeError):
     """The plant state became non-finite (the car rolled over beyond the model's reach)."""
 
 

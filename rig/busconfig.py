@@ -17,15 +17,17 @@ from typing import Any
 
 import can
 
+from rollover.errors import InputError
+
 DEFAULT_INTERFACE = "virtual"
 DEFAULT_CHANNEL = "rig"
 
 
-class BusConfigError(ValueError):
+class BusConfigError(InputError, ValueError):
     """A bus configuration that cannot be used; the message names the field and what was expected."""
 
 
-class BusOpenError(OSError):
+class BusOpenError(InputError, OSError):
     """A bus that could not be opened; the message names the interface and channel."""
 
 

@@ -28,6 +28,7 @@ import can
 import numpy as np
 
 import sim
+from sim.config import ConfigError, bounded, check_fields
 from firmware_proto.codec import CarState, Codec, RigCommand, RigState, Transmitter
 from firmware_proto.rx_check import RxChecker
 from rig import scheduler
@@ -45,7 +46,7 @@ _PHASE_CODE = {name: {v: i for i, v in enumerate(values)} for name, values in DI
 _NO_DUTY = np.zeros(4)
 
 
-class SessionAbort(RuntimeError):
+class SessionAbort(sim.RunFailed, RuntimeError):
     """The program ends the run early for a reason the run record should carry (car refused ARM, ...)."""
 
 
@@ -53,37 +54,45 @@ class SessionAbort(RuntimeError):
 class LoopConfig:
     """Rate, waiting, phase lock, safety limits and batching of the loop (SI units)."""
 
-    rate_hz: float = 1000.0
-    rate_scale: float = 1.0  # the car's rate scale: frame rates x scale, timeouts / scale
-    spin_s: float = 250e-6
+    rate_hz: float = field(default=1000.0, metadata=bounded(
+        5.0, 5000.0, "Hz", "a Python tick takes 0.1-0.3 ms, so above 5 kHz no slack is left; at least "
+        "250 x rate_scale, see below"))
+    rate_scale: float = field(default=1.0, metadata=bounded(  # frame rates x scale, timeouts / scale
+        0.02, 1.0, "", "1 is the real car's contract; below 0.02 its 20 ms brake watchdog stretches past 1 s"))
+    spin_s: float = field(default=250e-6, metadata=bounded(0.0, 1e-3, "s", "and at most half a period"))
     phase_lock: bool = True
-    phase_guard_s: float = 150e-6
-    phase_quantile: float = 0.99  # the tick comes phase_guard_s after this quantile of the IMU arrivals
-    stale_ticks: int = 5
-    car_lost_s: float = 0.25  # at rate scale 1 (stretched by 1 / rate_scale, like every timeout)
-    batch_s: float = 0.1
-    max_rx_per_tick: int = 64
-    shutdown_s: float = 0.1
+    phase_guard_s: float = field(default=150e-6, metadata=bounded(0.0, 5e-3, "s", "and less than one period"))
+    phase_quantile: float = field(default=0.99, metadata=bounded(  # the tick comes phase_guard_s after it
+        0.0, 1.0, "", "a quantile of the IMU arrivals", lo_open=True, hi_open=True))
+    stale_ticks: int = field(default=5, metadata=bounded(
+        1, 50, "sensor periods", "stale sensor data releases the brakes after this; 50 ms at 1 kHz is under half "
+        "the 1/10 car's 0.12 s roll period"))
+    car_lost_s: float = field(default=0.25, metadata=bounded(  # at rate scale 1 (stretched by 1 / rate_scale)
+        0.02, 1.0, "s", "CAR_STATUS comes every 10 ms, so one late frame must not lose the car; a car unheard "
+        "for over 1 s has had 8 roll periods unsupervised"))
+    batch_s: float = field(default=0.1, metadata=bounded(
+        0.01, 1.0, "s", "trace rows per hand-off to the writer: below 10 ms the hand-off cost eats the slack, "
+        "above 1 s a crash loses that much trace"))
+    max_rx_per_tick: int = field(default=64, metadata=bounded(
+        8, 4096, "frames", "the car sends up to 5 frames per 1 ms tick; thousands at a few us each overrun a tick"))
+    shutdown_s: float = field(default=0.1, metadata=bounded(  # at rate scale 1 (stretched by 1 / rate_scale)
+        0.02, 2.0, "s", "waiting for the car to confirm DISARM: two 10 ms CAR_STATUS periods at least; its own "
+        "20 ms brake watchdog has released it long before 2 s"))
     realtime: RealtimeRequest = RealtimeRequest()
     budget: TimingBudget = TimingBudget()
 
     def __post_init__(self) -> None:
-        if not (math.isfinite(self.rate_hz) and self.rate_hz > 0):
-            raise ValueError(f"loop rate_hz must be > 0, got {self.rate_hz!r}")
-        if not 0 < self.rate_scale <= 1:
-            raise ValueError(f"loop rate_scale must be in (0, 1], got {self.rate_scale!r}")
-        if not 0 <= self.spin_s <= 0.5 / self.rate_hz:
-            raise ValueError(f"loop spin_s must be in [0, half a period = {0.5 / self.rate_hz:g} s], got "
-                             f"{self.spin_s!r} (a spin of the whole period starves the CPU, and SCHED_FIFO throttles it)")
-        if not 0 <= self.phase_guard_s < 1.0 / self.rate_hz:
-            raise ValueError(f"loop phase_guard_s must be in [0, one period), got {self.phase_guard_s!r}")
-        if not 0 < self.phase_quantile < 1:
-            raise ValueError(f"loop phase_quantile must be in (0, 1), got {self.phase_quantile!r}")
-        if self.stale_ticks < 1 or self.max_rx_per_tick < 1:
-            raise ValueError("loop stale_ticks and max_rx_per_tick must be >= 1")
-        for name in ("car_lost_s", "batch_s", "shutdown_s"):
-            if not getattr(self, name) > 0:
-                raise ValueError(f"loop {name} must be > 0 s, got {getattr(self, name)!r}")
+        check_fields(self, "loop")
+        if self.rate_hz < 250.0 * self.rate_scale:
+            raise ConfigError(f"loop.rate_hz must be at least 250 x rate_scale = {250.0 * self.rate_scale:g} Hz "
+                              f"(BRAKE_CMD goes once a tick at most, and the car's 20 ms brake watchdog, / rate_scale, "
+                              f"must see 5 of them), got {self.rate_hz!r}")
+        if not self.spin_s <= 0.5 / self.rate_hz:
+            raise ConfigError(f"loop.spin_s must be in [0, half a period = {0.5 / self.rate_hz:g} s], got "
+                              f"{self.spin_s!r} (a spin of the whole period starves the CPU, and SCHED_FIFO throttles it)")
+        if not self.phase_guard_s < 1.0 / self.rate_hz:
+            raise ConfigError(f"loop.phase_guard_s must be in [0, one period = {1.0 / self.rate_hz:g} s), "
+                              f"got {self.phase_guard_s!r}")
 
     @property
     def period_ns(self) -> int:

@@ -26,6 +26,7 @@ import numpy as np
 import firmware_proto
 import sim
 from firmware_proto.codec import CarState, RigCommand, RigState
+from sim.config import bounded, check_fields
 from rig.busconfig import BusConfig
 from rig.control.config import ControllerConfig, load_config
 from rig.control.controller import RolloverController
@@ -39,22 +40,32 @@ from rig.scheduler import now_ns
 class SessionConfig:
     """Phase timeouts and the speed-hold law; times at full scale are Froude-scaled to the car."""
 
-    connect_timeout_s: float = 2.0
-    calibration_full_scale_s: float = 1.0  # level, straight IMU calibration (x sqrt(lambda_L) on the car)
-    arm_timeout_s: float = 0.5
-    approach_timeout_s: float = 15.0
-    speed_tolerance: float = 0.02  # fraction of the entry speed
-    settle_full_scale_s: float = 0.3  # within tolerance this long before t = 0
-    speed_gain_full_scale_per_s: float = 2.0  # speed error to commanded acceleration
-    speed_integral_full_scale_s: float = 1.0
-    throttle_per_mps2: float = 1.0 / 3.0  # ESC: throttle fraction per m/s^2 (the car's drive strength)
-    stop_timeout_s: float = 0.3
+    connect_timeout_s: float = field(default=2.0, metadata=bounded(  # these four x 1 / rate_scale
+        0.1, 30.0, "s", "CAR_STATUS comes every 10 ms, a booting car needs a few; a car not heard within 30 s "
+        "is not there"))
+    calibration_full_scale_s: float = field(default=1.0, metadata=bounded(  # x sqrt(lambda_L) on the car
+        0.1, 10.0, "s", "level, straight IMU calibration: under 0.1 s the bias is noise, over 10 s the car drifts"))
+    arm_timeout_s: float = field(default=0.5, metadata=bounded(
+        0.05, 5.0, "s", "ARM is re-sent every 50 ms, so at least one try; a car that will not arm in 5 s will not"))
+    approach_timeout_s: float = field(default=15.0, metadata=bounded(
+        0.5, 300.0, "s", "reaching the entry speed at the ESC's ~3 m/s^2 takes seconds; an armed car driving for "
+        "more than 5 minutes has lost the test"))
+    speed_tolerance: float = field(default=0.02, metadata=bounded(  # fraction of the entry speed
+        0.001, 0.2, "of the entry speed", "tighter than 0.1 % is under the wheel-speed resolution, looser than "
+        "20 % is a different test"))
+    settle_full_scale_s: float = field(default=0.3, metadata=bounded(  # within tolerance this long before t = 0
+        0.01, 5.0, "s", "the roll and yaw transients of the approach must settle; longer only wastes track"))
+    speed_gain_full_scale_per_s: float = field(default=2.0, metadata=bounded(  # speed error -> acceleration
+        0.01, 100.0, "1/s", "the speed-hold bandwidth: under 0.01 /s it never arrives, over 100 /s it saturates"))
+    speed_integral_full_scale_s: float = field(default=1.0, metadata=bounded(
+        0.01, 100.0, "s", "the speed-hold integral time"))
+    throttle_per_mps2: float = field(default=1.0 / 3.0, metadata=bounded(  # ESC: throttle per m/s^2
+        0.01, 10.0, "per m/s^2", "the ESC's drive strength: full throttle between 0.1 and 100 m/s^2"))
+    stop_timeout_s: float = field(default=0.3, metadata=bounded(
+        0.02, 5.0, "s", "waiting for DISARM to be confirmed: two 10 ms CAR_STATUS periods at least"))
 
     def __post_init__(self) -> None:
-        for f in dataclasses.fields(self):
-            value = getattr(self, f.name)
-            if not (math.isfinite(value) and value > 0):
-                raise ValueError(f"session {f.name} must be > 0, got {value!r}")
+        check_fields(self, "session")
 
 
 class SpeedHold:

@@ -5,6 +5,7 @@ tires; load transfer with wheel lift; brake actuator; NHTSA maneuvers; Froude si
 """
 from .brake import BrakeActuator
 from .config import ConfigError
+from rollover.errors import InputError, ProjectError, RunFailed
 from .maneuvers import (Maneuver, ManeuverDriver, build_maneuver, delta_03g, fishhook, jturn,
                         slowly_increasing_steer, steady_turn)
 from .metrics import ltr_estimate, ltr_from_normal_forces, static_stability_factor
@@ -16,7 +17,7 @@ from .similitude import (car_speed_mps, compare_pi_groups, full_scale_speed_mps,
                          pi_groups, scale_maneuver, scale_params)
 
 __all__ = [
-    "BrakeActuator", "ConfigError", "Maneuver", "ManeuverDriver", "build_maneuver", "delta_03g", "fishhook", "jturn",
+    "BrakeActuator", "ConfigError", "InputError", "ProjectError", "RunFailed", "Maneuver", "ManeuverDriver", "build_maneuver", "delta_03g", "fishhook", "jturn",
     "slowly_increasing_steer", "steady_turn", "ltr_estimate", "ltr_from_normal_forces",
     "static_stability_factor", "DYNAMIC_STATES", "STATE_INDEX", "Inputs", "Model", "Outputs", "G_MPS2", "WHEELS",
     "VehicleParams", "load_car", "load_params", "load_preset", "params_from_dict", "params_to_dict",

@@ -9,12 +9,15 @@ ints become floats where a float is wanted, and the class's own `__post_init__` 
 (ValueError) come back as ConfigError with the source and table. Field metadata may add:
   "key":   the TOML key when it differs from the field name (e.g. "pass", a Python keyword);
   "doc":   what the field is, quoted when it is missing;
-  "check": a callable(value) -> None when fine, else a phrase like "must be positive".
+  "check": a callable(value) -> None when fine, else a phrase like "must be positive"; `bounded(lo, hi,
+           unit, why)` makes the usual one (a finite number in a physical range, with the reason), and
+           `check_fields(self, table)` in __post_init__ holds dataclasses.replace to the same checks.
 """
 from __future__ import annotations
 
 import dataclasses
 import functools
+import math
 import tomllib
 import types
 import typing
@@ -23,6 +26,8 @@ from importlib import resources
 from pathlib import Path
 from typing import Any, TypeVar
 
+from rollover.errors import InputError
+
 T = TypeVar("T")
 Builder = Callable[[dict, str], T]  # (TOML-shaped dict, source) -> settings
 
@@ -30,8 +35,67 @@ _EXPECTED = {bool: "true or false", int: "an integer", float: "a number", str: "
 _PLURAL = {bool: "true/false values", int: "integers", float: "numbers", str: "strings"}
 
 
-class ConfigError(ValueError):
+class ConfigError(InputError, ValueError):
     """A settings file or value that cannot be used; the message names the file, the key and what was expected."""
+
+
+@dataclasses.dataclass(frozen=True)
+class Bounded:
+    """A field check: a finite number in [lo, hi] (an open end with lo_open / hi_open), with the physical reason.
+
+    Called with a value it returns None when fine, else the phrase from_mapping quotes ("must be in
+    [0.02, 1] s: ...). `describe(scale, unit)` states the range in another unit (a command-line option
+    in ms or km/h), so a config file and an option share one bound.
+    """
+
+    lo: float
+    hi: float
+    unit: str = ""
+    why: str = ""
+    lo_open: bool = False
+    hi_open: bool = False
+
+    def contains(self, value: Any) -> bool:
+        if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
+            return False
+        above = value > self.lo if self.lo_open else value >= self.lo
+        below = value < self.hi if self.hi_open else value <= self.hi
+        return above and below
+
+    def describe(self, scale: float = 1.0, unit: str | None = None) -> str:
+        """'in [lo, hi] unit (why)' with the ends divided by scale (the option's unit per SI unit)."""
+        unit = self.unit if unit is None else unit
+        text = (f"{'(' if self.lo_open else '['}{self.lo / scale:g}, {self.hi / scale:g}"
+                f"{')' if self.hi_open else ']'}{' ' + unit if unit else ''}")
+        return f"in {text}" + (f" ({self.why})" if self.why else "")
+
+    def __call__(self, value: Any) -> str | None:
+        return None if self.contains(value) else f"must be a finite number {self.describe()}"
+
+
+def bounded(lo: float, hi: float, unit: str = "", why: str = "", *, lo_open: bool = False,
+            hi_open: bool = False, **metadata: Any) -> dict:
+    """Field metadata with a Bounded check: `x_s: float = field(default=0.1, metadata=bounded(0, 1, "s", why))`."""
+    return {**metadata, "check": Bounded(lo, hi, unit, why, lo_open, hi_open)}
+
+
+def check_fields(obj: Any, table: str = "") -> None:
+    """Run every field's metadata check on the dataclass instance obj (for __post_init__, so that
+    dataclasses.replace and direct construction are held to the same bounds as a TOML file)."""
+    for f in dataclasses.fields(obj):
+        check = f.metadata.get("check")
+        value = getattr(obj, f.name)
+        problem = check(value) if check is not None else None
+        if problem:
+            raise ConfigError(f"{_join(table, f.metadata.get('key', f.name))} {problem}, got {value!r}")
+
+
+def field_bound(cls: type, name: str) -> Bounded:
+    """The Bounded check declared on the field `name` of the dataclass cls."""
+    check = next(f for f in dataclasses.fields(cls) if f.name == name).metadata.get("check")
+    if not isinstance(check, Bounded):
+        raise TypeError(f"{cls.__name__}.{name} declares no bounded(...) check")
+    return check
 
 
 def require(condition: bool, what: str, expected: str, got: Any) -> None:

@@ -20,12 +20,14 @@ from types import MappingProxyType
 import can
 import numpy as np
 
+from rollover.errors import InputError
+
 TEXT_SUFFIXES = (".log", ".asc")
 SUFFIXES = (".log", ".asc", ".blf")
 SKIP_KINDS = ("truncated_lines", "error_frames", "remote_frames", "extended_id", "fd_frames")
 
 
-class LogError(ValueError):
+class LogError(InputError, ValueError):
     """A log that cannot be read as expected; the message names the file and where."""
 
 

@@ -33,7 +33,7 @@ ROLL_METHODS = ("gyro", "fused")
 STEER_ONSET_RAD = 0.01  # a steer this far from its initial value marks the maneuver's start
 
 
-class MeasurementError(ValueError):
+class MeasurementError(sim.InputError, ValueError):
     """A log lacks what the analysis needs; the message says what."""
 
 

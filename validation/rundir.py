@@ -22,7 +22,7 @@ from .logs import SUFFIXES
 SCHEMA = "rig-run/1"
 
 
-class RunError(ValueError):
+class RunError(sim.InputError, ValueError):
     """A run directory or log that cannot be analysed; the message names the file and the problem."""
 
 

@@ -3,38 +3,117 @@
 Each module named in COMMANDS lives in this package and exposes
 `register(subparsers)`, which adds its subcommand and sets `func` on the parser;
 `func(args)` returns the process exit code.
+
+Every answer is one of (EXIT_CODES, also in `rig --help`):
+  0  done (for `run`, `demo`, `report`: the run completed, the report passed)
+  1  a run that failed: started on good input and did not complete or pass (its message says why)
+  2  bad input: one line on stderr naming the option, file or value and what was expected
+  130  interrupted (Ctrl-C) before a run began; a run in progress stops, disarms and keeps its record
+A bug (any other exception) keeps its traceback; `--debug` shows the traceback of 1 and 2 too (cantools' habit).
+Library code logs through `logging`; the CLI installs the one handler, `-v`/`-q` choose the level.
 """
 from __future__ import annotations
 
 import argparse
 import importlib
+import logging
 import sys
+import traceback
+
+from rollover.errors import InputError, ProjectError
 
 COMMANDS = ("sim", "demo", "sil", "tune", "emulate", "run", "report", "identify")
+EXIT_OK, EXIT_FAILED, EXIT_INPUT, EXIT_INTERRUPTED = 0, 1, 2, 130
+EPILOG = ("exit status: 0 done; 1 a run that failed (did not complete, or a report that did not pass); "
+          "2 bad input (one line on stderr names the option or file, the value and what was expected); "
+          "130 interrupted. --debug shows the traceback.")
+LOGGERS = ("rig", "sim", "firmware_proto", "validation")  # the project's loggers (the -v/-q level applies to them)
+
+
+class CliError(InputError):
+    """A user-facing error found by the command line itself: printed without a traceback, exit code 2."""
+
+
+class Parser(argparse.ArgumentParser):
+    """argparse with a one-line error (the usage of `rig run` alone is 15 lines) and the exit status of rig."""
+
+    def error(self, message: str):
+        self.exit(EXIT_INPUT, f"{self.prog}: error: {one_line(message)} (see {self.prog} --help)\n")
+
+
+def one_line(text: str) -> str:
+    """text with its line breaks folded, so an error is one line on stderr."""
+    return "; ".join(part.strip() for part in str(text).splitlines() if part.strip())
+
+
+def _add_common(p: argparse.ArgumentParser, top: bool) -> None:
+    """-v, -q, --debug, accepted before and after the subcommand (`rig -v run`, `rig run -v`)."""
+    default = 0 if top else argparse.SUPPRESS
+    g = p.add_argument_group("output")
+    g.add_argument("-v", "--verbose", action="count", default=default, help="more log output (-vv: debug)")
+    g.add_argument("-q", "--quiet", action="count", default=default, help="less log output (-qq: errors only)")
+    g.add_argument("--debug", action="store_true", default=False if top else argparse.SUPPRESS,
+                   help="show the traceback of an error")
+
+
+def version() -> str:
+    from importlib.metadata import PackageNotFoundError
+    from importlib.metadata import version as dist_version
+    try:
+        return dist_version("rollover-hil-rig")
+    except PackageNotFoundError:  # a source tree that was never installed
+        return "unknown (not installed)"
 
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(
-        prog="rig",
-        description="Rollover-prevention HIL rig: simulate, emulate, run, report.",
-    )
-    sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+    parser = Parser(prog="rig", description="Rollover-prevention HIL rig: simulate, emulate, run, report.",
+                    epilog=EPILOG)
+    parser.add_argument("--version", action="version", version=f"rig {version()}")
+    _add_common(parser, top=True)
+    sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND", parser_class=Parser)
     for name in COMMANDS:
         importlib.import_module(f"rig.cli.{name}_cmd").register(sub)
+    for p in sub.choices.values():
+        p.epilog = p.epilog or EPILOG
+        _add_common(p, top=False)
     return parser
 
 
-class CliError(Exception):
-    """A user-facing error: printed without a traceback, exit code 2."""
+def setup_logging(verbosity: int) -> None:
+    """One stderr handler for the project's loggers: INFO by default, -v DEBUG, -q WARNING, -qq ERROR."""
+    level = {-2: logging.ERROR, -1: logging.WARNING, 0: logging.INFO}.get(max(verbosity, -2), logging.DEBUG)
+    handler = logging.StreamHandler(sys.stderr)
+    handler.setFormatter(logging.Formatter("%(message)s" if verbosity <= 0 else "%(name)s: %(message)s"))
+    for name in LOGGERS:
+        log = logging.getLogger(name)
+        log.handlers[:] = [handler]
+        log.setLevel(level)
+        log.propagate = False
 
 
 def main(argv: list[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
+    debug = "--debug" in (sys.argv[1:] if argv is None else argv)
+    command = "rig"
     try:
+        args = build_parser().parse_args(argv)
+        command = f"rig {args.command}"
+        debug = args.debug
+        setup_logging(args.verbose - args.quiet)
         return int(args.func(args) or 0)
-    except CliError as exc:
-        print(f"rig {args.command}: error: {exc}", file=sys.stderr)
-        return 2
+    except KeyboardInterrupt:
+        if debug:
+            traceback.print_exc()
+        print(f"{command}: interrupted", file=sys.stderr)
+        return EXIT_INTERRUPTED
+    except ProjectError as exc:
+        if debug:
+            traceback.print_exc()
+        code = EXIT_INPUT if isinstance(exc, InputError) else EXIT_FAILED
+        kind = "error" if code == EXIT_INPUT else "failed"
+        print(f"{command}: {kind}: {one_line(exc) or type(exc).__name__}", file=sys.stderr)
+        return code
+    except BrokenPipeError:  # `rig ... | head`: the reader left; nothing to say
+        return EXIT_FAILED
 
 
 if __name__ == "__main__":

@@ -1,0 +1,368 @@
+"""Every bad input to the `rig` command line gets a clear answer (issue 12), one table row per case.
+
+Each row of BAD runs `rig ...` (rig.cli.main, in this process) in a fresh directory and must end with exit
+status 2, exactly one line on stderr that names what was wrong (the option or file, the value) and says
+what was expected, no traceback, nothing written outside the output directory, and an answer within
+ROW_TIMEOUT_S. The rows that used to hang, and Ctrl-C early in a command, run `rig` as a subprocess
+with a hard timeout. Placeholders in a row's argv: {file} a plain file (so {file}/sub cannot be a
+directory), {latin1} a TOML file that is not UTF-8, {cfg:NAME} a TOML written from CONFIGS[NAME],
+{run} a valid run directory, {runjson:NAME} a run directory whose run.json is RUN_JSONS[NAME].
+"""
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import time
+from contextlib import contextmanager
+from pathlib import Path
+
+import pytest
+
+from rig.cli import EXIT_INPUT, build_parser, main
+from runlog_factory import make_run
+
+ROW_TIMEOUT_S = 60.0  # in-process rows answer in well under a second; the margin is for a loaded machine
+HANG_TIMEOUT_S = 90.0  # subprocess rows: start-up (numpy, numba, scipy) on a busy 2-core machine
+
+CONFIGS = {
+    "bus3": "bus = 3\n",
+    "bus_list": "bus = [1, 2]\n",
+    "loop_str": "loop = 'fast'\n",
+    "car_lost_inf": "[loop]\ncar_lost_s = inf\n",
+    "shutdown_inf": "[loop]\nshutdown_s = inf\n",
+    "batch_huge": "[loop]\nbatch_s = 1e9\n",
+    "stale_huge": "[loop]\nstale_ticks = 100000000000000000\n",
+    "stale_float": "[loop]\nstale_ticks = 1e17\n",
+    "rate_tiny": "[loop]\nrate_hz = 1e-9\n",
+    "rate_nan": "[loop]\nrate_hz = nan\n",
+    "rate_scale_0": "[loop]\nrate_scale = 0\n",
+    "max_rx_0": "[loop]\nmax_rx_per_tick = 0\n",
+    "arm_inf": "[session]\narm_timeout_s = inf\n",
+    "connect_0": "[session]\nconnect_timeout_s = 0\n",
+    "approach_huge": "[session]\napproach_timeout_s = 1e300\n",
+    "unknown_table": "[loops]\nrate_hz = 100\n",
+    "not_toml": "[loop\n",
+}
+
+RUN_JSONS = {  # name -> the text of run.json
+    "list": "[]",
+    "string": '"run"',
+    "null": "null",
+    "number": "3",
+    "files_int": {"files": 3},
+    "files_list": {"files": ["frames.log"]},
+    "frames_log_int": {"files": {"frames_log": 5}},
+    "frames_log_escape": {"files": {"frames_log": "../../../../etc/passwd"}},
+    "dbc_str": {"dbc": "car.dbc"},
+    "dbc_file_int": {"dbc": {"file": 7}},
+    "config_list": {"config": []},
+    "maneuver_int": {"config": {"maneuver": 5}},
+    "maneuver_list": {"config": {"maneuver": [1, 2]}},
+    "maneuver_bad_key": {"config": {"maneuver": {"bogus": 1}}},
+    "car_str": {"car": "scale10"},
+    "t0_str": {"t0_epoch_s": "noon"},
+}
+
+
+def _row(cmd: str, *argv: str, says: tuple[str, ...] = ()):
+    return pytest.param([cmd, *argv], says, id=f"{cmd} {' '.join(argv)}"[:90])
+
+
+EMU = ("--bus", "virtual:cli-inputs")
+BAD = [
+    # --- output paths that cannot be written (a path under a plain file) ---
+    _row("sim", "--out", "{file}/sub", says=("--out", "sub")),
+    _row("sil", "--out", "{file}/sub", says=("--out",)),
+    _row("sil", "--compare", "--out", "{file}/sub", says=("--out",)),
+    _row("tune", "--out", "{file}/x.toml", says=("--out",)),
+    _row("identify", "{run}", "--out", "{file}/x.toml", says=("--out",)),
+    _row("report", "{run}", "--out", "{file}/sub", says=("--out",)),
+    _row("run", "--runs-dir", "{file}/sub", says=("--runs-dir",)),
+    _row("demo", "--runs-dir", "{file}/sub", says=("--runs-dir",)),
+    # --- files that are not UTF-8 ---
+    _row("run", "--config", "{latin1}", says=("latin1.toml", "UTF-8")),
+    _row("run", "--controller-config", "{latin1}", says=("latin1.toml", "UTF-8")),
+    _row("sil", "--config", "{latin1}", says=("latin1.toml", "UTF-8")),
+    _row("tune", "--config", "{latin1}", says=("latin1.toml", "UTF-8")),
+    _row("sim", "--car", "{latin1}", says=("latin1.toml", "UTF-8")),
+    _row("emulate", *EMU, "--config", "{latin1}", says=("latin1.toml", "UTF-8")),
+    _row("report", "{run}", "--config", "{latin1}", says=("latin1.toml", "UTF-8")),
+    _row("report", "{runjson:latin1}", says=("run.json", "UTF-8")),
+    # --- division by zero, hangs, absurd rates ---
+    _row("run", "--rate-hz", "0", says=("--rate-hz", "0")),
+    _row("run", "--rate-hz", "1e-9", says=("--rate-hz", "1e-9")),
+    _row("run", "--rate-hz", "inf", says=("--rate-hz", "inf")),
+    _row("run", "--rate-hz", "nan", says=("--rate-hz", "nan")),
+    _row("run", "--rate-hz", "lots", says=("--rate-hz", "lots")),
+    _row("run", "--rate-scale", "0", says=("--rate-scale", "0")),
+    _row("run", "--rate-scale", "2", says=("--rate-scale", "2")),
+    _row("run", "--rate-hz", "100", "--rate-scale", "1", says=("rate_hz", "250")),
+    _row("demo", "--rate-hz", "0", says=("--rate-hz",)),
+    _row("sil", "--rate-hz", "0", says=("--rate-hz", "0")),
+    _row("sil", "--rate-hz", "1e9", says=("--rate-hz", "1e9")),
+    _row("sil", "--rate-hz", "1e-6", says=("--rate-hz", "1e-6")),
+    _row("sil", "--rate-hz", "inf", says=("--rate-hz", "inf")),
+    _row("emulate", *EMU, "--rate-scale", "0", says=("--rate-scale", "0")),
+    _row("emulate", *EMU, "--rate-scale", "nan", says=("--rate-scale", "nan")),
+    # --- integration step, speeds, seeds, sweeps ---
+    _row("sim", "--dt-ms", "1e-12", says=("--dt-ms", "1e-12")),
+    _row("sim", "--dt-ms", "nan", says=("--dt-ms", "nan")),
+    _row("sim", "--dt-ms", "1e9", says=("--dt-ms", "1e9")),
+    _row("sim", "--dt-ms", "-1", says=("--dt-ms", "-1")),
+    _row("sim", "--speed-kph", "1e300", says=("--speed-kph", "1e300")),
+    _row("sim", "--speed-kph", "inf", says=("--speed-kph", "inf")),
+    _row("sim", "--speed-kph", "-5", says=("--speed-kph", "-5")),
+    _row("sim", "--speed-kph", "0", says=("--speed-kph", "0")),
+    _row("sim", "--car", "scale10", "--speed-kph", "300", "--speed-basis", "car", says=("--speed-kph", "300")),
+    _row("sim", "--car", "nosuch", says=("nosuch",)),
+    _row("sim", "--car", "{file}", says=("--car",)),
+    _row("sil", "--speed-kph", "1e300", says=("--speed-kph",)),
+    _row("sil", "--seed", "-1", says=("--seed", "-1")),
+    _row("sil", "--seed", "1e3", says=("--seed", "1e3")),
+    _row("sil", "--seed", str(2**64), says=("--seed",)),
+    _row("sil", "--processes", "0", says=("--processes", "0")),
+    _row("sil", "--processes", "100000", says=("--processes", "100000")),
+    _row("sil", "--sweep", "--step-kph", "1e300", says=("--step-kph", "1e300")),
+    _row("sil", "--sweep", "--step-kph", "1e-300", says=("--step-kph", "1e-300")),
+    _row("sil", "--sweep", "--from-kph", "nan", says=("--from-kph", "nan")),
+    _row("sil", "--sweep", "--from-kph", "80", "--to-kph", "30", says=("--from-kph", "--to-kph")),
+    _row("sil", "--sweep", "--resolution-kph", "0", says=("--resolution-kph", "0")),
+    _row("tune", "--speed-kph", "inf", says=("--speed-kph", "inf")),
+    _row("tune", "--ay-g", "nan", says=("--ay-g", "nan")),
+    _row("tune", "--ay-g", "5", says=("--ay-g", "5")),
+    _row("tune", "--detune", "0", says=("--detune", "0")),
+    _row("run", "--speed-kph", "1e6", says=("--speed-kph", "1e6")),
+    _row("run", "--speed-kph", "1e300", says=("--speed-kph", "1e300")),
+    _row("run", "--speed-kph", "inf", says=("--speed-kph", "inf")),
+    _row("run", "--speed-kph", "200", "--speed-basis", "car", says=("--speed-kph", "200")),
+    _row("emulate", *EMU, "--speed-kph", "1e6", says=("--speed-kph", "1e6")),
+    _row("emulate", *EMU, "--speed-kph", "-1", says=("--speed-kph", "-1")),
+    # --- durations ---
+    _row("run", "--duration-s", "-1", says=("--duration-s", "-1")),
+    _row("run", "--duration-s", "nan", says=("--duration-s", "nan")),
+    _row("run", "--duration-s", "inf", says=("--duration-s", "inf")),
+    _row("emulate", *EMU, "--duration-s", "-1", says=("--duration-s", "-1")),
+    _row("emulate", *EMU, "--duration-s", "nan", says=("--duration-s", "nan")),
+    _row("emulate", *EMU, "--duration-s", "0", says=("--duration-s", "0")),
+    # --- loop timing, realtime, budget ---
+    _row("run", "--spin-us", "inf", says=("--spin-us", "inf")),
+    _row("run", "--spin-us", "-1", says=("--spin-us", "-1")),
+    _row("run", "--phase-guard-us", "1e9", says=("--phase-guard-us", "1e9")),
+    _row("run", "--rt-priority", "100", says=("--rt-priority", "100")),
+    _row("run", "--cpu", "-1", says=("--cpu", "-1")),
+    _row("run", "--cpu", "100000", says=("--cpu", "100000")),
+    _row("run", "--max-overrun-fraction", "2", says=("--max-overrun-fraction", "2")),
+    _row("run", "--max-p99-lateness-us", "nan", says=("--max-p99-lateness-us", "nan")),
+    _row("run", "--max-p99-latency-us", "-5", says=("--max-p99-latency-us", "-5")),
+    # --- rerun ---
+    _row("run", "--rerun-serve", "99999", says=("--rerun-serve", "99999")),
+    _row("run", "--rerun-serve", "-1", says=("--rerun-serve", "-1")),
+    _row("run", "--rerun-serve", "http", says=("--rerun-serve", "http")),
+    _row("run", "--rerun-connect", "not a url", says=("--rerun-connect", "not a url")),
+    _row("run", "--rerun-connect", "rerun+http://127.0.0.1:99999/proxy", says=("--rerun-connect",)),
+    _row("run", "--rerun-connect", "ftp://127.0.0.1:9876/proxy", says=("--rerun-connect", "ftp")),
+    # --- the --config file of rig run ---
+    *[_row("run", "--config", f"{{cfg:{name}}}", says=(f"{name}.toml",)) for name in CONFIGS],
+    # --- bus arguments ---
+    _row("run", "--bus", "nosuch:x", says=("nosuch",)),
+    _row("run", "--bus", "virtual", says=("--bus", "virtual")),
+    _row("run", "--bitrate", "-5", says=("--bitrate", "-5")),
+    _row("run", "--bitrate", "1e9", says=("--bitrate", "1e9")),
+    _row("run", "--filter", "zz", says=("--filter", "zz")),
+    _row("run", "--filter", "0x800:0x7ff", says=("--filter", "0x800")),
+    _row("run", "--bus-option", "novalue", says=("--bus-option", "novalue")),
+    _row("emulate", says=("--bus",)),
+    _row("emulate", "--bus", "virtual:x", "--interface", "virtual", says=("--bus", "--interface")),
+    _row("emulate", "--bus", "nosuch:x", says=("nosuch",)),
+    _row("emulate", *EMU, "--bitrate", "0", says=("--bitrate", "0")),
+    # --- run directories and their run.json ---
+    *[_row("report", f"{{runjson:{name}}}", says=("run.json",)) for name in RUN_JSONS],
+    *[_row("identify", f"{{runjson:{name}}}", says=("run.json",)) for name in ("list", "null", "files_int",
+                                                                                 "maneuver_int", "car_str")],
+    _row("report", "{file}/nosuch", says=("nosuch",)),
+    _row("identify", "{run}", "--params", "bogus", says=("--params", "bogus")),
+    # --- argparse's own errors, made one line ---
+    _row("sim", "--maneuver", "loop", says=("--maneuver", "loop")),
+    _row("sim", "--bogus", says=("--bogus",)),
+]
+
+
+@pytest.fixture(scope="module")
+def valid_run(tmp_path_factory) -> Path:
+    return make_run(tmp_path_factory.mktemp("valid") / "run")
+
+
+@contextmanager
+def deadline(seconds: float):
+    """Fail the row if it has not answered within seconds (SIGALRM interrupts Python code in the main thread)."""
+    def expired(*_):
+        raise TimeoutError(f"no answer within {seconds:g} s")
+    previous = signal.signal(signal.SIGALRM, expired)
+    signal.setitimer(signal.ITIMER_REAL, seconds)
+    try:
+        yield
+    finally:
+        signal.setitimer(signal.ITIMER_REAL, 0)
+        signal.signal(signal.SIGALRM, previous)
+
+
+def tree(root: Path) -> dict[str, tuple[int, int]]:
+    """Every file under root: relative path -> (size, mtime_ns)."""
+    out = {}
+    for dirpath, dirnames, filenames in os.walk(root):
+        for name in filenames + dirnames:
+            p = Path(dirpath, name)
+            st = p.lstat()
+            out[str(p.relative_to(root))] = (st.st_size if p.is_file() else -1, st.st_mtime_ns)
+    return out
+
+
+def expand(argv: list[str], root: Path, valid_run: Path) -> list[str]:
+    """The row's placeholders made real under root."""
+    (root / "file").write_text("a plain file\n")
+    (root / "inputs").mkdir()
+    (root / "inputs" / "latin1.toml").write_bytes('name = "Fahrzeug \u00e4"\n'.encode("latin-1"))
+    out = []
+    for arg in argv:
+        if arg.startswith("{cfg:"):
+            name = arg[5:-1]
+            arg = str(root / "inputs" / f"{name}.toml")
+            Path(arg).write_text(CONFIGS[name])
+        elif arg.startswith("{runjson:"):
+            name = arg[9:-1]
+            run = root / "inputs" / "badrun"
+            shutil.copytree(valid_run, run)
+            if name == "latin1":
+                (run / "run.json").write_bytes(b'{"schema": "rig-run/1", "car": "\xe4"}')
+            else:
+                doc = RUN_JSONS[name]
+                if isinstance(doc, dict):
+                    base = json.loads((valid_run / "run.json").read_text())
+                    doc = json.dumps({**base, **doc})
+                (run / "run.json").write_text(doc)
+            arg = str(run)
+        else:
+            arg = arg.replace("{file}", str(root / "file")).replace("{latin1}", str(root / "inputs" / "latin1.toml"))
+            arg = arg.replace("{run}", str(valid_run))
+        out.append(arg)
+    return out
+
+
+@pytest.mark.parametrize("argv, says", BAD)
+def test_bad_input_gets_one_clear_line_and_exit_2(argv, says, tmp_path, valid_run, monkeypatch, capsys):
+    root = tmp_path / "root"
+    root.mkdir()
+    argv = expand(argv, root, valid_run)
+    work = root / "work"  # the current directory: default outputs (runs/, report/) would land here
+    work.mkdir()
+    monkeypatch.chdir(work)
+    before, run_before = tree(root), tree(valid_run)
+    capsys.readouterr()
+    with deadline(ROW_TIMEOUT_S):
+        try:
+            code = main(argv)
+        except SystemExit as exc:  # argparse (--help, errors) exits
+            code = exc.code
+    captured = capsys.readouterr()
+    err_lines = [line for line in captured.err.splitlines() if line.strip()]
+    assert code == EXIT_INPUT, (code, captured.err)
+    assert "Traceback" not in captured.err + captured.out
+    assert len(err_lines) == 1, captured.err
+    line = err_lines[0]
+    assert line.startswith(f"rig {argv[0]}: error: "), line
+    for text in says:
+        text = text.replace("{file}", str(root / "file"))
+        assert text in line, (text, line)
+    assert any(w in line for w in ("expected", "must", "unknown", "no such", "does not exist", "not ", "cannot",
+                                   "invalid", "unrecognized", "required")), line
+    after = tree(root)
+    assert {k: v for k, v in after.items() if k not in before or before[k] != v} == {}, "wrote outside the output"
+    assert tree(valid_run) == run_before
+
+
+# ---- rows that once hung or died at start-up: a real `rig` process with a hard timeout ------------------------
+
+
+def rig_process(args: list[str], cwd: Path) -> subprocess.Popen:
+    return subprocess.Popen([sys.executable, "-m", "rig.cli", *args], cwd=cwd, stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True, env={**os.environ, "PYTHONUNBUFFERED": "1"})
+
+
+@pytest.mark.parametrize("args", [["run", "--rate-hz", "1e-9"], ["sil", "--rate-hz", "1e9"],
+                                  ["sil", "--rate-hz", "1e-6"], ["emulate", "--bus", "virtual:h", "--duration-s", "-1"]],
+                         ids=" ".join)
+def test_former_hangs_answer_within_a_bounded_time(args, tmp_path):
+    proc = rig_process(args, tmp_path)
+    try:
+        out, err = proc.communicate(timeout=HANG_TIMEOUT_S)
+    finally:
+        proc.kill()
+    assert proc.returncode == EXIT_INPUT, err
+    assert "Traceback" not in err and len(err.strip().splitlines()) == 1, err
+    assert list(tmp_path.iterdir()) == []
+
+
+@pytest.mark.parametrize("after_s", [0.05, 0.2, 0.4, 0.8, 1.5])
+def test_ctrl_c_early_in_a_command_is_a_clean_exit(after_s, tmp_path):
+    proc = rig_process(["sim", "--car", "suv", "--speed-kph", "60"], tmp_path)
+    time.sleep(after_s)
+    proc.send_signal(signal.SIGINT)
+    try:
+        out, err = proc.communicate(timeout=HANG_TIMEOUT_S)
+    finally:
+        proc.kill()
+    assert "Traceback" not in err, err
+    # killed by SIGINT before Python's handler exists, or rig's answer; 0 if the simulation was already done
+    assert proc.returncode in (-signal.SIGINT, 130, 0), (proc.returncode, err)
+    if proc.returncode == 130:
+        assert err.strip() in ("rig: interrupted", "rig sim: interrupted"), err
+
+
+# ---- the conventions: exit codes in --help, --version, --debug, -q, bugs keep their traceback ------------------
+
+
+def test_help_states_the_exit_codes(capsys):
+    for argv in (["--help"], ["run", "--help"], ["report", "--help"]):
+        with pytest.raises(SystemExit) as exc:
+            main(argv)
+        assert exc.value.code == 0
+        text = " ".join(capsys.readouterr().out.split())
+        assert "1 a run that failed" in text and "2 bad input" in text, argv
+
+
+def test_version(capsys):
+    with pytest.raises(SystemExit) as exc:
+        main(["--version"])
+    assert exc.value.code == 0
+    assert capsys.readouterr().out.startswith("rig ")
+
+
+def test_debug_shows_the_traceback_of_an_input_error(capsys):
+    assert main(["sim", "--car", "nosuch", "--debug"]) == EXIT_INPUT
+    err = capsys.readouterr().err
+    assert "Traceback" in err and err.strip().splitlines()[-1].startswith("rig sim: error: ")
+    assert main(["--debug", "sim", "--car", "nosuch"]) == EXIT_INPUT
+    assert "Traceback" in capsys.readouterr().err
+
+
+def test_a_value_error_from_the_library_is_a_bug_with_its_traceback(valid_run, tmp_path, monkeypatch):
+    """The CLI used to turn any ValueError into a user error, which hid real bugs."""
+    import validation.report
+
+    def broken(*args, **kwargs):
+        raise ValueError("a bug in the report")
+    monkeypatch.setattr(validation.report, "make_report", broken)
+    with pytest.raises(ValueError, match="a bug in the report"):
+        main(["report", str(valid_run), "--out", str(tmp_path / "out")])
+
+
+def test_every_subcommand_has_the_common_options():
+    parser = build_parser()
+    sub = next(a for a in parser._actions if a.dest == "command")
+    for name, p in sub.choices.items():
+        options = {o for a in p._actions for o in a.option_strings}
+        assert {"-v", "-q", "--debug"} <= options, name
