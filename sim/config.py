@@ -202,7 +202,10 @@ def load_toml(build: type[T] | Builder, path: str | Path, what: str = "settings 
         text = path.read_text(encoding="utf-8")
     except FileNotFoundError:
         raise ConfigError(f"{what} {path} does not exist") from None
-    except (OSError, UnicodeDecodeError) as exc:
+    except UnicodeDecodeError as exc:
+        raise ConfigError(f"{what} {path}: expected UTF-8 text (TOML), got byte 0x{exc.object[exc.start]:02x} "
+                          f"at offset {exc.start}") from None
+    except OSError as exc:
         raise ConfigError(f"cannot read {what} {path}: {getattr(exc, 'strerror', None) or exc}") from None
     return _build(build, text, str(path))
 

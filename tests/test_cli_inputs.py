@@ -289,7 +289,9 @@ def test_bad_input_gets_one_clear_line_and_exit_2(argv, says, tmp_path, valid_ru
 
 def rig_process(args: list[str], cwd: Path) -> subprocess.Popen:
     return subprocess.Popen([sys.executable, "-m", "rig.cli", *args], cwd=cwd, stdout=subprocess.PIPE,
-                            stderr=subprocess.PIPE, text=True, env={**os.environ, "PYTHONUNBUFFERED": "1"})
+                            stderr=subprocess.PIPE, text=True, env={**os.environ, "PYTHONUNBUFFERED": "1"},
+                            # a shell's background job ignores SIGINT, and so would the child
+                            preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
 
 
 @pytest.mark.parametrize("args", [["run", "--rate-hz", "1e-9"], ["sil", "--rate-hz", "1e9"],
@@ -306,9 +308,24 @@ def test_former_hangs_answer_within_a_bounded_time(args, tmp_path):
     assert list(tmp_path.iterdir()) == []
 
 
-@pytest.mark.parametrize("after_s", [0.05, 0.2, 0.4, 0.8, 1.5])
+def wait_for_interpreter(proc: subprocess.Popen, timeout_s: float = HANG_TIMEOUT_S) -> None:
+    """Until the child has loaded its first extension module from site-packages: Python's own start-up
+    (its `site` import) is over. A SIGINT before that is CPython's fatal start-up error, not the rig's."""
+    maps = Path(f"/proc/{proc.pid}/maps")
+    end = time.monotonic() + timeout_s
+    while time.monotonic() < end and proc.poll() is None:
+        try:
+            if "site-packages" in maps.read_text():
+                return
+        except OSError:
+            pass
+        time.sleep(0.002)
+
+
+@pytest.mark.parametrize("after_s", [0.0, 0.1, 0.3, 0.6, 0.8, 1.5])
 def test_ctrl_c_early_in_a_command_is_a_clean_exit(after_s, tmp_path):
     proc = rig_process(["sim", "--car", "suv", "--speed-kph", "60"], tmp_path)
+    wait_for_interpreter(proc)
     time.sleep(after_s)
     proc.send_signal(signal.SIGINT)
     try:
@@ -320,6 +337,17 @@ def test_ctrl_c_early_in_a_command_is_a_clean_exit(after_s, tmp_path):
     assert proc.returncode in (-signal.SIGINT, 130, 0), (proc.returncode, err)
     if proc.returncode == 130:
         assert err.strip() in ("rig: interrupted", "rig sim: interrupted"), err
+    codes.append(proc.returncode)
+
+
+codes: list[int] = []
+
+
+def test_ctrl_c_rows_did_interrupt():
+    """The rows above are no proof if every child had finished (or ignored SIGINT) before it came."""
+    if len(codes) < 6:
+        pytest.skip("run with the Ctrl-C rows")
+    assert codes.count(130) >= 3, codes
 
 
 # ---- the conventions: exit codes in --help, --version, --debug, -q, bugs keep their traceback ------------------

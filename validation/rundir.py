@@ -42,8 +42,10 @@ class RunSource:
 
 
 def _maneuver(doc: dict | None, where: str) -> sim.Maneuver | None:
-    if not doc:
+    if doc is None or doc == {}:
         return None
+    if not isinstance(doc, dict):
+        raise RunError(f"{where}: config.maneuver must be an object (sim.Maneuver's fields) or null, got {doc!r}")
     fields = {k: (math.nan if v is None else v) for k, v in doc.items()}
     try:
         return sim.Maneuver(**fields)
@@ -51,11 +53,27 @@ def _maneuver(doc: dict | None, where: str) -> sim.Maneuver | None:
         raise RunError(f"{where}: config.maneuver is not a sim.Maneuver: {exc}") from None
 
 
+def _table(doc: dict, key: str, where: str) -> dict:
+    """doc[key] as an object ({} when missing), or a RunError naming the key."""
+    value = doc.get(key, {})
+    if not isinstance(value, dict):
+        raise RunError(f"{where}: {key} must be an object, got {type(value).__name__} {value!r}"[:300])
+    return value
+
+
+def _file_name(table: dict, key: str, default: str, where: str, what: str) -> str:
+    """A file named in run.json: one plain name inside the run directory, never a path out of it."""
+    name = table.get(key, default)
+    if not isinstance(name, str) or not name or Path(name).name != name or name in (".", ".."):
+        raise RunError(f"{where}: {what} must be a file name inside the run directory, got {name!r}")
+    return name
+
+
 def _car_from(doc: dict, where: str) -> sim.VehicleParams:
     try:
         return sim.params_from_dict(doc["car"]["params"], f"{where} car.params")
     except (KeyError, TypeError):
-        raise RunError(f"{where}: missing car.params (sim.params_to_dict of the car)") from None
+        raise RunError(f"{where}: missing car.params; expected the car as sim.params_to_dict writes it") from None
     except sim.ConfigError as exc:
         raise RunError(str(exc)) from None
 
@@ -87,13 +105,20 @@ def _from_run_dir(path: Path, car: sim.VehicleParams | None, dbc_file: Path | No
     doc = None
     if meta_path.is_file():
         try:
-            doc = json.loads(meta_path.read_text())
+            doc = json.loads(meta_path.read_text(encoding="utf-8"))
+        except UnicodeDecodeError as exc:
+            raise RunError(f"{meta_path}: expected UTF-8 JSON, got byte 0x{exc.object[exc.start]:02x} at offset "
+                           f"{exc.start}") from None
         except json.JSONDecodeError as exc:
             raise RunError(f"{meta_path}: not valid JSON: {exc}") from None
+        if not isinstance(doc, dict):
+            raise RunError(f"{meta_path}: expected a JSON object (the rig-run/1 record), got "
+                           f"{type(doc).__name__} {doc!r}"[:300])
         if doc.get("schema") != SCHEMA:
             raise RunError(f"{meta_path}: schema {doc.get('schema')!r}, expected {SCHEMA!r}")
-    files = (doc or {}).get("files", {})
-    candidates = [path / files.get("frames_log", "frames.log"), path / files.get("frames_blf", "frames.blf")]
+    files = _table(doc or {}, "files", str(meta_path))
+    candidates = [path / _file_name(files, key, default, str(meta_path), f"files.{key}")
+                  for key, default in (("frames_log", "frames.log"), ("frames_blf", "frames.blf"))]
     log_path = next((p for p in candidates if p.is_file()), None)
     if log_path is None:
         raise RunError(f"{path}: no frames.log or frames.blf in the run directory")
@@ -101,8 +126,10 @@ def _from_run_dir(path: Path, car: sim.VehicleParams | None, dbc_file: Path | No
         if doc is None:
             raise RunError(f"{path}: no run.json; give the car parameter file (--car)")
         car = _car_from(doc, str(meta_path))
-    if dbc_file is None and doc is not None and (path / doc.get("dbc", {}).get("file", "")).is_file():
-        dbc_file = path / doc["dbc"]["file"]
+    if dbc_file is None and doc is not None:
+        dbc = _table(doc, "dbc", str(meta_path))
+        if "file" in dbc and (path / _file_name(dbc, "file", "", str(meta_path), "dbc.file")).is_file():
+            dbc_file = path / dbc["file"]
     t0 = None
     maneuver = None
     status = "unknown"
@@ -110,6 +137,6 @@ def _from_run_dir(path: Path, car: sim.VehicleParams | None, dbc_file: Path | No
         t0 = doc.get("t0_epoch_s")
         if t0 is not None and not isinstance(t0, (int, float)):
             raise RunError(f"{meta_path}: t0_epoch_s must be a number, got {t0!r}")
-        maneuver = _maneuver(doc.get("config", {}).get("maneuver"), str(meta_path))
+        maneuver = _maneuver(_table(doc, "config", str(meta_path)).get("maneuver"), str(meta_path))
         status = str(doc.get("status", "unknown"))
     return RunSource(path.name, log_path, car, _dbc(dbc_file), dbc_file, t0, maneuver, status, doc)

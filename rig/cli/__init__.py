@@ -73,6 +73,7 @@ def build_parser() -> argparse.ArgumentParser:
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND", parser_class=Parser)
     for name in COMMANDS:
         importlib.import_module(f"rig.cli.{name}_cmd").register(sub)
+    parser.commands = sub.choices
     for p in sub.choices.values():
         p.epilog = p.epilog or EPILOG
         _add_common(p, top=False)
@@ -95,7 +96,10 @@ def main(argv: list[str] | None = None) -> int:
     debug = "--debug" in (sys.argv[1:] if argv is None else argv)
     command = "rig"
     try:
-        args = build_parser().parse_args(argv)
+        parser = build_parser()
+        args, extra = parser.parse_known_args(argv)
+        if extra:  # said by the subcommand's parser, so the message names it
+            parser.commands[args.command].error(f"unrecognized arguments: {' '.join(extra)}")
         command = f"rig {args.command}"
         debug = args.debug
         setup_logging(args.verbose - args.quiet)

@@ -10,8 +10,11 @@ from pathlib import Path
 import can
 
 import sim
-from firmware_proto.emulator import EmulatedCar, EmulatorConfig, PlantDiverged, run
-from rig.cli import CliError
+from firmware_proto.emulator import EmulatedCar, EmulatorConfig, run
+from rig.cli import CliError, sim_cmd
+from rig.cli.options import from_field, number
+from rig.cli.run_cmd import BITRATE, DURATION_S, car_speed_limit
+from rig.loop import LoopConfig
 
 
 def register(sub) -> None:
@@ -21,14 +24,15 @@ def register(sub) -> None:
     p.add_argument("--bus", metavar="INTERFACE:CHANNEL", help="e.g. virtual:rig, socketcan:vcan0")
     p.add_argument("--interface", help=f"python-can interface ({', '.join(sorted(can.VALID_INTERFACES))})")
     p.add_argument("--channel", help="python-can channel, with --interface")
-    p.add_argument("--bitrate", type=int, default=None, help="bit/s, for interfaces that set it (default: untouched)")
+    p.add_argument("--bitrate", type=BITRATE, default=None, help="bit/s, for interfaces that set it (default: untouched)")
     p.add_argument("--car", default="scale10", help=f"preset ({', '.join(sim.preset_names())}) or a car TOML file")
     p.add_argument("--config", type=Path, default=None,
                    help="emulator TOML: plant_rate_hz, rate_scale, ..., [firmware], [sensors] tables")
-    p.add_argument("--rate-scale", type=float, default=None,
+    p.add_argument("--rate-scale", type=from_field(LoopConfig, "rate_scale"), default=None,
                    help="scale every rate (and stretch every timeout) by this factor, e.g. 0.1 in a slow guest")
-    p.add_argument("--speed-kph", type=float, default=None, help="initial speed of the car itself (default 0)")
-    p.add_argument("--duration-s", type=float, default=None, help="stop after this car time (default: until Ctrl-C)")
+    p.add_argument("--speed-kph", type=number(0.0, 1000.0, "km/h", "and up to the car's own limit"), default=None,
+                   help="initial speed of the car itself (default 0; at most what its wheel-speed frames report)")
+    p.add_argument("--duration-s", type=DURATION_S, default=None, help="stop after this car time (default: until Ctrl-C)")
     p.set_defaults(func=main)
 
 
@@ -69,14 +73,12 @@ def emulator_config(args: argparse.Namespace) -> EmulatorConfig:
 def main(args: argparse.Namespace) -> int:
     bus_kwargs = bus_arguments(args)
     config = emulator_config(args)
-    try:
-        params = sim.load_car(args.car)
-    except sim.ConfigError as exc:
-        raise CliError(str(exc)) from None
-    try:
-        car = EmulatedCar(params, config)
-    except sim.ConfigError as exc:
-        raise CliError(str(exc)) from None
+    params = sim_cmd.load_car(args.car)
+    limit_mps, why = car_speed_limit(params)
+    if not config.initial_speed_mps <= limit_mps:
+        raise CliError(f"--speed-kph {config.initial_speed_mps * 3.6:g}: expected at most the limit of {params.name}, "
+                       f"{limit_mps * 3.6:.3g} km/h ({why})")
+    car = EmulatedCar(params, config)  # a bad combination of settings is a ConfigError: rig.cli answers it
     try:
         bus = can.Bus(**bus_kwargs)
     except (can.CanError, OSError, ValueError) as exc:
@@ -87,9 +89,7 @@ def main(args: argparse.Namespace) -> int:
     print(f"emulating {params.name} on {where}: {car.tick_rate_hz:g} Hz ticks, rate scale {config.rate_scale:g}, "
           f"{'for %g s' % args.duration_s if args.duration_s else 'until Ctrl-C'}", flush=True)
     try:
-        stats = run(bus, car, stop, duration_s=args.duration_s)
-    except PlantDiverged as exc:
-        raise CliError(str(exc)) from None
+        stats = run(bus, car, stop, duration_s=args.duration_s)  # PlantDiverged is a RunFailed: exit 1
     finally:
         restore()
         bus.shutdown()

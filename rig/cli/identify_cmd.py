@@ -5,7 +5,8 @@ import json
 from pathlib import Path
 
 from rig.cli import CliError
-from rig.cli.report_cmd import add_source_arguments, load_inputs, user_errors
+from rig.cli.options import inside, output_dir, output_file, safe_name
+from rig.cli.report_cmd import add_source_arguments, load_inputs
 
 
 def register(sub) -> None:
@@ -19,7 +20,8 @@ def register(sub) -> None:
                    help="comma-separated parameters to fit (default: all of roll_stiffness, roll_damping, "
                         "c_alpha_front, c_alpha_rear, cg_height; an unknown name lists what can be fitted)")
     p.add_argument("--out", type=Path, default=None,
-                   help="updated car TOML to write (default: <car>_identified.toml here)")
+                   help="updated car TOML to write (default: <car>_identified.toml here, the car's name made a "
+                        "safe file name)")
     p.set_defaults(func=run)
 
 
@@ -32,12 +34,9 @@ def run(args) -> int:
         raise CliError(f"--params: unknown parameter {unknown[0] if unknown else '(none)'}; "
                        f"expected some of {', '.join(PARAMETERS)}")
     config, car = load_inputs(args)
-    try:
-        result = identify(args.runs, names, config=config, car=car, dbc=args.dbc)
-    except user_errors() as exc:
-        raise CliError(str(exc)) from None
-    except ValueError as exc:
-        raise CliError(str(exc)) from None
+    if args.out is not None:
+        output_file(args.out, "--out")  # before the fit, which takes a while
+    result = identify(args.runs, names, config=config, car=car, dbc=args.dbc)
     print(f"fit: {result.message} ({result.n_evaluations} model runs, {result.n_residuals} residuals); "
           f"cost {result.cost_before:.4g} -> {result.cost_after:.4g}")
     for e in result.estimates.values():
@@ -48,7 +47,9 @@ def run(args) -> int:
     for row in result.score_table():
         print(f"  {row['run']}: {row['channel']:<22} R {row['R_before']:.3f} ({row['grade_before']}) -> "
               f"{row['R_after']:.3f} ({row['grade_after']})")
-    out = args.out or Path(f"{result.nominal.name}_identified.toml")
+    # the default name comes from run.json: a car named '../../x' must not choose where the file goes
+    out = args.out or inside(Path.cwd(), f"{safe_name(result.nominal.name)}_identified.toml")
+    output_dir(out.parent, "--out", create=True)
     out.write_text(sim.params_to_toml(result.params))
     out.with_suffix(".json").write_text(json.dumps(result.as_dict(), indent=2) + "\n")
     print(f"wrote {out} and {out.with_suffix('.json')}")

@@ -3,7 +3,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from rig.cli import CliError
+from rig.cli.options import output_dir
 
 
 def register(sub) -> None:
@@ -28,34 +28,21 @@ def add_source_arguments(p) -> None:
 
 
 def load_inputs(args):
-    """(config, car or None) from the shared arguments, with user errors as CliError."""
-    import sim
+    """(config, car or None) from the shared arguments; bad ones are sim.InputError (rig.cli answers them)."""
+    from rig.cli.sim_cmd import load_car
     from validation.config import load_config
-    try:
-        config = load_config(args.config)
-        car = sim.load_car(args.car) if args.car else None
-    except sim.ConfigError as exc:
-        raise CliError(str(exc)) from None
+    config = load_config(args.config)
+    car = load_car(args.car) if args.car else None
     return config, car
-
-
-def user_errors():
-    """The exception types that mean bad input rather than a bug."""
-    from validation.logs import LogError
-    from validation.measured import MeasurementError
-    from validation.rundir import RunError
-    return LogError, MeasurementError, RunError
 
 
 def run(args) -> int:
     from validation.report import make_report
     config, car = load_inputs(args)
-    try:
-        paths = make_report(args.runs, args.out, config=config, car=car, dbc=args.dbc, reference=args.reference)
-    except user_errors() as exc:
-        raise CliError(str(exc)) from None
-    except ValueError as exc:
-        raise CliError(str(exc)) from None
+    output_dir(args.out, "--out")
+    # bad runs and logs are validation's RunError, LogError, MeasurementError: InputErrors, exit 2; any other
+    # exception (a ValueError included) is a bug and keeps its traceback
+    paths = make_report(args.runs, args.out, config=config, car=car, dbc=args.dbc, reference=args.reference)
     import json
     doc = json.loads(paths["scores"].read_text())
     for run_doc in doc["runs"]:

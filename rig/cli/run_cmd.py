@@ -13,6 +13,7 @@ import sim
 from sim.config import ConfigError, from_mapping
 from rig.busconfig import BusConfig, BusConfigError, BusOpenError
 from rig.cli import CliError, sim_cmd
+from rig.cli.options import from_field, number, output_dir
 from rig.control.config import load_config
 from rig.control.laws import LAW_NAMES
 from rig.loop import LoopConfig, StopFlag
@@ -23,6 +24,37 @@ from rig.timing import describe
 
 MANEUVERS = ("fishhook", "jturn", "human")
 DEFAULT_RT_PRIORITY = 50
+DURATION_S = number(0.0, 3600.0, "s", "a maneuver or a human-driven session of up to an hour", lo_open=True)
+BITRATE = number(10_000, 1_000_000, "bit/s", "classic CAN's bit rates", integer=True)
+RERUN_SCHEMES = ("rerun", "rerun+http", "rerun+https")
+
+
+def rerun_url(text: str) -> str:
+    """--rerun-connect: a Rerun viewer's gRPC URL, e.g. rerun+http://127.0.0.1:9876/proxy."""
+    from urllib.parse import urlsplit
+    expected = f"expected a Rerun viewer URL like rerun+http://127.0.0.1:9876/proxy, got {text!r}"
+    try:
+        url = urlsplit(text)
+        port = url.port
+    except ValueError:
+        raise argparse.ArgumentTypeError(expected) from None
+    if url.scheme not in RERUN_SCHEMES or not url.hostname or " " in text:
+        raise argparse.ArgumentTypeError(f"{expected} (scheme one of {', '.join(RERUN_SCHEMES)})")
+    if port is not None and not 1 <= port <= 65535:
+        raise argparse.ArgumentTypeError(expected)
+    return text
+
+
+def can_filter(text: str) -> tuple[int, int]:
+    """--filter ID:MASK (hex or decimal), both standard 11-bit (0..0x7FF); a bare ID means mask 0x7FF."""
+    can_id, sep, mask = text.partition(":")
+    try:
+        pair = (int(can_id, 0), int(mask, 0) if sep else 0x7FF)
+    except ValueError:
+        pair = None
+    if pair is None or not all(0 <= v <= 0x7FF for v in pair):
+        raise argparse.ArgumentTypeError(f"expected CAN_ID[:MASK] as 11-bit hex or decimal (0..0x7FF), got {text!r}")
+    return pair
 
 
 def register(sub) -> None:
@@ -36,7 +68,7 @@ def register(sub) -> None:
     p.add_argument("--maneuver", choices=MANEUVERS, default="fishhook",
                    help="scripted NHTSA maneuver, or `human`: follow a human driver and only brake")
     p.add_argument("--direction", choices=("left", "right"), default="left", help="first steer direction")
-    p.add_argument("--duration-s", type=float, default=None,
+    p.add_argument("--duration-s", type=DURATION_S, default=None,
                    help="maneuver length (default: the maneuver's own; human: until Ctrl-C)")
     add_loop_arguments(p)
     p.add_argument("--emulate", action="store_true",
@@ -51,8 +83,8 @@ def add_bus_arguments(p: argparse.ArgumentParser) -> None:
     g.add_argument("--bus", metavar="INTERFACE:CHANNEL", default=None,
                    help="e.g. socketcan:can0, socketcan:vcan0, slcan:/dev/ttyACM0@115200, virtual:rig "
                         "(default virtual:rig, or the --config file's [bus])")
-    g.add_argument("--bitrate", type=int, default=None, help="bit/s, for interfaces that set it")
-    g.add_argument("--filter", action="append", default=[], metavar="ID:MASK",
+    g.add_argument("--bitrate", type=BITRATE, default=None, help="bit/s, for interfaces that set it")
+    g.add_argument("--filter", action="append", default=[], metavar="ID:MASK", type=can_filter,
                    help="receive filter, hex or decimal (repeatable); default: every frame")
     g.add_argument("--bus-option", action="append", default=[], metavar="KEY=VALUE",
                    help="extra python-can interface argument, e.g. sleep_after_open=0 (repeatable)")
@@ -66,34 +98,32 @@ def add_loop_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--config", type=Path, default=None,
                    help="TOML with optional [bus], [loop] (with [loop.realtime], [loop.budget]) and [session] tables")
     g = p.add_argument_group("loop timing")
-    g.add_argument("--rate-hz", type=float, default=None, help="loop rate (default 1000 x rate scale)")
-    g.add_argument("--rate-scale", type=float, default=None,
+    g.add_argument("--rate-hz", type=from_field(LoopConfig, "rate_hz"), default=None,
+                   help="loop rate, at least 250 x rate scale (default 1000 x rate scale)")
+    g.add_argument("--rate-scale", type=from_field(LoopConfig, "rate_scale"), default=None,
                    help="the car's rate scale (frame rates x scale, timeouts / scale), e.g. 0.25 in a slow guest")
-    g.add_argument("--spin-us", type=float, default=None, help="spin this long before each deadline (default 250)")
-    g.add_argument("--phase-guard-us", type=float, default=None,
+    g.add_argument("--spin-us", type=from_field(LoopConfig, "spin_s", 1e-6, "us"), default=None,
+                   help="spin this long before each deadline (default 250)")
+    g.add_argument("--phase-guard-us", type=from_field(LoopConfig, "phase_guard_s", 1e-6, "us"), default=None,
                    help="tick this long after (nearly) all of the car's IMU frames arrived (default 150)")
     g.add_argument("--no-phase-lock", action="store_true", help="free-running deadline grid")
-    g.add_argument("--rt-priority", type=int, default=None,
+    g.add_argument("--rt-priority", type=number(0, 99, "", "SCHED_FIFO's priorities", integer=True), default=None,
                    help=f"SCHED_FIFO priority 1..99 of the loop thread where permitted, 0: off "
                         f"(default {DEFAULT_RT_PRIORITY}; refused without the privilege, and recorded so)")
-    g.add_argument("--cpu", type=int, default=None, help="pin the loop thread to this CPU")
-    g.add_argument("--max-p99-lateness-us", type=float, default=None, help="timing budget (default half a period)")
-    g.add_argument("--max-p99-latency-us", type=float, default=None,
+    g.add_argument("--cpu", type=number(0, 1023, "", "Linux's CPU numbers", integer=True), default=None,
+                   help="pin the loop thread to this CPU")
+    budget_us = number(1.0, 1e6, "us", "a timing budget: 1 us to 1 s")
+    g.add_argument("--max-p99-lateness-us", type=budget_us, default=None, help="timing budget (default half a period)")
+    g.add_argument("--max-p99-latency-us", type=budget_us, default=None,
                    help="timing budget of the sensor-to-brake latency (default one period)")
-    g.add_argument("--max-overrun-fraction", type=float, default=None, help="timing budget (default 0.01)")
+    g.add_argument("--max-overrun-fraction", type=number(0.0, 1.0, "", "a fraction of the ticks"), default=None,
+                   help="timing budget (default 0.01)")
     g = p.add_argument_group("record")
     g.add_argument("--runs-dir", type=Path, default=Path("runs"), help="where run directories go (default runs/)")
-    g.add_argument("--rerun-connect", metavar="URL", default=None,
+    g.add_argument("--rerun-connect", metavar="URL", default=None, type=rerun_url,
                    help="also stream to a running Rerun viewer, e.g. rerun+http://127.0.0.1:9876/proxy")
-    g.add_argument("--rerun-serve", metavar="PORT", type=int, default=None,
+    g.add_argument("--rerun-serve", metavar="PORT", type=number(1, 65535, "", "a TCP port", integer=True), default=None,
                    help="host a gRPC server on 127.0.0.1:PORT for a viewer to connect to")
-
-
-def _int(text: str, what: str) -> int:
-    try:
-        return int(text, 0)
-    except ValueError:
-        raise CliError(f"{what}: expected an integer (decimal or 0x hex), got {text!r}") from None
 
 
 def _option_value(text: str):
@@ -111,11 +141,17 @@ def read_config_file(path: Path | None) -> dict:
         data = tomllib.loads(path.read_text(encoding="utf-8"))
     except OSError as exc:
         raise CliError(f"--config {path}: {exc.strerror or exc}") from None
+    except UnicodeDecodeError as exc:
+        raise CliError(f"--config {path}: expected UTF-8 text (TOML), got byte 0x{exc.object[exc.start]:02x} "
+                       f"at offset {exc.start}") from None
     except tomllib.TOMLDecodeError as exc:
         raise CliError(f"--config {path}: not valid TOML ({exc})") from None
     unknown = sorted(set(data) - {"bus", "loop", "session"})
     if unknown:
         raise CliError(f"--config {path}: unknown table(s) {unknown}; expected bus, loop, session")
+    for name, value in data.items():
+        if not isinstance(value, dict):
+            raise CliError(f"--config {path}: {name} must be a table ([{name}]), got {value!r}")
     return data
 
 
@@ -134,10 +170,7 @@ def bus_config(args, file_cfg: dict) -> BusConfig:
             base = BusConfig.from_mapping(file_cfg["bus"], f"{args.config}: [bus]")
         else:
             base = BusConfig.parse(args.bus or "virtual:rig")
-        filters = list(base.filters)
-        for item in args.filter:
-            can_id, sep, mask = item.partition(":")
-            filters.append((_int(can_id, "--filter"), _int(mask, "--filter") if sep else 0x7FF))
+        filters = [*base.filters, *args.filter]
         options = dict(base.options)
         for item in args.bus_option:
             key, sep, value = item.partition("=")
@@ -168,27 +201,22 @@ def loop_config(args, file_cfg: dict) -> LoopConfig:
     rt = base.realtime
     if "realtime" not in file_cfg.get("loop", {}):
         rt = RealtimeRequest(priority=DEFAULT_RT_PRIORITY)
-    if args.rt_priority is not None or args.cpu is not None:
-        try:
-            rt = RealtimeRequest(priority=args.rt_priority if args.rt_priority is not None else rt.priority,
-                                 cpu=args.cpu if args.cpu is not None else rt.cpu)
-        except ValueError as exc:
-            raise CliError(str(exc)) from None
+    if args.rt_priority is not None or args.cpu is not None:  # both bounded by their options
+        rt = RealtimeRequest(priority=args.rt_priority if args.rt_priority is not None else rt.priority,
+                             cpu=args.cpu if args.cpu is not None else rt.cpu)
     budget = base.budget
     overrides = {k: v for k, v in (("max_p99_wake_lateness_s", _us(args.max_p99_lateness_us)),
                                    ("max_p99_latency_s", _us(args.max_p99_latency_us)),
                                    ("max_overrun_fraction", args.max_overrun_fraction)) if v is not None}
-    try:
-        budget = dataclasses.replace(budget, **overrides)
-        # spin and guard defaults are for 1 kHz: keep them inside a slower or faster period
-        period = 1.0 / changes.get("rate_hz", base.rate_hz)
-        if "spin_s" not in changes and "spin_s" not in file_cfg.get("loop", {}):
-            changes["spin_s"] = min(base.spin_s, 0.25 * period)
-        if "phase_guard_s" not in changes and "phase_guard_s" not in file_cfg.get("loop", {}):
-            changes["phase_guard_s"] = min(base.phase_guard_s, 0.3 * period)
-        return dataclasses.replace(base, realtime=rt, budget=budget, **changes)
-    except ValueError as exc:
-        raise CliError(str(exc)) from None
+    budget = dataclasses.replace(budget, **overrides)  # each override bounded by its option
+    # spin and guard defaults are for 1 kHz: keep them inside a slower or faster period
+    period = 1.0 / changes.get("rate_hz", base.rate_hz)
+    if "spin_s" not in changes and "spin_s" not in file_cfg.get("loop", {}):
+        changes["spin_s"] = min(base.spin_s, 0.25 * period)
+    if "phase_guard_s" not in changes and "phase_guard_s" not in file_cfg.get("loop", {}):
+        changes["phase_guard_s"] = min(base.phase_guard_s, 0.3 * period)
+    # the relative bounds (rate vs rate scale, spin and guard vs the period) are LoopConfig's: ConfigError
+    return dataclasses.replace(base, realtime=rt, budget=budget, **changes)
 
 
 def _us(value: float | None) -> float | None:
@@ -207,12 +235,11 @@ def build_spec(args) -> RunSpec:
         controller_config.for_car(car)
     except ConfigError as exc:
         raise CliError(str(exc)) from None
-    if args.duration_s is not None and not args.duration_s > 0:
-        raise CliError(f"--duration-s must be positive, got {args.duration_s}")
+    output_dir(args.runs_dir, "--runs-dir")
     if args.maneuver == "human":
         maneuver, note = None, "human driver"
     else:
-        speed, note = sim_cmd.resolve_speed(car, args.speed_kph, args.speed_basis)
+        speed, note = sim_cmd.resolve_speed(car, args.speed_kph, args.speed_basis, *car_speed_limit(car))
         kwargs = {"direction": 1 if args.direction == "left" else -1, "handwheel_03g_rad": sim.delta_03g(car)}
         if args.duration_s is not None:
             kwargs["duration_s"] = args.duration_s
@@ -221,6 +248,16 @@ def build_spec(args) -> RunSpec:
                    controller_config=controller_config, loop=loop, session=session, runs_dir=args.runs_dir,
                    speed_note=note, duration_s=args.duration_s, rerun_connect=args.rerun_connect,
                    rerun_serve_port=args.rerun_serve)
+
+
+def car_speed_limit(car: sim.VehicleParams) -> tuple[float, str]:
+    """The car's own speed limit on the bus: the fastest its WHEEL_SPEED frames can report (the DBC's signal
+    range x the wheel radius; 204.75 rad/s, 25.3 km/h on scale10). Above it the rig cannot measure, so
+    cannot hold, the speed: the approach phase would hold full throttle."""
+    import firmware_proto
+    signal_ = firmware_proto.database().get_message_by_name("WHEEL_SPEED").get_signal_by_name("wheel_speed_fl_radps")
+    return signal_.maximum * car.wheel.radius_m, (f"its WHEEL_SPEED frame reports up to {signal_.maximum:g} rad/s "
+                                                  f"at a wheel radius of {car.wheel.radius_m:g} m")
 
 
 @contextlib.contextmanager

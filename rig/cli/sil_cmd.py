@@ -13,10 +13,21 @@ import numpy as np
 
 import sim
 from rig.cli import CliError
-from rig.cli.sim_cmd import add_car_arguments, load_car, print_table, resolve_speed
+from rig.cli.options import number, output_dir
+from rig.cli.sim_cmd import FULL_SCALE_SPEED_KPH, add_car_arguments, load_car, print_table, resolve_speed
 from rig.control.config import ConfigError, load_config
 from rig.control.laws import LAW_NAMES
 from rig.sil import KPH, SERIES, run_sil
+
+
+RATE_HZ = number(10.0, 10_000.0, "Hz", "the controller rate: below 10 Hz it misses the 1/10 car's 0.12 s roll "
+                 "period, above 10 kHz it outruns every IMU")
+SEED = number(0, 2**63 - 1, "", "numpy's generators take non-negative seeds", integer=True)
+SWEEP_KPH = number(*FULL_SCALE_SPEED_KPH, "km/h", "full-scale equivalent")
+STEP_KPH = number(0.1, 50.0, "km/h", "the sweep's grid")
+RESOLUTION_KPH = number(0.01, 10.0, "km/h", "the bisection's last interval")
+PROCESSES = number(1, 256, "", "worker processes", integer=True)
+MAX_SWEEP_POINTS = 500  # grid points per controller and maneuver: each is a full closed-loop simulation
 
 
 def register(sub) -> None:
@@ -28,18 +39,20 @@ def register(sub) -> None:
     p.add_argument("--controller", choices=LAW_NAMES, default="pid-ltr")
     p.add_argument("--config", type=Path, default=None,
                    help="controller TOML (default: the shipped SUV settings, scaled to the car)")
-    p.add_argument("--rate-hz", type=float, default=None, help="controller rate (default: from the config)")
-    p.add_argument("--seed", type=int, default=0, help="sensor-noise seed")
+    p.add_argument("--rate-hz", type=RATE_HZ, default=None,
+                   help="controller rate, 10 to 10000 Hz (default: from the config)")
+    p.add_argument("--seed", type=SEED, default=0, help="sensor-noise seed, 0 to 2**63 - 1")
     mode = p.add_mutually_exclusive_group()
     mode.add_argument("--compare", action="store_true",
                       help="fishhook and J-turn at 40 and 50 km/h, SUV and 1/10 car, every controller vs none")
     mode.add_argument("--sweep", action="store_true",
                       help="entry-speed sweep per controller and maneuver: lowest speed with two-wheel lift")
-    p.add_argument("--from-kph", type=float, default=30.0, help="sweep start (full-scale equivalent)")
-    p.add_argument("--to-kph", type=float, default=80.0, help="sweep end (full-scale equivalent)")
-    p.add_argument("--step-kph", type=float, default=2.5, help="sweep grid step")
-    p.add_argument("--resolution-kph", type=float, default=0.5, help="sweep bisection resolution")
-    p.add_argument("--processes", type=int, default=2, help="worker processes for --compare/--sweep")
+    p.add_argument("--from-kph", type=SWEEP_KPH, default=30.0, help="sweep start (full-scale equivalent)")
+    p.add_argument("--to-kph", type=SWEEP_KPH, default=80.0, help="sweep end (full-scale equivalent)")
+    p.add_argument("--step-kph", type=STEP_KPH, default=2.5, help="sweep grid step, 0.1 to 50 km/h")
+    p.add_argument("--resolution-kph", type=RESOLUTION_KPH, default=0.5,
+                   help="sweep bisection resolution, 0.01 to 10 km/h")
+    p.add_argument("--processes", type=PROCESSES, default=2, help="worker processes for --compare/--sweep, 1 to 256")
     p.add_argument("--out", type=Path, default=None,
                    help="output folder (default: runs/sil-compare, runs/sil-sweep; one run: nothing written)")
     p.set_defaults(func=run)
@@ -54,8 +67,6 @@ def _config(path: Path | None):
 
 def run(args) -> int:
     config = _config(args.config)
-    if args.processes < 1:
-        raise CliError(f"--processes must be >= 1, got {args.processes}")
     if args.compare:
         return _compare(args, config)
     if args.sweep:
@@ -66,8 +77,8 @@ def run(args) -> int:
 def _single(args, config) -> int:
     car = load_car(args.car)
     speed, note = resolve_speed(car, args.speed_kph, args.speed_basis)
-    if args.rate_hz is not None and not args.rate_hz > 0:
-        raise CliError(f"--rate-hz must be positive, got {args.rate_hz}")
+    if args.out:
+        output_dir(args.out, "--out")
     try:
         config.for_car(car)
     except ConfigError as exc:
@@ -94,7 +105,7 @@ def _single(args, config) -> int:
         rows.append(("path deviation vs none", f"{m['path_deviation_m']:.3g} m"))
     print_table("results (true model states):", rows)
     if args.out:
-        args.out.mkdir(parents=True, exist_ok=True)
+        output_dir(args.out, "--out", create=True)
         (args.out / "metrics.json").write_text(json.dumps(
             {"car": car.name, "maneuver": args.maneuver, "controller": args.controller, "speed_mps": speed,
              "rate_hz": run_.rate_hz, "seed": args.seed, "metrics": m}, indent=2, allow_nan=False) + "\n")
@@ -120,7 +131,7 @@ def _write_series(run_, path: Path) -> None:
 
 def _compare(args, config) -> int:
     from rig.sil_study import compare, write_compare
-    out = args.out or Path("runs/sil-compare")
+    out = output_dir(args.out or Path("runs/sil-compare"), "--out")
     study = compare(config=config, processes=args.processes, seed=args.seed)
     written = write_compare(study, out)
     print((out / "compare.md").read_text())
@@ -130,15 +141,19 @@ def _compare(args, config) -> int:
 
 def _sweep(args, config) -> int:
     from rig.sil_study import sweep, write_sweep
-    if not (0 < args.from_kph < args.to_kph and args.step_kph > 0 and args.resolution_kph > 0):
-        raise CliError("--from-kph, --to-kph, --step-kph, --resolution-kph must be positive with from < to")
+    if not args.from_kph < args.to_kph:
+        raise CliError(f"--from-kph {args.from_kph:g} --to-kph {args.to_kph:g}: expected from < to")
+    points = math.floor((args.to_kph - args.from_kph) / args.step_kph + 1e-9) + 1
+    if points > MAX_SWEEP_POINTS:
+        raise CliError(f"--step-kph {args.step_kph:g}: expected at most {MAX_SWEEP_POINTS} grid points from "
+                       f"--from-kph to --to-kph, got {points}")
     car = load_car(args.car)
     try:
         config.for_car(car)
     except ConfigError as exc:
         raise CliError(str(exc)) from None
     speeds = tuple(float(s) for s in np.arange(args.from_kph, args.to_kph + 1e-9, args.step_kph))
-    out = args.out or Path("runs/sil-sweep")
+    out = output_dir(args.out or Path("runs/sil-sweep"), "--out")
     study = sweep(car=args.car, speeds_kph=speeds, resolution_kph=args.resolution_kph, config=config,
                   processes=args.processes)
     written = write_sweep(study, out)

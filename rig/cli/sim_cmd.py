@@ -8,6 +8,13 @@ from pathlib import Path
 
 import sim
 from rig.cli import CliError
+from rig.cli.options import number, output_dir
+
+# entry speeds, full-scale equivalent: NHTSA's rollover maneuvers enter at 35-80 km/h; no road car is
+# tested for rollover above 250 km/h, and 0.1 km/h is a car standing still
+FULL_SCALE_SPEED_KPH = (0.1, 250.0)
+SPEED_KPH = number(0.0, 1000.0, "km/h", "an entry speed", lo_open=True)
+DT_MS = number(1e-3, 100.0, "ms", "and at most the car's stable step", lo_open=False)
 
 
 def register(sub) -> None:
@@ -16,7 +23,8 @@ def register(sub) -> None:
     add_car_arguments(p)
     p.add_argument("--maneuver", choices=sorted(sim.maneuvers.MANEUVERS), default="fishhook")
     p.add_argument("--direction", choices=("left", "right"), default="left", help="first steer direction")
-    p.add_argument("--dt-ms", type=float, default=None, help="integration step (default: the car's stable step)")
+    p.add_argument("--dt-ms", type=DT_MS, default=None,
+                   help="integration step, 0.001 ms up to the car's stable step (default: the stable step)")
     p.add_argument("--out", type=Path, default=None, help="write series.csv and peaks.json here")
     p.set_defaults(func=run)
 
@@ -24,7 +32,9 @@ def register(sub) -> None:
 def add_car_arguments(p: argparse.ArgumentParser) -> None:
     """--car, --speed-kph and --speed-basis, shared by the commands that run a maneuver."""
     p.add_argument("--car", default="suv", help=f"preset ({', '.join(sim.preset_names())}) or a car TOML file")
-    p.add_argument("--speed-kph", type=float, default=50.0, help="entry speed")
+    p.add_argument("--speed-kph", type=SPEED_KPH, default=50.0,
+                   help=f"entry speed (full-scale equivalent {FULL_SCALE_SPEED_KPH[0]:g} to "
+                        f"{FULL_SCALE_SPEED_KPH[1]:g} km/h)")
     p.add_argument("--speed-basis", choices=("auto", "car", "full-scale"), default="auto",
                    help="whether --speed-kph is the car's own speed or the full-scale-equivalent "
                         "(Froude) speed; auto: full-scale for a scaled car")
@@ -34,14 +44,24 @@ def load_car(spec: str) -> sim.VehicleParams:
     try:
         return sim.load_car(spec)
     except sim.ConfigError as exc:
-        raise CliError(str(exc)) from None
+        raise CliError(f"--car: {exc}") from None
 
 
-def resolve_speed(car: sim.VehicleParams, speed_kph: float, basis: str) -> tuple[float, str]:
-    """The car's entry speed in m/s and a sentence saying how it was read."""
-    if not speed_kph > 0:
-        raise CliError(f"--speed-kph must be positive, got {speed_kph}")
+def resolve_speed(car: sim.VehicleParams, speed_kph: float, basis: str,
+                  limit_mps: float | None = None, limit_why: str = "") -> tuple[float, str]:
+    """The car's entry speed in m/s and a sentence saying how it was read.
+
+    The speed, as a full-scale equivalent, must be within FULL_SCALE_SPEED_KPH, and on the car within
+    limit_mps when given (rig run: the fastest its wheel-speed frames can report)."""
     scaled = car.scale.length_ratio != 1.0
+    lo_kph, hi_kph = FULL_SCALE_SPEED_KPH
+    full_kph = speed_kph
+    if basis == "car" or (basis == "auto" and not scaled):
+        full_kph = sim.full_scale_speed_mps(car, speed_kph / 3.6) * 3.6 if scaled else speed_kph
+    if not (math.isfinite(full_kph) and lo_kph <= full_kph <= hi_kph):
+        raise CliError(f"--speed-kph {speed_kph:g}: expected a full-scale-equivalent entry speed in "
+                       f"[{lo_kph:g}, {hi_kph:g}] km/h (NHTSA's rollover maneuvers enter at 35-80 km/h), got "
+                       f"{full_kph:.4g} km/h full-scale equivalent")
     if basis == "auto":
         basis = "full-scale" if scaled else "car"
     if basis == "full-scale":
@@ -53,6 +73,9 @@ def resolve_speed(car: sim.VehicleParams, speed_kph: float, basis: str) -> tuple
         note = f"{speed_kph:g} km/h on {car.name}"
         if scaled:
             note += f" (= {sim.full_scale_speed_mps(car, speed) * 3.6:.1f} km/h full-scale equivalent)"
+    if limit_mps is not None and not speed <= limit_mps:
+        raise CliError(f"--speed-kph {speed_kph:g}: expected an entry speed of {car.name} up to its limit of "
+                       f"{limit_mps * 3.6:.3g} km/h ({limit_why}), got {speed * 3.6:.4g} km/h on the car")
     return speed, note
 
 
@@ -87,11 +110,13 @@ def run(args) -> int:
     hw = sim.delta_03g(car)
     man = sim.build_maneuver(args.maneuver, car, speed, direction=1 if args.direction == "left" else -1,
                              handwheel_03g_rad=hw)
-    dt = args.dt_ms / 1000 if args.dt_ms else None
-    try:
-        res = sim.simulate(car, man, dt_s=dt)
-    except ValueError as exc:
-        raise CliError(str(exc)) from None
+    dt = args.dt_ms / 1000 if args.dt_ms is not None else None
+    if dt is not None and dt > car.integration.max_step_s:
+        raise CliError(f"--dt-ms {args.dt_ms:g}: expected at most the stable RK4 step of {car.name}, "
+                       f"{car.integration.max_step_s * 1e3:g} ms")
+    if args.out:
+        output_dir(args.out, "--out")
+    res = sim.simulate(car, man, dt_s=dt)
     pk = res.peaks()
     print(f"{args.maneuver} on {car.name}: entry speed {note}")
     print(f"  delta_0.3g = {math.degrees(hw):.2f} deg handwheel (steering ratio {car.steering.ratio:g}), "
@@ -100,7 +125,7 @@ def run(args) -> int:
         print(f"  countersteer at {pk['countersteer_time_s'] - man.start_s:.3f} s after the first steer")
     print_table("peaks:", peak_rows(pk, car))
     if args.out:
-        args.out.mkdir(parents=True, exist_ok=True)
+        output_dir(args.out, "--out", create=True)
         res.to_csv(args.out / "series.csv")
         res.peaks_to_json(args.out / "peaks.json", extra={
             "speed_mps": speed, "speed_note": note, "handwheel_03g_rad": hw,

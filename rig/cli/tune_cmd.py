@@ -9,10 +9,10 @@ from pathlib import Path
 import tomli_w
 
 import sim
-from rig.cli import CliError
-from rig.cli.sim_cmd import load_car
-from rig.control.config import ConfigError, load_config
-from rig.control.tuning import LOOPS, ZN_RULES, steady_cornering, tune
+from rig.cli.options import inside, number, output_dir, output_file, safe_name
+from rig.cli.sim_cmd import FULL_SCALE_SPEED_KPH, load_car
+from rig.control.config import load_config
+from rig.control.tuning import LOOPS, ZN_RULES, NoUltimateGain, steady_cornering, tune
 
 
 def register(sub) -> None:
@@ -22,23 +22,27 @@ def register(sub) -> None:
     p.add_argument("--car", default="suv", help=f"preset ({', '.join(sim.preset_names())}) or a car TOML file")
     p.add_argument("--rule", choices=sorted(ZN_RULES), default="zn-pid")
     p.add_argument("--loop", choices=(*LOOPS, "both"), default="both")
-    p.add_argument("--speed-kph", type=float, default=50.0, help="cornering speed, full-scale equivalent")
-    p.add_argument("--ay-g", type=float, default=0.5, help="steady lateral acceleration of the operating point")
-    p.add_argument("--detune", type=float, default=0.5, help="factor on the ZN gains (1 = plain ZN)")
+    p.add_argument("--speed-kph", type=number(*FULL_SCALE_SPEED_KPH, "km/h", "full-scale equivalent"), default=50.0,
+                   help="cornering speed, full-scale equivalent")
+    p.add_argument("--ay-g", type=number(0.0, 1.2, "g", "a steady turn the tires can hold", lo_open=True, hi_open=True),
+                   default=0.5, help="steady lateral acceleration of the operating point, in (0, 1.2) g")
+    p.add_argument("--detune", type=number(0.0, 1.0, "", "a factor on the ZN gains", lo_open=True), default=0.5,
+                   help="factor on the ZN gains, in (0, 1] (1 = plain ZN)")
     p.add_argument("--config", type=Path, default=None, help="controller TOML to start from (thresholds, filters)")
     p.add_argument("--out", type=Path, default=None,
-                   help="controller TOML to write (default runs/tune/CAR-RULE.toml; a .json with K_u, T_u beside)")
+                   help="controller TOML to write (default runs/tune/CAR-RULE.toml, the car's name made a safe "
+                        "file name; a .json with K_u, T_u beside)")
     p.set_defaults(func=run)
 
 
 def run(args) -> int:
     car = load_car(args.car)
-    if not (args.speed_kph > 0 and 0 < args.ay_g < 1.2 and 0 < args.detune <= 1.0):
-        raise CliError("--speed-kph must be > 0, --ay-g in (0, 1.2), --detune in (0, 1]")
-    try:
-        config = load_config(args.config).for_car(car)
-    except ConfigError as exc:
-        raise CliError(str(exc)) from None
+    config = load_config(args.config).for_car(car)  # a ConfigError is bad input: rig.cli answers it
+    if args.out is not None:
+        out = output_file(args.out, "--out")
+    else:  # the car's name comes from its file: it must not choose where the output goes
+        out = inside(output_dir(Path("runs/tune"), "the default output runs/tune"),
+                     f"{safe_name(car.name)}-{args.rule}.toml")
     speed = sim.car_speed_mps(car, args.speed_kph / 3.6)
     point = steady_cornering(car, speed, args.ay_g * sim.G_MPS2)
     print(f"{car.name}: steady left turn at {point.speed_mps * 3.6:.2f} km/h, a_y = {point.ay_mps2 / sim.G_MPS2:.3f} g, "
@@ -48,8 +52,8 @@ def run(args) -> int:
     for loop in loops:
         try:
             r = tune(car, config, loop, args.rule, point=point, detune=args.detune)
-        except ValueError as exc:
-            raise CliError(f"{loop} loop: {exc}") from None
+        except NoUltimateGain as exc:
+            raise NoUltimateGain(f"{loop} loop: {exc}") from None
         unit = "N·m per unit LTR" if loop == "ltr" else "N·m/rad"
         g = r.gains
         print(f"  {loop:4s} loop: K_u = {r.ultimate_gain:.5g} {unit}, T_u = {r.ultimate_period_s:.4g} s -> "
@@ -58,8 +62,7 @@ def run(args) -> int:
                          "kp": g.kp, "ki": g.ki, "kd": g.kd, "unit": unit}
         changes["pid_ltr" if loop == "ltr" else "pid_roll"] = g
     tuned = dataclasses.replace(config, **changes)
-    out = args.out or Path("runs/tune") / f"{car.name}-{args.rule}.toml"
-    out.parent.mkdir(parents=True, exist_ok=True)
+    output_dir(out.parent, "--out", create=True)
     out.write_text(f"# rig tune --car {args.car} --rule {args.rule} --detune {args.detune:g} "
                    f"(at {args.speed_kph:g} km/h full-scale equivalent, {args.ay_g:g} g)\n" + config_to_toml(tuned))
     out.with_suffix(".json").write_text(json.dumps(

@@ -158,13 +158,17 @@ def _with_actuator_and_delay(A, B, C, D, dt, tau_s, delay_s, filter_s) -> Linear
     return LinearLoop(A=Aa, B=Ba, C=Ca, D=0.0, dt_s=dt)
 
 
+class NoUltimateGain(sim.RunFailed, ValueError):
+    """The linearised loop has no stability boundary, so Ziegler-Nichols has nothing to tune against."""
+
+
 def ultimate(loop: LinearLoop) -> tuple[float, float]:
     """(K_u, T_u): the gain and period at which the proportional loop sits on the stability boundary."""
     omegas = np.geomspace(0.01, 0.9 * math.pi / loop.dt_s, 4000)
     phase = np.unwrap(np.angle(loop.response(omegas)))
     below = np.flatnonzero(phase <= -math.pi)
     if below.size == 0 or below[0] == 0:
-        raise ValueError("the loop's phase never crosses -180 deg: no ultimate gain")
+        raise NoUltimateGain("the loop's phase never crosses -180 deg: no ultimate gain")
     i = below[0]
 
     w_u = brentq(lambda w: _phase_at(loop, w, phase[i - 1]) + math.pi, omegas[i - 1], omegas[i], xtol=1e-9)

@@ -1,0 +1,120 @@
+"""Checked command-line values: bounded numbers, output directories that can be written, safe file names.
+
+    p.add_argument("--rate-hz", type=number(10, 1e4, "Hz", "why"))           # argparse answers 'argument
+    p.add_argument("--spin-us", type=from_field(LoopConfig, "spin_s", 1e-6, "us"))  # --x: expected ..., got ...'
+    out = output_dir(args.out, "--out")          # made now, before the work, or a CliError naming it
+    path = inside(out, safe_name(car.name) + ".toml")
+
+Every number is finite and in a physical range (the reason quoted), so a value that would divide by
+zero, hang the loop or stretch a timeout to infinity is refused where it is typed. A bound declared on a
+settings field (sim.config.bounded) is the same bound for its command-line option (from_field).
+"""
+from __future__ import annotations
+
+import argparse
+import math
+import os
+import re
+from collections.abc import Callable
+from pathlib import Path
+
+from sim.config import Bounded, field_bound
+
+
+def _parse(text: str, integer: bool) -> float | int:
+    try:
+        if integer:
+            return int(text, 0)
+        return float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(
+            f"expected {'an integer' if integer else 'a number'}, got {text!r}") from None
+
+
+def bounded_type(bound: Bounded, scale: float = 1.0, unit: str | None = None, integer: bool = False,
+                 ) -> Callable[[str], float | int]:
+    """An argparse type: the text as a number (x scale to SI) checked against bound; the message in the option's unit."""
+    def convert(text: str):
+        value = _parse(text, integer)
+        si = value * scale if scale != 1.0 else value
+        if not bound.contains(si):
+            kind = "an integer" if integer else "a finite number"
+            raise argparse.ArgumentTypeError(f"expected {kind} {bound.describe(scale, unit)}, got {text!r}")
+        return value
+    convert.__name__ = "integer" if integer else "number"  # argparse names the type in some messages
+    return convert
+
+
+def number(lo: float, hi: float, unit: str = "", why: str = "", *, lo_open: bool = False, hi_open: bool = False,
+           integer: bool = False) -> Callable[[str], float | int]:
+    """An argparse type for a finite number (integer=True: an int, decimal or 0x hex) in [lo, hi]."""
+    return bounded_type(Bounded(lo, hi, unit, why, lo_open, hi_open), integer=integer)
+
+
+def from_field(cls: type, name: str, scale: float = 1.0, unit: str | None = None,
+               integer: bool = False) -> Callable[[str], float | int]:
+    """An argparse type holding an option to the bound of the settings field cls.name (value x scale is SI)."""
+    return bounded_type(field_bound(cls, name), scale, unit, integer)
+
+
+def output_dir(path: Path, option: str, create: bool = False) -> Path:
+    """Check, before any work is done, that the output directory exists or can be made, and that this user
+    can write there; create it only if asked (else the writer does, once there is something to write, so
+    a refused input leaves nothing behind). A problem is a CliError naming the option and the path."""
+    path = Path(path)
+    if create:
+        try:
+            path.mkdir(parents=True, exist_ok=True)
+        except (FileExistsError, NotADirectoryError):
+            raise _error(option, path, "expected a directory, but a part of the path is a file") from None
+        except OSError as exc:
+            raise _error(option, path, f"cannot create it: {exc.strerror or exc}") from None
+    existing = path
+    while not existing.exists() and existing != existing.parent:
+        if existing.is_symlink():  # a dangling link
+            raise _error(option, path, f"expected a directory, but {existing} is a broken link")
+        existing = existing.parent
+    if not existing.is_dir():
+        raise _error(option, path, f"expected a directory, but {existing} is a file")
+    if not os.access(existing, os.W_OK | os.X_OK):
+        raise _error(option, path, f"expected a directory this user can write to ({existing} is not)")
+    return path
+
+
+def output_file(path: Path, option: str) -> Path:
+    """Check that the file can be written later (see output_dir); the path must not be a directory."""
+    path = Path(path)
+    if path.is_dir():
+        raise _error(option, path, "expected a file name, got a directory")
+    output_dir(path.parent, option)
+    return path
+
+
+_UNSAFE = re.compile(r"[^A-Za-z0-9._+-]+")
+
+
+def safe_name(text: str, default: str = "unnamed", max_len: int = 80) -> str:
+    """text as one path component: letters, digits, . _ + - only, no leading dot, at most max_len chars.
+
+    A name taken from data (a car name in run.json or a car file) can then never climb out of, or
+    hide in, the output directory: '../../x' -> 'x', '/tmp/abs' -> 'tmp_abs'.
+    """
+    name = _UNSAFE.sub("_", str(text)).strip("._-")
+    return name[:max_len] or default
+
+
+def inside(root: Path, name: str) -> Path:
+    """root / name, refused (a bug) if it would resolve outside root."""
+    path = Path(root) / name
+    if not path.resolve().is_relative_to(Path(root).resolve()):
+        raise ValueError(f"{path} is outside {root}")
+    return path
+
+
+def _error(option: str, path: Path, expected: str):
+    from rig.cli import CliError
+    return CliError(f"{option} {path}: {expected}")
+
+
+def finite(value: float) -> bool:
+    return isinstance(value, (int, float)) and math.isfinite(value)
