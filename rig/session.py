@@ -16,6 +16,7 @@ from __future__ import annotations
 import dataclasses
 import datetime as dt
 import hashlib
+import logging
 import math
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -34,6 +35,8 @@ from rig.estimation import SensorFrame, calibrate
 from rig.loop import LoopConfig, LoopResult, RigLoop, SessionAbort, StopFlag, TickPlan, TickView
 from rig.record import Clock0, RunRecorder, create_run_dir, software_versions
 from rig.scheduler import now_ns
+
+log = logging.getLogger(__name__)
 
 
 @dataclass(frozen=True)
@@ -315,10 +318,11 @@ def run(spec: RunSpec, bus: can.BusABC | None = None, stop: StopFlag | None = No
                      "static_text": {"config/car": "```toml\n" + sim.params_to_toml(spec.car) + "\n```"}}
         recorder = RunRecorder(run_dir, spec.bus.channel, clock0, metadata(spec, config, started), telemetry)
         if recorder.writer.serve_uri:
-            print(f"rerun: connect a viewer to {recorder.writer.serve_uri}", flush=True)
+            log.info("rerun: connect a viewer to %s", recorder.writer.serve_uri)
         loop = RigLoop(bus, spec.car, controller, spec.loop, recorder=recorder, stop=stop)
         session = Session(spec.car, controller, spec.maneuver, spec.session, spec.duration_s, spec.loop.rate_scale)
         session.warm_up()
+        log.debug("run %s: loop at %g Hz on %s", run_dir, spec.loop.rate_hz, spec.bus.name)
         result = loop.run(session)
         final = {
             "ended_utc": dt.datetime.now(dt.timezone.utc).isoformat(timespec="milliseconds").replace("+00:00", "Z"),

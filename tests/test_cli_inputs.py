@@ -263,10 +263,7 @@ def test_bad_input_gets_one_clear_line_and_exit_2(argv, says, tmp_path, valid_ru
     before, run_before = tree(root), tree(valid_run)
     capsys.readouterr()
     with deadline(ROW_TIMEOUT_S):
-        try:
-            code = main(argv)
-        except SystemExit as exc:  # argparse (--help, errors) exits
-            code = exc.code
+        code = main(argv)
     captured = capsys.readouterr()
     err_lines = [line for line in captured.err.splitlines() if line.strip()]
     assert code == EXIT_INPUT, (code, captured.err)
@@ -355,17 +352,13 @@ def test_ctrl_c_rows_did_interrupt():
 
 def test_help_states_the_exit_codes(capsys):
     for argv in (["--help"], ["run", "--help"], ["report", "--help"]):
-        with pytest.raises(SystemExit) as exc:
-            main(argv)
-        assert exc.value.code == 0
+        assert main(argv) == 0
         text = " ".join(capsys.readouterr().out.split())
         assert "1 a run that failed" in text and "2 bad input" in text, argv
 
 
 def test_version(capsys):
-    with pytest.raises(SystemExit) as exc:
-        main(["--version"])
-    assert exc.value.code == 0
+    assert main(["--version"]) == 0
     assert capsys.readouterr().out.startswith("rig ")
 
 
@@ -394,3 +387,63 @@ def test_every_subcommand_has_the_common_options():
     for name, p in sub.choices.items():
         options = {o for a in p._actions for o in a.option_strings}
         assert {"-v", "-q", "--debug"} <= options, name
+
+
+# ---- library code logs, the CLI prints ---------------------------------------------------------------------
+
+LIBRARY = ("sim", "firmware_proto", "validation", "rig")
+REPO = Path(__file__).resolve().parents[1]
+
+
+def prints_outside_main(source: str) -> list[int]:
+    """Line numbers of print() calls outside a function named main (a module's own `python -m` CLI)."""
+    import ast
+
+    lines = []
+
+    def visit(node, in_main: bool):
+        for child in ast.iter_child_nodes(node):
+            inside = in_main or (isinstance(child, (ast.FunctionDef, ast.AsyncFunctionDef)) and child.name == "main")
+            if (isinstance(child, ast.Call) and isinstance(child.func, ast.Name) and child.func.id == "print"
+                    and not in_main):
+                lines.append(child.lineno)
+            visit(child, inside)
+    visit(ast.parse(source), False)
+    return lines
+
+
+def test_the_print_finder_finds_a_print():
+    """The check below would catch a library print (and lets a module's own main() print)."""
+    assert prints_outside_main("def f():\n    print('x')\n") == [2]
+    assert prints_outside_main("def main():\n    print('x')\n") == []
+
+
+def test_library_modules_do_not_print():
+    found = {}
+    for package in LIBRARY:
+        for path in (REPO / package).rglob("*.py"):
+            if path.is_relative_to(REPO / "rig" / "cli"):
+                continue  # the CLI parses arguments and prints
+            lines = prints_outside_main(path.read_text(encoding="utf-8"))
+            if lines:
+                found[str(path.relative_to(REPO))] = lines
+    assert found == {}
+
+
+def test_verbosity_chooses_the_level_of_the_project_loggers(capsys):
+    import logging
+
+    from rig.cli import setup_logging
+    log = logging.getLogger("rig.session")
+    before = (logging.getLogger("rig").handlers[:], logging.getLogger("rig").propagate)
+    for verbosity, shown in ((0, {"info", "warning"}), (-1, {"warning"}), (-2, set()), (1, {"debug", "info", "warning"})):
+        restore = setup_logging(verbosity)
+        try:
+            log.debug("debug")
+            log.info("info")
+            log.warning("warning")
+        finally:
+            restore()
+        err = capsys.readouterr().err
+        assert {w for w in ("debug", "info", "warning") if w in err} == shown, (verbosity, err)
+    assert (logging.getLogger("rig").handlers, logging.getLogger("rig").propagate) == before

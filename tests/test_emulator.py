@@ -303,7 +303,7 @@ def test_cli_emulate_runs_for_a_duration_on_a_virtual_bus(capsys):
     (["--bus", "virtual"], "--bus: expected INTERFACE:CHANNEL"),
     (["--interface", "virtual"], "--channel"),
     (["--bus", "virtual:x", "--car", "nosuchcar"], "nosuchcar"),
-    (["--bus", "virtual:x", "--rate-scale", "3"], "rate_scale"),
+    (["--bus", "virtual:x", "--rate-scale", "3"], "--rate-scale"),
 ])
 def test_cli_emulate_bad_input_is_a_clear_error(argv, message, capsys):
     assert rig_main(["emulate", *argv, "--duration-s", "0.01"]) == 2

@@ -80,29 +80,45 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
-def setup_logging(verbosity: int) -> None:
-    """One stderr handler for the project's loggers: INFO by default, -v DEBUG, -q WARNING, -qq ERROR."""
+def setup_logging(verbosity: int):
+    """One stderr handler for the project's loggers: INFO by default, -v DEBUG, -q WARNING, -qq ERROR.
+
+    Returns a function that puts the loggers back as they were (main() calls it on the way out, so an
+    in-process caller, a test or a notebook, keeps its own logging)."""
     level = {-2: logging.ERROR, -1: logging.WARNING, 0: logging.INFO}.get(max(verbosity, -2), logging.DEBUG)
     handler = logging.StreamHandler(sys.stderr)
     handler.setFormatter(logging.Formatter("%(message)s" if verbosity <= 0 else "%(name)s: %(message)s"))
+    saved = []
     for name in LOGGERS:
         log = logging.getLogger(name)
+        saved.append((log, log.handlers[:], log.level, log.propagate))
         log.handlers[:] = [handler]
         log.setLevel(level)
         log.propagate = False
+
+    def restore() -> None:
+        for log, handlers, old_level, propagate in saved:
+            log.handlers[:] = handlers
+            log.setLevel(old_level)
+            log.propagate = propagate
+    return restore
 
 
 def main(argv: list[str] | None = None) -> int:
     debug = "--debug" in (sys.argv[1:] if argv is None else argv)
     command = "rig"
+    restore_logging = None
     try:
         parser = build_parser()
-        args, extra = parser.parse_known_args(argv)
-        if extra:  # said by the subcommand's parser, so the message names it
-            parser.commands[args.command].error(f"unrecognized arguments: {' '.join(extra)}")
+        try:
+            args, extra = parser.parse_known_args(argv)
+            if extra:  # said by the subcommand's parser, so the message names it
+                parser.commands[args.command].error(f"unrecognized arguments: {' '.join(extra)}")
+        except SystemExit as exc:  # --help, --version, a usage error (already said on stderr): its status
+            return exc.code if isinstance(exc.code, int) else EXIT_INPUT
         command = f"rig {args.command}"
         debug = args.debug
-        setup_logging(args.verbose - args.quiet)
+        restore_logging = setup_logging(args.verbose - args.quiet)
         return int(args.func(args) or 0)
     except KeyboardInterrupt:
         if debug:
@@ -118,6 +134,9 @@ def main(argv: list[str] | None = None) -> int:
         return code
     except BrokenPipeError:  # `rig ... | head`: the reader left; nothing to say
         return EXIT_FAILED
+    finally:
+        if restore_logging is not None:
+            restore_logging()
 
 
 if __name__ == "__main__":
