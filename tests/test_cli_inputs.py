@@ -174,7 +174,15 @@ BAD = [
     _row("run", "--bitrate", "1e9", says=("--bitrate", "1e9")),
     _row("run", "--filter", "zz", says=("--filter", "zz")),
     _row("run", "--filter", "0x800:0x7ff", says=("--filter", "0x800")),
-    _row("run", "--bus-option", "novalue", says=("--bus-option", "novalue")),
+    _row("run", "--bus-kwargs", "novalue", says=("--bus-kwargs", "novalue")),
+    _row("run", "--bus-kwargs", "1x=2", says=("--bus-kwargs", "1x=2")),
+    _row("run", "--bus-kwargs", "channel=x", says=("--bus-kwargs", "channel")),
+    _row("run", "-i", "virtual", says=("-i/--interface", "-c/--channel")),
+    _row("run", "-c", "vcan0", says=("-c/--channel", "-i/--interface")),
+    _row("run", "-i", "nosuch", "-c", "x", says=("--interface", "nosuch")),
+    _row("run", "--bus", "virtual:x", "-c", "y", says=("--bus", "-c/--channel")),
+    _row("run", "--filter", "100:7FC", "zz:1", says=("--filter", "zz:1")),
+    _row("demo", "-b", "0", says=("--bitrate", "0")),
     _row("emulate", says=("--bus",)),
     _row("emulate", "--bus", "virtual:x", "--interface", "virtual", says=("--bus", "--interface")),
     _row("emulate", "--bus", "nosuch:x", says=("nosuch",)),
@@ -387,6 +395,42 @@ def test_every_subcommand_has_the_common_options():
     for name, p in sub.choices.items():
         options = {o for a in p._actions for o in a.option_strings}
         assert {"-v", "-q", "--debug"} <= options, name
+
+
+# ---- the bus options are python-can's ------------------------------------------------------------------------
+
+
+def test_bus_options_are_python_cans_own():
+    """Every bus option of rig run, emulate and demo is can.cli's (same flags, same destination), so the
+    two tool sets are driven alike; only CAN FD and bit timing are left out (busargs.OMITTED)."""
+    import argparse
+
+    import can.cli
+
+    from rig.cli import busargs
+    reference = argparse.ArgumentParser()
+    can.cli.add_bus_arguments(reference, filter_arg=True)
+    theirs = {tuple(a.option_strings): a.dest for a in reference._actions if a.option_strings and a.dest != "help"}
+    sub = next(a for a in build_parser()._actions if a.dest == "command")
+    for name in ("run", "emulate", "demo"):
+        ours = {tuple(a.option_strings): a.dest for a in sub.choices[name]._actions}
+        for flags, dest in theirs.items():
+            if set(flags) & set(busargs.OMITTED):
+                continue
+            assert ours.get(flags) == dest, (name, flags, dest)
+
+
+def test_bus_options_become_the_bus_config(tmp_path):
+    from rig.cli import busargs, build_parser as bp
+    args = bp().parse_args(["run", "-i", "virtual", "-c", "bench", "-b", "500000", "--filter", "100:7FC", "200:7F0",
+                            "--bus-kwargs", "receive_own_messages=True", "preserve_timestamps=false"])
+    cfg = busargs.bus_config(args)
+    assert (cfg.interface, cfg.channel, cfg.bitrate) == ("virtual", "bench", 500_000)
+    assert cfg.filters == ((0x100, 0x7FC), (0x200, 0x7F0))
+    assert dict(cfg.options) == {"receive_own_messages": True, "preserve_timestamps": False}
+    assert busargs.bus_config(bp().parse_args(["run", "--bus", "virtual:bench", "-b", "500000", "--filter", "100:7FC",
+                                               "200:7F0", "--bus-kwargs", "receive_own_messages=True",
+                                               "preserve_timestamps=false"])) == cfg
 
 
 # ---- library code logs, the CLI prints ---------------------------------------------------------------------

@@ -14,7 +14,7 @@ import numpy as np
 import sim
 from firmware_proto.emulator import EmulatedCar, EmulatorConfig, run as run_emulator
 from rig.busconfig import BusConfig
-from rig.cli import CliError, run_cmd
+from rig.cli import CliError, busargs, run_cmd
 from rig.loop import StopFlag
 from rig.record import read_trace
 from rig.scheduler import RealtimeRequest, apply_realtime
@@ -29,6 +29,7 @@ def register(sub) -> None:
     p = sub.add_parser("demo", help="the embedded default run (the README's main command)",
                        description="The emulated 1/10 car and the HIL loop on a virtual bus: a fishhook at the "
                                    "50 km/h-equivalent speed without and with control, then the validation report.")
+    busargs.add_bus_arguments(p, default="a fresh virtual bus per run")
     run_cmd.add_loop_arguments(p)
     p.set_defaults(runs_dir=Path("runs/demo"))
     p.add_argument("--no-report", action="store_true", help="skip the sim-vs-measured report")
@@ -135,11 +136,12 @@ def print_rows(rows: list[tuple[str, ...]]) -> None:
 def main(args) -> int:
     args.car, args.speed_kph, args.speed_basis = DEMO_CAR, DEMO_SPEED_KPH, "full-scale"
     args.maneuver, args.direction, args.duration_s = "fishhook", "left", None
-    args.bus, args.bitrate, args.filter, args.bus_option = None, None, [], []
+    own_bus = busargs.no_bus(args)  # else every run on the bus the options name (a car process on vcan0, ...)
     controllers = ["none", args.controller] if args.controller != "none" else ["none"]
     outcomes = {}
     for name in controllers:
-        args.bus = f"virtual:demo-{uuid.uuid4().hex[:8]}"
+        if own_bus:
+            args.bus = f"virtual:demo-{uuid.uuid4().hex[:8]}"
         args.controller = name
         spec: RunSpec = run_cmd.build_spec(args)
         print(f"fishhook on the emulated {spec.car.name}, {spec.speed_note}, controller {name}, "

@@ -7,13 +7,12 @@ import signal
 import threading
 from pathlib import Path
 
-import can
-
 import sim
 from firmware_proto.emulator import EmulatedCar, EmulatorConfig, run
-from rig.cli import CliError, sim_cmd
+from rig.busconfig import BusConfig
+from rig.cli import CliError, busargs, sim_cmd
 from rig.cli.options import from_field, number
-from rig.cli.run_cmd import BITRATE, DURATION_S, car_speed_limit
+from rig.cli.run_cmd import DURATION_S, car_speed_limit
 from rig.loop import LoopConfig
 
 
@@ -21,10 +20,7 @@ def register(sub) -> None:
     p = sub.add_parser("emulate", help="run the emulated car on a CAN bus until stopped",
                        description="Stand in for the scale car: the car firmware reference, the 8-DOF plant and "
                                    "its sensors, in lockstep with a monotonic clock, on any python-can bus.")
-    p.add_argument("--bus", metavar="INTERFACE:CHANNEL", help="e.g. virtual:rig, socketcan:vcan0")
-    p.add_argument("--interface", help=f"python-can interface ({', '.join(sorted(can.VALID_INTERFACES))})")
-    p.add_argument("--channel", help="python-can channel, with --interface")
-    p.add_argument("--bitrate", type=BITRATE, default=None, help="bit/s, for interfaces that set it (default: untouched)")
+    busargs.add_bus_arguments(p, default="none: give one")
     p.add_argument("--car", default="scale10", help=f"preset ({', '.join(sim.preset_names())}) or a car TOML file")
     p.add_argument("--config", type=Path, default=None,
                    help="emulator TOML: plant_rate_hz, rate_scale, ..., [firmware], [sensors] tables")
@@ -36,24 +32,12 @@ def register(sub) -> None:
     p.set_defaults(func=main)
 
 
-def bus_arguments(args: argparse.Namespace) -> dict:
-    """python-can Bus keyword arguments from --bus or --interface/--channel (and --bitrate)."""
-    if args.bus is not None:
-        if args.interface is not None or args.channel is not None:
-            raise CliError("give either --bus INTERFACE:CHANNEL or --interface and --channel, not both")
-        interface, sep, channel = args.bus.partition(":")
-        if not sep or not interface or not channel:
-            raise CliError(f"--bus: expected INTERFACE:CHANNEL (e.g. virtual:rig), got {args.bus!r}")
-    elif args.interface is not None and args.channel is not None:
-        interface, channel = args.interface, args.channel
-    else:
-        raise CliError("expected --bus INTERFACE:CHANNEL, or both --interface and --channel")
-    if interface not in can.VALID_INTERFACES:
-        raise CliError(f"unknown CAN interface {interface!r}; expected one of {', '.join(sorted(can.VALID_INTERFACES))}")
-    kwargs = {"interface": interface, "channel": channel}
-    if args.bitrate is not None:
-        kwargs["bitrate"] = args.bitrate
-    return kwargs
+def bus_config(args: argparse.Namespace) -> BusConfig:
+    """The bus from --bus or -i/-c (required: the car must be told where the rig is) and the other bus options."""
+    if args.bus is None and args.interface is None and args.channel is None:
+        raise CliError("expected a bus: --bus INTERFACE:CHANNEL (e.g. virtual:rig), or -i/--interface with "
+                       "-c/--channel")
+    return busargs.bus_config(args)
 
 
 def emulator_config(args: argparse.Namespace) -> EmulatorConfig:
@@ -71,7 +55,7 @@ def emulator_config(args: argparse.Namespace) -> EmulatorConfig:
 
 
 def main(args: argparse.Namespace) -> int:
-    bus_kwargs = bus_arguments(args)
+    bus_cfg = bus_config(args)
     config = emulator_config(args)
     params = sim_cmd.load_car(args.car)
     limit_mps, why = car_speed_limit(params)
@@ -79,13 +63,10 @@ def main(args: argparse.Namespace) -> int:
         raise CliError(f"--speed-kph {config.initial_speed_mps * 3.6:g}: expected at most the limit of {params.name}, "
                        f"{limit_mps * 3.6:.3g} km/h ({why})")
     car = EmulatedCar(params, config)  # a bad combination of settings is a ConfigError: rig.cli answers it
-    try:
-        bus = can.Bus(**bus_kwargs)
-    except (can.CanError, OSError, ValueError) as exc:
-        raise CliError(f"cannot open {bus_kwargs['interface']}:{bus_kwargs['channel']}: {exc}") from None
+    bus = bus_cfg.open()  # a BusOpenError names interface and channel: bad input, exit 2
     stop = threading.Event()
     restore = _stop_on_signals(stop)
-    where = f"{bus_kwargs['interface']}:{bus_kwargs['channel']}"
+    where = bus_cfg.name
     print(f"emulating {params.name} on {where}: {car.tick_rate_hz:g} Hz ticks, rate scale {config.rate_scale:g}, "
           f"{'for %g s' % args.duration_s if args.duration_s else 'until Ctrl-C'}", flush=True)
     try:

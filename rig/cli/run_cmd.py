@@ -12,7 +12,7 @@ from pathlib import Path
 import sim
 from sim.config import ConfigError, from_mapping
 from rig.busconfig import BusConfig, BusConfigError, BusOpenError
-from rig.cli import CliError, sim_cmd
+from rig.cli import CliError, busargs, sim_cmd
 from rig.cli.options import from_field, number, output_dir
 from rig.control.config import load_config
 from rig.control.laws import LAW_NAMES
@@ -25,7 +25,6 @@ from rig.timing import describe
 MANEUVERS = ("fishhook", "jturn", "human")
 DEFAULT_RT_PRIORITY = 50
 DURATION_S = number(0.0, 3600.0, "s", "a maneuver or a human-driven session of up to an hour", lo_open=True)
-BITRATE = number(10_000, 1_000_000, "bit/s", "classic CAN's bit rates", integer=True)
 RERUN_SCHEMES = ("rerun", "rerun+http", "rerun+https")
 
 
@@ -45,24 +44,12 @@ def rerun_url(text: str) -> str:
     return text
 
 
-def can_filter(text: str) -> tuple[int, int]:
-    """--filter ID:MASK (hex or decimal), both standard 11-bit (0..0x7FF); a bare ID means mask 0x7FF."""
-    can_id, sep, mask = text.partition(":")
-    try:
-        pair = (int(can_id, 0), int(mask, 0) if sep else 0x7FF)
-    except ValueError:
-        pair = None
-    if pair is None or not all(0 <= v <= 0x7FF for v in pair):
-        raise argparse.ArgumentTypeError(f"expected CAN_ID[:MASK] as 11-bit hex or decimal (0..0x7FF), got {text!r}")
-    return pair
-
-
 def register(sub) -> None:
     p = sub.add_parser("run", help="run the HIL loop against a car on a CAN bus (real or emulated)",
                        description="Connect to the car, calibrate, arm, drive the maneuver at the scaled speed with "
                                    "the controller closed over CAN, disarm; everything recorded in a run directory. "
                                    "Ctrl-C or SIGTERM stops (disarm), SIGQUIT (Ctrl-\\) is an E-stop.")
-    add_bus_arguments(p)
+    busargs.add_bus_arguments(p)
     sim_cmd.add_car_arguments(p)
     p.set_defaults(car="scale10")
     p.add_argument("--maneuver", choices=MANEUVERS, default="fishhook",
@@ -75,19 +62,6 @@ def register(sub) -> None:
                    help="also run the emulated car (firmware_proto.emulator) in this process on the same bus")
     p.add_argument("--report", action="store_true", help="write the validation report of the run afterwards")
     p.set_defaults(func=main)
-
-
-def add_bus_arguments(p: argparse.ArgumentParser) -> None:
-    """--bus, --bus-config, --bitrate, --filter, --bus-option."""
-    g = p.add_argument_group("CAN bus")
-    g.add_argument("--bus", metavar="INTERFACE:CHANNEL", default=None,
-                   help="e.g. socketcan:can0, socketcan:vcan0, slcan:/dev/ttyACM0@115200, virtual:rig "
-                        "(default virtual:rig, or the --config file's [bus])")
-    g.add_argument("--bitrate", type=BITRATE, default=None, help="bit/s, for interfaces that set it")
-    g.add_argument("--filter", action="append", default=[], metavar="ID:MASK", type=can_filter,
-                   help="receive filter, hex or decimal (repeatable); default: every frame")
-    g.add_argument("--bus-option", action="append", default=[], metavar="KEY=VALUE",
-                   help="extra python-can interface argument, e.g. sleep_after_open=0 (repeatable)")
 
 
 def add_loop_arguments(p: argparse.ArgumentParser) -> None:
@@ -126,13 +100,6 @@ def add_loop_arguments(p: argparse.ArgumentParser) -> None:
                    help="host a gRPC server on 127.0.0.1:PORT for a viewer to connect to")
 
 
-def _option_value(text: str):
-    for convert in (int, float):
-        with contextlib.suppress(ValueError):
-            return convert(text)
-    return {"true": True, "false": False}.get(text.lower(), text)
-
-
 def read_config_file(path: Path | None) -> dict:
     """The --config TOML as a dict (empty without a file)."""
     if path is None:
@@ -164,23 +131,14 @@ def config_table(cls, file_cfg: dict, name: str, source: Path | None):
 
 
 def bus_config(args, file_cfg: dict) -> BusConfig:
-    """The bus from --bus (or the config file's [bus], or virtual:rig) and the bus options."""
-    try:
-        if args.bus is None and "bus" in file_cfg:
-            base = BusConfig.from_mapping(file_cfg["bus"], f"{args.config}: [bus]")
-        else:
-            base = BusConfig.parse(args.bus or "virtual:rig")
-        filters = [*base.filters, *args.filter]
-        options = dict(base.options)
-        for item in args.bus_option:
-            key, sep, value = item.partition("=")
-            if not sep or not key:
-                raise CliError(f"--bus-option: expected KEY=VALUE, got {item!r}")
-            options[key] = _option_value(value)
-        return dataclasses.replace(base, bitrate=args.bitrate if args.bitrate is not None else base.bitrate,
-                                   filters=tuple(filters), options=tuple(sorted(options.items())))
-    except BusConfigError as exc:
-        raise CliError(str(exc)) from None
+    """The bus from --bus or -i/-c (or the config file's [bus], or virtual:rig) and the other bus options."""
+    base = None
+    if "bus" in file_cfg:
+        try:
+            base = BusConfig.from_mapping(file_cfg["bus"], f"--config {args.config}: [bus]")
+        except BusConfigError as exc:
+            raise CliError(str(exc)) from None
+    return busargs.bus_config(args, base)
 
 
 def loop_config(args, file_cfg: dict) -> LoopConfig:
