@@ -491,3 +491,60 @@ def test_verbosity_chooses_the_level_of_the_project_loggers(capsys):
         err = capsys.readouterr().err
         assert {w for w in ("debug", "info", "warning") if w in err} == shown, (verbosity, err)
     assert (logging.getLogger("rig").handlers, logging.getLogger("rig").propagate) == before
+
+
+# ---- names taken from data choose no paths ------------------------------------------------------------------
+
+
+def _car_named(name: str):
+    import dataclasses
+
+    import sim
+    return dataclasses.replace(sim.load_preset("scale10"), name=name)
+
+
+def test_identify_names_its_output_after_a_safe_car_name(tmp_path, monkeypatch, capsys):
+    """A run.json whose car is named '../../x' used to write ../../x_identified.toml."""
+    run = make_run(tmp_path / "runs" / "run1", nominal_params=_car_named("../../x"))
+    work = tmp_path / "a" / "b" / "work"
+    work.mkdir(parents=True)
+    monkeypatch.chdir(work)
+    before = tree(tmp_path)
+    assert main(["identify", str(run), "--params", "roll_stiffness"]) == 0
+    new = {k for k, v in tree(tmp_path).items() if before.get(k) != v}
+    assert {k for k in new if not k.startswith("a/b/work")} <= {"a", "a/b"}, new  # directories' mtimes only
+    assert (work / "x_identified.toml").is_file() and (work / "x_identified.json").is_file()
+
+
+def test_tune_names_its_output_after_a_safe_car_name(tmp_path, monkeypatch):
+    """A car file whose name is an absolute path used to write outside runs/tune."""
+    import sim
+    outside = tmp_path / "outside"
+    outside.mkdir()
+    car_file = tmp_path / "car.toml"
+    car_file.write_text(sim.params_to_toml(_car_named(str(outside / "car"))))
+    work = tmp_path / "work"
+    work.mkdir()
+    monkeypatch.chdir(work)
+    assert main(["tune", "--car", str(car_file), "--loop", "ltr"]) == 0
+    assert list(outside.iterdir()) == []
+    written = sorted(p.name for p in (work / "runs" / "tune").iterdir())
+    assert len(written) == 2 and all(n.startswith("tmp_") or "outside_car" in n for n in written), written
+
+
+@pytest.mark.parametrize("name, safe", [("../../x", "x"), ("/tmp/abs", "tmp_abs"), ("..", "unnamed"), ("", "unnamed"),
+                                        ("a b/c\\d", "a_b_c_d"), (".hidden", "hidden"), ("scale10", "scale10"),
+                                        ("x" * 300, "x" * 80), ("car\x00name", "car_name")])
+def test_safe_name(name, safe):
+    from rig.cli.options import inside, safe_name
+    assert safe_name(name) == safe
+    inside(Path("/tmp/root"), safe_name(name))  # stays inside
+
+
+def test_inside_refuses_a_path_out():
+    """The guard the safe names pass through would catch one that was not safe."""
+    from rig.cli.options import inside
+    with pytest.raises(ValueError):
+        inside(Path("/tmp/root"), "../x")
+    with pytest.raises(ValueError):
+        inside(Path("/tmp/root"), "/etc/x")

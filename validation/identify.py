@@ -36,7 +36,7 @@ import sim
 from .analysis import RunAnalysis, analyse
 from .config import ValidationConfig, load_config
 from .resim import resimulate
-from .rundir import load_source
+from .rundir import RunError, load_source
 
 
 @dataclass(frozen=True)
@@ -230,7 +230,8 @@ def identify(run_dirs: Sequence[str | Path], parameters: Sequence[str] = DEFAULT
     nominal = before[0].source.car
     others = [b.source.label for b in before if sim.params_to_dict(b.source.car) != sim.params_to_dict(nominal)]
     if others:
-        raise ValueError(f"runs {others} name a different car than {before[0].source.label}; identify one car at a time")
+        raise RunError(f"runs {others} name a different car than {before[0].source.label}; expected runs of one car "
+                       f"(identify one car at a time)")
     problem = _Problem(before, nominal, parameters, channels, rate_hz)
     x0 = np.zeros(len(parameters) + 1)
     lim = math.log(bounds_factor)
