@@ -56,8 +56,8 @@ class LoopConfig:
     """Rate, waiting, phase lock, safety limits and batching of the loop (SI units)."""
 
     rate_hz: float = field(default=1000.0, metadata=bounded(
-        5.0, 5000.0, "Hz", "a Python tick takes 0.1-0.3 ms, so above 5 kHz no slack is left; at least "
-        "250 x rate_scale, see below"))
+        5.0, 5000.0, "Hz", "a Python tick takes 0.1-0.3 ms, so above 5 kHz no slack is left; and at "
+        "least 250 x rate_scale"))
     rate_scale: float = field(default=1.0, metadata=bounded(  # frame rates x scale, timeouts / scale
         0.02, 1.0, "", "1 is the real car's contract; below 0.02 its 20 ms brake watchdog stretches past 1 s"))
     spin_s: float = field(default=250e-6, metadata=bounded(0.0, 1e-3, "s", "and at most half a period"))

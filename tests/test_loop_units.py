@@ -45,7 +45,7 @@ def test_run_config_file_tables_are_checked_key_by_key(tmp_path):
     loop = run_cmd.loop_config(args, cfg)
     assert loop.rate_hz == 500.0 and loop.budget.max_overrun_fraction == 0.02 and loop.spin_s <= 0.25 / 500
     assert run_cmd.config_table(run_cmd.SessionConfig, cfg, "session", path).arm_timeout_s == 1.0
-    for text, message in (("[loop]\nrate_hz = -1\n", "rate_hz must be > 0"),
+    for text, message in (("[loop]\nrate_hz = -1\n", r"loop.rate_hz must be a finite number in \[5, 5000\] Hz"),
                           ("[loop]\nspn_s = 1e-4\n", "unknown key loop.spn_s"),
                           ("[loop]\nphase_lock = 1\n", "loop.phase_lock must be true or false"),
                           ("[session]\narm_timeout_s = 'x'\n", "session.arm_timeout_s must be a number"),

@@ -53,7 +53,6 @@ def test_rig_identify_writes_a_loadable_car_file(truth_and_run, tmp_path, capsys
 
 def test_identify_help_names_every_fittable_parameter(capsys):
     from validation.identify import PARAMETERS
-    with pytest.raises(SystemExit):
-        rig_main(["identify", "--help"])
+    assert rig_main(["identify", "--help"]) == 0
     help_text = " ".join(capsys.readouterr().out.split())
     assert all(name in help_text for name in PARAMETERS)

@@ -16,8 +16,11 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import contextlib
 import logging
+import signal
 import sys
+import threading
 import traceback
 
 from rollover.errors import InputError, ProjectError
@@ -104,12 +107,28 @@ def setup_logging(verbosity: int):
     return restore
 
 
+@contextlib.contextmanager
+def sigint_deferred():
+    """Hold a Ctrl-C back while the subcommands import numpy, numba and scipy (0.5-1 s): numba's C
+    extensions turn a KeyboardInterrupt in their init into an ImportError with a traceback. The held
+    signal arrives as KeyboardInterrupt as soon as the imports are done, and main() answers it."""
+    if threading.current_thread() is not threading.main_thread() or not hasattr(signal, "pthread_sigmask"):
+        yield
+        return
+    previous = signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT})
+    try:
+        yield
+    finally:
+        signal.pthread_sigmask(signal.SIG_SETMASK, previous)
+
+
 def main(argv: list[str] | None = None) -> int:
     debug = "--debug" in (sys.argv[1:] if argv is None else argv)
     command = "rig"
     restore_logging = None
     try:
-        parser = build_parser()
+        with sigint_deferred():
+            parser = build_parser()
         try:
             args, extra = parser.parse_known_args(argv)
             if extra:  # said by the subcommand's parser, so the message names it

@@ -13,7 +13,8 @@ from rig.cli.options import number, output_dir
 # entry speeds, full-scale equivalent: NHTSA's rollover maneuvers enter at 35-80 km/h; no road car is
 # tested for rollover above 250 km/h, and 0.1 km/h is a car standing still
 FULL_SCALE_SPEED_KPH = (0.1, 250.0)
-SPEED_KPH = number(0.0, 1000.0, "km/h", "an entry speed", lo_open=True)
+SPEED_KPH = number(0.0, 1000.0, "km/h", "an entry speed; then held to 0.1-250 km/h full-scale equivalent",
+                   lo_open=True)
 DT_MS = number(1e-3, 100.0, "ms", "and at most the car's stable step", lo_open=False)
 
 
