@@ -20,7 +20,7 @@ import math
 import threading
 import time
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import can
@@ -32,7 +32,7 @@ from firmware_proto.codec import CarState, Codec, FrameSpec, Transmitter
 from firmware_proto.firmware import Firmware, FirmwareConfig
 from firmware_proto.rx_check import RxResult
 from firmware_proto.sensors import FRAME_SIGNALS, SensorConfig, Sensors
-from sim.config import ConfigError, load_toml, require
+from sim.config import ConfigError, bounded, check_fields, load_toml
 
 
 class PlantDiverged(sim.RunFailed, RuntimeError):
@@ -43,20 +43,19 @@ class PlantDiverged(sim.RunFailed, RuntimeError):
 class EmulatorConfig:
     """Rates, start speed, drive strength and lag tolerance of the emulated car; firmware and sensors."""
 
-    plant_rate_hz: float = 1000.0
-    rate_scale: float = 1.0
-    initial_speed_mps: float = 0.0
-    drive_max_accel_mps2: float = 3.0
-    max_lag_s: float = 0.05
+    plant_rate_hz: float = field(default=1000.0, metadata=bounded(
+        100.0, 20_000.0, "Hz", "the plant's tick; the car's own stable step is checked too"))
+    rate_scale: float = field(default=1.0, metadata=bounded(
+        0.02, 1.0, "", "1 is the real car's contract; below 0.02 its 20 ms brake watchdog stretches past 1 s"))
+    initial_speed_mps: float = field(default=0.0, metadata=bounded(0.0, 100.0, "m/s", "a car's speed"))
+    drive_max_accel_mps2: float = field(default=3.0, metadata=bounded(0.0, 50.0, "m/s^2", "an ESC's drive, up to 5 g"))
+    max_lag_s: float = field(default=0.05, metadata=bounded(
+        1e-3, 1.0, "s", "how far the car may fall behind the clock before it counts an overrun"))
     firmware: FirmwareConfig = FirmwareConfig()
     sensors: SensorConfig = SensorConfig()
 
     def __post_init__(self):
-        require(self.plant_rate_hz > 0, "plant_rate_hz", "> 0 Hz", self.plant_rate_hz)
-        require(0 < self.rate_scale <= 1, "rate_scale", "0 < rate_scale <= 1", self.rate_scale)
-        require(self.initial_speed_mps >= 0, "initial_speed_mps", ">= 0 m/s", self.initial_speed_mps)
-        require(self.drive_max_accel_mps2 >= 0, "drive_max_accel_mps2", ">= 0 m/s^2", self.drive_max_accel_mps2)
-        require(self.max_lag_s > 0, "max_lag_s", "> 0 s", self.max_lag_s)
+        check_fields(self)
 
     @classmethod
     def load(cls, path: str | Path) -> EmulatorConfig:

@@ -29,10 +29,12 @@ import threading
 import time
 from collections import deque
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import can
 import numpy as np
+
+from sim.config import bounded, check_fields
 
 PR_SET_TIMERSLACK = 29
 now_ns = time.monotonic_ns
@@ -51,10 +53,11 @@ def set_timer_slack(slack_ns: int = 1) -> bool:
 class RealtimeRequest:
     """What to ask of the kernel for the loop thread: SCHED_FIFO priority (0: none) and a CPU to pin to."""
 
-    priority: int = 0
-    cpu: int | None = None
+    priority: int = field(default=0, metadata=bounded(0, 99, "", "SCHED_FIFO's priorities, 0: off"))
+    cpu: int | None = field(default=None, metadata=bounded(0, 1023, "", "Linux's CPU numbers"))
 
     def __post_init__(self) -> None:
+        check_fields(self, "loop.realtime")
         if not 0 <= self.priority <= 99:
             raise ValueError(f"realtime priority must be 0 (off) or 1..99, got {self.priority}")
         if self.cpu is not None and self.cpu < 0:

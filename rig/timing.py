@@ -10,9 +10,11 @@ from __future__ import annotations
 
 import math
 from collections.abc import Mapping
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, field
 
 import numpy as np
+
+from sim.config import bounded, check_fields
 
 PERCENTILES = (50, 90, 99, 99.9)
 
@@ -21,12 +23,16 @@ PERCENTILES = (50, 90, 99, 99.9)
 class TimingBudget:
     """Limits a run must keep; None for a limit in seconds means the default fraction of the period."""
 
-    max_p99_wake_lateness_s: float | None = None  # default: 0.5 period
-    max_p99_latency_s: float | None = None  # sensor frame to brake frame; default: 1 period
-    max_overrun_fraction: float = 0.01
-    max_consecutive_overruns: int = 5
+    max_p99_wake_lateness_s: float | None = field(default=None, metadata=bounded(  # default: 0.5 period
+        1e-6, 1.0, "s", "a budget between a microsecond and a second"))
+    max_p99_latency_s: float | None = field(default=None, metadata=bounded(  # sensor frame to brake frame; 1 period
+        1e-6, 1.0, "s", "a budget between a microsecond and a second"))
+    max_overrun_fraction: float = field(default=0.01, metadata=bounded(0.0, 1.0, "", "a fraction of the ticks"))
+    max_consecutive_overruns: int = field(default=5, metadata=bounded(
+        0, 1000, "ticks", "a second at 1 kHz: longer is a stalled loop, not a budget"))
 
     def __post_init__(self) -> None:
+        check_fields(self, "loop.budget")
         for name in ("max_p99_wake_lateness_s", "max_p99_latency_s"):
             value = getattr(self, name)
             if value is not None and not (math.isfinite(value) and value > 0):

@@ -85,7 +85,7 @@ def check_fields(obj: Any, table: str = "") -> None:
     for f in dataclasses.fields(obj):
         check = f.metadata.get("check")
         value = getattr(obj, f.name)
-        problem = check(value) if check is not None else None
+        problem = check(value) if check is not None and value is not None else None  # None: `X | None` unset
         if problem:
             raise ConfigError(f"{_join(table, f.metadata.get('key', f.name))} {problem}, got {value!r}")
 

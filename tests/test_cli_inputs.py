@@ -548,3 +548,45 @@ def test_inside_refuses_a_path_out():
         inside(Path("/tmp/root"), "../x")
     with pytest.raises(ValueError):
         inside(Path("/tmp/root"), "/etc/x")
+
+
+@pytest.mark.parametrize("table, text, says", [
+    ("loop.budget", "[loop.budget]\nmax_consecutive_overruns = 1000000\n", "loop.budget.max_consecutive_overruns"),
+    ("loop.budget", "[loop.budget]\nmax_p99_latency_s = inf\n", "loop.budget.max_p99_latency_s"),
+    ("loop.realtime", "[loop.realtime]\ncpu = 100000\n", "loop.realtime.cpu"),
+    ("loop.realtime", "[loop.realtime]\npriority = -1\n", "loop.realtime.priority"),
+])
+def test_nested_loop_tables_are_bounded_too(table, text, says, tmp_path, capsys):
+    path = tmp_path / "rig.toml"
+    path.write_text(text)
+    assert main(["run", "--config", str(path)]) == EXIT_INPUT
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and says in err and "Traceback" not in err, err
+
+
+@pytest.mark.parametrize("text, says", [("plant_rate_hz = 1e9\n", "plant_rate_hz"), ("max_lag_s = inf\n", "max_lag_s"),
+                                        ("rate_scale = 1e-9\n", "rate_scale"),
+                                        ("initial_speed_mps = 1e300\n", "initial_speed_mps")])
+def test_emulator_config_values_are_bounded(text, says, tmp_path, capsys):
+    path = tmp_path / "emu.toml"
+    path.write_text(text)
+    assert main(["emulate", "--bus", "virtual:x", "--config", str(path)]) == EXIT_INPUT
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and says in err and "Traceback" not in err, err
+
+
+@pytest.mark.parametrize("mode", [[], ["--sweep"], ["--compare"]], ids=["single", "sweep", "compare"])
+@pytest.mark.parametrize("rate", ["1e9", "1e-6"])
+def test_a_controller_config_rate_that_would_hang_sil_is_refused(rate, mode, tmp_path, monkeypatch, capsys):
+    import re
+
+    import rig.control
+    text = (Path(rig.control.__file__).parent / "defaults.toml").read_text()
+    path = tmp_path / "ctrl.toml"
+    path.write_text(re.sub(r"(?m)^rate_hz\s*=.*$", f"rate_hz = {rate}", text))
+    monkeypatch.chdir(tmp_path)
+    with deadline(ROW_TIMEOUT_S):
+        assert main(["sil", "--config", str(path), *mode]) == EXIT_INPUT
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and "rate_hz" in err and "ctrl.toml" in err, err
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["ctrl.toml"]

@@ -13,15 +13,17 @@ import numpy as np
 
 import sim
 from rig.cli import CliError
-from rig.cli.options import number, output_dir
+from rig.cli.options import bounded_type, number, output_dir
+from sim.config import Bounded
 from rig.cli.sim_cmd import FULL_SCALE_SPEED_KPH, add_car_arguments, load_car, print_table, resolve_speed
 from rig.control.config import ConfigError, load_config
 from rig.control.laws import LAW_NAMES
 from rig.sil import KPH, SERIES, run_sil
 
 
-RATE_HZ = number(10.0, 10_000.0, "Hz", "the controller rate: below 10 Hz it misses the 1/10 car's 0.12 s roll "
-                 "period, above 10 kHz it outruns every IMU")
+RATE_BOUND = Bounded(10.0, 10_000.0, "Hz", "the controller rate: below 10 Hz it misses the 1/10 car's 0.12 s roll "
+                     "period, above 10 kHz it outruns every IMU")
+RATE_HZ = bounded_type(RATE_BOUND)
 SEED = number(0, 2**63 - 1, "", "numpy's generators take non-negative seeds", integer=True)
 SWEEP_KPH = number(*FULL_SCALE_SPEED_KPH, "km/h", "full-scale equivalent")
 STEP_KPH = number(0.1, 50.0, "km/h", "the sweep's grid")
@@ -65,6 +67,15 @@ def _config(path: Path | None):
         raise CliError(str(exc)) from None
 
 
+def _check_rate(args, config, car, rate_hz: float | None = None) -> None:
+    """The controller's rate on this car (--rate-hz, else the config's, scaled to the car) within RATE_HZ's bound:
+    a config file's rate_hz = 1e9 would hang the run as surely as the option did."""
+    scaled = config.for_car(car)  # a ConfigError (a car with no scale to the reference) is bad input
+    if rate_hz is None and not RATE_BOUND.contains(scaled.rate_hz):
+        raise CliError(f"{args.config or 'the shipped controller settings'}: rate_hz {config.rate_hz:g} is "
+                       f"{scaled.rate_hz:g} Hz on {car.name}; expected {RATE_BOUND.describe()}")
+
+
 def run(args) -> int:
     config = _config(args.config)
     if args.compare:
@@ -79,10 +90,7 @@ def _single(args, config) -> int:
     speed, note = resolve_speed(car, args.speed_kph, args.speed_basis)
     if args.out:
         output_dir(args.out, "--out")
-    try:
-        config.for_car(car)
-    except ConfigError as exc:
-        raise CliError(str(exc)) from None
+    _check_rate(args, config, car, args.rate_hz)
     maneuver = sim.build_maneuver(args.maneuver, car, speed, handwheel_03g_rad=sim.delta_03g(car))
     run_ = run_sil(car, maneuver, args.controller, config=config, seed=args.seed, rate_hz=args.rate_hz)
     base = run_sil(car, maneuver, "none", config=config, seed=args.seed, rate_hz=args.rate_hz) \
@@ -131,6 +139,8 @@ def _write_series(run_, path: Path) -> None:
 
 def _compare(args, config) -> int:
     from rig.sil_study import compare, write_compare
+    for car in ("suv", "scale10"):  # the study's cars
+        _check_rate(args, config, load_car(car))
     out = output_dir(args.out or Path("runs/sil-compare"), "--out")
     study = compare(config=config, processes=args.processes, seed=args.seed)
     written = write_compare(study, out)
@@ -147,11 +157,7 @@ def _sweep(args, config) -> int:
     if points > MAX_SWEEP_POINTS:
         raise CliError(f"--step-kph {args.step_kph:g}: expected at most {MAX_SWEEP_POINTS} grid points from "
                        f"--from-kph to --to-kph, got {points}")
-    car = load_car(args.car)
-    try:
-        config.for_car(car)
-    except ConfigError as exc:
-        raise CliError(str(exc)) from None
+    _check_rate(args, config, load_car(args.car))  # the sweep runs at the config's rate
     speeds = tuple(float(s) for s in np.arange(args.from_kph, args.to_kph + 1e-9, args.step_kph))
     out = output_dir(args.out or Path("runs/sil-sweep"), "--out")
     study = sweep(car=args.car, speeds_kph=speeds, resolution_kph=args.resolution_kph, config=config,
