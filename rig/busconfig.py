@@ -21,6 +21,7 @@ from rollover.errors import InputError
 
 DEFAULT_INTERFACE = "virtual"
 DEFAULT_CHANNEL = "rig"
+MIN_BITRATE, MAX_BITRATE = 10_000, 1_000_000  # classic CAN
 
 
 class BusConfigError(InputError, ValueError):
@@ -53,8 +54,9 @@ class BusConfig:
                 raise BusConfigError(f"bus.channel: slcan expects PORT or PORT@BAUD (e.g. /dev/ttyACM0@115200), "
                                      f"got {self.channel!r}")
         if self.bitrate is not None and (isinstance(self.bitrate, bool) or not isinstance(self.bitrate, int)
-                                         or self.bitrate <= 0):
-            raise BusConfigError(f"bus.bitrate: expected a positive integer in bit/s, got {self.bitrate!r}")
+                                         or not MIN_BITRATE <= self.bitrate <= MAX_BITRATE):
+            raise BusConfigError(f"bus.bitrate: expected an integer in [{MIN_BITRATE}, {MAX_BITRATE}] bit/s (classic "
+                                 f"CAN's bit rates), got {self.bitrate!r}")
         for i, item in enumerate(self.filters):
             if (len(item) != 2 or not all(isinstance(v, int) and 0 <= v <= 0x7FF for v in item)):
                 raise BusConfigError(f"bus.filters[{i}]: expected (can_id, can_mask), both 0..0x7FF, got {item!r}")
@@ -83,11 +85,14 @@ class BusConfig:
         if not isinstance(options, Mapping):
             raise BusConfigError(f"{source}.options: expected a table, got {options!r}")
         filters = data.get("filters", ())
-        if not isinstance(filters, (list, tuple)):
+        if not isinstance(filters, (list, tuple)) or not all(isinstance(f, (list, tuple)) for f in filters):
             raise BusConfigError(f"{source}.filters: expected an array of [can_id, can_mask], got {filters!r}")
-        return cls(interface=data.get("interface", DEFAULT_INTERFACE), channel=data.get("channel", DEFAULT_CHANNEL),
-                   bitrate=data.get("bitrate"), filters=tuple(tuple(f) for f in filters),
-                   options=tuple(sorted(options.items())))
+        try:
+            return cls(interface=data.get("interface", DEFAULT_INTERFACE),
+                       channel=data.get("channel", DEFAULT_CHANNEL), bitrate=data.get("bitrate"),
+                       filters=tuple(tuple(f) for f in filters), options=tuple(sorted(options.items())))
+        except BusConfigError as exc:
+            raise BusConfigError(f"{source}: {exc}") from None
 
     @classmethod
     def from_toml(cls, path: str | Path) -> BusConfig:

@@ -45,6 +45,13 @@ CONFIGS = {
     "connect_0": "[session]\nconnect_timeout_s = 0\n",
     "approach_huge": "[session]\napproach_timeout_s = 1e300\n",
     "unknown_table": "[loops]\nrate_hz = 100\n",
+    "bus_interface_int": "[bus]\ninterface = 3\n",
+    "bus_filters_ints": "[bus]\nfilters = [1]\n",
+    "bus_filter_str": "[bus]\nfilters = [[1, 'a']]\n",
+    "bus_options_int": "[bus]\noptions = 3\n",
+    "bus_bitrate_huge": "[bus]\nbitrate = 100000000\n",
+    "bus_bitrate_float": "[bus]\nbitrate = 1e6\n",
+    "bus_unknown_key": "[bus]\nchanel = 'vcan0'\n",
     "not_toml": "[loop\n",
 }
 

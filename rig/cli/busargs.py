@@ -21,10 +21,10 @@ from typing import Any
 import can
 from can.util import cast_from_string
 
-from rig.busconfig import BusConfig, BusConfigError
+from rig.busconfig import MAX_BITRATE, MIN_BITRATE, BusConfig, BusConfigError
 from rig.cli.options import number
 
-BITRATE = number(10_000, 1_000_000, "bit/s", "classic CAN's bit rates", integer=True)
+BITRATE = number(MIN_BITRATE, MAX_BITRATE, "bit/s", "classic CAN's bit rates", integer=True)
 OMITTED = ("--fd", "--data-bitrate", "--timing")  # can.cli's CAN FD and bit-timing options
 
 
