@@ -597,3 +597,30 @@ def test_a_controller_config_rate_that_would_hang_sil_is_refused(rate, mode, tmp
     err = capsys.readouterr().err.strip()
     assert len(err.splitlines()) == 1 and "rate_hz" in err and "ctrl.toml" in err, err
     assert sorted(p.name for p in tmp_path.iterdir()) == ["ctrl.toml"]
+
+
+def test_a_run_that_fails_exits_1_not_2(tmp_path, monkeypatch, capsys):
+    """No car on the bus: good input, a failed run (exit 1), and its record is kept."""
+    import uuid
+    cfg = tmp_path / "rig.toml"
+    cfg.write_text("[session]\nconnect_timeout_s = 0.1\n")
+    monkeypatch.chdir(tmp_path)
+    code = main(["run", "-i", "virtual", "-c", f"nocar-{uuid.uuid4().hex[:8]}", "--config", str(cfg),
+                 "--rt-priority", "0", "--runs-dir", str(tmp_path / "runs")])
+    assert code == 1
+    assert "no car on the bus" in capsys.readouterr().out
+    (run_dir,) = (tmp_path / "runs").iterdir()
+    assert json.loads((run_dir / "run.json").read_text())["status"].startswith("aborted: no car on the bus")
+
+
+def test_a_run_failed_error_is_one_line_and_exit_1(monkeypatch, capsys, tmp_path):
+    import rig.cli.tune_cmd
+    from rig.control.tuning import NoUltimateGain
+
+    def no_boundary(*args, **kwargs):
+        raise NoUltimateGain("the loop's phase never crosses -180 deg: no ultimate gain")
+    monkeypatch.setattr(rig.cli.tune_cmd, "tune", no_boundary)
+    assert main(["tune", "--out", str(tmp_path / "t.toml")]) == 1
+    err = capsys.readouterr().err.strip()
+    assert err.startswith("rig tune: failed: ") and "no ultimate gain" in err and len(err.splitlines()) == 1
+    assert not (tmp_path / "t.toml").exists()

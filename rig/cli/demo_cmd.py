@@ -7,7 +7,8 @@ import math
 import uuid
 from pathlib import Path
 
-from rig.cli import CliError, busargs, run_cmd
+from rollover.errors import RunFailed
+from rig.cli import busargs, run_cmd
 from rig.demo import maneuver_peaks, validation_report
 from rig.loop import StopFlag
 from rig.session import RunSpec
@@ -102,7 +103,7 @@ def main(args) -> int:
     if report:
         print(f"report: {report['html']}  (markdown {report['markdown']}, rerun {report['rrd']})")
     if not all(o.result.ok for o in outcomes.values()):
-        raise CliError("a demo run did not complete: " + "; ".join(o.result.status for o in outcomes.values()))
+        raise RunFailed("a demo run did not complete: " + "; ".join(o.result.status for o in outcomes.values()))
     if report_error:
-        raise CliError(f"the validation report failed: {report_error}")
+        raise RunFailed(f"the validation report failed: {report_error}")
     return 0
