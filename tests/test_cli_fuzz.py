@@ -21,10 +21,11 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 import sim
-from rig.cli import EXIT_INPUT, build_parser, run_cmd
+from rig.cli import EXIT_INPUT, build_parser, one_line, run_cmd
 
 NASTY = ["nan", "-nan", "inf", "-inf", "0", "-0", "-1", "1e-300", "1e300", "1e308", "1e-9", "1e9", "0x10", "1_000",
-         "", " ", "abc", "1,5", "9" * 40, "-9" * 20, "0.5", "1", "2", "50", "100", "1000", "65536", "0x7ff:0x7ff"]
+         "", " ", "abc", "1,5", "9" * 40, "-9" * 20, "0.5", "1", "2", "50", "100", "1000", "65536", "0x7ff:0x7ff",
+         "7FF:7FF", "800:7FF", "a=1", "channel=x", "bitrate=5", "virtual", "virtual:x", "socketcan:vcan0", "x:"]
 VALUES = st.one_of(st.sampled_from(NASTY), st.floats().map(repr), st.integers(-2**70, 2**70).map(str),
                    st.text(max_size=6))
 PARSER = build_parser()
@@ -34,7 +35,8 @@ COMMANDS = PARSER.commands
 def valued_options(command: str) -> list[str]:
     """The options of a subcommand that take one value (the numeric ones, paths and names)."""
     return [a.option_strings[-1] for a in COMMANDS[command]._actions
-            if a.option_strings and a.nargs is None and a.type is not None]
+            if a.option_strings and a.nargs in (None, "+") and (a.type is not None or a.choices or a.nargs == "+"
+                                                                 or a.dest in ("bus", "channel", "car"))]
 
 
 def argv_for(command: str):
@@ -81,8 +83,8 @@ def check_run(argv: list[str]) -> list[str]:
         return []
     try:
         spec = run_cmd.build_spec(args)
-    except sim.InputError as exc:
-        assert "\n" not in str(exc).strip(), str(exc)
+    except sim.InputError as exc:  # main() prints one_line(exc) (a path may hold a line break of its own)
+        assert one_line(exc) and "\n" not in one_line(exc), str(exc)
         return []
     return physical(spec)
 
