@@ -15,7 +15,8 @@ from rig.cli.options import number, output_dir
 FULL_SCALE_SPEED_KPH = (0.1, 250.0)
 SPEED_KPH = number(0.0, 1000.0, "km/h", "an entry speed; then held to 0.1-250 km/h full-scale equivalent",
                    lo_open=True)
-DT_MS = number(1e-3, 100.0, "ms", "and at most the car's stable step", lo_open=False)
+DT_MS = number(0.01, 100.0, "ms", "below 0.01 ms a maneuver is millions of steps and gigabytes of series; and at most "
+                                 "the car's stable step")
 
 
 def register(sub) -> None:
@@ -25,7 +26,7 @@ def register(sub) -> None:
     p.add_argument("--maneuver", choices=sorted(sim.maneuvers.MANEUVERS), default="fishhook")
     p.add_argument("--direction", choices=("left", "right"), default="left", help="first steer direction")
     p.add_argument("--dt-ms", type=DT_MS, default=None,
-                   help="integration step, 0.001 ms up to the car's stable step (default: the stable step)")
+                   help="integration step, 0.01 ms up to the car's stable step (default: the stable step)")
     p.add_argument("--out", type=Path, default=None, help="write series.csv and peaks.json here")
     p.set_defaults(func=run)
 
