@@ -127,6 +127,10 @@ BAD = [
     _row("sim", "--car", "scale10", "--speed-kph", "300", "--speed-basis", "car", says=("--speed-kph", "300")),
     _row("sim", "--car", "nosuch", says=("nosuch",)),
     _row("sim", "--car", "{file}", says=("--car",)),
+    _row("sim", "--car", "{car:max_step_s=1e9}", says=("--car", "max_step_s", "1000000000.0")),
+    _row("sim", "--car", "{car:max_step_s=0}", says=("--car", "max_step_s")),
+    _row("sil", "--car", "{car:max_step_s=1e9}", says=("--car", "max_step_s")),
+    _row("sim", "--car", "{car:total_kg=inf}", says=("--car", "total_kg", "inf")),
     _row("sil", "--speed-kph", "1e300", says=("--speed-kph",)),
     _row("sil", "--seed", "-1", says=("--seed", "-1")),
     _row("sil", "--seed", "1e3", says=("--seed", "1e3")),
@@ -247,6 +251,14 @@ def expand(argv: list[str], root: Path, valid_run: Path) -> list[str]:
             name = arg[5:-1]
             arg = str(root / "inputs" / f"{name}.toml")
             Path(arg).write_text(CONFIGS[name])
+        elif arg.startswith("{car:"):  # {car:KEY=VALUE}: scale10 with one line of its TOML replaced
+            import re
+
+            import sim
+            key, value = arg[5:-1].split("=")
+            text = re.sub(rf"(?m)^{key} = .*$", f"{key} = {value}", sim.params_to_toml(sim.load_preset("scale10")))
+            arg = str(root / "inputs" / "car.toml")
+            Path(arg).write_text(text)
         elif arg.startswith("{runjson:"):
             name = arg[9:-1]
             run = root / "inputs" / "badrun"
