@@ -203,6 +203,15 @@ class AeroParams:
 class IntegrationParams:
     max_step_s: float = q(TIME, doc="largest stable RK4 step (spec 1.5)")
 
+    def __post_init__(self) -> None:  # a car file's step that is no step (1e9 s hung `rig sim` and `rig report`)
+        lo, hi = MAX_STEP_RANGE_S
+        if not lo <= self.max_step_s <= hi:
+            raise ConfigError(f"max_step_s: expected [{lo:g}, {hi:g}] s (an RK4 step on the car's roll "
+                              f"and tire modes), got {self.max_step_s!r}")
+
+
+MAX_STEP_RANGE_S = (1e-6, 0.01)
+
 
 @dataclass(frozen=True)
 class ScaleParams:

@@ -72,6 +72,8 @@ RUN_JSONS = {  # name -> the text of run.json
     "maneuver_bad_key": {"config": {"maneuver": {"bogus": 1}}},
     "car_str": {"car": "scale10"},
     "t0_str": {"t0_epoch_s": "noon"},
+    "car_step_huge": lambda doc: doc["car"]["params"]["integration"].update(max_step_s=1e9),
+    "car_mass_nan": lambda doc: doc["car"]["params"]["mass"].update(total_kg="nan"),
 }
 
 
@@ -267,9 +269,12 @@ def expand(argv: list[str], root: Path, valid_run: Path) -> list[str]:
                 (run / "run.json").write_bytes(b'{"schema": "rig-run/1", "car": "\xe4"}')
             else:
                 doc = RUN_JSONS[name]
+                base = json.loads((valid_run / "run.json").read_text())
                 if isinstance(doc, dict):
-                    base = json.loads((valid_run / "run.json").read_text())
                     doc = json.dumps({**base, **doc})
+                elif callable(doc):  # an edit deeper in the document
+                    doc(base)
+                    doc = json.dumps(base)
                 (run / "run.json").write_text(doc)
             arg = str(run)
         else:

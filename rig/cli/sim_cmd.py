@@ -42,20 +42,11 @@ def add_car_arguments(p: argparse.ArgumentParser) -> None:
                         "(Froude) speed; auto: full-scale for a scaled car")
 
 
-MAX_STEP_S = (1e-6, 0.01)  # a car file's integration.max_step_s: RK4 on roll and tire modes of a few Hz to ~100 Hz
-
-
 def load_car(spec: str) -> sim.VehicleParams:
-    """The --car preset or file; its stable step must be a step (max_step_s = 1e9 hung `rig sim`)."""
     try:
-        car = sim.load_car(spec)
+        return sim.load_car(spec)
     except sim.ConfigError as exc:
         raise CliError(f"--car: {exc}") from None
-    step = car.integration.max_step_s
-    if not MAX_STEP_S[0] <= step <= MAX_STEP_S[1]:
-        raise CliError(f"--car {spec}: integration.max_step_s: expected [{MAX_STEP_S[0]:g}, {MAX_STEP_S[1]:g}] s "
-                       f"(an RK4 step on the car's roll and tire modes), got {step!r}")
-    return car
 
 
 def resolve_speed(car: sim.VehicleParams, speed_kph: float, basis: str,
