@@ -3,6 +3,7 @@ at the 50 km/h-equivalent speed without and with control, a comparison table, th
 (sim vs measured) of both runs (rig.demo). This module parses and prints."""
 from __future__ import annotations
 
+import logging
 import math
 import uuid
 from pathlib import Path
@@ -97,6 +98,7 @@ def main(args) -> int:
         except Exception as exc:  # noqa: BLE001 - the runs are recorded whatever the report does; fail below
             report_error = f"{type(exc).__name__}: {exc}"
             print(f"validation report failed: {report_error}")
+            logging.getLogger(__name__).debug("the validation report's traceback (-v shows it)", exc_info=True)
     print("\nrun directories:")
     for d in run_dirs:
         print(f"  {d}   (rerun: {d / 'run.rrd'})")
