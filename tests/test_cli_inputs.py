@@ -641,3 +641,44 @@ def test_a_run_failed_error_is_one_line_and_exit_1(monkeypatch, capsys, tmp_path
     err = capsys.readouterr().err.strip()
     assert err.startswith("rig tune: failed: ") and "no ultimate gain" in err and len(err.splitlines()) == 1
     assert not (tmp_path / "t.toml").exists()
+
+
+# ---- one project error base ---------------------------------------------------------------------------------
+
+
+def project_exceptions() -> dict[str, type]:
+    """Every exception class defined in the project's packages (their modules imported)."""
+    import importlib
+    import inspect
+    import pkgutil
+
+    found = {}
+    for package in ("rollover", *LIBRARY):
+        pkg = importlib.import_module(package)
+        for info in pkgutil.walk_packages(pkg.__path__, f"{package}."):
+            if info.name.endswith(".__main__"):  # `python -m` entry points run when imported
+                continue
+            module = importlib.import_module(info.name)
+            for name, obj in vars(module).items():
+                if (inspect.isclass(obj) and issubclass(obj, BaseException) and obj.__module__ == info.name):
+                    found[f"{info.name}.{name}"] = obj
+    return found
+
+
+def test_every_project_exception_derives_from_the_one_base():
+    from rollover.errors import InputError, ProjectError, RunFailed
+    found = project_exceptions()
+    assert len(found) >= 13, sorted(found)  # the ten of issue 12, the base and its two kinds
+    assert [n for n, cls in found.items() if not issubclass(cls, ProjectError)] == []
+    assert [n for n, cls in found.items() if cls is not ProjectError and not issubclass(cls, (InputError, RunFailed))] == []
+
+
+def test_the_base_check_would_catch_a_stray_exception(monkeypatch):
+    import rig.session
+    from rollover.errors import ProjectError
+
+    class Stray(ValueError):
+        pass
+    Stray.__module__ = "rig.session"
+    monkeypatch.setattr(rig.session, "Stray", Stray, raising=False)
+    assert any(not issubclass(cls, ProjectError) for cls in project_exceptions().values())
