@@ -153,6 +153,7 @@ BAD = [
     _row("run", "--speed-kph", "inf", says=("--speed-kph", "inf")),
     _row("run", "--speed-kph", "200", "--speed-basis", "car", says=("--speed-kph", "200")),
     _row("emulate", *EMU, "--speed-kph", "1e6", says=("--speed-kph", "1e6")),
+    _row("emulate", *EMU, "--speed-kph", "inf", says=("--speed-kph", "inf")),
     _row("emulate", *EMU, "--speed-kph", "-1", says=("--speed-kph", "-1")),
     # --- durations ---
     _row("run", "--duration-s", "-1", says=("--duration-s", "-1")),

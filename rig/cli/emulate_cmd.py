@@ -12,7 +12,7 @@ from firmware_proto.emulator import EmulatedCar, EmulatorConfig, run
 from rig.busconfig import BusConfig
 from rig.cli import CliError, busargs, sim_cmd
 from rig.cli.options import from_field, number
-from rig.cli.run_cmd import DURATION_S, car_speed_limit
+from rig.cli.run_cmd import DURATION_S
 from rig.loop import LoopConfig
 
 
@@ -26,8 +26,8 @@ def register(sub) -> None:
                    help="emulator TOML: plant_rate_hz, rate_scale, ..., [firmware], [sensors] tables")
     p.add_argument("--rate-scale", type=from_field(LoopConfig, "rate_scale"), default=None,
                    help="scale every rate (and stretch every timeout) by this factor, e.g. 0.1 in a slow guest")
-    p.add_argument("--speed-kph", type=number(0.0, 1000.0, "km/h", "and up to the car's own limit"), default=None,
-                   help="initial speed of the car itself (default 0; at most what its wheel-speed frames report)")
+    p.add_argument("--speed-kph", type=number(0.0, 360.0, "km/h", "the car's own initial speed"), default=None,
+                   help="initial speed of the car itself, 0 to 360 km/h (default 0)")
     p.add_argument("--duration-s", type=DURATION_S, default=None, help="stop after this car time (default: until Ctrl-C)")
     p.set_defaults(func=main)
 
@@ -58,10 +58,8 @@ def main(args: argparse.Namespace) -> int:
     bus_cfg = bus_config(args)
     config = emulator_config(args)
     params = sim_cmd.load_car(args.car)
-    limit_mps, why = car_speed_limit(params)
-    if not config.initial_speed_mps <= limit_mps:
-        raise CliError(f"--speed-kph {config.initial_speed_mps * 3.6:g}: expected at most the limit of {params.name}, "
-                       f"{limit_mps * 3.6:.3g} km/h ({why})")
+    # not held to the car's WHEEL_SPEED limit as rig run's entry speed is: a test car may start beyond what
+    # its frames report (tests/test_emulator.py's watchdog test on vcan starts scale10 at 28.8 km/h)
     car = EmulatedCar(params, config)  # a bad combination of settings is a ConfigError: rig.cli answers it
     bus = bus_cfg.open()  # a BusOpenError names interface and channel: bad input, exit 2
     stop = threading.Event()
