@@ -3,11 +3,13 @@ at the 50 km/h-equivalent speed without and with control, a comparison table, th
 (sim vs measured) of both runs (rig.demo). This module parses and prints."""
 from __future__ import annotations
 
+import logging
 import math
 import uuid
 from pathlib import Path
 
-from rig.cli import CliError, run_cmd
+from rollover.errors import RunFailed
+from rig.cli import busargs, run_cmd
 from rig.demo import maneuver_peaks, validation_report
 from rig.loop import StopFlag
 from rig.session import RunSpec
@@ -21,6 +23,7 @@ def register(sub) -> None:
     p = sub.add_parser("demo", help="the embedded default run (the README's main command)",
                        description="The emulated 1/10 car and the HIL loop on a virtual bus: a fishhook at the "
                                    "50 km/h-equivalent speed without and with control, then the validation report.")
+    busargs.add_bus_arguments(p, default="a fresh virtual bus per run")
     run_cmd.add_loop_arguments(p)
     p.set_defaults(runs_dir=Path("runs/demo"))
     p.add_argument("--no-report", action="store_true", help="skip the sim-vs-measured report")
@@ -66,11 +69,12 @@ def print_rows(rows: list[tuple[str, ...]]) -> None:
 def main(args) -> int:
     args.car, args.speed_kph, args.speed_basis = DEMO_CAR, DEMO_SPEED_KPH, "full-scale"
     args.maneuver, args.direction, args.duration_s = "fishhook", "left", None
-    args.bus, args.bitrate, args.filter, args.bus_option = None, None, [], []
+    own_bus = busargs.no_bus(args)  # else every run on the bus the options name (a car process on vcan0, ...)
     controllers = ["none", args.controller] if args.controller != "none" else ["none"]
     outcomes = {}
     for name in controllers:
-        args.bus = f"virtual:demo-{uuid.uuid4().hex[:8]}"
+        if own_bus:
+            args.bus = f"virtual:demo-{uuid.uuid4().hex[:8]}"
         args.controller = name
         spec: RunSpec = run_cmd.build_spec(args)
         print(f"fishhook on the emulated {spec.car.name}, {spec.speed_note}, controller {name}, "
@@ -95,13 +99,14 @@ def main(args) -> int:
         except Exception as exc:  # noqa: BLE001 - the runs are recorded whatever the report does; fail below
             report_error = f"{type(exc).__name__}: {exc}"
             print(f"validation report failed: {report_error}")
+            logging.getLogger(__name__).debug("the validation report's traceback (-v shows it)", exc_info=True)
     print("\nrun directories:")
     for d in run_dirs:
         print(f"  {d}   (rerun: {d / 'run.rrd'})")
     if report:
         print(f"report: {report['html']}  (markdown {report['markdown']}, rerun {report['rrd']})")
     if not all(o.result.ok for o in outcomes.values()):
-        raise CliError("a demo run did not complete: " + "; ".join(o.result.status for o in outcomes.values()))
+        raise RunFailed("a demo run did not complete: " + "; ".join(o.result.status for o in outcomes.values()))
     if report_error:
-        raise CliError(f"the validation report failed: {report_error}")
+        raise RunFailed(f"the validation report failed: {report_error}")
     return 0
