@@ -13,12 +13,11 @@ import math
 from dataclasses import dataclass, field
 
 import numpy as np
+from numba import njit
 
 import sim
 
 G_MPS2 = 9.81
-# +1 for left wheels, -1 for right, in WHEELS order: the wheel's centre speed is u - side * r * t / 2.
-_SIDE = np.array([1.0, -1.0, 1.0, -1.0])
 
 
 @dataclass(frozen=True)
@@ -77,9 +76,11 @@ def calibrate(frames: list[SensorFrame]) -> ImuBias:
     """IMU offsets from samples taken level and straight (car at rest or rolling straight at constant speed)."""
     if not frames:
         raise ValueError("IMU calibration needs at least one sensor frame")
-    gyro = np.mean([f.gyro_radps for f in frames], axis=0)
-    accel = np.mean([f.accel_mps2 for f in frames], axis=0) - np.array([0.0, 0.0, G_MPS2])
-    return ImuBias(gyro_radps=gyro, accel_mps2=accel)
+    gyro, accel = np.zeros(3), np.zeros(3)
+    for f in frames:  # summed in order, as the batched SIL does lane by lane
+        gyro = gyro + f.gyro_radps
+        accel = accel + f.accel_mps2
+    return ImuBias(gyro_radps=gyro / len(frames), accel_mps2=accel / len(frames) - np.array([0.0, 0.0, G_MPS2]))
 
 
 def roll_inertia_ltr_per_radps2(params) -> float:
@@ -97,69 +98,140 @@ def roll_inertia_ltr_per_radps2(params) -> float:
     return 2.0 * inertia / (m * G_MPS2 * g.track_mean_m)
 
 
-@dataclass
-class _FilterState:
-    roll_rad: float = 0.0
-    gyro_bias_radps: float = 0.0
-    ay_mps2: float = math.nan
-    roll_rate_radps: float = math.nan
-    roll_accel_radps2: float = 0.0
+# ---- packed layouts of the compiled estimator (one lane: a row of the batch) ---------------------
+# parameters: IMU offsets, filter constants, wheel geometry, the spec 5.2 LTR constants
+EP_BIAS_G, EP_BIAS_A = 0, 3
+EP_FUSION_TAU, EP_BIAS_TAU, EP_ACC_TAU, EP_RACC_TAU, EP_SLIP_FLOOR, EP_RADIUS = range(6, 12)
+EP_HALF_TRACK = 12              # 4 entries, WHEELS order
+EP_LTR_RACC, EP_LTR_GAIN, EP_MS, EP_HR, EP_H, EP_MU_HU, EP_G = range(16, 23)
+NEP = 23
+# filter state
+ES_ROLL, ES_GBIAS, ES_AY, ES_RATE, ES_RACC = range(5)
+NES = 5
+# one estimate: what the laws see
+EO_ROLL, EO_RATE, EO_RACC, EO_YAW, EO_AY, EO_SPEED, EO_LTR, EO_GBIAS = range(8)
+EO_SLIP = 8                     # 4 entries, WHEELS order
+NEO = 12
+
+
+def pack_estimator(params, config: EstimatorConfig, bias: ImuBias = ImuBias()) -> np.ndarray:
+    """The estimator's parameters for one car in the compiled layout."""
+    g, m = params.geometry, params.mass
+    out = np.zeros(NEP)
+    out[EP_BIAS_G:EP_BIAS_G + 3] = bias.gyro_radps
+    out[EP_BIAS_A:EP_BIAS_A + 3] = bias.accel_mps2
+    out[[EP_FUSION_TAU, EP_BIAS_TAU, EP_ACC_TAU, EP_RACC_TAU, EP_SLIP_FLOOR]] = (
+        config.roll_fusion_tau_s, config.bias_tau_s, config.accel_filter_tau_s, config.roll_accel_filter_tau_s,
+        config.slip_speed_floor_mps)
+    out[EP_RADIUS] = params.wheel.radius_m
+    out[EP_HALF_TRACK:EP_HALF_TRACK + 4] = 0.5 * np.array([g.track_front_m, g.track_front_m, g.track_rear_m,
+                                                           g.track_rear_m])
+    out[EP_LTR_RACC] = roll_inertia_ltr_per_radps2(params)
+    # sim.ltr_estimate: 2 / (m t) (m_s ((h_R + h cos phi) a_y / g + h sin phi) + m_u h_u a_y / g)
+    out[EP_LTR_GAIN] = 2.0 / (m.total_kg * g.track_mean_m)
+    out[[EP_MS, EP_HR, EP_H, EP_G]] = m.sprung_kg, g.roll_axis_height_m, g.sprung_cg_above_roll_axis_m, sim.G_MPS2
+    out[EP_MU_HU] = m.unsprung_front_kg * g.unsprung_cg_height_front_m + m.unsprung_rear_kg * g.unsprung_cg_height_rear_m
+    return out
+
+
+def initial_state() -> np.ndarray:
+    """A filter that has seen no sample yet."""
+    s = np.zeros(NES)
+    s[ES_AY] = s[ES_RATE] = math.nan
+    return s
+
+
+@njit(cache=True)
+def estimator_update(P, S, gyro_in, accel_in, wheel, dt, out):
+    """Fuse one sensor frame taken dt after the previous one into S; the estimate goes to out (EO_ layout).
+
+    The one implementation of the estimator: the scalar Estimator, the controller step and the batched
+    SIL all call it (a batch of one for the first two).
+    """
+    g0 = gyro_in[0] - P[EP_BIAS_G]
+    g1 = gyro_in[1] - P[EP_BIAS_G + 1]
+    g2 = gyro_in[2] - P[EP_BIAS_G + 2]
+    fy = accel_in[1] - P[EP_BIAS_A + 1]
+    fz = accel_in[2] - P[EP_BIAS_A + 2]
+    roll = S[ES_ROLL]
+    sin_r, cos_r = math.sin(roll), math.cos(roll)
+    yaw_rate = sin_r * g1 + cos_r * g2
+    # speed: the two fastest wheel centre speeds (the laws brake at most two wheels); slip per wheel
+    rw = P[EP_RADIUS]
+    c0 = rw * wheel[0] + yaw_rate * P[EP_HALF_TRACK]
+    c1 = rw * wheel[1] - yaw_rate * P[EP_HALF_TRACK + 1]
+    c2 = rw * wheel[2] + yaw_rate * P[EP_HALF_TRACK + 2]
+    c3 = rw * wheel[3] - yaw_rate * P[EP_HALF_TRACK + 3]
+    hi_a, lo_a = max(c0, c1), min(c0, c1)
+    hi_b, lo_b = max(c2, c3), min(c2, c3)
+    speed = (max(hi_a, hi_b) + max(min(hi_a, hi_b), max(lo_a, lo_b))) / 2.0
+    floor = P[EP_SLIP_FLOOR]
+    for i in range(4):
+        side = 1.0 if i % 2 == 0 else -1.0
+        v_wheel = speed - side * yaw_rate * P[EP_HALF_TRACK + i]
+        v_tread = rw * wheel[i]
+        out[EO_SLIP + i] = (v_tread - v_wheel) / max(max(abs(v_wheel), abs(v_tread)), floor)
+    G = P[EP_G]
+    roll_acc = math.atan2(fy, fz) - math.atan2(speed * yaw_rate, G)
+    innovation = roll_acc - roll
+    roll_rate = g0 - S[ES_GBIAS]
+    tau = P[EP_FUSION_TAU]
+    S[ES_ROLL] = roll + dt * (roll_rate + innovation / tau)
+    S[ES_GBIAS] -= dt * innovation / (tau * P[EP_BIAS_TAU])
+    ay = cos_r * fy - sin_r * fz
+    if S[ES_AY] != S[ES_AY]:  # first sample: start the filters on it
+        S[ES_AY] = ay
+        S[ES_RATE] = roll_rate
+    S[ES_AY] += (ay - S[ES_AY]) * dt / (P[EP_ACC_TAU] + dt)
+    raw_accel = (roll_rate - S[ES_RATE]) / dt
+    S[ES_RATE] = roll_rate
+    S[ES_RACC] += (raw_accel - S[ES_RACC]) * dt / (P[EP_RACC_TAU] + dt)
+    phi, a = S[ES_ROLL], S[ES_AY]
+    ltr = P[EP_LTR_GAIN] * (P[EP_MS] * ((P[EP_HR] + P[EP_H] * math.cos(phi)) * a / G + P[EP_H] * math.sin(phi))
+                            + P[EP_MU_HU] * a / G) - P[EP_LTR_RACC] * S[ES_RACC]
+    out[EO_ROLL] = phi
+    out[EO_RATE] = roll_rate
+    out[EO_RACC] = S[ES_RACC]
+    out[EO_YAW] = yaw_rate
+    out[EO_AY] = a
+    out[EO_SPEED] = speed
+    out[EO_LTR] = ltr
+    out[EO_GBIAS] = S[ES_GBIAS]
+
+
+def estimate_from(out: np.ndarray) -> Estimate:
+    """The Estimate object of one EO_-layout row."""
+    v = out.tolist()
+    return Estimate(roll_rad=v[EO_ROLL], roll_rate_radps=v[EO_RATE], roll_accel_radps2=v[EO_RACC],
+                    yaw_rate_radps=v[EO_YAW], ay_mps2=v[EO_AY], speed_mps=v[EO_SPEED], ltr=v[EO_LTR],
+                    slip_ratio=out[EO_SLIP:EO_SLIP + 4].copy(), gyro_bias_radps=v[EO_GBIAS])
 
 
 class Estimator:
-    """Stateful estimator for one car: `update(frame, dt_s) -> Estimate`."""
+    """Stateful estimator for one car: `update(frame, dt_s) -> Estimate` (the compiled kernel, a lane of one)."""
 
     def __init__(self, params, config: EstimatorConfig = EstimatorConfig(), bias: ImuBias = ImuBias()) -> None:
         self.params = params
         self.config = config
+        self.packed = pack_estimator(params, config, bias)
         self.bias = bias
-        self.radius_m = params.wheel.radius_m
-        g = params.geometry
-        self._half_track_m = 0.5 * np.array([g.track_front_m, g.track_front_m, g.track_rear_m, g.track_rear_m])
-        self._ltr_per_roll_accel = roll_inertia_ltr_per_radps2(params)
-        self.state = _FilterState()
+        self.state = initial_state()
+        self._out = np.zeros(NEO)
 
     def reset(self, bias: ImuBias | None = None) -> None:
         """Start again (optionally with a new calibration)."""
         if bias is not None:
             self.bias = bias
-        self.state = _FilterState()
+            self.packed[EP_BIAS_G:EP_BIAS_G + 3] = bias.gyro_radps
+            self.packed[EP_BIAS_A:EP_BIAS_A + 3] = bias.accel_mps2
+        self.state[:] = initial_state()
 
-    def wheel_centre_speeds(self, wheel_speed_radps: np.ndarray, yaw_rate_radps: float) -> np.ndarray:
-        """Each wheel's speed moved to the CG track by the yaw rate: equal to u for a free-rolling wheel."""
-        return self.radius_m * wheel_speed_radps + _SIDE * yaw_rate_radps * self._half_track_m
-
-    def speed_and_slip(self, wheel_speed_radps: np.ndarray, yaw_rate_radps: float) -> tuple[float, np.ndarray]:
-        """Vehicle speed from the two fastest wheels (the laws brake at most two) and each wheel's slip ratio."""
-        speed = float(np.mean(np.sort(self.wheel_centre_speeds(wheel_speed_radps, yaw_rate_radps))[2:]))
-        v_wheel = speed - _SIDE * yaw_rate_radps * self._half_track_m
-        v_tread = self.radius_m * wheel_speed_radps
-        floor = np.maximum(np.maximum(np.abs(v_wheel), np.abs(v_tread)), self.config.slip_speed_floor_mps)
-        return speed, (v_tread - v_wheel) / floor
+    def step(self, frame: SensorFrame, dt_s: float) -> np.ndarray:
+        """Fuse one frame; returns the estimate row (EO_ layout, reused between calls)."""
+        estimator_update(self.packed, self.state, frame.gyro_radps, frame.accel_mps2, frame.wheel_speed_radps,
+                         dt_s, self._out)
+        return self._out
 
     def update(self, frame: SensorFrame, dt_s: float) -> Estimate:
         """Fuse one sensor frame taken dt_s after the previous one."""
-        cfg, s = self.config, self.state
-        gyro = frame.gyro_radps - self.bias.gyro_radps
-        fx, fy, fz = frame.accel_mps2 - self.bias.accel_mps2
-        sin_r, cos_r = math.sin(s.roll_rad), math.cos(s.roll_rad)
-        yaw_rate = sin_r * gyro[1] + cos_r * gyro[2]
-        speed, slip = self.speed_and_slip(frame.wheel_speed_radps, yaw_rate)
-        roll_acc = math.atan2(fy, fz) - math.atan2(speed * yaw_rate, G_MPS2)
-        innovation = roll_acc - s.roll_rad
-        roll_rate = gyro[0] - s.gyro_bias_radps
-        s.roll_rad += dt_s * (roll_rate + innovation / cfg.roll_fusion_tau_s)
-        s.gyro_bias_radps -= dt_s * innovation / (cfg.roll_fusion_tau_s * cfg.bias_tau_s)
-        ay = cos_r * fy - sin_r * fz
-        if s.ay_mps2 != s.ay_mps2:  # first sample: start the filters on it
-            s.ay_mps2, s.roll_rate_radps = ay, roll_rate
-        s.ay_mps2 += (ay - s.ay_mps2) * dt_s / (cfg.accel_filter_tau_s + dt_s)
-        raw_accel = (roll_rate - s.roll_rate_radps) / dt_s
-        s.roll_rate_radps = roll_rate
-        s.roll_accel_radps2 += (raw_accel - s.roll_accel_radps2) * dt_s / (cfg.roll_accel_filter_tau_s + dt_s)
-        ltr = float(sim.ltr_estimate(self.params, s.ay_mps2, s.roll_rad)) \
-            - self._ltr_per_roll_accel * s.roll_accel_radps2
-        return Estimate(roll_rad=s.roll_rad, roll_rate_radps=roll_rate, roll_accel_radps2=s.roll_accel_radps2,
-                        yaw_rate_radps=yaw_rate,
-                        ay_mps2=s.ay_mps2, speed_mps=speed, ltr=ltr, slip_ratio=slip,
-                        gyro_bias_radps=s.gyro_bias_radps)
+        return estimate_from(self.step(frame, dt_s))

@@ -3,7 +3,7 @@ import dataclasses
 
 import numpy as np
 import pytest
-from hypothesis import given, strategies as st
+from hypothesis import given, settings, strategies as st
 
 import sim
 from rig.control.allocation import AllocationConfig, BrakeAllocator, BrakeRequest
@@ -16,6 +16,7 @@ def suv():
     return sim.load_preset("suv")
 
 
+@settings(deadline=None)  # the first example may load or compile the allocation kernel
 @given(torque=st.floats(0.0, 1e5), side=st.sampled_from([-1, 1]), share=st.floats(0.0, 1.0),
        slip=st.lists(st.floats(-1.0, 0.5), min_size=4, max_size=4))
 def test_never_brakes_inner_wheels_and_respects_limits(torque, side, share, slip):

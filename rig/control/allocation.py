@@ -11,6 +11,7 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
+from numba import njit
 
 # WHEELS order (fl, fr, rl, rr): share of the request per wheel when the right (side > 0) or left side is outer.
 _FRONT = np.array([1.0, 1.0, 0.0, 0.0])
@@ -52,6 +53,63 @@ class BrakeCommand:
     duty: np.ndarray
 
 
+# ---- packed layout of the compiled allocation (one lane: a row of the batch) -----------------------
+AP_REAR, AP_SOFT, AP_HARD = range(3)
+AP_TMAX = 3                     # 4 entries, WHEELS order
+AP_NPWM, AP_START = 7, 8        # points of the car's PWM map, index of the end of its deadband
+AP_DUTY = 9                     # MAX_PWM_POINTS entries
+MAX_PWM_POINTS = 32
+AP_FRAC = AP_DUTY + MAX_PWM_POINTS
+NAP = AP_FRAC + MAX_PWM_POINTS
+
+
+def pack_allocation(brake_params, config: AllocationConfig) -> np.ndarray:
+    """Allocation settings, per-wheel limits and the car's PWM calibration map in the compiled layout."""
+    duty = np.asarray(brake_params.pwm_duty_points, dtype=float)
+    frac = np.asarray(brake_params.pwm_torque_fraction_points, dtype=float)
+    if not 2 <= duty.size <= MAX_PWM_POINTS or duty.size != frac.size:
+        raise ValueError(f"brake PWM map has {duty.size} duty and {frac.size} torque points; "
+                         f"expected equal counts of 2..{MAX_PWM_POINTS}")
+    out = np.zeros(NAP)
+    out[[AP_REAR, AP_SOFT, AP_HARD]] = config.rear_share, config.slip_soft, config.slip_hard
+    out[AP_TMAX:AP_TMAX + 4] = brake_params.torque_max_Nm
+    out[AP_NPWM] = duty.size
+    out[AP_START] = int(np.flatnonzero(frac <= 0.0)[-1])   # the smallest duty that gives torque starts here
+    out[AP_DUTY:AP_DUTY + duty.size] = duty
+    out[AP_FRAC:AP_FRAC + frac.size] = frac
+    return out
+
+
+@njit(cache=True)
+def allocate(A, torque_Nm, side, slip, out_torque, out_duty):
+    """Per-wheel torques and PWM duties for a request on one side (the one allocation rule).
+
+    Outer wheels only (front: the request, rear: k_r of it), each capped at its own limit and derated by
+    the slip limiter: 1 while braking slip is under slip_soft, 0 past slip_hard. Duty: the smallest that
+    gives the torque through the car's PWM map (0 for none).
+    """
+    for i in range(4):
+        out_torque[i] = 0.0
+        out_duty[i] = 0.0
+    if side == 0 or not torque_Nm > 0.0:
+        return
+    right = side > 0
+    n, start = int(A[AP_NPWM]), int(A[AP_START])
+    frac_pts = A[AP_FRAC + start:AP_FRAC + n]
+    duty_pts = A[AP_DUTY + start:AP_DUTY + n]
+    band = A[AP_HARD] - A[AP_SOFT]
+    for i in range(4):
+        if (i % 2 == 1) != right:
+            continue                                   # inner wheel
+        share = 1.0 if i < 2 else A[AP_REAR]
+        tmax = A[AP_TMAX + i]
+        factor = min(max((slip[i] + A[AP_HARD]) / band, 0.0), 1.0)
+        t = min(torque_Nm * share, tmax) * factor
+        out_torque[i] = t
+        frac = min(max(t / tmax, 0.0), 1.0)
+        out_duty[i] = np.interp(frac, frac_pts, duty_pts) if frac > 0.0 else 0.0
+
+
 class BrakeAllocator:
     """Maps a BrakeRequest and estimated slip ratios to a BrakeCommand for one car."""
 
@@ -59,24 +117,22 @@ class BrakeAllocator:
         self.brake = brake_params
         self.config = config
         self.torque_max_Nm = np.asarray(brake_params.torque_max_Nm, dtype=float)
-        rear = np.where(_FRONT > 0.0, 1.0, config.rear_share)
-        self._share = {1: rear * _RIGHT, -1: rear * (1.0 - _RIGHT)}
+        self.packed = pack_allocation(brake_params, config)
 
     def slip_factor(self, slip_ratio: np.ndarray) -> np.ndarray:
         """Per-wheel derating in [0, 1]: 1 while braking slip is under slip_soft, 0 past slip_hard."""
         c = self.config
         return np.clip((np.asarray(slip_ratio, dtype=float) + c.slip_hard) / (c.slip_hard - c.slip_soft), 0.0, 1.0)
 
-    def torques(self, request: BrakeRequest, slip_ratio: np.ndarray) -> np.ndarray:
-        """Per-wheel torque (N·m): outer wheels only, capped per wheel, derated by the slip limiter."""
-        if request.side == 0 or not request.torque_Nm > 0.0:
-            return np.zeros(4)
-        if not math.isfinite(request.torque_Nm):
-            raise ValueError(f"brake request torque must be finite, got {request.torque_Nm!r}")
-        wanted = np.minimum(request.torque_Nm * self._share[1 if request.side > 0 else -1], self.torque_max_Nm)
-        return wanted * self.slip_factor(slip_ratio)
-
     def command(self, request: BrakeRequest, slip_ratio: np.ndarray) -> BrakeCommand:
         """Torques and the duties that ask the car for them."""
-        torque = self.torques(request, slip_ratio)
-        return BrakeCommand(torque_Nm=torque, duty=np.asarray(self.brake.torque_to_duty(torque), dtype=float))
+        if request.side != 0 and request.torque_Nm > 0.0 and not math.isfinite(request.torque_Nm):
+            raise ValueError(f"brake request torque must be finite, got {request.torque_Nm!r}")
+        torque, duty = np.zeros(4), np.zeros(4)
+        allocate(self.packed, float(request.torque_Nm), int(request.side),
+                 np.ascontiguousarray(slip_ratio, dtype=float), torque, duty)
+        return BrakeCommand(torque_Nm=torque, duty=duty)
+
+    def torques(self, request: BrakeRequest, slip_ratio: np.ndarray) -> np.ndarray:
+        """Per-wheel torque (N·m): outer wheels only, capped per wheel, derated by the slip limiter."""
+        return self.command(request, slip_ratio).torque_Nm

@@ -1,15 +1,20 @@
 """The rollover controller: estimator -> law -> allocation, one `step` per tick of its own rate.
 
-The same object runs around the simulation, inside the CAN loop and over logged sensor data.
+The same compiled step (`controller_step`) runs around the simulation, inside the CAN loop, over logged
+sensor data and, lane by lane, in the batched SIL (rig.sil_batch): the scalar object is a batch of one.
 """
 from __future__ import annotations
 
 from dataclasses import dataclass
 
-from rig.control.allocation import BrakeAllocator, BrakeCommand, BrakeRequest
+import numpy as np
+from numba import njit
+
+from rig.control.allocation import NO_BRAKING, BrakeAllocator, BrakeCommand, BrakeRequest, allocate
 from rig.control.config import ControllerConfig
-from rig.control.laws import make_law
-from rig.estimation import Estimate, Estimator, ImuBias, SensorFrame
+from rig.control.laws import law_update, make_law
+from rig.estimation import (EO_LTR, EO_RATE, EO_ROLL, EO_SLIP, Estimate, Estimator, ImuBias, SensorFrame,
+                            estimate_from, estimator_update)
 
 
 @dataclass(frozen=True)
@@ -21,6 +26,15 @@ class Tick:
     command: BrakeCommand
 
 
+@njit(cache=True)
+def controller_step(E, ES, L, LS, A, table, gyro, accel, wheel, dt, est_out, torque_out, duty_out):
+    """One step of one lane: estimate (est_out), law, allocation (torque_out, duty_out); returns the request."""
+    estimator_update(E, ES, gyro, accel, wheel, dt, est_out)
+    torque, side = law_update(L, LS, table, est_out[EO_ROLL], est_out[EO_RATE], est_out[EO_LTR], dt)
+    allocate(A, torque, side, est_out[EO_SLIP:EO_SLIP + 4], torque_out, duty_out)
+    return torque, side
+
+
 class RolloverController:
     """One car, one law: `step(frame, dt_s) -> Tick`."""
 
@@ -30,6 +44,7 @@ class RolloverController:
         self.estimator = Estimator(params, config.estimator, bias)
         self.law = make_law(law, config, params)
         self.allocator = BrakeAllocator(params.brake, config.allocation)
+        self._est = np.zeros_like(self.estimator._out)
 
     @property
     def period_s(self) -> float:
@@ -42,6 +57,9 @@ class RolloverController:
 
     def step(self, frame: SensorFrame, dt_s: float) -> Tick:
         """Estimate from the frame, ask the law, allocate to wheels and duties."""
-        estimate = self.estimator.update(frame, dt_s)
-        request = self.law.update(estimate, dt_s)
-        return Tick(estimate, request, self.allocator.command(request, estimate.slip_ratio))
+        est, law, torque, duty = self.estimator, self.law, np.zeros(4), np.zeros(4)
+        request_Nm, side = controller_step(est.packed, est.state, law.packed, law.memory, self.allocator.packed,
+                                           law.table, frame.gyro_radps, frame.accel_mps2, frame.wheel_speed_radps,
+                                           dt_s, self._est, torque, duty)
+        request = BrakeRequest(request_Nm, side) if side else NO_BRAKING
+        return Tick(estimate_from(self._est), request, BrakeCommand(torque_Nm=torque, duty=duty))

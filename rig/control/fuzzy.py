@@ -3,12 +3,15 @@
 Two inputs (normalised roll error e and roll rate ė), one output u, all on [-1, 1]; 7 triangular sets
 NB..PB centred at -1, -2/3, ..., 1 with 50 % overlap (inputs saturate at the ends); the MacVicar-Whelan
 table (output index = clip(i_e + i_ė - 3, 0, 6)); min for AND and implication, max aggregation, centroid
-on a 401-point grid. The reference costs tens of microseconds per point, so the loop reads a surface
-precomputed from it with bilinear interpolation.
+on a 401-point grid. The reference costs tens of microseconds per point, so the loop and the batched SIL read a
+surface precomputed from it with bilinear interpolation (one compiled lookup for both).
 """
 from __future__ import annotations
 
+import functools
+
 import numpy as np
+from numba import njit
 
 N_SETS = 7
 SET_NAMES = ("NB", "NM", "NS", "ZE", "PS", "PM", "PB")
@@ -38,29 +41,42 @@ def mamdani(e: np.ndarray | float, edot: np.ndarray | float, grid_points: int = 
     return np.where(area > 0.0, (aggregate * y).sum(axis=-1) / np.where(area > 0.0, area, 1.0), 0.0)
 
 
+@njit(cache=True)
+def surface_lookup(table, e, edot):
+    """Bilinear read of a tabulated surface over [-1, 1]² at (e, ė), inputs saturating at ±1."""
+    points = table.shape[0]
+    scale = (points - 1) / 2.0
+    fx = (min(max(e, -1.0), 1.0) + 1.0) * scale
+    fy = (min(max(edot, -1.0), 1.0) + 1.0) * scale
+    i = min(int(fx), points - 2)
+    j = min(int(fy), points - 2)
+    tx, ty = fx - i, fy - j
+    low = table[i, j] + (table[i, j + 1] - table[i, j]) * ty
+    high = table[i + 1, j] + (table[i + 1, j + 1] - table[i + 1, j]) * ty
+    return low + (high - low) * tx
+
+
+@functools.lru_cache(maxsize=8)
+def surface_table(points: int) -> np.ndarray:
+    """The reference controller tabulated on a points×points grid over [-1, 1]² (read-only, shared)."""
+    if points < 2:
+        raise ValueError(f"fuzzy surface needs >= 2 points per axis, got {points}")
+    axis = np.linspace(-1.0, 1.0, points)
+    table = np.ascontiguousarray(mamdani(axis[:, None], axis[None, :]))
+    table.setflags(write=False)
+    return table
+
+
 class FuzzySurface:
     """The reference controller tabulated on an n×n grid over [-1, 1]², read with bilinear interpolation."""
 
     def __init__(self, points: int = 81) -> None:
-        if points < 2:
-            raise ValueError(f"fuzzy surface needs >= 2 points per axis, got {points}")
         self.points = points
-        axis = np.linspace(-1.0, 1.0, points)
-        self.table = mamdani(axis[:, None], axis[None, :])
-        self._rows = self.table.tolist()  # nested lists: scalar reads are ~10x faster than numpy indexing
-        self._scale = (points - 1) / 2.0
+        self.table = surface_table(points)
 
     def __call__(self, e: float, edot: float) -> float:
         """Interpolated controller output at (e, ė), inputs saturating at ±1."""
-        fx = (min(max(e, -1.0), 1.0) + 1.0) * self._scale
-        fy = (min(max(edot, -1.0), 1.0) + 1.0) * self._scale
-        i = min(int(fx), self.points - 2)
-        j = min(int(fy), self.points - 2)
-        tx, ty = fx - i, fy - j
-        r0, r1 = self._rows[i], self._rows[i + 1]
-        low = r0[j] + (r0[j + 1] - r0[j]) * ty
-        high = r1[j] + (r1[j + 1] - r1[j]) * ty
-        return low + (high - low) * tx
+        return surface_lookup(self.table, float(e), float(edot))
 
 
 def check_values() -> dict[str, float]:

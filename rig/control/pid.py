@@ -8,7 +8,10 @@ output is saturated in the direction the error pushes it, and bleeds away while 
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass
+
+import numpy as np
+from numba import njit
 
 
 @dataclass(frozen=True)
@@ -55,7 +58,44 @@ class PidGains:
         return PidGains(**fields)
 
 
-@dataclass
+# ---- packed layouts of the compiled PID (one lane: a row of the batch) ----------------------------
+PG_KP, PG_KI, PG_KD, PG_TH, PG_TAU_D, PG_OMIN, PG_OMAX, PG_BLEED = range(8)
+NPG = 8
+PS_INTEGRAL, PS_RATE, PS_LAST = range(3)
+NPS = 3
+
+
+def pack_gains(gains: PidGains) -> np.ndarray:
+    """The gains in the compiled layout."""
+    return np.array([gains.kp, gains.ki, gains.kd, gains.threshold, gains.derivative_filter_tau_s,
+                     gains.output_min, gains.output_max, gains.integral_bleed_tau_s])
+
+
+def initial_state() -> np.ndarray:
+    """No integral, no rate, no previous measurement."""
+    return np.array([0.0, 0.0, math.nan])
+
+
+@njit(cache=True)
+def pid_update(G, S, measurement, dt):
+    """Advance one step of dt with the new measurement and return the limited output (the one PID)."""
+    if S[PS_LAST] == S[PS_LAST]:  # not NaN: a previous sample exists
+        raw_rate = (measurement - S[PS_LAST]) / dt
+        S[PS_RATE] += (raw_rate - S[PS_RATE]) * dt / (G[PG_TAU_D] + dt)
+    S[PS_LAST] = measurement
+    error = measurement - G[PG_TH]
+    if error <= 0.0:
+        S[PS_INTEGRAL] *= math.exp(-dt / G[PG_BLEED])
+        return min(max(S[PS_INTEGRAL], G[PG_OMIN]), G[PG_OMAX])
+    p_term = G[PG_KP] * error
+    d_term = G[PG_KD] * S[PS_RATE]
+    step = G[PG_KI] * error * dt
+    if p_term + S[PS_INTEGRAL] + step + d_term < G[PG_OMAX]:
+        S[PS_INTEGRAL] = min(S[PS_INTEGRAL] + step, G[PG_OMAX])
+    return min(max(p_term + S[PS_INTEGRAL] + d_term, G[PG_OMIN]), G[PG_OMAX])
+
+
+@dataclass(frozen=True)
 class PidState:
     """What a PID remembers between calls: the I term (output units), the filtered rate, the last y."""
 
@@ -64,39 +104,30 @@ class PidState:
     last_measurement: float = math.nan
 
 
-@dataclass
 class Pid:
     """A PID with its state; `update(y, dt_s)` returns the output, `reset()` forgets the past."""
 
-    gains: PidGains
-    state: PidState = field(default_factory=PidState)
+    def __init__(self, gains: PidGains) -> None:
+        self.gains = gains
+        self.packed = pack_gains(gains)
+        self.memory = initial_state()
+
+    @property
+    def state(self) -> PidState:
+        """A snapshot of the state."""
+        return PidState(*self.memory.tolist())
 
     def reset(self) -> None:
         """Forget the integral, the derivative filter and the last measurement."""
-        self.state = PidState()
+        self.memory[:] = initial_state()
 
     @property
     def active(self) -> bool:
         """True while the last measurement was above the activation threshold."""
-        return self.state.last_measurement > self.gains.threshold
+        return self.memory[PS_LAST] > self.gains.threshold
 
     def update(self, measurement: float, dt_s: float) -> float:
         """Advance one step of dt_s with the new measurement and return the limited output."""
         if not dt_s > 0.0:
             raise ValueError(f"PID dt_s must be > 0, got {dt_s!r}")
-        g, s = self.gains, self.state
-        if s.last_measurement == s.last_measurement:  # not NaN: a previous sample exists
-            raw_rate = (measurement - s.last_measurement) / dt_s
-            tau = g.derivative_filter_tau_s
-            s.rate += (raw_rate - s.rate) * dt_s / (tau + dt_s)
-        s.last_measurement = measurement
-        error = measurement - g.threshold
-        if error <= 0.0:
-            s.integral *= math.exp(-dt_s / g.integral_bleed_tau_s)
-            return min(max(s.integral, g.output_min), g.output_max)
-        p_term = g.kp * error
-        d_term = g.kd * s.rate
-        step = g.ki * error * dt_s
-        if p_term + s.integral + step + d_term < g.output_max:
-            s.integral = min(s.integral + step, g.output_max)
-        return min(max(p_term + s.integral + d_term, g.output_min), g.output_max)
+        return pid_update(self.packed, self.memory, float(measurement), float(dt_s))
