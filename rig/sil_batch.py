@@ -1,0 +1,341 @@
+"""Batched closed-loop SIL: many variants in lockstep through the compiled plant, sensors and controller.
+
+Each lane is one `run_sil` (rig.sil): its own car, maneuver, law, sensors and noise seed. All lanes advance
+together, a block of controller ticks at a time, in one compiled kernel parallel over the lanes. Per tick
+and lane it does what run_sil does in Python: plant outputs, the sensor error model of
+firmware_proto.sensors (latency, bias, seeded noise, quantisation: a compiled twin, tied to the original by
+tests/test_sil_batch.py), the controller's one compiled step (rig.control.controller.controller_step:
+estimator, law, allocation), the car's PWM map and brake actuator, the maneuver's driver and the plant's
+RK4 steps. Noise comes from each lane's own numpy Generator, drawn block by block in the order the
+scalar sensors draw it, so a lane gives the single run's numbers (peaks within 1e-9 relative, the same
+two-wheel-lift flags). Only the peaks are kept. Measured with bench/bench_sil_batch.py.
+"""
+from __future__ import annotations
+
+import math
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, replace
+
+import numpy as np
+from numba import njit, prange
+
+import sim
+from firmware_proto.sensors import SensorConfig
+from rig.control.allocation import AP_DUTY, AP_FRAC, AP_NPWM, AP_TMAX, pack_allocation
+from rig.control.config import ControllerConfig, load_config
+from rig.control.controller import controller_step
+from rig.control.fuzzy import surface_table
+from rig.control.laws import NLS, initial_law_state, make_law
+from rig.estimation import (EP_BIAS_A, EP_BIAS_G, EO_ROLL, G_MPS2, NEO, NES, initial_state, pack_estimator)
+from rig.sil import CALIBRATION_FULL_SCALE_S, sil_sensors
+from sim import kernel as K
+
+# ---- per-lane timing and sensor layout ------------------------------------------------------------
+T_PERIOD, T_DTP, T_SUB, T_NCAL, T_NTICK, T_NRING = range(6)
+NT = 6
+# per channel (gyro, accel, wheel_speed): latency, noise std, resolution, then its biases
+CH_LAT, CH_STD, CH_RES, CH_BIAS = range(4)
+SP_GYRO, SP_ACCEL, SP_WHEEL = 0, 7, 14      # gyro: 3 biases, accel: 3, wheel_speed: 4
+SP_GRAV = 22
+NSP = 23
+# truth / noise columns: gyro 0-2, accel 3-5, wheel speeds 6-9 (the order the SIL's sensors are read in)
+COL_GYRO, COL_ACCEL, COL_WHEEL = 0, 3, 6
+NCOL = 10
+_CHANNELS = (("gyro", SP_GYRO, COL_GYRO, 3), ("accel", SP_ACCEL, COL_ACCEL, 3),
+             ("wheel_speed", SP_WHEEL, COL_WHEEL, 4))
+_TOLERANCE_S = 1e-9                         # firmware_proto.sensors: a sample this close after the cutoff counts
+
+# ---- per-lane results ------------------------------------------------------------------------------
+METRICS = ("peak_roll_rad", "peak_roll_rate_radps", "peak_abs_ltr", "peak_ay_mps2", "speed_end_mps",
+           "peak_brake_torque_Nm", "min_slip_ratio", "two_wheel_lift_time_s", "peak_roll_est_error_rad",
+           "ticks")
+(M_ROLL, M_RATE, M_LTR, M_AY, M_SPEED, M_BRAKE, M_SLIP, M_LIFT, M_EST, M_TICKS) = range(len(METRICS))
+NM = len(METRICS)
+
+
+@dataclass(frozen=True)
+class Lane:
+    """One closed-loop run: what run_sil takes (config: reference settings, moved to the car here)."""
+
+    params: sim.VehicleParams
+    maneuver: sim.Maneuver
+    controller: str
+    config: ControllerConfig | None = None
+    sensors: SensorConfig | None = None
+    seed: int = 0
+    rate_hz: float | None = None
+
+
+@dataclass(frozen=True)
+class BatchResult:
+    """Peaks of every lane (rows in lane order, columns METRICS) and the lanes' entry speeds."""
+
+    values: np.ndarray
+    entry_speed_mps: np.ndarray
+
+    def __len__(self) -> int:
+        return self.values.shape[0]
+
+    def column(self, name: str) -> np.ndarray:
+        return self.values[:, METRICS.index(name)]
+
+    @property
+    def two_wheel_lift(self) -> np.ndarray:
+        return ~np.isnan(self.values[:, M_LIFT])
+
+    def metrics(self, i: int) -> dict[str, float | bool | None]:
+        """Lane i's figures under the names of SilRun.metrics (no path deviation: no series are kept)."""
+        v = self.values[i]
+        lift = None if math.isnan(v[M_LIFT]) else float(v[M_LIFT])
+        return {"peak_roll_rad": float(v[M_ROLL]), "peak_roll_rate_radps": float(v[M_RATE]),
+                "peak_abs_ltr": float(v[M_LTR]), "peak_ay_mps2": float(v[M_AY]),
+                "speed_lost_mps": float(self.entry_speed_mps[i] - v[M_SPEED]),
+                "peak_brake_torque_Nm": float(v[M_BRAKE]), "min_slip_ratio": float(v[M_SLIP]),
+                "two_wheel_lift": lift is not None, "two_wheel_lift_time_s": lift,
+                "peak_roll_est_error_rad": float(v[M_EST])}
+
+
+def _pack_sensors(cfg: SensorConfig) -> np.ndarray:
+    out = np.zeros(NSP)
+    for name, base, _, size in _CHANNELS:
+        ch = getattr(cfg, name)
+        out[base + CH_LAT], out[base + CH_STD], out[base + CH_RES] = ch.latency_s, ch.noise_std, ch.resolution
+        out[base + CH_BIAS:base + CH_BIAS + size] = ch.bias_vector(size)
+    out[SP_GRAV] = sim.G_MPS2
+    return out
+
+
+class _Packed:
+    """All lanes' parameters and state in the kernel's layouts."""
+
+    def __init__(self, lanes: Sequence[Lane]) -> None:
+        n = len(lanes)
+        self.P, self.Mp, self.x = np.zeros((n, K.NP)), np.zeros((n, K.NM)), np.zeros((n, K.NX))
+        self.timing, self.sp = np.zeros((n, NT)), np.zeros((n, NSP))
+        self.seeds, self.draw_cols, self.speed = [], [], np.zeros(n)
+        est_rows, law_rows, alloc_rows = [], [], []
+        configs: dict[int, ControllerConfig] = {}
+        points = set()
+        default = None
+        for b, lane in enumerate(lanes):
+            p = lane.params
+            reference = lane.config
+            if reference is None:
+                default = default or load_config()
+                reference = default
+            key = (id(reference), p.name, p.scale)
+            config = configs.get(key)
+            if config is None:
+                config = configs[key] = reference.for_car(p)
+            rate = float(lane.rate_hz if lane.rate_hz is not None else config.rate_hz)
+            if not (math.isfinite(rate) and rate > 0.0):
+                raise ValueError(f"lane {b}: controller rate_hz must be > 0, got {rate!r}")
+            period = 1.0 / rate
+            substeps = max(1, math.ceil(period / p.integration.max_step_s - 1e-9))
+            dt_plant = period / substeps
+            n_cal = max(1, int(round(CALIBRATION_FULL_SCALE_S * p.scale.time_ratio * rate)))
+            n_ticks = int(math.floor(lane.maneuver.duration_s * rate + 1e-9)) + 1
+            self.timing[b] = (period, dt_plant, substeps, n_cal, n_ticks, int(round(p.brake.delay_s / dt_plant)))
+            model = sim.Model(p)
+            self.P[b] = model.packed
+            self.Mp[b] = lane.maneuver.pack()
+            self.x[b] = model.initial_state(lane.maneuver.speed_mps)
+            self.speed[b] = lane.maneuver.speed_mps
+            est_rows.append(pack_estimator(p, config.estimator))
+            law = make_law(lane.controller, config, p)
+            law_rows.append(law.packed)
+            if lane.controller == "fuzzy":
+                points.add(config.fuzzy.surface_points)
+            alloc_rows.append(pack_allocation(p.brake, config.allocation))
+            sensors = lane.sensors or sil_sensors(p)
+            self.sp[b] = _pack_sensors(sensors)
+            self.seeds.append(int(lane.seed))
+            self.draw_cols.append(np.concatenate([np.arange(col, col + size) for name, _, col, size in _CHANNELS
+                                                  if getattr(sensors, name).noise_std > 0]
+                                                 or [np.zeros(0, dtype=int)]).astype(int))
+        if len(points) > 1:
+            raise ValueError(f"fuzzy lanes with different surface_points {sorted(points)}; batch them apart")
+        self.table = surface_table(points.pop()) if points else surface_table(11)
+        self.E, self.L, self.A = np.array(est_rows), np.array(law_rows), np.array(alloc_rows)
+        # the sensor delay lines: long enough for the largest latency in ticks, plus the sample itself
+        lat = self.sp[:, [SP_GYRO + CH_LAT, SP_ACCEL + CH_LAT, SP_WHEEL + CH_LAT]].max(axis=1)
+        self.history = int(np.max(np.ceil(lat / self.timing[:, T_PERIOD]))) + 3
+        self.ring_rows = max(1, int(self.timing[:, T_NRING].max()))
+
+
+@njit(cache=True)
+def _read(hist, hist_t, n_hist, base, col, size, sp, cutoff, z, out):
+    """One sensor group at a read: the latest truth at or before cutoff (else the oldest), then
+    bias, noise and quantisation (firmware_proto.sensors._Channel.read)."""
+    rows = hist.shape[0]
+    newest = n_hist - 1
+    oldest = max(0, n_hist - rows)
+    pick = oldest
+    for i in range(newest, oldest - 1, -1):
+        if hist_t[i % rows] <= cutoff:
+            pick = i
+            break
+    r = pick % rows
+    std, res = sp[base + CH_STD], sp[base + CH_RES]
+    for a in range(size):
+        v = hist[r, col + a] + sp[base + CH_BIAS + a]
+        if std > 0.0:
+            v = v + (0.0 + std * z[col + a])
+        if res > 0.0:
+            v = np.rint(v / res) * res
+        out[col + a] = v
+
+
+@njit(cache=True)
+def _record_truth(hist, hist_t, j, t, x, aux, g):
+    """Store sample j: the IMU's and encoders' truth at t (firmware_proto.sensors.imu_truth at the sprung CG)."""
+    r = j % hist.shape[0]
+    hist_t[r] = t
+    s, c = math.sin(x[K.PHI]), math.cos(x[K.PHI])
+    zero = 0.0 * s
+    ay, yaw = aux[K.A_AYCG], x[K.R]
+    hist[r, COL_GYRO] = x[K.PR] + zero
+    hist[r, COL_GYRO + 1] = yaw * s
+    hist[r, COL_GYRO + 2] = yaw * c
+    hist[r, COL_ACCEL] = aux[K.A_AXCG] + zero
+    hist[r, COL_ACCEL + 1] = ay * c + g * s
+    hist[r, COL_ACCEL + 2] = -ay * s + g * c
+    for i in range(4):
+        hist[r, COL_WHEEL + i] = x[K.OM + i]
+
+
+@njit(cache=True, parallel=True)
+def _sil_block(j0, n_block, noise, timing, P, Mp, sp, E, L, A, table, x, mstate, steer, tb, td, act, ring,
+               ring_pos, hist, hist_t, ES, LS, calib, metrics, done, stop_on_lift, g_cal):
+    """Advance every lane not done by n_block ticks of its own controller, from lane tick j0."""
+    n = x.shape[0]
+    for b in prange(n):
+        if done[b]:
+            continue
+        period, dt_plant = timing[b, T_PERIOD], timing[b, T_DTP]
+        substeps, n_cal, n_ticks = int(timing[b, T_SUB]), int(timing[b, T_NCAL]), int(timing[b, T_NTICK])
+        n_ring = int(timing[b, T_NRING])
+        Pb, sb = P[b], sp[b]
+        g = sb[SP_GRAV]
+        aux = np.empty(K.NAUX)
+        dx = np.empty(K.NX)
+        ws = np.empty((6, K.NWS))
+        scratch = np.empty(K.NAUX)
+        out = np.empty(K.NX)
+        frame = np.empty(NCOL)
+        est = np.empty(NEO)
+        torque = np.empty(4)
+        duty = np.empty(4)
+        command = np.empty(4)
+        tmax = A[b, AP_TMAX:AP_TMAX + 4]
+        zeros = np.zeros(4)
+        xb = x[b]
+        for r in range(n_block):
+            j = j0 + r
+            if j >= n_cal + n_ticks:
+                done[b] = True
+                break
+            k = j - n_cal
+            t = k * period
+            if k < 0:
+                K.eval_dynamics(xb, K.steer_trig(0.0), zeros, zeros, Pb, dx, aux)   # level, straight warm-up
+            else:
+                K.eval_dynamics(xb, K.steer_trig(steer[b]), tb[b], td[b], Pb, dx, aux)
+            _record_truth(hist[b], hist_t[b], j, t, xb, aux, g)
+            z = noise[b, r]
+            hb, htb = hist[b], hist_t[b]
+            _read(hb, htb, j + 1, SP_GYRO, COL_GYRO, 3, sb, t - sb[SP_GYRO + CH_LAT] + _TOLERANCE_S, z, frame)
+            _read(hb, htb, j + 1, SP_ACCEL, COL_ACCEL, 3, sb, t - sb[SP_ACCEL + CH_LAT] + _TOLERANCE_S, z, frame)
+            _read(hb, htb, j + 1, SP_WHEEL, COL_WHEEL, 4, sb, t - sb[SP_WHEEL + CH_LAT] + _TOLERANCE_S, z, frame)
+            if k < 0:                                  # IMU calibration: offsets summed in order
+                for a in range(6):
+                    calib[b, a] += frame[a]
+                if k == -1:
+                    for a in range(3):
+                        E[b, EP_BIAS_G + a] = calib[b, a] / n_cal
+                        E[b, EP_BIAS_A + a] = calib[b, 3 + a] / n_cal - (g_cal if a == 2 else 0.0)
+                continue
+            controller_step(E[b], ES[b], L[b], LS[b], A[b], table, frame[COL_GYRO:COL_GYRO + 3],
+                            frame[COL_ACCEL:COL_ACCEL + 3], frame[COL_WHEEL:COL_WHEEL + 4], period, est, torque,
+                            duty)
+            m = metrics[b]
+            m[M_ROLL] = max(m[M_ROLL], abs(xb[K.PHI]))
+            m[M_RATE] = max(m[M_RATE], abs(xb[K.PR]))
+            m[M_LTR] = max(m[M_LTR], abs(aux[K.A_LTR]))
+            m[M_AY] = max(m[M_AY], abs(aux[K.A_AYCG]))
+            m[M_SPEED] = xb[K.U]
+            m[M_EST] = max(m[M_EST], abs(est[EO_ROLL] - xb[K.PHI]))
+            for i in range(4):
+                m[M_BRAKE] = max(m[M_BRAKE], act[b, i])
+                m[M_SLIP] = min(m[M_SLIP], aux[K.A_SIG + i])
+            m[M_TICKS] = k + 1
+            lift = aux[K.A_LIFT:K.A_LIFT + 4]
+            if (lift[0] > 0.0 and lift[2] > 0.0) or (lift[1] > 0.0 and lift[3] > 0.0):
+                if m[M_LIFT] != m[M_LIFT]:
+                    m[M_LIFT] = t
+                if stop_on_lift:
+                    done[b] = True
+                    break
+            # the car: PWM duty -> torque command (its calibration map), actuator, maneuver, plant
+            n_pwm = int(A[b, AP_NPWM])
+            duty_pts = A[b, AP_DUTY:AP_DUTY + n_pwm]
+            frac_pts = A[b, AP_FRAC:AP_FRAC + n_pwm]
+            for i in range(4):
+                command[i] = np.interp(min(max(duty[i], 0.0), 1.0), duty_pts, frac_pts) * tmax[i]
+            for _ in range(substeps):
+                delta, throttle = K.maneuver_update(Mp[b], mstate[b], t, xb[K.PR], dt_plant)
+                if throttle:
+                    K.cruise_torque(Pb, Mp[b], xb[K.U], td[b])
+                else:
+                    td[b, :] = 0.0
+                K.brake_step(act[b], ring[b, :n_ring], ring_pos[b], command, tmax, Pb[K.TAUB], Pb[K.RATEB], dt_plant)
+                tb[b, :] = act[b]
+                steer[b] = delta
+                K.advance(xb, delta, tb[b], td[b], Pb, dt_plant, ws, scratch, scratch, out)
+                xb[:] = out
+                t += dt_plant
+
+
+def run_lanes(lanes: Sequence[Lane], stop_at_two_wheel_lift: bool = True, block_ticks: int = 256,
+              progress: Callable[[int], None] | None = None) -> BatchResult:
+    """Every lane's closed-loop run, in lockstep; progress(ticks) is called after each block."""
+    if not lanes:
+        return BatchResult(np.zeros((0, NM)), np.zeros(0))
+    if block_ticks < 1:
+        raise ValueError(f"block_ticks must be >= 1, got {block_ticks}")
+    pk = _Packed(lanes)
+    n = len(lanes)
+    mstate = np.zeros((n, 4))
+    mstate[:, K.MS_TCS] = np.nan
+    steer, tb, td, act = np.zeros(n), np.zeros((n, 4)), np.zeros((n, 4)), np.zeros((n, 4))
+    ring, ring_pos = np.zeros((n, pk.ring_rows, 4)), np.zeros((n, 1), dtype=np.int64)
+    hist, hist_t = np.zeros((n, pk.history, NCOL)), np.zeros((n, pk.history))
+    ES = np.tile(initial_state(), (n, 1))
+    LS = np.tile(initial_law_state(), (n, 1))
+    assert ES.shape[1] == NES and LS.shape[1] == NLS
+    calib = np.zeros((n, 6))
+    metrics = np.zeros((n, NM))
+    metrics[:, M_SLIP] = np.inf
+    metrics[:, M_LIFT] = np.nan
+    done = np.zeros(n, dtype=np.bool_)
+    rngs = [np.random.default_rng(s) for s in pk.seeds]
+    total = int(np.max(pk.timing[:, T_NCAL] + pk.timing[:, T_NTICK]))
+    noise = np.zeros((n, block_ticks, NCOL))
+    for j0 in range(0, total, block_ticks):
+        for b in np.flatnonzero(~done):
+            cols = pk.draw_cols[b]
+            if cols.size:
+                noise[b][:, cols] = rngs[b].standard_normal((block_ticks, cols.size))
+        _sil_block(j0, block_ticks, noise, pk.timing, pk.P, pk.Mp, pk.sp, pk.E, pk.L, pk.A, pk.table, pk.x,
+                   mstate, steer, tb, td, act, ring, ring_pos, hist, hist_t, ES, LS, calib, metrics, done,
+                   stop_at_two_wheel_lift, G_MPS2)
+        if progress is not None:
+            progress(min(block_ticks, total - j0))
+        if done.all():
+            break
+    return BatchResult(metrics, pk.speed)
+
+
+def lane_for(params, maneuver, controller: str, **kwargs) -> Lane:
+    """A Lane with the given fields (kwargs: config, sensors, seed, rate_hz)."""
+    return replace(Lane(params, maneuver, controller), **kwargs)
