@@ -1,0 +1,95 @@
+"""Where study chunks run: in this process, or on a Dask cluster (dask.distributed).
+
+An executor has `map_unordered(fn, items) -> iterator of fn(item)` in completion order; callers put
+results back in order by the index each result carries. `DaskEngine` starts a LocalCluster of worker
+processes on this machine, bound to 127.0.0.1 only (scheduler, its HTTP routes on a random port, workers, nannies), or
+connects to an existing scheduler (`tcp://HOST:8786`, or the DASK_SCHEDULER_ADDRESS variable). Dask
+re-runs the tasks of a worker that dies; each task is a whole chunk, so nothing is lost or duplicated.
+"""
+from __future__ import annotations
+
+import logging
+import os
+from collections.abc import Callable, Iterable, Iterator
+
+log = logging.getLogger(__name__)
+SCHEDULER_VARIABLE = "DASK_SCHEDULER_ADDRESS"
+
+
+class InProcess:
+    """Runs each item here, one after another."""
+
+    def __repr__(self) -> str:
+        return "in-process executor"
+
+    def map_unordered(self, fn: Callable, items: Iterable) -> Iterator:
+        for item in items:
+            yield fn(item)
+
+    def close(self) -> None:
+        pass
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+
+def _limit_worker_threads(threads: int) -> None:
+    """Worker start-up: numba's parallel lanes use the worker's share of the cores."""
+    import numba
+    numba.set_num_threads(max(1, min(threads, numba.config.NUMBA_NUM_THREADS)))
+
+
+class DaskEngine:
+    """Chunks as Dask tasks on a local cluster of processes (default) or on the scheduler at `address`."""
+
+    def __init__(self, address: str | None = None, workers: int | None = None, threads_per_worker: int = 1,
+                 environ: dict | None = None) -> None:
+        from dask.distributed import Client, LocalCluster
+        env = os.environ if environ is None else environ
+        address = address or env.get(SCHEDULER_VARIABLE) or None
+        self.cluster = None
+        if address:
+            self.client = Client(address, timeout="30s")
+            self.where = f"Dask scheduler {address}"
+        else:
+            n = workers or max(1, (os.cpu_count() or 1) // threads_per_worker)
+            self.cluster = LocalCluster(n_workers=n, threads_per_worker=threads_per_worker, processes=True,
+                                        host="127.0.0.1", dashboard_address="127.0.0.1:0", protocol="tcp://",
+                                        silence_logs=logging.WARNING)
+            self.client = Client(self.cluster)
+            self.where = f"Dask LocalCluster of {n} worker processes on 127.0.0.1"
+        self.client.register_worker_callbacks(lambda: _limit_worker_threads(threads_per_worker))
+
+    def __repr__(self) -> str:
+        return self.where
+
+    def map_unordered(self, fn: Callable, items: Iterable) -> Iterator:
+        from dask.distributed import as_completed
+        items = list(items)
+        futures = self.client.map(fn, items, pure=False, key=[f"{fn.__name__}-{id(items)}-{i}"
+                                                              for i in range(len(items))])
+        try:
+            for future in as_completed(futures):
+                yield future.result()
+        finally:
+            for future in futures:
+                future.release()
+
+    @property
+    def worker_processes(self) -> dict[str, int]:
+        """Worker address -> process id (for tests that kill one)."""
+        return self.client.run(os.getpid)
+
+    def close(self) -> None:
+        self.client.close()
+        if self.cluster is not None:
+            self.cluster.close()
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()

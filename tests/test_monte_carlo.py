@@ -1,0 +1,130 @@
+"""Monte Carlo study: uncertainty files, seeded correlated sampling, chunk independence, the summary."""
+import dataclasses
+import json
+import math
+
+import numpy as np
+import pyarrow.parquet as pq
+import pytest
+
+import sim
+from rig.monte_carlo import Study, chunks, run_study, summarize, wilson, write_study
+from rig.sil import sil_sensors
+from rig.uncertainty import Correlation, Parameter, Uncertainty, apply, default_uncertainty, load_uncertainty
+from sim.config import ConfigError
+
+SUV = sim.load_preset("suv")
+
+
+def small_study(n=4, **kw):
+    kw = {"speeds_kph": (60.0,), "controllers": ("none", "pid-ltr"), "seed": 7, "duration_s": 2.5} | kw
+    return Study("suv", default_uncertainty("suv"), n, **kw)
+
+
+def test_shipped_uncertainties_load_and_give_valid_cars():
+    for car in ("suv", "scale10"):
+        u = default_uncertainty(car)
+        params = sim.load_preset(car)
+        for row in u.sample(50, 3):
+            variant, sensors = apply(params, sil_sensors(params), u, row)
+            m = variant.mass
+            assert m.total_kg == pytest.approx(m.sprung_kg + m.unsprung_front_kg + m.unsprung_rear_kg)
+    with pytest.raises(ConfigError, match="no shipped uncertainty for car 'van'"):
+        default_uncertainty("van")
+
+
+def test_sampling_is_seeded_bounded_and_correlated():
+    u = default_uncertainty("suv")
+    a, b, c = u.sample(4000, 1), u.sample(4000, 1), u.sample(4000, 2)
+    np.testing.assert_array_equal(a, b)
+    assert not np.array_equal(a, c)
+    for i, p in enumerate(u.parameter):
+        assert a[:, i].min() >= p.min and a[:, i].max() <= p.max
+    names = u.names
+    rho = np.corrcoef(a[:, names.index("mass.sprung_kg")], a[:, names.index("geometry.sprung_cg_height_m")])[0, 1]
+    assert rho == pytest.approx(0.6, abs=0.05)
+    free = np.corrcoef(a[:, names.index("mass.sprung_kg")], a[:, names.index("tire.mu")])[0, 1]
+    assert abs(free) < 0.05
+    mu = a[:, names.index("tire.mu")]
+    assert mu.mean() == pytest.approx(0.95, abs=0.01) and mu.std() == pytest.approx(0.2 / math.sqrt(12), rel=0.05)
+
+
+def test_truncated_normal_keeps_its_mean_and_bounds():
+    p = Parameter("tire.mu", "normal", mean=0.8, std=0.1, min=0.75, max=1.0)
+    x = p.quantile(np.random.default_rng(0).uniform(size=20000))
+    assert x.min() >= 0.75 and x.max() <= 1.0
+    assert x.mean() > 0.8  # the cut-off lower tail moves the mean up
+
+
+@pytest.mark.parametrize("text, message", [
+    ('car="suv"\n[[parameter]]\nname="tire.mu"\ndistribution="gamma"\nmin=0.1\nmax=1.0\n', "distribution 'gamma'"),
+    ('car="suv"\n[[parameter]]\nname="tire.mu"\ndistribution="uniform"\nmin=1.0\nmax=0.5\n', "min 1.0 must be < max"),
+    ('car="suv"\n[[parameter]]\nname="tire.mu"\ndistribution="normal"\nmean=1.0\nstd=0.0\n', "std > 0"),
+    ('car="suv"\n[[parameter]]\nname="tyre.mu"\ndistribution="uniform"\nmin=0.5\nmax=1.0\n', "parameter 'tyre.mu'"),
+    ('car="suv"\n[[parameter]]\nname="tire.mu"\ndistribution="uniform"\nmin=0.5\nmax=1.0\n'
+     '[[correlation]]\na="tire.mu"\nb="brake.delay_s"\nrho=0.5\n', "correlation names 'brake.delay_s'"),
+    ('car="suv"\n[[parameter]]\nname="tire.mu"\ndistribution="uniform"\nmin=0.5\nmax=1.0\nwidth=3\n',
+     "unknown key parameter\\[0\\].width"),
+])
+def test_bad_uncertainty_files_are_named(tmp_path, text, message):
+    path = tmp_path / "u.toml"
+    path.write_text(text)
+    with pytest.raises(ConfigError, match=message):
+        load_uncertainty(path)
+
+
+def test_inconsistent_correlations_are_refused():
+    ps = tuple(Parameter(n, "uniform", min=0.5, max=1.0, relative=True)
+               for n in ("tire.mu", "mass.sprung_kg", "inertia.roll_sprung_kgm2"))
+    cs = (Correlation("tire.mu", "mass.sprung_kg", 0.9), Correlation("mass.sprung_kg", "inertia.roll_sprung_kgm2", 0.9),
+          Correlation("tire.mu", "inertia.roll_sprung_kgm2", -0.9))
+    with pytest.raises(ValueError, match="not positive definite"):
+        Uncertainty("suv", ps, cs)
+
+
+def test_a_parameter_the_car_lacks_is_named():
+    u = Uncertainty("suv", (Parameter("tire.grip", "uniform", min=0.5, max=1.0),))
+    with pytest.raises(ConfigError, match="has no number tire.grip"):
+        apply(SUV, sil_sensors(SUV), u, np.array([0.7]))
+
+
+def test_wilson_interval():
+    lo, hi = wilson(0, 40)
+    assert lo == 0.0 and hi == pytest.approx(0.0876, abs=1e-4)
+    lo, hi = wilson(20, 40)
+    assert (lo, hi) == pytest.approx((0.3520, 0.6480), abs=1e-4)  # textbook value for 20 of 40
+    assert wilson(3, 10) == pytest.approx((0.1078, 0.6032), abs=1e-4)
+    with pytest.raises(ValueError):
+        wilson(0, 0)
+
+
+def test_table_does_not_depend_on_the_chunking(tmp_path):
+    study = small_study()
+    a = run_study(study, chunk_size=3, progress=False)
+    b = run_study(study, chunk_size=8, progress=False)
+    assert a.equals(b)
+    assert a.column("run").to_pylist() == list(range(study.n_runs))
+    assert sorted(set(a.column("controller").to_pylist())) == ["none", "pid-ltr"]
+    seeds = a.column("seed").to_numpy()
+    assert np.all(seeds[::2] == seeds[1::2])  # both controllers of a variant see the same noise
+    other = run_study(dataclasses.replace(study, seed=8), chunk_size=8, progress=False)
+    assert not np.array_equal(other.column("peak_roll_rad").to_numpy(), a.column("peak_roll_rad").to_numpy())
+    written = write_study(a, tmp_path)
+    back = pq.read_table(tmp_path / "runs.parquet")
+    assert back.equals(a)
+    summary = json.loads((tmp_path / "summary.json").read_text())
+    assert [c["controller"] for c in summary["cases"]] == ["none", "pid-ltr"]
+    assert "Wilson 95 %" in (tmp_path / "summary.md").read_text()
+    assert "data:image/png;base64," in (tmp_path / "report.html").read_text()
+    assert all(p.exists() and p.parent == tmp_path for p in written)
+
+
+def test_summary_counts_lifts():
+    study = small_study(n=6, speeds_kph=(75.0,), controllers=("none",))
+    table = run_study(study, chunk_size=4, progress=False)
+    (row,) = summarize(table)
+    lifts = int(np.sum(table.column("two_wheel_lift").to_numpy()))
+    assert row["lifts"] == lifts > 0 and row["p_lift"] == lifts / 6
+    lo, hi = row["p_lift_ci95"]
+    assert lo <= row["p_lift"] <= hi
+    assert chunks(study, 4)[-1].count == 2
