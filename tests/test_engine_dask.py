@@ -1,0 +1,94 @@
+"""The study on a real Dask LocalCluster: the same table as in-process, and a killed worker loses nothing."""
+import os
+import signal
+import socket
+import time
+
+import pytest
+
+from rig.engine import DaskEngine, InProcess
+from rig.monte_carlo import Study, chunks, run_study
+from rig.uncertainty import default_uncertainty
+
+STUDY = Study("suv", default_uncertainty("suv"), 6, speeds_kph=(60.0,), controllers=("none", "pid-ltr"), seed=3,
+              duration_s=2.0)
+
+
+@pytest.fixture(scope="module")
+def reference():
+    return run_study(STUDY, InProcess(), chunk_size=2, progress=False)
+
+
+@pytest.fixture(scope="module")
+def engine():
+    with DaskEngine(workers=2) as eng:
+        yield eng
+
+
+def _listening_addresses(pids):
+    """Local addresses the given processes listen on (TCP), from /proc."""
+    inodes = set()
+    for pid in pids:
+        for fd in os.listdir(f"/proc/{pid}/fd"):
+            try:
+                target = os.readlink(f"/proc/{pid}/fd/{fd}")
+            except OSError:
+                continue
+            if target.startswith("socket:["):
+                inodes.add(target[8:-1])
+    out = []
+    for table, family in (("/proc/net/tcp", socket.AF_INET), ("/proc/net/tcp6", socket.AF_INET6)):
+        with open(table) as fh:
+            for line in fh.readlines()[1:]:
+                cols = line.split()
+                if cols[3] == "0A" and cols[9] in inodes:  # LISTEN
+                    host = bytes.fromhex(cols[1].split(":")[0])
+                    out.append(socket.inet_ntop(family, host[::-1] if family == socket.AF_INET else host))
+    return out
+
+
+def test_local_cluster_gives_the_in_process_table(engine, reference):
+    assert len(engine.worker_processes) == 2
+    table = run_study(STUDY, engine, chunk_size=2, progress=False)
+    assert table.equals(reference)
+    assert table.schema.metadata == reference.schema.metadata
+
+
+def test_cluster_listens_on_loopback_only(engine):
+    pids = [os.getpid(), *engine.worker_processes.values()]
+    pids += [p for p in engine.client.run(os.getppid).values()]  # the nannies
+    addresses = _listening_addresses(pids)
+    assert addresses and all(a == "127.0.0.1" for a in addresses), addresses
+
+
+class KillOneWorker:
+    """The engine, but once the first chunk is back it SIGKILLs a worker that has a chunk in flight."""
+
+    def __init__(self, engine):
+        self.engine, self.killed, self.lost = engine, None, []
+
+    def map_unordered(self, fn, items):
+        seen = []
+        for index, rows in self.engine.map_unordered(fn, items):
+            seen.append(index)
+            if self.killed is None:
+                busy = {w: keys for w, keys in self.engine.client.processing().items() if keys}
+                assert busy, "no chunk in flight to lose"
+                address, keys = next(iter(busy.items()))
+                self.lost = list(keys)
+                self.killed = self.engine.worker_processes[address]
+                os.kill(self.killed, signal.SIGKILL)
+            yield index, rows
+        self.seen = seen
+
+
+def test_a_killed_worker_has_its_chunk_rerun(engine, reference):
+    killer = KillOneWorker(engine)
+    table = run_study(STUDY, killer, chunk_size=2, progress=False)
+    assert killer.killed is not None and killer.lost
+    assert sorted(killer.seen) == list(range(len(chunks(STUDY, 2))))   # each chunk once: none lost, none twice
+    assert table.equals(reference)
+    deadline = time.monotonic() + 120
+    while len(engine.worker_processes) < 2 and time.monotonic() < deadline:  # the nanny starts a new one
+        time.sleep(0.2)
+    assert killer.killed not in engine.worker_processes.values()
