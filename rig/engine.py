@@ -93,3 +93,34 @@ class DaskEngine:
 
     def __exit__(self, *exc) -> None:
         self.close()
+
+
+def _call_indexed(task):
+    index, fn, item = task
+    return index, fn(item)
+
+
+def map_ordered(executor, fn: Callable, items: Iterable, progress: Callable[[int], None] | None = None) -> list:
+    """fn over items on the executor, results in the items' order; each exactly once, or an error."""
+    items = list(items)
+    out, done = [None] * len(items), [False] * len(items)
+    for index, result in executor.map_unordered(_call_indexed, [(i, fn, item) for i, item in enumerate(items)]):
+        if done[index]:
+            raise RuntimeError(f"task {index} came back twice")
+        out[index], done[index] = result, True
+        if progress is not None:
+            progress(1)
+    if not all(done):
+        raise RuntimeError(f"{done.count(False)} tasks never came back")
+    return out
+
+
+def make_executor(processes: int = 2, scheduler: str | None = None, environ: dict | None = None):
+    """The executor a study runs on: a Dask scheduler when one is named (argument or DASK_SCHEDULER_ADDRESS),
+    else a LocalCluster of `processes` workers, or this process when processes is 1."""
+    env = os.environ if environ is None else environ
+    if scheduler or env.get(SCHEDULER_VARIABLE):
+        return DaskEngine(address=scheduler, environ=env)
+    if processes <= 1:
+        return InProcess()
+    return DaskEngine(workers=processes, environ={})

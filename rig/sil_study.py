@@ -1,14 +1,14 @@
 """SIL studies: the seed study's compare table (both cars) and the rollover-speed sweep.
 
-Runs go to a process pool (both cores) with a tqdm progress bar; results are written as Markdown,
-JSON and PNG plots. Speeds are full-scale-equivalent (Froude) speeds; each car runs at its own.
+Runs go to an executor of rig.engine (a Dask LocalCluster of both cores, or an existing Dask scheduler)
+with a tqdm progress bar: compare runs one run_sil per case (its plots need the series), the sweep runs
+chunks of batched lanes (rig.sil_batch). Results are written as Markdown, JSON and PNG plots. Speeds are full-scale-equivalent (Froude) speeds; each car runs at its own.
 """
 from __future__ import annotations
 
 import functools
 import json
 import math
-import multiprocessing
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -18,7 +18,9 @@ from tqdm import tqdm
 import sim
 from rig.control.config import ControllerConfig
 from rig.control.laws import LAW_NAMES
+from rig.engine import make_executor, map_ordered
 from rig.sil import KPH, path_deviation_m, run_sil
+from rig.sil_batch import Lane, run_lanes
 
 DEG = math.degrees(1.0)
 REDUCED = ("peak_roll_rad", "peak_roll_rate_radps", "peak_abs_ltr")
@@ -60,14 +62,34 @@ def _run_case(job: tuple[Case, ControllerConfig | None, bool]) -> tuple[Case, di
     return case, run.metrics(), series
 
 
+def _run_batched(job: tuple[list[Case], ControllerConfig | None, bool]) -> list[tuple[Case, dict, dict]]:
+    """Worker: a chunk of cases as lanes of one batched SIL (peaks only, no series)."""
+    cases, config, stop = job
+    lanes = [Lane(_car(c.car)[0], maneuver_for(c), c.controller, config=config, seed=c.seed) for c in cases]
+    result = run_lanes(lanes, stop_at_two_wheel_lift=stop)
+    return [(c, result.metrics(i), {}) for i, c in enumerate(cases)]
+
+
 def run_cases(cases: list[Case], config: ControllerConfig | None = None, processes: int = 2,
-              stop_at_two_wheel_lift: bool = True, desc: str = "SIL runs") -> list[tuple[Case, dict, dict]]:
-    """All cases on a pool of `processes` workers, in the given order, with a progress bar."""
-    jobs = [(c, config, stop_at_two_wheel_lift) for c in cases]
-    if processes <= 1:
-        return [_run_case(j) for j in tqdm(jobs, desc=desc, unit="run")]
-    with multiprocessing.get_context("fork").Pool(processes) as pool:
-        return list(tqdm(pool.imap(_run_case, jobs), total=len(jobs), desc=desc, unit="run"))
+              stop_at_two_wheel_lift: bool = True, desc: str = "SIL runs", executor=None,
+              series: bool = True, chunk_size: int = 64) -> list[tuple[Case, dict, dict]]:
+    """All cases, in the given order, with a progress bar: one run_sil each when the series are needed,
+    else chunks of batched lanes. executor: rig.engine's (default: make_executor(processes))."""
+    own = executor is None
+    executor = executor or make_executor(processes)
+    bar = tqdm(total=len(cases), desc=desc, unit="run")
+    try:
+        if series:
+            return map_ordered(executor, _run_case, [(c, config, stop_at_two_wheel_lift) for c in cases],
+                               bar.update)
+        jobs = [(cases[i:i + chunk_size], config, stop_at_two_wheel_lift) for i in range(0, len(cases), chunk_size)]
+        done = map_ordered(executor, _run_batched, jobs, lambda _: None)
+        bar.update(len(cases))
+        return [row for part in done for row in part]
+    finally:
+        bar.close()
+        if own:
+            executor.close()
 
 
 class _PathRun:
@@ -93,12 +115,12 @@ def dimensionless(metrics: dict, params) -> dict[str, float | None]:
 
 def compare(cars=("suv", "scale10"), maneuvers=("fishhook", "jturn"), speeds_kph=(40.0, 50.0),
             controllers=LAW_NAMES, config: ControllerConfig | None = None, processes: int = 2,
-            seed: int = 0) -> dict:
+            seed: int = 0, executor=None) -> dict:
     """Every controller against none on every car, maneuver and speed; rows with reductions in %."""
     if "none" not in controllers:
         controllers = ("none", *controllers)
     cases = [Case(c, m, s, k, seed) for c in cars for m in maneuvers for s in speeds_kph for k in controllers]
-    results = run_cases(cases, config, processes, stop_at_two_wheel_lift=False, desc="compare")
+    results = run_cases(cases, config, processes, stop_at_two_wheel_lift=False, desc="compare", executor=executor)
     by_key = {(c.car, c.maneuver, c.speed_kph, c.controller): (m, s) for c, m, s in results}
     rows, traces = [], {}
     for case, metrics, series in results:
@@ -243,14 +265,24 @@ def write_compare(study: dict, out: Path) -> list[Path]:
 
 def sweep(car: str = "suv", maneuvers=("fishhook", "jturn"), controllers=LAW_NAMES,
           speeds_kph=tuple(np.arange(30.0, 80.01, 2.5)), resolution_kph: float = 0.5,
-          config: ControllerConfig | None = None, processes: int = 2) -> dict:
+          config: ControllerConfig | None = None, processes: int = 2, executor=None) -> dict:
     """Lowest full-scale-equivalent entry speed with two-wheel lift, per maneuver and controller.
 
     A grid over speeds_kph, then bisection below the first lifting grid speed down to resolution_kph.
     """
+    own = executor is None
+    executor = executor or make_executor(processes)
+    try:
+        return _sweep(car, maneuvers, controllers, speeds_kph, resolution_kph, config, executor)
+    finally:
+        if own:
+            executor.close()
+
+
+def _sweep(car, maneuvers, controllers, speeds_kph, resolution_kph, config, executor) -> dict:
     combos = [(m, k) for m in maneuvers for k in controllers]
-    grid = run_cases([Case(car, m, s, k) for m, k in combos for s in speeds_kph], config, processes,
-                     desc="sweep grid")
+    grid = run_cases([Case(car, m, s, k) for m, k in combos for s in speeds_kph], config, desc="sweep grid",
+                     executor=executor, series=False)
     peaks = {(c.maneuver, c.controller, c.speed_kph): m for c, m, _ in grid}
     brackets = {}
     for m, k in combos:
@@ -263,8 +295,8 @@ def sweep(car: str = "suv", maneuvers=("fishhook", "jturn"), controllers=LAW_NAM
         todo = {key: 0.5 * (lo + hi) for key, (lo, hi) in brackets.items() if lo is not None and hi - lo > resolution_kph}
         if not todo:
             break
-        for case, metrics, _ in run_cases([Case(car, m, s, k) for (m, k), s in todo.items()], config, processes,
-                                          desc="sweep refine"):
+        for case, metrics, _ in run_cases([Case(car, m, s, k) for (m, k), s in todo.items()], config,
+                                          desc="sweep refine", executor=executor, series=False):
             peaks[(case.maneuver, case.controller, case.speed_kph)] = metrics
             lo, hi = brackets[(case.maneuver, case.controller)]
             brackets[(case.maneuver, case.controller)] = [lo, case.speed_kph] if metrics["two_wheel_lift"] \

@@ -92,3 +92,19 @@ def test_a_killed_worker_has_its_chunk_rerun(engine, reference):
     while len(engine.worker_processes) < 2 and time.monotonic() < deadline:  # the nanny starts a new one
         time.sleep(0.2)
     assert killer.killed not in engine.worker_processes.values()
+
+
+def test_compare_and_sweep_cases_run_on_the_cluster(engine):
+    """rig sil --compare (run_sil per case, with series) and --sweep (batched chunks) through Dask."""
+    from rig.sil_study import Case, run_cases
+    cases = [Case("suv", "jturn", 45.0, k) for k in ("none", "pid-roll")]
+    for series in (True, False):
+        here = run_cases(cases, executor=InProcess(), series=series, chunk_size=1)
+        there = run_cases(cases, executor=engine, series=series, chunk_size=1)
+        assert [c for c, _, _ in there] == cases
+        assert [m for _, m, _ in there] == [m for _, m, _ in here]
+    batched = run_cases(cases, executor=InProcess(), series=False)
+    single = run_cases(cases, executor=InProcess(), series=True)
+    for (_, b, _), (_, s, _) in zip(batched, single):
+        assert b["two_wheel_lift"] == s["two_wheel_lift"]
+        assert b["peak_abs_ltr"] == pytest.approx(s["peak_abs_ltr"], rel=1e-9)

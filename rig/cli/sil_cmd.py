@@ -35,11 +35,27 @@ def register(sub) -> None:
                       help="fishhook and J-turn at 40 and 50 km/h, SUV and 1/10 car, every controller vs none")
     mode.add_argument("--sweep", action="store_true",
                       help="entry-speed sweep per controller and maneuver: lowest speed with two-wheel lift")
+    mode.add_argument("--monte-carlo", type=int, default=None, metavar="N",
+                      help="Monte Carlo study of N car variants drawn from --uncertainty, batched SIL")
+    mc = p.add_argument_group("Monte Carlo (--monte-carlo N)")
+    mc.add_argument("--uncertainty", type=Path, default=None, metavar="FILE.toml",
+                    help="parameter distributions (default: the shipped file of the car: suv or scale10)")
+    mc.add_argument("--mc-maneuvers", nargs="+", choices=sorted(sim.maneuvers.MANEUVERS), default=["fishhook"])
+    mc.add_argument("--mc-speeds-kph", nargs="+", type=float, default=[50.0],
+                    help="full-scale-equivalent entry speeds")
+    mc.add_argument("--mc-controllers", nargs="+", choices=LAW_NAMES, default=["none", "pid-ltr", "fuzzy"])
+    mc.add_argument("--duration-s", type=float, default=None,
+                    help="maneuver length, full-scale equivalent (default: the maneuver's own)")
+    mc.add_argument("--chunk-size", type=int, default=256, help="variants per batched task")
+    p.add_argument("--scheduler", default=None, metavar="tcp://HOST:8786",
+                   help="run --compare/--sweep/--monte-carlo on this Dask scheduler (default: "
+                        "$DASK_SCHEDULER_ADDRESS, else a local cluster of --processes workers)")
     p.add_argument("--from-kph", type=float, default=30.0, help="sweep start (full-scale equivalent)")
     p.add_argument("--to-kph", type=float, default=80.0, help="sweep end (full-scale equivalent)")
     p.add_argument("--step-kph", type=float, default=2.5, help="sweep grid step")
     p.add_argument("--resolution-kph", type=float, default=0.5, help="sweep bisection resolution")
-    p.add_argument("--processes", type=int, default=2, help="worker processes for --compare/--sweep")
+    p.add_argument("--processes", type=int, default=2,
+                   help="local worker processes for --compare/--sweep/--monte-carlo (1: in this process)")
     p.add_argument("--out", type=Path, default=None,
                    help="output folder (default: runs/sil-compare, runs/sil-sweep; one run: nothing written)")
     p.set_defaults(func=run)
@@ -56,6 +72,8 @@ def run(args) -> int:
     config = _config(args.config)
     if args.processes < 1:
         raise CliError(f"--processes must be >= 1, got {args.processes}")
+    if args.monte_carlo is not None:
+        return _monte_carlo(args, config)
     if args.compare:
         return _compare(args, config)
     if args.sweep:
@@ -121,7 +139,8 @@ def _write_series(run_, path: Path) -> None:
 def _compare(args, config) -> int:
     from rig.sil_study import compare, write_compare
     out = args.out or Path("runs/sil-compare")
-    study = compare(config=config, processes=args.processes, seed=args.seed)
+    with _executor(args) as executor:
+        study = compare(config=config, seed=args.seed, executor=executor)
     written = write_compare(study, out)
     print((out / "compare.md").read_text())
     print("wrote " + ", ".join(str(p) for p in written))
@@ -139,9 +158,42 @@ def _sweep(args, config) -> int:
         raise CliError(str(exc)) from None
     speeds = tuple(float(s) for s in np.arange(args.from_kph, args.to_kph + 1e-9, args.step_kph))
     out = args.out or Path("runs/sil-sweep")
-    study = sweep(car=args.car, speeds_kph=speeds, resolution_kph=args.resolution_kph, config=config,
-                  processes=args.processes)
+    with _executor(args) as executor:
+        study = sweep(car=args.car, speeds_kph=speeds, resolution_kph=args.resolution_kph, config=config,
+                      executor=executor)
     written = write_sweep(study, out)
     print((out / "sweep.md").read_text())
+    print("wrote " + ", ".join(str(p) for p in written))
+    return 0
+
+
+def _executor(args):
+    from rig.engine import make_executor
+    return make_executor(args.processes, args.scheduler)
+
+
+def _monte_carlo(args, config) -> int:
+    from rig.monte_carlo import Study, run_study, write_study
+    from rig.uncertainty import default_uncertainty, load_uncertainty
+    if args.monte_carlo < 1:
+        raise CliError(f"--monte-carlo must be >= 1 variants, got {args.monte_carlo}")
+    if args.chunk_size < 1:
+        raise CliError(f"--chunk-size must be >= 1, got {args.chunk_size}")
+    car = load_car(args.car)
+    try:
+        config.for_car(car)
+        uncertainty = load_uncertainty(args.uncertainty) if args.uncertainty else default_uncertainty(car.name)
+        study = Study(args.car, uncertainty, args.monte_carlo, maneuvers=tuple(args.mc_maneuvers),
+                      speeds_kph=tuple(args.mc_speeds_kph), controllers=tuple(dict.fromkeys(args.mc_controllers)),
+                      seed=args.seed, config=config, duration_s=args.duration_s)
+    except (ConfigError, ValueError) as exc:
+        raise CliError(str(exc)) from None
+    out = args.out or Path("runs/sil-monte-carlo")
+    with _executor(args) as executor:
+        print(f"Monte Carlo: {study.n_runs} runs ({study.n_variants} variants x {len(study.cases)} cases) "
+              f"on {executor}")
+        table = run_study(study, executor, chunk_size=args.chunk_size)
+    written = write_study(table, out)
+    print((out / "summary.md").read_text().split("\n\nUncertain parameters")[0])
     print("wrote " + ", ".join(str(p) for p in written))
     return 0
