@@ -58,7 +58,7 @@ class DaskEngine:
             n = workers or max(1, (os.cpu_count() or 1) // threads_per_worker)
             self.cluster = LocalCluster(n_workers=n, threads_per_worker=threads_per_worker, processes=True,
                                         host="127.0.0.1", dashboard_address="127.0.0.1:0", protocol="tcp://",
-                                        silence_logs=logging.WARNING)
+                                        silence_logs=logging.CRITICAL)  # task errors reach the client
             self.client = Client(self.cluster)
             self.where = f"Dask LocalCluster of {n} worker processes on 127.0.0.1"
         self.client.register_worker_callbacks(lambda: _limit_worker_threads(threads_per_worker))

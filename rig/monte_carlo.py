@@ -80,14 +80,18 @@ class Study:
 
 @dataclass(frozen=True)
 class Chunk:
-    """Runs first..first+count-1 of a study, with what a worker needs to build their lanes."""
+    """A batch of runs of a study: per lane its variant, case (maneuver, speed, controller), values and seed."""
 
     index: int
     study: Study
-    first: int
-    count: int
-    values: np.ndarray = field(repr=False)      # the sampled values of the chunk's variants, in run order
+    variants: np.ndarray = field(repr=False)
+    cases: tuple[tuple[str, float, str], ...] = field(repr=False)
+    values: np.ndarray = field(repr=False)      # the sampled values of each lane's variant
     seeds: np.ndarray = field(repr=False)
+
+    @property
+    def count(self) -> int:
+        return len(self.cases)
 
 
 def variant_seed(seed: int, variant: int) -> int:
@@ -95,17 +99,35 @@ def variant_seed(seed: int, variant: int) -> int:
     return int(np.random.SeedSequence([seed, variant]).generate_state(1)[0])
 
 
-def chunks(study: Study, chunk_size: int) -> list[Chunk]:
-    """The study's runs in order, cut into chunks of at most chunk_size lanes."""
+@dataclass(frozen=True)
+class _Draws:
+    """The study's sampled variants: values (n, parameters) and noise seeds."""
+
+    values: np.ndarray
+    seeds: np.ndarray
+
+    @classmethod
+    def of(cls, study: Study) -> "_Draws":
+        return cls(study.uncertainty.sample(study.n_variants, study.seed),
+                   np.array([variant_seed(study.seed, v) for v in range(study.n_variants)], dtype=np.uint64))
+
+
+def _split(study: Study, draws: _Draws, runs: list[tuple[int, str, float, str]], chunk_size: int) -> list[Chunk]:
     if chunk_size < 1:
         raise ValueError(f"chunk_size must be >= 1, got {chunk_size}")
-    values = study.uncertainty.sample(study.n_variants, study.seed)
-    per = len(study.cases)
-    variant = np.arange(study.n_runs) // per
-    seeds = np.array([variant_seed(study.seed, v) for v in range(study.n_variants)], dtype=np.uint64)
-    return [Chunk(i, study, first, min(chunk_size, study.n_runs - first), values[variant[first:first + chunk_size]],
-                  seeds[variant[first:first + chunk_size]])
-            for i, first in enumerate(range(0, study.n_runs, chunk_size))]
+    out = []
+    for i, first in enumerate(range(0, len(runs), chunk_size)):
+        part = runs[first:first + chunk_size]
+        variants = np.array([r[0] for r in part], dtype=np.int64)
+        out.append(Chunk(i, study, variants, tuple(r[1:] for r in part), draws.values[variants],
+                         draws.seeds[variants]))
+    return out
+
+
+def chunks(study: Study, chunk_size: int) -> list[Chunk]:
+    """The study's runs in order (variant-major, then its cases), cut into chunks of at most chunk_size lanes."""
+    runs = [(v, *case) for v in range(study.n_variants) for case in study.cases]
+    return _split(study, _Draws.of(study), runs, chunk_size)
 
 
 @functools.lru_cache(maxsize=8)
@@ -123,25 +145,37 @@ def _maneuver(car: str, name: str, speed_kph: float, duration_s: float | None):
 
 
 def run_chunk(chunk: Chunk) -> tuple[int, np.ndarray]:
-    """Worker: the chunk's lanes, batched; returns (chunk index, METRICS rows in run order)."""
+    """Worker: the chunk's lanes, batched; returns (chunk index, METRICS rows + speed lost, in lane order)."""
     study = chunk.study
     nominal, _ = _nominal(study.car)
     sensors = sil_sensors(nominal)
-    cases = study.cases
     built: dict[int, tuple] = {}
     lanes = []
-    for r in range(chunk.count):
-        run = chunk.first + r
-        variant = run // len(cases)
+    for r, (m, s, k) in enumerate(chunk.cases):
+        variant = int(chunk.variants[r])
         if variant not in built:
             built[variant] = apply(nominal, sensors, study.uncertainty, chunk.values[r])
         params, sens = built[variant]
-        m, s, k = cases[run % len(cases)]
-        lanes.append(Lane(params, _maneuver(study.car, m, s, study.duration_s), k, config=study.config, sensors=sens,
-                          seed=int(chunk.seeds[r])))
+        lanes.append(Lane(params, _maneuver(study.car, m, s, study.duration_s), k, config=study.config,
+                          sensors=sens, seed=int(chunk.seeds[r])))
     result = run_lanes(lanes, stop_at_two_wheel_lift=study.stop_at_two_wheel_lift)
     speed_lost = result.entry_speed_mps - result.column("speed_end_mps")
     return chunk.index, np.column_stack([result.values, speed_lost])
+
+
+def _execute(parts: list[Chunk], executor, bar) -> np.ndarray:
+    """Every chunk on the executor, each exactly once; the rows in chunk order."""
+    results: dict[int, np.ndarray] = {}
+    for index, rows in executor.map_unordered(run_chunk, parts):
+        if index in results:
+            raise RuntimeError(f"chunk {index} came back twice")
+        results[index] = rows
+        if bar is not None:
+            bar.update(parts[index].count)
+    missing = [c.index for c in parts if c.index not in results]
+    if missing:
+        raise RuntimeError(f"chunks {missing[:5]} never came back")
+    return np.concatenate([results[c.index] for c in parts])
 
 
 def run_study(study: Study, executor=None, chunk_size: int = 256, progress: bool = True) -> pa.Table:
@@ -151,22 +185,13 @@ def run_study(study: Study, executor=None, chunk_size: int = 256, progress: bool
     parts = chunks(study, chunk_size)
     log.info("Monte Carlo: %d variants x %d cases = %d runs in %d chunks of <= %d on %s", study.n_variants,
              len(study.cases), study.n_runs, len(parts), chunk_size, executor)
-    results: dict[int, np.ndarray] = {}
     bar = _progress(study.n_runs, progress)
     try:
-        for index, rows in executor.map_unordered(run_chunk, parts):
-            if index in results:
-                raise RuntimeError(f"chunk {index} came back twice")
-            results[index] = rows
-            if bar is not None:
-                bar.update(parts[index].count)
+        rows = _execute(parts, executor, bar)
     finally:
         if bar is not None:
             bar.close()
-    missing = [c.index for c in parts if c.index not in results]
-    if missing:
-        raise RuntimeError(f"chunks {missing[:5]} never came back")
-    return _table(study, parts, np.concatenate([results[c.index] for c in parts]))
+    return _table(study, parts, rows)
 
 
 def _progress(total: int, enabled: bool):
@@ -177,21 +202,20 @@ def _progress(total: int, enabled: bool):
 
 
 def _table(study: Study, parts: list[Chunk], rows: np.ndarray) -> pa.Table:
-    per = len(study.cases)
-    run = np.arange(study.n_runs)
-    cases = [study.cases[i % per] for i in run]
+    run = np.arange(rows.shape[0])
+    cases = [case for c in parts for case in c.cases]
+    variants = np.concatenate([c.variants for c in parts])
     values = np.concatenate([c.values for c in parts])
     seeds = np.concatenate([c.seeds for c in parts])
     col = {name: rows[:, i] for i, name in enumerate(METRICS)}
     lift_t = col["two_wheel_lift_time_s"]
     data = {
-        "run": pa.array(run, pa.int64()), "variant": pa.array(run // per, pa.int64()),
+        "run": pa.array(run, pa.int64()), "variant": pa.array(variants, pa.int64()),
         "seed": pa.array(seeds, pa.uint64()),
         "maneuver": pa.array([c[0] for c in cases]), "speed_kph": pa.array([c[1] for c in cases], pa.float64()),
         "controller": pa.array([c[2] for c in cases]),
     }
-    for i, p in enumerate(study.uncertainty.parameter):
-        data[p.name + ("/nominal" if p.relative else "")] = pa.array(values[:, i], pa.float64())
+    data.update(_parameter_columns(study, values))
     for name in ("peak_roll_rad", "peak_roll_rate_radps", "peak_abs_ltr", "peak_ay_mps2"):
         data[name] = pa.array(col[name], pa.float64())
     data["speed_lost_mps"] = pa.array(rows[:, len(METRICS)], pa.float64())
@@ -200,11 +224,19 @@ def _table(study: Study, parts: list[Chunk], rows: np.ndarray) -> pa.Table:
     data["two_wheel_lift"] = pa.array(~np.isnan(lift_t))
     data["two_wheel_lift_time_s"] = pa.array(lift_t, pa.float64(), mask=np.isnan(lift_t))
     data["ticks"] = pa.array(col["ticks"].astype(np.int64), pa.int64())
-    meta = {"format": TABLE_FORMAT, "car": study.car, "n_variants": str(study.n_variants), "seed": str(study.seed),
+    return pa.table(data).replace_schema_metadata(_metadata(study))
+
+
+def _parameter_columns(study: Study, values: np.ndarray) -> dict:
+    return {p.name + ("/nominal" if p.relative else ""): pa.array(values[:, i], pa.float64())
+            for i, p in enumerate(study.uncertainty.parameter)}
+
+
+def _metadata(study: Study) -> dict[str, str]:
+    return {"format": TABLE_FORMAT, "car": study.car, "n_variants": str(study.n_variants), "seed": str(study.seed),
             "stop_at_two_wheel_lift": str(study.stop_at_two_wheel_lift),
             "uncertainty": json.dumps([p.__dict__ for p in study.uncertainty.parameter]),
             "correlation": json.dumps([c.__dict__ for c in study.uncertainty.correlation])}
-    return pa.table(data).replace_schema_metadata(meta)
 
 
 def wilson(k: int, n: int, z: float = Z95) -> tuple[float, float]:

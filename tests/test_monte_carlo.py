@@ -128,3 +128,33 @@ def test_summary_counts_lifts():
     lo, hi = row["p_lift_ci95"]
     assert lo <= row["p_lift"] <= hi
     assert chunks(study, 4)[-1].count == 2
+
+
+def test_lift_speed_sweep_brackets_each_variants_threshold(tmp_path):
+    from rig.monte_carlo_sweep import lift_speeds, write_lift_speeds
+    from rig.sil_batch import Lane, run_lanes
+    from rig.monte_carlo import _maneuver, chunks as study_chunks  # noqa: F401
+    study = small_study(n=3, speeds_kph=(60.0, 80.0), controllers=("none", "pid-ltr"), duration_s=3.0)
+    table = lift_speeds(study, resolution_kph=5.0, chunk_size=4, progress=False)
+    assert table.num_rows == 6
+    again = lift_speeds(study, resolution_kph=5.0, chunk_size=16, progress=False)
+    assert table.equals(again)
+    lift = table.column("lift_speed_kph").to_pylist()
+    safe = table.column("highest_safe_kph").to_pylist()
+    assert any(v is not None for v in lift)
+    u = study.uncertainty
+    values = u.sample(study.n_variants, study.seed)
+    for row, (speed, below) in enumerate(zip(lift, safe)):
+        if speed is None or below is None:
+            continue
+        assert 0.0 < speed - below <= 5.0
+        variant = table.column("variant")[row].as_py()
+        params, sensors = apply(SUV, sil_sensors(SUV), u, values[variant])
+        seed = table.column("seed")[row].as_py()
+        k = table.column("controller")[row].as_py()
+        lanes = [Lane(params, _maneuver("suv", "fishhook", s, 3.0), k, sensors=sensors, seed=seed)
+                 for s in (below, speed)]
+        assert run_lanes(lanes).two_wheel_lift.tolist() == [False, True]
+    written = write_lift_speeds(table, tmp_path)
+    assert "lift speed p5 / p50 / p95" in (tmp_path / "lift_speeds.md").read_text()
+    assert all(p.exists() for p in written)

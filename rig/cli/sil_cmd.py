@@ -35,8 +35,9 @@ def register(sub) -> None:
                       help="fishhook and J-turn at 40 and 50 km/h, SUV and 1/10 car, every controller vs none")
     mode.add_argument("--sweep", action="store_true",
                       help="entry-speed sweep per controller and maneuver: lowest speed with two-wheel lift")
-    mode.add_argument("--monte-carlo", type=int, default=None, metavar="N",
-                      help="Monte Carlo study of N car variants drawn from --uncertainty, batched SIL")
+    p.add_argument("--monte-carlo", type=int, default=None, metavar="N",
+                   help="Monte Carlo study of N car variants drawn from --uncertainty, batched SIL; with --sweep: "
+                        "each variant's lift-threshold speed over the --from/--to/--step-kph grid")
     mc = p.add_argument_group("Monte Carlo (--monte-carlo N)")
     mc.add_argument("--uncertainty", type=Path, default=None, metavar="FILE.toml",
                     help="parameter distributions (default: the shipped file of the car: suv or scale10)")
@@ -73,6 +74,8 @@ def run(args) -> int:
     if args.processes < 1:
         raise CliError(f"--processes must be >= 1, got {args.processes}")
     if args.monte_carlo is not None:
+        if args.compare:
+            raise CliError("--monte-carlo combines with --sweep, not with --compare")
         return _monte_carlo(args, config)
     if args.compare:
         return _compare(args, config)
@@ -180,20 +183,31 @@ def _monte_carlo(args, config) -> int:
     if args.chunk_size < 1:
         raise CliError(f"--chunk-size must be >= 1, got {args.chunk_size}")
     car = load_car(args.car)
+    speeds = tuple(args.mc_speeds_kph)
+    if args.sweep:
+        if not (0 < args.from_kph < args.to_kph and args.step_kph > 0 and args.resolution_kph > 0):
+            raise CliError("--from-kph, --to-kph, --step-kph, --resolution-kph must be positive with from < to")
+        speeds = tuple(float(s) for s in np.arange(args.from_kph, args.to_kph + 1e-9, args.step_kph))
     try:
         config.for_car(car)
         uncertainty = load_uncertainty(args.uncertainty) if args.uncertainty else default_uncertainty(car.name)
         study = Study(args.car, uncertainty, args.monte_carlo, maneuvers=tuple(args.mc_maneuvers),
-                      speeds_kph=tuple(args.mc_speeds_kph), controllers=tuple(dict.fromkeys(args.mc_controllers)),
+                      speeds_kph=speeds, controllers=tuple(dict.fromkeys(args.mc_controllers)),
                       seed=args.seed, config=config, duration_s=args.duration_s)
     except (ConfigError, ValueError) as exc:
         raise CliError(str(exc)) from None
     out = args.out or Path("runs/sil-monte-carlo")
     with _executor(args) as executor:
-        print(f"Monte Carlo: {study.n_runs} runs ({study.n_variants} variants x {len(study.cases)} cases) "
+        print(f"Monte Carlo{' lift-speed sweep' if args.sweep else ''}: {study.n_variants} variants x "
+              f"{len(study.cases) if not args.sweep else len(study.maneuvers) * len(study.controllers)} cases "
               f"on {executor}")
-        table = run_study(study, executor, chunk_size=args.chunk_size)
-    written = write_study(table, out)
-    print((out / "summary.md").read_text().split("\n\nUncertain parameters")[0])
+        if args.sweep:
+            from rig.monte_carlo_sweep import lift_speeds, write_lift_speeds
+            table = lift_speeds(study, args.resolution_kph, executor, chunk_size=args.chunk_size)
+        else:
+            table = run_study(study, executor, chunk_size=args.chunk_size)
+    written = write_lift_speeds(table, out) if args.sweep else write_study(table, out)
+    report = out / ("lift_speeds.md" if args.sweep else "summary.md")
+    print(report.read_text().split("\n\nUncertain parameters")[0].split("\n\n![")[0])
     print("wrote " + ", ".join(str(p) for p in written))
     return 0
