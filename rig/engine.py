@@ -46,13 +46,13 @@ class DaskEngine:
     """Chunks as Dask tasks on a local cluster of processes (default) or on the scheduler at `address`."""
 
     def __init__(self, address: str | None = None, workers: int | None = None, threads_per_worker: int = 1,
-                 environ: dict | None = None) -> None:
+                 environ: dict | None = None, connect_timeout_s: float = 30.0) -> None:
         from dask.distributed import Client, LocalCluster
         env = os.environ if environ is None else environ
         address = address or env.get(SCHEDULER_VARIABLE) or None
         self.cluster = None
         if address:
-            self.client = Client(address, timeout="30s")
+            self.client = Client(address, timeout=f"{connect_timeout_s}s")
             self.where = f"Dask scheduler {address}"
         else:
             n = workers or max(1, (os.cpu_count() or 1) // threads_per_worker)
@@ -115,12 +115,13 @@ def map_ordered(executor, fn: Callable, items: Iterable, progress: Callable[[int
     return out
 
 
-def make_executor(processes: int = 2, scheduler: str | None = None, environ: dict | None = None):
+def make_executor(processes: int = 2, scheduler: str | None = None, environ: dict | None = None,
+                  connect_timeout_s: float = 30.0):
     """The executor a study runs on: a Dask scheduler when one is named (argument or DASK_SCHEDULER_ADDRESS),
     else a LocalCluster of `processes` workers, or this process when processes is 1."""
     env = os.environ if environ is None else environ
     if scheduler or env.get(SCHEDULER_VARIABLE):
-        return DaskEngine(address=scheduler, environ=env)
+        return DaskEngine(address=scheduler, environ=env, connect_timeout_s=connect_timeout_s)
     if processes <= 1:
         return InProcess()
     return DaskEngine(workers=processes, environ={})

@@ -4,8 +4,13 @@ Works on what an IMU on the sprung mass and four wheel encoders give (noisy, bia
 never on the model's states. Roll fuses the integrated roll-rate gyro (fast) with an accelerometer roll
 (slow): the accelerometer's tilt from gravity, less the tilt of the kinematic lateral acceleration u·r. A
 PI complementary filter does the fusion and tracks the roll-gyro bias; a level, straight calibration
-before the run removes the initial biases. LTR is the spec 5.2 estimate from the car's own parameters plus the roll-inertia term that 5.2 neglects
-(from the differentiated roll rate), which the quasi-static form misses by ~0.1 at fishhook peaks.
+before the run removes the initial biases. LTR is the spec 5.2 estimate from the car's own parameters plus
+the roll-inertia term that 5.2 neglects (from the differentiated roll rate), which the quasi-static form
+misses by ~0.1 at fishhook peaks.
+
+The filter is one compiled kernel (`estimator_update`) on packed per-lane arrays: the scalar Estimator and
+the rollover controller call it as a batch of one (about 3 us a call from Python, 42 us before as numpy
+code; bench/bench_controllers.py), the batched SIL (rig.sil_batch) lane by lane.
 """
 from __future__ import annotations
 

@@ -158,3 +158,33 @@ def test_lift_speed_sweep_brackets_each_variants_threshold(tmp_path):
     written = write_lift_speeds(table, tmp_path)
     assert "lift speed p5 / p50 / p95" in (tmp_path / "lift_speeds.md").read_text()
     assert all(p.exists() for p in written)
+
+
+def test_cli_monte_carlo_errors_are_one_line(tmp_path, capsys):
+    from rig.cli import main
+    assert main(["sil", "--monte-carlo", "0"]) == 2
+    assert "--monte-carlo must be >= 1 variants, got 0" in capsys.readouterr().err
+    assert main(["sil", "--monte-carlo", "2", "--compare"]) == 2
+    assert "combines with --sweep, not with --compare" in capsys.readouterr().err
+    assert main(["sil", "--monte-carlo", "2", "--uncertainty", str(tmp_path / "none.toml")]) == 2
+    assert "none.toml does not exist" in capsys.readouterr().err
+    assert main(["sil", "--monte-carlo", "2", "--chunk-size", "0"]) == 2
+    assert "--chunk-size must be >= 1" in capsys.readouterr().err
+
+
+def test_cli_monte_carlo_writes_its_outputs_in_the_folder(tmp_path, capsys):
+    from rig.cli import main
+    out = tmp_path / "mc"
+    assert main(["sil", "--car", "suv", "--monte-carlo", "2", "--mc-controllers", "none", "--duration-s", "1.5",
+                 "--processes", "1", "--out", str(out)]) == 0
+    assert "P(lift)" in capsys.readouterr().out
+    assert sorted(p.name for p in out.iterdir()) == ["mc_fishhook_50kph.png", "report.html", "runs.parquet",
+                                                    "summary.json", "summary.md"]
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["mc"]
+
+
+def test_executor_choice_follows_the_scheduler_variable():
+    from rig.engine import InProcess, make_executor
+    assert isinstance(make_executor(1, environ={}), InProcess)
+    with pytest.raises(OSError):  # a named scheduler is used, not a local cluster: nobody listens there
+        make_executor(2, environ={"DASK_SCHEDULER_ADDRESS": "tcp://127.0.0.1:9"}, connect_timeout_s=2)
