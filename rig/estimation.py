@@ -135,7 +135,8 @@ def pack_estimator(params, config: EstimatorConfig, bias: ImuBias = ImuBias()) -
     # sim.ltr_estimate: 2 / (m t) (m_s ((h_R + h cos phi) a_y / g + h sin phi) + m_u h_u a_y / g)
     out[EP_LTR_GAIN] = 2.0 / (m.total_kg * g.track_mean_m)
     out[[EP_MS, EP_HR, EP_H, EP_G]] = m.sprung_kg, g.roll_axis_height_m, g.sprung_cg_above_roll_axis_m, sim.G_MPS2
-    out[EP_MU_HU] = m.unsprung_front_kg * g.unsprung_cg_height_front_m + m.unsprung_rear_kg * g.unsprung_cg_height_rear_m
+    out[EP_MU_HU] = (m.unsprung_front_kg * g.unsprung_cg_height_front_m
+                     + m.unsprung_rear_kg * g.unsprung_cg_height_rear_m)
     return out
 
 

@@ -62,7 +62,8 @@ class Study:
                 raise ValueError(f"unknown controller {k!r}; expected one of {', '.join(LAW_NAMES)}")
         for m in self.maneuvers:
             if m not in sim.maneuvers.MANEUVERS:
-                raise ValueError(f"unknown maneuver {m!r}; expected one of {', '.join(sorted(sim.maneuvers.MANEUVERS))}")
+                known = ", ".join(sorted(sim.maneuvers.MANEUVERS))
+                raise ValueError(f"unknown maneuver {m!r}; expected one of {known}")
         for s in self.speeds_kph:
             if not (math.isfinite(s) and s > 0.0):
                 raise ValueError(f"speed {s!r} km/h must be > 0")

@@ -14,7 +14,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 
 import numpy as np
 from numba import njit, prange
@@ -335,7 +335,3 @@ def run_lanes(lanes: Sequence[Lane], stop_at_two_wheel_lift: bool = True, block_
             break
     return BatchResult(metrics, pk.speed)
 
-
-def lane_for(params, maneuver, controller: str, **kwargs) -> Lane:
-    """A Lane with the given fields (kwargs: config, sensors, seed, rate_hz)."""
-    return replace(Lane(params, maneuver, controller), **kwargs)

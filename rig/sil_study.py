@@ -2,7 +2,8 @@
 
 Runs go to an executor of rig.engine (a Dask LocalCluster of both cores, or an existing Dask scheduler)
 with a tqdm progress bar: compare runs one run_sil per case (its plots need the series), the sweep runs
-chunks of batched lanes (rig.sil_batch). Results are written as Markdown, JSON and PNG plots. Speeds are full-scale-equivalent (Froude) speeds; each car runs at its own.
+chunks of batched lanes (rig.sil_batch). Results are written as Markdown, JSON and PNG plots. Speeds are
+full-scale-equivalent (Froude) speeds; each car runs at its own.
 """
 from __future__ import annotations
 

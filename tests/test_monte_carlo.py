@@ -133,7 +133,7 @@ def test_summary_counts_lifts():
 def test_lift_speed_sweep_brackets_each_variants_threshold(tmp_path):
     from rig.monte_carlo_sweep import lift_speeds, write_lift_speeds
     from rig.sil_batch import Lane, run_lanes
-    from rig.monte_carlo import _maneuver, chunks as study_chunks  # noqa: F401
+    from rig.monte_carlo import _maneuver
     study = small_study(n=3, speeds_kph=(60.0, 80.0), controllers=("none", "pid-ltr"), duration_s=3.0)
     table = lift_speeds(study, resolution_kph=5.0, chunk_size=4, progress=False)
     assert table.num_rows == 6
