@@ -45,6 +45,15 @@ class RolloverController:
         self.law = make_law(law, config, params)
         self.allocator = BrakeAllocator(params.brake, config.allocation)
         self._est = np.zeros_like(self.estimator._out)
+        self._warm_up()
+
+    def _warm_up(self) -> None:
+        """Load (or compile) the step before a real-time loop needs it: one step on copies of the state."""
+        est, law = self.estimator, self.law
+        frame = SensorFrame(np.zeros(3), np.array([0.0, 0.0, 9.81]), np.zeros(4))
+        controller_step(est.packed.copy(), est.state.copy(), law.packed.copy(), law.memory.copy(),
+                        self.allocator.packed, law.table, frame.gyro_radps, frame.accel_mps2, frame.wheel_speed_radps,
+                        1e-3, np.zeros_like(self._est), np.zeros(4), np.zeros(4))
 
     @property
     def period_s(self) -> float:
