@@ -296,7 +296,7 @@ def _sil_block(j0, n_block, noise, timing, P, Mp, sp, E, L, A, table, x, mstate,
                 t += dt_plant
 
 
-def run_lanes(lanes: Sequence[Lane], stop_at_two_wheel_lift: bool = True, block_ticks: int = 256,
+def run_lanes(lanes: Sequence[Lane], stop_at_two_wheel_lift: bool = True, block_ticks: int = 1024,
               progress: Callable[[int], None] | None = None) -> BatchResult:
     """Every lane's closed-loop run, in lockstep; progress(ticks) is called after each block."""
     if not lanes:
@@ -324,7 +324,9 @@ def run_lanes(lanes: Sequence[Lane], stop_at_two_wheel_lift: bool = True, block_
     for j0 in range(0, total, block_ticks):
         for b in np.flatnonzero(~done):
             cols = pk.draw_cols[b]
-            if cols.size:
+            if cols.size == NCOL:
+                rngs[b].standard_normal(out=noise[b])                # every channel noisy: in place
+            elif cols.size:
                 noise[b][:, cols] = rngs[b].standard_normal((block_ticks, cols.size))
         _sil_block(j0, block_ticks, noise, pk.timing, pk.P, pk.Mp, pk.sp, pk.E, pk.L, pk.A, pk.table, pk.x,
                    mstate, steer, tb, td, act, ring, ring_pos, hist, hist_t, ES, LS, calib, metrics, done,

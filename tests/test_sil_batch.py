@@ -45,6 +45,7 @@ CASES = [
           seed=14, sensors=_gyro_noise(SUV, 3.0)), False),
     (Lane(_variant(SMALL, 1.02, 1.05), _fishhook(SMALL, 50, 4.0), "pid-ltr", seed=15), True),
     (Lane(_variant(SMALL, 1.0, 1.1, 1.0, 0.002), _fishhook(SMALL, 70, 4.0), "none", seed=16), True),
+    (Lane(SUV, _fishhook(SUV, 50, 2.0), "fuzzy", seed=17, sensors=_gyro_noise(SUV, 0.0)), True),  # a noiseless gyro
 ]
 
 
