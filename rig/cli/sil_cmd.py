@@ -29,6 +29,9 @@ SWEEP_KPH = number(*FULL_SCALE_SPEED_KPH, "km/h", "full-scale equivalent")
 STEP_KPH = number(0.1, 50.0, "km/h", "the sweep's grid")
 RESOLUTION_KPH = number(0.01, 10.0, "km/h", "the bisection's last interval")
 PROCESSES = number(1, 256, "", "worker processes", integer=True)
+MC_VARIANTS = number(1, 1_000_000, "", "car variants", integer=True)
+CHUNK = number(1, 65536, "", "variants per batched task", integer=True)
+DURATION_S = number(0.5, 60.0, "s", "a maneuver's length")
 MAX_SWEEP_POINTS = 500  # grid points per controller and maneuver: each is a full closed-loop simulation
 
 
@@ -55,6 +58,22 @@ def register(sub) -> None:
     p.add_argument("--resolution-kph", type=RESOLUTION_KPH, default=0.5,
                    help="sweep bisection resolution, 0.01 to 10 km/h")
     p.add_argument("--processes", type=PROCESSES, default=2, help="worker processes for --compare/--sweep, 1 to 256")
+    p.add_argument("--monte-carlo", type=MC_VARIANTS, default=None, metavar="N",
+                   help="Monte Carlo study of N car variants (1 to 1e6) drawn from --uncertainty, batched SIL; with "
+                        "--sweep: each variant's lift-threshold speed over the --from/--to/--step-kph grid")
+    mc = p.add_argument_group("Monte Carlo (--monte-carlo N)")
+    mc.add_argument("--uncertainty", type=Path, default=None, metavar="FILE.toml",
+                    help="parameter distributions (default: the shipped file of the car: suv or scale10)")
+    mc.add_argument("--mc-maneuvers", nargs="+", choices=sorted(sim.maneuvers.MANEUVERS), default=["fishhook"])
+    mc.add_argument("--mc-speeds-kph", nargs="+", type=SWEEP_KPH, default=[50.0],
+                    help="full-scale-equivalent entry speeds")
+    mc.add_argument("--mc-controllers", nargs="+", choices=LAW_NAMES, default=["none", "pid-ltr", "fuzzy"])
+    mc.add_argument("--duration-s", type=DURATION_S, default=None,
+                    help="maneuver length, full-scale equivalent, 0.5 to 60 s (default: the maneuver's own)")
+    mc.add_argument("--chunk-size", type=CHUNK, default=256, help="variants per batched task, 1 to 65536")
+    p.add_argument("--scheduler", default=None, metavar="tcp://HOST:8786",
+                   help="run --compare/--sweep/--monte-carlo on this Dask scheduler (default: "
+                        "$DASK_SCHEDULER_ADDRESS, else a local cluster of --processes workers)")
     p.add_argument("--out", type=Path, default=None,
                    help="output folder (default: runs/sil-compare, runs/sil-sweep; one run: nothing written)")
     p.set_defaults(func=run)
@@ -78,6 +97,10 @@ def _check_rate(args, config, car, rate_hz: float | None = None) -> None:
 
 def run(args) -> int:
     config = _config(args.config)
+    if args.monte_carlo is not None:
+        if args.compare:
+            raise CliError("--monte-carlo combines with --sweep, not with --compare")
+        return _monte_carlo(args, config)
     if args.compare:
         return _compare(args, config)
     if args.sweep:
@@ -142,7 +165,8 @@ def _compare(args, config) -> int:
     for car in ("suv", "scale10"):  # the study's cars
         _check_rate(args, config, load_car(car))
     out = output_dir(args.out or Path("runs/sil-compare"), "--out")
-    study = compare(config=config, processes=args.processes, seed=args.seed)
+    with _executor(args) as executor:
+        study = compare(config=config, seed=args.seed, executor=executor)
     written = write_compare(study, out)
     print((out / "compare.md").read_text())
     print("wrote " + ", ".join(str(p) for p in written))
@@ -160,9 +184,49 @@ def _sweep(args, config) -> int:
     _check_rate(args, config, load_car(args.car))  # the sweep runs at the config's rate
     speeds = tuple(float(s) for s in np.arange(args.from_kph, args.to_kph + 1e-9, args.step_kph))
     out = output_dir(args.out or Path("runs/sil-sweep"), "--out")
-    study = sweep(car=args.car, speeds_kph=speeds, resolution_kph=args.resolution_kph, config=config,
-                  processes=args.processes)
+    with _executor(args) as executor:
+        study = sweep(car=args.car, speeds_kph=speeds, resolution_kph=args.resolution_kph, config=config,
+                      executor=executor)
     written = write_sweep(study, out)
     print((out / "sweep.md").read_text())
+    print("wrote " + ", ".join(str(p) for p in written))
+    return 0
+
+
+def _executor(args):
+    from rig.engine import make_executor
+    return make_executor(args.processes, args.scheduler)
+
+
+def _monte_carlo(args, config) -> int:
+    from rig.monte_carlo import Study, run_study, write_study
+    from rig.uncertainty import default_uncertainty, load_uncertainty
+    car = load_car(args.car)
+    speeds = tuple(args.mc_speeds_kph)
+    if args.sweep:
+        if not args.from_kph < args.to_kph:
+            raise CliError(f"--from-kph {args.from_kph:g} --to-kph {args.to_kph:g}: expected from < to")
+        speeds = tuple(float(s) for s in np.arange(args.from_kph, args.to_kph + 1e-9, args.step_kph))
+    _check_rate(args, config, car)
+    try:
+        uncertainty = load_uncertainty(args.uncertainty) if args.uncertainty else default_uncertainty(car.name)
+        study = Study(args.car, uncertainty, args.monte_carlo, maneuvers=tuple(args.mc_maneuvers),
+                      speeds_kph=speeds, controllers=tuple(dict.fromkeys(args.mc_controllers)),
+                      seed=args.seed, config=config, duration_s=args.duration_s)
+    except ConfigError as exc:
+        raise CliError(str(exc)) from None
+    out = output_dir(args.out or Path("runs/sil-monte-carlo"), "--out")
+    with _executor(args) as executor:
+        print(f"Monte Carlo{' lift-speed sweep' if args.sweep else ''}: {study.n_variants} variants x "
+              f"{len(study.cases) if not args.sweep else len(study.maneuvers) * len(study.controllers)} cases "
+              f"on {executor}")
+        if args.sweep:
+            from rig.monte_carlo_sweep import lift_speeds, write_lift_speeds
+            table = lift_speeds(study, args.resolution_kph, executor, chunk_size=args.chunk_size)
+        else:
+            table = run_study(study, executor, chunk_size=args.chunk_size)
+    written = write_lift_speeds(table, out) if args.sweep else write_study(table, out)
+    report = out / ("lift_speeds.md" if args.sweep else "summary.md")
+    print(report.read_text().split("\n\nUncertain parameters")[0].split("\n\n![")[0])
     print("wrote " + ", ".join(str(p) for p in written))
     return 0
