@@ -169,7 +169,7 @@ def test_cli_monte_carlo_errors_are_one_line(tmp_path, capsys):
     assert main(["sil", "--monte-carlo", "2", "--uncertainty", str(tmp_path / "none.toml")]) == 2
     assert "none.toml does not exist" in capsys.readouterr().err
     assert main(["sil", "--monte-carlo", "2", "--chunk-size", "0"]) == 2
-    assert "--chunk-size must be >= 1" in capsys.readouterr().err
+    assert "argument --chunk-size: expected an integer in [1, 65536]" in capsys.readouterr().err
 
 
 def test_cli_monte_carlo_writes_its_outputs_in_the_folder(tmp_path, capsys):
