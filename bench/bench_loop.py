@@ -8,10 +8,12 @@ overruns against cyclictest's wake-ups later than one period, and the loop's sen
 latency. Targets: p99 lateness <= 1.5x cyclictest's, overruns <= 1.5x cyclictest's late wake-ups,
 p99 sensor-to-brake < 1 ms on the virtual bus.
 
-Cars: `emulated` (firmware_proto.emulator: firmware, 8-DOF plant, sensors, in a thread of this process:
-the demo's set-up), `firmware` (the car's firmware logic with constant sensor frames, a light stand-in
-that leaves the loop most of the interpreter), or `external` (a car already on --bus, e.g. `rig emulate`
-in another process on socketcan:vcan0). `--strategies` first prints the wait strategies measured here.
+Cars: `emulated` (firmware_proto.emulator: firmware, 8-DOF plant, sensors, in its own process on a
+python-can `serial` pty link: the demo's set-up, rig.harness.process_car), `emulated-thread` (the same car
+in a thread of this process on a `virtual` bus: the old set-up, for comparison), `firmware` (the car's
+firmware logic with constant sensor frames in a thread, a light stand-in that leaves the loop most of the
+interpreter), or `external` (a car already on --bus, e.g. `rig emulate` in another process on
+socketcan:vcan0). Each result is printed with the load average before and after it. `--strategies` first prints the wait strategies measured here.
 
     .venv/bin/python bench/bench_loop.py --seconds 60                 # 1 kHz, both in-process cars
     .venv/bin/python bench/bench_loop.py --seconds 5 --car firmware   # a quick trial
@@ -23,6 +25,7 @@ cyclictest: `apt-get install rt-tests` (the script says so if it is missing).
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import math
 import os
 import re
@@ -45,8 +48,8 @@ from firmware_proto.codec import Codec
 from firmware_proto.firmware import Firmware, FirmwareConfig
 from rig import session
 from rig.busconfig import BusConfig
-from rig.harness import emulated_car
-from rig.loop import LoopConfig
+from rig.harness import emulated_car, process_car
+from rig.loop import LoopConfig, StopFlag
 from rig.scheduler import RealtimeRequest, now_ns, set_timer_slack
 
 
@@ -179,22 +182,29 @@ def loop_run(args, car_kind: str) -> tuple[dict, dict, Path]:
     runs_dir = Path(args.runs_dir or tempfile.mkdtemp(prefix="bench_loop_"))
     spec = session.RunSpec(bus=bus_cfg, car=params, maneuver=maneuver, controller=args.controller, loop=loop_cfg,
                            runs_dir=runs_dir)
+    stop = StopFlag()
     if car_kind == "emulated":
+        car_ctx = process_car(params, args.rate_scale, speed, realtime=car_rt, on_exit=stop.set)
+    elif car_kind == "emulated-thread":
         car_ctx = emulated_car(params, bus_cfg, args.rate_scale, speed, realtime=car_rt)
     elif car_kind == "firmware":
         car_ctx = FirmwareCar(bus_cfg, params, speed, args.rate_scale, car_rt)
     else:
         car_ctx = _Nothing()
-    bus = bus_cfg.open()
-    try:
-        with car_ctx:
-            time.sleep(0.3)
+    with car_ctx as car:
+        if car_kind == "emulated":
+            bus, spec = car.bus, dataclasses.replace(spec, bus=car.bus_config)
+            print(f"\n  car process {car.car.pid} on {car.transport}", flush=True)
+        else:
+            bus = bus_cfg.open()
+        try:
             lead_s = 3.0  # writer start, connect, calibrate, approach before the maneuver
             cyc = Cyclictest(round(1e6 / rate_hz), args.seconds + lead_s, args.rt_priority)
-            outcome = session.run(spec, bus=bus)
+            outcome = session.run(spec, bus=bus, stop=stop)
             cyc_result = cyc.result()
-    finally:
-        bus.shutdown()
+        finally:
+            if car_kind != "emulated":
+                bus.shutdown()
     return outcome.result.timing | {"status": outcome.result.status}, cyc_result, outcome.run_dir
 
 
@@ -322,7 +332,7 @@ def strategies(args) -> None:
 def main() -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("--seconds", type=float, default=60.0, help="length of each measured loop run (0: none)")
-    p.add_argument("--car", choices=("emulated", "firmware", "both", "external"), default="both")
+    p.add_argument("--car", choices=("emulated", "emulated-thread", "firmware", "both", "external"), default="both")
     p.add_argument("--bus", default=None, help="default: a fresh virtual channel")
     p.add_argument("--rate-hz", type=float, default=None, help="default 1000 x rate scale")
     p.add_argument("--rate-scale", type=float, default=1.0)
@@ -345,8 +355,11 @@ def main() -> int:
     if args.seconds > 0:
         kinds = ("emulated", "firmware") if args.car == "both" else (args.car,)
         for kind in kinds:
+            load_before = os.getloadavg()
             timing, cyc, run_dir = loop_run(args, kind)
             ok &= report(kind, timing, cyc, 1.0 / timing["rate_hz"])
+            print(f"  load average (1/5/15 min) before {' '.join(f'{v:.2f}' for v in load_before)}, "
+                  f"after {' '.join(f'{v:.2f}' for v in os.getloadavg())}")
             print(f"  run directory: {run_dir}")
     return 0 if ok else 1
 

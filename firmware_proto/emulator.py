@@ -28,6 +28,7 @@ import numpy as np
 
 import sim
 from firmware_proto.actuators import Brakes, Drive, SteeringServo
+from firmware_proto.busio import Receiver
 from firmware_proto.codec import CarState, Codec, FrameSpec, Transmitter
 from firmware_proto.firmware import Firmware, FirmwareConfig
 from firmware_proto.rx_check import RxResult
@@ -170,6 +171,7 @@ MAX_CATCH_UP_TICKS = 16  # a later car gives up the lost time (an overrun) inste
 def run(bus: can.BusABC, car: EmulatedCar, stop_event: threading.Event, *, duration_s: float | None = None,
         clock: Callable[[], float] = time.monotonic) -> RunStats:
     """Run `car` on `bus` in real time until stop_event is set or duration_s of car time has passed."""
+    rx = Receiver(bus)
     t0 = clock()
     sent = received = send_errors = overruns = 0
     max_lag = 0.0
@@ -182,7 +184,7 @@ def run(bus: can.BusABC, car: EmulatedCar, stop_event: threading.Event, *, durat
                 if late_rx >= MAX_RX_PER_TICK:
                     break
                 late_rx += 1
-            msg = bus.recv(timeout=max(remaining, 0.0))
+            msg = rx.recv(max(remaining, 0.0))
             if msg is None:
                 if clock() >= deadline:
                     break

@@ -1,25 +1,41 @@
 """The emulated car beside the rig's loop: started with a run, watched while it runs, stopped after it.
 
-    with emulated_car(params, BusConfig.parse("virtual:rig"), rate_scale, speed_mps) as car:
-        outcome = session.run(spec, bus=bus)      # car.error: what stopped the car, if anything
-    outcome = run_with_car(spec, stop, emulate=True, car_speed_mps=speed)   # the same, bus opened here
+    with process_car(params, rate_scale, speed_mps, on_exit=stop.set) as link:   # the default
+        outcome = session.run(spec, bus=link.bus)    # link.car.pid, link.transport
+    with emulated_car(params, BusConfig.parse("virtual:rig"), rate_scale, speed_mps) as car:   # explicit
+        outcome = session.run(spec, bus=bus)         # car.error: what stopped the car, if anything
+    outcome = run_with_car(spec, stop, emulate=True, car_speed_mps=speed)   # either, bus opened here
 
-`EmulatedCarThread` runs firmware_proto.emulator in a thread of this interpreter on its own connection
-to the bus (python-can `virtual` does not cross processes).
+The car is another process by default, as a real car is another device (rig.car_process): it cannot
+take the loop's interpreter lock (in a thread it cost the loop its budget: p99 wake lateness 560-890 us,
+overruns ~10x cyclictest's late wake-ups). The link is python-can `serial` over a pty pair of its own
+(rig.transport) unless the run's bus is `socketcan` (vcan in the guest), where the car joins that
+channel. `EmulatedCarThread` (car_mode "thread") runs the car in a thread of this interpreter on a
+python-can `virtual` bus, for tests that look inside the car (its firmware state, its brake torque).
 """
 from __future__ import annotations
 
 import contextlib
 import dataclasses
 import logging
+import os
 import threading
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import can
 
 import sim
+from firmware_proto.busio import Receiver
 from firmware_proto.emulator import EmulatedCar, EmulatorConfig, run as run_emulator
 from rig import session as session_mod
 from rig.busconfig import BusConfig
+from rig.car_process import CarProcess, CarProcessError
 from rig.loop import StopFlag
 from rig.scheduler import RealtimeRequest, apply_realtime
+from rig.transport import open_pty_bus
+
+CAR_MODES = ("process", "thread")
 
 log = logging.getLogger(__name__)
 
@@ -60,17 +76,86 @@ def emulated_car(params: sim.VehicleParams, bus_config: BusConfig, rate_scale: f
         bus.shutdown()
 
 
+@dataclass
+class CarLink:
+    """A car process and the rig's end of the link to it."""
+
+    car: CarProcess
+    bus: object  # can.BusABC: the rig's end
+    bus_config: BusConfig  # what run.json records for the rig's bus
+    transport: str  # e.g. "python-can serial over pty /dev/pts/3"
+
+
+@contextlib.contextmanager
+def process_car(params: sim.VehicleParams, rate_scale: float = 1.0, speed_mps: float | None = None,
+                realtime: RealtimeRequest | None = None, on_exit: Callable[[str], None] | None = None,
+                bus_config: BusConfig | None = None, start_timeout_s: float = 120.0, **config):
+    """The emulated car in a child process for the duration of the block, on a fresh pty link (python-can
+    `serial`), or on `bus_config` if it is a bus that crosses processes (socketcan). `on_exit(reason)` is
+    called if the car exits on its own (crash) while the block runs."""
+    emu_config = EmulatorConfig(rate_scale=rate_scale, initial_speed_mps=speed_mps or 0.0, **config)
+    hold = None
+    if bus_config is not None and bus_config.interface == "socketcan":
+        bus = bus_config.open()
+        car_bus, rig_cfg, transport = bus_config, bus_config, f"python-can socketcan on {bus_config.channel}"
+    else:
+        bus, channel = open_pty_bus("serial")
+        # the rig keeps the car's end open too: a car that dies is reported by its exit (on_exit, with its
+        # status and stderr), not as a read error on the rig's end of the pty
+        hold = os.open(channel, os.O_RDWR | os.O_NOCTTY | os.O_NONBLOCK)
+        car_bus = BusConfig(interface="serial", channel=channel)
+        rig_cfg, transport = BusConfig(interface="serial", channel="/dev/ptmx"), f"python-can serial over pty {channel}"
+    car = CarProcess(params, emu_config, car_bus, realtime, start_timeout_s=start_timeout_s)
+    receiver = Receiver(bus)
+
+    def drain() -> None:
+        with contextlib.suppress(can.CanError, OSError, ValueError):
+            receiver.recv(0.01)
+
+    try:
+        car.start(on_exit)
+        yield CarLink(car, bus, rig_cfg, transport)
+    finally:
+        car.stop(while_waiting=drain)
+        bus.shutdown()
+        if hold is not None:
+            os.close(hold)
+
+
 def run_with_car(spec: session_mod.RunSpec, stop: StopFlag | None = None, emulate: bool = False,
-                 car_speed_mps: float | None = None, signals=contextlib.nullcontext) -> session_mod.Outcome:
-    """One run of `spec` on its bus, with the emulated car beside it if asked (`signals`: a context
-    manager that routes the process's signals to `stop` for the run). Raises BusOpenError."""
+                 car_speed_mps: float | None = None, signals=contextlib.nullcontext, car_mode: str = "process",
+                 announce: Callable[[str], None] | None = None) -> session_mod.Outcome:
+    """One run of `spec`, with the emulated car beside it if asked: in another process (car_mode
+    "process": on the run's bus if it is socketcan, else on a pty link of its own) or in a thread on the
+    run's bus ("thread", a `virtual` bus). `signals`: a context manager that routes the process's
+    signals to `stop` for the run; `announce(text)` hears which car and transport the run uses.
+    Raises BusOpenError, CarProcessError (the car did not start)."""
+    if car_mode not in CAR_MODES:
+        raise ValueError(f"car_mode must be one of {CAR_MODES}, got {car_mode!r}")
     stop = stop or StopFlag()
+    car_rt = dataclasses.replace(spec.loop.realtime, cpu=None)
+    if emulate and car_mode == "process":
+        with process_car(spec.car, spec.loop.rate_scale, car_speed_mps, realtime=car_rt, on_exit=stop.set,
+                         bus_config=spec.bus) as link:
+            if announce is not None:
+                announce(f"emulated car: process {link.car.pid} (on the bus after {link.car.startup_s:.1f} s), "
+                         f"{link.transport}")
+            extra = {**spec.extra, "emulated_car": {"mode": "process", "pid": link.car.pid,
+                                                    "transport": link.transport}}
+            run_spec = dataclasses.replace(spec, bus=link.bus_config, extra=extra)
+            with signals():
+                outcome = session_mod.run(run_spec, bus=link.bus, stop=stop)
+            car = link.car
+        if car.exit_status not in (0, None) and not outcome.result.ok:
+            outcome.emulator_error = CarProcessError(car.describe_exit())
+        return outcome
     bus = spec.bus.open()
     try:
-        car_rt = dataclasses.replace(spec.loop.realtime, cpu=None)
         car_ctx = emulated_car(spec.car, spec.bus, spec.loop.rate_scale, car_speed_mps, realtime=car_rt) \
             if emulate else contextlib.nullcontext()
         with car_ctx as car, signals():
+            if car is not None and announce is not None:
+                announce(f"emulated car: a thread of this process, python-can virtual on {spec.bus.channel}")
             outcome = session_mod.run(spec, bus=bus, stop=stop)
         if car is not None and car.error is not None:
             outcome.emulator_error = car.error

@@ -28,6 +28,7 @@ import can
 import numpy as np
 
 import sim
+from firmware_proto.busio import Receiver
 from firmware_proto.codec import CarState, Codec, RigCommand, RigState, Transmitter
 from firmware_proto.rx_check import RxChecker
 from rig import scheduler
@@ -208,6 +209,7 @@ class RigLoop:
                  codec: Codec | None = None, stop: StopFlag | None = None,
                  clock0_ns: int | None = None):
         self.bus = bus
+        self.receiver = Receiver(bus)
         self.params = params
         self.controller = controller
         self.config = config
@@ -289,8 +291,9 @@ class RigLoop:
 
     def _drain(self) -> None:
         """Receive whatever is queued (bounded per tick, so a flood cannot stall the loop)."""
+        recv = self.receiver.recv
         for _ in range(self.config.max_rx_per_tick):
-            msg = self.bus.recv(timeout=0.0)
+            msg = recv(0.0)
             if msg is None:
                 return
             self._on_frame(msg, now_ns())
@@ -486,7 +489,7 @@ class RigLoop:
         slack_end = max(spin, self.phase_lock.guard_ns if self.phase_lock else 0) + 100_000
         n = 0
         while max_ticks is None or n < max_ticks:
-            scheduler.wait_until(deadlines.deadline_ns, self.bus, self._on_frame, spin)
+            scheduler.wait_until(deadlines.deadline_ns, self.receiver, self._on_frame, spin)
             plan = self._tick(program, deadlines)
             newest = self.arrivals.newest_imu_ns
             self.tick += 1
@@ -501,7 +504,7 @@ class RigLoop:
     def _discard_backlog(self) -> int:
         """Drop frames queued before the run started (they belong to no tick of it); returns how many."""
         n = 0
-        while self.bus.recv(timeout=0.0) is not None:
+        while self.receiver.recv(0.0) is not None:
             n += 1
         return n
 

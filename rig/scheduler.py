@@ -125,16 +125,18 @@ class Deadlines:
         self.shifted_ns += int(delta_ns)
 
 
-def wait_until(deadline_ns: int, bus: can.BusABC, on_frame: Callable[[can.Message, int], None],
+def wait_until(deadline_ns: int, receiver, on_frame: Callable[[can.Message, int], None],
                spin_ns: int, clock: Callable[[], int] = now_ns) -> None:
     """Receive frames (stamped on arrival) until spin_ns before the deadline, then spin to it, still
-    polling the bus so a frame that lands in the spin is stamped when it lands, not at the tick."""
+    polling the bus so a frame that lands in the spin is stamped when it lands, not at the tick.
+    `receiver.recv(timeout_s)` must keep its timeout (firmware_proto.busio.Receiver)."""
+    recv = receiver.recv
     while (remaining := deadline_ns - clock() - spin_ns) > 0:
-        msg = bus.recv(timeout=remaining * 1e-9)
+        msg = recv(remaining * 1e-9)
         if msg is not None:
             on_frame(msg, clock())
     while clock() < deadline_ns:
-        msg = bus.recv(timeout=0.0)
+        msg = recv(0.0)
         if msg is not None:
             on_frame(msg, clock())
 

@@ -1,14 +1,20 @@
-"""HIL in one process: the emulated 1/10 car (firmware_proto.emulator, in a thread) and the rig's loop on a
-python-can `virtual` bus. Closed loop against open loop, the run record, injected bad frames, stale
-sensors, a pulled bus with the car's watchdog, Ctrl-C / E-stop / exception shutdowns.
+"""HIL on the host: the emulated 1/10 car (firmware_proto.emulator) and the rig's loop. Closed loop against
+open loop and the run record with the car in its own process (rig.car_process, python-can `serial` over a
+pty); a crashed car process, a car that outlives no parent, two runs at once. The tests that look inside
+the car (its firmware state, its brake torque) or inject frames as a third node run it in a thread on a
+python-can `virtual` bus: injected bad frames, stale sensors, a pulled bus with the car's watchdog,
+Ctrl-C / E-stop / exception shutdowns.
 
 The loop runs at half rate (500 Hz, every frame rate and timeout of the contract scaled by 0.5) so the
 tests keep their timing on a shared 2-core machine; `bench/bench_loop.py` measures 1 kHz."""
+import contextlib
 import json
 import math
 import os
 import shutil
+import signal
 import subprocess
+import sys
 import threading
 import time
 import uuid
@@ -20,9 +26,11 @@ import pytest
 import sim
 from firmware_proto.codec import CarState, Codec, Transmitter
 from firmware_proto import e2e
+from firmware_proto.rx_check import RxChecker
 from rig.busconfig import BusConfig
 from rig.demo import maneuver_peaks
-from rig.harness import emulated_car
+from rig.car_process import CarProcess, CarProcessError
+from rig.harness import emulated_car, process_car
 from rig.control.config import load_config
 from rig.control.controller import RolloverController
 from rig.loop import LoopConfig, RigLoop, StopFlag
@@ -79,8 +87,59 @@ class FlakyBus:
         self.bus.shutdown()
 
 
+class TapBus:
+    """The rig's side of a bus, passing everything through and keeping the car's newest CAR_STATUS and
+    the rig's newest BRAKE_CMD: what a test can know of a car in another process."""
+
+    def __init__(self, bus: can.BusABC):
+        self.bus = bus
+        self.codec = Codec()
+        self.car_state = None
+        self.brake_duty = 0.0
+
+    def fileno(self):
+        return self.bus.fileno()
+
+    def recv(self, timeout=None):
+        msg = self.bus.recv(timeout)
+        if msg is not None and msg.arbitration_id == 0x200:
+            with contextlib.suppress(ValueError):
+                self.car_state = CarState(int(self.codec.decode(msg).values["state"]))
+        return msg
+
+    def send(self, msg, timeout=None):
+        if msg.arbitration_id == 0x20:
+            self.brake_duty = max(self.codec.decode(msg).values.values())
+        self.bus.send(msg, timeout)
+
+    def wait_for(self, predicate, timeout_s: float = 60.0) -> None:
+        deadline = time.monotonic() + timeout_s
+        while not predicate(self):
+            assert time.monotonic() < deadline, f"the run never got there (car {self.car_state})"
+            time.sleep(0.002)
+
+
+def process_run(tmp_path, car, maneuver, controller="pid-ltr", during=None, stop=None):
+    """One HIL run with the car in its own process; `during(link, tap)` runs in a thread alongside."""
+    stop = stop or StopFlag()
+    spec = session.RunSpec(bus=BusConfig.parse("virtual:unused"), car=car, maneuver=maneuver, controller=controller,
+                           loop=loop_config(), runs_dir=tmp_path)
+    with process_car(car, RATE_SCALE, maneuver.speed_mps, realtime=RealtimeRequest(priority=10),
+                     on_exit=stop.set) as link:
+        tap = TapBus(link.bus)
+        helper = None
+        if during is not None:
+            helper = threading.Thread(target=during, args=(link, tap), daemon=True)
+            helper.start()
+        outcome = session.run(spec, bus=tap, stop=stop)
+        if helper is not None:
+            helper.join(timeout=10)
+    return outcome, link
+
+
 def hil_run(tmp_path, car, maneuver, controller="pid-ltr", during=None, loop=None, stop=None, bus_wrapper=None):
-    """One in-process HIL run; `during(worker, bus)` runs in a thread alongside. Returns (outcome, worker)."""
+    """One HIL run with the car in a thread on a virtual bus; `during(worker, bus)` runs in a thread
+    alongside. Returns (outcome, worker)."""
     bus_cfg = BusConfig.parse(f"virtual:hil-{uuid.uuid4().hex[:8]}")
     spec = session.RunSpec(bus=bus_cfg, car=car, maneuver=maneuver, controller=controller,
                            loop=loop or loop_config(), runs_dir=tmp_path)
@@ -116,7 +175,7 @@ def wait_for_phase(worker, *, after_s: float = 0.0, braking: bool = False):
 @pytest.fixture(scope="module")
 def open_and_closed(tmp_path_factory, car, fishhook):
     root = tmp_path_factory.mktemp("hil")
-    return {name: hil_run(root, car, fishhook, name)[0] for name in ("none", "pid-ltr")}
+    return {name: process_run(root, car, fishhook, name)[0] for name in ("none", "pid-ltr")}
 
 
 def test_closed_loop_fishhook_lowers_peak_roll_against_open_loop(open_and_closed):
@@ -350,3 +409,77 @@ def test_exception_in_the_loop_disarms_and_closes_the_record(tmp_path, car, fish
     meta = json.loads((rec_dir / "run.json").read_text())
     assert meta["status"] == "aborted: exception: ZeroDivisionError: controller bug"
     assert read_trace(rec_dir / "trace.arrow").num_rows == result.ticks
+
+
+def test_a_car_process_that_crashes_aborts_the_run_cleanly(tmp_path, car, fishhook):
+    killed = {}
+
+    def crash(link, tap):
+        tap.wait_for(lambda t: t.car_state == CarState.ARMED and t.brake_duty > 0.05)
+        killed["pid"] = link.car.pid
+        os.kill(link.car.pid, signal.SIGKILL)
+
+    out, link = process_run(tmp_path, car, fishhook, during=crash)
+    want = f"aborted: stopped: the emulated car process (pid {killed['pid']}) exited with status -9"
+    assert out.result.status.startswith(want), out.result.status
+    assert link.car.exit_status == -9
+    meta = run_json(out.run_dir)
+    assert meta["status"] == out.result.status
+    trace = read_trace(out.run_dir / "trace.arrow")
+    assert trace.num_rows == meta["ticks"] and trace.column("phase").to_pylist()[-1] == "stop"
+    assert len(read_frames(out.run_dir / "frames.log")) == meta["frames_logged"]
+
+
+def test_a_car_process_that_cannot_start_reports_its_status_and_stderr(car):
+    from firmware_proto.emulator import EmulatorConfig
+    proc = CarProcess(car, EmulatorConfig(), BusConfig(interface="serial", channel="/dev/pts/no-such-pty"))
+    with pytest.raises(CarProcessError, match=r"exited at start with status 1:(.|\n)*cannot open CAN bus "
+                                              r"interface='serial' channel='/dev/pts/no-such-pty'"):
+        proc.start()
+
+
+def test_the_car_process_dies_with_its_parent(tmp_path):
+    parent = subprocess.Popen(
+        [sys.executable, "-c", "import sim, sys, time\nfrom rig.harness import process_car\n"
+         "with process_car(sim.load_preset('scale10')) as link:\n"
+         "    print(link.car.pid, flush=True)\n    time.sleep(600)\n"], stdout=subprocess.PIPE, text=True)
+    try:
+        car_pid = int(parent.stdout.readline())
+        assert os.path.exists(f"/proc/{car_pid}")
+        parent.kill()  # SIGKILL: no cleanup in the parent
+        parent.wait(timeout=30)
+        deadline = time.monotonic() + 30
+        while _alive(car_pid) and time.monotonic() < deadline:
+            time.sleep(0.01)
+        assert not _alive(car_pid)
+    finally:
+        if parent.poll() is None:
+            parent.kill()
+
+
+def _alive(pid: int) -> bool:
+    """True while pid is a running process (a zombie waiting for its reaper counts as gone)."""
+    try:
+        with open(f"/proc/{pid}/stat") as f:
+            return f.read().rsplit(")", 1)[1].split()[0] != "Z"
+    except FileNotFoundError:
+        return False
+
+
+def test_two_car_processes_at_once_do_not_cross_talk(car):
+    codec = Codec()
+    with process_car(car, 1.0) as a, process_car(car, 1.0) as b:
+        assert a.transport != b.transport
+        for link in (a, b):
+            rx = RxChecker(codec, receiver="RIG")
+            frames = 0
+            deadline = time.monotonic() + 10
+            while frames < 300 and time.monotonic() < deadline:
+                msg = link.bus.recv(0.1)
+                if msg is not None and msg.arbitration_id == 0x200:
+                    frames += 1
+                    assert rx.check(msg, time.monotonic()).ok
+            assert frames == 300
+            # a second car on the link would repeat or skip CAR_STATUS counters
+            totals = rx.totals()
+            assert totals.counter_repeated == 0 and totals.counter_jump == 0

@@ -73,10 +73,12 @@ def main(args) -> int:
         args.bus = f"virtual:demo-{uuid.uuid4().hex[:8]}"
         args.controller = name
         spec: RunSpec = run_cmd.build_spec(args)
+        where = f" on {spec.bus.name}" if args.car_mode == "thread" else ""
         print(f"fishhook on the emulated {spec.car.name}, {spec.speed_note}, controller {name}, "
-              f"loop at {spec.loop.rate_hz:g} Hz on {spec.bus.name} ...", flush=True)
+              f"loop at {spec.loop.rate_hz:g} Hz{where} ...", flush=True)
         stop = StopFlag()
-        outcome = run_cmd.execute(spec, stop, emulate=True, emulator_speed_mps=spec.maneuver.speed_mps)
+        outcome = run_cmd.execute(spec, stop, emulate=True, emulator_speed_mps=spec.maneuver.speed_mps,
+                                  car_mode=args.car_mode)
         outcomes[name] = outcome
         print(f"  {outcome.result.status}")
         for line in describe(outcome.result.timing):

@@ -12,6 +12,7 @@ from pathlib import Path
 import sim
 from sim.config import ConfigError, from_mapping
 from rig.busconfig import BusConfig, BusConfigError, BusOpenError
+from rig.car_process import CarProcessError
 from rig.cli import CliError, sim_cmd
 from rig.control.config import load_config
 from rig.control.laws import LAW_NAMES
@@ -41,7 +42,7 @@ def register(sub) -> None:
                    help="maneuver length (default: the maneuver's own; human: until Ctrl-C)")
     add_loop_arguments(p)
     p.add_argument("--emulate", action="store_true",
-                   help="also run the emulated car (firmware_proto.emulator) in this process on the same bus")
+                   help="also run the emulated car (firmware_proto.emulator), in another process (see --car-mode)")
     p.add_argument("--report", action="store_true", help="write the validation report of the run afterwards")
     p.set_defaults(func=main)
 
@@ -64,6 +65,9 @@ def add_loop_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--controller", choices=LAW_NAMES, default="pid-ltr")
     p.add_argument("--controller-config", type=Path, default=None,
                    help="controller TOML (default: the shipped settings, scaled to the car)")
+    p.add_argument("--car-mode", choices=("process", "thread"), default="process",
+                   help="the emulated car in another process (default; on a pty link of its own, or on the "
+                        "--bus if it is socketcan) or in a thread of this one (on a virtual bus)")
     p.add_argument("--config", type=Path, default=None,
                    help="TOML with optional [bus], [loop] (with [loop.realtime], [loop.budget]) and [session] tables")
     g = p.add_argument_group("loop timing")
@@ -242,13 +246,16 @@ def signals_to(stop: StopFlag):
 
 
 def execute(spec: RunSpec, stop: StopFlag | None = None, emulate: bool = False,
-            emulator_speed_mps: float | None = None) -> session_mod.Outcome:
-    """Run one spec (with the emulated car beside it if asked), mapping bus errors to CliError."""
+            emulator_speed_mps: float | None = None, car_mode: str = "process") -> session_mod.Outcome:
+    """Run one spec (with the emulated car beside it if asked), mapping bus and car errors to CliError."""
     stop = stop or StopFlag()
+    if emulate and car_mode == "thread" and spec.bus.interface != "virtual":
+        raise CliError(f"--car-mode thread: the car in a thread needs a virtual bus, got --bus {spec.bus.name}")
     try:
         outcome = harness.run_with_car(spec, stop, emulate=emulate, car_speed_mps=emulator_speed_mps,
-                                       signals=lambda: signals_to(stop))
-    except BusOpenError as exc:
+                                       signals=lambda: signals_to(stop), car_mode=car_mode,
+                                       announce=lambda text: print("  " + text, flush=True))
+    except (BusOpenError, CarProcessError) as exc:
         raise CliError(str(exc)) from None
     if outcome.emulator_error is not None:
         print(f"the emulated car stopped: {type(outcome.emulator_error).__name__}: {outcome.emulator_error}")
@@ -273,7 +280,7 @@ def print_outcome(outcome: session_mod.Outcome) -> None:
 def main(args) -> int:
     spec = build_spec(args)
     speed = spec.maneuver.speed_mps if spec.maneuver is not None else 0.0
-    outcome = execute(spec, emulate=args.emulate, emulator_speed_mps=speed)
+    outcome = execute(spec, emulate=args.emulate, emulator_speed_mps=speed, car_mode=args.car_mode)
     print_outcome(outcome)
     if args.report:
         validation_report([outcome.run_dir], outcome.run_dir / "report")
