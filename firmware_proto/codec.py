@@ -137,6 +137,53 @@ def quantise(value: float, scale: float, offset: float) -> float:
     return round_half_away((value - offset) / scale) * scale + offset
 
 
+def _crc8_table(poly: int = 0x2F) -> tuple[int, ...]:
+    table = []
+    for byte in range(256):
+        c = byte
+        for _ in range(8):
+            c = ((c << 1) ^ poly) & 0xFF if c & 0x80 else (c << 1) & 0xFF
+        table.append(c)
+    return tuple(table)
+
+
+_CRC8_TABLE = _crc8_table()
+
+
+def fast_crc(payload: bytes, data_id: int) -> int:
+    """e2e.crc (AUTOSAR CRC-8 0x2F, init and final XOR 0xFF, over bytes 1.. and the data ID), table-driven:
+    cantools' crccheck costs ~10 us a frame in Python. tests/test_codec_fast.py ties it to e2e.crc."""
+    c = 0xFF
+    t = _CRC8_TABLE
+    for b in payload[1:]:
+        c = t[c ^ b]
+    return t[c ^ data_id] ^ 0xFF
+
+
+class _Layout:
+    """One frame's signals as (bit position, width, sign, scale, offset, limits) for packing and unpacking
+    integers directly; built only for frames cantools would pack the same way (little-endian integer
+    signals, no multiplexing). tests/test_codec_fast.py ties both directions to cantools."""
+
+    __slots__ = ("signals", "app", "length", "frame_id", "data_id", "counter_shift")
+
+    def __init__(self, message: DbcMessage, spec: FrameSpec):
+        self.length, self.frame_id, self.data_id = spec.length, spec.frame_id, spec.data_id
+        self.signals = tuple((sig.name, sig.start, (1 << sig.length) - 1, sig.length, sig.is_signed, sig.scale,
+                              sig.offset, sig.minimum, sig.maximum, abs(sig.scale) * 1e-6,
+                              sig.scale == 1 and sig.offset == 0 and isinstance(sig.scale, int)
+                              and isinstance(sig.offset, int))
+                             for sig in message.signals)
+        self.app = tuple(x for x in self.signals if x[0] not in E2E_SIGNALS)
+        self.counter_shift = message.get_signal_by_name("counter").start
+
+    @staticmethod
+    def supports(message: DbcMessage) -> bool:
+        return not message.is_multiplexed() and all(
+            sig.byte_order == "little_endian" and not sig.is_float and sig.minimum is not None
+            and sig.maximum is not None for sig in message.signals)
+
+
 class Codec:
     """Frame encoder and decoder over one cantools database (the packaged car.dbc by default)."""
 
@@ -151,6 +198,9 @@ class Codec:
         data_ids = [s.data_id for s in self._specs.values()]
         if len(set(data_ids)) != len(data_ids):
             raise ValueError("every frame needs its own E2EDataID")
+        self._fast = {m.name: _Layout(m, self._specs[m.name]) for m in self.db.messages if _Layout.supports(m)}
+        self._fast_by_id = {lay.frame_id: lay for lay in self._fast.values()}
+        self._names_by_id = {m.frame_id: m.name for m in self.db.messages}
 
     @property
     def specs(self) -> tuple[FrameSpec, ...]:
@@ -191,6 +241,30 @@ class Codec:
 
     def encode(self, name: str, values: Mapping[str, float], counter: int) -> can.Message:
         """A protected standard CAN frame from physical values (clamped) and a 4-bit counter."""
+        layout = self._fast.get(name)
+        if layout is None or not 0 <= counter < e2e.COUNTER_MODULO or len(values) != len(layout.app):
+            return self.encode_reference(name, values, counter)
+        raw = counter << layout.counter_shift
+        try:
+            for sig_name, start, mask, _, _, scale, offset, minimum, maximum, _, _ in layout.app:
+                value = float(values[sig_name])
+                if value != value:
+                    return self.encode_reference(name, values, counter)  # NaN: its error message
+                value = minimum if value < minimum else maximum if value > maximum else value
+                x = (value - offset) / scale
+                whole = math.floor(x) if x >= 0 else -math.floor(-x)  # round half away from zero, as C
+                if abs(x - whole) >= 0.5:
+                    whole += 1 if x >= 0 else -1
+                raw |= (int(whole) & mask) << start
+        except KeyError:
+            return self.encode_reference(name, values, counter)
+        data = bytearray(raw.to_bytes(layout.length, "little"))
+        data[0] = fast_crc(data, layout.data_id)
+        return can.Message(arbitration_id=layout.frame_id, is_extended_id=False, dlc=layout.length, data=data,
+                           check=False)
+
+    def encode_reference(self, name: str, values: Mapping[str, float], counter: int) -> can.Message:
+        """`encode` through cantools and e2e (the reference the fast path is tested against)."""
         spec = self.spec(name)
         if not 0 <= counter < e2e.COUNTER_MODULO:
             raise ValueError(f"frame {name}: counter must be 0..15, got {counter}")
@@ -203,6 +277,30 @@ class Codec:
 
     def decode(self, msg: can.Message) -> Decoded:
         """Check and decode a received frame; raises FrameError on any fault but the counter's."""
+        layout = self._fast_by_id.get(msg.arbitration_id)
+        if layout is None or msg.is_extended_id or msg.is_error_frame or msg.is_remote_frame or msg.is_fd:
+            return self.decode_reference(msg)
+        data = msg.data
+        if len(data) != layout.length or msg.dlc != layout.length or data[0] != fast_crc(data, layout.data_id):
+            return self.decode_reference(msg)  # the reference names the fault
+        raw = int.from_bytes(data, "little")
+        values = {}
+        counter = 0
+        for sig_name, start, mask, length, signed, scale, offset, minimum, maximum, tol, as_int in layout.signals:
+            r = (raw >> start) & mask
+            if signed and r >> (length - 1):
+                r -= 1 << length
+            value = r if as_int else r * scale + offset
+            if not minimum - tol <= value <= maximum + tol:
+                return self.decode_reference(msg)
+            if sig_name == "counter":
+                counter = r
+            elif sig_name != "crc":
+                values[sig_name] = value
+        return Decoded(self._names_by_id[msg.arbitration_id], MappingProxyType(values), counter)
+
+    def decode_reference(self, msg: can.Message) -> Decoded:
+        """`decode` through cantools and e2e (the reference the fast path is tested against)."""
         if msg.is_extended_id or msg.is_error_frame or msg.is_remote_frame or msg.is_fd:
             kind = "extended" if msg.is_extended_id else "error/remote/FD"
             raise FrameError(Fault.UNKNOWN_ID, f"expected a classic 11-bit data frame, got {kind}",

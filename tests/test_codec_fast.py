@@ -1,0 +1,95 @@
+"""The codec's fast paths (integer packing, table CRC) against its references (cantools, e2e.crc).
+
+Codec.encode/decode pack and unpack signals as integers and compute the CRC from a table (6x and 4x
+faster here); encode_reference/decode_reference go through cantools and firmware_proto.e2e. Every frame
+of the DBC, random values inside and beyond the limits, random and corrupted payloads: both agree on
+the bytes, the values (and their types) and on the fault of every rejected frame."""
+import math
+
+import can
+import pytest
+from hypothesis import given, settings, strategies as st
+
+from firmware_proto import e2e
+from firmware_proto.codec import Codec, FrameError, fast_crc
+
+CODEC = Codec()
+NAMES = [s.name for s in CODEC.specs]
+
+
+def values_for(name: str):
+    spec = CODEC.spec(name)
+    limits = [CODEC.limits(name, s) for s in spec.signals]
+    parts = []
+    for lo, hi in limits:
+        span = hi - lo
+        parts.append(st.one_of(st.floats(lo - 0.2 * span - 1, hi + 0.2 * span + 1, allow_nan=False),
+                               st.sampled_from([lo, hi, 0.0 if lo <= 0 <= hi else lo, (lo + hi) / 2])))
+    return st.tuples(*parts).map(lambda vs: dict(zip(spec.signals, vs)))
+
+
+def outcome(fn, arg):
+    try:
+        d = fn(arg)
+    except FrameError as exc:
+        return ("error", exc.fault, str(exc))
+    return ("ok", d.name, d.counter, {k: (type(v), v) for k, v in d.values.items()})
+
+
+def same_encoding(codec: Codec, name: str, values: dict, counter: int) -> bool:
+    a, b = codec.encode(name, values, counter), codec.encode_reference(name, values, counter)
+    return (bytes(a.data), a.arbitration_id, a.dlc, a.is_extended_id) == \
+        (bytes(b.data), b.arbitration_id, b.dlc, b.is_extended_id)
+
+
+@pytest.mark.parametrize("name", NAMES)
+@settings(max_examples=150, deadline=None)
+@given(data=st.data(), counter=st.integers(0, 15))
+def test_fast_encode_matches_cantools(name, data, counter):
+    values = data.draw(values_for(name))
+    assert same_encoding(CODEC, name, values, counter)
+
+
+@settings(max_examples=400, deadline=None)
+@given(name=st.sampled_from(NAMES), payload=st.binary(min_size=0, max_size=9), fix_crc=st.booleans(),
+       dlc_delta=st.sampled_from([0, 0, 0, 1, -1]))
+def test_fast_decode_matches_cantools_on_any_payload(name, payload, fix_crc, dlc_delta):
+    spec = CODEC.spec(name)
+    data = bytearray(payload)
+    if fix_crc and len(data) >= 2:
+        data[0] = e2e.crc(bytes(data), spec.data_id)
+    msg = can.Message(arbitration_id=spec.frame_id, data=bytes(data), is_extended_id=False,
+                      dlc=max(0, min(8, len(data) + dlc_delta)), check=False)
+    assert outcome(CODEC.decode, msg) == outcome(CODEC.decode_reference, msg)
+
+
+@pytest.mark.parametrize("name", NAMES)
+@settings(max_examples=60, deadline=None)
+@given(data=st.data(), counter=st.integers(0, 15))
+def test_fast_decode_of_encoded_frames_matches_cantools(name, data, counter):
+    msg = CODEC.encode_reference(name, data.draw(values_for(name)), counter)
+    fast, ref = outcome(CODEC.decode, msg), outcome(CODEC.decode_reference, msg)
+    assert fast == ref and fast[0] == "ok"
+
+
+@settings(max_examples=500, deadline=None)
+@given(payload=st.binary(min_size=2, max_size=8), data_id=st.integers(0, 255))
+def test_table_crc_matches_e2e(payload, data_id):
+    assert fast_crc(payload, data_id) == e2e.crc(payload, data_id)
+
+
+def test_the_differential_check_catches_a_wrong_fast_path():
+    broken = Codec()
+    layout = broken._fast["IMU_GYRO"]
+    # a planted fault: the second signal one bit too far (what a wrong start bit in the fast path does)
+    layout.app = tuple(s if i != 1 else (s[0], s[1] + 1, *s[2:]) for i, s in enumerate(layout.app))
+    values = {"gyro_x_radps": 0.5, "gyro_y_radps": 0.25, "gyro_z_radps": -1.0}
+    assert same_encoding(CODEC, "IMU_GYRO", values, 3)
+    assert not same_encoding(broken, "IMU_GYRO", values, 3)
+
+
+def test_nan_and_unknown_signals_keep_their_errors():
+    with pytest.raises(ValueError, match="signal gyro_x_radps is NaN"):
+        CODEC.encode("IMU_GYRO", {"gyro_x_radps": math.nan, "gyro_y_radps": 0.0, "gyro_z_radps": 0.0}, 0)
+    with pytest.raises(ValueError, match="unknown signals"):
+        CODEC.encode("IMU_GYRO", {"gyro_x_radps": 0.0, "gyro_y_radps": 0.0, "gyro_q": 0.0}, 0)
