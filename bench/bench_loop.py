@@ -9,10 +9,10 @@ latency. Targets: p99 lateness <= 1.5x cyclictest's, overruns <= 1.5x cyclictest
 p99 sensor-to-brake < 1 ms on the virtual bus.
 
 Cars: `emulated` (firmware_proto.emulator: firmware, 8-DOF plant, sensors, in its own process on a
-python-can `serial` pty link: the demo's set-up, rig.harness.process_car), `emulated-thread` (the same car
-in a thread of this process on a `virtual` bus: the old set-up, for comparison), `firmware` (the car's
-firmware logic with constant sensor frames in a thread, a light stand-in that leaves the loop most of the
-interpreter), or `external` (a car already on --bus, e.g. `rig emulate` in another process on
+python-can `serial` pty link: the demo's set-up, rig.harness.process_car), `firmware` (the car's firmware
+logic with constant sensor frames, a light stand-in, in its own process on a pty link), `emulated-thread`
+and `firmware-thread` (the same cars in a thread of this process on a `virtual` bus: the old set-ups, for
+comparison), or `external` (a car already on --bus, e.g. `rig emulate` in another process on
 socketcan:vcan0). Each result is printed with the load average before and after it. `--strategies` first prints the wait strategies measured here.
 
     .venv/bin/python bench/bench_loop.py --seconds 60                 # 1 kHz, both in-process cars
@@ -48,7 +48,9 @@ from firmware_proto.codec import Codec
 from firmware_proto.firmware import Firmware, FirmwareConfig
 from rig import session
 from rig.busconfig import BusConfig
+from firmware_proto.busio import Receiver
 from rig.harness import emulated_car, process_car
+from rig.transport import open_pty_bus
 from rig.loop import LoopConfig, StopFlag
 from rig.scheduler import RealtimeRequest, now_ns, set_timer_slack
 
@@ -113,6 +115,7 @@ class FirmwareCar:
     def __init__(self, bus_config: BusConfig, params: sim.VehicleParams, speed_mps: float, rate_scale: float,
                  realtime: RealtimeRequest):
         self.bus = bus_config.open()
+        self.receiver = Receiver(self.bus)
         self.codec = Codec()
         self.fw = Firmware(FirmwareConfig().scaled(rate_scale), self.codec)
         self.dt_ns = round(1e6 / rate_scale)
@@ -136,7 +139,7 @@ class FirmwareCar:
             k += 1
             deadline = t0 + k * self.dt_ns
             while (left := deadline - now_ns()) > 0:
-                msg = self.bus.recv(timeout=left * 1e-9)
+                msg = self.receiver.recv(left * 1e-9)
                 if msg is not None:
                     self.fw.receive(msg, (now_ns() - t0) * 1e-9)
             t = (now_ns() - t0) * 1e-9
@@ -164,6 +167,54 @@ class FirmwareCar:
         self.bus.shutdown()
 
 
+class FirmwareCarProcess:
+    """The light car in a child process (this script, --firmware-car-child) on a pty link of its own."""
+
+    def __init__(self, params: sim.VehicleParams, speed_mps: float, rate_scale: float, realtime: RealtimeRequest):
+        self.args = [params.name, repr(speed_mps), repr(rate_scale), str(realtime.priority)]
+
+    def __enter__(self):
+        self.bus, channel = open_pty_bus("serial")
+        self._hold = os.open(channel, os.O_RDWR | os.O_NOCTTY | os.O_NONBLOCK)
+        self.bus_config = BusConfig(interface="serial", channel="/dev/ptmx")
+        self.transport = f"python-can serial over pty {channel}"
+        self.proc = subprocess.Popen([sys.executable, __file__, "--firmware-car-child", channel, str(os.getpid()),
+                                      *self.args], stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
+        if self.proc.stdout.readline().strip() != "READY":
+            raise RuntimeError(f"the firmware car process exited at start with status {self.proc.wait()}")
+        self.pid = self.proc.pid
+        return self
+
+    def __exit__(self, *exc):
+        self.proc.stdin.close()
+        rx = Receiver(self.bus)
+        deadline = time.monotonic() + 10
+        while self.proc.poll() is None and time.monotonic() < deadline:
+            rx.recv(0.01)  # drain, so a car blocked writing sees the EOF
+        if self.proc.poll() is None:
+            self.proc.kill()
+        self.proc.wait()
+        self.bus.shutdown()
+        os.close(self._hold)
+
+
+def firmware_car_child(channel: str, parent_pid: str, car: str, speed: str, rate_scale: str, priority: str) -> int:
+    from rig.car_process import _die_with_parent
+    _die_with_parent(int(parent_pid))
+    car_ctx = FirmwareCar(BusConfig(interface="serial", channel=channel), sim.load_preset(car), float(speed),
+                          float(rate_scale), RealtimeRequest(priority=int(priority)))
+    print("READY", flush=True)
+    threading.Thread(target=lambda: (sys.stdin.read(), car_ctx.stop.set()), daemon=True).start()
+    try:
+        car_ctx._run()
+    except (can.CanError, OSError):
+        if not car_ctx.stop.is_set():
+            raise
+    finally:
+        car_ctx.bus.shutdown()
+    return 0
+
+
 # ---- one measured loop run -----------------------------------------------------------------------
 
 def loop_run(args, car_kind: str) -> tuple[dict, dict, Path]:
@@ -188,13 +239,16 @@ def loop_run(args, car_kind: str) -> tuple[dict, dict, Path]:
     elif car_kind == "emulated-thread":
         car_ctx = emulated_car(params, bus_cfg, args.rate_scale, speed, realtime=car_rt)
     elif car_kind == "firmware":
+        car_ctx = FirmwareCarProcess(params, speed, args.rate_scale, car_rt)
+    elif car_kind == "firmware-thread":
         car_ctx = FirmwareCar(bus_cfg, params, speed, args.rate_scale, car_rt)
     else:
         car_ctx = _Nothing()
     with car_ctx as car:
-        if car_kind == "emulated":
+        if car_kind in ("emulated", "firmware"):
             bus, spec = car.bus, dataclasses.replace(spec, bus=car.bus_config)
-            print(f"\n  car process {car.car.pid} on {car.transport}", flush=True)
+            pid = car.car.pid if car_kind == "emulated" else car.pid
+            print(f"\n  {car_kind} car: process {pid} on {car.transport}", flush=True)
         else:
             bus = bus_cfg.open()
         try:
@@ -203,7 +257,7 @@ def loop_run(args, car_kind: str) -> tuple[dict, dict, Path]:
             outcome = session.run(spec, bus=bus, stop=stop)
             cyc_result = cyc.result()
         finally:
-            if car_kind != "emulated":
+            if car_kind not in ("emulated", "firmware"):
                 bus.shutdown()
     return outcome.result.timing | {"status": outcome.result.status}, cyc_result, outcome.run_dir
 
@@ -332,7 +386,10 @@ def strategies(args) -> None:
 def main() -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("--seconds", type=float, default=60.0, help="length of each measured loop run (0: none)")
-    p.add_argument("--car", choices=("emulated", "emulated-thread", "firmware", "both", "external"), default="both")
+    if len(sys.argv) > 1 and sys.argv[1] == "--firmware-car-child":
+        return firmware_car_child(*sys.argv[2:])
+    p.add_argument("--car", choices=("emulated", "emulated-thread", "firmware", "firmware-thread", "both", "external"),
+                   default="both")
     p.add_argument("--bus", default=None, help="default: a fresh virtual channel")
     p.add_argument("--rate-hz", type=float, default=None, help="default 1000 x rate scale")
     p.add_argument("--rate-scale", type=float, default=1.0)

@@ -1,7 +1,7 @@
 """Where one tick of the rig's loop spends its time: a per-stage profile of the hot path.
 
-Runs the loop at 1 kHz against the light firmware car (bench_loop.FirmwareCar, a thread on a `virtual`
-bus) with each stage wrapped by a monotonic-clock timer, and prints per stage: calls per tick and the
+Runs the loop at 1 kHz against the light firmware car (bench_loop.FirmwareCarProcess: another process
+on a python-can `serial` pty link, as bench_loop.py --car firmware) with each stage wrapped by a monotonic-clock timer, and prints per stage: calls per tick and the
 mean, p50 and p99 time per tick, next to the loop's own compute time (wake to the last command sent)
 measured in the same run without the wrappers as the baseline. The wrappers add ~0.3 us a call.
 
@@ -14,7 +14,6 @@ import os
 import sys
 import tempfile
 import time
-import uuid
 from collections import defaultdict
 from pathlib import Path
 
@@ -23,7 +22,7 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 import sim  # noqa: E402
-from bench_loop import FirmwareCar  # noqa: E402
+from bench_loop import FirmwareCarProcess  # noqa: E402
 from rig import loop as loop_mod, session  # noqa: E402
 from rig.busconfig import BusConfig  # noqa: E402
 from rig.scheduler import RealtimeRequest  # noqa: E402
@@ -56,21 +55,24 @@ class StageClock:
 
 def instrument(loop: loop_mod.RigLoop, clock: StageClock) -> None:
     """Wrap the stages of one RigLoop instance (and its parts) in timers."""
+    checker = loop.rx.rx
     parts = {
-        "rx.check (decode + E2E)": (loop.rx, "check"),
-        "rx.valid": (loop.rx, "valid"),
+        "rx.check (decode + E2E)": (checker, "check"),
+        "rx.valid": (checker, "valid"),
         "controller.step": (loop.controller, "step"),
-        "tx encode": (loop.tx, "message"),
-        "bus.send": (loop.bus, "send"),
+        "tx encode": (loop.tx, "_message"),
+        "bus.send": (loop.tx, "_send_frame"),
+        "frames.log line (rx)": (loop.rx, "_log"),
+        "frames.log line (tx)": (loop.tx, "_log"),
+        "drain (all of it)": (loop.rx, "drain"),
+        "sensor frame": (loop.rx, "sensor_frame"),
+        "trace row": (loop, "_record"),
+        "safety": (loop, "_safety"),
+        "take_tick (lone-gyro step)": (loop.control, "take_tick"),
     }
-    if loop.recorder is not None:
-        parts["frames.log line"] = (loop.recorder, "log_frame")
     for name, (obj, attr) in parts.items():
-        setattr(obj, attr, clock.wrap(name, getattr(obj, attr)))
-    for name, attr in (("drain (all of it)", "_drain"), ("program.plan", None), ("trace row", "_record"),
-                       ("sensor frame", "_sensor_frame"), ("safety", "_safety")):
-        if attr is not None and hasattr(loop, attr):
-            setattr(loop, attr, clock.wrap(name, getattr(loop, attr)))
+        if getattr(obj, attr, None) is not None:
+            setattr(obj, attr, clock.wrap(name, getattr(obj, attr)))
     tick = loop._tick
 
     def timed_tick(program, deadlines):
@@ -87,9 +89,8 @@ def instrument(loop: loop_mod.RigLoop, clock: StageClock) -> None:
 def run(seconds: float, profile: bool) -> tuple[dict, StageClock | None]:
     params = sim.load_preset("scale10")
     speed = sim.car_speed_mps(params, 50 / 3.6)
-    bus_cfg = BusConfig.parse(f"virtual:tick-{uuid.uuid4().hex[:8]}")
     rt = RealtimeRequest(priority=50 if os.geteuid() == 0 else 0)
-    spec = session.RunSpec(bus=bus_cfg, car=params, maneuver=sim.steady_turn(params, speed, 0.03, seconds),
+    spec = session.RunSpec(bus=BusConfig(interface="serial", channel="/dev/ptmx"), car=params, maneuver=sim.steady_turn(params, speed, 0.03, seconds),
                            controller="pid-ltr", loop=loop_mod.LoopConfig(realtime=rt),
                            runs_dir=Path(tempfile.mkdtemp(prefix="bench_tick_")))
     clock = StageClock() if profile else None
@@ -101,12 +102,8 @@ def run(seconds: float, profile: bool) -> tuple[dict, StageClock | None]:
             instrument(self, clock)
     loop_mod.RigLoop.__init__ = init
     try:
-        with FirmwareCar(bus_cfg, params, speed, 1.0, rt):
-            bus = bus_cfg.open()
-            try:
-                outcome = session.run(spec, bus=bus)
-            finally:
-                bus.shutdown()
+        with FirmwareCarProcess(params, speed, 1.0, rt) as car:
+            outcome = session.run(spec, bus=car.bus)
     finally:
         loop_mod.RigLoop.__init__ = original
     return outcome.result.timing, clock

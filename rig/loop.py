@@ -3,6 +3,10 @@
     loop = RigLoop(bus, params, controller, LoopConfig(rate_hz=1000), recorder=rec)
     result = loop.run(program)          # program.plan(view) -> TickPlan, once per tick (rig.session)
 
+Its parts: timing and deadlines (rig.scheduler: Deadlines, PhaseLock, wait_until, SlackJobs), the
+receive side (rig.loop_rx), the controller side (rig.loop_control), the transmit side (rig.loop_tx) and
+the trace row (rig.trace_schema.TraceRow); RigLoop ties them into ticks, the run and its shutdown.
+
 Between ticks the loop waits in the bus's receive until just before the deadline (rig.scheduler), so
 every frame is stamped with the monotonic clock as it arrives, checked (ID, length, CRC, range, counter:
 firmware_proto.rx_check) and logged. Each tick: drain what is left, build the sensor frame from the
@@ -22,29 +26,30 @@ import math
 import threading
 from collections.abc import Mapping
 from dataclasses import asdict, dataclass, field
-from typing import Protocol
+from typing import NamedTuple, Protocol
 
 import can
 import numpy as np
 
 import sim
-from firmware_proto.busio import Receiver
-from firmware_proto.codec import CarState, Codec, RigCommand, RigState, Transmitter
-from firmware_proto.rx_check import RxChecker
+from firmware_proto.codec import CarState, Codec, RigCommand, RigState
 from rig import scheduler
-from rig.control.controller import RolloverController, Tick
+from rig.control.controller import RolloverController
 from rig.estimation import SensorFrame
+from rig.loop_control import ControlSide, StaleGuard
+from rig.loop_rx import IMU_FRAMES, SENSOR_FRAMES, ReceiveSide  # noqa: F401 (re-exported)
+from rig.loop_tx import TransmitSide
 from rig.record import RunRecorder
-from rig.trace_schema import DICTIONARIES, TraceBuffer
 from rig.scheduler import Deadlines, PhaseLock, RealtimeRequest, SlackJobs, now_ns
 from rig.timing import TimingBudget, summarize
+from rig.trace_schema import PHASE_CODES, TraceBuffer, TraceRow
 
-IMU_FRAMES = ("IMU_ACCEL", "IMU_GYRO")
-SENSOR_FRAMES = ("IMU_ACCEL", "IMU_GYRO", "WHEEL_SPEED")
 TIMING_COLUMNS = ("tick", "t_mono_s", "wake_lateness_s", "compute_s", "overrun", "skipped_deadlines",
                   "sensor_age_s", "sensor_to_brake_s")
-_PHASE_CODE = {name: {v: i for i, v in enumerate(values)} for name, values in DICTIONARIES.items()}
 _NO_DUTY = np.zeros(4)
+_NAN4 = (math.nan,) * 4
+_PHASE = PHASE_CODES["phase"]
+_MANEUVER_PHASE = PHASE_CODES["maneuver_phase"]
 
 
 class SessionAbort(RuntimeError):
@@ -95,8 +100,7 @@ class LoopConfig:
         return asdict(self)
 
 
-@dataclass(frozen=True)
-class TickView:
+class TickView(NamedTuple):
     """What the program sees at one tick."""
 
     tick: int
@@ -112,9 +116,9 @@ class TickView:
     speed_mps: float  # estimated speed (nan before the first step)
 
 
-@dataclass(frozen=True)
-class TickPlan:
-    """What the program asks for at one tick."""
+class TickPlan(NamedTuple):
+    """What the program asks for at one tick (a NamedTuple: built every tick, ~1 us against ~5 us for a
+    frozen dataclass; `plan._replace(...)` for a changed copy)."""
 
     phase: str
     steer_rad: float = 0.0
@@ -190,17 +194,6 @@ class LoopResult:
         return self.status == "complete"
 
 
-class _Arrivals:
-    """Newest accepted frames the controller uses, with their monotonic arrival times."""
-
-    def __init__(self):
-        self.values: dict[str, Mapping[str, float]] = {}
-        self.counter: dict[str, int] = {}
-        self.arrival_ns: dict[str, int] = {}
-        self.new = {name: False for name in IMU_FRAMES}  # a frame since the last controller step
-        self.newest_imu_ns = 0
-
-
 class RigLoop:
     """One run of the fixed-rate loop on one bus."""
 
@@ -209,7 +202,6 @@ class RigLoop:
                  codec: Codec | None = None, stop: StopFlag | None = None,
                  clock0_ns: int | None = None):
         self.bus = bus
-        self.receiver = Receiver(bus)
         self.params = params
         self.controller = controller
         self.config = config
@@ -217,13 +209,9 @@ class RigLoop:
         self.codec = codec if codec is not None else Codec()
         self.stop = stop if stop is not None else StopFlag()
         self.clock0_ns = clock0_ns if clock0_ns is not None else (recorder.clock0.mono_ns if recorder else now_ns())
-        self.rx = RxChecker(self.codec, receiver="RIG", rate_scale=config.rate_scale)
-        self.tx = Transmitter(self.codec)
         self.period_ns = config.period_ns
         self.period_s = self.period_ns * 1e-9
         self.imu_period_s = self.codec.spec("IMU_GYRO").period_s / config.rate_scale
-        self.every = {name: self._every(name) for name in ("DRIVE_CMD", "RIG_HEARTBEAT")}
-        self.command_interval_ns = round(self.codec.spec("RIG_COMMAND").min_interval_s / config.rate_scale * 1e9)
         self.stale_limit_ns = round(config.stale_ticks * max(self.period_s, self.imu_period_s) * 1e9)
         self.car_lost_ns = round(config.car_lost_s / config.rate_scale * 1e9)
         lock_ok = config.phase_lock and abs(self.imu_period_s * config.rate_hz - 1.0) < 0.01
@@ -231,246 +219,113 @@ class RigLoop:
                                     quantile=config.phase_quantile) if lock_ok else None
         self.batch_rows = max(1, round(config.batch_s * config.rate_hz))
         self.jobs = SlackJobs(max_defer_ns=round(0.5 * config.batch_s * 1e9))
-        self.tx_counts: dict[str, int] = {}
+        self.tx = TransmitSide(bus, self.codec, config.rate_hz, config.rate_scale, recorder)
         self.safety: list[dict] = []
-        self.car_state: CarState | None = None
-        self.car_status: Mapping[str, float] | None = None
         self.t0_ns: int | None = None
         self._reset_run_state()
 
-    def _every(self, name: str) -> int:
-        """A frame's DBC period (scaled) in whole ticks, at least 1."""
-        return max(1, round(self.codec.spec(name).period_s / self.config.rate_scale * self.config.rate_hz))
-
     def _reset_run_state(self) -> None:
-        self.arrivals = _Arrivals()
+        self.rx = ReceiveSide(self.bus, self.codec, self.config.rate_scale, self.clock0_ns, self.recorder)
+        self.control = ControlSide(self.controller, self.rx, self.imu_period_s)
+        self.rx.on_sample = self.control.step
+        self.guard = StaleGuard(self.stale_limit_ns)
         self.buffer = TraceBuffer(self.batch_rows)
         self.timing_batches: list[dict[str, np.ndarray]] = []
         self.tick = 0
-        self.last_step: Tick | None = None
-        self.last_step_imu_ns = 0
-        self.last_frame: SensorFrame | None = None
-        self.steps_this_tick = 0
-        self.step_age_s = math.nan
-        self.last_gyro_counter: int | None = None
-        self.last_gyro_ns = 0
-        self.stale_since_ns: int | None = None
-        self.safety_released = False
-        self.last_car_frame_ns: int | None = None
         self._skipped_now = 0
-        self.pending_command: int | None = None
-        self.last_command_ns = -(1 << 62)
-        self.rx_this_tick = 0
-        self.rejected_this_tick = 0
 
-    # ---- frames in -------------------------------------------------------------------------------
-
-    def _on_frame(self, msg: can.Message, t_ns: int) -> None:
-        """Stamp, log and check one received frame; keep it if accepted."""
-        if self.recorder is not None:
-            self.recorder.log_frame(msg, t_ns, is_rx=True)
-        self.rx_this_tick += 1
-        result = self.rx.check(msg, (t_ns - self.clock0_ns) * 1e-9)
-        if not result.ok:
-            self.rejected_this_tick += 1
-            return
-        name = result.name
-        a = self.arrivals
-        a.values[name] = result.decoded.values
-        a.counter[name] = result.decoded.counter
-        a.arrival_ns[name] = t_ns
-        self.last_car_frame_ns = t_ns
-        if name in IMU_FRAMES:
-            a.new[name] = True
-            a.newest_imu_ns = max(a.newest_imu_ns, t_ns)
-            if a.new["IMU_GYRO"] and a.new["IMU_ACCEL"]:
-                self._step(t_ns)  # the sample is complete: compute now, while waiting for the deadline
-        elif name == "CAR_STATUS":
-            self.car_status = result.decoded.values
-            self.car_state = CarState(int(result.decoded.values["state"]))
-
-    def _drain(self) -> None:
-        """Receive whatever is queued (bounded per tick, so a flood cannot stall the loop)."""
-        recv = self.receiver.recv
-        for _ in range(self.config.max_rx_per_tick):
-            msg = recv(0.0)
-            if msg is None:
-                return
-            self._on_frame(msg, now_ns())
-
-    def _sensor_frame(self) -> SensorFrame | None:
-        """The controller's input from the newest accepted IMU and wheel-speed frames."""
-        v = self.arrivals.values
-        if not all(name in v for name in SENSOR_FRAMES):
-            return None
-        acc, gyr, whl = v["IMU_ACCEL"], v["IMU_GYRO"], v["WHEEL_SPEED"]
-        return SensorFrame(
-            gyro_radps=np.array([gyr["gyro_x_radps"], gyr["gyro_y_radps"], gyr["gyro_z_radps"]]),
-            accel_mps2=np.array([acc["accel_x_mps2"], acc["accel_y_mps2"], acc["accel_z_mps2"]]),
-            wheel_speed_radps=np.array([whl[f"wheel_speed_{w}_radps"] for w in sim.WHEELS]))
-
-    def _step(self, t_ns: int) -> None:
-        """One controller step on the newest IMU sample (estimator, law, allocation), if the data is valid."""
-        a = self.arrivals
-        t_s = (t_ns - self.clock0_ns) * 1e-9
-        if not all(self.rx.valid(n, t_s) for n in SENSOR_FRAMES):
-            return
-        frame = self._sensor_frame()
-        if frame is None:
-            return
-        start = now_ns()
-        self.last_step = self.controller.step(frame, self._sample_dt_s(a.arrival_ns["IMU_GYRO"]))
-        self.last_step_imu_ns = a.newest_imu_ns
-        self.last_frame = frame
-        self.step_age_s = (start - a.newest_imu_ns) * 1e-9
-        self.steps_this_tick += 1
-        a.new = dict.fromkeys(a.new, False)
-
-    def _sample_dt_s(self, t_ns: int) -> float:
-        """Time since the previous IMU sample the controller used: counter steps x the sample period."""
-        counter = self.arrivals.counter["IMU_GYRO"]
-        gap_s = (t_ns - self.last_gyro_ns) * 1e-9
-        if self.last_gyro_counter is None or gap_s > 8 * self.imu_period_s:
-            steps = 1 if self.last_gyro_counter is None else max(1, round(gap_s / self.imu_period_s))
-        else:
-            steps = (counter - self.last_gyro_counter) % 16 or 16
-        self.last_gyro_counter, self.last_gyro_ns = counter, t_ns
-        return steps * self.imu_period_s
-
-    # ---- frames out ------------------------------------------------------------------------------
-
-    def _send(self, name: str, values: Mapping[str, float]) -> int:
-        """Encode, send and log one frame; returns the monotonic time it was handed to the bus."""
-        msg = self.tx.message(name, values)
-        self.bus.send(msg)
-        t = now_ns()
-        self.tx_counts[name] = self.tx_counts.get(name, 0) + 1
-        if self.recorder is not None:
-            self.recorder.log_frame(msg, t, is_rx=False)
-        return t
-
-    def _send_brakes(self, duty: np.ndarray) -> int:
-        d = np.clip(duty, 0.0, 1.0)
-        return self._send("BRAKE_CMD", {"brake_duty_fl": d[0], "brake_duty_fr": d[1],
-                                        "brake_duty_rl": d[2], "brake_duty_rr": d[3]})
+    @property
+    def car_state(self) -> CarState | None:
+        return self.rx.car_state
 
     # ---- the tick --------------------------------------------------------------------------------
-
-    def _safety(self, t_ns: int, valid: bool, fresh: bool) -> bool:
-        """Track stale/invalid sensor data; True while the brakes must be released."""
-        if valid and fresh:
-            self.stale_since_ns = None
-            if self.safety_released:
-                self.safety_released = False
-                self._event(t_ns, "sensors_recovered", "fresh valid IMU and wheel-speed frames again")
-            return False
-        if self.stale_since_ns is None:
-            self.stale_since_ns = t_ns
-        if not self.safety_released and t_ns - self.stale_since_ns > self.stale_limit_ns and self.last_step:
-            self.safety_released = True
-            why = [n for n in SENSOR_FRAMES if not self.rx.valid(n, (t_ns - self.clock0_ns) * 1e-9)]
-            self._event(t_ns, "brakes_released_stale_sensors",
-                        f"no fresh valid sensor data for {(t_ns - self.stale_since_ns) * 1e-6:.1f} ms"
-                        + (f" (invalid: {', '.join(why)})" if why else " (no new IMU sample)"))
-        return self.safety_released
 
     def _event(self, t_ns: int, event: str, detail: str) -> None:
         self.safety.append({"t_mono_s": (t_ns - self.clock0_ns) * 1e-9,
                             "t_s": None if self.t0_ns is None else (t_ns - self.t0_ns) * 1e-9,
                             "tick": self.tick, "event": event, "detail": detail})
 
+    def _safety(self, t_ns: int, valid: bool, fresh: bool) -> bool:
+        """Track stale/invalid sensor data; True while the brakes must be released."""
+        change = self.guard.update(t_ns, valid, fresh, self.control.last_step is not None)
+        if change == "recovered":
+            self._event(t_ns, "sensors_recovered", "fresh valid IMU and wheel-speed frames again")
+        elif change == "released":
+            why = self.rx.invalid_sensor_frames(t_ns)
+            self._event(t_ns, "brakes_released_stale_sensors",
+                        f"no fresh valid sensor data for {(t_ns - self.guard.since_ns) * 1e-6:.1f} ms"
+                        + (f" (invalid: {', '.join(why)})" if why else " (no new IMU sample)"))
+        return self.guard.released
+
     def _tick(self, program: Program, deadlines: Deadlines) -> TickPlan:
         """One tick at deadlines.deadline_ns; returns the program's plan."""
         deadline = deadlines.deadline_ns
         wake = now_ns()
-        self._drain()
-        a = self.arrivals
-        t_rel_s = (deadline - self.clock0_ns) * 1e-9
-        valid = all(self.rx.valid(n, (wake - self.clock0_ns) * 1e-9) for n in SENSOR_FRAMES)
-        if a.new["IMU_GYRO"]:
-            self._step(wake)  # an IMU_GYRO without its IMU_ACCEL: step on the newest accelerometer frame
-        fresh = self.steps_this_tick > 0
-        frame = self.last_frame if fresh else None
-        age = self.step_age_s if fresh else math.nan
-        self.steps_this_tick = 0
-        released = self._safety(wake, valid, fresh)
-        est = self.last_step.estimate if self.last_step is not None else None
-        view = TickView(self.tick, deadline, t_rel_s, self.period_s, self.car_state, self.car_status, valid,
-                        fresh, frame, est, est.speed_mps if est is not None else math.nan)
+        rx, control = self.rx, self.control
+        rx.drain(self.config.max_rx_per_tick, now_ns)
+        valid = rx.sensors_valid(wake)
+        fresh = control.take_tick(wake)
+        released = self._safety(wake, valid, fresh.fresh)
+        step = control.last_step
+        est = step.estimate if step is not None else None
+        view = TickView(self.tick, deadline, (deadline - self.clock0_ns) * 1e-9, self.period_s, rx.car_state,
+                        rx.car_status, valid, fresh.fresh, fresh.frame, est,
+                        est.speed_mps if est is not None else math.nan)
         plan = program.plan(view)
         if plan.start_maneuver and self.t0_ns is None:
             self.t0_ns = deadline
-        active = plan.controller_active and not released and self.last_step is not None
-        duty = self.last_step.command.duty if active else _NO_DUTY
-        t_brake = self._send_brakes(duty)
-        if plan.command is not None:
-            self.pending_command = int(plan.command)
-        if plan.send_drive and self.tick % self.every["DRIVE_CMD"] == 0:
-            self._send("DRIVE_CMD", {"steer_cmd_rad": plan.steer_rad, "throttle": plan.throttle})
-        if self.pending_command is not None and wake - self.last_command_ns >= self.command_interval_ns:
-            self.last_command_ns = self._send("RIG_COMMAND", {"command": self.pending_command})
-            self.pending_command = None
-        if self.tick % self.every["RIG_HEARTBEAT"] == 0:
-            self._send("RIG_HEARTBEAT", {"rig_state": int(plan.rig_state), "estop": float(self.stop.estop)})
+        active = plan.controller_active and not released and step is not None
+        sent = self.tx.tick(self.tick, wake, step.command.duty if active else _NO_DUTY, plan.command,
+                            plan.send_drive, plan.steer_rad, plan.throttle, plan.rig_state, self.stop.estop)
         end = now_ns()
-        self._record(deadline, wake, end, t_brake, age, plan, valid, fresh, active, released, duty)
-        if self.last_car_frame_ns is not None and wake - self.last_car_frame_ns > self.car_lost_ns:
-            raise SessionAbort(f"lost the car: no valid frame for {(wake - self.last_car_frame_ns) * 1e-9:.3f} s")
+        self.tx.log_sent()
+        self._record(deadline, wake, end, sent.brake_ns, fresh.age_s, plan, valid, fresh.fresh, active, released,
+                     sent.duty)
+        if rx.last_car_frame_ns is not None and wake - rx.last_car_frame_ns > self.car_lost_ns:
+            raise SessionAbort(f"lost the car: no valid frame for {(wake - rx.last_car_frame_ns) * 1e-9:.3f} s")
         return plan
 
-    def _record(self, deadline, wake, end, t_brake, age, plan, valid, fresh, active, released, duty) -> None:
-        """One trace row; a full batch goes to the slack jobs."""
-        b = self.buffer
-        i, c = b.n, b.columns
-        step = self.last_step
-        est = step.estimate if step is not None else None
-        c["tick"][i] = self.tick
-        c["t_mono_s"][i] = (deadline - self.clock0_ns) * 1e-9
-        c["t_s"][i] = math.nan if self.t0_ns is None else (deadline - self.t0_ns) * 1e-9
-        c["wake_lateness_s"][i] = (wake - deadline) * 1e-9
-        c["compute_s"][i] = (end - wake) * 1e-9
-        c["overrun"][i] = end > deadline + self.period_ns
-        c["skipped_deadlines"][i] = self._skipped_now
-        c["sensor_age_s"][i] = age
-        c["sensor_to_brake_s"][i] = (t_brake - self.last_step_imu_ns) * 1e-9 if step is not None else math.nan
-        c["phase"][i] = _PHASE_CODE["phase"].get(plan.phase, 0)
-        c["maneuver_phase"][i] = _PHASE_CODE["maneuver_phase"].get(plan.maneuver_phase, 0)
-        c["car_state"][i] = -1 if self.car_state is None else int(self.car_state)
-        c["sensors_valid"][i] = valid
-        c["sensors_fresh"][i] = fresh
-        c["controller_active"][i] = active
-        c["brakes_released_by_safety"][i] = released
-        c["rx_frames"][i] = min(self.rx_this_tick, 32767)
-        c["rx_rejected"][i] = min(self.rejected_this_tick, 32767)
-        self.rx_this_tick = self.rejected_this_tick = 0
-        v = self.arrivals.values
-        for frame_name, signals in _MEASURED.items():
-            values = v.get(frame_name)
-            for s in signals:
-                c[_COLUMN_OF.get(s, s)][i] = values[s] if values is not None else math.nan
-        if est is not None:
-            c["roll_est_rad"][i] = est.roll_rad
-            c["roll_rate_est_radps"][i] = est.roll_rate_radps
-            c["yaw_rate_est_radps"][i] = est.yaw_rate_radps
-            c["ay_est_mps2"][i] = est.ay_mps2
-            c["speed_est_mps"][i] = est.speed_mps
-            c["ltr_est"][i] = est.ltr
-            req = step.request
-            c["brake_request_Nm"][i] = req.torque_Nm * req.side if active else 0.0
+    def _record(self, deadline: int, wake: int, end: int, t_brake: int, age_s: float, plan: TickPlan, valid: bool,
+                fresh: bool, active: bool, released: bool, duty: tuple) -> None:
+        """The tick's TraceRow; a full batch goes to the slack jobs."""
+        step = self.control.last_step
+        rx = self.rx
+        v = rx.values
+        gyr, acc, whl, steer = (v.get("IMU_GYRO"), v.get("IMU_ACCEL"), v.get("WHEEL_SPEED"), v.get("STEER_MEAS"))
+        gyro = (gyr["gyro_x_radps"], gyr["gyro_y_radps"], gyr["gyro_z_radps"]) if gyr is not None else _NAN4
+        accel = (acc["accel_x_mps2"], acc["accel_y_mps2"], acc["accel_z_mps2"]) if acc is not None else _NAN4
+        wheels = (whl["wheel_speed_fl_radps"], whl["wheel_speed_fr_radps"], whl["wheel_speed_rl_radps"],
+                  whl["wheel_speed_rr_radps"]) if whl is not None else _NAN4
+        if step is not None:
+            est, req = step.estimate, step.request
+            estimate = (est.roll_rad, est.roll_rate_radps, est.yaw_rate_radps, est.ay_mps2, est.speed_mps, est.ltr)
+            request = req.torque_Nm * req.side if active else 0.0
             torque = step.command.torque_Nm if active else _NO_DUTY
         else:
-            for name in _ESTIMATE_COLUMNS:
-                c[name][i] = math.nan
-            c["brake_request_Nm"][i] = 0.0
-            torque = _NO_DUTY
-        for k, w in enumerate(sim.WHEELS):
-            c[f"brake_torque_cmd_{w}_Nm"][i] = torque[k]
-            c[f"brake_duty_{w}"][i] = duty[k]
-        c["steer_cmd_rad"][i] = plan.steer_rad
-        c["throttle_cmd"][i] = plan.throttle
-        c["speed_target_mps"][i] = plan.speed_target_mps
-        b.n += 1
-        if b.full:
+            estimate, request, torque = (math.nan,) * 6, 0.0, _NO_DUTY
+        frames, rejected = rx.take_counts()
+        car_state = rx.car_state
+        self.buffer.append(TraceRow(
+            tick=self.tick, t_mono_s=(deadline - self.clock0_ns) * 1e-9,
+            t_s=math.nan if self.t0_ns is None else (deadline - self.t0_ns) * 1e-9,
+            wake_lateness_s=(wake - deadline) * 1e-9, compute_s=(end - wake) * 1e-9,
+            overrun=end > deadline + self.period_ns, skipped_deadlines=self._skipped_now, sensor_age_s=age_s,
+            sensor_to_brake_s=(t_brake - self.control.last_step_imu_ns) * 1e-9 if step is not None else math.nan,
+            phase=_PHASE.get(plan.phase, 0), maneuver_phase=_MANEUVER_PHASE.get(plan.maneuver_phase, 0),
+            car_state=-1 if car_state is None else int(car_state), sensors_valid=valid, sensors_fresh=fresh,
+            controller_active=active, brakes_released_by_safety=released,
+            rx_frames=min(frames, 32767), rx_rejected=min(rejected, 32767),
+            gyro_x_radps=gyro[0], gyro_y_radps=gyro[1], gyro_z_radps=gyro[2],
+            accel_x_mps2=accel[0], accel_y_mps2=accel[1], accel_z_mps2=accel[2],
+            wheel_speed_fl_radps=wheels[0], wheel_speed_fr_radps=wheels[1], wheel_speed_rl_radps=wheels[2],
+            wheel_speed_rr_radps=wheels[3], steer_meas_rad=steer["steer_angle_rad"] if steer is not None else math.nan,
+            roll_est_rad=estimate[0], roll_rate_est_radps=estimate[1], yaw_rate_est_radps=estimate[2],
+            ay_est_mps2=estimate[3], speed_est_mps=estimate[4], ltr_est=estimate[5], brake_request_Nm=request,
+            brake_torque_cmd_fl_Nm=torque[0], brake_torque_cmd_fr_Nm=torque[1], brake_torque_cmd_rl_Nm=torque[2],
+            brake_torque_cmd_rr_Nm=torque[3], brake_duty_fl=duty[0], brake_duty_fr=duty[1], brake_duty_rl=duty[2],
+            brake_duty_rr=duty[3], steer_cmd_rad=plan.steer_rad, throttle_cmd=plan.throttle,
+            speed_target_mps=plan.speed_target_mps))
+        if self.buffer.full:
             self._queue_batch()
 
     def _queue_batch(self) -> None:
@@ -489,9 +344,9 @@ class RigLoop:
         slack_end = max(spin, self.phase_lock.guard_ns if self.phase_lock else 0) + 100_000
         n = 0
         while max_ticks is None or n < max_ticks:
-            scheduler.wait_until(deadlines.deadline_ns, self.receiver, self._on_frame, spin)
+            scheduler.wait_until(deadlines.deadline_ns, self.rx.receiver, self.rx.on_frame, spin)
             plan = self._tick(program, deadlines)
-            newest = self.arrivals.newest_imu_ns
+            newest = self.rx.newest_imu_ns
             self.tick += 1
             n += 1
             if plan.done or (self.stop.is_set() and not isinstance(program, Disarm)):
@@ -501,16 +356,9 @@ class RigLoop:
                 deadlines.shift(self.phase_lock.observe(newest, deadlines.deadline_ns))
             self._skipped_now = deadlines.advance(now_ns())
 
-    def _discard_backlog(self) -> int:
-        """Drop frames queued before the run started (they belong to no tick of it); returns how many."""
-        n = 0
-        while self.receiver.recv(0.0) is not None:
-            n += 1
-        return n
-
     def run(self, program: Program) -> LoopResult:
         """Run the program to its end (or until stopped), then shut down safely and close the record."""
-        self.discarded_before_start = self._discard_backlog()
+        self.rx.discard_backlog()
         realtime = scheduler.apply_realtime(self.config.realtime)
         scheduler.freeze_heap()
         deadlines = self.deadlines = Deadlines(self.period_ns, now_ns() + self.period_ns)
@@ -553,6 +401,7 @@ class RigLoop:
 
     def _result(self, status: str, error: BaseException | None, realtime: dict) -> LoopResult:
         """Flush the last batch, finish the deferred writes and summarise."""
+        self.tx.log_sent()
         if self.buffer.n:
             self._queue_batch()
         try:
@@ -564,29 +413,11 @@ class RigLoop:
         timing = summarize(timing_cols, self.period_s, self.config.budget)
         timing["slack_jobs"] = {"ran": self.jobs.ran, "forced": self.jobs.forced,
                                 "cost_us": {k: v / 1e3 for k, v in self.jobs.cost_ns.items()}}
-        totals = self.rx.totals()
-        frames = {
-            "rx": {n: self.rx.status(n, 0.0).counts.accepted for n in self.rx.frames},
-            "tx": dict(self.tx_counts),
-            "rejected": {k: getattr(totals, k) for k in ("bad_crc", "wrong_length", "out_of_range",
-                                                         "counter_repeated", "counter_jump", "unknown_id")},
-            "lost": totals.lost, "timeouts": totals.timeouts,
-            "discarded_before_start": self.discarded_before_start,
-        }
+        frames = self.rx.summary()
+        frames = {"rx": frames.pop("rx"), "tx": dict(self.tx.counts), **frames}
         lock = {"enabled": self.phase_lock is not None, "shifted_us": self.deadlines.shifted_ns * 1e-3,
                 "acquisitions": self.phase_lock.acquisitions if self.phase_lock else 0,
                 "guard_us": self.config.phase_guard_s * 1e6}
         return LoopResult(status=status, ticks=self.tick, timing=timing, frames=frames, safety=list(self.safety),
                           car_state=self.car_state.name if self.car_state is not None else None,
                           t0_mono_ns=self.t0_ns, realtime=realtime, phase_lock=lock, error=error)
-
-
-_MEASURED = {
-    "IMU_GYRO": ("gyro_x_radps", "gyro_y_radps", "gyro_z_radps"),
-    "IMU_ACCEL": ("accel_x_mps2", "accel_y_mps2", "accel_z_mps2"),
-    "WHEEL_SPEED": tuple(f"wheel_speed_{w}_radps" for w in sim.WHEELS),
-    "STEER_MEAS": ("steer_angle_rad",),
-}
-_COLUMN_OF = {"steer_angle_rad": "steer_meas_rad"}
-_ESTIMATE_COLUMNS = ("roll_est_rad", "roll_rate_est_radps", "yaw_rate_est_radps", "ay_est_mps2", "speed_est_mps",
-                     "ltr_est")

@@ -195,7 +195,7 @@ class Session:
                 self.t0_ns = view.deadline_ns
                 self._enter("maneuver", view)
                 plan = self._maneuver(view)
-                return dataclasses.replace(plan, start_maneuver=True)
+                return plan._replace(start_maneuver=True)
         else:
             self.settled_since_ns = None
         if self._in_phase_s(view) > self.config.approach_timeout_s:

@@ -1,0 +1,78 @@
+"""The loop's transmit side: BRAKE_CMD every tick, DRIVE_CMD and RIG_HEARTBEAT at their DBC rates (in
+whole ticks), RIG_COMMAND on request no more often than its minimum interval. Frames are encoded with
+their rolling counters (firmware_proto.codec.Transmitter) and handed to the bus; their frames.log lines
+are written after the tick's last command frame (`log_sent`), so logging never delays a command.
+"""
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import can
+import numpy as np
+
+from firmware_proto.codec import Codec, Transmitter
+from rig.scheduler import now_ns
+
+
+class Sent(NamedTuple):
+    """What one tick sent: the BRAKE_CMD's send time and the duty it carried (clipped to 0..1)."""
+
+    brake_ns: int
+    duty: tuple[float, float, float, float]
+
+
+class TransmitSide:
+    """Frames out (see the module docstring)."""
+
+    def __init__(self, bus: can.BusABC, codec: Codec, rate_hz: float, rate_scale: float, recorder=None):
+        self.bus = bus
+        self.tx = Transmitter(codec)
+        self._message = self.tx.message
+        self._send_frame = bus.send
+        self._log = recorder.log_frame if recorder is not None else None
+        self.every_drive = self._every(codec, "DRIVE_CMD", rate_hz, rate_scale)
+        self.every_heartbeat = self._every(codec, "RIG_HEARTBEAT", rate_hz, rate_scale)
+        self.command_interval_ns = round(codec.spec("RIG_COMMAND").min_interval_s / rate_scale * 1e9)
+        self.pending_command: int | None = None
+        self.last_command_ns = -(1 << 62)
+        self.counts: dict[str, int] = {}
+        self._unlogged: list[tuple[can.Message, int]] = []
+
+    @staticmethod
+    def _every(codec: Codec, name: str, rate_hz: float, rate_scale: float) -> int:
+        """A frame's DBC period (scaled) in whole ticks, at least 1."""
+        return max(1, round(codec.spec(name).period_s / rate_scale * rate_hz))
+
+    def send(self, name: str, values) -> int:
+        """Encode and send one frame; returns the monotonic time it was handed to the bus."""
+        msg = self._message(name, values)
+        self._send_frame(msg)
+        t = now_ns()
+        self.counts[name] = self.counts.get(name, 0) + 1
+        if self._log is not None:
+            self._unlogged.append((msg, t))
+        return t
+
+    def tick(self, tick: int, wake_ns: int, duty: np.ndarray, command: int | None, send_drive: bool,
+             steer_rad: float, throttle: float, rig_state: int, estop: bool) -> Sent:
+        """One tick's frames: brakes first, then drive, a pending command and the heartbeat when due."""
+        d = tuple(0.0 if x < 0.0 else 1.0 if x > 1.0 else float(x) for x in duty)
+        t_brake = self.send("BRAKE_CMD", {"brake_duty_fl": d[0], "brake_duty_fr": d[1], "brake_duty_rl": d[2],
+                                          "brake_duty_rr": d[3]})
+        if command is not None:
+            self.pending_command = int(command)
+        if send_drive and tick % self.every_drive == 0:
+            self.send("DRIVE_CMD", {"steer_cmd_rad": steer_rad, "throttle": throttle})
+        if self.pending_command is not None and wake_ns - self.last_command_ns >= self.command_interval_ns:
+            self.last_command_ns = self.send("RIG_COMMAND", {"command": self.pending_command})
+            self.pending_command = None
+        if tick % self.every_heartbeat == 0:
+            self.send("RIG_HEARTBEAT", {"rig_state": int(rig_state), "estop": float(estop)})
+        return Sent(t_brake, d)
+
+    def log_sent(self) -> None:
+        """Write the frames.log lines of the frames sent since the last call."""
+        if self._unlogged:
+            for msg, t in self._unlogged:
+                self._log(msg, t, False)
+            self._unlogged.clear()
