@@ -26,6 +26,7 @@ import struct
 import subprocess
 import sys
 import termios
+import time
 from collections import deque
 from multiprocessing.connection import Connection
 from collections.abc import Mapping
@@ -149,7 +150,7 @@ class BatchWriter:
 
     PIPE_BYTES = 1 << 20
 
-    def __init__(self, trace_path: Path, telemetry: Mapping[str, Any] | None, start_timeout_s: float = 60.0):
+    def __init__(self, trace_path: Path, telemetry: Mapping[str, Any] | None, start_timeout_s: float = 600.0):
         data_r, data_w = os.pipe()
         report_r, report_w = os.pipe()
         with contextlib.suppress(OSError):
@@ -166,9 +167,15 @@ class BatchWriter:
         self._report_reader = Connection(report_r, writable=False)
         self.pending: deque[bytes] = deque()
         self.sent = 0
-        if not self._report_reader.poll(start_timeout_s):
-            self.process.kill()
-            raise RuntimeError(f"the record writer process did not start within {start_timeout_s:g} s")
+        # readiness, not a fixed wait: a writer still importing (tens of seconds in an emulated guest on a
+        # loaded machine) is waited for as long as it lives, up to start_timeout_s; a dead one at once
+        started = time.monotonic()
+        while not self._report_reader.poll(0.5):
+            if self.process.poll() is not None:
+                break
+            if time.monotonic() - started > start_timeout_s:
+                self.process.kill()
+                raise RuntimeError(f"the record writer process did not start within {start_timeout_s:g} s")
         try:
             ready = self._report_reader.recv()
         except EOFError:

@@ -315,10 +315,13 @@ def test_rig_emulate_process_on_socketcan(vcan_channel):
     """`rig emulate` as its own process on a real SocketCAN interface (runs in the QEMU guest).
 
     The guest runs on QEMU's TCG, some 40 times slower than the host here, so every rate is scaled
-    down to 5 % (50 Hz ticks, watchdog 0.4 s): the contract's rate_scale made for this case. The car
-    starts fast and brakes gently so that it is still rolling when the watchdog releases the brakes.
+    down (at most to 5 %: 50 Hz ticks, watchdog 0.4 s; lower when the measured guest is slower, see
+    tests/guest_speed.py): the contract's rate_scale made for this case. The car starts fast and brakes
+    gently so that it is still rolling when the watchdog releases the brakes.
     """
-    rate_scale = 0.05
+    import guest_speed
+    speed = guest_speed.measure(max_scale=0.05)
+    rate_scale = speed.rate_scale
     cmd = [sys.executable, "-c", "import sys; from rig.cli import main; sys.exit(main(sys.argv[1:]))", "emulate",
            "--interface", "socketcan", "--channel", vcan_channel, "--car", "scale10", "--speed-kph", "28.8",
            "--rate-scale", str(rate_scale)]
@@ -331,7 +334,7 @@ def test_rig_emulate_process_on_socketcan(vcan_channel):
         try:
             seen = []
             while not (seen and seen[-1].startswith("emulating scale10")):
-                seen.append(lines.get(timeout=240))  # imports and kernel loading are slow in the guest
+                seen.append(lines.get(timeout=speed.start_timeout_s))  # imports are slow in the guest
                 assert seen[-1], f"rig emulate ended before starting: {''.join(seen)}"
             rig = LiveRig(rig_bus, rate_scale=rate_scale)
             timeout_s = FirmwareConfig().brake_timeout_s / rate_scale

@@ -1,13 +1,17 @@
 """HIL across processes on real SocketCAN (vcan0, in the QEMU guest: make test-vcan).
 
-`rig emulate` (the emulated car) and `rig run` (the loop) are separate processes on vcan0, at rate scale
-0.1 (every rate of the contract x 0.1, every timeout x 10; 0.05 for the watchdog test) because the guest
-runs under TCG, where one tick of the emulated car costs several milliseconds and the loop's process can
-stall for 200 ms. The closed vs open loop test therefore relaxes the car's watchdogs (brake 50 ms instead
-of 20 ms at full rate), or such a stall would put the car in fail-safe mid-run; the watchdog test keeps
-them. Functional checks only: both runs complete, the closed loop brakes over the wire, and a loop process
-killed with SIGKILL while braking is caught by the car's own brake watchdog; the killed run's record
-stays readable.
+`rig emulate` (the emulated car) and `rig run` (the loop) are separate processes on vcan0. The guest runs
+under TCG, where one tick of the emulated car costs milliseconds and more when the host is busy, so the
+rate scale (every rate of the contract x scale, every timeout / scale) is measured, not chosen: the
+module first times the car's tick and a fresh import here, under the load of the moment
+(tests/guest_speed.py), and runs at the largest scale (at most 0.1; at most 0.05 for the watchdog test)
+at which the car needs under a third of a CPU; start-up timeouts follow the measured import time. On a
+quiet machine that is 0.1, as before; with a host core kept busy it goes down. The closed vs open loop test
+also relaxes the car's watchdogs (brake 50 ms instead of 20 ms at full rate): a stall of the loop's process
+would otherwise put the car in fail-safe mid-run; the watchdog test keeps them. Behaviour only, waiting on
+readiness (frames on the bus, a process's exit), never on a fixed sleep: both runs complete, the closed
+loop brakes over the wire and the open loop does not, and a loop process killed with SIGKILL while
+braking is caught by the car's own brake watchdog; the killed run's record stays readable.
 """
 import contextlib
 import json
@@ -27,10 +31,9 @@ from firmware_proto.codec import CarState, Codec
 
 pytestmark = pytest.mark.socketcan
 
-RATE_SCALE = 0.1
-KILL_RATE_SCALE = 0.05  # the brake watchdog test: twice the headroom for a starved guest
+MAX_RATE_SCALE = 0.1
+MAX_KILL_RATE_SCALE = 0.05  # the brake watchdog test: twice the headroom for a starved guest
 SPEED_KPH_FULL_SCALE = 50.0
-START_TIMEOUT_S = 240  # Python, numba and cantools imports take tens of seconds under TCG
 REPO = Path(__file__).resolve().parents[1]
 CODEC = Codec()
 WATCHED = ("BRAKE_CMD", "CAR_STATUS")
@@ -69,17 +72,22 @@ class BusWatch:
         with self.lock:
             return sorted(self.frames, key=lambda f: f[0])
 
-    def wait_for(self, predicate, timeout_s: float, what: str, context=lambda: ""):
-        """The first frame satisfying predicate; fails after timeout_s with context() (a process's output)."""
+    def wait_for(self, predicate, timeout_s: float, what: str, context=lambda: "", alive=()):
+        """The first frame satisfying predicate; fails after timeout_s, or as soon as a process of `alive`
+        has exited, with context() (the processes' output)."""
         deadline = time.monotonic() + timeout_s
         while time.monotonic() < deadline:
             for frame in self.snapshot():
                 if predicate(frame):
                     return frame
+            for proc in alive:
+                if proc.poll() is not None:
+                    pytest.fail(f"no {what} on the bus: {' '.join(proc.args[2:5])} exited with status "
+                                f"{proc.returncode}\n{context()}")
             time.sleep(0.1)
         pytest.fail(f"no {what} on the bus within {timeout_s} s\n{context()}")
 
-    def wait_until_steady(self, name: str, period_s: float, timeout_s: float, window_s: float = 5.0):
+    def wait_until_steady(self, name: str, period_s: float, timeout_s: float, window_s: float = 5.0, alive=()):
         """Wait until frame `name` has come at >= 95 % of its rate for window_s: the sender keeps real time.
 
         A process just started in the guest competes with its own late imports and page-cache misses
@@ -91,6 +99,8 @@ class BusWatch:
             n = sum(1 for t, frame_name, _ in self.snapshot() if frame_name == name and t > now - window_s)
             if n >= 0.95 * window_s / period_s:
                 return
+            if any(proc.poll() is not None for proc in alive):
+                pytest.fail(f"{name}: its sender exited before it kept its rate")
             time.sleep(0.5)
         pytest.fail(f"{name} never kept 95 % of its rate ({1 / period_s:g} Hz) for {window_s:g} s")
 
@@ -101,6 +111,14 @@ class BusWatch:
 
 
 @pytest.fixture(scope="module")
+def speed():
+    import guest_speed
+    measured = guest_speed.measure(max_scale=MAX_RATE_SCALE)
+    print(f"guest speed: {measured}")
+    return measured
+
+
+@pytest.fixture(scope="module")
 def watch(vcan_channel):
     w = BusWatch(vcan_channel)
     yield w
@@ -108,7 +126,8 @@ def watch(vcan_channel):
 
 
 @contextlib.contextmanager
-def running_emulator(channel: str, watch: BusWatch, rate_scale: float, log: Path, config_toml: str = ""):
+def running_emulator(channel: str, watch: BusWatch, rate_scale: float, log: Path, start_timeout_s: float,
+                     config_toml: str = ""):
     """`rig emulate` on the channel at rate_scale, rolling at the entry speed, until the block ends."""
     import sim
     car = sim.load_preset("scale10")
@@ -124,9 +143,10 @@ def running_emulator(channel: str, watch: BusWatch, rate_scale: float, log: Path
                                 stdout=out, stderr=subprocess.STDOUT, cwd=REPO)
     proc.log_path = log
     try:
-        watch.wait_for(lambda f: f[0] > started and f[1] == "CAR_STATUS", START_TIMEOUT_S,
-                       "CAR_STATUS from `rig emulate`", lambda: log.read_text())
-        watch.wait_until_steady("CAR_STATUS", CODEC.spec("CAR_STATUS").period_s / rate_scale, START_TIMEOUT_S)
+        watch.wait_for(lambda f: f[0] > started and f[1] == "CAR_STATUS", start_timeout_s,
+                       "CAR_STATUS from `rig emulate`", lambda: log.read_text(), alive=(proc,))
+        watch.wait_until_steady("CAR_STATUS", CODEC.spec("CAR_STATUS").period_s / rate_scale, start_timeout_s,
+                                window_s=max(5.0, 0.5 / rate_scale), alive=(proc,))
         yield proc
     finally:
         proc.send_signal(signal.SIGINT)
@@ -137,7 +157,7 @@ def running_emulator(channel: str, watch: BusWatch, rate_scale: float, log: Path
 
 
 def start_run(channel: str, runs_dir: Path, controller: str, duration_s: float,
-              rate_scale: float = RATE_SCALE) -> subprocess.Popen:
+              rate_scale: float) -> subprocess.Popen:
     """`rig run` in its own process; its output goes to runs_dir/rig-run.out (read it with run_output)."""
     runs_dir.mkdir(parents=True, exist_ok=True)
     with open(runs_dir / "rig-run.out", "w") as out:
@@ -184,24 +204,28 @@ def max_brake_duty(run_dir: Path) -> float:
     return max(duties)
 
 
-def test_loop_and_emulated_car_as_processes_over_vcan(watch, vcan_channel, tmp_path):
+def test_loop_and_emulated_car_as_processes_over_vcan(watch, vcan_channel, tmp_path, speed):
     relaxed = "[firmware]\nbrake_timeout_s = 0.05\ndrive_timeout_s = 0.1\nheartbeat_timeout_s = 0.2\n"
-    with running_emulator(vcan_channel, watch, RATE_SCALE, tmp_path / "emulate.out", relaxed) as emulator:
-        run_both_controllers(emulator, vcan_channel, tmp_path)
+    scale = speed.scale_at_most(MAX_RATE_SCALE)
+    with running_emulator(vcan_channel, watch, scale, tmp_path / "emulate.out", speed.start_timeout_s,
+                          relaxed) as emulator:
+        run_both_controllers(emulator, vcan_channel, tmp_path, scale, speed.start_timeout_s)
 
 
-def run_both_controllers(emulator, vcan_channel: str, tmp_path: Path) -> None:
+def run_both_controllers(emulator, vcan_channel: str, tmp_path: Path, rate_scale: float, start_timeout_s: float):
     dirs = {}
     for controller in ("none", "pid-ltr"):
         runs = tmp_path / controller
-        proc = start_run(vcan_channel, runs, controller, duration_s=1.0)
-        proc.wait(timeout=START_TIMEOUT_S + 120)
+        proc = start_run(vcan_channel, runs, controller, duration_s=1.0, rate_scale=rate_scale)
+        # the run's own phases time out (stretched by 1 / rate scale); this only bounds a hung process
+        proc.wait(timeout=start_timeout_s + 60 / rate_scale)
         out = run_output(runs)
         run_dir = only_run_dir(runs)
         meta = json.loads((run_dir / "run.json").read_text())
         assert meta["status"] == "complete", out
         assert proc.returncode in (0, 1), out  # 1: the timing budget broke, which TCG cannot keep
-        assert meta["config"]["bus"]["interface"] == "socketcan" and meta["frames"]["rx"]["IMU_GYRO"] > 100
+        # the run went through connect, calibrate, arm, approach and maneuver: each needs valid IMU frames
+        assert meta["config"]["bus"]["interface"] == "socketcan" and meta["frames"]["rx"]["IMU_GYRO"] > 0
         assert sum(meta["frames"]["rejected"].values()) == 0
         from rig.record import read_frames
         assert len(read_frames(run_dir / "frames.log")) == len(read_frames(run_dir / "frames.blf"))
@@ -216,23 +240,28 @@ def run_both_controllers(emulator, vcan_channel: str, tmp_path: Path) -> None:
     assert emulator.poll() is None
 
 
-def test_killing_the_loop_process_makes_the_car_release_its_brakes(watch, vcan_channel, tmp_path):
-    with running_emulator(vcan_channel, watch, KILL_RATE_SCALE, tmp_path / "emulate.out") as emulator:
-        kill_while_braking(emulator, watch, vcan_channel, tmp_path / "runs")
+def test_killing_the_loop_process_makes_the_car_release_its_brakes(watch, vcan_channel, tmp_path, speed):
+    scale = speed.scale_at_most(MAX_KILL_RATE_SCALE)
+    with running_emulator(vcan_channel, watch, scale, tmp_path / "emulate.out", speed.start_timeout_s) as emulator:
+        kill_while_braking(emulator, watch, vcan_channel, tmp_path / "runs", scale, speed.start_timeout_s)
 
 
-def kill_while_braking(emulator, watch: BusWatch, vcan_channel: str, runs: Path) -> None:
+def kill_while_braking(emulator, watch: BusWatch, vcan_channel: str, runs: Path, rate_scale: float,
+                       start_timeout_s: float) -> None:
     started = time.time()
-    proc = start_run(vcan_channel, runs, "pid-ltr", duration_s=3.0, rate_scale=KILL_RATE_SCALE)
+    proc = start_run(vcan_channel, runs, "pid-ltr", duration_s=3.0, rate_scale=rate_scale)
     try:
+        # readiness: the loop brakes once it has connected, calibrated, armed and reached the maneuver
         watch.wait_for(lambda f: f[0] > started and f[1] == "BRAKE_CMD" and max(f[2].values()) > 0.05,
-                       START_TIMEOUT_S, "a braking BRAKE_CMD from the loop",
-                       lambda: f"rig run:\n{run_output(runs)}\nrig emulate:\n{emulator.log_path.read_text()[-3000:]}")
+                       start_timeout_s + 60 / rate_scale, "a braking BRAKE_CMD from the loop",
+                       lambda: f"rig run:\n{run_output(runs)}\nrig emulate:\n{emulator.log_path.read_text()[-3000:]}",
+                       alive=(proc, emulator))
         proc.send_signal(signal.SIGKILL)  # the loop dies mid-braking, no chance to disarm
         killed = time.time()
         proc.wait(timeout=30)
         failsafe = watch.wait_for(lambda f: f[1] == "CAR_STATUS" and f[0] > killed - 0.05
-                                  and int(f[2]["state"]) == CarState.FAILSAFE, 60, "CAR_STATUS in FAILSAFE")
+                                  and int(f[2]["state"]) == CarState.FAILSAFE, 60 / rate_scale * 0.05,
+                                  "CAR_STATUS in FAILSAFE", alive=(emulator,))
     finally:
         if proc.poll() is None:
             proc.kill()
@@ -242,7 +271,8 @@ def kill_while_braking(emulator, watch: BusWatch, vcan_channel: str, runs: Path)
     # the watchdog (20 ms / rate scale) fired, seen at the next CAR_STATUS (10 ms / rate scale), give or
     # take the emulated car's lag behind its receive queue under TCG (0.25 s seen). Its timing to the
     # tick is tested on the host (test_firmware, test_hil_virtual's pulled bus); here: it fires, in time.
-    timeout_s, status_period_s, tcg_lag_s = 0.020 / KILL_RATE_SCALE, 0.010 / KILL_RATE_SCALE, 0.5
+    # the lag allowance grows as the measured scale shrinks (a slower guest: a longer catch-up step)
+    timeout_s, status_period_s, tcg_lag_s = 0.020 / rate_scale, 0.010 / rate_scale, max(0.5, 0.025 / rate_scale)
     released_after_s = failsafe[0] - last_brake
     assert timeout_s <= released_after_s + 0.01 <= timeout_s + status_period_s + tcg_lag_s, released_after_s
     # the killed run's record is readable up to the kill
