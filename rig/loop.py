@@ -36,9 +36,9 @@ from firmware_proto.codec import CarState, Codec, RigCommand, RigState
 from rig import scheduler
 from rig.control.controller import RolloverController
 from rig.estimation import SensorFrame
-from rig.loop_control import ControlSide, StaleGuard
+from rig.loop_control import ControlSide, Freshness, StaleGuard
 from rig.loop_rx import IMU_FRAMES, SENSOR_FRAMES, ReceiveSide  # noqa: F401 (re-exported)
-from rig.loop_tx import TransmitSide
+from rig.loop_tx import Sent, TransmitSide
 from rig.record import RunRecorder
 from rig.scheduler import Deadlines, PhaseLock, RealtimeRequest, SlackJobs, now_ns
 from rig.timing import TimingBudget, summarize
@@ -194,6 +194,20 @@ class LoopResult:
         return self.status == "complete"
 
 
+class TickOutcome(NamedTuple):
+    """What one tick did, for its trace row."""
+
+    deadline_ns: int
+    wake_ns: int
+    end_ns: int  # the last command frame handed to the bus
+    plan: TickPlan
+    valid: bool  # every sensor frame fresh and accepted at the wake
+    freshness: Freshness
+    active: bool  # the controller's brake command was sent
+    released: bool  # the stale-sensor guard held the brakes released
+    sent: Sent
+
+
 class RigLoop:
     """One run of the fixed-rate loop on one bus."""
 
@@ -279,15 +293,15 @@ class RigLoop:
                             plan.send_drive, plan.steer_rad, plan.throttle, plan.rig_state, self.stop.estop)
         end = now_ns()
         self.tx.log_sent()
-        self._record(deadline, wake, end, sent.brake_ns, fresh.age_s, plan, valid, fresh.fresh, active, released,
-                     sent.duty)
+        self._record(TickOutcome(deadline_ns=deadline, wake_ns=wake, end_ns=end, plan=plan, valid=valid, freshness=fresh,
+                                 active=active, released=released, sent=sent))
         if rx.last_car_frame_ns is not None and wake - rx.last_car_frame_ns > self.car_lost_ns:
             raise SessionAbort(f"lost the car: no valid frame for {(wake - rx.last_car_frame_ns) * 1e-9:.3f} s")
         return plan
 
-    def _record(self, deadline: int, wake: int, end: int, t_brake: int, age_s: float, plan: TickPlan, valid: bool,
-                fresh: bool, active: bool, released: bool, duty: tuple) -> None:
+    def _record(self, t: TickOutcome) -> None:
         """The tick's TraceRow; a full batch goes to the slack jobs."""
+        deadline, wake, end, plan, active, duty = t.deadline_ns, t.wake_ns, t.end_ns, t.plan, t.active, t.sent.duty
         step = self.control.last_step
         rx = self.rx
         v = rx.values
@@ -309,11 +323,12 @@ class RigLoop:
             tick=self.tick, t_mono_s=(deadline - self.clock0_ns) * 1e-9,
             t_s=math.nan if self.t0_ns is None else (deadline - self.t0_ns) * 1e-9,
             wake_lateness_s=(wake - deadline) * 1e-9, compute_s=(end - wake) * 1e-9,
-            overrun=end > deadline + self.period_ns, skipped_deadlines=self._skipped_now, sensor_age_s=age_s,
-            sensor_to_brake_s=(t_brake - self.control.last_step_imu_ns) * 1e-9 if step is not None else math.nan,
+            overrun=end > deadline + self.period_ns, skipped_deadlines=self._skipped_now,
+            sensor_age_s=t.freshness.age_s,
+            sensor_to_brake_s=(t.sent.brake_ns - self.control.last_step_imu_ns) * 1e-9 if step is not None else math.nan,
             phase=_PHASE.get(plan.phase, 0), maneuver_phase=_MANEUVER_PHASE.get(plan.maneuver_phase, 0),
-            car_state=-1 if car_state is None else int(car_state), sensors_valid=valid, sensors_fresh=fresh,
-            controller_active=active, brakes_released_by_safety=released,
+            car_state=-1 if car_state is None else int(car_state), sensors_valid=t.valid,
+            sensors_fresh=t.freshness.fresh, controller_active=active, brakes_released_by_safety=t.released,
             rx_frames=min(frames, 32767), rx_rejected=min(rejected, 32767),
             gyro_x_radps=gyro[0], gyro_y_radps=gyro[1], gyro_z_radps=gyro[2],
             accel_x_mps2=accel[0], accel_y_mps2=accel[1], accel_z_mps2=accel[2],

@@ -127,14 +127,20 @@ def process_run(tmp_path, car, maneuver, controller="pid-ltr", during=None, stop
     with process_car(car, RATE_SCALE, maneuver.speed_mps, realtime=RealtimeRequest(priority=10),
                      on_exit=stop.set) as link:
         tap = TapBus(link.bus)
-        helper = None
-        if during is not None:
-            helper = threading.Thread(target=during, args=(link, tap), daemon=True)
-            helper.start()
-        outcome = session.run(spec, bus=tap, stop=stop)
-        if helper is not None:
-            helper.join(timeout=10)
+        with alongside(during, link, tap):
+            outcome = session.run(spec, bus=tap, stop=stop)
     return outcome, link
+
+
+@contextlib.contextmanager
+def alongside(during, *args):
+    """Run during(*args) in a thread for the block (nothing if during is None)."""
+    helper = threading.Thread(target=during, args=args, daemon=True) if during is not None else None
+    if helper is not None:
+        helper.start()
+    yield
+    if helper is not None:
+        helper.join(timeout=10)
 
 
 def hil_run(tmp_path, car, maneuver, controller="pid-ltr", during=None, loop=None, stop=None, bus_wrapper=None):
@@ -147,14 +153,8 @@ def hil_run(tmp_path, car, maneuver, controller="pid-ltr", during=None, loop=Non
     bus = bus_wrapper(raw) if bus_wrapper else raw
     try:
         with emulated_car(car, bus_cfg, RATE_SCALE, maneuver.speed_mps,
-                          realtime=RealtimeRequest(priority=10)) as worker:
-            helper = None
-            if during is not None:
-                helper = threading.Thread(target=during, args=(worker, bus), daemon=True)
-                helper.start()
+                          realtime=RealtimeRequest(priority=10)) as worker, alongside(during, worker, bus):
             outcome = session.run(spec, bus=bus, stop=stop)
-            if helper is not None:
-                helper.join(timeout=10)
         return outcome, worker
     finally:
         raw.shutdown()
