@@ -71,13 +71,21 @@ class ReceiveSide:
             self.car_state = CarState(int(decoded.values["state"]))
 
     def drain(self, max_frames: int, clock: Callable[[], int]) -> None:
-        """Receive whatever is queued (bounded, so a flood cannot stall the loop)."""
+        """Receive whatever is queued (bounded, so a flood cannot stall the loop). A backlog (after a
+        stall) is checked frame by frame, but the controller steps once, on its newest sample: stepping on
+        each of them cost ~55 us a sample and kept a loop that had fallen behind from catching up."""
         recv = self.receiver.recv
-        for _ in range(max_frames):
-            msg = recv(0.0)
-            if msg is None:
-                return
-            self.on_frame(msg, clock())
+        on_sample, self.on_sample = self.on_sample, None
+        try:
+            for _ in range(max_frames):
+                msg = recv(0.0)
+                if msg is None:
+                    break
+                self.on_frame(msg, clock())
+        finally:
+            self.on_sample = on_sample
+        if on_sample is not None and self.new_gyro and self.new_accel:
+            on_sample(self.newest_imu_ns)
 
     def discard_backlog(self) -> int:
         """Drop frames queued before the run started (they belong to no tick of it); returns how many."""
