@@ -338,7 +338,10 @@ def test_rig_emulate_process_on_socketcan(vcan_channel):
                 assert seen[-1], f"rig emulate ended before starting: {''.join(seen)}"
             rig = LiveRig(rig_bus, rate_scale=rate_scale)
             timeout_s = FirmwareConfig().brake_timeout_s / rate_scale
-            assert rig.arm_brake_and_lose_brake_commands(timeout_s, rate_scale, duty=0.25) < timeout_s + 0.5
+            # seen at the next CAR_STATUS (10 ms / rate scale) after the watchdog, plus the guest's lag
+            status_period_s = 0.010 / rate_scale
+            assert rig.arm_brake_and_lose_brake_commands(timeout_s, rate_scale, duty=0.25) < \
+                timeout_s + status_period_s + 0.5
             assert rig.imu_rate_hz() == pytest.approx(1000.0 * rate_scale, rel=0.15)
             assert rig.rx.totals().rejected == 0
         except AssertionError as exc:
