@@ -272,7 +272,10 @@ def test_bad_frames_are_counted_and_never_acted_on(tmp_path, car, fishhook):
                 sent["bad_crc"] += 1
                 while (msg := bus.recv(0)) is not None:  # the car's latest IMU_GYRO counter
                     if msg.arbitration_id == spec_gyro.frame_id:
-                        counter = (e2e.counter(msg.data) + 8) % 16  # 8 ahead of the car's
+                        # one behind the car's newest seen here: a jump of 15 to the rig, still a jump if
+                        # this thread's view is up to 13 frames stale (a loaded machine); +8 was accepted
+                        # as in sequence when it lagged by 7
+                        counter = (e2e.counter(msg.data) - 1) % 16
                 bus.send(codec.encode("IMU_GYRO", forged, counter))
                 sent["counter_jump"] += 1
                 bus.send(can.Message(arbitration_id=0x101, data=bytes(good.data[:5]), is_extended_id=False))

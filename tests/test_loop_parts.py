@@ -97,7 +97,7 @@ def test_transmit_side_schedule_clipping_and_deferred_log():
     assert ids.count(0x20) == 9 and ids.count(0x30) == 1 and 0x40 not in ids  # drive at tick 5 only
     assert tx.command_interval_ns == 20_000_000 and 0x10 not in ids  # the second command waits 20 ms
     assert tx.pending_command == 3
-    tx.tick(20, base + 21_000_000, np.zeros(4), command=None, send_drive=False, steer_rad=0.0, throttle=0.0,
+    tx.tick(20, tx.last_command_ns + tx.command_interval_ns, np.zeros(4), command=None, send_drive=False, steer_rad=0.0, throttle=0.0,
             rig_state=1, estop=False)
     assert [m.arbitration_id for m in bus.sent[-3:]] == [0x20, 0x10, 0x40] and tx.pending_command is None
     assert codec.decode(bus.sent[0]).values["brake_duty_fl"] == 0.0
