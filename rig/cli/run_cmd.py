@@ -12,6 +12,7 @@ from pathlib import Path
 import sim
 from sim.config import ConfigError, from_mapping
 from rig.busconfig import BusConfig, BusConfigError, BusOpenError
+from rig.car_process import CarProcessError
 from rig.cli import CliError, busargs, sim_cmd
 from rig.cli.options import from_field, number, output_dir
 from rig.control.config import load_config
@@ -60,7 +61,7 @@ def register(sub) -> None:
                    help="maneuver length (default: the maneuver's own; human: until Ctrl-C)")
     add_loop_arguments(p)
     p.add_argument("--emulate", action="store_true",
-                   help="also run the emulated car (firmware_proto.emulator) in this process on the same bus")
+                   help="also run the emulated car (firmware_proto.emulator), in another process (see --car-mode)")
     p.add_argument("--report", action="store_true", help="write the validation report of the run afterwards")
     p.set_defaults(func=main)
 
@@ -72,6 +73,9 @@ def add_loop_arguments(p: argparse.ArgumentParser) -> None:
                    help="the emulated car's firmware: the Python reference or the C core (firmware_proto/c)")
     p.add_argument("--controller-config", type=Path, default=None,
                    help="controller TOML (default: the shipped settings, scaled to the car)")
+    p.add_argument("--car-mode", choices=("process", "thread"), default="process",
+                   help="the emulated car in another process (default; on a pty link of its own, or on the "
+                        "--bus if it is socketcan) or in a thread of this one (on a virtual bus)")
     p.add_argument("--config", type=Path, default=None,
                    help="TOML with optional [bus], [loop] (with [loop.realtime], [loop.budget]) and [session] tables")
     g = p.add_argument_group("loop timing")
@@ -239,13 +243,18 @@ def signals_to(stop: StopFlag):
 
 
 def execute(spec: RunSpec, stop: StopFlag | None = None, emulate: bool = False,
-            emulator_speed_mps: float | None = None, firmware_core: str = "python") -> session_mod.Outcome:
-    """Run one spec (with the emulated car beside it if asked), mapping bus errors to CliError."""
+            emulator_speed_mps: float | None = None, car_mode: str = "process",
+            firmware_core: str = "python") -> session_mod.Outcome:
+    """Run one spec (with the emulated car beside it if asked), mapping bus and car errors to CliError."""
     stop = stop or StopFlag()
+    if emulate and car_mode == "thread" and spec.bus.interface != "virtual":
+        raise CliError(f"--car-mode thread: the car in a thread needs a virtual bus, got --bus {spec.bus.name}")
     try:
         outcome = harness.run_with_car(spec, stop, emulate=emulate, car_speed_mps=emulator_speed_mps,
-                                       signals=lambda: signals_to(stop), firmware_core=firmware_core)
-    except (BusOpenError, ConfigError) as exc:  # ConfigError: the emulated car's (e.g. no C compiler)
+                                       signals=lambda: signals_to(stop), car_mode=car_mode,
+                                       announce=lambda text: print("  " + text, flush=True),
+                                       firmware_core=firmware_core)
+    except (BusOpenError, CarProcessError, ConfigError) as exc:  # ConfigError: the emulated car's (no C compiler)
         raise CliError(str(exc)) from None
     return outcome  # an emulated car that stopped is logged by rig.harness and kept in outcome.emulator_error
 
@@ -268,7 +277,8 @@ def print_outcome(outcome: session_mod.Outcome) -> None:
 def main(args) -> int:
     spec = build_spec(args)
     speed = spec.maneuver.speed_mps if spec.maneuver is not None else 0.0
-    outcome = execute(spec, emulate=args.emulate, emulator_speed_mps=speed, firmware_core=args.firmware)
+    outcome = execute(spec, emulate=args.emulate, emulator_speed_mps=speed, car_mode=args.car_mode,
+                      firmware_core=args.firmware)
     print_outcome(outcome)
     if args.report:
         validation_report([outcome.run_dir], outcome.run_dir / "report")
