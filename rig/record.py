@@ -5,14 +5,20 @@
       frames.log   every frame received and sent, candump -L format (python-can CanutilsLogWriter),
                    epoch timestamps derived from the monotonic clock; flushed at least every 100 ms
       frames.blf   the same frames as BLF, converted from frames.log when the run closes
-      trace.arrow  the per-tick trace, Arrow IPC stream, one record batch per ~100 ms
+      car.dbc      the DBC the run used, copied at start (run.json has its SHA-256)
+      trace.arrow  the per-tick trace, one record batch per ~100 ms: an Arrow IPC stream while the run goes
+                   (crash-safe), rewritten as an Arrow IPC file when it closes (runformat.trace)
       run.rrd      Rerun recording (rig.telemetry)
+
+run.json is written and read by runformat.run (schema dataclasses, strict JSON), the contract
+validation reads; this module fills it in.
 
 `RunRecorder` owns the files; the loop hands it frames as they pass and trace batches when full.
 """
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import datetime as dt
 import fcntl
 import importlib.metadata
@@ -37,7 +43,10 @@ import can
 import numpy as np
 import pyarrow as pa
 
-SCHEMA = "rig-run/1"
+from runformat import jsonio
+from runformat import trace as trace_format
+from runformat.run import SCHEMA, FilesRecord, RunRecord, write_dbc, write_run
+
 FILES = {"frames_log": "frames.log", "frames_blf": "frames.blf", "trace": "trace.arrow", "rrd": "run.rrd"}
 WHEELS = ("fl", "fr", "rl", "rr")  # sim.WHEELS, spelled out so the record writer process need not import sim
 
@@ -123,24 +132,8 @@ def warm_up_arrow() -> None:
 
 
 def read_trace(path: str | Path) -> pa.Table:
-    """Every complete batch of a trace.arrow stream (a truncated tail is dropped, not an error)."""
-    batches = []
-    if os.path.getsize(path) == 0:  # the writer had not written its first batch (the schema goes with it)
-        return TRACE_SCHEMA.empty_table()
-    with pa.OSFile(str(path), "rb") as f:
-        try:
-            reader = pa.ipc.open_stream(f)
-        except pa.ArrowInvalid as exc:
-            raise ValueError(f"{path}: not an Arrow IPC stream ({exc})") from None
-        schema = reader.schema
-        while True:
-            try:
-                batches.append(reader.read_next_batch())
-            except StopIteration:
-                break
-            except (pa.ArrowInvalid, OSError):
-                break  # a crash mid-batch: everything before it is kept
-    return pa.Table.from_batches(batches, schema=schema)
+    """Every complete batch of a trace.arrow, IPC file or stream (runformat.trace.read_trace)."""
+    return trace_format.read_trace(path, TRACE_SCHEMA)
 
 
 def utc_stamp(t: dt.datetime) -> str:
@@ -167,24 +160,8 @@ def create_run_dir(root: str | Path, started: dt.datetime, car: str, maneuver: s
 
 
 def write_json_atomic(path: Path, data: Mapping[str, Any]) -> None:
-    """Write JSON to a temporary file and rename it over `path` (readers never see half a file)."""
-    tmp = path.with_name(path.name + ".tmp")
-    with open(tmp, "w", encoding="utf-8") as f:
-        json.dump(data, f, indent=2, default=_json_default)
-        f.write("\n")
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
-
-
-def _json_default(obj: Any):
-    if isinstance(obj, np.generic):
-        return obj.item()
-    if isinstance(obj, np.ndarray):
-        return obj.tolist()
-    if isinstance(obj, Path):
-        return str(obj)
-    raise TypeError(f"not JSON serialisable: {type(obj).__name__}")
+    """Strict JSON, written to a temporary file renamed over `path` (runformat.jsonio.write_atomic)."""
+    jsonio.write_atomic(path, data)
 
 
 def software_versions() -> dict[str, str]:
@@ -323,6 +300,7 @@ def _write_batches(reader, report, trace_path: str, telemetry: dict) -> None:
     except Exception as exc:  # noqa: BLE001 - reported to the parent, which refuses to start the run
         report.send({"error": f"{type(exc).__name__}: {exc}"})
         return
+    trace_kind = "arrow-ipc-stream"
     report.send({"ready": True, "serve_uri": tel.serve_uri if tel else None})
     while True:
         try:
@@ -351,31 +329,45 @@ def _write_batches(reader, report, trace_path: str, telemetry: dict) -> None:
             closer()
         except Exception as exc:  # noqa: BLE001
             errors.append(f"closing {what}: {exc}")
+    try:  # the closed stream becomes an IPC file (random access, feather.read_table)
+        trace_format.stream_to_file(trace_path)
+        trace_kind = "arrow-ipc-file"
+    except (OSError, pa.ArrowException) as exc:
+        errors.append(f"trace.arrow left as an IPC stream: {exc}")
     with contextlib.suppress(OSError):
-        report.send({"trace_rows": rows, "errors": errors[:20]})
+        report.send({"trace_rows": rows, "trace_format": trace_kind, "errors": errors[:20]})
 
 
 class RunRecorder:
     """One run directory: frames.log as frames pass, trace and Rerun via a BatchWriter, run.json."""
 
-    def __init__(self, run_dir: Path, channel: str, clock0: Clock0, metadata: Mapping[str, Any],
-                 telemetry: Mapping[str, Any] | None = None):
-        """`telemetry`: keyword arguments of rig.telemetry.Telemetry besides the path (None: no run.rrd)."""
+    def __init__(self, run_dir: Path, channel: str, clock0: Clock0, record: RunRecord,
+                 telemetry: Mapping[str, Any] | None = None, dbc_text: str | None = None):
+        """`record`: run.json as known at the start (its dbc and files are filled in here); `telemetry`:
+        keyword arguments of rig.telemetry.Telemetry besides the path (None: no run.rrd); `dbc_text`: the
+        DBC the run uses (default: the packaged car.dbc), copied into the run directory."""
         self.dir = Path(run_dir)
         self.clock0 = clock0
         self.channel = log_channel_name(channel)
-        files = dict(FILES)
-        if telemetry is None:
-            files.pop("rrd")
-        self.metadata = {"schema": SCHEMA, "status": "running", **metadata, "files": files}
+        if dbc_text is None:
+            import firmware_proto
+            dbc_text = firmware_proto.dbc_text()
+        files = FilesRecord(frames_log=FILES["frames_log"], trace=FILES["trace"], trace_format="arrow-ipc-stream",
+                            rrd=FILES["rrd"] if telemetry is not None else None)
+        self.record = dataclasses.replace(record, status="running", dbc=write_dbc(self.dir, dbc_text), files=files)
         self.frames_written = 0
         self._closed = False
-        write_json_atomic(self.path("run.json"), self.metadata)
+        write_run(self.dir, self.record)
         self._log_file = open(self.path(FILES["frames_log"]), "w", encoding="ascii", buffering=1 << 16)
         self._log = can.CanutilsLogWriter(self._log_file, channel=self.channel)
         tel = None if telemetry is None else {"rrd_path": str(self.path(FILES["rrd"])), "epoch0_s": clock0.epoch_s,
                                               **telemetry}
         self.writer = BatchWriter(self.path(FILES["trace"]), tel)
+
+    @property
+    def metadata(self) -> dict:
+        """run.json as a dict (RunRecord.to_dict)."""
+        return self.record.to_dict()
 
     def path(self, name: str) -> Path:
         return self.dir / name
@@ -397,7 +389,9 @@ class RunRecorder:
         self.writer.send(columns)
 
     def close(self, status: str, final: Mapping[str, Any], convert_blf: bool = True) -> dict:
-        """Close the files, convert frames.log to BLF, rewrite run.json with the status; returns it."""
+        """Close the files, convert frames.log to BLF, rewrite run.json with the status; returns it as a dict.
+
+        `final`: ended_utc, t0_epoch_s and t0_mono_s go to their run.json fields, the rest are results."""
         if self._closed:
             return self.metadata
         self._closed = True
@@ -409,23 +403,23 @@ class RunRecorder:
                 errors.append(f"frames.log: {exc}")
         writer_report = self.writer.close()
         errors.extend(writer_report.get("errors", []))
-        files = dict(self.metadata["files"])
-        extra = {}
+        files = dataclasses.replace(self.record.files, trace_format=writer_report.get("trace_format",
+                                                                                      self.record.files.trace_format))
+        results = {k: v for k, v in final.items() if k not in ("ended_utc", "t0_epoch_s", "t0_mono_s")}
         if convert_blf:
             try:
-                extra["frames_blf_count"] = convert_log_to_blf(self.path(FILES["frames_log"]),
-                                                               self.path(FILES["frames_blf"]))
+                results["frames_blf_count"] = convert_log_to_blf(self.path(FILES["frames_log"]),
+                                                                 self.path(FILES["frames_blf"]))
+                files = dataclasses.replace(files, frames_blf=FILES["frames_blf"])
             except (OSError, ValueError, can.CanError) as exc:
                 errors.append(f"BLF conversion: {exc}")
-                files.pop("frames_blf", None)
-        else:
-            files.pop("frames_blf", None)
-        self.metadata.update(final)
-        self.metadata.update(extra, status=status, files=files, frames_logged=self.frames_written,
-                             trace_rows=writer_report.get("trace_rows"))
+        results.update(frames_logged=self.frames_written, trace_rows=writer_report.get("trace_rows"))
         if errors:
-            self.metadata["record_errors"] = errors
-        write_json_atomic(self.path("run.json"), self.metadata)
+            results["record_errors"] = errors
+        self.record = dataclasses.replace(
+            self.record, status=status, files=files, results={**self.record.results, **results},
+            **{k: final[k] for k in ("ended_utc", "t0_epoch_s", "t0_mono_s") if k in final})
+        write_run(self.dir, self.record)
         return self.metadata
 
 
@@ -447,6 +441,7 @@ def read_frames(path: str | Path) -> list[can.Message]:
 
 
 def run_json(run_dir: str | Path) -> dict:
-    """The run.json of a run directory."""
-    return json.loads((Path(run_dir) / "run.json").read_text(encoding="utf-8"))
+    """The run.json of a run directory, as a dict (read and checked by runformat.run)."""
+    from runformat.run import read_run
+    return read_run(run_dir).to_dict()
 

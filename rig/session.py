@@ -15,7 +15,6 @@ from __future__ import annotations
 
 import dataclasses
 import datetime as dt
-import hashlib
 import math
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -33,6 +32,7 @@ from rig.estimation import SensorFrame, calibrate
 from rig.loop import LoopConfig, LoopResult, RigLoop, SessionAbort, StopFlag, TickPlan, TickView
 from rig.record import Clock0, RunRecorder, create_run_dir, software_versions
 from rig.scheduler import now_ns
+from runformat.run import CarRecord, ManeuverRecord, RunRecord
 
 
 @dataclass(frozen=True)
@@ -249,6 +249,11 @@ class RunSpec:
     rerun_connect: str | None = None
     rerun_serve_port: int | None = None
     extra: dict = field(default_factory=dict)
+    car_source: str | None = None  # the preset name or file `car` came from (run.json)
+    # the car that is driven, when the rig knows it: an emulated car's own parameter set (None: a real car)
+    driven_car: sim.VehicleParams | None = None
+    driven_car_source: str | None = None
+    emulated: bool = False
 
 
 @dataclass
@@ -261,32 +266,23 @@ class Outcome:
     emulator_error: BaseException | None = None  # set by callers that ran an emulated car alongside
 
 
-def _dbc_sha256() -> str:
-    return hashlib.sha256(firmware_proto.dbc_text().encode("utf-8")).hexdigest()
-
-
-def metadata(spec: RunSpec, controller_config: ControllerConfig, started: dt.datetime) -> dict:
-    """run.json contents known at the start of a run."""
+def metadata(spec: RunSpec, controller_config: ControllerConfig, started: dt.datetime) -> RunRecord:
+    """run.json as known at the start of a run (runformat.run; the recorder adds the DBC and the files)."""
     man = spec.maneuver
-    return {
-        "started_utc": started.isoformat(timespec="milliseconds").replace("+00:00", "Z"),
-        "ended_utc": None,
-        "t0_epoch_s": None,
-        "config": {
-            "bus": spec.bus.to_dict(),
-            "rate_hz": spec.loop.rate_hz,
-            "loop": spec.loop.to_dict(),
-            "session": dataclasses.asdict(spec.session),
-            "controller": {"name": spec.controller, **dataclasses.asdict(controller_config)},
-            "maneuver": dataclasses.asdict(man) if man is not None else None,
-            "driver": "scripted" if man is not None else "human",
-            "speed_note": spec.speed_note,
-            **spec.extra,
-        },
-        "car": {"name": spec.car.name, "params": sim.params_to_dict(spec.car)},
-        "dbc": {"file": firmware_proto.DBC_NAME, "sha256": _dbc_sha256()},
-        "software": software_versions(),
-    }
+    driven = spec.driven_car
+    return RunRecord(
+        status="running",
+        car=CarRecord.of(sim.params_to_dict(spec.car), spec.car_source),
+        driven_car=CarRecord.of(sim.params_to_dict(driven), spec.driven_car_source) if driven is not None else None,
+        emulated=spec.emulated,
+        maneuver=ManeuverRecord.of(man) if man is not None else None,
+        driver="scripted" if man is not None else "human",
+        controller=spec.controller, controller_settings=dataclasses.asdict(controller_config),
+        speed_note=spec.speed_note,
+        started_utc=started.isoformat(timespec="milliseconds").replace("+00:00", "Z"),
+        settings={"bus": spec.bus.to_dict(), "rate_hz": spec.loop.rate_hz, "loop": spec.loop.to_dict(),
+                  "session": dataclasses.asdict(spec.session), **spec.extra},
+        software=software_versions())
 
 
 def run(spec: RunSpec, bus: can.BusABC | None = None, stop: StopFlag | None = None) -> Outcome:
@@ -302,7 +298,8 @@ def run(spec: RunSpec, bus: can.BusABC | None = None, stop: StopFlag | None = No
         clock0 = Clock0(now_ns(), dt.datetime.now(dt.timezone.utc).timestamp())
         telemetry = {"recording_id": run_dir.name, "connect": spec.rerun_connect, "serve_port": spec.rerun_serve_port,
                      "static_text": {"config/car": "```toml\n" + sim.params_to_toml(spec.car) + "\n```"}}
-        recorder = RunRecorder(run_dir, spec.bus.channel, clock0, metadata(spec, config, started), telemetry)
+        recorder = RunRecorder(run_dir, spec.bus.channel, clock0, metadata(spec, config, started), telemetry,
+                               dbc_text=firmware_proto.dbc_text())
         if recorder.writer.serve_uri:
             print(f"rerun: connect a viewer to {recorder.writer.serve_uri}", flush=True)
         loop = RigLoop(bus, spec.car, controller, spec.loop, recorder=recorder, stop=stop)

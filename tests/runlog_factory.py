@@ -7,15 +7,12 @@ sensors are firmware_proto.sensors' model applied to the whole series at once (I
 rolling with the body, latency, bias, white noise; SENSORS by default), and every frame goes on
 the log encoded by firmware_proto's codec (counter and CRC) at its DBC rate, with a little
 timestamp jitter. The rig's own frames (BRAKE_CMD, DRIVE_CMD, RIG_HEARTBEAT) are logged with
-is_rx=False. run.json names the nominal car, so a validation compares the nominal model with
-what the perturbed car did. Faults can be injected (bad CRCs, repeated counters, a cut last line).
+is_rx=False. run.json (written by runformat, the rig's own writer) names the nominal car as the
+model and the true car as the emulated car that was driven, so a validation compares the nominal
+model with what the perturbed car did. Faults can be injected (bad CRCs, repeated counters, a cut last line).
 """
 from __future__ import annotations
 
-import dataclasses
-import hashlib
-import json
-import math
 from dataclasses import replace
 from pathlib import Path
 from types import SimpleNamespace
@@ -27,6 +24,7 @@ import firmware_proto
 import sim
 from firmware_proto.codec import Codec, Transmitter
 from firmware_proto.sensors import FRAME_SIGNALS, ChannelModel, SensorConfig, delayed, imu_truth, measure_series
+from runformat import CarRecord, FilesRecord, ManeuverRecord, RunRecord, write_dbc, write_run
 
 T0_EPOCH_S = 1_700_000_000.0
 HANDWHEEL_03G_RAD = 0.29  # NHTSA delta_0.3g of scale10 (sim.delta_03g gives 0.289), fixed to keep tests fast
@@ -188,28 +186,16 @@ def _inject_faults(messages: list[can.Message], rng, bad_crc: int, repeated: int
 
 def _write_run_json(run_dir: Path, nominal: sim.VehicleParams, man: sim.Maneuver, t0_epoch_s: float, blf: bool,
                     true: sim.VehicleParams) -> None:
-    dbc_path = Path(firmware_proto.__file__).parent / firmware_proto.DBC_NAME
-    doc = {
-        "schema": "rig-run/1", "status": "complete",
-        "started_utc": "2023-11-14T22:13:20Z", "ended_utc": "2023-11-14T22:13:24Z",
-        "t0_epoch_s": t0_epoch_s,
-        "config": {"bus": {"interface": "virtual", "channel": "vcan0", "bitrate": 1_000_000}, "rate_hz": 1000,
-                   "controller": {"name": "scripted-brake"}, "maneuver": dataclasses.asdict(man),
-                   "speed_note": f"{man.speed_mps * 3.6:.2f} km/h"},
-        "car": {"name": nominal.name, "params": sim.params_to_dict(nominal)},
-        "dbc": {"file": "car.dbc", "sha256": hashlib.sha256(dbc_path.read_bytes()).hexdigest()},
-        "software": {"rig": "test-factory"},
-        "timing": {}, "safety": [], "frames": {},
-        "files": {"frames_log": "frames.log", **({"frames_blf": "frames.blf"} if blf else {})},
-        "test_truth": {"params": sim.params_to_dict(true)},
-    }
-    (run_dir / "run.json").write_text(json.dumps(_no_nan(doc), indent=2, allow_nan=False) + "\n")
-
-
-def _no_nan(obj):
-    """JSON-safe copy: NaN floats become null."""
-    if isinstance(obj, dict):
-        return {k: _no_nan(v) for k, v in obj.items()}
-    if isinstance(obj, (list, tuple)):
-        return [_no_nan(v) for v in obj]
-    return None if isinstance(obj, float) and math.isnan(obj) else obj
+    """run.json through runformat, as the rig writes it: the nominal car as the model, the true car as the
+    emulated car that was driven, the DBC copied into the run directory."""
+    record = RunRecord(
+        status="complete", car=CarRecord.of(sim.params_to_dict(nominal), nominal.name),
+        dbc=write_dbc(run_dir, firmware_proto.dbc_text()),
+        driven_car=CarRecord.of(sim.params_to_dict(true), "runlog_factory true_params"), emulated=True,
+        maneuver=ManeuverRecord.of(man), controller="scripted-brake", speed_note=f"{man.speed_mps * 3.6:.2f} km/h",
+        started_utc="2023-11-14T22:13:20Z", ended_utc="2023-11-14T22:13:24Z", t0_epoch_s=t0_epoch_s,
+        files=FilesRecord(frames_log="frames.log", frames_blf="frames.blf" if blf else None, trace=None,
+                          trace_format=None),
+        settings={"bus": {"interface": "virtual", "channel": "vcan0", "bitrate": 1_000_000}, "rate_hz": 1000},
+        software={"rig": "test-factory"}, results={"timing": {}, "safety": [], "frames": {}})
+    write_run(run_dir, record)

@@ -132,7 +132,7 @@ def test_closed_loop_fishhook_lowers_peak_roll_against_open_loop(open_and_closed
 def test_run_directory_has_every_file_readable(open_and_closed):
     out = open_and_closed["pid-ltr"]
     meta = run_json(out.run_dir)
-    assert meta["schema"] == "rig-run/1" and meta["status"] == "complete"
+    assert meta["schema"] == "rig-run/2" and meta["status"] == "complete"
     assert meta["car"]["name"] == "scale10" and meta["config"]["maneuver"]["name"] == "fishhook"
     assert meta["config"]["controller"]["name"] == "pid-ltr" and len(meta["dbc"]["sha256"]) == 64
     assert {"python", "numpy", "python-can", "cantools", "rerun-sdk"} <= set(meta["software"])
@@ -334,7 +334,9 @@ def test_exception_in_the_loop_disarms_and_closes_the_record(tmp_path, car, fish
     rec_dir = tmp_path / "run"
     rec_dir.mkdir()
     from rig.record import Clock0, RunRecorder
-    recorder = RunRecorder(rec_dir, bus_cfg.channel, Clock0(time.monotonic_ns(), time.time()), {})
+    from runformat import CarRecord, RunRecord
+    recorder = RunRecorder(rec_dir, bus_cfg.channel, Clock0(time.monotonic_ns(), time.time()),
+                           RunRecord(status="running", car=CarRecord.of(sim.params_to_dict(car))))
     bus = bus_cfg.open()
     try:
         with emulated_car(car, bus_cfg, RATE_SCALE, fishhook.speed_mps) as worker:

@@ -10,6 +10,7 @@ import pyarrow as pa
 import pytest
 
 from rig.busconfig import BusConfig, BusConfigError, BusOpenError
+from runformat import CarRecord, RunRecord
 from rig.record import (Clock0, RunRecorder, TraceBuffer, convert_log_to_blf, create_run_dir, read_trace,
                         record_batch, write_json_atomic)
 from rig.scheduler import Deadlines, PhaseLock, SlackJobs, wait_until
@@ -148,7 +149,8 @@ def test_timing_summary_percentiles_runs_and_budget():
 def _recorder(tmp_path, telemetry=None):
     run_dir = create_run_dir(tmp_path, __import__("datetime").datetime(2026, 1, 2, 3, 4, 5), "car", "fishhook", "pid")
     clock0 = Clock0(time.monotonic_ns(), time.time())
-    return RunRecorder(run_dir, "vcan0", clock0, {"started_utc": "x"}, telemetry)
+    record = RunRecord(status="running", car=CarRecord.of({"name": "car"}), started_utc="x")
+    return RunRecorder(run_dir, "vcan0", clock0, record, telemetry)
 
 
 def test_run_directory_is_readable_while_running_and_after_close(tmp_path):

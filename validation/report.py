@@ -15,7 +15,6 @@ import base64
 import dataclasses
 import datetime as dt
 import html
-import json
 import math
 from collections.abc import Sequence
 from pathlib import Path
@@ -29,6 +28,7 @@ import rerun as rr  # noqa: E402
 import rerun.blueprint as rrb  # noqa: E402
 
 import sim  # noqa: E402
+from runformat import jsonio  # noqa: E402
 
 from .analysis import RunAnalysis, analyse  # noqa: E402
 from .config import ValidationConfig, load_config  # noqa: E402
@@ -78,21 +78,11 @@ def make_report(run_dirs: Sequence[str | Path], out_dir: str | Path, config: Val
     plots = write_plots(analyses, config, out / "plots")
     paths = {"scores": out / "scores.json", "html": out / "report.html", "markdown": out / "report.md",
              "rrd": out / "report.rrd", "plots": plots}
-    paths["scores"].write_text(json.dumps(doc, indent=2, allow_nan=False, default=_json_default) + "\n")
+    paths["scores"].write_text(jsonio.dumps(doc))
     paths["markdown"].write_text(markdown(doc, plots, out))
     paths["html"].write_text(html_report(doc, plots))
     write_rrd(analyses, config, paths["rrd"])
     return paths
-
-
-def _json_default(obj):
-    if isinstance(obj, (np.floating, np.integer, np.bool_)):
-        return obj.item()
-    if isinstance(obj, Path):
-        return str(obj)
-    if isinstance(obj, tuple):
-        return list(obj)
-    raise TypeError(type(obj).__name__)
 
 
 def _finite(x: float) -> float | None:

@@ -1,13 +1,15 @@
-"""What to analyse: a run directory of the loop (rig-run/1) or a bare CAN log with a car file.
+"""What to analyse: a run directory of the loop (runformat: run.json "rig-run/2") or a bare CAN log with a car file.
 
-A run directory supplies, through run.json, the car parameters, the maneuver and t0; its frames
-come from frames.log (written while the run goes, so a crashed run still has it) or, failing
-that, frames.blf. A bare log needs the car given separately; its maneuver start is then found
-from the steering and t = 0 is the first frame.
+A run directory supplies, through run.json (read by runformat.run, the rig's own writer's
+reader), the model car's parameters, the driven car's when it was emulated, the maneuver and t0;
+its DBC is the copy in the run directory, checked against the SHA-256 run.json recorded; its frames
+come from frames.log (written while the run goes, so a crashed run still has it) or, failing that,
+frames.blf. Every file name run.json gives must stay inside the run directory. A bare log needs the
+car given separately; its maneuver start is then found from the steering and t = 0 is the first frame.
 """
 from __future__ import annotations
 
-import json
+import hashlib
 import math
 from dataclasses import dataclass
 from pathlib import Path
@@ -16,14 +18,22 @@ from cantools.database.can import Database
 
 import firmware_proto
 import sim
+from runformat import JsonError, RunFormatError, RunRecord, params_sha256, read_run
 
 from .logs import SUFFIXES
-
-SCHEMA = "rig-run/1"
 
 
 class RunError(ValueError):
     """A run directory or log that cannot be analysed; the message names the file and the problem."""
+
+
+@dataclass(frozen=True)
+class CarFile:
+    """Which car parameter set an analysis used: where it came from and its content hash."""
+
+    name: str
+    source: str  # a preset name, a file path, or "run.json car" / "run.json driven_car"
+    sha256: str  # runformat.params_sha256 of sim.params_to_dict
 
 
 @dataclass(frozen=True)
@@ -38,24 +48,27 @@ class RunSource:
     t0_epoch_s: float | None
     maneuver: sim.Maneuver | None
     status: str
-    run_json: dict | None
+    record: RunRecord | None
+    car_file: CarFile | None = None
+    driven_car: sim.VehicleParams | None = None  # the emulated car's own parameters, when run.json has them
 
 
-def _maneuver(doc: dict | None, where: str) -> sim.Maneuver | None:
-    if not doc:
+def car_file(params: sim.VehicleParams, source: str) -> CarFile:
+    return CarFile(params.name, source, params_sha256(sim.params_to_dict(params)))
+
+
+def _maneuver(record: RunRecord, where: str) -> sim.Maneuver | None:
+    if record.maneuver is None:
         return None
-    fields = {k: (math.nan if v is None else v) for k, v in doc.items()}
     try:
-        return sim.Maneuver(**fields)
+        return sim.Maneuver(**record.maneuver.kwargs())
     except (TypeError, ValueError) as exc:
         raise RunError(f"{where}: config.maneuver is not a sim.Maneuver: {exc}") from None
 
 
-def _car_from(doc: dict, where: str) -> sim.VehicleParams:
+def _params(doc: dict, where: str) -> sim.VehicleParams:
     try:
-        return sim.params_from_dict(doc["car"]["params"], f"{where} car.params")
-    except (KeyError, TypeError):
-        raise RunError(f"{where}: missing car.params (sim.params_to_dict of the car)") from None
+        return sim.params_from_dict(dict(doc), where)
     except sim.ConfigError as exc:
         raise RunError(str(exc)) from None
 
@@ -67,49 +80,82 @@ def _dbc(path: Path | None) -> Database:
         raise RunError(f"{path}: cannot load the DBC: {exc}") from None
 
 
-def load_source(path: str | Path, car: sim.VehicleParams | None = None, dbc_path: str | Path | None = None) -> RunSource:
-    """A run directory (run.json + frames) or a log file (then `car` is required)."""
+def load_source(path: str | Path, car: sim.VehicleParams | None = None, dbc_path: str | Path | None = None,
+                car_source: str | None = None) -> RunSource:
+    """A run directory (run.json + frames) or a log file (then `car` is required); `car_source` names
+    where an overriding `car` came from (a path or preset, for the report)."""
     path = Path(path)
     dbc_file = Path(dbc_path) if dbc_path is not None else None
     if path.is_dir():
-        return _from_run_dir(path, car, dbc_file)
+        return _from_run_dir(path, car, dbc_file, car_source)
     if not path.exists():
         raise RunError(f"{path}: no such run directory or log file")
     if path.suffix.lower() not in SUFFIXES:
         raise RunError(f"{path}: not a run directory or a CAN log ({', '.join(SUFFIXES)})")
     if car is None:
         raise RunError(f"{path}: a bare log needs a car parameter file (--car)")
-    return RunSource(path.stem, path, car, _dbc(dbc_file), dbc_file, None, None, "unknown", None)
+    return RunSource(path.stem, path, car, _dbc(dbc_file), dbc_file, None, None, "unknown", None,
+                     car_file(car, car_source or "--car"))
 
 
-def _from_run_dir(path: Path, car: sim.VehicleParams | None, dbc_file: Path | None) -> RunSource:
+def _run_dbc(path: Path, record: RunRecord, meta_path: Path) -> Path | None:
+    """The run's own DBC, its hash checked (a rig-run/1 run without a copy: the packaged DBC if it matches)."""
+    try:
+        dbc = record.path(path, record.dbc.file)
+    except RunFormatError as exc:
+        raise RunError(f"{meta_path}: dbc.file: {exc}") from None
+    if dbc.is_file():
+        digest = hashlib.sha256(dbc.read_bytes()).hexdigest()
+        if record.dbc.sha256 and digest != record.dbc.sha256:
+            raise RunError(f"{dbc}: SHA-256 {digest[:12]}... differs from the {record.dbc.sha256[:12]}... run.json "
+                           f"recorded: the run's DBC was changed after the run")
+        return dbc
+    if record.schema != "rig-run/1":
+        raise RunError(f"{meta_path}: the run's DBC {record.dbc.file!r} is missing from the run directory")
+    packaged = hashlib.sha256(firmware_proto.dbc_text().encode("utf-8")).hexdigest()
+    if record.dbc.sha256 and record.dbc.sha256 != packaged:
+        raise RunError(f"{meta_path}: a rig-run/1 run recorded DBC SHA-256 {record.dbc.sha256[:12]}... and the packaged "
+                       f"car.dbc is {packaged[:12]}...: give the run's DBC with --dbc")
+    return None
+
+
+def _from_run_dir(path: Path, car: sim.VehicleParams | None, dbc_file: Path | None,
+                  car_source: str | None) -> RunSource:
     meta_path = path / "run.json"
-    doc = None
+    record = None
     if meta_path.is_file():
         try:
-            doc = json.loads(meta_path.read_text())
-        except json.JSONDecodeError as exc:
-            raise RunError(f"{meta_path}: not valid JSON: {exc}") from None
-        if doc.get("schema") != SCHEMA:
-            raise RunError(f"{meta_path}: schema {doc.get('schema')!r}, expected {SCHEMA!r}")
-    files = (doc or {}).get("files", {})
-    candidates = [path / files.get("frames_log", "frames.log"), path / files.get("frames_blf", "frames.blf")]
-    log_path = next((p for p in candidates if p.is_file()), None)
+            record = read_run(path)
+        except (JsonError, RunFormatError) as exc:
+            raise RunError(str(exc)) from None
+    log_path = None
+    if record is not None:
+        for name in (record.files.frames_log, record.files.frames_blf):
+            if name is None:
+                continue
+            try:
+                candidate = record.path(path, name)
+            except RunFormatError as exc:
+                raise RunError(f"{meta_path}: files: {exc}") from None
+            if candidate.is_file():
+                log_path = candidate
+                break
+    else:
+        log_path = next((p for p in (path / "frames.log", path / "frames.blf") if p.is_file()), None)
     if log_path is None:
         raise RunError(f"{path}: no frames.log or frames.blf in the run directory")
     if car is None:
-        if doc is None:
+        if record is None:
             raise RunError(f"{path}: no run.json; give the car parameter file (--car)")
-        car = _car_from(doc, str(meta_path))
-    if dbc_file is None and doc is not None and (path / doc.get("dbc", {}).get("file", "")).is_file():
-        dbc_file = path / doc["dbc"]["file"]
-    t0 = None
-    maneuver = None
-    status = "unknown"
-    if doc is not None:
-        t0 = doc.get("t0_epoch_s")
-        if t0 is not None and not isinstance(t0, (int, float)):
-            raise RunError(f"{meta_path}: t0_epoch_s must be a number, got {t0!r}")
-        maneuver = _maneuver(doc.get("config", {}).get("maneuver"), str(meta_path))
-        status = str(doc.get("status", "unknown"))
-    return RunSource(path.name, log_path, car, _dbc(dbc_file), dbc_file, t0, maneuver, status, doc)
+        car = _params(record.car.params, f"{meta_path} car.params")
+        used = CarFile(record.car.name, f"run.json car ({record.car.source or 'unnamed'})", record.car.sha256)
+    else:
+        used = car_file(car, car_source or "--car")
+    if record is None:
+        return RunSource(path.name, log_path, car, _dbc(dbc_file), dbc_file, None, None, "unknown", None, used)
+    if dbc_file is None:
+        dbc_file = _run_dbc(path, record, meta_path)
+    driven = (_params(record.driven_car.params, f"{meta_path} driven_car.params")
+              if record.driven_car is not None else None)
+    return RunSource(path.name, log_path, car, _dbc(dbc_file), dbc_file, record.t0_epoch_s,
+                     _maneuver(record, str(meta_path)), record.status, record, used, driven)

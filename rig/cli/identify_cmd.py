@@ -1,10 +1,10 @@
 """`rig identify`: fit the car's uncertain parameters to logged runs and write an updated car file."""
 from __future__ import annotations
 
-import json
 from pathlib import Path
 
 from rig.cli import CliError
+from runformat import jsonio
 from rig.cli.report_cmd import add_source_arguments, load_inputs, user_errors
 
 
@@ -50,6 +50,6 @@ def run(args) -> int:
               f"{row['R_after']:.3f} ({row['grade_after']})")
     out = args.out or Path(f"{result.nominal.name}_identified.toml")
     out.write_text(sim.params_to_toml(result.params))
-    out.with_suffix(".json").write_text(json.dumps(result.as_dict(), indent=2) + "\n")
+    out.with_suffix(".json").write_text(jsonio.dumps(result.as_dict()))
     print(f"wrote {out} and {out.with_suffix('.json')}")
     return 0

@@ -1,0 +1,345 @@
+"""run.json, the written contract of a run directory (schema "rig-run/2"), and the files it names.
+
+    record = RunRecord(status="running", car=CarRecord.of(params_dict, source="scale10"), ...)
+    write_run(run_dir, record)                  # run.json, atomically, strict JSON
+    record = read_run(run_dir)                  # the same dataclasses back; bad fields named
+    record.path(run_dir, record.files.frames_log)   # a file of the run, confined to run_dir
+
+One module writes and reads it: the rig's recorder, the test factory and validation all go through
+`RunRecord.to_dict` / `RunRecord.from_dict`, so a field cannot mean one thing to the writer and
+another to the reader. Layout of run.json (every time in seconds, every angle in radians, SI):
+
+    schema         "rig-run/2"
+    status         "running" while the run goes, then "complete" or "aborted: <why>"
+    started_utc, ended_utc, t0_epoch_s (epoch time of the maneuver's t = 0), t0_mono_s
+    car            the rig's model car: {name, source, sha256, params} (params: sim.params_to_dict)
+    driven_car     the car that was driven, when known: the emulated car's parameter set ({emulated: true,
+                   ...} as `car`), or null for a real car (its parameters are what a validation tests)
+    config         {maneuver: the sim.Maneuver's fields or null (human driver), controller: {name, ...settings},
+                    driver, speed_note, ... informative settings (bus, rate_hz, loop, session)}
+    dbc            {file, sha256}: the DBC the run used, copied into the run directory at start
+    files          {frames_log, frames_blf, trace, trace_format, rrd}: names relative to the run directory
+    software       versions
+    anything else  results of the loop (timing, safety, frames, ticks, ...), informative
+
+Paths in `files` and `dbc.file` are plain relative names inside the run directory: an absolute path
+or one with `..` is refused when written and when read. NaN is written as null (strict JSON).
+A "rig-run/1" document (before the DBC copy and the driven car) is read too: its DBC is the
+packaged one if the hashes agree, and its driven car is unknown.
+"""
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+import math
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+from pathlib import Path, PurePosixPath
+from typing import Any
+
+from . import jsonio
+
+SCHEMA = "rig-run/2"
+READABLE_SCHEMAS = ("rig-run/1", SCHEMA)
+RUN_JSON = "run.json"
+DBC_FILE = "car.dbc"
+TRACE_FORMATS = ("arrow-ipc-file", "arrow-ipc-stream")
+
+
+class RunFormatError(ValueError):
+    """A run.json (or a value for one) that breaks the contract; the message names the field."""
+
+
+def sha256_text(text: str) -> str:
+    return hashlib.sha256(text.encode("utf-8")).hexdigest()
+
+
+def params_sha256(params: Mapping[str, Any]) -> str:
+    """Content hash of a car parameter set (canonical JSON of sim.params_to_dict): formatting-independent."""
+    return sha256_text(json.dumps(jsonio.to_jsonable(params), sort_keys=True, separators=(",", ":"),
+                                  allow_nan=False))
+
+
+def confined(name: str, what: str) -> str:
+    """`name` if it is a plain relative path (no root, no '..'), else RunFormatError."""
+    if not isinstance(name, str) or not name:
+        raise RunFormatError(f"{what}: expected a file name inside the run directory, got {name!r}")
+    p = PurePosixPath(name)
+    if p.is_absolute() or "\\" in name or ".." in p.parts or (len(name) > 1 and name[1] == ":"):
+        raise RunFormatError(f"{what}: {name!r} leaves the run directory; expected a relative name inside it")
+    return name
+
+
+def _where(where: str, key: str) -> str:
+    return f"{where}.{key}" if where else key
+
+
+def _take(doc: Mapping, key: str, types, where: str, required: bool = True, default=None):
+    if key not in doc or doc[key] is None:
+        if required:
+            raise RunFormatError(f"{_where(where, key)}: missing")
+        return default
+    value = doc[key]
+    if isinstance(value, bool) and bool not in (types if isinstance(types, tuple) else (types,)):
+        raise RunFormatError(f"{_where(where, key)}: expected {_names(types)}, got {value!r}")
+    if not isinstance(value, types):
+        raise RunFormatError(f"{_where(where, key)}: expected {_names(types)}, got {value!r}")
+    return value
+
+
+def _names(types) -> str:
+    types = types if isinstance(types, tuple) else (types,)
+    return " or ".join({"str": "a string", "int": "an integer", "float": "a number", "dict": "an object",
+                        "bool": "true/false", "list": "a list"}.get(t.__name__, t.__name__) for t in types)
+
+
+def _number(doc: Mapping, key: str, where: str, required: bool = False) -> float | None:
+    value = _take(doc, key, (int, float), where, required)
+    return None if value is None else float(value)
+
+
+@dataclass(frozen=True)
+class CarRecord:
+    """A car parameter set as recorded: name, where it came from, its content hash, the parameters."""
+
+    name: str
+    params: Mapping[str, Any]  # sim.params_to_dict
+    source: str | None = None  # the preset name or file path it was loaded from
+    sha256: str = ""  # params_sha256(params); filled in when empty
+
+    def __post_init__(self):
+        if not self.sha256:
+            object.__setattr__(self, "sha256", params_sha256(self.params))
+
+    @classmethod
+    def of(cls, params: Mapping[str, Any], source: str | None = None) -> CarRecord:
+        return cls(str(params["name"]), dict(params), source)
+
+    def to_dict(self) -> dict:
+        return {"name": self.name, "source": self.source, "sha256": self.sha256, "params": dict(self.params)}
+
+    @classmethod
+    def from_dict(cls, doc: Mapping, where: str) -> CarRecord:
+        if not isinstance(doc, Mapping):
+            raise RunFormatError(f"{where}: expected an object, got {doc!r}")
+        params = _take(doc, "params", dict, where)
+        record = cls(_take(doc, "name", str, where), params, _take(doc, "source", str, where, False),
+                     _take(doc, "sha256", str, where, False, ""))
+        if record.sha256 != params_sha256(params):
+            raise RunFormatError(f"{where}.sha256: {record.sha256[:12]}... does not match its params "
+                                 f"({params_sha256(params)[:12]}...): the parameters were edited")
+        return record
+
+
+@dataclass(frozen=True)
+class ManeuverRecord:
+    """The scripted maneuver: the fields of sim.Maneuver (NaN trigger written as null)."""
+
+    name: str
+    kind: str
+    speed_mps: float
+    duration_s: float
+    direction: int = 1
+    start_s: float = 0.5
+    amplitude_rad: float = 0.0
+    rate_radps: float = 1.0
+    trigger_roll_rate_radps: float | None = None
+    dwell_s: float = 1.0
+    hold_s: float = 3.0
+    return_s: float = 2.0
+    cruise: bool = False
+    cruise_gain_per_s: float = 2.0
+
+    @classmethod
+    def of(cls, maneuver) -> ManeuverRecord:
+        """From a sim.Maneuver (any dataclass with these fields; an unknown field is refused)."""
+        values = dataclasses.asdict(maneuver)
+        return cls.from_dict(values, "maneuver")
+
+    def kwargs(self) -> dict:
+        """Keyword arguments of sim.Maneuver (null trigger back to NaN)."""
+        out = dataclasses.asdict(self)
+        if out["trigger_roll_rate_radps"] is None:
+            out["trigger_roll_rate_radps"] = math.nan
+        return out
+
+    def to_dict(self) -> dict:
+        return jsonio.to_jsonable(dataclasses.asdict(self))
+
+    @classmethod
+    def from_dict(cls, doc: Mapping, where: str) -> ManeuverRecord:
+        if not isinstance(doc, Mapping):
+            raise RunFormatError(f"{where}: expected an object, got {doc!r}")
+        names = {f.name: f for f in dataclasses.fields(cls)}
+        unknown = sorted(set(doc) - set(names))
+        if unknown:
+            raise RunFormatError(f"{where}: unknown field {unknown[0]!r}; expected {', '.join(names)}")
+        values = {}
+        for name in names:
+            if name in ("name", "kind"):
+                values[name] = _take(doc, name, str, where)
+            elif name == "direction":
+                values[name] = _take(doc, name, int, where, False, 1)
+                if values[name] not in (1, -1):
+                    raise RunFormatError(f"{where}.direction: expected 1 or -1, got {values[name]!r}")
+            elif name == "cruise":
+                values[name] = _take(doc, name, bool, where, False, False)
+            elif name in doc and doc[name] is not None:
+                v = _number(doc, name, where)
+                values[name] = None if (v is None or not math.isfinite(v)) else v
+            elif name in ("speed_mps", "duration_s"):
+                raise RunFormatError(f"{_where(where, name)}: missing")
+        return cls(**values)
+
+
+@dataclass(frozen=True)
+class DbcRecord:
+    file: str  # inside the run directory
+    sha256: str
+
+    def __post_init__(self):
+        confined(self.file, "dbc.file")
+
+
+@dataclass(frozen=True)
+class FilesRecord:
+    """The run's files, by name relative to the run directory (None: not written)."""
+
+    frames_log: str | None = "frames.log"
+    frames_blf: str | None = None
+    trace: str | None = "trace.arrow"
+    trace_format: str | None = "arrow-ipc-stream"  # while running; "arrow-ipc-file" once closed cleanly
+    rrd: str | None = None
+
+    def __post_init__(self):
+        for f in ("frames_log", "frames_blf", "trace", "rrd"):
+            if getattr(self, f) is not None:
+                confined(getattr(self, f), f"files.{f}")
+        if self.trace_format is not None and self.trace_format not in TRACE_FORMATS:
+            raise RunFormatError(f"files.trace_format: {self.trace_format!r}; expected one of {', '.join(TRACE_FORMATS)}")
+
+    def to_dict(self) -> dict:
+        return {k: v for k, v in dataclasses.asdict(self).items() if v is not None}
+
+    @classmethod
+    def from_dict(cls, doc: Mapping, where: str) -> FilesRecord:
+        if not isinstance(doc, Mapping):
+            raise RunFormatError(f"{where}: expected an object, got {doc!r}")
+        names = [f.name for f in dataclasses.fields(cls)]
+        unknown = sorted(set(doc) - set(names))
+        if unknown:
+            raise RunFormatError(f"{where}: unknown file {unknown[0]!r}; expected {', '.join(names)}")
+        return cls(**{n: _take(doc, n, str, where, False) for n in names})
+
+
+_TOP = ("schema", "status", "started_utc", "ended_utc", "t0_epoch_s", "t0_mono_s", "car", "driven_car", "config",
+        "dbc", "files", "software")
+
+
+@dataclass(frozen=True)
+class RunRecord:
+    """Everything run.json says (see the module docstring)."""
+
+    status: str
+    car: CarRecord
+    dbc: DbcRecord | None = None  # filled in by write_dbc when the run directory is made; required in run.json
+    driven_car: CarRecord | None = None
+    emulated: bool = False  # the driven car is the in-process or separate-process emulator
+    maneuver: ManeuverRecord | None = None
+    driver: str = "scripted"
+    controller: str = "none"
+    controller_settings: Mapping[str, Any] = field(default_factory=dict)
+    speed_note: str = ""
+    started_utc: str | None = None
+    ended_utc: str | None = None
+    t0_epoch_s: float | None = None
+    t0_mono_s: float | None = None
+    files: FilesRecord = field(default_factory=FilesRecord)
+    settings: Mapping[str, Any] = field(default_factory=dict)  # bus, rate_hz, loop, session: informative
+    software: Mapping[str, str] = field(default_factory=dict)
+    results: Mapping[str, Any] = field(default_factory=dict)  # timing, safety, frames, ...: informative
+    schema: str = SCHEMA
+
+    def path(self, run_dir: str | Path, name: str) -> Path:
+        """A file of this run: run_dir / name, refused if it would leave run_dir."""
+        root = Path(run_dir).resolve()
+        target = (root / confined(name, "file")).resolve()
+        if root != target and root not in target.parents:
+            raise RunFormatError(f"{name!r} resolves outside the run directory {run_dir}")
+        return target
+
+    def to_dict(self) -> dict:
+        if self.dbc is None:
+            raise RunFormatError("RunRecord.dbc: missing; copy the DBC into the run directory (write_dbc) first")
+        config = {"maneuver": self.maneuver.to_dict() if self.maneuver else None,
+                  "controller": {"name": self.controller, **dict(self.controller_settings)},
+                  "driver": self.driver, "speed_note": self.speed_note, **dict(self.settings)}
+        driven = None
+        if self.driven_car is not None:
+            driven = {"emulated": self.emulated, **self.driven_car.to_dict()}
+        doc = {"schema": self.schema, "status": self.status, "started_utc": self.started_utc,
+               "ended_utc": self.ended_utc, "t0_epoch_s": self.t0_epoch_s, "t0_mono_s": self.t0_mono_s,
+               "car": self.car.to_dict(), "driven_car": driven, "config": config,
+               "dbc": {"file": self.dbc.file, "sha256": self.dbc.sha256}, "files": self.files.to_dict(),
+               "software": dict(self.software)}
+        clash = sorted(set(self.results) & set(doc))
+        if clash:
+            raise RunFormatError(f"results key {clash[0]!r} is a run.json field of its own")
+        doc.update(self.results)
+        return jsonio.to_jsonable(doc)
+
+    @classmethod
+    def from_dict(cls, doc: Any, where: str = RUN_JSON) -> RunRecord:
+        if not isinstance(doc, Mapping):
+            raise RunFormatError(f"{where}: expected a JSON object")
+        schema = doc.get("schema")
+        if schema not in READABLE_SCHEMAS:
+            raise RunFormatError(f"{where}: schema {schema!r}; expected one of {', '.join(READABLE_SCHEMAS)}")
+        w = where + ":"
+        config = _take(doc, "config", dict, w, False, {})
+        controller = dict(_take(config, "controller", dict, w + " config", False, {}))
+        controller_name = controller.pop("name", "none")
+        man = config.get("maneuver")
+        driven_doc = _take(doc, "driven_car", dict, w, False)
+        driven, emulated = None, False
+        if driven_doc is not None:
+            driven_doc = dict(driven_doc)
+            emulated = bool(driven_doc.pop("emulated", False))
+            driven = CarRecord.from_dict(driven_doc, w + " driven_car")
+        dbc_doc = _take(doc, "dbc", dict, w, schema == SCHEMA, {"file": DBC_FILE, "sha256": ""})
+        try:
+            dbc = DbcRecord(_take(dbc_doc, "file", str, w + " dbc"), _take(dbc_doc, "sha256", str, w + " dbc"))
+            files = FilesRecord.from_dict(_take(doc, "files", dict, w, False, {}), w + " files")
+        except RunFormatError as exc:
+            raise RunFormatError(f"{w} {exc}") from None
+        return cls(
+            status=_take(doc, "status", str, w), car=CarRecord.from_dict(_take(doc, "car", dict, w), w + " car"),
+            dbc=dbc, driven_car=driven, emulated=emulated,
+            maneuver=ManeuverRecord.from_dict(man, w + " config.maneuver") if man is not None else None,
+            driver=str(config.get("driver", "scripted")), controller=str(controller_name),
+            controller_settings=controller, speed_note=str(config.get("speed_note", "")),
+            started_utc=_take(doc, "started_utc", str, w, False), ended_utc=_take(doc, "ended_utc", str, w, False),
+            t0_epoch_s=_number(doc, "t0_epoch_s", w), t0_mono_s=_number(doc, "t0_mono_s", w), files=files,
+            settings={k: v for k, v in config.items() if k not in ("maneuver", "controller", "driver", "speed_note")},
+            software=_take(doc, "software", dict, w, False, {}),
+            results={k: v for k, v in doc.items() if k not in _TOP}, schema=schema)
+
+
+def write_run(run_dir: str | Path, record: RunRecord) -> Path:
+    """Write run_dir/run.json atomically; returns its path."""
+    path = Path(run_dir) / RUN_JSON
+    jsonio.write_atomic(path, record.to_dict())
+    return path
+
+
+def read_run(run_dir: str | Path) -> RunRecord:
+    """The RunRecord of run_dir/run.json (RunFormatError or jsonio.JsonError naming the problem)."""
+    path = Path(run_dir) / RUN_JSON
+    return RunRecord.from_dict(jsonio.read(path), str(path))
+
+
+def write_dbc(run_dir: str | Path, text: str, name: str = DBC_FILE) -> DbcRecord:
+    """Copy the DBC the run uses into the run directory; its record (name and SHA-256 of the text)."""
+    (Path(run_dir) / confined(name, "dbc.file")).write_text(text, encoding="utf-8")
+    return DbcRecord(name, sha256_text(text))

@@ -1,0 +1,172 @@
+"""runformat: run.json written and read by one module (strict JSON, confined paths, the run's own DBC),
+trace.arrow an Arrow IPC file, and a HIL run recorded by the rig analysed by validation."""
+import dataclasses
+import hashlib
+import json
+import math
+import time
+import uuid
+
+import numpy as np
+import pyarrow as pa
+import pyarrow.feather
+import pytest
+
+import firmware_proto
+import sim
+from runformat import (CarRecord, FilesRecord, JsonError, ManeuverRecord, RunFormatError, RunRecord, confined, dumps,
+                       read_json, read_run, write_dbc, write_run)
+from runformat.trace import read_trace, trace_format
+from runlog_factory import make_run, perturbed
+from validation.rundir import RunError, load_source
+
+CAR = sim.load_preset("scale10")
+
+
+def _record(tmp_path, **changes) -> RunRecord:
+    man = sim.fishhook(CAR, 4.39, handwheel_03g_rad=0.29)
+    base = RunRecord(status="complete", car=CarRecord.of(sim.params_to_dict(CAR), "scale10"),
+                     dbc=write_dbc(tmp_path, firmware_proto.dbc_text()),
+                     driven_car=CarRecord.of(sim.params_to_dict(perturbed(CAR, roll_stiffness=1.3)), "x.toml"),
+                     emulated=True, maneuver=ManeuverRecord.of(man), controller="pid-ltr",
+                     controller_settings={"gain": 1.5}, t0_epoch_s=1.7e9, settings={"rate_hz": 1000.0},
+                     results={"timing": {"p99": math.nan}, "ticks": 12})
+    return dataclasses.replace(base, **changes)
+
+
+def test_run_json_round_trips_through_one_module(tmp_path):
+    record = _record(tmp_path)
+    write_run(tmp_path, record)
+    back = read_run(tmp_path)
+    assert back == dataclasses.replace(record, results={"timing": {"p99": None}, "ticks": 12})
+    text = (tmp_path / "run.json").read_text()
+    assert "NaN" not in text and json.loads(text)["timing"]["p99"] is None  # strict JSON: NaN is null
+    assert back.maneuver.trigger_roll_rate_radps == record.maneuver.trigger_roll_rate_radps
+    assert sim.Maneuver(**back.maneuver.kwargs()) == sim.fishhook(CAR, 4.39, handwheel_03g_rad=0.29)
+
+
+def test_maneuver_record_has_every_field_of_sim_maneuver():
+    assert [f.name for f in dataclasses.fields(ManeuverRecord)] == [f.name for f in dataclasses.fields(sim.Maneuver)]
+    jturn = sim.jturn(CAR, 4.0, handwheel_03g_rad=0.29)
+    assert math.isnan(jturn.trigger_roll_rate_radps) and ManeuverRecord.of(jturn).trigger_roll_rate_radps is None
+
+
+def test_the_reader_refuses_nan_tokens_and_names_the_file(tmp_path):
+    (tmp_path / "run.json").write_text('{"schema": "rig-run/2", "t0_epoch_s": NaN}')
+    with pytest.raises(JsonError, match=r"run\.json: not strict JSON: NaN is not JSON"):
+        read_run(tmp_path)
+    assert dumps({"a": np.float64(math.inf), "b": np.arange(2), "c": (1, 2)}) == \
+        '{\n  "a": null,\n  "b": [\n    0,\n    1\n  ],\n  "c": [\n    1,\n    2\n  ]\n}\n'
+
+
+BAD_NAMES = ["/etc/passwd", "../frames.log", "a/../../b", "C:\\x.log", "..", ""]
+
+
+@pytest.mark.parametrize("name", BAD_NAMES)
+def test_paths_leaving_the_run_directory_are_refused(tmp_path, name):
+    with pytest.raises(RunFormatError):
+        confined(name, "files.frames_log")
+    with pytest.raises(RunFormatError):
+        FilesRecord(frames_log=name)
+
+
+def test_a_plain_is_absolute_check_would_let_dotdot_through():
+    """The broken variant the rule guards against: checking only for an absolute path."""
+    def broken(name):
+        from pathlib import PurePosixPath
+        if PurePosixPath(name).is_absolute():
+            raise RunFormatError(name)
+    broken("../frames.log")  # passes the broken check ...
+    with pytest.raises(RunFormatError):
+        confined("../frames.log", "files.frames_log")  # ... and is refused by the real one
+
+
+def test_validation_refuses_an_absolute_frames_log_in_run_json(tmp_path):
+    run = make_run(tmp_path / "run", seed=1)
+    doc = json.loads((run / "run.json").read_text())
+    outside = tmp_path / "elsewhere.log"
+    outside.write_bytes((run / "frames.log").read_bytes())
+    doc["files"]["frames_log"] = str(outside)
+    (run / "run.json").write_text(json.dumps(doc))
+    with pytest.raises(RunError, match="frames_log.*leaves the run directory"):
+        load_source(run)
+
+
+def test_validation_decodes_with_the_runs_own_dbc_and_checks_its_hash(tmp_path):
+    run = make_run(tmp_path / "run", seed=2)
+    record = read_run(run)
+    assert (run / "car.dbc").read_text() == firmware_proto.dbc_text()
+    assert record.dbc.sha256 == hashlib.sha256((run / "car.dbc").read_bytes()).hexdigest()
+    source = load_source(run)
+    assert source.dbc_path == run / "car.dbc"
+    assert source.driven_car is not None and source.car_file.sha256 == record.car.sha256
+    (run / "car.dbc").write_text(firmware_proto.dbc_text().replace("IMU_GYRO", "IMU_GYRX"))
+    with pytest.raises(RunError, match="car.dbc: SHA-256 .* differs"):
+        load_source(run)
+    (run / "car.dbc").unlink()
+    with pytest.raises(RunError, match="DBC 'car.dbc' is missing"):
+        load_source(run)
+
+
+def test_edited_car_parameters_are_detected(tmp_path):
+    write_run(tmp_path, _record(tmp_path))
+    doc = json.loads((tmp_path / "run.json").read_text())
+    doc["car"]["params"]["mass"]["total_kg"] = 3.0
+    (tmp_path / "run.json").write_text(json.dumps(doc))
+    with pytest.raises(RunFormatError, match="car.sha256: .* does not match its params"):
+        read_run(tmp_path)
+
+
+def test_a_closed_trace_is_an_arrow_ipc_file(tmp_path):
+    from rig.record import Clock0, RunRecorder, TraceBuffer
+    rec = RunRecorder(tmp_path, "vcan0", Clock0(time.monotonic_ns(), time.time()),
+                      RunRecord(status="running", car=CarRecord.of({"name": "car"})))
+    buf = TraceBuffer(7)
+    buf.n = 7
+    buf.columns["tick"][:] = np.arange(7)
+    rec.write_trace(buf.take())
+    meta = rec.close("complete", {"ended_utc": "2026-01-01T00:00:00Z", "timing": {}})
+    assert meta["files"]["trace_format"] == "arrow-ipc-file" and meta["ended_utc"] == "2026-01-01T00:00:00Z"
+    assert trace_format(tmp_path / "trace.arrow") == "arrow-ipc-file"
+    assert pa.ipc.open_file(str(tmp_path / "trace.arrow")).read_all().column("tick").to_pylist() == list(range(7))
+    assert pyarrow.feather.read_table(str(tmp_path / "trace.arrow")).num_rows == 7
+    assert read_trace(tmp_path / "trace.arrow").num_rows == 7
+    assert read_run(tmp_path).files.trace_format == "arrow-ipc-file"
+    assert read_json(tmp_path / "run.json")["schema"] == "rig-run/2"
+
+
+@pytest.mark.slow
+def test_a_hil_run_recorded_by_the_rig_is_analysed_by_validation(tmp_path):
+    """The rig's loop against the emulated car on a virtual bus, then validation on the run directory it wrote."""
+    from rig.busconfig import BusConfig
+    from rig.cli.demo_cmd import emulated_car
+    from rig.loop import LoopConfig
+    from rig.scheduler import RealtimeRequest
+    from rig import session
+    from validation.analysis import analyse
+    from validation.config import load_config
+    speed = sim.car_speed_mps(CAR, 50 / 3.6)
+    man = sim.fishhook(CAR, speed, handwheel_03g_rad=sim.delta_03g(CAR), duration_s=1.5)
+    bus_cfg = BusConfig.parse(f"virtual:fmt-{uuid.uuid4().hex[:8]}")
+    loop = LoopConfig(rate_hz=500.0, rate_scale=0.5, spin_s=0.0, phase_guard_s=300e-6,
+                      realtime=RealtimeRequest(priority=10))
+    spec = session.RunSpec(bus=bus_cfg, car=CAR, maneuver=man, controller="pid-ltr", loop=loop, runs_dir=tmp_path,
+                           car_source="scale10", driven_car=CAR, driven_car_source="scale10", emulated=True)
+    bus = bus_cfg.open()
+    try:
+        with emulated_car(CAR, bus_cfg, 0.5, speed, realtime=RealtimeRequest(priority=10)):
+            outcome = session.run(spec, bus=bus)
+    finally:
+        bus.shutdown()
+    assert outcome.result.status == "complete", outcome.result.status
+    record = read_run(outcome.run_dir)
+    assert record.status == "complete" and record.emulated and record.driven_car.sha256 == record.car.sha256
+    assert record.files.trace_format == "arrow-ipc-file" and record.maneuver == ManeuverRecord.of(man)
+    source = load_source(outcome.run_dir)
+    assert source.dbc_path == outcome.run_dir / "car.dbc" and source.maneuver == man
+    a = analyse(source, load_config())
+    frames = a.decoded.drop_summary()["total"]
+    assert frames["accepted"] > 1000 and frames["bad_crc"] == 0
+    assert abs(a.alignment.offset_s) < 0.02
+    for name in ("roll_rad", "roll_rate_radps", "ay_mps2", "yaw_rate_radps"):
+        assert a.scores[name].iso.overall > 0.8, (name, a.scores[name].iso)
