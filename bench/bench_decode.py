@@ -8,10 +8,18 @@
 2. DTW: the ISO/TS 18571 rating of a 10 s channel at 1 kHz (10,000 samples, Sakoe-Chiba band
    of 10 % = 1,000 samples) against a naive full-matrix DTW (compiled too, O(N^2) time and
    memory) measured at smaller sizes and extrapolated by N^2.
+3. The rating of a 100,000-sample channel with the 10 % band (10,000 samples), time and extra
+   memory (peak RSS of a child process over one that only loaded the signals), against the
+   step-table warp it replaced, in the same run: with its old 2,000-sample cap (the full 10 %
+   band would need a 2 GB step table), and the two agreeing at that cap.
 """
 from __future__ import annotations
 
 import argparse
+import json
+import resource
+import subprocess
+import sys
 import time
 
 import numba
@@ -133,19 +141,76 @@ def bench_dtw() -> None:
     t_naive_10k = per_cell * 1e8
     print(f"ISO/TS 18571 rating of a 10 s channel at 1 kHz ({r.n_samples} samples):")
     print(f"  whole rating (corridor, phase, banded DTW, slope): {t_rate * 1e3:.0f} ms; "
-          f"band +/-{band} samples ({band / 1000:.2f} s), step table {mem_band:.0f} MB; R = {r.overall:.3f}")
+          f"band +/-{band} samples ({band / 1000:.2f} s; a step table would be {mem_band:.0f} MB, the path sums "
+          f"need {6 * 8 * r.n_samples / 1e6:.1f} MB); R = {r.overall:.3f}")
     for k, tk in zip(sizes, times):
         print(f"  naive full-matrix DTW, N = {k:5d}: {tk * 1e3:8.1f} ms, matrix {8 * (k + 1) ** 2 / 1e6:6.0f} MB")
     print(f"  naive at N = 10000 (extrapolated by N^2): {t_naive_10k:.2f} s and {8 * 10001 ** 2 / 1e6:.0f} MB; "
           f"the whole banded rating is x{t_naive_10k / t_rate:.1f} faster")
 
 
+def _signals(n: int):
+    t = np.arange(n) * 1e-3
+    ref = np.sin(2 * np.pi * 0.06 * t) * np.exp(-0.015 * t) + 0.2 * np.sin(2 * np.pi * 0.31 * t)
+    rng = np.random.default_rng(1)
+    return ref, 1.04 * np.interp(t - 0.012, t, ref) + 0.01 * rng.normal(size=n)
+
+
+def _child(mode: str, n: int) -> None:
+    """One measurement in this (fresh) process; prints {seconds, maxrss_kb, value} as JSON."""
+    ref, sim = _signals(n)
+    small = _signals(200)
+    iso18571.rate(*small, 1e-3)  # compile (cached) outside the measurement
+    iso18571.magnitude_error_by_path(*small, 20)
+    value, t_s = None, 0.0
+    if mode == "rate":
+        t = time.perf_counter()
+        r = iso18571.rate(ref, sim, 1e-3)
+        t_s, value = time.perf_counter() - t, [r.overall, r.band_samples, r.e_magnitude]
+    elif mode in ("path-capped", "sums-capped"):
+        fn = iso18571.magnitude_error_by_path if mode == "path-capped" else iso18571.magnitude_error
+        t = time.perf_counter()
+        value = fn(ref, sim, 2000)
+        t_s = time.perf_counter() - t
+    print(json.dumps({"seconds": t_s, "maxrss_kb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss,
+                      "value": value}))
+
+
+def _run_child(mode: str, n: int) -> dict:
+    out = subprocess.run([sys.executable, __file__, "--child", mode, "--n", str(n)], capture_output=True, text=True,
+                         check=True)
+    return json.loads(out.stdout.strip().splitlines()[-1])
+
+
+def bench_rating_100k(n: int = 100_000) -> None:
+    base = _run_child("none", n)
+    rate = _run_child("rate", n)
+    old = _run_child("path-capped", n)
+    new_capped = _run_child("sums-capped", n)
+    extra = lambda r: (r["maxrss_kb"] - base["maxrss_kb"]) / 1024  # noqa: E731
+    overall, band, e_m = rate["value"]
+    print(f"ISO/TS 18571 rating of a {n}-sample channel (1 kHz, 100 s):")
+    print(f"  whole rating, 10 % band (+/-{band} samples): {rate['seconds']:.2f} s, {extra(rate):.0f} MB extra "
+          f"peak RSS; R = {overall:.3f}, e_M = {e_m:.4f}")
+    print(f"  baseline, step-table warp capped at +/-2000 (the old default): {old['seconds']:.2f} s, "
+          f"{extra(old):.0f} MB extra  (ratio: the 10 % rating takes x{rate['seconds'] / old['seconds']:.2f} "
+          f"its time, x{extra(rate) / max(extra(old), 1e-9):.3f} its memory)")
+    print(f"  path sums at the same +/-2000 band: {new_capped['seconds']:.2f} s (x{new_capped['seconds'] / old['seconds']:.2f}); "
+          f"e_M {new_capped['value']:.6f} vs {old['value']:.6f} from the step table")
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--frames", type=int, default=200_000)
+    ap.add_argument("--child", default=None, help=argparse.SUPPRESS)
+    ap.add_argument("--n", type=int, default=100_000, help=argparse.SUPPRESS)
     args = ap.parse_args()
+    if args.child:
+        _child(args.child, args.n)
+        return
     bench_decode(args.frames)
     bench_dtw()
+    bench_rating_100k()
 
 
 if __name__ == "__main__":

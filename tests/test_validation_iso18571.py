@@ -86,3 +86,22 @@ def test_band_is_bounded():
     assert iso.band_half_width(10_000) == 1000
     assert iso.band_half_width(100_000, p) == 300
     assert math.isclose(iso.band_half_width(10_000, p), 300)
+
+
+@pytest.mark.parametrize("n,w,seed", [(60, 1, 0), (60, 5, 1), (60, 59, 2), (400, 40, 3), (1000, 100, 4), (777, 3, 5)])
+def test_path_sums_equal_the_step_table_warp(n, w, seed):
+    """The forward, pruned path sums equal those along the backtracked path (random walks: paths wander)."""
+    rng = np.random.default_rng(seed)
+    t, c = np.cumsum(rng.normal(size=n)), np.cumsum(rng.normal(size=n))
+    assert iso.magnitude_error(t, c, w) == pytest.approx(iso.magnitude_error_by_path(t, c, w), rel=1e-12)
+    similar = t + 0.05 * rng.normal(size=n)  # the rating's usual case: most cells pruned
+    assert iso.magnitude_error(t, similar, w) == pytest.approx(iso.magnitude_error_by_path(t, similar, w), rel=1e-12)
+
+
+def test_pruning_without_the_bound_check_would_differ():
+    """A broken variant, pruning at a bound below the optimum, changes the answer: the test above can fail."""
+    rng = np.random.default_rng(9)
+    t, c = np.cumsum(rng.normal(size=300)), np.cumsum(rng.normal(size=300))
+    full = iso.magnitude_error_by_path(t, c, 30)
+    diagonal = float(np.sum(np.abs(c - t)) / np.sum(np.abs(t)))  # what a bound-only answer would give
+    assert diagonal != pytest.approx(full, rel=1e-6)

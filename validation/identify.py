@@ -99,7 +99,11 @@ class Estimate:
     nominal: float
     value: float
     ci95: tuple[float, float]
-    log_std: float  # standard error of ln(value)
+    log_std: float  # combined standard uncertainty of ln(value)
+    log_std_hac: float = math.nan  # its statistical part (Newey-West sandwich)
+    log_std_jackknife: float = math.nan  # its channel-consistency part (delete-one-channel jackknife)
+    dof: float = math.inf  # Welch-Satterthwaite effective degrees of freedom
+    coverage_factor: float = 1.96  # Student t 97.5 % quantile at dof: ci95 = value * exp(+/- factor * log_std)
 
     @property
     def factor(self) -> float:
@@ -124,6 +128,10 @@ class IdentifyResult:
     n_evaluations: int
     before: list[RunAnalysis]
     after: list[RunAnalysis]
+    method: str = ""  # how the intervals were computed
+    correlations: Mapping[str, Mapping[str, float]] = dataclasses.field(default_factory=dict)  # of ln(estimates)
+    unidentifiable: list[str] = dataclasses.field(default_factory=list)
+    nuisance: Mapping[str, Mapping[str, float]] = dataclasses.field(default_factory=dict)  # run -> fitted nuisance
 
     def score_table(self) -> list[dict]:
         """Per run and channel: overall ISO rating before and after."""
@@ -141,7 +149,10 @@ class IdentifyResult:
             "parameters": {k: dataclasses.asdict(e) | {"factor": e.factor} for k, e in self.estimates.items()},
             "offset_s": self.offset_s, "offset_ci95_s": list(self.offset_ci95_s),
             "cost_before": self.cost_before, "cost_after": self.cost_after, "n_residuals": self.n_residuals,
-            "hac_window_s": self.hac_window_s, "success": self.success, "message": self.message,
+            "hac_window_s": self.hac_window_s, "interval_method": self.method,
+            "correlations": self.correlations, "unidentifiable": self.unidentifiable, "nuisance": self.nuisance,
+            "car": {"nominal": self.nominal.name, "identified": self.params.name},
+            "success": self.success, "message": self.message,
             "n_evaluations": self.n_evaluations, "scores": self.score_table(),
             "passed_before": all(b.passed for b in self.before), "passed_after": all(a.passed for a in self.after),
         }
@@ -155,13 +166,17 @@ def with_values(params: sim.VehicleParams, values: Mapping[str, float]) -> sim.V
 
 
 class _Problem:
-    """Residuals of all runs as a function of (log-factors..., offset in ms)."""
+    """Residuals of all runs as a function of x = (log-factors..., offset in ms, per run: log entry-speed
+    factor, roll-rate bias correction in mrad/s), with a Jacobian that re-simulates only what a column moves."""
 
     def __init__(self, analyses: Sequence[RunAnalysis], nominal: sim.VehicleParams, names: Sequence[str],
-                 channels: Sequence[str], rate_hz: float):
+                 channels: Sequence[str], rate_hz: float, nuisance: bool = True):
         self.analyses = analyses
         self.nominal = nominal
         self.names = tuple(names)
+        self.nuisance = nuisance
+        self.n_params = len(self.names)
+        self.n_runs = len(analyses)
         self.base = np.array([PARAMETERS[n].get(nominal) for n in names])
         self.targets = []
         for a in analyses:
@@ -170,31 +185,84 @@ class _Problem:
                 c = a.measured[ch]
                 step = max(1, int(round(c.rate_hz / rate_hz)))
                 t, y = c.t_s[::step], c.values[::step]
-                per_run.append((ch, t, y, max(float(np.std(y)), 1e-12)))
+                per_run.append((ch, t, y, max(float(np.std(y)), 1e-12), t - a.measured.t_start_s))
             self.targets.append(per_run)
         self.evaluations = 0
+        self.size = self.n_params + 1 + (2 * self.n_runs if nuisance else 0)
 
     def params(self, x: np.ndarray) -> sim.VehicleParams:
-        return with_values(self.nominal, dict(zip(self.names, self.base * np.exp(x[:-1]))))
+        return with_values(self.nominal, dict(zip(self.names, self.base * np.exp(x[:self.n_params]))))
 
-    def residuals(self, x: np.ndarray) -> np.ndarray:
+    def _speed_log(self, x, i):
+        return x[self.n_params + 1 + i] if self.nuisance else 0.0
+
+    def _bias(self, x, i):
+        return x[self.n_params + 1 + self.n_runs + i] * 1e-3 if self.nuisance else 0.0
+
+    def _simulate(self, i: int, p: sim.VehicleParams, speed_log: float):
         self.evaluations += 1
-        p = self.params(x)
-        offset = x[-1] * 1e-3
+        a = self.analyses[i]
+        measured = a.measured
+        if speed_log:
+            measured = replace(measured, inputs=replace(measured.inputs,
+                                                         speed0_mps=measured.inputs.speed0_mps * math.exp(speed_log)))
+        try:
+            return resimulate(a.source.car, measured, params=p)
+        except ValueError:
+            return None
+
+    def _run_residuals(self, i: int, s, offset_s: float, bias: float) -> np.ndarray:
         out = []
-        for a, targets in zip(self.analyses, self.targets):
-            try:
-                s = resimulate(a.source.car, a.measured, params=p)
-            except ValueError:
-                s = None
-            for ch, t, y, scale in targets:
-                pred = s.sample(ch, t, offset) if s is not None else np.full_like(y, np.nan)
-                r = (pred - y) / scale
-                out.append(np.where(np.isfinite(r), r, 1e3))
+        for ch, t, y, scale, age in self.targets[i]:
+            pred = s.sample(ch, t, offset_s) if s is not None else np.full_like(y, np.nan)
+            target = y - bias * age if ch == "roll_rad" else (y - bias if ch == "roll_rate_radps" else y)
+            r = (pred - target) / scale
+            out.append(np.where(np.isfinite(r), r, 1e3))
         return np.concatenate(out)
 
+    def residuals(self, x: np.ndarray) -> np.ndarray:
+        p = self.params(x)
+        sims = [self._simulate(i, p, self._speed_log(x, i)) for i in range(self.n_runs)]
+        return np.concatenate([self._run_residuals(i, s, x[self.n_params] * 1e-3, self._bias(x, i))
+                               for i, s in enumerate(sims)])
+
+    def jacobian(self, x: np.ndarray, h: float = 1e-4) -> np.ndarray:
+        """Forward differences; the offset and bias columns reuse the base simulations."""
+        p = self.params(x)
+        offset = x[self.n_params] * 1e-3
+        sims = [self._simulate(i, p, self._speed_log(x, i)) for i in range(self.n_runs)]
+        base = [self._run_residuals(i, s, offset, self._bias(x, i)) for i, s in enumerate(sims)]
+        rows = np.cumsum([0] + [b.size for b in base])
+        jac = np.zeros((rows[-1], self.size))
+        for j in range(self.n_params):
+            xj = x.copy()
+            xj[j] += h
+            pj = self.params(xj)
+            for i in range(self.n_runs):
+                s = self._simulate(i, pj, self._speed_log(x, i))
+                jac[rows[i]:rows[i + 1], j] = (self._run_residuals(i, s, offset, self._bias(x, i)) - base[i]) / h
+        h_ms = 0.01
+        for i, s in enumerate(sims):
+            shifted = self._run_residuals(i, s, offset + h_ms * 1e-3, self._bias(x, i))
+            jac[rows[i]:rows[i + 1], self.n_params] = (shifted - base[i]) / h_ms
+        if self.nuisance:
+            for i in range(self.n_runs):
+                s = self._simulate(i, p, self._speed_log(x, i) + h)
+                jac[rows[i]:rows[i + 1], self.n_params + 1 + i] = (
+                    self._run_residuals(i, s, offset, self._bias(x, i)) - base[i]) / h
+                h_b = 0.01  # mrad/s
+                moved = self._run_residuals(i, sims[i], offset, self._bias(x, i) + h_b * 1e-3)
+                jac[rows[i]:rows[i + 1], self.n_params + 1 + self.n_runs + i] = (moved - base[i]) / h_b
+        return jac
+
     def segment_lengths(self) -> list[int]:
-        return [t.size for targets in self.targets for _, t, _, _ in targets]
+        return [t.size for targets in self.targets for _, t, _, _, _ in targets]
+
+    def segment_channels(self) -> list[str]:
+        return [ch for targets in self.targets for ch, *_ in targets]
+
+    def run_of_segments(self) -> list[int]:
+        return [i for i, targets in enumerate(self.targets) for _ in targets]
 
 
 def _segments(lengths: Sequence[int]) -> list[slice]:
@@ -202,13 +270,23 @@ def _segments(lengths: Sequence[int]) -> list[slice]:
     return [slice(int(a), int(b)) for a, b in zip(edges[:-1], edges[1:])]
 
 
-def newey_west(jac: np.ndarray, r: np.ndarray, lengths: Sequence[int], lags: int) -> np.ndarray:
-    """HAC covariance of least-squares estimates, Bartlett kernel, lags within each segment."""
+def newey_west(jac: np.ndarray, r: np.ndarray, lengths: Sequence[int], lags: int,
+               groups: Sequence[int] | None = None) -> np.ndarray:
+    """HAC covariance of least-squares estimates, Bartlett kernel with `lags`, cov = B M B, B = (J^T J)^-1.
+
+    Segments of one group (the channels of one run) that have the same length are one multivariate
+    series: their score terms J_t r_t are summed per instant, so correlation between channels at the same
+    time (one input drives them all) counts; groups are independent of each other."""
     bread = np.linalg.pinv(jac.T @ jac)
     g = jac * r[:, None]
     meat = np.zeros((jac.shape[1], jac.shape[1]))
-    for seg in _segments(lengths):
-        gs = g[seg]
+    segs = _segments(lengths)
+    groups = list(range(len(segs))) if groups is None else list(groups)
+    series: dict[tuple[int, int], np.ndarray] = {}
+    for seg, grp in zip(segs, groups):
+        key = (grp, seg.stop - seg.start)
+        series[key] = series[key] + g[seg] if key in series else g[seg].copy()
+    for gs in series.values():
         meat += gs.T @ gs
         for lag in range(1, min(lags, gs.shape[0] - 1) + 1):
             w = 1.0 - lag / (lags + 1.0)
@@ -217,46 +295,134 @@ def newey_west(jac: np.ndarray, r: np.ndarray, lengths: Sequence[int], lags: int
     return bread @ meat @ bread
 
 
+def jackknife_shifts(jac: np.ndarray, r: np.ndarray, labels: Sequence, lengths: Sequence[int]) -> np.ndarray:
+    """Linearised delete-one-group jackknife: for each label (a channel or a run), the one Gauss-Newton step
+    the estimate would take without that group's residuals, (J_-g^T J_-g)^+ J_g^T r_g; shape (groups, p)."""
+    rows = np.concatenate([[0], np.cumsum(lengths)])
+    keys = list(dict.fromkeys(labels))
+    full = jac.T @ jac
+    out = []
+    for key in keys:
+        sel = np.zeros(jac.shape[0], bool)
+        for k, lab in enumerate(labels):
+            if lab == key:
+                sel[rows[k]:rows[k + 1]] = True
+        jg, rg = jac[sel], r[sel]
+        out.append(np.linalg.pinv(full - jg.T @ jg) @ (jg.T @ rg))
+    return np.array(out)
+
+
+def jackknife_cov(shifts: np.ndarray) -> np.ndarray:
+    """(G - 1) / G times the sum of outer products of the centred shifts (the jackknife covariance)."""
+    g = shifts.shape[0]
+    d = shifts - shifts.mean(0)
+    return (g - 1) / g * d.T @ d
+
+
+def correlations(cov: np.ndarray) -> np.ndarray:
+    std = np.sqrt(np.maximum(np.diag(cov), 1e-300))
+    return np.clip(cov / np.outer(std, std), -1.0, 1.0)
+
+
+def unidentifiable(names: Sequence[str], corr: np.ndarray, pair_limit: float = 0.95,
+                   eigen_limit: float = 0.01) -> list[str]:
+    """Sentences naming the pairs and combinations of parameters the data cannot separate.
+
+    A pair with |r| above pair_limit, and every eigenvector of the correlation matrix whose eigenvalue is
+    below eigen_limit (the data fix only the orthogonal combinations; along it the estimates trade off)."""
+    out = []
+    n = len(names)
+    for i in range(n):
+        for j in range(i + 1, n):
+            if abs(corr[i, j]) > pair_limit:
+                out.append(f"{names[i]} and {names[j]} correlated r = {corr[i, j]:+.3f}: the data determine "
+                           f"{'their ratio' if corr[i, j] > 0 else 'their product'} better than either")
+    if n > 1:
+        values, vectors = np.linalg.eigh(corr)
+        for value, vec in zip(values, vectors.T):
+            if value < eigen_limit:
+                terms = " ".join(f"{c:+.2f} ln({names[k]})" for k, c in enumerate(vec) if abs(c) > 0.2)
+                out.append(f"combination {terms} is nearly undetermined (eigenvalue {value:.2g} of the correlation matrix)")
+    return out
+
+
+METHOD = ("combined standard uncertainty of ln(parameter): (1) statistical, the sandwich covariance of the "
+          "least-squares fit with a Newey-West (Bartlett) long-run variance over {window:g} s within each run (the "
+          "key channels' score terms summed per instant, runs independent), (2) consistency, a linearised "
+          "delete-one-channel jackknife (how far the estimate moves without each fitted channel: measurement-chain "
+          "errors the channels disagree on); per-run nuisance parameters (entry speed, roll-rate bias) fitted "
+          "alongside; 95 % intervals with the Student t factor at the Welch-Satterthwaite degrees of freedom; "
+          "coverage measured by tests/test_identify_coverage.py")
+
+
 def identify(run_dirs: Sequence[str | Path], parameters: Sequence[str] = DEFAULT_PARAMETERS,
              config: ValidationConfig | None = None, car: sim.VehicleParams | None = None,
              dbc: str | Path | None = None, channels: Sequence[str] = FIT_CHANNELS, rate_hz: float = 200.0,
-             bounds_factor: float = 3.0, hac_window_s: float = 0.5) -> IdentifyResult:
+             bounds_factor: float = 3.0, hac_window_s: float = 0.5, nuisance: bool = True,
+             car_source: str | None = None) -> IdentifyResult:
     """Fit `parameters` to the runs (all on one car), starting from the car's own values."""
     unknown = [p for p in parameters if p not in PARAMETERS]
     if unknown or not parameters:
         raise ValueError(f"unknown parameter {unknown[0] if unknown else '(none)'}; expected some of {', '.join(PARAMETERS)}")
     config = config or load_config()
-    before = [analyse(load_source(d, car, dbc), config) for d in run_dirs]
+    before = [analyse(load_source(d, car, dbc, car_source), config) for d in run_dirs]
     nominal = before[0].source.car
     others = [b.source.label for b in before if sim.params_to_dict(b.source.car) != sim.params_to_dict(nominal)]
     if others:
         raise ValueError(f"runs {others} name a different car than {before[0].source.label}; identify one car at a time")
-    problem = _Problem(before, nominal, parameters, channels, rate_hz)
-    x0 = np.zeros(len(parameters) + 1)
+    problem = _Problem(before, nominal, parameters, channels, rate_hz, nuisance)
+    n_p = len(parameters)
+    x0 = np.zeros(problem.size)
     lim = math.log(bounds_factor)
-    lower = np.r_[np.full(len(parameters), -lim), -100.0]
-    upper = np.r_[np.full(len(parameters), lim), 100.0]
+    lower = np.r_[np.full(n_p, -lim), -100.0, np.full(problem.size - n_p - 1, -np.inf)]
+    upper = np.r_[np.full(n_p, lim), 100.0, np.full(problem.size - n_p - 1, np.inf)]
+    if nuisance:  # entry speed within +/- 20 %
+        lower[n_p + 1:n_p + 1 + problem.n_runs] = math.log(0.8)
+        upper[n_p + 1:n_p + 1 + problem.n_runs] = math.log(1.2)
     r0 = problem.residuals(x0)
-    fit = optimize.least_squares(problem.residuals, x0, bounds=(lower, upper), x_scale="jac", diff_step=1e-4,
-                                 xtol=1e-10, ftol=1e-10, gtol=1e-10, max_nfev=200)
+    fit = optimize.least_squares(problem.residuals, x0, jac=problem.jacobian, bounds=(lower, upper), x_scale="jac",
+                                 xtol=1e-10, ftol=1e-10, gtol=1e-10, max_nfev=100)
     m = fit.fun.size
-    lengths = problem.segment_lengths()
     lags = max(1, int(round(hac_window_s * rate_hz)))
-    cov = newey_west(fit.jac, fit.fun, lengths, lags)
-    std = np.sqrt(np.maximum(np.diag(cov), 0.0))
-    tq = float(stats.norm.ppf(0.975))
-    fitted = problem.params(fit.x)
+    lengths = problem.segment_lengths()
+    cov_hac = newey_west(fit.jac, fit.fun, lengths, lags, problem.run_of_segments())
+    channels_of = problem.segment_channels()
+    cov_jack = jackknife_cov(jackknife_shifts(fit.jac, fit.fun, channels_of, lengths))
+    cov = cov_hac + cov_jack
+    u_hac = np.sqrt(np.maximum(np.diag(cov_hac), 0.0))
+    u_jack = np.sqrt(np.maximum(np.diag(cov_jack), 0.0))
+    std = np.sqrt(u_hac ** 2 + u_jack ** 2)
+    # Welch-Satterthwaite: the HAC part has ~3 T / M degrees of freedom (Bartlett), the jackknife G - 1
+    nu_hac = 3.0 * sum(lengths) / len(channels) / max(lags, 1)
+    nu_jack = max(len(set(channels_of)) - 1, 1)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        nu = std ** 4 / (u_hac ** 4 / nu_hac + u_jack ** 4 / nu_jack)
+    nu = np.where(np.isfinite(nu), np.maximum(nu, 1.0), nu_hac)
+    k95 = stats.t.ppf(0.975, nu)
     estimates = {}
     for i, name in enumerate(parameters):
         base = problem.base[i]
         estimates[name] = Estimate(name, PARAMETERS[name].unit, float(base), float(base * math.exp(fit.x[i])),
-                                   (float(base * math.exp(fit.x[i] - tq * std[i])),
-                                    float(base * math.exp(fit.x[i] + tq * std[i]))), float(std[i]))
-    fitted = replace(fitted, description=(f"{nominal.description} | identified from {', '.join(b.source.label for b in before)}: "
-                                          + ", ".join(f"{k} x{e.factor:.3f}" for k, e in estimates.items())).strip(" |"))
+                                   (float(base * math.exp(fit.x[i] - k95[i] * std[i])),
+                                    float(base * math.exp(fit.x[i] + k95[i] * std[i]))), float(std[i]),
+                                   float(u_hac[i]), float(u_jack[i]), float(nu[i]), float(k95[i]))
+    corr = correlations(cov[:n_p, :n_p])
+    fitted = replace(problem.params(fit.x), name=identified_name(nominal.name),
+                     description=(f"{nominal.name} identified from {', '.join(b.source.label for b in before)}: "
+                                  + ", ".join(f"{k} x{e.factor:.4f}" for k, e in estimates.items())))
     after = [analyse(b.source, config, params=fitted, decoded=b.decoded, measured=b.measured) for b in before]
-    offset = fit.x[-1] * 1e-3
-    half = tq * std[-1] * 1e-3
+    offset = fit.x[n_p] * 1e-3
+    half = k95[n_p] * std[n_p] * 1e-3
     return IdentifyResult(estimates, float(offset), (float(offset - half), float(offset + half)), fitted, nominal,
                           float(0.5 * r0 @ r0), float(fit.cost), m, lags / rate_hz, bool(fit.success), str(fit.message),
-                          problem.evaluations, before, after)
+                          problem.evaluations, before, after, METHOD.format(window=lags / rate_hz),
+                          {a: {b: float(corr[i, j]) for j, b in enumerate(parameters)} for i, a in enumerate(parameters)},
+                          unidentifiable(parameters, corr),
+                          {b.source.label: {"entry_speed_factor": float(math.exp(fit.x[n_p + 1 + i])),
+                                            "roll_rate_bias_radps": float(fit.x[n_p + 1 + problem.n_runs + i] * 1e-3)}
+                           for i, b in enumerate(before)} if nuisance else {})
+
+
+def identified_name(name: str) -> str:
+    """The identified car's own name: <nominal>_identified (once, however often it is re-identified)."""
+    return name if name.endswith("_identified") else f"{name}_identified"

@@ -15,8 +15,11 @@ Implemented from the standard's definitions, on two signals sampled on one unifo
 * R = 0.4 Z + 0.2 E_P + 0.2 E_M + 0.2 E_S; excellent above 0.94, good above 0.80, fair above
   0.58, else poor.
 
-The warp is banded and compiled (numba): time O(N w) and memory O(N w) for one byte of step
-direction per cell within the band, two cost rows of 2w + 1 doubles, w the half-width.
+The warp is banded and compiled (numba). The rating needs only two sums along the warp path, so
+they are carried forward with the path's cost (no step table, memory O(N): 5 MB at 100,000
+samples) and cells costlier than the diagonal path are pruned exactly; `warp` keeps the step
+table (O(N w) bytes) for callers that want the path itself, and a test ties the two together.
+bench/bench_decode.py measures the rating of a 100,000-sample channel with the 10 % band.
 """
 from __future__ import annotations
 
@@ -50,7 +53,7 @@ class IsoParams:
     weight_magnitude: float = 0.2
     weight_slope: float = 0.2
     band_fraction: float = 0.1  # Sakoe-Chiba half-width, fraction of the shifted length
-    max_band_samples: int = 2000  # cap on the half-width, which bounds time and memory at any rate
+    max_band_samples: int = 0  # optional cap on the half-width (0: none; memory is O(N) whatever the band)
 
     def __post_init__(self):
         for name in ("a0", "b0", "kz", "eps_p", "kp", "eps_m", "km", "eps_s", "ks", "band_fraction"):
@@ -63,8 +66,8 @@ class IsoParams:
         weights = (self.weight_corridor, self.weight_phase, self.weight_magnitude, self.weight_slope)
         if any(w < 0 for w in weights) or not math.isclose(sum(weights), 1.0, abs_tol=1e-9):
             raise ValueError(f"iso18571 weights must be >= 0 and sum to 1, got {weights}")
-        if self.max_band_samples < 1:
-            raise ValueError("iso18571.max_band_samples must be >= 1")
+        if self.max_band_samples < 0:
+            raise ValueError("iso18571.max_band_samples must be >= 0 (0: no cap)")
 
 
 @dataclass(frozen=True)
@@ -225,9 +228,72 @@ def _banded_dtw(x, y, w):
     return pi[:k][::-1], pj[:k][::-1]
 
 
+@numba.njit(cache=True)
+def _dtw_path_sums(x, y, w, ub_in):
+    """(sum |x_i - y_j|, sum |y_j|) along the banded DTW path of _banded_dtw(x, y, w), without storing it.
+
+    The same recursion and tie rules, run forward with the two path sums carried along the best
+    predecessor (so no step table: memory O(N)), and pruned exactly (PrunedDTW, Silva & Batista 2016):
+    a cell whose cost exceeds the cost of the diagonal path, an upper bound of the optimum, cannot be on
+    the optimal path, so it is dropped, and each row is computed only over the columns its predecessors
+    left alive. Time O(N x the alive width), at most O(N w)."""
+    n = x.size
+    inf = np.inf
+    ub = 0.0
+    for i in range(n):
+        d = x[i] - y[i]
+        ub += d * d
+    if ub_in < ub:
+        ub = ub_in
+    ub = ub * (1.0 + 1e-9) + 1e-300
+    dp = np.empty(n)
+    ap = np.empty(n)
+    bp = np.empty(n)
+    dc = np.empty(n)
+    ac = np.empty(n)
+    bc = np.empty(n)
+    plo, phi = 0, -1
+    for i in range(n):
+        j_lo = max(0, i - w)
+        j_hi = min(n - 1, i + w)
+        start = j_lo if i == 0 else max(j_lo, plo)
+        lo, hi = -1, -1
+        for j in range(start, j_hi + 1):
+            if i > 0 and j > phi + 1 and not dc[j - 1] < inf:
+                break  # beyond the previous row's alive cells only the left neighbour leads here, and it is dead
+            d = x[i] - y[j]
+            cost = d * d
+            if i == 0 and j == 0:
+                best, ba, bb = 0.0, 0.0, 0.0
+            else:
+                best, ba, bb = inf, 0.0, 0.0
+                if i > 0 and j > 0 and plo <= j - 1 <= phi:
+                    best, ba, bb = dp[j - 1], ap[j - 1], bp[j - 1]
+                if i > 0 and plo <= j <= phi and dp[j] < best:
+                    best, ba, bb = dp[j], ap[j], bp[j]
+                if j > start and dc[j - 1] < best:
+                    best, ba, bb = dc[j - 1], ac[j - 1], bc[j - 1]
+            v = best + cost
+            if v > ub:
+                dc[j] = inf
+                continue
+            dc[j] = v
+            ac[j] = ba + abs(d)
+            bc[j] = bb + abs(y[j])
+            if lo < 0:
+                lo = j
+            hi = j
+        dp, dc = dc, dp
+        ap, ac = ac, ap
+        bp, bc = bc, bp
+        plo, phi = lo, hi
+    return ap[n - 1], bp[n - 1], dp[n - 1]
+
+
 def band_half_width(n: int, p: IsoParams = IsoParams()) -> int:
-    """Sakoe-Chiba half-width for a warp of n samples: band_fraction of n, at most max_band_samples."""
-    return int(max(1, min(math.ceil(p.band_fraction * n), p.max_band_samples, n - 1)))
+    """Sakoe-Chiba half-width for a warp of n samples: band_fraction of n (at most max_band_samples if set)."""
+    cap = p.max_band_samples if p.max_band_samples > 0 else n
+    return int(max(1, min(math.ceil(p.band_fraction * n), cap, n - 1)))
 
 
 def warp(t: np.ndarray, c: np.ndarray, band: int) -> tuple[np.ndarray, np.ndarray]:
@@ -243,7 +309,20 @@ def warp(t: np.ndarray, c: np.ndarray, band: int) -> tuple[np.ndarray, np.ndarra
 
 
 def magnitude_error(t_shift: np.ndarray, c_shift: np.ndarray, band: int) -> float:
-    """e_M of the shifted pair after the banded warp."""
+    """e_M of the shifted pair after the banded warp (path sums by _dtw_path_sums: O(N) memory)."""
+    t = np.ascontiguousarray(t_shift, dtype=np.float64)
+    c = np.ascontiguousarray(c_shift, dtype=np.float64)
+    if t.size != c.size:
+        raise ValueError(f"warp needs equal lengths, got {t.size} and {c.size}")
+    if t.size == 1:
+        num, denom = abs(float(c[0] - t[0])), abs(float(t[0]))
+    else:
+        num, denom, _ = _dtw_path_sums(c, t, int(band), np.inf)
+    return num / denom if denom > 0 else (0.0 if num == 0 else math.inf)
+
+
+def magnitude_error_by_path(t_shift: np.ndarray, c_shift: np.ndarray, band: int) -> float:
+    """e_M from the explicit warp path (the step-table reference magnitude_error is tested against)."""
     tw, cw = warp(t_shift, c_shift, band)
     denom = float(np.sum(np.abs(tw)))
     num = float(np.sum(np.abs(cw - tw)))

@@ -50,9 +50,10 @@ def display(channel: str, unit: str) -> tuple[str, float]:
 
 
 def analyse_runs(run_dirs: Sequence[str | Path], config: ValidationConfig, car: sim.VehicleParams | None = None,
-                 dbc: str | Path | None = None, reference: str = "car") -> list[RunAnalysis]:
+                 dbc: str | Path | None = None, reference: str = "car",
+                 car_source: str | None = None) -> list[RunAnalysis]:
     """Analyse every run; labels are made unique."""
-    analyses = [analyse(load_source(d, car, dbc), config, reference) for d in run_dirs]
+    analyses = [analyse(load_source(d, car, dbc, car_source), config, reference) for d in run_dirs]
     seen: dict[str, int] = {}
     out = []
     for a in analyses:
@@ -66,12 +67,13 @@ def analyse_runs(run_dirs: Sequence[str | Path], config: ValidationConfig, car: 
 
 def make_report(run_dirs: Sequence[str | Path], out_dir: str | Path, config: ValidationConfig | None = None,
                 car: sim.VehicleParams | None = None, dbc: str | Path | None = None,
-                reference: str = "car") -> dict:
-    """Analyse the runs and write the report files; returns their paths."""
+                reference: str = "car", car_source: str | None = None) -> dict:
+    """Analyse the runs and write the report files; returns their paths. `car` overrides the model car of
+    every run (`car_source`: the file or preset it came from, shown in the report with its hash)."""
     if not run_dirs:
         raise ValueError("make_report needs at least one run directory or log")
     config = config or load_config()
-    analyses = analyse_runs(run_dirs, config, car, dbc, reference)
+    analyses = analyse_runs(run_dirs, config, car, dbc, reference, car_source)
     out = Path(out_dir)
     (out / "plots").mkdir(parents=True, exist_ok=True)
     doc = scores_document(analyses, config, reference)
@@ -124,6 +126,9 @@ def run_document(a: RunAnalysis, config: ValidationConfig) -> dict:
     return {
         "label": a.source.label, "log": str(a.source.log_path), "status": a.source.status,
         "car": a.source.car.name, "model": a.simulated.params.name, "reference": a.simulated.reference,
+        "car_file": dataclasses.asdict(a.source.car_file) if a.source.car_file else None,
+        "driven_car": a.source.record.driven_car.name if a.source.record and a.source.record.driven_car else None,
+        "dbc": str(a.source.dbc_path) if a.source.dbc_path else "packaged car.dbc",
         "maneuver": a.source.maneuver.name if a.source.maneuver else None,
         "window_s": [m.t_start_s, m.t_end_s], "steer_onset_s": m.steer_onset_s,
         "entry_speed_mps": m.inputs.speed0_mps, "roll_method": m.roll_method, "roll_bias_radps": m.roll_bias_radps,
@@ -265,7 +270,10 @@ def _run_facts(run: dict) -> list[tuple[str, str]]:
                                                 "counter_jump") if fr[k]) or "none"
     skipped = ", ".join(f"{k} {v}" for k, v in run["frames"]["log_skipped"].items() if v) or "none"
     return [
-        ("log", run["log"]), ("status", run["status"]), ("car file", run["car"]),
+        ("log", run["log"]), ("status", run["status"]),
+        ("model car", (f"{run['car']} from {run['car_file']['source']}, parameters SHA-256 "
+                       f"{run['car_file']['sha256'][:16]}" if run.get("car_file") else run["car"])),
+        ("driven car", run["driven_car"] or "not recorded (a real car)"), ("DBC", run["dbc"]),
         ("model", f"{run['model']} ({'car parameters' if run['reference'] == 'car' else 'full-size reference, Froude-scaled'})"),
         ("maneuver", str(run["maneuver"])),
         ("window", f"{run['window_s'][0]:.3f} .. {run['window_s'][1]:.3f} s, first steer at {run['steer_onset_s']:.3f} s"),

@@ -19,7 +19,8 @@ def register(sub) -> None:
                    help="comma-separated parameters to fit (default: all of roll_stiffness, roll_damping, "
                         "c_alpha_front, c_alpha_rear, cg_height; an unknown name lists what can be fitted)")
     p.add_argument("--out", type=Path, default=None,
-                   help="updated car TOML to write (default: <car>_identified.toml here)")
+                   help="identified car TOML to write (default: <car>_identified.toml here; the car inside is named "
+                        "<car>_identified too)")
     p.set_defaults(func=run)
 
 
@@ -33,7 +34,7 @@ def run(args) -> int:
                        f"expected some of {', '.join(PARAMETERS)}")
     config, car = load_inputs(args)
     try:
-        result = identify(args.runs, names, config=config, car=car, dbc=args.dbc)
+        result = identify(args.runs, names, config=config, car=car, dbc=args.dbc, car_source=args.car)
     except user_errors() as exc:
         raise CliError(str(exc)) from None
     except ValueError as exc:
@@ -45,10 +46,17 @@ def run(args) -> int:
               f"95 % CI {e.ci95[0]:.5g} .. {e.ci95[1]:.5g}")
     print(f"  time offset      {result.offset_s * 1e3:.3f} ms (95 % CI {result.offset_ci95_s[0] * 1e3:.3f} .. "
           f"{result.offset_ci95_s[1] * 1e3:.3f} ms)")
+    print(f"  intervals: {result.method}")
+    if len(result.estimates) > 1:
+        names_ = list(result.estimates)
+        print("  correlations of the estimates: " + ", ".join(
+            f"{a}/{b} {result.correlations[a][b]:+.2f}" for i, a in enumerate(names_) for b in names_[i + 1:]))
+    for line in result.unidentifiable:
+        print(f"  NOT SEPARABLE: {line}")
     for row in result.score_table():
         print(f"  {row['run']}: {row['channel']:<22} R {row['R_before']:.3f} ({row['grade_before']}) -> "
               f"{row['R_after']:.3f} ({row['grade_after']})")
-    out = args.out or Path(f"{result.nominal.name}_identified.toml")
+    out = args.out or Path(f"{result.params.name}.toml")
     out.write_text(sim.params_to_toml(result.params))
     out.with_suffix(".json").write_text(jsonio.dumps(result.as_dict()))
     print(f"wrote {out} and {out.with_suffix('.json')}")

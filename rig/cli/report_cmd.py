@@ -51,7 +51,8 @@ def run(args) -> int:
     from validation.report import make_report
     config, car = load_inputs(args)
     try:
-        paths = make_report(args.runs, args.out, config=config, car=car, dbc=args.dbc, reference=args.reference)
+        paths = make_report(args.runs, args.out, config=config, car=car, dbc=args.dbc, reference=args.reference,
+                            car_source=args.car)
     except user_errors() as exc:
         raise CliError(str(exc)) from None
     except ValueError as exc:
