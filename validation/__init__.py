@@ -9,12 +9,17 @@ decoding with E2E checks) -> measured (channels on uniform grids, offline roll e
 (the 8-DOF model with the measured inputs) -> align (cross-correlation offset) -> scores (RMSE,
 peaks, Pearson r, iso18571 rating, pass rules from config) -> report; identify fits parameters.
 """
-from .analysis import RunAnalysis, analyse
-from .config import ConfigError, ValidationConfig, load_config
-from .decode import LogDecoder
-from .logs import LogError, read_log
-from .report import make_report
-from .rundir import RunError, load_source
+import importlib
 
-__all__ = ["RunAnalysis", "analyse", "ConfigError", "ValidationConfig", "load_config", "LogDecoder", "LogError",
-           "read_log", "make_report", "RunError", "load_source"]
+# Loaded on first use, so `import validation.iso18571` (or .decode) alone does not pull in the report's
+# matplotlib and Rerun, nor scipy's optimiser (seconds and hundreds of MB).
+_EXPORTS = {"RunAnalysis": "analysis", "analyse": "analysis", "ConfigError": "config", "ValidationConfig": "config",
+            "load_config": "config", "LogDecoder": "decode", "LogError": "logs", "read_log": "logs",
+            "make_report": "report", "RunError": "rundir", "load_source": "rundir", "identify": "identify"}
+__all__ = list(_EXPORTS)
+
+
+def __getattr__(name: str):
+    if name in _EXPORTS:
+        return getattr(importlib.import_module(f".{_EXPORTS[name]}", __name__), name)
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

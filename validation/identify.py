@@ -104,6 +104,7 @@ class Estimate:
     log_std_jackknife: float = math.nan  # its channel-consistency part (delete-one-channel jackknife)
     dof: float = math.inf  # Welch-Satterthwaite effective degrees of freedom
     coverage_factor: float = 1.96  # Student t 97.5 % quantile at dof: ci95 = value * exp(+/- factor * log_std)
+    log_std_runs: float = 0.0  # its run-to-run part (delete-one-run jackknife, 2+ runs)
 
     @property
     def factor(self) -> float:
@@ -350,7 +351,8 @@ METHOD = ("combined standard uncertainty of ln(parameter): (1) statistical, the 
           "least-squares fit with a Newey-West (Bartlett) long-run variance over {window:g} s within each run (the "
           "key channels' score terms summed per instant, runs independent), (2) consistency, a linearised "
           "delete-one-channel jackknife (how far the estimate moves without each fitted channel: measurement-chain "
-          "errors the channels disagree on); per-run nuisance parameters (entry speed, roll-rate bias) fitted "
+          "errors the channels disagree on), (3) with 2+ runs, a linearised delete-one-run jackknife (what the "
+          "runs disagree on: maneuver-specific errors); per-run nuisance parameters (entry speed, roll-rate bias) fitted "
           "alongside; 95 % intervals with the Student t factor at the Welch-Satterthwaite degrees of freedom; "
           "coverage measured by tests/test_identify_coverage.py")
 
@@ -388,15 +390,23 @@ def identify(run_dirs: Sequence[str | Path], parameters: Sequence[str] = DEFAULT
     cov_hac = newey_west(fit.jac, fit.fun, lengths, lags, problem.run_of_segments())
     channels_of = problem.segment_channels()
     cov_jack = jackknife_cov(jackknife_shifts(fit.jac, fit.fun, channels_of, lengths))
+    runs_of = problem.run_of_segments()
+    n_runs = len(set(runs_of))
+    cov_runs = (jackknife_cov(jackknife_shifts(fit.jac, fit.fun, runs_of, lengths)[:, :n_p + 1])
+                if n_runs > 1 else np.zeros((n_p + 1, n_p + 1)))
     cov = cov_hac + cov_jack
+    cov[:n_p + 1, :n_p + 1] += cov_runs
     u_hac = np.sqrt(np.maximum(np.diag(cov_hac), 0.0))
     u_jack = np.sqrt(np.maximum(np.diag(cov_jack), 0.0))
-    std = np.sqrt(u_hac ** 2 + u_jack ** 2)
-    # Welch-Satterthwaite: the HAC part has ~3 T / M degrees of freedom (Bartlett), the jackknife G - 1
+    u_runs = np.zeros_like(u_hac)
+    u_runs[:n_p + 1] = np.sqrt(np.maximum(np.diag(cov_runs), 0.0))
+    std = np.sqrt(u_hac ** 2 + u_jack ** 2 + u_runs ** 2)
+    # Welch-Satterthwaite: the HAC part has ~3 T / M degrees of freedom (Bartlett), each jackknife G - 1
     nu_hac = 3.0 * sum(lengths) / len(channels) / max(lags, 1)
     nu_jack = max(len(set(channels_of)) - 1, 1)
+    nu_runs = max(n_runs - 1, 1)
     with np.errstate(divide="ignore", invalid="ignore"):
-        nu = std ** 4 / (u_hac ** 4 / nu_hac + u_jack ** 4 / nu_jack)
+        nu = std ** 4 / (u_hac ** 4 / nu_hac + u_jack ** 4 / nu_jack + u_runs ** 4 / nu_runs)
     nu = np.where(np.isfinite(nu), np.maximum(nu, 1.0), nu_hac)
     k95 = stats.t.ppf(0.975, nu)
     estimates = {}
@@ -405,7 +415,8 @@ def identify(run_dirs: Sequence[str | Path], parameters: Sequence[str] = DEFAULT
         estimates[name] = Estimate(name, PARAMETERS[name].unit, float(base), float(base * math.exp(fit.x[i])),
                                    (float(base * math.exp(fit.x[i] - k95[i] * std[i])),
                                     float(base * math.exp(fit.x[i] + k95[i] * std[i]))), float(std[i]),
-                                   float(u_hac[i]), float(u_jack[i]), float(nu[i]), float(k95[i]))
+                                   float(u_hac[i]), float(u_jack[i]), float(nu[i]), float(k95[i]),
+                                   float(u_runs[i]))
     corr = correlations(cov[:n_p, :n_p])
     fitted = replace(problem.params(fit.x), name=identified_name(nominal.name),
                      description=(f"{nominal.name} identified from {', '.join(b.source.label for b in before)}: "

@@ -132,10 +132,79 @@ def run_document(a: RunAnalysis, config: ValidationConfig) -> dict:
         "maneuver": a.source.maneuver.name if a.source.maneuver else None,
         "window_s": [m.t_start_s, m.t_end_s], "steer_onset_s": m.steer_onset_s,
         "entry_speed_mps": m.inputs.speed0_mps, "roll_method": m.roll_method, "roll_bias_radps": m.roll_bias_radps,
-        "alignment": dataclasses.asdict(a.alignment), "frames": a.decoded.drop_summary(),
+        "alignment": dataclasses.asdict(a.alignment), "frames": frame_counts(a),
         "scores": scores, "scoring": scoring_notes(a, config), "passed": a.passed, "failures": a.failures,
+        "warnings": run_warnings(a),
         "timings_s": a.timings_s,
     }
+
+
+def frame_counts(a: RunAnalysis) -> dict:
+    """decode's drop summary, with the frames split by direction: received from the car, sent by the rig."""
+    out = a.decoded.drop_summary()
+    log_frames = a.decoded.log.frames.values()
+    out["total"]["received_from_car"] = int(sum(int(f.is_rx.sum()) for f in log_frames))
+    out["total"]["sent_by_rig"] = int(sum(int((~f.is_rx).sum()) for f in log_frames))
+    out["total"]["accepted_from_car"] = int(sum(int(m.is_rx.sum()) for m in a.decoded.messages.values()))
+    return out
+
+
+def run_warnings(a: RunAnalysis) -> list[str]:
+    """What the verdict must say besides the scores: a cut log, a run that did not complete."""
+    out = []
+    skipped = a.decoded.log.skipped
+    if skipped.get("truncated_lines"):
+        out.append(f"the log ends in a cut line ({skipped['truncated_lines']} skipped): the run did not close "
+                   f"cleanly, and what came after it is missing")
+    if a.source.status not in ("complete", "unknown"):
+        out.append(f"run status {a.source.status!r}")
+    return out
+
+
+def repeat_key(a: RunAnalysis) -> dict:
+    """What makes two runs repeats of one test: the model and driven car, maneuver, entry speed, controller."""
+    rec = a.source.record
+    man = a.source.maneuver
+    return {"model_car": a.source.car_file.sha256 if a.source.car_file else a.source.car.name,
+            "model_car_name": a.source.car.name,
+            "driven_car": rec.driven_car.sha256 if rec is not None and rec.driven_car is not None else None,
+            "maneuver": f"{man.name} {'left' if man.direction > 0 else 'right'}" if man is not None else None,
+            "speed_mps": man.speed_mps if man is not None else a.measured.inputs.speed0_mps,
+            "controller": rec.controller if rec is not None else None}
+
+
+def _same_test(a: dict, b: dict) -> bool:
+    known = a["maneuver"] is not None and a["controller"] is not None
+    return (known and all(a[k] == b[k] for k in ("model_car", "driven_car", "maneuver", "controller"))
+            and abs(a["speed_mps"] - b["speed_mps"]) <= 0.02 * max(abs(a["speed_mps"]), 1e-9))
+
+
+def repeat_groups(analyses: Sequence[RunAnalysis]) -> list[list[int]]:
+    """Indices of the runs grouped into repeats (same car, maneuver, speed within 2 %, controller);
+    a run whose maneuver or controller is unknown (a bare log) is a group of its own."""
+    groups: list[list[int]] = []
+    keys = [repeat_key(a) for a in analyses]
+    for i, k in enumerate(keys):
+        for g in groups:
+            if _same_test(keys[g[0]], k):
+                g.append(i)
+                break
+        else:
+            groups.append([i])
+    return groups
+
+
+def not_averaged_sentence(analyses: Sequence[RunAnalysis], groups: list[list[int]]) -> str:
+    """Why the runs are reported side by side rather than averaged."""
+    keys = [repeat_key(analyses[g[0]]) for g in groups]
+    differ = [k for k, label in (("model_car", "model car"), ("driven_car", "driven car"), ("maneuver", "maneuver"),
+                                 ("speed_mps", "entry speed"), ("controller", "controller"))
+              if len({str(x[k]) if k != "speed_mps" else round(x[k], 2) for x in keys}) > 1]
+    tests = "; ".join(f"{', '.join(analyses[i].source.label for i in g)}: {keys[n]['maneuver'] or 'unknown maneuver'}"
+                      f" at {keys[n]['speed_mps']:.2f} m/s, controller {keys[n]['controller'] or 'unknown'}"
+                      for n, g in enumerate(groups))
+    return (f"{len(groups)} different tests (they differ in {', '.join(differ) or 'what the logs do not say'}), "
+            f"reported side by side, not averaged: {tests}")
 
 
 def scores_document(analyses: Sequence[RunAnalysis], config: ValidationConfig, reference: str) -> dict:
@@ -147,8 +216,14 @@ def scores_document(analyses: Sequence[RunAnalysis], config: ValidationConfig, r
         "pass_rules": dataclasses.asdict(config.pass_rules), "config": dataclasses.asdict(config),
         "runs": runs, "passed": all(r["passed"] for r in runs),
     }
-    if len(analyses) > 1:
-        doc["summary"] = summarise([a.scores for a in analyses])
+    groups = repeat_groups(analyses)
+    doc["repeat_groups"] = [{"runs": [analyses[i].source.label for i in g], "test": repeat_key(analyses[g[0]]),
+                             **({"summary": summarise([analyses[i].scores for i in g])} if len(g) > 1 else {})}
+                            for g in groups]
+    if len(groups) == 1 and len(analyses) > 1:
+        doc["summary"] = doc["repeat_groups"][0]["summary"]
+    if len(groups) > 1:
+        doc["not_averaged"] = not_averaged_sentence(analyses, groups)
     if reference == "full-scale":
         car = analyses[0].source.car
         doc["similitude"] = {"reference": car.scale.reference, "length_ratio": car.scale.length_ratio,
@@ -216,9 +291,11 @@ def write_plots(analyses: Sequence[RunAnalysis], config: ValidationConfig, plot_
     for i, a in enumerate(analyses):
         for name in config.channels.report:
             paths.append(_plot_channel(a, name, config, plot_dir / f"run{i + 1}_{name}.png"))
-    if len(analyses) > 1:
+    groups = [g for g in repeat_groups(analyses) if len(g) > 1]
+    for n, g in enumerate(groups):
+        prefix = "corridor_" if len(groups) == 1 and len(g) == len(analyses) else f"corridor{n + 1}_"
         for name in config.channels.report:
-            paths.append(_plot_corridor(analyses, name, plot_dir / f"corridor_{name}.png"))
+            paths.append(_plot_corridor([analyses[i] for i in g], name, plot_dir / f"{prefix}{name}.png"))
     return paths
 
 
@@ -251,9 +328,9 @@ def score_rows(run: dict) -> list[list[str]]:
     return rows
 
 
-def summary_rows(doc: dict) -> list[list[str]]:
+def summary_rows(doc: dict, summary: dict | None = None) -> list[list[str]]:
     rows = []
-    for name, figs in doc["summary"].items():
+    for name, figs in (summary if summary is not None else doc["summary"]).items():
         unit, k = display(name, doc["runs"][0]["scores"][name]["unit"])
         r, rm = figs["iso_overall"], figs["rmse"]
         rows.append([name, unit, _fmt(rm["mean"] * k), _fmt(rm["std"] * k), _fmt(r["mean"], 3), _fmt(r["std"], 3),
@@ -279,12 +356,31 @@ def _run_facts(run: dict) -> list[tuple[str, str]]:
         ("window", f"{run['window_s'][0]:.3f} .. {run['window_s'][1]:.3f} s, first steer at {run['steer_onset_s']:.3f} s"),
         ("entry speed", f"{run['entry_speed_mps'] * 3.6:.2f} km/h"),
         ("roll estimate", f"{run['roll_method']}, gyro bias {run['roll_bias_radps'] * DEG:.3f} deg/s"),
-        ("alignment", f"offset {run['alignment']['offset_s'] * 1e3:.2f} ms on {run['alignment']['channel']} "
-                      f"(correlation {run['alignment']['correlation']:.4f}); simulation moved later by it"),
-        ("frames", f"{fr['received']} received, {fr['accepted']} accepted; dropped: {drops}; "
+        ("alignment", alignment_sentence(run["alignment"])),
+        ("frames", f"{fr['received_from_car']} received from the car, {fr['accepted_from_car']} of them accepted; "
+                   f"{fr['sent_by_rig']} sent by the rig (logged); dropped: {drops}; "
                    f"unknown IDs {fr['unknown_id']}; log lines skipped: {skipped}"),
-        ("verdict", "PASS" if run["passed"] else "FAIL: " + "; ".join(run["failures"])),
+        ("verdict", verdict_sentence(run)),
     ]
+
+
+def alignment_sentence(al: dict) -> str:
+    """The offset, and which way the simulation was moved (its sign)."""
+    off = al["offset_s"]
+    if off > 0:
+        how = f"the measurement lags the simulation: the simulation was moved {off * 1e3:.2f} ms later"
+    elif off < 0:
+        how = f"the measurement leads the simulation: the simulation was moved {-off * 1e3:.2f} ms earlier"
+    else:
+        how = "no shift"
+    return f"offset {off * 1e3:+.2f} ms on {al['channel']} (correlation {al['correlation']:.4f}); {how}"
+
+
+def verdict_sentence(run: dict) -> str:
+    text = "PASS" if run["passed"] else "FAIL: " + "; ".join(run["failures"])
+    if run.get("warnings"):
+        text += " (WARNING: " + "; ".join(run["warnings"]) + ")"
+    return text
 
 
 def _scoring_sentence(run: dict) -> str:
@@ -319,6 +415,12 @@ def markdown(doc: dict, plots: Sequence[Path], out_dir: Path) -> str:
     if "summary" in doc:
         lines += ["## Repeated runs", "", _md_table(SUMMARY_COLUMNS, summary_rows(doc)), ""]
         lines += [f"![{p.stem}]({p.relative_to(out_dir)})" for p in plots if p.stem.startswith("corridor_")] + [""]
+    if "not_averaged" in doc:
+        lines += [f"**Not averaged:** {doc['not_averaged']}.", ""]
+        for n, g in enumerate(x for x in doc["repeat_groups"] if "summary" in x):
+            lines += [f"## Repeated runs: {', '.join(g['runs'])}", "", _md_table(SUMMARY_COLUMNS, summary_rows(doc, g["summary"])), ""]
+            lines += [f"![{p.stem}]({p.relative_to(out_dir)})" for p in plots if p.stem.startswith(f"corridor{n + 1}_")]
+            lines += [""]
     for i, run in enumerate(doc["runs"]):
         lines += [f"## Run {i + 1}: {run['label']}", ""]
         lines += [f"- **{k}**: {v}" for k, v in _run_facts(run)] + [""]
@@ -352,6 +454,12 @@ def html_report(doc: dict, plots: Sequence[Path]) -> str:
     if "summary" in doc:
         parts.append("<h2>Repeated runs</h2>" + _html_table(SUMMARY_COLUMNS, summary_rows(doc)))
         parts += [_img(p) for p in plots if p.stem.startswith("corridor_")]
+    if "not_averaged" in doc:
+        parts.append(f"<p><b>Not averaged:</b> {html.escape(doc['not_averaged'])}.</p>")
+        for n, g in enumerate(x for x in doc["repeat_groups"] if "summary" in x):
+            parts.append(f"<h2>Repeated runs: {html.escape(', '.join(g['runs']))}</h2>"
+                         + _html_table(SUMMARY_COLUMNS, summary_rows(doc, g["summary"])))
+            parts += [_img(p) for p in plots if p.stem.startswith(f"corridor{n + 1}_")]
     for i, run in enumerate(doc["runs"]):
         parts.append(f"<h2>Run {i + 1}: {html.escape(run['label'])}</h2><ul>"
                      + "".join(f"<li><b>{html.escape(k)}</b>: {html.escape(v)}</li>" for k, v in _run_facts(run))

@@ -1,8 +1,8 @@
 """Per-channel agreement of simulation with measurement, and the configured pass rules.
 
-Per channel: RMSE, NRMSE (RMSE over the measured range), the peak (largest |value|, with its
-sign) and its time on both sides, the peak-time error (simulated minus measured), Pearson r and
-the ISO/TS 18571 rating. Repeated runs are summarised by the mean, standard deviation and
+Per channel: RMSE, NRMSE (RMSE over the measured range), the measured peak (largest |value|, with
+its sign) and the simulated peak of the same lobe (scores.same_lobe_peak), their times, the
+peak-time error (simulated minus measured), Pearson r and the ISO/TS 18571 rating. Repeated runs are summarised by the mean, standard deviation and
 minimum of every figure over the runs.
 """
 from __future__ import annotations
@@ -55,9 +55,31 @@ class ChannelScore:
         return out
 
 
-def _peak(t_s: np.ndarray, x: np.ndarray) -> tuple[float, float]:
-    k = int(np.argmax(np.abs(x)))
-    return float(x[k]), float(t_s[k])
+def lobe(x: np.ndarray, k: int, widen: float = 0.25) -> slice:
+    """The lobe of x around sample k (where x keeps the sign of x[k]), widened by `widen` of its length each side."""
+    sign = np.sign(x[k]) or 1.0
+    same = sign * x > 0
+    lo = k
+    while lo > 0 and same[lo - 1]:
+        lo -= 1
+    hi = k
+    while hi < x.size - 1 and same[hi + 1]:
+        hi += 1
+    pad = int(round(widen * (hi - lo + 1)))
+    return slice(max(0, lo - pad), min(x.size, hi + pad + 1))
+
+
+def same_lobe_peak(t_s: np.ndarray, measured: np.ndarray, simulated: np.ndarray) -> tuple[float, float, float, float]:
+    """(measured peak, its time, simulated peak of the same lobe, its time).
+
+    The measured peak is the largest |value|; the simulated one is the simulation's extreme of the same
+    sign within that measured lobe (widened by a quarter each side for a time shift), so a simulation whose
+    largest lobe is the other one is not compared with the wrong lobe (+5.5 against -5.5 m/s^2)."""
+    k = int(np.argmax(np.abs(measured)))
+    sign = np.sign(measured[k]) or 1.0
+    window = lobe(measured, k)
+    j = window.start + int(np.argmax(sign * simulated[window]))
+    return float(measured[k]), float(t_s[k]), float(simulated[j]), float(t_s[j])
 
 
 def pearson(a: np.ndarray, b: np.ndarray) -> float:
@@ -78,8 +100,7 @@ def score_channel(channel: str, unit: str, t_s: np.ndarray, measured: np.ndarray
     err = s - m
     rmse = float(np.sqrt(np.mean(err * err)))
     span = float(np.max(m) - np.min(m))
-    pm, tm = _peak(t_s, m)
-    ps, tp = _peak(t_s, s)
+    pm, tm, ps, tp = same_lobe_peak(t_s, m, s)
     return ChannelScore(channel, unit, int(t_s.size), 1.0 / dt, rmse, rmse / span if span > 0 else math.inf,
                         pm, ps, tm, tp, pearson(m, s), iso18571.rate(m, s, dt, iso_params))
 

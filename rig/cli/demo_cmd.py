@@ -1,6 +1,9 @@
-"""`rig demo`: the embedded default job. The emulated 1/10 car (rig.harness) and the rig's loop, a fishhook
-at the 50 km/h-equivalent speed without and with control, a comparison table, then the validation report
-(sim vs measured) of both runs (rig.demo). This module parses and prints."""
+"""`rig demo`: the embedded default job, the study end to end. The emulated as-built 1/10 car
+(`scale10_asbuilt`, rig.harness) is driven by the rig's loop, whose model is the nominal `scale10`: a
+fishhook at the 50 km/h-equivalent speed without and with control and a comparison table; then the
+validation report of the nominal model against both runs (the mismatch), the identification of the car
+from them, the report again with the identified car file, and the before/after table (rig.demo).
+This module parses and prints."""
 from __future__ import annotations
 
 import math
@@ -8,12 +11,13 @@ import uuid
 from pathlib import Path
 
 from rig.cli import CliError, run_cmd
-from rig.demo import maneuver_peaks, validation_report
+from rig.demo import identify_and_report, maneuver_peaks, validation_report
 from rig.loop import StopFlag
 from rig.session import RunSpec
 from rig.timing import describe
 
 DEMO_CAR = "scale10"
+DEMO_DRIVEN_CAR = "scale10_asbuilt"
 DEMO_SPEED_KPH = 50.0
 
 
@@ -22,8 +26,9 @@ def register(sub) -> None:
                        description="The emulated 1/10 car and the HIL loop on a virtual bus: a fishhook at the "
                                    "50 km/h-equivalent speed without and with control, then the validation report.")
     run_cmd.add_loop_arguments(p)
+    run_cmd.add_emulate_car_argument(p, DEMO_DRIVEN_CAR)
     p.set_defaults(runs_dir=Path("runs/demo"))
-    p.add_argument("--no-report", action="store_true", help="skip the sim-vs-measured report")
+    p.add_argument("--no-report", action="store_true", help="skip the sim-vs-measured reports and the identification")
     p.set_defaults(func=main)
 
 
@@ -57,6 +62,31 @@ def comparison_rows(outcomes: dict) -> list[tuple[str, ...]]:
     return rows
 
 
+def print_story(story) -> None:
+    """Identification estimates and the before/after table (R per run and channel, verdicts)."""
+    r = story.identified
+    print(f"\nidentified from {len(r.before)} runs ({r.n_evaluations} model runs): car file {story.car_file}")
+    for e in r.estimates.values():
+        print(f"  {e.name:<15} {e.nominal:9.4g} -> {e.value:9.4g} {e.unit:<10} x{e.factor:.3f}  "
+              f"95 % {e.ci95[0]:.4g} .. {e.ci95[1]:.4g}")
+    for line in r.unidentifiable:
+        print(f"  not separable: {line}")
+    runs = list(dict.fromkeys(row["run"] for row in story.rows))
+    table = [("channel", *(f"R {run[-24:]}: nominal -> identified" for run in runs))]
+    for channel in dict.fromkeys(row["channel"] for row in story.rows):
+        cells = []
+        for run in runs:
+            row = next(x for x in story.rows if x["run"] == run and x["channel"] == channel)
+            cells.append(f"{row['R_before']:.3f} {row['grade_before']:<9} -> {row['R_after']:.3f} {row['grade_after']}")
+        key = next(x["key"] for x in story.rows if x["channel"] == channel)
+        table.append((channel + (" *" if key else ""), *cells))
+    word = {True: "PASS", False: "FAIL"}
+    table.append(("verdict (* key channels)", *(f"{word[story.verdicts[run][0]]} -> {word[story.verdicts[run][1]]}"
+                                                for run in runs)))
+    print("\nthe model against the as-built car, before and after identification (ISO/TS 18571 R, grade):")
+    print_rows(table)
+
+
 def print_rows(rows: list[tuple[str, ...]]) -> None:
     widths = [max(len(r[i]) for r in rows) for i in range(len(rows[0]))]
     for r in rows:
@@ -73,8 +103,8 @@ def main(args) -> int:
         args.bus = f"virtual:demo-{uuid.uuid4().hex[:8]}"
         args.controller = name
         spec: RunSpec = run_cmd.build_spec(args)
-        print(f"fishhook on the emulated {spec.car.name}, {spec.speed_note}, controller {name}, "
-              f"loop at {spec.loop.rate_hz:g} Hz on {spec.bus.name} ...", flush=True)
+        print(f"fishhook on the emulated {spec.driven_car.name} (the rig's model: {spec.car.name}), {spec.speed_note}, "
+              f"controller {name}, loop at {spec.loop.rate_hz:g} Hz on {spec.bus.name} ...", flush=True)
         stop = StopFlag()
         outcome = run_cmd.execute(spec, stop, emulate=True, emulator_speed_mps=spec.maneuver.speed_mps)
         outcomes[name] = outcome
@@ -86,21 +116,27 @@ def main(args) -> int:
     print("\nfishhook at 50 km/h-equivalent, open loop vs closed loop (the rig's own measurements):")
     print_rows(comparison_rows(outcomes))
     run_dirs = [o.run_dir for o in outcomes.values()]
-    report, report_error = None, None
+    story, report_error = None, None
     if not args.no_report:
-        out = Path(args.runs_dir) / f"report_{run_dirs[-1].name}"
+        out = Path(args.runs_dir) / f"validation_{run_dirs[-1].name}"
         try:
-            report = validation_report(run_dirs, out)
+            print(f"\nvalidating the {DEMO_CAR} model against the runs, identifying the car, validating again ...",
+                  flush=True)
+            before = validation_report(run_dirs, out / "report_nominal")
+            story = identify_and_report(run_dirs, out, before)
         except Exception as exc:  # noqa: BLE001 - the runs are recorded whatever the report does; fail below
             report_error = f"{type(exc).__name__}: {exc}"
-            print(f"validation report failed: {report_error}")
+            print(f"validation failed: {report_error}")
+    if story is not None:
+        print_story(story)
     print("\nrun directories:")
     for d in run_dirs:
         print(f"  {d}   (rerun: {d / 'run.rrd'})")
-    if report:
-        print(f"report: {report['html']}  (markdown {report['markdown']}, rerun {report['rrd']})")
+    if story is not None:
+        print(f"report, nominal model:    {story.report_before['html']}")
+        print(f"report, identified model: {story.report_after['html']}  (car file {story.car_file})")
     if not all(o.result.ok for o in outcomes.values()):
         raise CliError("a demo run did not complete: " + "; ".join(o.result.status for o in outcomes.values()))
     if report_error:
-        raise CliError(f"the validation report failed: {report_error}")
+        raise CliError(f"the validation failed: {report_error}")
     return 0

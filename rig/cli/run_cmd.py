@@ -42,8 +42,17 @@ def register(sub) -> None:
     add_loop_arguments(p)
     p.add_argument("--emulate", action="store_true",
                    help="also run the emulated car (firmware_proto.emulator) in this process on the same bus")
+    add_emulate_car_argument(p)
     p.add_argument("--report", action="store_true", help="write the validation report of the run afterwards")
     p.set_defaults(func=main)
+
+
+def add_emulate_car_argument(p: argparse.ArgumentParser, default: str | None = None) -> None:
+    """--emulate-car: the emulated car's own parameter set, apart from the rig's model car (--car)."""
+    p.add_argument("--emulate-car", metavar="FILE|PRESET", default=default,
+                   help="the parameter set the emulated car drives with (implies --emulate; default: the --config "
+                        "file's [emulator] car, else the --car model itself); run.json records it as driven_car"
+                        + (f" (default here: {default})" if default else ""))
 
 
 def add_bus_arguments(p: argparse.ArgumentParser) -> None:
@@ -114,9 +123,14 @@ def read_config_file(path: Path | None) -> dict:
         raise CliError(f"--config {path}: {exc.strerror or exc}") from None
     except tomllib.TOMLDecodeError as exc:
         raise CliError(f"--config {path}: not valid TOML ({exc})") from None
-    unknown = sorted(set(data) - {"bus", "loop", "session"})
+    unknown = sorted(set(data) - {"bus", "loop", "session", "emulator"})
     if unknown:
-        raise CliError(f"--config {path}: unknown table(s) {unknown}; expected bus, loop, session")
+        raise CliError(f"--config {path}: unknown table(s) {unknown}; expected bus, loop, session, emulator")
+    emulator = data.get("emulator", {})
+    bad = sorted(set(emulator) - {"car"}) if isinstance(emulator, dict) else ["(not a table)"]
+    if bad or not isinstance(emulator.get("car", ""), str):
+        raise CliError(f"--config {path}: [emulator] {bad[0] if bad else 'car'!r}: expected only car = "
+                       f"\"PRESET\" or \"car.toml\"")
     return data
 
 
@@ -218,10 +232,13 @@ def build_spec(args) -> RunSpec:
         if args.duration_s is not None:
             kwargs["duration_s"] = args.duration_s
         maneuver = sim.build_maneuver(args.maneuver, car, speed, **kwargs)
+    driven_source = getattr(args, "emulate_car", None) or file_cfg.get("emulator", {}).get("car")
+    driven = sim_cmd.load_car(driven_source) if driven_source else None
     return RunSpec(bus=bus, car=car, maneuver=maneuver, controller=args.controller,
                    controller_config=controller_config, loop=loop, session=session, runs_dir=args.runs_dir,
                    speed_note=note, duration_s=args.duration_s, rerun_connect=args.rerun_connect,
-                   rerun_serve_port=args.rerun_serve)
+                   rerun_serve_port=args.rerun_serve, car_source=args.car, driven_car=driven,
+                   driven_car_source=driven_source)
 
 
 @contextlib.contextmanager
@@ -273,7 +290,7 @@ def print_outcome(outcome: session_mod.Outcome) -> None:
 def main(args) -> int:
     spec = build_spec(args)
     speed = spec.maneuver.speed_mps if spec.maneuver is not None else 0.0
-    outcome = execute(spec, emulate=args.emulate, emulator_speed_mps=speed)
+    outcome = execute(spec, emulate=args.emulate or spec.driven_car is not None, emulator_speed_mps=speed)
     print_outcome(outcome)
     if args.report:
         validation_report([outcome.run_dir], outcome.run_dir / "report")
