@@ -72,7 +72,7 @@ def print_story(story) -> None:
     for line in r.unidentifiable:
         print(f"  not separable: {line}")
     runs = list(dict.fromkeys(row["run"] for row in story.rows))
-    table = [("channel", *(f"R {run[-24:]}: nominal -> identified" for run in runs))]
+    table = [("channel", *(f"{run.split('_', 1)[-1]}: R nominal -> identified" for run in runs))]
     for channel in dict.fromkeys(row["channel"] for row in story.rows):
         cells = []
         for run in runs:
