@@ -6,18 +6,25 @@
 
 scipy.optimize.least_squares minimises the residuals of the key channels (simulation minus
 measurement on a decimated grid, each channel divided by its measured standard deviation) over
-log-factors of the parameters (so they stay positive and are scaled alike) and one nuisance
-parameter, the time offset between the log and the model (sensor latency). A parameter that
-scales a front/rear pair scales both; the CG height moves the sprung CG height by the same
-amount times m / m_s, keeping the mass-weighted total consistent. Confidence intervals come from
-the Jacobian at the solution with a heteroscedasticity- and autocorrelation-consistent (Newey-West)
-estimate, cov = (J^T J)^-1 S (J^T J)^-1 with S = sum over lags |l| <= L of Bartlett-weighted
-products of the score terms J_t r_t within each channel's series over a window of hac_window_s
-(0.5 s by default: the residuals of a model that fits stay correlated that long, through the
-input noise the model responds to, the drift of the offline roll estimate and quantisation), so
-the plain s^2 (J^T J)^-1 would be far too narrow. Intervals use normal quantiles (1.96).
-Noise on the measured steering is an input error the fit cannot remove: it biases the cornering
-stiffnesses low by a fraction of a percent per milliradian of noise (errors in variables).
+log-factors of the parameters (so they stay positive and are scaled alike) and nuisance
+parameters: the time offset between the log and the model (sensor latency) and, per run, the
+entry speed (a factor, the wheel speeds' estimate is off by ~0.1 %) and a roll-rate bias
+correction (the straight segment's gyro bias estimate is off by ~1e-4 rad/s, a drift of the
+integrated roll). The Jacobian is by forward differences, re-simulating only what a column moves.
+A parameter that scales a front/rear pair scales both; the CG height moves the sprung CG height by
+the same amount times m / m_s, keeping the mass-weighted total consistent.
+
+The 95 % intervals (METHOD, printed with every result) combine three standard uncertainties of
+ln(parameter): the sandwich (J^T J)^-1 S (J^T J)^-1 with a Newey-West (Bartlett) long-run variance S
+over hac_window_s within each run, the four channels' score terms summed per instant; a linearised
+delete-one-channel jackknife (one Gauss-Newton step without each channel: measurement-chain errors
+the channels disagree on, which the residuals of one fit cannot show); with 2+ runs a linearised
+delete-one-run jackknife. The 95 % factor is Student's t at their Welch-Satterthwaite degrees of
+freedom (HAC ~3 T / M, jackknives G - 1). Measured by tests/test_identify_coverage.py on 16
+synthetic data sets (1-5 runs, fishhooks and J-turns): 93.8-100 % per parameter, where the plain
+Newey-West sandwich of before covered 50-88 % (8 data sets, 1 mrad steering noise). Noise on the steering is an input error the fit
+cannot remove (errors in variables): at 1 mrad it biases the cornering stiffnesses and CG height by
+a few tenths of a percent, and coverage of CG height fell to ~82 % (README).
 """
 from __future__ import annotations
 
