@@ -78,6 +78,11 @@ class GeometryParams:
     roll_axis_height_rear_m: float = q(LENGTH, sign="any", doc="rear roll centre height h_Rr")
     unsprung_cg_height_front_m: float = q(LENGTH)
     unsprung_cg_height_rear_m: float = q(LENGTH)
+    tire_slip_point_above_roll_axis_m: float = q(
+        LENGTH, sign="any", default=0.0,
+        doc="z_t, height above the roll axis of the body point whose lateral velocity v - z_t p enters the "
+            "slip angles; 0 (the 8-DOF's own kinematics, spec 4.1) unless reproducing CommonRoad's multi-body "
+            "model, whose tires see the sprung CG (z_t = h; sim/README.md, 'The roll mode')")
 
     @property
     def wheelbase_m(self) -> float:
@@ -147,7 +152,8 @@ class TireParams:
     longitudinal_stiffness_front_N: float = q(FORCE, doc="C_x per front tire")
     longitudinal_stiffness_rear_N: float = q(FORCE, doc="C_x per rear tire")
     load_sensitivity: float = q(NONE, sign="nonneg", default=0.0,
-                                doc="kappa in C(Fz) = C0 (Fz/Fz0)(1 - kappa (Fz/Fz0 - 1))")
+                                doc="kappa in C(Fz) = C0 (Fz/Fz0)(1 - kappa (Fz/Fz0 - 1)); "
+                                    "0 gives stiffness proportional to load")
     friction_speed_decay_s_per_m: float = q(INV_SPEED, sign="nonneg", default=0.0,
                                             doc="epsilon_r in mu = mu0 (1 - epsilon_r V_s)")
     slip_speed_floor_mps: float = q(SPEED, default=0.5,
