@@ -9,7 +9,8 @@ with intervals half as wide must fail that bar, so the study can tell honest int
 
 The steering feedback is a 12-bit servo's (0.3 mrad noise, as in test_validation_identify): with
 1 mrad the errors-in-variables bias of the noisy steering input (a bias, not a spread: it does not
-shrink with more runs) is not covered by either part of the interval (README, identification).
+shrink with more runs) is covered by no part of the interval, and the front cornering stiffness's
+coverage on these 16 sets falls to 87.5 % (README, identification).
 """
 import dataclasses
 import math

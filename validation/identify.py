@@ -24,7 +24,7 @@ freedom (HAC ~3 T / M, jackknives G - 1). Measured by tests/test_identify_covera
 synthetic data sets (1-5 runs, fishhooks and J-turns): 93.8-100 % per parameter, where the plain
 Newey-West sandwich of before covered 50-88 % (8 data sets, 1 mrad steering noise). Noise on the steering is an input error the fit
 cannot remove (errors in variables): at 1 mrad it biases the cornering stiffnesses and CG height by
-a few tenths of a percent, and coverage of CG height fell to ~82 % (README).
+a few tenths of a percent: on the same 16 sets with 1 mrad, front cornering stiffness 87.5 % (README).
 """
 from __future__ import annotations
 
