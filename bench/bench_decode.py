@@ -149,16 +149,21 @@ def bench_dtw() -> None:
           f"the whole banded rating is x{t_naive_10k / t_rate:.1f} faster")
 
 
-def _signals(n: int):
+def _signals(n: int, slow: bool = False):
+    """The 10 s channel's content (0.6 and 3.1 Hz) over n samples at 1 kHz; `slow`: ten times slower
+    (0.06 Hz, heavily oversampled: most cells of the band cost little, so little is pruned; the worst case)."""
     t = np.arange(n) * 1e-3
-    ref = np.sin(2 * np.pi * 0.06 * t) * np.exp(-0.015 * t) + 0.2 * np.sin(2 * np.pi * 0.31 * t)
+    f = 0.1 if slow else 1.0
+    ref = np.sin(2 * np.pi * 0.6 * f * t) * np.exp(-0.15 * f * t) + 0.2 * np.sin(2 * np.pi * 3.1 * f * t)
+    ref = ref + 0.3 * np.sin(2 * np.pi * 0.05 * t)  # and a slow drift, so the 100 s do not die away
     rng = np.random.default_rng(1)
     return ref, 1.04 * np.interp(t - 0.012, t, ref) + 0.01 * rng.normal(size=n)
 
 
 def _child(mode: str, n: int) -> None:
     """One measurement in this (fresh) process; prints {seconds, maxrss_kb, value} as JSON."""
-    ref, sim = _signals(n)
+    ref, sim = _signals(n, slow=mode.endswith("-slow"))
+    mode = mode.removesuffix("-slow")
     small = _signals(200)
     iso18571.rate(*small, 1e-3)  # compile (cached) outside the measurement
     iso18571.magnitude_error_by_path(*small, 20)
@@ -187,6 +192,7 @@ def bench_rating_100k(n: int = 100_000) -> None:
     rate = _run_child("rate", n)
     old = _run_child("path-capped", n)
     new_capped = _run_child("sums-capped", n)
+    slow = _run_child("rate-slow", n)
     extra = lambda r: (r["maxrss_kb"] - base["maxrss_kb"]) / 1024  # noqa: E731
     overall, band, e_m = rate["value"]
     print(f"ISO/TS 18571 rating of a {n}-sample channel (1 kHz, 100 s):")
@@ -197,6 +203,8 @@ def bench_rating_100k(n: int = 100_000) -> None:
           f"its time, x{extra(rate) / max(extra(old), 1e-9):.3f} its memory)")
     print(f"  path sums at the same +/-2000 band: {new_capped['seconds']:.2f} s (x{new_capped['seconds'] / old['seconds']:.2f}); "
           f"e_M {new_capped['value']:.6f} vs {old['value']:.6f} from the step table")
+    print(f"  worst case, the same signal ten times slower (little to prune): {slow['seconds']:.2f} s, "
+          f"{extra(slow):.0f} MB extra (x{slow['seconds'] / old['seconds']:.2f} the baseline's time)")
 
 
 def main() -> None:

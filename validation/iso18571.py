@@ -17,7 +17,8 @@ Implemented from the standard's definitions, on two signals sampled on one unifo
 
 The warp is banded and compiled (numba). The rating needs only two sums along the warp path, so
 they are carried forward with the path's cost (no step table, memory O(N): 5 MB at 100,000
-samples) and cells costlier than the diagonal path are pruned exactly; `warp` keeps the step
+samples), and cells costlier than a path already known (the optimum of a band of N / 2000
+samples, found first) are pruned exactly; `warp` keeps the step
 table (O(N w) bytes) for callers that want the path itself, and a test ties the two together.
 bench/bench_decode.py measures the rating of a 100,000-sample channel with the 10 % band.
 """
@@ -234,9 +235,10 @@ def _dtw_path_sums(x, y, w, ub_in):
 
     The same recursion and tie rules, run forward with the two path sums carried along the best
     predecessor (so no step table: memory O(N)), and pruned exactly (PrunedDTW, Silva & Batista 2016):
-    a cell whose cost exceeds the cost of the diagonal path, an upper bound of the optimum, cannot be on
-    the optimal path, so it is dropped, and each row is computed only over the columns its predecessors
-    left alive. Time O(N x the alive width), at most O(N w)."""
+    a cell whose cost exceeds an upper bound of the optimum (the cheaper of the diagonal path and
+    `ub_in`, the cost of any path inside the band) cannot be on the optimal path, so it is dropped, and
+    each row is computed only over the columns its predecessors left alive. Time O(N x the alive width),
+    at most O(N w). Returns the two sums and the path's cost."""
     n = x.size
     inf = np.inf
     ub = 0.0
@@ -317,7 +319,12 @@ def magnitude_error(t_shift: np.ndarray, c_shift: np.ndarray, band: int) -> floa
     if t.size == 1:
         num, denom = abs(float(c[0] - t[0])), abs(float(t[0]))
     else:
-        num, denom, _ = _dtw_path_sums(c, t, int(band), np.inf)
+        band = int(band)
+        bound = np.inf
+        narrow = min(band, max(4, t.size // 2000))
+        if narrow < band:  # the narrow band's optimal path lies in the wide band: its cost bounds the optimum
+            bound = _dtw_path_sums(c, t, narrow, np.inf)[2]
+        num, denom, _ = _dtw_path_sums(c, t, band, bound)
     return num / denom if denom > 0 else (0.0 if num == 0 else math.inf)
 
 
