@@ -19,8 +19,10 @@ from typing import Any
 
 import numpy as np
 
+from rollover.errors import InputError
 
-class JsonError(ValueError):
+
+class JsonError(InputError, ValueError):
     """A document that is not strict JSON; the message names the file."""
 
 

@@ -38,6 +38,8 @@ from dataclasses import dataclass, field
 from pathlib import Path, PurePosixPath
 from typing import Any
 
+from rollover.errors import InputError
+
 from . import jsonio
 
 SCHEMA = "rig-run/2"
@@ -47,7 +49,7 @@ DBC_FILE = "car.dbc"
 TRACE_FORMATS = ("arrow-ipc-file", "arrow-ipc-stream")
 
 
-class RunFormatError(ValueError):
+class RunFormatError(InputError, ValueError):
     """A run.json (or a value for one) that breaks the contract; the message names the field."""
 
 

@@ -38,7 +38,7 @@ CHANNEL_FRAMES = {**{c: _IMU for c in ("roll_rad", "roll_rate_radps", "ay_mps2",
 STEER_ONSET_RAD = 0.01  # a steer this far from its initial value marks the maneuver's start
 
 
-class MeasurementError(ValueError):
+class MeasurementError(sim.InputError, ValueError):
     """A log lacks what the analysis needs; the message says what."""
 
 

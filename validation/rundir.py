@@ -23,7 +23,7 @@ from runformat import JsonError, RunFormatError, RunRecord, params_sha256, read_
 from .logs import SUFFIXES
 
 
-class RunError(ValueError):
+class RunError(sim.InputError, ValueError):
     """A run directory or log that cannot be analysed; the message names the file and the problem."""
 
 

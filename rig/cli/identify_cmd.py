@@ -5,7 +5,8 @@ from pathlib import Path
 
 from rig.cli import CliError
 from runformat import jsonio
-from rig.cli.report_cmd import add_source_arguments, load_inputs, user_errors
+from rig.cli.options import inside, output_dir, output_file, safe_name
+from rig.cli.report_cmd import add_source_arguments, load_inputs
 
 
 def register(sub) -> None:
@@ -33,12 +34,9 @@ def run(args) -> int:
         raise CliError(f"--params: unknown parameter {unknown[0] if unknown else '(none)'}; "
                        f"expected some of {', '.join(PARAMETERS)}")
     config, car = load_inputs(args)
-    try:
-        result = identify(args.runs, names, config=config, car=car, dbc=args.dbc, car_source=args.car)
-    except user_errors() as exc:
-        raise CliError(str(exc)) from None
-    except ValueError as exc:
-        raise CliError(str(exc)) from None
+    if args.out is not None:
+        output_file(args.out, "--out")  # before the fit, which takes a while
+    result = identify(args.runs, names, config=config, car=car, dbc=args.dbc, car_source=args.car)
     print(f"fit: {result.message} ({result.n_evaluations} model runs, {result.n_residuals} residuals); "
           f"cost {result.cost_before:.4g} -> {result.cost_after:.4g}")
     for e in result.estimates.values():
@@ -56,7 +54,9 @@ def run(args) -> int:
     for row in result.score_table():
         print(f"  {row['run']}: {row['channel']:<22} R {row['R_before']:.3f} ({row['grade_before']}) -> "
               f"{row['R_after']:.3f} ({row['grade_after']})")
-    out = args.out or Path(f"{result.params.name}.toml")
+    # the default name comes from run.json: a car named '../../x' must not choose where the file goes
+    out = args.out or inside(Path.cwd(), f"{safe_name(result.params.name)}.toml")
+    output_dir(out.parent, "--out", create=True)
     out.write_text(sim.params_to_toml(result.params))
     out.with_suffix(".json").write_text(jsonio.dumps(result.as_dict()))
     print(f"wrote {out} and {out.with_suffix('.json')}")
