@@ -34,13 +34,15 @@ from collections.abc import Callable
 import can
 import serial
 
+from rollover.errors import RunFailed
+
 log = logging.getLogger(__name__)
 
 PR_SET_PDEATHSIG = 1
 STDERR_LINES = 40
 
 
-class CarProcessError(RuntimeError):
+class CarProcessError(RunFailed, RuntimeError):
     """The car process did not start, or it exited on its own; the message has its status and stderr."""
 
 
@@ -164,6 +166,12 @@ def _die_with_parent(parent_pid: int) -> None:
         os._exit(3)
 
 
+def _tell_parent(line: str) -> None:
+    """One line of the child-to-parent protocol on stdout (READY, STATS): a pipe the parent reads, not a
+    message to a person (those go through logging to stderr)."""
+    sys.stdout.write(line + "\n")
+    sys.stdout.flush()
+
 def child_main() -> int:
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     config = json.loads(sys.stdin.readline())
@@ -191,7 +199,7 @@ def child_main() -> int:
     threading.Thread(target=watch_stdin, daemon=True).start()
     if config["realtime"] is not None:
         apply_realtime(RealtimeRequest(**config["realtime"]))
-    print(f"READY {os.getpid()}", flush=True)
+    _tell_parent(f"READY {os.getpid()}")
     try:
         stats = run(bus, car, stop)
     except (can.CanError, OSError, serial.SerialException):
@@ -204,7 +212,7 @@ def child_main() -> int:
     if stats is not None:
         out = dataclasses.asdict(stats)
         out["state"] = stats.state.name
-        print("STATS " + json.dumps(out), flush=True)
+        _tell_parent("STATS " + json.dumps(out))
     return 0
 
 

@@ -135,8 +135,11 @@ def run_with_car(spec: session_mod.RunSpec, stop: StopFlag | None = None, emulat
         raise ValueError(f"car_mode must be one of {CAR_MODES}, got {car_mode!r}")
     stop = stop or StopFlag()
     car_rt = dataclasses.replace(spec.loop.realtime, cpu=None)
+    if emulate:  # the emulated car drives its own parameter set (spec.driven_car), the model's by default
+        spec = dataclasses.replace(spec, driven_car=spec.driven_car or spec.car, emulated=True,
+                                   driven_car_source=spec.driven_car_source or spec.car_source)
     if emulate and car_mode == "process":
-        with process_car(spec.car, spec.loop.rate_scale, car_speed_mps, realtime=car_rt, on_exit=stop.set,
+        with process_car(spec.driven_car, spec.loop.rate_scale, car_speed_mps, realtime=car_rt, on_exit=stop.set,
                          bus_config=spec.bus, firmware_core=firmware_core) as link:
             if announce is not None:
                 announce(f"emulated car: process {link.car.pid} (on the bus after {link.car.startup_s:.1f} s), "
@@ -152,7 +155,7 @@ def run_with_car(spec: session_mod.RunSpec, stop: StopFlag | None = None, emulat
         return outcome
     bus = spec.bus.open()
     try:
-        car_ctx = emulated_car(spec.car, spec.bus, spec.loop.rate_scale, car_speed_mps, realtime=car_rt,
+        car_ctx = emulated_car(spec.driven_car, spec.bus, spec.loop.rate_scale, car_speed_mps, realtime=car_rt,
                                firmware_core=firmware_core) \
             if emulate else contextlib.nullcontext()
         with car_ctx as car, signals():

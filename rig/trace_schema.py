@@ -14,7 +14,7 @@ from typing import NamedTuple
 import numpy as np
 import pyarrow as pa
 
-SCHEMA = "rig-run/1"  # the run format version, also stamped in trace.arrow's schema metadata
+from runformat.run import SCHEMA  # the run format version, also stamped in trace.arrow's schema metadata
 WHEELS = ("fl", "fr", "rl", "rr")  # sim.WHEELS, spelled out so the record writer process need not import sim
 
 

@@ -460,7 +460,7 @@ def test_bus_options_become_the_bus_config(tmp_path):
 
 # ---- library code logs, the CLI prints ---------------------------------------------------------------------
 
-LIBRARY = ("sim", "firmware_proto", "validation", "rig")
+LIBRARY = ("sim", "firmware_proto", "validation", "rig", "runformat")
 REPO = Path(__file__).resolve().parents[1]
 
 

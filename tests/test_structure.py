@@ -5,7 +5,7 @@ import ast
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
-PACKAGES = ("rig", "firmware_proto", "sim", "validation")
+PACKAGES = ("rig", "firmware_proto", "sim", "validation", "runformat")
 
 
 def module_name(path: Path) -> str:

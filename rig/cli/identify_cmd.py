@@ -1,10 +1,10 @@
 """`rig identify`: fit the car's uncertain parameters to logged runs and write an updated car file."""
 from __future__ import annotations
 
-import json
 from pathlib import Path
 
 from rig.cli import CliError
+from runformat import jsonio
 from rig.cli.options import inside, output_dir, output_file, safe_name
 from rig.cli.report_cmd import add_source_arguments, load_inputs
 
@@ -20,8 +20,8 @@ def register(sub) -> None:
                    help="comma-separated parameters to fit (default: all of roll_stiffness, roll_damping, "
                         "c_alpha_front, c_alpha_rear, cg_height; an unknown name lists what can be fitted)")
     p.add_argument("--out", type=Path, default=None,
-                   help="updated car TOML to write (default: <car>_identified.toml here, the car's name made a "
-                        "safe file name)")
+                   help="identified car TOML to write (default: <car>_identified.toml here; the car inside is named "
+                        "<car>_identified too)")
     p.set_defaults(func=run)
 
 
@@ -36,7 +36,7 @@ def run(args) -> int:
     config, car = load_inputs(args)
     if args.out is not None:
         output_file(args.out, "--out")  # before the fit, which takes a while
-    result = identify(args.runs, names, config=config, car=car, dbc=args.dbc)
+    result = identify(args.runs, names, config=config, car=car, dbc=args.dbc, car_source=args.car)
     print(f"fit: {result.message} ({result.n_evaluations} model runs, {result.n_residuals} residuals); "
           f"cost {result.cost_before:.4g} -> {result.cost_after:.4g}")
     for e in result.estimates.values():
@@ -44,13 +44,20 @@ def run(args) -> int:
               f"95 % CI {e.ci95[0]:.5g} .. {e.ci95[1]:.5g}")
     print(f"  time offset      {result.offset_s * 1e3:.3f} ms (95 % CI {result.offset_ci95_s[0] * 1e3:.3f} .. "
           f"{result.offset_ci95_s[1] * 1e3:.3f} ms)")
+    print(f"  intervals: {result.method}")
+    if len(result.estimates) > 1:
+        names_ = list(result.estimates)
+        print("  correlations of the estimates: " + ", ".join(
+            f"{a}/{b} {result.correlations[a][b]:+.2f}" for i, a in enumerate(names_) for b in names_[i + 1:]))
+    for line in result.unidentifiable:
+        print(f"  NOT SEPARABLE: {line}")
     for row in result.score_table():
         print(f"  {row['run']}: {row['channel']:<22} R {row['R_before']:.3f} ({row['grade_before']}) -> "
               f"{row['R_after']:.3f} ({row['grade_after']})")
     # the default name comes from run.json: a car named '../../x' must not choose where the file goes
-    out = args.out or inside(Path.cwd(), f"{safe_name(result.nominal.name)}_identified.toml")
+    out = args.out or inside(Path.cwd(), f"{safe_name(result.params.name)}.toml")
     output_dir(out.parent, "--out", create=True)
     out.write_text(sim.params_to_toml(result.params))
-    out.with_suffix(".json").write_text(json.dumps(result.as_dict(), indent=2) + "\n")
+    out.with_suffix(".json").write_text(jsonio.dumps(result.as_dict()))
     print(f"wrote {out} and {out.with_suffix('.json')}")
     return 0

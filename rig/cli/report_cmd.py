@@ -42,7 +42,8 @@ def run(args) -> int:
     output_dir(args.out, "--out")
     # bad runs and logs are validation's RunError, LogError, MeasurementError: InputErrors, exit 2; any other
     # exception (a ValueError included) is a bug and keeps its traceback
-    paths = make_report(args.runs, args.out, config=config, car=car, dbc=args.dbc, reference=args.reference)
+    paths = make_report(args.runs, args.out, config=config, car=car, dbc=args.dbc, reference=args.reference,
+                        car_source=args.car)
     import json
     doc = json.loads(paths["scores"].read_text())
     for run_doc in doc["runs"]:
