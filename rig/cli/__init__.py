@@ -10,7 +10,7 @@ import argparse
 import importlib
 import sys
 
-COMMANDS = ("sim", "demo", "sil", "tune", "emulate", "run", "report", "identify")
+COMMANDS = ("sim", "demo", "sil", "tune", "emulate", "run", "report", "identify", "campaign")
 
 
 def build_parser() -> argparse.ArgumentParser:

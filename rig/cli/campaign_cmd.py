@@ -1,0 +1,158 @@
+"""`rig campaign PLAN.toml`: a whole study, resumable (rig.campaign), then its report
+(validation.campaign_report). Each run is built exactly as `rig run` builds it, from the `rig run`
+command line the plan implies (recorded in the manifest's attempts' detail on failure). This module
+parses and prints."""
+from __future__ import annotations
+
+import contextlib
+import logging
+import uuid
+from pathlib import Path
+
+from rig import campaign as camp
+from rig import harness
+from rig.busconfig import BusOpenError
+from rig.cli import CliError, build_parser, run_cmd
+from rig.loop import StopFlag
+from sim.config import ConfigError
+
+log = logging.getLogger(__name__)
+
+
+def register(sub) -> None:
+    p = sub.add_parser("campaign", help="run a study from a plan (maneuvers x speeds x controllers x repeats), "
+                                        "resumable, then its report",
+                       description="Runs every planned run in a seeded random order, keeping manifest.json in the "
+                                   "campaign directory: run the same command again to resume after a crash, Ctrl-C "
+                                   "or failed run. On a real car the operator is prompted between runs; on the "
+                                   "emulated car (--emulate-car or the plan's emulate_car) there is no prompt. "
+                                   "Then writes the campaign report (car vs SIL prediction, model validation).")
+    p.add_argument("plan", type=Path, metavar="PLAN.toml", help="the campaign plan, e.g. campaigns/seed-study.toml")
+    p.add_argument("--out", type=Path, default=None,
+                   help="campaign directory (default: runs/campaign/<plan name>; the same one resumes)")
+    p.add_argument("--emulate-car", metavar="FILE|PRESET", default=None,
+                   help="run on the emulated car driving this parameter set (overrides the plan's emulate_car)")
+    p.add_argument("--rate-scale", type=float, default=None,
+                   help="the loop's rate scale for every run (overrides the plan's rate_scale), e.g. 0.5 on a busy machine")
+    p.add_argument("--report-only", action="store_true", help="write the report of the runs done so far, run nothing")
+    p.add_argument("--no-report", action="store_true", help="run, but do not write the report")
+    p.add_argument("--no-validation", action="store_true",
+                   help="report without the model-validation scores (faster)")
+    p.set_defaults(func=main)
+
+
+def run_argv(plan: camp.CampaignPlan, loaded: camp.LoadedPlan, entry, runs_dir: Path, bus: str | None) -> list[str]:
+    """The `rig run` command line of one planned run."""
+    argv = ["run", "--car", plan.car, "--maneuver", entry.maneuver, "--speed-kph", f"{entry.speed_kph:g}",
+            "--speed-basis", plan.speed_basis, "--direction", plan.direction, "--controller", entry.controller,
+            "--runs-dir", str(runs_dir)]
+    for flag, value in (("--duration-s", plan.duration_s), ("--rate-scale", plan.rate_scale),
+                        ("--rate-hz", plan.rate_hz), ("--bus", bus), ("--emulate-car", plan.emulate_car)):
+        if value is not None:
+            argv += [flag, f"{value:g}" if isinstance(value, float) else str(value)]
+    if loaded.config_path() is not None:
+        argv += ["--config", str(loaded.config_path())]
+    return argv
+
+
+def spec_for(plan, loaded, entry, campaign_dir: Path):
+    """The RunSpec of a planned run: `rig run`'s own parser and builder (one implementation of a run)."""
+    # the emulated car runs in this process: a virtual bus of its own per run (python-can `virtual`)
+    bus = f"virtual:campaign-{uuid.uuid4().hex[:8]}" if plan.emulated else plan.bus
+    args = build_parser().parse_args(run_argv(plan, loaded, entry, campaign_dir / "runs" / entry.id, bus))
+    return run_cmd.build_spec(args)
+
+
+def make_execute(plan, loaded, campaign_dir: Path):
+    def execute(entry) -> camp.RunReport:
+        spec = spec_for(plan, loaded, entry, campaign_dir)
+        stop = StopFlag()
+        try:
+            outcome = harness.run_with_car(spec=spec, stop=stop, emulate=plan.emulated,
+                                           car_speed_mps=spec.maneuver.speed_mps,
+                                           signals=lambda: run_cmd.signals_to(stop))
+        except BusOpenError as exc:
+            return camp.RunReport(None, False, str(exc))
+        r = outcome.result
+        budget_ok = r.timing["budget"]["within_budget"]
+        status = r.status + ("" if budget_ok else "; timing budget BROKEN")
+        if outcome.emulator_error is not None:
+            status += f"; the emulated car stopped: {type(outcome.emulator_error).__name__}: {outcome.emulator_error}"
+        done = (r.ok and outcome.emulator_error is None and not stop.is_set()
+                and (budget_ok or not plan.require_timing_budget))
+        return camp.RunReport(outcome.run_dir, done, status, interrupted=stop.is_set())
+    return execute
+
+
+def make_check(plan, loaded, campaign_dir: Path):
+    """The pre-run check on the run's bus; on an emulated campaign, against the emulated car started for it."""
+    def check(last: str | None) -> camp.CheckResult:
+        probe = camp.Entry("check", plan.maneuvers[0], plan.speeds_kph[0], plan.controllers[0], 0)
+        spec = spec_for(plan, loaded, probe, campaign_dir)
+        window = plan.check_window_s / spec.loop.rate_scale
+        car = (harness.emulated_car(params=spec.driven_car, bus_config=spec.bus, rate_scale=spec.loop.rate_scale)
+               if plan.emulated else contextlib.nullcontext())
+        try:
+            with car:
+                bus = spec.bus.open()
+                try:
+                    return camp.listen_check(bus, window, last_run=last, min_battery_V=plan.min_battery_V)
+                finally:
+                    bus.shutdown()
+        except BusOpenError as exc:
+            return camp.CheckResult(None, None, (), 0, 0, 0, "not open", last, (str(exc),))
+    return check
+
+
+def operator_prompt(entry, done: int, total: int, finding) -> str:
+    """The prompt between runs on a real car."""
+    if finding is not None and not finding.ok:
+        print(f"  the pre-run check found problems: {'; '.join(finding.problems)}")
+    try:
+        return input(f"run {done + 1} of {total}: {entry.id}: reposition the car, press Enter; s skips, q stops: ")
+    except EOFError:
+        return "q"
+
+
+def default_dir(plan: camp.CampaignPlan) -> Path:
+    return Path("runs") / "campaign" / plan.name
+
+
+def main(args) -> int:
+    try:
+        loaded = camp.load_plan(args.plan, emulate_car=args.emulate_car, rate_scale=args.rate_scale)
+    except ConfigError as exc:
+        raise CliError(str(exc)) from None
+    plan = loaded.plan
+    out = args.out or default_dir(plan)
+    try:
+        manifest = camp.open_campaign(loaded, out)
+    except ConfigError as exc:
+        raise CliError(str(exc)) from None
+    counts = manifest.counts()
+    where = f"the emulated {plan.emulate_car}" if plan.emulated else "the car"
+    print(f"campaign {plan.name}: {len(manifest.entries)} runs ({len(plan.maneuvers)} maneuvers x "
+          f"{len(plan.speeds_kph)} speeds x {len(plan.controllers)} controllers x {plan.repeats} repeats, order seed "
+          f"{plan.seed}) on {where}, model {plan.car}; {counts['done']} done; directory {out}", flush=True)
+    result = None
+    if not args.report_only:
+        if counts["done"] < len(manifest.entries):
+            camp.ensure_sil_prediction(manifest, out, lambda e: spec_for(plan, loaded, e, out), progress=print)
+        result = camp.run_campaign(manifest, out, execute=make_execute(plan, loaded, out),
+                                   check=make_check(plan, loaded, out),
+                                   prompt=None if plan.emulated else operator_prompt,
+                                   progress=lambda line: print(line, flush=True))
+        print(f"{result.done} of {result.done + result.left} runs done ({result.attempted} attempted in "
+              f"{result.elapsed_s:.0f} s this time)" + (f"; failed or not done: {', '.join(result.failed)}"
+                                                         if result.failed else ""))
+        if not result.complete:
+            print(f"run the same command again to resume: rig campaign {args.plan} --out {out}"
+                  + (f" --emulate-car {args.emulate_car}" if args.emulate_car else "")
+                  + (f" --rate-scale {args.rate_scale:g}" if args.rate_scale else ""))
+    if not args.no_report:
+        from validation.campaign_report import make_campaign_report
+        paths = make_campaign_report(out, out / "report", validate=not args.no_validation)
+        print(f"report: {paths['html']}, {paths['markdown']}, {paths['json']}")
+        for line in paths["table"]:
+            print("  " + line)
+    return 0 if result is None or result.complete else 1
