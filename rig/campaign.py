@@ -34,7 +34,7 @@ import can
 from firmware_proto.codec import CarState, Codec, FrameError
 from rig.control.laws import LAW_NAMES
 from runformat import sha256_text
-from runformat.campaign import Attempt, Entry, Manifest, manifest_path, read_manifest, write_manifest
+from runformat.campaign import Attempt, Entry, Manifest, manifest_path, read_manifest, write_manifest  # noqa: F401
 from sim.config import ConfigError, from_mapping, require
 
 log = logging.getLogger(__name__)

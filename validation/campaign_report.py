@@ -338,12 +338,16 @@ INTRO = ("Each cell: the car's mean over the repeats ± the half-width of its 95
          "prediction (and its effect). Figures over the maneuver phase from the rig's estimates.")
 
 
+def _md_escape(cells: list[str]) -> list[str]:
+    return [c.replace("|", "\\|") for c in cells]
+
+
 def markdown(doc: dict, plots: list[Path], out_dir: Path) -> str:
     c = doc["counts"]
     lines = [f"# Campaign {doc['campaign']}", "",
              f"Car: {'emulated ' + doc['driven_car'] if doc['emulated'] else 'real car'}; rig model and SIL: "
              f"{doc['model_car']}; runs done {c['done']} of {sum(c.values())}; order seed {doc['order_seed']}.", "",
-             INTRO, "", _md_table(table_columns(), table_rows(doc)), ""]
+             INTRO, "", _md_table(_md_escape(table_columns()), table_rows(doc)), ""]
     v = doc["validation"]
     if v:
         cols, rows = validation_rows(doc)
@@ -380,7 +384,10 @@ def make_campaign_report(campaign_dir: str | Path, out_dir: str | Path, validate
     text table (lines)."""
     campaign_dir, out_dir = Path(campaign_dir), Path(out_dir)
     manifest = read_manifest(campaign_dir)
-    runs = done_runs(campaign_dir, manifest)
+    plan = manifest.plan
+    runs = sorted(done_runs(campaign_dir, manifest), key=lambda r: (
+        plan["maneuvers"].index(r.maneuver), plan["speeds_kph"].index(r.speed_kph),
+        plan["controllers"].index(r.controller), r.repeat))  # the plan's order, repeats together
     out_dir.mkdir(parents=True, exist_ok=True)
     validation = validation_scores(runs, out_dir / "validation") if validate and runs else None
     doc = campaign_document(campaign_dir, manifest, runs, validation)

@@ -138,10 +138,16 @@ def main(args) -> int:
     if not args.report_only:
         if counts["done"] < len(manifest.entries):
             camp.ensure_sil_prediction(manifest, out, lambda e: spec_for(plan, loaded, e, out), progress=print)
-        result = camp.run_campaign(manifest, out, execute=make_execute(plan, loaded, out),
-                                   check=make_check(plan, loaded, out),
-                                   prompt=None if plan.emulated else operator_prompt,
-                                   progress=lambda line: print(line, flush=True))
+        try:
+            result = camp.run_campaign(manifest, out, execute=make_execute(plan, loaded, out),
+                                       check=make_check(plan, loaded, out),
+                                       prompt=None if plan.emulated else operator_prompt,
+                                       progress=lambda line: print(line, flush=True))
+        except KeyboardInterrupt:  # between runs (a run in progress disarms and is recorded as interrupted)
+            counts = camp.read_manifest(out).counts()
+            print(f"\nstopped (Ctrl-C) with {counts['done']} of {len(manifest.entries)} runs done; run the same "
+                  f"command again to resume")
+            return 130
         print(f"{result.done} of {result.done + result.left} runs done ({result.attempted} attempted in "
               f"{result.elapsed_s:.0f} s this time)" + (f"; failed or not done: {', '.join(result.failed)}"
                                                          if result.failed else ""))
