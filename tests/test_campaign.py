@@ -269,3 +269,16 @@ def test_estimate_peaks_are_absolute_maxima_and_speed_lost():
     p = estimate_peaks([0.0, -0.2, 0.1], [0.1, 0.5, -0.7], [1.0, -3.0, 2.0], [5.0, 4.5, 4.0])
     assert p == {"peak_roll_rad": 0.2, "peak_abs_ltr": 0.7, "peak_roll_rate_radps": 3.0, "speed_lost_mps": 1.0}
     assert all(math.isnan(v) for v in estimate_peaks([], [], [], []).values())
+
+
+def test_the_cli_names_a_bad_plan_in_one_line_and_refuses_a_changed_plan(tmp_path, capsys):
+    from rig.cli import main
+    bad = plan_file(tmp_path, PLAN.replace('"fuzzy"', '"fuzy"'), "bad.toml")
+    assert main(["campaign", str(bad), "--out", str(tmp_path / "c")]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.startswith("rig campaign: error: ") and "fuzy" in err and "\n" not in err
+    assert not (tmp_path / "c").exists()  # nothing written for a bad plan
+    good = plan_file(tmp_path)
+    camp.open_campaign(camp.load_plan(good), tmp_path / "c")
+    assert main(["campaign", str(good), "--out", str(tmp_path / "c"), "--rate-scale", "0.5", "--no-report"]) == 2
+    assert "made from another plan" in capsys.readouterr().err
