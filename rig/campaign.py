@@ -40,7 +40,6 @@ from sim.config import ConfigError, from_mapping, require
 log = logging.getLogger(__name__)
 
 MANEUVERS = ("fishhook", "jturn")
-CAMPAIGN_ERRORS = (ConfigError,)
 
 
 class CampaignError(ConfigError):

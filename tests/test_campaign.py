@@ -2,18 +2,16 @@
 exactly once across crashes, failures, Ctrl-C, skips and q), the pre-run check on a bus, and the report's
 statistics. The campaigns on the emulated car are in test_campaign_emulated.py."""
 import dataclasses
-import itertools
 import math
 import threading
 import uuid
 
-import can
 import numpy as np
 import pytest
 from scipy import stats
 
 from rig import campaign as camp
-from runformat.campaign import read_manifest, write_manifest
+from runformat.campaign import read_manifest
 from sim.config import ConfigError
 from validation.campaign_report import Interval, estimate_peaks, welch_difference
 

@@ -312,19 +312,20 @@ def write_plots(doc: dict, plot_dir: Path) -> list[Path]:
     v = doc["validation"]
     if v and v["tests"]:
         channels = list(v["tests"][0]["channels"])
-        fig, ax = plt.subplots(figsize=(max(6, 1.1 * len(channels) * len(v["tests"]) / 3), 3.6))
-        width = 0.8 / len(v["tests"])
-        for j, t in enumerate(v["tests"]):
-            means = [t["channels"][c]["R"]["mean"] or 0.0 for c in channels]
-            err = [[(t["channels"][c]["R"]["mean"] - t["channels"][c]["R"]["ci95"][0]) if t["channels"][c]["R"]["ci95"]
-                    else 0.0 for c in channels]]
-            ax.bar(np.arange(len(channels)) + j * width, means, width, yerr=err * 2, capsize=2,
-                   label=f"{t['maneuver']} {t['speed_kph']:g} {t['controller']}")
-        ax.set_xticks(np.arange(len(channels)) + 0.4 - width / 2, channels, rotation=30, ha="right", fontsize=7)
-        ax.set_ylim(0, 1)
-        ax.set_ylabel("ISO/TS 18571 R (mean ± 95 % CI)")
-        ax.legend(fontsize=6, ncol=2)
-        ax.grid(alpha=0.3, axis="y")
+        grid = np.array([[t["channels"][c]["R"]["mean"] if t["channels"][c]["R"]["mean"] is not None else np.nan
+                          for c in channels] for t in v["tests"]])
+        fig, ax = plt.subplots(figsize=(1.0 + 0.9 * len(channels), 1.2 + 0.32 * len(v["tests"])))
+        im = ax.imshow(grid, vmin=0.0, vmax=1.0, cmap="RdYlGn", aspect="auto")
+        for (i, j), value in np.ndenumerate(grid):
+            r = v["tests"][i]["channels"][channels[j]]["R"]
+            half = f"\n±{r['ci95'][1] - r['mean']:.2f}" if r["ci95"] else ""
+            ax.text(j, i, f"{value:.2f}{half}", ha="center", va="center", fontsize=6)
+        ax.set_xticks(np.arange(len(channels)), [c + (" *" if v["tests"][0]["channels"][c]["key"] else "")
+                                                 for c in channels], rotation=30, ha="right", fontsize=7)
+        ax.set_yticks(np.arange(len(v["tests"])), [f"{t['maneuver']} {t['speed_kph']:g} {t['controller']} "
+                                                   f"(n={len(t['runs'])})" for t in v["tests"]], fontsize=7)
+        ax.set_title("model validation: ISO/TS 18571 R, mean over the repeats ± 95 % half-width", fontsize=9)
+        fig.colorbar(im, ax=ax, fraction=0.03)
         fig.tight_layout()
         path = plot_dir / "validation_R.png"
         fig.savefig(path, dpi=90)

@@ -1,11 +1,10 @@
 """`rig campaign PLAN.toml`: a whole study, resumable (rig.campaign), then its report
-(validation.campaign_report). Each run is built exactly as `rig run` builds it, from the `rig run`
-command line the plan implies (recorded in the manifest's attempts' detail on failure). This module
-parses and prints."""
+(validation.campaign_report). Each run is built exactly as `rig run` builds it: `run_argv` is the
+`rig run` command line the plan implies, parsed by `rig run`'s own parser and built by run_cmd.build_spec.
+This module parses and prints."""
 from __future__ import annotations
 
 import contextlib
-import logging
 import uuid
 from pathlib import Path
 
@@ -15,8 +14,6 @@ from rig.busconfig import BusOpenError
 from rig.cli import CliError, build_parser, run_cmd
 from rig.loop import StopFlag
 from sim.config import ConfigError
-
-log = logging.getLogger(__name__)
 
 
 def register(sub) -> None:
