@@ -115,3 +115,20 @@ def test_the_report_groups_the_repeats_as_planned(killed_and_resumed):
         assert ltr["effect_vs_none"]["difference"] < 0 and ltr["sil_effect_pct"] < 0
     assert (out / "report" / "report.html").stat().st_size > 10_000
     assert len(list((out / "report" / "plots").glob("*.png"))) == 2
+
+
+def test_a_run_filed_under_another_test_is_refused_not_averaged(killed_and_resumed, tmp_path):
+    """The broken variant: a manifest whose entry names another test's run (swapped run directories)."""
+    import shutil
+
+    from runformat.campaign import write_manifest
+    from runformat.run import RunFormatError
+    from validation.campaign_report import make_campaign_report
+    out = tmp_path / "copy"
+    shutil.copytree(killed_and_resumed["out"], out, ignore=shutil.ignore_patterns("report"))
+    m = read_manifest(out)
+    a, b = m.entries["fishhook-50kph-none-r1"], m.entries["fishhook-50kph-pid-ltr-r1"]
+    a.run_dir, b.run_dir = b.run_dir, a.run_dir
+    write_manifest(out, m)
+    with pytest.raises(RunFormatError, match="its campaign entry fishhook-50kph-none-r1 expected fishhook with none"):
+        make_campaign_report(out, out / "report", validate=False)
