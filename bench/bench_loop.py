@@ -117,7 +117,7 @@ class FirmwareCar:
         self.bus = bus_config.open()
         self.receiver = Receiver(self.bus)
         self.codec = Codec()
-        self.fw = Firmware(FirmwareConfig().scaled(rate_scale), self.codec)
+        self.fw = Firmware(FirmwareConfig(), self.codec, rate_scale=rate_scale)
         self.dt_ns = round(1e6 / rate_scale)
         w = speed_mps / params.wheel.radius_m
         values = {"IMU_ACCEL": {"accel_x_mps2": 0.0, "accel_y_mps2": 0.0, "accel_z_mps2": 9.81},
