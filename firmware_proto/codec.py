@@ -139,17 +139,7 @@ def quantise(value: float, scale: float, offset: float) -> float:
     return round_half_away((value - offset) / scale) * scale + offset
 
 
-def _crc8_table(poly: int = 0x2F) -> tuple[int, ...]:
-    table = []
-    for byte in range(256):
-        c = byte
-        for _ in range(8):
-            c = ((c << 1) ^ poly) & 0xFF if c & 0x80 else (c << 1) & 0xFF
-        table.append(c)
-    return tuple(table)
-
-
-_CRC8_TABLE = _crc8_table()
+_CRC8_TABLE = e2e.crc8_table()  # the one table, from the published CRC-8/AUTOSAR parameters
 
 
 def fast_crc(payload: bytes, data_id: int) -> int:
