@@ -86,6 +86,8 @@ class RunStats:
     overruns: int
     max_lag_s: float
     state: CarState
+    plant_steps: int = 0  # calls of EmulatedCar.tick: a late car catches up several ticks in one step, and
+    #                       sends each frame due in them once, so a frame due every tick is sent once a step
 
 
 class EmulatedCar:
@@ -194,7 +196,7 @@ def run(bus: can.BusABC, car: EmulatedCar, stop_event: threading.Event, *, durat
     """Run `car` on `bus` in real time until stop_event is set or duration_s of car time has passed."""
     rx = Receiver(bus)
     t0 = clock()
-    sent = received = send_errors = overruns = 0
+    sent = received = send_errors = overruns = plant_steps = 0
     max_lag = 0.0
     while not stop_event.is_set() and (duration_s is None or car.t_s < duration_s - 1e-9):
         deadline = t0 + car.t_s + car.dt_s
@@ -216,6 +218,7 @@ def run(bus: can.BusABC, car: EmulatedCar, stop_event: threading.Event, *, durat
         steps = min(max(due, 1), MAX_CATCH_UP_TICKS)
         if duration_s is not None:
             steps = max(1, min(steps, round((duration_s - car.t_s) / car.dt_s)))
+        plant_steps += 1
         for msg in car.tick(steps):
             try:
                 bus.send(msg)
@@ -228,4 +231,4 @@ def run(bus: can.BusABC, car: EmulatedCar, stop_event: threading.Event, *, durat
             t0 += lag
             overruns += 1
     return RunStats(car.ticks, car.t_s, sent, received, car.firmware.rx.totals().rejected, send_errors, overruns,
-                    max_lag, car.firmware.state)
+                    max_lag, car.firmware.state, plant_steps)

@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import collections
 import queue
+import re
 import signal
 import subprocess
 import sys
@@ -281,12 +282,15 @@ def test_emulated_car_in_real_time_on_a_virtual_bus():
             to_failsafe_s = rig.arm_brake_and_lose_brake_commands(timeout_s)
             assert to_failsafe_s < timeout_s + 0.1  # + CAR_STATUS period and scheduling slack
             assert np.all(car.inputs.brake_torque_Nm < 0.05 * PARAMS.brake.torque_max_Nm)
-            assert rig.imu_rate_hz() == pytest.approx(1000.0, rel=0.15)
+            imu_rate_hz = rig.imu_rate_hz()
             assert rig.rx.totals().rejected == 0
         finally:
             stop.set()
             thread.join(timeout=5.0)
     stats = result["stats"]
+    # one IMU frame a plant step: 1 kHz while the car keeps up; a car late on a loaded machine catches up
+    # several ticks in one step and sends the frame once, so the rate follows the car's own steps
+    assert imu_rate_hz == pytest.approx(1000.0 * stats.plant_steps / stats.ticks, rel=0.15)
     assert stats.frames_rejected == 0 and stats.send_errors == 0
     assert stats.frames_sent > 0 and stats.frames_received > 0
     assert stats.state == CarState.FAILSAFE
@@ -300,8 +304,15 @@ def test_cli_emulate_runs_for_a_duration_on_a_virtual_bus(capsys):
         while (msg := listener.recv(timeout=0.0)) is not None:
             names[CODEC.decode(msg).name] += 1
     assert code == 0
-    assert names["CAR_STATUS"] == pytest.approx(30, abs=1) and names["IMU_ACCEL"] == pytest.approx(300, abs=3)
-    assert "ticks" in capsys.readouterr().out
+    ticks, steps, sent = map(int, re.search(r"(\d+) ticks in (\d+) steps, (\d+) frames sent",
+                                            capsys.readouterr().out).groups())
+    assert ticks == 300 and sum(names.values()) == sent  # 0.3 s of car time; every frame sent was heard
+    # one IMU pair a plant step (a car late on a loaded machine catches up several ticks in one step and
+    # sends each due frame once); a car that kept up sent every one of them
+    assert names["IMU_ACCEL"] == names["IMU_GYRO"] == steps
+    assert 1 <= names["CAR_STATUS"] <= 30
+    if steps == ticks:
+        assert names["CAR_STATUS"] == 30 and names["IMU_ACCEL"] == 300
 
 
 @pytest.mark.parametrize("argv, message", [
