@@ -408,8 +408,8 @@ static int16_t clamp16(int32_t value, int32_t low, int32_t high)
 }
 
 /* Raw limits of the sensor signals (car.dbc): 14-bit accel and gyro, 13-bit wheel speed, steer +-1.5 rad. */
-#define ACCEL_MIN (-8192)
-#define ACCEL_MAX (8191)
+#define RAW14_MIN (-8192)  /* the raw range of a 14-bit signed signal (IMU_ACCEL and IMU_GYRO axes) */
+#define RAW14_MAX (8191)
 #define WHEEL_MIN (-4096)
 #define WHEEL_MAX (4095)
 #define STEER_MIN (-15000)
@@ -471,18 +471,18 @@ static int pack_sensor(car_fw_t *fw, int tx, const car_fw_sensors_t *s, uint8_t 
         struct car_imu_accel_t m;
         (void)car_imu_accel_init(&m);
         m.counter = counter;
-        m.accel_x_mps2 = clamp16(s->accel[0], ACCEL_MIN, ACCEL_MAX);
-        m.accel_y_mps2 = clamp16(s->accel[1], ACCEL_MIN, ACCEL_MAX);
-        m.accel_z_mps2 = clamp16(s->accel[2], ACCEL_MIN, ACCEL_MAX);
+        m.accel_x_mps2 = clamp16(s->accel[0], RAW14_MIN, RAW14_MAX);
+        m.accel_y_mps2 = clamp16(s->accel[1], RAW14_MIN, RAW14_MAX);
+        m.accel_z_mps2 = clamp16(s->accel[2], RAW14_MIN, RAW14_MAX);
         return car_imu_accel_pack(data, &m, 8u);
     }
     case CAR_FW_TX_IMU_GYRO: {
         struct car_imu_gyro_t m;
         (void)car_imu_gyro_init(&m);
         m.counter = counter;
-        m.gyro_x_radps = clamp16(s->gyro[0], ACCEL_MIN, ACCEL_MAX);
-        m.gyro_y_radps = clamp16(s->gyro[1], ACCEL_MIN, ACCEL_MAX);
-        m.gyro_z_radps = clamp16(s->gyro[2], ACCEL_MIN, ACCEL_MAX);
+        m.gyro_x_radps = clamp16(s->gyro[0], RAW14_MIN, RAW14_MAX);
+        m.gyro_y_radps = clamp16(s->gyro[1], RAW14_MIN, RAW14_MAX);
+        m.gyro_z_radps = clamp16(s->gyro[2], RAW14_MIN, RAW14_MAX);
         return car_imu_gyro_pack(data, &m, 8u);
     }
     case CAR_FW_TX_WHEEL_SPEED: {
