@@ -683,3 +683,43 @@ def test_the_base_check_would_catch_a_stray_exception(monkeypatch):
     Stray.__module__ = "rig.session"
     monkeypatch.setattr(rig.session, "Stray", Stray, raising=False)
     assert any(not issubclass(cls, ProjectError) for cls in project_exceptions().values())
+
+
+def _wrapped_interrupt(args):
+    """What numba's dispatcher raises when Ctrl-C lands while it unpickles a cached function."""
+    try:
+        raise KeyboardInterrupt
+    except KeyboardInterrupt as exc:
+        raise SystemError("CPUDispatcher(<function run_one>) returned a result with an exception set") from exc
+
+
+def test_an_interrupt_wrapped_by_a_compiled_extension_is_a_clean_exit(monkeypatch, capsys):
+    import rig.cli as cli
+    import rig.cli.sim_cmd as sim_cmd
+    monkeypatch.setattr(sim_cmd, "run", _wrapped_interrupt)
+    assert cli.main(["sim", "--car", "suv"]) == cli.EXIT_INTERRUPTED
+    err = capsys.readouterr().err
+    assert err.strip() == "rig sim: interrupted" and "Traceback" not in err
+
+
+def test_only_an_interrupt_in_the_chain_counts_as_one():
+    from rig.cli import caused_by_interrupt
+    try:
+        _wrapped_interrupt(None)
+    except SystemError as exc:
+        wrapped = exc
+    assert caused_by_interrupt(wrapped) and caused_by_interrupt(KeyboardInterrupt())
+    assert not caused_by_interrupt(SystemError("a real bug")) and not caused_by_interrupt(ValueError())
+    # a broken variant that looks at the exception alone, not its chain, misses the wrapped interrupt
+    assert not isinstance(wrapped, KeyboardInterrupt)
+
+
+def test_a_real_bug_still_raises_with_its_traceback(monkeypatch):
+    import rig.cli as cli
+    import rig.cli.sim_cmd as sim_cmd
+
+    def bug(args):
+        raise SystemError("a real bug")
+    monkeypatch.setattr(sim_cmd, "run", bug)
+    with pytest.raises(SystemError, match="a real bug"):
+        cli.main(["sim", "--car", "suv"])

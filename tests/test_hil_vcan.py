@@ -280,8 +280,16 @@ def kill_while_braking(emulator, watch: BusWatch, vcan_channel: str, runs: Path,
     meta = json.loads((run_dir / "run.json").read_text())
     assert meta["status"] == "running"  # it never closed: the process was killed
     from rig.record import read_frames, read_trace
+    from runformat.trace import trace_format
     log = read_frames(run_dir / "frames.log")
     assert log and log[-1].timestamp > last_brake - 0.5
+    # the record writer outlives the loop: it drains the batches already in its pipe, then closes the
+    # stream into an IPC file. Readiness is that file (under TCG with a busy host the drain took seconds,
+    # and a read before it saw only the approach); a writer that never finishes fails here
+    deadline = time.monotonic() + start_timeout_s + 60
+    while trace_format(run_dir / "trace.arrow") != "arrow-ipc-file":
+        assert time.monotonic() < deadline, "the record writer never closed trace.arrow after the loop was killed"
+        time.sleep(0.2)
     trace = read_trace(run_dir / "trace.arrow")
     assert trace.num_rows > 0 and "maneuver" in trace.column("phase").to_pylist()
     assert os.path.getsize(run_dir / "run.rrd") > 0

@@ -122,6 +122,18 @@ def sigint_deferred():
         signal.pthread_sigmask(signal.SIG_SETMASK, previous)
 
 
+def caused_by_interrupt(exc: BaseException) -> bool:
+    """True if a KeyboardInterrupt is in the exception's cause or context chain."""
+    seen: set[int] = set()
+    cur: BaseException | None = exc
+    while cur is not None and id(cur) not in seen:
+        if isinstance(cur, KeyboardInterrupt):
+            return True
+        seen.add(id(cur))
+        cur = cur.__cause__ or cur.__context__
+    return False
+
+
 def main(argv: list[str] | None = None) -> int:
     debug = "--debug" in (sys.argv[1:] if argv is None else argv)
     command = "rig"
@@ -153,6 +165,16 @@ def main(argv: list[str] | None = None) -> int:
         return code
     except BrokenPipeError:  # `rig ... | head`: the reader left; nothing to say
         return EXIT_FAILED
+    except Exception as exc:
+        # a Ctrl-C that lands inside a compiled extension comes back wrapped: numba's dispatcher turns a
+        # KeyboardInterrupt raised while it unpickles a cached function into a SystemError "returned a
+        # result with an exception set" whose cause is the interrupt (seen in CI at 0.8 s into `rig sim`)
+        if not caused_by_interrupt(exc):
+            raise
+        if debug:
+            traceback.print_exc()
+        print(f"{command}: interrupted", file=sys.stderr)
+        return EXIT_INTERRUPTED
     finally:
         if restore_logging is not None:
             restore_logging()
