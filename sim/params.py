@@ -302,6 +302,15 @@ def validate(p: VehicleParams, source: str = "<params>") -> None:
     if not g.sprung_cg_height_m > g.roll_axis_height_m:
         raise ConfigError(f"{source}: geometry.sprung_cg_height_m must lie above the roll axis "
                           f"({g.sprung_cg_height_m} <= {g.roll_axis_height_m:.4g})")
+    # proportions any wheeled vehicle has (passenger cars and the 1/10 car: R_w/L 0.13-0.14, track/L
+    # 0.62-0.64): each dimension is only checked positive, so a unit slip (mm for m) or a radius of 1e-300
+    # would otherwise pass and give a car whose wheels spin at 1e300 rad/s
+    for key, length, lo, hi in (("wheel.radius_m", p.wheel.radius_m, 0.02, 1.0),
+                                ("geometry.track_front_m", g.track_front_m, 0.2, 2.0),
+                                ("geometry.track_rear_m", g.track_rear_m, 0.2, 2.0)):
+        if not lo <= length / g.wheelbase_m <= hi:
+            raise ConfigError(f"{source}: {key} / wheelbase = {length / g.wheelbase_m:.3g} ({key} = {length:g}, "
+                              f"wheelbase {g.wheelbase_m:.3g} m); expected {lo:g}..{hi:g} (check the lengths' units)")
     if not 0.3 <= p.ssf <= 3.0:
         raise ConfigError(f"{source}: geometry.track / (2 geometry.cg_height_m) gives SSF "
                           f"{p.ssf:.3g}; expected 0.3..3 (check track and CG height units)")

@@ -205,6 +205,7 @@ class LiveRig:
         self.due = {"RIG_HEARTBEAT": 0.0, "DRIVE_CMD": 0.0, "BRAKE_CMD": 0.0}
         self.periods = {n: CODEC.spec(n).period_s / rate_scale for n in self.due}
         self.imu_times = []
+        self.frames_heard = 0
         self.status = None
         self.accel = None
 
@@ -222,13 +223,20 @@ class LiveRig:
                           "DRIVE_CMD": {"steer_cmd_rad": 0.0, "throttle": 0.0},
                           "BRAKE_CMD": dict.fromkeys(DUTIES, self.brake)}[name]
                 self.tx.send(self.bus, name, values)
-        while (msg := self.bus.recv(timeout=0.0)) is not None:
+        self.drain(0.0)
+
+    def drain(self, timeout_s: float) -> None:
+        """Check every frame waiting (the first wait up to timeout_s); send nothing."""
+        msg = self.bus.recv(timeout=timeout_s)
+        while msg is not None:
+            self.frames_heard += 1
             result = self.rx.check(msg, self.now())
             if result.name == "IMU_ACCEL":
                 self.imu_times.append(self.now())
                 self.accel = result.decoded.values["accel_x_mps2"] if result.ok else None
             elif result.name == "CAR_STATUS" and result.ok:
                 self.status = result.decoded.values
+            msg = self.bus.recv(timeout=0.0)
 
     def arm_brake_and_lose_brake_commands(self, timeout_s: float, rate_scale: float = 1.0, duty: float = 0.4) -> float:
         """The scripted session: wait for DISARMED, arm, brake, stop braking, see FAILSAFE; returns t_fail - t_stop."""
@@ -347,7 +355,7 @@ def test_rig_emulate_process_on_socketcan(vcan_channel):
         lines = queue.Queue()
         threading.Thread(target=lambda: [lines.put(line) for line in iter(proc.stdout.readline, "")] + [lines.put("")],
                          daemon=True).start()
-        failure = None
+        failure, rig = None, None
         try:
             seen = []
             while not (seen and seen[-1].startswith("emulating scale10")):
@@ -356,17 +364,33 @@ def test_rig_emulate_process_on_socketcan(vcan_channel):
             rig = LiveRig(rig_bus, rate_scale=rate_scale)
             timeout_s = FirmwareConfig().brake_timeout_s / rate_scale
             # seen at the next CAR_STATUS (10 ms / rate scale) after the watchdog, plus the guest's lag
-            status_period_s = 0.010 / rate_scale
+            # behind its receive queue (grows as the measured scale shrinks: a slower guest, longer catch-up)
+            status_period_s, tcg_lag_s = 0.010 / rate_scale, max(0.5, 0.025 / rate_scale)
             assert rig.arm_brake_and_lose_brake_commands(timeout_s, rate_scale, duty=0.25) < \
-                timeout_s + status_period_s + 0.5
-            assert rig.imu_rate_hz() == pytest.approx(1000.0 * rate_scale, rel=0.15)
+                timeout_s + status_period_s + tcg_lag_s
             assert rig.rx.totals().rejected == 0
         except AssertionError as exc:
             failure = exc
         finally:
             proc.send_signal(signal.SIGINT)
-            proc.wait(timeout=30)
+            # keep reading while the car shuts down, so no frame it sent is left to overflow the socket
+            deadline = time.monotonic() + 30
+            while proc.poll() is None and time.monotonic() < deadline:
+                if rig is not None:
+                    rig.drain(0.05)
+                else:
+                    time.sleep(0.05)
+            proc.wait(timeout=5)
+            if rig is not None:
+                rig.drain(0.0)
             out = "".join(iter(lines.get, ""))
     assert failure is None, f"{failure}\nrig emulate said: {out}"
     assert proc.returncode == 0, out
     assert "state FAILSAFE" in out and "0 rejected" in out
+    # not a wall-clock rate (a busy host slows the guest's car below its scaled 50 Hz: 36.5 Hz seen), but
+    # the car's own count: one IMU pair a plant step (a late car catches up several ticks in one step and
+    # sends each due frame once), and every one it sent arrived over SocketCAN
+    steps, sent, send_errors = map(int, re.search(r"in (\d+) steps, (\d+) frames sent, .* (\d+) send errors",
+                                                  out).groups())
+    assert send_errors == 0, out
+    assert len(rig.imu_times) == steps and rig.frames_heard == sent, (len(rig.imu_times), rig.frames_heard, out)

@@ -49,6 +49,9 @@ def test_toml_round_trip(tmp_path):
     (lambda d: d["mass"].update(total_kg=-1.0), "mass.total_kg must be positive"),
     (lambda d: d["mass"].update(sprung_kg=1000.0), "mass.total_kg = 1478.9 but sprung + unsprung"),
     (lambda d: d["geometry"].update(cg_height_m=7.5), "SSF"),
+    (lambda d: d["wheel"].update(radius_m=1e-300), "wheel.radius_m / wheelbase = 4.05e-301 (wheel.radius_m = 1e-300, wheelbase 2.47 m); expected 0.02..1"),
+    (lambda d: d["wheel"].update(radius_m=360.0), "wheel.radius_m / wheelbase"),  # mm written for m
+    (lambda d: d["geometry"].update(track_rear_m=0.01), "geometry.track_rear_m / wheelbase"),
     (lambda d: d["tire"].update(mu="high"), "tire.mu must be a number"),
     (lambda d: d["brake"].update(pwm_duty_points=[0.0, 0.5]), "must increase from 0 to 1"),
     (lambda d: d["suspension"].update(roll_stiffness_front_Nm_per_rad=1.0,
