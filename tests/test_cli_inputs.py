@@ -617,6 +617,26 @@ def test_a_controller_config_rate_that_would_hang_sil_is_refused(rate, mode, tmp
     assert sorted(p.name for p in tmp_path.iterdir()) == ["ctrl.toml"]
 
 
+@pytest.mark.parametrize("rate, argv, says", [
+    ("1e9", ["tune"], "rate_hz must be a finite number in [10, 10000] Hz"),  # was taken: only `rig sil` checked
+    ("5", ["tune"], "rate_hz must be a finite number in [10, 10000] Hz"),
+    ("5000", ["sil", "--car", "scale10"], "rate_hz 5000 Hz on suv is 15811.4 Hz on scale10"),  # fine on the SUV
+], ids=["tune-high", "tune-low", "sil-scaled"])
+def test_a_controller_file_rate_is_bounded_for_every_command(rate, argv, says, tmp_path, monkeypatch, capsys):
+    import re
+
+    import rig.control
+    text = (Path(rig.control.__file__).parent / "defaults.toml").read_text()
+    path = tmp_path / "ctrl.toml"
+    path.write_text(re.sub(r"(?m)^rate_hz\s*=.*$", f"rate_hz = {rate}", text))
+    monkeypatch.chdir(tmp_path)
+    with deadline(ROW_TIMEOUT_S):
+        assert main([*argv, "--config", str(path)]) == EXIT_INPUT
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and says in err and "ctrl.toml" in err, err
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["ctrl.toml"]
+
+
 def test_a_run_that_fails_exits_1_not_2(tmp_path, monkeypatch, capsys):
     """No car on the bus: good input, a failed run (exit 1), and its record is kept."""
     import uuid

@@ -14,15 +14,12 @@ import numpy as np
 import sim
 from rig.cli import CliError
 from rig.cli.options import bounded_type, number, output_dir
-from sim.config import Bounded
 from rig.cli.sim_cmd import FULL_SCALE_SPEED_KPH, add_car_arguments, load_car, print_table, resolve_speed
-from rig.control.config import ConfigError, load_config
+from rig.control.config import RATE_BOUND, ConfigError, load_config
 from rig.control.laws import LAW_NAMES
 from rig.sil import KPH, SERIES, run_sil
 
 
-RATE_BOUND = Bounded(10.0, 10_000.0, "Hz", "the controller rate: below 10 Hz it misses the 1/10 car's 0.12 s roll "
-                     "period, above 10 kHz it outruns every IMU")
 RATE_HZ = bounded_type(RATE_BOUND)
 SEED = number(0, 2**63 - 1, "", "numpy's generators take non-negative seeds", integer=True)
 SWEEP_KPH = number(*FULL_SCALE_SPEED_KPH, "km/h", "full-scale equivalent")
@@ -86,13 +83,13 @@ def _config(path: Path | None):
         raise CliError(str(exc)) from None
 
 
-def _check_rate(args, config, car, rate_hz: float | None = None) -> None:
-    """The controller's rate on this car (--rate-hz, else the config's, scaled to the car) within RATE_HZ's bound:
-    a config file's rate_hz = 1e9 would hang the run as surely as the option did."""
-    scaled = config.for_car(car)  # a ConfigError (a car with no scale to the reference) is bad input
-    if rate_hz is None and not RATE_BOUND.contains(scaled.rate_hz):
-        raise CliError(f"{args.config or 'the shipped controller settings'}: rate_hz {config.rate_hz:g} is "
-                       f"{scaled.rate_hz:g} Hz on {car.name}; expected {RATE_BOUND.describe()}")
+def _check_rate(args, config, car) -> None:
+    """The controller's rate scaled to the car within RATE_BOUND (ControllerConfig.for_car checks it), said
+    with the file it came from: a config file's rate_hz = 1e9 would hang the run as surely as the option did."""
+    try:
+        config.for_car(car)  # also a car with no scale to the reference: bad input
+    except ConfigError as exc:
+        raise CliError(f"{args.config or 'the shipped controller settings'}: {exc}") from None
 
 
 def run(args) -> int:
@@ -113,7 +110,7 @@ def _single(args, config) -> int:
     speed, note = resolve_speed(car, args.speed_kph, args.speed_basis)
     if args.out:
         output_dir(args.out, "--out")
-    _check_rate(args, config, car, args.rate_hz)
+    _check_rate(args, config, car)
     maneuver = sim.build_maneuver(args.maneuver, car, speed, handwheel_03g_rad=sim.delta_03g(car))
     run_ = run_sil(car, maneuver, args.controller, config=config, seed=args.seed, rate_hz=args.rate_hz)
     base = run_sil(car, maneuver, "none", config=config, seed=args.seed, rate_hz=args.rate_hz) \

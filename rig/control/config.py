@@ -10,7 +10,11 @@ from pathlib import Path
 from rig.control.allocation import AllocationConfig
 from rig.control.pid import PidGains
 from rig.estimation import EstimatorConfig
-from sim.config import ConfigError, coerce, from_mapping, load_resource, load_toml
+from sim.config import Bounded, ConfigError, check_fields, coerce, from_mapping, load_resource, load_toml
+
+# one bound for the controller's rate, in a controller file, on the car it is scaled to and on the command line
+RATE_BOUND = Bounded(10.0, 10_000.0, "Hz", "the controller rate: below 10 Hz it misses the 1/10 car's 0.12 s roll "
+                     "period, above 10 kHz it outruns every IMU")
 
 # TOML keys given in degrees at the edge, and the SI field each one fills.
 _DEGREE_KEYS = {
@@ -42,16 +46,15 @@ class ControllerConfig:
     """Everything the rollover controller needs besides the car's parameters."""
 
     reference_car: str
-    rate_hz: float
+    rate_hz: float = dataclasses.field(metadata={"check": RATE_BOUND})
     pid_ltr: PidGains
     pid_roll: PidGains
     fuzzy: FuzzyConfig
     allocation: AllocationConfig
     estimator: EstimatorConfig
 
-    def __post_init__(self) -> None:
-        if not (math.isfinite(self.rate_hz) and self.rate_hz > 0.0):
-            raise ValueError(f"controller rate_hz must be > 0, got {self.rate_hz!r}")
+    def __post_init__(self) -> None:  # a file's rate_hz = 1e9 hung `rig sil`; every user of the settings is held to it
+        check_fields(self)
 
     def for_car(self, params) -> "ControllerConfig":
         """These settings moved from the reference car to `params` by Froude similitude (spec 8.3)."""
@@ -59,6 +62,9 @@ class ControllerConfig:
         if length == 1.0 and mass == 1.0:
             return self
         torque, time = mass * length, math.sqrt(length)
+        if not RATE_BOUND.contains(self.rate_hz / time):
+            raise ConfigError(f"controller rate_hz {self.rate_hz:g} Hz on {self.reference_car} is "
+                              f"{self.rate_hz / time:g} Hz on {params.name}; expected {RATE_BOUND.describe()}")
         return dataclasses.replace(
             self,
             reference_car=params.name,
