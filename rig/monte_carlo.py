@@ -197,7 +197,8 @@ def run_study(study: Study, executor=None, chunk_size: int = 256, progress: bool
 
 
 def _progress(total: int, enabled: bool):
-    if not enabled:
+    """A bar when asked for and this module logs at INFO (the CLI's default; not under -q)."""
+    if not (enabled and log.isEnabledFor(logging.INFO)):
         return None
     from tqdm import tqdm
     return tqdm(total=total, unit="run", desc="Monte Carlo", smoothing=0.1)

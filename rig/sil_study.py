@@ -8,6 +8,7 @@ full-scale-equivalent (Froude) speeds; each car runs at its own.
 from __future__ import annotations
 
 import functools
+import logging
 import json
 import math
 from dataclasses import dataclass
@@ -22,6 +23,8 @@ from rig.control.laws import LAW_NAMES
 from rig.engine import make_executor, map_ordered
 from rig.sil import KPH, path_deviation_m, run_sil
 from rig.sil_batch import Lane, run_lanes
+
+log = logging.getLogger(__name__)
 
 DEG = math.degrees(1.0)
 REDUCED = ("peak_roll_rad", "peak_roll_rate_radps", "peak_abs_ltr")
@@ -78,7 +81,8 @@ def run_cases(cases: list[Case], config: ControllerConfig | None = None, process
     else chunks of batched lanes. executor: rig.engine's (default: make_executor(processes))."""
     own = executor is None
     executor = executor or make_executor(processes)
-    bar = tqdm(total=len(cases), desc=desc, unit="run")
+    # the bar is progress information: shown when this module logs at INFO (the CLI's default), not under -q
+    bar = tqdm(total=len(cases), desc=desc, unit="run", disable=not log.isEnabledFor(logging.INFO))
     try:
         if series:
             return map_ordered(executor, _run_case, [(c, config, stop_at_two_wheel_lift) for c in cases],

@@ -188,3 +188,30 @@ def test_executor_choice_follows_the_scheduler_variable():
     assert isinstance(make_executor(1, environ={}), InProcess)
     with pytest.raises(OSError):  # a named scheduler is used, not a local cluster: nobody listens there
         make_executor(2, environ={"DASK_SCHEDULER_ADDRESS": "tcp://127.0.0.1:9"}, connect_timeout_s=2)
+
+
+@pytest.mark.parametrize("quiet", [False, True])
+def test_progress_bars_follow_the_cli_verbosity(quiet, tmp_path, capsys):
+    """-q silences the Monte Carlo bar (it used to draw regardless); the default shows it."""
+    from rig.cli import main
+    argv = ["sil", "--monte-carlo", "2", "--mc-speeds-kph", "40", "--mc-controllers", "none", "--processes", "1",
+            "--out", str(tmp_path / "mc")] + (["-q"] if quiet else [])
+    assert main(argv) == 0
+    err = capsys.readouterr().err
+    assert ("Monte Carlo:" in err) is not quiet, err
+
+
+def test_the_sil_study_bar_is_off_when_its_logger_is_quiet(capsys):
+    import logging
+
+    from rig.engine import InProcess
+    from rig.sil_study import Case, run_cases
+
+    cases = [Case("scale10", "jturn", 40.0, "none")]
+    for level, shown in ((logging.WARNING, False), (logging.INFO, True)):
+        logging.getLogger("rig.sil_study").setLevel(level)
+        try:
+            run_cases(cases, series=False, executor=InProcess(), desc="bar-check")
+        finally:
+            logging.getLogger("rig.sil_study").setLevel(logging.NOTSET)
+        assert ("bar-check" in capsys.readouterr().err) is shown
