@@ -12,7 +12,6 @@ from pathlib import Path
 import numpy as np
 
 import sim
-from rig.record import read_trace
 from runformat import jsonio
 
 
@@ -72,19 +71,11 @@ def validation_report(run_dirs: list[Path], out_dir: Path) -> dict:
 
 
 def maneuver_peaks(run_dir: Path) -> dict:
-    """Peaks of the rig's measured estimates over the maneuver phase of a run."""
-    table = read_trace(run_dir / "trace.arrow")
-    phase = np.asarray(table.column("phase").to_pylist())
-    sel = phase == "maneuver"
-    if not sel.any():
-        return {"peak_roll_rad": math.nan, "peak_abs_ltr": math.nan, "peak_roll_rate_radps": math.nan,
-                "speed_lost_mps": math.nan, "peak_brake_torque_Nm": math.nan}
-    col = {n: table.column(n).to_numpy(zero_copy_only=False)[sel] for n in
-           ("roll_est_rad", "ltr_est", "roll_rate_est_radps", "speed_est_mps", *(
-               f"brake_torque_cmd_{w}_Nm" for w in sim.WHEELS))}
-    torque = np.column_stack([col[f"brake_torque_cmd_{w}_Nm"] for w in sim.WHEELS])
-    return {"peak_roll_rad": float(np.nanmax(np.abs(col["roll_est_rad"]))),
-            "peak_abs_ltr": float(np.nanmax(np.abs(col["ltr_est"]))),
-            "peak_roll_rate_radps": float(np.nanmax(np.abs(col["roll_rate_est_radps"]))),
-            "speed_lost_mps": float(col["speed_est_mps"][0] - col["speed_est_mps"][-1]),
-            "peak_brake_torque_Nm": float(np.nanmax(torque))}
+    """The campaign report's peaks of the rig's estimates over the maneuver phase (one rule,
+    validation.campaign_report.run_peaks), and the peak commanded brake torque."""
+    from validation.campaign_report import maneuver_columns, run_peaks
+    torque = maneuver_columns(run_dir, [f"brake_torque_cmd_{w}_Nm" for w in sim.WHEELS])
+    peak_torque = max((float(np.nanmax(t)) for t in torque.values() if t.size), default=math.nan)
+    return {**run_peaks(run_dir), "peak_brake_torque_Nm": peak_torque}
+
+

@@ -59,12 +59,16 @@ def estimate_peaks(roll_rad, ltr, roll_rate_radps, speed_mps) -> dict[str, float
             "peak_roll_rate_radps": float(np.nanmax(np.abs(rate))), "speed_lost_mps": float(speed[0] - speed[-1])}
 
 
-def run_peaks(run_dir: Path) -> dict[str, float]:
-    """estimate_peaks over a run's maneuver phase, from its trace (the rig's estimates)."""
+def maneuver_columns(run_dir: Path, names: Sequence[str]) -> dict[str, np.ndarray]:
+    """The named trace columns of a run's maneuver phase (empty arrays when it never reached it)."""
     table = read_trace(Path(run_dir) / "trace.arrow")
     sel = np.asarray(table.column("phase").to_pylist()) == "maneuver"
-    col = {n: table.column(n).to_numpy(zero_copy_only=False)[sel]
-           for n in ("roll_est_rad", "ltr_est", "roll_rate_est_radps", "speed_est_mps")}
+    return {n: table.column(n).to_numpy(zero_copy_only=False)[sel] for n in names}
+
+
+def run_peaks(run_dir: Path) -> dict[str, float]:
+    """estimate_peaks over a run's maneuver phase, from its trace (the rig's estimates)."""
+    col = maneuver_columns(run_dir, ("roll_est_rad", "ltr_est", "roll_rate_est_radps", "speed_est_mps"))
     return estimate_peaks(col["roll_est_rad"], col["ltr_est"], col["roll_rate_est_radps"], col["speed_est_mps"])
 
 
