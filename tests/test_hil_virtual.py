@@ -428,9 +428,12 @@ def test_exception_in_the_loop_disarms_and_closes_the_record(tmp_path, car, fish
     bus = bus_cfg.open()
     try:
         with emulated_car(car, bus_cfg, RATE_SCALE, fishhook.speed_mps) as worker:
-            loop = RigLoop(bus, car, controller, loop_config(), recorder=recorder)
+            # the car thread shares this interpreter: on a heavily loaded machine it once starved past the
+            # default car_lost_s (0.5 s here) before the 400th step; the longest allowed keeps this test on its
+            # subject, the exception (car loss has its own test, the pulled bus)
+            loop = RigLoop(bus, car, controller, loop_config(car_lost_s=1.0), recorder=recorder)
             result = loop.run(session.Session(car, controller, fishhook))
-            assert isinstance(result.error, ZeroDivisionError)
+            assert isinstance(result.error, ZeroDivisionError), result.status
             assert result.status == "aborted: exception: ZeroDivisionError: controller bug"
             assert worker.car.firmware.state == CarState.DISARMED
         recorder.close(result.status, {"timing": result.timing})
