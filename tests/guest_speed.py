@@ -33,8 +33,14 @@ class GuestSpeed:
         return min(self.rate_scale, limit)
 
 
-def measure(car_share: float = 0.3, ticks: int = 200, max_scale: float = 0.1) -> GuestSpeed:
-    """Time the emulated car's tick and a fresh import, pick the rate scale (see the module docstring)."""
+def measure(car_share: float = 0.2, ticks: int = 200, max_scale: float = 0.1,
+            import_s: float | None = None) -> GuestSpeed:
+    """Time the emulated car's tick and a fresh import (unless import_s is given: it varies less and costs
+    a fresh interpreter), pick the rate scale (see the module docstring).
+
+    car_share 0.2: with 0.3 the scale measured at a module's start (tick 3.9 ms, load ~5, scale 0.05) was
+    too fast for the same guest minutes later at load ~8 (car frames 100-120 ms apart, the approach never
+    settled, then a 5 s silence lost the car); quiet, the guest still runs at the 0.1 cap."""
     import sim
     from firmware_proto.emulator import EmulatedCar, EmulatorConfig
     car = EmulatedCar(sim.load_preset("scale10"), EmulatorConfig(initial_speed_mps=4.0))
@@ -43,9 +49,10 @@ def measure(car_share: float = 0.3, ticks: int = 200, max_scale: float = 0.1) ->
     for _ in range(ticks):
         car.tick()
     tick_cost = (time.perf_counter() - start) / ticks
-    start = time.perf_counter()
-    subprocess.run([sys.executable, "-c", "import can, sim, rig.session, rig.cli"], check=True)
-    import_s = time.perf_counter() - start
+    if import_s is None:
+        start = time.perf_counter()
+        subprocess.run([sys.executable, "-c", "import can, sim, rig.session, rig.cli"], check=True)
+        import_s = time.perf_counter() - start
     plant_hz = EmulatorConfig().plant_rate_hz
     wanted = car_share / (tick_cost * plant_hz)  # the scale at which the car uses car_share of a CPU
     scale = next((s for s in LADDER if s <= min(wanted, max_scale)), LADDER[-1])

@@ -3,10 +3,11 @@
 `rig emulate` (the emulated car) and `rig run` (the loop) are separate processes on vcan0. The guest runs
 under TCG, where one tick of the emulated car costs milliseconds and more when the host is busy, so the
 rate scale (every rate of the contract x scale, every timeout / scale) is measured, not chosen: the
-module first times the car's tick and a fresh import here, under the load of the moment
+module times a fresh import once, and each test the car's tick, under the load of the moment
 (tests/guest_speed.py), and runs at the largest scale (at most 0.1; at most 0.05 for the watchdog test)
-at which the car needs under a third of a CPU; start-up timeouts follow the measured import time. On a
-quiet machine that is 0.1, as before; with a host core kept busy it goes down. The closed vs open loop test
+at which the car needs under a fifth of a CPU; start-up timeouts follow the measured import time. On a
+quiet machine that is 0.1, as before; with a host core kept busy it goes down (0.05 with one busy core
+and load ~5: the suite passed in 15 min; a third of a CPU at load ~8 was too much). The closed vs open loop test
 also relaxes the car's watchdogs (brake 50 ms instead of 20 ms at full rate): a stall of the loop's process
 would otherwise put the car in fail-safe mid-run; the watchdog test keeps them. Behaviour only, waiting on
 readiness (frames on the bus, a process's exit), never on a fixed sleep: both runs complete, the closed
@@ -111,9 +112,17 @@ class BusWatch:
 
 
 @pytest.fixture(scope="module")
-def speed():
+def import_s() -> float:
     import guest_speed
-    measured = guest_speed.measure(max_scale=MAX_RATE_SCALE)
+    return guest_speed.measure(max_scale=MAX_RATE_SCALE).import_s
+
+
+@pytest.fixture
+def speed(import_s):
+    """Measured again before each test (a second, the car's tick only): the host's load changes within a
+    module's minutes, and the scale must be the one the guest can keep now."""
+    import guest_speed
+    measured = guest_speed.measure(max_scale=MAX_RATE_SCALE, import_s=import_s)
     print(f"guest speed: {measured}")
     return measured
 
