@@ -12,7 +12,7 @@ from .metrics import ltr_estimate, ltr_from_normal_forces, static_stability_fact
 from .model import DYNAMIC_STATES, STATE_INDEX, Inputs, Model, Outputs
 from .params import (G_MPS2, WHEELS, VehicleParams, load_car, load_params, load_preset,
                      params_from_dict, params_to_dict, params_to_toml, preset_names)
-from .simulate import SIGNALS, Result, simulate, simulate_batch, simulate_inputs
+from .simulate import SIGNALS, InputRun, Result, simulate, simulate_batch, simulate_inputs
 from .similitude import (car_speed_mps, compare_pi_groups, full_scale_speed_mps, mismatched_groups,
                          pi_groups, scale_maneuver, scale_params)
 
@@ -22,6 +22,6 @@ __all__ = [
     "static_stability_factor", "DYNAMIC_STATES", "STATE_INDEX", "Inputs", "Model", "Outputs", "G_MPS2", "WHEELS",
     "VehicleParams", "load_car", "load_params", "load_preset", "params_from_dict", "params_to_dict",
     "params_to_toml", "preset_names", "SIGNALS", "Result", "simulate", "simulate_batch",
-    "simulate_inputs", "car_speed_mps", "compare_pi_groups", "full_scale_speed_mps",
+    "simulate_inputs", "InputRun", "car_speed_mps", "compare_pi_groups", "full_scale_speed_mps",
     "mismatched_groups", "pi_groups", "scale_maneuver", "scale_params",
 ]

@@ -321,6 +321,16 @@ def brake_step(torque, ring, ring_pos, command, tmax, tau, rate, dt):
         torque[i] = min(max(torque[i] + d, 0.0), tmax[i])
 
 
+@njit(cache=True)
+def brake_series(commands, torque, ring, ring_pos, tmax, tau, rate, dt, out):
+    """brake_step once per row of commands (n, 4), in place on the actuator state; out (n, 4) gets the
+    delivered torques. run_one's actuator path, resumable (sim.simulate.InputRun carries the state)."""
+    for k in range(commands.shape[0]):
+        brake_step(torque, ring, ring_pos, commands[k], tmax, tau, rate, dt)
+        for i in range(4):
+            out[k, i] = torque[i]
+
+
 # ---- maneuvers --------------------------------------------------------------------------
 K_RAMP_HOLD, K_FISHHOOK, K_PRESCRIBED = 0, 1, 2
 (MK_KIND, MK_DIR, MK_T0, MK_AMP, MK_RATE, MK_TRIG, MK_DWELL, MK_HOLD, MK_RET,

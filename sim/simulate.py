@@ -173,7 +173,7 @@ def simulate_inputs(params: VehicleParams, t_s: np.ndarray, steer_rad: np.ndarra
 
     Inputs are interpolated onto a uniform grid no coarser than the car's stable step.
     through_actuator passes the torques through the brake actuator model (commanded torques);
-    otherwise they are applied as delivered torques.
+    otherwise they are applied as delivered torques. One InputRun advanced over the whole grid.
     """
     t_s = np.asarray(t_s, float)
     if t_s.ndim != 1 or t_s.size < 2 or np.any(np.diff(t_s) <= 0):
@@ -191,18 +191,66 @@ def simulate_inputs(params: VehicleParams, t_s: np.ndarray, steer_rad: np.ndarra
         return np.ascontiguousarray(np.stack([np.interp(grid, t_s, a[:, i]) for i in range(a.shape[1])], 1))
 
     steer = resample(steer_rad, "steer_rad")
-    brake = resample(brake_torque_Nm, "brake_torque_Nm") if brake_torque_Nm is not None else np.zeros((0, 4))
-    drive = resample(drive_torque_Nm, "drive_torque_Nm") if drive_torque_Nm is not None else np.zeros((0, 4))
+    brake = resample(brake_torque_Nm, "brake_torque_Nm") if brake_torque_Nm is not None else None
+    drive = resample(drive_torque_Nm, "drive_torque_Nm") if drive_torque_Nm is not None else None
     man = Maneuver(name="prescribed", kind="prescribed", speed_mps=float(speed0_mps),
                    duration_s=float(grid[-1] - grid[0]) or dt)
-    n = grid.size
-    rec = np.zeros((n, K.NREC))
-    pk = np.zeros(K.NPK)
-    k_rec, _ = K.run_one(K.pack_params(params), man.pack(), _initial_state(params, speed0_mps), dt, n,
-                         steer, brake, drive, through_actuator, rec, 1, pk, False)
-    rec = _angles(rec[:k_rec])
-    rec[:, K.REC_T] += grid[0]
+    run = InputRun(params, speed0_mps, dt, through_actuator=through_actuator, t0_s=float(grid[0]))
+    rec, pk = run.advance(steer, brake, drive)
     return Result(params, man, dt, rec, pk)
+
+
+class InputRun:
+    """simulate_inputs in pieces, for a model that runs alongside a measurement (rig.twin).
+
+    Each `advance` runs the kernel's prescribed-input path (run_one) over the next samples of the uniform
+    grid, from the state the previous piece ended in; the brake actuator's state (lag, rate limit,
+    delay ring) is carried too (kernel.brake_series, run_one's own actuator step, then run_one applies
+    the delivered torques). So n pieces give the same samples as one call, bit for bit
+    (tests/test_sim_model.py: test_input_run_in_pieces_equals_one_run)."""
+
+    def __init__(self, params: VehicleParams, speed0_mps: float, dt_s: float | None = None, *,
+                 through_actuator: bool = True, t0_s: float = 0.0):
+        self.params = params
+        self.dt_s = float(dt_s if dt_s is not None else params.integration.max_step_s)
+        self.t0_s = float(t0_s)
+        self.through_actuator = bool(through_actuator)
+        self.steps = 0  # samples advanced so far
+        self._P = K.pack_params(params)
+        self._Mp = Maneuver(name="prescribed", kind="prescribed", speed_mps=float(speed0_mps),
+                            duration_s=self.dt_s).pack()
+        self.x = _initial_state(params, float(speed0_mps))
+        self._tb = np.zeros(4)
+        self._ring = np.zeros((int(round(self._P[K.DELAYB] / self.dt_s)), 4))
+        self._ring_pos = np.zeros(1, np.int64)
+        self._tmax = np.array([self._P[K.TBMF], self._P[K.TBMF], self._P[K.TBMR], self._P[K.TBMR]])
+
+    def advance(self, steer_rad: np.ndarray, brake_torque_Nm: np.ndarray | None = None,
+                drive_torque_Nm: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+        """The next len(steer_rad) grid samples: (records (n, kernel.NREC), the piece's peaks (kernel.NPK)).
+
+        Row k is the state at grid time t0_s + (steps + k) dt_s and the outputs there (run_one's layout)."""
+        steer = np.ascontiguousarray(steer_rad, dtype=np.float64)
+        n = steer.shape[0]
+        brake = np.zeros((n, 4)) if brake_torque_Nm is None else np.ascontiguousarray(brake_torque_Nm, np.float64)
+        drive = np.zeros((0, 4)) if drive_torque_Nm is None else np.ascontiguousarray(drive_torque_Nm, np.float64)
+        if brake.shape != (n, 4) or drive.shape[0] not in (0, n):
+            raise ValueError(f"brake and drive torques need ({n}, 4) rows, got {brake.shape} and {drive.shape}")
+        rec = np.zeros((n, K.NREC))
+        pk = np.zeros(K.NPK)
+        if n == 0:
+            return rec, pk
+        if self.through_actuator:
+            delivered = np.empty((n, 4))
+            K.brake_series(brake, self._tb, self._ring, self._ring_pos, self._tmax, self._P[K.TAUB],
+                           self._P[K.RATEB], self.dt_s, delivered)
+            brake = delivered
+        k_rec, x = K.run_one(self._P, self._Mp, self.x, self.dt_s, n, steer, brake, drive, False, rec, 1, pk, False)
+        self.x = x
+        rec = _angles(rec[:k_rec])
+        rec[:, K.REC_T] = self.t0_s + (self.steps + np.arange(k_rec)) * self.dt_s
+        self.steps += k_rec
+        return rec, pk
 
 
 def simulate_batch(variants: list[VehicleParams], maneuver: Maneuver, dt_s: float | None = None,

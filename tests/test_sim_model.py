@@ -224,3 +224,51 @@ def test_roll_peak_is_continuous_in_load_sensitivity_at_zero(suv, hw03):
     roll = [sim.simulate(replace(suv, tire=replace(suv.tire, load_sensitivity=k)), man).peaks()["peak_roll_rad"]
             for k in (0.0, 1e-6)]
     assert roll[0] == pytest.approx(roll[1], rel=1e-3)
+
+
+def _fishhook_inputs(car, seconds=2.0):
+    """A steer and brake-command schedule on the car's grid: a steer reversal, a pulse on the outer wheels."""
+    dt = car.integration.max_step_s
+    t = np.arange(int(seconds / dt)) * dt
+    steer = 0.3 * np.sin(2 * np.pi * 0.8 * t)
+    brake = np.zeros((t.size, 4))
+    brake[(t > 0.6) & (t < 1.2)] = [0.0, 0.6, 0.0, 0.6] * car.brake.torque_max_Nm
+    return t, dt, steer, brake
+
+
+@pytest.mark.parametrize("preset", ["suv", "scale10"])
+def test_input_run_in_pieces_equals_one_run(preset):
+    """sim.InputRun (the rig's live twin) advanced in uneven pieces equals the kernel's whole run with its own
+    actuator (run_one, use_actuator=True: simulate_inputs' path before InputRun), bit for bit; an InputRun
+    whose actuator restarts each piece (the fault the carried state guards against) does not."""
+    from sim import kernel as K
+    car = sim.load_preset(preset)
+    t, dt, steer, brake = _fishhook_inputs(car)
+    speed = 8.0 if preset == "scale10" else 20.0
+    n = t.size
+    rec = np.zeros((n, K.NREC))
+    man = sim.Maneuver(name="prescribed", kind="prescribed", speed_mps=speed, duration_s=t[-1])
+    x0 = sim.Model(car).initial_state(speed)
+    K.run_one(K.pack_params(car), man.pack(), x0, dt, n, steer, brake, np.zeros((0, 4)), True, rec, 1,
+              np.zeros(K.NPK), False)
+    whole = sim.simulate.__globals__["_angles"](rec)
+
+    cuts = [0, 1, 7, *(int(s / dt) for s in (0.3, 0.301, 0.65, 0.9, 1.25)), n]  # cuts inside the brake pulse
+    run = sim.InputRun(car, speed, dt)
+    pieces = np.concatenate([run.advance(steer[a:b], brake[a:b])[0] for a, b in zip(cuts, cuts[1:])])
+    assert pieces.shape == whole.shape
+    np.testing.assert_array_equal(pieces[:, 1:], whole[:, 1:])
+    np.testing.assert_allclose(pieces[:, 0], t, rtol=0, atol=1e-12)
+    one = sim.simulate_inputs(car, t, steer, speed, brake_torque_Nm=brake, through_actuator=True, dt_s=dt)
+    np.testing.assert_array_equal(one.data[:, 1:], whole[:, 1:])
+
+    broken, state = [], None
+    for a, b in zip(cuts, cuts[1:]):
+        r = sim.InputRun(car, speed, dt)  # a fresh actuator each piece
+        if state is not None:
+            r.x = state  # the vehicle state carried, as it should be
+        broken.append(r.advance(steer[a:b], brake[a:b])[0])
+        state = r.x
+    broken = np.concatenate(broken)
+    np.testing.assert_array_equal(broken[:cuts[2], 1:], whole[:cuts[2], 1:])  # the same until the first cut
+    assert not np.array_equal(broken[:, 1:], whole[:, 1:])
