@@ -232,7 +232,7 @@ def loop_run(args, car_kind: str) -> tuple[dict, dict, Path]:
     maneuver = sim.steady_turn(params, speed, steer_rad=0.03, duration_s=args.seconds)
     runs_dir = Path(args.runs_dir or tempfile.mkdtemp(prefix="bench_loop_"))
     spec = session.RunSpec(bus=bus_cfg, car=params, maneuver=maneuver, controller=args.controller, loop=loop_cfg,
-                           runs_dir=runs_dir)
+                           runs_dir=runs_dir, twin=args.twin == "on")
     stop = StopFlag()
     if car_kind == "emulated":
         car_ctx = process_car(params, args.rate_scale, speed, realtime=car_rt, on_exit=stop.set)
@@ -402,6 +402,7 @@ def main() -> int:
     p.add_argument("--phase-quantile", type=float, default=0.99)
     p.add_argument("--controller", default="pid-ltr")
     p.add_argument("--runs-dir", default=None)
+    p.add_argument("--twin", choices=("on", "off"), default="on", help="the model's twin in the record writer (rig.twin)")
     p.add_argument("--strategies", action="store_true", help="first measure the wait strategies")
     p.add_argument("--strategy-seconds", type=float, default=5.0)
     p.add_argument("--strategy-work-us", type=float, default=150.0)

@@ -4,11 +4,13 @@
       run.json     written at start ("status": "running"), rewritten atomically at the end
       frames.log   every frame received and sent, candump -L format (python-can CanutilsLogWriter),
                    epoch timestamps derived from the monotonic clock; flushed at least every 100 ms
-      frames.blf   the same frames as BLF, converted from frames.log when the run closes
+      frames.blf   the same frames as BLF, converted from frames.log when the run closes (default)
+      frames.mf4   the same frames as ASAM MDF 4.10 (python-can's MF4Writer layout, asammdf), converted at
+                   close when asked for (`rig run --log-format blf,mf4`); frames.log stays the crash-safe primary
       car.dbc      the DBC the run used, copied at start (run.json has its SHA-256)
       trace.arrow  the per-tick trace, one record batch per ~100 ms: an Arrow IPC stream while the run goes
                    (crash-safe), rewritten as an Arrow IPC file when it closes (runformat.trace)
-      run.rrd      Rerun recording (rig.telemetry)
+      run.rrd      Rerun recording (rig.telemetry): the trace's signals and the model's twin (rig.twin)
 
 run.json is written and read by runformat.run (schema dataclasses, strict JSON), the contract
 validation reads; this module fills it in.
@@ -48,9 +50,11 @@ from rig.trace_schema import (DICTIONARIES, MANEUVER_PHASES, SESSION_PHASES, TRA
                               TRACE_SCHEMA, WHEELS, TraceBuffer, record_batch, warm_up_arrow)
 from runformat import jsonio
 from runformat import trace as trace_format
-from runformat.run import SCHEMA, FilesRecord, RunRecord, write_dbc, write_run  # noqa: F401
+from runformat.run import SCHEMA, FilesRecord, RunFormatError, RunRecord, TwinRecord, write_dbc, write_run  # noqa: F401
 
-FILES = {"frames_log": "frames.log", "frames_blf": "frames.blf", "trace": "trace.arrow", "rrd": "run.rrd"}
+FILES = {"frames_log": "frames.log", "frames_blf": "frames.blf", "frames_mf4": "frames.mf4", "trace": "trace.arrow",
+         "rrd": "run.rrd"}
+LOG_FORMATS = ("blf", "mf4")  # converted from frames.log when a run closes
 
 
 def read_trace(path: str | Path) -> pa.Table:
@@ -127,14 +131,17 @@ class BatchWriter:
 
     PIPE_BYTES = 1 << 20
 
-    def __init__(self, trace_path: Path, telemetry: Mapping[str, Any] | None, start_timeout_s: float = 600.0):
+    def __init__(self, trace_path: Path, telemetry: Mapping[str, Any] | None, start_timeout_s: float = 600.0,
+                 twin: Mapping[str, Any] | None = None):
+        """`twin`: {"car": sim.params_to_dict of the model car} to run the model's twin (rig.twin) on the
+        trace as it arrives and send it to Rerun (needs `telemetry`); None: no twin."""
         data_r, data_w = os.pipe()
         report_r, report_w = os.pipe()
         with contextlib.suppress(OSError):
             fcntl.fcntl(data_w, fcntl.F_SETPIPE_SZ, self.PIPE_BYTES)
         self.pipe_bytes = fcntl.fcntl(data_w, fcntl.F_GETPIPE_SZ)
         args = json.dumps({"data_fd": data_r, "report_fd": report_w, "trace_path": str(trace_path),
-                           "telemetry": dict(telemetry or {})})
+                           "telemetry": dict(telemetry or {}), "twin": dict(twin) if twin else None})
         # a fresh interpreter (not multiprocessing, whose spawn re-runs the caller's main script)
         self.process = subprocess.Popen([sys.executable, "-c", "import rig.record as r; r.writer_main()", args],
                                         pass_fds=(data_r, report_w), stdin=subprocess.DEVNULL)
@@ -207,11 +214,26 @@ def writer_main() -> None:
     """Entry point of the record writer process (arguments as JSON in argv[1])."""
     args = json.loads(sys.argv[1])
     _write_batches(Connection(args["data_fd"], writable=False), Connection(args["report_fd"], readable=False),
-                   args["trace_path"], args["telemetry"])
+                   args["trace_path"], args["telemetry"], args.get("twin"))
 
 
-def _write_batches(reader, report, trace_path: str, telemetry: dict) -> None:
-    """The record writer process: batches from `reader` to trace.arrow and Rerun until EOF or b""."""
+def _start_twin(twin: Mapping[str, Any] | None):
+    """The model's twin for the writer, its kernels loaded (None when the run has none)."""
+    if not twin:
+        return None
+    import sim
+    from rig.twin import Twin
+    model = Twin(sim.params_from_dict(dict(twin["car"]), source="run.json car"))
+    model.warm_up()
+    return model
+
+
+def _write_batches(reader, report, trace_path: str, telemetry: dict, twin: Mapping[str, Any] | None = None) -> None:
+    """The record writer process: batches from `reader` to trace.arrow and Rerun until EOF or b"".
+
+    With a twin: after each batch is written, and only while no batch is waiting in the pipe, the twin
+    advances on the inputs kept for it (rig.twin.twin_columns); more than rig.twin.BACKLOG_BATCHES
+    behind, it is dropped for the rest of the run. Trace rows are never what waits."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C is the loop's to handle; this process ends at EOF
     with contextlib.suppress(OSError):
         os.nice(5)
@@ -224,13 +246,28 @@ def _write_batches(reader, report, trace_path: str, telemetry: dict) -> None:
         if telemetry:
             from rig.telemetry import Telemetry
             tel = Telemetry(**telemetry)
+        model = _start_twin(twin) if tel is not None else None
         warm_up_arrow()
     except Exception as exc:  # noqa: BLE001 - reported to the parent, which refuses to start the run
         report.send({"error": f"{type(exc).__name__}: {exc}"})
         return
     trace_kind = "arrow-ipc-stream"
     report.send({"ready": True, "serve_uri": tel.serve_uri if tel else None})
+    backlog: deque[dict] = deque()
+    backlog_max = 0
+
+    def run_twin(columns: dict) -> None:
+        step = model.feed(columns)
+        if step is not None and len(step):
+            try:
+                tel.send_twin(step)
+            except Exception as exc:  # noqa: BLE001 - Rerun trouble must not stop the trace
+                errors.append(f"rerun (twin): {type(exc).__name__}: {exc}")
+
     while True:
+        if backlog and not reader.poll(0):  # nothing waiting: the twin's turn
+            run_twin(backlog.popleft())
+            continue
         try:
             payload = reader.recv_bytes()
         except (EOFError, OSError):
@@ -249,6 +286,20 @@ def _write_batches(reader, report, trace_path: str, telemetry: dict) -> None:
                 tel.send_now(columns)
             except Exception as exc:  # noqa: BLE001 - Rerun trouble must not stop the trace
                 errors.append(f"rerun: {type(exc).__name__}: {exc}")
+        if model is not None and model.status in ("waiting", "running"):
+            from rig.twin import BACKLOG_BATCHES, twin_columns
+            backlog.append(twin_columns(columns))
+            backlog_max = max(backlog_max, len(backlog))
+            if len(backlog) > BACKLOG_BATCHES:
+                model.drop(f"the twin fell {len(backlog)} trace batches behind the record (limit {BACKLOG_BATCHES})")
+                backlog.clear()
+    while backlog and model.status in ("waiting", "running"):  # the loop has finished: catch up
+        run_twin(backlog.popleft())
+    twin_summary = None
+    if model is not None:
+        model.finish()
+        twin_summary = {**model.summary(), "backlog_max_batches": backlog_max,
+                        "rerun_samples": tel.twin_rows_sent if tel is not None else 0}
     for what, closer in (("trace.arrow", trace.close), ("trace.arrow", trace_file.close),
                          ("rerun", tel.close if tel else None)):
         if closer is None:
@@ -263,17 +314,24 @@ def _write_batches(reader, report, trace_path: str, telemetry: dict) -> None:
     except (OSError, pa.ArrowException) as exc:
         errors.append(f"trace.arrow left as an IPC stream: {exc}")
     with contextlib.suppress(OSError):
-        report.send({"trace_rows": rows, "trace_format": trace_kind, "errors": errors[:20]})
+        report.send({"trace_rows": rows, "trace_format": trace_kind, "errors": errors[:20], "twin": twin_summary})
 
 
 class RunRecorder:
     """One run directory: frames.log as frames pass, trace and Rerun via a BatchWriter, run.json."""
 
     def __init__(self, run_dir: Path, channel: str, clock0: Clock0, record: RunRecord,
-                 telemetry: Mapping[str, Any] | None = None, dbc_text: str | None = None):
+                 telemetry: Mapping[str, Any] | None = None, dbc_text: str | None = None, twin: bool = True,
+                 log_formats: tuple[str, ...] = ("blf",)):
         """`record`: run.json as known at the start (its dbc and files are filled in here); `telemetry`:
         keyword arguments of rig.telemetry.Telemetry besides the path (None: no run.rrd); `dbc_text`: the
-        DBC the run uses (default: the packaged car.dbc), copied into the run directory."""
+        DBC the run uses (default: the packaged car.dbc), copied into the run directory; `twin`: run the
+        model's twin (rig.twin, the record's model car) in the writer process and send it to run.rrd (only
+        with telemetry); `log_formats`: the LOG_FORMATS frames.log is converted to when the run closes."""
+        bad = [f for f in log_formats if f not in LOG_FORMATS]
+        if bad:
+            raise ValueError(f"log format {bad[0]!r}; expected any of {', '.join(LOG_FORMATS)}")
+        self.log_formats = tuple(dict.fromkeys(log_formats))
         self.dir = Path(run_dir)
         self.clock0 = clock0
         self.channel = log_channel_name(channel)
@@ -290,7 +348,9 @@ class RunRecorder:
         self._log = can.CanutilsLogWriter(self._log_file, channel=self.channel)
         tel = None if telemetry is None else {"rrd_path": str(self.path(FILES["rrd"])), "epoch0_s": clock0.epoch_s,
                                               **telemetry}
-        self.writer = BatchWriter(self.path(FILES["trace"]), tel)
+        self.twin = bool(twin and telemetry is not None)
+        self.writer = BatchWriter(self.path(FILES["trace"]), tel,
+                                  twin={"car": dict(self.record.car.params)} if self.twin else None)
 
     @property
     def metadata(self) -> dict:
@@ -334,18 +394,28 @@ class RunRecorder:
         files = dataclasses.replace(self.record.files, trace_format=writer_report.get("trace_format",
                                                                                       self.record.files.trace_format))
         results = {k: v for k, v in final.items() if k not in ("ended_utc", "t0_epoch_s", "t0_mono_s")}
-        if convert_blf:
+        for fmt in self.log_formats if convert_blf else ():
+            key, convert = f"frames_{fmt}", CONVERTERS[fmt]
+            started = time.perf_counter()
             try:
-                results["frames_blf_count"] = convert_log_to_blf(self.path(FILES["frames_log"]),
-                                                                 self.path(FILES["frames_blf"]))
-                files = dataclasses.replace(files, frames_blf=FILES["frames_blf"])
-            except (OSError, ValueError, can.CanError) as exc:
-                errors.append(f"BLF conversion: {exc}")
+                results[f"{key}_count"] = convert(self.path(FILES["frames_log"]), self.path(FILES[key]))
+                results[f"{key}_convert_s"] = round(time.perf_counter() - started, 4)
+                files = dataclasses.replace(files, **{key: FILES[key]})
+            except (OSError, ValueError, can.CanError, ImportError, NotImplementedError) as exc:
+                errors.append(f"{fmt.upper()} conversion: {exc}")
         results.update(frames_logged=self.frames_written, trace_rows=writer_report.get("trace_rows"))
+        twin = None
+        if writer_report.get("twin"):
+            try:
+                twin = TwinRecord.from_dict(writer_report["twin"], "twin")
+            except RunFormatError as exc:
+                errors.append(f"twin summary: {exc}")
+        elif self.twin:
+            errors.append("twin: the record writer sent no summary")
         if errors:
             results["record_errors"] = errors
         self.record = dataclasses.replace(
-            self.record, status=status, files=files, results={**self.record.results, **results},
+            self.record, status=status, files=files, results={**self.record.results, **results}, twin=twin,
             **{k: final[k] for k in ("ended_utc", "t0_epoch_s", "t0_mono_s") if k in final})
         write_run(self.dir, self.record)
         return self.metadata
@@ -361,6 +431,62 @@ def convert_log_to_blf(log_path: Path, blf_path: Path) -> int:
             writer.on_message_received(msg)
             n += 1
     return n
+
+
+class _BatchMF4Writer(can.io.MF4Writer):
+    """python-can's MF4Writer, fed classic data frames a whole array at a time (one asammdf extend per
+    chunk instead of one per frame: ~270 us a frame one by one here, 60,000 frames in 16 s). The file's
+    layout is the writer's own (its CAN_DataFrame group), so python-can's MF4Reader reads it; its start
+    time is the first frame's, so the stored offsets are small and positive."""
+
+    def set_start(self, epoch_s: float) -> None:
+        start = dt.datetime.fromtimestamp(epoch_s, dt.timezone.utc)
+        self._mdf.header.start_time = start
+        self.last_timestamp = self._start_time = start.timestamp()
+
+    def write_data_frames(self, t_s: np.ndarray, ids: np.ndarray, data: np.ndarray, dlc: np.ndarray,
+                          is_rx: np.ndarray) -> None:
+        from can.io.mf4 import STD_DTYPE
+        rows = np.zeros(len(t_s), dtype=STD_DTYPE)
+        rows["CAN_DataFrame.ID"] = ids
+        rows["CAN_DataFrame.DLC"] = dlc
+        rows["CAN_DataFrame.DataLength"] = dlc
+        rows["CAN_DataFrame.DataBytes"][:, :8] = data
+        rows["CAN_DataFrame.Dir"] = np.where(is_rx, 0, 1)
+        self._mdf.extend(0, [(np.asarray(t_s, np.float64) - self._start_time, None), (rows, None)])
+
+
+def convert_log_to_mf4(log_path: Path, mf4_path: Path, chunk: int = 20_000) -> int:
+    """Copy every frame of a candump .log into an ASAM MF4 file (python-can's MF4Writer layout, channel 0);
+    classic 11-bit data frames in chunks, any other frame one by one."""
+    n = 0
+    with _BatchMF4Writer(str(mf4_path)) as writer:
+        buf: list[can.Message] = []
+
+        def flush() -> None:
+            if buf:
+                writer.write_data_frames(np.array([m.timestamp for m in buf]), np.array([m.arbitration_id for m in buf]),
+                                         np.array([bytes(m.data).ljust(8, b"\0") for m in buf], dtype="S8")
+                                         .view(np.uint8).reshape(-1, 8),
+                                         np.array([len(m.data) for m in buf]), np.array([m.is_rx for m in buf]))
+                buf.clear()
+        for msg in can.CanutilsLogReader(str(log_path)):
+            if n == 0:
+                writer.set_start(msg.timestamp)
+            msg.channel = 0
+            if msg.is_error_frame or msg.is_remote_frame or msg.is_fd or msg.is_extended_id or len(msg.data) > 8:
+                flush()
+                writer.on_message_received(msg)
+            else:
+                buf.append(msg)
+                if len(buf) >= chunk:
+                    flush()
+            n += 1
+        flush()
+    return n
+
+
+CONVERTERS = {"blf": convert_log_to_blf, "mf4": convert_log_to_mf4}
 
 
 def read_frames(path: str | Path) -> list[can.Message]:

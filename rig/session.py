@@ -262,6 +262,8 @@ class RunSpec:
     duration_s: float | None = None
     rerun_connect: str | None = None
     rerun_serve_port: int | None = None
+    twin: bool = True  # the model's twin in run.rrd (rig.twin), run in the record writer process
+    log_formats: tuple[str, ...] = ("blf",)  # frames.log converted when the run closes (rig.record.LOG_FORMATS)
     extra: dict = field(default_factory=dict)
     car_source: str | None = None  # the preset name or file `car` came from (run.json)
     # the car that is driven, when the rig knows it: an emulated car's own parameter set (None: a real car)
@@ -313,7 +315,7 @@ def run(spec: RunSpec, bus: can.BusABC | None = None, stop: StopFlag | None = No
         telemetry = {"recording_id": run_dir.name, "connect": spec.rerun_connect, "serve_port": spec.rerun_serve_port,
                      "static_text": {"config/car": "```toml\n" + sim.params_to_toml(spec.car) + "\n```"}}
         recorder = RunRecorder(run_dir, spec.bus.channel, clock0, metadata(spec, config, started), telemetry,
-                               dbc_text=firmware_proto.dbc_text())
+                               dbc_text=firmware_proto.dbc_text(), twin=spec.twin, log_formats=spec.log_formats)
         if recorder.writer.serve_uri:
             log.info("rerun: connect a viewer to %s", recorder.writer.serve_uri)
         loop = RigLoop(bus, spec.car, controller, spec.loop, recorder=recorder, stop=stop)

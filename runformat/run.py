@@ -1,4 +1,4 @@
-"""run.json, the written contract of a run directory (schema "rig-run/2"), and the files it names.
+"""run.json, the written contract of a run directory (schema "rig-run/3"), and the files it names.
 
     record = RunRecord(status="running", car=CarRecord.of(params_dict, source="scale10"), ...)
     write_run(run_dir, record)                  # run.json, atomically, strict JSON
@@ -9,7 +9,7 @@ One module writes and reads it: the rig's recorder, the test factory and validat
 `RunRecord.to_dict` / `RunRecord.from_dict`, so a field cannot mean one thing to the writer and
 another to the reader. Layout of run.json (every time in seconds, every angle in radians, SI):
 
-    schema         "rig-run/2"
+    schema         "rig-run/3"
     status         "running" while the run goes, then "complete" or "aborted: <why>"
     started_utc, ended_utc, t0_epoch_s (epoch time of the maneuver's t = 0), t0_mono_s
     car            the rig's model car: {name, source, sha256, params} (params: sim.params_to_dict)
@@ -18,14 +18,20 @@ another to the reader. Layout of run.json (every time in seconds, every angle in
     config         {maneuver: the sim.Maneuver's fields or null (human driver), controller: {name, ...settings},
                     driver, speed_note, ... informative settings (bus, rate_hz, loop, session)}
     dbc            {file, sha256}: the DBC the run used, copied into the run directory at start
-    files          {frames_log, frames_blf, trace, trace_format, rrd}: names relative to the run directory
+    files          {frames_log, frames_blf, frames_mf4, trace, trace_format, rrd}: names relative to the run
+                   directory (frames_blf / frames_mf4: the frames.log converted when the run closed, if asked for)
     software       versions
+    twin           the model's twin (rig.twin) or null (none ran): {status (off | waiting | running |
+                   complete | dropped | failed), model (the car's name), dt_s, t_start_s, t_end_s, speed0_mps,
+                   samples, model_s, compute_s, max_batch_compute_s, batches, dropped_at_s, reason,
+                   backlog_max_batches, rerun_samples}: its series are in run.rrd under /twin/
     anything else  results of the loop (timing, safety, frames, ticks, ...), informative
 
 Paths in `files` and `dbc.file` are plain relative names inside the run directory: an absolute path
 or one with `..` is refused when written and when read. NaN is written as null (strict JSON).
 A "rig-run/1" document (before the DBC copy and the driven car) is read too: its DBC is the
-packaged one if the hashes agree, and its driven car is unknown.
+packaged one if the hashes agree, and its driven car is unknown. A "rig-run/2" document (before the
+twin and MF4) reads with twin null and no frames_mf4.
 """
 from __future__ import annotations
 
@@ -42,8 +48,8 @@ from rollover.errors import InputError
 
 from . import jsonio
 
-SCHEMA = "rig-run/2"
-READABLE_SCHEMAS = ("rig-run/1", SCHEMA)
+SCHEMA = "rig-run/3"
+READABLE_SCHEMAS = ("rig-run/1", "rig-run/2", SCHEMA)
 RUN_JSON = "run.json"
 DBC_FILE = "car.dbc"
 TRACE_FORMATS = ("arrow-ipc-file", "arrow-ipc-stream")
@@ -210,12 +216,13 @@ class FilesRecord:
 
     frames_log: str | None = "frames.log"
     frames_blf: str | None = None
+    frames_mf4: str | None = None
     trace: str | None = "trace.arrow"
     trace_format: str | None = "arrow-ipc-stream"  # while running; "arrow-ipc-file" once closed cleanly
     rrd: str | None = None
 
     def __post_init__(self):
-        for f in ("frames_log", "frames_blf", "trace", "rrd"):
+        for f in ("frames_log", "frames_blf", "frames_mf4", "trace", "rrd"):
             if getattr(self, f) is not None:
                 confined(getattr(self, f), f"files.{f}")
         if self.trace_format is not None and self.trace_format not in TRACE_FORMATS:
@@ -236,7 +243,56 @@ class FilesRecord:
 
 
 _TOP = ("schema", "status", "started_utc", "ended_utc", "t0_epoch_s", "t0_mono_s", "car", "driven_car", "config",
-        "dbc", "files", "software")
+        "dbc", "files", "software", "twin")
+TWIN_STATUSES = ("off", "waiting", "running", "complete", "dropped", "failed")
+
+
+@dataclass(frozen=True)
+class TwinRecord:
+    """run.json's "twin": what the model's twin did in this run (see the module docstring)."""
+
+    status: str
+    model: str
+    dt_s: float
+    t_start_s: float | None = None
+    t_end_s: float | None = None
+    speed0_mps: float | None = None
+    samples: int = 0
+    model_s: float = 0.0
+    compute_s: float = 0.0
+    max_batch_compute_s: float = 0.0
+    batches: int = 0
+    dropped_at_s: float | None = None
+    reason: str = ""
+    backlog_max_batches: int = 0
+    rerun_samples: int = 0
+
+    def __post_init__(self):
+        if self.status not in TWIN_STATUSES:
+            raise RunFormatError(f"twin.status: {self.status!r}; expected one of {', '.join(TWIN_STATUSES)}")
+
+    def to_dict(self) -> dict:
+        return jsonio.to_jsonable(dataclasses.asdict(self))
+
+    @classmethod
+    def from_dict(cls, doc: Mapping, where: str) -> TwinRecord:
+        if not isinstance(doc, Mapping):
+            raise RunFormatError(f"{where}: expected an object, got {doc!r}")
+        fields = {f.name: f for f in dataclasses.fields(cls)}
+        unknown = sorted(set(doc) - set(fields))
+        if unknown:
+            raise RunFormatError(f"{where}: unknown field {unknown[0]!r}; expected {', '.join(fields)}")
+        kinds = {"status": str, "model": str, "reason": str, "samples": int, "batches": int,
+                 "backlog_max_batches": int, "rerun_samples": int}
+        out = {}
+        for name in fields:
+            if kinds.get(name) is None:
+                value = _number(doc, name, where, required=name == "dt_s")
+            else:
+                value = _take(doc, name, kinds[name], where, name in ("status", "model"))
+            if value is not None:
+                out[name] = value
+        return cls(**out)
 
 
 @dataclass(frozen=True)
@@ -261,6 +317,7 @@ class RunRecord:
     settings: Mapping[str, Any] = field(default_factory=dict)  # bus, rate_hz, loop, session: informative
     software: Mapping[str, str] = field(default_factory=dict)
     results: Mapping[str, Any] = field(default_factory=dict)  # timing, safety, frames, ...: informative
+    twin: TwinRecord | None = None
     schema: str = SCHEMA
 
     def path(self, run_dir: str | Path, name: str) -> Path:
@@ -284,7 +341,7 @@ class RunRecord:
                "ended_utc": self.ended_utc, "t0_epoch_s": self.t0_epoch_s, "t0_mono_s": self.t0_mono_s,
                "car": self.car.to_dict(), "driven_car": driven, "config": config,
                "dbc": {"file": self.dbc.file, "sha256": self.dbc.sha256}, "files": self.files.to_dict(),
-               "software": dict(self.software)}
+               "software": dict(self.software), "twin": self.twin.to_dict() if self.twin is not None else None}
         clash = sorted(set(self.results) & set(doc))
         if clash:
             raise RunFormatError(f"results key {clash[0]!r} is a run.json field of its own")
@@ -310,7 +367,9 @@ class RunRecord:
             emulated = bool(driven_doc.pop("emulated", False))
             driven = CarRecord.from_dict(driven_doc, w + " driven_car")
         dbc_doc = _take(doc, "dbc", dict, w, schema == SCHEMA, {"file": DBC_FILE, "sha256": ""})
+        twin_doc = _take(doc, "twin", dict, w, False)
         try:
+            twin = TwinRecord.from_dict(twin_doc, w + " twin") if twin_doc is not None else None
             dbc = DbcRecord(_take(dbc_doc, "file", str, w + " dbc"), _take(dbc_doc, "sha256", str, w + " dbc"))
             files = FilesRecord.from_dict(_take(doc, "files", dict, w, False, {}), w + " files")
         except RunFormatError as exc:
@@ -325,7 +384,7 @@ class RunRecord:
             t0_epoch_s=_number(doc, "t0_epoch_s", w), t0_mono_s=_number(doc, "t0_mono_s", w), files=files,
             settings={k: v for k, v in config.items() if k not in ("maneuver", "controller", "driver", "speed_note")},
             software=_take(doc, "software", dict, w, False, {}),
-            results={k: v for k, v in doc.items() if k not in _TOP}, schema=schema)
+            results={k: v for k, v in doc.items() if k not in _TOP}, twin=twin, schema=schema)
 
 
 def write_run(run_dir: str | Path, record: RunRecord) -> Path:

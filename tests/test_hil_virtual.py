@@ -215,7 +215,7 @@ def test_closed_loop_fishhook_with_the_c_firmware_core(tmp_path, open_and_closed
 def test_run_directory_has_every_file_readable(open_and_closed):
     out = open_and_closed["pid-ltr"]
     meta = run_json(out.run_dir)
-    assert meta["schema"] == "rig-run/2" and meta["status"] == "complete"
+    assert meta["schema"] == "rig-run/3" and meta["status"] == "complete"
     assert meta["car"]["name"] == "scale10" and meta["config"]["maneuver"]["name"] == "fishhook"
     assert meta["config"]["controller"]["name"] == "pid-ltr" and len(meta["dbc"]["sha256"]) == 64
     assert {"python", "numpy", "python-can", "cantools", "rerun-sdk"} <= set(meta["software"])

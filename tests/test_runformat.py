@@ -132,7 +132,7 @@ def test_a_closed_trace_is_an_arrow_ipc_file(tmp_path):
     assert pyarrow.feather.read_table(str(tmp_path / "trace.arrow")).num_rows == 7
     assert read_trace(tmp_path / "trace.arrow").num_rows == 7
     assert read_run(tmp_path).files.trace_format == "arrow-ipc-file"
-    assert read_json(tmp_path / "run.json")["schema"] == "rig-run/2"
+    assert read_json(tmp_path / "run.json")["schema"] == "rig-run/3"
 
 
 @pytest.mark.slow
@@ -170,3 +170,26 @@ def test_a_hil_run_recorded_by_the_rig_is_analysed_by_validation(tmp_path):
     assert abs(a.alignment.offset_s) < 0.02
     for name in ("roll_rad", "roll_rate_radps", "ay_mps2", "yaw_rate_radps"):
         assert a.scores[name].iso.overall > 0.8, (name, a.scores[name].iso)
+
+
+def test_a_rig_run_2_document_reads_with_no_twin_and_the_twin_record_round_trips(tmp_path):
+    """Backwards readable: a rig-run/2 run.json (no twin, no frames_mf4) reads; a rig-run/3 twin comes back typed,
+    and a bad twin field is named."""
+    from runformat.run import RunFormatError, RunRecord, TwinRecord, write_dbc
+    car = CarRecord.of(sim.params_to_dict(sim.load_preset("scale10")), "scale10")
+    record = RunRecord(status="complete", car=car, dbc=write_dbc(tmp_path, "VERSION \"\"\n"))
+    doc = record.to_dict()
+    assert doc["schema"] == "rig-run/3" and doc["twin"] is None
+    old = {k: v for k, v in doc.items() if k != "twin"} | {"schema": "rig-run/2"}
+    back = RunRecord.from_dict(old)
+    assert back.twin is None and back.files.frames_mf4 is None and back.schema == "rig-run/2"
+    twin = TwinRecord(status="dropped", model="scale10", dt_s=3e-4, samples=10, reason="fell behind")
+    again = RunRecord.from_dict(dataclasses.replace(record, twin=twin).to_dict())
+    assert again.twin == twin
+    bad = dataclasses.replace(record, twin=twin).to_dict()
+    bad["twin"]["status"] = "sleeping"
+    with pytest.raises(RunFormatError, match="twin.status: 'sleeping'"):
+        RunRecord.from_dict(bad)
+    bad["twin"] = {"status": "complete", "model": "x", "dt_s": 1e-3, "colour": 1}
+    with pytest.raises(RunFormatError, match="unknown field 'colour'"):
+        RunRecord.from_dict(bad)

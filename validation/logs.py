@@ -1,4 +1,4 @@
-"""Read any CAN log python-can reads (candump `.log`, `.asc`, `.blf`) into arrays grouped by frame ID.
+"""Read any CAN log python-can reads (candump `.log`, `.asc`, `.blf`, ASAM `.mf4`) into arrays grouped by frame ID.
 
     log = read_log("runs/.../frames.log")
     imu = log.frames[0x100]            # FrameArrays: t_s (N,), data (N, 8) uint8, dlc (N,), is_rx (N,)
@@ -7,10 +7,14 @@
 python-can parses the file; this module adds the bookkeeping a crashed or damaged run needs: a
 text log whose last line is cut short (no newline, as a crash or pulled cable leaves it) is read
 up to that line and the cut line is counted; any other unreadable line or record raises LogError
-naming the file and the line (text logs) or the frame index (binary logs). Only classic data
-frames with 11-bit IDs are kept; error, remote, extended-ID and FD frames are counted and skipped.
+naming the file and the line (text logs) or the frame index (binary logs); a truncated or damaged
+MF4 (python-can's MF4Reader, asammdf) is one LogError naming the file. Only classic data frames with
+11-bit IDs are kept; error, remote, extended-ID and FD frames are counted and skipped.
 """
 from __future__ import annotations
+
+import gc
+import sys
 
 from collections.abc import Iterator, Mapping
 from dataclasses import dataclass
@@ -23,7 +27,7 @@ import numpy as np
 from rollover.errors import InputError
 
 TEXT_SUFFIXES = (".log", ".asc")
-SUFFIXES = (".log", ".asc", ".blf")
+SUFFIXES = (".log", ".asc", ".blf", ".mf4")
 SKIP_KINDS = ("truncated_lines", "error_frames", "remote_frames", "extended_id", "fd_frames")
 
 
@@ -144,6 +148,8 @@ def read_log(path: str | Path) -> CanLog:
     collector = _Collector()
     if suffix in TEXT_SUFFIXES:
         _read_text(path, suffix, collector)
+    elif suffix == ".mf4":
+        _read_mf4(path, collector)
     else:
         _read_binary(path, collector)
     return collector.result(path)
@@ -194,3 +200,41 @@ def _read_binary(path: Path, collector: _Collector) -> None:
         raise LogError(f"{path}: unreadable BLF data after frame {count} ({type(exc).__name__}: {exc}); "
                        f"expected a complete BLF file (frames.blf is written only when a run closes cleanly)") \
             from None
+
+
+MF4_MAGIC = b"MDF     "
+
+
+def _read_mf4(path: Path, collector: _Collector) -> None:
+    """Stream an ASAM MF4 log through python-can's MF4Reader; anything unreadable is one LogError."""
+    expected = "expected a complete ASAM MF4 bus log (frames.mf4 is written only when a run closes cleanly; " \
+               "read frames.log instead)"
+    with open(path, "rb") as f:
+        head = f.read(64)
+    if len(head) < 64 or not head.startswith(MF4_MAGIC):
+        raise LogError(f"{path}: not an MDF file ({len(head)} bytes, starts {head[:8]!r}); {expected}")
+    count = 0
+    try:
+        import asammdf  # noqa: F401 - python-can's MF4Reader needs it; say so by name if it is missing
+    except ImportError:
+        raise LogError(f"{path}: reading MF4 needs the asammdf package (pip install asammdf)") from None
+    error = None
+    hook = sys.unraisablehook  # asammdf's MDF4.__del__ fails on a half-built object: not the user's news
+    sys.unraisablehook = lambda _: None
+    try:
+        try:
+            reader = can.io.MF4Reader(str(path))
+            try:
+                for msg in reader:
+                    collector.add(msg)
+                    count += 1
+            finally:
+                reader.stop()
+        except Exception as exc:  # asammdf raises many kinds on a damaged file
+            first = str(exc).splitlines()[0][:160] if str(exc) else ""
+            error = f"{path}: unreadable MF4 data after frame {count} ({type(exc).__name__}: {first}); {expected}"
+        gc.collect()
+    finally:
+        sys.unraisablehook = hook
+    if error is not None:
+        raise LogError(error)

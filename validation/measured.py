@@ -26,6 +26,7 @@ from scipy.integrate import cumulative_trapezoid
 import sim
 
 from .decode import DecodedFrames, DecodedLog
+from .inputs import Inputs
 
 WHEEL_CHANNELS = tuple(f"wheel_speed_{w}_radps" for w in sim.WHEELS)
 CHANNELS = ("roll_rad", "roll_rate_radps", "ay_mps2", "yaw_rate_radps", *WHEEL_CHANNELS, "ltr_est")
@@ -52,18 +53,6 @@ class Channel:
     unit: str
     rate_hz: float
     source: str  # how it was obtained, for the report
-
-
-@dataclass(frozen=True)
-class Inputs:
-    """What drove the car: measured road-wheel angle and commanded brake duty and torque."""
-
-    steer_t_s: np.ndarray
-    steer_rad: np.ndarray
-    brake_t_s: np.ndarray
-    brake_duty: np.ndarray  # (n, 4)
-    brake_torque_cmd_Nm: np.ndarray  # (n, 4), through the car's PWM map
-    speed0_mps: float  # entry speed at t_start_s, from the wheel speeds
 
 
 @dataclass(frozen=True)

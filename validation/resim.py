@@ -7,6 +7,12 @@ wheel speeds. The throttle is not modelled (the car coasts after the first steer
 maneuvers prescribe). Against a full-size reference the model's parameters are the reference
 car's, Froude-scaled down to this car (sim.scale_params with the car's [scale] block), so the
 comparison stays on the car's time axis.
+
+The same rules drive the rig's live twin (rig.twin): `trace_inputs` reads a run's inputs from its
+trace.arrow columns (steer_meas_rad, brake_duty_*, wheel speeds) instead of its frames, and the twin
+advances the same grid (`grid_between`), the same input shaping (`steer_on`, `brake_torque_on`) and
+the same model run (sim.InputRun, which sim.simulate_inputs is) piece by piece as batches arrive;
+tests/test_twin.py checks that the twin's series in run.rrd equal `resimulate_inputs` of the trace.
 """
 from __future__ import annotations
 
@@ -16,6 +22,8 @@ import numpy as np
 
 import sim
 
+from .inputs import (Inputs, brake_torque_on, entry_speed_mps, fill_forward, grid_between, steer_on,  # noqa: F401
+                     trace_inputs)
 from .measured import CHANNELS, Measured
 
 REFERENCES = ("car", "full-scale")
@@ -53,29 +61,25 @@ def model_params(car: sim.VehicleParams, reference: str = "car") -> sim.VehicleP
 
 def input_grid(measured: Measured, dt_s: float) -> np.ndarray:
     """The uniform grid the model is driven on, over the analysis window."""
-    n = int(np.floor((measured.t_end_s - measured.t_start_s) / dt_s + 1e-9)) + 1
-    return measured.t_start_s + np.arange(n) * dt_s
+    return grid_between(measured.t_start_s, measured.t_end_s, dt_s)
 
 
-def brake_torque_on(grid: np.ndarray, t_s: np.ndarray, torque_Nm: np.ndarray) -> np.ndarray:
-    """Commanded torque held from each BRAKE_CMD frame to the next (zero before the first)."""
-    idx = np.searchsorted(t_s, grid, side="right") - 1
-    out = torque_Nm[np.clip(idx, 0, len(t_s) - 1)].copy()
-    out[idx < 0] = 0.0
-    return np.ascontiguousarray(out)
+def resimulate_inputs(model: sim.VehicleParams, inputs: Inputs, t_start_s: float, t_end_s: float,
+                      reference: str = "car") -> Simulated:
+    """Run the model on `inputs` over t_start_s..t_end_s (the grid at the model's step)."""
+    dt = model.integration.max_step_s
+    grid = grid_between(t_start_s, t_end_s, dt)
+    steer = steer_on(grid, inputs.steer_t_s, inputs.steer_rad)
+    brake = brake_torque_on(grid, inputs.brake_t_s, inputs.brake_torque_cmd_Nm)
+    res = sim.simulate_inputs(model, grid, steer, inputs.speed0_mps, brake_torque_Nm=brake, through_actuator=True,
+                              dt_s=dt)
+    series = {name: res[name] for name in CHANNELS if name != "ltr_est"}
+    series["ltr_est"] = sim.ltr_estimate(model, res["ay_mps2"], res["roll_rad"])
+    return Simulated(model, reference, res, res.t_s, series)
 
 
 def resimulate(car: sim.VehicleParams, measured: Measured, reference: str = "car",
                params: sim.VehicleParams | None = None) -> Simulated:
     """Run the model with the measured inputs; `params` overrides the model parameters (identification)."""
     model = params if params is not None else model_params(car, reference)
-    dt = model.integration.max_step_s
-    grid = input_grid(measured, dt)
-    u = measured.inputs
-    steer = np.interp(grid, u.steer_t_s, u.steer_rad)
-    brake = brake_torque_on(grid, u.brake_t_s, u.brake_torque_cmd_Nm)
-    res = sim.simulate_inputs(model, grid, steer, u.speed0_mps, brake_torque_Nm=brake, through_actuator=True,
-                              dt_s=dt)
-    series = {name: res[name] for name in CHANNELS if name != "ltr_est"}
-    series["ltr_est"] = sim.ltr_estimate(model, res["ay_mps2"], res["roll_rad"])
-    return Simulated(model, reference, res, res.t_s, series)
+    return resimulate_inputs(model, measured.inputs, measured.t_start_s, measured.t_end_s, reference)

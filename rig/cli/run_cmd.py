@@ -114,6 +114,22 @@ def add_loop_arguments(p: argparse.ArgumentParser) -> None:
                    help="also stream to a running Rerun viewer, e.g. rerun+http://127.0.0.1:9876/proxy")
     g.add_argument("--rerun-serve", metavar="PORT", type=number(1, 65535, "", "a TCP port", integer=True), default=None,
                    help="host a gRPC server on 127.0.0.1:PORT for a viewer to connect to")
+    g.add_argument("--log-format", type=log_formats, default=("blf",), metavar="FORMATS",
+                   help="copies of frames.log (candump, always written) made when the run closes: blf, mf4 or "
+                        "blf,mf4 (default blf)")
+    g.add_argument("--no-twin", dest="twin", action="store_false",
+                   help="do not run the model's twin alongside the run (run.rrd's /twin/; rig.twin)")
+
+
+def log_formats(text: str) -> tuple[str, ...]:
+    """--log-format: a comma-separated list of rig.record.LOG_FORMATS (frames.log is always written)."""
+    from rig.record import LOG_FORMATS
+    names = tuple(dict.fromkeys(n.strip().lower() for n in text.split(",") if n.strip()))
+    bad = [n for n in names if n not in LOG_FORMATS]
+    if bad or not names:
+        raise argparse.ArgumentTypeError(f"log format {(bad or [text])[0]!r}; expected a comma-separated list of "
+                                         f"{', '.join(LOG_FORMATS)} (frames.log, candump, is always written)")
+    return names
 
 
 def read_config_file(path: Path | None) -> dict:
@@ -229,7 +245,7 @@ def build_spec(args) -> RunSpec:
                    controller_config=controller_config, loop=loop, session=session, runs_dir=args.runs_dir,
                    speed_note=note, duration_s=args.duration_s, rerun_connect=args.rerun_connect,
                    rerun_serve_port=args.rerun_serve, car_source=args.car, driven_car=driven,
-                   driven_car_source=driven_source)
+                   driven_car_source=driven_source, twin=args.twin, log_formats=args.log_format)
 
 
 def car_speed_limit(car: sim.VehicleParams) -> tuple[float, str]:
