@@ -61,3 +61,89 @@ def test_unsupported_or_missing_files(tmp_path):
         read_log(tmp_path / "x.txt")
     with pytest.raises(LogError, match="does not exist"):
         read_log(tmp_path / "missing.log")
+
+
+def _mf4_run_copy(run_dir, dest, keep: str):
+    """A copy of run_dir whose frames are only in frames.<keep> (the others removed), run.json naming it."""
+    import dataclasses
+    import shutil
+
+    from rig.record import convert_log_to_mf4
+    from runformat.run import read_run, write_run
+    shutil.copytree(run_dir, dest)
+    convert_log_to_mf4(dest / "frames.log", dest / "frames.mf4")
+    record = read_run(dest)
+    write_run(dest, dataclasses.replace(record, files=dataclasses.replace(record.files, frames_mf4="frames.mf4")))
+    for kind in ("log", "blf", "mf4"):
+        if kind != keep:
+            (dest / f"frames.{kind}").unlink()
+    return dest
+
+
+def test_mf4_gives_the_same_frames_as_the_candump_log(run_dir, tmp_path):
+    from rig.record import convert_log_to_mf4
+    assert convert_log_to_mf4(run_dir / "frames.log", tmp_path / "frames.mf4") > 10_000
+    log, mf4 = read_log(run_dir / "frames.log"), read_log(tmp_path / "frames.mf4")
+    assert log.n_frames == mf4.n_frames and set(log.frames) == set(mf4.frames) and dict(log.skipped) == dict(mf4.skipped)
+    for fid, frames in log.frames.items():
+        other = mf4.frames[fid]
+        np.testing.assert_array_equal(frames.data, other.data)
+        np.testing.assert_array_equal(frames.dlc, other.dlc)
+        np.testing.assert_array_equal(frames.is_rx, other.is_rx)
+        np.testing.assert_allclose(frames.t_s, other.t_s, rtol=0, atol=1e-6)
+
+
+def _flat(doc, path=""):
+    if isinstance(doc, dict):
+        for k, v in doc.items():
+            yield from _flat(v, f"{path}.{k}")
+    elif isinstance(doc, list):
+        for i, v in enumerate(doc):
+            yield from _flat(v, f"{path}[{i}]")
+    else:
+        yield path, doc
+
+
+def test_rig_report_is_the_same_from_candump_blf_and_mf4(run_dir, tmp_path):
+    """A run whose frames are only in frames.log, only in frames.blf or only in frames.mf4: the same scores.json
+    (but the file names, the report's time and how long each step took). MF4 keeps candump's timestamps exactly;
+    BLF keeps them to ~0.3 us (its own time base): the same grades and verdicts, numbers within 0.1 % (the ISO
+    magnitude error of roll moved 9e-4 relative here), the window by < 1 us."""
+    import json
+
+    from validation.report import make_report
+    skip = ("generated_utc", "label", "log", "dbc", "timings_s", "repeat_groups")
+    docs = {}
+    for kind in ("log", "blf", "mf4"):
+        run = _mf4_run_copy(run_dir, tmp_path / f"run-{kind}", kind)
+        paths = make_report([run], tmp_path / f"report-{kind}")
+        docs[kind] = {k: v for k, v in _flat(json.loads(paths["scores"].read_text()))
+                      if not any(f".{s}" in k for s in skip)}
+    assert docs["log"] == docs["mf4"]
+    assert docs["log"].keys() == docs["blf"].keys() and len(docs["log"]) > 100
+    for key, value in docs["log"].items():
+        if isinstance(value, float):
+            assert docs["blf"][key] == pytest.approx(value, rel=2e-3, abs=1e-6), key
+        else:
+            assert docs["blf"][key] == value, key
+
+
+def test_a_truncated_or_corrupt_mf4_is_a_one_line_error_naming_the_file(run_dir, tmp_path, capsys):
+    from rig.cli import main as rig_main
+    from rig.record import convert_log_to_mf4
+    whole = tmp_path / "whole.mf4"
+    convert_log_to_mf4(run_dir / "frames.log", whole)
+    data = whole.read_bytes()
+    cases = {"empty": b"", "cut-header": data[:40], "cut-half": data[:len(data) // 2], "cut-tail": data[:-200],
+             "not-mdf": b"hello world, this is not an MDF file at all" * 4,
+             "scribbled": data[:64] + bytes(len(data) - 64)}
+    for name, content in cases.items():
+        bad = tmp_path / f"{name}.mf4"
+        bad.write_bytes(content)
+        with pytest.raises(LogError) as err:
+            read_log(bad)
+        text = str(err.value)
+        assert str(bad) in text and "\n" not in text and "MF4" in text, (name, text)
+    assert rig_main(["report", str(tmp_path / "cut-half.mf4"), "--car", "scale10", "--out", str(tmp_path / "r")]) == 2
+    out = capsys.readouterr()
+    assert "cut-half.mf4" in out.err and "Traceback" not in out.err and "Exception ignored" not in out.err

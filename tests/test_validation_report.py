@@ -127,7 +127,7 @@ def test_config_errors_name_the_key(tmp_path):
         config_from_dict({"pass": {"min_grade": "great"}})
     with pytest.raises(ConfigError, match="iso18571.band_fraction must be a number"):
         config_from_dict({"iso18571": {"band_fraction": "wide"}})
-    with pytest.raises(RunError, match="no frames.log or frames.blf"):
+    with pytest.raises(RunError, match="no frames.log, frames.blf or frames.mf4"):
         load_source(tmp_path)
 
 

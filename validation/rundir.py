@@ -1,10 +1,11 @@
-"""What to analyse: a run directory of the loop (runformat: run.json "rig-run/2") or a bare CAN log with a car file.
+"""What to analyse: a run directory of the loop (runformat: run.json "rig-run/3", /2, /1) or a bare CAN log with a car file.
 
 A run directory supplies, through run.json (read by runformat.run, the rig's own writer's
 reader), the model car's parameters, the driven car's when it was emulated, the maneuver and t0;
 its DBC is the copy in the run directory, checked against the SHA-256 run.json recorded; its frames
 come from frames.log (written while the run goes, so a crashed run still has it) or, failing that,
-frames.blf. Every file name run.json gives must stay inside the run directory. A bare log needs the
+frames.blf, then frames.mf4 (the copies made when the run closed; validation.logs reads all three to the
+same arrays, tests/test_validation_logs.py). Every file name run.json gives must stay inside the run directory. A bare log needs the
 car given separately; its maneuver start is then found from the steering and t = 0 is the first frame.
 """
 from __future__ import annotations
@@ -130,7 +131,7 @@ def _from_run_dir(path: Path, car: sim.VehicleParams | None, dbc_file: Path | No
             raise RunError(str(exc)) from None
     log_path = None
     if record is not None:
-        for name in (record.files.frames_log, record.files.frames_blf):
+        for name in (record.files.frames_log, record.files.frames_blf, record.files.frames_mf4):
             if name is None:
                 continue
             try:
@@ -141,9 +142,10 @@ def _from_run_dir(path: Path, car: sim.VehicleParams | None, dbc_file: Path | No
                 log_path = candidate
                 break
     else:
-        log_path = next((p for p in (path / "frames.log", path / "frames.blf") if p.is_file()), None)
+        log_path = next((p for p in (path / "frames.log", path / "frames.blf", path / "frames.mf4") if p.is_file()),
+                        None)
     if log_path is None:
-        raise RunError(f"{path}: no frames.log or frames.blf in the run directory")
+        raise RunError(f"{path}: no frames.log, frames.blf or frames.mf4 in the run directory")
     if car is None:
         if record is None:
             raise RunError(f"{path}: no run.json; give the car parameter file (--car)")

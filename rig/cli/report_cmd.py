@@ -21,7 +21,7 @@ def register(sub) -> None:
 def add_source_arguments(p) -> None:
     """RUN positional arguments and --car, --dbc, --config, shared with `rig identify`."""
     p.add_argument("runs", nargs="+", metavar="RUN", type=Path,
-                   help="run directory (run.json + frames.log) or a CAN log (.log, .asc, .blf; needs --car)")
+                   help="run directory (run.json + frames.log, .blf or .mf4) or a CAN log (.log, .asc, .blf, .mf4; needs --car)")
     p.add_argument("--car", default=None, help="car preset or TOML file (default: the car in run.json)")
     p.add_argument("--dbc", type=Path, default=None, help="DBC file (default: the packaged car.dbc)")
     p.add_argument("--config", type=Path, default=None, help="validation settings TOML (default: validation/defaults.toml)")
