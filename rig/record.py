@@ -127,6 +127,8 @@ class BatchWriter:
     run in another interpreter, never holding the loop's GIL. The pipe holds 1 MiB (~2 s of batches);
     when it is full a batch waits in the loop's process and is retried, never blocking the loop. If the
     loop's process dies, the child sees the pipe close and still closes both files cleanly.
+    With `twin`, the child also runs the model's twin (rig.twin) on the batches, after writing them and
+    only while none waits (see _write_batches); its summary comes back in the close report.
     """
 
     PIPE_BYTES = 1 << 20

@@ -13,8 +13,9 @@ run.rrd). The twin never runs in the loop's interpreter.
 The writer runs the twin only when no trace batch is waiting; a twin more than `BACKLOG_BATCHES`
 behind is stopped for the rest of the run (status "dropped", with the time and the reason in run.json's
 "twin"), so a slow twin costs twin samples, never trace rows. Measured here (scale10, 0.316 ms step,
-3163 model steps a second): ~2.5 ms of writer time per 100 ms batch, ~40x faster than real time
-(run.json twin.compute_s over twin.model_s for each run).
+3162 model steps per second of run; run.json twin.compute_s against twin.model_s): a 1 s fishhook 20 ms of
+writer time (50x faster than real time, 2.9 ms at most per 100 ms batch); a 5.8 s steady turn of
+bench_loop.py at load 5 on 2 cores 0.14 s (41x, 21 ms at most per batch), its backlog never past 1 batch.
 """
 from __future__ import annotations
 
