@@ -168,3 +168,17 @@ def test_a_twin_that_falls_behind_is_dropped_and_every_trace_row_is_written(twin
     assert twin["status"] == "dropped" and f"limit {BACKLOG_BATCHES}" in twin["reason"]
     assert twin["samples"] == 0 and twin["backlog_max_batches"] == BACKLOG_BATCHES + 1
     json.dumps(twin)
+
+
+def test_log_format_and_twin_options_parse_and_refuse_bad_values(capsys):
+    import argparse
+
+    from rig.cli.run_cmd import log_formats
+    assert log_formats("blf,MF4") == ("blf", "mf4") and log_formats("mf4") == ("mf4",)
+    for bad in ("mdf", "blf,csv", ","):
+        with pytest.raises(argparse.ArgumentTypeError, match="expected a comma-separated list of blf, mf4"):
+            log_formats(bad)
+    from rig.record import LOG_FORMATS, RunRecorder
+    assert LOG_FORMATS == ("blf", "mf4")
+    with pytest.raises(ValueError, match="log format 'csv'"):
+        RunRecorder(None, "can0", None, None, log_formats=("csv",))
