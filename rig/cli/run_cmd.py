@@ -305,6 +305,14 @@ def print_outcome(outcome: session_mod.Outcome) -> None:
         print(f"  safety: {event['event']}: {event['detail']}")
     print(f"run directory: {outcome.run_dir}")
     print(f"  rerun recording: {outcome.run_dir / 'run.rrd'}")
+    twin = outcome.metadata.get("twin")
+    if twin:
+        why = f" ({twin['reason']})" if twin.get("reason") else ""
+        print(f"  model's twin ({twin['model']}): {twin['status']}{why}, {twin['model_s']:.2f} s of the run in "
+              f"{twin['compute_s'] * 1e3:.0f} ms of the record writer")
+    others = [outcome.metadata["files"][k] for k in ("frames_blf", "frames_mf4") if outcome.metadata["files"].get(k)]
+    if others:
+        print(f"  frames also in: {', '.join(others)}")
 
 
 def main(args) -> int:
