@@ -207,6 +207,9 @@ def load_toml(build: type[T] | Builder, path: str | Path, what: str = "settings 
                           f"at offset {exc.start}") from None
     except OSError as exc:
         raise ConfigError(f"cannot read {what} {path}: {getattr(exc, 'strerror', None) or exc}") from None
+    except ValueError as exc:  # a name the OS cannot take, e.g. with a NUL byte
+        raise ConfigError(f"{what} {str(path)!r}: not a usable file name ({exc}); expected a path to a TOML file") \
+            from None
     return _build(build, text, str(path))
 
 
