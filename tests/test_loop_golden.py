@@ -1,0 +1,47 @@
+"""The loop's hot path keeps its rules bit for bit: a deterministic closed-loop run (tests/loop_world.py:
+the emulated car and the loop on one simulated clock) gives the same frames sent and received, the same
+frames.log calls and the same trace, column by column, as the recorded golden.
+
+The golden (tests/loop_golden.json) was recorded from main at 2f8cb6c, before the hot path was made
+lean (issue 17): every later change to the per-tick code must give the same bytes. A change that means
+to alter behaviour (a control law, a frame's schedule) re-records it on purpose:
+    LOOP_GOLDEN_WRITE=1 .venv/bin/python -m pytest tests/test_loop_golden.py
+"""
+import json
+import os
+from pathlib import Path
+
+import pytest
+
+from loop_world import digest, run_world
+
+GOLDEN = Path(__file__).with_name("loop_golden.json")
+SECONDS = 0.5  # of the fishhook, after connect, calibrate, arm and approach (~1000 ticks in all)
+
+
+def _differences(got: dict, want: dict) -> list[str]:
+    return sorted(k for k in set(got) | set(want) if got.get(k) != want.get(k))
+
+
+def test_world_run_gives_the_golden_frames_and_trace(monkeypatch):
+    world, sink, result = run_world(monkeypatch, seconds=SECONDS)
+    assert result.ok, result.status
+    trace = sink.trace()
+    assert trace["controller_active"].any() and abs(trace["brake_request_Nm"]).max() > 0  # the law acted
+    got = digest(world, sink)
+    if os.environ.get("LOOP_GOLDEN_WRITE"):
+        GOLDEN.write_text(json.dumps(got, indent=1, sort_keys=True) + "\n")
+    want = json.loads(GOLDEN.read_text())
+    assert not _differences(got, want), f"differs from the golden in {_differences(got, want)}"
+
+
+def test_golden_catches_a_slightly_wrong_time_step(monkeypatch):
+    """The deliberately broken variant: the controller's time step 0.1 % long changes the estimates, the
+    brake frames and the trace, and the comparison names them."""
+    from rig.loop_control import ControlSide
+    original = ControlSide._sample_dt_s
+    monkeypatch.setattr(ControlSide, "_sample_dt_s", lambda self, t_ns: original(self, t_ns) * 1.001)
+    world, sink, result = run_world(monkeypatch, seconds=SECONDS)
+    diff = _differences(digest(world, sink), json.loads(GOLDEN.read_text()))
+    assert {"trace.roll_est_rad", "trace.brake_duty_fl", "frames.sent"} <= set(diff)
+    assert "trace.tick" not in diff and "trace.phase" not in diff
