@@ -53,6 +53,11 @@ class StageClock:
         self.current.clear()
 
 
+class _TimedWriter:
+    def __init__(self, writer, write):
+        self.signals, self.write = writer.signals, write
+
+
 def instrument(loop: loop_mod.RigLoop, clock: StageClock) -> None:
     """Wrap the stages of one RigLoop instance (and its parts) in timers."""
     checker = loop.rx.rx
@@ -60,7 +65,6 @@ def instrument(loop: loop_mod.RigLoop, clock: StageClock) -> None:
         "rx.check (decode + E2E)": (checker, "check"),
         "rx.valid": (checker, "valid"),
         "controller.step": (loop.controller, "step"),
-        "tx encode": (loop.tx, "_message"),
         "bus.send": (loop.tx, "_send_frame"),
         "frames.log line (rx)": (loop.rx, "_log"),
         "frames.log line (tx)": (loop.tx, "_log"),
@@ -73,6 +77,8 @@ def instrument(loop: loop_mod.RigLoop, clock: StageClock) -> None:
     for name, (obj, attr) in parts.items():
         if getattr(obj, attr, None) is not None:
             setattr(obj, attr, clock.wrap(name, getattr(obj, attr)))
+    for frame, writer in list(loop.tx.writers.items()):  # FrameWriter has __slots__: a timed stand-in
+        loop.tx.writers[frame] = _TimedWriter(writer, clock.wrap("tx encode", writer.write))
     tick = loop._tick
 
     def timed_tick(program, deadlines):

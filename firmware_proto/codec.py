@@ -176,6 +176,25 @@ class _Layout:
             and sig.maximum is not None for sig in message.signals)
 
 
+def _pack(layout: _Layout, values) -> int | None:
+    """The application signals (physical values in the layout's order) clamped, rounded half away from
+    zero as the generated C code rounds, and packed into the frame's integer, without counter and CRC;
+    None for a NaN (Codec.encode_reference names it). The one packing rule of Codec.encode and
+    FrameWriter; tests/test_codec_fast.py ties it to cantools."""
+    raw = 0
+    for (_, start, mask, _, _, scale, offset, minimum, maximum, _, _), value in zip(layout.app, values):
+        value = float(value)
+        if value != value:
+            return None
+        value = minimum if value < minimum else maximum if value > maximum else value
+        x = (value - offset) / scale
+        whole = math.floor(x) if x >= 0 else -math.floor(-x)
+        if abs(x - whole) >= 0.5:
+            whole += 1 if x >= 0 else -1
+        raw |= (int(whole) & mask) << start
+    return raw
+
+
 class Codec:
     """Frame encoder and decoder over one cantools database (the packaged car.dbc by default)."""
 
@@ -236,24 +255,20 @@ class Codec:
         layout = self._fast.get(name)
         if layout is None or not 0 <= counter < e2e.COUNTER_MODULO or len(values) != len(layout.app):
             return self.encode_reference(name, values, counter)
-        raw = counter << layout.counter_shift
         try:
-            for sig_name, start, mask, _, _, scale, offset, minimum, maximum, _, _ in layout.app:
-                value = float(values[sig_name])
-                if value != value:
-                    return self.encode_reference(name, values, counter)  # NaN: its error message
-                value = minimum if value < minimum else maximum if value > maximum else value
-                x = (value - offset) / scale
-                whole = math.floor(x) if x >= 0 else -math.floor(-x)  # round half away from zero, as C
-                if abs(x - whole) >= 0.5:
-                    whole += 1 if x >= 0 else -1
-                raw |= (int(whole) & mask) << start
+            raw = _pack(layout, [values[sig[0]] for sig in layout.app])
         except KeyError:
-            return self.encode_reference(name, values, counter)
-        data = bytearray(raw.to_bytes(layout.length, "little"))
+            raw = None
+        if raw is None:
+            return self.encode_reference(name, values, counter)  # its error message
+        data = bytearray((raw | counter << layout.counter_shift).to_bytes(layout.length, "little"))
         data[0] = fast_crc(data, layout.data_id)
         return can.Message(arbitration_id=layout.frame_id, is_extended_id=False, dlc=layout.length, data=data,
                            check=False)
+
+    def writer(self, name: str) -> FrameWriter:
+        """A FrameWriter for frame `name` (its own rolling counter and reused message)."""
+        return FrameWriter(self, name)
 
     def encode_reference(self, name: str, values: Mapping[str, float], counter: int) -> can.Message:
         """`encode` through cantools and e2e (the reference the fast path is tested against)."""
@@ -344,6 +359,61 @@ class Transmitter:
         """Encode the next frame `name` and send it on `bus`."""
         msg = self.message(name, values)
         bus.send(msg)
+        return msg
+
+
+class FrameWriter:
+    """One frame of one sending node, written into one reused can.Message: the transmit hot path.
+
+        brake = codec.writer("BRAKE_CMD")
+        bus.send(brake.write((0.3, 0.0, 0.0, 0.0)))   # application signals in DBC order; counter advances
+
+    The same bytes as `Transmitter.message` (Codec.encode's packing, `_pack`, then counter and CRC), but
+    the packed signals and the 16 frames (one per counter value) are kept while the values repeat (a
+    released brake sends zeros for seconds), and the message object and its data are reused: the caller must be done with the returned message (sent, and
+    logged) before the next `write`. ~2 us a frame here against ~8 us for Transmitter.message.
+    tests/test_codec_fast.py ties it to Codec.encode.
+    """
+
+    __slots__ = ("codec", "name", "signals", "counter", "msg", "_layout", "_key", "_raw", "_bytes", "_shift",
+                 "_length", "_data_id")
+
+    def __init__(self, codec: Codec, name: str):
+        spec = codec.spec(name)
+        self.codec, self.name, self.signals = codec, name, spec.signals
+        self._layout = codec._fast.get(name)
+        if self._layout is None:
+            raise ValueError(f"frame {name}: no fast layout (multiplexed, big-endian or float signals)")
+        self._shift, self._length, self._data_id = self._layout.counter_shift, spec.length, spec.data_id
+        self.counter = 0
+        self._key: tuple | None = None
+        self._raw = 0
+        self._bytes: list[bytes | None] = [None] * e2e.COUNTER_MODULO  # the frame per counter, for these values
+        self.msg = can.Message(arbitration_id=spec.frame_id, is_extended_id=False, dlc=spec.length,
+                               data=bytearray(spec.length), check=False)
+
+    def write(self, values: tuple) -> can.Message:
+        """The next frame with these application-signal values (DBC order), in the reused message."""
+        if values != self._key:
+            if len(values) != len(self.signals):
+                raise ValueError(f"frame {self.name}: expected {len(self.signals)} values {self.signals}, "
+                                 f"got {len(values)}")
+            raw = _pack(self._layout, values)
+            if raw is None:  # a NaN: the reference names it
+                self.codec.encode_reference(self.name, dict(zip(self.signals, values)), self.counter)
+                raise ValueError(f"frame {self.name}: a signal is NaN")
+            self._key, self._raw = values, raw
+            self._bytes = [None] * e2e.COUNTER_MODULO
+        counter = self.counter
+        data = self._bytes[counter]
+        if data is None:
+            frame = bytearray((self._raw | counter << self._shift).to_bytes(self._length, "little"))
+            frame[0] = fast_crc(frame, self._data_id)
+            data = self._bytes[counter] = bytes(frame)
+        msg = self.msg
+        msg.data[:] = data
+        msg.timestamp = 0.0  # a frames.log line stamps the message; the wire format carries it
+        self.counter = counter + 1 if counter < e2e.COUNTER_MODULO - 1 else 0
         return msg
 
 

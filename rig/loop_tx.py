@@ -1,7 +1,11 @@
 """The loop's transmit side: BRAKE_CMD every tick, DRIVE_CMD and RIG_HEARTBEAT at their DBC rates (in
-whole ticks), RIG_COMMAND on request no more often than its minimum interval. Frames are encoded with
-their rolling counters (firmware_proto.codec.Transmitter) and handed to the bus; their frames.log lines
-are written after the tick's last command frame (`log_sent`), so logging never delays a command.
+whole ticks), RIG_COMMAND on request no more often than its minimum interval. Frames are written with
+their rolling counters into one reused message per frame (firmware_proto.codec.FrameWriter: the signals
+are packed again only when their values change; ~2 us a frame against ~8 us for a fresh
+Codec.encode) and handed to the bus, which copies or writes them at once (every python-can interface
+does: serial and socketcan write the bytes, virtual deep-copies); their frames.log lines are written
+after the tick's last command frame (`log_sent`), before the next tick reuses the messages, so logging
+never delays a command.
 """
 from __future__ import annotations
 
@@ -10,8 +14,13 @@ from typing import NamedTuple
 import can
 import numpy as np
 
-from firmware_proto.codec import Codec, Transmitter
+from firmware_proto.codec import Codec
 from rig.scheduler import now_ns
+
+
+SIGNALS = {"BRAKE_CMD": ("brake_duty_fl", "brake_duty_fr", "brake_duty_rl", "brake_duty_rr"),
+           "DRIVE_CMD": ("steer_cmd_rad", "throttle"), "RIG_COMMAND": ("command", "session_token"),
+           "RIG_HEARTBEAT": ("rig_state", "estop")}
 
 
 class Sent(NamedTuple):
@@ -26,8 +35,11 @@ class TransmitSide:
 
     def __init__(self, bus: can.BusABC, codec: Codec, rate_hz: float, rate_scale: float, recorder=None):
         self.bus = bus
-        self.tx = Transmitter(codec)
-        self._message = self.tx.message
+        self.writers = {spec.name: codec.writer(spec.name) for spec in codec.sent_by("RIG")}
+        for name, signals in SIGNALS.items():  # the positional values below follow the DBC's signal order
+            if self.writers[name].signals != signals:
+                raise ValueError(f"frame {name}: the DBC's signals {self.writers[name].signals} are not the "
+                                 f"transmit side's {signals}")
         self._send_frame = bus.send
         self._log = recorder.log_frame if recorder is not None else None
         self.every_drive = self._every(codec, "DRIVE_CMD", rate_hz, rate_scale)
@@ -43,9 +55,10 @@ class TransmitSide:
         """A frame's DBC period (scaled) in whole ticks, at least 1."""
         return max(1, round(codec.spec(name).period_s / rate_scale * rate_hz))
 
-    def send(self, name: str, values) -> int:
-        """Encode and send one frame; returns the monotonic time it was handed to the bus."""
-        msg = self._message(name, values)
+    def send(self, name: str, values: tuple) -> int:
+        """Write and send one frame (application signals in DBC order); returns the monotonic time it was
+        handed to the bus."""
+        msg = self.writers[name].write(values)
         self._send_frame(msg)
         t = now_ns()
         self.counts[name] = self.counts.get(name, 0) + 1
@@ -59,18 +72,16 @@ class TransmitSide:
         A RIG_COMMAND echoes `session_token`, the car's newest CAR_STATUS token (ARM and CLEAR need it:
         see firmware_proto.firmware)."""
         d = tuple(0.0 if x < 0.0 else 1.0 if x > 1.0 else float(x) for x in duty)
-        t_brake = self.send("BRAKE_CMD", {"brake_duty_fl": d[0], "brake_duty_fr": d[1], "brake_duty_rl": d[2],
-                                          "brake_duty_rr": d[3]})
+        t_brake = self.send("BRAKE_CMD", d)
         if command is not None:
             self.pending_command = int(command)
         if send_drive and tick % self.every_drive == 0:
-            self.send("DRIVE_CMD", {"steer_cmd_rad": steer_rad, "throttle": throttle})
+            self.send("DRIVE_CMD", (steer_rad, throttle))
         if self.pending_command is not None and wake_ns - self.last_command_ns >= self.command_interval_ns:
-            self.last_command_ns = self.send("RIG_COMMAND", {"command": self.pending_command,
-                                                             "session_token": session_token})
+            self.last_command_ns = self.send("RIG_COMMAND", (self.pending_command, session_token))
             self.pending_command = None
         if tick % self.every_heartbeat == 0:
-            self.send("RIG_HEARTBEAT", {"rig_state": int(rig_state), "estop": float(estop)})
+            self.send("RIG_HEARTBEAT", (int(rig_state), float(estop)))
         return Sent(t_brake, d)
 
     def log_sent(self) -> None:

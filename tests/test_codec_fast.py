@@ -93,3 +93,34 @@ def test_nan_and_unknown_signals_keep_their_errors():
         CODEC.encode("IMU_GYRO", {"gyro_x_radps": math.nan, "gyro_y_radps": 0.0, "gyro_z_radps": 0.0}, 0)
     with pytest.raises(ValueError, match="unknown signals"):
         CODEC.encode("IMU_GYRO", {"gyro_x_radps": 0.0, "gyro_y_radps": 0.0, "gyro_q": 0.0}, 0)
+
+
+RIG_FRAMES = [s.name for s in CODEC.sent_by("RIG")]
+
+
+@pytest.mark.parametrize("name", RIG_FRAMES)
+@settings(max_examples=60, deadline=None)
+@given(data=st.data(), repeats=st.lists(st.booleans(), min_size=1, max_size=20))
+def test_frame_writer_gives_codec_encode_bytes_frame_after_frame(name, data, repeats):
+    """The transmit hot path (a reused message, packing kept while the values repeat) against
+    Codec.encode with the same counters: the same bytes every frame, the counter wrapping at 16."""
+    spec = CODEC.spec(name)
+    writer = CODEC.writer(name)
+    values = data.draw(values_for(name))
+    for k, repeat in enumerate(repeats * 2):
+        if not repeat:
+            values = data.draw(values_for(name))
+        msg = writer.write(tuple(values[s] for s in spec.signals))
+        want = CODEC.encode(name, values, k % 16)
+        assert (bytes(msg.data), msg.arbitration_id, msg.dlc, msg.is_extended_id, msg.timestamp) == \
+            (bytes(want.data), want.arbitration_id, want.dlc, False, 0.0)
+        msg.timestamp = 1.7e9  # a frames.log line stamps it; the next write clears it for the wire
+
+
+def test_frame_writer_refuses_nan_and_a_wrong_count_like_encode():
+    writer = CODEC.writer("BRAKE_CMD")
+    with pytest.raises(ValueError, match="NaN"):
+        writer.write((math.nan, 0.0, 0.0, 0.0))
+    with pytest.raises(ValueError, match="expected 4 values"):
+        writer.write((0.0, 0.0, 0.0))
+    assert writer.counter == 0  # nothing was sent
