@@ -43,12 +43,16 @@ from rig.loop_tx import Sent, TransmitSide
 from rig.record import RunRecorder
 from rig.scheduler import Deadlines, PhaseLock, RealtimeRequest, SlackJobs, now_ns
 from rig.timing import TimingBudget, summarize
-from rig.trace_schema import PHASE_CODES, TraceBuffer, TraceRow
+from rig.trace_schema import PHASE_CODES, TraceBuffer, TraceRow  # noqa: F401 (TraceRow: the row's fields)
 
 TIMING_COLUMNS = ("tick", "t_mono_s", "wake_lateness_s", "compute_s", "overrun", "skipped_deadlines",
                   "sensor_age_s", "sensor_to_brake_s")
 _NO_DUTY = np.zeros(4)
-_NAN4 = (math.nan,) * 4
+_ZERO4 = (0.0,) * 4
+_NAN3, _NAN4, _NAN6 = (math.nan,) * 3, (math.nan,) * 4, (math.nan,) * 6
+_TRACE_SIGNALS = {"IMU_GYRO": ("gyro_x_radps", "gyro_y_radps", "gyro_z_radps"),
+                  "IMU_ACCEL": ("accel_x_mps2", "accel_y_mps2", "accel_z_mps2"),
+                  "WHEEL_SPEED": tuple(f"wheel_speed_{w}_radps" for w in sim.WHEELS)}
 _PHASE = PHASE_CODES["phase"]
 _MANEUVER_PHASE = PHASE_CODES["maneuver_phase"]
 
@@ -243,6 +247,10 @@ class RigLoop:
         self.batch_rows = max(1, round(config.batch_s * config.rate_hz))
         self.jobs = SlackJobs(max_defer_ns=round(0.5 * config.batch_s * 1e9))
         self.tx = TransmitSide(bus, self.codec, config.rate_hz, config.rate_scale, recorder)
+        for name, signals in _TRACE_SIGNALS.items():  # the trace row takes these frames' values in DBC order
+            if self.codec.spec(name).signals != signals:
+                raise ValueError(f"frame {name}: the DBC's signals {self.codec.spec(name).signals} are not the "
+                                 f"trace's {signals}")
         self.safety: list[dict] = []
         self.t0_ns: int | None = None
         self._reset_run_state()
@@ -311,56 +319,54 @@ class RigLoop:
         return plan
 
     def _record(self, t: TickOutcome) -> None:
-        """The tick's TraceRow; a full batch goes to the slack jobs."""
-        deadline, wake, end, plan, active, duty = t.deadline_ns, t.wake_ns, t.end_ns, t.plan, t.active, t.sent.duty
+        """The tick's trace row, a plain tuple in TraceRow's field order built from C-level tuples of the
+        newest frames' values (DBC order = the schema's), the estimate and the commands (~3 us, where a
+        TraceRow by keyword cost ~20 us); a full batch goes to the slack jobs. tests/test_loop_golden.py
+        holds every column to the values of the keyword-built row it replaced."""
+        deadline, wake, end, plan, active = t.deadline_ns, t.wake_ns, t.end_ns, t.plan, t.active
         step = self.control.last_step
         rx = self.rx
         v = rx.values
-        gyr, acc, whl, steer = (v.get("IMU_GYRO"), v.get("IMU_ACCEL"), v.get("WHEEL_SPEED"), v.get("STEER_MEAS"))
-        gyro = (gyr["gyro_x_radps"], gyr["gyro_y_radps"], gyr["gyro_z_radps"]) if gyr is not None else _NAN4
-        accel = (acc["accel_x_mps2"], acc["accel_y_mps2"], acc["accel_z_mps2"]) if acc is not None else _NAN4
-        wheels = (whl["wheel_speed_fl_radps"], whl["wheel_speed_fr_radps"], whl["wheel_speed_rl_radps"],
-                  whl["wheel_speed_rr_radps"]) if whl is not None else _NAN4
+        gyr, acc, whl, steer = v.get("IMU_GYRO"), v.get("IMU_ACCEL"), v.get("WHEEL_SPEED"), v.get("STEER_MEAS")
         if step is not None:
             est, req = step.estimate, step.request
             estimate = (est.roll_rad, est.roll_rate_radps, est.yaw_rate_radps, est.ay_mps2, est.speed_mps, est.ltr)
             request = req.torque_Nm * req.side if active else 0.0
-            torque = step.command.torque_Nm if active else _NO_DUTY
+            torque = tuple(step.command.torque_Nm.tolist()) if active else _ZERO4
+            latency = (t.sent.brake_ns - self.control.last_step_imu_ns) * 1e-9
         else:
-            estimate, request, torque = (math.nan,) * 6, 0.0, _NO_DUTY
+            estimate, request, torque, latency = _NAN6, 0.0, _ZERO4, math.nan
         frames, rejected = rx.take_counts()
         car_state = rx.car_state
-        self.buffer.append(TraceRow(
-            tick=self.tick, t_mono_s=(deadline - self.clock0_ns) * 1e-9,
-            t_s=math.nan if self.t0_ns is None else (deadline - self.t0_ns) * 1e-9,
-            wake_lateness_s=(wake - deadline) * 1e-9, compute_s=(end - wake) * 1e-9,
-            overrun=end > deadline + self.period_ns, skipped_deadlines=self._skipped_now,
-            sensor_age_s=t.freshness.age_s,
-            sensor_to_brake_s=(t.sent.brake_ns - self.control.last_step_imu_ns) * 1e-9 if step is not None else math.nan,
-            phase=_PHASE.get(plan.phase, 0), maneuver_phase=_MANEUVER_PHASE.get(plan.maneuver_phase, 0),
-            car_state=-1 if car_state is None else int(car_state), sensors_valid=t.valid,
-            sensors_fresh=t.freshness.fresh, controller_active=active, brakes_released_by_safety=t.released,
-            rx_frames=min(frames, 32767), rx_rejected=min(rejected, 32767),
-            gyro_x_radps=gyro[0], gyro_y_radps=gyro[1], gyro_z_radps=gyro[2],
-            accel_x_mps2=accel[0], accel_y_mps2=accel[1], accel_z_mps2=accel[2],
-            wheel_speed_fl_radps=wheels[0], wheel_speed_fr_radps=wheels[1], wheel_speed_rl_radps=wheels[2],
-            wheel_speed_rr_radps=wheels[3], steer_meas_rad=steer["steer_angle_rad"] if steer is not None else math.nan,
-            roll_est_rad=estimate[0], roll_rate_est_radps=estimate[1], yaw_rate_est_radps=estimate[2],
-            ay_est_mps2=estimate[3], speed_est_mps=estimate[4], ltr_est=estimate[5], brake_request_Nm=request,
-            brake_torque_cmd_fl_Nm=torque[0], brake_torque_cmd_fr_Nm=torque[1], brake_torque_cmd_rl_Nm=torque[2],
-            brake_torque_cmd_rr_Nm=torque[3], brake_duty_fl=duty[0], brake_duty_fr=duty[1], brake_duty_rl=duty[2],
-            brake_duty_rr=duty[3], steer_cmd_rad=plan.steer_rad, throttle_cmd=plan.throttle,
-            speed_target_mps=plan.speed_target_mps))
+        fresh = t.freshness
+        self.buffer.append((  # TraceRow's fields, in order
+            self.tick, math.nan if self.t0_ns is None else (deadline - self.t0_ns) * 1e-9,
+            (deadline - self.clock0_ns) * 1e-9, (wake - deadline) * 1e-9, (end - wake) * 1e-9,
+            end > deadline + self.period_ns, self._skipped_now, fresh.age_s, latency,
+            _PHASE.get(plan.phase, 0), _MANEUVER_PHASE.get(plan.maneuver_phase, 0),
+            -1 if car_state is None else int(car_state), t.valid, fresh.fresh, active, t.released,
+            min(frames, 32767), min(rejected, 32767))
+            + (tuple(gyr.values()) if gyr is not None else _NAN3)  # gyro_x, _y, _z
+            + (tuple(acc.values()) if acc is not None else _NAN3)  # accel_x, _y, _z
+            + (tuple(whl.values()) if whl is not None else _NAN4)  # wheel_speed_fl .. _rr
+            + (steer["steer_angle_rad"] if steer is not None else math.nan,)
+            + estimate + (request,) + torque + t.sent.duty
+            + (plan.steer_rad, plan.throttle, plan.speed_target_mps))
         if self.buffer.full:
             self._queue_batch()
 
     def _queue_batch(self) -> None:
-        """Hand a full trace batch to the slack jobs: trace.arrow, frames.log flush, Rerun."""
-        batch = self.buffer.take()
+        """Hand a full trace batch to the slack jobs: its conversion to columns (the timing summary's and
+        trace.arrow's), the frames.log flush, Rerun."""
+        buffer, self.buffer = self.buffer, TraceBuffer(self.batch_rows)
+        self.jobs.add("trace batch", lambda: self._write_batch(buffer.take()))
+        if self.recorder is not None:
+            self.jobs.add("log flush", self.recorder.flush_frames)
+
+    def _write_batch(self, batch: dict[str, np.ndarray]) -> None:
         self.timing_batches.append({k: batch[k] for k in TIMING_COLUMNS})
         if self.recorder is not None:
-            self.jobs.add("trace batch", lambda: self.recorder.write_trace(batch))
-            self.jobs.add("log flush", self.recorder.flush_frames)
+            self.recorder.write_trace(batch)
 
     # ---- the run ---------------------------------------------------------------------------------
 

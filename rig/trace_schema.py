@@ -1,7 +1,8 @@
 """The per-tick trace's schema: its columns (name -> Arrow type), the typed row the loop fills each tick
-(`TraceRow`, one field per column, in column order), phase dictionaries, the preallocated batch (a numpy
-structured array: one row is one C-level assignment, ~5 us for 47 columns, where filling 47 column
-arrays by name cost ~20 us) and the Arrow record batch the writer appends to trace.arrow.
+(`TraceRow`, one field per column, in column order), phase dictionaries, the batch (rows kept as tuples
+while the loop runs, converted into a numpy structured array in one C-level assignment in the slack:
+filling 47 column arrays by name cost ~20 us a tick, a row assignment ~2-5 us, keeping the row ~0.1 us)
+and the Arrow record batch the writer appends to trace.arrow.
 
 Imported by the loop (it fills rows), the record writer process (it writes batches) and rig.telemetry
 (it plots columns); it imports neither of them, nor sim, so the writer process stays light.
@@ -106,33 +107,46 @@ PHASE_CODES = {name: {v: i for i, v in enumerate(values)} for name, values in DI
 
 
 class TraceBuffer:
-    """One batch of ticks, preallocated: the loop appends a TraceRow per tick."""
+    """One batch of ticks: the loop appends a TraceRow (or a plain tuple in TraceRow's field order) per
+    tick, which only keeps a reference (~0.1 us; assigning the row into the structured array cost ~2-5 us
+    a tick); `take` (in the loop's slack, after the batch is full) converts the rows in one C-level
+    assignment and returns the columns. `columns` are writable views of the batch (pending rows written)."""
 
     def __init__(self, rows: int):
         self.rows = rows
         self.n = 0
         self.dtype = np.dtype([(name, _numpy_type(typ)) for name, typ in TRACE_COLUMNS.items()])
         self.array = np.zeros(rows, dtype=self.dtype)
+        self._pending: list[tuple] = []
+        self._written = 0  # rows already in self.array
+
+    def _flush(self) -> None:
+        if self._pending:
+            self.array[self._written: self._written + len(self._pending)] = self._pending
+            self._written += len(self._pending)
+            self._pending = []
 
     @property
     def columns(self) -> dict[str, np.ndarray]:
         """Every column as a (writable) view of the batch."""
+        self._flush()
         return {name: self.array[name] for name in TRACE_COLUMNS}
 
     @property
     def full(self) -> bool:
         return self.n >= self.rows
 
-    def append(self, row: TraceRow) -> None:
-        self.array[self.n] = row
+    def append(self, row: tuple) -> None:
+        self._pending.append(row)
         self.n += 1
 
     def take(self) -> dict[str, np.ndarray]:
         """The filled rows as contiguous columns, and a fresh buffer for the next batch."""
+        self._flush()
         filled = self.array[: self.n]
         out = {name: np.ascontiguousarray(filled[name]) for name in TRACE_COLUMNS}
         self.array = np.zeros(self.rows, dtype=self.dtype)
-        self.n = 0
+        self.n = self._written = 0
         return out
 
 
