@@ -47,7 +47,6 @@ from rig.trace_schema import PHASE_CODES, TraceBuffer, TraceRow  # noqa: F401 (T
 
 TIMING_COLUMNS = ("tick", "t_mono_s", "wake_lateness_s", "compute_s", "overrun", "skipped_deadlines",
                   "sensor_age_s", "sensor_to_brake_s")
-_NO_DUTY = np.zeros(4)
 _ZERO4 = (0.0,) * 4
 _NAN3, _NAN4, _NAN6 = (math.nan,) * 3, (math.nan,) * 4, (math.nan,) * 6
 _TRACE_SIGNALS = {"IMU_GYRO": ("gyro_x_radps", "gyro_y_radps", "gyro_z_radps"),
@@ -307,7 +306,7 @@ class RigLoop:
             self.t0_ns = deadline
         active = plan.controller_active and not released and step is not None
         status = rx.car_status
-        sent = self.tx.tick(self.tick, wake, step.command.duty if active else _NO_DUTY, plan.command,
+        sent = self.tx.tick(self.tick, wake, step.command.duty.tolist() if active else _ZERO4, plan.command,
                             plan.send_drive, plan.steer_rad, plan.throttle, plan.rig_state, self.stop.estop,
                             session_token=int(status["session_token"]) if status is not None else 0)
         end = now_ns()

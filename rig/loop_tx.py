@@ -12,7 +12,6 @@ from __future__ import annotations
 from typing import NamedTuple
 
 import can
-import numpy as np
 
 from firmware_proto.codec import Codec
 from rig.scheduler import now_ns
@@ -66,12 +65,14 @@ class TransmitSide:
             self._unlogged.append((msg, t))
         return t
 
-    def tick(self, tick: int, wake_ns: int, duty: np.ndarray, command: int | None, send_drive: bool,
+    def tick(self, tick: int, wake_ns: int, duty, command: int | None, send_drive: bool,
              steer_rad: float, throttle: float, rig_state: int, estop: bool, session_token: int = 0) -> Sent:
-        """One tick's frames: brakes first, then drive, a pending command and the heartbeat when due.
+        """One tick's frames: brakes first (`duty`: four numbers, fl fr rl rr, clipped to 0..1 here), then drive, a pending command and the heartbeat when due.
         A RIG_COMMAND echoes `session_token`, the car's newest CAR_STATUS token (ARM and CLEAR need it:
         see firmware_proto.firmware)."""
-        d = tuple(0.0 if x < 0.0 else 1.0 if x > 1.0 else float(x) for x in duty)
+        fl, fr, rl, rr = duty
+        d = (0.0 if fl < 0.0 else 1.0 if fl > 1.0 else float(fl), 0.0 if fr < 0.0 else 1.0 if fr > 1.0 else float(fr),
+             0.0 if rl < 0.0 else 1.0 if rl > 1.0 else float(rl), 0.0 if rr < 0.0 else 1.0 if rr > 1.0 else float(rr))
         t_brake = self.send("BRAKE_CMD", d)
         if command is not None:
             self.pending_command = int(command)

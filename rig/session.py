@@ -120,6 +120,7 @@ class Session:
         self.settled_since_ns: int | None = None
         self.t0_ns: int | None = None
         self.bias = None
+        self._phase_plans = {p: getattr(self, f"_{p}") for p in ("connect", "calibrate", "arm", "approach", "maneuver", "stop")}
 
     def warm_up(self) -> None:
         """Compile or load every kernel a tick will call (the first maneuver step cost 0.27 s here) on
@@ -142,7 +143,7 @@ class Session:
     def plan(self, view: TickView) -> TickPlan:
         if self.phase_start_ns is None:
             self.phase_start_ns = view.deadline_ns
-        return getattr(self, f"_{self.phase}")(view)
+        return self._phase_plans[self.phase](view)
 
     def _connect(self, view: TickView) -> TickPlan:
         state = view.car_state
