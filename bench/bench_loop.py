@@ -26,6 +26,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import gc
 import math
 import os
 import re
@@ -131,8 +132,9 @@ class FirmwareCar:
         self.thread = threading.Thread(target=self._run, daemon=True)
 
     def _run(self) -> None:
-        from rig.scheduler import apply_realtime
+        from rig.scheduler import apply_realtime, freeze_heap
         apply_realtime(self.realtime)
+        freeze_heap()  # as the loop and the emulated car's process do
         t0 = now_ns()
         k, counters = 0, {}
         while not self.stop.is_set():
@@ -142,6 +144,11 @@ class FirmwareCar:
                 msg = self.receiver.recv(left * 1e-9)
                 if msg is not None:
                     self.fw.receive(msg, (now_ns() - t0) * 1e-9)
+            for _ in range(64):  # late: what arrived while this car was not running counts before its update
+                msg = self.receiver.recv(0.0)
+                if msg is None:
+                    break
+                self.fw.receive(msg, (now_ns() - t0) * 1e-9)
             t = (now_ns() - t0) * 1e-9
             self.fw.update(t)
             for name, every in self.every.items():
@@ -227,7 +234,7 @@ def loop_run(args, car_kind: str) -> tuple[dict, dict, Path]:
     car_rt = RealtimeRequest(priority=args.rt_priority, cpu=args.car_cpu)
     loop_cfg = LoopConfig(rate_hz=rate_hz, rate_scale=args.rate_scale, spin_s=args.spin_us * 1e-6,
                           phase_guard_s=min(args.phase_guard_us * 1e-6, 0.5 / rate_hz),
-                          phase_quantile=args.phase_quantile, realtime=rt)
+                          phase_quantile=args.phase_quantile, realtime=rt, pace_gc=not args.no_pace_gc)
     # a long steady cornering at the entry speed, speed held, the controller closed throughout
     maneuver = sim.steady_turn(params, speed, steer_rad=0.03, duration_s=args.seconds)
     runs_dir = Path(args.runs_dir or tempfile.mkdtemp(prefix="bench_loop_"))
@@ -254,12 +261,44 @@ def loop_run(args, car_kind: str) -> tuple[dict, dict, Path]:
         try:
             lead_s = 3.0  # writer start, connect, calibrate, approach before the maneuver
             cyc = Cyclictest(round(1e6 / rate_hz), args.seconds + lead_s, args.rt_priority)
-            outcome = session.run(spec, bus=bus, stop=stop)
+            with GcWatch() as gcw:
+                outcome = session.run(spec, bus=bus, stop=stop)
             cyc_result = cyc.result()
         finally:
             if car_kind not in ("emulated", "firmware"):
                 bus.shutdown()
-    return outcome.result.timing | {"status": outcome.result.status}, cyc_result, outcome.run_dir
+    return outcome.result.timing | {"status": outcome.result.status, "gc_watch": gcw.summary()}, cyc_result, outcome.run_dir
+
+
+class GcWatch:
+    """Counts the garbage collections of this process while the block runs, and how long they took."""
+
+    def __init__(self):
+        self.times: dict[int, list[int]] = {0: [], 1: [], 2: []}
+        self.long: list[tuple[float, int, float]] = []  # (s into the block, generation, ms) of those over 1 ms
+        self._start = 0
+        self._t0 = time.perf_counter_ns()
+
+    def _callback(self, phase, info):
+        if phase == "start":
+            self._start = time.perf_counter_ns()
+        else:
+            took = time.perf_counter_ns() - self._start
+            self.times[info["generation"]].append(took)
+            if took > 1_000_000:
+                self.long.append(((self._start - self._t0) * 1e-9, info["generation"], took * 1e-6))
+
+    def __enter__(self):
+        gc.callbacks.append(self._callback)
+        return self
+
+    def __exit__(self, *exc):
+        gc.callbacks.remove(self._callback)
+
+    def summary(self) -> str:
+        counts = ", ".join(f"gen{g} {len(t)} (max {max(t) / 1e3:.0f} us)" if t else f"gen{g} 0"
+                           for g, t in self.times.items())
+        return counts + "".join(f"; {ms:.1f} ms gen{g} at {t:.1f} s" for t, g, ms in self.long[:6])
 
 
 class _Nothing:
@@ -275,7 +314,7 @@ def report(name: str, timing: dict, cyc: dict, period_s: float) -> bool:
     late, lat = timing["wake_lateness_s"], timing["sensor_to_brake_latency_s"]
     r99 = late["p99"] / cyc["p99"] if cyc["p99"] else math.inf
     ro = timing["overruns"] / max(cyc["later_than_period"], 1)
-    print(f"\n== loop with the {name} car: {timing['ticks']} ticks at {timing['rate_hz']:g} Hz "
+    print(f"\n== loop with the {name} car{'' if timing['gc']['paced'] else ' (gc not paced)'}: {timing['ticks']} ticks at {timing['rate_hz']:g} Hz "
           f"(achieved {timing.get('achieved_rate_hz') or float('nan'):.1f} Hz), run {timing['status']}")
     print(f"  {'':28s} {'loop':>10s} {'cyclictest':>11s} {'ratio':>7s}  target")
     print(f"  {'wake lateness p50':28s} {late['p50'] * 1e6:9.1f}us {cyc['p50'] * 1e6:10.1f}us "
@@ -287,6 +326,7 @@ def report(name: str, timing: dict, cyc: dict, period_s: float) -> bool:
           f"  <= 1.5   (cyclictest: wake-ups later than one period, of {cyc['n']})")
     print(f"  {'longest overrun run':28s} {timing['longest_overrun_run']:10d}")
     print(f"  {'skipped deadlines':28s} {timing['skipped_deadlines']:10d}")
+    print(f"  {'garbage collections':28s} {timing.get('gc_watch', '-')}")
     print(f"  {'compute p50 / p99':28s} {timing['compute_s']['p50'] * 1e6:9.1f}us {timing['compute_s']['p99'] * 1e6:9.1f}us")
     print(f"  {'sensor age at use p50/p99':28s} {timing['sensor_age_s']['p50'] * 1e6:9.1f}us "
           f"{timing['sensor_age_s']['p99'] * 1e6:9.1f}us")
@@ -401,6 +441,8 @@ def main() -> int:
     p.add_argument("--phase-guard-us", type=float, default=150.0)
     p.add_argument("--phase-quantile", type=float, default=0.99)
     p.add_argument("--controller", default="pid-ltr")
+    p.add_argument("--no-pace-gc", action="store_true", help="leave garbage collection automatic in the loop "
+                   "(rig.scheduler.GcPacer off), to compare")
     p.add_argument("--runs-dir", default=None)
     p.add_argument("--strategies", action="store_true", help="first measure the wait strategies")
     p.add_argument("--strategy-seconds", type=float, default=5.0)

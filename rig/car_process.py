@@ -14,6 +14,11 @@ process group, and the rig must disarm the car before the car goes away. It prin
 the car is built, warmed up and on the bus, and a `STATS {json}` line when it stops; errors go to
 stderr, exit status 1. A car that exits while the parent did not ask it to calls `on_exit` with its exit
 status and the last line of its stderr, so the loop aborts the run with that reason.
+
+Timing: the child freezes its start-up heap (rig.scheduler.freeze_heap) before it says READY, as the
+loop does: unfrozen, a full collection of it (sim, numba, cantools: ~30-45 ms here) stalled the car
+now and then, so its sensor frames came late (the rig's tick went without a fresh sample) or its brake
+watchdog saw a 20 ms gap it had itself made.
 """
 from __future__ import annotations
 
@@ -182,7 +187,7 @@ def child_main() -> int:
     import sim
     from firmware_proto.emulator import EmulatedCar, EmulatorConfig, run
     from rig.busconfig import BusConfig
-    from rig.scheduler import RealtimeRequest, apply_realtime
+    from rig.scheduler import RealtimeRequest, apply_realtime, freeze_heap
     from sim.config import from_mapping
 
     params = sim.params_from_dict(config["car"])
@@ -199,6 +204,7 @@ def child_main() -> int:
     threading.Thread(target=watch_stdin, daemon=True).start()
     if config["realtime"] is not None:
         apply_realtime(RealtimeRequest(**config["realtime"]))
+    freeze_heap()  # the start-up heap (sim, numba, cantools) out of every later collection: see below
     _tell_parent(f"READY {os.getpid()}")
     try:
         stats = run(bus, car, stop)

@@ -90,6 +90,7 @@ class LoopConfig:
         "20 ms brake watchdog has released it long before 2 s"))
     realtime: RealtimeRequest = RealtimeRequest()
     budget: TimingBudget = TimingBudget()
+    pace_gc: bool = True  # garbage collection in the slack, not at any point of a tick (rig.scheduler.GcPacer)
 
     def __post_init__(self) -> None:
         check_fields(self, "loop")
@@ -245,6 +246,7 @@ class RigLoop:
                                     quantile=config.phase_quantile) if lock_ok else None
         self.batch_rows = max(1, round(config.batch_s * config.rate_hz))
         self.jobs = SlackJobs(max_defer_ns=round(0.5 * config.batch_s * 1e9))
+        self.gc = scheduler.GcPacer() if config.pace_gc else None
         self.tx = TransmitSide(bus, self.codec, config.rate_hz, config.rate_scale, recorder)
         for name, signals in _TRACE_SIGNALS.items():  # the trace row takes these frames' values in DBC order
             if self.codec.spec(name).signals != signals:
@@ -361,6 +363,8 @@ class RigLoop:
         self.jobs.add("trace batch", lambda: self._write_batch(buffer.take()))
         if self.recorder is not None:
             self.jobs.add("log flush", self.recorder.flush_frames)
+        if self.gc is not None:
+            self.jobs.add("gc", self.gc.collect)
 
     def _write_batch(self, batch: dict[str, np.ndarray]) -> None:
         self.timing_batches.append({k: batch[k] for k in TIMING_COLUMNS})
@@ -392,6 +396,15 @@ class RigLoop:
         self.rx.discard_backlog()
         realtime = scheduler.apply_realtime(self.config.realtime)
         scheduler.freeze_heap()
+        if self.gc is not None:
+            self.gc.start()
+        try:
+            return self._run(program, realtime)
+        finally:
+            if self.gc is not None:
+                self.gc.stop()
+
+    def _run(self, program: Program, realtime: dict) -> LoopResult:
         deadlines = self.deadlines = Deadlines(self.period_ns, now_ns() + self.period_ns)
         status, error, bus_ok = "complete", None, True
         try:
@@ -444,6 +457,7 @@ class RigLoop:
         timing = summarize(timing_cols, self.period_s, self.config.budget)
         timing["slack_jobs"] = {"ran": self.jobs.ran, "forced": self.jobs.forced,
                                 "cost_us": {k: v / 1e3 for k, v in self.jobs.cost_ns.items()}}
+        timing["gc"] = {"paced": self.gc is not None, "collections": self.gc.collections if self.gc else None}
         frames = self.rx.summary()
         frames = {"rx": frames.pop("rx"), "tx": dict(self.tx.counts), **frames}
         lock = {"enabled": self.phase_lock is not None, "shifted_us": self.deadlines.shifted_ns * 1e-3,

@@ -100,6 +100,35 @@ def freeze_heap() -> None:
     gc.freeze()
 
 
+class GcPacer:
+    """The loop's garbage collection: automatic collection off while the loop runs, and an explicit one in
+    the slack after each trace batch (generation 0; 1 every tenth; the oldest only after the run).
+
+    After `freeze_heap` an automatic collection still starts whenever 700 container objects have been
+    allocated, which is every few ticks, at any point of a tick, and waits for nothing: measured in
+    bench/bench_loop.py (GcWatch) at 1 kHz, ~4 a second, mostly 20-100 us, up to 1.5 ms on a loaded
+    machine. Paced, a collection runs only when the slack jobs find it fits before the next deadline.
+    Reference cycles made during the run wait for the next batch's collection (the loop makes few: its
+    per-tick garbage is freed by reference counting)."""
+
+    def __init__(self, full_every: int = 10):
+        self.full_every = full_every
+        self.collections = 0
+        self._was_enabled = False
+
+    def start(self) -> None:
+        self._was_enabled = gc.isenabled()
+        gc.disable()
+
+    def collect(self) -> None:
+        self.collections += 1
+        gc.collect(1 if self.collections % self.full_every == 0 else 0)
+
+    def stop(self) -> None:
+        if self._was_enabled:
+            gc.enable()
+
+
 class Deadlines:
     """The absolute deadline grid t0 + k * period (monotonic ns), with skip-on-overrun and phase slewing."""
 
