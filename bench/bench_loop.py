@@ -51,7 +51,7 @@ from rig import session
 from rig.busconfig import BusConfig
 from firmware_proto.busio import Receiver
 from rig.harness import emulated_car, process_car
-from rig.transport import open_pty_bus
+from rig.transport import lean_serial, open_pty_bus
 from rig.loop import LoopConfig, StopFlag
 from rig.scheduler import RealtimeRequest, now_ns, set_timer_slack
 
@@ -116,6 +116,7 @@ class FirmwareCar:
     def __init__(self, bus_config: BusConfig, params: sim.VehicleParams, speed_mps: float, rate_scale: float,
                  realtime: RealtimeRequest):
         self.bus = bus_config.open()
+        lean_serial(self.bus)  # as the emulated car's process does on a pty (rig.transport)
         self.receiver = Receiver(self.bus)
         self.codec = Codec()
         self.fw = Firmware(FirmwareConfig(), self.codec, rate_scale=rate_scale)

@@ -187,6 +187,7 @@ def child_main() -> int:
     import sim
     from firmware_proto.emulator import EmulatedCar, EmulatorConfig, run
     from rig.busconfig import BusConfig
+    from rig.transport import lean_serial
     from rig.scheduler import RealtimeRequest, apply_realtime, freeze_heap
     from sim.config import from_mapping
 
@@ -196,6 +197,7 @@ def child_main() -> int:
     b = config["bus"]
     bus = BusConfig(interface=b["interface"], channel=b["channel"], bitrate=b["bitrate"],
                     filters=tuple(tuple(f) for f in b["filters"]), options=tuple(sorted(b["options"].items()))).open()
+    lean_serial(bus)  # a pty link: pyserial's per-call overhead off the car's sends and reads (rig.transport)
 
     def watch_stdin() -> None:
         sys.stdin.read()  # returns at EOF: the parent closed it or died

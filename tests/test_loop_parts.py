@@ -101,3 +101,45 @@ def test_transmit_side_schedule_clipping_and_deferred_log():
             rig_state=1, estop=False)
     assert [m.arbitration_id for m in bus.sent[-3:]] == [0x20, 0x10, 0x40] and tx.pending_command is None
     assert codec.decode(bus.sent[0]).values["brake_duty_fl"] == 0.0
+
+
+def _frames(n):
+    rng = np.random.default_rng(7)
+    return [can.Message(arbitration_id=int(rng.integers(0, 0x7FF)), data=bytes(rng.integers(0, 256, k % 9).astype(np.uint8)),
+                        is_extended_id=False) for k in range(n)]
+
+
+def test_lean_serial_carries_every_frame_both_ways_as_pyserial_does(pty_link):
+    from rig.transport import lean_serial
+    rig, car = pty_link
+    assert getattr(rig, "_lean", False) and lean_serial(car) and not lean_serial(car)  # once per bus
+    sent = _frames(300)
+    for direction, (tx, rx) in (("rig->car", (rig, car)), ("car->rig", (car, rig))):
+        got = []
+        receiver = Receiver(rx)
+        for msg in sent:
+            tx.send(msg)
+            while (m := receiver.recv(0.0)) is not None:
+                got.append(m)
+        while len(got) < len(sent) and (m := receiver.recv(5.0)) is not None:
+            got.append(m)
+        assert [(m.arbitration_id, bytes(m.data)) for m in got] == \
+            [(m.arbitration_id, bytes(m.data)) for m in sent], direction
+
+
+def test_lean_serial_write_on_a_full_pty_falls_back_to_pyserial_and_keeps_frames_whole(pty_link):
+    """The car stops reading: the lean write's short write or EAGAIN goes to pyserial's write, which
+    waits (here for its write timeout, then CanTimeoutError); every frame before stays whole and in order."""
+    rig, car = pty_link
+    rig._ser.write_timeout = 0.05
+    sent = _frames(20000)
+    n = 0
+    with pytest.raises(can.CanTimeoutError):
+        for msg in sent:
+            rig.send(msg)
+            n += 1
+    assert 100 < n < len(sent)  # the pty filled up
+    receiver, got = Receiver(car), []
+    while len(got) < n and (m := receiver.recv(2.0)) is not None:
+        got.append(m)
+    assert [(m.arbitration_id, bytes(m.data)) for m in got[:n]] == [(m.arbitration_id, bytes(m.data)) for m in sent[:n]]
