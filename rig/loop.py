@@ -334,7 +334,10 @@ class RigLoop:
             estimate = (est.roll_rad, est.roll_rate_radps, est.yaw_rate_radps, est.ay_mps2, est.speed_mps, est.ltr)
             request = req.torque_Nm * req.side if active else 0.0
             torque = tuple(step.command.torque_Nm.tolist()) if active else _ZERO4
-            latency = (t.sent.brake_ns - self.control.last_step_imu_ns) * 1e-9
+            # the latency of a brake frame that carries a new decision: on a tick without a fresh sample (the
+            # car sent none in time) the frame repeats the last one, and its age is the car's lateness, which
+            # sensors_fresh and sensor_age_s record (rig.timing: samples_missed)
+            latency = (t.sent.brake_ns - self.control.last_step_imu_ns) * 1e-9 if t.freshness.fresh else math.nan
         else:
             estimate, request, torque, latency = _NAN6, 0.0, _ZERO4, math.nan
         frames, rejected = rx.take_counts()

@@ -2,8 +2,12 @@
 
 Per tick (columns of the trace): wake lateness (wake - deadline), compute (wake to the last command
 frame sent), sensor age at use (newest sensor frame's arrival to the controller step), sensor-frame-to-
-brake-frame latency (that arrival to the BRAKE_CMD send), overrun (the tick ended after the next
-deadline) and deadlines skipped before the tick. `summarize` turns them into percentiles, counts and
+brake-frame latency (that arrival to the BRAKE_CMD send that carries the decision made on it: ticks with
+a fresh sample only), overrun (the tick ended after the next deadline) and deadlines skipped before the
+tick. Ticks without a fresh sample (the car's frames came late or not at all: the brake frame repeats
+the last decision) are counted apart, `samples_missed`: they are the car's lateness, not the rig's
+latency; counted into the latency they made its p99 the car's jitter (measured: `rig demo` on a loaded
+machine, fresh ticks p99 0.82 ms, the 6-12 % ticks without a fresh sample 1-130 ms, p99 of all 19-127 ms). `summarize` turns them into percentiles, counts and
 the longest run of consecutive overruns, and says whether the run kept its `TimingBudget`.
 """
 from __future__ import annotations
@@ -90,6 +94,7 @@ def summarize(trace: Mapping[str, np.ndarray], period_s: float, budget: TimingBu
         "compute_s": distribution(trace["compute_s"]),
         "sensor_age_s": distribution(trace["sensor_age_s"]),
         "sensor_to_brake_latency_s": distribution(trace["sensor_to_brake_s"]),
+        "samples_missed": int(np.isnan(np.asarray(trace["sensor_age_s"], dtype=float)).sum()),
         "overruns": int(overrun.sum()),
         "overrun_fraction": float(overrun.mean()) if ticks else 0.0,
         "longest_overrun_run": longest_run(overrun),
@@ -136,6 +141,9 @@ def describe(summary: Mapping) -> list[str]:
                        ("sensor_age_s", "sensor age at use"), ("sensor_to_brake_latency_s", "sensor->brake latency")):
         d = summary[key]
         lines.append(f"{label:<22} p50 {us(d, 'p50'):>6}  p99 {us(d, 'p99'):>6}  max {us(d, 'max'):>7} us")
+    if "samples_missed" in summary:
+        lines.append(f"{'samples missed':<22} {summary['samples_missed']} ticks without a fresh sensor sample "
+                     f"(the car's frames late; {summary['samples_missed'] / max(summary['ticks'], 1):.1%})")
     lines.append(f"{'overruns':<22} {summary['overruns']} of {summary['ticks']} ticks "
                  f"(longest run {summary['longest_overrun_run']}), {summary['skipped_deadlines']} deadlines skipped")
     b = summary["budget"]

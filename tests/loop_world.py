@@ -26,7 +26,7 @@ class World:
     """The simulated clock, the car and the rig's end of the bus."""
 
     def __init__(self, params: sim.VehicleParams, speed_mps: float, latency_ns: int = 180_000,
-                 poll_ns: int = 2_000, t0_ns: int = 10_000_000_000):
+                 poll_ns: int = 2_000, t0_ns: int = 10_000_000_000, drop_imu_every: int | None = None):
         self.now = t0_ns
         self.t0 = t0_ns
         self.car = EmulatedCar(params, EmulatorConfig(initial_speed_mps=speed_mps))
@@ -35,6 +35,8 @@ class World:
         fw.token = 0
         fw._new_token()
         self.latency_ns = latency_ns
+        self.drop_imu_every = drop_imu_every  # a car that misses a sample (both IMU frames) every N ticks
+        self.dropped = 0
         self.poll_ns = poll_ns
         self.next_car_ns = t0_ns + CAR_PERIOD_NS
         self.queue: deque[tuple[int, can.Message]] = deque()
@@ -46,7 +48,11 @@ class World:
 
     def _advance_car(self, until_ns: int) -> None:
         while self.next_car_ns <= until_ns:
+            drop = self.drop_imu_every and self.car.ticks % self.drop_imu_every == self.drop_imu_every - 1
             for msg in self.car.tick():
+                if drop and msg.arbitration_id in (0x100, 0x101):
+                    self.dropped += 1
+                    continue
                 self.queue.append((self.next_car_ns + self.latency_ns, msg))
             self.next_car_ns += CAR_PERIOD_NS
 
@@ -107,7 +113,7 @@ class TraceSink:
         return {k: np.concatenate([b[k] for b in self.batches]) for k in self.batches[0]}
 
 
-def run_world(monkeypatch, seconds: float = 1.0, controller: str = "pid-ltr"):
+def run_world(monkeypatch, seconds: float = 1.0, controller: str = "pid-ltr", **world_options):
     """One deterministic run (connect, calibrate, arm, approach, a fishhook for `seconds`) on the World;
     returns (world, sink, result)."""
     from rig import loop as loop_mod, scheduler, session
@@ -115,7 +121,7 @@ def run_world(monkeypatch, seconds: float = 1.0, controller: str = "pid-ltr"):
     from rig.control.controller import RolloverController
     params = sim.load_preset("scale10")
     speed = sim.car_speed_mps(params, 50 / 3.6)
-    world = World(params, speed)
+    world = World(params, speed, **world_options)
     for mod in ("rig.loop", "rig.loop_rx", "rig.loop_control", "rig.loop_tx", "rig.scheduler", "rig.trace_schema"):
         monkeypatch.setattr(f"{mod}.now_ns", world.clock, raising=False)
     monkeypatch.setattr(scheduler, "wait_until", functools.partial(scheduler.wait_until, clock=world.clock))

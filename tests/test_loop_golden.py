@@ -45,3 +45,20 @@ def test_golden_catches_a_slightly_wrong_time_step(monkeypatch):
     diff = _differences(digest(world, sink), json.loads(GOLDEN.read_text()))
     assert {"trace.roll_est_rad", "trace.brake_duty_fl", "frames.sent"} <= set(diff)
     assert "trace.tick" not in diff and "trace.phase" not in diff
+
+
+def test_a_tick_without_a_fresh_sample_has_no_sensor_to_brake_latency_and_is_counted(monkeypatch):
+    """A car that misses every 50th sample: that tick's brake frame repeats the last decision, so it has
+    no sensor-to-brake latency (NaN, not the sample's age) and the summary counts it as a missed sample."""
+    import math
+    import numpy as np
+    world, sink, result = run_world(monkeypatch, seconds=SECONDS, drop_imu_every=50)
+    trace = sink.trace()
+    stepped = np.isfinite(trace["roll_est_rad"])
+    fresh = trace["sensors_fresh"]
+    assert world.dropped > 20 and (stepped & ~fresh).sum() >= world.dropped // 2 - 2
+    assert np.isnan(trace["sensor_to_brake_s"][stepped & ~fresh]).all()
+    assert np.isfinite(trace["sensor_to_brake_s"][stepped & fresh]).all()
+    assert result.timing["samples_missed"] == int(np.isnan(trace["sensor_age_s"]).sum()) >= world.dropped // 2 - 2
+    assert result.timing["sensor_to_brake_latency_s"]["max"] < 1e-3 and not math.isnan(
+        result.timing["sensor_to_brake_latency_s"]["p99"])

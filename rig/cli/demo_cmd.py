@@ -58,6 +58,8 @@ def comparison_rows(outcomes: dict) -> list[tuple[str, ...]]:
                                                                       "sensor->brake p50/p99")):
         rows.append((label, *(f"{o.result.timing[key]['p50'] * 1e6:.0f} / {o.result.timing[key]['p99'] * 1e6:.0f} us"
                               if o.result.timing[key]['p99'] is not None else "-" for o in outcomes.values())))
+    rows.append(("samples missed (car late)", *(f"{o.result.timing.get('samples_missed', 0)} of "
+                                                f"{o.result.timing['ticks']}" for o in outcomes.values())))
     rows.append(("overruns", *(f"{o.result.timing['overruns']} of {o.result.timing['ticks']}"
                                for o in outcomes.values())))
     rows.append(("timing budget", *("kept" if o.result.timing["budget"]["within_budget"] else "BROKEN"
