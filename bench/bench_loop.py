@@ -331,6 +331,8 @@ def report(name: str, timing: dict, cyc: dict, period_s: float) -> bool:
     print(f"  {'compute p50 / p99':28s} {timing['compute_s']['p50'] * 1e6:9.1f}us {timing['compute_s']['p99'] * 1e6:9.1f}us")
     print(f"  {'sensor age at use p50/p99':28s} {timing['sensor_age_s']['p50'] * 1e6:9.1f}us "
           f"{timing['sensor_age_s']['p99'] * 1e6:9.1f}us")
+    if "samples_missed" in timing:
+        print(f"  {'samples missed (car late)':28s} {timing['samples_missed']:10d}   ticks without a fresh sample")
     print(f"  {'sensor->brake p50 / p99':28s} {lat['p50'] * 1e6:9.1f}us {lat['p99'] * 1e6:9.1f}us "
           f"ratio to 1 ms {lat['p99'] / 1e-3:.2f}  < 1.0")
     ok = r99 <= 1.5 and ro <= 1.5 and lat["p99"] < 1e-3

@@ -84,6 +84,10 @@ def instrument(loop: loop_mod.RigLoop, clock: StageClock) -> None:
     def timed_tick(program, deadlines):
         if not hasattr(program, "_timed"):
             program.plan = clock.wrap("program.plan", program.plan)
+            if getattr(program, "driver", None) is not None:
+                program.driver.update = clock.wrap("  plan: maneuver driver", program.driver.update)
+            if getattr(program, "hold", None) is not None:
+                program.hold.update = clock.wrap("  plan: speed hold", program.hold.update)
             program._timed = True
         clock.current.clear()
         plan = tick(program, deadlines)

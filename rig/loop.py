@@ -13,7 +13,19 @@ firmware_proto.rx_check) and logged. Each tick: drain what is left, build the se
 newest accepted IMU and wheel frames, step the controller (estimator, law, allocation) on every new IMU
 sample, ask the program for the maneuver's steering, throttle and phase, send BRAKE_CMD first, then
 DRIVE_CMD, RIG_HEARTBEAT and any RIG_COMMAND at their DBC rates, record the tick, and spend the slack
-on deferred work (handing trace batches to the record writer process, flushing frames.log).
+on deferred work (converting and handing trace batches to the record writer process, flushing
+frames.log, the paced garbage collection: rig.scheduler.GcPacer).
+
+The hot path (issue 17; bench/bench_tick.py by stage, bench/bench_loop.py against cyclictest): compute
+per tick (wake to the last command frame) with the firmware car was p50 60-67 us / p99 161-246 us on a
+quiet machine. The cuts: frames written into reused messages, packed again only when their values
+change (firmware_proto.codec.FrameWriter: ~3 us a frame, was ~8-14); pyserial's per-call select() off
+the pty link's writes and reads (rig.transport.lean_serial: a BRAKE_CMD send 11 us at the median, was
+32-44 us at load 2-4); the trace row a plain tuple kept by reference and converted per batch in the
+slack (~5 us, was ~25 us); the session's phase plans bound once; garbage collection in the slack.
+Measured at load 2-5 (another session's QEMU guest and a busy loop on the 2 cores): compute p50
+32-41 us (main, same conditions: 57-85 us). tests/test_loop_golden.py holds the frames and the trace
+bit for bit to main's for the same inputs.
 
 Safety: sensor data stale or invalid for more than `stale_ticks` sensor periods releases the brakes
 (zero duty) and records an event; no valid frame from the car for `car_lost_s` ends the run. Ctrl-C

@@ -13,6 +13,12 @@ Measured on this 2-core VM (bench/bench_loop.py --strategies prints the table ag
   is at most a fraction of the period, never the whole period (the kernel throttles a FIFO task that
   spins for 50 ms each second).
 
+- Garbage collection: the start-up heap is frozen (a full collection of it took 30-60 ms here), and
+  during the run automatic collection is off; GcPacer collects in the slack after each trace batch.
+  Measured with bench/bench_loop.py's GcWatch, 60 s at 1 kHz, load 1.2-1.4: automatic, 118 collections
+  hit the running loop at any point of a tick and one full collection took 64 ms 1 s into the run
+  (connect phase); paced, none ran inside a tick (660 in the slack, at most 0.4 ms).
+
 Overrun policy: deadlines never queue up. When a tick ends after the next deadline, the next tick runs
 at once (late); deadlines more than one period in the past are skipped and counted, never run in a burst.
 Phase lock: the deadline grid is slewed so each tick starts `guard` after 99 % of the car's sensor frames
