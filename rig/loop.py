@@ -408,9 +408,12 @@ class RigLoop:
 
     def run(self, program: Program) -> LoopResult:
         """Run the program to its end (or until stopped), then shut down safely and close the record."""
-        self.rx.discard_backlog()
         realtime = scheduler.apply_realtime(self.config.realtime)
         scheduler.freeze_heap()
+        # after the freeze (its full collection takes 30-60 ms): the car's frames of that time are no tick's,
+        # and drained by the first ticks, 64 a tick, they overran the run's first 3-10 ticks (a demo run broke
+        # its budget on "10 consecutive overruns" at connect)
+        self.rx.discard_backlog()
         if self.gc is not None:
             self.gc.start()
         try:

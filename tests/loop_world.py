@@ -113,7 +113,8 @@ class TraceSink:
         return {k: np.concatenate([b[k] for b in self.batches]) for k in self.batches[0]}
 
 
-def run_world(monkeypatch, seconds: float = 1.0, controller: str = "pid-ltr", **world_options):
+def run_world(monkeypatch, seconds: float = 1.0, controller: str = "pid-ltr", freeze_ns: int = 0,
+              **world_options):
     """One deterministic run (connect, calibrate, arm, approach, a fishhook for `seconds`) on the World;
     returns (world, sink, result)."""
     from rig import loop as loop_mod, scheduler, session
@@ -126,7 +127,9 @@ def run_world(monkeypatch, seconds: float = 1.0, controller: str = "pid-ltr", **
         monkeypatch.setattr(f"{mod}.now_ns", world.clock, raising=False)
     monkeypatch.setattr(scheduler, "wait_until", functools.partial(scheduler.wait_until, clock=world.clock))
     monkeypatch.setattr(scheduler, "apply_realtime", lambda request: {})
-    monkeypatch.setattr(scheduler, "freeze_heap", lambda: None)
+    def freeze_heap():  # the heap freeze's full collection takes `freeze_ns` of the clock
+        world.now += freeze_ns
+    monkeypatch.setattr(scheduler, "freeze_heap", freeze_heap)
     original_jobs = scheduler.SlackJobs.__init__
     monkeypatch.setattr(scheduler.SlackJobs, "__init__",
                         lambda self, max_defer_ns, clock=None: original_jobs(self, max_defer_ns, world.clock))
@@ -143,6 +146,7 @@ def run_world(monkeypatch, seconds: float = 1.0, controller: str = "pid-ltr", **
         result = rig_loop.run(program)
     finally:
         bus.shutdown()
+    world.loop = rig_loop
     return world, sink, result
 
 

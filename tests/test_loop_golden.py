@@ -62,3 +62,12 @@ def test_a_tick_without_a_fresh_sample_has_no_sensor_to_brake_latency_and_is_cou
     assert result.timing["samples_missed"] == int(np.isnan(trace["sensor_age_s"]).sum()) >= world.dropped // 2 - 2
     assert result.timing["sensor_to_brake_latency_s"]["max"] < 1e-3 and not math.isnan(
         result.timing["sensor_to_brake_latency_s"]["p99"])
+
+
+def test_frames_that_arrived_during_the_start_up_collection_are_discarded_not_drained_by_ticks(monkeypatch):
+    """The heap freeze before the first deadline takes 30-60 ms here; the car's frames of that time belong
+    to no tick. Drained by the first ticks (64 a tick) they overran the run's first ticks."""
+    world, sink, result = run_world(monkeypatch, seconds=0.05, freeze_ns=50_000_000)
+    trace = sink.trace()
+    assert world.loop.rx.discarded_before_start >= 100  # ~2.4 frames a ms for 50 ms
+    assert trace["rx_frames"][:20].max() <= 8
