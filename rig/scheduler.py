@@ -15,9 +15,10 @@ Measured on this 2-core VM (bench/bench_loop.py --strategies prints the table ag
 
 - Garbage collection: the start-up heap is frozen (a full collection of it took 30-60 ms here), and
   during the run automatic collection is off; GcPacer collects in the slack after each trace batch.
-  Measured with bench/bench_loop.py's GcWatch, 60 s at 1 kHz, load 1.2-1.4: automatic, 118 collections
-  hit the running loop at any point of a tick and one full collection took 64 ms 1 s into the run
-  (connect phase); paced, none ran inside a tick (660 in the slack, at most 0.4 ms).
+  Measured with bench/bench_loop.py's GcWatch, 60 s at 1 kHz, load 1.2-1.4: automatic, 118 gen-0 and
+  11 gen-1 collections ran during the run wherever the allocation count tripped them, inside a tick
+  or a wait (up to 0.3 ms and 1.6 ms); paced, all 660 ran in the slack (at most 0.4 ms). The only full collection left is the freeze's own,
+  before the first deadline (35-60 ms).
 
 Overrun policy: deadlines never queue up. When a tick ends after the next deadline, the next tick runs
 at once (late); deadlines more than one period in the past are skipped and counted, never run in a burst.
