@@ -13,7 +13,19 @@ firmware_proto.rx_check) and logged. Each tick: drain what is left, build the se
 newest accepted IMU and wheel frames, step the controller (estimator, law, allocation) on every new IMU
 sample, ask the program for the maneuver's steering, throttle and phase, send BRAKE_CMD first, then
 DRIVE_CMD, RIG_HEARTBEAT and any RIG_COMMAND at their DBC rates, record the tick, and spend the slack
-on deferred work (handing trace batches to the record writer process, flushing frames.log).
+on deferred work (converting and handing trace batches to the record writer process, flushing
+frames.log, the paced garbage collection: rig.scheduler.GcPacer).
+
+The hot path (issue 17; bench/bench_tick.py by stage, bench/bench_loop.py against cyclictest): compute
+per tick (wake to the last command frame) with the firmware car was p50 60-67 us / p99 161-246 us on a
+quiet machine. The cuts: frames written into reused messages, packed again only when their values
+change (firmware_proto.codec.FrameWriter: ~3 us a frame, was ~8-14); pyserial's per-call select() off
+the pty link's writes and reads (rig.transport.lean_serial: a BRAKE_CMD send 11 us at the median, was
+32-44 us at load 2-4); the trace row a plain tuple kept by reference and converted per batch in the
+slack (~5 us, was ~25 us); the session's phase plans bound once; garbage collection in the slack.
+Measured at load 2-5 (another session's QEMU guest and a busy loop on the 2 cores): compute p50
+32-41 us (main, same conditions: 57-85 us). tests/test_loop_golden.py holds the frames and the trace
+bit for bit to main's for the same inputs.
 
 Safety: sensor data stale or invalid for more than `stale_ticks` sensor periods releases the brakes
 (zero duty) and records an event; no valid frame from the car for `car_lost_s` ends the run. Ctrl-C
@@ -43,12 +55,15 @@ from rig.loop_tx import Sent, TransmitSide
 from rig.record import RunRecorder
 from rig.scheduler import Deadlines, PhaseLock, RealtimeRequest, SlackJobs, now_ns
 from rig.timing import TimingBudget, summarize
-from rig.trace_schema import PHASE_CODES, TraceBuffer, TraceRow
+from rig.trace_schema import PHASE_CODES, TraceBuffer, TraceRow  # noqa: F401 (TraceRow: the row's fields)
 
 TIMING_COLUMNS = ("tick", "t_mono_s", "wake_lateness_s", "compute_s", "overrun", "skipped_deadlines",
                   "sensor_age_s", "sensor_to_brake_s")
-_NO_DUTY = np.zeros(4)
-_NAN4 = (math.nan,) * 4
+_ZERO4 = (0.0,) * 4
+_NAN3, _NAN4, _NAN6 = (math.nan,) * 3, (math.nan,) * 4, (math.nan,) * 6
+_TRACE_SIGNALS = {"IMU_GYRO": ("gyro_x_radps", "gyro_y_radps", "gyro_z_radps"),
+                  "IMU_ACCEL": ("accel_x_mps2", "accel_y_mps2", "accel_z_mps2"),
+                  "WHEEL_SPEED": tuple(f"wheel_speed_{w}_radps" for w in sim.WHEELS)}
 _PHASE = PHASE_CODES["phase"]
 _MANEUVER_PHASE = PHASE_CODES["maneuver_phase"]
 
@@ -87,6 +102,7 @@ class LoopConfig:
         "20 ms brake watchdog has released it long before 2 s"))
     realtime: RealtimeRequest = RealtimeRequest()
     budget: TimingBudget = TimingBudget()
+    pace_gc: bool = True  # garbage collection in the slack, not at any point of a tick (rig.scheduler.GcPacer)
 
     def __post_init__(self) -> None:
         check_fields(self, "loop")
@@ -242,7 +258,12 @@ class RigLoop:
                                     quantile=config.phase_quantile) if lock_ok else None
         self.batch_rows = max(1, round(config.batch_s * config.rate_hz))
         self.jobs = SlackJobs(max_defer_ns=round(0.5 * config.batch_s * 1e9))
+        self.gc = scheduler.GcPacer() if config.pace_gc else None
         self.tx = TransmitSide(bus, self.codec, config.rate_hz, config.rate_scale, recorder)
+        for name, signals in _TRACE_SIGNALS.items():  # the trace row takes these frames' values in DBC order
+            if self.codec.spec(name).signals != signals:
+                raise ValueError(f"frame {name}: the DBC's signals {self.codec.spec(name).signals} are not the "
+                                 f"trace's {signals}")
         self.safety: list[dict] = []
         self.t0_ns: int | None = None
         self._reset_run_state()
@@ -299,7 +320,7 @@ class RigLoop:
             self.t0_ns = deadline
         active = plan.controller_active and not released and step is not None
         status = rx.car_status
-        sent = self.tx.tick(self.tick, wake, step.command.duty if active else _NO_DUTY, plan.command,
+        sent = self.tx.tick(self.tick, wake, step.command.duty.tolist() if active else _ZERO4, plan.command,
                             plan.send_drive, plan.steer_rad, plan.throttle, plan.rig_state, self.stop.estop,
                             session_token=int(status["session_token"]) if status is not None else 0)
         end = now_ns()
@@ -311,56 +332,59 @@ class RigLoop:
         return plan
 
     def _record(self, t: TickOutcome) -> None:
-        """The tick's TraceRow; a full batch goes to the slack jobs."""
-        deadline, wake, end, plan, active, duty = t.deadline_ns, t.wake_ns, t.end_ns, t.plan, t.active, t.sent.duty
+        """The tick's trace row, a plain tuple in TraceRow's field order built from C-level tuples of the
+        newest frames' values (DBC order = the schema's), the estimate and the commands (~3 us, where a
+        TraceRow by keyword cost ~20 us); a full batch goes to the slack jobs. tests/test_loop_golden.py
+        holds every column to the values of the keyword-built row it replaced."""
+        deadline, wake, end, plan, active = t.deadline_ns, t.wake_ns, t.end_ns, t.plan, t.active
         step = self.control.last_step
         rx = self.rx
         v = rx.values
-        gyr, acc, whl, steer = (v.get("IMU_GYRO"), v.get("IMU_ACCEL"), v.get("WHEEL_SPEED"), v.get("STEER_MEAS"))
-        gyro = (gyr["gyro_x_radps"], gyr["gyro_y_radps"], gyr["gyro_z_radps"]) if gyr is not None else _NAN4
-        accel = (acc["accel_x_mps2"], acc["accel_y_mps2"], acc["accel_z_mps2"]) if acc is not None else _NAN4
-        wheels = (whl["wheel_speed_fl_radps"], whl["wheel_speed_fr_radps"], whl["wheel_speed_rl_radps"],
-                  whl["wheel_speed_rr_radps"]) if whl is not None else _NAN4
+        gyr, acc, whl, steer = v.get("IMU_GYRO"), v.get("IMU_ACCEL"), v.get("WHEEL_SPEED"), v.get("STEER_MEAS")
         if step is not None:
             est, req = step.estimate, step.request
             estimate = (est.roll_rad, est.roll_rate_radps, est.yaw_rate_radps, est.ay_mps2, est.speed_mps, est.ltr)
             request = req.torque_Nm * req.side if active else 0.0
-            torque = step.command.torque_Nm if active else _NO_DUTY
+            torque = tuple(step.command.torque_Nm.tolist()) if active else _ZERO4
+            # the latency of a brake frame that carries a new decision: on a tick without a fresh sample (the
+            # car sent none in time) the frame repeats the last one, and its age is the car's lateness, which
+            # sensors_fresh and sensor_age_s record (rig.timing: samples_missed)
+            latency = (t.sent.brake_ns - self.control.last_step_imu_ns) * 1e-9 if t.freshness.fresh else math.nan
         else:
-            estimate, request, torque = (math.nan,) * 6, 0.0, _NO_DUTY
+            estimate, request, torque, latency = _NAN6, 0.0, _ZERO4, math.nan
         frames, rejected = rx.take_counts()
         car_state = rx.car_state
-        self.buffer.append(TraceRow(
-            tick=self.tick, t_mono_s=(deadline - self.clock0_ns) * 1e-9,
-            t_s=math.nan if self.t0_ns is None else (deadline - self.t0_ns) * 1e-9,
-            wake_lateness_s=(wake - deadline) * 1e-9, compute_s=(end - wake) * 1e-9,
-            overrun=end > deadline + self.period_ns, skipped_deadlines=self._skipped_now,
-            sensor_age_s=t.freshness.age_s,
-            sensor_to_brake_s=(t.sent.brake_ns - self.control.last_step_imu_ns) * 1e-9 if step is not None else math.nan,
-            phase=_PHASE.get(plan.phase, 0), maneuver_phase=_MANEUVER_PHASE.get(plan.maneuver_phase, 0),
-            car_state=-1 if car_state is None else int(car_state), sensors_valid=t.valid,
-            sensors_fresh=t.freshness.fresh, controller_active=active, brakes_released_by_safety=t.released,
-            rx_frames=min(frames, 32767), rx_rejected=min(rejected, 32767),
-            gyro_x_radps=gyro[0], gyro_y_radps=gyro[1], gyro_z_radps=gyro[2],
-            accel_x_mps2=accel[0], accel_y_mps2=accel[1], accel_z_mps2=accel[2],
-            wheel_speed_fl_radps=wheels[0], wheel_speed_fr_radps=wheels[1], wheel_speed_rl_radps=wheels[2],
-            wheel_speed_rr_radps=wheels[3], steer_meas_rad=steer["steer_angle_rad"] if steer is not None else math.nan,
-            roll_est_rad=estimate[0], roll_rate_est_radps=estimate[1], yaw_rate_est_radps=estimate[2],
-            ay_est_mps2=estimate[3], speed_est_mps=estimate[4], ltr_est=estimate[5], brake_request_Nm=request,
-            brake_torque_cmd_fl_Nm=torque[0], brake_torque_cmd_fr_Nm=torque[1], brake_torque_cmd_rl_Nm=torque[2],
-            brake_torque_cmd_rr_Nm=torque[3], brake_duty_fl=duty[0], brake_duty_fr=duty[1], brake_duty_rl=duty[2],
-            brake_duty_rr=duty[3], steer_cmd_rad=plan.steer_rad, throttle_cmd=plan.throttle,
-            speed_target_mps=plan.speed_target_mps))
+        fresh = t.freshness
+        self.buffer.append((  # TraceRow's fields, in order
+            self.tick, math.nan if self.t0_ns is None else (deadline - self.t0_ns) * 1e-9,
+            (deadline - self.clock0_ns) * 1e-9, (wake - deadline) * 1e-9, (end - wake) * 1e-9,
+            end > deadline + self.period_ns, self._skipped_now, fresh.age_s, latency,
+            _PHASE.get(plan.phase, 0), _MANEUVER_PHASE.get(plan.maneuver_phase, 0),
+            -1 if car_state is None else int(car_state), t.valid, fresh.fresh, active, t.released,
+            min(frames, 32767), min(rejected, 32767))
+            + (tuple(gyr.values()) if gyr is not None else _NAN3)  # gyro_x, _y, _z
+            + (tuple(acc.values()) if acc is not None else _NAN3)  # accel_x, _y, _z
+            + (tuple(whl.values()) if whl is not None else _NAN4)  # wheel_speed_fl .. _rr
+            + (steer["steer_angle_rad"] if steer is not None else math.nan,)
+            + estimate + (request,) + torque + t.sent.duty
+            + (plan.steer_rad, plan.throttle, plan.speed_target_mps))
         if self.buffer.full:
             self._queue_batch()
 
     def _queue_batch(self) -> None:
-        """Hand a full trace batch to the slack jobs: trace.arrow, frames.log flush, Rerun."""
-        batch = self.buffer.take()
+        """Hand a full trace batch to the slack jobs: its conversion to columns (the timing summary's and
+        trace.arrow's), the frames.log flush, Rerun."""
+        buffer, self.buffer = self.buffer, TraceBuffer(self.batch_rows)
+        self.jobs.add("trace batch", lambda: self._write_batch(buffer.take()))
+        if self.recorder is not None:
+            self.jobs.add("log flush", self.recorder.flush_frames)
+        if self.gc is not None:
+            self.jobs.add("gc", self.gc.collect)
+
+    def _write_batch(self, batch: dict[str, np.ndarray]) -> None:
         self.timing_batches.append({k: batch[k] for k in TIMING_COLUMNS})
         if self.recorder is not None:
-            self.jobs.add("trace batch", lambda: self.recorder.write_trace(batch))
-            self.jobs.add("log flush", self.recorder.flush_frames)
+            self.recorder.write_trace(batch)
 
     # ---- the run ---------------------------------------------------------------------------------
 
@@ -384,9 +408,21 @@ class RigLoop:
 
     def run(self, program: Program) -> LoopResult:
         """Run the program to its end (or until stopped), then shut down safely and close the record."""
-        self.rx.discard_backlog()
         realtime = scheduler.apply_realtime(self.config.realtime)
         scheduler.freeze_heap()
+        # after the freeze (its full collection takes 30-60 ms): the car's frames of that time are no tick's,
+        # and drained by the first ticks, 64 a tick, they overran the run's first 3-10 ticks (a demo run broke
+        # its budget on "10 consecutive overruns" at connect)
+        self.rx.discard_backlog()
+        if self.gc is not None:
+            self.gc.start()
+        try:
+            return self._run(program, realtime)
+        finally:
+            if self.gc is not None:
+                self.gc.stop()
+
+    def _run(self, program: Program, realtime: dict) -> LoopResult:
         deadlines = self.deadlines = Deadlines(self.period_ns, now_ns() + self.period_ns)
         status, error, bus_ok = "complete", None, True
         try:
@@ -439,6 +475,7 @@ class RigLoop:
         timing = summarize(timing_cols, self.period_s, self.config.budget)
         timing["slack_jobs"] = {"ran": self.jobs.ran, "forced": self.jobs.forced,
                                 "cost_us": {k: v / 1e3 for k, v in self.jobs.cost_ns.items()}}
+        timing["gc"] = {"paced": self.gc is not None, "collections": self.gc.collections if self.gc else None}
         frames = self.rx.summary()
         frames = {"rx": frames.pop("rx"), "tx": dict(self.tx.counts), **frames}
         lock = {"enabled": self.phase_lock is not None, "shifted_us": self.deadlines.shifted_ns * 1e-3,
