@@ -2,7 +2,11 @@
 real once its manifest shows three runs done, resumed by the same command, ends with every run done exactly
 once; its report groups the repeats as the manifest planned them (each run's run.json agreeing).
 
-Short runs (500 Hz, a 0.6 s maneuver) keep it at two to four minutes on a loaded 2-core machine (most of it the runs' set-up and close and the SIL prediction)."""
+Short runs (250 Hz, a 0.6 s maneuver) keep it at two to four minutes on a loaded 2-core machine (most of it the
+runs' set-up and close and the SIL prediction). Rate scale 0.25, not 0.5: the car's 20 ms brake watchdog is then
+80 ms, and the car process needs half the CPU. At 0.5 one run in eight sometimes aborted on that watchdog on a
+loaded machine (3 of 6 tries at load 3-6, and 1 of 2 full-suite runs just after such load), which is the watchdog doing its job, not what
+this test is about: the campaign's bookkeeping."""
 import json
 import os
 import signal
@@ -25,7 +29,7 @@ controllers = ["none", "pid-ltr"]
 repeats = 2
 seed = 5
 emulate_car = "scale10_asbuilt"
-rate_scale = 0.5
+rate_scale = 0.25
 duration_s = 0.6
 require_timing_budget = false
 check_window_s = 0.1
