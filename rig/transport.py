@@ -41,8 +41,16 @@ TIOCSPTLCK = 0x40045431  # lock / unlock the slave
 PTY_INTERFACES = ("serial", "slcan")
 
 
-def open_pty_bus(interface: str = "serial") -> tuple[can.BusABC, str]:
-    """The rig's end of a new pty pair as a python-can bus, and the channel of the car's end."""
+# A car that stops reading fills the pty (about 0.2 s of the loop's frames) and pyserial's write, with no
+# timeout, then blocks the loop for good: no car-lost check, no E-stop, no closed record. With one, the send
+# raises python-can's CanTimeoutError and the loop ends the run as a bus error (its record closed).
+# 0.25 s: the loop's car_lost_s at full rate; a write blocked that long is a car that is not there.
+WRITE_TIMEOUT_S = 0.25
+
+
+def open_pty_bus(interface: str = "serial", write_timeout_s: float = WRITE_TIMEOUT_S) -> tuple[can.BusABC, str]:
+    """The rig's end of a new pty pair as a python-can bus, and the channel of the car's end (a send that
+    cannot be written within write_timeout_s raises can.CanTimeoutError)."""
     if interface not in PTY_INTERFACES:
         raise ValueError(f"pty transport: interface must be one of {PTY_INTERFACES}, got {interface!r}")
     options = {"sleep_after_open": 0} if interface == "slcan" else {}
@@ -54,6 +62,9 @@ def open_pty_bus(interface: str = "serial") -> tuple[can.BusABC, str]:
     except BaseException:
         bus.shutdown()
         raise
+    ser = getattr(bus, "_ser", None)
+    if ser is not None:
+        ser.write_timeout = write_timeout_s
     lean_serial(bus)
     return bus, f"/dev/pts/{number}"
 

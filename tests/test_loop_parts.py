@@ -143,3 +143,29 @@ def test_lean_serial_write_on_a_full_pty_falls_back_to_pyserial_and_keeps_frames
     while len(got) < n and (m := receiver.recv(2.0)) is not None:
         got.append(m)
     assert [(m.arbitration_id, bytes(m.data)) for m in got[:n]] == [(m.arbitration_id, bytes(m.data)) for m in sent[:n]]
+
+
+def test_a_car_that_stops_reading_makes_the_rig_s_send_fail_not_hang(pty_link):
+    """Without a write timeout pyserial blocks for good once the pty is full: the loop would hang with no
+    car-lost check and no closed record. The rig's end has one (rig.transport.WRITE_TIMEOUT_S): the send
+    that cannot be written raises CanTimeoutError, which the loop ends as a bus error."""
+    import threading
+
+    from rig.transport import WRITE_TIMEOUT_S
+    rig, _car = pty_link  # the car's end is open and never read
+    assert rig._ser.write_timeout == WRITE_TIMEOUT_S
+    outcome = {}
+
+    def fill():
+        started = None
+        try:
+            for msg in _frames(200000):
+                started = time.monotonic()
+                rig.send(msg)
+        except can.CanTimeoutError:
+            outcome["blocked_s"] = time.monotonic() - started
+    thread = threading.Thread(target=fill, daemon=True)
+    thread.start()
+    thread.join(timeout=60)  # a broken variant (write_timeout None) never returns: it is caught here
+    assert not thread.is_alive(), "the rig's send blocked on a full pty with no timeout"
+    assert WRITE_TIMEOUT_S * 0.9 <= outcome["blocked_s"] <= WRITE_TIMEOUT_S + 5.0
