@@ -83,6 +83,17 @@ def _where(where: str, key: str) -> str:
     return f"{where}.{key}" if where else key
 
 
+def _fields_of(cls, doc: Mapping, where: str, what: str = "field") -> list[str]:
+    """The dataclass's field names, once doc is an object with none but them (else a RunFormatError)."""
+    if not isinstance(doc, Mapping):
+        raise RunFormatError(f"{where}: expected an object, got {doc!r}")
+    names = [f.name for f in dataclasses.fields(cls)]
+    unknown = sorted(set(doc) - set(names))
+    if unknown:
+        raise RunFormatError(f"{where}: unknown {what} {unknown[0]!r}; expected {', '.join(names)}")
+    return names
+
+
 def _take(doc: Mapping, key: str, types, where: str, required: bool = True, default=None):
     if key not in doc or doc[key] is None:
         if required:
@@ -177,12 +188,7 @@ class ManeuverRecord:
 
     @classmethod
     def from_dict(cls, doc: Mapping, where: str) -> ManeuverRecord:
-        if not isinstance(doc, Mapping):
-            raise RunFormatError(f"{where}: expected an object, got {doc!r}")
-        names = {f.name: f for f in dataclasses.fields(cls)}
-        unknown = sorted(set(doc) - set(names))
-        if unknown:
-            raise RunFormatError(f"{where}: unknown field {unknown[0]!r}; expected {', '.join(names)}")
+        names = _fields_of(cls, doc, where)
         values = {}
         for name in names:
             if name in ("name", "kind"):
@@ -233,12 +239,7 @@ class FilesRecord:
 
     @classmethod
     def from_dict(cls, doc: Mapping, where: str) -> FilesRecord:
-        if not isinstance(doc, Mapping):
-            raise RunFormatError(f"{where}: expected an object, got {doc!r}")
-        names = [f.name for f in dataclasses.fields(cls)]
-        unknown = sorted(set(doc) - set(names))
-        if unknown:
-            raise RunFormatError(f"{where}: unknown file {unknown[0]!r}; expected {', '.join(names)}")
+        names = _fields_of(cls, doc, where, "file")
         return cls(**{n: _take(doc, n, str, where, False) for n in names})
 
 
@@ -276,12 +277,7 @@ class TwinRecord:
 
     @classmethod
     def from_dict(cls, doc: Mapping, where: str) -> TwinRecord:
-        if not isinstance(doc, Mapping):
-            raise RunFormatError(f"{where}: expected an object, got {doc!r}")
-        fields = {f.name: f for f in dataclasses.fields(cls)}
-        unknown = sorted(set(doc) - set(fields))
-        if unknown:
-            raise RunFormatError(f"{where}: unknown field {unknown[0]!r}; expected {', '.join(fields)}")
+        fields = _fields_of(cls, doc, where)
         kinds = {"status": str, "model": str, "reason": str, "samples": int, "batches": int,
                  "backlog_max_batches": int, "rerun_samples": int}
         out = {}
