@@ -301,6 +301,24 @@ def summary_markdown(table: pa.Table, summary: list[dict], plots: Iterable[Path]
     return "\n".join(lines)
 
 
+def ecdf_step(ax, values: np.ndarray, label: str) -> None:
+    """The empirical CDF of values as a step curve (fraction of variants at or below each value)."""
+    v = np.sort(values)
+    ax.step(v, np.arange(1, v.size + 1) / v.size, where="post", label=label)
+
+
+def save_figure(fig, axes, path: Path) -> Path:
+    """Grid and legend on each axis, tight layout, PNG at 100 dpi, figure closed; returns path."""
+    import matplotlib.pyplot as plt
+    for ax in axes:
+        ax.grid(True, alpha=0.3)
+        ax.legend(fontsize="small")
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+    return path
+
+
 def plot(table: pa.Table, out: Path) -> list[Path]:
     """Per maneuver and speed: the CDF of peak |LTR| and the histogram of peak roll, one curve per controller."""
     import matplotlib
@@ -316,8 +334,7 @@ def plot(table: pa.Table, out: Path) -> list[Path]:
         bins = np.linspace(roll_all.min(), roll_all.max(), 40) if roll_all.size > 1 else 10
         for k in dict.fromkeys(cols["controller"][here]):
             sel = here & (cols["controller"] == k)
-            ltr = np.sort(cols["peak_abs_ltr"][sel])
-            ax1.step(ltr, np.arange(1, ltr.size + 1) / ltr.size, where="post", label=k)
+            ecdf_step(ax1, cols["peak_abs_ltr"][sel], k)
             ax2.hist(cols["peak_roll_rad"][sel] * DEG, bins=bins, histtype="step", label=k)
         ax1.axvline(1.0, color="k", lw=0.8, ls="--")
         ax1.set_xlabel("peak |LTR| (1 = two wheels off the ground)")
@@ -326,14 +343,7 @@ def plot(table: pa.Table, out: Path) -> list[Path]:
         ax2.set_xlabel("peak roll (deg)")
         ax2.set_ylabel("variants")
         ax2.set_title("histogram of peak roll")
-        for ax in (ax1, ax2):
-            ax.grid(True, alpha=0.3)
-            ax.legend(fontsize="small")
-        fig.tight_layout()
-        path = out / f"mc_{m}_{s:g}kph.png"
-        fig.savefig(path, dpi=100)
-        plt.close(fig)
-        written.append(path)
+        written.append(save_figure(fig, (ax1, ax2), out / f"mc_{m}_{s:g}kph.png"))
     return written
 
 

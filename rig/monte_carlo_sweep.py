@@ -17,7 +17,7 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 
 from rig.monte_carlo import (PERCENTILES, Study, _Draws, _execute, _html, _metadata, _parameter_columns,
-                             _progress, _split, wilson)
+                             _progress, _split, ecdf_step, save_figure, wilson)
 from rig.sil_batch import METRICS
 
 _LIFT = METRICS.index("two_wheel_lift_time_s")
@@ -126,18 +126,11 @@ def write_lift_speeds(table: pa.Table, out: Path) -> list[Path]:
     for m in dict.fromkeys(man):
         fig, ax = plt.subplots(figsize=(7, 4.2))
         for k in dict.fromkeys(ctrl[man == m]):
-            v = np.sort(speed[(man == m) & (ctrl == k)])
-            ax.step(v, np.arange(1, v.size + 1) / v.size, where="post", label=k)
+            ecdf_step(ax, speed[(man == m) & (ctrl == k)], k)
         ax.set_xlabel("lift-threshold entry speed, full-scale equivalent (km/h)")
         ax.set_ylabel("fraction of variants lifting by this speed")
         ax.set_title(f"{m}: CDF of the lift-threshold speed")
-        ax.grid(True, alpha=0.3)
-        ax.legend(fontsize="small")
-        fig.tight_layout()
-        path = out / f"lift_speed_{m}.png"
-        fig.savefig(path, dpi=100)
-        plt.close(fig)
-        plots.append(path)
+        plots.append(save_figure(fig, (ax,), out / f"lift_speed_{m}.png"))
     lines += [""] + [f"![{p.stem}]({p.name})\n" for p in plots]
     md = "\n".join(lines)
     (out / "lift_speeds.md").write_text(md)
