@@ -110,8 +110,26 @@ class _Draws:
 
     @classmethod
     def of(cls, study: Study) -> "_Draws":
-        return cls(study.uncertainty.sample(study.n_variants, study.seed),
-                   np.array([variant_seed(study.seed, v) for v in range(study.n_variants)], dtype=np.uint64))
+        values = study.uncertainty.sample(study.n_variants, study.seed)
+        check_variants(study, values)
+        return cls(values, np.array([variant_seed(study.seed, v) for v in range(study.n_variants)], dtype=np.uint64))
+
+
+def check_variants(study: Study, values: np.ndarray) -> None:
+    """Every sampled variant is a valid car and sensor set, checked before any chunk is sent out (about 1 ms a
+    variant): a distribution that reaches an impossible car (a negative CG height, roll stiffness below
+    m_s g h, ...) is a one-line ConfigError naming the variant and its values, not a worker's failure
+    minutes into a study that then loses every finished chunk."""
+    nominal, _ = _nominal(study.car)
+    sensors = sil_sensors(nominal)
+    for v, row in enumerate(values):
+        try:
+            apply(nominal, sensors, study.uncertainty, row)
+        except (ConfigError, ValueError) as exc:
+            drawn = ", ".join(f"{p.name} = {'x' if p.relative else ''}{x:.6g}"
+                              for p, x in zip(study.uncertainty.parameter, row.tolist()))
+            raise ConfigError(f"uncertainty: variant {v} of {study.n_variants} (seed {study.seed}: {drawn}) is no "
+                              f"valid car: {exc}; narrow the distributions or give them min/max") from None
 
 
 def _split(study: Study, draws: _Draws, runs: list[tuple[int, str, float, str]], chunk_size: int) -> list[Chunk]:

@@ -215,3 +215,45 @@ def test_the_sil_study_bar_is_off_when_its_logger_is_quiet(capsys):
         finally:
             logging.getLogger("rig.sil_study").setLevel(logging.NOTSET)
         assert ("bar-check" in capsys.readouterr().err) is shown
+
+
+class _Recording:
+    """An in-process executor that records the chunks it was given."""
+
+    def __init__(self):
+        self.ran = []
+
+    def map_unordered(self, fn, items):
+        for item in items:
+            self.ran.append(item.index)
+            yield fn(item)
+
+
+def _reaching_impossible_cars():
+    # CG height x N(1, 0.6) without bounds: about 5 % of the variants have a negative CG height
+    return Uncertainty("suv", (Parameter("geometry.sprung_cg_height_m", "normal", relative=True, mean=1.0, std=0.6),))
+
+
+def test_an_uncertainty_that_reaches_impossible_cars_is_refused_before_any_chunk_runs():
+    study = Study("suv", _reaching_impossible_cars(), 60, controllers=("none",), duration_s=1.0)
+    executor = _Recording()
+    with pytest.raises(ConfigError, match=r"variant \d+ of 60 \(seed 0: geometry.sprung_cg_height_m = x-[0-9.]+\) is "
+                                          r"no valid car: .*sprung_cg_height_m must be positive"):
+        run_study(study, executor, chunk_size=4, progress=False)
+    assert executor.ran == []
+
+
+def test_without_the_variant_check_the_study_fails_in_a_worker_after_chunks_ran(monkeypatch):
+    """The broken variant (no check before the chunks go out): chunks run, then a worker fails on the bad car."""
+    import rig.monte_carlo as mc
+    monkeypatch.setattr(mc, "check_variants", lambda study, values: None)
+    study = Study("suv", _reaching_impossible_cars(), 60, controllers=("none",), duration_s=1.0)
+    executor = _Recording()
+    with pytest.raises(ConfigError, match="variant of suv"):
+        run_study(study, executor, chunk_size=4, progress=False)
+    assert len(executor.ran) > 1  # work done, then lost
+
+
+def test_a_normal_with_an_infinite_std_is_refused():
+    with pytest.raises(ValueError, match="std > 0"):
+        Parameter("tire.mu", "normal", mean=0.9, std=math.inf, min=0.5, max=1.2)

@@ -48,7 +48,8 @@ class Parameter:
         if not lo < hi:
             raise ValueError(f"{where}: min {self.min!r} must be < max {self.max!r}")
         if self.distribution == "normal":
-            if self.mean is None or self.std is None or not (math.isfinite(self.mean) and self.std > 0.0):
+            if self.mean is None or self.std is None or not (math.isfinite(self.mean) and math.isfinite(self.std)
+                                                             and self.std > 0.0):
                 raise ValueError(f"{where}: a normal needs a finite mean and std > 0, got {self.mean!r}, {self.std!r}")
             if not lo <= self.mean <= hi:
                 raise ValueError(f"{where}: mean {self.mean!r} outside [min, max] = [{self.min!r}, {self.max!r}]")
