@@ -73,6 +73,9 @@ def confined(name: str, what: str) -> str:
     """`name` if it is a plain relative path (no root, no '..'), else RunFormatError."""
     if not isinstance(name, str) or not name:
         raise RunFormatError(f"{what}: expected a file name inside the run directory, got {name!r}")
+    if any(ord(c) < 32 for c in name):
+        raise RunFormatError(f"{what}: {name!r} has a control character; expected a plain file name inside the run "
+                             "directory")
     p = PurePosixPath(name)
     if p.is_absolute() or "\\" in name or ".." in p.parts or (len(name) > 1 and name[1] == ":"):
         raise RunFormatError(f"{what}: {name!r} leaves the run directory; expected a relative name inside it")
@@ -80,7 +83,9 @@ def confined(name: str, what: str) -> str:
 
 
 def _where(where: str, key: str) -> str:
-    return f"{where}.{key}" if where else key
+    if not where:
+        return key
+    return f"{where} {key}" if where.endswith(":") else f"{where}.{key}"
 
 
 def _fields_of(cls, doc: Mapping, where: str, what: str = "field") -> list[str]:
@@ -369,7 +374,7 @@ class RunRecord:
             dbc = DbcRecord(_take(dbc_doc, "file", str, w + " dbc"), _take(dbc_doc, "sha256", str, w + " dbc"))
             files = FilesRecord.from_dict(_take(doc, "files", dict, w, False, {}), w + " files")
         except RunFormatError as exc:
-            raise RunFormatError(f"{w} {exc}") from None
+            raise RunFormatError(str(exc) if str(exc).startswith(w) else f"{w} {exc}") from None
         return cls(
             status=_take(doc, "status", str, w), car=CarRecord.from_dict(_take(doc, "car", dict, w), w + " car"),
             dbc=dbc, driven_car=driven, emulated=emulated,

@@ -59,7 +59,7 @@ def test_the_reader_refuses_nan_tokens_and_names_the_file(tmp_path):
         '{\n  "a": null,\n  "b": [\n    0,\n    1\n  ],\n  "c": [\n    1,\n    2\n  ]\n}\n'
 
 
-BAD_NAMES = ["/etc/passwd", "../frames.log", "a/../../b", "C:\\x.log", "..", ""]
+BAD_NAMES = ["/etc/passwd", "../frames.log", "a/../../b", "C:\\x.log", "..", "", "frames\x00.log", "a\nb"]
 
 
 @pytest.mark.parametrize("name", BAD_NAMES)
@@ -90,6 +90,28 @@ def test_validation_refuses_an_absolute_frames_log_in_run_json(tmp_path):
     (run / "run.json").write_text(json.dumps(doc))
     with pytest.raises(RunError, match="frames_log.*leaves the run directory"):
         load_source(run)
+
+
+@pytest.mark.parametrize("field, name", [("files.frames_log", "frames\x00.log"), ("dbc.file", "car\x00.dbc")])
+def test_a_nul_byte_in_a_run_json_name_is_a_run_error_not_a_traceback(tmp_path, field, name):
+    """Without the control-character rule the NUL reached the file system: ValueError 'embedded null byte'."""
+    run = make_run(tmp_path / "run", seed=1)
+    doc = json.loads((run / "run.json").read_text())
+    section, key = field.split(".")
+    doc[section][key] = name
+    (run / "run.json").write_text(json.dumps(doc))
+    with pytest.raises(RunError, match=f"{key}.*control character"):
+        load_source(run)
+
+
+def test_run_json_errors_name_the_file_once(tmp_path):
+    run = make_run(tmp_path / "run", seed=1)
+    doc = json.loads((run / "run.json").read_text())
+    doc["files"]["frames_log"], doc["t0_epoch_s"] = 5, "x"
+    (run / "run.json").write_text(json.dumps(doc))
+    with pytest.raises(RunError) as info:
+        load_source(run)
+    assert str(info.value).count("run.json") == 1, str(info.value)
 
 
 def test_validation_decodes_with_the_runs_own_dbc_and_checks_its_hash(tmp_path):
