@@ -136,7 +136,8 @@ def run_sil(params, maneuver, controller: str, config: ControllerConfig | None =
         _record(rec, t, inputs, y, tick, actuator.torque_Nm)
         lifted = y.wheel_lifted
         if (lifted[0] and lifted[2]) or (lifted[1] and lifted[3]):
-            lift_time = t
+            if lift_time is None:  # the first tick with two wheels up (a run that goes on may lift again)
+                lift_time = t
             if stop_at_two_wheel_lift:
                 break
         command = params.brake.duty_to_torque_Nm(tick.command.duty)

@@ -46,6 +46,8 @@ CASES = [
     (Lane(_variant(SMALL, 1.02, 1.05), _fishhook(SMALL, 50, 4.0), "pid-ltr", seed=15), True),
     (Lane(_variant(SMALL, 1.0, 1.1, 1.0, 0.002), _fishhook(SMALL, 70, 4.0), "none", seed=16), True),
     (Lane(SUV, _fishhook(SUV, 50, 2.0), "fuzzy", seed=17, sensors=_gyro_noise(SUV, 0.0)), True),  # a noiseless gyro
+    # lifts at 0.76 s and runs on (rig sil --compare, a campaign's SIL prediction): the lift time is the first
+    (Lane(_variant(SUV, 1.0, 1.15), _fishhook(SUV, 110, 3.0), "none", seed=18), False),
 ]
 
 
@@ -108,3 +110,13 @@ def test_bad_batch_input_is_named():
     with pytest.raises(ValueError, match="rate_hz"):
         run_lanes([dataclasses.replace(CASES[0][0], rate_hz=-1.0)])
     assert len(run_lanes([])) == 0
+
+
+def test_a_run_that_goes_on_after_a_lift_reports_when_it_first_lifted():
+    """run_sil without stopping kept overwriting the lift time, so it reported the last tick with two wheels
+    up (3.0 s here) where the batch and sim.simulate report the first (0.76 s)."""
+    lane, _ = CASES[-1]
+    first = _single(lane, True).two_wheel_lift_time_s
+    on = _single(lane, False)
+    assert first is not None and on.two_wheel_lift_time_s == first
+    assert on["t_s"][-1] > first + 1.0  # it did run on
