@@ -12,6 +12,8 @@ import logging
 import os
 from collections.abc import Callable, Iterable, Iterator
 
+from rollover.errors import InputError
+
 log = logging.getLogger(__name__)
 SCHEDULER_VARIABLE = "DASK_SCHEDULER_ADDRESS"
 
@@ -49,10 +51,16 @@ class DaskEngine:
                  environ: dict | None = None, connect_timeout_s: float = 30.0) -> None:
         from dask.distributed import Client, LocalCluster
         env = os.environ if environ is None else environ
+        source = "--scheduler" if address else SCHEDULER_VARIABLE
         address = address or env.get(SCHEDULER_VARIABLE) or None
         self.cluster = None
         if address:
-            self.client = Client(address, timeout=f"{connect_timeout_s}s")
+            _check_address(address, source)
+            try:
+                self.client = Client(address, timeout=f"{connect_timeout_s}s")
+            except OSError as exc:  # refused, timed out, unknown host
+                raise InputError(f"{source} {address}: no Dask scheduler answered ({exc}); expected a running "
+                                 "scheduler (dask scheduler --host HOST --port 8786)") from None
             self.where = f"Dask scheduler {address}"
         else:
             n = workers or max(1, (os.cpu_count() or 1) // threads_per_worker)
@@ -93,6 +101,15 @@ class DaskEngine:
 
     def __exit__(self, *exc) -> None:
         self.close()
+
+
+def _check_address(address: str, source: str) -> None:
+    """A scheduler address Dask can connect to (scheme://host:port), else an InputError naming it."""
+    from distributed.comm import get_address_host_port
+    try:
+        get_address_host_port(address)
+    except ValueError as exc:
+        raise InputError(f"{source} {address!r}: {exc}; expected tcp://HOST:PORT (e.g. tcp://127.0.0.1:8786)") from None
 
 
 def _call_indexed(task):

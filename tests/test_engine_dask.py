@@ -108,3 +108,26 @@ def test_compare_and_sweep_cases_run_on_the_cluster(engine):
     for (_, b, _), (_, s, _) in zip(batched, single):
         assert b["two_wheel_lift"] == s["two_wheel_lift"]
         assert b["peak_abs_ltr"] == pytest.approx(s["peak_abs_ltr"], rel=1e-9)
+
+
+@pytest.mark.parametrize("address, says", [("http://127.0.0.1:8786", "unknown address scheme 'http'"),
+                                           ("127.0.0.1", "missing port number")])
+def test_a_malformed_scheduler_address_is_one_input_error(address, says):
+    """Was a ValueError traceback from inside distributed (exit 1)."""
+    from rollover.errors import InputError
+    with pytest.raises(InputError, match=f"--scheduler '{address}': {says}.*expected tcp://HOST:PORT"):
+        DaskEngine(address=address, environ={})
+    with pytest.raises(InputError, match="DASK_SCHEDULER_ADDRESS"):
+        DaskEngine(environ={"DASK_SCHEDULER_ADDRESS": address})
+
+
+def test_a_scheduler_that_does_not_answer_is_one_input_error():
+    """Was an OSError traceback ('Timed out trying to connect') after the timeout."""
+    from rollover.errors import InputError
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]   # closed again before the connect: nothing listens there
+    started = time.monotonic()
+    with pytest.raises(InputError, match=f"--scheduler tcp://127.0.0.1:{port}: no Dask scheduler answered"):
+        DaskEngine(address=f"tcp://127.0.0.1:{port}", environ={}, connect_timeout_s=2.0)
+    assert time.monotonic() - started < 30.0
