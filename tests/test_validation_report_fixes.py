@@ -1,5 +1,6 @@
 """Report fixes: repeats averaged only when they are repeats, peaks of the same lobe, the alignment sentence's
 sign, received frames counted by direction, a cut log as a verdict warning, a light `validation.iso18571`."""
+import dataclasses
 import json
 import subprocess
 import sys
@@ -70,3 +71,21 @@ def test_importing_the_rating_alone_stays_light():
             "print(sorted(m for m in ('matplotlib', 'rerun', 'validation.report') if m in sys.modules))")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     assert out.stdout.strip() == "[]"
+
+
+def test_the_report_names_the_identified_car_file_it_used_with_its_hash(tmp_path):
+    """`rig report --car X_identified.toml`: the report says which car file (path and parameter SHA-256)."""
+    from rig.cli import main as rig_main
+    from runformat import params_sha256
+    run = make_run(tmp_path / "hook", seed=44)
+    car = dataclasses.replace(CAR, name="scale10_identified")
+    car_file = tmp_path / "scale10_identified.toml"
+    car_file.write_text(sim.params_to_toml(car))
+    assert rig_main(["report", str(run), "--car", str(car_file), "--out", str(tmp_path / "rep")]) in (0, 1)
+    digest = params_sha256(sim.params_to_dict(sim.load_params(car_file)))
+    md = (tmp_path / "rep" / "report.md").read_text()
+    doc = json.loads((tmp_path / "rep" / "scores.json").read_text())
+    assert doc["runs"][0]["car_file"] == {"name": "scale10_identified", "source": str(car_file), "sha256": digest}
+    assert f"scale10_identified from {car_file}, parameters SHA-256 {digest[:16]}" in md
+    nominal = json.loads(make_report([run], tmp_path / "rep0")["scores"].read_text())["runs"][0]["car_file"]
+    assert nominal["name"] == "scale10" and nominal["sha256"] != digest
