@@ -21,8 +21,12 @@ per tick (wake to the last command frame) with the firmware car was p50 60-67 us
 quiet machine. The cuts: frames written into reused messages, packed again only when their values
 change (firmware_proto.codec.FrameWriter: ~3 us a frame, was ~8-14); pyserial's per-call select() off
 the pty link's writes and reads (rig.transport.lean_serial: a BRAKE_CMD send 11 us at the median, was
-32-44 us at load 2-4); the trace row a plain tuple kept by reference and converted per batch in the
-slack (~5 us, was ~25 us); the session's phase plans bound once; garbage collection in the slack.
+32-44 us at load 2-4); the trace row a plain tuple, assigned into the batch's structured array after
+the tick's commands (~1.6 us), the full batch handed to the record writer as the array's bytes, its
+columns split in the writer's process (the slack job ~90 us at the median at load 2.5-3, was 0.7 ms:
+converting and pickling 47 columns there was forced past its deadline in 40 % of batches and made the
+next wake late: p99 wake lateness 620-630 us against 16-130 us after, 140-146 overruns in 20 s against
+33-54, alternated at load 2.4-7); the session's phase plans bound once; garbage collection in the slack.
 Measured at load 2-5 (another session's QEMU guest and a busy loop on the 2 cores): compute p50
 32-41 us (main, same conditions: 57-85 us). tests/test_loop_golden.py holds the frames and the trace
 bit for bit to main's for the same inputs.
@@ -375,16 +379,18 @@ class RigLoop:
         """Hand a full trace batch to the slack jobs: its conversion to columns (the timing summary's and
         trace.arrow's), the frames.log flush, Rerun."""
         buffer, self.buffer = self.buffer, TraceBuffer(self.batch_rows)
-        self.jobs.add("trace batch", lambda: self._write_batch(buffer.take()))
+        self.jobs.add("trace batch", lambda: self._write_batch(buffer.rows()))
         if self.recorder is not None:
             self.jobs.add("log flush", self.recorder.flush_frames)
         if self.gc is not None:
             self.jobs.add("gc", self.gc.collect)
 
-    def _write_batch(self, batch: dict[str, np.ndarray]) -> None:
-        self.timing_batches.append({k: batch[k] for k in TIMING_COLUMNS})
+    def _write_batch(self, rows: np.ndarray) -> None:
+        """The timing summary's columns kept, the rows' bytes to the record writer (~10 us; the columns are
+        split in the writer's process)."""
+        self.timing_batches.append({k: np.ascontiguousarray(rows[k]) for k in TIMING_COLUMNS})
         if self.recorder is not None:
-            self.recorder.write_trace(batch)
+            self.recorder.write_rows(rows)
 
     # ---- the run ---------------------------------------------------------------------------------
 

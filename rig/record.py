@@ -26,7 +26,6 @@ import fcntl
 import importlib.metadata
 import json
 import os
-import pickle
 import platform
 import re
 import signal
@@ -47,7 +46,8 @@ import numpy as np
 import pyarrow as pa
 
 from rig.trace_schema import (DICTIONARIES, MANEUVER_PHASES, SESSION_PHASES, TRACE_COLUMNS,  # noqa: F401
-                              TRACE_SCHEMA, WHEELS, TraceBuffer, record_batch, warm_up_arrow)
+                              TRACE_DTYPE, TRACE_SCHEMA, WHEELS, TraceBuffer, columns_of, record_batch,
+                              rows_from_bytes, rows_of, warm_up_arrow)
 from runformat import jsonio
 from runformat import trace as trace_format
 from runformat.run import SCHEMA, FilesRecord, RunFormatError, RunRecord, TwinRecord, write_dbc, write_run  # noqa: F401
@@ -123,7 +123,7 @@ class Clock0:
 class BatchWriter:
     """A child process that appends trace batches to trace.arrow and sends them to Rerun (rig.telemetry).
 
-    The loop's only cost per batch is one pickle and one pipe write (~0.1 ms): Arrow and Rerun encoding
+    The loop's only cost per batch is the rows' bytes and one pipe write (~10 us): Arrow and Rerun encoding
     run in another interpreter, never holding the loop's GIL. The pipe holds 1 MiB (~2 s of batches);
     when it is full a batch waits in the loop's process and is retried, never blocking the loop. If the
     loop's process dies, the child sees the pipe close and still closes both files cleanly.
@@ -174,9 +174,12 @@ class BatchWriter:
         unread = struct.unpack("i", fcntl.ioctl(self._writer.fileno(), termios.FIONREAD, b"\0\0\0\0"))[0]
         return self.pipe_bytes - unread
 
-    def send(self, columns: Mapping[str, np.ndarray]) -> None:
-        """Queue one batch for the child (sent now if the pipe has room)."""
-        self.pending.append(pickle.dumps(dict(columns), protocol=pickle.HIGHEST_PROTOCOL))
+    def send_rows(self, rows: np.ndarray) -> None:
+        """Queue one batch of trace rows (rig.trace_schema.TRACE_DTYPE) for the child: their bytes, sent
+        now if the pipe has room (~5 us for 100 rows; pickling the 47 columns cost ~85 us)."""
+        if rows.dtype != TRACE_DTYPE:
+            raise TypeError(f"trace rows must be of the trace schema's dtype, got {rows.dtype}")
+        self.pending.append(rows.tobytes())
         self.pump()
 
     def pump(self) -> int:
@@ -276,7 +279,7 @@ def _write_batches(reader, report, trace_path: str, telemetry: dict, twin: Mappi
             break  # the loop's process is gone: close the files as they are
         if not payload:
             break
-        columns = pickle.loads(payload)
+        columns = columns_of(rows_from_bytes(payload))
         try:
             trace.write_batch(record_batch(columns))
             trace_file.flush()
@@ -375,8 +378,12 @@ class RunRecorder:
         self._log_file.flush()
 
     def write_trace(self, columns: Mapping[str, np.ndarray]) -> None:
-        """Hand one batch of trace rows to the writer process."""
-        self.writer.send(columns)
+        """Hand one batch of trace columns to the writer process."""
+        self.writer.send_rows(rows_of(columns))
+
+    def write_rows(self, rows: np.ndarray) -> None:
+        """Hand one batch of trace rows (rig.trace_schema.TRACE_DTYPE, as TraceBuffer.rows) to the writer."""
+        self.writer.send_rows(rows)
 
     def close(self, status: str, final: Mapping[str, Any], convert_blf: bool = True) -> dict:
         """Close the files, convert frames.log to BLF, rewrite run.json with the status; returns it as a dict.

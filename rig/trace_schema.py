@@ -107,53 +107,75 @@ PHASE_CODES = {name: {v: i for i, v in enumerate(values)} for name, values in DI
 
 
 class TraceBuffer:
-    """One batch of ticks: the loop appends a TraceRow (or a plain tuple in TraceRow's field order) per
-    tick, which only keeps a reference (~0.1 us; assigning the row into the structured array cost ~2-5 us
-    a tick); `take` (in the loop's slack, after the batch is full) converts the rows in one C-level
-    assignment and returns the columns. `columns` are writable views of the batch (pending rows written)."""
+    """One batch of ticks in a numpy structured array of TRACE_DTYPE: the loop appends a TraceRow (or a
+    plain tuple in TraceRow's field order) per tick after the tick's commands are sent (one C-level row
+    assignment, ~1.6 us); a full batch travels to the record writer as the array's bytes (`rows`), split
+    into columns in that process (`columns_of`). Converting and pickling 47 columns in the loop's slack
+    cost 0.3-1.1 ms a batch, more than the slack: the job was forced past its deadline (bench_loop:
+    756 of 1806 jobs forced in 60 s) and made the next wake late. `columns` are writable views."""
 
     def __init__(self, rows: int):
-        self.rows = rows
+        self.capacity = rows
         self.n = 0
-        self.dtype = np.dtype([(name, _numpy_type(typ)) for name, typ in TRACE_COLUMNS.items()])
-        self.array = np.zeros(rows, dtype=self.dtype)
-        self._pending: list[tuple] = []
-        self._written = 0  # rows already in self.array
+        self.array = np.zeros(rows, dtype=TRACE_DTYPE)
 
-    def _flush(self) -> None:
-        if self._pending:
-            self.array[self._written: self._written + len(self._pending)] = self._pending
-            self._written += len(self._pending)
-            self._pending = []
+    @property
+    def dtype(self) -> np.dtype:
+        return TRACE_DTYPE
 
     @property
     def columns(self) -> dict[str, np.ndarray]:
         """Every column as a (writable) view of the batch."""
-        self._flush()
         return {name: self.array[name] for name in TRACE_COLUMNS}
 
     @property
     def full(self) -> bool:
-        return self.n >= self.rows
+        return self.n >= self.capacity
 
     def append(self, row: tuple) -> None:
-        self._pending.append(row)
+        self.array[self.n] = row
         self.n += 1
+
+    def rows(self) -> np.ndarray:
+        """The filled rows (a view of the batch's structured array)."""
+        return self.array[: self.n]
 
     def take(self) -> dict[str, np.ndarray]:
         """The filled rows as contiguous columns, and a fresh buffer for the next batch."""
-        self._flush()
-        filled = self.array[: self.n]
-        out = {name: np.ascontiguousarray(filled[name]) for name in TRACE_COLUMNS}
-        self.array = np.zeros(self.rows, dtype=self.dtype)
-        self.n = self._written = 0
+        out = columns_of(self.rows())
+        self.array = np.zeros(self.capacity, dtype=TRACE_DTYPE)
+        self.n = 0
         return out
+
+
+def columns_of(rows: np.ndarray) -> dict[str, np.ndarray]:
+    """Contiguous numpy columns of trace rows (a structured array of TRACE_DTYPE)."""
+    return {name: np.ascontiguousarray(rows[name]) for name in TRACE_COLUMNS}
+
+
+def rows_of(columns: Mapping[str, np.ndarray]) -> np.ndarray:
+    """Trace rows (a structured array of TRACE_DTYPE) from numpy columns of equal length."""
+    n = len(columns["tick"])
+    rows = np.zeros(n, dtype=TRACE_DTYPE)
+    for name in TRACE_COLUMNS:
+        rows[name] = columns[name]
+    return rows
+
+
+def rows_from_bytes(payload: bytes) -> np.ndarray:
+    """Trace rows from the bytes of a TRACE_DTYPE array (the record writer's pipe)."""
+    if len(payload) % TRACE_DTYPE.itemsize:
+        raise ValueError(f"trace rows: {len(payload)} bytes is not a whole number of {TRACE_DTYPE.itemsize}-byte rows")
+    return np.frombuffer(payload, dtype=TRACE_DTYPE)
 
 
 def _numpy_type(typ: pa.DataType):
     if pa.types.is_dictionary(typ):
         return np.int8
     return typ.to_pandas_dtype()
+
+
+TRACE_DTYPE = np.dtype([(name, _numpy_type(typ)) for name, typ in TRACE_COLUMNS.items()])
 
 
 def record_batch(columns: Mapping[str, np.ndarray]) -> pa.RecordBatch:

@@ -106,6 +106,10 @@ class TraceSink:
     def write_trace(self, columns) -> None:
         self.batches.append({k: np.array(v, copy=True) for k, v in columns.items()})
 
+    def write_rows(self, rows) -> None:
+        from rig.trace_schema import columns_of
+        self.batches.append(columns_of(rows))
+
     def flush_frames(self) -> None:
         pass
 

@@ -7,7 +7,6 @@ import dataclasses
 import fcntl
 import json
 import os
-import pickle
 import subprocess
 import sys
 from multiprocessing.connection import Connection
@@ -138,6 +137,7 @@ def _batches(run_dir, rows: int):
 def test_a_twin_that_falls_behind_is_dropped_and_every_trace_row_is_written(twin_run, tmp_path):
     """Every batch already waiting when the writer starts: the twin never gets a turn, passes its backlog limit
     and is dropped; all trace rows are written and run.json's twin would say why."""
+    from rig.trace_schema import rows_of
     from rig.twin import BACKLOG_BATCHES
     batches, n_rows = _batches(twin_run, rows=20)
     assert len(batches) > BACKLOG_BATCHES + 5
@@ -145,7 +145,7 @@ def test_a_twin_that_falls_behind_is_dropped_and_every_trace_row_is_written(twin
     fcntl.fcntl(data_w, fcntl.F_SETPIPE_SZ, 1 << 20)
     rep_r, rep_w = os.pipe()
     writer = Connection(data_w, readable=False)
-    payloads = [pickle.dumps(b, protocol=pickle.HIGHEST_PROTOCOL) for b in batches]
+    payloads = [rows_of(b).tobytes() for b in batches]  # BatchWriter.send_rows's wire format
     assert sum(len(p) + 8 for p in payloads) < (1 << 20)
     for p in payloads:
         writer.send_bytes(p)
