@@ -5,8 +5,9 @@ BRAKE/DRIVE/heartbeat, record frames.log, trace.arrow and run.rrd) against a car
 cyclictest (Debian's rt-tests) measures the machine's own wake-up latency concurrently at the same
 period and scheduling policy. Printed: wake lateness p50/p99/max of both and the ratio, the loop's
 overruns against cyclictest's wake-ups later than one period, and the loop's sensor-frame-to-brake-frame
-latency. Targets: p99 lateness <= 1.5x cyclictest's, overruns <= 1.5x cyclictest's late wake-ups,
-p99 sensor-to-brake < 1 ms on the virtual bus.
+latency. Targets (issue 17): p99 lateness <= 1.5x cyclictest's, overruns <= 1.5x cyclictest's late wake-ups
+and <= 0.1 % of ticks, p99 sensor-to-brake < 1 ms; with the firmware car, compute p50 <= 30 us and
+p99 <= 150 us.
 
 Cars: `emulated` (firmware_proto.emulator: firmware, 8-DOF plant, sensors, in its own process on a
 python-can `serial` pty link: the demo's set-up, rig.harness.process_car), `firmware` (the car's firmware
@@ -325,17 +326,23 @@ def report(name: str, timing: dict, cyc: dict, period_s: float) -> bool:
           f"{late['max'] / cyc['max'] if cyc['max'] else math.inf:7.2f}")
     print(f"  {'overruns / late wake-ups':28s} {timing['overruns']:10d} {cyc['later_than_period']:11d} {ro:7.2f}"
           f"  <= 1.5   (cyclictest: wake-ups later than one period, of {cyc['n']})")
+    print(f"  {'overruns, share of ticks':28s} {timing['overrun_fraction'] * 100:9.3f}%"
+          f" {cyc['later_than_period'] / max(cyc['n'], 1) * 100:10.3f}%          <= 0.1 %")
     print(f"  {'longest overrun run':28s} {timing['longest_overrun_run']:10d}")
     print(f"  {'skipped deadlines':28s} {timing['skipped_deadlines']:10d}")
     print(f"  {'garbage collections':28s} {timing.get('gc_watch', '-')}")
-    print(f"  {'compute p50 / p99':28s} {timing['compute_s']['p50'] * 1e6:9.1f}us {timing['compute_s']['p99'] * 1e6:9.1f}us")
+    comp = timing["compute_s"]
+    print(f"  {'compute p50 / p99':28s} {comp['p50'] * 1e6:9.1f}us {comp['p99'] * 1e6:9.1f}us"
+          + ("    <= 30 / 150 us (the firmware car)" if name == "firmware" else ""))
     print(f"  {'sensor age at use p50/p99':28s} {timing['sensor_age_s']['p50'] * 1e6:9.1f}us "
           f"{timing['sensor_age_s']['p99'] * 1e6:9.1f}us")
     if "samples_missed" in timing:
         print(f"  {'samples missed (car late)':28s} {timing['samples_missed']:10d}   ticks without a fresh sample")
     print(f"  {'sensor->brake p50 / p99':28s} {lat['p50'] * 1e6:9.1f}us {lat['p99'] * 1e6:9.1f}us "
           f"ratio to 1 ms {lat['p99'] / 1e-3:.2f}  < 1.0")
-    ok = r99 <= 1.5 and ro <= 1.5 and lat["p99"] < 1e-3
+    ok = r99 <= 1.5 and ro <= 1.5 and timing["overrun_fraction"] <= 1e-3 and lat["p99"] < 1e-3
+    if name == "firmware":  # the compute target is the hot path's own, measured with the light car
+        ok &= comp["p50"] <= 30e-6 and comp["p99"] <= 150e-6
     print(f"  targets {'met' if ok else 'NOT met'}")
     print(f"  summary: car={name} late_p99_us={late['p99'] * 1e6:.0f} cyclictest_p99_us={cyc['p99'] * 1e6:.0f} "
           f"overruns={timing['overruns']} cyclictest_late={cyc['later_than_period']} "
