@@ -230,3 +230,26 @@ def test_speed_hold_reaches_the_target_from_above_and_below():
             assert -1.0 <= throttle <= 1.0
             speed += accel_per_throttle * throttle * dt_s
         assert abs(speed - 4.39) < 0.02 * 4.39, (start_mps, speed)
+
+
+def test_trace_rows_cross_the_writer_pipe_as_bytes_unchanged():
+    """The loop's batch (TraceBuffer rows) travels as the structured array's bytes (BatchWriter.send_rows)
+    and the writer splits the columns: every column equals the rows the loop appended; a payload that is
+    not whole rows is refused naming its size."""
+    from rig.trace_schema import TRACE_COLUMNS, TraceRow, columns_of, rows_from_bytes, rows_of
+    rng = np.random.default_rng(3)
+    buf = TraceBuffer(7)
+    appended = []
+    for k in range(7):
+        row = TraceRow(*[k if typ == pa.int64() else bool(rng.integers(2)) if typ == pa.bool_()
+                         else int(rng.integers(0, 5)) if pa.types.is_integer(typ) or pa.types.is_dictionary(typ)
+                         else float(rng.normal()) for typ in TRACE_COLUMNS.values()])
+        buf.append(row)
+        appended.append(row)
+    cols = columns_of(rows_from_bytes(buf.rows().tobytes()))
+    for i, name in enumerate(TRACE_COLUMNS):
+        assert cols[name].tolist() == pytest.approx([r[i] for r in appended]), name
+        assert cols[name].flags.c_contiguous
+    assert columns_of(rows_of(cols))["gyro_x_radps"].tolist() == cols["gyro_x_radps"].tolist()
+    with pytest.raises(ValueError, match="not a whole number"):
+        rows_from_bytes(buf.rows().tobytes()[:-3])
