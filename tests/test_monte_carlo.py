@@ -186,7 +186,9 @@ def test_cli_monte_carlo_writes_its_outputs_in_the_folder(tmp_path, capsys):
 def test_executor_choice_follows_the_scheduler_variable():
     from rig.engine import InProcess, make_executor
     assert isinstance(make_executor(1, environ={}), InProcess)
-    with pytest.raises(OSError):  # a named scheduler is used, not a local cluster: nobody listens there
+    from rollover.errors import InputError
+    # a named scheduler is used, not a local cluster: nobody listens there
+    with pytest.raises(InputError, match="DASK_SCHEDULER_ADDRESS tcp://127.0.0.1:9: no Dask scheduler answered"):
         make_executor(2, environ={"DASK_SCHEDULER_ADDRESS": "tcp://127.0.0.1:9"}, connect_timeout_s=2)
 
 
