@@ -24,6 +24,7 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 
 import sim
+from runformat import jsonio
 from sim.config import ConfigError
 from rig.control.config import ControllerConfig
 from rig.control.laws import LAW_NAMES
@@ -371,10 +372,9 @@ def write_study(table: pa.Table, out: Path) -> list[Path]:
     pq.write_table(table, out / "runs.parquet")
     summary = summarize(table)
     meta = {k.decode(): v.decode() for k, v in (table.schema.metadata or {}).items()}
-    (out / "summary.json").write_text(json.dumps({"format": TABLE_FORMAT, "car": meta.get("car"),
-                                                  "n_variants": int(meta.get("n_variants", 0)),
-                                                  "seed": int(meta.get("seed", 0)), "cases": summary},
-                                                 indent=2, allow_nan=False) + "\n")
+    (out / "summary.json").write_text(jsonio.dumps({"format": TABLE_FORMAT, "car": meta.get("car"),
+                                                    "n_variants": int(meta.get("n_variants", 0)),
+                                                    "seed": int(meta.get("seed", 0)), "cases": summary}))
     plots = plot(table, out)
     md = summary_markdown(table, summary, plots)
     (out / "summary.md").write_text(md)

@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import functools
 import logging
-import json
 import math
 from dataclasses import dataclass
 from pathlib import Path
@@ -18,6 +17,7 @@ import numpy as np
 from tqdm import tqdm
 
 import sim
+from runformat import jsonio
 from rig.control.config import ControllerConfig
 from rig.control.laws import LAW_NAMES
 from rig.engine import make_executor, map_ordered
@@ -216,16 +216,6 @@ def compare_markdown(study: dict) -> str:
     return "\n".join(lines) + "\n"
 
 
-def _json_ready(obj):
-    if isinstance(obj, dict):
-        return {k: _json_ready(v) for k, v in obj.items()}
-    if isinstance(obj, (list, tuple)):
-        return [_json_ready(v) for v in obj]
-    if isinstance(obj, (np.floating, np.integer, np.bool_)):
-        return obj.item()
-    return obj
-
-
 def plot_compare(study: dict, out: Path, car: str = "suv") -> list[Path]:
     """One PNG per maneuver and speed: roll, LTR and outer-front brake torque against time, per controller."""
     import matplotlib
@@ -264,7 +254,7 @@ def write_compare(study: dict, out: Path) -> list[Path]:
     (out / "compare.md").write_text(compare_markdown(study))
     doc = {k: v for k, v in study.items() if k != "traces"}
     doc["similitude"] = similitude_mismatch(study)
-    (out / "compare.json").write_text(json.dumps(_json_ready(doc), indent=2, allow_nan=False) + "\n")
+    (out / "compare.json").write_text(jsonio.dumps(doc))
     return [out / "compare.md", out / "compare.json", *plot_compare(study, out)]
 
 
@@ -350,7 +340,7 @@ def write_sweep(study: dict, out: Path) -> list[Path]:
     import matplotlib.pyplot as plt
     out.mkdir(parents=True, exist_ok=True)
     (out / "sweep.md").write_text(sweep_markdown(study))
-    (out / "sweep.json").write_text(json.dumps(_json_ready(study), indent=2, allow_nan=False) + "\n")
+    (out / "sweep.json").write_text(jsonio.dumps(study))
     maneuvers = sorted({p["maneuver"] for p in study["points"]})
     fig, axes = plt.subplots(1, len(maneuvers), figsize=(6 * len(maneuvers), 4.5), squeeze=False)
     for ax, man in zip(axes[0], maneuvers):
