@@ -30,7 +30,7 @@ from rig.control.config import ControllerConfig
 from rig.control.laws import LAW_NAMES
 from rig.sil import KPH, sil_sensors
 from rig.sil_batch import METRICS, Lane, run_lanes
-from rig.uncertainty import Uncertainty, apply
+from rig.uncertainty import Uncertainty, apply, check_relative
 
 log = logging.getLogger(__name__)
 DEG = math.degrees(1.0)
@@ -123,6 +123,7 @@ def check_variants(study: Study, values: np.ndarray) -> None:
     minutes into a study that then loses every finished chunk."""
     nominal, _ = _nominal(study.car)
     sensors = sil_sensors(nominal)
+    check_relative(nominal, sensors, study.uncertainty)
     for v, row in enumerate(values):
         try:
             apply(nominal, sensors, study.uncertainty, row)

@@ -10,7 +10,8 @@ import pytest
 import sim
 from rig.monte_carlo import Study, chunks, run_study, summarize, wilson, write_study
 from rig.sil import sil_sensors
-from rig.uncertainty import Correlation, Parameter, Uncertainty, apply, default_uncertainty, load_uncertainty
+from rig.uncertainty import (Correlation, Parameter, Uncertainty, apply, check_relative, default_uncertainty,
+                            load_uncertainty)
 from sim.config import ConfigError
 
 SUV = sim.load_preset("suv")
@@ -259,3 +260,25 @@ def test_without_the_variant_check_the_study_fails_in_a_worker_after_chunks_ran(
 def test_a_normal_with_an_infinite_std_is_refused():
     with pytest.raises(ValueError, match="std > 0"):
         Parameter("tire.mu", "normal", mean=0.9, std=math.inf, min=0.5, max=1.2)
+
+
+@pytest.mark.parametrize("name", ["brake.delay_s", "sensors.wheel_speed.bias"])
+def test_a_relative_factor_on_a_zero_nominal_is_refused(name):
+    """The suv's brake delay is 0 and its wheel speeds have no bias: a factor on them varied nothing, silently
+    (every variant the nominal car)."""
+    u = Uncertainty("suv", (Parameter(name, "uniform", relative=True, min=0.5, max=1.5),))
+    with pytest.raises(ConfigError, match=f"'{name}': relative = true, but the car 'suv' has"):
+        run_study(Study("suv", u, 4, controllers=("none",), duration_s=1.0), progress=False)
+    nonzero = Uncertainty("suv", (Parameter("tire.mu", "uniform", relative=True, min=0.9, max=1.0),))
+    check_relative(SUV, sil_sensors(SUV), nonzero)
+
+
+def test_without_the_relative_check_a_zero_nominal_study_varies_nothing(monkeypatch):
+    """The broken variant: with the check off, the study runs and every variant is the nominal car."""
+    import rig.monte_carlo as mc
+    monkeypatch.setattr(mc, "check_relative", lambda *a: None)
+    u = Uncertainty("suv", (Parameter("brake.delay_s", "uniform", relative=True, min=0.5, max=1.5),))
+    table = run_study(Study("suv", u, 4, controllers=("none",), duration_s=1.0), progress=False)
+    factors = table.column("brake.delay_s/nominal").to_numpy()
+    assert len(set(factors.tolist())) == 4  # four different factors drawn ...
+    assert {apply(SUV, sil_sensors(SUV), u, np.array([f]))[0].brake.delay_s for f in factors} == {0.0}  # ... one car

@@ -167,6 +167,26 @@ def default_uncertainty(car_name: str) -> Uncertainty:
                           "or give --uncertainty FILE.toml") from None
 
 
+def check_relative(params: sim.VehicleParams, sensors: SensorConfig, uncertainty: Uncertainty) -> None:
+    """A `relative` parameter needs a nominal value that is not zero: a factor on 0 (the suv's brake.delay_s,
+    an empty wheel-speed bias) would vary nothing, silently. ConfigError naming the parameter."""
+    doc = sim.params_to_dict(params)
+    for p in uncertainty.parameter:
+        if not p.relative:
+            continue
+        parts = p.name.split(".")
+        if parts[0] == "sensors":
+            nominal = getattr(getattr(sensors, parts[1]), parts[2])
+            zero = not any(nominal) if isinstance(nominal, tuple) else nominal == 0.0
+        else:
+            value = (doc.get(parts[0]) or {}).get(parts[1])
+            zero = isinstance(value, float) and value == 0.0
+        if zero:
+            raise ConfigError(f"uncertainty parameter {p.name!r}: relative = true, but the car {params.name!r} has "
+                              f"{p.name} = {nominal if parts[0] == 'sensors' else value!r}, so every factor gives the "
+                              "same value; give absolute values (relative = false)")
+
+
 def apply(params: sim.VehicleParams, sensors: SensorConfig, uncertainty: Uncertainty,
           values: np.ndarray) -> tuple[sim.VehicleParams, SensorConfig]:
     """The car and sensors of one variant: each parameter set to its sampled value (or factor x nominal)."""
