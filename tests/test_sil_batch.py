@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 
 import sim
+from rig.control.config import load_config
 from rig.sil import run_sil, sil_sensors
 from rig.sil_batch import Lane, run_lanes
 
@@ -35,6 +36,10 @@ def _gyro_noise(car, factor):
     return dataclasses.replace(s, gyro=dataclasses.replace(s.gyro, noise_std=s.gyro.noise_std * factor))
 
 
+_REF = load_config()
+LOCKING = dataclasses.replace(_REF, allocation=dataclasses.replace(_REF.allocation, slip_soft=0.97, slip_hard=0.99),
+                              pid_ltr=dataclasses.replace(_REF.pid_ltr, kp=2e6, threshold=0.2))
+
 # A sample of variants: both cars, every law, heavier/lighter, higher CG, lower friction, actuator delay,
 # other sensor noise, J-turn, runs that lift (and stop there) and runs that do not.
 CASES = [
@@ -48,12 +53,16 @@ CASES = [
     (Lane(SUV, _fishhook(SUV, 50, 2.0), "fuzzy", seed=17, sensors=_gyro_noise(SUV, 0.0)), True),  # a noiseless gyro
     # lifts at 0.76 s and runs on (rig sil --compare, a campaign's SIL prediction): the lift time is the first
     (Lane(_variant(SUV, 1.0, 1.15), _fishhook(SUV, 110, 3.0), "none", seed=18), False),
+    # locked wheels (slip limiter off, 100x the gain) on the fall-off tire; the loop at 333 Hz (3 plant sub-steps
+    # of 1.0 ms, not the car's 1 ms) with its own rate
+    (Lane(sim.load_preset("suv_falloff"), _fishhook(SUV, 60, 3.0), "pid-ltr", config=LOCKING, seed=19), True),
+    (Lane(SUV, _fishhook(SUV, 50, 2.0), "pid-roll", seed=20, rate_hz=333.0), True),
 ]
 
 
 def _single(lane: Lane, stop: bool):
-    return run_sil(lane.params, lane.maneuver, lane.controller, sensors=lane.sensors, seed=lane.seed,
-                   stop_at_two_wheel_lift=stop)
+    return run_sil(lane.params, lane.maneuver, lane.controller, config=lane.config, sensors=lane.sensors,
+                   seed=lane.seed, rate_hz=lane.rate_hz, stop_at_two_wheel_lift=stop)
 
 
 @pytest.fixture(scope="module")
@@ -81,6 +90,7 @@ def test_the_sample_lifts_and_brakes(batched):
     assert max(res.metrics(i)["peak_brake_torque_Nm"] for i in range(len(res))) > 0.3 * SUV.brake.torque_max_front_Nm
     stopped = batched[True].column("ticks") < batched[False].column("ticks")
     assert stopped.any()
+    assert res.metrics(8)["min_slip_ratio"] < -0.99  # the locking lane locks
 
 
 def test_another_seed_or_parameter_is_told_apart(batched):
@@ -115,7 +125,7 @@ def test_bad_batch_input_is_named():
 def test_a_run_that_goes_on_after_a_lift_reports_when_it_first_lifted():
     """run_sil without stopping kept overwriting the lift time, so it reported the last tick with two wheels
     up (3.0 s here) where the batch and sim.simulate report the first (0.76 s)."""
-    lane, _ = CASES[-1]
+    lane, _ = CASES[7]
     first = _single(lane, True).two_wheel_lift_time_s
     on = _single(lane, False)
     assert first is not None and on.two_wheel_lift_time_s == first
