@@ -5,8 +5,9 @@ status 2, exactly one line on stderr that names what was wrong (the option or fi
 what was expected, no traceback, nothing written outside the output directory, and an answer within
 ROW_TIMEOUT_S. The rows that used to hang, and Ctrl-C early in a command, run `rig` as a subprocess
 with a hard timeout. Placeholders in a row's argv: {file} a plain file (so {file}/sub cannot be a
-directory), {latin1} a TOML file that is not UTF-8, {cfg:NAME} a TOML written from CONFIGS[NAME],
-{run} a valid run directory, {runjson:NAME} a run directory whose run.json is RUN_JSONS[NAME].
+directory), {latin1} a TOML file that is not UTF-8, {long}/{longpath} a
+name/path longer than the file system allows, {cfg:NAME} a TOML written from CONFIGS[NAME],
+{run} a valid run directory, {plan} a valid campaign plan, {runjson:NAME} a run directory whose run.json is RUN_JSONS[NAME].
 """
 from __future__ import annotations
 
@@ -25,6 +26,7 @@ import pytest
 from rig.cli import EXIT_INPUT, build_parser, main
 from runlog_factory import make_run
 
+PLAN = Path(__file__).resolve().parent.parent / "campaigns" / "seed-study.toml"  # a valid campaign plan
 ROW_TIMEOUT_S = 60.0  # in-process rows answer in well under a second; the margin is for a loaded machine
 HANG_TIMEOUT_S = 90.0  # subprocess rows: start-up (numpy, numba, scipy) on a busy 2-core machine
 
@@ -92,6 +94,18 @@ BAD = [
     _row("report", "{run}", "--out", "{file}/sub", says=("--out",)),
     _row("run", "--runs-dir", "{file}/sub", says=("--runs-dir",)),
     _row("demo", "--runs-dir", "{file}/sub", says=("--runs-dir",)),
+    # a name longer than the file system allows (ENAMETOOLONG from the first stat: was a traceback, exit 1)
+    _row("sim", "--out", "{long}", says=("--out", "File name too long")),
+    _row("sim", "--out", "{longpath}", says=("--out", "File name too long")),
+    _row("sil", "--out", "{long}", says=("--out",)),
+    _row("tune", "--out", "{long}/x.toml", says=("--out",)),
+    _row("identify", "{run}", "--out", "{long}.toml", says=("--out",)),
+    _row("report", "{run}", "--out", "{long}", says=("--out",)),
+    _row("run", "--runs-dir", "{long}", says=("--runs-dir",)),
+    _row("report", "{long}", says=("RUN", "File name too long")),
+    _row("campaign", "{plan}", "--out", "{file}/sub", says=("--out", "sub")),  # was NotADirectoryError, exit 1
+    _row("campaign", "{plan}", "--out", "{long}", says=("--out", "File name too long")),
+    _row("identify", "{longpath}", says=("RUN", "File name too long")),
     # --- files that are not UTF-8 ---
     _row("run", "--config", "{latin1}", says=("latin1.toml", "UTF-8")),
     _row("run", "--controller-config", "{latin1}", says=("latin1.toml", "UTF-8")),
@@ -280,7 +294,9 @@ def expand(argv: list[str], root: Path, valid_run: Path) -> list[str]:
             arg = str(run)
         else:
             arg = arg.replace("{file}", str(root / "file")).replace("{latin1}", str(root / "inputs" / "latin1.toml"))
-            arg = arg.replace("{run}", str(valid_run))
+            arg = arg.replace("{run}", str(valid_run)).replace("{plan}", str(PLAN))
+            # one component of 300 bytes (NAME_MAX is 255), or 3000 short components (PATH_MAX is 4096)
+            arg = arg.replace("{longpath}", str(root / ("d/" * 3000))).replace("{long}", str(root / ("a" * 300)))
         out.append(arg)
     return out
 

@@ -12,6 +12,7 @@ from rig import campaign as camp
 from rig import harness
 from rig.busconfig import BusOpenError
 from rig.cli import CliError, build_parser, run_cmd
+from rig.cli.options import output_dir
 from rig.loop import StopFlag
 from sim.config import ConfigError
 
@@ -121,7 +122,7 @@ def main(args) -> int:
     except ConfigError as exc:
         raise CliError(str(exc)) from None
     plan = loaded.plan
-    out = args.out or default_dir(plan)
+    out = output_dir(args.out or default_dir(plan), "--out")  # a path under a file, too long: one line, exit 2
     try:
         manifest = camp.open_campaign(loaded, out)
     except ConfigError as exc:

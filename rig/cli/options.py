@@ -57,6 +57,17 @@ def from_field(cls: type, name: str, scale: float = 1.0, unit: str | None = None
     return bounded_type(field_bound(cls, name), scale, unit, integer)
 
 
+def usable_path(text: str) -> Path:
+    """An argparse type for an input path the system can stat (not too long, no loop); existence is checked later."""
+    path = Path(text)
+    try:
+        path.exists()
+    except OSError as exc:
+        raise argparse.ArgumentTypeError(f"expected a path this system can use, got {_shown(text)}: "
+                                         f"{exc.strerror or exc}") from None
+    return path
+
+
 def output_dir(path: Path, option: str, create: bool = False) -> Path:
     """Check, before any work is done, that the output directory exists or can be made, and that this user
     can write there; create it only if asked (else the writer does, once there is something to write, so
@@ -69,13 +80,16 @@ def output_dir(path: Path, option: str, create: bool = False) -> Path:
             raise _error(option, path, "expected a directory, but a part of the path is a file") from None
         except OSError as exc:
             raise _error(option, path, f"cannot create it: {exc.strerror or exc}") from None
-    existing = path
-    while not existing.exists() and existing != existing.parent:
-        if existing.is_symlink():  # a dangling link
-            raise _error(option, path, f"expected a directory, but {existing} is a broken link")
-        existing = existing.parent
-    if not existing.is_dir():
-        raise _error(option, path, f"expected a directory, but {existing} is a file")
+    try:  # stat may refuse the name itself (ENAMETOOLONG, ELOOP, EACCES on a parent): that is bad input too
+        existing = path
+        while not existing.exists() and existing != existing.parent:
+            if existing.is_symlink():  # a dangling link
+                raise _error(option, path, f"expected a directory, but {existing} is a broken link")
+            existing = existing.parent
+        if not existing.is_dir():
+            raise _error(option, path, f"expected a directory, but {existing} is a file")
+    except OSError as exc:
+        raise _unusable(option, path, exc) from None
     if not os.access(existing, os.W_OK | os.X_OK):
         raise _error(option, path, f"expected a directory this user can write to ({existing} is not)")
     return path
@@ -84,10 +98,24 @@ def output_dir(path: Path, option: str, create: bool = False) -> Path:
 def output_file(path: Path, option: str) -> Path:
     """Check that the file can be written later (see output_dir); the path must not be a directory."""
     path = Path(path)
-    if path.is_dir():
+    try:
+        is_dir = path.is_dir()
+    except OSError as exc:
+        raise _unusable(option, path, exc) from None
+    if is_dir:
         raise _error(option, path, "expected a file name, got a directory")
     output_dir(path.parent, option)
     return path
+
+
+def _shown(path) -> str:
+    """A path for a one-line message: shortened in the middle when it is very long."""
+    text = str(path)
+    return text if len(text) <= 120 else f"{text[:60]}...{text[-40:]} ({len(text)} chars)"
+
+
+def _unusable(option: str, path: Path, exc: OSError):
+    return _error(option, _shown(path), f"expected a path this system can use, got: {exc.strerror or exc}")
 
 
 _UNSAFE = re.compile(r"[^A-Za-z0-9._+-]+")
@@ -111,7 +139,7 @@ def inside(root: Path, name: str) -> Path:
     return path
 
 
-def _error(option: str, path: Path, expected: str):
+def _error(option: str, path: Path | str, expected: str):
     from rig.cli import CliError
     return CliError(f"{option} {path}: {expected}")
 

@@ -3,7 +3,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from rig.cli.options import output_dir
+from rig.cli.options import output_dir, usable_path
 
 
 def register(sub) -> None:
@@ -20,7 +20,7 @@ def register(sub) -> None:
 
 def add_source_arguments(p) -> None:
     """RUN positional arguments and --car, --dbc, --config, shared with `rig identify`."""
-    p.add_argument("runs", nargs="+", metavar="RUN", type=Path,
+    p.add_argument("runs", nargs="+", metavar="RUN", type=usable_path,
                    help="run directory (run.json + frames.log, .blf or .mf4) or a CAN log (.log, .asc, .blf, .mf4; needs --car)")
     p.add_argument("--car", default=None, help="car preset or TOML file (default: the car in run.json)")
     p.add_argument("--dbc", type=Path, default=None, help="DBC file (default: the packaged car.dbc)")
