@@ -417,3 +417,67 @@ def test_token_changes_on_every_state_change_and_is_published():
     seen.add(fw.token)
     assert len(seen) == 3 and 0 not in seen
     assert fw.status_values(0.2, 7.4)["session_token"] == fw.token
+
+
+# ---- a replayed cycle of recorded BRAKE_CMD frames (a reviewer's attack on the watchdog, audit of issue 10) ----
+
+
+def _armed_core(core: str):
+    """An armed car on the Python reference or the C core (same calls), and the scripted rig."""
+    if core == "c":
+        from firmware_proto.cfirmware import CFirmware, CompilerMissing
+        try:
+            fw = CFirmware(FirmwareConfig(), CODEC, start_s=0.0)
+        except CompilerMissing as exc:
+            pytest.skip(str(exc))
+    else:
+        fw = Firmware(FirmwareConfig(), CODEC, start_s=0.0)
+    fw.update(FirmwareConfig().boot_time_s)
+    rig = Rig(fw)
+    rig.streams(0.1)
+    rig.command(0.1, RigCommand.ARM)
+    assert fw.state == CarState.ARMED, fw.arm_refused
+    return fw, rig
+
+
+def _replay_cycle(core: str, cycle: int, replay_s: float = 2.0) -> float | None:
+    """Record `cycle` consecutive live BRAKE_CMD at full duty, then send them again and again in order, one per
+    1 ms (what a CAN adapter's multi-frame cyclic buffer, or a replayed recording, does); heartbeat and DRIVE_CMD
+    stay live. Returns how long after the last live BRAKE_CMD the brakes were released (None: never)."""
+    fw, rig = _armed_core(core)
+    full = dict(zip(("brake_duty_fl", "brake_duty_fr", "brake_duty_rl", "brake_duty_rr"), (1.0,) * 4))
+    recorded, t = [], 0.1
+    for k in range(cycle):
+        t += 0.001
+        recorded.append(rig.tx.message("BRAKE_CMD", full))
+        fw.receive(recorded[-1], t)
+        _keep_alive(rig, t, k)
+        assert fw.update(t).brake_duty == (1.0,) * 4
+    last_live = t
+    for k in range(int(replay_s / 0.001)):
+        t += 0.001
+        fw.receive(recorded[k % cycle], t)
+        _keep_alive(rig, t, k)
+        if fw.update(t) == RELEASED:
+            return t - last_live
+    return None
+
+
+@pytest.mark.parametrize("core", ["python", "c"])
+@pytest.mark.parametrize("cycle", [1, 2, 3, 4])
+def test_a_replayed_cycle_of_up_to_4_brake_cmds_fails_safe_within_the_watchdog(core, cycle):
+    """Each pass of the cycle costs one REPEATED or WRONGSEQUENCE status: with at most 4 frames per pass more
+    than error_budget (4) of the window's 20 statuses are errors, so the budget (or the watchdog) releases."""
+    released_after = _replay_cycle(core, cycle)
+    assert released_after is not None and released_after <= FirmwareConfig().brake_timeout_s + 0.001 + 1e-9
+
+
+@pytest.mark.xfail(strict=True, reason="known limit (README, Safety): a replayed cycle of 5 or more recorded "
+                   "BRAKE_CMD costs at most error_budget = 4 errors per window of 20, and the other frames of each "
+                   "pass are in sequence, so they are new data to any 4-bit counter; only a freshness value the "
+                   "replay cannot reproduce (a longer counter, a per-session value in the CRC) closes it")
+@pytest.mark.parametrize("core", ["python", "c"])
+@pytest.mark.parametrize("cycle", [5, 8, 15, 16, 17])
+def test_known_limit_a_replayed_cycle_of_5_or_more_brake_cmds_keeps_the_car_braking(core, cycle):
+    released_after = _replay_cycle(core, cycle)
+    assert released_after is not None and released_after <= FirmwareConfig().brake_timeout_s + 0.001 + 1e-9
