@@ -210,3 +210,37 @@ def test_the_emulated_car_runs_the_c_core_like_the_reference():
                 assert va == vb
             else:
                 assert bytes(a.data) == bytes(b.data)
+
+
+@pytest.mark.parametrize("silence_from_ms", [60, 95, 150])
+def test_the_brake_watchdog_holds_across_the_hal_clock_wrap(silence_from_ms):
+    """car_hal_time_us is a 32-bit counter that wraps every 71.6 min; the core extends it to 64 bits. Booted
+    100 ms before the wrap, armed and braking: the car stays ARMED across the wrap while BRAKE_CMD is live,
+    and fails safe watchdog + one tick after the last one, whether the silence starts before the wrap,
+    straddles it or follows it (a core comparing raw 32-bit times would trip at the wrap or never)."""
+    start_us = 2**32 - 100_000
+    fw = CFirmware(FirmwareConfig(boot_time_s=0.0), token_seed=3, start_s=start_us * 1e-6)
+    lib, host = fw.lib, fw.host
+    tx = Transmitter(Codec())
+    full = dict.fromkeys(("brake_duty_fl", "brake_duty_fr", "brake_duty_rl", "brake_duty_rr"), 1.0)
+    states = {}
+    for ms in range(1, silence_from_ms + 40):
+        lib.car_host_set_time(host, (start_us + ms * 1000) & 0xFFFFFFFF)
+        frames = [("DRIVE_CMD", {"steer_cmd_rad": 0.0, "throttle": 0.0}), ("RIG_HEARTBEAT", {"rig_state": 2, "estop": 0})]
+        if ms < silence_from_ms:
+            frames.append(("BRAKE_CMD", full))
+        if ms == 20:
+            frames.append(("RIG_COMMAND", {"command": int(RigCommand.ARM), "session_token": fw.token}))
+        for name, values in frames:
+            lib.car_host_push_rx(host, ctypes.byref(cfirmware.to_c_frame(tx.message(name, values))))
+        lib.car_fw_step(fw.state_buf)
+        frame = cfirmware.CanFrame()
+        while lib.car_host_pop_tx(host, ctypes.byref(frame)):
+            pass
+        brake = (ctypes.c_uint16 * 4)()
+        steer, throttle = ctypes.c_int16(), ctypes.c_int16()
+        lib.car_host_outputs(host, brake, ctypes.byref(steer), ctypes.byref(throttle))
+        states[ms] = (fw.state, list(brake))
+    last_brake_ms = silence_from_ms - 1
+    assert all(states[ms] == (CarState.ARMED, [1000] * 4) for ms in range(21, last_brake_ms + 21)), states
+    assert states[last_brake_ms + 21] == (CarState.FAILSAFE, [0] * 4)  # age 21 ms > the 20 ms watchdog
