@@ -2,7 +2,7 @@
 sender) never keeps the car braking; the car fails safe within its watchdog and stays safe.
 
 Reproduces issue 10's first finding (the emulated car stayed ARMED at full brake torque for the whole 2.7 s run)
-on python-can's virtual bus, and on SocketCAN vcan in the QEMU guest (`make test-vcan`; every rate scaled to 5 %
+on python-can's virtual bus (the Python reference and the C core), and on SocketCAN vcan in the QEMU guest (`make test-vcan`; every rate scaled to 5 %
 there, as in tests/test_hil_vcan.py, because TCG runs the guest some 40 times slower).
 """
 from __future__ import annotations
@@ -76,10 +76,27 @@ class Sender:
         self.tx.send(self.bus, "RIG_COMMAND", {"command": int(command), "session_token": token})
 
 
-def repeated_brake_cmd(car_bus: can.BusABC, rig_bus: can.BusABC, rate_scale: float) -> dict:
+def watch_new_brake_cmds(car: EmulatedCar) -> list[float]:
+    """The car-clock times of the new valid BRAKE_CMD frames the car's firmware accepts (either core)."""
+    brake_id, times, receive = CODEC.spec("BRAKE_CMD").frame_id, [], car.receive
+
+    def watched(msg: can.Message, t_s: float):
+        result = receive(msg, t_s)
+        new = result.ok if hasattr(result, "ok") else result is None  # RxResult (reference) or Fault (C core)
+        if new and msg.arbitration_id == brake_id:
+            times.append(t_s)
+        return result
+    car.receive = watched
+    return times
+
+
+def repeated_brake_cmd(car_bus: can.BusABC, rig_bus: can.BusABC, rate_scale: float,
+                       firmware_core: str = "python") -> dict:
     """Arm, brake at full duty, then repeat the last BRAKE_CMD every period for REPEAT_S; measure the fail-safe."""
-    config = EmulatorConfig(rate_scale=rate_scale, initial_speed_mps=4.0, sensors=SensorConfig.ideal())
+    config = EmulatorConfig(rate_scale=rate_scale, initial_speed_mps=4.0, sensors=SensorConfig.ideal(),
+                            firmware_core=firmware_core)
     car = EmulatedCar(PARAMS, config, CODEC)
+    new_brake_s = watch_new_brake_cmds(car)
     stop = threading.Event()
     out: dict = {}
     thread = threading.Thread(target=lambda: out.update(stats=run(car_bus, car, stop)), daemon=True)
@@ -90,8 +107,16 @@ def repeated_brake_cmd(car_bus: can.BusABC, rig_bus: can.BusABC, rate_scale: flo
         rig.wait(lambda: rig.status is not None and rig.status["state"] == CarState.DISARMED, 60.0, "car DISARMED")
         started = rig.now()
         rig.wait(lambda: rig.now() > started + 0.1 * slow, 1.0 * slow, "streams")  # valid heartbeat and commands
-        rig.command(RigCommand.ARM)
-        rig.wait(lambda: rig.status["state"] == CarState.ARMED, 1.0 * slow, "car ARMED")
+        for attempt in range(3):  # arming is not what this test checks: a machine stall longer than a watchdog
+            rig.command(RigCommand.ARM)  # just before the ARM makes the car refuse it (with a new token)
+            try:
+                rig.wait(lambda: rig.status["state"] == CarState.ARMED, 1.0 * slow, "car ARMED")
+                break
+            except AssertionError as exc:
+                if attempt == 2:
+                    raise AssertionError(f"{exc}; the car's reason: {car.firmware.arm_refused!r}") from None
+                seen = len(rig.states)
+                rig.wait(lambda: len(rig.states) > seen + 1, 1.0 * slow, "a CAR_STATUS with the new token")
         rig.brake = 1.0
         rig.wait(lambda: car.brakes.torque_Nm.min() > 0.5 * PARAMS.brake.torque_max_rear_Nm, 2.0 * slow,
                  "full brake torque")
@@ -103,7 +128,7 @@ def repeated_brake_cmd(car_bus: can.BusABC, rig_bus: can.BusABC, rate_scale: flo
         failsafe = [tr for tr in fw.transitions if tr.new == CarState.FAILSAFE]
         out.update(
             seen_failsafe_s=t_fail - t_freeze, failsafe=failsafe,
-            age_at_failsafe_s=fw.rx.status("BRAKE_CMD", failsafe[0].t_s).age_s if failsafe else None,
+            age_at_failsafe_s=failsafe[0].t_s - max(t for t in new_brake_s if t <= failsafe[0].t_s) if failsafe else None,
             armed_after=[s for t, s in rig.states if t > t_fail and s == CarState.ARMED],
             torque_end_Nm=float(car.brakes.torque_Nm.max()), watchdog_s=fw.brake_timeout_s, tick_s=car.dt_s,
             status_period_s=CODEC.spec("CAR_STATUS").period_s * slow, repeats=fw.rx.totals().counter_repeated,
@@ -134,11 +159,12 @@ def check(m: dict, slack_s: float) -> None:
     assert m["repeats"] >= 20
 
 
-def test_a_brake_cmd_repeated_every_1ms_fails_safe_within_the_watchdog_on_the_virtual_bus():
+@pytest.mark.parametrize("firmware_core", ["python", "c"])
+def test_a_brake_cmd_repeated_every_1ms_fails_safe_within_the_watchdog_on_the_virtual_bus(firmware_core):
     channel = f"repeat-{uuid.uuid4().hex[:8]}"
     with can.Bus(interface="virtual", channel=channel) as car_bus, \
             can.Bus(interface="virtual", channel=channel) as rig_bus:
-        m = repeated_brake_cmd(car_bus, rig_bus, rate_scale=1.0)
+        m = repeated_brake_cmd(car_bus, rig_bus, rate_scale=1.0, firmware_core=firmware_core)
     check(m, slack_s=0.25)  # the CAR_STATUS that shows it, on a loaded 2-core machine
     assert np.isfinite(m["age_at_failsafe_s"])
 
