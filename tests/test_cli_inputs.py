@@ -7,7 +7,8 @@ ROW_TIMEOUT_S. The rows that used to hang, and Ctrl-C early in a command, run `r
 with a hard timeout. Placeholders in a row's argv: {file} a plain file (so {file}/sub cannot be a
 directory), {latin1} a TOML file that is not UTF-8, {long}/{longpath} a
 name/path longer than the file system allows, {cfg:NAME} a TOML written from CONFIGS[NAME],
-{run} a valid run directory, {plan} a valid campaign plan, {runjson:NAME} a run directory whose run.json is RUN_JSONS[NAME].
+{run} a valid run directory, {plan} a valid campaign plan, {fifo} a FIFO
+(fifo.toml; {fifolog} frames.log) that nobody writes, {runjson:NAME} a run directory whose run.json is RUN_JSONS[NAME].
 """
 from __future__ import annotations
 
@@ -105,6 +106,18 @@ BAD = [
     _row("report", "{long}", says=("RUN", "File name too long")),
     _row("campaign", "{plan}", "--out", "{file}/sub", says=("--out", "sub")),  # was NotADirectoryError, exit 1
     _row("campaign", "{plan}", "--out", "{long}", says=("--out", "File name too long")),
+    # --- a FIFO where a file is read: opening it blocked the command for good (a hang) ---
+    *[_row(*argv, says=(option, "FIFO")) for *argv, option in (
+        ("sim", "--car", "{fifo}", "--car"), ("tune", "--car", "{fifo}", "--car"),
+        ("tune", "--config", "{fifo}", "--config"), ("sil", "--config", "{fifo}", "--config"),
+        ("sil", "--monte-carlo", "3", "--uncertainty", "{fifo}", "--uncertainty"),
+        ("emulate", *EMU, "--config", "{fifo}", "--config"), ("emulate", *EMU, "--car", "{fifo}", "--car"),
+        ("run", "--config", "{fifo}", "--config"), ("run", "--controller-config", "{fifo}", "--controller-config"),
+        ("run", "--emulate-car", "{fifo}", "--emulate-car"), ("demo", "--config", "{fifo}", "--config"),
+        ("demo", "--emulate-car", "{fifo}", "--emulate-car"), ("report", "{run}", "--config", "{fifo}", "--config"),
+        ("report", "{run}", "--dbc", "{fifo}", "--dbc"), ("report", "{fifolog}", "--car", "scale10", "RUN"),
+        ("identify", "{run}", "--dbc", "{fifo}", "--dbc"), ("campaign", "{fifo}", "PLAN.toml"),
+        ("campaign", "{plan}", "--emulate-car", "{fifo}", "--emulate-car"))],
     _row("identify", "{longpath}", says=("RUN", "File name too long")),
     # --- files that are not UTF-8 ---
     _row("run", "--config", "{latin1}", says=("latin1.toml", "UTF-8")),
@@ -262,6 +275,8 @@ def expand(argv: list[str], root: Path, valid_run: Path) -> list[str]:
     (root / "file").write_text("a plain file\n")
     (root / "inputs").mkdir()
     (root / "inputs" / "latin1.toml").write_bytes('name = "Fahrzeug \u00e4"\n'.encode("latin-1"))
+    os.mkfifo(root / "inputs" / "fifo.toml")  # nobody writes it: a read blocks until the row's deadline
+    os.mkfifo(root / "inputs" / "frames.log")
     out = []
     for arg in argv:
         if arg.startswith("{cfg:"):
@@ -295,6 +310,8 @@ def expand(argv: list[str], root: Path, valid_run: Path) -> list[str]:
         else:
             arg = arg.replace("{file}", str(root / "file")).replace("{latin1}", str(root / "inputs" / "latin1.toml"))
             arg = arg.replace("{run}", str(valid_run)).replace("{plan}", str(PLAN))
+            arg = arg.replace("{fifo}", str(root / "inputs" / "fifo.toml"))
+            arg = arg.replace("{fifolog}", str(root / "inputs" / "frames.log"))
             # one component of 300 bytes (NAME_MAX is 255), or 3000 short components (PATH_MAX is 4096)
             arg = arg.replace("{longpath}", str(root / ("d/" * 3000))).replace("{long}", str(root / ("a" * 300)))
         out.append(arg)
@@ -351,6 +368,30 @@ def test_former_hangs_answer_within_a_bounded_time(args, tmp_path):
         proc.kill()
     assert proc.returncode == EXIT_INPUT, err
     assert "Traceback" not in err and len(err.strip().splitlines()) == 1, err
+    assert list(tmp_path.iterdir()) == []
+
+
+@pytest.mark.parametrize("args, option", [(["sim", "--car", "/dev/zero"], "--car"),
+                                          (["run", "--config", "/dev/zero"], "--config"),
+                                          (["report", "/dev/zero"], "RUN"),
+                                          (["campaign", "/dev/urandom"], "PLAN.toml")], ids=lambda v: str(v))
+def test_a_device_is_refused_not_read(args, option, tmp_path):
+    """/dev/zero never ends: reading it as a settings file filled the memory (MemoryError after gigabytes). The
+    child runs under a 3 GiB address-space limit, so a regression fails this row instead of the machine."""
+    import resource
+
+    def limited():
+        signal.signal(signal.SIGINT, signal.SIG_DFL)
+        resource.setrlimit(resource.RLIMIT_AS, (3 << 30, 3 << 30))
+    proc = subprocess.Popen([sys.executable, "-m", "rig.cli", *args], cwd=tmp_path, stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True, preexec_fn=limited)
+    try:
+        out, err = proc.communicate(timeout=HANG_TIMEOUT_S)
+    finally:
+        proc.kill()
+    assert proc.returncode == EXIT_INPUT, err
+    assert "Traceback" not in err and len(err.strip().splitlines()) == 1, err
+    assert option in err and "device" in err, err
     assert list(tmp_path.iterdir()) == []
 
 

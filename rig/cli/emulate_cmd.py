@@ -11,7 +11,7 @@ import sim
 from firmware_proto.emulator import EmulatedCar, EmulatorConfig, run
 from rig.busconfig import BusConfig
 from rig.cli import CliError, busargs, sim_cmd
-from rig.cli.options import from_field, number
+from rig.cli.options import from_field, input_file, number, preset_or_file
 from rig.cli.run_cmd import DURATION_S
 from rig.loop import LoopConfig
 
@@ -21,8 +21,9 @@ def register(sub) -> None:
                        description="Stand in for the scale car: the car firmware reference, the 8-DOF plant and "
                                    "its sensors, in lockstep with a monotonic clock, on any python-can bus.")
     busargs.add_bus_arguments(p, default="none: give one")
-    p.add_argument("--car", default="scale10", help=f"preset ({', '.join(sim.preset_names())}) or a car TOML file")
-    p.add_argument("--config", type=Path, default=None,
+    p.add_argument("--car", default="scale10", type=preset_or_file,
+                   help=f"preset ({', '.join(sim.preset_names())}) or a car TOML file")
+    p.add_argument("--config", type=input_file, default=None,
                    help="emulator TOML: plant_rate_hz, rate_scale, ..., [firmware], [sensors] tables")
     p.add_argument("--rate-scale", type=from_field(LoopConfig, "rate_scale"), default=None,
                    help="scale every rate (and stretch every timeout) by this factor, e.g. 0.1 in a slow guest")

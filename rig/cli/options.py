@@ -15,6 +15,7 @@ import argparse
 import math
 import os
 import re
+import stat
 from collections.abc import Callable
 from pathlib import Path
 
@@ -57,15 +58,53 @@ def from_field(cls: type, name: str, scale: float = 1.0, unit: str | None = None
     return bounded_type(field_bound(cls, name), scale, unit, integer)
 
 
-def usable_path(text: str) -> Path:
-    """An argparse type for an input path the system can stat (not too long, no loop); existence is checked later."""
-    path = Path(text)
+MAX_SETTINGS_BYTES = 16 * 1024 * 1024  # a TOML or DBC file is kilobytes; more is not a settings file
+
+
+def _special(text: str, max_bytes: int | None) -> str | None:
+    """Why the existing path `text` must not be read (None: fine, or missing, or a directory: the reader says)."""
     try:
-        path.exists()
+        st = os.stat(text)
+    except (FileNotFoundError, NotADirectoryError, ValueError):
+        return None  # the reader names a missing file (or it is a preset name); ValueError: a NUL byte
     except OSError as exc:
-        raise argparse.ArgumentTypeError(f"expected a path this system can use, got {_shown(text)}: "
-                                         f"{exc.strerror or exc}") from None
-    return path
+        return f"expected a path this system can use, got {_shown(text)}: {exc.strerror or exc}"
+    if stat.S_ISDIR(st.st_mode):
+        return None
+    if not stat.S_ISREG(st.st_mode):
+        kind = ("a FIFO" if stat.S_ISFIFO(st.st_mode) else "a character device" if stat.S_ISCHR(st.st_mode)
+                else "a block device" if stat.S_ISBLK(st.st_mode) else "a socket" if stat.S_ISSOCK(st.st_mode)
+                else "not a regular file")
+        return f"expected a regular file, got {_shown(text)}, {kind} (reading it could block or never end)"
+    if max_bytes is not None and st.st_size > max_bytes:
+        return f"expected a settings file of at most {max_bytes >> 20} MiB, got {_shown(text)} of {st.st_size} bytes"
+    return None
+
+
+def input_file(text: str) -> Path:
+    """An argparse type for a settings file (TOML, DBC): refused now if it is a FIFO or a device (which would
+    block the command or fill the memory), larger than MAX_SETTINGS_BYTES, or a path the system refuses."""
+    problem = _special(text, MAX_SETTINGS_BYTES)
+    if problem:
+        raise argparse.ArgumentTypeError(problem)
+    return Path(text)
+
+
+def preset_or_file(text: str) -> str:
+    """An argparse type for --car and the like: a preset name, or a car file checked as input_file does."""
+    problem = _special(text, MAX_SETTINGS_BYTES)
+    if problem:
+        raise argparse.ArgumentTypeError(problem)
+    return text
+
+
+def usable_path(text: str) -> Path:
+    """An argparse type for a run directory or a log: a path the system can stat (not too long, no loop), not a
+    FIFO or device (no size limit: logs are large); existence is checked later."""
+    problem = _special(text, None)
+    if problem:
+        raise argparse.ArgumentTypeError(problem)
+    return Path(text)
 
 
 def output_dir(path: Path, option: str, create: bool = False) -> Path:

@@ -3,7 +3,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from rig.cli.options import output_dir, usable_path
+from rig.cli.options import input_file, output_dir, preset_or_file, usable_path
 
 
 def register(sub) -> None:
@@ -22,9 +22,11 @@ def add_source_arguments(p) -> None:
     """RUN positional arguments and --car, --dbc, --config, shared with `rig identify`."""
     p.add_argument("runs", nargs="+", metavar="RUN", type=usable_path,
                    help="run directory (run.json + frames.log, .blf or .mf4) or a CAN log (.log, .asc, .blf, .mf4; needs --car)")
-    p.add_argument("--car", default=None, help="car preset or TOML file (default: the car in run.json)")
-    p.add_argument("--dbc", type=Path, default=None, help="DBC file (default: the packaged car.dbc)")
-    p.add_argument("--config", type=Path, default=None, help="validation settings TOML (default: validation/defaults.toml)")
+    p.add_argument("--car", default=None, type=preset_or_file,
+                   help="car preset or TOML file (default: the car in run.json)")
+    p.add_argument("--dbc", type=input_file, default=None, help="DBC file (default: the packaged car.dbc)")
+    p.add_argument("--config", type=input_file, default=None,
+                   help="validation settings TOML (default: validation/defaults.toml)")
 
 
 def load_inputs(args):

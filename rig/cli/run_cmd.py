@@ -14,7 +14,7 @@ from sim.config import ConfigError, from_mapping
 from rig.busconfig import BusConfig, BusConfigError, BusOpenError
 from rig.car_process import CarProcessError
 from rig.cli import CliError, busargs, sim_cmd
-from rig.cli.options import from_field, number, output_dir
+from rig.cli.options import from_field, input_file, number, output_dir, preset_or_file
 from rig.control.config import load_config
 from rig.control.laws import LAW_NAMES
 from rig.loop import LoopConfig, StopFlag
@@ -69,7 +69,7 @@ def register(sub) -> None:
 
 def add_emulate_car_argument(p: argparse.ArgumentParser, default: str | None = None) -> None:
     """--emulate-car: the emulated car's own parameter set, apart from the rig's model car (--car)."""
-    p.add_argument("--emulate-car", metavar="FILE|PRESET", default=default,
+    p.add_argument("--emulate-car", metavar="FILE|PRESET", default=default, type=preset_or_file,
                    help="the parameter set the emulated car drives with (implies --emulate; default: the --config "
                         "file's [emulator] car, else the --car model itself); run.json records it as driven_car"
                         + (f" (default here: {default})" if default else ""))
@@ -80,12 +80,12 @@ def add_loop_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--controller", choices=LAW_NAMES, default="pid-ltr")
     p.add_argument("--firmware", choices=("python", "c"), default="python",
                    help="the emulated car's firmware: the Python reference or the C core (firmware_proto/c)")
-    p.add_argument("--controller-config", type=Path, default=None,
+    p.add_argument("--controller-config", type=input_file, default=None,
                    help="controller TOML (default: the shipped settings, scaled to the car)")
     p.add_argument("--car-mode", choices=("process", "thread"), default="process",
                    help="the emulated car in another process (default; on a pty link of its own, or on the "
                         "--bus if it is socketcan) or in a thread of this one (on a virtual bus)")
-    p.add_argument("--config", type=Path, default=None,
+    p.add_argument("--config", type=input_file, default=None,
                    help="TOML with optional [bus], [loop] (with [loop.realtime], [loop.budget]) and [session] tables")
     g = p.add_argument_group("loop timing")
     g.add_argument("--rate-hz", type=from_field(LoopConfig, "rate_hz"), default=None,

@@ -13,7 +13,7 @@ import numpy as np
 
 import sim
 from rig.cli import CliError
-from rig.cli.options import bounded_type, number, output_dir
+from rig.cli.options import bounded_type, input_file, number, output_dir
 from rig.cli.sim_cmd import FULL_SCALE_SPEED_KPH, add_car_arguments, load_car, print_table, resolve_speed
 from rig.control.config import RATE_BOUND, ConfigError, load_config
 from rig.control.laws import LAW_NAMES
@@ -39,7 +39,7 @@ def register(sub) -> None:
     add_car_arguments(p)
     p.add_argument("--maneuver", choices=sorted(sim.maneuvers.MANEUVERS), default="fishhook")
     p.add_argument("--controller", choices=LAW_NAMES, default="pid-ltr")
-    p.add_argument("--config", type=Path, default=None,
+    p.add_argument("--config", type=input_file, default=None,
                    help="controller TOML (default: the shipped SUV settings, scaled to the car)")
     p.add_argument("--rate-hz", type=RATE_HZ, default=None,
                    help="controller rate, 10 to 10000 Hz (default: from the config)")
@@ -59,7 +59,7 @@ def register(sub) -> None:
                    help="Monte Carlo study of N car variants (1 to 1e6) drawn from --uncertainty, batched SIL; with "
                         "--sweep: each variant's lift-threshold speed over the --from/--to/--step-kph grid")
     mc = p.add_argument_group("Monte Carlo (--monte-carlo N)")
-    mc.add_argument("--uncertainty", type=Path, default=None, metavar="FILE.toml",
+    mc.add_argument("--uncertainty", type=input_file, default=None, metavar="FILE.toml",
                     help="parameter distributions (default: the shipped file of the car: suv or scale10)")
     mc.add_argument("--mc-maneuvers", nargs="+", choices=sorted(sim.maneuvers.MANEUVERS), default=["fishhook"])
     mc.add_argument("--mc-speeds-kph", nargs="+", type=SWEEP_KPH, default=[50.0],

@@ -8,7 +8,7 @@ from pathlib import Path
 
 import sim
 from rig.cli import CliError
-from rig.cli.options import number, output_dir
+from rig.cli.options import number, output_dir, preset_or_file
 
 # entry speeds, full-scale equivalent: NHTSA's rollover maneuvers enter at 35-80 km/h; no road car is
 # tested for rollover above 250 km/h, and 0.1 km/h is a car standing still
@@ -33,7 +33,8 @@ def register(sub) -> None:
 
 def add_car_arguments(p: argparse.ArgumentParser) -> None:
     """--car, --speed-kph and --speed-basis, shared by the commands that run a maneuver."""
-    p.add_argument("--car", default="suv", help=f"preset ({', '.join(sim.preset_names())}) or a car TOML file")
+    p.add_argument("--car", default="suv", type=preset_or_file,
+                   help=f"preset ({', '.join(sim.preset_names())}) or a car TOML file")
     p.add_argument("--speed-kph", type=SPEED_KPH, default=50.0,
                    help=f"entry speed (full-scale equivalent {FULL_SCALE_SPEED_KPH[0]:g} to "
                         f"{FULL_SCALE_SPEED_KPH[1]:g} km/h)")

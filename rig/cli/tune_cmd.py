@@ -9,7 +9,7 @@ from pathlib import Path
 import tomli_w
 
 import sim
-from rig.cli.options import inside, number, output_dir, output_file, safe_name
+from rig.cli.options import inside, input_file, number, output_dir, output_file, preset_or_file, safe_name
 from rig.cli.sim_cmd import FULL_SCALE_SPEED_KPH, load_car
 from rig.control.config import load_config
 from rig.control.tuning import LOOPS, ZN_RULES, NoUltimateGain, steady_cornering, tune
@@ -19,7 +19,8 @@ def register(sub) -> None:
     p = sub.add_parser("tune", help="Ziegler-Nichols tuning of the PID laws against the model",
                        description="Linearise the model around a steady left turn, find the ultimate gain and "
                                    "period of the brake-torque -> roll / LTR loop, apply a ZN rule, detune.")
-    p.add_argument("--car", default="suv", help=f"preset ({', '.join(sim.preset_names())}) or a car TOML file")
+    p.add_argument("--car", default="suv", type=preset_or_file,
+                   help=f"preset ({', '.join(sim.preset_names())}) or a car TOML file")
     p.add_argument("--rule", choices=sorted(ZN_RULES), default="zn-pid")
     p.add_argument("--loop", choices=(*LOOPS, "both"), default="both")
     p.add_argument("--speed-kph", type=number(*FULL_SCALE_SPEED_KPH, "km/h", "full-scale equivalent"), default=50.0,
@@ -28,7 +29,8 @@ def register(sub) -> None:
                    default=0.5, help="steady lateral acceleration of the operating point, in (0, 1.2) g")
     p.add_argument("--detune", type=number(0.0, 1.0, "", "a factor on the ZN gains", lo_open=True), default=0.5,
                    help="factor on the ZN gains, in (0, 1] (1 = plain ZN)")
-    p.add_argument("--config", type=Path, default=None, help="controller TOML to start from (thresholds, filters)")
+    p.add_argument("--config", type=input_file, default=None,
+                   help="controller TOML to start from (thresholds, filters)")
     p.add_argument("--out", type=Path, default=None,
                    help="controller TOML to write (default runs/tune/CAR-RULE.toml, the car's name made a safe "
                         "file name; a .json with K_u, T_u beside)")
