@@ -15,6 +15,7 @@ import argparse
 import math
 import os
 import re
+import stat
 from collections.abc import Callable
 from pathlib import Path
 
@@ -57,6 +58,55 @@ def from_field(cls: type, name: str, scale: float = 1.0, unit: str | None = None
     return bounded_type(field_bound(cls, name), scale, unit, integer)
 
 
+MAX_SETTINGS_BYTES = 16 * 1024 * 1024  # a TOML or DBC file is kilobytes; more is not a settings file
+
+
+def _special(text: str, max_bytes: int | None) -> str | None:
+    """Why the existing path `text` must not be read (None: fine, or missing, or a directory: the reader says)."""
+    try:
+        st = os.stat(text)
+    except (FileNotFoundError, NotADirectoryError, ValueError):
+        return None  # the reader names a missing file (or it is a preset name); ValueError: a NUL byte
+    except OSError as exc:
+        return f"expected a path this system can use, got {_shown(text)}: {exc.strerror or exc}"
+    if stat.S_ISDIR(st.st_mode):
+        return None
+    if not stat.S_ISREG(st.st_mode):
+        kind = ("a FIFO" if stat.S_ISFIFO(st.st_mode) else "a character device" if stat.S_ISCHR(st.st_mode)
+                else "a block device" if stat.S_ISBLK(st.st_mode) else "a socket" if stat.S_ISSOCK(st.st_mode)
+                else "not a regular file")
+        return f"expected a regular file, got {_shown(text)}, {kind} (reading it could block or never end)"
+    if max_bytes is not None and st.st_size > max_bytes:
+        return f"expected a settings file of at most {max_bytes >> 20} MiB, got {_shown(text)} of {st.st_size} bytes"
+    return None
+
+
+def input_file(text: str) -> Path:
+    """An argparse type for a settings file (TOML, DBC): refused now if it is a FIFO or a device (which would
+    block the command or fill the memory), larger than MAX_SETTINGS_BYTES, or a path the system refuses."""
+    problem = _special(text, MAX_SETTINGS_BYTES)
+    if problem:
+        raise argparse.ArgumentTypeError(problem)
+    return Path(text)
+
+
+def preset_or_file(text: str) -> str:
+    """An argparse type for --car and the like: a preset name, or a car file checked as input_file does."""
+    problem = _special(text, MAX_SETTINGS_BYTES)
+    if problem:
+        raise argparse.ArgumentTypeError(problem)
+    return text
+
+
+def usable_path(text: str) -> Path:
+    """An argparse type for a run directory or a log: a path the system can stat (not too long, no loop), not a
+    FIFO or device (no size limit: logs are large); existence is checked later."""
+    problem = _special(text, None)
+    if problem:
+        raise argparse.ArgumentTypeError(problem)
+    return Path(text)
+
+
 def output_dir(path: Path, option: str, create: bool = False) -> Path:
     """Check, before any work is done, that the output directory exists or can be made, and that this user
     can write there; create it only if asked (else the writer does, once there is something to write, so
@@ -69,13 +119,16 @@ def output_dir(path: Path, option: str, create: bool = False) -> Path:
             raise _error(option, path, "expected a directory, but a part of the path is a file") from None
         except OSError as exc:
             raise _error(option, path, f"cannot create it: {exc.strerror or exc}") from None
-    existing = path
-    while not existing.exists() and existing != existing.parent:
-        if existing.is_symlink():  # a dangling link
-            raise _error(option, path, f"expected a directory, but {existing} is a broken link")
-        existing = existing.parent
-    if not existing.is_dir():
-        raise _error(option, path, f"expected a directory, but {existing} is a file")
+    try:  # stat may refuse the name itself (ENAMETOOLONG, ELOOP, EACCES on a parent): that is bad input too
+        existing = path
+        while not existing.exists() and existing != existing.parent:
+            if existing.is_symlink():  # a dangling link
+                raise _error(option, path, f"expected a directory, but {existing} is a broken link")
+            existing = existing.parent
+        if not existing.is_dir():
+            raise _error(option, path, f"expected a directory, but {existing} is a file")
+    except OSError as exc:
+        raise _unusable(option, path, exc) from None
     if not os.access(existing, os.W_OK | os.X_OK):
         raise _error(option, path, f"expected a directory this user can write to ({existing} is not)")
     return path
@@ -84,10 +137,24 @@ def output_dir(path: Path, option: str, create: bool = False) -> Path:
 def output_file(path: Path, option: str) -> Path:
     """Check that the file can be written later (see output_dir); the path must not be a directory."""
     path = Path(path)
-    if path.is_dir():
+    try:
+        is_dir = path.is_dir()
+    except OSError as exc:
+        raise _unusable(option, path, exc) from None
+    if is_dir:
         raise _error(option, path, "expected a file name, got a directory")
     output_dir(path.parent, option)
     return path
+
+
+def _shown(path) -> str:
+    """A path for a one-line message: shortened in the middle when it is very long."""
+    text = str(path)
+    return text if len(text) <= 120 else f"{text[:60]}...{text[-40:]} ({len(text)} chars)"
+
+
+def _unusable(option: str, path: Path, exc: OSError):
+    return _error(option, _shown(path), f"expected a path this system can use, got: {exc.strerror or exc}")
 
 
 _UNSAFE = re.compile(r"[^A-Za-z0-9._+-]+")
@@ -111,7 +178,7 @@ def inside(root: Path, name: str) -> Path:
     return path
 
 
-def _error(option: str, path: Path, expected: str):
+def _error(option: str, path: Path | str, expected: str):
     from rig.cli import CliError
     return CliError(f"{option} {path}: {expected}")
 
