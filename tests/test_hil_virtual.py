@@ -349,7 +349,8 @@ def test_stale_sensor_data_releases_the_brakes_and_marks_the_run(tmp_path, car, 
     assert stale[first - 5: first].all()
 
 
-def test_pulled_bus_leaves_a_readable_record_and_the_car_watchdog_releases_the_brakes(tmp_path, car, fishhook):
+@pytest.mark.parametrize("core", ["python", "c"])
+def test_pulled_bus_leaves_a_readable_record_and_the_car_watchdog_releases_the_brakes(tmp_path, car, fishhook, core):
     flaky: dict = {}
     seen: dict = {}
 
@@ -360,15 +361,18 @@ def test_pulled_bus_leaves_a_readable_record_and_the_car_watchdog_releases_the_b
     def pull(worker, _bus):
         wait_for_phase(worker, braking=True)
         seen["torque_before_Nm"] = float(worker.car.brakes.torque_Nm.max())
+        seen["pulled_t_s"] = worker.car.t_s  # the car's clock; its last BRAKE_CMD came before this
         flaky["bus"].dead.set()
         time.sleep(0.3)
         seen["torque_after_Nm"] = float(worker.car.brakes.torque_Nm.max())
         fw = worker.car.firmware
         seen["transitions"] = list(fw.transitions)
-        seen["brake_age"] = [fw.rx.status("BRAKE_CMD", tr.t_s).age_s for tr in fw.transitions
-                             if tr.new == CarState.FAILSAFE]
+        if core == "python":  # the reference's receiver tells the age of the newest valid BRAKE_CMD
+            seen["brake_age"] = [fw.rx.status("BRAKE_CMD", tr.t_s).age_s for tr in fw.transitions
+                                 if tr.new == CarState.FAILSAFE]
 
-    out, worker = hil_run(tmp_path, car, fishhook, "pid-ltr", during=pull, bus_wrapper=wrap)
+    out, worker = hil_run(tmp_path, car, fishhook, "pid-ltr", during=pull, bus_wrapper=wrap, firmware_core=core)
+    assert type(worker.car.firmware).__name__ == {"python": "Firmware", "c": "CFirmware"}[core]
     assert out.result.status.startswith("aborted: bus error: CanOperationError: the CAN cable was pulled")
     meta = run_json(out.run_dir)
     assert meta["status"] == out.result.status
@@ -382,19 +386,23 @@ def test_pulled_bus_leaves_a_readable_record_and_the_car_watchdog_releases_the_b
     assert seen["torque_before_Nm"] > 0.05
     failsafe = [tr for tr in seen["transitions"] if tr.new == CarState.FAILSAFE]
     assert failsafe and "BRAKE_CMD" in failsafe[0].reason
-    assert seen["brake_age"][0] <= timeout_s + 2 * worker.car.dt_s
+    assert failsafe[0].t_s - seen["pulled_t_s"] <= timeout_s + 2 * worker.car.dt_s  # both cores
+    if core == "python":
+        assert seen["brake_age"][0] <= timeout_s + 2 * worker.car.dt_s
     assert seen["torque_after_Nm"] < 0.01
 
 
+@pytest.mark.parametrize("core", ["python", "c"])
 @pytest.mark.parametrize("estop", [False, True], ids=["ctrl-c", "e-stop"])
-def test_stop_request_disarms_the_car_and_closes_the_record(tmp_path, car, fishhook, estop):
+def test_stop_request_disarms_the_car_and_closes_the_record(tmp_path, car, fishhook, estop, core):
     stop = StopFlag()
 
     def press(worker, _bus):
         wait_for_phase(worker, after_s=0.2)
         stop.set("operator pressed Ctrl-C" if not estop else "operator E-stop", estop=estop)
 
-    out, worker = hil_run(tmp_path, car, fishhook, "pid-ltr", during=press, stop=stop)
+    out, worker = hil_run(tmp_path, car, fishhook, "pid-ltr", during=press, stop=stop, firmware_core=core)
+    assert type(worker.car.firmware).__name__ == {"python": "Firmware", "c": "CFirmware"}[core]
     want = CarState.ESTOP if estop else CarState.DISARMED
     assert out.result.car_state == want.name and worker.car.firmware.state == want
     assert out.result.status == ("aborted: E-stop: operator E-stop" if estop else
