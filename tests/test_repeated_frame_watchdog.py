@@ -170,8 +170,9 @@ def test_a_brake_cmd_repeated_every_1ms_fails_safe_within_the_watchdog_on_the_vi
 
 
 @pytest.mark.socketcan
-def test_a_brake_cmd_repeated_every_period_fails_safe_within_the_watchdog_on_vcan(vcan_channel):
+@pytest.mark.parametrize("firmware_core", ["python", "c"])
+def test_a_brake_cmd_repeated_every_period_fails_safe_within_the_watchdog_on_vcan(vcan_channel, firmware_core):
     with can.Bus(interface="socketcan", channel=vcan_channel) as car_bus, \
             can.Bus(interface="socketcan", channel=vcan_channel) as rig_bus:
-        m = repeated_brake_cmd(car_bus, rig_bus, rate_scale=0.05)
+        m = repeated_brake_cmd(car_bus, rig_bus, rate_scale=0.05, firmware_core=firmware_core)
     check(m, slack_s=1.0)  # TCG
