@@ -106,6 +106,12 @@ BAD = [
     _row("report", "{long}", says=("RUN", "File name too long")),
     _row("campaign", "{plan}", "--out", "{file}/sub", says=("--out", "sub")),  # was NotADirectoryError, exit 1
     _row("campaign", "{plan}", "--out", "{long}", says=("--out", "File name too long")),
+    # --- an empty output path (`--out "$DIR"` with DIR unset) wrote into the current directory, exit 0 ---
+    *[_row(*argv, says=(option, "expected a path")) for *argv, option in (
+        ("sim", "--out", "", "--out"), ("sil", "--out", " ", "--out"), ("tune", "--out", "", "--out"),
+        ("identify", "{run}", "--out", "", "--out"), ("report", "{run}", "--out", "", "--out"),
+        ("run", "--runs-dir", "", "--runs-dir"), ("demo", "--runs-dir", "", "--runs-dir"),
+        ("campaign", "{plan}", "--out", "", "--out"))],
     # --- a FIFO where a file is read: opening it blocked the command for good (a hang) ---
     *[_row(*argv, says=(option, "FIFO")) for *argv, option in (
         ("sim", "--car", "{fifo}", "--car"), ("tune", "--car", "{fifo}", "--car"),

@@ -12,7 +12,7 @@ from rig import campaign as camp
 from rig import harness
 from rig.busconfig import BusOpenError
 from rig.cli import CliError, build_parser, run_cmd
-from rig.cli.options import input_file, output_dir, preset_or_file
+from rig.cli.options import input_file, output_dir, preset_or_file, out_path
 from rig.loop import StopFlag
 from sim.config import ConfigError
 
@@ -27,7 +27,7 @@ def register(sub) -> None:
                                    "Then writes the campaign report (car vs SIL prediction, model validation).")
     p.add_argument("plan", type=input_file, metavar="PLAN.toml",
                    help="the campaign plan, e.g. campaigns/seed-study.toml")
-    p.add_argument("--out", type=Path, default=None,
+    p.add_argument("--out", type=out_path, default=None,
                    help="campaign directory (default: runs/campaign/<plan name>; the same one resumes)")
     p.add_argument("--emulate-car", metavar="FILE|PRESET", default=None, type=preset_or_file,
                    help="run on the emulated car driving this parameter set (overrides the plan's emulate_car)")

@@ -5,7 +5,7 @@ from pathlib import Path
 
 from rig.cli import CliError
 from runformat import jsonio
-from rig.cli.options import inside, output_dir, output_file, safe_name
+from rig.cli.options import inside, output_dir, output_file, safe_name, out_path
 from rig.cli.report_cmd import add_source_arguments, load_inputs
 
 
@@ -19,7 +19,7 @@ def register(sub) -> None:
     p.add_argument("--params", default=None,
                    help="comma-separated parameters to fit (default: all of roll_stiffness, roll_damping, "
                         "c_alpha_front, c_alpha_rear, cg_height; an unknown name lists what can be fitted)")
-    p.add_argument("--out", type=Path, default=None,
+    p.add_argument("--out", type=out_path, default=None,
                    help="identified car TOML to write (default: <car>_identified.toml here; the car inside is named "
                         "<car>_identified too)")
     p.set_defaults(func=run)

@@ -98,6 +98,14 @@ def preset_or_file(text: str) -> str:
     return text
 
 
+def out_path(text: str) -> Path:
+    """An argparse type for an output directory or file: any path but an empty one (`--out "$DIR"` with DIR
+    unset would otherwise write into the current directory)."""
+    if not text.strip():
+        raise argparse.ArgumentTypeError(f"expected a path, got {text!r}")
+    return Path(text)
+
+
 def usable_path(text: str) -> Path:
     """An argparse type for a run directory or a log: a path the system can stat (not too long, no loop), not a
     FIFO or device (no size limit: logs are large); existence is checked later."""

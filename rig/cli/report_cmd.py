@@ -3,7 +3,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from rig.cli.options import input_file, output_dir, preset_or_file, usable_path
+from rig.cli.options import input_file, output_dir, preset_or_file, usable_path, out_path
 
 
 def register(sub) -> None:
@@ -12,7 +12,7 @@ def register(sub) -> None:
                                    "(RMSE, peaks, Pearson r, ISO/TS 18571). Several runs of one test give means, "
                                    "spreads and corridor plots.")
     add_source_arguments(p)
-    p.add_argument("--out", type=Path, default=Path("report"), help="output directory (default: ./report)")
+    p.add_argument("--out", type=out_path, default=Path("report"), help="output directory (default: ./report)")
     p.add_argument("--reference", choices=("car", "full-scale"), default="car",
                    help="model parameters: the car's own, or its full-size reference Froude-scaled to it")
     p.set_defaults(func=run)

@@ -14,7 +14,7 @@ from sim.config import ConfigError, from_mapping
 from rig.busconfig import BusConfig, BusConfigError, BusOpenError
 from rig.car_process import CarProcessError
 from rig.cli import CliError, busargs, sim_cmd
-from rig.cli.options import from_field, input_file, number, output_dir, preset_or_file
+from rig.cli.options import from_field, input_file, number, output_dir, preset_or_file, out_path
 from rig.control.config import load_config
 from rig.control.laws import LAW_NAMES
 from rig.loop import LoopConfig, StopFlag
@@ -109,7 +109,7 @@ def add_loop_arguments(p: argparse.ArgumentParser) -> None:
     g.add_argument("--max-overrun-fraction", type=number(0.0, 1.0, "", "a fraction of the ticks"), default=None,
                    help="timing budget (default 0.01)")
     g = p.add_argument_group("record")
-    g.add_argument("--runs-dir", type=Path, default=Path("runs"), help="where run directories go (default runs/)")
+    g.add_argument("--runs-dir", type=out_path, default=Path("runs"), help="where run directories go (default runs/)")
     g.add_argument("--rerun-connect", metavar="URL", default=None, type=rerun_url,
                    help="also stream to a running Rerun viewer, e.g. rerun+http://127.0.0.1:9876/proxy")
     g.add_argument("--rerun-serve", metavar="PORT", type=number(1, 65535, "", "a TCP port", integer=True), default=None,

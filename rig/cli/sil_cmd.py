@@ -13,7 +13,7 @@ import numpy as np
 
 import sim
 from rig.cli import CliError
-from rig.cli.options import bounded_type, input_file, number, output_dir
+from rig.cli.options import bounded_type, input_file, number, output_dir, out_path
 from rig.cli.sim_cmd import FULL_SCALE_SPEED_KPH, add_car_arguments, load_car, print_table, resolve_speed
 from rig.control.config import RATE_BOUND, ConfigError, load_config
 from rig.control.laws import LAW_NAMES
@@ -71,7 +71,7 @@ def register(sub) -> None:
     p.add_argument("--scheduler", default=None, metavar="tcp://HOST:8786",
                    help="run --compare/--sweep/--monte-carlo on this Dask scheduler (default: "
                         "$DASK_SCHEDULER_ADDRESS, else a local cluster of --processes workers)")
-    p.add_argument("--out", type=Path, default=None,
+    p.add_argument("--out", type=out_path, default=None,
                    help="output folder (default: runs/sil-compare, runs/sil-sweep; one run: nothing written)")
     p.set_defaults(func=run)
 

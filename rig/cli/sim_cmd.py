@@ -8,7 +8,7 @@ from pathlib import Path
 
 import sim
 from rig.cli import CliError
-from rig.cli.options import number, output_dir, preset_or_file
+from rig.cli.options import number, output_dir, preset_or_file, out_path
 
 # entry speeds, full-scale equivalent: NHTSA's rollover maneuvers enter at 35-80 km/h; no road car is
 # tested for rollover above 250 km/h, and 0.1 km/h is a car standing still
@@ -27,7 +27,7 @@ def register(sub) -> None:
     p.add_argument("--direction", choices=("left", "right"), default="left", help="first steer direction")
     p.add_argument("--dt-ms", type=DT_MS, default=None,
                    help="integration step, 0.01 ms up to the car's stable step (default: the stable step)")
-    p.add_argument("--out", type=Path, default=None, help="write series.csv and peaks.json here")
+    p.add_argument("--out", type=out_path, default=None, help="write series.csv and peaks.json here")
     p.set_defaults(func=run)
 
 

@@ -9,7 +9,7 @@ from pathlib import Path
 import tomli_w
 
 import sim
-from rig.cli.options import inside, input_file, number, output_dir, output_file, preset_or_file, safe_name
+from rig.cli.options import inside, input_file, number, output_dir, output_file, preset_or_file, safe_name, out_path
 from rig.cli.sim_cmd import FULL_SCALE_SPEED_KPH, load_car
 from rig.control.config import load_config
 from rig.control.tuning import LOOPS, ZN_RULES, NoUltimateGain, steady_cornering, tune
@@ -31,7 +31,7 @@ def register(sub) -> None:
                    help="factor on the ZN gains, in (0, 1] (1 = plain ZN)")
     p.add_argument("--config", type=input_file, default=None,
                    help="controller TOML to start from (thresholds, filters)")
-    p.add_argument("--out", type=Path, default=None,
+    p.add_argument("--out", type=out_path, default=None,
                    help="controller TOML to write (default runs/tune/CAR-RULE.toml, the car's name made a safe "
                         "file name; a .json with K_u, T_u beside)")
     p.set_defaults(func=run)
