@@ -5,7 +5,6 @@ rollover-speed sweep (`--sweep`).
 """
 from __future__ import annotations
 
-import json
 import math
 from pathlib import Path
 
@@ -18,6 +17,7 @@ from rig.cli.sim_cmd import FULL_SCALE_SPEED_KPH, add_car_arguments, load_car, p
 from rig.control.config import RATE_BOUND, ConfigError, load_config
 from rig.control.laws import LAW_NAMES
 from rig.sil import KPH, SERIES, run_sil
+from runformat import jsonio
 
 
 RATE_HZ = bounded_type(RATE_BOUND)
@@ -134,9 +134,9 @@ def _single(args, config) -> int:
     print_table("results (true model states):", rows)
     if args.out:
         output_dir(args.out, "--out", create=True)
-        (args.out / "metrics.json").write_text(json.dumps(
+        (args.out / "metrics.json").write_text(jsonio.dumps(
             {"car": car.name, "maneuver": args.maneuver, "controller": args.controller, "speed_mps": speed,
-             "rate_hz": run_.rate_hz, "seed": args.seed, "metrics": m}, indent=2, allow_nan=False) + "\n")
+             "rate_hz": run_.rate_hz, "seed": args.seed, "metrics": m}))
         _write_series(run_, args.out / "series.csv")
         print(f"wrote {args.out / 'metrics.json'} and {args.out / 'series.csv'}")
     return 0

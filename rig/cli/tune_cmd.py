@@ -2,7 +2,6 @@
 from __future__ import annotations
 
 import dataclasses
-import json
 import math
 from pathlib import Path
 
@@ -13,6 +12,7 @@ from rig.cli.options import inside, input_file, number, output_dir, output_file,
 from rig.cli.sim_cmd import FULL_SCALE_SPEED_KPH, load_car
 from rig.control.config import load_config
 from rig.control.tuning import LOOPS, ZN_RULES, NoUltimateGain, steady_cornering, tune
+from runformat import jsonio
 
 
 def register(sub) -> None:
@@ -67,9 +67,9 @@ def run(args) -> int:
     output_dir(out.parent, "--out", create=True)
     out.write_text(f"# rig tune --car {args.car} --rule {args.rule} --detune {args.detune:g} "
                    f"(at {args.speed_kph:g} km/h full-scale equivalent, {args.ay_g:g} g)\n" + config_to_toml(tuned))
-    out.with_suffix(".json").write_text(json.dumps(
+    out.with_suffix(".json").write_text(jsonio.dumps(
         {"car": car.name, "rule": args.rule, "detune": args.detune, "speed_mps": point.speed_mps,
-         "ay_mps2": point.ay_mps2, "steer_rad": point.steer_rad, "loops": results}, indent=2) + "\n")
+         "ay_mps2": point.ay_mps2, "steer_rad": point.steer_rad, "loops": results}))
     print(f"wrote {out} and {out.with_suffix('.json')} (use with: rig sil --config {out})")
     return 0
 
