@@ -280,3 +280,27 @@ def test_the_cli_names_a_bad_plan_in_one_line_and_refuses_a_changed_plan(tmp_pat
     camp.open_campaign(camp.load_plan(good), tmp_path / "c")
     assert main(["campaign", str(good), "--out", str(tmp_path / "c"), "--rate-scale", "0.5", "--no-report"]) == 2
     assert "made from another plan" in capsys.readouterr().err
+
+
+def test_run_peaks_read_the_trace_run_json_names(tmp_path):
+    """The campaign report reads the trace file run.json names (confined to the run directory), not a fixed
+    'trace.arrow': a run whose trace has another name gives its peaks."""
+    import json
+
+    import pyarrow as pa
+
+    from rig.trace_schema import TRACE_SCHEMA, TraceBuffer, record_batch
+    from runlog_factory import make_run
+    from validation.campaign_report import run_peaks
+    run = make_run(tmp_path / "run")
+    buf = TraceBuffer(4)
+    buf.n = 4
+    cols = buf.columns
+    cols["phase"][:] = 4  # maneuver
+    cols["roll_est_rad"][:] = [0.01, -0.05, 0.02, 0.0]
+    with pa.OSFile(str(run / "my_trace.arrow"), "wb") as f, pa.ipc.new_file(f, TRACE_SCHEMA) as w:
+        w.write_batch(record_batch(buf.take()))
+    doc = json.loads((run / "run.json").read_text())
+    doc["files"]["trace"] = "my_trace.arrow"
+    (run / "run.json").write_text(json.dumps(doc))
+    assert run_peaks(run)["peak_roll_rad"] == pytest.approx(0.05)

@@ -60,8 +60,10 @@ def estimate_peaks(roll_rad, ltr, roll_rate_radps, speed_mps) -> dict[str, float
 
 
 def maneuver_columns(run_dir: Path, names: Sequence[str]) -> dict[str, np.ndarray]:
-    """The named trace columns of a run's maneuver phase (empty arrays when it never reached it)."""
-    table = read_trace(Path(run_dir) / "trace.arrow")
+    """The named trace columns of a run's maneuver phase (empty arrays when it never reached it); the trace
+    is the file run.json names, confined to the run directory."""
+    record = read_run(run_dir)
+    table = read_trace(record.path(run_dir, record.files.trace))
     sel = np.asarray(table.column("phase").to_pylist()) == "maneuver"
     return {n: table.column(n).to_numpy(zero_copy_only=False)[sel] for n in names}
 
