@@ -44,7 +44,8 @@ FAULTS = (None, Fault.UNKNOWN_ID, Fault.WRONG_LENGTH, Fault.BAD_CRC, Fault.OUT_O
           Fault.COUNTER_JUMP, Fault.NOT_VALID)  # enum car_fw_fault
 ARM_REFUSED = ("", "repeated RIG_COMMAND", "session token", "state", "heartbeat requests E-stop",
                "no valid command frames")  # enum car_fw_arm_refused
-CAUSES = ((1, "BRAKE_CMD"), (2, "DRIVE_CMD"), (4, "RIG_HEARTBEAT"), (8, "BRAKE_CMD invalid"))
+CAUSES = ((1, "BRAKE_CMD"), (2, "DRIVE_CMD"), (4, "RIG_HEARTBEAT"), (8, "BRAKE_CMD invalid"),
+          (16, "BRAKE_CMD error score"))
 SENSOR_SIGNALS = {  # car_fw_sensors_t field order
     "IMU_ACCEL": ("accel_x_mps2", "accel_y_mps2", "accel_z_mps2"),
     "IMU_GYRO": ("gyro_x_radps", "gyro_y_radps", "gyro_z_radps"),
@@ -68,7 +69,8 @@ class Config(ctypes.Structure):
                 ("heartbeat_timeout", ctypes.c_uint64), ("boot_time", ctypes.c_uint64),
                 ("tx_period", ctypes.c_uint64 * len(TX_FRAMES)), ("low_battery_raw", ctypes.c_uint16),
                 ("max_delta_counter", ctypes.c_uint8), ("error_window", ctypes.c_uint8),
-                ("error_budget", ctypes.c_uint8), ("version", ctypes.c_uint8 * 3)]
+                ("error_budget", ctypes.c_uint8), ("error_leak_frames", ctypes.c_uint8),
+                ("error_leak_budget", ctypes.c_uint8), ("version", ctypes.c_uint8 * 3)]
 
 
 class Demand_t(ctypes.Structure):
@@ -157,7 +159,7 @@ def library(defines: Iterable[str] = ()) -> ctypes.CDLL:
         "car_fw_rx_state": ([P, I], I), "car_fw_rx_valid": ([P, I, U64], ctypes.c_bool),
         "car_fw_rx_timed_out": ([P, I, U64], ctypes.c_bool), "car_fw_rejected": ([P], ctypes.c_uint32),
         "car_fw_counts": ([P, I, ctypes.POINTER(Counts_t)], None), "car_fw_unknown": ([P], ctypes.c_uint32),
-        "car_fw_latched": ([P], I), "car_fw_arm_refused": ([P], I),
+        "car_fw_latched": ([P], I), "car_fw_arm_refused": ([P], I), "car_fw_brake_score": ([P], ctypes.c_uint16),
     }
     for name, (args, res) in sig.items():
         fn = getattr(lib, name)
@@ -177,7 +179,8 @@ def c_config(config: FirmwareConfig, codec: Codec, time_unit_s: float = 1e-6, ra
     out = Config(brake_timeout=units(config.brake_timeout_s), drive_timeout=units(config.drive_timeout_s),
                  heartbeat_timeout=units(config.heartbeat_timeout_s), boot_time=units(config.boot_time_s),
                  low_battery_raw=low_raw, max_delta_counter=config.max_delta_counter,
-                 error_window=config.error_window, error_budget=config.error_budget)
+                 error_window=config.error_window, error_budget=config.error_budget,
+                 error_leak_frames=config.error_leak_frames, error_leak_budget=config.error_leak_budget)
     for i, name in enumerate(TX_FRAMES):
         out.tx_period[i] = units(codec.spec(name).period_s)
     out.version[:] = list(config.version)
@@ -292,6 +295,11 @@ class CFirmware:
     @property
     def latched(self) -> frozenset[str]:
         return frozenset(name for bit, name in CAUSES if self.latched_bits & bit)
+
+    @property
+    def brake_score(self) -> int:
+        """BRAKE_CMD's long-horizon error score (Firmware.brake_score)."""
+        return int(self.lib.car_fw_brake_score(self.state_buf))
 
     @property
     def arm_refused_code(self) -> int:

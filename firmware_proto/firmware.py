@@ -44,6 +44,7 @@ COMMAND_FRAMES = ("BRAKE_CMD", "DRIVE_CMD", "RIG_HEARTBEAT")
 DIAG_MAX = 4095  # the 12-bit counters of CAR_DIAG saturate here
 TOKEN_MAX = 0xFFFF
 BRAKE_INVALID = "BRAKE_CMD invalid"  # the latched cause of an error-budget fail-safe
+BRAKE_SCORE = "BRAKE_CMD error score"  # the latched cause of a long-horizon error-score fail-safe
 
 
 @dataclass(frozen=True)
@@ -62,6 +63,8 @@ class FirmwareConfig:
     max_delta_counter: int = 1
     error_window: int = 20  # BRAKE_CMD frames in the supervision window (20 ms at 1 kHz)
     error_budget: int = 4  # more invalid BRAKE_CMD frames than this in the window: fail-safe
+    error_leak_frames: int = 64  # D: an invalid BRAKE_CMD adds D to the error score, a new valid one drains 1
+    error_leak_budget: int = 8  # B: an error score above B * D while armed: fail-safe
     version: tuple[int, ...] = (0, 1, 0)
 
     def __post_init__(self):
@@ -84,6 +87,14 @@ class FirmwareConfig:
         _bounded(self.error_budget, "error_budget", 0, (self.error_window - 1) // 2, "frames",
                  f"under half the window of {self.error_window}: a sender alternating two frames makes every other "
                  f"status an error", integer=True)
+        _bounded(self.error_leak_frames, "error_leak_frames", 17, 96, "frames",
+                 "each invalid BRAKE_CMD costs this many new valid ones: at least 17, so a replayed cycle of up to "
+                 "17 recorded frames (one past the 4-bit counter's period) fails safe; at most 96, so a live link "
+                 "that drops 1 BRAKE_CMD in 100 never does", integer=True)
+        _bounded(self.error_leak_budget, "error_leak_budget", 2, 16, "",
+                 "invalid BRAKE_CMD beyond the drain, in units of error_leak_frames: at least 2, as one corrupted "
+                 "frame costs two errors (its CRC, then the next frame's counter jump); at most 16, so a replayed "
+                 "5-frame cycle fails safe within about 0.1 s", integer=True)
         require(len(self.version) == 3 and 0 <= self.version[0] <= 15
                 and all(0 <= v <= 63 for v in self.version[1:]), "version",
                 "[major 0..15, minor 0..63, patch 0..63]", self.version)
@@ -146,6 +157,8 @@ class Firmware:
         self.latched: frozenset[str] = frozenset()  # failsafe causes, kept until FAILSAFE is left
         self.arm_refused = ""  # why the latest ARM was refused ("" if it was not)
         self._rejected_at_status = 0
+        self.brake_score = 0  # the long-horizon error score of BRAKE_CMD (a leaky bucket), reset on arming
+        self._score_limit = config.error_leak_budget * config.error_leak_frames
         self._random = random.Random(token_seed)
         self.token = 0
         self._new_token()
@@ -161,6 +174,8 @@ class Firmware:
             self.transitions.append(Transition(t_s, self.state, new, reason))
             self.latched = frozenset()
             self.state = new
+            if new == CarState.ARMED:
+                self.brake_score = 0
             self._new_token()
 
     def _estop_requested(self) -> bool:
@@ -174,6 +189,8 @@ class Firmware:
     def receive(self, msg: can.Message, t_s: float) -> RxResult:
         """Check a received frame and act on it as its kind allows."""
         result = self.rx.check(msg, t_s)
+        if result.name == "BRAKE_CMD":
+            self._score(result.ok)
         intact = result.intact
         if intact is None:
             return result
@@ -183,6 +200,15 @@ class Firmware:
             self._command(RigCommand(int(intact.values["command"])), int(intact.values["session_token"]),
                           result.ok, t_s)
         return result
+
+    def _score(self, new_valid: bool) -> None:
+        """A BRAKE_CMD frame into the error score: a new valid one drains 1 (not below 0), any other (ERROR,
+        REPEATED, WRONGSEQUENCE, not VALID) adds error_leak_frames, saturating one step above the limit."""
+        if new_valid:
+            self.brake_score = max(0, self.brake_score - 1)
+        else:
+            self.brake_score = min(self.brake_score + self.config.error_leak_frames,
+                                   self._score_limit + self.config.error_leak_frames)
 
     def _command(self, command: RigCommand, token: int, new: bool, t_s: float) -> None:
         """Apply one intact rig command: ESTOP and DISARM always, ARM and CLEAR if new with the current token."""
@@ -234,6 +260,12 @@ class Firmware:
                 reason = "; ".join(filter(None, [reason, f"more than {self.config.error_budget} invalid BRAKE_CMD in "
                                                  f"{self.config.error_window} frames ({counts.rejected} rejected)"]))
                 causes.append(BRAKE_INVALID)
+            if self.brake_score > self._score_limit:
+                reason = "; ".join(filter(None, [reason, f"BRAKE_CMD error score {self.brake_score} above "
+                                                 f"{self.config.error_leak_budget} x {self.config.error_leak_frames} "
+                                                 f"(each invalid BRAKE_CMD adds {self.config.error_leak_frames}, "
+                                                 f"each new valid one drains 1)"]))
+                causes.append(BRAKE_SCORE)
             if causes:
                 self._go(CarState.FAILSAFE, t_s, reason)
                 self.latched = frozenset(causes)
@@ -253,7 +285,8 @@ class Firmware:
             "fault_rig_heartbeat_timeout": "RIG_HEARTBEAT" in stale,
             "fault_estop_requested": self._estop_requested() or self.state == CarState.ESTOP,
             "fault_arm_refused": bool(self.arm_refused),
-            "fault_brake_cmd_invalid": BRAKE_INVALID in stale or self.rx.state("BRAKE_CMD") == SMState.INVALID,
+            "fault_brake_cmd_invalid": bool({BRAKE_INVALID, BRAKE_SCORE} & stale)
+                                       or self.rx.state("BRAKE_CMD") == SMState.INVALID,
         }
 
     def status_values(self, t_s: float, battery_V: float) -> dict[str, float]:

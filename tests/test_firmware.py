@@ -276,6 +276,10 @@ def test_config_is_validated():
     ("error_window", 1000, r"error_window: expected an integer 4..100 frames"),
     ("error_budget", 10, r"error_budget: expected an integer 0..9 frames \(under half the window of 20"),
     ("error_budget", -1, r"error_budget: expected an integer 0..9"),
+    ("error_leak_frames", 16, r"error_leak_frames: expected an integer 17..96 frames \(each invalid BRAKE_CMD"),
+    ("error_leak_frames", 97, r"error_leak_frames: expected an integer 17..96 frames .*drops 1 BRAKE_CMD in 100"),
+    ("error_leak_budget", 1, r"error_leak_budget: expected an integer 2..16 \(invalid BRAKE_CMD beyond the drain"),
+    ("error_leak_budget", 17, r"error_leak_budget: expected an integer 2..16 .*5-frame cycle fails safe"),
 ])
 def test_every_firmware_setting_is_bounded_with_its_reason(key, value, expected, tmp_path):
     """issue 10: `[firmware] brake_timeout_s = inf` turned the watchdog off."""
@@ -336,18 +340,36 @@ def test_finding_an_armed_car_with_90_percent_bad_crc_brake_commands_fails_safe(
     assert CODEC.decode(CODEC.encode("CAR_STATUS", status, 0)).values["fault_brake_cmd_invalid"] == 1
 
 
-def test_error_budget_tolerates_isolated_bad_frames():
+def _corrupt_every(every: int, frames: int) -> tuple[Firmware, int | None]:
+    """An armed car whose BRAKE_CMD fails its CRC once every `every` frames (1 kHz) for `frames` frames: the car
+    and the frame at which it released the brakes (None: never)."""
     fw, rig = armed()
-    for k in range(1, 300):
+    for k in range(1, frames + 1):
         t = 0.1 + k * 0.001
         msg = rig.tx.message("BRAKE_CMD", {"brake_duty_fl": 0.5, "brake_duty_fr": 0.5, "brake_duty_rl": 0.0,
                                            "brake_duty_rr": 0.0})
-        # 1 frame in 10 hit: its CRC fails and the next one's counter jumps by 2 (max_delta_counter 1), so 4
-        # errors in every window of 20 statuses: just within the budget of 4
-        fw.receive(_corrupt(msg) if k % 10 == 0 else msg, t)
+        fw.receive(_corrupt(msg) if k % every == 0 else msg, t)
         _keep_alive(rig, t, k)
-        fw.update(t)
-    assert fw.state == CarState.ARMED
+        if fw.update(t) == RELEASED:
+            return fw, k
+    return fw, None
+
+
+def test_error_budget_tolerates_isolated_bad_frames():
+    # 1 frame in 10 hit: its CRC fails and the next one's counter jumps by 2 (max_delta_counter 1), so 4
+    # errors in every window of 20 statuses: just within the window's budget of 4, for 40 frames
+    fw, released = _corrupt_every(10, 40)
+    assert released is None and fw.state == CarState.ARMED
+    # the long-horizon score tolerates 1 corrupted frame in 200 (+2 x 64, 198 drained) for good: 10 s
+    fw, released = _corrupt_every(200, 10_000)
+    assert released is None and fw.state == CarState.ARMED and fw.brake_score <= 2 * 64
+
+
+def test_a_link_corrupting_1_brake_cmd_in_10_for_long_fails_safe_on_the_error_score():
+    """Within the window's budget for ever, but each hit costs 2 x 64 and 8 frames drain: released at frame 50."""
+    fw, released = _corrupt_every(10, 2000)
+    assert released == 50 and fw.latched == frozenset({"BRAKE_CMD error score"})
+    assert fw.status_values(2.2, 7.4)["fault_brake_cmd_invalid"] == 1.0
 
 
 def test_a_replayed_old_arm_never_arms_the_car():
@@ -422,12 +444,12 @@ def test_token_changes_on_every_state_change_and_is_published():
 # ---- a replayed cycle of recorded BRAKE_CMD frames (a reviewer's attack on the watchdog, audit of issue 10) ----
 
 
-def _armed_core(core: str):
+def _armed_core(core: str, defines=()):
     """An armed car on the Python reference or the C core (same calls), and the scripted rig."""
     if core == "c":
         from firmware_proto.cfirmware import CFirmware, CompilerMissing
         try:
-            fw = CFirmware(FirmwareConfig(), CODEC, start_s=0.0)
+            fw = CFirmware(FirmwareConfig(), CODEC, start_s=0.0, defines=defines)
         except CompilerMissing as exc:
             pytest.skip(str(exc))
     else:
@@ -440,27 +462,37 @@ def _armed_core(core: str):
     return fw, rig
 
 
-def _replay_cycle(core: str, cycle: int, replay_s: float = 2.0) -> float | None:
+FULL = dict(zip(("brake_duty_fl", "brake_duty_fr", "brake_duty_rl", "brake_duty_rr"), (1.0,) * 4))
+
+
+def _replay_cycle(core: str, cycle: int, replay_s: float = 2.0, defines=()):
     """Record `cycle` consecutive live BRAKE_CMD at full duty, then send them again and again in order, one per
     1 ms (what a CAN adapter's multi-frame cyclic buffer, or a replayed recording, does); heartbeat and DRIVE_CMD
-    stay live. Returns how long after the last live BRAKE_CMD the brakes were released (None: never)."""
-    fw, rig = _armed_core(core)
-    full = dict(zip(("brake_duty_fl", "brake_duty_fr", "brake_duty_rl", "brake_duty_rr"), (1.0,) * 4))
+    stay live. Returns how long after the last live BRAKE_CMD the brakes were released (None: never), and the car."""
+    fw, rig = _armed_core(core, defines)
     recorded, t = [], 0.1
     for k in range(cycle):
         t += 0.001
-        recorded.append(rig.tx.message("BRAKE_CMD", full))
+        recorded.append(rig.tx.message("BRAKE_CMD", FULL))
         fw.receive(recorded[-1], t)
         _keep_alive(rig, t, k)
         assert fw.update(t).brake_duty == (1.0,) * 4
     last_live = t
-    for k in range(int(replay_s / 0.001)):
+    for k in range(int(round(replay_s / 0.001))):
         t += 0.001
         fw.receive(recorded[k % cycle], t)
         _keep_alive(rig, t, k)
         if fw.update(t) == RELEASED:
-            return t - last_live
-    return None
+            return t - last_live, fw
+    return None, fw
+
+
+def score_bound_frames(cycle: int, config: FirmwareConfig = FirmwareConfig()) -> float:
+    """Frames of a replayed `cycle` (not a multiple of 16) until the error score fails safe, at most: each pass
+    adds D for its one error and drains cycle - 1, so more than B * D takes B * D / (D - cycle + 1) passes;
+    the update after the error frame that crosses it releases (+ 1 frame)."""
+    d, b = config.error_leak_frames, config.error_leak_budget
+    return b * d * cycle / (d - cycle + 1) + 1
 
 
 @pytest.mark.parametrize("core", ["python", "c"])
@@ -468,16 +500,80 @@ def _replay_cycle(core: str, cycle: int, replay_s: float = 2.0) -> float | None:
 def test_a_replayed_cycle_of_up_to_4_brake_cmds_fails_safe_within_the_watchdog(core, cycle):
     """Each pass of the cycle costs one REPEATED or WRONGSEQUENCE status: with at most 4 frames per pass more
     than error_budget (4) of the window's 20 statuses are errors, so the budget (or the watchdog) releases."""
-    released_after = _replay_cycle(core, cycle)
+    released_after, _ = _replay_cycle(core, cycle)
     assert released_after is not None and released_after <= FirmwareConfig().brake_timeout_s + 0.001 + 1e-9
 
 
-@pytest.mark.xfail(strict=True, reason="known limit (README, Safety): a replayed cycle of 5 or more recorded "
-                   "BRAKE_CMD costs at most error_budget = 4 errors per window of 20, and the other frames of each "
-                   "pass are in sequence, so they are new data to any 4-bit counter; only a freshness value the "
-                   "replay cannot reproduce (a longer counter, a per-session value in the CRC) closes it")
 @pytest.mark.parametrize("core", ["python", "c"])
-@pytest.mark.parametrize("cycle", [5, 8, 15, 16, 17])
-def test_known_limit_a_replayed_cycle_of_5_or_more_brake_cmds_keeps_the_car_braking(core, cycle):
-    released_after = _replay_cycle(core, cycle)
-    assert released_after is not None and released_after <= FirmwareConfig().brake_timeout_s + 0.001 + 1e-9
+@pytest.mark.parametrize("cycle", [c for c in range(5, 41) if c % 16])
+def test_a_replayed_cycle_of_5_to_40_brake_cmds_fails_safe_on_the_error_score(core, cycle):
+    """The audit's known limit, closed: a cycle of k >= 5 costs one error per pass, within the window's budget,
+    but the long-horizon error score gains D - k + 1 per pass and releases the brakes within the bound (k = 5:
+    41 frames, 41 ms at 1 kHz; k = 17: 171 ms; k = 40: 721 ms), with its reason and fault flag."""
+    released_after, fw = _replay_cycle(core, cycle)
+    assert released_after is not None, f"a replayed cycle of {cycle} kept the car braking for 2 s"
+    assert released_after <= score_bound_frames(cycle) * 0.001 + 1e-9
+    assert released_after > FirmwareConfig().brake_timeout_s  # the window's budget never fired: the score did
+    assert fw.state == CarState.FAILSAFE and fw.latched == frozenset({"BRAKE_CMD error score"})
+    t = 0.1 + cycle * 0.001 + released_after  # the release: the replayed frames in sequence kept BRAKE_CMD fresh
+    status = fw.status_values(t, 7.4) if core == "python" else CODEC.decode(fw.frame("CAR_STATUS", t)).values
+    assert status["fault_brake_cmd_invalid"] == 1 and status["fault_brake_cmd_timeout"] == 0
+
+
+def test_the_error_score_fail_safe_names_its_reason():
+    released_after, fw = _replay_cycle("python", 5)
+    assert fw.transitions[-1].new == CarState.FAILSAFE
+    assert "BRAKE_CMD error score" in fw.transitions[-1].reason and "above 8 x 64" in fw.transitions[-1].reason
+
+
+def test_a_broken_c_build_without_the_leak_keeps_the_car_braking():
+    """-DCAR_FW_BROKEN_NO_LEAK never adds to the score: the replay test catches it (else it proves nothing)."""
+    released_after, fw = _replay_cycle("c", 5, defines=("CAR_FW_BROKEN_NO_LEAK",))
+    assert released_after is None and fw.state == CarState.ARMED
+
+
+@pytest.mark.xfail(strict=True, reason="known limit (README, Safety): a replayed cycle of 16 (or 32, 48, ...) "
+                   "recorded BRAKE_CMD with a constant payload is byte for byte a live sender (the 4-bit counter "
+                   "wraps with no error at all); only a freshness value the replay cannot reproduce (a longer "
+                   "counter, a per-session value in the CRC) closes it")
+@pytest.mark.parametrize("core", ["python", "c"])
+@pytest.mark.parametrize("cycle", [16, 32])
+def test_known_limit_a_replayed_cycle_of_16_brake_cmds_keeps_the_car_braking(core, cycle):
+    released_after, _ = _replay_cycle(core, cycle)
+    assert released_after is not None
+
+
+def _lossy_live_sender(core: str, lost, seconds: float = 10.0):
+    """A live rig sending BRAKE_CMD at full duty every 1 ms for `seconds`, frame k lost (never received) when
+    lost(k); heartbeat and DRIVE_CMD live. Returns the car and the time of the first release (None: never)."""
+    fw, rig = _armed_core(core)
+    t = 0.1
+    for k in range(int(round(seconds / 0.001))):
+        t += 0.001
+        msg = rig.tx.message("BRAKE_CMD", FULL)
+        if not lost(k):
+            fw.receive(msg, t)
+        _keep_alive(rig, t, k)
+        if fw.update(t) == RELEASED:
+            return fw, t
+    return fw, None
+
+
+@pytest.mark.parametrize("core", ["python", "c"])
+@pytest.mark.parametrize("pattern", ["every 100th", "1 % at random"])
+def test_a_live_sender_losing_1_frame_in_100_never_fails_safe(core, pattern):
+    """Each lost frame costs one WRONGSEQUENCE (the next frame's counter jumps by 2) and that frame's data:
+    +64 and 98 drained per 100 frames, so the score stays near 0 for good (10 s at 1 kHz)."""
+    import random
+    rng = random.Random(10)
+    lost = (lambda k: k % 100 == 99) if pattern == "every 100th" else (lambda k: rng.random() < 0.01)
+    fw, released_at = _lossy_live_sender(core, lost)
+    assert released_at is None and fw.state == CarState.ARMED
+    assert fw.brake_score <= 2 * fw.config.error_leak_frames
+
+
+@pytest.mark.parametrize("core", ["python", "c"])
+def test_a_link_losing_1_frame_in_50_fails_safe_on_the_error_score(core):
+    """More than 1 in D + 2 = 66 lost (each costs an error of +64 and a frame that does not drain) fails safe."""
+    fw, released_at = _lossy_live_sender(core, lambda k: k % 50 == 49)
+    assert released_at is not None and fw.latched == frozenset({"BRAKE_CMD error score"})

@@ -35,6 +35,12 @@ int car_fw_config_check(const car_fw_config_t *c)
     if (c->version[0] > 15u || c->version[1] > 63u || c->version[2] > 63u) {
         return -5;
     }
+    if (c->error_leak_frames < 17u || c->error_leak_frames > 96u) {
+        return -6;
+    }
+    if (c->error_leak_budget < 2u || c->error_leak_budget > 16u) {
+        return -7;
+    }
     return 0;
 }
 
@@ -270,6 +276,9 @@ static void go(car_fw_t *fw, uint8_t state)
         fw->transitions++;
         fw->latched = 0u;
         fw->state = state;
+        if (state == STATE_ARMED) {
+            fw->brake_score = 0u;
+        }
         new_token(fw);
     }
 }
@@ -351,6 +360,25 @@ static void command(car_fw_t *fw, uint8_t cmd, uint16_t token, bool is_new, uint
     }
 }
 
+/* Firmware._score: a BRAKE_CMD frame into the error score; a new valid one drains 1 (not below 0), any other
+ * adds error_leak_frames, saturating one step above the limit (at most 17 x 96 = 1632: fits 16 bits). */
+static void score(car_fw_t *fw, int fault)
+{
+    uint16_t leak = fw->config.error_leak_frames;
+    uint16_t cap = (uint16_t)((fw->config.error_leak_budget + 1u) * leak);
+
+    if (fault == CAR_FW_FAULT_NONE) {
+        if (fw->brake_score > 0u) {
+            fw->brake_score--;
+        }
+    } else {
+#ifdef CAR_FW_BROKEN_NO_LEAK /* a deliberately broken build: the replay and differential tests must catch it */
+        leak = 0u;
+#endif
+        fw->brake_score = (uint16_t)(fw->brake_score > cap - leak ? cap : fw->brake_score + leak);
+    }
+}
+
 int car_fw_receive(car_fw_t *fw, const car_can_frame_t *frame, uint64_t now)
 {
     rx_frame_t f;
@@ -358,6 +386,10 @@ int car_fw_receive(car_fw_t *fw, const car_can_frame_t *frame, uint64_t now)
     int rx;
     int fault = rx_check(fw, frame, now, &rx, &intact, &f);
 
+    /* an extended, remote or error frame with BRAKE_CMD's ID is no BRAKE_CMD (the reference names it unknown) */
+    if (rx == CAR_FW_RX_BRAKE_CMD && fault != CAR_FW_FAULT_UNKNOWN_ID) {
+        score(fw, fault);
+    }
     if (!intact) {
         return fault;
     }
@@ -382,6 +414,9 @@ void car_fw_update(car_fw_t *fw, uint64_t now, car_fw_demand_t *demand)
         if (fw->rx[CAR_FW_RX_BRAKE_CMD].sm.state == CAR_E2E_INVALID) {
 #endif
             causes |= CAR_FW_CAUSE_BRAKE_INVALID;
+        }
+        if (fw->brake_score > (uint16_t)(fw->config.error_leak_budget * fw->config.error_leak_frames)) {
+            causes |= CAR_FW_CAUSE_BRAKE_SCORE;
         }
         if (causes != 0u) {
             go(fw, STATE_FAILSAFE);
@@ -435,7 +470,7 @@ static int pack_status(car_fw_t *fw, uint64_t now, int32_t battery, uint8_t *dat
     m.fault_rig_heartbeat_timeout = (causes & CAR_FW_CAUSE_HEARTBEAT_TIMEOUT) != 0u;
     m.fault_estop_requested = estop_requested(fw) || fw->state == STATE_ESTOP;
     m.fault_arm_refused = fw->arm_refused != CAR_FW_ARM_OK;
-    m.fault_brake_cmd_invalid = (causes & CAR_FW_CAUSE_BRAKE_INVALID) != 0u ||
+    m.fault_brake_cmd_invalid = (causes & (CAR_FW_CAUSE_BRAKE_INVALID | CAR_FW_CAUSE_BRAKE_SCORE)) != 0u ||
                                 fw->rx[CAR_FW_RX_BRAKE_CMD].sm.state == CAR_E2E_INVALID;
     m.fault_frame_rejected = rejected != fw->rejected_at_status;
     m.fault_low_battery = battery_raw < (int32_t)fw->config.low_battery_raw;
@@ -639,4 +674,9 @@ int car_fw_latched(const car_fw_t *fw)
 int car_fw_arm_refused(const car_fw_t *fw)
 {
     return fw->arm_refused;
+}
+
+uint16_t car_fw_brake_score(const car_fw_t *fw)
+{
+    return fw->brake_score;
 }

@@ -5,7 +5,8 @@
  *
  * State machine (BOOT, DISARMED, ARMED, FAILSAFE, ESTOP), arming rules with the session token, watchdogs of
  * BRAKE_CMD / DRIVE_CMD / RIG_HEARTBEAT, E-stop, the E2E receive checks (per-frame check status feeding the
- * supervision state machine NODATA / INIT / VALID / INVALID over a window), the error-budget fail-safe,
+ * supervision state machine NODATA / INIT / VALID / INVALID over a window), the error-budget fail-safe and
+ * the long-horizon error score of BRAKE_CMD (a leaky bucket),
  * the per-wheel brake PWM demand, and the frames the car sends (CAR_STATUS, CAR_DIAG, the sensor frames).
  * The Python reference is the specification; tests/test_c_firmware.py drives both side by side and
  * compares states, demands and every sent frame bit for bit.
@@ -92,6 +93,7 @@ enum car_fw_tx {
 #define CAR_FW_CAUSE_DRIVE_TIMEOUT (2u)
 #define CAR_FW_CAUSE_HEARTBEAT_TIMEOUT (4u)
 #define CAR_FW_CAUSE_BRAKE_INVALID (8u)
+#define CAR_FW_CAUSE_BRAKE_SCORE (16u) /* the long-horizon error score of BRAKE_CMD */
 
 /** Settings (FirmwareConfig with times in HAL units, already divided by the rate scale). */
 typedef struct {
@@ -104,6 +106,8 @@ typedef struct {
     uint8_t max_delta_counter;           /* 1..3 */
     uint8_t error_window;                /* 4..CAR_FW_WINDOW_MAX */
     uint8_t error_budget;                /* 0..(error_window - 1) / 2 */
+    uint8_t error_leak_frames;           /* 17..96: an invalid BRAKE_CMD adds this to the score, a new one drains 1 */
+    uint8_t error_leak_budget;           /* 2..16: a score above this x error_leak_frames while ARMED fails safe */
     uint8_t version[3];                  /* major 0..15, minor 0..63, patch 0..63 */
 } car_fw_config_t;
 
@@ -171,11 +175,13 @@ typedef struct {
     uint8_t arm_refused;    /* enum car_fw_arm_refused */
     uint8_t transitions;    /* state changes, modulo 256 */
     uint16_t token;
+    uint16_t brake_score;   /* BRAKE_CMD's error score (leaky bucket), 0..(error_leak_budget + 1) x error_leak_frames */
     void *hal;
 } car_fw_t;
 
 /** 0 if the settings are within FirmwareConfig's bounds, else a negative number naming the first bad one:
- *  -1 timeouts, -2 max_delta_counter, -3 error_window, -4 error_budget, -5 version. */
+ *  -1 timeouts, -2 max_delta_counter, -3 error_window, -4 error_budget, -5 version, -6 error_leak_frames,
+ *  -7 error_leak_budget. */
 int car_fw_config_check(const car_fw_config_t *config);
 
 /** Start in BOOT at time `now` (boot_time later DISARMED); `hal` is passed to every car_hal_* call.
@@ -207,6 +213,7 @@ void car_fw_counts(const car_fw_t *fw, int rx, car_fw_counts_t *out);
 uint32_t car_fw_unknown(const car_fw_t *fw);
 int car_fw_latched(const car_fw_t *fw);
 int car_fw_arm_refused(const car_fw_t *fw);
+uint16_t car_fw_brake_score(const car_fw_t *fw);
 size_t car_fw_sizeof(void);
 
 #ifdef __cplusplus

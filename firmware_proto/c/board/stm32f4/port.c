@@ -323,7 +323,8 @@ static const car_fw_config_t config = {
                   1000u * CAR_WHEEL_SPEED_CYCLE_TIME_MS, 1000u * CAR_STEER_MEAS_CYCLE_TIME_MS,
                   1000u * CAR_CAR_STATUS_CYCLE_TIME_MS, 1000u * CAR_CAR_DIAG_CYCLE_TIME_MS},
     .low_battery_raw = 330u, /* 6.6 V in 0.02 V */
-    .max_delta_counter = 1u, .error_window = 20u, .error_budget = 4u, .version = {0u, 1u, 0u}};
+    .max_delta_counter = 1u, .error_window = 20u, .error_budget = 4u,
+    .error_leak_frames = 64u, .error_leak_budget = 8u, .version = {0u, 1u, 0u}};
 
 int main(void)
 {
