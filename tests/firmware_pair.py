@@ -8,8 +8,9 @@ seconds, which is exact in binary floating point, so both compare the same times
 An op is a tuple (see OPS): frames of the rig (good cycles, commands with the current, a stale or a random
 session token, and every fault kind: CRC, DLC, range, repeated counter, counter jump, unknown ID,
 extended/remote/error frames, a frame the car itself sends), clock steps (including to exactly a
-watchdog's boundary), updates and the car's frames from raw sensor readings. After every op the states,
-tokens, arm-refusal reasons, latched causes, supervision states and validity of each command frame agree;
+watchdog's boundary), replayed cycles of recorded BRAKE_CMD, updates and the car's frames from raw sensor
+readings. After every op the states, tokens, arm-refusal reasons, latched causes, BRAKE_CMD's error score,
+supervision states and validity of each command frame agree;
 after an update the brake, steer and throttle demands agree; every frame the car sends agrees byte for byte.
 """
 from __future__ import annotations
@@ -52,8 +53,11 @@ def units_of(seconds: float) -> int:
 class Pair:
     """One reference Firmware and one CFirmware, and the rig that talks to both."""
 
-    def __init__(self, config: FirmwareConfig = FirmwareConfig(), seed: int = 0, defines=(), rng_seed: int = 0):
+    def __init__(self, config: FirmwareConfig = FirmwareConfig(), seed: int = 0, defines=(), rng_seed: int = 0,
+                 compare_score: bool = True):
+        """`compare_score=False` leaves out BRAKE_CMD's error score (a test that the behaviour alone shows it)."""
         self.config = config
+        self.compare_score = compare_score
         self.py = Firmware(config, CODEC, start_s=0.0, token_seed=seed)
         self.c = CFirmware(config, CODEC, 0.0, token_seed=seed, time_unit_s=UNIT_S, defines=defines)
         self.rng = random.Random(rng_seed)
@@ -80,6 +84,8 @@ class Pair:
             self.fail(f"arm refused: reference {py.arm_refused!r}, C {c.arm_refused!r}")
         if py.latched != c.latched:
             self.fail(f"latched: reference {sorted(py.latched)}, C {sorted(c.latched)}")
+        if self.compare_score and py.brake_score != c.brake_score:
+            self.fail(f"BRAKE_CMD error score: reference {py.brake_score}, C {c.brake_score}")
         for name in CYCLIC:
             got = (c.rx.state(name), c.rx.valid(name, ts), c.rx.timed_out(name, ts))
             want = (py.rx.state(name), py.rx.valid(name, ts), py.rx.timed_out(name, ts))
@@ -88,6 +94,8 @@ class Pair:
         if self.old_tokens[-1] != py.token:
             self.old_tokens.append(py.token)
         self.seen.add(f"state {py.state.name}")
+        if py.brake_score > py.config.error_leak_budget * py.config.error_leak_frames:
+            self.seen.add("score above the limit")
         if py.arm_refused:
             self.seen.add(f"arm refused {arm_reason_code(py.arm_refused)}")
         for cause in py.latched:
@@ -198,6 +206,22 @@ class Pair:
         msg = self.good("RIG_COMMAND", {"command": command, "session_token": token})
         self.feed(msg, f"{RigCommand(command).name} with {token_kind} token {token}")
 
+    def op_replay(self, k: int, n: int, dt: int) -> None:
+        """k good BRAKE_CMD recorded, then replayed in order (an adapter's cyclic buffer) for n rounds, dt apart,
+        DRIVE_CMD and the heartbeat live, each round followed by an update: one error per pass, within the
+        window's budget for k >= 5; the error score fills."""
+        recorded = []
+        for _ in range(k):
+            self.advance(dt)
+            recorded.append(self.good("BRAKE_CMD"))
+            self.feed(recorded[-1], "good BRAKE_CMD (recorded)")
+            self.op_cycle(1, 0, 6)
+        for i in range(n):
+            self.advance(dt)
+            self.feed(recorded[i % k], f"replayed BRAKE_CMD {i % k} of {k}")
+            self.op_cycle(1, 0, 6)
+        self.seen.add("replay")
+
     def op_estop_beat(self) -> None:
         self.feed(self.good("RIG_HEARTBEAT", {"rig_state": 3, "estop": 1}), "heartbeat estop=1")
 
@@ -272,7 +296,10 @@ class Pair:
 def random_op(r: random.Random) -> tuple:
     """One op, weighted so that a stream arms the car and then breaks it in every way."""
     kind = r.choices(("cycle", "command", "fault", "burst", "wait", "wait_to", "send", "estop_beat", "update",
-                      "ahead"), weights=(30, 14, 20, 6, 4, 5, 10, 2, 3, 4))[0]
+                      "ahead", "replay"), weights=(30, 14, 20, 6, 4, 5, 10, 2, 3, 4, 2))[0]
+    if kind == "replay":
+        return ("replay", r.randint(2, 24), r.choice((r.randint(1, 60), r.randint(60, 400))),
+                r.choice((1049, 1049, 1000, r.randint(500, 2000))))
     if kind == "ahead":
         return ("ahead", r.randint(1, 30), r.randint(1, 2000), r.choice((7, 7, r.randrange(8))))
     if kind == "burst":
@@ -302,7 +329,8 @@ def random_config(r: random.Random) -> FirmwareConfig:
                           heartbeat_timeout_s=r.randint(20972, 524288) * UNIT_S,
                           boot_time_s=r.randint(0, 60000) * UNIT_S, low_battery_V=r.uniform(6.0, 8.4),
                           max_delta_counter=r.randint(1, 3), error_window=window,
-                          error_budget=r.randint(0, (window - 1) // 2), version=(r.randint(0, 15), r.randint(0, 63),
+                          error_budget=r.randint(0, (window - 1) // 2), error_leak_frames=r.randint(17, 96),
+                          error_leak_budget=r.randint(2, 16), version=(r.randint(0, 15), r.randint(0, 63),
                                                                                  r.randint(0, 63)))
 
 

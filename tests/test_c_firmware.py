@@ -28,6 +28,7 @@ MATRIX = {"state BOOT", "state DISARMED", "state ARMED", "state FAILSAFE", "stat
           "fault none", "fault bad_crc", "fault wrong_length", "fault out_of_range", "fault counter_repeated",
           "fault counter_jump", "fault unknown_id", "fault not_valid",
           "latched BRAKE_CMD", "latched DRIVE_CMD", "latched RIG_HEARTBEAT", "latched BRAKE_CMD invalid",
+          "latched BRAKE_CMD error score", "score above the limit", "replay",
           "arm refused 1", "arm refused 2", "arm refused 3", "arm refused 5",
           *(f"sent {name}" for name in fp.TX)}
 # arm refused 4 ("heartbeat requests E-stop" while DISARMED) cannot happen in the reference: a new valid
@@ -47,16 +48,39 @@ def scenario(pair: fp.Pair) -> None:
         pair.apply(op)
 
 
+def replay_scenario(pair: fp.Pair, k: int = 5) -> None:
+    """Arm, replay a k-cycle of recorded BRAKE_CMD until the error score fails safe, clear, arm again (the score
+    starts at 0 on arming), then live frames with one lost BRAKE_CMD in 100."""
+    for op in [("cycle", 60, 1049, 7), ("command", 1, "current", False), ("replay", k, 400, 1049),
+               ("command", 4, "current", False), ("cycle", 20, 1049, 7), ("command", 1, "current", False)]:
+        pair.apply(op)
+    for _ in range(10):
+        pair.apply(("cycle", 99, 1049, 7))
+        pair.good("BRAKE_CMD")  # lost: never received
+
+
 def test_scenario_agrees_and_arms():
     pair = fp.Pair(fp.exact(FirmwareConfig()), seed=5)
     scenario(pair)
     assert {"state ARMED", "latched BRAKE_CMD invalid", "state ESTOP", "braking"} <= pair.seen
 
 
+@pytest.mark.parametrize("k", [5, 9, 17, 23])
+def test_a_replayed_cycle_agrees_and_fills_the_error_score(k):
+    """The reference and the C core agree while a replayed cycle fills the score to the fail-safe, and after."""
+    pair = fp.Pair(fp.exact(FirmwareConfig()), seed=k, rng_seed=k)
+    replay_scenario(pair, k)
+    assert {"latched BRAKE_CMD error score", "score above the limit"} <= pair.seen
+    assert pair.py.state == CarState.ARMED and pair.py.brake_score < 64  # re-armed; 1 lost in 100 never trips it
+
+
 def test_seeded_streams_agree_over_the_fault_matrix():
     seen: set[str] = set()
     pair = fp.Pair(fp.exact(FirmwareConfig()), seed=5)
     scenario(pair)
+    seen |= pair.seen
+    pair = fp.Pair(fp.exact(FirmwareConfig()), seed=6)
+    replay_scenario(pair)
     seen |= pair.seen
     for seed in SEEDS:
         seen |= fp.run_stream(seed, 300).seen
@@ -75,7 +99,8 @@ def test_generated_streams_agree(config_seed, token_seed, ops):
 
 
 @pytest.mark.parametrize("flag, rule", [("CAR_FW_BROKEN_IGNORE_BUDGET", "the error budget"),
-                                        ("CAR_FW_BROKEN_REPEAT_IS_NEW", "a repeated counter is never new data")])
+                                        ("CAR_FW_BROKEN_REPEAT_IS_NEW", "a repeated counter is never new data"),
+                                        ("CAR_FW_BROKEN_NO_LEAK", "the long-horizon error score")])
 def test_a_broken_build_is_caught(flag, rule):
     """A C build without one rule differs from the reference in the same streams (else the test proves nothing)."""
     pair = fp.Pair(fp.exact(FirmwareConfig()), seed=5, defines=(flag,))
@@ -83,6 +108,16 @@ def test_a_broken_build_is_caught(flag, rule):
         scenario(pair)
         for seed in SEEDS:
             fp.run_stream(seed, 300, defines=(flag,))
+
+
+def test_the_broken_no_leak_build_is_caught_by_behaviour_alone():
+    """Without comparing the score, the replay scenario still tells the broken build apart: the reference fails
+    safe (state, latched cause, released demand), the broken C core keeps braking."""
+    pair = fp.Pair(fp.exact(FirmwareConfig()), seed=6, defines=("CAR_FW_BROKEN_NO_LEAK",), compare_score=False)
+    with pytest.raises(fp.Mismatch, match="state: reference FAILSAFE, C ARMED|latched|demand"):
+        replay_scenario(pair)
+    clean = fp.Pair(fp.exact(FirmwareConfig()), seed=6, compare_score=False)
+    replay_scenario(clean)
 
 
 def test_step_sends_each_frame_at_its_period_through_the_hal():
@@ -135,7 +170,9 @@ def test_sent_frames_decode_and_clamp():
 
 
 @pytest.mark.parametrize("field, value", [("error_window", 3), ("error_window", 101), ("max_delta_counter", 0),
-                                          ("max_delta_counter", 4), ("brake_timeout", 0)])
+                                          ("max_delta_counter", 4), ("brake_timeout", 0), ("error_leak_frames", 16),
+                                          ("error_leak_frames", 97), ("error_leak_budget", 1),
+                                          ("error_leak_budget", 17)])
 def test_c_config_check_rejects_out_of_bounds(field, value):
     config = cfirmware.c_config(FirmwareConfig(), Codec())
     setattr(config, field, value)
