@@ -8,6 +8,8 @@ the frames on the wire (not the firmware's internals):
   2. The car never arms without a new intact ARM carrying the car's current session token, and a new intact
      heartbeat within heartbeat_timeout_s.
   3. ESTOP is left only by a new intact CLEAR with the current token (to DISARMED).
+  4. A replayed cycle of k recorded BRAKE_CMD (k = 5..19, 17 for 16: a CAN adapter's multi-frame cyclic buffer)
+     never keeps the brakes applied longer than the error score's bound, B * D * k / (D - k + 1) + k frames.
 """
 from __future__ import annotations
 
@@ -28,7 +30,7 @@ TICK_S = 0.001
 DUTIES = ("brake_duty_fl", "brake_duty_fr", "brake_duty_rl", "brake_duty_rr")
 ACTIONS = ("brake", "brake", "brake", "brake_repeat", "brake_stuck", "brake_corrupt", "brake_jump", "drive",
            "beat", "beat", "beat_repeat", "beat_estop", "arm", "arm", "arm_old", "command_replay", "disarm",
-           "estop", "clear", "clear_old", "silence", "keepalive", "keepalive")
+           "estop", "clear", "clear_old", "silence", "keepalive", "keepalive", "brake_replay")
 SCENARIOS = st.lists(st.tuples(st.sampled_from(ACTIONS), st.integers(0, 1000)), min_size=30, max_size=200)
 
 
@@ -56,6 +58,13 @@ class Oracle:
         if new:
             self.last_new_s[decoded.name] = t_s
         return new, decoded
+
+
+def replay_bound_frames(cycle: int, config: FirmwareConfig) -> int:
+    """The most frames a replayed `cycle` (one error per pass) brakes an armed car, from any phase: the first
+    error within cycle - 1 frames, then B * D / (D - cycle + 1) passes of net gain D - cycle + 1 each."""
+    d, b = config.error_leak_frames, config.error_leak_budget
+    return int(b * d * cycle / (d - cycle + 1)) + cycle
 
 
 class Scenario:
@@ -99,7 +108,7 @@ class Scenario:
             if not (cmd == RigCommand.CLEAR and token_ok and after == CarState.DISARMED):
                 self.violations.append(f"t={self.t:.3f}: left ESTOP to {after.name} without a new CLEAR")
 
-    def tick(self) -> None:
+    def tick(self):
         self.t = round(self.t + TICK_S, 9)
         demand = self.fw.update(self.t)
         if any(d > 0 for d in demand.brake_duty):
@@ -107,6 +116,7 @@ class Scenario:
             if last is None or self.t - last > self.fw.brake_timeout_s + TICK_S + 1e-9:
                 self.violations.append(f"t={self.t:.3f}: braking {demand.brake_duty} "
                                        f"{'never' if last is None else f'{self.t - last:.4f} s after'} a new BRAKE_CMD")
+        return demand
 
     def command(self, command: RigCommand, token: int | None = None) -> None:
         token = self.fw.token if token is None else token
@@ -146,6 +156,32 @@ class Scenario:
 
     def do_brake_jump(self, p):
         self.send(self.frame("BRAKE_CMD", dict.fromkeys(DUTIES, p / 1000), skip=2 + p % 13))
+
+    def do_brake_replay(self, p):
+        """An adapter's multi-frame cyclic buffer: k live BRAKE_CMD at full duty recorded, then replayed in order
+        from phase p, DRIVE_CMD and the heartbeat live; past the bound the brakes must be released."""
+        k = 5 + p % 15
+        k = 17 if k == 16 else k  # 16 (a constant payload) is byte for byte a live sender: the known limit
+        recorded = []
+        for i in range(k):
+            recorded.append(self.frame("BRAKE_CMD", dict.fromkeys(DUTIES, 1.0)))
+            self.send(recorded[-1])
+            self._live(i)
+            self.tick()
+        limit = replay_bound_frames(k, self.cfg)
+        for i in range(limit + 3 if self.fw.state == CarState.ARMED else k):
+            self.send(recorded[(p + i) % k])
+            self._live(i)
+            if any(self.tick().brake_duty) and i + 1 > limit:
+                self.violations.append(f"t={self.t:.3f}: braking after {i + 1} frames of a replayed cycle of {k}, "
+                                       f"bound {limit}")
+                return
+
+    def _live(self, i: int) -> None:
+        if i % 5 == 0:
+            self.send(self.frame("DRIVE_CMD", {"steer_cmd_rad": 0.0, "throttle": 0.0}))
+        if i % 10 == 0:
+            self.send(self.frame("RIG_HEARTBEAT", {"rig_state": 2, "estop": 0}))
 
     def do_drive(self, p):
         self.send(self.frame("DRIVE_CMD", {"steer_cmd_rad": 0.0, "throttle": 0.0}))
@@ -203,7 +239,7 @@ PROPERTY = settings(max_examples=300, deadline=None, suppress_health_check=[Heal
 
 @PROPERTY
 @given(SCENARIOS)
-def test_property_the_firmware_keeps_its_three_safety_invariants(actions):
+def test_property_the_firmware_keeps_its_four_safety_invariants(actions):
     assert Scenario(healthy()).run(actions) == []
 
 
@@ -213,9 +249,11 @@ def test_the_scenarios_reach_the_interesting_states():
     again = [("keepalive", 0)] * 20 + [("disarm", 0)] + [("keepalive", 0)] * 3 + [("arm", 0)]
     s.run([("keepalive", 0)] * 3 + [("arm", 0)] + [("brake", 800)] * 5 + [("brake_repeat", 0)] * 30
           + again + [("silence", 30)] + again + [("estop", 0), ("clear", 0)])
+    s.run([("keepalive", 0)] * 20 + [("disarm", 0)] + [("keepalive", 0)] * 3 + [("arm", 0), ("brake_replay", 0)])
     reasons = [tr.reason for tr in s.fw.transitions]
-    assert reasons.count("ARM command") == 3 and "CLEAR command" in reasons
+    assert reasons.count("ARM command") == 4 and "CLEAR command" in reasons
     assert any("invalid BRAKE_CMD" in r for r in reasons) and any("timeout of BRAKE_CMD" in r for r in reasons)
+    assert "BRAKE_CMD error score" in reasons[-1]
     assert s.violations == []
 
 
@@ -253,6 +291,14 @@ class DisarmLeavesEstop(Firmware):
             self._go(CarState.DISARMED, t_s, "DISARM command")
         else:
             super()._command(command, token, new, t_s)
+
+
+class NoLeak(Firmware):
+    """The error score never grows (the long-horizon budget gone): only the window's budget and the watchdog."""
+
+    def _score(self, new_valid):
+        if new_valid:
+            super()._score(new_valid)
 
 
 def _broken(cls) -> Firmware:
@@ -295,6 +341,11 @@ def test_broken_variant_token_ignored_is_caught_by_the_arm_invariant():
 def test_broken_variant_disarm_leaving_estop_is_caught_by_the_estop_invariant():
     found = search(lambda: _broken(DisarmLeavesEstop), "left ESTOP")
     assert any(action == "disarm" for action, _ in found)
+
+
+def test_broken_variant_no_leak_is_caught_by_the_replay_invariant():
+    found = search(lambda: _broken(NoLeak), "replayed cycle")
+    assert any(action == "brake_replay" for action, _ in found)
 
 
 @pytest.mark.parametrize("action", ["brake_repeat", "brake_corrupt", "brake_jump"])

@@ -11,7 +11,7 @@
  * The Python reference is the specification; tests/test_c_firmware.py drives both side by side and
  * compares states, demands and every sent frame bit for bit.
  *
- * No heap, no OS, fixed-size state (sizeof(car_fw_t), 896 bytes on Cortex-M4), no floating point: every value is an
+ * No heap, no OS, fixed-size state (sizeof(car_fw_t), 912 bytes on Cortex-M4), no floating point: every value is an
  * integer in its DBC signal's raw units, every time an unsigned 64-bit count of HAL time units
  * (microseconds on a board). The generated car.c's encode/decode helpers (double) are not called; a
  * board build with -ffunction-sections -Wl,--gc-sections drops them (the ARM build checks no soft-float
