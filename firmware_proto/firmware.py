@@ -15,12 +15,27 @@ States (CAR_STATUS.state): BOOT -> DISARMED after boot_time_s. DISARMED -> ARMED
 ARM carrying the current session token while the rig heartbeat, BRAKE_CMD and DRIVE_CMD are all
 valid and no E-stop is requested (otherwise the ARM is refused, fault_arm_refused set and the token
 changed). ARMED -> FAILSAFE when BRAKE_CMD has had no new valid frame for brake_timeout_s (the
-watchdog), DRIVE_CMD for drive_timeout_s, the heartbeat for heartbeat_timeout_s, or when more than
-error_budget of the last error_window BRAKE_CMD frames were invalid (fault_brake_cmd_invalid); the
-causes stay latched until the state is left. FAILSAFE -> DISARMED on DISARM or CLEAR. Any state ->
+watchdog), DRIVE_CMD for drive_timeout_s, the heartbeat for heartbeat_timeout_s, when more than
+error_budget of the last error_window BRAKE_CMD frames were invalid, or when BRAKE_CMD's error score
+is above error_leak_budget x error_leak_frames (both fault_brake_cmd_invalid); the causes stay latched
+until the state is left. FAILSAFE -> DISARMED on DISARM or CLEAR. Any state ->
 ESTOP on an ESTOP command or a heartbeat with estop = 1 (any intact frame, a repeat included:
 stopping is the safe side); ESTOP -> DISARMED only on CLEAR (new, current token) while no heartbeat
 requests E-stop. Outside ARMED every brake is released, throttle is zero and the steering is centred.
+
+The error score is a long-horizon budget for BRAKE_CMD (a leaky bucket, integers only, the same in the
+C core): every BRAKE_CMD that is not new valid data (ERROR for length, CRC or range, REPEATED,
+WRONGSEQUENCE, or not VALID) adds D = error_leak_frames (64), every new valid one drains 1 (not below
+0); it saturates at (B + 1) x D and restarts at 0 on arming. It closes what the window cannot see: a
+replayed cycle of k recorded BRAKE_CMD (an adapter's multi-frame cyclic buffer, a replayed recording)
+costs one error per pass, within the window's budget for k >= 5, but gains D - k + 1 per pass, so it
+fails safe after at most B x D x k / (D - k + 1) + 1 frames (measured, both cores, 1 frame per ms:
+k = 5 in 41 ms, 8 in 65 ms, 15 in 136 ms, 17 in 171 ms, 40 in 721 ms). A cycle of a multiple of 16 is
+error-free (the 4-bit counter wraps: byte for byte a live sender with a constant payload) and one
+longer than D gains nothing: neither is caught. The price: a link that drops more than 1 BRAKE_CMD in
+D + 2 = 66 (each drop costs an error and the next frame's data), or corrupts more than 1 in
+2 x D + 2 = 130 (a CRC error and the next frame's counter jump), fails safe too; 1 lost in 100 never
+does (1 in 50: after 1.5 s).
 
 The session token (CAR_STATUS.session_token, 1..65535) changes on every state change and every
 refused ARM or CLEAR, so a rig session learns it from CAR_STATUS and an old ARM replayed later
