@@ -1,5 +1,7 @@
 """Real time: a sender that repeats one BRAKE_CMD frame every period (an adapter's cyclic-send buffer, a hung
-sender) never keeps the car braking; the car fails safe within its watchdog and stays safe.
+sender) never keeps the car braking; the car fails safe within its watchdog and stays safe. A sender that
+replays a cycle of k recorded BRAKE_CMD in order (a multi-frame cyclic buffer; k = 5, 17) fails safe on the
+error score within its bound in frames (B * D * k / (D - k + 1) + 1), on the virtual bus.
 
 Reproduces issue 10's first finding (the emulated car stayed ARMED at full brake torque for the whole 2.7 s run)
 on python-can's virtual bus (the Python reference and the C core), and on SocketCAN vcan in the QEMU guest (`make test-vcan`; every rate scaled to 5 %
@@ -36,6 +38,9 @@ class Sender:
         self.due = dict.fromkeys(self.periods, 0.0)
         self.brake = 0.0
         self.frozen: can.Message | None = None  # the BRAKE_CMD repeated as is
+        self.cycle: list[can.Message] = []  # or the recorded BRAKE_CMDs replayed in order
+        self.replayed = 0
+        self.full_duty: list[can.Message] = []  # the latest BRAKE_CMDs sent at full duty (for a cycle)
         self.last_brake: can.Message | None = None
         self.status = None
         self.states: list[tuple[float, int]] = []
@@ -50,7 +55,13 @@ class Sender:
                 continue
             self.due[name] = max(due + self.periods[name], t)
             if name == "BRAKE_CMD":
-                msg = self.frozen or self.tx.message(name, dict.fromkeys(DUTIES, self.brake))
+                if self.cycle:
+                    msg = self.cycle[self.replayed % len(self.cycle)]
+                    self.replayed += 1
+                else:
+                    msg = self.frozen or self.tx.message(name, dict.fromkeys(DUTIES, self.brake))
+                if self.brake == 1.0 and not self.frozen and not self.cycle:
+                    self.full_duty = (self.full_duty + [msg])[-64:]
                 self.last_brake = msg
                 self.bus.send(msg)
             else:
@@ -76,8 +87,9 @@ class Sender:
         self.tx.send(self.bus, "RIG_COMMAND", {"command": int(command), "session_token": token})
 
 
-def watch_new_brake_cmds(car: EmulatedCar) -> list[float]:
-    """The car-clock times of the new valid BRAKE_CMD frames the car's firmware accepts (either core)."""
+def watch_new_brake_cmds(car: EmulatedCar, every: list[float] | None = None) -> list[float]:
+    """The car-clock times of the new valid BRAKE_CMD frames the car's firmware accepts (either core); `every`
+    collects the times of all BRAKE_CMD frames it receives."""
     brake_id, times, receive = CODEC.spec("BRAKE_CMD").frame_id, [], car.receive
 
     def watched(msg: can.Message, t_s: float):
@@ -85,6 +97,8 @@ def watch_new_brake_cmds(car: EmulatedCar) -> list[float]:
         new = result.ok if hasattr(result, "ok") else result is None  # RxResult (reference) or Fault (C core)
         if new and msg.arbitration_id == brake_id:
             times.append(t_s)
+        if every is not None and msg.arbitration_id == brake_id:
+            every.append(t_s)
         return result
     car.receive = watched
     return times
@@ -176,3 +190,77 @@ def test_a_brake_cmd_repeated_every_period_fails_safe_within_the_watchdog_on_vca
             can.Bus(interface="socketcan", channel=vcan_channel) as rig_bus:
         m = repeated_brake_cmd(car_bus, rig_bus, rate_scale=0.05, firmware_core=firmware_core)
     check(m, slack_s=1.0)  # TCG
+
+
+def replayed_cycle(car_bus: can.BusABC, rig_bus: can.BusABC, cycle: int, firmware_core: str) -> dict:
+    """Arm, brake at full duty, then replay the last `cycle` BRAKE_CMD sent, in order, one per period; measure
+    how many BRAKE_CMD frames the car received from the first replayed one to its fail-safe (its own clock)."""
+    config = EmulatorConfig(initial_speed_mps=4.0, sensors=SensorConfig.ideal(), firmware_core=firmware_core)
+    car = EmulatedCar(PARAMS, config, CODEC)
+    received_s: list[float] = []
+    watch_new_brake_cmds(car, received_s)
+    stop = threading.Event()
+    out: dict = {}
+    thread = threading.Thread(target=lambda: out.update(stats=run(car_bus, car, stop)), daemon=True)
+    thread.start()
+    try:
+        rig = Sender(rig_bus, 1.0)
+        rig.wait(lambda: rig.status is not None and rig.status["state"] == CarState.DISARMED, 60.0, "car DISARMED")
+        started = rig.now()
+        rig.wait(lambda: rig.now() > started + 0.1, 1.0, "streams")
+        for attempt in range(3):  # as above: a stall just before the ARM may make the car refuse it
+            rig.command(RigCommand.ARM)
+            try:
+                rig.wait(lambda: rig.status["state"] == CarState.ARMED, 1.0, "car ARMED")
+                break
+            except AssertionError as exc:
+                if attempt == 2:
+                    raise AssertionError(f"{exc}; the car's reason: {car.firmware.arm_refused!r}") from None
+                seen = len(rig.states)
+                rig.wait(lambda: len(rig.states) > seen + 1, 1.0, "a CAR_STATUS with the new token")
+        rig.brake = 1.0
+        rig.wait(lambda: len(rig.full_duty) >= cycle and car.brakes.torque_Nm.min() > 0.5 *
+                 PARAMS.brake.torque_max_rear_Nm, 2.0, "full brake torque")
+        received_before = len(received_s)
+        rig.cycle = rig.full_duty[-cycle:]  # from now on the recorded frames again and again, one per period
+        t_replay = rig.now()
+        t_fail = rig.wait(lambda: rig.status["state"] == CarState.FAILSAFE, 5.0, "CAR_STATUS FAILSAFE")
+        rig.wait(lambda: rig.now() > t_fail + 0.3, 1.0, "more replays")
+        fw = car.firmware
+        failsafe = [tr for tr in fw.transitions if tr.new == CarState.FAILSAFE]
+        replayed = received_s[received_before:]
+        out.update(failsafe=failsafe, replayed_frames=rig.replayed, seen_failsafe_s=t_fail - t_replay,
+                   frames_to_failsafe=sum(1 for t in replayed if t <= failsafe[0].t_s) if failsafe else None,
+                   armed_after=[s for t, s in rig.states if t > t_fail and s == CarState.ARMED],
+                   state_end=fw.state, torque_end_Nm=float(car.brakes.torque_Nm.max()), tick_s=car.dt_s,
+                   latched=set(fw.latched))
+        print(f"replayed cycle of {cycle} BRAKE_CMD ({firmware_core}): fail-safe after {out['frames_to_failsafe']} "
+              f"replayed frames received (car clock), seen on the bus after {out['seen_failsafe_s'] * 1e3:.1f} ms; "
+              f"{failsafe[0].reason if failsafe else 'never'}")
+    finally:
+        stop.set()
+        thread.join(timeout=10)
+    return out
+
+
+@pytest.mark.parametrize("firmware_core", ["python", "c"])
+@pytest.mark.parametrize("cycle", [5, 17])
+def test_a_replayed_cycle_of_brake_cmds_fails_safe_on_the_error_score_on_the_virtual_bus(cycle, firmware_core):
+    from firmware_proto.firmware import FirmwareConfig
+
+    config = FirmwareConfig()
+    d, b = config.error_leak_frames, config.error_leak_budget
+    bound = b * d * cycle / (d - cycle + 1) + 1  # frames, the unit test's bound (k = 5: 42.7, k = 17: 182.3)
+    channel = f"replay-{uuid.uuid4().hex[:8]}"
+    with can.Bus(interface="virtual", channel=channel) as car_bus, \
+            can.Bus(interface="virtual", channel=channel) as rig_bus:
+        m = replayed_cycle(car_bus, rig_bus, cycle, firmware_core)
+    assert m["failsafe"], "the car never failed safe"
+    # the frames received in the car's tick of the crossing frame, before its update, are counted too: a late
+    # car catches up by the receive queue (max lag over one 1 ms period each)
+    late = int(m["stats"].max_lag_s / 0.001) + 2
+    assert m["frames_to_failsafe"] <= bound + late, (m["frames_to_failsafe"], bound, late)
+    # a sender stall longer than the watchdog may fire the watchdog first: safe as well, so either cause
+    assert m["latched"] & {"BRAKE_CMD error score", "BRAKE_CMD"}, m["latched"]
+    assert m["armed_after"] == [] and m["state_end"] == CarState.FAILSAFE
+    assert m["torque_end_Nm"] < 0.01 * PARAMS.brake.torque_max_rear_Nm
