@@ -24,12 +24,13 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 
 import sim
+from runformat import jsonio
 from sim.config import ConfigError
 from rig.control.config import ControllerConfig
 from rig.control.laws import LAW_NAMES
 from rig.sil import KPH, sil_sensors
 from rig.sil_batch import METRICS, Lane, run_lanes
-from rig.uncertainty import Uncertainty, apply
+from rig.uncertainty import Uncertainty, apply, check_relative
 
 log = logging.getLogger(__name__)
 DEG = math.degrees(1.0)
@@ -110,8 +111,27 @@ class _Draws:
 
     @classmethod
     def of(cls, study: Study) -> "_Draws":
-        return cls(study.uncertainty.sample(study.n_variants, study.seed),
-                   np.array([variant_seed(study.seed, v) for v in range(study.n_variants)], dtype=np.uint64))
+        values = study.uncertainty.sample(study.n_variants, study.seed)
+        check_variants(study, values)
+        return cls(values, np.array([variant_seed(study.seed, v) for v in range(study.n_variants)], dtype=np.uint64))
+
+
+def check_variants(study: Study, values: np.ndarray) -> None:
+    """Every sampled variant is a valid car and sensor set, checked before any chunk is sent out (about 1 ms a
+    variant): a distribution that reaches an impossible car (a negative CG height, roll stiffness below
+    m_s g h, ...) is a one-line ConfigError naming the variant and its values, not a worker's failure
+    minutes into a study that then loses every finished chunk."""
+    nominal, _ = _nominal(study.car)
+    sensors = sil_sensors(nominal)
+    check_relative(nominal, sensors, study.uncertainty)
+    for v, row in enumerate(values):
+        try:
+            apply(nominal, sensors, study.uncertainty, row)
+        except (ConfigError, ValueError) as exc:
+            drawn = ", ".join(f"{p.name} = {'x' if p.relative else ''}{x:.6g}"
+                              for p, x in zip(study.uncertainty.parameter, row.tolist()))
+            raise ConfigError(f"uncertainty: variant {v} of {study.n_variants} (seed {study.seed}: {drawn}) is no "
+                              f"valid car: {exc}; narrow the distributions or give them min/max") from None
 
 
 def _split(study: Study, draws: _Draws, runs: list[tuple[int, str, float, str]], chunk_size: int) -> list[Chunk]:
@@ -353,10 +373,9 @@ def write_study(table: pa.Table, out: Path) -> list[Path]:
     pq.write_table(table, out / "runs.parquet")
     summary = summarize(table)
     meta = {k.decode(): v.decode() for k, v in (table.schema.metadata or {}).items()}
-    (out / "summary.json").write_text(json.dumps({"format": TABLE_FORMAT, "car": meta.get("car"),
-                                                  "n_variants": int(meta.get("n_variants", 0)),
-                                                  "seed": int(meta.get("seed", 0)), "cases": summary},
-                                                 indent=2, allow_nan=False) + "\n")
+    (out / "summary.json").write_text(jsonio.dumps({"format": TABLE_FORMAT, "car": meta.get("car"),
+                                                    "n_variants": int(meta.get("n_variants", 0)),
+                                                    "seed": int(meta.get("seed", 0)), "cases": summary}))
     plots = plot(table, out)
     md = summary_markdown(table, summary, plots)
     (out / "summary.md").write_text(md)

@@ -10,7 +10,8 @@ import pytest
 import sim
 from rig.monte_carlo import Study, chunks, run_study, summarize, wilson, write_study
 from rig.sil import sil_sensors
-from rig.uncertainty import Correlation, Parameter, Uncertainty, apply, default_uncertainty, load_uncertainty
+from rig.uncertainty import (Correlation, Parameter, Uncertainty, apply, check_relative, default_uncertainty,
+                            load_uncertainty)
 from sim.config import ConfigError
 
 SUV = sim.load_preset("suv")
@@ -186,7 +187,9 @@ def test_cli_monte_carlo_writes_its_outputs_in_the_folder(tmp_path, capsys):
 def test_executor_choice_follows_the_scheduler_variable():
     from rig.engine import InProcess, make_executor
     assert isinstance(make_executor(1, environ={}), InProcess)
-    with pytest.raises(OSError):  # a named scheduler is used, not a local cluster: nobody listens there
+    from rollover.errors import InputError
+    # a named scheduler is used, not a local cluster: nobody listens there
+    with pytest.raises(InputError, match="DASK_SCHEDULER_ADDRESS tcp://127.0.0.1:9: no Dask scheduler answered"):
         make_executor(2, environ={"DASK_SCHEDULER_ADDRESS": "tcp://127.0.0.1:9"}, connect_timeout_s=2)
 
 
@@ -215,3 +218,67 @@ def test_the_sil_study_bar_is_off_when_its_logger_is_quiet(capsys):
         finally:
             logging.getLogger("rig.sil_study").setLevel(logging.NOTSET)
         assert ("bar-check" in capsys.readouterr().err) is shown
+
+
+class _Recording:
+    """An in-process executor that records the chunks it was given."""
+
+    def __init__(self):
+        self.ran = []
+
+    def map_unordered(self, fn, items):
+        for item in items:
+            self.ran.append(item.index)
+            yield fn(item)
+
+
+def _reaching_impossible_cars():
+    # CG height x N(1, 0.6) without bounds: about 5 % of the variants have a negative CG height
+    return Uncertainty("suv", (Parameter("geometry.sprung_cg_height_m", "normal", relative=True, mean=1.0, std=0.6),))
+
+
+def test_an_uncertainty_that_reaches_impossible_cars_is_refused_before_any_chunk_runs():
+    study = Study("suv", _reaching_impossible_cars(), 60, controllers=("none",), duration_s=1.0)
+    executor = _Recording()
+    with pytest.raises(ConfigError, match=r"variant \d+ of 60 \(seed 0: geometry.sprung_cg_height_m = x-[0-9.]+\) is "
+                                          r"no valid car: .*sprung_cg_height_m must be positive"):
+        run_study(study, executor, chunk_size=4, progress=False)
+    assert executor.ran == []
+
+
+def test_without_the_variant_check_the_study_fails_in_a_worker_after_chunks_ran(monkeypatch):
+    """The broken variant (no check before the chunks go out): chunks run, then a worker fails on the bad car."""
+    import rig.monte_carlo as mc
+    monkeypatch.setattr(mc, "check_variants", lambda study, values: None)
+    study = Study("suv", _reaching_impossible_cars(), 60, controllers=("none",), duration_s=1.0)
+    executor = _Recording()
+    with pytest.raises(ConfigError, match="variant of suv"):
+        run_study(study, executor, chunk_size=4, progress=False)
+    assert len(executor.ran) > 1  # work done, then lost
+
+
+def test_a_normal_with_an_infinite_std_is_refused():
+    with pytest.raises(ValueError, match="std > 0"):
+        Parameter("tire.mu", "normal", mean=0.9, std=math.inf, min=0.5, max=1.2)
+
+
+@pytest.mark.parametrize("name", ["brake.delay_s", "sensors.wheel_speed.bias"])
+def test_a_relative_factor_on_a_zero_nominal_is_refused(name):
+    """The suv's brake delay is 0 and its wheel speeds have no bias: a factor on them varied nothing, silently
+    (every variant the nominal car)."""
+    u = Uncertainty("suv", (Parameter(name, "uniform", relative=True, min=0.5, max=1.5),))
+    with pytest.raises(ConfigError, match=f"'{name}': relative = true, but the car 'suv' has"):
+        run_study(Study("suv", u, 4, controllers=("none",), duration_s=1.0), progress=False)
+    nonzero = Uncertainty("suv", (Parameter("tire.mu", "uniform", relative=True, min=0.9, max=1.0),))
+    check_relative(SUV, sil_sensors(SUV), nonzero)
+
+
+def test_without_the_relative_check_a_zero_nominal_study_varies_nothing(monkeypatch):
+    """The broken variant: with the check off, the study runs and every variant is the nominal car."""
+    import rig.monte_carlo as mc
+    monkeypatch.setattr(mc, "check_relative", lambda *a: None)
+    u = Uncertainty("suv", (Parameter("brake.delay_s", "uniform", relative=True, min=0.5, max=1.5),))
+    table = run_study(Study("suv", u, 4, controllers=("none",), duration_s=1.0), progress=False)
+    factors = table.column("brake.delay_s/nominal").to_numpy()
+    assert len(set(factors.tolist())) == 4  # four different factors drawn ...
+    assert {apply(SUV, sil_sensors(SUV), u, np.array([f]))[0].brake.delay_s for f in factors} == {0.0}  # ... one car
