@@ -130,6 +130,7 @@ class FirmwareCar:
         self.frames = {n: [self.codec.encode(n, v, c) for c in range(16)] for n, v in values.items()}
         self.every = {s.name: round(s.period_s * 1000) for s in self.codec.sent_by("CAR")}
         self.realtime = realtime
+        self.skipped = 0
         self.stop = threading.Event()
         self.thread = threading.Thread(target=self._run, daemon=True)
 
@@ -142,6 +143,11 @@ class FirmwareCar:
         while not self.stop.is_set():
             k += 1
             deadline = t0 + k * self.dt_ns
+            behind = (now_ns() - deadline) // self.dt_ns
+            if behind > 0:  # stalled (blocked on a full pty while the rig was not reading, before its loop
+                k += behind  # started): skip the missed ticks, as the emulated car does, instead of sending
+                deadline += behind * self.dt_ns  # thousands of them in a burst (the loop drained 64 frames
+                self.skipped += behind  # a tick for 70 ticks, all overruns, at the start of 1 run in 4)
             while (left := deadline - now_ns()) > 0:
                 msg = self.receiver.recv(left * 1e-9)
                 if msg is not None:
