@@ -28,6 +28,7 @@ import can
 import sim
 from firmware_proto.busio import Receiver
 from firmware_proto.emulator import EmulatedCar, EmulatorConfig, run as run_emulator
+from firmware_proto.firmware import FirmwareConfig
 from rig import session as session_mod
 from rig.busconfig import BusConfig
 from rig.car_process import CarProcess, CarProcessError
@@ -124,23 +125,26 @@ def process_car(params: sim.VehicleParams, rate_scale: float = 1.0, speed_mps: f
 
 def run_with_car(spec: session_mod.RunSpec, stop: StopFlag | None = None, emulate: bool = False,
                  car_speed_mps: float | None = None, signals=contextlib.nullcontext, car_mode: str = "process",
-                 announce: Callable[[str], None] | None = None, firmware_core: str = "python") -> session_mod.Outcome:
+                 announce: Callable[[str], None] | None = None, firmware_core: str = "python",
+                 firmware: FirmwareConfig | None = None) -> session_mod.Outcome:
     """One run of `spec`, with the emulated car beside it if asked: in another process (car_mode
     "process": on the run's bus if it is socketcan, else on a pty link of its own) or in a thread on the
     run's bus ("thread", a `virtual` bus), running the firmware reference (`firmware_core` "python") or
-    the C core ("c"). `signals`: a context manager that routes the process's signals to `stop` for the
-    run; `announce(text)` hears which car and transport the run uses.
+    the C core ("c"), with `firmware` settings (None: the car's defaults). `signals`: a context manager
+    that routes the process's signals to `stop` for the run; `announce(text)` hears which car and transport
+    the run uses.
     Raises BusOpenError, CarProcessError (the car did not start)."""
     if car_mode not in CAR_MODES:
         raise ValueError(f"car_mode must be one of {CAR_MODES}, got {car_mode!r}")
     stop = stop or StopFlag()
     car_rt = dataclasses.replace(spec.loop.realtime, cpu=None)
+    car_config = {"firmware": firmware} if firmware is not None else {}
     if emulate:  # the emulated car drives its own parameter set (spec.driven_car), the model's by default
         spec = dataclasses.replace(spec, driven_car=spec.driven_car or spec.car, emulated=True,
                                    driven_car_source=spec.driven_car_source or spec.car_source)
     if emulate and car_mode == "process":
         with process_car(spec.driven_car, spec.loop.rate_scale, car_speed_mps, realtime=car_rt, on_exit=stop.set,
-                         bus_config=spec.bus, firmware_core=firmware_core) as link:
+                         bus_config=spec.bus, firmware_core=firmware_core, **car_config) as link:
             if announce is not None:
                 announce(f"emulated car: process {link.car.pid} (on the bus after {link.car.startup_s:.1f} s), "
                          f"{link.transport}")
@@ -156,7 +160,7 @@ def run_with_car(spec: session_mod.RunSpec, stop: StopFlag | None = None, emulat
     bus = spec.bus.open()
     try:
         car_ctx = emulated_car(spec.driven_car, spec.bus, spec.loop.rate_scale, car_speed_mps, realtime=car_rt,
-                               firmware_core=firmware_core) \
+                               firmware_core=firmware_core, **car_config) \
             if emulate else contextlib.nullcontext()
         with car_ctx as car, signals():
             if car is not None and announce is not None:

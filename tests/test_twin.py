@@ -16,6 +16,7 @@ import pytest
 from rerun.chunk import RrdReader
 
 import sim
+from firmware_proto.firmware import FirmwareConfig
 from rig import session
 from rig.busconfig import BusConfig
 from rig.harness import run_with_car
@@ -33,6 +34,9 @@ CHECKED = {"/twin/roll_rad": ("roll_rad",), "/twin/roll_rate_radps": ("roll_rate
            "/twin/brake_torque_Nm": tuple(f"brake_torque_{w}_Nm" for w in WHEELS)}
 
 
+RELAXED_WATCHDOGS = FirmwareConfig(brake_timeout_s=0.1, drive_timeout_s=0.2, heartbeat_timeout_s=0.5)
+
+
 def emulated_run(runs_dir, controller="pid-ltr", **changes):
     car = sim.load_preset("scale10")
     speed = sim.car_speed_mps(car, 50 / 3.6)
@@ -41,7 +45,9 @@ def emulated_run(runs_dir, controller="pid-ltr", **changes):
     spec = session.RunSpec(bus=BusConfig.parse("virtual:twin-test"), car=car, maneuver=man, controller=controller,
                            loop=loop, runs_dir=runs_dir, driven_car=sim.load_preset("scale10_asbuilt"),
                            driven_car_source="scale10_asbuilt", **changes)
-    return run_with_car(spec, emulate=True, car_speed_mps=speed)
+    # the twin, not the watchdog, is under test: the car's watchdogs relaxed 5x as in test_hil_virtual (a stall
+    # of the loop's process on a loaded machine, 40 ms at this rate scale, aborted this run in CI with one core busy)
+    return run_with_car(spec, emulate=True, car_speed_mps=speed, firmware=RELAXED_WATCHDOGS)
 
 
 @pytest.fixture(scope="module")
