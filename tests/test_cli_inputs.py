@@ -356,25 +356,35 @@ def test_bad_input_gets_one_clear_line_and_exit_2(argv, says, tmp_path, valid_ru
 # ---- rows that once hung or died at start-up: a real `rig` process with a hard timeout ------------------------
 
 
-def rig_process(args: list[str], cwd: Path) -> subprocess.Popen:
+def rig_process(args: list[str], cwd: Path, memory_limit_bytes: int | None = None) -> subprocess.Popen:
+    """A real `rig` child; `memory_limit_bytes` caps its address space (RLIMIT_AS)."""
+    def child_setup():
+        signal.signal(signal.SIGINT, signal.SIG_DFL)  # a shell's background job ignores SIGINT, and so would the child
+        if memory_limit_bytes is not None:
+            import resource
+            resource.setrlimit(resource.RLIMIT_AS, (memory_limit_bytes, memory_limit_bytes))
     return subprocess.Popen([sys.executable, "-m", "rig.cli", *args], cwd=cwd, stdout=subprocess.PIPE,
                             stderr=subprocess.PIPE, text=True, env={**os.environ, "PYTHONUNBUFFERED": "1"},
-                            # a shell's background job ignores SIGINT, and so would the child
-                            preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
+                            preexec_fn=child_setup)
+
+
+def one_line_input_error(proc: subprocess.Popen, cwd: Path) -> str:
+    """Wait (bounded) for the child; it must exit 2 with one line on stderr, no traceback, nothing written."""
+    try:
+        _, err = proc.communicate(timeout=HANG_TIMEOUT_S)
+    finally:
+        proc.kill()
+    assert proc.returncode == EXIT_INPUT, err
+    assert "Traceback" not in err and len(err.strip().splitlines()) == 1, err
+    assert list(cwd.iterdir()) == []
+    return err
 
 
 @pytest.mark.parametrize("args", [["run", "--rate-hz", "1e-9"], ["sil", "--rate-hz", "1e9"],
                                   ["sil", "--rate-hz", "1e-6"], ["emulate", "--bus", "virtual:h", "--duration-s", "-1"]],
                          ids=" ".join)
 def test_former_hangs_answer_within_a_bounded_time(args, tmp_path):
-    proc = rig_process(args, tmp_path)
-    try:
-        out, err = proc.communicate(timeout=HANG_TIMEOUT_S)
-    finally:
-        proc.kill()
-    assert proc.returncode == EXIT_INPUT, err
-    assert "Traceback" not in err and len(err.strip().splitlines()) == 1, err
-    assert list(tmp_path.iterdir()) == []
+    one_line_input_error(rig_process(args, tmp_path), tmp_path)
 
 
 @pytest.mark.parametrize("args, option", [(["sim", "--car", "/dev/zero"], "--car"),
@@ -384,21 +394,8 @@ def test_former_hangs_answer_within_a_bounded_time(args, tmp_path):
 def test_a_device_is_refused_not_read(args, option, tmp_path):
     """/dev/zero never ends: reading it as a settings file filled the memory (MemoryError after gigabytes). The
     child runs under a 3 GiB address-space limit, so a regression fails this row instead of the machine."""
-    import resource
-
-    def limited():
-        signal.signal(signal.SIGINT, signal.SIG_DFL)
-        resource.setrlimit(resource.RLIMIT_AS, (3 << 30, 3 << 30))
-    proc = subprocess.Popen([sys.executable, "-m", "rig.cli", *args], cwd=tmp_path, stdout=subprocess.PIPE,
-                            stderr=subprocess.PIPE, text=True, preexec_fn=limited)
-    try:
-        out, err = proc.communicate(timeout=HANG_TIMEOUT_S)
-    finally:
-        proc.kill()
-    assert proc.returncode == EXIT_INPUT, err
-    assert "Traceback" not in err and len(err.strip().splitlines()) == 1, err
+    err = one_line_input_error(rig_process(args, tmp_path, memory_limit_bytes=3 << 30), tmp_path)
     assert option in err and "device" in err, err
-    assert list(tmp_path.iterdir()) == []
 
 
 def wait_for_interpreter(proc: subprocess.Popen, timeout_s: float = HANG_TIMEOUT_S) -> None:
