@@ -1,8 +1,8 @@
 """The per-tick trace's schema: its columns (name -> Arrow type), the typed row the loop fills each tick
-(`TraceRow`, one field per column, in column order), phase dictionaries, the batch (rows kept as tuples
-while the loop runs, converted into a numpy structured array in one C-level assignment in the slack:
-filling 47 column arrays by name cost ~20 us a tick, a row assignment ~2-5 us, keeping the row ~0.1 us)
-and the Arrow record batch the writer appends to trace.arrow.
+(`TraceRow`, one field per column, in column order), phase dictionaries, the batch (a numpy structured
+array of TRACE_DTYPE: each tick's row one C-level assignment after the tick's commands, ~1.6 us, where
+filling 47 column arrays by name cost ~20 us; it crosses to the record writer as the array's bytes, split
+into columns there) and the Arrow record batch the writer appends to trace.arrow.
 
 Imported by the loop (it fills rows), the record writer process (it writes batches) and rig.telemetry
 (it plots columns); it imports neither of them, nor sim, so the writer process stays light.

@@ -81,21 +81,23 @@ def _special(text: str, max_bytes: int | None) -> str | None:
     return None
 
 
+def _readable(text: str, max_bytes: int | None) -> str:
+    """text, unless _special refuses it (then argparse's error with the reason)."""
+    problem = _special(text, max_bytes)
+    if problem:
+        raise argparse.ArgumentTypeError(problem)
+    return text
+
+
 def input_file(text: str) -> Path:
     """An argparse type for a settings file (TOML, DBC): refused now if it is a FIFO or a device (which would
     block the command or fill the memory), larger than MAX_SETTINGS_BYTES, or a path the system refuses."""
-    problem = _special(text, MAX_SETTINGS_BYTES)
-    if problem:
-        raise argparse.ArgumentTypeError(problem)
-    return Path(text)
+    return Path(_readable(text, MAX_SETTINGS_BYTES))
 
 
 def preset_or_file(text: str) -> str:
     """An argparse type for --car and the like: a preset name, or a car file checked as input_file does."""
-    problem = _special(text, MAX_SETTINGS_BYTES)
-    if problem:
-        raise argparse.ArgumentTypeError(problem)
-    return text
+    return _readable(text, MAX_SETTINGS_BYTES)
 
 
 def out_path(text: str) -> Path:
@@ -109,10 +111,7 @@ def out_path(text: str) -> Path:
 def usable_path(text: str) -> Path:
     """An argparse type for a run directory or a log: a path the system can stat (not too long, no loop), not a
     FIFO or device (no size limit: logs are large); existence is checked later."""
-    problem = _special(text, None)
-    if problem:
-        raise argparse.ArgumentTypeError(problem)
-    return Path(text)
+    return Path(_readable(text, None))
 
 
 def output_dir(path: Path, option: str, create: bool = False) -> Path:
