@@ -213,9 +213,11 @@ class Session:
                 return plan._replace(start_maneuver=True)
         else:
             self.settled_since_ns = None
-        if self._in_phase_s(view) > self.config.approach_timeout_s:
+        # stretched as the settle window is: the speed hold acts through DRIVE_CMD at its scaled rate, so at rate
+        # scale 0.04 (a loaded guest) it settles 25x slower and 15 s ran out at the target speed (CI, one core busy)
+        if self._in_phase_s(view) > self.config.approach_timeout_s * self.stretch:
             raise SessionAbort(f"did not reach the entry speed {target * 3.6:.2f} km/h within "
-                               f"{self.config.approach_timeout_s:g} s (at {view.speed_mps * 3.6:.2f} km/h)")
+                               f"{self.config.approach_timeout_s * self.stretch:g} s (at {view.speed_mps * 3.6:.2f} km/h)")
         return TickPlan(phase="approach", throttle=throttle, rig_state=RigState.READY, controller_active=True,
                         speed_target_mps=target)
 
