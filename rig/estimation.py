@@ -110,9 +110,9 @@ EP_FUSION_TAU, EP_BIAS_TAU, EP_ACC_TAU, EP_RACC_TAU, EP_SLIP_FLOOR, EP_RADIUS = 
 EP_HALF_TRACK = 12              # 4 entries, WHEELS order
 EP_LTR_RACC, EP_LTR_GAIN, EP_MS, EP_HR, EP_H, EP_MU_HU, EP_G = range(16, 23)
 NEP = 23
-# filter state
-ES_ROLL, ES_GBIAS, ES_AY, ES_RATE, ES_RACC = range(5)
-NES = 5
+# filter state (ES_STEP: the sample period, the shortest step seen since the reset)
+ES_ROLL, ES_GBIAS, ES_AY, ES_RATE, ES_RACC, ES_STEP = range(6)
+NES = 6
 # one estimate: what the laws see
 EO_ROLL, EO_RATE, EO_RACC, EO_YAW, EO_AY, EO_SPEED, EO_LTR, EO_GBIAS = range(8)
 EO_SLIP = 8                     # 4 entries, WHEELS order
@@ -144,6 +144,7 @@ def initial_state() -> np.ndarray:
     """A filter that has seen no sample yet."""
     s = np.zeros(NES)
     s[ES_AY] = s[ES_RATE] = math.nan
+    s[ES_STEP] = math.inf
     return s
 
 
@@ -183,6 +184,15 @@ def estimator_update(P, S, gyro_in, accel_in, wheel, dt, out):
     roll_rate = g0 - S[ES_GBIAS]
     tau = P[EP_FUSION_TAU]
     S[ES_ROLL] = roll + dt * (roll_rate + innovation / tau)
+    # A step of n sample periods h (frames lost, a stalled sender): the n - 1 missing roll-rate samples are
+    # taken on the straight line from the previous sample to this one, each integrated as above, which is
+    # dt * rate less (dt - h) / 2 * (rate - previous rate). Without it the new rate alone stands for the
+    # whole gap: a 46 ms gap at the fishhook's first roll peak left the roll estimate 0.015 rad (22 % of
+    # the peak) off for the rest of the run (tests/test_estimation.py). One sample period: no change.
+    h = min(S[ES_STEP], dt)
+    S[ES_STEP] = h
+    if dt > h and S[ES_RATE] == S[ES_RATE]:
+        S[ES_ROLL] -= 0.5 * (dt - h) * (roll_rate - S[ES_RATE])
     S[ES_GBIAS] -= dt * innovation / (tau * P[EP_BIAS_TAU])
     ay = cos_r * fy - sin_r * fz
     if S[ES_AY] != S[ES_AY]:  # first sample: start the filters on it

@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 import sim
-from rig.estimation import EstimatorConfig, Estimator, calibrate, roll_inertia_ltr_per_radps2
+from rig.estimation import ES_STEP, EstimatorConfig, Estimator, calibrate, roll_inertia_ltr_per_radps2
 from firmware_proto.sensors import SensorConfig, Sensors
 from rig.sil import REFERENCE_SENSORS, sense
 
@@ -49,6 +49,38 @@ def test_roll_and_rate_from_noisy_biased_quantised_late_imu():
     assert math.degrees(roll_err) < 0.15
     rate_err = np.array([e.roll_rate_radps - y.roll_rate_radps for y, e in rows])
     assert math.degrees(np.sqrt(np.mean(rate_err ** 2))) < 0.3
+
+
+def roll_error_with_gaps(gaps, forget_sample_period=False):
+    """The largest roll error when the frames inside each (start, end) gap never arrive: the next frame
+    comes with dt = the whole gap, as the loop's counter-based step gives it. `forget_sample_period` is the
+    broken variant: the filter cannot tell a gap from a long sample period (the rule before the fix)."""
+    model = Sensors(dataclasses.replace(REFERENCE_SENSORS, seed=3))
+    est = Estimator(SUV, EstimatorConfig(), calibrate([sense(model, (k - 1000) * DT, truth(0.0)) for k in range(1000)]))
+    worst, pending = 0.0, 0
+    for k in range(4000):
+        t = k * DT
+        y = truth(t)
+        frame = sense(model, t, y)
+        pending += 1
+        if any(a <= t < b for a, b in gaps):
+            continue
+        if forget_sample_period:
+            est.state[ES_STEP] = math.inf
+        worst = max(worst, abs(est.update(frame, pending * DT).roll_rad - y.roll_rad))
+        pending = 0
+    return worst
+
+
+def test_lost_frames_do_not_bias_the_roll_estimate():
+    """Ten 40 ms gaps across the turn and its 1.5 Hz roll swing (a stalled sender, frames lost): the roll
+    estimate is as good as without them (0.020 deg against 0.020), where integrating the new roll rate
+    alone over each gap leaves it 0.088 deg off (the broken variant), an error the slow accelerometer
+    fusion (tau 10 s) carries to the end of the run."""
+    gaps = [(s, s + 0.04) for s in np.arange(1.1, 3.6, 0.25)]
+    bound = 1.5 * roll_error_with_gaps([]) + math.radians(0.005)
+    assert roll_error_with_gaps(gaps) < bound
+    assert roll_error_with_gaps(gaps, forget_sample_period=True) > 2 * bound
 
 
 def test_gyro_bias_is_tracked_without_calibration():
