@@ -182,10 +182,72 @@ def wait_for_phase(worker, *, after_s: float = 0.0, braking: bool = False):
         time.sleep(0.001)
 
 
+# A claim about the controller (the closed loop lowers the peak roll) needs a run the machine did not
+# disturb in the maneuver: on a loaded 2-core VM the whole VM stalls now and then (10-50 ms seen in CI),
+# and a stall at the fishhook's first roll peak delays the brakes by as much (a 40 ms delay alone costs
+# half the controller's cut in SIL: peak roll 0.86 -> 0.95 of open loop). Such a run is repeated; the
+# record itself says it was disturbed (a late wake-up, a gap in the IMU stream), which is checked here.
+MAX_STALL_TICKS = 3  # 6 ms at 500 Hz: a third of the car's brake-command timeout at this rate scale
+ATTEMPTS = 3
+
+
+def maneuver_disturbance(run_dir) -> str | None:
+    """Why a run cannot stand for the controller (a stall in its maneuver phase, from its trace), or None."""
+    trace = read_trace(run_dir / "trace.arrow")
+    in_maneuver = np.asarray(trace.column("phase").to_pylist()) == "maneuver"
+    period_s = 1.0 / RATE_HZ
+    late = trace.column("wake_lateness_s").to_numpy(zero_copy_only=False)[in_maneuver]
+    fresh = trace.column("sensors_fresh").to_numpy(zero_copy_only=False)[in_maneuver].astype(bool)
+    gap, longest = 0, 0
+    for f in fresh:
+        gap = 0 if f else gap + 1
+        longest = max(longest, gap)
+    if late.size and late.max() > MAX_STALL_TICKS * period_s:
+        return f"a wake-up {late.max() * 1e3:.1f} ms late in the maneuver"
+    if longest > MAX_STALL_TICKS:
+        return f"no IMU sample for {longest} ticks ({longest * period_s * 1e3:.0f} ms) in the maneuver"
+    return None
+
+
+def undisturbed(make_run, what: str):
+    """make_run(attempt) -> Outcome, repeated until a run's maneuver was not disturbed (ATTEMPTS at most)."""
+    reasons = []
+    for attempt in range(ATTEMPTS):
+        outcome = make_run(attempt)
+        why = maneuver_disturbance(outcome.run_dir)
+        if why is None:
+            return outcome
+        reasons.append(f"{outcome.run_dir.name}: {why}")
+    pytest.fail(f"{what}: no undisturbed run in {ATTEMPTS} attempts ({'; '.join(reasons)})")
+
+
+def test_a_stalled_maneuver_is_told_apart(tmp_path, open_and_closed):
+    """The disturbance check reads the record: an undisturbed run passes it, the same run with a stall
+    written into its trace (a 10 ms late wake-up, 23 ticks without an IMU sample) does not."""
+    import pyarrow as pa
+    import pyarrow.ipc as ipc
+    run_dir = open_and_closed["pid-ltr"].run_dir
+    assert maneuver_disturbance(run_dir) is None
+    trace = read_trace(run_dir / "trace.arrow")
+    start = trace.column("phase").to_pylist().index("maneuver") + 100
+    for column, values in (("wake_lateness_s", {start: 0.0099}), ("sensors_fresh", dict.fromkeys(range(start, start + 23), 0))):
+        stalled_dir = tmp_path / column
+        stalled_dir.mkdir()
+        data = trace.column(column).to_pylist()
+        for k, v in values.items():
+            data[k] = type(data[k])(v)
+        table = trace.set_column(trace.column_names.index(column), column, pa.array(data, trace.schema.field(column).type))
+        with ipc.new_file(stalled_dir / "trace.arrow", table.schema) as writer:
+            writer.write_table(table)
+        assert maneuver_disturbance(stalled_dir) is not None, column
+
+
 @pytest.fixture(scope="module")
 def open_and_closed(tmp_path_factory, car, fishhook):
     root = tmp_path_factory.mktemp("hil")
-    return {name: process_run(root, car, fishhook, name)[0] for name in ("none", "pid-ltr")}
+    return {name: undisturbed(lambda attempt: process_run(root / f"{name}-{attempt}", car, fishhook, name)[0],
+                              f"the {name} fishhook")
+            for name in ("none", "pid-ltr")}
 
 
 def test_closed_loop_fishhook_lowers_peak_roll_against_open_loop(open_and_closed):
@@ -202,7 +264,15 @@ def test_closed_loop_fishhook_lowers_peak_roll_against_open_loop(open_and_closed
 @pytest.mark.skipif(shutil.which("cc") is None and shutil.which("gcc") is None, reason="no C compiler")
 def test_closed_loop_fishhook_with_the_c_firmware_core(tmp_path, open_and_closed, car, fishhook):
     """The same closed loop against the car running the C core (firmware_proto/c/car_fw.c): armed, braked, safe."""
-    out, worker = hil_run(tmp_path, car, fishhook, "pid-ltr", firmware_core="c")
+    workers = []
+
+    def c_core_run(attempt):
+        out, worker = hil_run(tmp_path / str(attempt), car, fishhook, "pid-ltr", firmware_core="c")
+        workers.append(worker)
+        return out
+
+    out = undisturbed(c_core_run, "the C-core fishhook")
+    worker = workers[-1]
     assert type(worker.car.firmware).__name__ == "CFirmware"
     assert out.result.status == "complete", out.result.status
     p0, p1 = maneuver_peaks(open_and_closed["none"].run_dir), maneuver_peaks(out.run_dir)
