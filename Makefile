@@ -6,6 +6,13 @@ STAMP := $(VENV)/.installed
 
 .PHONY: demo test venv bench
 
+# Numba's cache checks only the file of each cached function, not the kernels it inlines from other modules
+# (rig/control/controller.py's controller_step compiles rig/estimation.py's filter into itself): after an edit
+# there, a cache kept in __pycache__ runs the old machine code. The cache directory is keyed by the packages'
+# sources instead, so any edit starts a fresh one (.ci/run, on a fresh clone, sets its own).
+NUMBA_SOURCES := $(shell find sim rig firmware_proto validation runformat rollover -name '*.py' | LC_ALL=C sort | xargs cat | sha1sum | cut -c1-12)
+export NUMBA_CACHE_DIR ?= $(CURDIR)/.cache/numba/src-$(NUMBA_SOURCES)
+
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
 	$(VENV)/bin/pip install -q --upgrade pip
@@ -25,7 +32,6 @@ test: $(STAMP)
 .PHONY: test-vcan
 VCAN_VM_ARGS ?= --timeout 900
 test-vcan: export NUMBA_CPU_NAME = generic
-test-vcan: export NUMBA_CACHE_DIR ?= $(CURDIR)/.cache/numba
 test-vcan: $(STAMP)
 	$(VENV)/bin/python tests/vcan/numba_cache_check.py fill
 	tests/vcan-vm $(VCAN_VM_ARGS) -- tests/vcan/guest-suite $(PYTEST_ARGS)
