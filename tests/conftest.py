@@ -47,3 +47,21 @@ def pytest_runtest_setup(item: pytest.Item) -> None:
 def vcan_channel() -> str:
     """The SocketCAN interface for `socketcan` tests (checked up by the marker's setup)."""
     return socketcan_channel()
+
+
+@pytest.hookimpl(wrapper=True)
+def pytest_runtest_makereport(item: pytest.Item, call):
+    """A failed `socketcan` test's report is printed at once, not at the end of the session: the guest
+    suite runs under a time limit (tests/vcan-vm --timeout), and a later test that runs into it would
+    otherwise take every failure's reason down with the guest."""
+    report = yield
+    if report.failed and item.get_closest_marker("socketcan") is not None:
+        terminal = item.config.pluginmanager.get_plugin("terminalreporter")
+        if terminal is not None:
+            terminal.write_line("")
+            terminal.write_sep("!", f"{item.nodeid} failed ({report.when}); the report now, in case the guest runs out of time")
+            terminal.write_line(report.longreprtext)
+            for name, content in report.sections:
+                terminal.write_sep("-", name)
+                terminal.write_line(content)
+    return report
