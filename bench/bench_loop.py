@@ -109,6 +109,76 @@ class Cyclictest:
         return parse_histogram(out, self.period_us)
 
 
+# ---- the stall witness: which overruns were the machine's --------------------------------------------
+
+WITNESS_LATE_NS = 200_000  # the witness reports wake-ups later than this
+
+
+class StallWitness:
+    """bench/stall_witness.c running alongside, one pinned to each CPU (built with the system C compiler):
+    every wake-up of a cyclictest-like thread later than WITNESS_LATE_NS, on the loop's clock. An overrun
+    of the loop while a witness was late too is a stall of the machine (on this VM: the host descheduling
+    a vCPU, which shows only on that CPU's witness); one without is the loop's own."""
+
+    def __init__(self, period_ns: int, seconds: float, priority: int):
+        cc = shutil.which(os.environ.get("CC") or "cc") or shutil.which("gcc")
+        if cc is None:
+            sys.exit("bench_loop: the stall witness needs a C compiler (cc or gcc)")
+        self.exe = Path(tempfile.mkdtemp(prefix="stall_witness_")) / "stall_witness"
+        subprocess.run([cc, "-O2", "-Wall", "-Wextra", "-o", str(self.exe), str(Path(__file__).with_name("stall_witness.c"))],
+                       check=True)
+        self.period_ns = period_ns
+        self.procs = [subprocess.Popen([str(self.exe), str(period_ns), f"{seconds:.3f}", str(priority),
+                                        str(WITNESS_LATE_NS), str(cpu)], stdout=subprocess.PIPE, text=True)
+                      for cpu in sorted(os.sched_getaffinity(0))]
+
+    def result(self) -> dict:
+        stalls, clocks, over_period = [], None, 0
+        for proc in self.procs:
+            out, _ = proc.communicate(timeout=600)
+            summary = None
+            for line in out.splitlines():
+                word, *rest = line.split()
+                if word == "late":
+                    stalls.append((int(rest[0]), int(rest[1])))
+                elif word == "clocks" and clocks is None:
+                    clocks = (int(rest[0]), int(rest[1]))
+                elif word == "wakes":
+                    summary = dict(zip(rest[1::2], map(int, rest[2::2])))
+            if clocks is None or summary is None:
+                raise RuntimeError(f"stall witness printed no summary: {out[-500:]!r}")
+            over_period += summary["over_period"]
+        return {"stalls": np.array(stalls, dtype=np.int64).reshape(-1, 2), "clocks": clocks,
+                "over_period": over_period, "cpus": len(self.procs)}
+
+
+def attribute_overruns(run_dir: Path, witness: dict) -> dict:
+    """Split the loop's overruns into those during a witness stall (the machine's) and the loop's own."""
+    from rig.record import read_trace, run_json
+    meta = run_json(run_dir)
+    mono0, real0 = witness["clocks"]
+    clock0_epoch_s = meta["t0_epoch_s"] - meta["t0_mono_s"]
+    clock0_ns = mono0 + round((clock0_epoch_s - real0 * 1e-9) * 1e9)
+    trace = read_trace(run_dir / "trace.arrow")
+    col = lambda name: trace.column(name).to_numpy(zero_copy_only=False)  # noqa: E731
+    late_all, compute_all = col("wake_lateness_s"), col("compute_s")
+    start = clock0_ns + np.round(col("t_mono_s") * 1e9).astype(np.int64)  # each tick's deadline ..
+    stop = start + np.round((late_all + compute_all) * 1e9).astype(np.int64)  # .. to its end
+    order = np.argsort(witness["stalls"][:, 0])
+    s_start = witness["stalls"][order, 0]
+    s_stop_max = np.maximum.accumulate(s_start + witness["stalls"][order, 1]) if s_start.size else s_start
+    before = np.searchsorted(s_start, stop)  # the stalls that began before the tick ended ..
+    in_stall = (before > 0) & (s_stop_max[np.maximum(before - 1, 0)] > start) if s_start.size else np.zeros_like(start, bool)
+    over = col("overrun").astype(bool)
+    shared, own = in_stall[over], ~in_stall[over]
+    late_s, compute_s = late_all[over], compute_all[over]
+    return {"overruns": int(over.sum()), "shared": int(shared.sum()), "own": int(own.sum()),
+            "chance": float(in_stall[~over].mean()) if (~over).any() else math.nan,
+            "own_ticks": col("tick")[over][own].astype(int).tolist(),
+            "own_late_us": np.round(late_s[own] * 1e6).astype(int).tolist(),
+            "own_compute_us": np.round(compute_s[own] * 1e6).astype(int).tolist()}
+
+
 # ---- a light car: the firmware logic with constant sensor frames ------------------------------------
 
 class FirmwareCar:
@@ -269,9 +339,11 @@ def loop_run(args, car_kind: str) -> tuple[dict, dict, Path]:
         try:
             lead_s = 3.0  # writer start, connect, calibrate, approach before the maneuver
             cyc = Cyclictest(round(1e6 / rate_hz), args.seconds + lead_s, args.rt_priority)
+            witness = StallWitness(round(1e9 / rate_hz), args.seconds + lead_s, args.rt_priority)
             with GcWatch() as gcw:
                 outcome = session.run(spec, bus=bus, stop=stop)
             cyc_result = cyc.result()
+            cyc_result["witness"] = witness.result()
         finally:
             if car_kind not in ("emulated", "firmware"):
                 bus.shutdown()
@@ -334,6 +406,14 @@ def report(name: str, timing: dict, cyc: dict, period_s: float) -> bool:
           f"  <= 1.5   (cyclictest: wake-ups later than one period, of {cyc['n']})")
     print(f"  {'overruns, share of ticks':28s} {timing['overrun_fraction'] * 100:9.3f}%"
           f" {cyc['later_than_period'] / max(cyc['n'], 1) * 100:10.3f}%          <= 0.1 %")
+    if "attribution" in cyc:
+        a, w = cyc["attribution"], cyc["witness"]
+        own = ", ".join(f"{la}+{co} (tick {k})" for k, la, co in zip(a["own_ticks"][:10], a["own_late_us"][:10],
+                                                                    a["own_compute_us"][:10]))
+        print(f"  {'overruns in a machine stall':28s} {a['shared']:10d}   (the stall witness late > "
+              f"{WITNESS_LATE_NS // 1000} us at the same time; on {w['cpus']} CPUs they saw {len(w['stalls'])} "
+              f"such, {w['over_period']} later than one period; by chance {a['chance']:.2%} of the other ticks overlap one)")
+        print(f"  {'overruns of the loop alone':28s} {a['own']:10d}   wake lateness + compute, us: {own or '-'}")
     print(f"  {'longest overrun run':28s} {timing['longest_overrun_run']:10d}")
     print(f"  {'skipped deadlines':28s} {timing['skipped_deadlines']:10d}")
     print(f"  {'garbage collections':28s} {timing.get('gc_watch', '-')}")
@@ -473,6 +553,7 @@ def main() -> int:
         for kind in kinds:
             load_before = os.getloadavg()
             timing, cyc, run_dir = loop_run(args, kind)
+            cyc["attribution"] = attribute_overruns(run_dir, cyc["witness"])
             ok &= report(kind, timing, cyc, 1.0 / timing["rate_hz"])
             print(f"  load average (1/5/15 min) before {' '.join(f'{v:.2f}' for v in load_before)}, "
                   f"after {' '.join(f'{v:.2f}' for v in os.getloadavg())}")
