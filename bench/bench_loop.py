@@ -7,7 +7,8 @@ period and scheduling policy. Printed: wake lateness p50/p99/max of both and the
 overruns against cyclictest's wake-ups later than one period, and the loop's sensor-frame-to-brake-frame
 latency. Targets (issue 17): p99 lateness <= 1.5x cyclictest's, overruns <= 1.5x cyclictest's late wake-ups
 and <= 0.1 % of ticks, p99 sensor-to-brake < 1 ms; with the firmware car, compute p50 <= 30 us and
-p99 <= 150 us.
+p99 <= 150 us. A stall witness pinned to each CPU (bench/stall_witness.c) tells the overruns during a stall
+of the machine (a vCPU descheduled by the host) from the loop's own, with the rate of chance overlaps.
 
 Cars: `emulated` (firmware_proto.emulator: firmware, 8-DOF plant, sensors, in its own process on a
 python-can `serial` pty link: the demo's set-up, rig.harness.process_car), `firmware` (the car's firmware
@@ -339,11 +340,13 @@ def loop_run(args, car_kind: str) -> tuple[dict, dict, Path]:
         try:
             lead_s = 3.0  # writer start, connect, calibrate, approach before the maneuver
             cyc = Cyclictest(round(1e6 / rate_hz), args.seconds + lead_s, args.rt_priority)
-            witness = StallWitness(round(1e9 / rate_hz), args.seconds + lead_s, args.rt_priority)
+            witness = StallWitness(round(1e9 / rate_hz), args.seconds + lead_s, args.rt_priority) \
+                if args.witness == "on" else None
             with GcWatch() as gcw:
                 outcome = session.run(spec, bus=bus, stop=stop)
             cyc_result = cyc.result()
-            cyc_result["witness"] = witness.result()
+            if witness is not None:
+                cyc_result["witness"] = witness.result()
         finally:
             if car_kind not in ("emulated", "firmware"):
                 bus.shutdown()
@@ -541,6 +544,8 @@ def main() -> int:
                    "(rig.scheduler.GcPacer off), to compare")
     p.add_argument("--runs-dir", default=None)
     p.add_argument("--twin", choices=("on", "off"), default="on", help="the model's twin in the record writer (rig.twin)")
+    p.add_argument("--witness", choices=("on", "off"), default="on",
+                   help="a stall witness on each CPU (bench/stall_witness.c) to attribute the overruns")
     p.add_argument("--strategies", action="store_true", help="first measure the wait strategies")
     p.add_argument("--strategy-seconds", type=float, default=5.0)
     p.add_argument("--strategy-work-us", type=float, default=150.0)
@@ -553,7 +558,8 @@ def main() -> int:
         for kind in kinds:
             load_before = os.getloadavg()
             timing, cyc, run_dir = loop_run(args, kind)
-            cyc["attribution"] = attribute_overruns(run_dir, cyc["witness"])
+            if "witness" in cyc:
+                cyc["attribution"] = attribute_overruns(run_dir, cyc["witness"])
             ok &= report(kind, timing, cyc, 1.0 / timing["rate_hz"])
             print(f"  load average (1/5/15 min) before {' '.join(f'{v:.2f}' for v in load_before)}, "
                   f"after {' '.join(f'{v:.2f}' for v in os.getloadavg())}")
