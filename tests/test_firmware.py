@@ -8,6 +8,8 @@ from firmware_proto.codec import CarState, Codec, RigCommand, Transmitter
 from firmware_proto.firmware import RELEASED, Firmware, FirmwareConfig
 from sim.config import ConfigError, from_mapping
 
+from car_settings import replay_passes_frames
+
 CODEC = Codec()
 
 
@@ -487,12 +489,10 @@ def _replay_cycle(core: str, cycle: int, replay_s: float = 2.0, defines=()):
     return None, fw
 
 
-def score_bound_frames(cycle: int, config: FirmwareConfig = FirmwareConfig()) -> float:
-    """Frames of a replayed `cycle` (not a multiple of 16) until the error score fails safe, at most: each pass
-    adds D for its one error and drains cycle - 1, so more than B * D takes B * D / (D - cycle + 1) passes;
-    the update after the error frame that crosses it releases (+ 1 frame)."""
-    d, b = config.error_leak_frames, config.error_leak_budget
-    return b * d * cycle / (d - cycle + 1) + 1
+def score_bound_frames(cycle: int) -> float:
+    """Frames of a replayed `cycle` until the error score fails safe, at most: the passes that fill it, and the
+    update after the error frame that crosses it releases (+ 1 frame)."""
+    return replay_passes_frames(cycle) + 1
 
 
 @pytest.mark.parametrize("core", ["python", "c"])

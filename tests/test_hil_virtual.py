@@ -26,7 +26,6 @@ import pytest
 import sim
 from firmware_proto.codec import CarState, Codec, Fault, Transmitter
 from firmware_proto import e2e
-from firmware_proto.firmware import FirmwareConfig
 from firmware_proto.rx_check import RxChecker
 from rig.busconfig import BusConfig
 from rig.demo import maneuver_peaks
@@ -37,7 +36,10 @@ from rig.control.controller import RolloverController
 from rig.loop import LoopConfig, RigLoop, StopFlag
 from rig.record import read_frames, read_trace, run_json
 from rig.scheduler import RealtimeRequest
+from rig.timing import longest_run
 from rig import session
+
+from car_settings import RELAXED_WATCHDOGS
 
 RATE_SCALE = 0.5
 RATE_HZ = 1000.0 * RATE_SCALE
@@ -120,13 +122,6 @@ class TapBus:
             time.sleep(0.002)
 
 
-# The car in its own process and the loop are scheduled apart: a stall of the loop's process alone (other
-# work on a loaded 2-core machine; 40-120 ms seen) trips the car's 20 ms brake watchdog (40 ms at this
-# rate scale) and fails the run, as it would on a real car. These tests are about the closed loop and the
-# process, not the watchdog (the thread tests and the vcan guest test that), so its times are relaxed 5x.
-RELAXED_WATCHDOGS = FirmwareConfig(brake_timeout_s=0.1, drive_timeout_s=0.2, heartbeat_timeout_s=0.5)
-
-
 def process_run(tmp_path, car, maneuver, controller="pid-ltr", during=None, stop=None):
     """One HIL run with the car in its own process; `during(link, tap)` runs in a thread alongside."""
     stop = stop or StopFlag()
@@ -198,10 +193,7 @@ def maneuver_disturbance(run_dir) -> str | None:
     period_s = 1.0 / RATE_HZ
     late = trace.column("wake_lateness_s").to_numpy(zero_copy_only=False)[in_maneuver]
     fresh = trace.column("sensors_fresh").to_numpy(zero_copy_only=False)[in_maneuver].astype(bool)
-    gap, longest = 0, 0
-    for f in fresh:
-        gap = 0 if f else gap + 1
-        longest = max(longest, gap)
+    longest = longest_run(~fresh)
     if late.size and late.max() > MAX_STALL_TICKS * period_s:
         return f"a wake-up {late.max() * 1e3:.1f} ms late in the maneuver"
     if longest > MAX_STALL_TICKS:

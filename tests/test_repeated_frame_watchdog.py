@@ -22,6 +22,8 @@ from firmware_proto.codec import CarState, Codec, RigCommand, Transmitter
 from firmware_proto.emulator import EmulatedCar, EmulatorConfig, run
 from firmware_proto.sensors import SensorConfig
 
+from car_settings import replay_passes_frames
+
 CODEC = Codec()
 PARAMS = sim.load_preset("scale10")
 DUTIES = ("brake_duty_fl", "brake_duty_fr", "brake_duty_rl", "brake_duty_rr")
@@ -246,11 +248,7 @@ def replayed_cycle(car_bus: can.BusABC, rig_bus: can.BusABC, cycle: int, firmwar
 @pytest.mark.parametrize("firmware_core", ["python", "c"])
 @pytest.mark.parametrize("cycle", [5, 17])
 def test_a_replayed_cycle_of_brake_cmds_fails_safe_on_the_error_score_on_the_virtual_bus(cycle, firmware_core):
-    from firmware_proto.firmware import FirmwareConfig
-
-    config = FirmwareConfig()
-    d, b = config.error_leak_frames, config.error_leak_budget
-    bound = b * d * cycle / (d - cycle + 1) + 1  # frames, the unit test's bound (k = 5: 42.7, k = 17: 182.3)
+    bound = replay_passes_frames(cycle) + 1  # frames, the unit test's bound (k = 5: 42.7, k = 17: 182.3)
     channel = f"replay-{uuid.uuid4().hex[:8]}"
     with can.Bus(interface="virtual", channel=channel) as car_bus, \
             can.Bus(interface="virtual", channel=channel) as rig_bus:

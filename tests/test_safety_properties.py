@@ -25,6 +25,8 @@ from firmware_proto.codec import CarState, Codec, RigCommand
 from firmware_proto.e2e import Status
 from firmware_proto.firmware import Firmware, FirmwareConfig
 
+from car_settings import replay_passes_frames
+
 CODEC = Codec()
 TICK_S = 0.001
 DUTIES = ("brake_duty_fl", "brake_duty_fr", "brake_duty_rl", "brake_duty_rr")
@@ -62,9 +64,8 @@ class Oracle:
 
 def replay_bound_frames(cycle: int, config: FirmwareConfig) -> int:
     """The most frames a replayed `cycle` (one error per pass) brakes an armed car, from any phase: the first
-    error within cycle - 1 frames, then B * D / (D - cycle + 1) passes of net gain D - cycle + 1 each."""
-    d, b = config.error_leak_frames, config.error_leak_budget
-    return int(b * d * cycle / (d - cycle + 1)) + cycle
+    error within cycle - 1 frames, then the passes that fill the error score."""
+    return int(replay_passes_frames(cycle, config)) + cycle
 
 
 class Scenario:

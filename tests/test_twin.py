@@ -16,7 +16,6 @@ import pytest
 from rerun.chunk import RrdReader
 
 import sim
-from firmware_proto.firmware import FirmwareConfig
 from rig import session
 from rig.busconfig import BusConfig
 from rig.harness import run_with_car
@@ -26,15 +25,14 @@ from runformat.run import read_run
 from runformat.trace import read_trace
 from validation.resim import brake_torque_on, resimulate_inputs, trace_inputs
 
+from car_settings import RELAXED_WATCHDOGS
+
 WHEELS = sim.WHEELS
 # twin entity -> (channel of the re-simulation, or the sim.SIGNALS names of its columns)
 CHECKED = {"/twin/roll_rad": ("roll_rad",), "/twin/roll_rate_radps": ("roll_rate_radps",),
            "/twin/yaw_rate_radps": ("yaw_rate_radps",), "/twin/ay_mps2": ("ay_mps2",),
            "/twin/ltr": ("ltr_est", "ltr"), "/twin/speed_mps": ("speed_mps",),
            "/twin/brake_torque_Nm": tuple(f"brake_torque_{w}_Nm" for w in WHEELS)}
-
-
-RELAXED_WATCHDOGS = FirmwareConfig(brake_timeout_s=0.1, drive_timeout_s=0.2, heartbeat_timeout_s=0.5)
 
 
 def emulated_run(runs_dir, controller="pid-ltr", **changes):
