@@ -342,19 +342,28 @@ def test_finding_an_armed_car_with_90_percent_bad_crc_brake_commands_fails_safe(
     assert CODEC.decode(CODEC.encode("CAR_STATUS", status, 0)).values["fault_brake_cmd_invalid"] == 1
 
 
-def _corrupt_every(every: int, frames: int) -> tuple[Firmware, int | None]:
-    """An armed car whose BRAKE_CMD fails its CRC once every `every` frames (1 kHz) for `frames` frames: the car
-    and the frame at which it released the brakes (None: never)."""
-    fw, rig = armed()
+FULL = dict(zip(("brake_duty_fl", "brake_duty_fr", "brake_duty_rl", "brake_duty_rr"), (1.0,) * 4))
+
+
+def _live_sender(core: str, frames: int, deliver) -> tuple[Firmware, int | None]:
+    """An armed car (the Python reference or the C core) and a live rig sending BRAKE_CMD at full duty every 1 ms
+    for `frames` frames, heartbeat and DRIVE_CMD live; frame k (1..frames) reaches the car as deliver(k, msg)
+    (None: lost, never received). Returns the car and the frame at which it released the brakes (None: never)."""
+    fw, rig = _armed_core(core)
     for k in range(1, frames + 1):
         t = 0.1 + k * 0.001
-        msg = rig.tx.message("BRAKE_CMD", {"brake_duty_fl": 0.5, "brake_duty_fr": 0.5, "brake_duty_rl": 0.0,
-                                           "brake_duty_rr": 0.0})
-        fw.receive(_corrupt(msg) if k % every == 0 else msg, t)
+        msg = deliver(k, rig.tx.message("BRAKE_CMD", FULL))
+        if msg is not None:
+            fw.receive(msg, t)
         _keep_alive(rig, t, k)
         if fw.update(t) == RELEASED:
             return fw, k
     return fw, None
+
+
+def _corrupt_every(every: int, frames: int) -> tuple[Firmware, int | None]:
+    """The reference, its BRAKE_CMD failing its CRC once every `every` frames (_live_sender)."""
+    return _live_sender("python", frames, lambda k, msg: _corrupt(msg) if k % every == 0 else msg)
 
 
 def test_error_budget_tolerates_isolated_bad_frames():
@@ -464,9 +473,6 @@ def _armed_core(core: str, defines=()):
     return fw, rig
 
 
-FULL = dict(zip(("brake_duty_fl", "brake_duty_fr", "brake_duty_rl", "brake_duty_rr"), (1.0,) * 4))
-
-
 def _replay_cycle(core: str, cycle: int, replay_s: float = 2.0, defines=()):
     """Record `cycle` consecutive live BRAKE_CMD at full duty, then send them again and again in order, one per
     1 ms (what a CAN adapter's multi-frame cyclic buffer, or a replayed recording, does); heartbeat and DRIVE_CMD
@@ -543,20 +549,9 @@ def test_known_limit_a_replayed_cycle_of_16_brake_cmds_keeps_the_car_braking(cor
     assert released_after is not None
 
 
-def _lossy_live_sender(core: str, lost, seconds: float = 10.0):
-    """A live rig sending BRAKE_CMD at full duty every 1 ms for `seconds`, frame k lost (never received) when
-    lost(k); heartbeat and DRIVE_CMD live. Returns the car and the time of the first release (None: never)."""
-    fw, rig = _armed_core(core)
-    t = 0.1
-    for k in range(int(round(seconds / 0.001))):
-        t += 0.001
-        msg = rig.tx.message("BRAKE_CMD", FULL)
-        if not lost(k):
-            fw.receive(msg, t)
-        _keep_alive(rig, t, k)
-        if fw.update(t) == RELEASED:
-            return fw, t
-    return fw, None
+def _lossy_live_sender(core: str, lost, frames: int = 10_000) -> tuple[Firmware, int | None]:
+    """A live sender (_live_sender, 10 s) whose frame k is lost when lost(k)."""
+    return _live_sender(core, frames, lambda k, msg: None if lost(k) else msg)
 
 
 @pytest.mark.parametrize("core", ["python", "c"])
@@ -566,7 +561,7 @@ def test_a_live_sender_losing_1_frame_in_100_never_fails_safe(core, pattern):
     +64 and 98 drained per 100 frames, so the score stays near 0 for good (10 s at 1 kHz)."""
     import random
     rng = random.Random(10)
-    lost = (lambda k: k % 100 == 99) if pattern == "every 100th" else (lambda k: rng.random() < 0.01)
+    lost = (lambda k: k % 100 == 0) if pattern == "every 100th" else (lambda k: rng.random() < 0.01)
     fw, released_at = _lossy_live_sender(core, lost)
     assert released_at is None and fw.state == CarState.ARMED
     assert fw.brake_score <= 2 * fw.config.error_leak_frames
@@ -575,5 +570,5 @@ def test_a_live_sender_losing_1_frame_in_100_never_fails_safe(core, pattern):
 @pytest.mark.parametrize("core", ["python", "c"])
 def test_a_link_losing_1_frame_in_50_fails_safe_on_the_error_score(core):
     """More than 1 in D + 2 = 66 lost (each costs an error of +64 and a frame that does not drain) fails safe."""
-    fw, released_at = _lossy_live_sender(core, lambda k: k % 50 == 49)
+    fw, released_at = _lossy_live_sender(core, lambda k: k % 50 == 0)
     assert released_at is not None and fw.latched == frozenset({"BRAKE_CMD error score"})
