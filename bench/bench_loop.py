@@ -47,6 +47,7 @@ import can
 import numpy as np
 
 import sim
+from firmware_proto.cfirmware import CompilerMissing, compiler
 from firmware_proto.codec import Codec
 from firmware_proto.firmware import Firmware, FirmwareConfig
 from rig import session
@@ -122,13 +123,13 @@ class StallWitness:
     a vCPU, which shows only on that CPU's witness); one without is the loop's own."""
 
     def __init__(self, period_ns: int, seconds: float, priority: int):
-        cc = shutil.which(os.environ.get("CC") or "cc") or shutil.which("gcc")
-        if cc is None:
-            sys.exit("bench_loop: the stall witness needs a C compiler (cc or gcc)")
+        try:
+            cc = compiler()
+        except CompilerMissing as exc:
+            sys.exit(f"bench_loop: the stall witness needs a C compiler (--witness off runs without it): {exc}")
         self.exe = Path(tempfile.mkdtemp(prefix="stall_witness_")) / "stall_witness"
         subprocess.run([cc, "-O2", "-Wall", "-Wextra", "-o", str(self.exe), str(Path(__file__).with_name("stall_witness.c"))],
                        check=True)
-        self.period_ns = period_ns
         self.procs = [subprocess.Popen([str(self.exe), str(period_ns), f"{seconds:.3f}", str(priority),
                                         str(WITNESS_LATE_NS), str(cpu)], stdout=subprocess.PIPE, text=True)
                       for cpu in sorted(os.sched_getaffinity(0))]
@@ -165,11 +166,12 @@ def attribute_overruns(run_dir: Path, witness: dict) -> dict:
     late_all, compute_all = col("wake_lateness_s"), col("compute_s")
     start = clock0_ns + np.round(col("t_mono_s") * 1e9).astype(np.int64)  # each tick's deadline ..
     stop = start + np.round((late_all + compute_all) * 1e9).astype(np.int64)  # .. to its end
-    order = np.argsort(witness["stalls"][:, 0])
-    s_start = witness["stalls"][order, 0]
-    s_stop_max = np.maximum.accumulate(s_start + witness["stalls"][order, 1]) if s_start.size else s_start
-    before = np.searchsorted(s_start, stop)  # the stalls that began before the tick ended ..
-    in_stall = (before > 0) & (s_stop_max[np.maximum(before - 1, 0)] > start) if s_start.size else np.zeros_like(start, bool)
+    in_stall = np.zeros(start.shape, dtype=bool)
+    if len(witness["stalls"]):
+        stalls = witness["stalls"][np.argsort(witness["stalls"][:, 0])]
+        s_start, s_stop_max = stalls[:, 0], np.maximum.accumulate(stalls[:, 0] + stalls[:, 1])
+        before = np.searchsorted(s_start, stop)  # the stalls that began before the tick ended ..
+        in_stall = (before > 0) & (s_stop_max[np.maximum(before - 1, 0)] > start)  # .. one still on at its deadline
     over = col("overrun").astype(bool)
     shared, own = in_stall[over], ~in_stall[over]
     late_s, compute_s = late_all[over], compute_all[over]
