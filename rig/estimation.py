@@ -6,9 +6,9 @@ never on the model's states. Roll fuses the integrated roll-rate gyro (fast) wit
 PI complementary filter does the fusion and tracks the roll-gyro bias; a level, straight calibration
 before the run removes the initial biases. A step over lost samples integrates the roll rate along the line
 between the samples either side (40 ms gaps across a 1.5 Hz roll swing: 0.020 deg worst error, as without
-gaps, against 0.088 deg for the new rate alone; tests/test_estimation.py). LTR is the spec 5.2 estimate from the car's own parameters plus
-the roll-inertia term that 5.2 neglects (from the differentiated roll rate), which the quasi-static form
-misses by ~0.1 at fishhook peaks.
+gaps, against 0.088 deg for the new rate alone; tests/test_estimation.py). LTR is the spec 5.2 estimate from
+the car's own parameters plus the roll-inertia term that 5.2 neglects (from the differentiated roll rate),
+which the quasi-static form misses by ~0.1 at fishhook peaks.
 
 The filter is one compiled kernel (`estimator_update`) on packed per-lane arrays: the scalar Estimator and
 the rollover controller call it as a batch of one (about 3 us a call from Python, 42 us before as numpy
