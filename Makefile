@@ -7,7 +7,7 @@ STAMP := $(VENV)/.installed
 .PHONY: demo test venv bench
 
 # Numba's cache checks only the file of each cached function, not the kernels it inlines from other modules
-# (rig/control/controller.py's controller_step compiles rig/estimation.py's filter into itself): after an edit
+# (rig/control/controller.py's controller_step compiles rig/control/estimation.py's filter into itself): after an edit
 # there, a cache kept in __pycache__ runs the old machine code. The cache directory is keyed by the packages'
 # sources instead, so any edit starts a fresh one (.ci/run, on a fresh clone, sets its own).
 NUMBA_SOURCES := $(shell find sim rig firmware_proto validation runformat rollover -name '*.py' | LC_ALL=C sort | xargs cat | sha1sum | cut -c1-12)

@@ -14,9 +14,9 @@ from rig.control.config import load_config
 from rig.control.controller import RolloverController
 from rig.control.fuzzy import FuzzySurface, mamdani
 from rig.control.pid import Pid
-from rig.estimation import Estimator
+from rig.control.estimation import Estimator
 from firmware_proto.sensors import Sensors
-from rig.sil import REFERENCE_SENSORS, sense
+from rig.studies.sil import REFERENCE_SENSORS, sense
 
 
 def per_call_us(fn, calls: int) -> float:

@@ -11,7 +11,7 @@ p99 <= 150 us. A stall witness pinned to each CPU (bench/stall_witness.c) tells 
 of the machine (a vCPU descheduled by the host) from the loop's own, with the rate of chance overlaps.
 
 Cars: `emulated` (firmware_proto.emulator: firmware, 8-DOF plant, sensors, in its own process on a
-python-can `serial` pty link: the demo's set-up, rig.harness.process_car), `firmware` (the car's firmware
+python-can `serial` pty link: the demo's set-up, rig.hil.harness.process_car), `firmware` (the car's firmware
 logic with constant sensor frames, a light stand-in, in its own process on a pty link), `emulated-thread`
 and `firmware-thread` (the same cars in a thread of this process on a `virtual` bus: the old set-ups, for
 comparison), or `external` (a car already on --bus, e.g. `rig emulate` in another process on
@@ -50,13 +50,13 @@ import sim
 from firmware_proto.cfirmware import CompilerMissing, compiler
 from firmware_proto.codec import Codec
 from firmware_proto.firmware import Firmware, FirmwareConfig
-from rig import session
-from rig.busconfig import BusConfig
+from rig.hil import session
+from rig.hil.busconfig import BusConfig
 from firmware_proto.busio import Receiver
-from rig.harness import emulated_car, process_car
-from rig.transport import lean_serial, open_pty_bus
-from rig.loop import LoopConfig, StopFlag
-from rig.scheduler import RealtimeRequest, now_ns, set_timer_slack
+from rig.hil.harness import emulated_car, process_car
+from rig.hil.transport import lean_serial, open_pty_bus
+from rig.hil.loop import LoopConfig, StopFlag
+from rig.hil.scheduler import RealtimeRequest, now_ns, set_timer_slack
 
 
 # ---- cyclictest ------------------------------------------------------------------------------------
@@ -156,7 +156,7 @@ class StallWitness:
 
 def attribute_overruns(run_dir: Path, witness: dict) -> dict:
     """Split the loop's overruns into those during a witness stall (the machine's) and the loop's own."""
-    from rig.record import read_trace, run_json
+    from rig.hil.record import read_trace, run_json
     meta = run_json(run_dir)
     mono0, real0 = witness["clocks"]
     clock0_epoch_s = meta["t0_epoch_s"] - meta["t0_mono_s"]
@@ -190,7 +190,7 @@ class FirmwareCar:
     def __init__(self, bus_config: BusConfig, params: sim.VehicleParams, speed_mps: float, rate_scale: float,
                  realtime: RealtimeRequest):
         self.bus = bus_config.open()
-        lean_serial(self.bus)  # as the emulated car's process does on a pty (rig.transport)
+        lean_serial(self.bus)  # as the emulated car's process does on a pty (rig.hil.transport)
         self.receiver = Receiver(self.bus)
         self.codec = Codec()
         self.fw = Firmware(FirmwareConfig(), self.codec, rate_scale=rate_scale)
@@ -208,7 +208,7 @@ class FirmwareCar:
         self.thread = threading.Thread(target=self._run, daemon=True)
 
     def _run(self) -> None:
-        from rig.scheduler import apply_realtime, freeze_heap
+        from rig.hil.scheduler import apply_realtime, freeze_heap
         apply_realtime(self.realtime)
         freeze_heap()  # as the loop and the emulated car's process do
         t0 = now_ns()
@@ -287,7 +287,7 @@ class FirmwareCarProcess:
 
 
 def firmware_car_child(channel: str, parent_pid: str, car: str, speed: str, rate_scale: str, priority: str) -> int:
-    from rig.car_process import _die_with_parent
+    from rig.hil.car_process import _die_with_parent
     _die_with_parent(int(parent_pid))
     car_ctx = FirmwareCar(BusConfig(interface="serial", channel=channel), sim.load_preset(car), float(speed),
                           float(rate_scale), RealtimeRequest(priority=int(priority)))
@@ -506,7 +506,7 @@ def strategies(args) -> None:
              "epoll to deadline", "select, then spin", "bus recv, then spin (virtual)"]
     print(f"wait strategies at {1e9 / period_ns:g} Hz, {n} ticks each, {args.strategy_work_us:g} us of work per "
           f"tick, spin {args.spin_us:g} us, SCHED_{'FIFO %d' % args.rt_priority if args.rt_priority else 'OTHER'}")
-    from rig.scheduler import apply_realtime, restore_scheduling
+    from rig.hil.scheduler import apply_realtime, restore_scheduling
     for slack in (False, True):
         if slack:
             set_timer_slack(1)
@@ -543,9 +543,9 @@ def main() -> int:
     p.add_argument("--phase-quantile", type=float, default=0.99)
     p.add_argument("--controller", default="pid-ltr")
     p.add_argument("--no-pace-gc", action="store_true", help="leave garbage collection automatic in the loop "
-                   "(rig.scheduler.GcPacer off), to compare")
+                   "(rig.hil.scheduler.GcPacer off), to compare")
     p.add_argument("--runs-dir", default=None)
-    p.add_argument("--twin", choices=("on", "off"), default="on", help="the model's twin in the record writer (rig.twin)")
+    p.add_argument("--twin", choices=("on", "off"), default="on", help="the model's twin in the record writer (rig.hil.twin)")
     p.add_argument("--witness", choices=("on", "off"), default="on",
                    help="a stall witness on each CPU (bench/stall_witness.c) to attribute the overruns")
     p.add_argument("--strategies", action="store_true", help="first measure the wait strategies")

@@ -3,7 +3,7 @@
 The issue's study: N variants of the SUV (shipped uncertainty), fishhook at 50 km/h, controllers none,
 pid-ltr and fuzzy (3 N runs, runs stop at two-wheel lift). Timed on a Dask LocalCluster of 1 and of 2
 worker processes (one numba thread each), and on the in-process executor (numba on both cores); the
-baseline is the single-run SIL (rig.sil.run_sil, pid-ltr) measured in the same run. The tables of every
+baseline is the single-run SIL (rig.studies.sil.run_sil, pid-ltr) measured in the same run. The tables of every
 executor must be equal (checked here too).
 Run: .venv/bin/python bench/bench_monte_carlo.py [--variants 10000] [--workers 1 2]
 """
@@ -14,10 +14,10 @@ import os
 import time
 
 import sim
-from rig.engine import DaskEngine, InProcess
-from rig.monte_carlo import Study, run_study
-from rig.sil import run_sil
-from rig.uncertainty import default_uncertainty
+from rig.studies.engine import DaskEngine, InProcess
+from rig.studies.monte_carlo import Study, run_study
+from rig.studies.sil import run_sil
+from rig.studies.uncertainty import default_uncertainty
 
 TARGET_S_FOR_10K = 600.0
 

@@ -1,7 +1,7 @@
-"""Closed-loop SIL throughput: batched lanes (rig.sil_batch) against the single-run SIL, same run.
+"""Closed-loop SIL throughput: batched lanes (rig.studies.sil_batch) against the single-run SIL, same run.
 
 6 s SUV fishhooks at 50 km/h with PID-LTR (plus the 1 s IMU calibration before each), every lane its own
-noise seed. Prints runs per second of the single-run SIL (rig.sil.run_sil, the baseline), of the batch,
+noise seed. Prints runs per second of the single-run SIL (rig.studies.sil.run_sil, the baseline), of the batch,
 and of the open-loop plant batch (sim.simulate_batch, no sensors or controller) for scale.
 Run: .venv/bin/python bench/bench_sil_batch.py [--lanes 512] [--single 3]
 """
@@ -12,8 +12,8 @@ import os
 import time
 
 import sim
-from rig.sil import run_sil
-from rig.sil_batch import Lane, run_lanes
+from rig.studies.sil import run_sil
+from rig.studies.sil_batch import Lane, run_lanes
 
 TARGET_RUNS_PER_S = 100.0
 

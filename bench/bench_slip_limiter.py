@@ -1,6 +1,6 @@
 """What the slip limiter buys, with and without Dugoff's friction fall-off (SIL, SUV, issue 13).
 
-Two SIL set-ups through the rig's own pieces (rig.sil, rig.control, rig.estimation; read only):
+Two SIL set-ups through the rig's own pieces (rig.studies.sil, rig.control, rig.control.estimation; read only):
 - straight-line braking from 50 km/h, a full brake request on the right wheels for 1.5 s: the speed
   lost (how hard the braked wheels brake), the lowest true slip ratio and the heading change;
 - the 50 and 70 km/h fishhooks under PID-LTR: peak roll, peak |LTR|, speed lost, lowest slip.
@@ -20,8 +20,8 @@ import sim
 from firmware_proto.sensors import Sensors
 from rig.control.allocation import BrakeAllocator, BrakeRequest
 from rig.control.config import load_config
-from rig.estimation import Estimator, calibrate
-from rig.sil import REFERENCE_SENSORS, run_sil, sense
+from rig.control.estimation import Estimator, calibrate
+from rig.studies.sil import REFERENCE_SENSORS, run_sil, sense
 
 KPH = 1 / 3.6
 

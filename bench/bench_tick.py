@@ -23,9 +23,9 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 import sim  # noqa: E402
 from bench_loop import FirmwareCarProcess  # noqa: E402
-from rig import loop as loop_mod, session  # noqa: E402
-from rig.busconfig import BusConfig  # noqa: E402
-from rig.scheduler import RealtimeRequest  # noqa: E402
+from rig.hil import loop as loop_mod, session  # noqa: E402
+from rig.hil.busconfig import BusConfig  # noqa: E402
+from rig.hil.scheduler import RealtimeRequest  # noqa: E402
 
 
 class StageClock:

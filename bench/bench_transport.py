@@ -3,7 +3,7 @@
 
 The rig sends one 8-byte frame per millisecond; a peer echoes it (python-can on the other end). Printed:
 one-way latency (half the round trip) p50/p99/max, CPU time per frame on each side, and the ratios to the
-in-process `virtual` baseline. Candidates: python-can `serial` and `slcan` over a pty pair (rig.transport),
+in-process `virtual` baseline. Candidates: python-can `serial` and `slcan` over a pty pair (rig.hil.transport),
 each with the peer in another process; `socketcan` on a vcan channel if the kernel has one (--vcan).
 `udp_multicast` is not measured: it needs msgpack, echoes every frame to its sender, and its datagrams
 leave through the default route here (`ip route get 239.74.163.2` -> dev eth0).
@@ -24,7 +24,7 @@ import can
 import numpy as np
 
 from firmware_proto.busio import Receiver
-from rig.transport import open_pty_bus
+from rig.hil.transport import open_pty_bus
 
 STOP_ID = 0x7FF
 

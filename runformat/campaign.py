@@ -10,7 +10,7 @@ attempt is kept in the entry's `attempts`. The file is rewritten atomically (tem
 rename: runformat.jsonio.write_atomic) after every change, so a crash never loses a finished run.
 Run directories are named relative to the campaign directory and confined to it.
 
-This module knows the file only; `rig.campaign` decides what to run, `validation.campaign_report`
+This module knows the file only; `rig.campaign.campaign` decides what to run, `validation.campaign_report`
 reads the runs it names.
 """
 from __future__ import annotations

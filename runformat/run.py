@@ -21,7 +21,7 @@ another to the reader. Layout of run.json (every time in seconds, every angle in
     files          {frames_log, frames_blf, frames_mf4, trace, trace_format, rrd}: names relative to the run
                    directory (frames_blf / frames_mf4: the frames.log converted when the run closed, if asked for)
     software       versions
-    twin           the model's twin (rig.twin) or null (none ran): {status (off | waiting | running |
+    twin           the model's twin (rig.hil.twin) or null (none ran): {status (off | waiting | running |
                    complete | dropped | failed), model (the car's name), dt_s, t_start_s, t_end_s, speed0_mps,
                    samples, model_s, compute_s, max_batch_compute_s, batches, dropped_at_s, reason,
                    backlog_max_batches, rerun_samples}: its series are in run.rrd under /twin/

@@ -201,7 +201,7 @@ def simulate_inputs(params: VehicleParams, t_s: np.ndarray, steer_rad: np.ndarra
 
 
 class InputRun:
-    """simulate_inputs in pieces, for a model that runs alongside a measurement (rig.twin).
+    """simulate_inputs in pieces, for a model that runs alongside a measurement (rig.hil.twin).
 
     Each `advance` runs the kernel's prescribed-input path (run_one) over the next samples of the uniform
     grid, from the state the previous piece ended in; the brake actuator's state (lag, rate limit,

@@ -51,7 +51,7 @@ def measure(car_share: float = 0.2, ticks: int = 200, max_scale: float = 0.1,
     tick_cost = (time.perf_counter() - start) / ticks
     if import_s is None:
         start = time.perf_counter()
-        subprocess.run([sys.executable, "-c", "import can, sim, rig.session, rig.cli"], check=True)
+        subprocess.run([sys.executable, "-c", "import can, sim, rig.hil.session, rig.cli"], check=True)
         import_s = time.perf_counter() - start
     plant_hz = EmulatorConfig().plant_rate_hz
     wanted = car_share / (tick_cost * plant_hz)  # the scale at which the car uses car_share of a CPU

@@ -1,4 +1,4 @@
-"""rig.campaign without a car: the plan's validation, the seeded order, the manifest's resume (every run done
+"""rig.campaign.campaign without a car: the plan's validation, the seeded order, the manifest's resume (every run done
 exactly once across crashes, failures, Ctrl-C, skips and q), the pre-run check on a bus, and the report's
 statistics. The campaigns on the emulated car are in test_campaign_emulated.py."""
 import dataclasses
@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 from scipy import stats
 
-from rig import campaign as camp
+from rig.campaign import campaign as camp
 from runformat.campaign import read_manifest
 from sim.config import ConfigError
 from validation.campaign_report import Interval, estimate_peaks, welch_difference
@@ -211,8 +211,8 @@ def test_progress_counts_down_with_an_eta(tmp_path):
 def test_the_pre_run_check_reads_the_cars_state_battery_and_the_bus():
     import sim
     from firmware_proto.codec import Codec
-    from rig.busconfig import BusConfig
-    from rig.harness import emulated_car
+    from rig.hil.busconfig import BusConfig
+    from rig.hil.harness import emulated_car
     cfg = BusConfig.parse(f"virtual:check-{uuid.uuid4().hex[:8]}")
     bus = cfg.open()
     try:
@@ -289,7 +289,7 @@ def test_run_peaks_read_the_trace_run_json_names(tmp_path):
 
     import pyarrow as pa
 
-    from rig.trace_schema import TRACE_SCHEMA, TraceBuffer, record_batch
+    from rig.hil.trace_schema import TRACE_SCHEMA, TraceBuffer, record_batch
     from runlog_factory import make_run
     from validation.campaign_report import run_peaks
     run = make_run(tmp_path / "run")

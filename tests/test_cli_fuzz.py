@@ -113,11 +113,11 @@ def test_every_parser_answers_hostile_values_with_status_2_or_a_namespace(comman
 def test_the_property_catches_an_unbounded_option(monkeypatch):
     """The broken variant: --rate-hz as a bare float and LoopConfig without its field checks (the rig
     before issue 12) lets `--rate-hz 1e-9` through, and the property says so."""
-    import rig.loop
+    import rig.hil.loop
     action = next(a for a in COMMANDS["run"]._actions if "--rate-hz" in a.option_strings)
     monkeypatch.setattr(action, "type", float)
-    monkeypatch.setattr(rig.loop, "check_fields", lambda *a, **k: None)
-    monkeypatch.setattr(rig.loop.LoopConfig, "__post_init__", lambda self: None)
+    monkeypatch.setattr(rig.hil.loop, "check_fields", lambda *a, **k: None)
+    monkeypatch.setattr(rig.hil.loop.LoopConfig, "__post_init__", lambda self: None)
     assert any("period" in p for p in check_run(["run", "--rate-hz", "1e-9"]))
     monkeypatch.undo()
     assert check_run(["run", "--rate-hz", "1e-9"]) == []

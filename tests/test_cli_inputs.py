@@ -563,7 +563,7 @@ def test_verbosity_chooses_the_level_of_the_project_loggers(capsys):
     import logging
 
     from rig.cli import setup_logging
-    log = logging.getLogger("rig.session")
+    log = logging.getLogger("rig.hil.session")
     before = (logging.getLogger("rig").handlers[:], logging.getLogger("rig").propagate)
     for verbosity, shown in ((0, {"info", "warning"}), (-1, {"warning"}), (-2, set()), (1, {"debug", "info", "warning"})):
         restore = setup_logging(verbosity)
@@ -755,13 +755,13 @@ def test_every_project_exception_derives_from_the_one_base():
 
 
 def test_the_base_check_would_catch_a_stray_exception(monkeypatch):
-    import rig.session
+    import rig.hil.session
     from rollover.errors import ProjectError
 
     class Stray(ValueError):
         pass
-    Stray.__module__ = "rig.session"
-    monkeypatch.setattr(rig.session, "Stray", Stray, raising=False)
+    Stray.__module__ = "rig.hil.session"
+    monkeypatch.setattr(rig.hil.session, "Stray", Stray, raising=False)
     assert any(not issubclass(cls, ProjectError) for cls in project_exceptions().values())
 
 

@@ -32,7 +32,7 @@ def test_the_harness_records_the_driven_car_apart_from_the_model(tmp_path, monke
     import dataclasses
 
     import sim
-    from rig import harness
+    from rig.hil import harness
 
     seen = {}
 

@@ -6,9 +6,9 @@ import time
 
 import pytest
 
-from rig.engine import DaskEngine, InProcess
-from rig.monte_carlo import Study, chunks, run_study
-from rig.uncertainty import default_uncertainty
+from rig.studies.engine import DaskEngine, InProcess
+from rig.studies.monte_carlo import Study, chunks, run_study
+from rig.studies.uncertainty import default_uncertainty
 
 STUDY = Study("suv", default_uncertainty("suv"), 6, speeds_kph=(60.0,), controllers=("none", "pid-ltr"), seed=3,
               duration_s=2.0)
@@ -96,7 +96,7 @@ def test_a_killed_worker_has_its_chunk_rerun(engine, reference):
 
 def test_compare_and_sweep_cases_run_on_the_cluster(engine):
     """rig sil --compare (run_sil per case, with series) and --sweep (batched chunks) through Dask."""
-    from rig.sil_study import Case, run_cases
+    from rig.studies.sil_study import Case, run_cases
     cases = [Case("suv", "jturn", 45.0, k) for k in ("none", "pid-roll")]
     for series in (True, False):
         here = run_cases(cases, executor=InProcess(), series=series, chunk_size=1)

@@ -7,9 +7,9 @@ import numpy as np
 import pytest
 
 import sim
-from rig.estimation import ES_STEP, EstimatorConfig, Estimator, calibrate, roll_inertia_ltr_per_radps2
+from rig.control.estimation import ES_STEP, EstimatorConfig, Estimator, calibrate, roll_inertia_ltr_per_radps2
 from firmware_proto.sensors import SensorConfig, Sensors
-from rig.sil import REFERENCE_SENSORS, sense
+from rig.studies.sil import REFERENCE_SENSORS, sense
 
 DT = 1e-3
 SUV = sim.load_preset("suv")

@@ -189,7 +189,7 @@ def only_run_dir(runs_dir: Path) -> Path:
 
 def run_summary(run_dir: Path) -> str:
     """Ticks per phase, steering, speed and roll of a run: what a failed comparison needs to be read."""
-    from rig.record import read_trace
+    from rig.hil.record import read_trace
     t = read_trace(run_dir / "trace.arrow")
     phase = np.asarray(t.column("phase").to_pylist())
     col = lambda name: t.column(name).to_numpy(zero_copy_only=False)  # noqa: E731
@@ -205,7 +205,7 @@ def run_summary(run_dir: Path) -> str:
 
 def max_brake_duty(run_dir: Path) -> float:
     """The largest brake duty the rig sent in the run's BRAKE_CMD frames (decoded from frames.log)."""
-    from rig.record import read_frames
+    from rig.hil.record import read_frames
     brake_id = CODEC.spec("BRAKE_CMD").frame_id
     duties = [max(CODEC.decode(m).values.values()) for m in read_frames(run_dir / "frames.log")
               if m.arbitration_id == brake_id]
@@ -236,7 +236,7 @@ def run_both_controllers(emulator, vcan_channel: str, tmp_path: Path, rate_scale
         # the run went through connect, calibrate, arm, approach and maneuver: each needs valid IMU frames
         assert meta["config"]["bus"]["interface"] == "socketcan" and meta["frames"]["rx"]["IMU_GYRO"] > 0
         assert sum(meta["frames"]["rejected"].values()) == 0
-        from rig.record import read_frames
+        from rig.hil.record import read_frames
         assert len(read_frames(run_dir / "frames.log")) == len(read_frames(run_dir / "frames.blf"))
         dirs[controller] = run_dir
     # Functional: the closed loop braked over the wire and the open loop did not. Whether it lowers the
@@ -288,7 +288,7 @@ def kill_while_braking(emulator, watch: BusWatch, vcan_channel: str, runs: Path,
     run_dir = only_run_dir(runs)
     meta = json.loads((run_dir / "run.json").read_text())
     assert meta["status"] == "running"  # it never closed: the process was killed
-    from rig.record import read_frames, read_trace
+    from rig.hil.record import read_frames, read_trace
     from runformat.trace import trace_format
     log = read_frames(run_dir / "frames.log")
     assert log and log[-1].timestamp > last_brake - 0.5

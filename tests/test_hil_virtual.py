@@ -1,5 +1,5 @@
 """HIL on the host: the emulated 1/10 car (firmware_proto.emulator) and the rig's loop. Closed loop against
-open loop and the run record with the car in its own process (rig.car_process, python-can `serial` over a
+open loop and the run record with the car in its own process (rig.hil.car_process, python-can `serial` over a
 pty); a crashed car process, a car that outlives no parent, two runs at once. The tests that look inside
 the car (its firmware state, its brake torque) or inject frames as a third node run it in a thread on a
 python-can `virtual` bus: injected bad frames, stale sensors, a pulled bus with the car's watchdog,
@@ -27,17 +27,17 @@ import sim
 from firmware_proto.codec import CarState, Codec, Fault, Transmitter
 from firmware_proto import e2e
 from firmware_proto.rx_check import RxChecker
-from rig.busconfig import BusConfig
-from rig.demo import maneuver_peaks
-from rig.car_process import CarProcess, CarProcessError
-from rig.harness import emulated_car, process_car
+from rig.hil.busconfig import BusConfig
+from rig.campaign.demo import maneuver_peaks
+from rig.hil.car_process import CarProcess, CarProcessError
+from rig.hil.harness import emulated_car, process_car
 from rig.control.config import load_config
 from rig.control.controller import RolloverController
-from rig.loop import LoopConfig, RigLoop, StopFlag
-from rig.record import read_frames, read_trace, run_json
-from rig.scheduler import RealtimeRequest
-from rig.timing import longest_run
-from rig import session
+from rig.hil.loop import LoopConfig, RigLoop, StopFlag
+from rig.hil.record import read_frames, read_trace, run_json
+from rig.hil.scheduler import RealtimeRequest
+from rig.hil.timing import longest_run
+from rig.hil import session
 
 from car_settings import RELAXED_WATCHDOGS
 
@@ -491,7 +491,7 @@ def test_exception_in_the_loop_disarms_and_closes_the_record(tmp_path, car, fish
     controller = Exploding(car, "pid-ltr", config)
     rec_dir = tmp_path / "run"
     rec_dir.mkdir()
-    from rig.record import Clock0, RunRecorder
+    from rig.hil.record import Clock0, RunRecorder
     from runformat import CarRecord, RunRecord
     recorder = RunRecorder(rec_dir, bus_cfg.channel, Clock0(time.monotonic_ns(), time.time()),
                            RunRecord(status="running", car=CarRecord.of(sim.params_to_dict(car))))
@@ -543,7 +543,7 @@ def test_a_car_process_that_cannot_start_reports_its_status_and_stderr(car):
 
 def test_the_car_process_dies_with_its_parent(tmp_path):
     parent = subprocess.Popen(
-        [sys.executable, "-c", "import sim, sys, time\nfrom rig.harness import process_car\n"
+        [sys.executable, "-c", "import sim, sys, time\nfrom rig.hil.harness import process_car\n"
          "with process_car(sim.load_preset('scale10')) as link:\n"
          "    print(link.car.pid, flush=True)\n    time.sleep(600)\n"], stdout=subprocess.PIPE, text=True)
     try:

@@ -38,7 +38,7 @@ def test_world_run_gives_the_golden_frames_and_trace(monkeypatch):
 def test_golden_catches_a_slightly_wrong_time_step(monkeypatch):
     """The deliberately broken variant: the controller's time step 0.1 % long changes the estimates, the
     brake frames and the trace, and the comparison names them."""
-    from rig.loop_control import ControlSide
+    from rig.hil.loop_control import ControlSide
     original = ControlSide._sample_dt_s
     monkeypatch.setattr(ControlSide, "_sample_dt_s", lambda self, t_ns: original(self, t_ns) * 1.001)
     world, sink, result = run_world(monkeypatch, seconds=SECONDS)

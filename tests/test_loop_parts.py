@@ -8,9 +8,9 @@ import pytest
 
 from firmware_proto.busio import Receiver
 from firmware_proto.codec import Codec
-from rig.loop_control import StaleGuard
-from rig.loop_tx import TransmitSide
-from rig.transport import open_pty_bus
+from rig.hil.loop_control import StaleGuard
+from rig.hil.loop_tx import TransmitSide
+from rig.hil.transport import open_pty_bus
 
 
 @pytest.fixture
@@ -110,7 +110,7 @@ def _frames(n):
 
 
 def test_lean_serial_carries_every_frame_both_ways_as_pyserial_does(pty_link):
-    from rig.transport import lean_serial
+    from rig.hil.transport import lean_serial
     rig, car = pty_link
     assert getattr(rig, "_lean", False) and lean_serial(car) and not lean_serial(car)  # once per bus
     sent = _frames(300)
@@ -147,11 +147,11 @@ def test_lean_serial_write_on_a_full_pty_falls_back_to_pyserial_and_keeps_frames
 
 def test_a_car_that_stops_reading_makes_the_rig_s_send_fail_not_hang(pty_link):
     """Without a write timeout pyserial blocks for good once the pty is full: the loop would hang with no
-    car-lost check and no closed record. The rig's end has one (rig.transport.WRITE_TIMEOUT_S): the send
+    car-lost check and no closed record. The rig's end has one (rig.hil.transport.WRITE_TIMEOUT_S): the send
     that cannot be written raises CanTimeoutError, which the loop ends as a bus error."""
     import threading
 
-    from rig.transport import WRITE_TIMEOUT_S
+    from rig.hil.transport import WRITE_TIMEOUT_S
     rig, _car = pty_link  # the car's end is open and never read
     assert rig._ser.write_timeout == WRITE_TIMEOUT_S
     outcome = {}

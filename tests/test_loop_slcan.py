@@ -10,7 +10,7 @@ import pytest
 from firmware_proto.codec import Codec, Transmitter
 from firmware_proto.e2e import Status
 from firmware_proto.rx_check import RxChecker
-from rig.busconfig import BusConfig
+from rig.hil.busconfig import BusConfig
 
 
 class FakeLawicel:

@@ -9,12 +9,12 @@ import numpy as np
 import pyarrow as pa
 import pytest
 
-from rig.busconfig import BusConfig, BusConfigError, BusOpenError
+from rig.hil.busconfig import BusConfig, BusConfigError, BusOpenError
 from runformat import CarRecord, RunRecord
-from rig.record import (Clock0, RunRecorder, TraceBuffer, convert_log_to_blf, create_run_dir, read_trace,
+from rig.hil.record import (Clock0, RunRecorder, TraceBuffer, convert_log_to_blf, create_run_dir, read_trace,
                         record_batch, write_json_atomic)
-from rig.scheduler import Deadlines, PhaseLock, SlackJobs, wait_until
-from rig.timing import TimingBudget, longest_run, summarize
+from rig.hil.scheduler import Deadlines, PhaseLock, SlackJobs, wait_until
+from rig.hil.timing import TimingBudget, longest_run, summarize
 
 
 def test_bus_config_parses_and_names_bad_fields():
@@ -194,7 +194,7 @@ def test_truncated_trace_keeps_complete_batches(tmp_path):
 
 def test_trace_wheel_order_is_the_models():
     import sim
-    from rig.record import WHEELS
+    from rig.hil.record import WHEELS
     assert WHEELS == sim.WHEELS
 
 
@@ -221,7 +221,7 @@ def test_log_to_blf_round_trips_every_frame(tmp_path):
 
 
 def test_speed_hold_reaches_the_target_from_above_and_below():
-    from rig.session import SpeedHold
+    from rig.hil.session import SpeedHold
     dt_s, accel_per_throttle = 0.001, 3.0  # the emulated car's drive: 3 m/s^2 at full throttle, no drag
     for start_mps in (3.0, 5.5):
         hold, speed = SpeedHold(gain_per_s=6.3, integral_s=0.32, throttle_per_mps2=1 / 3), start_mps
@@ -236,7 +236,7 @@ def test_trace_rows_cross_the_writer_pipe_as_bytes_unchanged():
     """The loop's batch (TraceBuffer rows) travels as the structured array's bytes (BatchWriter.send_rows)
     and the writer splits the columns: every column equals the rows the loop appended; a payload that is
     not whole rows is refused naming its size."""
-    from rig.trace_schema import TRACE_COLUMNS, TraceRow, columns_of, rows_from_bytes, rows_of
+    from rig.hil.trace_schema import TRACE_COLUMNS, TraceRow, columns_of, rows_from_bytes, rows_of
     rng = np.random.default_rng(3)
     buf = TraceBuffer(7)
     appended = []

@@ -8,9 +8,9 @@ import pyarrow.parquet as pq
 import pytest
 
 import sim
-from rig.monte_carlo import Study, chunks, run_study, summarize, wilson, write_study
-from rig.sil import sil_sensors
-from rig.uncertainty import (Correlation, Parameter, Uncertainty, apply, check_relative, default_uncertainty,
+from rig.studies.monte_carlo import Study, chunks, run_study, summarize, wilson, write_study
+from rig.studies.sil import sil_sensors
+from rig.studies.uncertainty import (Correlation, Parameter, Uncertainty, apply, check_relative, default_uncertainty,
                             load_uncertainty)
 from sim.config import ConfigError
 
@@ -132,9 +132,9 @@ def test_summary_counts_lifts():
 
 
 def test_lift_speed_sweep_brackets_each_variants_threshold(tmp_path):
-    from rig.monte_carlo_sweep import lift_speeds, write_lift_speeds
-    from rig.sil_batch import Lane, run_lanes
-    from rig.monte_carlo import _maneuver
+    from rig.studies.monte_carlo_sweep import lift_speeds, write_lift_speeds
+    from rig.studies.sil_batch import Lane, run_lanes
+    from rig.studies.monte_carlo import _maneuver
     study = small_study(n=3, speeds_kph=(60.0, 80.0), controllers=("none", "pid-ltr"), duration_s=3.0)
     table = lift_speeds(study, resolution_kph=5.0, chunk_size=4, progress=False)
     assert table.num_rows == 6
@@ -185,7 +185,7 @@ def test_cli_monte_carlo_writes_its_outputs_in_the_folder(tmp_path, capsys):
 
 
 def test_executor_choice_follows_the_scheduler_variable():
-    from rig.engine import InProcess, make_executor
+    from rig.studies.engine import InProcess, make_executor
     assert isinstance(make_executor(1, environ={}), InProcess)
     from rollover.errors import InputError
     # a named scheduler is used, not a local cluster: nobody listens there
@@ -207,16 +207,16 @@ def test_progress_bars_follow_the_cli_verbosity(quiet, tmp_path, capsys):
 def test_the_sil_study_bar_is_off_when_its_logger_is_quiet(capsys):
     import logging
 
-    from rig.engine import InProcess
-    from rig.sil_study import Case, run_cases
+    from rig.studies.engine import InProcess
+    from rig.studies.sil_study import Case, run_cases
 
     cases = [Case("scale10", "jturn", 40.0, "none")]
     for level, shown in ((logging.WARNING, False), (logging.INFO, True)):
-        logging.getLogger("rig.sil_study").setLevel(level)
+        logging.getLogger("rig.studies.sil_study").setLevel(level)
         try:
             run_cases(cases, series=False, executor=InProcess(), desc="bar-check")
         finally:
-            logging.getLogger("rig.sil_study").setLevel(logging.NOTSET)
+            logging.getLogger("rig.studies.sil_study").setLevel(logging.NOTSET)
         assert ("bar-check" in capsys.readouterr().err) is shown
 
 
@@ -248,7 +248,7 @@ def test_an_uncertainty_that_reaches_impossible_cars_is_refused_before_any_chunk
 
 def test_without_the_variant_check_the_study_fails_in_a_worker_after_chunks_ran(monkeypatch):
     """The broken variant (no check before the chunks go out): chunks run, then a worker fails on the bad car."""
-    import rig.monte_carlo as mc
+    import rig.studies.monte_carlo as mc
     monkeypatch.setattr(mc, "check_variants", lambda study, values: None)
     study = Study("suv", _reaching_impossible_cars(), 60, controllers=("none",), duration_s=1.0)
     executor = _Recording()
@@ -275,7 +275,7 @@ def test_a_relative_factor_on_a_zero_nominal_is_refused(name):
 
 def test_without_the_relative_check_a_zero_nominal_study_varies_nothing(monkeypatch):
     """The broken variant: with the check off, the study runs and every variant is the nominal car."""
-    import rig.monte_carlo as mc
+    import rig.studies.monte_carlo as mc
     monkeypatch.setattr(mc, "check_relative", lambda *a: None)
     u = Uncertainty("suv", (Parameter("brake.delay_s", "uniform", relative=True, min=0.5, max=1.5),))
     table = run_study(Study("suv", u, 4, controllers=("none",), duration_s=1.0), progress=False)

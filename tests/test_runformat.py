@@ -140,7 +140,7 @@ def test_edited_car_parameters_are_detected(tmp_path):
 
 
 def test_a_closed_trace_is_an_arrow_ipc_file(tmp_path):
-    from rig.record import Clock0, RunRecorder, TraceBuffer
+    from rig.hil.record import Clock0, RunRecorder, TraceBuffer
     rec = RunRecorder(tmp_path, "vcan0", Clock0(time.monotonic_ns(), time.time()),
                       RunRecord(status="running", car=CarRecord.of({"name": "car"})))
     buf = TraceBuffer(7)
@@ -160,11 +160,11 @@ def test_a_closed_trace_is_an_arrow_ipc_file(tmp_path):
 @pytest.mark.slow
 def test_a_hil_run_recorded_by_the_rig_is_analysed_by_validation(tmp_path):
     """The rig's loop against the emulated car on a virtual bus, then validation on the run directory it wrote."""
-    from rig.busconfig import BusConfig
-    from rig.harness import emulated_car
-    from rig.loop import LoopConfig
-    from rig.scheduler import RealtimeRequest
-    from rig import session
+    from rig.hil.busconfig import BusConfig
+    from rig.hil.harness import emulated_car
+    from rig.hil.loop import LoopConfig
+    from rig.hil.scheduler import RealtimeRequest
+    from rig.hil import session
     from validation.analysis import analyse
     from validation.config import load_config
     speed = sim.car_speed_mps(CAR, 50 / 3.6)

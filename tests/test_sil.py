@@ -10,10 +10,10 @@ import pytest
 import sim
 from rig.control.allocation import AllocationConfig, BrakeAllocator, BrakeRequest
 from rig.control.config import ConfigError, config_from_dict, load_config
-from rig.estimation import Estimator, calibrate
+from rig.control.estimation import Estimator, calibrate
 from firmware_proto.sensors import Sensors
-from rig.sil import REFERENCE_SENSORS, sense, run_sil
-from rig.sil_study import dimensionless
+from rig.studies.sil import REFERENCE_SENSORS, sense, run_sil
+from rig.studies.sil_study import dimensionless
 
 SUV = sim.load_preset("suv")
 

@@ -7,8 +7,8 @@ import pytest
 
 import sim
 from rig.control.config import load_config
-from rig.sil import run_sil, sil_sensors
-from rig.sil_batch import Lane, run_lanes
+from rig.studies.sil import run_sil, sil_sensors
+from rig.studies.sil_batch import Lane, run_lanes
 
 SUV = sim.load_preset("suv")
 SMALL = sim.load_preset("scale10")

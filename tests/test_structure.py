@@ -63,9 +63,9 @@ def cycles(graph: dict[str, set[str]]) -> list[list[str]]:
 
 def test_cycle_finder_finds_a_planted_circle():
     graph = import_graph()
-    graph["rig.record"] = graph["rig.record"] | {"rig.telemetry"}
-    graph["rig.telemetry"] = graph["rig.telemetry"] | {"rig.record"}  # the circle this module guards against
-    assert ["rig.record", "rig.telemetry"] in cycles(graph)
+    graph["rig.hil.record"] = graph["rig.hil.record"] | {"rig.hil.telemetry"}
+    graph["rig.hil.telemetry"] = graph["rig.hil.telemetry"] | {"rig.hil.record"}  # the circle this module guards against
+    assert ["rig.hil.record", "rig.hil.telemetry"] in cycles(graph)
 
 
 def test_no_import_circles():

@@ -1,4 +1,4 @@
-"""The model's twin (rig.twin): its series in run.rrd are the re-simulation of the run's own inputs, and a twin
+"""The model's twin (rig.hil.twin): its series in run.rrd are the re-simulation of the run's own inputs, and a twin
 that falls behind is dropped, never the trace. One emulated run (the as-built car driven, the nominal model
 in the rig, PID control so the brakes act) serves every test here and tests/test_validation_logs' MF4 test."""
 from __future__ import annotations
@@ -16,11 +16,11 @@ import pytest
 from rerun.chunk import RrdReader
 
 import sim
-from rig import session
-from rig.busconfig import BusConfig
-from rig.harness import run_with_car
-from rig.loop import LoopConfig, RealtimeRequest
-from rig.trace_schema import DICTIONARIES, TRACE_COLUMNS
+from rig.hil import session
+from rig.hil.busconfig import BusConfig
+from rig.hil.harness import run_with_car
+from rig.hil.loop import LoopConfig, RealtimeRequest
+from rig.hil.trace_schema import DICTIONARIES, TRACE_COLUMNS
 from runformat.run import read_run
 from runformat.trace import read_trace
 from validation.resim import brake_torque_on, resimulate_inputs, trace_inputs
@@ -116,7 +116,7 @@ def test_twin_and_measured_share_the_timeline_and_the_blueprint_names_both(twin_
     t_twin, _ = rrd_series(twin_run / "run.rrd", "/twin/roll_rad")
     t_meas, _ = rrd_series(twin_run / "run.rrd", "/estimate/roll_rad")
     assert t_meas[0] < t_twin[0] < t_twin[-1] <= t_meas[-1] + 1_000_000  # the twin runs inside the measured span
-    from rig.telemetry import COMPARISONS, blueprint
+    from rig.hil.telemetry import COMPARISONS, blueprint
     blueprint()
     assert {c[2] for c in COMPARISONS} == {e.lstrip("/") for e in CHECKED}
     entities = {str(c.entity_path) for c in RrdReader(str(twin_run / "run.rrd")).stream()}
@@ -141,8 +141,8 @@ def _batches(run_dir, rows: int):
 def test_a_twin_that_falls_behind_is_dropped_and_every_trace_row_is_written(twin_run, tmp_path):
     """Every batch already waiting when the writer starts: the twin never gets a turn, passes its backlog limit
     and is dropped; all trace rows are written and run.json's twin would say why."""
-    from rig.trace_schema import rows_of
-    from rig.twin import BACKLOG_BATCHES
+    from rig.hil.trace_schema import rows_of
+    from rig.hil.twin import BACKLOG_BATCHES
     batches, n_rows = _batches(twin_run, rows=20)
     assert len(batches) > BACKLOG_BATCHES + 5
     data_r, data_w = os.pipe()
@@ -159,7 +159,7 @@ def test_a_twin_that_falls_behind_is_dropped_and_every_trace_row_is_written(twin
     # every payload is in the pipe already; the record writer process (BatchWriter's own command) starts now
     args = json.dumps({"data_fd": data_r, "report_fd": rep_w, "trace_path": str(tmp_path / "trace.arrow"),
                        "telemetry": tel, "twin": {"car": dict(record.car.params)}})
-    proc = subprocess.Popen([sys.executable, "-c", "import rig.record as r; r.writer_main()", args],
+    proc = subprocess.Popen([sys.executable, "-c", "import rig.hil.record as r; r.writer_main()", args],
                             pass_fds=(data_r, rep_w), stdin=subprocess.DEVNULL)
     os.close(data_r)
     os.close(rep_w)
@@ -182,7 +182,7 @@ def test_log_format_and_twin_options_parse_and_refuse_bad_values(capsys):
     for bad in ("mdf", "blf,csv", ","):
         with pytest.raises(argparse.ArgumentTypeError, match="expected a comma-separated list of blf, mf4"):
             log_formats(bad)
-    from rig.record import LOG_FORMATS, RunRecorder
+    from rig.hil.record import LOG_FORMATS, RunRecorder
     assert LOG_FORMATS == ("blf", "mf4")
     with pytest.raises(ValueError, match="log format 'csv'"):
         RunRecorder(None, "can0", None, None, log_formats=("csv",))

@@ -68,7 +68,7 @@ def _mf4_run_copy(run_dir, dest, keep: str):
     import dataclasses
     import shutil
 
-    from rig.record import convert_log_to_mf4
+    from rig.hil.record import convert_log_to_mf4
     from runformat.run import read_run, write_run
     shutil.copytree(run_dir, dest)
     convert_log_to_mf4(dest / "frames.log", dest / "frames.mf4")
@@ -81,7 +81,7 @@ def _mf4_run_copy(run_dir, dest, keep: str):
 
 
 def test_mf4_gives_the_same_frames_as_the_candump_log(run_dir, tmp_path):
-    from rig.record import convert_log_to_mf4
+    from rig.hil.record import convert_log_to_mf4
     assert convert_log_to_mf4(run_dir / "frames.log", tmp_path / "frames.mf4") > 10_000
     log, mf4 = read_log(run_dir / "frames.log"), read_log(tmp_path / "frames.mf4")
     assert log.n_frames == mf4.n_frames and set(log.frames) == set(mf4.frames) and dict(log.skipped) == dict(mf4.skipped)
@@ -130,7 +130,7 @@ def test_rig_report_is_the_same_from_candump_blf_and_mf4(run_dir, tmp_path):
 
 def test_a_truncated_or_corrupt_mf4_is_a_one_line_error_naming_the_file(run_dir, tmp_path, capsys):
     from rig.cli import main as rig_main
-    from rig.record import convert_log_to_mf4
+    from rig.hil.record import convert_log_to_mf4
     whole = tmp_path / "whole.mf4"
     convert_log_to_mf4(run_dir / "frames.log", whole)
     data = whole.read_bytes()

@@ -221,7 +221,7 @@ def campaign_document(campaign_dir: Path, manifest: Manifest, runs: list[Campaig
     return {"schema": SCHEMA, "campaign": manifest.name, "model_car": plan["car"],
             "driven_car": plan.get("emulate_car"), "emulated": manifest.emulated, "counts": manifest.counts(),
             "order_seed": plan["seed"], "tests": tests, "validation": validation,
-            "sil_note": "SIL: rig.sil on the rig's model car, the same maneuver and controller settings; figures "
+            "sil_note": "SIL: rig.studies.sil on the rig's model car, the same maneuver and controller settings; figures "
                         "from the controller's estimates, like the car's"}
 
 

@@ -1,5 +1,5 @@
 """What drove the car in a run, and the rules that put it on the model's grid: one module for the
-re-simulation (validation.resim, inputs decoded from the frames) and the rig's live twin (rig.twin,
+re-simulation (validation.resim, inputs decoded from the frames) and the rig's live twin (rig.hil.twin,
 inputs from the trace batches as they arrive). numpy and sim only (no scipy, no cantools), so the
 record writer process that runs the twin imports it in ~1 s, the model's own import.
 """

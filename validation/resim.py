@@ -8,7 +8,7 @@ maneuvers prescribe). Against a full-size reference the model's parameters are t
 car's, Froude-scaled down to this car (sim.scale_params with the car's [scale] block), so the
 comparison stays on the car's time axis.
 
-The same rules drive the rig's live twin (rig.twin): `trace_inputs` reads a run's inputs from its
+The same rules drive the rig's live twin (rig.hil.twin): `trace_inputs` reads a run's inputs from its
 trace.arrow columns (steer_meas_rad, brake_duty_*, wheel speeds) instead of its frames, and the twin
 advances the same grid (`grid_between`), the same input shaping (`steer_on`, `brake_torque_on`) and
 the same model run (sim.InputRun, which sim.simulate_inputs is) piece by piece as batches arrive;

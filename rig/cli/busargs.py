@@ -9,7 +9,7 @@ are driven alike; a test holds the names to the installed python-can's. Why not 
 functions themselves: their filter action prints to stdout and dies with a traceback on a bad hex
 digit, create_bus_from_namespace answers any failure with the whole namespace, and nothing bounds the
 bit rate or the 11-bit IDs. Here every value is checked where it is typed, and the bus becomes a
-rig.busconfig.BusConfig (recorded in run.json, opened with an error naming interface and channel).
+rig.hil.busconfig.BusConfig (recorded in run.json, opened with an error naming interface and channel).
 Classic CAN only: the DBC's frames are classic, so can.cli's --fd, --data-bitrate and --timing are left out.
 """
 from __future__ import annotations
@@ -21,7 +21,7 @@ from typing import Any
 import can
 from can.util import cast_from_string
 
-from rig.busconfig import MAX_BITRATE, MIN_BITRATE, BusConfig, BusConfigError
+from rig.hil.busconfig import MAX_BITRATE, MIN_BITRATE, BusConfig, BusConfigError
 from rig.cli.options import number
 
 BITRATE = number(MIN_BITRATE, MAX_BITRATE, "bit/s", "classic CAN's bit rates", integer=True)

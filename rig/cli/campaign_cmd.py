@@ -1,4 +1,4 @@
-"""`rig campaign PLAN.toml`: a whole study, resumable (rig.campaign), then its report
+"""`rig campaign PLAN.toml`: a whole study, resumable (rig.campaign.campaign), then its report
 (validation.campaign_report). Each run is built exactly as `rig run` builds it: `run_argv` is the
 `rig run` command line the plan implies, parsed by `rig run`'s own parser and built by run_cmd.build_spec.
 This module parses and prints."""
@@ -8,12 +8,12 @@ import contextlib
 import uuid
 from pathlib import Path
 
-from rig import campaign as camp
-from rig import harness
-from rig.busconfig import BusOpenError
+from rig.campaign import campaign as camp
+from rig.hil import harness
+from rig.hil.busconfig import BusOpenError
 from rig.cli import CliError, build_parser, run_cmd
 from rig.cli.options import input_file, output_dir, preset_or_file, out_path
-from rig.loop import StopFlag
+from rig.hil.loop import StopFlag
 from sim.config import ConfigError
 
 

@@ -1,8 +1,8 @@
 """`rig demo`: the embedded default job, the study end to end. The emulated as-built 1/10 car
-(`scale10_asbuilt`, rig.harness) is driven by the rig's loop, whose model is the nominal `scale10`: a
+(`scale10_asbuilt`, rig.hil.harness) is driven by the rig's loop, whose model is the nominal `scale10`: a
 fishhook at the 50 km/h-equivalent speed without and with control and a comparison table; then the
 validation report of the nominal model against both runs (the mismatch), the identification of the car
-from them, the report again with the identified car file, and the before/after table (rig.demo).
+from them, the report again with the identified car file, and the before/after table (rig.campaign.demo).
 This module parses and prints."""
 from __future__ import annotations
 
@@ -13,10 +13,10 @@ from pathlib import Path
 
 from rollover.errors import RunFailed
 from rig.cli import busargs, run_cmd
-from rig.demo import identify_and_report, maneuver_peaks, validation_report
-from rig.loop import StopFlag
-from rig.session import RunSpec
-from rig.timing import describe
+from rig.campaign.demo import identify_and_report, maneuver_peaks, validation_report
+from rig.hil.loop import StopFlag
+from rig.hil.session import RunSpec
+from rig.hil.timing import describe
 
 DEMO_CAR = "scale10"
 DEMO_DRIVEN_CAR = "scale10_asbuilt"

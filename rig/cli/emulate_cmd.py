@@ -9,11 +9,11 @@ from pathlib import Path
 
 import sim
 from firmware_proto.emulator import EmulatedCar, EmulatorConfig, run
-from rig.busconfig import BusConfig
+from rig.hil.busconfig import BusConfig
 from rig.cli import CliError, busargs, sim_cmd
 from rig.cli.options import from_field, input_file, number, preset_or_file
 from rig.cli.run_cmd import DURATION_S
-from rig.loop import LoopConfig
+from rig.hil.loop import LoopConfig
 
 
 def register(sub) -> None:

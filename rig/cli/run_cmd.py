@@ -11,18 +11,18 @@ from pathlib import Path
 
 import sim
 from sim.config import ConfigError, from_mapping
-from rig.busconfig import BusConfig, BusConfigError, BusOpenError
-from rig.car_process import CarProcessError
+from rig.hil.busconfig import BusConfig, BusConfigError, BusOpenError
+from rig.hil.car_process import CarProcessError
 from rig.cli import CliError, busargs, sim_cmd
 from rig.cli.options import from_field, input_file, number, output_dir, preset_or_file, out_path
 from rig.control.config import load_config
 from rig.control.laws import LAW_NAMES
-from rig.loop import LoopConfig, StopFlag
-from rig.scheduler import RealtimeRequest
-from rig.session import RunSpec, SessionConfig
-from rig import harness, session as session_mod
-from rig.demo import validation_report
-from rig.timing import describe
+from rig.hil.loop import LoopConfig, StopFlag
+from rig.hil.scheduler import RealtimeRequest
+from rig.hil.session import RunSpec, SessionConfig
+from rig.hil import harness, session as session_mod
+from rig.campaign.demo import validation_report
+from rig.hil.timing import describe
 
 MANEUVERS = ("fishhook", "jturn", "human")
 DEFAULT_RT_PRIORITY = 50
@@ -118,12 +118,12 @@ def add_loop_arguments(p: argparse.ArgumentParser) -> None:
                    help="copies of frames.log (candump, always written) made when the run closes: blf, mf4 or "
                         "blf,mf4 (default blf)")
     g.add_argument("--no-twin", dest="twin", action="store_false",
-                   help="do not run the model's twin alongside the run (run.rrd's /twin/; rig.twin)")
+                   help="do not run the model's twin alongside the run (run.rrd's /twin/; rig.hil.twin)")
 
 
 def log_formats(text: str) -> tuple[str, ...]:
-    """--log-format: a comma-separated list of rig.record.LOG_FORMATS (frames.log is always written)."""
-    from rig.record import LOG_FORMATS
+    """--log-format: a comma-separated list of rig.hil.record.LOG_FORMATS (frames.log is always written)."""
+    from rig.hil.record import LOG_FORMATS
     names = tuple(dict.fromkeys(n.strip().lower() for n in text.split(",") if n.strip()))
     bad = [n for n in names if n not in LOG_FORMATS]
     if bad or not names:
@@ -289,7 +289,7 @@ def execute(spec: RunSpec, stop: StopFlag | None = None, emulate: bool = False,
                                        firmware_core=firmware_core)
     except (BusOpenError, CarProcessError, ConfigError) as exc:  # ConfigError: the emulated car's (no C compiler)
         raise CliError(str(exc)) from None
-    return outcome  # an emulated car that stopped is logged by rig.harness and kept in outcome.emulator_error
+    return outcome  # an emulated car that stopped is logged by rig.hil.harness and kept in outcome.emulator_error
 
 
 def print_outcome(outcome: session_mod.Outcome) -> None:

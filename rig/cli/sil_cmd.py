@@ -16,7 +16,7 @@ from rig.cli.options import bounded_type, input_file, number, output_dir, out_pa
 from rig.cli.sim_cmd import FULL_SCALE_SPEED_KPH, add_car_arguments, load_car, print_table, resolve_speed
 from rig.control.config import RATE_BOUND, ConfigError, load_config
 from rig.control.laws import LAW_NAMES
-from rig.sil import KPH, SERIES, run_sil
+from rig.studies.sil import KPH, SERIES, run_sil
 from runformat import jsonio
 
 
@@ -158,7 +158,7 @@ def _write_series(run_, path: Path) -> None:
 
 
 def _compare(args, config) -> int:
-    from rig.sil_study import compare, write_compare
+    from rig.studies.sil_study import compare, write_compare
     for car in ("suv", "scale10"):  # the study's cars
         _check_rate(args, config, load_car(car))
     out = output_dir(args.out or Path("runs/sil-compare"), "--out")
@@ -171,7 +171,7 @@ def _compare(args, config) -> int:
 
 
 def _sweep(args, config) -> int:
-    from rig.sil_study import sweep, write_sweep
+    from rig.studies.sil_study import sweep, write_sweep
     if not args.from_kph < args.to_kph:
         raise CliError(f"--from-kph {args.from_kph:g} --to-kph {args.to_kph:g}: expected from < to")
     points = math.floor((args.to_kph - args.from_kph) / args.step_kph + 1e-9) + 1
@@ -191,13 +191,13 @@ def _sweep(args, config) -> int:
 
 
 def _executor(args):
-    from rig.engine import make_executor
+    from rig.studies.engine import make_executor
     return make_executor(args.processes, args.scheduler)
 
 
 def _monte_carlo(args, config) -> int:
-    from rig.monte_carlo import Study, run_study, write_study
-    from rig.uncertainty import default_uncertainty, load_uncertainty
+    from rig.studies.monte_carlo import Study, run_study, write_study
+    from rig.studies.uncertainty import default_uncertainty, load_uncertainty
     car = load_car(args.car)
     speeds = tuple(args.mc_speeds_kph)
     if args.sweep:
@@ -218,7 +218,7 @@ def _monte_carlo(args, config) -> int:
               f"{len(study.cases) if not args.sweep else len(study.maneuvers) * len(study.controllers)} cases "
               f"on {executor}")
         if args.sweep:
-            from rig.monte_carlo_sweep import lift_speeds, write_lift_speeds
+            from rig.studies.monte_carlo_sweep import lift_speeds, write_lift_speeds
             table = lift_speeds(study, args.resolution_kph, executor, chunk_size=args.chunk_size)
         else:
             table = run_study(study, executor, chunk_size=args.chunk_size)

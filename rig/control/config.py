@@ -9,7 +9,7 @@ from pathlib import Path
 
 from rig.control.allocation import AllocationConfig
 from rig.control.pid import PidGains
-from rig.estimation import EstimatorConfig
+from rig.control.estimation import EstimatorConfig
 from sim.config import Bounded, ConfigError, check_fields, coerce, from_mapping, load_resource, load_toml
 
 # one bound for the controller's rate, in a controller file, on the car it is scaled to and on the command line

@@ -1,7 +1,7 @@
 """The rollover controller: estimator -> law -> allocation, one `step` per tick of its own rate.
 
 The same compiled step (`controller_step`) runs around the simulation, inside the CAN loop, over logged
-sensor data and, lane by lane, in the batched SIL (rig.sil_batch): the scalar object is a batch of one.
+sensor data and, lane by lane, in the batched SIL (rig.studies.sil_batch): the scalar object is a batch of one.
 """
 from __future__ import annotations
 
@@ -13,7 +13,7 @@ from numba import njit
 from rig.control.allocation import NO_BRAKING, BrakeAllocator, BrakeCommand, BrakeRequest, allocate
 from rig.control.config import ControllerConfig
 from rig.control.laws import law_update, make_law
-from rig.estimation import (EO_LTR, EO_RATE, EO_ROLL, EO_SLIP, Estimate, Estimator, ImuBias, SensorFrame,
+from rig.control.estimation import (EO_LTR, EO_RATE, EO_ROLL, EO_SLIP, Estimate, Estimator, ImuBias, SensorFrame,
                             estimate_from, estimator_update)
 
 

@@ -17,7 +17,7 @@ from rig.control.config import ControllerConfig, FuzzyConfig
 from rig.control.fuzzy import FuzzySurface, surface_lookup
 from rig.control.pid import NPG, NPS, PS_INTEGRAL, PS_LAST, PS_RATE, PidGains, pack_gains, pid_update
 from rig.control.pid import initial_state as pid_initial_state
-from rig.estimation import Estimate
+from rig.control.estimation import Estimate
 
 LAW_NAMES = ("none", "pid-ltr", "pid-roll", "fuzzy")
 

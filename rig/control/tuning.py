@@ -20,7 +20,7 @@ from scipy.optimize import brentq
 import sim
 from rig.control.config import ControllerConfig
 from rig.control.pid import PidGains
-from rig.sil import sil_sensors
+from rig.studies.sil import sil_sensors
 
 # ZN closed-loop rules: (K_p / K_u, T_i / T_u, T_d / T_u); T_i = inf means no integral.
 ZN_RULES = {"zn-p": (0.5, math.inf, 0.0), "zn-pi": (0.45, 1.0 / 1.2, 0.0), "zn-pid": (0.6, 0.5, 0.125)}

@@ -11,9 +11,9 @@ import math
 from typing import NamedTuple
 
 from rig.control.controller import RolloverController, Tick
-from rig.estimation import SensorFrame
-from rig.loop_rx import ReceiveSide
-from rig.scheduler import now_ns
+from rig.control.estimation import SensorFrame
+from rig.hil.loop_rx import ReceiveSide
+from rig.hil.scheduler import now_ns
 
 
 class Freshness(NamedTuple):

@@ -14,7 +14,7 @@ import sim
 from firmware_proto.busio import Receiver
 from firmware_proto.codec import CarState, Codec, Fault
 from firmware_proto.rx_check import RxChecker, RxCounts
-from rig.estimation import SensorFrame
+from rig.control.estimation import SensorFrame
 
 IMU_FRAMES = ("IMU_ACCEL", "IMU_GYRO")
 SENSOR_FRAMES = ("IMU_ACCEL", "IMU_GYRO", "WHEEL_SPEED")

@@ -1,6 +1,6 @@
 """Batched closed-loop SIL: many variants in lockstep through the compiled plant, sensors and controller.
 
-Each lane is one `run_sil` (rig.sil): its own car, maneuver, law, sensors and noise seed. All lanes advance
+Each lane is one `run_sil` (rig.studies.sil): its own car, maneuver, law, sensors and noise seed. All lanes advance
 together, a block of controller ticks at a time, in one compiled kernel parallel over the lanes. Per tick
 and lane it does what run_sil does in Python: plant outputs, the sensor error model of
 firmware_proto.sensors (latency, bias, seeded noise, quantisation: a compiled twin, tied to the original by
@@ -26,8 +26,8 @@ from rig.control.config import ControllerConfig, load_config
 from rig.control.controller import controller_step
 from rig.control.fuzzy import surface_table
 from rig.control.laws import NLS, initial_law_state, make_law
-from rig.estimation import (EP_BIAS_A, EP_BIAS_G, EO_ROLL, G_MPS2, NEO, NES, initial_state, pack_estimator)
-from rig.sil import CALIBRATION_FULL_SCALE_S, sil_sensors
+from rig.control.estimation import (EP_BIAS_A, EP_BIAS_G, EO_ROLL, G_MPS2, NEO, NES, initial_state, pack_estimator)
+from rig.studies.sil import CALIBRATION_FULL_SCALE_S, sil_sensors
 from sim import kernel as K
 
 # ---- per-lane timing and sensor layout ------------------------------------------------------------

@@ -14,7 +14,7 @@ from typing import NamedTuple
 import can
 
 from firmware_proto.codec import Codec
-from rig.scheduler import now_ns
+from rig.hil.scheduler import now_ns
 
 
 SIGNALS = {"BRAKE_CMD": ("brake_duty_fl", "brake_duty_fr", "brake_duty_rl", "brake_duty_rr"),

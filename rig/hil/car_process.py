@@ -1,12 +1,12 @@
 """The emulated car in a child process, as a real car is another device: started, watched and stopped
-by the rig's process, on a CAN link that crosses processes (rig.transport).
+by the rig's process, on a CAN link that crosses processes (rig.hil.transport).
 
     car = CarProcess(params, EmulatorConfig(rate_scale=0.5), BusConfig("serial", "/dev/pts/3"))
     car.start(on_exit=lambda why: stop.set(why))   # returns when the car is on the bus (READY), or raises
     ...                                            # car.pid, car.exit_status, car.stderr_tail()
     car.stop()                                     # stdin EOF -> the car stops; then SIGTERM, SIGKILL
 
-The child (`python -m rig.car_process`) reads its configuration as one JSON line on stdin and then
+The child (`python -m rig.hil.car_process`) reads its configuration as one JSON line on stdin and then
 watches stdin: EOF (the parent closed it, or died) ends it. It also asks the kernel for SIGKILL when
 its parent dies (PR_SET_PDEATHSIG; the kernel sends it when the thread that started the child ends, so
 start it from a thread that outlives the run). It ignores SIGINT: Ctrl-C in a terminal reaches the whole
@@ -15,7 +15,7 @@ the car is built, warmed up and on the bus, and a `STATS {json}` line when it st
 stderr, exit status 1. A car that exits while the parent did not ask it to calls `on_exit` with its exit
 status and the last line of its stderr, so the loop aborts the run with that reason.
 
-Timing: the child freezes its start-up heap (rig.scheduler.freeze_heap) before it says READY, as the
+Timing: the child freezes its start-up heap (rig.hil.scheduler.freeze_heap) before it says READY, as the
 loop does: unfrozen, a full collection of it (sim, numba, cantools: ~30-45 ms here) stalled the car
 now and then, so its sensor frames came late (the rig's tick went without a fresh sample) or its brake
 watchdog saw a 20 ms gap it had itself made.
@@ -90,7 +90,7 @@ class CarProcess:
                   "emulator": dataclasses.asdict(self.emulator_config), "bus": self.bus_config.to_dict(),
                   "realtime": dataclasses.asdict(self.realtime) if self.realtime is not None else None}
         started = time.monotonic()
-        self.proc = subprocess.Popen([sys.executable, "-m", "rig.car_process"], stdin=subprocess.PIPE,
+        self.proc = subprocess.Popen([sys.executable, "-m", "rig.hil.car_process"], stdin=subprocess.PIPE,
                                      stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, bufsize=1)
         self.proc.stdin.write(json.dumps(config) + "\n")
         self.proc.stdin.flush()
@@ -186,9 +186,9 @@ def child_main() -> int:
 
     import sim
     from firmware_proto.emulator import EmulatedCar, EmulatorConfig, run
-    from rig.busconfig import BusConfig
-    from rig.transport import lean_serial
-    from rig.scheduler import RealtimeRequest, apply_realtime, freeze_heap
+    from rig.hil.busconfig import BusConfig
+    from rig.hil.transport import lean_serial
+    from rig.hil.scheduler import RealtimeRequest, apply_realtime, freeze_heap
     from sim.config import from_mapping
 
     params = sim.params_from_dict(config["car"])
@@ -197,7 +197,7 @@ def child_main() -> int:
     b = config["bus"]
     bus = BusConfig(interface=b["interface"], channel=b["channel"], bitrate=b["bitrate"],
                     filters=tuple(tuple(f) for f in b["filters"]), options=tuple(sorted(b["options"].items()))).open()
-    lean_serial(bus)  # a pty link: pyserial's per-call overhead off the car's sends and reads (rig.transport)
+    lean_serial(bus)  # a pty link: pyserial's per-call overhead off the car's sends and reads (rig.hil.transport)
 
     def watch_stdin() -> None:
         sys.stdin.read()  # returns at EOF: the parent closed it or died

@@ -6,7 +6,7 @@ Each `[[parameter]]` names one quantity by its dotted path in the car file (`mas
 with a normal (mean, std, optional min/max: truncated) or uniform (min, max) distribution. `relative = true`
 makes the value a factor on the car's nominal value. `[[correlation]]` pairs (a, b, rho) correlate two
 parameters through a Gaussian copula (each keeps its own marginal distribution). When a mass part changes,
-mass.total_kg follows (the car file's mass balance). Shipped defaults: rig/uncertainty/{suv,scale10}.toml.
+mass.total_kg follows (the car file's mass balance). Shipped defaults: rig/studies/uncertainty/{suv,scale10}.toml.
 """
 from __future__ import annotations
 
@@ -160,7 +160,7 @@ def load_uncertainty(path: str | Path) -> Uncertainty:
 def default_uncertainty(car_name: str) -> Uncertainty:
     """The shipped uncertainty of a preset car (suv, scale10)."""
     try:
-        return load_resource(lambda data, source: from_mapping(Uncertainty, data, source), "rig.uncertainty",
+        return load_resource(lambda data, source: from_mapping(Uncertainty, data, source), "rig.studies.uncertainty",
                              f"{car_name}.toml")
     except FileNotFoundError:
         raise ConfigError(f"no shipped uncertainty for car {car_name!r}; expected suv or scale10, "

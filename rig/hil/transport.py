@@ -34,7 +34,7 @@ import struct
 
 import can
 
-from rig.busconfig import BusConfig
+from rig.hil.busconfig import BusConfig
 
 TIOCGPTN = 0x80045430  # <asm-generic/ioctls.h>: the pty's number
 TIOCSPTLCK = 0x40045431  # lock / unlock the slave

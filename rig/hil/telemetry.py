@@ -3,11 +3,11 @@
 One `rr.log` per sample costs 30-55 us here (a 1 kHz loop with 20 signals would spend most of a core);
 `send_columns` of a ~100-row batch costs ~50 us per entity whatever the rows. Even batched, ~1 ms per
 100 ms batch inside the loop's interpreter cost it its period (GIL), so `Telemetry` runs in the record
-writer process (rig.record.BatchWriter), which hands it each trace batch. Sinks: a FileSink always; `connect` streams
-to a running viewer (GrpcSink URL), `serve_port` hosts a gRPC server bound to 127.0.0.1 (never 0.0.0.0) that a
-viewer can connect to.
+writer process (rig.hil.record.BatchWriter), which hands it each trace batch. Sinks: a FileSink always;
+`connect` streams to a running viewer (GrpcSink URL), `serve_port` hosts a gRPC server bound to 127.0.0.1
+(never 0.0.0.0) that a viewer can connect to.
 
-The model's twin (rig.twin) goes to the same recording on the same "time" timeline: /twin/<channel> next
+The model's twin (rig.hil.twin) goes to the same recording on the same "time" timeline: /twin/<channel> next
 to the rig's estimate of it, and a top-down path (/path/measured dead-reckoned from the speed estimate and
 yaw rate, /path/twin the model's x, y). The default blueprint (`blueprint`) has a tab "measured vs twin":
 roll, roll rate, yaw rate, lateral acceleration, LTR, brake torques (commanded vs the twin's delivered),
@@ -23,7 +23,7 @@ import numpy as np
 import rerun as rr
 import rerun.blueprint as rrb
 
-from rig.trace_schema import WHEELS as W
+from rig.hil.trace_schema import WHEELS as W
 
 # entity -> (trace columns, series names); one plot per entity, SI units in the path.
 ENTITIES: dict[str, tuple[tuple[str, ...], tuple[str, ...]]] = {
@@ -166,7 +166,7 @@ class Telemetry:
             self.rec.log(path.entity, rr.LineStrips2D([path.strip()], colors=[path.color]))
 
     def send_twin(self, step) -> None:
-        """Send one rig.twin.TwinStep: one send_columns per twin entity on the "time" timeline, and its path."""
+        """Send one rig.hil.twin.TwinStep: one send_columns per twin entity on the "time" timeline, and its path."""
         if len(step) == 0:
             return
         indexes = [rr.TimeColumn("time", timestamp=self.epoch0_s + step.t_mono_s)]

@@ -12,7 +12,7 @@ which the quasi-static form misses by ~0.1 at fishhook peaks.
 
 The filter is one compiled kernel (`estimator_update`) on packed per-lane arrays: the scalar Estimator and
 the rollover controller call it as a batch of one (about 3 us a call from Python, 42 us before as numpy
-code; bench/bench_controllers.py), the batched SIL (rig.sil_batch) lane by lane.
+code; bench/bench_controllers.py), the batched SIL (rig.studies.sil_batch) lane by lane.
 """
 from __future__ import annotations
 

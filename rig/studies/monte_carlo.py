@@ -1,10 +1,10 @@
 """Monte Carlo SIL study: P(two-wheel lift) and peak distributions over parameter uncertainty.
 
-N variants of one car are drawn (seeded) from an Uncertainty (rig.uncertainty); every variant runs every
+N variants of one car are drawn (seeded) from an Uncertainty (rig.studies.uncertainty); every variant runs every
 maneuver, speed and controller with the same sensor-noise seed (common random numbers: the controllers
 are compared on the same cars). Runs are cut into chunks of lanes; each chunk is one batched SIL call
-(rig.sil_batch.run_lanes) on an executor (rig.engine: in-process or Dask). A lane's numbers do not depend
-on its chunk or neighbours, so the table is the same whatever the chunking or worker count. Output: a
+(rig.studies.sil_batch.run_lanes) on an executor (rig.studies.engine: in-process or Dask). A lane's numbers
+do not depend on its chunk or neighbours, so the table is the same whatever the chunking or worker count. Output: a
 Parquet table (one row per run), a summary (P(lift) with Wilson 95 % intervals, percentiles) as JSON,
 Markdown and HTML, and CDF/histogram plots.
 """
@@ -28,9 +28,9 @@ from runformat import jsonio
 from sim.config import ConfigError
 from rig.control.config import ControllerConfig
 from rig.control.laws import LAW_NAMES
-from rig.sil import KPH, sil_sensors
-from rig.sil_batch import METRICS, Lane, run_lanes
-from rig.uncertainty import Uncertainty, apply, check_relative
+from rig.studies.sil import KPH, sil_sensors
+from rig.studies.sil_batch import METRICS, Lane, run_lanes
+from rig.studies.uncertainty import Uncertainty, apply, check_relative
 
 log = logging.getLogger(__name__)
 DEG = math.degrees(1.0)
@@ -202,7 +202,7 @@ def _execute(parts: list[Chunk], executor, bar) -> np.ndarray:
 
 def run_study(study: Study, executor=None, chunk_size: int = 256, progress: bool = True) -> pa.Table:
     """Every run of the study on the executor (default in-process); the table in run order."""
-    from rig.engine import InProcess
+    from rig.studies.engine import InProcess
     executor = executor or InProcess()
     parts = chunks(study, chunk_size)
     log.info("Monte Carlo: %d variants x %d cases = %d runs in %d chunks of <= %d on %s", study.n_variants,

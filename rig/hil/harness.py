@@ -6,10 +6,10 @@
         outcome = session.run(spec, bus=bus)         # car.error: what stopped the car, if anything
     outcome = run_with_car(spec, stop, emulate=True, car_speed_mps=speed)   # either, bus opened here
 
-The car is another process by default, as a real car is another device (rig.car_process): it cannot
+The car is another process by default, as a real car is another device (rig.hil.car_process): it cannot
 take the loop's interpreter lock (in a thread it cost the loop its budget: p99 wake lateness 560-890 us,
 overruns ~10x cyclictest's late wake-ups). The link is python-can `serial` over a pty pair of its own
-(rig.transport) unless the run's bus is `socketcan` (vcan in the guest), where the car joins that
+(rig.hil.transport) unless the run's bus is `socketcan` (vcan in the guest), where the car joins that
 channel. `EmulatedCarThread` (car_mode "thread") runs the car in a thread of this interpreter on a
 python-can `virtual` bus, for tests that look inside the car (its firmware state, its brake torque).
 """
@@ -29,12 +29,12 @@ import sim
 from firmware_proto.busio import Receiver
 from firmware_proto.emulator import EmulatedCar, EmulatorConfig, run as run_emulator
 from firmware_proto.firmware import FirmwareConfig
-from rig import session as session_mod
-from rig.busconfig import BusConfig
-from rig.car_process import CarProcess, CarProcessError
-from rig.loop import StopFlag
-from rig.scheduler import RealtimeRequest, apply_realtime
-from rig.transport import open_pty_bus
+from rig.hil import session as session_mod
+from rig.hil.busconfig import BusConfig
+from rig.hil.car_process import CarProcess, CarProcessError
+from rig.hil.loop import StopFlag
+from rig.hil.scheduler import RealtimeRequest, apply_realtime
+from rig.hil.transport import open_pty_bus
 
 CAR_MODES = ("process", "thread")
 

@@ -1,26 +1,26 @@
 """The rig's fixed-rate CAN loop: car frames in, rollover controller, brake/drive/heartbeat frames out.
 
     loop = RigLoop(bus, params, controller, LoopConfig(rate_hz=1000), recorder=rec)
-    result = loop.run(program)          # program.plan(view) -> TickPlan, once per tick (rig.session)
+    result = loop.run(program)          # program.plan(view) -> TickPlan, once per tick (rig.hil.session)
 
-Its parts: timing and deadlines (rig.scheduler: Deadlines, PhaseLock, wait_until, SlackJobs), the
-receive side (rig.loop_rx), the controller side (rig.loop_control), the transmit side (rig.loop_tx) and
-the trace row (rig.trace_schema.TraceRow); RigLoop ties them into ticks, the run and its shutdown.
+Its parts: timing and deadlines (rig.hil.scheduler: Deadlines, PhaseLock, wait_until, SlackJobs), the
+receive side (rig.hil.loop_rx), the controller side (rig.hil.loop_control), the transmit side (rig.hil.loop_tx) and
+the trace row (rig.hil.trace_schema.TraceRow); RigLoop ties them into ticks, the run and its shutdown.
 
-Between ticks the loop waits in the bus's receive until just before the deadline (rig.scheduler), so
+Between ticks the loop waits in the bus's receive until just before the deadline (rig.hil.scheduler), so
 every frame is stamped with the monotonic clock as it arrives, checked (ID, length, CRC, range, counter:
 firmware_proto.rx_check) and logged. Each tick: drain what is left, build the sensor frame from the
 newest accepted IMU and wheel frames, step the controller (estimator, law, allocation) on every new IMU
 sample, ask the program for the maneuver's steering, throttle and phase, send BRAKE_CMD first, then
 DRIVE_CMD, RIG_HEARTBEAT and any RIG_COMMAND at their DBC rates, record the tick, and spend the slack
 on deferred work (converting and handing trace batches to the record writer process, flushing
-frames.log, the paced garbage collection: rig.scheduler.GcPacer).
+frames.log, the paced garbage collection: rig.hil.scheduler.GcPacer).
 
 The hot path (issue 17; bench/bench_tick.py by stage, bench/bench_loop.py against cyclictest): compute
 per tick (wake to the last command frame) with the firmware car was p50 60-67 us / p99 161-246 us on a
 quiet machine. The cuts: frames written into reused messages, packed again only when their values
 change (firmware_proto.codec.FrameWriter: ~3 us a frame, was ~8-14); pyserial's per-call select() off
-the pty link's writes and reads (rig.transport.lean_serial: a BRAKE_CMD send 11 us at the median, was
+the pty link's writes and reads (rig.hil.transport.lean_serial: a BRAKE_CMD send 11 us at the median, was
 32-44 us at load 2-4); the trace row a plain tuple, assigned into the batch's structured array after
 the tick's commands (~1.6 us), the full batch handed to the record writer as the array's bytes, its
 columns split in the writer's process (the slack job ~90 us at the median at load 2.5-3, was 0.7 ms:
@@ -50,16 +50,16 @@ import numpy as np
 import sim
 from sim.config import ConfigError, bounded, check_fields
 from firmware_proto.codec import CarState, Codec, RigCommand, RigState
-from rig import scheduler
+from rig.hil import scheduler
 from rig.control.controller import RolloverController
-from rig.estimation import SensorFrame
-from rig.loop_control import ControlSide, Freshness, StaleGuard
-from rig.loop_rx import IMU_FRAMES, SENSOR_FRAMES, ReceiveSide  # noqa: F401 (re-exported)
-from rig.loop_tx import Sent, TransmitSide
-from rig.record import RunRecorder
-from rig.scheduler import Deadlines, PhaseLock, RealtimeRequest, SlackJobs, now_ns
-from rig.timing import TimingBudget, summarize
-from rig.trace_schema import PHASE_CODES, TraceBuffer, TraceRow  # noqa: F401 (TraceRow: the row's fields)
+from rig.control.estimation import SensorFrame
+from rig.hil.loop_control import ControlSide, Freshness, StaleGuard
+from rig.hil.loop_rx import IMU_FRAMES, SENSOR_FRAMES, ReceiveSide  # noqa: F401 (re-exported)
+from rig.hil.loop_tx import Sent, TransmitSide
+from rig.hil.record import RunRecorder
+from rig.hil.scheduler import Deadlines, PhaseLock, RealtimeRequest, SlackJobs, now_ns
+from rig.hil.timing import TimingBudget, summarize
+from rig.hil.trace_schema import PHASE_CODES, TraceBuffer, TraceRow  # noqa: F401 (TraceRow: the row's fields)
 
 TIMING_COLUMNS = ("tick", "t_mono_s", "wake_lateness_s", "compute_s", "overrun", "skipped_deadlines",
                   "sensor_age_s", "sensor_to_brake_s")
@@ -106,7 +106,7 @@ class LoopConfig:
         "20 ms brake watchdog has released it long before 2 s"))
     realtime: RealtimeRequest = RealtimeRequest()
     budget: TimingBudget = TimingBudget()
-    pace_gc: bool = True  # garbage collection in the slack, not at any point of a tick (rig.scheduler.GcPacer)
+    pace_gc: bool = True  # garbage collection in the slack, not at any point of a tick (rig.hil.scheduler.GcPacer)
 
     def __post_init__(self) -> None:
         check_fields(self, "loop")
@@ -141,7 +141,7 @@ class TickView(NamedTuple):
     sensors_valid: bool
     fresh: bool  # a new IMU sample this tick
     frame: SensorFrame | None
-    estimate: object | None  # rig.estimation.Estimate of the latest controller step
+    estimate: object | None  # rig.control.estimation.Estimate of the latest controller step
     speed_mps: float  # estimated speed (nan before the first step)
 
 
@@ -352,7 +352,7 @@ class RigLoop:
             torque = tuple(step.command.torque_Nm.tolist()) if active else _ZERO4
             # the latency of a brake frame that carries a new decision: on a tick without a fresh sample (the
             # car sent none in time) the frame repeats the last one, and its age is the car's lateness, which
-            # sensors_fresh and sensor_age_s record (rig.timing: samples_missed)
+            # sensors_fresh and sensor_age_s record (rig.hil.timing: samples_missed)
             latency = (t.sent.brake_ns - self.control.last_step_imu_ns) * 1e-9 if t.freshness.fresh else math.nan
         else:
             estimate, request, torque, latency = _NAN6, 0.0, _ZERO4, math.nan

@@ -10,7 +10,7 @@
       car.dbc      the DBC the run used, copied at start (run.json has its SHA-256)
       trace.arrow  the per-tick trace, one record batch per ~100 ms: an Arrow IPC stream while the run goes
                    (crash-safe), rewritten as an Arrow IPC file when it closes (runformat.trace)
-      run.rrd      Rerun recording (rig.telemetry): the trace's signals and the model's twin (rig.twin)
+      run.rrd      Rerun recording (rig.hil.telemetry): the trace's signals and the model's twin (rig.hil.twin)
 
 run.json is written and read by runformat.run (schema dataclasses, strict JSON), the contract
 validation reads; this module fills it in.
@@ -45,7 +45,7 @@ import can
 import numpy as np
 import pyarrow as pa
 
-from rig.trace_schema import (DICTIONARIES, MANEUVER_PHASES, SESSION_PHASES, TRACE_COLUMNS,  # noqa: F401
+from rig.hil.trace_schema import (DICTIONARIES, MANEUVER_PHASES, SESSION_PHASES, TRACE_COLUMNS,  # noqa: F401
                               TRACE_DTYPE, TRACE_SCHEMA, WHEELS, TraceBuffer, columns_of, record_batch,
                               rows_from_bytes, rows_of, warm_up_arrow)
 from runformat import jsonio
@@ -121,13 +121,13 @@ class Clock0:
 
 
 class BatchWriter:
-    """A child process that appends trace batches to trace.arrow and sends them to Rerun (rig.telemetry).
+    """A child process that appends trace batches to trace.arrow and sends them to Rerun (rig.hil.telemetry).
 
     The loop's only cost per batch is the rows' bytes and one pipe write (~10 us): Arrow and Rerun encoding
     run in another interpreter, never holding the loop's GIL. The pipe holds 1 MiB (~2 s of batches);
     when it is full a batch waits in the loop's process and is retried, never blocking the loop. If the
     loop's process dies, the child sees the pipe close and still closes both files cleanly.
-    With `twin`, the child also runs the model's twin (rig.twin) on the batches, after writing them and
+    With `twin`, the child also runs the model's twin (rig.hil.twin) on the batches, after writing them and
     only while none waits (see _write_batches); its summary comes back in the close report.
     """
 
@@ -135,7 +135,7 @@ class BatchWriter:
 
     def __init__(self, trace_path: Path, telemetry: Mapping[str, Any] | None, start_timeout_s: float = 600.0,
                  twin: Mapping[str, Any] | None = None):
-        """`twin`: {"car": sim.params_to_dict of the model car} to run the model's twin (rig.twin) on the
+        """`twin`: {"car": sim.params_to_dict of the model car} to run the model's twin (rig.hil.twin) on the
         trace as it arrives and send it to Rerun (needs `telemetry`); None: no twin."""
         data_r, data_w = os.pipe()
         report_r, report_w = os.pipe()
@@ -145,7 +145,7 @@ class BatchWriter:
         args = json.dumps({"data_fd": data_r, "report_fd": report_w, "trace_path": str(trace_path),
                            "telemetry": dict(telemetry or {}), "twin": dict(twin) if twin else None})
         # a fresh interpreter (not multiprocessing, whose spawn re-runs the caller's main script)
-        self.process = subprocess.Popen([sys.executable, "-c", "import rig.record as r; r.writer_main()", args],
+        self.process = subprocess.Popen([sys.executable, "-c", "import rig.hil.record as r; r.writer_main()", args],
                                         pass_fds=(data_r, report_w), stdin=subprocess.DEVNULL)
         os.close(data_r)
         os.close(report_w)
@@ -175,7 +175,7 @@ class BatchWriter:
         return self.pipe_bytes - unread
 
     def send_rows(self, rows: np.ndarray) -> None:
-        """Queue one batch of trace rows (rig.trace_schema.TRACE_DTYPE) for the child: their bytes, sent
+        """Queue one batch of trace rows (rig.hil.trace_schema.TRACE_DTYPE) for the child: their bytes, sent
         now if the pipe has room (~5 us for 100 rows; pickling the 47 columns cost ~85 us)."""
         if rows.dtype != TRACE_DTYPE:
             raise TypeError(f"trace rows must be of the trace schema's dtype, got {rows.dtype}")
@@ -227,7 +227,7 @@ def _start_twin(twin: Mapping[str, Any] | None):
     if not twin:
         return None
     import sim
-    from rig.twin import Twin
+    from rig.hil.twin import Twin
     model = Twin(sim.params_from_dict(dict(twin["car"]), source="run.json car"))
     model.warm_up()
     return model
@@ -237,7 +237,7 @@ def _write_batches(reader, report, trace_path: str, telemetry: dict, twin: Mappi
     """The record writer process: batches from `reader` to trace.arrow and Rerun until EOF or b"".
 
     With a twin: after each batch is written, and only while no batch is waiting in the pipe, the twin
-    advances on the inputs kept for it (rig.twin.twin_columns); more than rig.twin.BACKLOG_BATCHES
+    advances on the inputs kept for it (rig.hil.twin.twin_columns); more than rig.hil.twin.BACKLOG_BATCHES
     behind, it is dropped for the rest of the run. Trace rows are never what waits."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C is the loop's to handle; this process ends at EOF
     with contextlib.suppress(OSError):
@@ -249,7 +249,7 @@ def _write_batches(reader, report, trace_path: str, telemetry: dict, twin: Mappi
         trace = pa.ipc.new_stream(trace_file, TRACE_SCHEMA)
         tel = None
         if telemetry:
-            from rig.telemetry import Telemetry
+            from rig.hil.telemetry import Telemetry
             tel = Telemetry(**telemetry)
         model = _start_twin(twin) if tel is not None else None
         warm_up_arrow()
@@ -292,7 +292,7 @@ def _write_batches(reader, report, trace_path: str, telemetry: dict, twin: Mappi
             except Exception as exc:  # noqa: BLE001 - Rerun trouble must not stop the trace
                 errors.append(f"rerun: {type(exc).__name__}: {exc}")
         if model is not None and model.status in ("waiting", "running"):
-            from rig.twin import BACKLOG_BATCHES, twin_columns
+            from rig.hil.twin import BACKLOG_BATCHES, twin_columns
             backlog.append(twin_columns(columns))
             backlog_max = max(backlog_max, len(backlog))
             if len(backlog) > BACKLOG_BATCHES:
@@ -329,9 +329,9 @@ class RunRecorder:
                  telemetry: Mapping[str, Any] | None = None, dbc_text: str | None = None, twin: bool = True,
                  log_formats: tuple[str, ...] = ("blf",)):
         """`record`: run.json as known at the start (its dbc and files are filled in here); `telemetry`:
-        keyword arguments of rig.telemetry.Telemetry besides the path (None: no run.rrd); `dbc_text`: the
+        keyword arguments of rig.hil.telemetry.Telemetry besides the path (None: no run.rrd); `dbc_text`: the
         DBC the run uses (default: the packaged car.dbc), copied into the run directory; `twin`: run the
-        model's twin (rig.twin, the record's model car) in the writer process and send it to run.rrd (only
+        model's twin (rig.hil.twin, the record's model car) in the writer process and send it to run.rrd (only
         with telemetry); `log_formats`: the LOG_FORMATS frames.log is converted to when the run closes."""
         bad = [f for f in log_formats if f not in LOG_FORMATS]
         if bad:
@@ -382,7 +382,7 @@ class RunRecorder:
         self.writer.send_rows(rows_of(columns))
 
     def write_rows(self, rows: np.ndarray) -> None:
-        """Hand one batch of trace rows (rig.trace_schema.TRACE_DTYPE, as TraceBuffer.rows) to the writer."""
+        """Hand one batch of trace rows (rig.hil.trace_schema.TRACE_DTYPE, as TraceBuffer.rows) to the writer."""
         self.writer.send_rows(rows)
 
     def close(self, status: str, final: Mapping[str, Any], convert_blf: bool = True) -> dict:

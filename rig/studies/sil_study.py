@@ -1,8 +1,8 @@
 """SIL studies: the seed study's compare table (both cars) and the rollover-speed sweep.
 
-Runs go to an executor of rig.engine (a Dask LocalCluster of both cores, or an existing Dask scheduler)
+Runs go to an executor of rig.studies.engine (a Dask LocalCluster of both cores, or an existing Dask scheduler)
 with a tqdm progress bar: compare runs one run_sil per case (its plots need the series), the sweep runs
-chunks of batched lanes (rig.sil_batch). Results are written as Markdown, JSON and PNG plots. Speeds are
+chunks of batched lanes (rig.studies.sil_batch). Results are written as Markdown, JSON and PNG plots. Speeds are
 full-scale-equivalent (Froude) speeds; each car runs at its own.
 """
 from __future__ import annotations
@@ -20,9 +20,9 @@ import sim
 from runformat import jsonio
 from rig.control.config import ControllerConfig
 from rig.control.laws import LAW_NAMES
-from rig.engine import make_executor, map_ordered
-from rig.sil import KPH, path_deviation_m, run_sil
-from rig.sil_batch import Lane, run_lanes
+from rig.studies.engine import make_executor, map_ordered
+from rig.studies.sil import KPH, path_deviation_m, run_sil
+from rig.studies.sil_batch import Lane, run_lanes
 
 log = logging.getLogger(__name__)
 
@@ -78,7 +78,7 @@ def run_cases(cases: list[Case], config: ControllerConfig | None = None, process
               stop_at_two_wheel_lift: bool = True, desc: str = "SIL runs", executor=None,
               series: bool = True, chunk_size: int = 64) -> list[tuple[Case, dict, dict]]:
     """All cases, in the given order, with a progress bar: one run_sil each when the series are needed,
-    else chunks of batched lanes. executor: rig.engine's (default: make_executor(processes))."""
+    else chunks of batched lanes. executor: rig.studies.engine's (default: make_executor(processes))."""
     own = executor is None
     executor = executor or make_executor(processes)
     # the bar is progress information: shown when this module logs at INFO (the CLI's default), not under -q

@@ -1,6 +1,6 @@
 """Monte Carlo lift-threshold speeds: per variant, maneuver and controller, the lowest entry speed with lift.
 
-`rig sil --monte-carlo N --sweep`: the variants of a Study (rig.monte_carlo) run a grid of full-scale-
+`rig sil --monte-carlo N --sweep`: the variants of a Study (rig.studies.monte_carlo) run a grid of full-scale-
 equivalent speeds (the study's speeds_kph), then bisection rounds below each first lifting grid speed down
 to the resolution, every round one batched set of chunks on the executor (as `rig sil --sweep` does for the
 nominal car). Output: a Parquet table (one row per variant, maneuver and controller: the variant's
@@ -16,9 +16,9 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
-from rig.monte_carlo import (PERCENTILES, Study, _Draws, _execute, _html, _metadata, _parameter_columns,
+from rig.studies.monte_carlo import (PERCENTILES, Study, _Draws, _execute, _html, _metadata, _parameter_columns,
                              _progress, _split, ecdf_step, save_figure, wilson)
-from rig.sil_batch import METRICS
+from rig.studies.sil_batch import METRICS
 
 _LIFT = METRICS.index("two_wheel_lift_time_s")
 SWEEP_FORMAT = "rig-monte-carlo-sweep/1"
@@ -27,7 +27,7 @@ SWEEP_FORMAT = "rig-monte-carlo-sweep/1"
 def lift_speeds(study: Study, resolution_kph: float = 0.5, executor=None, chunk_size: int = 256,
                 progress: bool = True) -> pa.Table:
     """The table of lift-threshold speeds of every variant, maneuver and controller."""
-    from rig.engine import InProcess
+    from rig.studies.engine import InProcess
     if not resolution_kph > 0.0:
         raise ValueError(f"sweep resolution must be > 0 km/h, got {resolution_kph!r}")
     executor = executor or InProcess()

@@ -1,6 +1,6 @@
 """The model's twin: the rig's model car run in lockstep with a run, on the run's measured inputs.
 
-While a run records, the record writer process (rig.record.BatchWriter) hands each ~100 ms trace batch
+While a run records, the record writer process (rig.hil.record.BatchWriter) hands each ~100 ms trace batch
 to a `Twin` after it has written the batch to trace.arrow and Rerun. From the maneuver's first tick
 (t_s = 0) the twin advances the 8-DOF model (sim.InputRun) over the new part of the model's uniform
 grid (its max_step_s), driven by the measured road-wheel angle (steer_meas_rad, linear between ticks),

@@ -15,7 +15,7 @@ the runs not done yet, in order, so each planned run ends done exactly once.
 Before each run: the pre-run check (car state, battery, bus health from a short listen on the bus;
 the last run's outcome) and, on a real car, the operator's prompt ("reposition, press Enter; s skips,
 q stops"). How a run is executed is the caller's (`execute`): the CLI builds each run exactly as
-`rig run` would and calls rig.harness; tests inject their own.
+`rig run` would and calls rig.hil.harness; tests inject their own.
 """
 from __future__ import annotations
 
@@ -405,9 +405,9 @@ SIL_PREDICTION = "sil_prediction.json"
 def ensure_sil_prediction(manifest: Manifest, campaign_dir: str | Path, spec_for: Callable[[Entry], object],
                           progress: Callable[[str], None] = log.info) -> Path:
     """The SIL's prediction of every test of the campaign (once; kept in sil_prediction.json): the rig's model
-    car, the run's own maneuver (same speed, direction, duration) and controller settings, rig.sil.run_sil,
+    car, the run's own maneuver (same speed, direction, duration) and controller settings, rig.studies.sil.run_sil,
     and the same maneuver-phase peaks of the controller's estimates as the car's runs get in the report."""
-    from rig.sil import run_sil
+    from rig.studies.sil import run_sil
     from runformat.jsonio import write_atomic
     from validation.campaign_report import estimate_peaks
     campaign_dir = Path(campaign_dir)

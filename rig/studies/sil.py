@@ -4,7 +4,7 @@ The controller sees only modelled sensors: the car's sensor model (firmware_prot
 sprung mass and wheel encoders with latency, bias, seeded noise and quantisation) with the reference
 sensors below, Froude-scaled to the car. It is calibrated on a level, straight warm-up before the
 maneuver, and commands PWM duties that the car turns into torque through its calibration map and the
-brake actuator model. The plant runs at its own stable step between ticks. rig.sil_batch runs many such
+brake actuator model. The plant runs at its own stable step between ticks. rig.studies.sil_batch runs many such
 runs in lockstep through compiled kernels and gives the same numbers (tests/test_sil_batch.py).
 """
 from __future__ import annotations
@@ -19,7 +19,7 @@ import sim
 from firmware_proto.sensors import ChannelModel, SensorConfig, Sensors
 from rig.control.config import ControllerConfig, load_config
 from rig.control.controller import RolloverController
-from rig.estimation import G_MPS2, SensorFrame, calibrate
+from rig.control.estimation import G_MPS2, SensorFrame, calibrate
 
 KPH = 3.6
 

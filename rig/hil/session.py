@@ -5,7 +5,7 @@ maneuver with the controller closed, disarm, and leave a complete run directory.
                    maneuver=sim.fishhook(car, speed_mps), controller="pid-ltr")
     outcome = run(spec)                 # -> Outcome(run_dir, result: LoopResult, metadata: run.json)
 
-`Session` is the per-tick program of the loop (rig.loop.Program): phases connect -> calibrate -> arm ->
+`Session` is the per-tick program of the loop (rig.hil.loop.Program): phases connect -> calibrate -> arm ->
 approach -> maneuver -> stop. The maneuver's steering comes from sim.ManeuverDriver, fed with the
 estimated roll rate (the fishhook countersteers on it); the throttle holds the entry speed with a PI law
 on the estimated speed while the maneuver says so. `maneuver=None` follows a human driver: the rig sends
@@ -27,13 +27,13 @@ import firmware_proto
 import sim
 from firmware_proto.codec import CarState, RigCommand, RigState
 from sim.config import bounded, check_fields
-from rig.busconfig import BusConfig
+from rig.hil.busconfig import BusConfig
 from rig.control.config import ControllerConfig, load_config
 from rig.control.controller import RolloverController
-from rig.estimation import SensorFrame, calibrate
-from rig.loop import LoopConfig, LoopResult, RigLoop, SessionAbort, StopFlag, TickPlan, TickView
-from rig.record import Clock0, RunRecorder, create_run_dir, software_versions
-from rig.scheduler import now_ns
+from rig.control.estimation import SensorFrame, calibrate
+from rig.hil.loop import LoopConfig, LoopResult, RigLoop, SessionAbort, StopFlag, TickPlan, TickView
+from rig.hil.record import Clock0, RunRecorder, create_run_dir, software_versions
+from rig.hil.scheduler import now_ns
 from runformat.run import CarRecord, ManeuverRecord, RunRecord
 
 log = logging.getLogger(__name__)
@@ -98,7 +98,7 @@ class Session:
 
     def __init__(self, params: sim.VehicleParams, controller: RolloverController, maneuver: sim.Maneuver | None,
                  config: SessionConfig = SessionConfig(), duration_s: float | None = None, rate_scale: float = 1.0):
-        """`rate_scale` is the contract's (rig.loop.LoopConfig): the phase timeouts stretch by its inverse."""
+        """`rate_scale` is the contract's (rig.hil.loop.LoopConfig): the phase timeouts stretch by its inverse."""
         self.params = params
         self.stretch = 1.0 / rate_scale
         self.controller = controller
@@ -265,8 +265,8 @@ class RunSpec:
     duration_s: float | None = None
     rerun_connect: str | None = None
     rerun_serve_port: int | None = None
-    twin: bool = True  # the model's twin in run.rrd (rig.twin), run in the record writer process
-    log_formats: tuple[str, ...] = ("blf",)  # frames.log converted when the run closes (rig.record.LOG_FORMATS)
+    twin: bool = True  # the model's twin in run.rrd (rig.hil.twin), run in the record writer process
+    log_formats: tuple[str, ...] = ("blf",)  # frames.log converted when the run closes (rig.hil.record.LOG_FORMATS)
     extra: dict = field(default_factory=dict)
     car_source: str | None = None  # the preset name or file `car` came from (run.json)
     # the car that is driven, when the rig knows it: an emulated car's own parameter set (None: a real car)
