@@ -16,7 +16,8 @@ from rig.control.fuzzy import FuzzySurface, mamdani
 from rig.control.pid import Pid
 from rig.control.estimation import Estimator
 from firmware_proto.sensors import Sensors
-from rig.studies.sil import REFERENCE_SENSORS, sense
+from rig.control.sensors import REFERENCE_SENSORS
+from rig.studies.sil import sense
 
 
 def per_call_us(fn, calls: int) -> float:

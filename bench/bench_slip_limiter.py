@@ -21,7 +21,8 @@ from firmware_proto.sensors import Sensors
 from rig.control.allocation import BrakeAllocator, BrakeRequest
 from rig.control.config import load_config
 from rig.control.estimation import Estimator, calibrate
-from rig.studies.sil import REFERENCE_SENSORS, run_sil, sense
+from rig.control.sensors import REFERENCE_SENSORS
+from rig.studies.sil import run_sil, sense
 
 KPH = 1 / 3.6
 

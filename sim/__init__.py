@@ -6,8 +6,8 @@ tires; load transfer with wheel lift; brake actuator; NHTSA maneuvers; Froude si
 from .brake import BrakeActuator
 from .config import ConfigError
 from rollover.errors import InputError, ProjectError, RunFailed
-from .maneuvers import (Maneuver, ManeuverDriver, build_maneuver, delta_03g, fishhook, jturn,
-                        slowly_increasing_steer, steady_turn)
+from .maneuvers import Maneuver, ManeuverDriver, slowly_increasing_steer, steady_turn
+from .nhtsa import build_maneuver, delta_03g, fishhook, jturn
 from .metrics import ltr_estimate, ltr_from_normal_forces, static_stability_factor
 from .model import DYNAMIC_STATES, STATE_INDEX, Inputs, Model, Outputs
 from .params import (G_MPS2, WHEELS, VehicleParams, load_car, load_params, load_preset,

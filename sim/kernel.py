@@ -2,7 +2,7 @@
 
 Everything here works on flat float64 arrays so that numba compiles it once and the same
 code serves `Model.step`, whole-run `simulate` and parallel batches. The Python-facing
-objects live in sim.model, sim.maneuvers and sim.simulate.
+objects live in sim.model, sim.maneuvers, sim.nhtsa and sim.simulate.
 """
 from __future__ import annotations
 

@@ -9,7 +9,8 @@ import pytest
 import sim
 from rig.control.estimation import ES_STEP, EstimatorConfig, Estimator, calibrate, roll_inertia_ltr_per_radps2
 from firmware_proto.sensors import SensorConfig, Sensors
-from rig.studies.sil import REFERENCE_SENSORS, sense
+from rig.control.sensors import REFERENCE_SENSORS
+from rig.studies.sil import sense
 
 DT = 1e-3
 SUV = sim.load_preset("suv")

@@ -9,7 +9,7 @@ import pytest
 
 import sim
 from rig.studies.monte_carlo import Study, chunks, run_study, summarize, wilson, write_study
-from rig.studies.sil import sil_sensors
+from rig.control.sensors import reference_sensors
 from rig.studies.uncertainty import (Correlation, Parameter, Uncertainty, apply, check_relative, default_uncertainty,
                             load_uncertainty)
 from sim.config import ConfigError
@@ -27,7 +27,7 @@ def test_shipped_uncertainties_load_and_give_valid_cars():
         u = default_uncertainty(car)
         params = sim.load_preset(car)
         for row in u.sample(50, 3):
-            variant, sensors = apply(params, sil_sensors(params), u, row)
+            variant, sensors = apply(params, reference_sensors(params), u, row)
             m = variant.mass
             assert m.total_kg == pytest.approx(m.sprung_kg + m.unsprung_front_kg + m.unsprung_rear_kg)
     with pytest.raises(ConfigError, match="no shipped uncertainty for car 'van'"):
@@ -86,7 +86,7 @@ def test_inconsistent_correlations_are_refused():
 def test_a_parameter_the_car_lacks_is_named():
     u = Uncertainty("suv", (Parameter("tire.grip", "uniform", min=0.5, max=1.0),))
     with pytest.raises(ConfigError, match="has no number tire.grip"):
-        apply(SUV, sil_sensors(SUV), u, np.array([0.7]))
+        apply(SUV, reference_sensors(SUV), u, np.array([0.7]))
 
 
 def test_wilson_interval():
@@ -150,7 +150,7 @@ def test_lift_speed_sweep_brackets_each_variants_threshold(tmp_path):
             continue
         assert 0.0 < speed - below <= 5.0
         variant = table.column("variant")[row].as_py()
-        params, sensors = apply(SUV, sil_sensors(SUV), u, values[variant])
+        params, sensors = apply(SUV, reference_sensors(SUV), u, values[variant])
         seed = table.column("seed")[row].as_py()
         k = table.column("controller")[row].as_py()
         lanes = [Lane(params, _maneuver("suv", "fishhook", s, 3.0), k, sensors=sensors, seed=seed)
@@ -270,7 +270,7 @@ def test_a_relative_factor_on_a_zero_nominal_is_refused(name):
     with pytest.raises(ConfigError, match=f"'{name}': relative = true, but the car 'suv' has"):
         run_study(Study("suv", u, 4, controllers=("none",), duration_s=1.0), progress=False)
     nonzero = Uncertainty("suv", (Parameter("tire.mu", "uniform", relative=True, min=0.9, max=1.0),))
-    check_relative(SUV, sil_sensors(SUV), nonzero)
+    check_relative(SUV, reference_sensors(SUV), nonzero)
 
 
 def test_without_the_relative_check_a_zero_nominal_study_varies_nothing(monkeypatch):
@@ -281,4 +281,4 @@ def test_without_the_relative_check_a_zero_nominal_study_varies_nothing(monkeypa
     table = run_study(Study("suv", u, 4, controllers=("none",), duration_s=1.0), progress=False)
     factors = table.column("brake.delay_s/nominal").to_numpy()
     assert len(set(factors.tolist())) == 4  # four different factors drawn ...
-    assert {apply(SUV, sil_sensors(SUV), u, np.array([f]))[0].brake.delay_s for f in factors} == {0.0}  # ... one car
+    assert {apply(SUV, reference_sensors(SUV), u, np.array([f]))[0].brake.delay_s for f in factors} == {0.0}  # ... one car

@@ -12,7 +12,8 @@ from rig.control.allocation import AllocationConfig, BrakeAllocator, BrakeReques
 from rig.control.config import ConfigError, config_from_dict, load_config
 from rig.control.estimation import Estimator, calibrate
 from firmware_proto.sensors import Sensors
-from rig.studies.sil import REFERENCE_SENSORS, sense, run_sil
+from rig.control.sensors import REFERENCE_SENSORS
+from rig.studies.sil import sense, run_sil
 from rig.studies.sil_study import dimensionless
 
 SUV = sim.load_preset("suv")

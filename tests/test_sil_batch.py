@@ -7,7 +7,8 @@ import pytest
 
 import sim
 from rig.control.config import load_config
-from rig.studies.sil import run_sil, sil_sensors
+from rig.control.sensors import reference_sensors
+from rig.studies.sil import run_sil
 from rig.studies.sil_batch import Lane, run_lanes
 
 SUV = sim.load_preset("suv")
@@ -32,7 +33,7 @@ def _fishhook(car, kph, duration_s=None):
 
 
 def _gyro_noise(car, factor):
-    s = sil_sensors(car)
+    s = reference_sensors(car)
     return dataclasses.replace(s, gyro=dataclasses.replace(s.gyro, noise_std=s.gyro.noise_std * factor))
 
 

@@ -37,7 +37,7 @@ def register(sub) -> None:
                        description="Software-in-the-loop: controller at its own rate, modelled sensors, "
                                    "brake actuator model. One run, --compare or --sweep.")
     add_car_arguments(p)
-    p.add_argument("--maneuver", choices=sorted(sim.maneuvers.MANEUVERS), default="fishhook")
+    p.add_argument("--maneuver", choices=sorted(sim.nhtsa.MANEUVERS), default="fishhook")
     p.add_argument("--controller", choices=LAW_NAMES, default="pid-ltr")
     p.add_argument("--config", type=input_file, default=None,
                    help="controller TOML (default: the shipped SUV settings, scaled to the car)")
@@ -61,7 +61,7 @@ def register(sub) -> None:
     mc = p.add_argument_group("Monte Carlo (--monte-carlo N)")
     mc.add_argument("--uncertainty", type=input_file, default=None, metavar="FILE.toml",
                     help="parameter distributions (default: the shipped file of the car: suv or scale10)")
-    mc.add_argument("--mc-maneuvers", nargs="+", choices=sorted(sim.maneuvers.MANEUVERS), default=["fishhook"])
+    mc.add_argument("--mc-maneuvers", nargs="+", choices=sorted(sim.nhtsa.MANEUVERS), default=["fishhook"])
     mc.add_argument("--mc-speeds-kph", nargs="+", type=SWEEP_KPH, default=[50.0],
                     help="full-scale-equivalent entry speeds")
     mc.add_argument("--mc-controllers", nargs="+", choices=LAW_NAMES, default=["none", "pid-ltr", "fuzzy"])

@@ -23,7 +23,7 @@ def register(sub) -> None:
     p = sub.add_parser("sim", help="simulate a J-turn or fishhook on the 8-DOF model",
                        description="Run one NHTSA maneuver open loop and print its peaks.")
     add_car_arguments(p)
-    p.add_argument("--maneuver", choices=sorted(sim.maneuvers.MANEUVERS), default="fishhook")
+    p.add_argument("--maneuver", choices=sorted(sim.nhtsa.MANEUVERS), default="fishhook")
     p.add_argument("--direction", choices=("left", "right"), default="left", help="first steer direction")
     p.add_argument("--dt-ms", type=DT_MS, default=None,
                    help="integration step, 0.01 ms up to the car's stable step (default: the stable step)")

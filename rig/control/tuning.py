@@ -20,7 +20,7 @@ from scipy.optimize import brentq
 import sim
 from rig.control.config import ControllerConfig
 from rig.control.pid import PidGains
-from rig.studies.sil import sil_sensors
+from rig.control.sensors import reference_sensors
 
 # ZN closed-loop rules: (K_p / K_u, T_i / T_u, T_d / T_u); T_i = inf means no integral.
 ZN_RULES = {"zn-p": (0.5, math.inf, 0.0), "zn-pi": (0.45, 1.0 / 1.2, 0.0), "zn-pid": (0.6, 0.5, 0.125)}
@@ -203,7 +203,7 @@ def tune(params, config: ControllerConfig, loop: str, rule: str = "zn-pid", spee
     """
     speed = speed_mps if speed_mps is not None else sim.car_speed_mps(params, 50.0 / 3.6)
     point = point or steady_cornering(params, speed, ay_mps2)
-    latency = sensor_latency_s if sensor_latency_s is not None else sil_sensors(params).gyro.latency_s
+    latency = sensor_latency_s if sensor_latency_s is not None else reference_sensors(params).gyro.latency_s
     filt = config.estimator.accel_filter_tau_s if loop == "ltr" else 0.0
     lin = linearise(params, point, loop, config.allocation.rear_share, latency, filt)
     k_u, t_u = ultimate(lin)

@@ -28,7 +28,8 @@ from runformat import jsonio
 from sim.config import ConfigError
 from rig.control.config import ControllerConfig
 from rig.control.laws import LAW_NAMES
-from rig.studies.sil import KPH, sil_sensors
+from rig.control.sensors import reference_sensors
+from rig.studies.sil import KPH
 from rig.studies.sil_batch import METRICS, Lane, run_lanes
 from rig.studies.uncertainty import Uncertainty, apply, check_relative
 
@@ -63,8 +64,8 @@ class Study:
             if k not in LAW_NAMES:
                 raise ConfigError(f"unknown controller {k!r}; expected one of {', '.join(LAW_NAMES)}")
         for m in self.maneuvers:
-            if m not in sim.maneuvers.MANEUVERS:
-                known = ", ".join(sorted(sim.maneuvers.MANEUVERS))
+            if m not in sim.nhtsa.MANEUVERS:
+                known = ", ".join(sorted(sim.nhtsa.MANEUVERS))
                 raise ConfigError(f"unknown maneuver {m!r}; expected one of {known}")
         for s in self.speeds_kph:
             if not (math.isfinite(s) and s > 0.0):
@@ -122,7 +123,7 @@ def check_variants(study: Study, values: np.ndarray) -> None:
     m_s g h, ...) is a one-line ConfigError naming the variant and its values, not a worker's failure
     minutes into a study that then loses every finished chunk."""
     nominal, _ = _nominal(study.car)
-    sensors = sil_sensors(nominal)
+    sensors = reference_sensors(nominal)
     check_relative(nominal, sensors, study.uncertainty)
     for v, row in enumerate(values):
         try:
@@ -170,7 +171,7 @@ def run_chunk(chunk: Chunk) -> tuple[int, np.ndarray]:
     """Worker: the chunk's lanes, batched; returns (chunk index, METRICS rows + speed lost, in lane order)."""
     study = chunk.study
     nominal, _ = _nominal(study.car)
-    sensors = sil_sensors(nominal)
+    sensors = reference_sensors(nominal)
     built: dict[int, tuple] = {}
     lanes = []
     for r, (m, s, k) in enumerate(chunk.cases):

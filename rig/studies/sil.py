@@ -2,7 +2,7 @@
 
 The controller sees only modelled sensors: the car's sensor model (firmware_proto.sensors: IMU on the
 sprung mass and wheel encoders with latency, bias, seeded noise and quantisation) with the reference
-sensors below, Froude-scaled to the car. It is calibrated on a level, straight warm-up before the
+sensors of rig.control.sensors, Froude-scaled to the car. It is calibrated on a level, straight warm-up before the
 maneuver, and commands PWM duties that the car turns into torque through its calibration map and the
 brake actuator model. The plant runs at its own stable step between ticks. rig.studies.sil_batch runs many such
 runs in lockstep through compiled kernels and gives the same numbers (tests/test_sil_batch.py).
@@ -16,28 +16,15 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 import sim
-from firmware_proto.sensors import ChannelModel, SensorConfig, Sensors
+from firmware_proto.sensors import SensorConfig, Sensors
 from rig.control.config import ControllerConfig, load_config
 from rig.control.controller import RolloverController
-from rig.control.estimation import G_MPS2, SensorFrame, calibrate
+from rig.control.estimation import SensorFrame, calibrate
+from rig.control.sensors import reference_sensors
 
 KPH = 3.6
 
-
-# The SIL's sensors at full (reference-car) scale: a 16-bit MEMS IMU (+-250 deg/s, +-8 g) with offsets, and wheel
-# encoders; `sil_sensors` moves them to a car's scale. The SIL reads the IMU and the encoders only.
-REFERENCE_SENSORS = SensorConfig(
-    accel=ChannelModel(noise_std=0.03, bias=(0.05, -0.08, 0.06), resolution=8.0 * G_MPS2 / 32768.0, latency_s=0.002),
-    gyro=ChannelModel(noise_std=math.radians(0.05), bias=(math.radians(0.4), math.radians(-0.3), math.radians(0.25)),
-                      resolution=math.radians(250.0 / 32768.0), latency_s=0.002),
-    wheel_speed=ChannelModel(noise_std=0.02, resolution=0.01, latency_s=0.005),
-)
 CALIBRATION_FULL_SCALE_S = 1.0  # level, straight IMU calibration before the maneuver (x sqrt(lambda_L) on the car)
-
-
-def sil_sensors(params) -> SensorConfig:
-    """The reference sensors moved to the car's declared Froude scale."""
-    return REFERENCE_SENSORS.scaled(params.scale.length_ratio)
 
 
 def sense(sensors: Sensors, t_s: float, truth, steer_rad: float = 0.0) -> SensorFrame:
@@ -107,7 +94,7 @@ def run_sil(params, maneuver, controller: str, config: ControllerConfig | None =
             stop_at_two_wheel_lift: bool = True) -> SilRun:
     """Close the named controller around the model for one maneuver; returns the recorded run.
 
-    sensors defaults to sil_sensors(params); seed is the sensor-noise seed (it replaces sensors.seed).
+    sensors defaults to reference_sensors(params); seed is the sensor-noise seed (it replaces sensors.seed).
     """
     config = (config or load_config()).for_car(params)
     rate = float(rate_hz if rate_hz is not None else config.rate_hz)
@@ -117,7 +104,7 @@ def run_sil(params, maneuver, controller: str, config: ControllerConfig | None =
     model = sim.Model(params)
     actuator = sim.BrakeActuator(params.brake, dt_plant)
     driver = maneuver.driver()
-    sensor = Sensors(replace(sensors or sil_sensors(params), seed=seed))
+    sensor = Sensors(replace(sensors or reference_sensors(params), seed=seed))
     ctrl = RolloverController(params, controller, config)
 
     x = model.initial_state(maneuver.speed_mps)

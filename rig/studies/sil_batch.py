@@ -27,7 +27,8 @@ from rig.control.controller import controller_step
 from rig.control.fuzzy import surface_table
 from rig.control.laws import NLS, initial_law_state, make_law
 from rig.control.estimation import (EP_BIAS_A, EP_BIAS_G, EO_ROLL, G_MPS2, NEO, NES, initial_state, pack_estimator)
-from rig.studies.sil import CALIBRATION_FULL_SCALE_S, sil_sensors
+from rig.control.sensors import reference_sensors
+from rig.studies.sil import CALIBRATION_FULL_SCALE_S
 from sim import kernel as K
 
 # ---- per-lane timing and sensor layout ------------------------------------------------------------
@@ -147,7 +148,7 @@ class _Packed:
             if lane.controller == "fuzzy":
                 points.add(config.fuzzy.surface_points)
             alloc_rows.append(pack_allocation(p.brake, config.allocation))
-            sensors = lane.sensors or sil_sensors(p)
+            sensors = lane.sensors or reference_sensors(p)
             self.sp[b] = _pack_sensors(sensors)
             self.seeds.append(int(lane.seed))
             self.draw_cols.append(np.concatenate([np.arange(col, col + size) for name, _, col, size in _CHANNELS
