@@ -30,7 +30,7 @@ from firmware_proto.codec import CarState, Codec, Fault, round_half_away
 from firmware_proto.firmware import Demand, FirmwareConfig, Transition
 from firmware_proto.rx_check import RxCounts
 from firmware_proto.e2e import SMState
-from sim.config import ConfigError, require
+from rollover.settings import ConfigError, require
 
 log = logging.getLogger(__name__)
 

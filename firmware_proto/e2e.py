@@ -22,7 +22,7 @@ from dataclasses import dataclass
 
 from cantools.autosar.end_to_end import compute_profile2_crc
 
-from sim.config import require
+from rollover.settings import require
 
 COUNTER_MODULO = 16
 CRC_BYTE = 0

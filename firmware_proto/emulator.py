@@ -37,7 +37,7 @@ from firmware_proto.codec import CarState, Codec, Fault, FrameSpec, Transmitter
 from firmware_proto.firmware import Firmware, FirmwareConfig
 from firmware_proto.rx_check import RxResult
 from firmware_proto.sensors import FRAME_SIGNALS, SensorConfig, Sensors
-from sim.config import ConfigError, bounded, check_fields, load_toml, require
+from rollover.settings import ConfigError, bounded, check_fields, load_toml, require
 
 
 FIRMWARE_CORES = ("python", "c")

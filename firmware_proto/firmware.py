@@ -53,7 +53,7 @@ import can
 from firmware_proto.codec import CarState, Codec, RigCommand
 from firmware_proto.e2e import SMState, SupervisionConfig
 from firmware_proto.rx_check import RxChecker, RxResult
-from sim.config import require
+from rollover.settings import require
 
 COMMAND_FRAMES = ("BRAKE_CMD", "DRIVE_CMD", "RIG_HEARTBEAT")
 DIAG_MAX = 4095  # the 12-bit counters of CAR_DIAG saturate here

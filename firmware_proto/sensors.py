@@ -22,7 +22,7 @@ from dataclasses import dataclass, replace
 import numpy as np
 
 import sim
-from sim.config import require
+from rollover.settings import require
 
 WHEEL_SIGNALS = tuple(f"wheel_speed_{w}_radps" for w in sim.WHEELS)
 FRAME_SIGNALS = {

@@ -4,7 +4,7 @@ States u, v, r, roll angle and rate, four wheel spins (plus the path); Dugoff co
 tires; load transfer with wheel lift; brake actuator; NHTSA maneuvers; Froude similitude.
 """
 from .brake import BrakeActuator
-from .config import ConfigError
+from rollover.settings import ConfigError
 from rollover.errors import InputError, ProjectError, RunFailed
 from .maneuvers import Maneuver, ManeuverDriver, slowly_increasing_steer, steady_turn
 from .nhtsa import build_maneuver, delta_03g, fishhook, jturn

@@ -14,7 +14,7 @@ from typing import Any
 
 import numpy as np
 
-from .config import ConfigError, from_mapping, load_resource, load_toml
+from rollover.settings import ConfigError, from_mapping, load_resource, load_toml
 
 G_MPS2 = 9.81
 WHEELS = ("fl", "fr", "rl", "rr")

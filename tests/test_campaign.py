@@ -12,7 +12,7 @@ from scipy import stats
 
 from rig.campaign import campaign as camp
 from runformat.campaign import read_manifest
-from sim.config import ConfigError
+from rollover.settings import ConfigError
 from validation.campaign_report import Interval, estimate_peaks, welch_difference
 
 PLAN = """name = "t"

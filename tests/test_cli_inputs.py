@@ -520,7 +520,7 @@ def test_bus_options_become_the_bus_config(tmp_path):
 
 # ---- library code logs, the CLI prints ---------------------------------------------------------------------
 
-LIBRARY = ("sim", "firmware_proto", "validation", "rig", "runformat")
+LIBRARY = ("sim", "firmware_proto", "validation", "rig", "runformat", "rollover")
 REPO = Path(__file__).resolve().parents[1]
 
 

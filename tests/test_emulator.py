@@ -22,7 +22,7 @@ from firmware_proto.firmware import FirmwareConfig
 from firmware_proto.rx_check import RxChecker
 from firmware_proto.sensors import SensorConfig
 from rig.cli import main as rig_main
-from sim.config import ConfigError
+from rollover.settings import ConfigError
 
 CODEC = Codec()
 PARAMS = sim.load_preset("scale10")

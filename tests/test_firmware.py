@@ -6,7 +6,7 @@ import pytest
 
 from firmware_proto.codec import CarState, Codec, RigCommand, Transmitter
 from firmware_proto.firmware import RELEASED, Firmware, FirmwareConfig
-from sim.config import ConfigError, from_mapping
+from rollover.settings import ConfigError, from_mapping
 
 from car_settings import replay_passes_frames
 

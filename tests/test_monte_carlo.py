@@ -12,7 +12,7 @@ from rig.studies.monte_carlo import Study, chunks, run_study, summarize, wilson,
 from rig.control.sensors import reference_sensors
 from rig.studies.uncertainty import (Correlation, Parameter, Uncertainty, apply, check_relative, default_uncertainty,
                             load_uncertainty)
-from sim.config import ConfigError
+from rollover.settings import ConfigError
 
 SUV = sim.load_preset("suv")
 

@@ -8,7 +8,7 @@ from firmware_proto import e2e
 from firmware_proto.codec import Codec, Fault
 from firmware_proto.e2e import SMState, Status, Supervision, SupervisionConfig
 from firmware_proto.rx_check import GAP_PERIODS, RxChecker
-from sim.config import ConfigError
+from rollover.settings import ConfigError
 
 CODEC = Codec()
 BRAKE = {"brake_duty_fl": 0.25, "brake_duty_fr": 0.5, "brake_duty_rl": 0.0, "brake_duty_rr": 1.0}

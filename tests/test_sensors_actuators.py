@@ -11,7 +11,7 @@ import pytest
 import sim
 from firmware_proto.actuators import Brakes, Drive, SteeringServo
 from firmware_proto.sensors import ChannelModel, SensorConfig, Sensors, imu_truth, measure_series
-from sim.config import ConfigError
+from rollover.settings import ConfigError
 
 PARAMS = sim.load_preset("scale10")
 MODEL = sim.Model(PARAMS)

@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 import sim
-from sim.config import ConfigError
+from rollover.settings import ConfigError
 from sim.params import params_to_dict, params_to_toml
 from sim.similitude import scale_params
 

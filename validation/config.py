@@ -9,7 +9,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from sim.config import ConfigError, from_mapping, load_resource, load_toml
+from rollover.settings import ConfigError, from_mapping, load_resource, load_toml
 
 from .iso18571 import GRADE_ORDER, IsoParams
 from .measured import CHANNELS, ROLL_METHODS

@@ -1,7 +1,7 @@
 """Field campaigns: a study's plan, its seeded run order, the manifest that makes it resumable, the
 pre-run check and the loop over the runs.
 
-    plan = load_plan("campaigns/seed-study.toml")      # frozen, validated (sim.config), errors name the key
+    plan = load_plan("campaigns/seed-study.toml")      # frozen, validated (rollover.settings), errors name the key
     manifest = open_campaign(plan, campaign_dir)        # new, or the existing one (same plan) to resume
     result = run_campaign(manifest, campaign_dir, execute=..., check=..., prompt=...)
 
@@ -35,7 +35,7 @@ from firmware_proto.codec import CarState, Codec, FrameError
 from rig.control.laws import LAW_NAMES
 from runformat import sha256_text
 from runformat.campaign import Attempt, Entry, Manifest, manifest_path, read_manifest, write_manifest  # noqa: F401
-from sim.config import ConfigError, from_mapping, require
+from rollover.settings import ConfigError, from_mapping, require
 
 log = logging.getLogger(__name__)
 

@@ -14,7 +14,7 @@ from rig.hil.busconfig import BusOpenError
 from rig.cli import CliError, build_parser, run_cmd
 from rig.cli.options import input_file, output_dir, preset_or_file, out_path
 from rig.hil.loop import StopFlag
-from sim.config import ConfigError
+from rollover.settings import ConfigError
 
 
 def register(sub) -> None:

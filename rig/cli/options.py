@@ -7,7 +7,7 @@
 
 Every number is finite and in a physical range (the reason quoted), so a value that would divide by
 zero, hang the loop or stretch a timeout to infinity is refused where it is typed. A bound declared on a
-settings field (sim.config.bounded) is the same bound for its command-line option (from_field).
+settings field (rollover.settings.bounded) is the same bound for its command-line option (from_field).
 """
 from __future__ import annotations
 
@@ -19,7 +19,7 @@ import stat
 from collections.abc import Callable
 from pathlib import Path
 
-from sim.config import Bounded, field_bound
+from rollover.settings import Bounded, field_bound
 
 
 def _parse(text: str, integer: bool) -> float | int:

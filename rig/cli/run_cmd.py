@@ -10,7 +10,7 @@ import tomllib
 from pathlib import Path
 
 import sim
-from sim.config import ConfigError, from_mapping
+from rollover.settings import ConfigError, from_mapping
 from rig.hil.busconfig import BusConfig, BusConfigError, BusOpenError
 from rig.hil.car_process import CarProcessError
 from rig.cli import CliError, busargs, sim_cmd

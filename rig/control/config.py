@@ -10,7 +10,7 @@ from pathlib import Path
 from rig.control.allocation import AllocationConfig
 from rig.control.pid import PidGains
 from rig.control.estimation import EstimatorConfig
-from sim.config import Bounded, ConfigError, check_fields, coerce, from_mapping, load_resource, load_toml
+from rollover.settings import Bounded, ConfigError, check_fields, coerce, from_mapping, load_resource, load_toml
 
 # one bound for the controller's rate, in a controller file, on the car it is scaled to and on the command line
 RATE_BOUND = Bounded(10.0, 10_000.0, "Hz", "the controller rate: below 10 Hz it misses the 1/10 car's 0.12 s roll "

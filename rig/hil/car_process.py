@@ -189,7 +189,7 @@ def child_main() -> int:
     from rig.hil.busconfig import BusConfig
     from rig.hil.transport import lean_serial
     from rig.hil.scheduler import RealtimeRequest, apply_realtime, freeze_heap
-    from sim.config import from_mapping
+    from rollover.settings import from_mapping
 
     params = sim.params_from_dict(config["car"])
     emulator_config = from_mapping(EmulatorConfig, config["emulator"], "car process", "emulator")

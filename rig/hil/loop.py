@@ -48,7 +48,7 @@ import can
 import numpy as np
 
 import sim
-from sim.config import ConfigError, bounded, check_fields
+from rollover.settings import ConfigError, bounded, check_fields
 from firmware_proto.codec import CarState, Codec, RigCommand, RigState
 from rig.hil import scheduler
 from rig.control.controller import RolloverController

@@ -41,7 +41,7 @@ from dataclasses import dataclass, field
 import can
 import numpy as np
 
-from sim.config import bounded, check_fields
+from rollover.settings import bounded, check_fields
 
 PR_SET_TIMERSLACK = 29
 now_ns = time.monotonic_ns

@@ -26,7 +26,7 @@ import numpy as np
 import firmware_proto
 import sim
 from firmware_proto.codec import CarState, RigCommand, RigState
-from sim.config import bounded, check_fields
+from rollover.settings import bounded, check_fields
 from rig.hil.busconfig import BusConfig
 from rig.control.config import ControllerConfig, load_config
 from rig.control.controller import RolloverController

@@ -18,7 +18,7 @@ from dataclasses import asdict, dataclass, field
 
 import numpy as np
 
-from sim.config import bounded, check_fields
+from rollover.settings import bounded, check_fields
 
 PERCENTILES = (50, 90, 99, 99.9)
 

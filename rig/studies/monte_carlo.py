@@ -25,7 +25,7 @@ import pyarrow.parquet as pq
 
 import sim
 from runformat import jsonio
-from sim.config import ConfigError
+from rollover.settings import ConfigError
 from rig.control.config import ControllerConfig
 from rig.control.laws import LAW_NAMES
 from rig.control.sensors import reference_sensors

@@ -20,7 +20,7 @@ from scipy.special import ndtr, ndtri
 
 import sim
 from firmware_proto.sensors import SensorConfig
-from sim.config import ConfigError, from_mapping, load_resource, load_toml
+from rollover.settings import ConfigError, from_mapping, load_resource, load_toml
 
 DISTRIBUTIONS = ("normal", "uniform")
 SENSOR_CHANNELS = ("accel", "gyro", "wheel_speed")

@@ -1,4 +1,5 @@
-"""The one settings loader (sim.config): types, optionals, tuples, nested tables, key paths, checks, files."""
+"""The one settings loader (rollover.settings): types, optionals, tuples, nested tables, key paths, checks,
+files."""
 from __future__ import annotations
 
 import re
@@ -6,7 +7,7 @@ from dataclasses import dataclass, field
 
 import pytest
 
-from sim.config import ConfigError, from_mapping, load_resource, load_toml, require
+from rollover.settings import ConfigError, from_mapping, load_resource, load_toml, require
 
 
 @dataclass(frozen=True)
