@@ -107,7 +107,7 @@ class TraceSink:
         self.batches.append({k: np.array(v, copy=True) for k, v in columns.items()})
 
     def write_rows(self, rows) -> None:
-        from rig.hil.trace_schema import columns_of
+        from runformat.trace_schema import columns_of
         self.batches.append(columns_of(rows))
 
     def flush_frames(self) -> None:
@@ -127,7 +127,8 @@ def run_world(monkeypatch, seconds: float = 1.0, controller: str = "pid-ltr", fr
     params = sim.load_preset("scale10")
     speed = sim.car_speed_mps(params, 50 / 3.6)
     world = World(params, speed, **world_options)
-    for mod in ("rig.hil.loop", "rig.hil.loop_rx", "rig.hil.loop_control", "rig.hil.loop_tx", "rig.hil.scheduler", "rig.hil.trace_schema"):
+    for mod in ("rig.hil.loop", "rig.hil.loop_rx", "rig.hil.loop_control", "rig.hil.loop_tx", "rig.hil.scheduler",
+                "runformat.trace_schema"):
         monkeypatch.setattr(f"{mod}.now_ns", world.clock, raising=False)
     monkeypatch.setattr(scheduler, "wait_until", functools.partial(scheduler.wait_until, clock=world.clock))
     monkeypatch.setattr(scheduler, "apply_realtime", lambda request: {})

@@ -289,7 +289,7 @@ def test_run_peaks_read_the_trace_run_json_names(tmp_path):
 
     import pyarrow as pa
 
-    from rig.hil.trace_schema import TRACE_SCHEMA, TraceBuffer, record_batch
+    from runformat.trace_schema import TRACE_SCHEMA, TraceBuffer, record_batch
     from runlog_factory import make_run
     from validation.campaign_report import run_peaks
     run = make_run(tmp_path / "run")

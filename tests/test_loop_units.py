@@ -236,7 +236,7 @@ def test_trace_rows_cross_the_writer_pipe_as_bytes_unchanged():
     """The loop's batch (TraceBuffer rows) travels as the structured array's bytes (BatchWriter.send_rows)
     and the writer splits the columns: every column equals the rows the loop appended; a payload that is
     not whole rows is refused naming its size."""
-    from rig.hil.trace_schema import TRACE_COLUMNS, TraceRow, columns_of, rows_from_bytes, rows_of
+    from runformat.trace_schema import TRACE_COLUMNS, TraceRow, columns_of, rows_from_bytes, rows_of
     rng = np.random.default_rng(3)
     buf = TraceBuffer(7)
     appended = []

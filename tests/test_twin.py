@@ -20,7 +20,7 @@ from rig.hil import session
 from rig.hil.busconfig import BusConfig
 from rig.hil.harness import run_with_car
 from rig.hil.loop import LoopConfig, RealtimeRequest
-from rig.hil.trace_schema import DICTIONARIES, TRACE_COLUMNS
+from runformat.trace_schema import DICTIONARIES, TRACE_COLUMNS
 from runformat.run import read_run
 from runformat.trace import read_trace
 from validation.resim import brake_torque_on, resimulate_inputs, trace_inputs
@@ -141,7 +141,7 @@ def _batches(run_dir, rows: int):
 def test_a_twin_that_falls_behind_is_dropped_and_every_trace_row_is_written(twin_run, tmp_path):
     """Every batch already waiting when the writer starts: the twin never gets a turn, passes its backlog limit
     and is dropped; all trace rows are written and run.json's twin would say why."""
-    from rig.hil.trace_schema import rows_of
+    from runformat.trace_schema import rows_of
     from rig.hil.twin import BACKLOG_BATCHES
     batches, n_rows = _batches(twin_run, rows=20)
     assert len(batches) > BACKLOG_BATCHES + 5

@@ -5,7 +5,7 @@
 
 Its parts: timing and deadlines (rig.hil.scheduler: Deadlines, PhaseLock, wait_until, SlackJobs), the
 receive side (rig.hil.loop_rx), the controller side (rig.hil.loop_control), the transmit side (rig.hil.loop_tx) and
-the trace row (rig.hil.trace_schema.TraceRow); RigLoop ties them into ticks, the run and its shutdown.
+the trace row (runformat.trace_schema.TraceRow); RigLoop ties them into ticks, the run and its shutdown.
 
 Between ticks the loop waits in the bus's receive until just before the deadline (rig.hil.scheduler), so
 every frame is stamped with the monotonic clock as it arrives, checked (ID, length, CRC, range, counter:
@@ -59,7 +59,7 @@ from rig.hil.loop_tx import Sent, TransmitSide
 from rig.hil.record import RunRecorder
 from rig.hil.scheduler import Deadlines, PhaseLock, RealtimeRequest, SlackJobs, now_ns
 from rig.hil.timing import TimingBudget, summarize
-from rig.hil.trace_schema import PHASE_CODES, TraceBuffer, TraceRow  # noqa: F401 (TraceRow: the row's fields)
+from runformat.trace_schema import PHASE_CODES, TraceBuffer, TraceRow  # noqa: F401 (TraceRow: the row's fields)
 
 TIMING_COLUMNS = ("tick", "t_mono_s", "wake_lateness_s", "compute_s", "overrun", "skipped_deadlines",
                   "sensor_age_s", "sensor_to_brake_s")

@@ -45,7 +45,7 @@ import can
 import numpy as np
 import pyarrow as pa
 
-from rig.hil.trace_schema import (DICTIONARIES, MANEUVER_PHASES, SESSION_PHASES, TRACE_COLUMNS,  # noqa: F401
+from runformat.trace_schema import (DICTIONARIES, MANEUVER_PHASES, SESSION_PHASES, TRACE_COLUMNS,  # noqa: F401
                               TRACE_DTYPE, TRACE_SCHEMA, WHEELS, TraceBuffer, columns_of, record_batch,
                               rows_from_bytes, rows_of, warm_up_arrow)
 from runformat import jsonio
@@ -175,7 +175,7 @@ class BatchWriter:
         return self.pipe_bytes - unread
 
     def send_rows(self, rows: np.ndarray) -> None:
-        """Queue one batch of trace rows (rig.hil.trace_schema.TRACE_DTYPE) for the child: their bytes, sent
+        """Queue one batch of trace rows (runformat.trace_schema.TRACE_DTYPE) for the child: their bytes, sent
         now if the pipe has room (~5 us for 100 rows; pickling the 47 columns cost ~85 us)."""
         if rows.dtype != TRACE_DTYPE:
             raise TypeError(f"trace rows must be of the trace schema's dtype, got {rows.dtype}")
@@ -382,7 +382,7 @@ class RunRecorder:
         self.writer.send_rows(rows_of(columns))
 
     def write_rows(self, rows: np.ndarray) -> None:
-        """Hand one batch of trace rows (rig.hil.trace_schema.TRACE_DTYPE, as TraceBuffer.rows) to the writer."""
+        """Hand one batch of trace rows (runformat.trace_schema.TRACE_DTYPE, as TraceBuffer.rows) to the writer."""
         self.writer.send_rows(rows)
 
     def close(self, status: str, final: Mapping[str, Any], convert_blf: bool = True) -> dict:

@@ -23,7 +23,7 @@ import numpy as np
 import rerun as rr
 import rerun.blueprint as rrb
 
-from rig.hil.trace_schema import WHEELS as W
+from runformat.trace_schema import WHEELS as W
 
 # entity -> (trace columns, series names); one plot per entity, SI units in the path.
 ENTITIES: dict[str, tuple[tuple[str, ...], tuple[str, ...]]] = {

@@ -4,8 +4,9 @@ array of TRACE_DTYPE: each tick's row one C-level assignment after the tick's co
 filling 47 column arrays by name cost ~20 us; it crosses to the record writer as the array's bytes, split
 into columns there) and the Arrow record batch the writer appends to trace.arrow.
 
-Imported by the loop (it fills rows), the record writer process (it writes batches) and rig.hil.telemetry
-(it plots columns); it imports neither of them, nor sim, so the writer process stays light.
+Part of the run format: imported by the loop (it fills rows), the record writer process (it writes
+batches) and rig.hil.telemetry (it plots columns); it imports none of the rig, nor sim, so the writer
+process stays light.
 """
 from __future__ import annotations
 
@@ -102,7 +103,7 @@ class TraceRow(NamedTuple):
 
 
 if TraceRow._fields != tuple(TRACE_COLUMNS):
-    raise ImportError("rig.hil.trace_schema: TraceRow's fields must be TRACE_COLUMNS, in order")
+    raise ImportError("runformat.trace_schema: TraceRow's fields must be TRACE_COLUMNS, in order")
 PHASE_CODES = {name: {v: i for i, v in enumerate(values)} for name, values in DICTIONARIES.items()}
 
 
