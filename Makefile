@@ -4,7 +4,7 @@ PYTHON ?= python3
 VENV := .venv
 STAMP := $(VENV)/.installed
 
-.PHONY: demo test venv bench
+.PHONY: demo test venv bench docs lint
 
 # Numba's cache checks only the file of each cached function, not the kernels it inlines from other modules
 # (rig/control/controller.py's controller_step compiles rig/estimation.py's filter into itself): after an edit
@@ -26,6 +26,28 @@ demo: $(STAMP)
 
 test: $(STAMP)
 	$(VENV)/bin/python -m pytest $(PYTEST_ARGS)
+
+# The extras of the docs and lint targets, installed into the same .venv on first use.
+$(VENV)/.docs: pyproject.toml $(STAMP)
+	$(VENV)/bin/pip install -q -e '.[docs]'
+	touch $@
+$(VENV)/.lint: pyproject.toml $(STAMP)
+	$(VENV)/bin/pip install -q -e '.[lint]'
+	touch $@
+
+# The documentation site (docs/, mkdocs.yml), warnings as errors. The CLI and configuration references are
+# generated from the code at build time by docs/gen_reference.py (a mkdocs hook), never committed.
+DOCS_SITE ?= build/site
+docs: $(VENV)/.docs
+	$(VENV)/bin/mkdocs build --strict --quiet -d $(DOCS_SITE)
+
+# ruff on LINT_PATHS (the paths that pass today; `make lint LINT_PATHS=.` checks the whole tree), mypy strict
+# on the packages annotated throughout ([tool.mypy] in pyproject.toml).
+LINT_PATHS ?= rollover runformat sim bench docs
+MYPY_PATHS ?= runformat rollover
+lint: $(VENV)/.lint
+	$(VENV)/bin/ruff check $(LINT_PATHS)
+	$(VENV)/bin/mypy $(MYPY_PATHS)
 
 # The SocketCAN tests, in a throw-away QEMU guest with vcan0 (tests/vcan/README.md). Numba code compiled
 # here for a generic CPU is cached where the guest finds it, so the guest loads it instead of recompiling.
