@@ -18,6 +18,7 @@ from __future__ import annotations
 import dataclasses
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
 from .jsonio import read, write_atomic
 from .run import RunFormatError, confined
@@ -36,7 +37,7 @@ class Attempt:
     run_dir: str | None = None  # relative to the campaign directory
     detail: str = ""
     duration_s: float | None = None
-    check: dict | None = None  # the pre-run check's findings
+    check: dict[str, Any] | None = None  # the pre-run check's findings
 
 
 @dataclass
@@ -63,7 +64,7 @@ class Manifest:
     """The whole manifest.json."""
 
     name: str
-    plan: dict  # the plan as loaded (its TOML as a table)
+    plan: dict[str, Any]  # the plan as loaded (its TOML as a table)
     plan_sha256: str
     emulated: bool
     entries: dict[str, Entry]  # in the campaign's run order
@@ -81,7 +82,7 @@ class Manifest:
             out[e.status] += 1
         return out
 
-    def to_dict(self) -> dict:
+    def to_dict(self) -> dict[str, Any]:
         return {"schema": self.schema, "name": self.name, "created_utc": self.created_utc,
                 "plan_sha256": self.plan_sha256, "emulated": self.emulated, "plan": self.plan,
                 "sil_prediction": self.sil_prediction, "order": self.order, "counts": self.counts(),

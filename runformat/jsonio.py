@@ -15,7 +15,7 @@ import math
 import os
 from collections.abc import Mapping
 from pathlib import Path
-from typing import Any
+from typing import Any, NoReturn
 
 import numpy as np
 
@@ -66,7 +66,7 @@ def write_atomic(path: str | Path, obj: Any) -> None:
     os.replace(tmp, path)
 
 
-def _refuse(token: str):
+def _refuse(token: str) -> NoReturn:
     raise ValueError(f"{token} is not JSON")
 
 

@@ -88,7 +88,7 @@ def _where(where: str, key: str) -> str:
     return f"{where} {key}" if where.endswith(":") else f"{where}.{key}"
 
 
-def _fields_of(cls, doc: Mapping, where: str, what: str = "field") -> list[str]:
+def _fields_of(cls: type, doc: Mapping[str, Any], where: str, what: str = "field") -> list[str]:
     """The dataclass's field names, once doc is an object with none but them (else a RunFormatError)."""
     if not isinstance(doc, Mapping):
         raise RunFormatError(f"{where}: expected an object, got {doc!r}")
@@ -99,7 +99,8 @@ def _fields_of(cls, doc: Mapping, where: str, what: str = "field") -> list[str]:
     return names
 
 
-def _take(doc: Mapping, key: str, types, where: str, required: bool = True, default=None):
+def _take(doc: Mapping[str, Any], key: str, types: type | tuple[type, ...], where: str, required: bool = True,
+          default: Any = None) -> Any:
     if key not in doc or doc[key] is None:
         if required:
             raise RunFormatError(f"{_where(where, key)}: missing")
@@ -112,13 +113,13 @@ def _take(doc: Mapping, key: str, types, where: str, required: bool = True, defa
     return value
 
 
-def _names(types) -> str:
+def _names(types: type | tuple[type, ...]) -> str:
     types = types if isinstance(types, tuple) else (types,)
     return " or ".join({"str": "a string", "int": "an integer", "float": "a number", "dict": "an object",
                         "bool": "true/false", "list": "a list"}.get(t.__name__, t.__name__) for t in types)
 
 
-def _number(doc: Mapping, key: str, where: str, required: bool = False) -> float | None:
+def _number(doc: Mapping[str, Any], key: str, where: str, required: bool = False) -> float | None:
     value = _take(doc, key, (int, float), where, required)
     return None if value is None else float(value)
 
@@ -132,7 +133,7 @@ class CarRecord:
     source: str | None = None  # the preset name or file path it was loaded from
     sha256: str = ""  # params_sha256(params); filled in when empty
 
-    def __post_init__(self):
+    def __post_init__(self) -> None:
         if not self.sha256:
             object.__setattr__(self, "sha256", params_sha256(self.params))
 
@@ -140,11 +141,11 @@ class CarRecord:
     def of(cls, params: Mapping[str, Any], source: str | None = None) -> CarRecord:
         return cls(str(params["name"]), dict(params), source)
 
-    def to_dict(self) -> dict:
+    def to_dict(self) -> dict[str, Any]:
         return {"name": self.name, "source": self.source, "sha256": self.sha256, "params": dict(self.params)}
 
     @classmethod
-    def from_dict(cls, doc: Mapping, where: str) -> CarRecord:
+    def from_dict(cls, doc: Mapping[str, Any], where: str) -> CarRecord:
         if not isinstance(doc, Mapping):
             raise RunFormatError(f"{where}: expected an object, got {doc!r}")
         params = _take(doc, "params", dict, where)
@@ -176,25 +177,26 @@ class ManeuverRecord:
     cruise_gain_per_s: float = 2.0
 
     @classmethod
-    def of(cls, maneuver) -> ManeuverRecord:
+    def of(cls, maneuver: Any) -> ManeuverRecord:
         """From a sim.Maneuver (any dataclass with these fields; an unknown field is refused)."""
         values = dataclasses.asdict(maneuver)
         return cls.from_dict(values, "maneuver")
 
-    def kwargs(self) -> dict:
+    def kwargs(self) -> dict[str, Any]:
         """Keyword arguments of sim.Maneuver (null trigger back to NaN)."""
         out = dataclasses.asdict(self)
         if out["trigger_roll_rate_radps"] is None:
             out["trigger_roll_rate_radps"] = math.nan
         return out
 
-    def to_dict(self) -> dict:
-        return jsonio.to_jsonable(dataclasses.asdict(self))
+    def to_dict(self) -> dict[str, Any]:
+        out: dict[str, Any] = jsonio.to_jsonable(dataclasses.asdict(self))
+        return out
 
     @classmethod
-    def from_dict(cls, doc: Mapping, where: str) -> ManeuverRecord:
+    def from_dict(cls, doc: Mapping[str, Any], where: str) -> ManeuverRecord:
         names = _fields_of(cls, doc, where)
-        values = {}
+        values: dict[str, Any] = {}
         for name in names:
             if name in ("name", "kind"):
                 values[name] = _take(doc, name, str, where)
@@ -217,7 +219,7 @@ class DbcRecord:
     file: str  # inside the run directory
     sha256: str
 
-    def __post_init__(self):
+    def __post_init__(self) -> None:
         confined(self.file, "dbc.file")
 
 
@@ -232,18 +234,18 @@ class FilesRecord:
     trace_format: str | None = "arrow-ipc-stream"  # while running; "arrow-ipc-file" once closed cleanly
     rrd: str | None = None
 
-    def __post_init__(self):
+    def __post_init__(self) -> None:
         for f in ("frames_log", "frames_blf", "frames_mf4", "trace", "rrd"):
             if getattr(self, f) is not None:
                 confined(getattr(self, f), f"files.{f}")
         if self.trace_format is not None and self.trace_format not in TRACE_FORMATS:
             raise RunFormatError(f"files.trace_format: {self.trace_format!r}; expected one of {', '.join(TRACE_FORMATS)}")
 
-    def to_dict(self) -> dict:
+    def to_dict(self) -> dict[str, Any]:
         return {k: v for k, v in dataclasses.asdict(self).items() if v is not None}
 
     @classmethod
-    def from_dict(cls, doc: Mapping, where: str) -> FilesRecord:
+    def from_dict(cls, doc: Mapping[str, Any], where: str) -> FilesRecord:
         names = _fields_of(cls, doc, where, "file")
         return cls(**{n: _take(doc, n, str, where, False) for n in names})
 
@@ -273,20 +275,22 @@ class TwinRecord:
     backlog_max_batches: int = 0
     rerun_samples: int = 0
 
-    def __post_init__(self):
+    def __post_init__(self) -> None:
         if self.status not in TWIN_STATUSES:
             raise RunFormatError(f"twin.status: {self.status!r}; expected one of {', '.join(TWIN_STATUSES)}")
 
-    def to_dict(self) -> dict:
-        return jsonio.to_jsonable(dataclasses.asdict(self))
+    def to_dict(self) -> dict[str, Any]:
+        out: dict[str, Any] = jsonio.to_jsonable(dataclasses.asdict(self))
+        return out
 
     @classmethod
-    def from_dict(cls, doc: Mapping, where: str) -> TwinRecord:
+    def from_dict(cls, doc: Mapping[str, Any], where: str) -> TwinRecord:
         fields = _fields_of(cls, doc, where)
         kinds = {"status": str, "model": str, "reason": str, "samples": int, "batches": int,
                  "backlog_max_batches": int, "rerun_samples": int}
-        out = {}
+        out: dict[str, Any] = {}
         for name in fields:
+            value: Any
             if kinds.get(name) is None:
                 value = _number(doc, name, where, required=name == "dt_s")
             else:
@@ -329,7 +333,7 @@ class RunRecord:
             raise RunFormatError(f"{name!r} resolves outside the run directory {run_dir}")
         return target
 
-    def to_dict(self) -> dict:
+    def to_dict(self) -> dict[str, Any]:
         if self.dbc is None:
             raise RunFormatError("RunRecord.dbc: missing; copy the DBC into the run directory (write_dbc) first")
         config = {"maneuver": self.maneuver.to_dict() if self.maneuver else None,
@@ -347,7 +351,8 @@ class RunRecord:
         if clash:
             raise RunFormatError(f"results key {clash[0]!r} is a run.json field of its own")
         doc.update(self.results)
-        return jsonio.to_jsonable(doc)
+        out: dict[str, Any] = jsonio.to_jsonable(doc)
+        return out
 
     @classmethod
     def from_dict(cls, doc: Any, where: str = RUN_JSON) -> RunRecord:

@@ -61,7 +61,7 @@ def stream_to_file(path: str | Path) -> int:
     """Rewrite the IPC stream at `path` as an IPC file, atomically (same batches); returns the row count."""
     path = Path(path)
     if trace_format(path) == "arrow-ipc-file":
-        return pa.ipc.open_file(str(path)).read_all().num_rows
+        return int(pa.ipc.open_file(str(path)).read_all().num_rows)
     tmp = path.with_name(path.name + ".tmp")
     rows = 0
     with pa.OSFile(str(path), "rb") as src:
