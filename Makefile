@@ -39,7 +39,7 @@ $(VENV)/.lint: pyproject.toml $(STAMP)
 # generated from the code at build time by docs/gen_reference.py (a mkdocs hook), never committed.
 DOCS_SITE ?= build/site
 docs: $(VENV)/.docs
-	$(VENV)/bin/mkdocs build --strict --quiet -d $(DOCS_SITE)
+	NO_MKDOCS_2_WARNING=1 $(VENV)/bin/mkdocs build --strict --quiet -d $(DOCS_SITE)
 
 # ruff on LINT_PATHS (the paths that pass today; `make lint LINT_PATHS=.` checks the whole tree), mypy strict
 # on the packages annotated throughout ([tool.mypy] in pyproject.toml).

@@ -60,7 +60,7 @@ SPEC_REF = re.compile(r"\bspec (\d+)(?:\.(\d+))?")
 
 def _cell(text: Any) -> str:
     """text fit for one Markdown table cell: one line, pipes escaped, "spec N.N" linked to the model page."""
-    text = " ".join(str(text).split()).replace("|", "\\|")
+    text = " ".join(str(text).split()).replace("\\", "\\\\").replace("|", "\\|")
     return SPEC_REF.sub(lambda m: f"[{m.group(0)}](../model.md#spec-{m.group(1)}"
                         + (f"-{m.group(2)}" if m.group(2) else "") + ")", text)
 
@@ -98,7 +98,7 @@ def _default(action: argparse.Action) -> str:
 def _parser_section(name: str, parser: argparse.ArgumentParser, level: int, skip: tuple[str, ...] = ()) -> list[str]:
     lines = [f"{'#' * level} `{name}`", ""]
     if parser.description:
-        lines += [parser.description, ""]
+        lines += [parser.description.replace("\\", "\\\\"), ""]
     usage = parser.format_usage().removeprefix("usage: ").strip()
     lines += ["```text", *textwrap.wrap(" ".join(usage.split()), 110, subsequent_indent="    ",
                                         break_on_hyphens=False), "```", ""]

@@ -1,4 +1,4 @@
-"""The 8-DOF vehicle model for rollover studies (ISO 8855 axes; spec: shared/spec/vehicle-model.md).
+"""The 8-DOF vehicle model for rollover studies (ISO 8855 axes; the model: docs/model.md).
 
 States u, v, r, roll angle and rate, four wheel spins (plus the path); Dugoff combined-slip
 tires; load transfer with wheel lift; brake actuator; NHTSA maneuvers; Froude similitude.
