@@ -14,6 +14,7 @@ from __future__ import annotations
 import argparse
 import ast
 import dataclasses
+import html
 import importlib
 import inspect
 import io
@@ -65,6 +66,11 @@ def _cell(text: Any) -> str:
                         + (f"-{m.group(2)}" if m.group(2) else "") + ")", text)
 
 
+def _code(text: Any) -> str:
+    """text as inline code fit for a table cell (a Markdown code span would show an escaped pipe's backslash)."""
+    return "<code>" + html.escape(" ".join(str(text).split())).replace("|", "&#124;") + "</code>"
+
+
 def _expand_help(parser: argparse.ArgumentParser, action: argparse.Action) -> str:
     if not action.help or action.help == argparse.SUPPRESS:
         return ""
@@ -76,7 +82,7 @@ def _expand_help(parser: argparse.ArgumentParser, action: argparse.Action) -> st
 
 
 def _flags(action: argparse.Action) -> str:
-    names = ", ".join(f"`{s}`" for s in action.option_strings) or f"`{action.metavar or action.dest}`"
+    names = ", ".join(_code(s) for s in action.option_strings) or _code(action.metavar or action.dest)
     if action.nargs == 0:
         return names
     if action.choices is not None and not isinstance(action, argparse._SubParsersAction):
@@ -86,13 +92,13 @@ def _flags(action: argparse.Action) -> str:
         arg = " ".join(metavar) if isinstance(metavar, tuple) else str(metavar)
     if action.nargs in ("*", "+") or isinstance(action.nargs, int) and action.nargs > 1:
         arg += " ..."
-    return f"{names} `{_cell(arg)}`" if action.option_strings else names
+    return f"{names} {_code(arg)}" if action.option_strings else names
 
 
 def _default(action: argparse.Action) -> str:
     if action.nargs == 0 or action.default in (None, argparse.SUPPRESS, False) or action.required:
         return ""
-    return f"`{_cell(action.default)}`"
+    return _code(action.default)
 
 
 def _parser_section(name: str, parser: argparse.ArgumentParser, level: int, skip: tuple[str, ...] = ()) -> list[str]:
@@ -229,13 +235,13 @@ def _default_of(f: dataclasses.Field[Any]) -> str:
     if isinstance(value, bool):
         return f"`{str(value).lower()}`"
     if isinstance(value, str):
-        return f'`"{_cell(value)}"`'
+        return _code(f'"{value}"')
     if isinstance(value, tuple):
         return "`[" + ", ".join(repr(v) if isinstance(v, str) else f"{v:g}" if isinstance(v, float) else str(v)
                                 for v in value) + "]`"
     if isinstance(value, float):
         return f"`{value:g}`"
-    return f"`{_cell(value)}`" if value is not None else ""
+    return _code(value) if value is not None else ""
 
 
 def _base_dataclass(hint: Any) -> type | None:
