@@ -325,7 +325,7 @@ def _pages() -> dict[str, str]:
 
 
 CODE_DIRS = ("sim", "rig", "firmware_proto", "validation", "runformat", "rollover", "tests", "bench")
-CODE_SPEC_REF = re.compile(r"\bspec(?: section)? (\d+(?:\.\d+)?)\b")
+CODE_SPEC_REF = re.compile(r"\bspec(?: section)? (\d+(?:\.\d+)?(?:(?:, | and )\d+(?:\.\d+)?)*)\b")
 
 
 def unresolved_spec_refs() -> list[str]:
@@ -337,9 +337,10 @@ def unresolved_spec_refs() -> list[str]:
             if path.suffix not in (".py", ".toml", ".c", ".h", ".md") or "__pycache__" in path.parts:
                 continue
             for n, line in enumerate(path.read_text(encoding="utf-8", errors="replace").splitlines(), 1):
-                for ref in CODE_SPEC_REF.findall(line):
-                    if "spec-" + ref.replace(".", "-") not in anchors:
-                        missing.append(f"{path.relative_to(ROOT)}:{n}: spec {ref}")
+                for group in CODE_SPEC_REF.findall(line):  # "spec 7.1, 7.3": each number
+                    for ref in re.split(r", | and ", group):
+                        if "spec-" + ref.replace(".", "-") not in anchors:
+                            missing.append(f"{path.relative_to(ROOT)}:{n}: spec {ref}")
     return missing
 
 
