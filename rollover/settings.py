@@ -29,7 +29,7 @@ from typing import Any, TypeVar
 from rollover.errors import InputError
 
 T = TypeVar("T")
-Builder = Callable[[dict, str], T]  # (TOML-shaped dict, source) -> settings
+Builder = Callable[[dict[str, Any], str], T]  # (TOML-shaped dict, source) -> settings
 
 _EXPECTED = {bool: "true or false", int: "an integer", float: "a number", str: "a string"}
 _PLURAL = {bool: "true/false values", int: "integers", float: "numbers", str: "strings"}
@@ -74,7 +74,7 @@ class Bounded:
 
 
 def bounded(lo: float, hi: float, unit: str = "", why: str = "", *, lo_open: bool = False,
-            hi_open: bool = False, **metadata: Any) -> dict:
+            hi_open: bool = False, **metadata: Any) -> dict[str, Any]:
     """Field metadata with a Bounded check: `x_s: float = field(default=0.1, metadata=bounded(0, 1, "s", why))`."""
     return {**metadata, "check": Bounded(lo, hi, unit, why, lo_open, hi_open)}
 
@@ -105,7 +105,7 @@ def require(condition: bool, what: str, expected: str, got: Any) -> None:
 
 
 @functools.cache
-def _fields(cls: type) -> dict[str, tuple[dataclasses.Field, Any]]:
+def _fields(cls: type) -> dict[str, tuple[dataclasses.Field[Any], Any]]:
     """TOML key -> (field, resolved type hint) of the dataclass cls's init fields."""
     hints = typing.get_type_hints(cls)
     return {f.metadata.get("key", f.name): (f, hints[f.name]) for f in dataclasses.fields(cls) if f.init}
@@ -115,7 +115,7 @@ def _join(prefix: str, key: str) -> str:
     return f"{prefix}.{key}" if prefix else key
 
 
-def _required(f: dataclasses.Field) -> bool:
+def _required(f: dataclasses.Field[Any]) -> bool:
     return f.default is dataclasses.MISSING and f.default_factory is dataclasses.MISSING
 
 
@@ -128,7 +128,7 @@ def _optional_base(hint: Any) -> Any:
     return hint
 
 
-def _missing_message(missing: list[tuple[str, dataclasses.Field, Any]]) -> str:
+def _missing_message(missing: list[tuple[str, dataclasses.Field[Any], Any]]) -> str:
     """'missing key a.b (doc)', 'missing section [c]', 'missing keys a.b, [c]'."""
     items = [f"[{path}]" if dataclasses.is_dataclass(_optional_base(hint))
              else path + (f" ({f.metadata['doc']})" if f.metadata.get("doc") else "")
@@ -141,7 +141,7 @@ def coerce(value: Any, hint: Any, source: str, path: str) -> Any:
     """value checked against the type hint (and converted: int to float, list to tuple, table to dataclass)."""
     hint = _optional_base(hint)
     if dataclasses.is_dataclass(hint):
-        return from_mapping(hint, value, source, path)
+        return from_mapping(typing.cast(type, hint), value, source, path)
     if typing.get_origin(hint) is tuple:
         item, *rest = typing.get_args(hint)
         if rest != [Ellipsis]:
@@ -163,7 +163,7 @@ def from_mapping(cls: type[T], data: Any, source: str = "<config>", prefix: str 
     if not isinstance(data, Mapping):
         where = f"[{prefix}]" if prefix else "the document"
         raise ConfigError(f"{source}: {where} must be a table, got {type(data).__name__} {data!r}")
-    fields = _fields(cls)
+    fields = _fields(typing.cast(type, cls))
     unknown = [k for k in data if k not in fields]
     if unknown:
         raise ConfigError(f"{source}: unknown key{'s' if len(unknown) > 1 else ''} "
@@ -185,17 +185,17 @@ def from_mapping(cls: type[T], data: Any, source: str = "<config>", prefix: str 
         raise ConfigError(f"{source}: [{prefix}] {exc}" if prefix else f"{source}: {exc}") from None
 
 
-def _build(build: type[T] | Builder, text: str, source: str) -> T:
+def _build(build: type[T] | Builder[T], text: str, source: str) -> T:
     try:
         data = tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
         raise ConfigError(f"{source}: not valid TOML: {exc}") from None
-    if dataclasses.is_dataclass(build):
-        return from_mapping(build, data, source)
+    if isinstance(build, type) and dataclasses.is_dataclass(build):
+        return typing.cast(T, from_mapping(build, data, source))
     return build(data, source)
 
 
-def load_toml(build: type[T] | Builder, path: str | Path, what: str = "settings file") -> T:
+def load_toml(build: type[T] | Builder[T], path: str | Path, what: str = "settings file") -> T:
     """Settings from a TOML file: build is a frozen dataclass or a builder(data, source); what names the file kind."""
     path = Path(path)
     try:
@@ -213,7 +213,7 @@ def load_toml(build: type[T] | Builder, path: str | Path, what: str = "settings 
     return _build(build, text, str(path))
 
 
-def load_resource(build: type[T] | Builder, package: str, name: str) -> T:
+def load_resource(build: type[T] | Builder[T], package: str, name: str) -> T:
     """Settings shipped as the TOML file name inside package (read through importlib.resources, so from a wheel too)."""
     text = resources.files(package).joinpath(name).read_text(encoding="utf-8")
     return _build(build, text, f"{package.replace('.', '/')}/{name}")

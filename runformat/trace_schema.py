@@ -11,7 +11,7 @@ process stays light.
 from __future__ import annotations
 
 from collections.abc import Mapping
-from typing import NamedTuple
+from typing import Any, NamedTuple
 
 import numpy as np
 import pyarrow as pa
@@ -133,7 +133,7 @@ class TraceBuffer:
     def full(self) -> bool:
         return self.n >= self.capacity
 
-    def append(self, row: tuple) -> None:
+    def append(self, row: tuple[Any, ...]) -> None:
         self.array[self.n] = row
         self.n += 1
 
@@ -170,7 +170,7 @@ def rows_from_bytes(payload: bytes) -> np.ndarray:
     return np.frombuffer(payload, dtype=TRACE_DTYPE)
 
 
-def _numpy_type(typ: pa.DataType):
+def _numpy_type(typ: pa.DataType) -> Any:
     if pa.types.is_dictionary(typ):
         return np.int8
     return typ.to_pandas_dtype()
