@@ -18,6 +18,7 @@ from .measured import CHANNEL_FRAMES, Measured, measure
 from .resim import Simulated, resimulate
 from .rundir import RunSource
 from .scores import ChannelScore, check_pass, score_channel
+from .window import ManeuverWindow, find_window
 
 
 @dataclass(frozen=True)
@@ -35,6 +36,7 @@ class RunAnalysis:
     passed: bool
     failures: list[str]
     timings_s: dict[str, float] = field(default_factory=dict)
+    window: ManeuverWindow | None = None  # t = 0 and the scored window, and how they were found
 
 
 
@@ -83,10 +85,31 @@ def gap_failures(decoded: DecodedLog, measured: Measured, key, max_gap_s: float,
     return out
 
 
+def maneuver_window(source: RunSource, decoded: DecodedLog, config: ValidationConfig,
+                    log_window_s: tuple[float, float] | None = None) -> ManeuverWindow:
+    """t = 0 and the window: given by hand (seconds from the log's first frame), from run.json's t0 to the
+    log's end ([window] of the settings relative to it), or found in a bare log (validation.window)."""
+    if log_window_s is None and source.t0_epoch_s is not None:
+        return ManeuverWindow(float(source.t0_epoch_s), config.window.start_s, config.window.end_s,
+                              "run.json t0_epoch_s (the rig's maneuver start) to the end of the rig's log"
+                              if config.window == type(config.window)() else
+                              "run.json t0_epoch_s, [window] of the validation settings",
+                              float(decoded.log.t_range_s[0]))
+    found = find_window(decoded, log_window_s)
+    if log_window_s is None and (config.window.start_s is not None or config.window.end_s is not None):
+        found = ManeuverWindow(found.t0_epoch_s, config.window.start_s if config.window.start_s is not None
+                               else found.start_s, config.window.end_s if config.window.end_s is not None
+                               else found.end_s, found.source + ", [window] of the validation settings",
+                               found.log_start_s)
+    return found
+
+
 def analyse(source: RunSource, config: ValidationConfig, reference: str = "car",
             params: sim.VehicleParams | None = None, decoded: DecodedLog | None = None,
-            measured: Measured | None = None) -> RunAnalysis:
-    """Analyse one run; `params` overrides the model parameters, `decoded`/`measured` reuse earlier work."""
+            measured: Measured | None = None, log_window_s: tuple[float, float] | None = None,
+            window: ManeuverWindow | None = None) -> RunAnalysis:
+    """Analyse one run; `params` overrides the model parameters, `decoded`/`measured`/`window` reuse earlier
+    work; `log_window_s` (T0, T1) in seconds from the log's first frame sets the window by hand."""
     timings = {}
     t = time.perf_counter()
     if decoded is None:
@@ -95,11 +118,14 @@ def analyse(source: RunSource, config: ValidationConfig, reference: str = "car",
         decoded = decoder.decode(read_log(source.log_path))
     timings["read_decode"] = time.perf_counter() - t
     t = time.perf_counter()
+    if window is None:
+        window = maneuver_window(source, decoded, config, log_window_s)
     if measured is None:
         periods = {m.name: (m.cycle_time / 1000.0 if m.cycle_time else None) for m in source.dbc.messages}
-        measured = measure(decoded, source.car, periods, t0_epoch_s=source.t0_epoch_s,
-                           maneuver_start_s=source.maneuver.start_s if source.maneuver else None,
-                           window_s=(config.window.start_s, config.window.end_s), roll_method=config.roll.method,
+        from_run = source.t0_epoch_s is not None and window.t0_epoch_s == source.t0_epoch_s
+        measured = measure(decoded, source.car, periods, t0_epoch_s=window.t0_epoch_s,
+                           maneuver_start_s=source.maneuver.start_s if source.maneuver and from_run else None,
+                           window_s=(window.start_s, window.end_s), roll_method=config.roll.method,
                            fusion_time_constant_s=config.roll.fusion_time_constant_s,
                            bias_margin_s=config.roll.bias_margin_s)
     timings["measure"] = time.perf_counter() - t
@@ -119,7 +145,7 @@ def analyse(source: RunSource, config: ValidationConfig, reference: str = "car",
         scores[name] = score_channel(name, measured[name].unit, grid, m, s, config.iso18571)
     timings["score"] = time.perf_counter() - t
     passed, failures = check_pass(scores, config.channels.key, config.pass_rules)
-    failures += gap_failures(decoded, measured, config.channels.key, config.pass_rules.max_gap_s, source.t0_epoch_s)
+    failures += gap_failures(decoded, measured, config.channels.key, config.pass_rules.max_gap_s, window.t0_epoch_s)
     passed = not failures
     return RunAnalysis(source, decoded, measured, simulated, alignment, scores, series, corners, passed, failures,
-                       timings)
+                       timings, window)

@@ -368,13 +368,14 @@ def identify(run_dirs: Sequence[str | Path], parameters: Sequence[str] = DEFAULT
              config: ValidationConfig | None = None, car: sim.VehicleParams | None = None,
              dbc: str | Path | None = None, channels: Sequence[str] = FIT_CHANNELS, rate_hz: float = 200.0,
              bounds_factor: float = 3.0, hac_window_s: float = 0.5, nuisance: bool = True,
-             car_source: str | None = None) -> IdentifyResult:
-    """Fit `parameters` to the runs (all on one car), starting from the car's own values."""
+             car_source: str | None = None, log_window_s: tuple[float, float] | None = None) -> IdentifyResult:
+    """Fit `parameters` to the runs (all on one car), starting from the car's own values; `log_window_s`
+    (T0, T1), seconds from each log's first frame, sets the window by hand (validation.window)."""
     unknown = [p for p in parameters if p not in PARAMETERS]
     if unknown or not parameters:
         raise ValueError(f"unknown parameter {unknown[0] if unknown else '(none)'}; expected some of {', '.join(PARAMETERS)}")
     config = config or load_config()
-    before = [analyse(load_source(d, car, dbc, car_source), config) for d in run_dirs]
+    before = [analyse(load_source(d, car, dbc, car_source), config, log_window_s=log_window_s) for d in run_dirs]
     nominal = before[0].source.car
     others = [b.source.label for b in before if sim.params_to_dict(b.source.car) != sim.params_to_dict(nominal)]
     if others:
@@ -429,7 +430,8 @@ def identify(run_dirs: Sequence[str | Path], parameters: Sequence[str] = DEFAULT
     fitted = replace(problem.params(fit.x), name=identified_name(nominal.name),
                      description=(f"{nominal.name} identified from {', '.join(b.source.label for b in before)}: "
                                   + ", ".join(f"{k} x{e.factor:.4f}" for k, e in estimates.items())))
-    after = [analyse(b.source, config, params=fitted, decoded=b.decoded, measured=b.measured) for b in before]
+    after = [analyse(b.source, config, params=fitted, decoded=b.decoded, measured=b.measured, window=b.window)
+             for b in before]
     offset = fit.x[n_p] * 1e-3
     half = k95[n_p] * std[n_p] * 1e-3
     return IdentifyResult(estimates, float(offset), (float(offset - half), float(offset + half)), fitted, nominal,

@@ -1,4 +1,5 @@
-"""Read any CAN log python-can reads (candump `.log`, `.asc`, `.blf`, ASAM `.mf4`) into arrays grouped by frame ID.
+"""Read any CAN log python-can reads (candump `.log`, `.asc`, `.blf`, ASAM `.mf4`, PEAK `.trc`, `.csv`, SQLite `.db`)
+and candump's screen output with any of its timestamp styles (-ta, -tA, -td, -tz) into arrays grouped by frame ID.
 
     log = read_log("runs/.../frames.log")
     imu = log.frames[0x100]            # FrameArrays: t_s (N,), data (N, 8) uint8, dlc (N,), is_rx (N,)
@@ -8,12 +9,20 @@ python-can parses the file; this module adds the bookkeeping a crashed or damage
 text log whose last line is cut short (no newline, as a crash or pulled cable leaves it) is read
 up to that line and the cut line is counted; any other unreadable line or record raises LogError
 naming the file and the line (text logs) or the frame index (binary logs); a truncated or damaged
-MF4 (python-can's MF4Reader, asammdf) is one LogError naming the file. Only classic data frames with
+MF4 (python-can's MF4Reader, asammdf) is one LogError naming the file. A `.log` whose first frame line
+is not candump -L's `(time) channel ID#DATA` is read as candump's screen format with timestamps
+(`(1700000000.000000)  vcan0  101   [7]  ...`, -ta; `(2023-11-14 22:13:20.000000)`, -tA, local time;
+`(000.001000)` from the first frame, -tz, or from the previous one, -td, both summed onto t = 0; the
+`RX - -`/`TX - -` of -x gives the direction); screen output without timestamps is refused, since
+the analysis needs times. The formats python-can reads without special handling here (`.trc`,
+`.csv`, `.db`) go through can.LogReader. Only classic data frames with
 11-bit IDs are kept; error, remote, extended-ID and FD frames are counted and skipped.
 """
 from __future__ import annotations
 
+import datetime as _dt
 import gc
+import re
 import sys
 
 from collections.abc import Iterator, Mapping
@@ -27,7 +36,8 @@ import numpy as np
 from rollover.errors import InputError
 
 TEXT_SUFFIXES = (".log", ".asc")
-SUFFIXES = (".log", ".asc", ".blf", ".mf4")
+GENERIC_SUFFIXES = (".trc", ".csv", ".db")  # python-can's can.LogReader, no special handling
+SUFFIXES = (".log", ".asc", ".blf", ".mf4", *GENERIC_SUFFIXES)
 SKIP_KINDS = ("truncated_lines", "error_frames", "remote_frames", "extended_id", "fd_frames")
 
 
@@ -150,6 +160,8 @@ def read_log(path: str | Path) -> CanLog:
         _read_text(path, suffix, collector)
     elif suffix == ".mf4":
         _read_mf4(path, collector)
+    elif suffix in GENERIC_SUFFIXES:
+        _read_generic(path, collector)
     else:
         _read_binary(path, collector)
     return collector.result(path)
@@ -167,6 +179,9 @@ def _read_text(path: Path, suffix: str, collector: _Collector) -> None:
     if lines and not lines[-1].endswith(("\n", "\r")):
         lines.pop()  # cut short by a crash: everything before it is whole
         collector.skipped["truncated_lines"] += 1
+    if suffix == ".log" and _is_screen_format(lines):
+        _read_candump_screen(path, lines, collector)
+        return
     counter = _CountingLines(lines)
     reader_cls = can.CanutilsLogReader if suffix == ".log" else can.ASCReader
     try:
@@ -179,6 +194,89 @@ def _read_text(path: Path, suffix: str, collector: _Collector) -> None:
                     else "a Vector ASC record")
         raise LogError(f"{path}: line {counter.line_no}: cannot parse {bad[:80]!r} "
                        f"({type(exc).__name__}: {exc}); expected {expected}") from None
+
+
+_LOG_LINE = re.compile(r"^\(\d+\.\d+\)\s+\S+\s+[0-9A-Fa-f]+#")
+_SCREEN_LINE = re.compile(
+    r"^\s*\((?P<ts>[^)]*)\)\s+(?P<channel>\S+)\s+(?:(?P<dir>[RT]X)\s+\S+\s+\S+\s+)?"
+    r"(?P<id>[0-9A-Fa-f]+)\s+\[(?P<len>\d+)\]\s*(?P<rest>.*?)\s*$")
+_SCREEN_NO_TIME = re.compile(r"^\s*\S+\s+(?:[RT]X\s+\S+\s+\S+\s+)?[0-9A-Fa-f]+\s+\[\d+\]")
+_DATE_TS = re.compile(r"^\d{4}-\d{2}-\d{2} \d{2}:\d{2}:\d{2}\.\d+$")
+
+
+def _is_screen_format(lines: list[str]) -> bool:
+    """True when the first frame line is candump's screen format (not -L's `(time) channel ID#DATA`)."""
+    first = next((ln for ln in lines if ln.strip()), "")
+    return not _LOG_LINE.match(first) and bool(_SCREEN_LINE.match(first) or _SCREEN_NO_TIME.match(first))
+
+
+def _read_candump_screen(path: Path, lines: list[str], collector: _Collector) -> None:
+    """candump's screen format with -ta, -tA, -td or -tz timestamps (see the module docstring)."""
+    rows = []
+    for no, line in enumerate(lines, 1):
+        if not line.strip():
+            continue
+        m = _SCREEN_LINE.match(line)
+        if m is None:
+            what = ("a line without a timestamp: record with candump -L (log file) or -ta/-tA/-td/-tz"
+                    if _SCREEN_NO_TIME.match(line) else "candump's screen format '(time)  channel  ID   [len]  bytes'")
+            raise LogError(f"{path}: line {no}: cannot parse {line.rstrip()[:80]!r}; expected {what}")
+        rows.append((no, m))
+    times = _screen_times(path, rows)
+    for (no, m), t in zip(rows, times):
+        rest = m["rest"].split("'")[0].strip()  # -a appends the bytes as ASCII in quotes
+        ident = int(m["id"], 16)
+        dlc = int(m["len"])
+        extended = len(m["id"]) > 3
+        if rest.startswith("remote request"):
+            collector.add(can.Message(timestamp=t, arbitration_id=ident, is_extended_id=extended,
+                                      is_remote_frame=True, dlc=dlc))
+            continue
+        try:
+            data = bytes(int(b, 16) for b in rest.split()) if rest else b""
+        except ValueError:
+            raise LogError(f"{path}: line {no}: cannot parse the data bytes {rest[:40]!r}; expected hex bytes "
+                           f"separated by spaces") from None
+        if len(data) != dlc:
+            raise LogError(f"{path}: line {no}: {len(data)} data bytes where the length says [{dlc}]")
+        if extended and ident & 0x20000000:  # candump prints an error frame with CAN_ERR_FLAG in its ID
+            collector.skipped["error_frames"] += 1
+            continue
+        collector.add(can.Message(timestamp=t, arbitration_id=ident, is_extended_id=extended, data=data,
+                                  is_rx=m["dir"] != "TX", is_fd=dlc > 8, channel=m["channel"]))
+
+
+def _screen_times(path: Path, rows) -> list[float]:
+    """Seconds of each line: -tA dates (local time) and -ta epoch seconds as they are; -tz (from zero, never
+    decreasing) as it is; -td (since the previous frame; both start at 0) summed."""
+    stamps = [m["ts"] for _, m in rows]
+    if stamps and all(_DATE_TS.match(ts) for ts in stamps):
+        return [_dt.datetime.strptime(ts, "%Y-%m-%d %H:%M:%S.%f").timestamp() for ts in stamps]
+    values = []
+    for (no, _), ts in zip(rows, stamps):
+        try:
+            values.append(float(ts))
+        except ValueError:
+            raise LogError(f"{path}: line {no}: timestamp {ts!r} is neither seconds nor a date; expected one "
+                           f"timestamp style of candump's -ta, -tA, -td or -tz throughout") from None
+    v = np.asarray(values)
+    if v.size == 0 or v[0] > 0.0 or np.all(np.diff(v) >= 0):  # -ta (epoch) or -tz: times as printed
+        return values
+    return list(np.cumsum(v))  # -td
+
+
+def _read_generic(path: Path, collector: _Collector) -> None:
+    """A format python-can reads (can.LogReader by suffix) without special handling here."""
+    count = 0
+    try:
+        with can.LogReader(str(path)) as reader:
+            for msg in reader:
+                collector.add(msg)
+                count += 1
+    except Exception as exc:  # python-can raises ValueError, IndexError, sqlite3 errors ... on a damaged file
+        first = str(exc).splitlines()[0][:160] if str(exc) else ""
+        raise LogError(f"{path}: unreadable {path.suffix} log after frame {count} ({type(exc).__name__}: {first}); "
+                       f"expected a complete log python-can's {path.suffix} reader reads") from None
 
 
 def _read_binary(path: Path, collector: _Collector) -> None:

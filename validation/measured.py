@@ -159,6 +159,10 @@ def measure(decoded: DecodedLog, params: sim.VehicleParams, periods_s: Mapping[s
     }
     head = t_wheel <= t_start + 0.05
     speed0 = float(np.mean([wheel[w][head] for w in WHEEL_CHANNELS])) * params.wheel.radius_m
+    if not speed0 > 0.0:
+        raise MeasurementError(f"{decoded.log.path}: entry speed {speed0:.3f} m/s at the window's start "
+                               f"{t_start:.3f} s: the car is not moving there; expected a window that starts "
+                               f"on the straight at the entry speed (--window T0:T1)")
     return Measured(MappingProxyType(chans), _inputs(decoded, params, t0, steer_t, steer_rad, speed0),
                     float(t_start), float(t_end), onset, bias, roll_method)
 

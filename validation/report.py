@@ -51,9 +51,11 @@ def display(channel: str, unit: str) -> tuple[str, float]:
 
 def analyse_runs(run_dirs: Sequence[str | Path], config: ValidationConfig, car: sim.VehicleParams | None = None,
                  dbc: str | Path | None = None, reference: str = "car",
-                 car_source: str | None = None) -> list[RunAnalysis]:
-    """Analyse every run; labels are made unique."""
-    analyses = [analyse(load_source(d, car, dbc, car_source), config, reference) for d in run_dirs]
+                 car_source: str | None = None, log_window_s: tuple[float, float] | None = None) -> list[RunAnalysis]:
+    """Analyse every run; labels are made unique. `log_window_s` (T0, T1): the window by hand, seconds from
+    each log's first frame (`rig report --window T0:T1`)."""
+    analyses = [analyse(load_source(d, car, dbc, car_source), config, reference, log_window_s=log_window_s)
+                for d in run_dirs]
     seen: dict[str, int] = {}
     out = []
     for a in analyses:
@@ -67,13 +69,15 @@ def analyse_runs(run_dirs: Sequence[str | Path], config: ValidationConfig, car: 
 
 def make_report(run_dirs: Sequence[str | Path], out_dir: str | Path, config: ValidationConfig | None = None,
                 car: sim.VehicleParams | None = None, dbc: str | Path | None = None,
-                reference: str = "car", car_source: str | None = None) -> dict:
+                reference: str = "car", car_source: str | None = None,
+                log_window_s: tuple[float, float] | None = None) -> dict:
     """Analyse the runs and write the report files; returns their paths. `car` overrides the model car of
-    every run (`car_source`: the file or preset it came from, shown in the report with its hash)."""
+    every run (`car_source`: the file or preset it came from, shown in the report with its hash);
+    `log_window_s` (T0, T1) sets the window by hand, seconds from each log's first frame."""
     if not run_dirs:
         raise ValueError("make_report needs at least one run directory or log")
     config = config or load_config()
-    analyses = analyse_runs(run_dirs, config, car, dbc, reference, car_source)
+    analyses = analyse_runs(run_dirs, config, car, dbc, reference, car_source, log_window_s)
     out = Path(out_dir)
     (out / "plots").mkdir(parents=True, exist_ok=True)
     doc = scores_document(analyses, config, reference)
@@ -131,6 +135,7 @@ def run_document(a: RunAnalysis, config: ValidationConfig) -> dict:
         "dbc": str(a.source.dbc_path) if a.source.dbc_path else "packaged car.dbc",
         "maneuver": a.source.maneuver.name if a.source.maneuver else None,
         "window_s": [m.t_start_s, m.t_end_s], "steer_onset_s": m.steer_onset_s,
+        "window": window_document(a),
         "entry_speed_mps": m.inputs.speed0_mps, "roll_method": m.roll_method, "roll_bias_radps": m.roll_bias_radps,
         "alignment": dataclasses.asdict(a.alignment), "frames": frame_counts(a),
         "scores": scores, "scoring": scoring_notes(a, config), "passed": a.passed, "failures": a.failures,
@@ -139,13 +144,43 @@ def run_document(a: RunAnalysis, config: ValidationConfig) -> dict:
     }
 
 
+def window_document(a: RunAnalysis) -> dict:
+    """Where t = 0 is and how the scored window was found, in log time too (seconds from the first frame)."""
+    w, m = a.window, a.measured
+    log0 = w.log_start_s if w is not None else float(a.decoded.log.t_range_s[0])
+    t0 = w.t0_epoch_s if w is not None else log0
+    return {"source": w.source if w is not None else "unknown",
+            "t0_from_log_start_s": t0 - log0,
+            "scored_s": [m.t_start_s, m.t_end_s],
+            "scored_from_log_start_s": [m.t_start_s + t0 - log0, m.t_end_s + t0 - log0],
+            "log_duration_s": float(a.decoded.log.t_range_s[1]) - log0}
+
+
 def frame_counts(a: RunAnalysis) -> dict:
-    """decode's drop summary, with the frames split by direction: received from the car, sent by the rig."""
+    """decode's drop summary, with the frames split by sender: received from the car, sent by the rig.
+
+    The sender of a frame the DBC knows is its transmitter node (BO_ ... CAR / RIG): a log recorded by a
+    third node (python-can's Logger, candump) marks every frame received, and some formats carry no
+    direction at all. Only frames of IDs the DBC does not know count by the log's direction flag."""
     out = a.decoded.drop_summary()
-    log_frames = a.decoded.log.frames.values()
-    out["total"]["received_from_car"] = int(sum(int(f.is_rx.sum()) for f in log_frames))
-    out["total"]["sent_by_rig"] = int(sum(int((~f.is_rx).sum()) for f in log_frames))
-    out["total"]["accepted_from_car"] = int(sum(int(m.is_rx.sum()) for m in a.decoded.messages.values()))
+    senders = {m.frame_id: tuple(m.senders) for m in a.source.dbc.messages}
+    from_car = rig_sent = 0
+    for fid, frames in a.decoded.log.frames.items():
+        who = senders.get(fid, ())
+        if "CAR" in who:
+            from_car += len(frames)
+        elif "RIG" in who:
+            rig_sent += len(frames)
+        else:
+            from_car += int(frames.is_rx.sum())
+            rig_sent += int((~frames.is_rx).sum())
+    by_name = {m.name: tuple(m.senders) for m in a.source.dbc.messages}
+    out["total"]["received_from_car"] = from_car
+    out["total"]["sent_by_rig"] = rig_sent
+    out["total"]["accepted_from_car"] = int(sum(int(m.t_s.size) for name, m in a.decoded.messages.items()
+                                                if "CAR" in by_name.get(name, ())))
+    out["attribution"] = ("senders: the DBC's transmitter node of each frame ID (the log's direction flag for IDs "
+                          "it does not know)")
     return out
 
 
@@ -353,7 +388,7 @@ def _run_facts(run: dict) -> list[tuple[str, str]]:
         ("driven car", run["driven_car"] or "not recorded (a real car)"), ("DBC", run["dbc"]),
         ("model", f"{run['model']} ({'car parameters' if run['reference'] == 'car' else 'full-size reference, Froude-scaled'})"),
         ("maneuver", str(run["maneuver"])),
-        ("window", f"{run['window_s'][0]:.3f} .. {run['window_s'][1]:.3f} s, first steer at {run['steer_onset_s']:.3f} s"),
+        ("window", window_sentence(run)),
         ("entry speed", f"{run['entry_speed_mps'] * 3.6:.2f} km/h"),
         ("roll estimate", f"{run['roll_method']}, gyro bias {run['roll_bias_radps'] * DEG:.3f} deg/s"),
         ("alignment", alignment_sentence(run["alignment"])),
@@ -363,6 +398,17 @@ def _run_facts(run: dict) -> list[tuple[str, str]]:
         ("gaps", _gaps_sentence(run["frames"]["per_message"])),
         ("verdict", verdict_sentence(run)),
     ]
+
+
+def window_sentence(run: dict) -> str:
+    """The scored window after t = 0 and in the log's own time, and how it was found."""
+    w = run.get("window") or {}
+    text = f"{run['window_s'][0]:.3f} .. {run['window_s'][1]:.3f} s after t = 0, first steer at {run['steer_onset_s']:.3f} s"
+    if w:
+        a, b = w["scored_from_log_start_s"]
+        text += (f"; {a:.3f} .. {b:.3f} s of the log's {w['log_duration_s']:.3f} s (from its first frame); "
+                 f"found from {w['source']}")
+    return text
 
 
 def _gaps_sentence(per_message: dict) -> str:
