@@ -35,6 +35,7 @@ from scipy import stats  # noqa: E402
 from runformat import read_run  # noqa: E402
 from runformat.campaign import Manifest, read_manifest  # noqa: E402
 from runformat.jsonio import read as read_json, write_atomic  # noqa: E402
+from runformat.provenance import provenance  # noqa: E402
 from runformat.run import RunFormatError  # noqa: E402
 from runformat.trace import read_trace  # noqa: E402
 
@@ -221,6 +222,7 @@ def campaign_document(campaign_dir: Path, manifest: Manifest, runs: list[Campaig
     return {"schema": SCHEMA, "campaign": manifest.name, "model_car": plan["car"],
             "driven_car": plan.get("emulate_car"), "emulated": manifest.emulated, "counts": manifest.counts(),
             "order_seed": plan["seed"], "tests": tests, "validation": validation,
+            "provenance": provenance().as_dict(),
             "sil_note": "SIL: rig.sil on the rig's model car, the same maneuver and controller settings; figures "
                         "from the controller's estimates, like the car's"}
 

@@ -39,6 +39,7 @@ from scipy import optimize
 from scipy import stats
 
 import sim
+from runformat.provenance import provenance
 
 from .analysis import RunAnalysis, analyse
 from .config import ValidationConfig, load_config
@@ -163,6 +164,7 @@ class IdentifyResult:
             "success": self.success, "message": self.message,
             "n_evaluations": self.n_evaluations, "scores": self.score_table(),
             "passed_before": all(b.passed for b in self.before), "passed_after": all(a.passed for a in self.after),
+            "provenance": provenance().as_dict(),
         }
 
 

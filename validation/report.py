@@ -29,6 +29,7 @@ import rerun.blueprint as rrb  # noqa: E402
 
 import sim  # noqa: E402
 from runformat import jsonio  # noqa: E402
+from runformat.provenance import describe, provenance  # noqa: E402
 
 from .analysis import RunAnalysis, analyse  # noqa: E402
 from .config import ValidationConfig, load_config  # noqa: E402
@@ -250,6 +251,7 @@ def scores_document(analyses: Sequence[RunAnalysis], config: ValidationConfig, r
         "reference": reference, "key_channels": list(config.channels.key),
         "pass_rules": dataclasses.asdict(config.pass_rules), "config": dataclasses.asdict(config),
         "runs": runs, "passed": all(r["passed"] for r in runs),
+        "provenance": provenance().as_dict(),
     }
     groups = repeat_groups(analyses)
     doc["repeat_groups"] = [{"runs": [analyses[i].source.label for i in g], "test": repeat_key(analyses[g[0]]),
@@ -461,7 +463,7 @@ def markdown(doc: dict, plots: Sequence[Path], out_dir: Path) -> str:
              f"(rule: every key channel * at ISO/TS 18571 grade {doc['pass_rules']['min_grade']} or better"
              + (f", NRMSE <= {doc['pass_rules']['max_nrmse']}" if doc['pass_rules']['max_nrmse'] is not None else "")
              + (f", r >= {doc['pass_rules']['min_pearson_r']}" if doc['pass_rules']['min_pearson_r'] is not None else "")
-             + ").", ""]
+             + ").", "", f"Software: {describe(doc['provenance'])} (scores.json lists them).", ""]
     if "similitude" in doc:
         s = doc["similitude"]
         lines += [f"Model: {s['reference']} scaled by lambda_L = {s['length_ratio']:g}, lambda_m = {s['mass_ratio']:.4g}; "
@@ -499,7 +501,8 @@ def html_report(doc: dict, plots: Sequence[Path]) -> str:
     verdict = "PASS" if doc["passed"] else "FAIL"
     parts = [f"<h1>Sim-vs-measured validation</h1><p>Generated {doc['generated_utc']}. Verdict: "
              f"<b class='{verdict.lower()}'>{verdict}</b> (every key channel * at ISO/TS 18571 grade "
-             f"{html.escape(doc['pass_rules']['min_grade'])} or better).</p>"]
+             f"{html.escape(doc['pass_rules']['min_grade'])} or better).</p>"
+             f"<p class='note'>Software: {html.escape(describe(doc['provenance']))}.</p>"]
     if "similitude" in doc:
         s = doc["similitude"]
         parts.append(f"<p>Model: {html.escape(s['reference'])} Froude-scaled (lambda_L = {s['length_ratio']:g}, "
