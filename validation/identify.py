@@ -25,6 +25,13 @@ synthetic data sets (1-5 runs, fishhooks and J-turns): 93.8-100 % per parameter,
 Newey-West sandwich of before covered 50-88 % (8 data sets, 1 mrad steering noise). Noise on the steering is an input error the fit
 cannot remove (errors in variables): at 1 mrad it biases the cornering stiffnesses and CG height by
 a few tenths of a percent: on the same 16 sets with 1 mrad, front cornering stiffness 87.5 % (README).
+
+Intervals that cover the truth do not say the model is right: a car that differs in structure (mass,
+roll inertia, a brake delay, the CG's position) is fitted as well as the five parameters can, with wide
+intervals. `result.model_structure` (validation.structure) says whether the structure is adequate: the
+residuals' whiteness and the cost against the floor the sensors' noise alone gives on the fitted
+model's own output, and the time offset against the IMU's latency (simulated 1.5 s fishhooks: cost
+x1.09 its floor for a car differing only in the fitted parameters, x11-354 for the mismatched ones).
 """
 from __future__ import annotations
 
@@ -45,6 +52,8 @@ from .analysis import RunAnalysis, analyse
 from .config import ValidationConfig, load_config
 from .resim import resimulate
 from .rundir import RunError, load_source
+from .structure import (EXPECTED_LATENCY_S, FIT_CHANNELS, LIMITS, WHITENESS_HZ, ChannelAgreement, ModelStructure,
+                        OffsetCheck, Target, assess, run_floor, whiteness_of)
 
 
 @dataclass(frozen=True)
@@ -95,7 +104,6 @@ PARAMETERS: dict[str, Parameter] = {
     "cg_height": Parameter("cg_height", "m", lambda p: p.geometry.cg_height_m, _set_cg_height),
 }
 DEFAULT_PARAMETERS = tuple(PARAMETERS)
-FIT_CHANNELS = ("roll_rad", "roll_rate_radps", "ay_mps2", "yaw_rate_radps")
 
 
 @dataclass(frozen=True)
@@ -141,6 +149,7 @@ class IdentifyResult:
     correlations: Mapping[str, Mapping[str, float]] = dataclasses.field(default_factory=dict)  # of ln(estimates)
     unidentifiable: list[str] = dataclasses.field(default_factory=list)
     nuisance: Mapping[str, Mapping[str, float]] = dataclasses.field(default_factory=dict)  # run -> fitted nuisance
+    model_structure: ModelStructure | None = None  # is the structure adequate for the data (validation.structure)
 
     def score_table(self) -> list[dict]:
         """Per run and channel: overall ISO rating before and after."""
@@ -153,6 +162,28 @@ class IdentifyResult:
                              "rmse_before": b.scores[name].rmse, "rmse_after": a.scores[name].rmse})
         return rows
 
+    def summary_lines(self) -> list[str]:
+        """What `rig identify` prints: the fit, the estimates with their intervals, the offset, the method, the
+        correlations and what cannot be separated, the model-structure verdict and its evidence, the scores."""
+        lines = [f"fit: {self.message} ({self.n_evaluations} model runs, {self.n_residuals} residuals); "
+                 f"cost {self.cost_before:.4g} -> {self.cost_after:.4g}"]
+        for e in self.estimates.values():
+            lines.append(f"  {e.name:<15} {e.nominal:10.5g} -> {e.value:10.5g} {e.unit:<10} (x{e.factor:.3f}), "
+                         f"95 % CI {e.ci95[0]:.5g} .. {e.ci95[1]:.5g}")
+        lines.append(f"  time offset      {self.offset_s * 1e3:.3f} ms (95 % CI {self.offset_ci95_s[0] * 1e3:.3f} .. "
+                     f"{self.offset_ci95_s[1] * 1e3:.3f} ms)")
+        lines.append(f"  intervals: {self.method}")
+        names = list(self.estimates)
+        if len(names) > 1:
+            lines.append("  correlations of the estimates: " + ", ".join(
+                f"{a}/{b} {self.correlations[a][b]:+.2f}" for i, a in enumerate(names) for b in names[i + 1:]))
+        lines += [f"  NOT SEPARABLE: {line}" for line in self.unidentifiable]
+        if self.model_structure is not None:
+            lines += self.model_structure.lines()
+        lines += [f"  {row['run']}: {row['channel']:<22} R {row['R_before']:.3f} ({row['grade_before']}) -> "
+                  f"{row['R_after']:.3f} ({row['grade_after']})" for row in self.score_table()]
+        return lines
+
     def as_dict(self) -> dict:
         return {
             "parameters": {k: dataclasses.asdict(e) | {"factor": e.factor} for k, e in self.estimates.items()},
@@ -164,6 +195,7 @@ class IdentifyResult:
             "success": self.success, "message": self.message,
             "n_evaluations": self.n_evaluations, "scores": self.score_table(),
             "passed_before": all(b.passed for b in self.before), "passed_after": all(a.passed for a in self.after),
+            "model_structure": self.model_structure.as_dict() if self.model_structure is not None else None,
             "provenance": provenance().as_dict(),
         }
 
@@ -185,6 +217,7 @@ class _Problem:
         self.nominal = nominal
         self.names = tuple(names)
         self.nuisance = nuisance
+        self.rate_hz = rate_hz
         self.n_params = len(self.names)
         self.n_runs = len(analyses)
         self.base = np.array([PARAMETERS[n].get(nominal) for n in names])
@@ -436,6 +469,15 @@ def identify(run_dirs: Sequence[str | Path], parameters: Sequence[str] = DEFAULT
              for b in before]
     offset = fit.x[n_p] * 1e-3
     half = k95[n_p] * std[n_p] * 1e-3
+    structure = model_structure(problem, fit.x, fit.fun, config, fitted, float(fit.cost),
+                                OffsetCheck(float(offset), (float(offset - half), float(offset + half)),
+                                            float(offset / (std[n_p] * 1e-3)) if std[n_p] > 0 else math.inf,
+                                            (0.0, EXPECTED_LATENCY_S),
+                                            bool(offset - half > EXPECTED_LATENCY_S or offset + half < 0.0)),
+                                ChannelAgreement({name: float(u_jack[i] / u_hac[i]) if u_hac[i] > 0 else math.inf
+                                                  for i, name in enumerate(parameters)},
+                                                 max(parameters, key=lambda n: u_jack[parameters.index(n)]
+                                                     / max(u_hac[parameters.index(n)], 1e-300)), False))
     return IdentifyResult(estimates, float(offset), (float(offset - half), float(offset + half)), fitted, nominal,
                           float(0.5 * r0 @ r0), float(fit.cost), m, lags / rate_hz, bool(fit.success), str(fit.message),
                           problem.evaluations, before, after, METHOD.format(window=lags / rate_hz),
@@ -443,7 +485,29 @@ def identify(run_dirs: Sequence[str | Path], parameters: Sequence[str] = DEFAULT
                           unidentifiable(parameters, corr),
                           {b.source.label: {"entry_speed_factor": float(math.exp(fit.x[n_p + 1 + i])),
                                             "roll_rate_bias_radps": float(fit.x[n_p + 1 + problem.n_runs + i] * 1e-3)}
-                           for i, b in enumerate(before)} if nuisance else {})
+                           for i, b in enumerate(before)} if nuisance else {}, structure)
+
+
+def model_structure(problem: _Problem, x: np.ndarray, residuals: np.ndarray, config: ValidationConfig,
+                    fitted: sim.VehicleParams, cost: float, offset: OffsetCheck, channels: ChannelAgreement,
+                    seed: int = 0) -> ModelStructure:
+    """The fit's residuals per run and channel against the noise floor the sensors alone give on the fitted
+    model's own output (validation.structure), with the offset's and the channels' evidence."""
+    limit = LIMITS.channel_disagreement
+    channels = dataclasses.replace(channels, excess=bool(limit is not None and channels.ratios[channels.worst] > limit))
+    rng = np.random.default_rng(seed)
+    step = max(1, int(round(problem.rate_hz / WHITENESS_HZ)))
+    segments = _segments(problem.segment_lengths())
+    whiteness, cost_floor, k = [], 0.0, 0
+    for i, a in enumerate(problem.analyses):
+        s = problem._simulate(i, fitted, problem._speed_log(x, i))
+        targets = [Target(ch, t, y, scale, age) for ch, t, y, scale, age in problem.targets[i]]
+        real = {tg.channel: residuals[segments[k + j]] for j, tg in enumerate(targets)}
+        k += len(targets)
+        floors, floor_cost = run_floor(a, s, targets, config, rng)
+        cost_floor += floor_cost
+        whiteness += [whiteness_of(a.source.label, ch, real[ch], floors[ch], step) for ch in real]
+    return assess(whiteness, cost, cost_floor, offset, channels)
 
 
 def identified_name(name: str) -> str:

@@ -36,6 +36,7 @@ from .config import ValidationConfig, load_config  # noqa: E402
 from .iso18571 import band_half_width  # noqa: E402
 from .rundir import load_source  # noqa: E402
 from .scores import summarise  # noqa: E402
+from .structure import ModelStructure, report_structure  # noqa: E402
 
 SCHEMA = "rig-validation/1"
 DEG = 180.0 / math.pi
@@ -141,6 +142,7 @@ def run_document(a: RunAnalysis, config: ValidationConfig) -> dict:
         "alignment": dataclasses.asdict(a.alignment), "frames": frame_counts(a),
         "scores": scores, "scoring": scoring_notes(a, config), "passed": a.passed, "failures": a.failures,
         "warnings": run_warnings(a),
+        "model_structure": report_structure(a, config).as_dict(),
         "timings_s": a.timings_s,
     }
 
@@ -399,6 +401,7 @@ def _run_facts(run: dict) -> list[tuple[str, str]]:
                    f"unknown IDs {fr['unknown_id']}; log lines skipped: {skipped}"),
         ("gaps", _gaps_sentence(run["frames"]["per_message"])),
         ("verdict", verdict_sentence(run)),
+        ("model structure", structure_sentence(run)),
     ]
 
 
@@ -411,6 +414,41 @@ def window_sentence(run: dict) -> str:
         text += (f"; {a:.3f} .. {b:.3f} s of the log's {w['log_duration_s']:.3f} s (from its first frame); "
                  f"found from {w['source']}")
     return text
+
+
+def structure_sentence(run: dict) -> str:
+    """The model-structure verdict of a run with its evidence (the model as given, parameters not fitted)."""
+    ms = run.get("model_structure")
+    if not ms:
+        return "not assessed"
+    worst = {}
+    for w in ms["whiteness"]:
+        if w["channel"] not in worst or w["ratio"] > worst[w["channel"]]["ratio"]:
+            worst[w["channel"]] = w
+    text = ("adequate" if ms["adequate"] else "NOT adequate: " + "; ".join(ms["reasons"]))
+    text += (" (the model with these parameters; residuals' Ljung-Box Q against the sensors' noise floor: "
+             + ", ".join(f"{c} x{w['ratio']:.2f}" for c, w in worst.items())
+             + f"; cost x{ms['cost']['ratio']:.2f} its floor; `rig identify` tells the parameters' share from the "
+               f"structure's)")
+    return text
+
+
+def summary_lines(doc: dict) -> list[str]:
+    """What `rig report` prints: per run the verdict, the window and how it was found, the scores, the
+    failures and the model-structure verdict."""
+    lines = []
+    for run in doc["runs"]:
+        lines.append(f"{run['label']}: {'PASS' if run['passed'] else 'FAIL'} "
+                     f"(offset {run['alignment']['offset_s'] * 1e3:.2f} ms)")
+        lines.append(f"  window: {window_sentence(run)}")
+        for name, sc in run["scores"].items():
+            iso = sc["iso18571"]
+            lines.append(f"  {'*' if sc['key'] else ' '} {name:<22} R = {iso['overall']:.3f} {iso['grade']:<9} "
+                         f"r = {sc['pearson_r']:.4f}  NRMSE = "
+                         f"{sc['nrmse'] if sc['nrmse'] is None else round(sc['nrmse'], 4)}")
+        lines += [f"    {failure}" for failure in run["failures"]]
+        lines.append(f"  model structure {structure_sentence(run)}")
+    return lines
 
 
 def _gaps_sentence(per_message: dict) -> str:
