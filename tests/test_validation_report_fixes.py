@@ -89,3 +89,28 @@ def test_the_report_names_the_identified_car_file_it_used_with_its_hash(tmp_path
     assert f"scale10_identified from {car_file}, parameters SHA-256 {digest[:16]}" in md
     nominal = json.loads(make_report([run], tmp_path / "rep0")["scores"].read_text())["runs"][0]["car_file"]
     assert nominal["name"] == "scale10" and nominal["sha256"] != digest
+
+
+def test_the_first_screen_summarises_every_run_with_its_verdict(tmp_path):
+    """A report of a passing and a failing run: its first section is the summary across runs with each run's
+    verdict; the per-run sections come after it, the log path relative to the report, the LTR axis named."""
+    import sim
+    from runlog_factory import HANDWHEEL_03G_RAD, perturbed
+    car = sim.load_preset("scale10")
+    man = sim.fishhook(car, 4.39, handwheel_03g_rad=HANDWHEEL_03G_RAD, duration_s=1.5)
+    good = make_run(tmp_path / "good", maneuver=man, seed=1)
+    bad = make_run(tmp_path / "bad", maneuver=man, seed=2, true_params=perturbed(car, roll_stiffness=0.6,
+                                                                                  roll_damping=0.5))
+    paths = make_report([good, bad], tmp_path / "out")
+    md = paths["markdown"].read_text()
+    doc = json.loads(paths["scores"].read_text())
+    assert [r["passed"] for r in doc["runs"]] == [True, False]
+    head = md[:md.index("## Run 1")]
+    assert "FAIL: 1 of 2 runs pass" in head and "## Summary" in head
+    assert "good: PASS" in head and "bad: FAIL (" in head
+    assert "roll angle peak [deg]" in head and "LTR estimate peak [-]" in head
+    assert "- **log**: ../good/frames.log" in md
+    html_text = paths["html"].read_text()
+    assert html_text.index("Summary") < html_text.index("Run 1")
+    from validation.report import axis_label
+    assert axis_label("ltr_est", "1") == "LTR estimate [-]" and axis_label("roll_rad", "rad") == "roll angle [deg]"

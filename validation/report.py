@@ -16,6 +16,7 @@ import dataclasses
 import datetime as dt
 import html
 import math
+import os
 from collections.abc import Sequence
 from pathlib import Path
 
@@ -47,8 +48,17 @@ TITLES = {"roll_rad": "roll angle", "roll_rate_radps": "roll rate", "ay_mps2": "
 
 
 def display(channel: str, unit: str) -> tuple[str, float]:
-    """(unit shown, factor from SI) of a channel."""
-    return DISPLAY.get(channel, (unit, 1.0))
+    """(unit shown, factor from SI) of a channel; a ratio's unit "1" is shown as "-"."""
+    unit, k = DISPLAY.get(channel, (unit, 1.0))
+    return ("-" if unit == "1" else unit), k
+
+
+def axis_label(channel: str, unit: str) -> str:
+    """'roll angle [deg]', 'LTR estimate [-]': the channel's name and its display unit."""
+    return f"{TITLES.get(channel, channel)} [{display(channel, unit)[0]}]"
+
+
+TIME_LABEL = "time since the maneuver's start, t = 0 [s]"
 
 
 def analyse_runs(run_dirs: Sequence[str | Path], config: ValidationConfig, car: sim.VehicleParams | None = None,
@@ -88,7 +98,7 @@ def make_report(run_dirs: Sequence[str | Path], out_dir: str | Path, config: Val
              "rrd": out / "report.rrd", "plots": plots}
     paths["scores"].write_text(jsonio.dumps(doc))
     paths["markdown"].write_text(markdown(doc, plots, out))
-    paths["html"].write_text(html_report(doc, plots))
+    paths["html"].write_text(html_report(doc, plots, out))
     write_rrd(analyses, config, paths["rrd"])
     return paths
 
@@ -153,7 +163,7 @@ def window_document(a: RunAnalysis) -> dict:
     log0 = w.log_start_s if w is not None else float(a.decoded.log.t_range_s[0])
     t0 = w.t0_epoch_s if w is not None else log0
     return {"source": w.source if w is not None else "unknown",
-            "t0_from_log_start_s": t0 - log0,
+            "t0_epoch_s": t0, "t0_from_log_start_s": t0 - log0,
             "scored_s": [m.t_start_s, m.t_end_s],
             "scored_from_log_start_s": [m.t_start_s + t0 - log0, m.t_end_s + t0 - log0],
             "log_duration_s": float(a.decoded.log.t_range_s[1]) - log0}
@@ -285,13 +295,13 @@ def _plot_channel(a: RunAnalysis, name: str, config: ValidationConfig, path: Pat
     ax.plot(grid, s * k, color="C3", lw=1.0, ls="--", label="simulated")
     sc = a.scores[name]
     ax.set_title(f"{TITLES.get(name, name)} - {a.source.label}: R = {sc.iso.overall:.3f} ({sc.iso.grade})", fontsize=10)
-    ax.set_ylabel(unit)
+    ax.set_ylabel(axis_label(name, a.measured[name].unit))
     ax.legend(fontsize=7, loc="best")
     ax.grid(alpha=0.3)
     ax_err.plot(grid, (s - m) * k, color="C2", lw=0.8)
     ax_err.axhline(0, color="0.5", lw=0.6)
     ax_err.set_ylabel(f"sim - meas [{unit}]", fontsize=8)
-    ax_err.set_xlabel("time since t0 [s]")
+    ax_err.set_xlabel(TIME_LABEL)
     ax_err.grid(alpha=0.3)
     fig.tight_layout()
     fig.savefig(path, dpi=90)
@@ -314,8 +324,8 @@ def _plot_corridor(analyses: Sequence[RunAnalysis], name: str, path: Path) -> Pa
     ax.plot(grid, mean * k, color="C0", lw=1.2, label="measured mean")
     ax.plot(grid, simu.mean(0) * k, color="C3", lw=1.2, ls="--", label="simulated mean")
     ax.set_title(f"{TITLES.get(name, name)}: {len(analyses)} runs", fontsize=10)
-    ax.set_xlabel("time since t0 [s]")
-    ax.set_ylabel(unit)
+    ax.set_xlabel(TIME_LABEL)
+    ax.set_ylabel(axis_label(name, analyses[0].measured[name].unit))
     ax.grid(alpha=0.3)
     ax.legend(fontsize=7)
     fig.tight_layout()
@@ -380,16 +390,27 @@ def summary_rows(doc: dict, summary: dict | None = None) -> list[list[str]]:
 SUMMARY_COLUMNS = ("channel", "unit", "RMSE mean", "RMSE std", "R mean", "R std", "R min", "r mean", "peak t err mean [s]")
 
 
-def _run_facts(run: dict) -> list[tuple[str, str]]:
+def _relative(path: str, out_dir: Path | None) -> str:
+    """A path as seen from the report's directory (as given when there is none)."""
+    if out_dir is None:
+        return path
+    try:
+        return os.path.relpath(Path(path).resolve(), Path(out_dir).resolve())
+    except ValueError:  # another drive
+        return path
+
+
+def _run_facts(run: dict, out_dir: Path | None = None) -> list[tuple[str, str]]:
     fr = run["frames"]["total"]
     drops = ", ".join(f"{k} {fr[k]}" for k in ("wrong_length", "bad_crc", "out_of_range", "counter_repeated",
                                                 "counter_jump", "not_valid") if fr[k]) or "none"
     skipped = ", ".join(f"{k} {v}" for k, v in run["frames"]["log_skipped"].items() if v) or "none"
     return [
-        ("log", run["log"]), ("status", run["status"]),
+        ("log", _relative(run["log"], out_dir)), ("status", run["status"]),
         ("model car", (f"{run['car']} from {run['car_file']['source']}, parameters SHA-256 "
                        f"{run['car_file']['sha256'][:16]}" if run.get("car_file") else run["car"])),
-        ("driven car", run["driven_car"] or "not recorded (a real car)"), ("DBC", run["dbc"]),
+        ("driven car", run["driven_car"] or "not recorded (a real car)"),
+        ("DBC", run["dbc"] if run["dbc"] == "packaged car.dbc" else _relative(run["dbc"], out_dir)),
         ("model", f"{run['model']} ({'car parameters' if run['reference'] == 'car' else 'full-size reference, Froude-scaled'})"),
         ("maneuver", str(run["maneuver"])),
         ("window", window_sentence(run)),
@@ -399,8 +420,8 @@ def _run_facts(run: dict) -> list[tuple[str, str]]:
         ("frames", f"{fr['received_from_car']} received from the car, {fr['accepted_from_car']} of them accepted; "
                    f"{fr['sent_by_rig']} sent by the rig (logged); dropped: {drops}; "
                    f"unknown IDs {fr['unknown_id']}; log lines skipped: {skipped}"),
-        ("gaps", _gaps_sentence(run["frames"]["per_message"])),
-        ("verdict", verdict_sentence(run)),
+        ("gaps", _gaps_sentence(run["frames"]["per_message"], (run.get("window") or {}).get("t0_epoch_s", 0.0))),
+        ("this run's verdict", verdict_sentence(run)),
         ("model structure", structure_sentence(run)),
     ]
 
@@ -451,9 +472,10 @@ def summary_lines(doc: dict) -> list[str]:
     return lines
 
 
-def _gaps_sentence(per_message: dict) -> str:
-    """Per frame with gaps: how many, and the longest (start in log time, length)."""
-    parts = [f"{name} {m['gaps']} (longest {m['max_gap_s'] * 1e3:.1f} ms at {m['longest_gaps'][0]['start_s']:.3f} s)"
+def _gaps_sentence(per_message: dict, t0_epoch_s: float = 0.0) -> str:
+    """Per frame with gaps: how many, and the longest (its start after t = 0, its length)."""
+    parts = [f"{name} {m['gaps']} (longest {m['max_gap_s'] * 1e3:.1f} ms at t = "
+             f"{m['longest_gaps'][0]['start_s'] - t0_epoch_s:.3f} s)"
              for name, m in per_message.items() if m.get("gaps")]
     return "; ".join(parts) or "none"
 
@@ -488,6 +510,62 @@ def _scoring_sentence(run: dict) -> str:
             + "; ".join(parts) + ".")
 
 
+PEAK_CHANNELS = ("roll_rad", "ltr_est")
+
+
+def _mean_spread(values: Sequence[float], digits: int = 3) -> str:
+    v = [x for x in values if x is not None and math.isfinite(x)]
+    if not v:
+        return "-"
+    if len(v) == 1:
+        return f"{v[0]:.{digits}f}"
+    return f"{np.mean(v):.{digits}f} ± {np.std(v, ddof=1):.{digits}f}"
+
+
+def _run_verdict(run: dict) -> str:
+    if run["passed"]:
+        return "PASS"
+    failing = [name for name in run["scores"] if any(f.startswith(name) for f in run["failures"])]
+    return "FAIL" + (f" ({', '.join(failing)})" if failing else "")
+
+
+def overview(doc: dict) -> tuple[list[str], list[list[str]]]:
+    """The first table of a report: per test (maneuver, speed, controller), its runs with their verdicts,
+    the measured peaks of roll and LTR with the simulation's error, and each key channel's R (mean ± spread
+    over the runs when there are several)."""
+    runs = {r["label"]: r for r in doc["runs"]}
+    key = doc["key_channels"]
+    columns = ["test", "runs: verdict"]
+    for ch in PEAK_CHANNELS:
+        unit, _ = display(ch, doc["runs"][0]["scores"][ch]["unit"]) if ch in doc["runs"][0]["scores"] else ("", 1)
+        columns += [f"{TITLES[ch]} peak [{unit}]", f"peak error sim - meas [{unit}]"]
+    columns += [f"R {TITLES.get(ch, ch)}" for ch in key]
+    rows = []
+    for g in doc["repeat_groups"]:
+        members = [runs[label] for label in g["runs"]]
+        t = g["test"]
+        test = (f"{t['maneuver'] or 'unknown maneuver'} at {t['speed_mps'] * 3.6:.1f} km/h, "
+                f"controller {t['controller'] or 'unknown'}")
+        row = [test, "; ".join(f"{r['label']}: {_run_verdict(r)}" for r in members)]
+        for ch in PEAK_CHANNELS:
+            if ch not in members[0]["scores"]:
+                row += ["-", "-"]
+                continue
+            _, k = display(ch, members[0]["scores"][ch]["unit"])
+            row.append(_mean_spread([r["scores"][ch]["peak_measured"] * k for r in members]))
+            row.append(_mean_spread([(r["scores"][ch]["peak_simulated"] - r["scores"][ch]["peak_measured"]) * k
+                                     for r in members]))
+        row += [_mean_spread([r["scores"][ch]["iso18571"]["overall"] for r in members]) for ch in key]
+        rows.append(row)
+    return columns, rows
+
+
+def _verdict_line(doc: dict) -> str:
+    n_fail = sum(not r["passed"] for r in doc["runs"])
+    return (f"{'PASS' if doc['passed'] else 'FAIL'}: {len(doc['runs']) - n_fail} of {len(doc['runs'])} "
+            f"run{'s' if len(doc['runs']) > 1 else ''} pass")
+
+
 def _md_table(columns, rows) -> str:
     lines = ["| " + " | ".join(columns) + " |", "|" + "---|" * len(columns)]
     lines += ["| " + " | ".join(r) + " |" for r in rows]
@@ -497,11 +575,14 @@ def _md_table(columns, rows) -> str:
 def markdown(doc: dict, plots: Sequence[Path], out_dir: Path) -> str:
     """The report in Markdown; plots referenced relative to out_dir."""
     lines = [f"# Sim-vs-measured validation ({len(doc['runs'])} run{'s' if len(doc['runs']) > 1 else ''})", "",
-             f"Generated {doc['generated_utc']}. Verdict: **{'PASS' if doc['passed'] else 'FAIL'}** "
+             f"Generated {doc['generated_utc']}. Verdict: **{_verdict_line(doc)}** "
              f"(rule: every key channel * at ISO/TS 18571 grade {doc['pass_rules']['min_grade']} or better"
              + (f", NRMSE <= {doc['pass_rules']['max_nrmse']}" if doc['pass_rules']['max_nrmse'] is not None else "")
              + (f", r >= {doc['pass_rules']['min_pearson_r']}" if doc['pass_rules']['min_pearson_r'] is not None else "")
-             + ").", "", f"Software: {describe(doc['provenance'])} (scores.json lists them).", ""]
+             + ").", "", "## Summary", "", _md_table(*overview(doc)), "",
+             "Peaks are the measured ones; the error is the simulation's peak in the same lobe minus it. "
+             "Times below are seconds since each run's t = 0 (its maneuver's start).", "",
+             f"Software: {describe(doc['provenance'])} (scores.json lists them).", ""]
     if "similitude" in doc:
         s = doc["similitude"]
         lines += [f"Model: {s['reference']} scaled by lambda_L = {s['length_ratio']:g}, lambda_m = {s['mass_ratio']:.4g}; "
@@ -517,7 +598,7 @@ def markdown(doc: dict, plots: Sequence[Path], out_dir: Path) -> str:
             lines += [""]
     for i, run in enumerate(doc["runs"]):
         lines += [f"## Run {i + 1}: {run['label']}", ""]
-        lines += [f"- **{k}**: {v}" for k, v in _run_facts(run)] + [""]
+        lines += [f"- **{k}**: {v}" for k, v in _run_facts(run, out_dir)] + [""]
         lines += [_md_table(SCORE_COLUMNS, score_rows(run)), "", _scoring_sentence(run), ""]
         lines += [f"![{p.stem}]({p.relative_to(out_dir)})" for p in plots if p.stem.startswith(f"run{i + 1}_")] + [""]
     return "\n".join(lines)
@@ -534,12 +615,15 @@ def _img(path: Path) -> str:
     return f'<img alt="{html.escape(path.stem)}" src="data:image/png;base64,{data}">'
 
 
-def html_report(doc: dict, plots: Sequence[Path]) -> str:
-    """The report as one self-contained HTML page (plots inlined)."""
+def html_report(doc: dict, plots: Sequence[Path], out_dir: Path | None = None) -> str:
+    """The report as one self-contained HTML page (plots inlined; paths relative to out_dir)."""
     verdict = "PASS" if doc["passed"] else "FAIL"
     parts = [f"<h1>Sim-vs-measured validation</h1><p>Generated {doc['generated_utc']}. Verdict: "
-             f"<b class='{verdict.lower()}'>{verdict}</b> (every key channel * at ISO/TS 18571 grade "
-             f"{html.escape(doc['pass_rules']['min_grade'])} or better).</p>"
+             f"<b class='{verdict.lower()}'>{html.escape(_verdict_line(doc))}</b> (every key channel * at ISO/TS "
+             f"18571 grade {html.escape(doc['pass_rules']['min_grade'])} or better).</p>"
+             "<h2>Summary</h2>" + _html_table(*overview(doc))
+             + "<p class='note'>Peaks are the measured ones; the error is the simulation's peak in the same lobe "
+               "minus it. Times below are seconds since each run's t = 0 (its maneuver's start).</p>"
              f"<p class='note'>Software: {html.escape(describe(doc['provenance']))}.</p>"]
     if "similitude" in doc:
         s = doc["similitude"]
@@ -557,7 +641,7 @@ def html_report(doc: dict, plots: Sequence[Path]) -> str:
             parts += [_img(p) for p in plots if p.stem.startswith(f"corridor{n + 1}_")]
     for i, run in enumerate(doc["runs"]):
         parts.append(f"<h2>Run {i + 1}: {html.escape(run['label'])}</h2><ul>"
-                     + "".join(f"<li><b>{html.escape(k)}</b>: {html.escape(v)}</li>" for k, v in _run_facts(run))
+                     + "".join(f"<li><b>{html.escape(k)}</b>: {html.escape(v)}</li>" for k, v in _run_facts(run, out_dir))
                      + "</ul>")
         parts.append(_html_table(SCORE_COLUMNS, score_rows(run)))
         parts.append(f"<p class='note'>{html.escape(_scoring_sentence(run))}</p>")

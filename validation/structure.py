@@ -5,11 +5,14 @@ heavier car, a moved CG): the parameters then absorb what they can and the rest 
 residuals. Four pieces of evidence, each against what noise alone gives:
 
 1. whiteness: the Ljung-Box Q(LB_LAGS) of each fitted channel's residuals at WHITENESS_HZ, against the Q
-   of the residuals the same measurement chain leaves when the data are the model's own output
-   through the sensors (firmware_proto.sensors: noise at the level the log shows on its straight
-   segment, the DBC's quantisation, no latency) and validation.measured (gyro integration, the
-   roll-rotated a_y): integrated gyro noise makes the roll and a_y residuals non-white even for a
-   perfect model, so Q is compared with that floor, not with chi-square;
+   of the residuals the same measurement chain leaves when the car is the model (run_floor): the
+   model driven by the measured steering plus a draw of its noise, through the sensors
+   (firmware_proto.sensors: noise at the level the log shows on its straight segment, the DBC's
+   quantisation, no latency) and validation.measured (gyro integration, the roll-rotated a_y, the
+   entry speed from the wheels), against the model driven by what that measures: integrated gyro
+   noise makes the roll and a_y residuals non-white even for a perfect model, and a noisy steering
+   feedback drives the model with a noisy input (1 mrad made the true car's cost x3-5.5 a floor
+   without it), so Q is compared with that floor, not with chi-square;
 2. the fitted time offset: significant when its 95 % interval excludes the span from 0 to the IMU's
    latency (the part of an offset the sensors explain; EXPECTED_LATENCY_S);
 3. the final cost against its noise floor (the same floor residuals' cost);
@@ -48,12 +51,13 @@ EXPECTED_LATENCY_S = SensorConfig().gyro.latency_s  # the IMU's latency in firmw
 class Limits:
     """When a piece of evidence says the structure is off."""
 
-    # Q / floor Q of any channel above this. Measured (2 fishhooks of 1.5 s, 4.39 m/s, both directions, the test
-    # factory's sensors; tests/test_validation_structure.py): a car differing from the model only in the five
-    # fitted parameters x0.40-0.86 per channel; mass x1.1, roll inertia x1.2, brake delay +5 ms, CG 15 mm forward:
-    # a_y x7.2-43, yaw rate x9.1-16, roll rate x2.7-9.0 (roll angle x1.3-1.8: integrated, the floor is high)
+    # Q / the largest floor draw's Q of any channel above this. Measured (2 fishhooks of 1.5 s, 4.39 m/s, both
+    # directions, the test factory's sensors with 0.3 mrad steering noise): a car differing from the model only in
+    # the five fitted parameters x0.15-0.88 per channel; mass x1.1, roll inertia x1.2, brake delay +5 ms, CG 15 mm
+    # forward: a_y x3.9-23, yaw rate x3.6-6.2, roll rate x2.2-6.2 (roll angle x1.3-1.8: integrated, its floor is
+    # high). The true car reported against itself with 1 mrad steering noise: at most x1.88 (a_y, one of 4 runs)
     whiteness_ratio: float = 2.0
-    # final cost / its noise floor above this: the same control x1.09, the mismatched cars x11-354
+    # final cost / its noise floor above this: the same control x0.70, the mismatched cars x7.1-227
     cost_ratio: float = 1.5
     # jackknife / statistical standard uncertainty: evidence only, no part of the verdict: with four channels the
     # jackknife has 3 degrees of freedom, and the control reached x2.55 (roll inertia x1.2: x3.09)
@@ -82,8 +86,8 @@ class ChannelWhiteness:
     channel: str
     q: float
     q_floor: float  # mean over FLOOR_DRAWS noise draws
-    q_floor_max: float
-    ratio: float
+    q_floor_max: float  # the largest draw's
+    ratio: float  # q / q_floor_max: Q of one draw scatters widely (x2 between draws of the same car)
     excess: bool
 
 
@@ -142,8 +146,8 @@ class ModelStructure:
         for w in self.whiteness:
             if w.channel not in worst or w.ratio > worst[w.channel].ratio:
                 worst[w.channel] = w
-        out.append("  residual whiteness, Ljung-Box Q(%d) at %g Hz against the sensors' noise floor: " % (
-            LB_LAGS, WHITENESS_HZ) + ", ".join(f"{c} {w.q:.0f} vs {w.q_floor:.0f} (x{w.ratio:.2f})"
+        out.append("  residual whiteness, Ljung-Box Q(%d) at %g Hz against the largest of the noise floor's draws: " % (
+            LB_LAGS, WHITENESS_HZ) + ", ".join(f"{c} {w.q:.0f} vs {w.q_floor_max:.0f} (x{w.ratio:.2f})"
                                             for c, w in worst.items()))
         out.append(f"  cost {self.cost.cost:.4g} against its noise floor {self.cost.floor:.4g} (x{self.cost.ratio:.2f})")
         if self.offset is not None:
@@ -252,8 +256,8 @@ def assess(whiteness: Sequence[ChannelWhiteness], cost: float, cost_floor: float
     if bad:
         worst = max(bad, key=lambda w: w.ratio)
         reasons.append(f"residuals of {', '.join(sorted({w.channel for w in bad}))} far from white "
-                       f"(worst {worst.channel} in {worst.run}: Q {worst.q:.0f} against the noise floor's "
-                       f"{worst.q_floor:.0f}, x{worst.ratio:.2f} > x{limits.whiteness_ratio:g})")
+                       f"(worst {worst.channel} in {worst.run}: Q {worst.q:.0f} against at most {worst.q_floor_max:.0f} "
+                       f"in the noise floor's draws, x{worst.ratio:.2f} > x{limits.whiteness_ratio:g})")
     ratio = cost / cost_floor if cost_floor > 0 else math.inf
     cost_check = CostCheck(float(cost), float(cost_floor), float(ratio), bool(ratio > limits.cost_ratio))
     if cost_check.excess:
@@ -274,9 +278,9 @@ def whiteness_of(run: str, channel: str, residual: np.ndarray, floors: Sequence[
     q = ljung_box(residual[::step])
     qf = np.array([ljung_box(f[::step]) for f in floors])
     mean = float(np.nanmean(qf)) if qf.size else float("nan")
-    ratio = q / mean if mean > 0 else math.inf
-    return ChannelWhiteness(run, channel, q, mean, float(np.nanmax(qf)) if qf.size else float("nan"), float(ratio),
-                            bool(ratio > limits.whiteness_ratio))
+    top = float(np.nanmax(qf)) if qf.size else float("nan")
+    ratio = q / top if top > 0 else math.inf
+    return ChannelWhiteness(run, channel, q, mean, top, float(ratio), bool(ratio > limits.whiteness_ratio))
 
 
 # ---- one run's evidence -------------------------------------------------------------------------------
@@ -304,23 +308,49 @@ def targets_of(measured: Measured, channels: Sequence[str] = FIT_CHANNELS, rate_
     return out
 
 
+def steer_noise(decoded: DecodedLog, measured: Measured, t0_epoch_s: float, dbc) -> ChannelModel:
+    """The steering feedback's white noise on the straight segment (trend and the DBC step's share removed),
+    quantised to the DBC step: an input error the model is driven with, so part of the floor."""
+    step = float(dbc.get_message_by_name("STEER_MEAS").get_signal_by_name("steer_angle_rad").scale)
+    d = decoded["STEER_MEAS"]
+    sel = _straight(d, t0_epoch_s, measured.t_start_s, measured.steer_onset_s - 0.01)
+    if sel.sum() < 8:
+        return ChannelModel(resolution=step)
+    t, y = d.t_s[sel] - d.t_s[sel][0], d["steer_angle_rad"][sel]
+    var = float(np.var(y - np.polyval(np.polyfit(t, y, 1), t), ddof=2))
+    return ChannelModel(noise_std=math.sqrt(max(var - step ** 2 / 12.0, 0.0)), resolution=step)
+
+
 def run_floor(analysis, simulated, targets: Sequence[Target], config: ValidationConfig, rng: np.random.Generator,
               draws: int = FLOOR_DRAWS) -> tuple[dict[str, list[np.ndarray]], float]:
-    """(channel -> residuals of each noise draw, mean cost of a draw) of one run: the simulation's own output
-    through the sensors and the measurement chain, minus the simulation, the roll-rate bias taken out.
-    `analysis` is a validation.analysis.RunAnalysis, `simulated` a validation.resim.Simulated."""
+    """(channel -> residuals of each noise draw, mean cost of a draw) of one run, the measurement mirrored
+    on the model: a 'true' car that is the model (simulated.params) driven by the measured steering plus
+    a draw of its noise, seen through the sensors and the measurement chain (keeping the measured steering
+    frames, so the model is driven by an input as noisy as the log's), minus the model driven by those
+    measured inputs; the roll-rate bias taken out as the fit does. `analysis` is a
+    validation.analysis.RunAnalysis, `simulated` a validation.resim.Simulated."""
+    from .resim import resimulate_inputs
     a = analysis
     t0 = a.window.t0_epoch_s if a.window is not None else a.source.t0_epoch_s
     periods = {m.name: (m.cycle_time / 1000.0 if m.cycle_time else None) for m in a.source.dbc.messages}
     models = noise_models(a.decoded, a.measured, t0, a.source.dbc)
+    steer = steer_noise(a.decoded, a.measured, t0, a.source.dbc)
+    m, params = a.measured, simulated.params
     floors: dict[str, list[np.ndarray]] = {tg.channel: [] for tg in targets}
     cost = 0.0
     for _ in range(draws):
-        syn = floor_measured(a.decoded, a.measured, a.source.car, simulated.result, simulated.t_s, t0, models,
-                             periods, rng, fusion_time_constant_s=config.roll.fusion_time_constant_s,
+        noisy = m.inputs.steer_rad + rng.normal(0.0, steer.noise_std, m.inputs.steer_rad.shape)
+        if steer.resolution > 0:
+            noisy = np.round(noisy / steer.resolution) * steer.resolution
+        truth = resimulate_inputs(params, replace(m.inputs, steer_rad=noisy,
+                                                  speed0_mps=float(simulated.result["speed_mps"][0])),
+                                  m.t_start_s, m.t_end_s)
+        syn = floor_measured(a.decoded, m, a.source.car, truth.result, truth.t_s, t0, models, periods, rng,
+                             fusion_time_constant_s=config.roll.fusion_time_constant_s,
                              bias_margin_s=config.roll.bias_margin_s)
-        draw = {tg.channel: (simulated.sample(tg.channel, tg.t_s) - np.interp(tg.t_s, syn[tg.channel].t_s,
-                                                                            syn[tg.channel].values)) / tg.scale
+        model = resimulate_inputs(params, syn.inputs, m.t_start_s, m.t_end_s)
+        draw = {tg.channel: (model.sample(tg.channel, tg.t_s) - np.interp(tg.t_s, syn[tg.channel].t_s,
+                                                                        syn[tg.channel].values)) / tg.scale
                 for tg in targets}
         draw = remove_roll_bias(draw, {tg.channel: tg.age_s for tg in targets}, {tg.channel: tg.scale for tg in targets})
         cost += 0.5 * sum(float(r @ r) for r in draw.values()) / draws
