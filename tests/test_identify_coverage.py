@@ -58,7 +58,7 @@ def test_nominal_95_percent_intervals_cover_the_truth_in_90_percent(tmp_path, ca
     started = time.perf_counter()
     for k in range(N_SETS):
         true, runs = _data_set(tmp_path, k, rng)
-        result = identify(runs)
+        result = identify(runs, assess_structure=False)  # the structure check is tested in test_validation_structure
         for name, e in result.estimates.items():
             truth = PARAMETERS[name].get(true)
             half = math.log(e.ci95[1] / e.value)

@@ -403,9 +403,11 @@ def identify(run_dirs: Sequence[str | Path], parameters: Sequence[str] = DEFAULT
              config: ValidationConfig | None = None, car: sim.VehicleParams | None = None,
              dbc: str | Path | None = None, channels: Sequence[str] = FIT_CHANNELS, rate_hz: float = 200.0,
              bounds_factor: float = 3.0, hac_window_s: float = 0.5, nuisance: bool = True,
-             car_source: str | None = None, log_window_s: tuple[float, float] | None = None) -> IdentifyResult:
+             car_source: str | None = None, log_window_s: tuple[float, float] | None = None,
+             assess_structure: bool = True) -> IdentifyResult:
     """Fit `parameters` to the runs (all on one car), starting from the car's own values; `log_window_s`
-    (T0, T1), seconds from each log's first frame, sets the window by hand (validation.window)."""
+    (T0, T1), seconds from each log's first frame, sets the window by hand (validation.window);
+    `assess_structure` False leaves out the model-structure check (its noise floor costs 8 model runs a run)."""
     unknown = [p for p in parameters if p not in PARAMETERS]
     if unknown or not parameters:
         raise ValueError(f"unknown parameter {unknown[0] if unknown else '(none)'}; expected some of {', '.join(PARAMETERS)}")
@@ -469,15 +471,13 @@ def identify(run_dirs: Sequence[str | Path], parameters: Sequence[str] = DEFAULT
              for b in before]
     offset = fit.x[n_p] * 1e-3
     half = k95[n_p] * std[n_p] * 1e-3
-    structure = model_structure(problem, fit.x, fit.fun, config, fitted, float(fit.cost),
-                                OffsetCheck(float(offset), (float(offset - half), float(offset + half)),
-                                            float(offset / (std[n_p] * 1e-3)) if std[n_p] > 0 else math.inf,
-                                            (0.0, EXPECTED_LATENCY_S),
-                                            bool(offset - half > EXPECTED_LATENCY_S or offset + half < 0.0)),
-                                ChannelAgreement({name: float(u_jack[i] / u_hac[i]) if u_hac[i] > 0 else math.inf
-                                                  for i, name in enumerate(parameters)},
-                                                 max(parameters, key=lambda n: u_jack[parameters.index(n)]
-                                                     / max(u_hac[parameters.index(n)], 1e-300)), False))
+    offset_check = OffsetCheck(float(offset), (float(offset - half), float(offset + half)),
+                               float(offset / (std[n_p] * 1e-3)) if std[n_p] > 0 else math.inf,
+                               (0.0, EXPECTED_LATENCY_S), bool(offset - half > EXPECTED_LATENCY_S or offset + half < 0.0))
+    disagreement = {name: float(u_jack[i] / u_hac[i]) if u_hac[i] > 0 else math.inf for i, name in enumerate(parameters)}
+    agreement = ChannelAgreement(disagreement, max(disagreement, key=disagreement.get), False)
+    structure = (model_structure(problem, fit.x, fit.fun, config, fitted, float(fit.cost), offset_check, agreement)
+                 if assess_structure else None)
     return IdentifyResult(estimates, float(offset), (float(offset - half), float(offset + half)), fitted, nominal,
                           float(0.5 * r0 @ r0), float(fit.cost), m, lags / rate_hz, bool(fit.success), str(fit.message),
                           problem.evaluations, before, after, METHOD.format(window=lags / rate_hz),
@@ -498,15 +498,21 @@ def model_structure(problem: _Problem, x: np.ndarray, residuals: np.ndarray, con
     rng = np.random.default_rng(seed)
     step = max(1, int(round(problem.rate_hz / WHITENESS_HZ)))
     segments = _segments(problem.segment_lengths())
-    whiteness, cost_floor, k = [], 0.0, 0
+    real: dict[str, list[np.ndarray]] = {}
+    floors: dict[str, list[list[np.ndarray]]] = {}
+    cost_floor, k = 0.0, 0
     for i, a in enumerate(problem.analyses):
         s = problem._simulate(i, fitted, problem._speed_log(x, i))
         targets = [Target(ch, t, y, scale, age) for ch, t, y, scale, age in problem.targets[i]]
-        real = {tg.channel: residuals[segments[k + j]] for j, tg in enumerate(targets)}
+        for j, tg in enumerate(targets):
+            real.setdefault(tg.channel, []).append(residuals[segments[k + j]])
         k += len(targets)
-        floors, floor_cost = run_floor(a, s, targets, config, rng)
+        run_floors, floor_cost = run_floor(a, s, targets, config, rng)
         cost_floor += floor_cost
-        whiteness += [whiteness_of(a.source.label, ch, real[ch], floors[ch], step) for ch in real]
+        for ch, draws in run_floors.items():
+            floors.setdefault(ch, []).append(draws)
+    label = ", ".join(a.source.label for a in problem.analyses)
+    whiteness = [whiteness_of(label, ch, real[ch], floors[ch], step) for ch in real]
     return assess(whiteness, cost, cost_floor, offset, channels)
 
 

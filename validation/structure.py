@@ -4,7 +4,8 @@ A fit can recover parameters inside wide intervals while the model lacks somethi
 heavier car, a moved CG): the parameters then absorb what they can and the rest stays in the
 residuals. Four pieces of evidence, each against what noise alone gives:
 
-1. whiteness: the Ljung-Box Q(LB_LAGS) of each fitted channel's residuals at WHITENESS_HZ, against the Q
+1. whiteness: the Ljung-Box Q(LB_LAGS) of each fitted channel's residuals at WHITENESS_HZ (summed over the
+   runs), against the Q
    of the residuals the same measurement chain leaves when the car is the model (run_floor): the
    model driven by the measured steering plus a draw of its noise, through the sensors
    (firmware_proto.sensors: noise at the level the log shows on its straight segment, the DBC's
@@ -80,9 +81,9 @@ def ljung_box(x: np.ndarray, lags: int = LB_LAGS) -> float:
 
 @dataclass(frozen=True)
 class ChannelWhiteness:
-    """One run's channel: the residuals' Q against the noise floor's."""
+    """One channel over the runs: the residuals' Q (summed over runs) against the noise floor's."""
 
-    run: str
+    label: str  # the runs' labels, joined
     channel: str
     q: float
     q_floor: float  # mean over FLOOR_DRAWS noise draws
@@ -142,10 +143,7 @@ class ModelStructure:
         """The verdict and the evidence, one line each, for printing."""
         out = [f"model structure {'adequate' if self.adequate else 'NOT adequate'}"
                + (": " + "; ".join(self.reasons) if self.reasons else "")]
-        worst = {}
-        for w in self.whiteness:
-            if w.channel not in worst or w.ratio > worst[w.channel].ratio:
-                worst[w.channel] = w
+        worst = {w.channel: w for w in self.whiteness}
         out.append("  residual whiteness, Ljung-Box Q(%d) at %g Hz against the largest of the noise floor's draws: " % (
             LB_LAGS, WHITENESS_HZ) + ", ".join(f"{c} {w.q:.0f} vs {w.q_floor_max:.0f} (x{w.ratio:.2f})"
                                             for c, w in worst.items()))
@@ -256,7 +254,7 @@ def assess(whiteness: Sequence[ChannelWhiteness], cost: float, cost_floor: float
     if bad:
         worst = max(bad, key=lambda w: w.ratio)
         reasons.append(f"residuals of {', '.join(sorted({w.channel for w in bad}))} far from white "
-                       f"(worst {worst.channel} in {worst.run}: Q {worst.q:.0f} against at most {worst.q_floor_max:.0f} "
+                       f"(worst {worst.channel} over {worst.label}: Q {worst.q:.0f} against at most {worst.q_floor_max:.0f} "
                        f"in the noise floor's draws, x{worst.ratio:.2f} > x{limits.whiteness_ratio:g})")
     ratio = cost / cost_floor if cost_floor > 0 else math.inf
     cost_check = CostCheck(float(cost), float(cost_floor), float(ratio), bool(ratio > limits.cost_ratio))
@@ -272,15 +270,18 @@ def assess(whiteness: Sequence[ChannelWhiteness], cost: float, cost_floor: float
     return ModelStructure(not reasons, tuple(reasons), tuple(whiteness), cost_check, offset, channels, limits, method())
 
 
-def whiteness_of(run: str, channel: str, residual: np.ndarray, floors: Sequence[np.ndarray], step: int,
-                 limits: Limits = LIMITS) -> ChannelWhiteness:
-    """Q of a residual series and of its noise-floor draws, each taken every `step` samples."""
-    q = ljung_box(residual[::step])
-    qf = np.array([ljung_box(f[::step]) for f in floors])
+def whiteness_of(label: str, channel: str, residuals: Sequence[np.ndarray], floors: Sequence[Sequence[np.ndarray]],
+                 step: int, limits: Limits = LIMITS) -> ChannelWhiteness:
+    """Q of a channel's residuals summed over runs (each run's series taken every `step` samples) against the
+    same sum for each noise-floor draw (floors[run][draw]): pooled, so more runs do not mean more chances
+    for one noisy ratio to cross the limit, and a mismatch's evidence adds up."""
+    q = float(sum(ljung_box(r[::step]) for r in residuals))
+    n_draws = min(len(f) for f in floors) if floors else 0
+    qf = np.array([sum(ljung_box(f[d][::step]) for f in floors) for d in range(n_draws)])
     mean = float(np.nanmean(qf)) if qf.size else float("nan")
     top = float(np.nanmax(qf)) if qf.size else float("nan")
     ratio = q / top if top > 0 else math.inf
-    return ChannelWhiteness(run, channel, q, mean, top, float(ratio), bool(ratio > limits.whiteness_ratio))
+    return ChannelWhiteness(label, channel, q, mean, top, float(ratio), bool(ratio > limits.whiteness_ratio))
 
 
 # ---- one run's evidence -------------------------------------------------------------------------------
@@ -371,5 +372,5 @@ def report_structure(analysis, config: ValidationConfig, channels: Sequence[str]
     real = remove_roll_bias(real, {tg.channel: tg.age_s for tg in targets}, {tg.channel: tg.scale for tg in targets})
     floors, cost_floor = run_floor(a, a.simulated, targets, config, np.random.default_rng(seed))
     step = max(1, int(round(rate_hz / WHITENESS_HZ)))
-    whiteness = [whiteness_of(a.source.label, ch, real[ch], floors[ch], step) for ch in real]
+    whiteness = [whiteness_of(a.source.label, ch, [real[ch]], [floors[ch]], step) for ch in real]
     return assess(whiteness, 0.5 * sum(float(r @ r) for r in real.values()), cost_floor)
