@@ -5,9 +5,11 @@
     result = identify(["runs/<run>"])                    # fitted parameters with confidence intervals
 
 Pipeline (one module per step): logs (python-can logs to per-ID arrays) -> decode (vectorised DBC
-decoding with E2E checks) -> measured (channels on uniform grids, offline roll estimate) -> resim
-(the 8-DOF model with the measured inputs) -> align (cross-correlation offset) -> scores (RMSE,
-peaks, Pearson r, iso18571 rating, pass rules from config) -> report; identify fits parameters.
+decoding with E2E checks) -> window (t = 0 and the scored window; found in a bare log) -> measured
+(channels on uniform grids, offline roll estimate) -> resim (the 8-DOF model with the measured inputs)
+-> align (cross-correlation offset) -> scores (RMSE, peaks, Pearson r, iso18571 rating, pass rules
+from config) -> report; identify fits parameters; structure says whether the model's structure is
+adequate (residuals against the sensors' noise floor).
 """
 import importlib
 

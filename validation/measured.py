@@ -1,6 +1,7 @@
 """The measured channels of a run, on uniform time bases, and the inputs to re-simulate it.
 
-Times are seconds since the maneuver's t = 0 (run.json t0_epoch_s, else the first frame).
+Times are seconds since the maneuver's t = 0 (run.json t0_epoch_s, or what validation.window found in a
+bare log; the first frame when none is given).
 Each channel is resampled linearly onto a uniform grid at its frame's DBC rate (IMU 1 kHz, wheel
 speeds 200 Hz), which removes bus and logging jitter. The IMU reads body axes and rolls with the
 body (firmware_proto's CAN contract), so the model's yaw-frame quantities are recovered with the

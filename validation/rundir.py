@@ -6,7 +6,8 @@ its DBC is the copy in the run directory, checked against the SHA-256 run.json r
 come from frames.log (written while the run goes, so a crashed run still has it) or, failing that,
 frames.blf, then frames.mf4 (the copies made when the run closed; validation.logs reads all three to the
 same arrays, tests/test_validation_logs.py). Every file name run.json gives must stay inside the run directory. A bare log needs the
-car given separately; its maneuver start is then found from the steering and t = 0 is the first frame.
+car given separately; its t = 0 and window are then found from the log itself (validation.window: the rig's
+session frames, the car's ARM to DISARM, or the steering).
 """
 from __future__ import annotations
 
