@@ -16,6 +16,7 @@ import dataclasses
 import datetime as dt
 import html
 import math
+import os
 from collections.abc import Sequence
 from pathlib import Path
 
@@ -29,12 +30,14 @@ import rerun.blueprint as rrb  # noqa: E402
 
 import sim  # noqa: E402
 from runformat import jsonio  # noqa: E402
+from runformat.provenance import describe, provenance  # noqa: E402
 
 from .analysis import RunAnalysis, analyse  # noqa: E402
 from .config import ValidationConfig, load_config  # noqa: E402
 from .iso18571 import band_half_width  # noqa: E402
 from .rundir import load_source  # noqa: E402
 from .scores import summarise  # noqa: E402
+from .structure import ModelStructure, report_structure  # noqa: E402
 
 SCHEMA = "rig-validation/1"
 DEG = 180.0 / math.pi
@@ -45,15 +48,26 @@ TITLES = {"roll_rad": "roll angle", "roll_rate_radps": "roll rate", "ay_mps2": "
 
 
 def display(channel: str, unit: str) -> tuple[str, float]:
-    """(unit shown, factor from SI) of a channel."""
-    return DISPLAY.get(channel, (unit, 1.0))
+    """(unit shown, factor from SI) of a channel; a ratio's unit "1" is shown as "-"."""
+    unit, k = DISPLAY.get(channel, (unit, 1.0))
+    return ("-" if unit == "1" else unit), k
+
+
+def axis_label(channel: str, unit: str) -> str:
+    """'roll angle [deg]', 'LTR estimate [-]': the channel's name and its display unit."""
+    return f"{TITLES.get(channel, channel)} [{display(channel, unit)[0]}]"
+
+
+TIME_LABEL = "time since the maneuver's start, t = 0 [s]"
 
 
 def analyse_runs(run_dirs: Sequence[str | Path], config: ValidationConfig, car: sim.VehicleParams | None = None,
                  dbc: str | Path | None = None, reference: str = "car",
-                 car_source: str | None = None) -> list[RunAnalysis]:
-    """Analyse every run; labels are made unique."""
-    analyses = [analyse(load_source(d, car, dbc, car_source), config, reference) for d in run_dirs]
+                 car_source: str | None = None, log_window_s: tuple[float, float] | None = None) -> list[RunAnalysis]:
+    """Analyse every run; labels are made unique. `log_window_s` (T0, T1): the window by hand, seconds from
+    each log's first frame (`rig report --window T0:T1`)."""
+    analyses = [analyse(load_source(d, car, dbc, car_source), config, reference, log_window_s=log_window_s)
+                for d in run_dirs]
     seen: dict[str, int] = {}
     out = []
     for a in analyses:
@@ -67,13 +81,15 @@ def analyse_runs(run_dirs: Sequence[str | Path], config: ValidationConfig, car: 
 
 def make_report(run_dirs: Sequence[str | Path], out_dir: str | Path, config: ValidationConfig | None = None,
                 car: sim.VehicleParams | None = None, dbc: str | Path | None = None,
-                reference: str = "car", car_source: str | None = None) -> dict:
+                reference: str = "car", car_source: str | None = None,
+                log_window_s: tuple[float, float] | None = None) -> dict:
     """Analyse the runs and write the report files; returns their paths. `car` overrides the model car of
-    every run (`car_source`: the file or preset it came from, shown in the report with its hash)."""
+    every run (`car_source`: the file or preset it came from, shown in the report with its hash);
+    `log_window_s` (T0, T1) sets the window by hand, seconds from each log's first frame."""
     if not run_dirs:
         raise ValueError("make_report needs at least one run directory or log")
     config = config or load_config()
-    analyses = analyse_runs(run_dirs, config, car, dbc, reference, car_source)
+    analyses = analyse_runs(run_dirs, config, car, dbc, reference, car_source, log_window_s)
     out = Path(out_dir)
     (out / "plots").mkdir(parents=True, exist_ok=True)
     doc = scores_document(analyses, config, reference)
@@ -82,7 +98,7 @@ def make_report(run_dirs: Sequence[str | Path], out_dir: str | Path, config: Val
              "rrd": out / "report.rrd", "plots": plots}
     paths["scores"].write_text(jsonio.dumps(doc))
     paths["markdown"].write_text(markdown(doc, plots, out))
-    paths["html"].write_text(html_report(doc, plots))
+    paths["html"].write_text(html_report(doc, plots, out))
     write_rrd(analyses, config, paths["rrd"])
     return paths
 
@@ -131,21 +147,53 @@ def run_document(a: RunAnalysis, config: ValidationConfig) -> dict:
         "dbc": str(a.source.dbc_path) if a.source.dbc_path else "packaged car.dbc",
         "maneuver": a.source.maneuver.name if a.source.maneuver else None,
         "window_s": [m.t_start_s, m.t_end_s], "steer_onset_s": m.steer_onset_s,
+        "window": window_document(a),
         "entry_speed_mps": m.inputs.speed0_mps, "roll_method": m.roll_method, "roll_bias_radps": m.roll_bias_radps,
         "alignment": dataclasses.asdict(a.alignment), "frames": frame_counts(a),
         "scores": scores, "scoring": scoring_notes(a, config), "passed": a.passed, "failures": a.failures,
         "warnings": run_warnings(a),
+        "model_structure": report_structure(a, config).as_dict(),
         "timings_s": a.timings_s,
     }
 
 
+def window_document(a: RunAnalysis) -> dict:
+    """Where t = 0 is and how the scored window was found, in log time too (seconds from the first frame)."""
+    w, m = a.window, a.measured
+    log0 = w.log_start_s if w is not None else float(a.decoded.log.t_range_s[0])
+    t0 = w.t0_epoch_s if w is not None else log0
+    return {"source": w.source if w is not None else "unknown",
+            "t0_epoch_s": t0, "t0_from_log_start_s": t0 - log0,
+            "scored_s": [m.t_start_s, m.t_end_s],
+            "scored_from_log_start_s": [m.t_start_s + t0 - log0, m.t_end_s + t0 - log0],
+            "log_duration_s": float(a.decoded.log.t_range_s[1]) - log0}
+
+
 def frame_counts(a: RunAnalysis) -> dict:
-    """decode's drop summary, with the frames split by direction: received from the car, sent by the rig."""
+    """decode's drop summary, with the frames split by sender: received from the car, sent by the rig.
+
+    The sender of a frame the DBC knows is its transmitter node (BO_ ... CAR / RIG): a log recorded by a
+    third node (python-can's Logger, candump) marks every frame received, and some formats carry no
+    direction at all. Only frames of IDs the DBC does not know count by the log's direction flag."""
     out = a.decoded.drop_summary()
-    log_frames = a.decoded.log.frames.values()
-    out["total"]["received_from_car"] = int(sum(int(f.is_rx.sum()) for f in log_frames))
-    out["total"]["sent_by_rig"] = int(sum(int((~f.is_rx).sum()) for f in log_frames))
-    out["total"]["accepted_from_car"] = int(sum(int(m.is_rx.sum()) for m in a.decoded.messages.values()))
+    senders = {m.frame_id: tuple(m.senders) for m in a.source.dbc.messages}
+    from_car = rig_sent = 0
+    for fid, frames in a.decoded.log.frames.items():
+        who = senders.get(fid, ())
+        if "CAR" in who:
+            from_car += len(frames)
+        elif "RIG" in who:
+            rig_sent += len(frames)
+        else:
+            from_car += int(frames.is_rx.sum())
+            rig_sent += int((~frames.is_rx).sum())
+    by_name = {m.name: tuple(m.senders) for m in a.source.dbc.messages}
+    out["total"]["received_from_car"] = from_car
+    out["total"]["sent_by_rig"] = rig_sent
+    out["total"]["accepted_from_car"] = int(sum(int(m.t_s.size) for name, m in a.decoded.messages.items()
+                                                if "CAR" in by_name.get(name, ())))
+    out["attribution"] = ("senders: the DBC's transmitter node of each frame ID (the log's direction flag for IDs "
+                          "it does not know)")
     return out
 
 
@@ -215,6 +263,7 @@ def scores_document(analyses: Sequence[RunAnalysis], config: ValidationConfig, r
         "reference": reference, "key_channels": list(config.channels.key),
         "pass_rules": dataclasses.asdict(config.pass_rules), "config": dataclasses.asdict(config),
         "runs": runs, "passed": all(r["passed"] for r in runs),
+        "provenance": provenance().as_dict(),
     }
     groups = repeat_groups(analyses)
     doc["repeat_groups"] = [{"runs": [analyses[i].source.label for i in g], "test": repeat_key(analyses[g[0]]),
@@ -246,13 +295,13 @@ def _plot_channel(a: RunAnalysis, name: str, config: ValidationConfig, path: Pat
     ax.plot(grid, s * k, color="C3", lw=1.0, ls="--", label="simulated")
     sc = a.scores[name]
     ax.set_title(f"{TITLES.get(name, name)} - {a.source.label}: R = {sc.iso.overall:.3f} ({sc.iso.grade})", fontsize=10)
-    ax.set_ylabel(unit)
+    ax.set_ylabel(axis_label(name, a.measured[name].unit))
     ax.legend(fontsize=7, loc="best")
     ax.grid(alpha=0.3)
     ax_err.plot(grid, (s - m) * k, color="C2", lw=0.8)
     ax_err.axhline(0, color="0.5", lw=0.6)
     ax_err.set_ylabel(f"sim - meas [{unit}]", fontsize=8)
-    ax_err.set_xlabel("time since t0 [s]")
+    ax_err.set_xlabel(TIME_LABEL)
     ax_err.grid(alpha=0.3)
     fig.tight_layout()
     fig.savefig(path, dpi=90)
@@ -275,8 +324,8 @@ def _plot_corridor(analyses: Sequence[RunAnalysis], name: str, path: Path) -> Pa
     ax.plot(grid, mean * k, color="C0", lw=1.2, label="measured mean")
     ax.plot(grid, simu.mean(0) * k, color="C3", lw=1.2, ls="--", label="simulated mean")
     ax.set_title(f"{TITLES.get(name, name)}: {len(analyses)} runs", fontsize=10)
-    ax.set_xlabel("time since t0 [s]")
-    ax.set_ylabel(unit)
+    ax.set_xlabel(TIME_LABEL)
+    ax.set_ylabel(axis_label(name, analyses[0].measured[name].unit))
     ax.grid(alpha=0.3)
     ax.legend(fontsize=7)
     fig.tight_layout()
@@ -341,33 +390,92 @@ def summary_rows(doc: dict, summary: dict | None = None) -> list[list[str]]:
 SUMMARY_COLUMNS = ("channel", "unit", "RMSE mean", "RMSE std", "R mean", "R std", "R min", "r mean", "peak t err mean [s]")
 
 
-def _run_facts(run: dict) -> list[tuple[str, str]]:
+def _relative(path: str, out_dir: Path | None) -> str:
+    """A path as seen from the report's directory (as given when there is none)."""
+    if out_dir is None:
+        return path
+    try:
+        return os.path.relpath(Path(path).resolve(), Path(out_dir).resolve())
+    except ValueError:  # another drive
+        return path
+
+
+def _run_facts(run: dict, out_dir: Path | None = None) -> list[tuple[str, str]]:
     fr = run["frames"]["total"]
     drops = ", ".join(f"{k} {fr[k]}" for k in ("wrong_length", "bad_crc", "out_of_range", "counter_repeated",
                                                 "counter_jump", "not_valid") if fr[k]) or "none"
     skipped = ", ".join(f"{k} {v}" for k, v in run["frames"]["log_skipped"].items() if v) or "none"
     return [
-        ("log", run["log"]), ("status", run["status"]),
+        ("log", _relative(run["log"], out_dir)), ("status", run["status"]),
         ("model car", (f"{run['car']} from {run['car_file']['source']}, parameters SHA-256 "
                        f"{run['car_file']['sha256'][:16]}" if run.get("car_file") else run["car"])),
-        ("driven car", run["driven_car"] or "not recorded (a real car)"), ("DBC", run["dbc"]),
+        ("driven car", run["driven_car"] or "not recorded (a real car)"),
+        ("DBC", run["dbc"] if run["dbc"] == "packaged car.dbc" else _relative(run["dbc"], out_dir)),
         ("model", f"{run['model']} ({'car parameters' if run['reference'] == 'car' else 'full-size reference, Froude-scaled'})"),
         ("maneuver", str(run["maneuver"])),
-        ("window", f"{run['window_s'][0]:.3f} .. {run['window_s'][1]:.3f} s, first steer at {run['steer_onset_s']:.3f} s"),
+        ("window", window_sentence(run)),
         ("entry speed", f"{run['entry_speed_mps'] * 3.6:.2f} km/h"),
         ("roll estimate", f"{run['roll_method']}, gyro bias {run['roll_bias_radps'] * DEG:.3f} deg/s"),
         ("alignment", alignment_sentence(run["alignment"])),
         ("frames", f"{fr['received_from_car']} received from the car, {fr['accepted_from_car']} of them accepted; "
                    f"{fr['sent_by_rig']} sent by the rig (logged); dropped: {drops}; "
                    f"unknown IDs {fr['unknown_id']}; log lines skipped: {skipped}"),
-        ("gaps", _gaps_sentence(run["frames"]["per_message"])),
-        ("verdict", verdict_sentence(run)),
+        ("gaps", _gaps_sentence(run["frames"]["per_message"], (run.get("window") or {}).get("t0_epoch_s", 0.0))),
+        ("this run's verdict", verdict_sentence(run)),
+        ("model structure", structure_sentence(run)),
     ]
 
 
-def _gaps_sentence(per_message: dict) -> str:
-    """Per frame with gaps: how many, and the longest (start in log time, length)."""
-    parts = [f"{name} {m['gaps']} (longest {m['max_gap_s'] * 1e3:.1f} ms at {m['longest_gaps'][0]['start_s']:.3f} s)"
+def window_sentence(run: dict) -> str:
+    """The scored window after t = 0 and in the log's own time, and how it was found."""
+    w = run.get("window") or {}
+    text = f"{run['window_s'][0]:.3f} .. {run['window_s'][1]:.3f} s after t = 0, first steer at {run['steer_onset_s']:.3f} s"
+    if w:
+        a, b = w["scored_from_log_start_s"]
+        text += (f"; {a:.3f} .. {b:.3f} s of the log's {w['log_duration_s']:.3f} s (from its first frame); "
+                 f"found from {w['source']}")
+    return text
+
+
+def structure_sentence(run: dict) -> str:
+    """The model-structure verdict of a run with its evidence (the model as given, parameters not fitted)."""
+    ms = run.get("model_structure")
+    if not ms:
+        return "not assessed"
+    worst = {}
+    for w in ms["whiteness"]:
+        if w["channel"] not in worst or w["ratio"] > worst[w["channel"]]["ratio"]:
+            worst[w["channel"]] = w
+    text = ("adequate" if ms["adequate"] else "NOT adequate: " + "; ".join(ms["reasons"]))
+    text += (" (the model with these parameters; residuals' Ljung-Box Q against the sensors' noise floor: "
+             + ", ".join(f"{c} x{w['ratio']:.2f}" for c, w in worst.items())
+             + f"; cost x{ms['cost']['ratio']:.2f} its floor; `rig identify` tells the parameters' share from the "
+               f"structure's)")
+    return text
+
+
+def summary_lines(doc: dict) -> list[str]:
+    """What `rig report` prints: per run the verdict, the window and how it was found, the scores, the
+    failures and the model-structure verdict."""
+    lines = []
+    for run in doc["runs"]:
+        lines.append(f"{run['label']}: {'PASS' if run['passed'] else 'FAIL'} "
+                     f"(offset {run['alignment']['offset_s'] * 1e3:.2f} ms)")
+        lines.append(f"  window: {window_sentence(run)}")
+        for name, sc in run["scores"].items():
+            iso = sc["iso18571"]
+            lines.append(f"  {'*' if sc['key'] else ' '} {name:<22} R = {iso['overall']:.3f} {iso['grade']:<9} "
+                         f"r = {sc['pearson_r']:.4f}  NRMSE = "
+                         f"{sc['nrmse'] if sc['nrmse'] is None else round(sc['nrmse'], 4)}")
+        lines += [f"    {failure}" for failure in run["failures"]]
+        lines.append(f"  model structure {structure_sentence(run)}")
+    return lines
+
+
+def _gaps_sentence(per_message: dict, t0_epoch_s: float = 0.0) -> str:
+    """Per frame with gaps: how many, and the longest (its start after t = 0, its length)."""
+    parts = [f"{name} {m['gaps']} (longest {m['max_gap_s'] * 1e3:.1f} ms at t = "
+             f"{m['longest_gaps'][0]['start_s'] - t0_epoch_s:.3f} s)"
              for name, m in per_message.items() if m.get("gaps")]
     return "; ".join(parts) or "none"
 
@@ -402,6 +510,62 @@ def _scoring_sentence(run: dict) -> str:
             + "; ".join(parts) + ".")
 
 
+PEAK_CHANNELS = ("roll_rad", "ltr_est")
+
+
+def _mean_spread(values: Sequence[float], digits: int = 3) -> str:
+    v = [x for x in values if x is not None and math.isfinite(x)]
+    if not v:
+        return "-"
+    if len(v) == 1:
+        return f"{v[0]:.{digits}f}"
+    return f"{np.mean(v):.{digits}f} ± {np.std(v, ddof=1):.{digits}f}"
+
+
+def _run_verdict(run: dict) -> str:
+    if run["passed"]:
+        return "PASS"
+    failing = [name for name in run["scores"] if any(f.startswith(name) for f in run["failures"])]
+    return "FAIL" + (f" ({', '.join(failing)})" if failing else "")
+
+
+def overview(doc: dict) -> tuple[list[str], list[list[str]]]:
+    """The first table of a report: per test (maneuver, speed, controller), its runs with their verdicts,
+    the measured peaks of roll and LTR with the simulation's error, and each key channel's R (mean ± spread
+    over the runs when there are several)."""
+    runs = {r["label"]: r for r in doc["runs"]}
+    key = doc["key_channels"]
+    columns = ["test", "runs: verdict"]
+    for ch in PEAK_CHANNELS:
+        unit, _ = display(ch, doc["runs"][0]["scores"][ch]["unit"]) if ch in doc["runs"][0]["scores"] else ("", 1)
+        columns += [f"{TITLES[ch]} peak [{unit}]", f"peak error sim - meas [{unit}]"]
+    columns += [f"R {TITLES.get(ch, ch)}" for ch in key]
+    rows = []
+    for g in doc["repeat_groups"]:
+        members = [runs[label] for label in g["runs"]]
+        t = g["test"]
+        test = (f"{t['maneuver'] or 'unknown maneuver'} at {t['speed_mps'] * 3.6:.1f} km/h, "
+                f"controller {t['controller'] or 'unknown'}")
+        row = [test, "; ".join(f"{r['label']}: {_run_verdict(r)}" for r in members)]
+        for ch in PEAK_CHANNELS:
+            if ch not in members[0]["scores"]:
+                row += ["-", "-"]
+                continue
+            _, k = display(ch, members[0]["scores"][ch]["unit"])
+            row.append(_mean_spread([r["scores"][ch]["peak_measured"] * k for r in members]))
+            row.append(_mean_spread([(r["scores"][ch]["peak_simulated"] - r["scores"][ch]["peak_measured"]) * k
+                                     for r in members]))
+        row += [_mean_spread([r["scores"][ch]["iso18571"]["overall"] for r in members]) for ch in key]
+        rows.append(row)
+    return columns, rows
+
+
+def _verdict_line(doc: dict) -> str:
+    n_fail = sum(not r["passed"] for r in doc["runs"])
+    return (f"{'PASS' if doc['passed'] else 'FAIL'}: {len(doc['runs']) - n_fail} of {len(doc['runs'])} "
+            f"run{'s' if len(doc['runs']) > 1 else ''} pass")
+
+
 def _md_table(columns, rows) -> str:
     lines = ["| " + " | ".join(columns) + " |", "|" + "---|" * len(columns)]
     lines += ["| " + " | ".join(r) + " |" for r in rows]
@@ -411,11 +575,14 @@ def _md_table(columns, rows) -> str:
 def markdown(doc: dict, plots: Sequence[Path], out_dir: Path) -> str:
     """The report in Markdown; plots referenced relative to out_dir."""
     lines = [f"# Sim-vs-measured validation ({len(doc['runs'])} run{'s' if len(doc['runs']) > 1 else ''})", "",
-             f"Generated {doc['generated_utc']}. Verdict: **{'PASS' if doc['passed'] else 'FAIL'}** "
+             f"Generated {doc['generated_utc']}. Verdict: **{_verdict_line(doc)}** "
              f"(rule: every key channel * at ISO/TS 18571 grade {doc['pass_rules']['min_grade']} or better"
              + (f", NRMSE <= {doc['pass_rules']['max_nrmse']}" if doc['pass_rules']['max_nrmse'] is not None else "")
              + (f", r >= {doc['pass_rules']['min_pearson_r']}" if doc['pass_rules']['min_pearson_r'] is not None else "")
-             + ").", ""]
+             + ").", "", "## Summary", "", _md_table(*overview(doc)), "",
+             "Peaks are the measured ones; the error is the simulation's peak in the same lobe minus it. "
+             "Times below are seconds since each run's t = 0 (its maneuver's start).", "",
+             f"Software: {describe(doc['provenance'])} (scores.json lists them).", ""]
     if "similitude" in doc:
         s = doc["similitude"]
         lines += [f"Model: {s['reference']} scaled by lambda_L = {s['length_ratio']:g}, lambda_m = {s['mass_ratio']:.4g}; "
@@ -431,7 +598,7 @@ def markdown(doc: dict, plots: Sequence[Path], out_dir: Path) -> str:
             lines += [""]
     for i, run in enumerate(doc["runs"]):
         lines += [f"## Run {i + 1}: {run['label']}", ""]
-        lines += [f"- **{k}**: {v}" for k, v in _run_facts(run)] + [""]
+        lines += [f"- **{k}**: {v}" for k, v in _run_facts(run, out_dir)] + [""]
         lines += [_md_table(SCORE_COLUMNS, score_rows(run)), "", _scoring_sentence(run), ""]
         lines += [f"![{p.stem}]({p.relative_to(out_dir)})" for p in plots if p.stem.startswith(f"run{i + 1}_")] + [""]
     return "\n".join(lines)
@@ -448,12 +615,16 @@ def _img(path: Path) -> str:
     return f'<img alt="{html.escape(path.stem)}" src="data:image/png;base64,{data}">'
 
 
-def html_report(doc: dict, plots: Sequence[Path]) -> str:
-    """The report as one self-contained HTML page (plots inlined)."""
+def html_report(doc: dict, plots: Sequence[Path], out_dir: Path | None = None) -> str:
+    """The report as one self-contained HTML page (plots inlined; paths relative to out_dir)."""
     verdict = "PASS" if doc["passed"] else "FAIL"
     parts = [f"<h1>Sim-vs-measured validation</h1><p>Generated {doc['generated_utc']}. Verdict: "
-             f"<b class='{verdict.lower()}'>{verdict}</b> (every key channel * at ISO/TS 18571 grade "
-             f"{html.escape(doc['pass_rules']['min_grade'])} or better).</p>"]
+             f"<b class='{verdict.lower()}'>{html.escape(_verdict_line(doc))}</b> (every key channel * at ISO/TS "
+             f"18571 grade {html.escape(doc['pass_rules']['min_grade'])} or better).</p>"
+             "<h2>Summary</h2>" + _html_table(*overview(doc))
+             + "<p class='note'>Peaks are the measured ones; the error is the simulation's peak in the same lobe "
+               "minus it. Times below are seconds since each run's t = 0 (its maneuver's start).</p>"
+             f"<p class='note'>Software: {html.escape(describe(doc['provenance']))}.</p>"]
     if "similitude" in doc:
         s = doc["similitude"]
         parts.append(f"<p>Model: {html.escape(s['reference'])} Froude-scaled (lambda_L = {s['length_ratio']:g}, "
@@ -470,7 +641,7 @@ def html_report(doc: dict, plots: Sequence[Path]) -> str:
             parts += [_img(p) for p in plots if p.stem.startswith(f"corridor{n + 1}_")]
     for i, run in enumerate(doc["runs"]):
         parts.append(f"<h2>Run {i + 1}: {html.escape(run['label'])}</h2><ul>"
-                     + "".join(f"<li><b>{html.escape(k)}</b>: {html.escape(v)}</li>" for k, v in _run_facts(run))
+                     + "".join(f"<li><b>{html.escape(k)}</b>: {html.escape(v)}</li>" for k, v in _run_facts(run, out_dir))
                      + "</ul>")
         parts.append(_html_table(SCORE_COLUMNS, score_rows(run)))
         parts.append(f"<p class='note'>{html.escape(_scoring_sentence(run))}</p>")
