@@ -33,27 +33,13 @@ def run(args) -> int:
     if unknown or not names:
         raise CliError(f"--params: unknown parameter {unknown[0] if unknown else '(none)'}; "
                        f"expected some of {', '.join(PARAMETERS)}")
-    config, car = load_inputs(args)
+    config, car, window = load_inputs(args)
     if args.out is not None:
         output_file(args.out, "--out")  # before the fit, which takes a while
-    result = identify(args.runs, names, config=config, car=car, dbc=args.dbc, car_source=args.car)
-    print(f"fit: {result.message} ({result.n_evaluations} model runs, {result.n_residuals} residuals); "
-          f"cost {result.cost_before:.4g} -> {result.cost_after:.4g}")
-    for e in result.estimates.values():
-        print(f"  {e.name:<15} {e.nominal:10.5g} -> {e.value:10.5g} {e.unit:<10} (x{e.factor:.3f}), "
-              f"95 % CI {e.ci95[0]:.5g} .. {e.ci95[1]:.5g}")
-    print(f"  time offset      {result.offset_s * 1e3:.3f} ms (95 % CI {result.offset_ci95_s[0] * 1e3:.3f} .. "
-          f"{result.offset_ci95_s[1] * 1e3:.3f} ms)")
-    print(f"  intervals: {result.method}")
-    if len(result.estimates) > 1:
-        names_ = list(result.estimates)
-        print("  correlations of the estimates: " + ", ".join(
-            f"{a}/{b} {result.correlations[a][b]:+.2f}" for i, a in enumerate(names_) for b in names_[i + 1:]))
-    for line in result.unidentifiable:
-        print(f"  NOT SEPARABLE: {line}")
-    for row in result.score_table():
-        print(f"  {row['run']}: {row['channel']:<22} R {row['R_before']:.3f} ({row['grade_before']}) -> "
-              f"{row['R_after']:.3f} ({row['grade_after']})")
+    result = identify(args.runs, names, config=config, car=car, dbc=args.dbc, car_source=args.car,
+                      log_window_s=window)
+    for line in result.summary_lines():
+        print(line)
     # the default name comes from run.json: a car named '../../x' must not choose where the file goes
     out = args.out or inside(Path.cwd(), f"{safe_name(result.params.name)}.toml")
     output_dir(out.parent, "--out", create=True)

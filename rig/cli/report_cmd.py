@@ -27,36 +27,34 @@ def add_source_arguments(p) -> None:
     p.add_argument("--dbc", type=input_file, default=None, help="DBC file (default: the packaged car.dbc)")
     p.add_argument("--config", type=input_file, default=None,
                    help="validation settings TOML (default: validation/defaults.toml)")
+    p.add_argument("--window", default=None, metavar="T0:T1",
+                   help="score only T0..T1, seconds from the log's first frame (default: run.json's t0 to the log's "
+                        "end; for a bare log, the maneuver found from the rig's session, ARM/DISARM or steering frames)")
 
 
 def load_inputs(args):
-    """(config, car or None) from the shared arguments; bad ones are sim.InputError (rig.cli answers them)."""
+    """(config, car or None, window or None) from the shared arguments; bad ones are sim.InputError (rig.cli
+    answers them)."""
     from rig.cli.sim_cmd import load_car
     from validation.config import load_config
+    from validation.window import parse_window
     config = load_config(args.config)
     car = load_car(args.car) if args.car else None
-    return config, car
+    window = parse_window(args.window) if args.window is not None else None
+    return config, car, window
 
 
 def run(args) -> int:
-    from validation.report import make_report
-    config, car = load_inputs(args)
+    from validation.report import make_report, summary_lines
+    config, car, window = load_inputs(args)
     output_dir(args.out, "--out")
     # bad runs and logs are validation's RunError, LogError, MeasurementError: InputErrors, exit 2; any other
     # exception (a ValueError included) is a bug and keeps its traceback
     paths = make_report(args.runs, args.out, config=config, car=car, dbc=args.dbc, reference=args.reference,
-                        car_source=args.car)
+                        car_source=args.car, log_window_s=window)
     import json
     doc = json.loads(paths["scores"].read_text())
-    for run_doc in doc["runs"]:
-        print(f"{run_doc['label']}: {'PASS' if run_doc['passed'] else 'FAIL'} "
-              f"(offset {run_doc['alignment']['offset_s'] * 1e3:.2f} ms)")
-        for name, sc in run_doc["scores"].items():
-            mark = "*" if sc["key"] else " "
-            iso = sc["iso18571"]
-            print(f"  {mark} {name:<22} R = {iso['overall']:.3f} {iso['grade']:<9} r = {sc['pearson_r']:.4f}  "
-                  f"NRMSE = {sc['nrmse'] if sc['nrmse'] is None else round(sc['nrmse'], 4)}")
-        for failure in run_doc["failures"]:
-            print(f"    {failure}")
+    for line in summary_lines(doc):
+        print(line)
     print(f"wrote {paths['html']}, {paths['markdown']}, {paths['scores']}, {paths['rrd']}")
     return 0 if doc["passed"] else 1
