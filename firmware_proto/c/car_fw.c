@@ -59,15 +59,25 @@ static bool timed_out(const car_fw_track_t *t, uint64_t now)
     return t->cyclic && (!t->has_ok || elapsed(now, t->last_ok) > (int64_t)t->timeout);
 }
 
+/* The exported accessors take an index from outside (ctypes, a debugger): one out of range reads nothing. */
+static bool rx_ok(int rx)
+{
+    return (rx >= 0) && (rx < (int)CAR_FW_RX_COUNT);
+}
+
 bool car_fw_rx_timed_out(const car_fw_t *fw, int rx, uint64_t now)
 {
-    return timed_out(&fw->rx[rx], now);
+    return rx_ok(rx) && timed_out(&fw->rx[rx], now);
 }
 
 bool car_fw_rx_valid(const car_fw_t *fw, int rx, uint64_t now)
 {
-    const car_fw_track_t *t = &fw->rx[rx];
+    const car_fw_track_t *t;
 
+    if (!rx_ok(rx)) {
+        return false;
+    }
+    t = &fw->rx[rx];
     if (!t->cyclic) {
         return t->has_latest && t->last_status != CAR_E2E_ERROR &&
                t->last_status != CAR_E2E_REPEATED;
@@ -77,7 +87,10 @@ bool car_fw_rx_valid(const car_fw_t *fw, int rx, uint64_t now)
 
 int car_fw_rx_state(const car_fw_t *fw, int rx)
 {
-    return fw->rx[rx].cyclic ? fw->rx[rx].sm.state : CAR_E2E_VALID;
+    if (!rx_ok(rx)) {
+        return (int)CAR_E2E_NODATA;
+    }
+    return fw->rx[rx].cyclic ? (int)fw->rx[rx].sm.state : (int)CAR_E2E_VALID;
 }
 
 /* A cyclic frame silent for its timeout goes back to NODATA, keeping its counter reference (_expire). */
@@ -384,7 +397,10 @@ int car_fw_receive(car_fw_t *fw, const car_can_frame_t *frame, uint64_t now)
     rx_frame_t f;
     bool intact;
     int rx;
-    int fault = rx_check(fw, frame, now, &rx, &intact, &f);
+    int fault;
+
+    memset(&f, 0, sizeof(f)); /* a frame that fails its CRC is never unpacked: f holds no stack garbage */
+    fault = rx_check(fw, frame, now, &rx, &intact, &f);
 
     /* an extended, remote or error frame with BRAKE_CMD's ID is no BRAKE_CMD (the reference names it unknown) */
     if (rx == CAR_FW_RX_BRAKE_CMD && fault != CAR_FW_FAULT_UNKNOWN_ID) {
@@ -549,15 +565,20 @@ static const uint8_t TX_DATA_ID[CAR_FW_TX_COUNT] = {
 
 void car_fw_frame(car_fw_t *fw, int tx, uint64_t now, const car_fw_sensors_t *sensors, car_can_frame_t *out)
 {
+    static const car_fw_sensors_t NO_SENSORS; /* all zero: what a NULL `sensors` reads */
+    const car_fw_sensors_t *s = sensors != NULL ? sensors : &NO_SENSORS;
     int length;
 
     memset(out, 0, sizeof(*out));
+    if (tx < 0 || tx >= (int)CAR_FW_TX_COUNT) {
+        return; /* no such frame: id 0, dlc 0 */
+    }
     if (tx == CAR_FW_TX_CAR_STATUS) {
-        length = pack_status(fw, now, sensors != NULL ? sensors->battery : 0, out->data);
+        length = pack_status(fw, now, s->battery, out->data);
     } else if (tx == CAR_FW_TX_CAR_DIAG) {
         length = pack_diag(fw, out->data);
     } else {
-        length = pack_sensor(fw, tx, sensors, out->data);
+        length = pack_sensor(fw, tx, s, out->data);
     }
     out->id = TX_ID[tx];
     out->dlc = (uint8_t)length;
@@ -596,7 +617,9 @@ int car_fw_init(car_fw_t *fw, const car_fw_config_t *config, uint64_t now, void 
     fw->rx[CAR_FW_RX_DRIVE_CMD].timeout = config->drive_timeout;
     fw->rx[CAR_FW_RX_RIG_HEARTBEAT].timeout = config->heartbeat_timeout;
     for (i = 0; i < CAR_FW_TX_COUNT; i++) {
-        fw->tx_next[i] = config->tx_period[i] != 0u ? (now / config->tx_period[i] + 1u) * config->tx_period[i] : 0u;
+        /* a period of 0 is never due (no division by it: car_fw_step skips the frame before its slot arithmetic) */
+        fw->tx_next[i] = config->tx_period[i] != 0u ? (now / config->tx_period[i] + 1u) * config->tx_period[i]
+                                                    : UINT64_MAX;
     }
     new_token(fw);
     return check;
@@ -611,6 +634,7 @@ void car_fw_step(car_fw_t *fw)
     bool have_sensors = false;
     int tx;
 
+    memset(&sensors, 0, sizeof(sensors)); /* a port's read that leaves a field unwritten sends 0, not stack garbage */
     fw->now += (uint32_t)(hal_us - fw->last_hal_us); /* wrap-safe: the 32-bit difference */
     fw->last_hal_us = hal_us;
     while (car_hal_can_receive(fw->hal, &frame)) {
@@ -658,7 +682,11 @@ size_t car_fw_sizeof(void)
 
 void car_fw_counts(const car_fw_t *fw, int rx, car_fw_counts_t *out)
 {
-    *out = fw->rx[rx].counts;
+    if (rx_ok(rx)) {
+        *out = fw->rx[rx].counts;
+    } else {
+        memset(out, 0, sizeof(*out));
+    }
 }
 
 uint32_t car_fw_unknown(const car_fw_t *fw)

@@ -1,0 +1,244 @@
+"""The C firmware core's edges that the differential streams do not reach: the host API's inputs (NULL sensors,
+indices out of range), a transmit period of 0, the sensor readings car_fw_step sends, settings bounds one at a
+time, a random source that yields 0, frames whose integrity failed, the rejected-frame flag and the per-frame
+counts. Each test names the fault (a mutant of car_fw.c or car_e2e.c, firmware_proto/c/tools/mutate.py) it
+kills; the fast subset of the mutation run is this file plus the differential scenarios.
+"""
+from __future__ import annotations
+
+import ctypes
+
+import can
+import pytest
+
+from firmware_proto import cfirmware, e2e
+from firmware_proto.cfirmware import CanFrame, CFirmware, Counts_t, Sensors_t
+from firmware_proto.codec import CarState, Codec, RigCommand, Transmitter
+from firmware_proto.firmware import Firmware, FirmwareConfig
+
+pytestmark = pytest.mark.skipif(cfirmware.shutil.which("cc") is None and cfirmware.shutil.which("gcc") is None,
+                                reason="no C compiler")
+
+CODEC = Codec()
+FULL = dict.fromkeys(("brake_duty_fl", "brake_duty_fr", "brake_duty_rl", "brake_duty_rr"), 1.0)
+
+
+def _push(fw: CFirmware, msg) -> None:
+    assert fw.lib.car_host_push_rx(fw.host, ctypes.byref(cfirmware.to_c_frame(msg))) == 0
+
+
+def _sent(fw: CFirmware) -> list:
+    out, frame = [], CanFrame()
+    while fw.lib.car_host_pop_tx(fw.host, ctypes.byref(frame)):
+        out.append(cfirmware.from_c_frame(frame))
+    return out
+
+
+def _armed(fw: CFirmware, tx: Transmitter, ms_to: int = 30) -> None:
+    """Live rig frames every 1 ms through car_fw_step; ARM with the current token at 10 ms."""
+    for ms in range(1, ms_to + 1):
+        fw.lib.car_host_set_time(fw.host, ms * 1000)
+        for name, values in (("BRAKE_CMD", FULL), ("DRIVE_CMD", {"steer_cmd_rad": 0.0, "throttle": 0.0}),
+                             ("RIG_HEARTBEAT", {"rig_state": 2, "estop": 0})):
+            _push(fw, tx.message(name, values))
+        if ms == 10:
+            _push(fw, tx.message("RIG_COMMAND", {"command": int(RigCommand.ARM), "session_token": fw.token}))
+        fw.lib.car_fw_step(fw.state_buf)
+        _sent(fw)
+    assert fw.state == CarState.ARMED
+
+
+@pytest.mark.parametrize("name", ["IMU_ACCEL", "IMU_GYRO", "WHEEL_SPEED", "STEER_MEAS", "CAR_STATUS", "CAR_DIAG"])
+def test_a_frame_without_sensor_readings_packs_zeros(name):
+    """car_fw_frame(..., sensors = NULL, ...) for a sensor frame read through the NULL pointer (a segfault): it packs
+    zero readings, a frame the rig decodes."""
+    fw = CFirmware(token_seed=1)
+    decoded = CODEC.decode(fw.frame_raw(name, 1000))
+    assert decoded.name == name
+    if name in cfirmware.SENSOR_SIGNALS:
+        assert all(decoded.values[s] == 0 for s in cfirmware.SENSOR_SIGNALS[name])
+
+
+@pytest.mark.parametrize("index", [-1, 4, 1000, -2**31])
+def test_accessors_ignore_an_index_out_of_range(index):
+    """The exported accessors read nothing outside the arrays: NODATA, not valid, not timed out, zero counts."""
+    fw = CFirmware(token_seed=1)
+    lib, buf = fw.lib, fw.state_buf
+    assert lib.car_fw_rx_state(buf, index) == 0
+    assert not lib.car_fw_rx_valid(buf, index, 10**6) and not lib.car_fw_rx_timed_out(buf, index, 10**6)
+    counts = Counts_t(accepted=7)
+    lib.car_fw_counts(buf, index, ctypes.byref(counts))
+    assert all(getattr(counts, f) == 0 for f, _ in Counts_t._fields_)
+
+
+@pytest.mark.parametrize("index", [-1, 6, 99])
+def test_frame_of_an_unknown_index_is_empty(index):
+    fw = CFirmware(token_seed=1)
+    out = CanFrame(id=5, dlc=3)
+    fw.lib.car_fw_frame(fw.state_buf, index, 1000, None, ctypes.byref(out))
+    assert (out.id, out.dlc, bytes(out.data)) == (0, 0, bytes(8))
+
+
+def test_a_transmit_period_of_0_is_never_sent_and_never_divides():
+    """tx_period 0 means car_fw_step never sends the frame (a slot computed from it would divide by zero)."""
+    fw = CFirmware(FirmwareConfig(boot_time_s=0.0), token_seed=1)
+    gyro = cfirmware.TX_FRAMES.index("IMU_GYRO")
+    fw.c_config.tx_period[gyro] = 0
+    assert fw.lib.car_fw_init(fw.state_buf, ctypes.byref(fw.c_config), 0, fw.host) == 0
+    ids = []
+    for ms in range(1, 101):
+        fw.lib.car_host_set_time(fw.host, ms * 1000)
+        fw.lib.car_fw_step(fw.state_buf)
+        ids += [m.arbitration_id for m in _sent(fw)]
+    assert CODEC.spec("IMU_GYRO").frame_id not in ids
+    assert ids.count(CODEC.spec("IMU_ACCEL").frame_id) == 100 and ids.count(CODEC.spec("CAR_STATUS").frame_id) == 10
+
+
+def test_step_sends_the_hal_readings():
+    """car_fw_step packs what the HAL read this tick, every field, each frame from its own reading."""
+    fw = CFirmware(FirmwareConfig(boot_time_s=0.0), token_seed=1)
+    s = Sensors_t(steer=-1234, battery=400)
+    s.accel[:] = [11, -22, 1962]
+    s.gyro[:] = [-5, 6, -7]
+    s.wheel_speed[:] = [100, 101, -102, 103]
+    fw.lib.car_host_set_sensors(fw.host, ctypes.byref(s))
+    got = {}
+    for ms in range(1, 101):
+        fw.lib.car_host_set_time(fw.host, ms * 1000)
+        fw.lib.car_fw_step(fw.state_buf)
+        for m in _sent(fw):
+            d = CODEC.decode(m)
+            got[d.name] = d.values
+    raw = lambda name, sig: round(got[name][sig] / CODEC.db.get_message_by_name(name).get_signal_by_name(sig).scale)
+    assert [raw("IMU_ACCEL", f"accel_{a}_mps2") for a in "xyz"] == [11, -22, 1962]
+    assert [raw("IMU_GYRO", f"gyro_{a}_radps") for a in "xyz"] == [-5, 6, -7]
+    assert [raw("WHEEL_SPEED", f"wheel_speed_{w}_radps") for w in ("fl", "fr", "rl", "rr")] == [100, 101, -102, 103]
+    assert raw("STEER_MEAS", "steer_angle_rad") == -1234 and raw("CAR_STATUS", "battery_V") == 400
+
+
+@pytest.mark.parametrize("version, check", [((16, 0, 0), -5), ((0, 64, 0), -5), ((0, 0, 64), -5),
+                                            ((15, 63, 63), 0), ((0, 0, 0), 0)])
+def test_each_version_bound_alone(version, check):
+    """Each of major, minor and patch is checked on its own (one bad part is enough)."""
+    config = cfirmware.c_config(FirmwareConfig(), CODEC)
+    config.version[:] = list(version)
+    assert cfirmware.library().car_fw_config_check(ctypes.byref(config)) == check
+
+
+@pytest.mark.parametrize("field, low, high", [("error_leak_frames", 17, 96), ("error_leak_budget", 2, 16),
+                                              ("error_window", 4, 100), ("max_delta_counter", 1, 3)])
+def test_the_bounds_themselves_are_allowed(field, low, high):
+    config = cfirmware.c_config(FirmwareConfig(error_budget=1), CODEC)
+    for value in (low, high):
+        setattr(config, field, value)
+        assert cfirmware.library().car_fw_config_check(ctypes.byref(config)) == 0, (field, value)
+
+
+@pytest.mark.parametrize("field", ["drive_timeout", "heartbeat_timeout"])
+def test_every_timeout_must_be_set(field):
+    config = cfirmware.c_config(FirmwareConfig(), CODEC)
+    setattr(config, field, 0)
+    assert cfirmware.library().car_fw_config_check(ctypes.byref(config)) == -1
+
+
+def test_the_session_token_is_never_0_nor_the_old_one():
+    """The core draws again while the random source yields 0 or the current token."""
+    lib = cfirmware.library()
+    host = ctypes.create_string_buffer(lib.car_host_sizeof())
+    buf = ctypes.create_string_buffer(lib.car_fw_sizeof())
+    lib.car_host_init(host)
+    for value in (0, 0, 777, 777, 0, 778):
+        lib.car_host_push_random(host, value)
+    config = cfirmware.c_config(FirmwareConfig(), CODEC)
+    assert lib.car_fw_init(buf, ctypes.byref(config), 0, host) == 0
+    assert lib.car_fw_token(buf) == 777
+    lib.car_fw_update(buf, 10**6, ctypes.byref(cfirmware.Demand_t()))  # BOOT -> DISARMED: a new token
+    assert lib.car_fw_state(buf) == int(CarState.DISARMED) and lib.car_fw_token(buf) == 778
+    assert lib.car_host_random_starved(host) == 0
+
+
+def test_a_heartbeat_out_of_range_requesting_estop_is_not_acted_on():
+    """A frame that failed its range check (here rig_state 4 with estop 1, CRC good) is counted, never acted on."""
+    fw = CFirmware(FirmwareConfig(boot_time_s=0.0), token_seed=2)
+    tx = Transmitter(CODEC)
+    _armed(fw, tx)
+    bad = tx.message("RIG_HEARTBEAT", {"rig_state": 0, "estop": 1})
+    data = bytearray(bad.data)
+    data[1] = (data[1] & 0x8F) | (4 << 4)  # rig_state (bits 12..14) = 4, out of [0|3]; estop (bit 15) stays 1
+    bad.data = e2e.apply_crc(bytes(data), CODEC.spec("RIG_HEARTBEAT").data_id)
+    fault = fw.receive_frame(cfirmware.to_c_frame(bad), 31 * 1000)
+    assert fault is not None and fault.name == "OUT_OF_RANGE"
+    assert fw.state == CarState.ARMED
+
+
+@pytest.mark.parametrize("name, values", [("RIG_HEARTBEAT", {"rig_state": 2, "estop": 1}),
+                                          ("RIG_COMMAND", {"command": int(RigCommand.ESTOP), "session_token": 1}),
+                                          ("RIG_COMMAND", {"command": int(RigCommand.DISARM), "session_token": 1})])
+def test_a_frame_with_a_bad_crc_is_not_acted_on(name, values):
+    fw = CFirmware(FirmwareConfig(boot_time_s=0.0), token_seed=2)
+    tx = Transmitter(CODEC)
+    _armed(fw, tx)
+    msg = tx.message(name, values)
+    msg.data = bytearray([msg.data[0] ^ 0x5A]) + bytearray(msg.data[1:])
+    assert fw.receive_frame(cfirmware.to_c_frame(msg), 31 * 1000).name == "BAD_CRC"
+    assert fw.state == CarState.ARMED
+
+
+def _status(fw: CFirmware, t: int) -> dict:
+    return CODEC.decode(fw.frame_raw("CAR_STATUS", t)).values
+
+
+def test_the_rejected_frame_flag_reports_each_rejection_once():
+    fw = CFirmware(FirmwareConfig(boot_time_s=0.0), token_seed=3)
+    tx = Transmitter(CODEC)
+    assert _status(fw, 1000)["fault_frame_rejected"] == 0
+    msg = tx.message("BRAKE_CMD", FULL)
+    msg.data = bytearray([msg.data[0] ^ 1]) + bytearray(msg.data[1:])
+    fw.receive(msg, 0.002)
+    assert _status(fw, 3000)["fault_frame_rejected"] == 1
+    assert _status(fw, 4000)["fault_frame_rejected"] == 0  # reported: clear until the next rejection
+    fw.receive(can_message(0x7FF), 0.005)  # an unknown ID counts as rejected too
+    assert _status(fw, 6000)["fault_frame_rejected"] == 1 and fw.rx.totals().unknown_id == 1
+
+
+def can_message(frame_id: int) -> can.Message:
+    return can.Message(arbitration_id=frame_id, is_extended_id=False, data=bytes(2))
+
+
+def test_counts_are_kept_per_frame_and_diag_sums_them():
+    """Each frame's counters move only for that frame, as in the reference; CAR_DIAG sums them in three groups."""
+    config = FirmwareConfig(boot_time_s=0.0)
+    fw, py = CFirmware(config, token_seed=4), Firmware(config, CODEC, token_seed=4)
+    tx = Transmitter(CODEC)
+    t = [0.001]
+
+    def feed(name, values, corrupt=None):
+        msg = tx.message(name, values)
+        if corrupt == "crc":
+            msg.data = bytearray([msg.data[0] ^ 1]) + bytearray(msg.data[1:])
+        elif corrupt == "dlc":
+            msg.data, msg.dlc = bytearray(msg.data[:-1]), msg.dlc - 1
+        for car in (fw, py):
+            car.receive(msg, t[0])
+        t[0] += 0.001
+        return msg
+
+    beat = {"rig_state": 1, "estop": 0}
+    feed("BRAKE_CMD", FULL, "crc")
+    for _ in range(2):
+        feed("DRIVE_CMD", {"steer_cmd_rad": 0.1, "throttle": 0.0}, "dlc")
+    last = feed("RIG_HEARTBEAT", beat)
+    for car in (fw, py):
+        car.receive(last, t[0])  # repeated counter
+    for _ in range(3):
+        feed("RIG_HEARTBEAT", beat)
+        feed("BRAKE_CMD", FULL)
+    for name in cfirmware.RX_FRAMES:
+        assert fw.rx.counts(name) == py.rx.status(name, t[0]).counts, name
+    assert fw.rx.counts("BRAKE_CMD").bad_crc == 1 and fw.rx.counts("DRIVE_CMD").wrong_length == 2
+    assert fw.rx.counts("RIG_HEARTBEAT").counter_repeated == 1
+    assert fw.rx.counts("RIG_COMMAND") == cfirmware.RxCounts()
+    diag = CODEC.decode(fw.frame_raw("CAR_DIAG", 20000)).values
+    not_valid = fw.rx.totals().not_valid
+    assert (diag["rejected_crc"], diag["rejected_counter"], diag["rejected_other"]) == (1, 1, 2 + not_valid)
+    assert (diag["fw_major"], diag["fw_minor"], diag["fw_patch"]) == tuple(config.version)
