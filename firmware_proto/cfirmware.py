@@ -34,7 +34,8 @@ from sim.config import ConfigError, require
 
 log = logging.getLogger(__name__)
 
-C_DIR = Path(__file__).resolve().parent / "c"
+# $RIG_FIRMWARE_C_DIR builds a copy of the sources instead (the mutation run, firmware_proto/c/tools/mutate.py)
+C_DIR = Path(os.environ.get("RIG_FIRMWARE_C_DIR") or Path(__file__).resolve().parent / "c")
 SOURCES = ("car.c", "car_e2e.c", "car_fw.c", "host/car_hal_host.c")
 HEADERS = ("car.h", "car_e2e.h", "car_e2e_ids.h", "car_fw.h", "car_hal.h")
 CFLAGS = ("-std=c99", "-O2", "-fPIC", "-shared", "-Wall", "-Wextra", "-Werror", "-pedantic")

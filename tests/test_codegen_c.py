@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 from cantools.database.can.c_source import camel_to_snake_case
 
-from firmware_proto import codegen
+from firmware_proto import cfirmware, codegen
 from firmware_proto.codec import Codec
 
 CODEC = Codec()
@@ -173,7 +173,7 @@ def test_c_receive_machine_agrees_with_python(tmp_path):
         lines.append("    }")
     lines += ["    (void)f;", "    return 0;", "}", ""]
     (tmp_path / "m.c").write_text("\n".join(lines))
-    c_dir = codegen.C_DIR
+    c_dir = cfirmware.C_DIR  # the core's sources (a mutated copy under $RIG_FIRMWARE_C_DIR)
     subprocess.run([GCC, *CFLAGS, "-I", str(c_dir), str(c_dir / "car_e2e.c"), str(tmp_path / "m.c"), "-o",
                     str(tmp_path / "m")], check=True, capture_output=True, text=True)
     out = subprocess.run([str(tmp_path / "m")], check=True, capture_output=True, text=True).stdout.split("\n")
