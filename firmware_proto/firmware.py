@@ -47,6 +47,7 @@ from __future__ import annotations
 import random
 from collections import deque
 from dataclasses import dataclass
+from pathlib import Path
 
 import can
 
@@ -58,6 +59,10 @@ from sim.config import require
 COMMAND_FRAMES = ("BRAKE_CMD", "DRIVE_CMD", "RIG_HEARTBEAT")
 DIAG_MAX = 4095  # the 12-bit counters of CAR_DIAG saturate here
 TOKEN_MAX = 0xFFFF
+# The firmware version (major.minor.patch), set in one place: firmware_proto/c/VERSION, which the board build
+# (board/stm32f4/Makefile: fw_ident.h) and the C core's host settings (cfirmware.c_config) read too.
+VERSION: tuple[int, int, int] = tuple(int(v) for v in (Path(__file__).resolve().parent / "c" / "VERSION")
+                                      .read_text().strip().split("."))  # type: ignore[assignment]
 BRAKE_INVALID = "BRAKE_CMD invalid"  # the latched cause of an error-budget fail-safe
 BRAKE_SCORE = "BRAKE_CMD error score"  # the latched cause of a long-horizon error-score fail-safe
 
@@ -80,7 +85,7 @@ class FirmwareConfig:
     error_budget: int = 4  # more invalid BRAKE_CMD frames than this in the window: fail-safe
     error_leak_frames: int = 64  # D: an invalid BRAKE_CMD adds D to the error score, a new valid one drains 1
     error_leak_budget: int = 8  # B: an error score above B * D while armed: fail-safe
-    version: tuple[int, ...] = (0, 1, 0)
+    version: tuple[int, ...] = VERSION
 
     def __post_init__(self):
         _bounded(self.brake_timeout_s, "brake_timeout_s", 0.003, 0.100, "s",

@@ -9,7 +9,7 @@ _Min_Stack = 0x800;
 SECTIONS
 {
     .isr_vector : { KEEP(*(.isr_vector)) } > FLASH
-    .text : { *(.text*) *(.rodata*) . = ALIGN(4); } > FLASH
+    .text : { *(.text*) *(.rodata*) KEEP(*(.fw_ident)) . = ALIGN(4); } > FLASH
     .ARM.exidx : { *(.ARM.exidx*) } > FLASH
     _sidata = LOADADDR(.data);
     .data : { _sdata = .; *(.data*) . = ALIGN(4); _edata = .; } > RAM AT > FLASH
