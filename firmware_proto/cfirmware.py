@@ -39,6 +39,11 @@ C_DIR = Path(os.environ.get("RIG_FIRMWARE_C_DIR") or Path(__file__).resolve().pa
 SOURCES = ("car.c", "car_e2e.c", "car_fw.c", "host/car_hal_host.c")
 HEADERS = ("car.h", "car_e2e.h", "car_e2e_ids.h", "car_fw.h", "car_hal.h")
 CFLAGS = ("-std=c99", "-O2", "-fPIC", "-shared", "-Wall", "-Wextra", "-Werror", "-pedantic")
+# $RIG_FIRMWARE_SANITIZE=1: the same library under AddressSanitizer and UndefinedBehaviorSanitizer (any finding
+# aborts). Python itself is not instrumented, so the process must start with the ASan runtime first:
+#   LD_PRELOAD=$(gcc -print-file-name=libasan.so) ASAN_OPTIONS=detect_leaks=0 RIG_FIRMWARE_SANITIZE=1 pytest ...
+# (.ci/run does; the leak check is off because the interpreter's own allocations are never freed).
+SANITIZE_FLAGS = ("-fsanitize=address,undefined", "-fno-sanitize-recover=all", "-fno-omit-frame-pointer", "-g")
 RX_FRAMES = ("RIG_COMMAND", "BRAKE_CMD", "DRIVE_CMD", "RIG_HEARTBEAT")  # enum car_fw_rx
 TX_FRAMES = ("IMU_ACCEL", "IMU_GYRO", "WHEEL_SPEED", "STEER_MEAS", "CAR_STATUS", "CAR_DIAG")  # enum car_fw_tx
 FAULTS = (None, Fault.UNKNOWN_ID, Fault.WRONG_LENGTH, Fault.BAD_CRC, Fault.OUT_OF_RANGE, Fault.COUNTER_REPEATED,
@@ -114,6 +119,8 @@ def build(defines: Iterable[str] = ()) -> Path:
     defines = tuple(sorted(defines))
     cc = compiler()
     flags = list(CFLAGS) + [f"-D{d}" for d in defines]
+    if os.environ.get("RIG_FIRMWARE_SANITIZE") == "1":
+        flags += SANITIZE_FLAGS
     digest = hashlib.sha256()
     for name in SOURCES + HEADERS:
         digest.update(name.encode() + b"\0" + (C_DIR / name).read_bytes())

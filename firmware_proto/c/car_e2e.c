@@ -10,9 +10,9 @@
 #define CAR_E2E_CRC8_INIT (0xFFu)
 #define CAR_E2E_CRC8_XOR_OUT (0xFFu)
 
-static uint8_t crc8_update(uint8_t crc, uint8_t byte)
+static uint8_t crc8_update(uint8_t crc_in, uint8_t byte)
 {
-    crc ^= byte;
+    uint8_t crc = (uint8_t)(crc_in ^ byte);
 
     for (int bit = 0; bit < 8; bit++) {
         if ((crc & 0x80u) != 0u) {
@@ -134,6 +134,8 @@ car_e2e_sm_state_t car_e2e_sm_add(car_e2e_sm_t *sm, const car_e2e_sm_config_t *c
         sm->ok_count--;
     } else if (is_error(old)) {
         sm->error_count--;
+    } else {
+        /* an empty slot (-1) or NONEWDATA: neither count */
     }
 
     sm->window[sm->top] = (int8_t)status;
@@ -143,6 +145,8 @@ car_e2e_sm_state_t car_e2e_sm_add(car_e2e_sm_t *sm, const car_e2e_sm_config_t *c
         sm->ok_count++;
     } else if (is_error((int)status)) {
         sm->error_count++;
+    } else {
+        /* NONEWDATA: neither count */
     }
 
     if (sm->state == CAR_E2E_INIT) {
@@ -150,6 +154,8 @@ car_e2e_sm_state_t car_e2e_sm_add(car_e2e_sm_t *sm, const car_e2e_sm_config_t *c
             sm->state = CAR_E2E_INVALID;
         } else if (sm->ok_count >= config->min_ok_init) {
             sm->state = CAR_E2E_VALID;
+        } else {
+            /* INIT stays INIT */
         }
     } else if (sm->state == CAR_E2E_VALID) {
         if (sm->error_count > config->max_error_valid) {

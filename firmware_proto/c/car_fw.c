@@ -251,7 +251,7 @@ static car_fw_counts_t totals(const car_fw_t *fw)
     car_fw_counts_t sum;
     int i;
 
-    memset(&sum, 0, sizeof(sum));
+    (void)memset(&sum, 0, sizeof(sum));
     for (i = 0; i < CAR_FW_RX_COUNT; i++) {
         const car_fw_counts_t *c = &fw->rx[i].counts;
         sum.accepted += c->accepted;
@@ -399,7 +399,7 @@ int car_fw_receive(car_fw_t *fw, const car_can_frame_t *frame, uint64_t now)
     int rx;
     int fault;
 
-    memset(&f, 0, sizeof(f)); /* a frame that fails its CRC is never unpacked: f holds no stack garbage */
+    (void)memset(&f, 0, sizeof(f)); /* a frame that fails its CRC is never unpacked: f holds no stack garbage */
     fault = rx_check(fw, frame, now, &rx, &intact, &f);
 
     /* an extended, remote or error frame with BRAKE_CMD's ID is no BRAKE_CMD (the reference names it unknown) */
@@ -440,7 +440,7 @@ void car_fw_update(car_fw_t *fw, uint64_t now, car_fw_demand_t *demand)
         }
     }
     if (fw->state != STATE_ARMED) {
-        memset(demand, 0, sizeof(*demand));
+        (void)memset(demand, 0, sizeof(*demand));
         return;
     }
     demand->brake_duty[0] = fw->brake.brake_duty_fl;
@@ -569,7 +569,7 @@ void car_fw_frame(car_fw_t *fw, int tx, uint64_t now, const car_fw_sensors_t *se
     const car_fw_sensors_t *s = sensors != NULL ? sensors : &NO_SENSORS;
     int length;
 
-    memset(out, 0, sizeof(*out));
+    (void)memset(out, 0, sizeof(*out));
     if (tx < 0 || tx >= (int)CAR_FW_TX_COUNT) {
         return; /* no such frame: id 0, dlc 0 */
     }
@@ -593,7 +593,7 @@ int car_fw_init(car_fw_t *fw, const car_fw_config_t *config, uint64_t now, void 
     int check = car_fw_config_check(config);
     int i;
 
-    memset(fw, 0, sizeof(*fw));
+    (void)memset(fw, 0, sizeof(*fw));
     fw->config = *config;
     fw->hal = hal;
     fw->start = now;
@@ -634,7 +634,7 @@ void car_fw_step(car_fw_t *fw)
     bool have_sensors = false;
     int tx;
 
-    memset(&sensors, 0, sizeof(sensors)); /* a port's read that leaves a field unwritten sends 0, not stack garbage */
+    (void)memset(&sensors, 0, sizeof(sensors)); /* a port's read that leaves a field unwritten sends 0, not stack garbage */
     fw->now += (uint32_t)(hal_us - fw->last_hal_us); /* wrap-safe: the 32-bit difference */
     fw->last_hal_us = hal_us;
     while (car_hal_can_receive(fw->hal, &frame)) {
@@ -685,7 +685,7 @@ void car_fw_counts(const car_fw_t *fw, int rx, car_fw_counts_t *out)
     if (rx_ok(rx)) {
         *out = fw->rx[rx].counts;
     } else {
-        memset(out, 0, sizeof(*out));
+        (void)memset(out, 0, sizeof(*out));
     }
 }
 
