@@ -242,3 +242,13 @@ def test_counts_are_kept_per_frame_and_diag_sums_them():
     not_valid = fw.rx.totals().not_valid
     assert (diag["rejected_crc"], diag["rejected_counter"], diag["rejected_other"]) == (1, 1, 2 + not_valid)
     assert (diag["fw_major"], diag["fw_minor"], diag["fw_patch"]) == tuple(config.version)
+
+
+@pytest.mark.parametrize("field, value, code", [("brake_timeout", 0, -1), ("max_delta_counter", 4, -2),
+                                                ("error_window", 3, -3), ("error_budget", 10, -4),
+                                                ("error_leak_frames", 97, -6), ("error_leak_budget", 1, -7)])
+def test_config_check_names_the_first_bad_setting(field, value, code):
+    """car_fw_config_check's code names the setting (car_fw.h): -1 timeouts .. -7 error_leak_budget."""
+    config = cfirmware.c_config(FirmwareConfig(), CODEC)
+    setattr(config, field, value)
+    assert cfirmware.library().car_fw_config_check(ctypes.byref(config)) == code
