@@ -252,3 +252,26 @@ def test_config_check_names_the_first_bad_setting(field, value, code):
     config = cfirmware.c_config(FirmwareConfig(), CODEC)
     setattr(config, field, value)
     assert cfirmware.library().car_fw_config_check(ctypes.byref(config)) == code
+
+
+def test_the_first_tick_counts_from_the_start_time():
+    """car_fw_step extends the HAL clock from the time car_fw_init was given: booted at HAL 10 s with a 50 ms boot
+    time, the car is still in BOOT 1 ms later and DISARMED 50 ms later (a clock extended from 0 would jump 10 s)."""
+    fw = CFirmware(FirmwareConfig(boot_time_s=0.050), token_seed=1, start_s=10.0)
+    for ms, state in ((1, CarState.BOOT), (49, CarState.BOOT), (51, CarState.DISARMED)):
+        fw.lib.car_host_set_time(fw.host, 10_000_000 + ms * 1000)
+        fw.lib.car_fw_step(fw.state_buf)
+        assert fw.state == state, ms
+
+
+def test_init_starts_from_a_clean_state():
+    """car_fw_init on a state already used (a restart without a reset) forgets every count, latch and frame."""
+    fw = CFirmware(FirmwareConfig(boot_time_s=0.0), token_seed=2)
+    tx = Transmitter(CODEC)
+    _armed(fw, tx)
+    msg = tx.message("BRAKE_CMD", FULL)
+    msg.data = bytearray([msg.data[0] ^ 1]) + bytearray(msg.data[1:])
+    fw.receive(msg, 0.031)
+    assert fw.lib.car_fw_init(fw.state_buf, ctypes.byref(fw.c_config), 40_000, fw.host) == 0
+    assert fw.state == CarState.BOOT and fw.rx.totals() == cfirmware.RxCounts()
+    assert fw.rx.state("BRAKE_CMD").name == "NODATA" and fw.brake_score == 0 and fw.latched_bits == 0
