@@ -45,7 +45,8 @@ CFLAGS = ("-std=c99", "-O2", "-fPIC", "-shared", "-Wall", "-Wextra", "-Werror", 
 # (.ci/run does; the leak check is off because the interpreter's own allocations are never freed).
 SANITIZE_FLAGS = ("-fsanitize=address,undefined", "-fno-sanitize-recover=all", "-fno-omit-frame-pointer", "-g")
 RX_FRAMES = ("RIG_COMMAND", "BRAKE_CMD", "DRIVE_CMD", "RIG_HEARTBEAT")  # enum car_fw_rx
-TX_FRAMES = ("IMU_ACCEL", "IMU_GYRO", "WHEEL_SPEED", "STEER_MEAS", "CAR_STATUS", "CAR_DIAG")  # enum car_fw_tx
+TX_FRAMES = ("IMU_ACCEL", "IMU_GYRO", "WHEEL_SPEED", "STEER_MEAS", "CAR_STATUS", "CAR_DIAG",
+             "FW_IDENT")  # enum car_fw_tx
 FAULTS = (None, Fault.UNKNOWN_ID, Fault.WRONG_LENGTH, Fault.BAD_CRC, Fault.OUT_OF_RANGE, Fault.COUNTER_REPEATED,
           Fault.COUNTER_JUMP, Fault.NOT_VALID)  # enum car_fw_fault
 ARM_REFUSED = ("", "repeated RIG_COMMAND", "session token", "state", "heartbeat requests E-stop",
@@ -76,7 +77,8 @@ class Config(ctypes.Structure):
                 ("tx_period", ctypes.c_uint64 * len(TX_FRAMES)), ("low_battery_raw", ctypes.c_uint16),
                 ("max_delta_counter", ctypes.c_uint8), ("error_window", ctypes.c_uint8),
                 ("error_budget", ctypes.c_uint8), ("error_leak_frames", ctypes.c_uint8),
-                ("error_leak_budget", ctypes.c_uint8), ("version", ctypes.c_uint8 * 3)]
+                ("error_leak_budget", ctypes.c_uint8), ("version", ctypes.c_uint8 * 3),
+                ("source_hash", ctypes.c_uint32)]
 
 
 class Demand_t(ctypes.Structure):
@@ -188,7 +190,8 @@ def c_config(config: FirmwareConfig, codec: Codec, time_unit_s: float = 1e-6, ra
                  heartbeat_timeout=units(config.heartbeat_timeout_s), boot_time=units(config.boot_time_s),
                  low_battery_raw=low_raw, max_delta_counter=config.max_delta_counter,
                  error_window=config.error_window, error_budget=config.error_budget,
-                 error_leak_frames=config.error_leak_frames, error_leak_budget=config.error_leak_budget)
+                 error_leak_frames=config.error_leak_frames, error_leak_budget=config.error_leak_budget,
+                 source_hash=config.source_hash)
     for i, name in enumerate(TX_FRAMES):
         out.tx_period[i] = units(codec.spec(name).period_s)
     out.version[:] = list(config.version)

@@ -173,7 +173,7 @@ class EmulatedCar:
                 return self.firmware.frame(name, self.t_s, self.sensors.values(name, self.t_s))
             if name == "CAR_STATUS":
                 return self.firmware.frame(name, self.t_s, battery_V=self.sensors.battery_V(self.t_s))
-            if name == "CAR_DIAG":
+            if name in ("CAR_DIAG", "FW_IDENT"):
                 return self.firmware.frame(name, self.t_s)
             raise KeyError(f"the emulated car has no source for frame {name}")
         if name in FRAME_SIGNALS:
@@ -182,6 +182,8 @@ class EmulatedCar:
             values = self.firmware.status_values(self.t_s, self.sensors.battery_V(self.t_s))
         elif name == "CAR_DIAG":
             values = self.firmware.diag_values()
+        elif name == "FW_IDENT":
+            values = self.firmware.ident_values()
         else:
             raise KeyError(f"the emulated car has no source for frame {name}")
         return self.tx.message(name, values)

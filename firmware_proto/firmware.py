@@ -5,7 +5,7 @@ Driven by a clock value passed in (seconds, monotonic), never the wall clock:
     fw = Firmware(FirmwareConfig(), start_s=0.0)
     fw.receive(msg, t_s)            # every received frame; only new valid data is acted on
     demand = fw.update(t_s)         # once per control tick: what the actuators must do now
-    fw.status_values(t_s, battery_V), fw.diag_values()   # payloads of CAR_STATUS and CAR_DIAG
+    fw.status_values(t_s, battery_V), fw.diag_values(), fw.ident_values()   # CAR_STATUS, CAR_DIAG, FW_IDENT
 
 Frames go through rx_check.RxChecker (the E2E machine of firmware_proto.e2e): a frame is new valid
 data only when intact, its counter new (never a repeat) and its supervision VALID. The watchdogs
@@ -86,6 +86,7 @@ class FirmwareConfig:
     error_leak_frames: int = 64  # D: an invalid BRAKE_CMD adds D to the error score, a new valid one drains 1
     error_leak_budget: int = 8  # B: an error score above B * D while armed: fail-safe
     version: tuple[int, ...] = VERSION
+    source_hash: int = 0  # FW_IDENT's build identity: 32 bits of the sources' SHA-256 (0: a build without one)
 
     def __post_init__(self):
         _bounded(self.brake_timeout_s, "brake_timeout_s", 0.003, 0.100, "s",
@@ -118,6 +119,8 @@ class FirmwareConfig:
         require(len(self.version) == 3 and 0 <= self.version[0] <= 15
                 and all(0 <= v <= 63 for v in self.version[1:]), "version",
                 "[major 0..15, minor 0..63, patch 0..63]", self.version)
+        require(isinstance(self.source_hash, int) and 0 <= self.source_hash <= 0xFFFFFFFF, "source_hash",
+                "an integer 0..2^32-1", self.source_hash)
 
     def supervision(self) -> SupervisionConfig:
         """The E2E supervision of the car's received frames: this window and budget, strict INIT."""
@@ -318,6 +321,11 @@ class Firmware:
                       fault_low_battery=float(battery_V < self.config.low_battery_V))
         self._rejected_at_status = rejected
         return values
+
+    def ident_values(self) -> dict[str, float]:
+        """FW_IDENT payload: the build identity (version, source hash)."""
+        major, minor, patch = self.config.version
+        return {"fw_major": major, "fw_minor": minor, "fw_patch": patch, "source_hash": self.config.source_hash}
 
     def diag_values(self) -> dict[str, float]:
         """CAR_DIAG payload: firmware version and saturating rejected-frame counters."""

@@ -216,6 +216,7 @@ class LoopResult:
     t0_mono_ns: int | None
     realtime: dict
     phase_lock: dict
+    car_firmware: str = ""  # the car's FW_IDENT (version and source hash), run.json's software.car_firmware
     error: BaseException | None = field(default=None, repr=False)
 
     @property
@@ -489,4 +490,5 @@ class RigLoop:
                 "guard_us": self.config.phase_guard_s * 1e6}
         return LoopResult(status=status, ticks=self.tick, timing=timing, frames=frames, safety=list(self.safety),
                           car_state=self.car_state.name if self.car_state is not None else None,
-                          t0_mono_ns=self.t0_ns, realtime=realtime, phase_lock=lock, error=error)
+                          t0_mono_ns=self.t0_ns, realtime=realtime, phase_lock=lock,
+                          car_firmware=self.rx.car_firmware(), error=error)

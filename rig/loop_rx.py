@@ -42,6 +42,7 @@ class ReceiveSide:
         self.frames_this_tick = 0
         self.rejected_this_tick = 0
         self.discarded_before_start = 0
+        self.fw_ident: Mapping[str, float] | None = None
 
     def on_frame(self, msg: can.Message, t_ns: int) -> None:
         """Stamp, log and check one received frame; keep it if accepted."""
@@ -49,6 +50,8 @@ class ReceiveSide:
             self._log(msg, t_ns, True)
         self.frames_this_tick += 1
         result = self.rx.check(msg, (t_ns - self.clock0_ns) * 1e-9)
+        if result.name == "FW_IDENT" and result.intact is not None:
+            self.fw_ident = result.intact.values  # identity, not data: any intact one (1 Hz: the first is at 1 s)
         if not result.ok:
             self.rejected_this_tick += result.fault is not Fault.NOT_VALID  # intact, supervision not VALID yet
             return
@@ -115,6 +118,13 @@ class ReceiveSide:
             gyro_radps=np.array((gyr["gyro_x_radps"], gyr["gyro_y_radps"], gyr["gyro_z_radps"])),
             accel_mps2=np.array((acc["accel_x_mps2"], acc["accel_y_mps2"], acc["accel_z_mps2"])),
             wheel_speed_radps=np.array([whl[s] for s in _WHEEL_SIGNALS]))
+
+    def car_firmware(self) -> str:
+        """The car's build identity from its latest FW_IDENT ("0.1.0 src 1a2b3c4d"), for run.json's software."""
+        v = self.fw_ident
+        if v is None:
+            return "no FW_IDENT received"
+        return f"{int(v['fw_major'])}.{int(v['fw_minor'])}.{int(v['fw_patch'])} src {int(v['source_hash']):08x}"
 
     def take_counts(self) -> tuple[int, int]:
         """Frames received and rejected since the last call (one tick's worth)."""

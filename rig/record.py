@@ -402,7 +402,7 @@ class RunRecorder:
         errors.extend(writer_report.get("errors", []))
         files = dataclasses.replace(self.record.files, trace_format=writer_report.get("trace_format",
                                                                                       self.record.files.trace_format))
-        results = {k: v for k, v in final.items() if k not in ("ended_utc", "t0_epoch_s", "t0_mono_s")}
+        results = {k: v for k, v in final.items() if k not in ("ended_utc", "t0_epoch_s", "t0_mono_s", "software")}
         for fmt in self.log_formats if convert_blf else ():
             key, convert = f"frames_{fmt}", CONVERTERS[fmt]
             started = time.perf_counter()
@@ -425,6 +425,7 @@ class RunRecorder:
             results["record_errors"] = errors
         self.record = dataclasses.replace(
             self.record, status=status, files=files, results={**self.record.results, **results}, twin=twin,
+            software={**self.record.software, **final.get("software", {})},  # the car's FW_IDENT, known at the end
             **{k: final[k] for k in ("ended_utc", "t0_epoch_s", "t0_mono_s") if k in final})
         write_run(self.dir, self.record)
         return self.metadata

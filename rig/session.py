@@ -339,6 +339,7 @@ def run(spec: RunSpec, bus: can.BusABC | None = None, stop: StopFlag | None = No
             "phase_lock": result.phase_lock,
             "ticks": result.ticks,
             "imu_bias": _bias_dict(session.bias),
+            "software": {"car_firmware": result.car_firmware},
         }
         meta = recorder.close(result.status, final)
     finally:

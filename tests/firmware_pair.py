@@ -30,7 +30,7 @@ UNIT_S = 2.0 ** -20
 MS = 1 / (1000 * UNIT_S)  # units per millisecond (1048.576)
 CODEC = Codec()
 CYCLIC = ("BRAKE_CMD", "DRIVE_CMD", "RIG_HEARTBEAT")
-TX = ("IMU_ACCEL", "IMU_GYRO", "WHEEL_SPEED", "STEER_MEAS", "CAR_STATUS", "CAR_DIAG")
+TX = ("IMU_ACCEL", "IMU_GYRO", "WHEEL_SPEED", "STEER_MEAS", "CAR_STATUS", "CAR_DIAG", "FW_IDENT")
 FAULTS = ("crc", "dlc", "range", "repeat", "jump", "unknown", "extended", "remote", "error", "car_frame")
 OUT_OF_RANGE = {"BRAKE_CMD": ("brake_duty_rl", 1001, 1023), "DRIVE_CMD": ("steer_cmd_rad", 15001, 32767),
                 "RIG_HEARTBEAT": ("rig_state", 4, 7), "RIG_COMMAND": ("command", 5, 15)}
@@ -157,6 +157,8 @@ class Pair:
             values = self.py.status_values(ts, raw["battery"] * battery_scale)
         elif name == "CAR_DIAG":
             values = self.py.diag_values()
+        elif name == "FW_IDENT":
+            values = self.py.ident_values()
         else:
             signals = CODEC.db.get_message_by_name(name).signals
             source = {"IMU_ACCEL": raw["accel"], "IMU_GYRO": raw["gyro"], "WHEEL_SPEED": raw["wheel_speed"],
@@ -331,7 +333,8 @@ def random_config(r: random.Random) -> FirmwareConfig:
                           max_delta_counter=r.randint(1, 3), error_window=window,
                           error_budget=r.randint(0, (window - 1) // 2), error_leak_frames=r.randint(17, 96),
                           error_leak_budget=r.randint(2, 16), version=(r.randint(0, 15), r.randint(0, 63),
-                                                                                 r.randint(0, 63)))
+                                                                                 r.randint(0, 63)),
+                          source_hash=(window * 2654435761) & 0xFFFFFFFF)  # no extra draw: the streams stay
 
 
 def exact(config: FirmwareConfig) -> FirmwareConfig:

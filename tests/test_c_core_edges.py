@@ -48,7 +48,7 @@ def _armed(fw: CFirmware, tx: Transmitter, ms_to: int = 30) -> None:
     assert fw.state == CarState.ARMED
 
 
-@pytest.mark.parametrize("name", ["IMU_ACCEL", "IMU_GYRO", "WHEEL_SPEED", "STEER_MEAS", "CAR_STATUS", "CAR_DIAG"])
+@pytest.mark.parametrize("name", cfirmware.TX_FRAMES)
 def test_a_frame_without_sensor_readings_packs_zeros(name):
     """car_fw_frame(..., sensors = NULL, ...) for a sensor frame read through the NULL pointer (a segfault): it packs
     zero readings, a frame the rig decodes."""
@@ -71,7 +71,7 @@ def test_accessors_ignore_an_index_out_of_range(index):
     assert all(getattr(counts, f) == 0 for f, _ in Counts_t._fields_)
 
 
-@pytest.mark.parametrize("index", [-1, 6, 99])
+@pytest.mark.parametrize("index", [-1, 7, 99])
 def test_frame_of_an_unknown_index_is_empty(index):
     fw = CFirmware(token_seed=1)
     out = CanFrame(id=5, dlc=3)
@@ -275,3 +275,23 @@ def test_init_starts_from_a_clean_state():
     assert fw.lib.car_fw_init(fw.state_buf, ctypes.byref(fw.c_config), 40_000, fw.host) == 0
     assert fw.state == CarState.BOOT and fw.rx.totals() == cfirmware.RxCounts()
     assert fw.rx.state("BRAKE_CMD").name == "NODATA" and fw.brake_score == 0 and fw.latched_bits == 0
+
+
+def test_fw_ident_reports_the_version_and_source_hash_once_a_second():
+    """FW_IDENT (car.dbc, 1 Hz) carries the build identity: the version (firmware_proto/c/VERSION) and the
+    source hash the board build puts in the settings; car_fw_step sends it at its period."""
+    config = FirmwareConfig(boot_time_s=0.0, version=(3, 45, 6), source_hash=0x89ABCDEF)
+    fw = CFirmware(config, token_seed=1)
+    ident = CODEC.spec("FW_IDENT")
+    sent = []
+    for ms in range(1, 2501):
+        fw.lib.car_host_set_time(fw.host, ms * 1000)
+        fw.lib.car_fw_step(fw.state_buf)
+        sent += [(ms, m) for m in _sent(fw) if m.arbitration_id == ident.frame_id]
+    assert [ms for ms, _ in sent] == [1000, 2000]
+    values = [CODEC.decode(m) for _, m in sent]
+    assert [d.counter for d in values] == [0, 1]
+    assert {k: int(v) for k, v in values[0].values.items()} == {"fw_major": 3, "fw_minor": 45, "fw_patch": 6,
+                                                                "source_hash": 0x89ABCDEF}
+    py = Firmware(config, CODEC)
+    assert bytes(Transmitter(CODEC).message("FW_IDENT", py.ident_values()).data) == bytes(sent[0][1].data)

@@ -253,3 +253,26 @@ def test_trace_rows_cross_the_writer_pipe_as_bytes_unchanged():
     assert columns_of(rows_of(cols))["gyro_x_radps"].tolist() == cols["gyro_x_radps"].tolist()
     with pytest.raises(ValueError, match="not a whole number"):
         rows_from_bytes(buf.rows().tobytes()[:-3])
+
+
+def test_the_cars_fw_ident_goes_into_run_json_software(tmp_path):
+    """The rig keeps the car's latest FW_IDENT (ReceiveSide.car_firmware) and the run record merges it into
+    run.json's software section at the end (software.car_firmware)."""
+    from firmware_proto.codec import Codec, Transmitter
+    from rig.loop_rx import ReceiveSide
+
+    codec = Codec()
+    bus = can.Bus(interface="virtual", channel=f"fw-ident-{os.getpid()}")
+    try:
+        rx = ReceiveSide(bus, codec, 1.0, 0)
+        assert rx.car_firmware() == "no FW_IDENT received"
+        msg = Transmitter(codec).message("FW_IDENT", {"fw_major": 0, "fw_minor": 1, "fw_patch": 2,
+                                                      "source_hash": 0x1A2B3C4D})
+        rx.on_frame(msg, 1_000_000)
+        assert rx.car_firmware() == "0.1.2 src 1a2b3c4d"
+    finally:
+        bus.shutdown()
+    rec = _recorder(tmp_path)
+    rec.close("complete", {"timing": {}, "software": {"car_firmware": "0.1.2 src 1a2b3c4d"}})
+    meta = json.loads((rec.dir / "run.json").read_text())
+    assert meta["software"]["car_firmware"] == "0.1.2 src 1a2b3c4d" and "software" not in meta.get("results", {})

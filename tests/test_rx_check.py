@@ -37,7 +37,7 @@ def corrupt(msg: can.Message) -> can.Message:
 def test_tracks_what_the_receiver_receives():
     assert set(car_rx().frames) == {"BRAKE_CMD", "DRIVE_CMD", "RIG_HEARTBEAT", "RIG_COMMAND"}
     assert set(RxChecker(CODEC, receiver="RIG").frames) == {
-        "IMU_ACCEL", "IMU_GYRO", "WHEEL_SPEED", "STEER_MEAS", "CAR_STATUS", "CAR_DIAG"}
+        "IMU_ACCEL", "IMU_GYRO", "WHEEL_SPEED", "STEER_MEAS", "CAR_STATUS", "CAR_DIAG", "FW_IDENT"}
 
 
 def test_counter_status_is_profile_2_like():

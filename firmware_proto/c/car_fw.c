@@ -513,6 +513,19 @@ static int pack_diag(car_fw_t *fw, uint8_t *data)
     return car_car_diag_pack(data, &m, 8u);
 }
 
+static int pack_ident(car_fw_t *fw, uint8_t *data)
+{
+    struct car_fw_ident_t m;
+
+    (void)car_fw_ident_init(&m);
+    m.counter = fw->tx_counter[CAR_FW_TX_FW_IDENT];
+    m.fw_major = fw->config.version[0];
+    m.fw_minor = fw->config.version[1];
+    m.fw_patch = fw->config.version[2];
+    m.source_hash = fw->config.source_hash;
+    return car_fw_ident_pack(data, &m, 8u);
+}
+
 static int pack_sensor(car_fw_t *fw, int tx, const car_fw_sensors_t *s, uint8_t *data)
 {
     uint8_t counter = fw->tx_counter[tx];
@@ -558,10 +571,10 @@ static int pack_sensor(car_fw_t *fw, int tx, const car_fw_sensors_t *s, uint8_t 
 
 static const uint32_t TX_ID[CAR_FW_TX_COUNT] = {
     CAR_IMU_ACCEL_FRAME_ID, CAR_IMU_GYRO_FRAME_ID, CAR_WHEEL_SPEED_FRAME_ID, CAR_STEER_MEAS_FRAME_ID,
-    CAR_CAR_STATUS_FRAME_ID, CAR_CAR_DIAG_FRAME_ID};
+    CAR_CAR_STATUS_FRAME_ID, CAR_CAR_DIAG_FRAME_ID, CAR_FW_IDENT_FRAME_ID};
 static const uint8_t TX_DATA_ID[CAR_FW_TX_COUNT] = {
     CAR_IMU_ACCEL_E2E_DATA_ID, CAR_IMU_GYRO_E2E_DATA_ID, CAR_WHEEL_SPEED_E2E_DATA_ID,
-    CAR_STEER_MEAS_E2E_DATA_ID, CAR_CAR_STATUS_E2E_DATA_ID, CAR_CAR_DIAG_E2E_DATA_ID};
+    CAR_STEER_MEAS_E2E_DATA_ID, CAR_CAR_STATUS_E2E_DATA_ID, CAR_CAR_DIAG_E2E_DATA_ID, CAR_FW_IDENT_E2E_DATA_ID};
 
 void car_fw_frame(car_fw_t *fw, int tx, uint64_t now, const car_fw_sensors_t *sensors, car_can_frame_t *out)
 {
@@ -577,6 +590,8 @@ void car_fw_frame(car_fw_t *fw, int tx, uint64_t now, const car_fw_sensors_t *se
         length = pack_status(fw, now, s->battery, out->data);
     } else if (tx == CAR_FW_TX_CAR_DIAG) {
         length = pack_diag(fw, out->data);
+    } else if (tx == CAR_FW_TX_FW_IDENT) {
+        length = pack_ident(fw, out->data);
     } else {
         length = pack_sensor(fw, tx, s, out->data);
     }

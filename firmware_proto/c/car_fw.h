@@ -7,7 +7,7 @@
  * BRAKE_CMD / DRIVE_CMD / RIG_HEARTBEAT, E-stop, the E2E receive checks (per-frame check status feeding the
  * supervision state machine NODATA / INIT / VALID / INVALID over a window), the error-budget fail-safe and
  * the long-horizon error score of BRAKE_CMD (a leaky bucket),
- * the per-wheel brake PWM demand, and the frames the car sends (CAR_STATUS, CAR_DIAG, the sensor frames).
+ * the per-wheel brake PWM demand, and the frames the car sends (CAR_STATUS, CAR_DIAG, FW_IDENT, the sensor frames).
  * The Python reference is the specification; tests/test_c_firmware.py drives both side by side and
  * compares states, demands and every sent frame bit for bit.
  *
@@ -85,6 +85,7 @@ enum car_fw_tx {
     CAR_FW_TX_STEER_MEAS,
     CAR_FW_TX_CAR_STATUS,
     CAR_FW_TX_CAR_DIAG,
+    CAR_FW_TX_FW_IDENT,
     CAR_FW_TX_COUNT
 };
 
@@ -109,6 +110,7 @@ typedef struct {
     uint8_t error_leak_frames;           /* 17..96: an invalid BRAKE_CMD adds this to the score, a new one drains 1 */
     uint8_t error_leak_budget;           /* 2..16: a score above this x error_leak_frames while ARMED fails safe */
     uint8_t version[3];                  /* major 0..15, minor 0..63, patch 0..63 */
+    uint32_t source_hash;                /* FW_IDENT's build identity (board Makefile: fw_ident.h); 0 = none */
 } car_fw_config_t;
 
 /** Counts of one received frame (RxCounts, the part the firmware reports). */

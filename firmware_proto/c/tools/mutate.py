@@ -41,8 +41,7 @@ EQUIVALENT = Path(__file__).resolve().parent / "mutation_equivalent.txt"
 # inspection, not safety: a debugger's and the tests' read-outs
 SKIP_FUNCTIONS = {"car_fw_state", "car_fw_token", "car_fw_sizeof", "car_fw_unknown", "car_fw_latched",
                   "car_fw_arm_refused", "car_fw_brake_score"}
-FAST = ("tests/test_c_core_edges.py",
-        "tests/test_c_firmware.py::test_scenario_agrees_and_arms",
+FAST = ("tests/test_c_firmware.py::test_scenario_agrees_and_arms",
         "tests/test_c_firmware.py::test_step_sends_each_frame_at_its_period_through_the_hal",
         "tests/test_c_firmware.py::test_sent_frames_decode_and_clamp",
         "tests/test_c_firmware.py::test_c_config_check_rejects_out_of_bounds",
@@ -50,7 +49,11 @@ FAST = ("tests/test_c_core_edges.py",
         "tests/test_c_firmware.py::test_the_brake_watchdog_holds_across_the_hal_clock_wrap",
         "tests/test_c_firmware.py::test_a_replayed_cycle_agrees_and_fills_the_error_score",
         "tests/test_codegen_c.py::test_c_receive_machine_agrees_with_python",
-        "tests/test_c_firmware.py::test_seeded_streams_agree_over_the_fault_matrix")
+        "tests/test_c_firmware.py::test_seeded_streams_agree_over_the_fault_matrix",
+        "tests/test_c_core_edges.py")
+# The tests added for the mutation run run last, so the first failure tells whether the older differential
+# tests alone would have killed a mutant: the report gives both scores from one run.
+NEW_TESTS = "tests/test_c_core_edges.py"
 HOST_FLAGS = ("-std=c99", "-O0", "-fsyntax-only", "-Wall", "-Wextra", "-Werror", "-pedantic")
 
 
@@ -196,25 +199,32 @@ def compiles(path: Path, include: Path) -> bool:
     return subprocess.run([cc, *HOST_FLAGS, f"-I{include}", str(path)], capture_output=True).returncode == 0
 
 
-def run_tests(c_copy: Path, cache: Path, timeout_s: float, tests: tuple[str, ...]) -> tuple[str, float]:
+KILLER = re.compile(r"(?:FAILED |ERROR |File \"[^\"]*/)(tests/test_\w+\.py)")
+
+
+def run_tests(c_copy: Path, cache: Path, timeout_s: float, tests: tuple[str, ...]) -> tuple[str, float, str]:
     env = dict(os.environ, RIG_FIRMWARE_C_DIR=str(c_copy), RIG_FIRMWARE_CACHE=str(cache), PYTHONPATH=str(ROOT),
                PYTHONDONTWRITEBYTECODE="1")
     cmd = [sys.executable, "-m", "pytest", "-x", "-q", "-p", "no:cacheprovider", "-p", "no:randomly", *tests]
     t0 = time.monotonic()
-    proc = subprocess.Popen(cmd, cwd=ROOT, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
-                            start_new_session=True)
-    try:
-        rc = proc.wait(timeout=timeout_s)
-    except subprocess.TimeoutExpired:
-        os.killpg(proc.pid, signal.SIGKILL)
-        proc.wait()
-        return "killed (timeout)", time.monotonic() - t0
+    with tempfile.TemporaryFile("w+") as out:
+        proc = subprocess.Popen(cmd, cwd=ROOT, env=env, stdout=out, stderr=subprocess.STDOUT,
+                                start_new_session=True)
+        try:
+            rc = proc.wait(timeout=timeout_s)
+        except subprocess.TimeoutExpired:
+            os.killpg(proc.pid, signal.SIGKILL)
+            proc.wait()
+            return "killed (timeout)", time.monotonic() - t0, "timeout"
+        out.seek(0)
+        found = KILLER.findall(out.read())
     elapsed = time.monotonic() - t0
+    killer = found[-1] if found else "crash"  # faulthandler's traceback or the summary names the test file
     if rc == 0:
-        return "survived", elapsed
+        return "survived", elapsed, ""
     if rc in (2, 3, 4, 5):
-        return f"error (pytest exit {rc})", elapsed
-    return "killed", elapsed
+        return f"error (pytest exit {rc})", elapsed, ""
+    return "killed", elapsed, killer
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -257,34 +267,43 @@ def main(argv: list[str] | None = None) -> int:
         c_copy, cache = work / "c", work / "cache"
         shutil.copytree(C_DIR, c_copy, ignore=shutil.ignore_patterns("tools", "board"))
         tests = tuple(t for t in FAST if t not in args.without)
-        verdict, elapsed = run_tests(c_copy, cache, args.timeout * 2, tests)
+        verdict, elapsed, _ = run_tests(c_copy, cache, args.timeout * 2, tests)
         if verdict != "survived":
             print(f"mutate.py: the unmutated core fails the fast subset ({verdict}); nothing measured",
                   file=sys.stderr)
             return 2
         print(f"unmutated: passes the fast subset in {elapsed:.1f} s", flush=True)
         tally: dict[str, int] = {}
+        only_new = 0  # killed, but only by NEW_TESTS
         survivors = []
         t_all = time.monotonic()
         for i, m in enumerate(todo, 1):
             mutated = m.apply(sources[m.file])
             (c_copy / m.file).write_text("\n".join(mutated))
+            killer = ""
             if not compiles(c_copy / m.file, c_copy):
                 verdict, elapsed = "stillborn", 0.0
             else:
-                verdict, elapsed = run_tests(c_copy, cache, args.timeout, tests)
+                verdict, elapsed, killer = run_tests(c_copy, cache, args.timeout, tests)
+            only_new += killer == NEW_TESTS
             (c_copy / m.file).write_text("\n".join(sources[m.file]))
             shutil.rmtree(cache, ignore_errors=True)
             tally[verdict.split(" ")[0]] = tally.get(verdict.split(" ")[0], 0) + 1
             if verdict in ("survived",) or verdict.startswith("error"):
                 survivors.append((keys[m], m.replacement, verdict))
-            print(f"[{i}/{len(todo)}] {verdict:17s} {elapsed:5.1f} s  {keys[m]}  -> {m.replacement!r}", flush=True)
+            by = f" by {killer}" if killer else ""
+            print(f"[{i}/{len(todo)}] {verdict + by:50s} {elapsed:5.1f} s  {keys[m]}  -> {m.replacement!r}",
+                  flush=True)
         killed, survived = tally.get("killed", 0), tally.get("survived", 0)
         judged = killed + survived
         score = 100.0 * killed / judged if judged else 100.0
         print(f"mutation score: {killed} of {judged} non-equivalent mutants killed ({score:.1f} %); "
               f"{tally.get('stillborn', 0)} stillborn, {tally.get('error', 0)} errors, {len(eq)} judged equivalent "
               f"(not run); {time.monotonic() - t_all:.0f} s")
+        if NEW_TESTS in tests and judged:
+            old = killed - only_new
+            print(f"without {NEW_TESTS} (same mutants, same run): {old} of {judged} killed "
+                  f"({100.0 * old / judged:.1f} %); {only_new} killed only by it")
         for key, repl, verdict in survivors:
             print(f"  {verdict}: {key}  -> {repl!r}")
         if tally.get("error", 0):

@@ -452,11 +452,13 @@ static const car_fw_config_t config = {
     .brake_timeout = 20000u, .drive_timeout = 50000u, .heartbeat_timeout = 100000u, .boot_time = 50000u,
     .tx_period = {1000u * CAR_IMU_ACCEL_CYCLE_TIME_MS, 1000u * CAR_IMU_GYRO_CYCLE_TIME_MS,
                   1000u * CAR_WHEEL_SPEED_CYCLE_TIME_MS, 1000u * CAR_STEER_MEAS_CYCLE_TIME_MS,
-                  1000u * CAR_CAR_STATUS_CYCLE_TIME_MS, 1000u * CAR_CAR_DIAG_CYCLE_TIME_MS},
+                  1000u * CAR_CAR_STATUS_CYCLE_TIME_MS, 1000u * CAR_CAR_DIAG_CYCLE_TIME_MS,
+                  1000u * CAR_FW_IDENT_CYCLE_TIME_MS},
     .low_battery_raw = 330u, /* 6.6 V in 0.02 V */
     .max_delta_counter = 1u, .error_window = 20u, .error_budget = 4u,
     .error_leak_frames = 64u, .error_leak_budget = 8u,
-    .version = {FW_VERSION_MAJOR, FW_VERSION_MINOR, FW_VERSION_PATCH}}; /* fw_ident.h, from firmware_proto/c/VERSION */
+    .version = {FW_VERSION_MAJOR, FW_VERSION_MINOR, FW_VERSION_PATCH}, /* fw_ident.h, from firmware_proto/c/VERSION */
+    .source_hash = FW_SOURCE_HASH};
 
 /* Build identity, readable by a debugger or `strings` in the image: version and the source hash. */
 __attribute__((used, section(".fw_ident"))) const char board_fw_ident[] = FW_IDENT_STRING;
