@@ -5,7 +5,7 @@ misra addon: every finding must be a documented deviation (misra_deviations.txt)
     python firmware_proto/c/tools/misra_check.py            # CI (needs cppcheck with its addons: apt cppcheck)
 
 A deviation names the rule, the file, the scope (a function, or `file` for findings outside functions, or `*`
-for the whole file), the number of findings it allows there and the reason. Matching by scope and count,
+for the whole file), the number of findings it allows there (`*`: any, for generated code only) and the reason. Matching by scope and count,
 not by line, keeps the list valid while the code around it moves; a new finding in a scope, or one more than
 its count, fails. Entries that allow more than is found are reported (the list should shrink with the code).
 The generated car.c is not checked (cantools' output); car.h, which the core includes, is.
@@ -25,6 +25,7 @@ from mutate import functions  # noqa: E402  (the same function parser as the mut
 C_DIR = Path(__file__).resolve().parent.parent
 DEVIATIONS = Path(__file__).resolve().parent / "misra_deviations.txt"
 SOURCES = ("car_fw.c", "car_e2e.c")
+ANY = 10**9  # count `*`: any number (only for what a generator writes, e.g. car.h's macros)
 FINDING = re.compile(r"^(?P<file>[^:]+):(?P<line>\d+):misra-c2012-(?P<rule>[\d.]+)$")
 
 
@@ -62,10 +63,10 @@ def deviations() -> list[tuple[str, str, str, int, str]]:
         if not raw.strip() or raw.startswith("#"):
             continue
         parts = [p.strip() for p in raw.split("|", 4)]  # a reason may hold || itself
-        if len(parts) != 5 or not parts[3].isdigit() or not parts[4]:
+        if len(parts) != 5 or not (parts[3].isdigit() or parts[3] == "*") or not parts[4]:
             raise SystemExit(f"misra_check.py: {DEVIATIONS.name}: expected 'rule | file | scope | count | reason', "
                              f"got {raw!r}")
-        out.append((parts[0], parts[1], parts[2], int(parts[3]), parts[4]))
+        out.append((parts[0], parts[1], parts[2], ANY if parts[3] == "*" else int(parts[3]), parts[4]))
     return out
 
 
@@ -83,7 +84,7 @@ def main() -> int:
     for (rule, file, scope), limit in sorted(allowed.items()):
         n = (sum(v for (r, f, _), v in groups.items() if (r, f) == (rule, file)) if scope == "*"
              else groups.get((rule, file, scope), 0))
-        if n < limit:
+        if n < limit and limit != ANY:
             spare.append(f"  rule {rule} in {file} ({scope}): {limit} allowed, {n} found")
     by_rule = Counter(rule for _, _, rule in found)
     print(f"MISRA C:2012 (cppcheck misra addon) on {', '.join(SOURCES)}: {len(found)} findings, all rules: "
