@@ -254,12 +254,17 @@ def main(argv: list[str] | None = None) -> int:
     if stale:
         print(f"mutate.py: {len(stale)} listed equivalents match no mutant (the source changed): {stale[:3]}",
               file=sys.stderr)
-    todo = [m for m in mutants if keys[m] not in eq and args.only in keys[m]]
+    todo = [m for m in mutants if args.only in keys[m]]
     if args.keys_from is not None:
         wanted = args.keys_from.read_text()
         todo = [m for m in todo if keys[m] in wanted]
-    if args.sample and args.sample < len(todo):
-        todo = random.Random(args.seed).sample(todo, args.sample)
+    if args.sample:
+        # a seeded order over all mutants, then the first `sample` that are not judged equivalent: judging one
+        # more mutant equivalent leaves the rest of the sample as it was
+        order = random.Random(args.seed).sample(todo, len(todo))
+        todo = [m for m in order if keys[m] not in eq][:args.sample]
+    else:
+        todo = [m for m in todo if keys[m] not in eq]
     print(f"mutate.py: {len(mutants)} mutants in {', '.join(FILES)}, {len(eq)} judged equivalent, running "
           f"{len(todo)}", flush=True)
     work = Path(tempfile.mkdtemp(prefix="carfw-mutate-"))
