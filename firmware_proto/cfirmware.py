@@ -170,6 +170,7 @@ def library(defines: Iterable[str] = ()) -> ctypes.CDLL:
         "car_fw_rx_timed_out": ([P, I, U64], ctypes.c_bool), "car_fw_rejected": ([P], ctypes.c_uint32),
         "car_fw_counts": ([P, I, ctypes.POINTER(Counts_t)], None), "car_fw_unknown": ([P], ctypes.c_uint32),
         "car_fw_latched": ([P], I), "car_fw_arm_refused": ([P], I), "car_fw_brake_score": ([P], ctypes.c_uint16),
+        "car_fw_send_errors": ([P], ctypes.c_uint32),
     }
     for name, (args, res) in sig.items():
         fn = getattr(lib, name)

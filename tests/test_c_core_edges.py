@@ -295,3 +295,19 @@ def test_fw_ident_reports_the_version_and_source_hash_once_a_second():
                                                                 "source_hash": 0x89ABCDEF}
     py = Firmware(config, CODEC)
     assert bytes(Transmitter(CODEC).message("FW_IDENT", py.ident_values()).data) == bytes(sent[0][1].data)
+
+
+def test_frames_without_a_tx_slot_are_counted():
+    """car_fw_step counts each frame the HAL could not queue (car_fw_send_errors), and only those."""
+    fw = CFirmware(FirmwareConfig(boot_time_s=0.0), token_seed=1)
+    for ms in range(1, 51):  # the host's 256-slot queue drained every tick: every frame fits
+        fw.lib.car_host_set_time(fw.host, ms * 1000)
+        fw.lib.car_fw_step(fw.state_buf)
+        _sent(fw)
+    assert fw.lib.car_fw_send_errors(fw.state_buf) == 0
+    for ms in range(51, 251):  # never drained: the queue fills, the rest are counted
+        fw.lib.car_host_set_time(fw.host, ms * 1000)
+        fw.lib.car_fw_step(fw.state_buf)
+    queued = len(_sent(fw))
+    due = 200 * 2 + 40 * 2 + 20 + 2  # IMU_ACCEL, IMU_GYRO every 1 ms, WHEEL_SPEED, STEER_MEAS every 5, STATUS 10, DIAG 100
+    assert queued == 256 and fw.lib.car_fw_send_errors(fw.state_buf) == due - 256

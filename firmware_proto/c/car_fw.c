@@ -723,3 +723,8 @@ uint16_t car_fw_brake_score(const car_fw_t *fw)
 {
     return fw->brake_score;
 }
+
+uint32_t car_fw_send_errors(const car_fw_t *fw)
+{
+    return fw->send_errors;
+}

@@ -216,6 +216,7 @@ uint32_t car_fw_unknown(const car_fw_t *fw);
 int car_fw_latched(const car_fw_t *fw);
 int car_fw_arm_refused(const car_fw_t *fw);
 uint16_t car_fw_brake_score(const car_fw_t *fw);
+uint32_t car_fw_send_errors(const car_fw_t *fw); /* frames car_fw_step could not queue (no TX slot) */
 size_t car_fw_sizeof(void);
 
 #ifdef __cplusplus

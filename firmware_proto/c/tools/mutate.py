@@ -40,7 +40,7 @@ FILES = ("car_fw.c", "car_e2e.c")
 EQUIVALENT = Path(__file__).resolve().parent / "mutation_equivalent.txt"
 # inspection, not safety: a debugger's and the tests' read-outs
 SKIP_FUNCTIONS = {"car_fw_state", "car_fw_token", "car_fw_sizeof", "car_fw_unknown", "car_fw_latched",
-                  "car_fw_arm_refused", "car_fw_brake_score"}
+                  "car_fw_arm_refused", "car_fw_brake_score", "car_fw_send_errors"}
 FAST = ("tests/test_c_firmware.py::test_scenario_agrees_and_arms",
         "tests/test_c_firmware.py::test_step_sends_each_frame_at_its_period_through_the_hal",
         "tests/test_c_firmware.py::test_sent_frames_decode_and_clamp",
