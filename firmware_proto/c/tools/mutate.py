@@ -272,7 +272,7 @@ def main(argv: list[str] | None = None) -> int:
         c_copy, cache = work / "c", work / "cache"
         shutil.copytree(C_DIR, c_copy, ignore=shutil.ignore_patterns("tools", "board"))
         tests = tuple(t for t in FAST if t not in args.without)
-        verdict, elapsed, _ = run_tests(c_copy, cache, args.timeout * 2, tests)
+        verdict, elapsed, _ = run_tests(c_copy, cache, args.timeout * 5, tests)  # a loaded machine: generous
         if verdict != "survived":
             print(f"mutate.py: the unmutated core fails the fast subset ({verdict}); nothing measured",
                   file=sys.stderr)
