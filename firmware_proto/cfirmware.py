@@ -34,12 +34,19 @@ from rollover.settings import ConfigError, require
 
 log = logging.getLogger(__name__)
 
-C_DIR = Path(__file__).resolve().parent / "c"
+# $RIG_FIRMWARE_C_DIR builds a copy of the sources instead (the mutation run, firmware_proto/c/tools/mutate.py)
+C_DIR = Path(os.environ.get("RIG_FIRMWARE_C_DIR") or Path(__file__).resolve().parent / "c")
 SOURCES = ("car.c", "car_e2e.c", "car_fw.c", "host/car_hal_host.c")
 HEADERS = ("car.h", "car_e2e.h", "car_e2e_ids.h", "car_fw.h", "car_hal.h")
 CFLAGS = ("-std=c99", "-O2", "-fPIC", "-shared", "-Wall", "-Wextra", "-Werror", "-pedantic")
+# $RIG_FIRMWARE_SANITIZE=1: the same library under AddressSanitizer and UndefinedBehaviorSanitizer (any finding
+# aborts). Python itself is not instrumented, so the process must start with the ASan runtime first:
+#   LD_PRELOAD=$(gcc -print-file-name=libasan.so) ASAN_OPTIONS=detect_leaks=0 RIG_FIRMWARE_SANITIZE=1 pytest ...
+# (.ci/run does; the leak check is off because the interpreter's own allocations are never freed).
+SANITIZE_FLAGS = ("-fsanitize=address,undefined", "-fno-sanitize-recover=all", "-fno-omit-frame-pointer", "-g")
 RX_FRAMES = ("RIG_COMMAND", "BRAKE_CMD", "DRIVE_CMD", "RIG_HEARTBEAT")  # enum car_fw_rx
-TX_FRAMES = ("IMU_ACCEL", "IMU_GYRO", "WHEEL_SPEED", "STEER_MEAS", "CAR_STATUS", "CAR_DIAG")  # enum car_fw_tx
+TX_FRAMES = ("IMU_ACCEL", "IMU_GYRO", "WHEEL_SPEED", "STEER_MEAS", "CAR_STATUS", "CAR_DIAG",
+             "FW_IDENT")  # enum car_fw_tx
 FAULTS = (None, Fault.UNKNOWN_ID, Fault.WRONG_LENGTH, Fault.BAD_CRC, Fault.OUT_OF_RANGE, Fault.COUNTER_REPEATED,
           Fault.COUNTER_JUMP, Fault.NOT_VALID)  # enum car_fw_fault
 ARM_REFUSED = ("", "repeated RIG_COMMAND", "session token", "state", "heartbeat requests E-stop",
@@ -70,7 +77,8 @@ class Config(ctypes.Structure):
                 ("tx_period", ctypes.c_uint64 * len(TX_FRAMES)), ("low_battery_raw", ctypes.c_uint16),
                 ("max_delta_counter", ctypes.c_uint8), ("error_window", ctypes.c_uint8),
                 ("error_budget", ctypes.c_uint8), ("error_leak_frames", ctypes.c_uint8),
-                ("error_leak_budget", ctypes.c_uint8), ("version", ctypes.c_uint8 * 3)]
+                ("error_leak_budget", ctypes.c_uint8), ("version", ctypes.c_uint8 * 3),
+                ("source_hash", ctypes.c_uint32)]
 
 
 class Demand_t(ctypes.Structure):
@@ -113,6 +121,8 @@ def build(defines: Iterable[str] = ()) -> Path:
     defines = tuple(sorted(defines))
     cc = compiler()
     flags = list(CFLAGS) + [f"-D{d}" for d in defines]
+    if os.environ.get("RIG_FIRMWARE_SANITIZE") == "1":
+        flags += SANITIZE_FLAGS
     digest = hashlib.sha256()
     for name in SOURCES + HEADERS:
         digest.update(name.encode() + b"\0" + (C_DIR / name).read_bytes())
@@ -160,6 +170,7 @@ def library(defines: Iterable[str] = ()) -> ctypes.CDLL:
         "car_fw_rx_timed_out": ([P, I, U64], ctypes.c_bool), "car_fw_rejected": ([P], ctypes.c_uint32),
         "car_fw_counts": ([P, I, ctypes.POINTER(Counts_t)], None), "car_fw_unknown": ([P], ctypes.c_uint32),
         "car_fw_latched": ([P], I), "car_fw_arm_refused": ([P], I), "car_fw_brake_score": ([P], ctypes.c_uint16),
+        "car_fw_send_errors": ([P], ctypes.c_uint32),
     }
     for name, (args, res) in sig.items():
         fn = getattr(lib, name)
@@ -180,7 +191,8 @@ def c_config(config: FirmwareConfig, codec: Codec, time_unit_s: float = 1e-6, ra
                  heartbeat_timeout=units(config.heartbeat_timeout_s), boot_time=units(config.boot_time_s),
                  low_battery_raw=low_raw, max_delta_counter=config.max_delta_counter,
                  error_window=config.error_window, error_budget=config.error_budget,
-                 error_leak_frames=config.error_leak_frames, error_leak_budget=config.error_leak_budget)
+                 error_leak_frames=config.error_leak_frames, error_leak_budget=config.error_leak_budget,
+                 source_hash=config.source_hash)
     for i, name in enumerate(TX_FRAMES):
         out.tx_period[i] = units(codec.spec(name).period_s)
     out.version[:] = list(config.version)

@@ -5,7 +5,7 @@ Driven by a clock value passed in (seconds, monotonic), never the wall clock:
     fw = Firmware(FirmwareConfig(), start_s=0.0)
     fw.receive(msg, t_s)            # every received frame; only new valid data is acted on
     demand = fw.update(t_s)         # once per control tick: what the actuators must do now
-    fw.status_values(t_s, battery_V), fw.diag_values()   # payloads of CAR_STATUS and CAR_DIAG
+    fw.status_values(t_s, battery_V), fw.diag_values(), fw.ident_values()   # CAR_STATUS, CAR_DIAG, FW_IDENT
 
 Frames go through rx_check.RxChecker (the E2E machine of firmware_proto.e2e): a frame is new valid
 data only when intact, its counter new (never a repeat) and its supervision VALID. The watchdogs
@@ -47,6 +47,7 @@ from __future__ import annotations
 import random
 from collections import deque
 from dataclasses import dataclass
+from pathlib import Path
 
 import can
 
@@ -58,6 +59,10 @@ from rollover.settings import require
 COMMAND_FRAMES = ("BRAKE_CMD", "DRIVE_CMD", "RIG_HEARTBEAT")
 DIAG_MAX = 4095  # the 12-bit counters of CAR_DIAG saturate here
 TOKEN_MAX = 0xFFFF
+# The firmware version (major.minor.patch), set in one place: firmware_proto/c/VERSION, which the board build
+# (board/stm32f4/Makefile: fw_ident.h) and the C core's host settings (cfirmware.c_config) read too.
+VERSION: tuple[int, int, int] = tuple(int(v) for v in (Path(__file__).resolve().parent / "c" / "VERSION")
+                                      .read_text().strip().split("."))  # type: ignore[assignment]
 BRAKE_INVALID = "BRAKE_CMD invalid"  # the latched cause of an error-budget fail-safe
 BRAKE_SCORE = "BRAKE_CMD error score"  # the latched cause of a long-horizon error-score fail-safe
 
@@ -80,7 +85,8 @@ class FirmwareConfig:
     error_budget: int = 4  # more invalid BRAKE_CMD frames than this in the window: fail-safe
     error_leak_frames: int = 64  # D: an invalid BRAKE_CMD adds D to the error score, a new valid one drains 1
     error_leak_budget: int = 8  # B: an error score above B * D while armed: fail-safe
-    version: tuple[int, ...] = (0, 1, 0)
+    version: tuple[int, ...] = VERSION
+    source_hash: int = 0  # FW_IDENT's build identity: 32 bits of the sources' SHA-256 (0: a build without one)
 
     def __post_init__(self):
         _bounded(self.brake_timeout_s, "brake_timeout_s", 0.003, 0.100, "s",
@@ -113,6 +119,8 @@ class FirmwareConfig:
         require(len(self.version) == 3 and 0 <= self.version[0] <= 15
                 and all(0 <= v <= 63 for v in self.version[1:]), "version",
                 "[major 0..15, minor 0..63, patch 0..63]", self.version)
+        require(isinstance(self.source_hash, int) and 0 <= self.source_hash <= 0xFFFFFFFF, "source_hash",
+                "an integer 0..2^32-1", self.source_hash)
 
     def supervision(self) -> SupervisionConfig:
         """The E2E supervision of the car's received frames: this window and budget, strict INIT."""
@@ -313,6 +321,11 @@ class Firmware:
                       fault_low_battery=float(battery_V < self.config.low_battery_V))
         self._rejected_at_status = rejected
         return values
+
+    def ident_values(self) -> dict[str, float]:
+        """FW_IDENT payload: the build identity (version, source hash)."""
+        major, minor, patch = self.config.version
+        return {"fw_major": major, "fw_minor": minor, "fw_patch": patch, "source_hash": self.config.source_hash}
 
     def diag_values(self) -> dict[str, float]:
         """CAR_DIAG payload: firmware version and saturating rejected-frame counters."""
