@@ -173,8 +173,12 @@ def eval_dynamics(x, steer, tb, td, P, dx, aux):
         sum_fx += fxb
         sum_fy += fyb
         sum_mz += xi * fyb - yi * fxb
-        brake = tb[i] * math.tanh(om / P[WEPS]) if tb[i] != 0.0 else 0.0
-        dx[OM + i] = (td[i] - brake - rw * fxw - rw * P[FRR] * fz) * inv_iw
+        # brake and rolling resistance both oppose the wheel's spin, sgn(omega) ~ tanh(omega/omega_eps): they
+        # vanish at rest instead of driving a standing wheel backwards (tanh is exactly 1 above 19 omega_eps)
+        sgn = math.tanh(om / P[WEPS])
+        brake = tb[i] * sgn if tb[i] != 0.0 else 0.0
+        roll_res = rw * P[FRR] * fz * sgn if P[FRR] != 0.0 else 0.0
+        dx[OM + i] = (td[i] - brake - rw * fxw - roll_res) * inv_iw
         aux[A_FXW + i] = fxw
         aux[A_FYW + i] = fyw
         aux[A_SIG + i] = sigma
@@ -242,8 +246,8 @@ RK4_STABLE = 1.5    # h * |lambda| kept below this (RK4's real-axis limit is 2.7
 def stable_step(x, tb, td, P, dt):
     """The largest RK4 step the stiff wheel-spin modes allow anywhere in the next dt (spec 1.5).
 
-    A wheel's eigenvalue is about -(R_w^2 C_x / max(|v_x|, |R_w omega|, v_eps) + T_b sech^2(omega/omega_eps)
-    / omega_eps) / I_w: it grows as the car slows and as a braked wheel nears lock. Judged at the step's
+    A wheel's eigenvalue is about -(R_w^2 C_x / max(|v_x|, |R_w omega|, v_eps) + (T_b + R_w f_rr F_z)
+    sech^2(omega/omega_eps) / omega_eps) / I_w: it grows as the car slows and as a braked wheel nears lock. Judged at the step's
     start alone it misses a wheel that locks within the step (a brake far above mu F_z R_w takes omega
     through zero in one step; RK4 then settles on a false equilibrium, a half-locked wheel). So omega is
     bounded over the whole step: |d omega/dt| <= (|T_d| + T_b + R_w (mu + f_rr) F_z,axle) / I_w, with the
@@ -264,9 +268,9 @@ def stable_step(x, tb, td, P, dt):
         reach = dt * (abs(td[i]) + tb[i] + rw * (P[MU] + P[FRR]) * fz_max) / iw
         om_min = max(abs(om) - reach, 0.0)
         li = rw * rw * cx / max(abs(x[U]), rw * om_min, veps)
-        if tb[i] != 0.0:
+        if tb[i] != 0.0 or P[FRR] != 0.0:
             th = math.tanh(om_min / weps)
-            li += tb[i] * (1.0 - th * th) / weps
+            li += (tb[i] + rw * P[FRR] * fz_max) * (1.0 - th * th) / weps
         lam = max(lam, li)
     lam /= iw
     return min(P[MAXSTEP], RK4_STABLE / lam) if lam > 0.0 else P[MAXSTEP]

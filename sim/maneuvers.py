@@ -41,7 +41,9 @@ class Maneuver:
             raise ValueError(f"maneuver kind {self.kind!r}; expected one of {', '.join(KINDS)}")
         if self.direction not in (1, -1):
             raise ValueError(f"maneuver direction must be +1 or -1, got {self.direction}")
-        if not (self.speed_mps > 0 and self.duration_s > 0 and self.rate_radps > 0):
+        # a prescribed-input run may start at rest; a steering program needs an entry speed
+        speed_ok = self.speed_mps >= 0 if self.kind == "prescribed" else self.speed_mps > 0
+        if not (speed_ok and self.duration_s > 0 and self.rate_radps > 0):
             raise ValueError("maneuver speed_mps, duration_s and rate_radps must be positive")
 
     def pack(self) -> np.ndarray:

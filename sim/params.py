@@ -141,7 +141,8 @@ class WheelParams:
     inertia_kgm2: float = q(INERTIA, doc="spin inertia I_w of one wheel")
     rolling_resistance: float = q(NONE, sign="nonneg", default=0.0, doc="f_rr")
     brake_sign_rate_radps: float = q(RATE, default=1.0,
-                                     doc="omega_eps of sgn(omega) ~ tanh(omega/omega_eps)")
+                                     doc="omega_eps of sgn(omega) ~ tanh(omega/omega_eps), the sign of the "
+                                         "brake torque and of the rolling resistance")
 
 
 @dataclass(frozen=True)
