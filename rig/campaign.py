@@ -35,11 +35,12 @@ from firmware_proto.codec import CarState, Codec, FrameError
 from rig.control.laws import LAW_NAMES
 from runformat import sha256_text
 from runformat.campaign import Attempt, Entry, Manifest, manifest_path, read_manifest, write_manifest  # noqa: F401
+from sim import maneuvers as sim_maneuvers
 from sim.config import ConfigError, from_mapping, require
 
 log = logging.getLogger(__name__)
 
-MANEUVERS = ("fishhook", "jturn")
+MANEUVERS = sim_maneuvers.NAMES  # or a FILE.csv steering profile (sim_maneuvers.check)
 
 
 class CampaignError(ConfigError):
@@ -78,7 +79,8 @@ class CampaignPlan:
         require(bool(self.name.strip()) and "/" not in self.name, "name", "a non-empty name without '/'", self.name)
         _unique(self.maneuvers, "maneuvers")
         for m in self.maneuvers:
-            require(m in MANEUVERS, "maneuvers", f"each one of {', '.join(MANEUVERS)}", m)
+            require(m in MANEUVERS or sim_maneuvers.is_csv(m), "maneuvers",
+                    f"each one of {', '.join(MANEUVERS)} or a FILE.csv", m)
         _unique(self.speeds_kph, "speeds_kph")
         for s in self.speeds_kph:
             require(0 < s <= 200, "speeds_kph", "each in (0, 200] km/h", s)

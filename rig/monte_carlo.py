@@ -63,9 +63,10 @@ class Study:
             if k not in LAW_NAMES:
                 raise ConfigError(f"unknown controller {k!r}; expected one of {', '.join(LAW_NAMES)}")
         for m in self.maneuvers:
-            if m not in sim.maneuvers.MANEUVERS:
-                known = ", ".join(sorted(sim.maneuvers.MANEUVERS))
-                raise ConfigError(f"unknown maneuver {m!r}; expected one of {known}")
+            try:
+                sim.maneuvers.check(m)
+            except sim.ManeuverError as exc:
+                raise ConfigError(str(exc)) from None
         for s in self.speeds_kph:
             if not (math.isfinite(s) and s > 0.0):
                 raise ConfigError(f"speed {s!r} km/h must be > 0")

@@ -110,7 +110,9 @@ class _Packed:
 
     def __init__(self, lanes: Sequence[Lane]) -> None:
         n = len(lanes)
-        self.P, self.Mp, self.x = np.zeros((n, K.NP)), np.zeros((n, K.NM)), np.zeros((n, K.NX))
+        packed_maneuvers = [lane.maneuver.pack() for lane in lanes]   # a steering table makes a row longer
+        width = max(len(m) for m in packed_maneuvers)
+        self.P, self.Mp, self.x = np.zeros((n, K.NP)), np.zeros((n, width)), np.zeros((n, K.NX))
         self.timing, self.sp = np.zeros((n, NT)), np.zeros((n, NSP))
         self.seeds, self.draw_cols, self.speed = [], [], np.zeros(n)
         est_rows, law_rows, alloc_rows = [], [], []
@@ -138,7 +140,7 @@ class _Packed:
             self.timing[b] = (period, dt_plant, substeps, n_cal, n_ticks, int(round(p.brake.delay_s / dt_plant)))
             model = sim.Model(p)
             self.P[b] = model.packed
-            self.Mp[b] = lane.maneuver.pack()
+            self.Mp[b, :len(packed_maneuvers[b])] = packed_maneuvers[b]
             self.x[b] = model.initial_state(lane.maneuver.speed_mps)
             self.speed[b] = lane.maneuver.speed_mps
             est_rows.append(pack_estimator(p, config.estimator))

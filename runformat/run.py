@@ -174,6 +174,7 @@ class ManeuverRecord:
     return_s: float = 2.0
     cruise: bool = False
     cruise_gain_per_s: float = 2.0
+    steer_table: tuple[tuple[float, float], ...] = ()  # (t_s, road-wheel angle rad) of a table maneuver
 
     @classmethod
     def of(cls, maneuver) -> ManeuverRecord:
@@ -204,6 +205,12 @@ class ManeuverRecord:
                     raise RunFormatError(f"{where}.direction: expected 1 or -1, got {values[name]!r}")
             elif name == "cruise":
                 values[name] = _take(doc, name, bool, where, False, False)
+            elif name == "steer_table":
+                rows = _take(doc, name, (list, tuple), where, False, [])
+                if not all(isinstance(row, (list, tuple)) and len(row) == 2 and all(
+                        isinstance(v, (int, float)) and not isinstance(v, bool) for v in row) for row in rows):
+                    raise RunFormatError(f"{where}.steer_table: expected a list of [t_s, steer_rad] pairs")
+                values[name] = tuple((float(t), float(a)) for t, a in rows)
             elif name in doc and doc[name] is not None:
                 v = _number(doc, name, where)
                 values[name] = None if (v is None or not math.isfinite(v)) else v

@@ -1,13 +1,14 @@
 """The 8-DOF vehicle model for rollover studies (ISO 8855 axes; spec: shared/spec/vehicle-model.md).
 
 States u, v, r, roll angle and rate, four wheel spins (plus the path); Dugoff combined-slip
-tires; load transfer with wheel lift; brake actuator; NHTSA maneuvers; Froude similitude.
+tires; load transfer with wheel lift; brake actuator; NHTSA, FMVSS 126 and ISO maneuvers; Froude similitude.
 """
 from .brake import BrakeActuator
 from .config import ConfigError
 from rollover.errors import InputError, ProjectError, RunFailed
-from .maneuvers import (Maneuver, ManeuverDriver, build_maneuver, delta_03g, fishhook, jturn,
-                        slowly_increasing_steer, steady_turn)
+from .maneuvers import (Maneuver, ManeuverDriver, ManeuverError, build_maneuver, delta_03g, double_lane_change,
+                        fishhook, jturn, sine_with_dwell, slowly_increasing_steer, steady_circle, steady_turn,
+                        step_steer, steering_from_csv)
 from .metrics import ltr_estimate, ltr_from_normal_forces, static_stability_factor
 from .model import DYNAMIC_STATES, STATE_INDEX, Inputs, Model, Outputs
 from .params import (G_MPS2, WHEELS, VehicleParams, load_car, load_params, load_preset,
@@ -18,6 +19,7 @@ from .similitude import (car_speed_mps, compare_pi_groups, full_scale_speed_mps,
 
 __all__ = [
     "BrakeActuator", "ConfigError", "InputError", "ProjectError", "RunFailed", "Maneuver", "ManeuverDriver", "build_maneuver", "delta_03g", "fishhook", "jturn",
+    "ManeuverError", "double_lane_change", "sine_with_dwell", "steady_circle", "step_steer", "steering_from_csv",
     "slowly_increasing_steer", "steady_turn", "ltr_estimate", "ltr_from_normal_forces",
     "static_stability_factor", "DYNAMIC_STATES", "STATE_INDEX", "Inputs", "Model", "Outputs", "G_MPS2", "WHEELS",
     "VehicleParams", "load_car", "load_params", "load_preset", "params_from_dict", "params_to_dict",

@@ -336,10 +336,10 @@ def brake_series(commands, torque, ring, ring_pos, tmax, tau, rate, dt, out):
 
 
 # ---- maneuvers --------------------------------------------------------------------------
-K_RAMP_HOLD, K_FISHHOOK, K_PRESCRIBED = 0, 1, 2
+K_RAMP_HOLD, K_FISHHOOK, K_PRESCRIBED, K_SINE_DWELL, K_TABLE = 0, 1, 2, 3, 4
 (MK_KIND, MK_DIR, MK_T0, MK_AMP, MK_RATE, MK_TRIG, MK_DWELL, MK_HOLD, MK_RET,
- MK_CRUISE, MK_CGAIN, MK_SPEED) = range(12)
-NM = 12
+ MK_CRUISE, MK_CGAIN, MK_SPEED, MK_NTAB) = range(13)
+NM = 13     # the header; a K_TABLE maneuver appends its MK_NTAB times, then its MK_NTAB road-wheel angles
 # maneuver state: phase, time the phase began, current road-wheel angle, time of countersteer
 MS_PHASE, MS_TPH, MS_DELTA, MS_TCS = range(4)
 PH_WAIT, PH_RAMP1, PH_DWELL, PH_RAMP2, PH_HOLD, PH_RETURN, PH_DONE = range(7)
@@ -355,6 +355,10 @@ def _toward(value, target, max_change):
 @njit(cache=True)
 def maneuver_update(Mp, mstate, t, roll_rate, dt):
     """Advance the steering state machine by dt; returns (road-wheel angle, throttle held)."""
+    if Mp[MK_KIND] == K_SINE_DWELL:
+        return _sine_dwell_update(Mp, mstate, t)
+    if Mp[MK_KIND] == K_TABLE:
+        return _table_update(Mp, mstate, t)
     ph = int(mstate[MS_PHASE])
     d = Mp[MK_DIR]
     amp = Mp[MK_AMP]
@@ -390,6 +394,53 @@ def maneuver_update(Mp, mstate, t, roll_rate, dt):
     mstate[MS_DELTA] = delta
     throttle = Mp[MK_CRUISE] != 0.0 or ph == PH_WAIT
     return delta, throttle
+
+
+@njit(cache=True)
+def _sine_dwell_update(Mp, mstate, t):
+    """FMVSS 126 sine with dwell: d A sin(w tau) up to the second peak (tau = 3/4 period), held there for the
+    dwell, then the last quarter period back to zero; tau = t - t0, w = MK_RATE (rad/s)."""
+    d, amp, w, dwell = Mp[MK_DIR], Mp[MK_AMP], Mp[MK_RATE], Mp[MK_DWELL]
+    tau = t - Mp[MK_T0]
+    quarter = 0.5 * math.pi / w
+    if tau < 0.0:
+        ph, delta = PH_WAIT, 0.0
+    elif tau < 3.0 * quarter:
+        ph = PH_RAMP1 if tau < 2.0 * quarter else PH_RAMP2
+        delta = d * amp * math.sin(w * tau)
+        if ph == PH_RAMP2 and math.isnan(mstate[MS_TCS]):
+            mstate[MS_TCS] = t
+    elif tau < 3.0 * quarter + dwell:
+        ph, delta = PH_DWELL, -d * amp
+    elif tau < 4.0 * quarter + dwell:
+        ph, delta = PH_RETURN, d * amp * math.sin(w * (tau - dwell))
+    else:
+        ph, delta = PH_DONE, 0.0
+    mstate[MS_PHASE] = ph
+    mstate[MS_DELTA] = delta
+    return delta, Mp[MK_CRUISE] != 0.0 or ph == PH_WAIT
+
+
+@njit(cache=True)
+def _table_update(Mp, mstate, t):
+    """A steering table: d x the road-wheel angle linearly interpolated in (times, angles), the first angle
+    before the first time and the last after the last (phases wait, ramp, done)."""
+    n = int(Mp[MK_NTAB])
+    ts = Mp[NM:NM + n]
+    angles = Mp[NM + n:NM + 2 * n]
+    if t < ts[0]:
+        ph, delta = PH_WAIT, angles[0]
+    elif t >= ts[n - 1]:
+        ph, delta = PH_DONE, angles[n - 1]
+    else:
+        ph = PH_RAMP1
+        k = np.searchsorted(ts, t, side="right") - 1
+        f = (t - ts[k]) / (ts[k + 1] - ts[k])
+        delta = angles[k] + f * (angles[k + 1] - angles[k])
+    delta *= Mp[MK_DIR]
+    mstate[MS_PHASE] = ph
+    mstate[MS_DELTA] = delta
+    return delta, Mp[MK_CRUISE] != 0.0 or ph == PH_WAIT
 
 
 @njit(cache=True)

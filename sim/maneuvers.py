@@ -1,21 +1,37 @@
-"""NHTSA maneuvers (spec 6): slowly-increasing steer, J-turn, roll-rate-feedback fishhook.
+"""Steering programs (spec 6 and the standards researchers also run), by name in one registry.
+
+NHTSA: slowly-increasing steer (SIS), J-turn, roll-rate-feedback fishhook. FMVSS 126 sine with dwell,
+ISO 3888-2 double lane change, ISO 7401 step steer, ISO 4138 steady-state circular driving, and any
+road-wheel-angle profile from a CSV file. `resolve(name_or_path, params, speed_mps)` is the one way from
+a CLI or config name to a Maneuver; `check(name_or_path)` validates a name without building it.
 
 A Maneuver is data; its steering logic is the compiled state machine in sim.kernel, used by
 `simulate` and, through `ManeuverDriver`, by any loop that drives a car tick by tick.
-Times and rates are Froude-scaled by the car's `scale.length_ratio` (spec 8.3).
+Times and rates are Froude-scaled by the car's `scale.length_ratio` (spec 8.3), lengths by the ratio
+itself; accelerations (in g) are the same at every scale.
 """
 from __future__ import annotations
 
+import csv
+import inspect
 import math
 from dataclasses import dataclass, replace
+from pathlib import Path
 
 import numpy as np
+
+from rollover.errors import InputError
 
 from . import kernel as K
 from .params import G_MPS2, VehicleParams
 
 DEG = math.pi / 180.0
-KINDS = {"ramp_hold": K.K_RAMP_HOLD, "fishhook": K.K_FISHHOOK, "prescribed": K.K_PRESCRIBED}
+KINDS = {"ramp_hold": K.K_RAMP_HOLD, "fishhook": K.K_FISHHOOK, "prescribed": K.K_PRESCRIBED,
+         "sine_dwell": K.K_SINE_DWELL, "table": K.K_TABLE}
+
+
+class ManeuverError(InputError, ValueError):
+    """An unknown maneuver name, a bad steering file or a maneuver the car cannot drive."""
 
 
 @dataclass(frozen=True)
@@ -35,6 +51,9 @@ class Maneuver:
     return_s: float = 2.0
     cruise: bool = False                # hold speed throughout (else throttle off at the first steer)
     cruise_gain_per_s: float = 2.0
+    # kind "table": (t_s, road-wheel angle rad) breakpoints, linearly interpolated, times increasing; the
+    # angle is multiplied by direction. Kind "sine_dwell" reads rate_radps as the sine's 2 pi f.
+    steer_table: tuple[tuple[float, float], ...] = ()
 
     def __post_init__(self):
         if self.kind not in KINDS:
@@ -45,14 +64,29 @@ class Maneuver:
         speed_ok = self.speed_mps >= 0 if self.kind == "prescribed" else self.speed_mps > 0
         if not (speed_ok and self.duration_s > 0 and self.rate_radps > 0):
             raise ValueError("maneuver speed_mps, duration_s and rate_radps must be positive")
+        object.__setattr__(self, "steer_table", tuple((float(t), float(a)) for t, a in self.steer_table))
+        if self.kind == "table":
+            table = np.asarray(self.steer_table, dtype=float)
+            if table.ndim != 2 or table.shape[0] < 2 or table.shape[1] != 2:
+                raise ValueError("a table maneuver needs at least two (t_s, steer_rad) rows")
+            if not np.all(np.isfinite(table)) or np.any(np.diff(table[:, 0]) <= 0):
+                raise ValueError("a table maneuver's times must increase and every value be finite")
+        elif self.steer_table:
+            raise ValueError(f"steer_table is for kind 'table', not {self.kind!r}")
 
     def pack(self) -> np.ndarray:
-        out = np.zeros(K.NM)
+        """The kernel layout: NM header entries, then a table's times and angles (kernel.K_TABLE)."""
+        n = len(self.steer_table)
+        out = np.zeros(K.NM + 2 * n)
         out[[K.MK_KIND, K.MK_DIR, K.MK_T0, K.MK_AMP, K.MK_RATE, K.MK_TRIG, K.MK_DWELL,
-             K.MK_HOLD, K.MK_RET, K.MK_CRUISE, K.MK_CGAIN, K.MK_SPEED]] = (
+             K.MK_HOLD, K.MK_RET, K.MK_CRUISE, K.MK_CGAIN, K.MK_SPEED, K.MK_NTAB]] = (
             KINDS[self.kind], self.direction, self.start_s, self.amplitude_rad, self.rate_radps,
             self.trigger_roll_rate_radps, self.dwell_s, self.hold_s, self.return_s,
-            float(self.cruise), self.cruise_gain_per_s, self.speed_mps)
+            float(self.cruise), self.cruise_gain_per_s, self.speed_mps, n)
+        if n:
+            table = np.asarray(self.steer_table, dtype=float)
+            out[K.NM:K.NM + n] = table[:, 0]
+            out[K.NM + n:] = table[:, 1]
         return out
 
     def mirrored(self) -> "Maneuver":
@@ -167,12 +201,258 @@ def steady_turn(params: VehicleParams, speed_mps: float, steer_rad: float,
                     cruise=True, cruise_gain_per_s=2.0 / ts)
 
 
-MANEUVERS = {"jturn": jturn, "fishhook": fishhook}
+
+
+def understeer_gradient_rad_per_mps2(params: VehicleParams) -> float:
+    """K_us of the linear single-track model, m/L (l_r/C_af - l_f/C_ar) with axle stiffnesses (2 tires)."""
+    g, t = params.geometry, params.tire
+    wb = g.lf_m + g.lr_m
+    return params.mass.total_kg / wb * (g.lr_m / (2 * t.cornering_stiffness_front_N_per_rad)
+                                        - g.lf_m / (2 * t.cornering_stiffness_rear_N_per_rad))
+
+
+def _steady_point(params: VehicleParams, speed_mps: float, steer_rad: float) -> tuple[float, float]:
+    """(a_y, path radius u/r) at the end of a steady turn at steer_rad with the speed held."""
+    from .simulate import simulate
+    res = simulate(params, steady_turn(params, speed_mps, steer_rad), stop_at_two_wheel_lift=False)
+    ay = float(np.mean(res["ay_mps2"][-50:]))
+    r = float(np.mean(res["yaw_rate_radps"][-50:]))
+    return ay, (speed_mps / r if r != 0 else math.inf)
+
+
+def steady_steer_rad(params: VehicleParams, speed_mps: float, *, ay_mps2: float | None = None,
+                     radius_m: float | None = None, rtol: float = 0.005) -> float:
+    """The road-wheel angle at which the 8-DOF car, speed held, settles at lateral acceleration ay_mps2 or
+    on a path of radius radius_m (one of the two), to rtol: secant steps on steady turns from the linear
+    single-track guess (L + K_us u^2) kappa. A target the car cannot hold is a ManeuverError."""
+    if (ay_mps2 is None) == (radius_m is None):
+        raise ValueError("give exactly one of ay_mps2 and radius_m")
+    wb = params.geometry.lf_m + params.geometry.lr_m
+    k_us = understeer_gradient_rad_per_mps2(params)
+    if radius_m is not None:
+        target, what = 1.0 / radius_m, f"a path of radius {radius_m:g} m"
+        measure = lambda d: 1.0 / _steady_point(params, speed_mps, d)[1]   # noqa: E731  (curvature, 1/m)
+        guess = (wb + k_us * speed_mps ** 2) * target
+    else:
+        target, what = ay_mps2, f"a_y {ay_mps2:g} m/s^2"
+        measure = lambda d: _steady_point(params, speed_mps, d)[0]          # noqa: E731
+        guess = (wb + k_us * speed_mps ** 2) * ay_mps2 / speed_mps ** 2
+    lock = params.steering.max_road_wheel_rad
+    d0, f0 = guess, measure(guess) - target
+    d1 = guess * (1.0 + 0.05)
+    for _ in range(12):
+        if abs(f0) <= rtol * abs(target):
+            return float(d0)
+        f1 = measure(d1) - target
+        if abs(f1) <= rtol * abs(target):
+            return float(d1)
+        if f1 == f0:
+            break
+        d0, f0, d1 = d1, f1, d1 - f1 * (d1 - d0) / (f1 - f0)
+        if not (math.isfinite(d1) and 0.0 < d1 <= lock):
+            break
+    raise ManeuverError(f"{params.name} at {speed_mps:g} m/s: no steady state with {what} within the "
+                        f"steering lock {lock:g} rad; expected a lower speed or a milder target")
+
+
+def sine_with_dwell(params: VehicleParams, speed_mps: float, direction: int = 1, scalar: float = 6.5,
+                    handwheel_03g_rad: float | None = None, frequency_hz: float = 0.7, dwell_s: float = 0.5,
+                    duration_s: float | None = None) -> Maneuver:
+    """FMVSS 126 (49 CFR 571.126 S7.9) sine with dwell: handwheel angle delta(t) = A sin(2 pi 0.7 Hz t),
+    held for 500 ms at its second peak (-A, 3/4 period in), then the last quarter period back to zero.
+    A = scalar x delta_0.3g, the SIS handwheel angle at 0.3 g (the standard steps scalar from 1.5 by 0.5 to
+    6.5 or 270 deg); entered coasting at 80 km/h (throttle released at the first steer). The frequency and
+    the dwell are Froude-scaled here (x sqrt(lambda_L) in time); the run lasts 1.07 s of steering plus
+    the standard's 1.75 s to judge the yaw rate (S5.2), rounded to 4 s after the start (scaled)."""
+    ts = _ts(params)
+    a = handwheel_03g_rad if handwheel_03g_rad is not None else delta_03g(params)
+    period = ts / frequency_hz
+    return Maneuver(name="sine-with-dwell", kind="sine_dwell", speed_mps=speed_mps, direction=direction,
+                    start_s=0.5 * ts, amplitude_rad=scalar * a / params.steering.ratio,
+                    rate_radps=2 * math.pi / period, dwell_s=dwell_s * ts,
+                    duration_s=duration_s if duration_s is not None else 0.5 * ts + period + dwell_s * ts + 2.5 * ts,
+                    cruise_gain_per_s=2.0 / ts)
+
+
+def step_steer(params: VehicleParams, speed_mps: float, direction: int = 1, ay_mps2: float = 4.0,
+               steer_rad: float | None = None, handwheel_rate_radps: float = 500 * DEG,
+               duration_s: float | None = None) -> Maneuver:
+    """ISO 7401 step steer (transient response): from straight running at constant speed (throttle held;
+    the standard's reference is 80 km/h) the steering wheel turns as fast as possible (the standard: 200 to
+    500 deg/s, 10-90 % within 0.15 s; 500 deg/s here, Froude-scaled) to the angle that gives a steady lateral
+    acceleration of 4 m/s^2, and is held. steer_rad (road wheel) overrides that angle; otherwise it is
+    steady_steer_rad on this model at this speed (so ay_mps2 is met to 0.5 % in the steady state)."""
+    ts = _ts(params)
+    amp = abs(steer_rad) if steer_rad is not None else steady_steer_rad(params, speed_mps, ay_mps2=ay_mps2)
+    return Maneuver(name="step-steer", kind="ramp_hold", speed_mps=speed_mps, direction=direction,
+                    start_s=0.5 * ts, amplitude_rad=amp,
+                    rate_radps=handwheel_rate_radps / params.steering.ratio / ts, hold_s=1e9,
+                    duration_s=duration_s if duration_s is not None else 5.0 * ts,
+                    cruise=True, cruise_gain_per_s=2.0 / ts)
+
+
+def steady_circle(params: VehicleParams, speed_mps: float, direction: int = 1, radius_m: float | None = None,
+                  duration_s: float | None = None) -> Maneuver:
+    """ISO 4138 steady-state circular driving, constant-radius method at one speed: the speed held on a
+    circle of radius R (default 100 m, the standard's preferred radius, x lambda_L on a scale car). The
+    steer is found on this model (steady_steer_rad: the settled path radius u/r is R within 0.5 %), reached
+    over 2 s (scaled) and held. The standard steps the speed up slowly on the same circle to plot steer and
+    roll against a_y; here one run is one speed (sweep --speed for the curve)."""
+    ts = _ts(params)
+    radius = radius_m if radius_m is not None else 100.0 * params.scale.length_ratio
+    amp = steady_steer_rad(params, speed_mps, radius_m=radius)
+    return Maneuver(name="steady-circle", kind="ramp_hold", speed_mps=speed_mps, direction=direction,
+                    start_s=0.2 * ts, amplitude_rad=amp, rate_radps=amp / (2.0 * ts), hold_s=1e9,
+                    duration_s=duration_s if duration_s is not None else 10.0 * ts,
+                    cruise=True, cruise_gain_per_s=2.0 / ts)
+
+
+# ISO 3888-2 course, full scale: (section length m) entry lane, gap, offset lane, gap, exit lane; 61 m in all
+DLC_SECTIONS_M = (12.0, 13.5, 11.0, 12.5, 12.0)
+
+
+def double_lane_change_path(params: VehicleParams, vehicle_width_m: float | None = None
+                            ) -> tuple[np.ndarray, np.ndarray]:
+    """Lane-centre path of the ISO 3888-2 obstacle-avoidance course, (x_m, y_m) sampled every 1 cm x lambda_L.
+
+    Widths (w = vehicle width, default 1.2 x the wider track): entry lane 1.1 w + 0.25 m, offset lane w + 1 m,
+    exit lane 1.3 w + 0.25 m (at least 3 m); the offset lane's right edge lies 1 m to the left of the entry
+    lane's left edge, and the exit lane's right edge is in line with the entry lane's (the margins scale by
+    lambda_L). The path moves from the middle of one lane section to the middle of the next on a half cosine
+    (25 m and 24.5 m full scale); confined to the 13.5 m gap the same cosine would ask 46 m/s^2 at 80 km/h. It
+    is a steering reference, not a cone-clearing line: at the entry lane's end it is 0.48 m off-centre
+    (1.8 m wide car), more than the lane's 0.22 m margin."""
+    lam = params.scale.length_ratio
+    g = params.geometry
+    w = vehicle_width_m if vehicle_width_m is not None else 1.2 * max(g.track_front_m, g.track_rear_m)
+    w1, w3, w5 = 1.1 * w + 0.25 * lam, w + 1.0 * lam, max(1.3 * w + 0.25 * lam, 3.0 * lam)
+    y3 = 0.5 * w1 + 1.0 * lam + 0.5 * w3
+    y5 = 0.5 * (w5 - w1)
+    ends = np.cumsum(DLC_SECTIONS_M) * lam
+    mid1, mid3, mid5 = 0.5 * ends[0], 0.5 * (ends[1] + ends[2]), 0.5 * (ends[3] + ends[4])
+    x = np.arange(0.0, ends[-1] + 1e-9, 0.01 * lam)
+    y = np.zeros_like(x)
+    for (a, b), (ya, yb) in (((mid1, mid3), (0.0, y3)), ((mid3, mid5), (y3, y5))):
+        sel = (x >= a) & (x < b)
+        y[sel] = ya + (yb - ya) * 0.5 * (1.0 - np.cos(math.pi * (x[sel] - a) / (b - a)))
+    y[x >= mid5] = y5
+    return x, y
+
+
+def double_lane_change(params: VehicleParams, speed_mps: float, direction: int = 1,
+                       vehicle_width_m: float | None = None, duration_s: float | None = None) -> Maneuver:
+    """ISO 3888-2 severe lane change (obstacle avoidance), OPEN LOOP: the standard is a closed-loop test
+    (a driver steers through cones, throttle released on entry); this is its steering approximated from the
+    course, not a driver. The lane-centre path (double_lane_change_path) has curvature kappa(x); at the
+    entry speed u the road-wheel angle is the linear single-track model's steady steer for that curvature,
+    delta = (L + K_us u^2) kappa(u t), tabulated every 10 ms (scaled). It leads nothing and corrects
+    nothing, so past the linear range the car leaves the path: it gives the car's response to the course's
+    steering, not whether it clears the cones. Throttle held until the entry line (0.5 s, scaled), then
+    released, as the standard says."""
+    ts = _ts(params)
+    x, y = double_lane_change_path(params, vehicle_width_m)
+    dy = np.gradient(y, x)
+    kappa = np.gradient(dy, x) / (1.0 + dy * dy) ** 1.5
+    wb = params.geometry.lf_m + params.geometry.lr_m
+    gain = wb + understeer_gradient_rad_per_mps2(params) * speed_mps ** 2
+    t0 = 0.5 * ts
+    t_course = x[-1] / speed_mps
+    t = np.arange(0.0, t_course + 1e-12, 0.01 * ts)
+    steer = gain * np.interp(t * speed_mps, x, kappa)
+    table = tuple(zip((t0 + t).tolist(), steer.tolist()))
+    return Maneuver(name="double-lane-change", kind="table", speed_mps=speed_mps, direction=direction,
+                    start_s=t0, steer_table=table,
+                    duration_s=duration_s if duration_s is not None else t0 + t_course + 1.5 * ts,
+                    cruise_gain_per_s=2.0 / ts)
+
+
+CSV_HEADER = ("t_s", "steer_rad")
+
+
+def steering_from_csv(path: str | Path, params: VehicleParams, speed_mps: float, direction: int = 1,
+                      duration_s: float | None = None) -> Maneuver:
+    """A road-wheel-angle profile from a CSV file: header `t_s,steer_rad`, then one row per breakpoint,
+    times (s since the maneuver's start, >= 0) strictly increasing, angles (rad, > 0 left, |angle| <= pi/2)
+    linearly interpolated; blank lines are skipped. Before the first time the car holds its entry speed at
+    the first angle, then the throttle is released; after the last time the last angle is held. The run
+    lasts to the last time (or duration_s). A bad line is a one-line ManeuverError naming the file, the
+    line number, the value and what was expected."""
+    path = Path(path)
+    try:
+        text = path.read_text(encoding="utf-8")
+    except (OSError, UnicodeDecodeError) as exc:
+        raise ManeuverError(f"{path}: cannot read the steering profile ({exc.__class__.__name__}: "
+                            f"{getattr(exc, 'strerror', None) or exc}); expected a CSV file t_s,steer_rad") from None
+    rows = [(n, r) for n, r in enumerate(csv.reader(text.splitlines()), start=1) if any(c.strip() for c in r)]
+    if not rows or tuple(c.strip() for c in rows[0][1]) != CSV_HEADER:
+        got = ",".join(rows[0][1]) if rows else "an empty file"
+        line = rows[0][0] if rows else 1
+        raise ManeuverError(f"{path}:{line}: header {got!r}; expected {','.join(CSV_HEADER)}")
+    table: list[tuple[float, float]] = []
+    for n, row in rows[1:]:
+        if len(row) != 2:
+            raise ManeuverError(f"{path}:{n}: {','.join(row)!r} has {len(row)} fields; expected 2 (t_s,steer_rad)")
+        values = []
+        for name, cell in zip(CSV_HEADER, row):
+            try:
+                v = float(cell)
+            except ValueError:
+                v = math.nan
+            if not math.isfinite(v):
+                raise ManeuverError(f"{path}:{n}: {name} = {cell.strip()!r}; expected a finite number")
+            values.append(v)
+        t, a = values
+        if not table and t < 0:
+            raise ManeuverError(f"{path}:{n}: t_s = {t:g}; expected >= 0 (s since the maneuver's start)")
+        if table and t <= table[-1][0]:
+            raise ManeuverError(f"{path}:{n}: t_s = {t:g}; expected more than the previous row's {table[-1][0]:g} "
+                                f"(times must increase)")
+        if abs(a) > math.pi / 2:
+            raise ManeuverError(f"{path}:{n}: steer_rad = {a:g}; expected a road-wheel angle within +-pi/2")
+        table.append((t, a))
+    if len(table) < 2:
+        raise ManeuverError(f"{path}: {len(table)} data rows; expected at least 2")
+    ts = _ts(params)
+    return Maneuver(name=path.stem, kind="table", speed_mps=speed_mps, direction=direction,
+                    start_s=table[0][0], steer_table=tuple(table),
+                    duration_s=duration_s if duration_s is not None else table[-1][0],
+                    cruise_gain_per_s=2.0 / ts)
+
+
+MANEUVERS = {"jturn": jturn, "fishhook": fishhook, "sine-with-dwell": sine_with_dwell,
+             "double-lane-change": double_lane_change, "step-steer": step_steer, "steady-circle": steady_circle}
+NAMES = tuple(sorted(MANEUVERS))
+
+
+_COMMON_KEYWORDS = ("handwheel_03g_rad", "direction", "duration_s")
+
+
+def is_csv(name_or_path: str) -> bool:
+    return str(name_or_path).lower().endswith(".csv")
+
+
+def check(name_or_path: str) -> str:
+    """name_or_path if it names a maneuver or a .csv steering file (existence is checked when built)."""
+    if name_or_path in MANEUVERS or is_csv(name_or_path):
+        return name_or_path
+    raise ManeuverError(f"unknown maneuver {name_or_path!r}; expected one of {', '.join(NAMES)} "
+                        f"or a FILE.csv steering profile (t_s,steer_rad)")
+
+
+def resolve(name_or_path: str, params: VehicleParams, speed_mps: float, **kwargs) -> Maneuver:
+    """The maneuver a CLI or config names: a registry name or a CSV steering file, at speed_mps.
+
+    Keywords a builder does not take are dropped (callers pass handwheel_03g_rad, direction and
+    duration_s to every maneuver; the lane change and the CSV file have no use for delta_0.3g)."""
+    check(name_or_path)
+    build = steering_from_csv if is_csv(name_or_path) else MANEUVERS[name_or_path]
+    accepted = inspect.signature(build).parameters
+    kw = {k: v for k, v in kwargs.items() if k in accepted or k not in _COMMON_KEYWORDS}
+    if is_csv(name_or_path):
+        return build(name_or_path, params, speed_mps, **kw)
+    return build(params, speed_mps, **kw)
 
 
 def build_maneuver(name: str, params: VehicleParams, speed_mps: float, **kwargs) -> Maneuver:
-    """A maneuver by CLI name ("jturn", "fishhook")."""
-    try:
-        return MANEUVERS[name](params, speed_mps, **kwargs)
-    except KeyError:
-        raise ValueError(f"unknown maneuver {name!r}; expected one of {', '.join(MANEUVERS)}") from None
+    """A maneuver by CLI name or CSV path (see resolve)."""
+    return resolve(name, params, speed_mps, **kwargs)

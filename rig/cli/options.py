@@ -100,6 +100,17 @@ def preset_or_file(text: str) -> str:
     return _readable(text, MAX_SETTINGS_BYTES)
 
 
+def maneuver_name(text: str) -> str:
+    """An argparse type for --maneuver: a name in sim's maneuver registry, or a FILE.csv steering profile
+    (refused now if it is a FIFO, a device or too large, as input_file; its content is checked when built)."""
+    from sim.maneuvers import ManeuverError, check, is_csv
+    try:
+        check(text)
+    except ManeuverError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
+    return _readable(text, MAX_SETTINGS_BYTES) if is_csv(text) else text
+
+
 def out_path(text: str) -> Path:
     """An argparse type for an output directory or file: any path but an empty one (`--out "$DIR"` with DIR
     unset would otherwise write into the current directory)."""

@@ -14,7 +14,7 @@ from sim.config import ConfigError, from_mapping
 from rig.busconfig import BusConfig, BusConfigError, BusOpenError
 from rig.car_process import CarProcessError
 from rig.cli import CliError, busargs, sim_cmd
-from rig.cli.options import from_field, input_file, number, output_dir, preset_or_file, out_path
+from rig.cli.options import from_field, input_file, number, output_dir, preset_or_file, out_path, maneuver_name
 from rig.control.config import load_config
 from rig.control.laws import LAW_NAMES
 from rig.loop import LoopConfig, StopFlag
@@ -24,7 +24,8 @@ from rig import harness, session as session_mod
 from rig.demo import validation_report
 from rig.timing import describe
 
-MANEUVERS = ("fishhook", "jturn", "human")
+def _maneuver_or_human(text: str) -> str:
+    return text if text == "human" else maneuver_name(text)
 DEFAULT_RT_PRIORITY = 50
 DURATION_S = number(0.0, 3600.0, "s", "a maneuver or a human-driven session of up to an hour", lo_open=True)
 RERUN_SCHEMES = ("rerun", "rerun+http", "rerun+https")
@@ -54,8 +55,9 @@ def register(sub) -> None:
     busargs.add_bus_arguments(p)
     sim_cmd.add_car_arguments(p)
     p.set_defaults(car="scale10")
-    p.add_argument("--maneuver", choices=MANEUVERS, default="fishhook",
-                   help="scripted NHTSA maneuver, or `human`: follow a human driver and only brake")
+    p.add_argument("--maneuver", type=_maneuver_or_human, default="fishhook", metavar="NAME|FILE.csv|human",
+                   help=f"scripted maneuver ({', '.join(sim.maneuvers.NAMES)}), a steering profile FILE.csv "
+                        "(t_s,steer_rad), or `human`: follow a human driver and only brake")
     p.add_argument("--direction", choices=("left", "right"), default="left", help="first steer direction")
     p.add_argument("--duration-s", type=DURATION_S, default=None,
                    help="maneuver length (default: the maneuver's own; human: until Ctrl-C)")

@@ -12,7 +12,7 @@ import numpy as np
 
 import sim
 from rig.cli import CliError
-from rig.cli.options import bounded_type, input_file, number, output_dir, out_path
+from rig.cli.options import bounded_type, input_file, number, output_dir, out_path, maneuver_name
 from rig.cli.sim_cmd import FULL_SCALE_SPEED_KPH, add_car_arguments, load_car, print_table, resolve_speed
 from rig.control.config import RATE_BOUND, ConfigError, load_config
 from rig.control.laws import LAW_NAMES
@@ -37,7 +37,8 @@ def register(sub) -> None:
                        description="Software-in-the-loop: controller at its own rate, modelled sensors, "
                                    "brake actuator model. One run, --compare or --sweep.")
     add_car_arguments(p)
-    p.add_argument("--maneuver", choices=sorted(sim.maneuvers.MANEUVERS), default="fishhook")
+    p.add_argument("--maneuver", type=maneuver_name, default="fishhook", metavar="NAME|FILE.csv",
+                   help=f"one of {', '.join(sim.maneuvers.NAMES)}, or a steering profile t_s,steer_rad")
     p.add_argument("--controller", choices=LAW_NAMES, default="pid-ltr")
     p.add_argument("--config", type=input_file, default=None,
                    help="controller TOML (default: the shipped SUV settings, scaled to the car)")
@@ -61,7 +62,7 @@ def register(sub) -> None:
     mc = p.add_argument_group("Monte Carlo (--monte-carlo N)")
     mc.add_argument("--uncertainty", type=input_file, default=None, metavar="FILE.toml",
                     help="parameter distributions (default: the shipped file of the car: suv or scale10)")
-    mc.add_argument("--mc-maneuvers", nargs="+", choices=sorted(sim.maneuvers.MANEUVERS), default=["fishhook"])
+    mc.add_argument("--mc-maneuvers", nargs="+", type=maneuver_name, default=["fishhook"], metavar="NAME|FILE.csv")
     mc.add_argument("--mc-speeds-kph", nargs="+", type=SWEEP_KPH, default=[50.0],
                     help="full-scale-equivalent entry speeds")
     mc.add_argument("--mc-controllers", nargs="+", choices=LAW_NAMES, default=["none", "pid-ltr", "fuzzy"])

@@ -8,7 +8,7 @@ from pathlib import Path
 
 import sim
 from rig.cli import CliError
-from rig.cli.options import number, output_dir, preset_or_file, out_path
+from rig.cli.options import number, output_dir, preset_or_file, out_path, maneuver_name
 
 # entry speeds, full-scale equivalent: NHTSA's rollover maneuvers enter at 35-80 km/h; no road car is
 # tested for rollover above 250 km/h, and 0.1 km/h is a car standing still
@@ -23,7 +23,8 @@ def register(sub) -> None:
     p = sub.add_parser("sim", help="simulate a J-turn or fishhook on the 8-DOF model",
                        description="Run one NHTSA maneuver open loop and print its peaks.")
     add_car_arguments(p)
-    p.add_argument("--maneuver", choices=sorted(sim.maneuvers.MANEUVERS), default="fishhook")
+    p.add_argument("--maneuver", type=maneuver_name, default="fishhook", metavar="NAME|FILE.csv",
+                   help=f"one of {', '.join(sim.maneuvers.NAMES)}, or a steering profile t_s,steer_rad")
     p.add_argument("--direction", choices=("left", "right"), default="left", help="first steer direction")
     p.add_argument("--dt-ms", type=DT_MS, default=None,
                    help="integration step, 0.01 ms up to the car's stable step (default: the stable step)")
