@@ -24,7 +24,7 @@ import math
 import threading
 import time
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import can
@@ -36,7 +36,7 @@ from firmware_proto.busio import Receiver
 from firmware_proto.codec import CarState, Codec, Fault, FrameSpec, Transmitter
 from firmware_proto.firmware import Firmware, FirmwareConfig
 from firmware_proto.rx_check import RxResult
-from firmware_proto.sensors import FRAME_SIGNALS, SensorConfig, Sensors
+from firmware_proto.sensors import FRAME_SIGNALS, CarFaults, SensorConfig, Sensors
 from sim.config import ConfigError, bounded, check_fields, load_toml, require
 
 
@@ -62,6 +62,7 @@ class EmulatorConfig:
     firmware_core: str = "python"
     firmware: FirmwareConfig = FirmwareConfig()
     sensors: SensorConfig = SensorConfig()
+    faults: CarFaults = CarFaults()   # a real car's faults to reproduce (sensors.CarFaults); none by default
 
     def __post_init__(self):
         check_fields(self)
@@ -69,7 +70,7 @@ class EmulatorConfig:
 
     @classmethod
     def load(cls, path: str | Path) -> EmulatorConfig:
-        """From a TOML file with optional [firmware] and [sensors] (and [sensors.accel], ...) tables."""
+        """From a TOML file with optional [firmware], [sensors] (and [sensors.accel], ...) and [faults] tables."""
         return load_toml(cls, path, what="emulator config file")
 
 
@@ -106,10 +107,18 @@ class EmulatedCar:
             self.firmware = CFirmware(config.firmware, self.codec, start_s=0.0, rate_scale=config.rate_scale)
         else:
             self.firmware = Firmware(config.firmware, self.codec, start_s=0.0, rate_scale=config.rate_scale)
+        faults = config.faults
+        steering = params.steering
+        if faults.servo_lock_rad is not None:
+            if faults.servo_lock_rad > steering.max_road_wheel_rad:
+                raise ConfigError(f"faults.servo_lock_rad {faults.servo_lock_rad:g}: expected at most the car's "
+                                  f"max_road_wheel_rad {steering.max_road_wheel_rad:g} (a smaller lock)")
+            steering = replace(steering, max_road_wheel_rad=faults.servo_lock_rad)
+        self.faults = faults
         self.brakes = Brakes(params.brake, self.dt_s)
-        self.servo = SteeringServo(params.steering, self.dt_s)
+        self.servo = SteeringServo(steering, self.dt_s)
         self.drive = Drive(params, config.drive_max_accel_mps2)
-        self.sensors = Sensors(config.sensors)
+        self.sensors = Sensors(config.sensors, faults=faults)
         self.model = sim.Model(params)
         self.tx = Transmitter(self.codec)
         self.schedule = [(spec, self._period_ticks(spec)) for spec in self.codec.sent_by("CAR")]
@@ -150,10 +159,15 @@ class EmulatedCar:
         if steps < 1:
             raise ValueError(f"steps must be >= 1, got {steps}")
         demand = self.firmware.update(self.t_s)
+        faults = self.faults
         for _ in range(steps):
             torque = self.brakes.step(demand.brake_duty)
-            steer = self.servo.step(demand.steer_rad)
-        inputs = sim.Inputs(steer_rad=steer, brake_torque_Nm=torque, drive_torque_Nm=self.drive.torque_Nm(demand.throttle))
+            steer = self.servo.step(faults.steering_sign * demand.steer_rad)
+        sag_V = faults.battery_sag_V(demand.throttle, demand.brake_duty)
+        drive = self.drive.torque_Nm(demand.throttle)
+        if sag_V and self.config.sensors.battery_V > 0:  # the ESC's torque falls with the pack's voltage
+            drive = drive * max(1.0 - sag_V / self.config.sensors.battery_V, 0.0)
+        inputs = sim.Inputs(steer_rad=steer, brake_torque_Nm=torque, drive_torque_Nm=drive)
         state = self.model.step(self.state, inputs, steps * self.dt_s)
         if not np.all(np.isfinite(state)):
             raise PlantDiverged(f"plant state became non-finite at t = {self.t_s:.3f} s "
@@ -163,7 +177,7 @@ class EmulatedCar:
         self.ticks += steps
         self.t_s = self.ticks * self.dt_s
         self.outputs = self.model.outputs(state, inputs)
-        self.sensors.record(self.t_s, self.outputs, steer)
+        self.sensors.record(self.t_s, self.outputs, steer, sag_V)
         return [self._frame(spec.name) for spec, period in self.schedule if self.ticks // period > before // period]
 
     def _frame(self, name: str) -> can.Message:

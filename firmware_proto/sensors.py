@@ -8,6 +8,11 @@ the yaw frame. Each channel group then gets, in this order: latency (the latest 
 before latency_s ago), bias, white Gaussian noise from a seeded RNG, and quantisation to the sensor's
 own resolution (the DBC adds its own on the bus).
 
+`CarFaults` are faults a real car can have (all off by default): an IMU turned about z or mounted away
+from the CG, two wheel-speed channels swapped, encoder counts instead of a speed (quantised at low
+speed), a battery that sags under load; `Sensors` applies the sensor ones to the truth before the
+error model, and firmware_proto.emulator applies the steering and battery ones.
+
 Two paths share that error model: `Sensors` streams (record truth every plant step, read a frame when
 it is due: the emulated car, the rig's SIL) and `measure_series` applies a ChannelModel to a whole
 recorded series at once (synthetic logs). `SensorConfig.scaled` moves a sensor set to another Froude
@@ -17,12 +22,12 @@ from __future__ import annotations
 
 import math
 from collections import deque
-from dataclasses import dataclass, replace
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
 import sim
-from sim.config import require
+from sim.config import bounded, check_fields, require
 
 WHEEL_SIGNALS = tuple(f"wheel_speed_{w}_radps" for w in sim.WHEELS)
 FRAME_SIGNALS = {
@@ -92,6 +97,104 @@ class SensorConfig:
                        battery=self.battery.scaled(1.0, t))
 
 
+@dataclass(frozen=True)
+class CarFaults:
+    """Faults of the emulated car, the [faults] table of its settings; the defaults are a healthy car.
+
+    imu_yaw_rad          the IMU's axes turned about z from the car's (pi: mounted backwards, so x and y read
+                         minus the car's): f_imu = Rz(-psi) f_body, the same for the rates
+    imu_offset_m         (x, y, z) of the IMU from the sprung CG in body axes: the accelerometer adds the lever
+                         arm's w_dot x r + w x (w x r) (w_dot from successive truth samples); rates unchanged
+    wheel_speed_swap     two wheels (fl, fr, rl, rr) whose speed channels are exchanged (a crossed connector)
+    steering_sign        -1: the servo turns the other way from its command (a reversed linkage or channel)
+    servo_lock_rad       the servo's own travel limit when it is below the car's max_road_wheel_rad
+    battery_sag_*_V      the pack's drop at full throttle and at all four brakes at full duty (internal
+                         resistance times each load's current; they add, linear in throttle and mean duty);
+                         the ESC's torque falls with the voltage
+    encoder_counts_per_rev, encoder_window_s
+                         a wheel-speed sensor that counts edges (0: reports the speed itself): the speed is
+                         the counts in the last window x 2 pi / (counts x window), so below one count per
+                         window it reads 0 and steps by 2 pi / (counts x window) rad/s
+    """
+
+    imu_yaw_rad: float = field(default=0.0, metadata=bounded(-math.pi, math.pi, "rad", "a turn about z"))
+    imu_offset_m: tuple[float, ...] = ()
+    wheel_speed_swap: tuple[str, ...] = ()
+    steering_sign: int = 1
+    servo_lock_rad: float | None = field(default=None, metadata=bounded(
+        0.0, math.pi / 2, "rad", "a road-wheel lock", lo_open=True))
+    battery_sag_full_throttle_V: float = field(default=0.0, metadata=bounded(0.0, 10.0, "V", "a pack's drop"))
+    battery_sag_full_brake_V: float = field(default=0.0, metadata=bounded(0.0, 10.0, "V", "a pack's drop"))
+    encoder_counts_per_rev: int = field(default=0, metadata=bounded(0, 100_000, "", "edges per wheel turn, 0 = off"))
+    encoder_window_s: float = field(default=0.02, metadata=bounded(
+        1e-4, 1.0, "s", "the edge-counting window", lo_open=False))
+
+    def __post_init__(self):
+        check_fields(self, "faults")
+        require(len(self.imu_offset_m) in (0, 3) and all(math.isfinite(v) and abs(v) <= 1.0 for v in self.imu_offset_m),
+                "faults.imu_offset_m", "[] or three finite offsets within +-1 m (x, y, z)", list(self.imu_offset_m))
+        require(len(self.wheel_speed_swap) in (0, 2) and len(set(self.wheel_speed_swap)) == len(self.wheel_speed_swap)
+                and set(self.wheel_speed_swap) <= set(sim.WHEELS), "faults.wheel_speed_swap",
+                f"[] or two different wheels of {', '.join(sim.WHEELS)}", list(self.wheel_speed_swap))
+        require(self.steering_sign in (1, -1), "faults.steering_sign", "1 or -1", self.steering_sign)
+
+    @property
+    def healthy(self) -> bool:
+        return self == CarFaults()
+
+    def battery_sag_V(self, throttle: float, brake_duty) -> float:
+        """The pack's drop under this load (throttle -1..1, brake duties 0..1)."""
+        duty = float(np.mean(np.clip(np.asarray(brake_duty, dtype=float), 0.0, 1.0)))
+        return (self.battery_sag_full_throttle_V * min(abs(float(throttle)), 1.0)
+                + self.battery_sag_full_brake_V * duty)
+
+
+class _FaultedTruth:
+    """The sensor faults of CarFaults, applied to each truth sample in time order."""
+
+    def __init__(self, faults: CarFaults):
+        self.faults = faults
+        c, s = math.cos(faults.imu_yaw_rad), math.sin(faults.imu_yaw_rad)
+        self.rotation = np.array([[c, s, 0.0], [-s, c, 0.0], [0.0, 0.0, 1.0]])  # body -> IMU axes
+        self.lever = np.asarray(faults.imu_offset_m, dtype=float) if faults.imu_offset_m else None
+        self.swap = [sim.WHEELS.index(w) for w in faults.wheel_speed_swap]
+        self.prev: tuple[float, np.ndarray] | None = None          # last (t, body rates) for w_dot
+        self.angle_rad = np.zeros(4)                               # encoder: integrated wheel angle
+        self.prev_wheel: tuple[float, np.ndarray] | None = None
+        self.counts: deque[tuple[float, np.ndarray]] = deque()
+
+    def imu(self, t_s: float, accel: np.ndarray, gyro: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        if self.lever is not None:
+            wdot = np.zeros(3)
+            if self.prev is not None and t_s > self.prev[0]:
+                wdot = (gyro - self.prev[1]) / (t_s - self.prev[0])
+            self.prev = (t_s, gyro.copy())
+            accel = accel + np.cross(wdot, self.lever) + np.cross(gyro, np.cross(gyro, self.lever))
+        if self.faults.imu_yaw_rad != 0.0:
+            accel, gyro = self.rotation @ accel, self.rotation @ gyro
+        return accel, gyro
+
+    def wheels(self, t_s: float, omega: np.ndarray) -> np.ndarray:
+        omega = np.asarray(omega, dtype=float).copy()
+        n = self.faults.encoder_counts_per_rev
+        if n:
+            if self.prev_wheel is not None:
+                self.angle_rad += 0.5 * (omega + self.prev_wheel[1]) * (t_s - self.prev_wheel[0])
+            self.prev_wheel = (t_s, omega.copy())
+            counts = np.floor(self.angle_rad * n / (2 * math.pi))
+            self.counts.append((t_s, counts))
+            window = self.faults.encoder_window_s
+            while len(self.counts) > 1 and self.counts[1][0] <= t_s - window + 1e-12:
+                self.counts.popleft()
+            t_old, c_old = self.counts[0]
+            span = t_s - t_old
+            omega = (counts - c_old) * 2 * math.pi / n / span if span > 0 else np.zeros(4)
+        if self.swap:
+            i, j = self.swap
+            omega[[i, j]] = omega[[j, i]]
+        return omega
+
+
 def imu_truth(truth, gravity_mps2: float = sim.G_MPS2) -> tuple[np.ndarray, np.ndarray]:
     """(specific force, angular rate) in body axes of an IMU at the sprung CG: (3,) each, or (n, 3) for series."""
     s, c = np.sin(truth.roll_rad), np.cos(truth.roll_rad)
@@ -156,21 +259,28 @@ class _Channel:
 class Sensors:
     """The car's sensor suite: record truth every plant step, read frame values when a frame is due."""
 
-    def __init__(self, config: SensorConfig = SensorConfig(), gravity_mps2: float = sim.G_MPS2):
+    def __init__(self, config: SensorConfig = SensorConfig(), gravity_mps2: float = sim.G_MPS2,
+                 faults: CarFaults | None = None):
         self.config = config
         self.gravity_mps2 = gravity_mps2
         rng = np.random.default_rng(config.seed)
         self.channels = {name: _Channel(getattr(config, name), n, rng) for name, n in CHANNEL_SIZES.items()}
+        self._faults = _FaultedTruth(faults) if faults is not None and not faults.healthy else None
 
-    def record(self, t_s: float, outputs: sim.Outputs, steer_angle_rad: float) -> None:
-        """Store the truth at t_s: plant outputs and the servo's actual road-wheel angle."""
+    def record(self, t_s: float, outputs: sim.Outputs, steer_angle_rad: float, battery_sag_V: float = 0.0) -> None:
+        """Store the truth at t_s: plant outputs, the servo's actual road-wheel angle, the pack's drop under
+        load (through the car's sensor faults, if any)."""
         accel, gyro = imu_truth(outputs, self.gravity_mps2)
+        wheels = outputs.wheel_speed_radps
+        if self._faults is not None:
+            accel, gyro = self._faults.imu(t_s, accel, gyro)
+            wheels = self._faults.wheels(t_s, wheels)
         ch = self.channels
         ch["accel"].record(t_s, accel)
         ch["gyro"].record(t_s, gyro)
-        ch["wheel_speed"].record(t_s, outputs.wheel_speed_radps)
+        ch["wheel_speed"].record(t_s, wheels)
         ch["steer"].record(t_s, np.array([steer_angle_rad]))
-        ch["battery"].record(t_s, np.array([self.config.battery_V]))
+        ch["battery"].record(t_s, np.array([self.config.battery_V - battery_sag_V]))
 
     def read(self, channel: str, t_s: float) -> np.ndarray:
         """Measured values of one channel group (accel, gyro, wheel_speed, steer, battery) at t_s."""
