@@ -14,6 +14,11 @@ timeout by its inverse, so the car can run slower inside an emulated guest; the 
 end must use the same scale. Tick rate = plant_rate_hz * rate_scale; every frame period must be
 a whole number of ticks.
 
+`faults` (the [faults] table, sensors.CarFaults) gives the car a real car's faults: an IMU turned or off
+the CG, swapped wheel-speed channels and edge-counting encoders (applied by Sensors), an inverted
+steering, a servo with a smaller lock and a battery that sags under load (applied here: the servo's
+command and lock, the reported voltage and the ESC's torque). The default is a healthy car.
+
 `firmware_core` picks the firmware: "python" (firmware.Firmware, the reference) or "c" (the C core of
 firmware_proto/c/car_fw.c through firmware_proto.cfirmware, built on first use): the same frames in, the
 same decisions and frames out (tests/test_c_firmware.py), so the car on the bus runs what is flashed.

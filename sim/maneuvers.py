@@ -262,8 +262,9 @@ def sine_with_dwell(params: VehicleParams, speed_mps: float, direction: int = 1,
     held for 500 ms at its second peak (-A, 3/4 period in), then the last quarter period back to zero.
     A = scalar x delta_0.3g, the SIS handwheel angle at 0.3 g (the standard steps scalar from 1.5 by 0.5 to
     6.5 or 270 deg); entered coasting at 80 km/h (throttle released at the first steer). The frequency and
-    the dwell are Froude-scaled here (x sqrt(lambda_L) in time); the run lasts 1.07 s of steering plus
-    the standard's 1.75 s to judge the yaw rate (S5.2), rounded to 4 s after the start (scaled)."""
+    the dwell are Froude-scaled here (x sqrt(lambda_L) in time). The run: 0.5 s straight, 1.93 s of steering
+    (1/0.7 s + 0.5 s), then 2.5 s, past the 1.0 s and 1.75 s after the steering's end at which the standard
+    judges the yaw rate (S5.2): 4.93 s in all, scaled."""
     ts = _ts(params)
     a = handwheel_03g_rad if handwheel_03g_rad is not None else delta_03g(params)
     period = ts / frequency_hz

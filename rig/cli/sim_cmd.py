@@ -20,8 +20,8 @@ DT_MS = number(0.01, 100.0, "ms", "below 0.01 ms a maneuver is millions of steps
 
 
 def register(sub) -> None:
-    p = sub.add_parser("sim", help="simulate a J-turn or fishhook on the 8-DOF model",
-                       description="Run one NHTSA maneuver open loop and print its peaks.")
+    p = sub.add_parser("sim", help="simulate a maneuver (NHTSA, FMVSS 126, ISO, or a CSV steering profile) on the 8-DOF model",
+                       description="Run one maneuver open loop and print its peaks.")
     add_car_arguments(p)
     p.add_argument("--maneuver", type=maneuver_name, default="fishhook", metavar="NAME|FILE.csv",
                    help=f"one of {', '.join(sim.maneuvers.NAMES)}, or a steering profile t_s,steer_rad")
