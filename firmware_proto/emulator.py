@@ -114,7 +114,7 @@ class EmulatedCar:
             self.firmware = Firmware(config.firmware, self.codec, start_s=0.0, rate_scale=config.rate_scale)
         faults = config.faults
         steering = params.steering
-        if faults.servo_lock_rad is not None:
+        if faults.servo_lock_rad > 0.0:
             if faults.servo_lock_rad > steering.max_road_wheel_rad:
                 raise ConfigError(f"faults.servo_lock_rad {faults.servo_lock_rad:g}: expected at most the car's "
                                   f"max_road_wheel_rad {steering.max_road_wheel_rad:g} (a smaller lock)")

@@ -107,7 +107,7 @@ class CarFaults:
                          arm's w_dot x r + w x (w x r) (w_dot from successive truth samples); rates unchanged
     wheel_speed_swap     two wheels (fl, fr, rl, rr) whose speed channels are exchanged (a crossed connector)
     steering_sign        -1: the servo turns the other way from its command (a reversed linkage or channel)
-    servo_lock_rad       the servo's own travel limit when it is below the car's max_road_wheel_rad
+    servo_lock_rad       the servo's own travel limit when it is below the car's max_road_wheel_rad (0: none)
     battery_sag_*_V      the pack's drop at full throttle and at all four brakes at full duty (internal
                          resistance times each load's current; they add, linear in throttle and mean duty);
                          the ESC's torque falls with the voltage
@@ -121,8 +121,8 @@ class CarFaults:
     imu_offset_m: tuple[float, ...] = ()
     wheel_speed_swap: tuple[str, ...] = ()
     steering_sign: int = 1
-    servo_lock_rad: float | None = field(default=None, metadata=bounded(
-        0.0, math.pi / 2, "rad", "a road-wheel lock", lo_open=True))
+    servo_lock_rad: float = field(default=0.0, metadata=bounded(
+        0.0, math.pi / 2, "rad", "a road-wheel lock; 0 = the car's own"))
     battery_sag_full_throttle_V: float = field(default=0.0, metadata=bounded(0.0, 10.0, "V", "a pack's drop"))
     battery_sag_full_brake_V: float = field(default=0.0, metadata=bounded(0.0, 10.0, "V", "a pack's drop"))
     encoder_counts_per_rev: int = field(default=0, metadata=bounded(0, 100_000, "", "edges per wheel turn, 0 = off"))

@@ -164,7 +164,7 @@ BAD = [
     ({"wheel_speed_swap": ("fl", "xx")}, r"faults.wheel_speed_swap: expected \[\] or two different wheels of fl, fr"),
     ({"wheel_speed_swap": ("fl", "fl")}, r"faults.wheel_speed_swap: expected \[\] or two different wheels"),
     ({"steering_sign": 0}, r"faults.steering_sign: expected 1 or -1, got 0"),
-    ({"servo_lock_rad": 0.0}, r"faults.servo_lock_rad must be a finite number in \(0, 1.5708\] rad"),
+    ({"servo_lock_rad": -0.1}, r"faults.servo_lock_rad must be a finite number in \[0, 1.5708\] rad"),
     ({"battery_sag_full_throttle_V": -1.0}, r"faults.battery_sag_full_throttle_V must be a finite number in \[0, 10\]"),
     ({"encoder_counts_per_rev": -3}, r"faults.encoder_counts_per_rev must be a finite number in \[0, 100000\]"),
 ]
