@@ -229,13 +229,16 @@ def steady_steer_rad(params: VehicleParams, speed_mps: float, *, ay_mps2: float 
         raise ValueError("give exactly one of ay_mps2 and radius_m")
     wb = params.geometry.lf_m + params.geometry.lr_m
     k_us = understeer_gradient_rad_per_mps2(params)
+    def measure(steer_rad: float) -> float:
+        """The settled path curvature (1/m) or a_y (m/s^2) at steer_rad."""
+        ay, radius = _steady_point(params, speed_mps, steer_rad)
+        return 1.0 / radius if radius_m is not None else ay
+
     if radius_m is not None:
         target, what = 1.0 / radius_m, f"a path of radius {radius_m:g} m"
-        measure = lambda d: 1.0 / _steady_point(params, speed_mps, d)[1]   # noqa: E731  (curvature, 1/m)
         guess = (wb + k_us * speed_mps ** 2) * target
     else:
         target, what = ay_mps2, f"a_y {ay_mps2:g} m/s^2"
-        measure = lambda d: _steady_point(params, speed_mps, d)[0]          # noqa: E731
         guess = (wb + k_us * speed_mps ** 2) * ay_mps2 / speed_mps ** 2
     lock = params.steering.max_road_wheel_rad
     d0, f0 = guess, measure(guess) - target

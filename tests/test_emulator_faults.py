@@ -22,9 +22,10 @@ DUTIES = ("brake_duty_fl", "brake_duty_fr", "brake_duty_rl", "brake_duty_rr")
 class Rig:
     """Arms the car, then steers, throttles and brakes it tick by tick; keeps every decoded frame."""
 
-    def __init__(self, faults: CarFaults = CarFaults(), speed_mps: float = 2.0, **config):
+    def __init__(self, faults: CarFaults | None = None, speed_mps: float = 2.0, **config):
         config.setdefault("sensors", SensorConfig.ideal())
-        self.car = EmulatedCar(PARAMS, EmulatorConfig(initial_speed_mps=speed_mps, faults=faults, **config), CODEC)
+        config.setdefault("faults", faults or CarFaults())
+        self.car = EmulatedCar(PARAMS, EmulatorConfig(initial_speed_mps=speed_mps, **config), CODEC)
         self.tx = Transmitter(CODEC)
         self.rx = RxChecker(CODEC, receiver="RIG")
         self.frames: dict[str, list[dict]] = {}
@@ -101,7 +102,8 @@ def test_swapped_wheel_channels_report_each_other(healthy_turn):
     assert fl < fr - 1.0                                 # the inner (left) wheel of a left turn is the slower
     assert crossed.last("WHEEL_SPEED", "wheel_speed_fl_radps") == fr
     assert crossed.last("WHEEL_SPEED", "wheel_speed_fr_radps") == fl
-    assert crossed.last("WHEEL_SPEED", "wheel_speed_rl_radps") == healthy_turn.last("WHEEL_SPEED", "wheel_speed_rl_radps")
+    rl = healthy_turn.last("WHEEL_SPEED", "wheel_speed_rl_radps")
+    assert crossed.last("WHEEL_SPEED", "wheel_speed_rl_radps") == rl
 
 
 def test_an_inverted_steering_turns_the_car_the_other_way(healthy_turn):
@@ -154,7 +156,7 @@ def test_an_edge_counting_encoder_is_quantised_at_low_speed():
     np.testing.assert_allclose(readings / step, np.round(readings / step), atol=0.02)
     assert readings.mean() == pytest.approx(truth, rel=0.2)
     healthy = Rig(speed_mps=0.2).drive(1.0, throttle=0.05)
-    assert len(set(f["wheel_speed_fl_radps"] for f in healthy.frames["WHEEL_SPEED"][-100:])) > 5
+    assert len({f["wheel_speed_fl_radps"] for f in healthy.frames["WHEEL_SPEED"][-100:]}) > 5
 
 
 BAD = [

@@ -36,7 +36,9 @@ def test_sine_with_dwell_is_the_fmvss_126_profile(car):
     amp = 6.5 * _hw03(car) / car.steering.ratio
     t, d, throttle = _profile(m)
     t0, period, dwell = 0.5 * ts, ts / 0.7, 0.5 * ts
-    at = lambda s: float(np.interp(t0 + s, t, d))  # noqa: E731
+
+    def at(s):
+        return float(np.interp(t0 + s, t, d))
     assert at(period / 4) == pytest.approx(amp, rel=1e-6)                     # first peak, to the left
     assert at(period / 2) == pytest.approx(0.0, abs=1e-3 * amp)
     held = (t >= t0 + 0.75 * period + 1e-3 * ts) & (t < t0 + 0.75 * period + dwell - 1e-3 * ts)
@@ -142,7 +144,8 @@ def test_a_missing_csv_and_an_unknown_name_are_named(tmp_path):
     with pytest.raises(sim.ManeuverError, match=r"nope\.csv: cannot read the steering profile"):
         M.resolve(str(tmp_path / "nope.csv"), SUV, 20.0)
     with pytest.raises(sim.ManeuverError, match=r"unknown maneuver 'moose'; expected one of double-lane-change, "
-                                                 r"fishhook, jturn, sine-with-dwell, steady-circle, step-steer or a FILE\.csv"):
+                                                 r"fishhook, jturn, sine-with-dwell, steady-circle, step-steer "
+                                                 r"or a FILE\.csv"):
         M.check("moose")
     assert sim.build_maneuver("jturn", SUV, 20.0, handwheel_03g_rad=0.3) == M.jturn(SUV, 20.0, handwheel_03g_rad=0.3)
 
@@ -169,7 +172,7 @@ def test_froude_scaling_keeps_the_table_in_time():
 
 
 def test_a_table_with_bad_rows_is_refused():
-    base = dict(name="t", kind="table", speed_mps=1.0, duration_s=1.0)
+    base = {"name": "t", "kind": "table", "speed_mps": 1.0, "duration_s": 1.0}
     with pytest.raises(ValueError, match="at least two"):
         sim.Maneuver(**base, steer_table=((0.0, 0.0),))
     with pytest.raises(ValueError, match="times must increase"):

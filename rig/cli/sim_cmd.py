@@ -20,7 +20,7 @@ DT_MS = number(0.01, 100.0, "ms", "below 0.01 ms a maneuver is millions of steps
 
 
 def register(sub) -> None:
-    p = sub.add_parser("sim", help="simulate a maneuver (NHTSA, FMVSS 126, ISO, or a CSV steering profile) on the 8-DOF model",
+    p = sub.add_parser("sim", help="simulate a maneuver (NHTSA, FMVSS 126, ISO, a CSV steering profile) on the 8-DOF",
                        description="Run one maneuver open loop and print its peaks.")
     add_car_arguments(p)
     p.add_argument("--maneuver", type=maneuver_name, default="fishhook", metavar="NAME|FILE.csv",
