@@ -144,6 +144,8 @@ class CarFaults:
 
     def battery_sag_V(self, throttle: float, brake_duty) -> float:
         """The pack's drop under this load (throttle -1..1, brake duties 0..1)."""
+        if self.battery_sag_full_throttle_V == 0.0 and self.battery_sag_full_brake_V == 0.0:
+            return 0.0  # a healthy pack: nothing to compute on the car's tick
         duty = float(np.mean(np.clip(np.asarray(brake_duty, dtype=float), 0.0, 1.0)))
         return (self.battery_sag_full_throttle_V * min(abs(float(throttle)), 1.0)
                 + self.battery_sag_full_brake_V * duty)
