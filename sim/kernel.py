@@ -2,7 +2,7 @@
 
 Everything here works on flat float64 arrays so that numba compiles it once and the same
 code serves `Model.step`, whole-run `simulate` and parallel batches. The Python-facing
-objects live in sim.model, sim.maneuvers, sim.nhtsa and sim.simulate.
+objects live in sim.model, sim.maneuvers, sim.catalog and sim.simulate.
 """
 from __future__ import annotations
 
@@ -173,8 +173,12 @@ def eval_dynamics(x, steer, tb, td, P, dx, aux):
         sum_fx += fxb
         sum_fy += fyb
         sum_mz += xi * fyb - yi * fxb
-        brake = tb[i] * math.tanh(om / P[WEPS]) if tb[i] != 0.0 else 0.0
-        dx[OM + i] = (td[i] - brake - rw * fxw - rw * P[FRR] * fz) * inv_iw
+        # brake and rolling resistance both oppose the wheel's spin, sgn(omega) ~ tanh(omega/omega_eps): they
+        # vanish at rest instead of driving a standing wheel backwards (tanh is exactly 1 above 19 omega_eps)
+        sgn = math.tanh(om / P[WEPS])
+        brake = tb[i] * sgn if tb[i] != 0.0 else 0.0
+        roll_res = rw * P[FRR] * fz * sgn if P[FRR] != 0.0 else 0.0
+        dx[OM + i] = (td[i] - brake - rw * fxw - roll_res) * inv_iw
         aux[A_FXW + i] = fxw
         aux[A_FYW + i] = fyw
         aux[A_SIG + i] = sigma
@@ -242,8 +246,8 @@ RK4_STABLE = 1.5    # h * |lambda| kept below this (RK4's real-axis limit is 2.7
 def stable_step(x, tb, td, P, dt):
     """The largest RK4 step the stiff wheel-spin modes allow anywhere in the next dt (spec 1.5).
 
-    A wheel's eigenvalue is about -(R_w^2 C_x / max(|v_x|, |R_w omega|, v_eps) + T_b sech^2(omega/omega_eps)
-    / omega_eps) / I_w: it grows as the car slows and as a braked wheel nears lock. Judged at the step's
+    A wheel's eigenvalue is about -(R_w^2 C_x / max(|v_x|, |R_w omega|, v_eps) + (T_b + R_w f_rr F_z)
+    sech^2(omega/omega_eps) / omega_eps) / I_w: it grows as the car slows and as a braked wheel nears lock. Judged at the step's
     start alone it misses a wheel that locks within the step (a brake far above mu F_z R_w takes omega
     through zero in one step; RK4 then settles on a false equilibrium, a half-locked wheel). So omega is
     bounded over the whole step: |d omega/dt| <= (|T_d| + T_b + R_w (mu + f_rr) F_z,axle) / I_w, with the
@@ -264,9 +268,9 @@ def stable_step(x, tb, td, P, dt):
         reach = dt * (abs(td[i]) + tb[i] + rw * (P[MU] + P[FRR]) * fz_max) / iw
         om_min = max(abs(om) - reach, 0.0)
         li = rw * rw * cx / max(abs(x[U]), rw * om_min, veps)
-        if tb[i] != 0.0:
+        if tb[i] != 0.0 or P[FRR] != 0.0:
             th = math.tanh(om_min / weps)
-            li += tb[i] * (1.0 - th * th) / weps
+            li += (tb[i] + rw * P[FRR] * fz_max) * (1.0 - th * th) / weps
         lam = max(lam, li)
     lam /= iw
     return min(P[MAXSTEP], RK4_STABLE / lam) if lam > 0.0 else P[MAXSTEP]
@@ -332,10 +336,10 @@ def brake_series(commands, torque, ring, ring_pos, tmax, tau, rate, dt, out):
 
 
 # ---- maneuvers --------------------------------------------------------------------------
-K_RAMP_HOLD, K_FISHHOOK, K_PRESCRIBED = 0, 1, 2
+K_RAMP_HOLD, K_FISHHOOK, K_PRESCRIBED, K_SINE_DWELL, K_TABLE = 0, 1, 2, 3, 4
 (MK_KIND, MK_DIR, MK_T0, MK_AMP, MK_RATE, MK_TRIG, MK_DWELL, MK_HOLD, MK_RET,
- MK_CRUISE, MK_CGAIN, MK_SPEED) = range(12)
-NM = 12
+ MK_CRUISE, MK_CGAIN, MK_SPEED, MK_NTAB) = range(13)
+NM = 13     # the header; a K_TABLE maneuver appends its MK_NTAB times, then its MK_NTAB road-wheel angles
 # maneuver state: phase, time the phase began, current road-wheel angle, time of countersteer
 MS_PHASE, MS_TPH, MS_DELTA, MS_TCS = range(4)
 PH_WAIT, PH_RAMP1, PH_DWELL, PH_RAMP2, PH_HOLD, PH_RETURN, PH_DONE = range(7)
@@ -351,6 +355,10 @@ def _toward(value, target, max_change):
 @njit(cache=True)
 def maneuver_update(Mp, mstate, t, roll_rate, dt):
     """Advance the steering state machine by dt; returns (road-wheel angle, throttle held)."""
+    if Mp[MK_KIND] == K_SINE_DWELL:
+        return _sine_dwell_update(Mp, mstate, t)
+    if Mp[MK_KIND] == K_TABLE:
+        return _table_update(Mp, mstate, t)
     ph = int(mstate[MS_PHASE])
     d = Mp[MK_DIR]
     amp = Mp[MK_AMP]
@@ -386,6 +394,53 @@ def maneuver_update(Mp, mstate, t, roll_rate, dt):
     mstate[MS_DELTA] = delta
     throttle = Mp[MK_CRUISE] != 0.0 or ph == PH_WAIT
     return delta, throttle
+
+
+@njit(cache=True)
+def _sine_dwell_update(Mp, mstate, t):
+    """FMVSS 126 sine with dwell: d A sin(w tau) up to the second peak (tau = 3/4 period), held there for the
+    dwell, then the last quarter period back to zero; tau = t - t0, w = MK_RATE (rad/s)."""
+    d, amp, w, dwell = Mp[MK_DIR], Mp[MK_AMP], Mp[MK_RATE], Mp[MK_DWELL]
+    tau = t - Mp[MK_T0]
+    quarter = 0.5 * math.pi / w
+    if tau < 0.0:
+        ph, delta = PH_WAIT, 0.0
+    elif tau < 3.0 * quarter:
+        ph = PH_RAMP1 if tau < 2.0 * quarter else PH_RAMP2
+        delta = d * amp * math.sin(w * tau)
+        if ph == PH_RAMP2 and math.isnan(mstate[MS_TCS]):
+            mstate[MS_TCS] = t
+    elif tau < 3.0 * quarter + dwell:
+        ph, delta = PH_DWELL, -d * amp
+    elif tau < 4.0 * quarter + dwell:
+        ph, delta = PH_RETURN, d * amp * math.sin(w * (tau - dwell))
+    else:
+        ph, delta = PH_DONE, 0.0
+    mstate[MS_PHASE] = ph
+    mstate[MS_DELTA] = delta
+    return delta, Mp[MK_CRUISE] != 0.0 or ph == PH_WAIT
+
+
+@njit(cache=True)
+def _table_update(Mp, mstate, t):
+    """A steering table: d x the road-wheel angle linearly interpolated in (times, angles), the first angle
+    before the first time and the last after the last (phases wait, ramp, done)."""
+    n = int(Mp[MK_NTAB])
+    ts = Mp[NM:NM + n]
+    angles = Mp[NM + n:NM + 2 * n]
+    if t < ts[0]:
+        ph, delta = PH_WAIT, angles[0]
+    elif t >= ts[n - 1]:
+        ph, delta = PH_DONE, angles[n - 1]
+    else:
+        ph = PH_RAMP1
+        k = np.searchsorted(ts, t, side="right") - 1
+        f = (t - ts[k]) / (ts[k + 1] - ts[k])
+        delta = angles[k] + f * (angles[k + 1] - angles[k])
+    delta *= Mp[MK_DIR]
+    mstate[MS_PHASE] = ph
+    mstate[MS_DELTA] = delta
+    return delta, Mp[MK_CRUISE] != 0.0 or ph == PH_WAIT
 
 
 @njit(cache=True)

@@ -120,7 +120,7 @@ def test_cycle_finder_finds_a_planted_circle():
 
 
 def test_cycle_finder_sees_relative_imports():
-    # sim.simulate reads sim.maneuvers by a relative import; sim.nhtsa, above both, is what simulates SIS
+    # sim.simulate reads sim.maneuvers by a relative import; sim.catalog, above both, is what simulates SIS
     graph = responsibility_graph()
     assert "sim.maneuvers" in graph["sim.simulate"]
     graph["sim.maneuvers"] = graph["sim.maneuvers"] | {"sim.simulate"}  # the circle delta_0.3g once made

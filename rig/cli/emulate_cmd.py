@@ -5,7 +5,6 @@ import argparse
 import dataclasses
 import signal
 import threading
-from pathlib import Path
 
 import sim
 from firmware_proto.emulator import EmulatedCar, EmulatorConfig, run

@@ -2,13 +2,11 @@
 from __future__ import annotations
 
 import argparse
-import json
 import math
-from pathlib import Path
 
 import sim
 from rig.cli import CliError
-from rig.cli.options import number, output_dir, preset_or_file, out_path
+from rig.cli.options import number, output_dir, preset_or_file, out_path, maneuver_name
 
 # entry speeds, full-scale equivalent: NHTSA's rollover maneuvers enter at 35-80 km/h; no road car is
 # tested for rollover above 250 km/h, and 0.1 km/h is a car standing still
@@ -20,10 +18,11 @@ DT_MS = number(0.01, 100.0, "ms", "below 0.01 ms a maneuver is millions of steps
 
 
 def register(sub) -> None:
-    p = sub.add_parser("sim", help="simulate a J-turn or fishhook on the 8-DOF model",
-                       description="Run one NHTSA maneuver open loop and print its peaks.")
+    p = sub.add_parser("sim", help="simulate a maneuver (NHTSA, FMVSS 126, ISO, a CSV steering profile) on the 8-DOF",
+                       description="Run one maneuver open loop and print its peaks.")
     add_car_arguments(p)
-    p.add_argument("--maneuver", choices=sorted(sim.nhtsa.MANEUVERS), default="fishhook")
+    p.add_argument("--maneuver", type=maneuver_name, default="fishhook", metavar="NAME|FILE.csv",
+                   help=f"one of {', '.join(sim.catalog.NAMES)}, or a steering profile t_s,steer_rad")
     p.add_argument("--direction", choices=("left", "right"), default="left", help="first steer direction")
     p.add_argument("--dt-ms", type=DT_MS, default=None,
                    help="integration step, 0.01 ms up to the car's stable step (default: the stable step)")

@@ -64,9 +64,10 @@ class Study:
             if k not in LAW_NAMES:
                 raise ConfigError(f"unknown controller {k!r}; expected one of {', '.join(LAW_NAMES)}")
         for m in self.maneuvers:
-            if m not in sim.nhtsa.MANEUVERS:
-                known = ", ".join(sorted(sim.nhtsa.MANEUVERS))
-                raise ConfigError(f"unknown maneuver {m!r}; expected one of {known}")
+            try:
+                sim.catalog.check(m)
+            except sim.ManeuverError as exc:
+                raise ConfigError(str(exc)) from None
         for s in self.speeds_kph:
             if not (math.isfinite(s) and s > 0.0):
                 raise ConfigError(f"speed {s!r} km/h must be > 0")
