@@ -12,6 +12,7 @@ import numpy as np
 
 import sim
 from rig.cli import CliError
+from rig.cli.controller_args import SPEC_HELP, builtin_config, check_for_cars, controller_spec, load
 from rig.cli.options import bounded_type, input_file, number, output_dir, out_path
 from rig.cli.sim_cmd import FULL_SCALE_SPEED_KPH, add_car_arguments, load_car, print_table, resolve_speed
 from rig.control.config import RATE_BOUND, ConfigError, load_config
@@ -38,7 +39,10 @@ def register(sub) -> None:
                                    "brake actuator model. One run, --compare or --sweep.")
     add_car_arguments(p)
     p.add_argument("--maneuver", choices=sorted(sim.nhtsa.MANEUVERS), default="fishhook")
-    p.add_argument("--controller", choices=LAW_NAMES, default="pid-ltr")
+    p.add_argument("--controller", type=controller_spec, default="pid-ltr", metavar="SPEC",
+                   help=f"the controller: {SPEC_HELP} (default pid-ltr)")
+    p.add_argument("--controller-config", type=input_file, default=None, metavar="FILE.toml",
+                   help="the controller's settings (for a built-in law: a controller file, as --config)")
     p.add_argument("--config", type=input_file, default=None,
                    help="controller TOML (default: the shipped SUV settings, scaled to the car)")
     p.add_argument("--rate-hz", type=RATE_HZ, default=None,
@@ -64,7 +68,9 @@ def register(sub) -> None:
     mc.add_argument("--mc-maneuvers", nargs="+", choices=sorted(sim.nhtsa.MANEUVERS), default=["fishhook"])
     mc.add_argument("--mc-speeds-kph", nargs="+", type=SWEEP_KPH, default=[50.0],
                     help="full-scale-equivalent entry speeds")
-    mc.add_argument("--mc-controllers", nargs="+", choices=LAW_NAMES, default=["none", "pid-ltr", "fuzzy"])
+    mc.add_argument("--mc-controllers", nargs="+", type=controller_spec, default=["none", "pid-ltr", "fuzzy"],
+                    metavar="SPEC", help="controllers to compare (built-in names or specs as --controller; "
+                                         "--controller-config holds the settings of the plain-Python ones)")
     mc.add_argument("--duration-s", type=DURATION_S, default=None,
                     help="maneuver length, full-scale equivalent, 0.5 to 60 s (default: the maneuver's own)")
     mc.add_argument("--chunk-size", type=CHUNK, default=256, help="variants per batched task, 1 to 65536")
@@ -98,6 +104,11 @@ def run(args) -> int:
         if args.compare:
             raise CliError("--monte-carlo combines with --sweep, not with --compare")
         return _monte_carlo(args, config)
+    if args.controller_config is not None and args.config is not None and args.controller in LAW_NAMES:
+        raise CliError(f"--config {args.config} and --controller-config {args.controller_config}: both give the "
+                       f"settings of the built-in law {args.controller}; expected one")
+    args.loaded = load(args.controller, args.controller_config)
+    config = builtin_config(args.loaded, args.controller_config, config)
     if args.compare:
         return _compare(args, config)
     if args.sweep:
@@ -111,12 +122,14 @@ def _single(args, config) -> int:
     if args.out:
         output_dir(args.out, "--out")
     _check_rate(args, config, car)
+    loaded = args.loaded
+    check_for_cars([loaded], [car], config)
     maneuver = sim.build_maneuver(args.maneuver, car, speed, handwheel_03g_rad=sim.delta_03g(car))
-    run_ = run_sil(car, maneuver, args.controller, config=config, seed=args.seed, rate_hz=args.rate_hz)
+    run_ = run_sil(car, maneuver, loaded, config=config, seed=args.seed, rate_hz=args.rate_hz)
     base = run_sil(car, maneuver, "none", config=config, seed=args.seed, rate_hz=args.rate_hz) \
-        if args.controller != "none" else None
+        if loaded.builtin != "none" else None
     m = run_.metrics(base)
-    print(f"SIL {args.controller} on {car.name}, {args.maneuver}, entry speed {note}, "
+    print(f"SIL {loaded.name} on {car.name}, {args.maneuver}, entry speed {note}, "
           f"controller at {run_.rate_hz:.4g} Hz")
     rows = [("peak roll angle", f"{math.degrees(m['peak_roll_rad']):.2f} deg"),
             ("peak roll rate", f"{math.degrees(m['peak_roll_rate_radps']):.1f} deg/s"),
@@ -135,7 +148,8 @@ def _single(args, config) -> int:
     if args.out:
         output_dir(args.out, "--out", create=True)
         (args.out / "metrics.json").write_text(jsonio.dumps(
-            {"car": car.name, "maneuver": args.maneuver, "controller": args.controller, "speed_mps": speed,
+            {"car": car.name, "maneuver": args.maneuver, "controller": loaded.name,
+             "controller_source": loaded.source.as_dict(), "speed_mps": speed,
              "rate_hz": run_.rate_hz, "seed": args.seed, "metrics": m}))
         _write_series(run_, args.out / "series.csv")
         print(f"wrote {args.out / 'metrics.json'} and {args.out / 'series.csv'}")
@@ -159,11 +173,15 @@ def _write_series(run_, path: Path) -> None:
 
 def _compare(args, config) -> int:
     from rig.studies.sil_study import compare, write_compare
-    for car in ("suv", "scale10"):  # the study's cars
-        _check_rate(args, config, load_car(car))
+    cars = [load_car(car) for car in ("suv", "scale10")]  # the study's cars
+    for car in cars:
+        _check_rate(args, config, car)
+    loaded = args.loaded
+    check_for_cars([loaded], cars, config)
+    controllers = LAW_NAMES if loaded.builtin else (*LAW_NAMES, loaded)
     out = output_dir(args.out or Path("runs/sil-compare"), "--out")
     with _executor(args) as executor:
-        study = compare(config=config, seed=args.seed, executor=executor)
+        study = compare(config=config, seed=args.seed, executor=executor, controllers=controllers)
     written = write_compare(study, out)
     print((out / "compare.md").read_text())
     print("wrote " + ", ".join(str(p) for p in written))
@@ -172,6 +190,9 @@ def _compare(args, config) -> int:
 
 def _sweep(args, config) -> int:
     from rig.studies.sil_study import sweep, write_sweep
+    if args.loaded.builtin is None:
+        raise CliError(f"--sweep --controller {args.controller}: the sweep runs the built-in laws; expected "
+                       f"--controller one of {', '.join(LAW_NAMES)} (or --sweep --monte-carlo N)")
     if not args.from_kph < args.to_kph:
         raise CliError(f"--from-kph {args.from_kph:g} --to-kph {args.to_kph:g}: expected from < to")
     points = math.floor((args.to_kph - args.from_kph) / args.step_kph + 1e-9) + 1
@@ -205,10 +226,18 @@ def _monte_carlo(args, config) -> int:
             raise CliError(f"--from-kph {args.from_kph:g} --to-kph {args.to_kph:g}: expected from < to")
         speeds = tuple(float(s) for s in np.arange(args.from_kph, args.to_kph + 1e-9, args.step_kph))
     _check_rate(args, config, car)
+    loaded = [load(spec, args.controller_config) if spec not in LAW_NAMES else spec
+              for spec in dict.fromkeys(args.mc_controllers)]
+    custom = tuple(k for k in loaded if not isinstance(k, str))
+    check_for_cars(custom, [car], config)
+    names = [k if isinstance(k, str) else k.name for k in loaded]
+    if len(set(names)) < len(names):
+        raise CliError(f"--mc-controllers {' '.join(args.mc_controllers)}: two controllers are called "
+                       f"{next(n for n in names if names.count(n) > 1)!r}; expected distinct names")
     try:
         uncertainty = load_uncertainty(args.uncertainty) if args.uncertainty else default_uncertainty(car.name)
         study = Study(args.car, uncertainty, args.monte_carlo, maneuvers=tuple(args.mc_maneuvers),
-                      speeds_kph=speeds, controllers=tuple(dict.fromkeys(args.mc_controllers)),
+                      speeds_kph=speeds, controllers=tuple(names), custom=custom,
                       seed=args.seed, config=config, duration_s=args.duration_s)
     except ConfigError as exc:
         raise CliError(str(exc)) from None

@@ -3,7 +3,10 @@
 The request goes to the outer-front wheel, with an optional share k_r on the outer rear (spec 7.1, 7.3);
 inner wheels are never braked. Each wheel is capped at its own torque limit and derated by a slip limiter
 on the slip estimated from wheel speeds, so a wheel never locks (spec 7.2). Torques become PWM duties
-through the car's calibration map (params.brake.torque_to_duty, a property of the car).
+through the car's calibration map (params.brake.torque_to_duty, a property of the car). The two halves are
+separate kernels: `distribute` (a built-in law's one-sided request to four wheel torques) and
+`limit_wheels` (limits, slip limiter, PWM map), which also takes the four torques a controller written
+against rig.control.interface asks for.
 """
 from __future__ import annotations
 
@@ -81,33 +84,56 @@ def pack_allocation(brake_params, config: AllocationConfig) -> np.ndarray:
 
 
 @njit(cache=True)
-def allocate(A, torque_Nm, side, slip, out_torque, out_duty):
-    """Per-wheel torques and PWM duties for a request on one side (the one allocation rule).
-
-    Outer wheels only (front: the request, rear: k_r of it), each capped at its own limit and derated by
-    the slip limiter: 1 while braking slip is under slip_soft, 0 past slip_hard. Duty: the smallest that
-    gives the torque through the car's PWM map (0 for none).
-    """
+def distribute(A, torque_Nm, side, out_wheel):
+    """A law's request on one side as four wheel torques (WHEELS order), before any limit: outer front the
+    request, outer rear k_r of it, inner wheels none (the one distribution rule)."""
     for i in range(4):
-        out_torque[i] = 0.0
-        out_duty[i] = 0.0
+        out_wheel[i] = 0.0
     if side == 0 or not torque_Nm > 0.0:
         return
     right = side > 0
+    for i in range(4):
+        if (i % 2 == 1) != right:
+            continue                                   # inner wheel
+        out_wheel[i] = torque_Nm * (1.0 if i < 2 else A[AP_REAR])
+
+
+@njit(cache=True)
+def limit_wheels(A, wheel_Nm, slip, out_torque, out_duty):
+    """Four asked wheel torques to what the car may apply, and the PWM duties that ask for it (the one
+    safety rule, for the built-in laws and for a controller written against rig.control.interface alike).
+
+    Each wheel is capped at its own torque limit and derated by the slip limiter: 1 while braking slip is
+    under slip_soft, 0 past slip_hard. Duty: the smallest that gives the torque through the car's PWM map
+    (0 for none). A torque that is not > 0 (zero, negative, NaN) gives none.
+    """
     n, start = int(A[AP_NPWM]), int(A[AP_START])
     frac_pts = A[AP_FRAC + start:AP_FRAC + n]
     duty_pts = A[AP_DUTY + start:AP_DUTY + n]
     band = A[AP_HARD] - A[AP_SOFT]
     for i in range(4):
-        if (i % 2 == 1) != right:
-            continue                                   # inner wheel
-        share = 1.0 if i < 2 else A[AP_REAR]
+        out_torque[i] = 0.0
+        out_duty[i] = 0.0
+        if not wheel_Nm[i] > 0.0:
+            continue
         tmax = A[AP_TMAX + i]
         factor = min(max((slip[i] + A[AP_HARD]) / band, 0.0), 1.0)
-        t = min(torque_Nm * share, tmax) * factor
+        t = min(wheel_Nm[i], tmax) * factor
         out_torque[i] = t
         frac = min(max(t / tmax, 0.0), 1.0)
         out_duty[i] = np.interp(frac, frac_pts, duty_pts) if frac > 0.0 else 0.0
+
+
+@njit(cache=True)
+def allocate(A, torque_Nm, side, slip, out_torque, out_duty):
+    """Per-wheel torques and PWM duties for a request on one side (the one allocation rule).
+
+    Outer wheels only (front: the request, rear: k_r of it; `distribute`), each capped at its own limit
+    and derated by the slip limiter (`limit_wheels`).
+    """
+    wheel = np.empty(4)
+    distribute(A, torque_Nm, side, wheel)
+    limit_wheels(A, wheel, slip, out_torque, out_duty)
 
 
 class BrakeAllocator:

@@ -54,15 +54,19 @@ class Study:
     config: ControllerConfig | None = None
     stop_at_two_wheel_lift: bool = True
     duration_s: float | None = None         # full-scale-equivalent maneuver length (default: the maneuver's)
+    # plain-Python controllers (rig.control.loading.LoadedController) that `controllers` names: each lane of one
+    # runs its class on the worker (rig.studies.sil_batch's Python lanes); the built-in laws keep the batched kernel
+    custom: tuple = ()
 
     def __post_init__(self) -> None:
         if self.duration_s is not None and not (math.isfinite(self.duration_s) and self.duration_s > 0.0):
             raise ConfigError(f"maneuver duration {self.duration_s!r} s must be > 0")
         if self.n_variants < 1:
             raise ConfigError(f"Monte Carlo needs >= 1 variants, got {self.n_variants}")
+        custom = {c.name for c in self.custom}
         for k in self.controllers:
-            if k not in LAW_NAMES:
-                raise ConfigError(f"unknown controller {k!r}; expected one of {', '.join(LAW_NAMES)}")
+            if k not in LAW_NAMES and k not in custom:
+                raise ConfigError(f"unknown controller {k!r}; expected one of {', '.join((*LAW_NAMES, *custom))}")
         for m in self.maneuvers:
             if m not in sim.nhtsa.MANEUVERS:
                 known = ", ".join(sorted(sim.nhtsa.MANEUVERS))
@@ -173,13 +177,14 @@ def run_chunk(chunk: Chunk) -> tuple[int, np.ndarray]:
     nominal, _ = _nominal(study.car)
     sensors = reference_sensors(nominal)
     built: dict[int, tuple] = {}
+    custom = {c.name: c for c in study.custom}
     lanes = []
     for r, (m, s, k) in enumerate(chunk.cases):
         variant = int(chunk.variants[r])
         if variant not in built:
             built[variant] = apply(nominal, sensors, study.uncertainty, chunk.values[r])
         params, sens = built[variant]
-        lanes.append(Lane(params, _maneuver(study.car, m, s, study.duration_s), k, config=study.config,
+        lanes.append(Lane(params, _maneuver(study.car, m, s, study.duration_s), custom.get(k, k), config=study.config,
                           sensors=sens, seed=int(chunk.seeds[r])))
     result = run_lanes(lanes, stop_at_two_wheel_lift=study.stop_at_two_wheel_lift)
     speed_lost = result.entry_speed_mps - result.column("speed_end_mps")
@@ -260,7 +265,8 @@ def _metadata(study: Study) -> dict[str, str]:
     return {"format": TABLE_FORMAT, "car": study.car, "n_variants": str(study.n_variants), "seed": str(study.seed),
             "stop_at_two_wheel_lift": str(study.stop_at_two_wheel_lift),
             "uncertainty": json.dumps([p.__dict__ for p in study.uncertainty.parameter]),
-            "correlation": json.dumps([c.__dict__ for c in study.uncertainty.correlation])}
+            "correlation": json.dumps([c.__dict__ for c in study.uncertainty.correlation]),
+            "controller_sources": json.dumps({c.name: c.source.as_dict() for c in study.custom})}
 
 
 def wilson(k: int, n: int, z: float = Z95) -> tuple[float, float]:

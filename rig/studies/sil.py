@@ -18,8 +18,8 @@ from scipy.spatial import cKDTree
 import sim
 from firmware_proto.sensors import SensorConfig, Sensors
 from rig.control.config import ControllerConfig, load_config
-from rig.control.controller import RolloverController
 from rig.control.estimation import SensorFrame, calibrate
+from rig.control.loading import rollover_controller
 from rig.control.sensors import reference_sensors
 
 KPH = 3.6
@@ -89,12 +89,14 @@ def path_deviation_m(run: SilRun, baseline: SilRun) -> float:
     return float(np.max(distance))
 
 
-def run_sil(params, maneuver, controller: str, config: ControllerConfig | None = None,
+def run_sil(params, maneuver, controller, config: ControllerConfig | None = None,
             sensors: SensorConfig | None = None, seed: int = 0, rate_hz: float | None = None,
             stop_at_two_wheel_lift: bool = True) -> SilRun:
     """Close the named controller around the model for one maneuver; returns the recorded run.
 
-    sensors defaults to reference_sensors(params); seed is the sensor-noise seed (it replaces sensors.seed).
+    controller: a built-in law's name, a spec or LoadedController of rig.control.loading, or a controller
+    object of rig.control.interface. sensors defaults to reference_sensors(params); seed is the sensor-noise seed
+    (it replaces sensors.seed).
     """
     config = (config or load_config()).for_car(params)
     rate = float(rate_hz if rate_hz is not None else config.rate_hz)
@@ -105,7 +107,7 @@ def run_sil(params, maneuver, controller: str, config: ControllerConfig | None =
     actuator = sim.BrakeActuator(params.brake, dt_plant)
     driver = maneuver.driver()
     sensor = Sensors(replace(sensors or reference_sensors(params), seed=seed))
-    ctrl = RolloverController(params, controller, config)
+    ctrl = rollover_controller(params, controller, config)
 
     x = model.initial_state(maneuver.speed_mps)
     inputs = sim.Inputs()
@@ -135,7 +137,7 @@ def run_sil(params, maneuver, controller: str, config: ControllerConfig | None =
             x = model.step(x, inputs, dt_plant)
             t += dt_plant
     series = {name: np.asarray(values, dtype=float) for name, values in rec.items()}
-    return SilRun(car=params.name, maneuver=maneuver.name, controller=controller, speed_mps=maneuver.speed_mps,
+    return SilRun(car=params.name, maneuver=maneuver.name, controller=ctrl.name, speed_mps=maneuver.speed_mps,
                   rate_hz=rate, series=series, two_wheel_lift_time_s=lift_time, params=params)
 
 

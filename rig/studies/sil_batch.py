@@ -21,12 +21,13 @@ from numba import njit, prange
 
 import sim
 from firmware_proto.sensors import SensorConfig
-from rig.control.allocation import AP_DUTY, AP_FRAC, AP_NPWM, AP_TMAX, pack_allocation
+from rig.control.allocation import AP_DUTY, AP_FRAC, AP_NPWM, AP_TMAX, limit_wheels, pack_allocation
 from rig.control.config import ControllerConfig, load_config
 from rig.control.controller import controller_step
 from rig.control.fuzzy import surface_table
-from rig.control.laws import NLS, initial_law_state, make_law
-from rig.control.estimation import (EP_BIAS_A, EP_BIAS_G, EO_ROLL, G_MPS2, NEO, NES, initial_state, pack_estimator)
+from rig.control.laws import LAW_NAMES, NLS, initial_law_state, make_law
+from rig.control.estimation import (EP_BIAS_A, EP_BIAS_G, EO_ROLL, EO_SLIP, G_MPS2, NEO, NES, estimator_update,
+                            initial_state, pack_estimator)
 from rig.control.sensors import reference_sensors
 from rig.studies.sil import CALIBRATION_FULL_SCALE_S
 from sim import kernel as K
@@ -143,7 +144,8 @@ class _Packed:
             self.x[b] = model.initial_state(lane.maneuver.speed_mps)
             self.speed[b] = lane.maneuver.speed_mps
             est_rows.append(pack_estimator(p, config.estimator))
-            law = make_law(lane.controller, config, p)
+            law = make_law(lane.controller if isinstance(lane.controller, str) and lane.controller in LAW_NAMES
+                           else getattr(lane.controller, "builtin", None) or "none", config, p)
             law_rows.append(law.packed)
             if lane.controller == "fuzzy":
                 points.add(config.fuzzy.surface_points)
@@ -205,6 +207,88 @@ def _record_truth(hist, hist_t, j, t, x, aux, g):
         hist[r, COL_WHEEL + i] = x[K.OM + i]
 
 
+@njit(cache=True)
+def _lane_sense(b, j, z, timing, P, sp, E, x, steer, tb, td, hist, hist_t, calib, g_cal, aux, dx, frame):
+    """Lane b's tick j up to the controller: plant outputs (aux), the sensors' truth and reads (frame), the IMU
+    calibration in the warm-up. Returns 0: the lane is done, 1: a warm-up tick, 2: the controller steps."""
+    period = timing[b, T_PERIOD]
+    n_cal, n_ticks = int(timing[b, T_NCAL]), int(timing[b, T_NTICK])
+    if j >= n_cal + n_ticks:
+        return 0
+    Pb, sb, xb = P[b], sp[b], x[b]
+    g = sb[SP_GRAV]
+    k = j - n_cal
+    t = k * period
+    if k < 0:
+        K.eval_dynamics(xb, K.steer_trig(0.0), np.zeros(4), np.zeros(4), Pb, dx, aux)   # level, straight warm-up
+    else:
+        K.eval_dynamics(xb, K.steer_trig(steer[b]), tb[b], td[b], Pb, dx, aux)
+    _record_truth(hist[b], hist_t[b], j, t, xb, aux, g)
+    hb, htb = hist[b], hist_t[b]
+    _read(hb, htb, j + 1, SP_GYRO, COL_GYRO, 3, sb, t - sb[SP_GYRO + CH_LAT] + _TOLERANCE_S, z, frame)
+    _read(hb, htb, j + 1, SP_ACCEL, COL_ACCEL, 3, sb, t - sb[SP_ACCEL + CH_LAT] + _TOLERANCE_S, z, frame)
+    _read(hb, htb, j + 1, SP_WHEEL, COL_WHEEL, 4, sb, t - sb[SP_WHEEL + CH_LAT] + _TOLERANCE_S, z, frame)
+    if k < 0:                                  # IMU calibration: offsets summed in order
+        for a in range(6):
+            calib[b, a] += frame[a]
+        if k == -1:
+            for a in range(3):
+                E[b, EP_BIAS_G + a] = calib[b, a] / n_cal
+                E[b, EP_BIAS_A + a] = calib[b, 3 + a] / n_cal - (g_cal if a == 2 else 0.0)
+        return 1
+    return 2
+
+
+@njit(cache=True)
+def _lane_act(b, j, timing, P, Mp, A, x, mstate, steer, tb, td, act, ring, ring_pos, aux, est, duty, metrics,
+              stop_on_lift, ws, scratch, out, command):
+    """Lane b's tick j after the controller: peaks, the lift check, the car (PWM map, actuator), the driver
+    and the plant's substeps. Returns False when the lane stops at a two-wheel lift."""
+    period, dt_plant = timing[b, T_PERIOD], timing[b, T_DTP]
+    substeps, n_cal = int(timing[b, T_SUB]), int(timing[b, T_NCAL])
+    n_ring = int(timing[b, T_NRING])
+    Pb, xb = P[b], x[b]
+    tmax = A[b, AP_TMAX:AP_TMAX + 4]
+    k = j - n_cal
+    t = k * period
+    m = metrics[b]
+    m[M_ROLL] = max(m[M_ROLL], abs(xb[K.PHI]))
+    m[M_RATE] = max(m[M_RATE], abs(xb[K.PR]))
+    m[M_LTR] = max(m[M_LTR], abs(aux[K.A_LTR]))
+    m[M_AY] = max(m[M_AY], abs(aux[K.A_AYCG]))
+    m[M_SPEED] = xb[K.U]
+    m[M_EST] = max(m[M_EST], abs(est[EO_ROLL] - xb[K.PHI]))
+    for i in range(4):
+        m[M_BRAKE] = max(m[M_BRAKE], act[b, i])
+        m[M_SLIP] = min(m[M_SLIP], aux[K.A_SIG + i])
+    m[M_TICKS] = k + 1
+    lift = aux[K.A_LIFT:K.A_LIFT + 4]
+    if (lift[0] > 0.0 and lift[2] > 0.0) or (lift[1] > 0.0 and lift[3] > 0.0):
+        if m[M_LIFT] != m[M_LIFT]:
+            m[M_LIFT] = t
+        if stop_on_lift:
+            return False
+    # the car: PWM duty -> torque command (its calibration map), actuator, maneuver, plant
+    n_pwm = int(A[b, AP_NPWM])
+    duty_pts = A[b, AP_DUTY:AP_DUTY + n_pwm]
+    frac_pts = A[b, AP_FRAC:AP_FRAC + n_pwm]
+    for i in range(4):
+        command[i] = np.interp(min(max(duty[i], 0.0), 1.0), duty_pts, frac_pts) * tmax[i]
+    for _ in range(substeps):
+        delta, throttle = K.maneuver_update(Mp[b], mstate[b], t, xb[K.PR], dt_plant)
+        if throttle:
+            K.cruise_torque(Pb, Mp[b], xb[K.U], td[b])
+        else:
+            td[b, :] = 0.0
+        K.brake_step(act[b], ring[b, :n_ring], ring_pos[b], command, tmax, Pb[K.TAUB], Pb[K.RATEB], dt_plant)
+        tb[b, :] = act[b]
+        steer[b] = delta
+        K.advance(xb, delta, tb[b], td[b], Pb, dt_plant, ws, scratch, scratch, out)
+        xb[:] = out
+        t += dt_plant
+    return True
+
+
 @njit(cache=True, parallel=True)
 def _sil_block(j0, n_block, noise, timing, P, Mp, sp, E, L, A, table, x, mstate, steer, tb, td, act, ring,
                ring_pos, hist, hist_t, ES, LS, calib, metrics, done, stop_on_lift, g_cal):
@@ -213,11 +297,6 @@ def _sil_block(j0, n_block, noise, timing, P, Mp, sp, E, L, A, table, x, mstate,
     for b in prange(n):
         if done[b]:
             continue
-        period, dt_plant = timing[b, T_PERIOD], timing[b, T_DTP]
-        substeps, n_cal, n_ticks = int(timing[b, T_SUB]), int(timing[b, T_NCAL]), int(timing[b, T_NTICK])
-        n_ring = int(timing[b, T_NRING])
-        Pb, sb = P[b], sp[b]
-        g = sb[SP_GRAV]
         aux = np.empty(K.NAUX)
         dx = np.empty(K.NX)
         ws = np.empty((6, K.NWS))
@@ -228,82 +307,95 @@ def _sil_block(j0, n_block, noise, timing, P, Mp, sp, E, L, A, table, x, mstate,
         torque = np.empty(4)
         duty = np.empty(4)
         command = np.empty(4)
-        tmax = A[b, AP_TMAX:AP_TMAX + 4]
-        zeros = np.zeros(4)
-        xb = x[b]
+        period = timing[b, T_PERIOD]
         for r in range(n_block):
             j = j0 + r
-            if j >= n_cal + n_ticks:
+            phase = _lane_sense(b, j, noise[b, r], timing, P, sp, E, x, steer, tb, td, hist, hist_t, calib, g_cal,
+                                aux, dx, frame)
+            if phase == 0:
                 done[b] = True
                 break
-            k = j - n_cal
-            t = k * period
-            if k < 0:
-                K.eval_dynamics(xb, K.steer_trig(0.0), zeros, zeros, Pb, dx, aux)   # level, straight warm-up
-            else:
-                K.eval_dynamics(xb, K.steer_trig(steer[b]), tb[b], td[b], Pb, dx, aux)
-            _record_truth(hist[b], hist_t[b], j, t, xb, aux, g)
-            z = noise[b, r]
-            hb, htb = hist[b], hist_t[b]
-            _read(hb, htb, j + 1, SP_GYRO, COL_GYRO, 3, sb, t - sb[SP_GYRO + CH_LAT] + _TOLERANCE_S, z, frame)
-            _read(hb, htb, j + 1, SP_ACCEL, COL_ACCEL, 3, sb, t - sb[SP_ACCEL + CH_LAT] + _TOLERANCE_S, z, frame)
-            _read(hb, htb, j + 1, SP_WHEEL, COL_WHEEL, 4, sb, t - sb[SP_WHEEL + CH_LAT] + _TOLERANCE_S, z, frame)
-            if k < 0:                                  # IMU calibration: offsets summed in order
-                for a in range(6):
-                    calib[b, a] += frame[a]
-                if k == -1:
-                    for a in range(3):
-                        E[b, EP_BIAS_G + a] = calib[b, a] / n_cal
-                        E[b, EP_BIAS_A + a] = calib[b, 3 + a] / n_cal - (g_cal if a == 2 else 0.0)
+            if phase == 1:
                 continue
             controller_step(E[b], ES[b], L[b], LS[b], A[b], table, frame[COL_GYRO:COL_GYRO + 3],
                             frame[COL_ACCEL:COL_ACCEL + 3], frame[COL_WHEEL:COL_WHEEL + 4], period, est, torque,
                             duty)
-            m = metrics[b]
-            m[M_ROLL] = max(m[M_ROLL], abs(xb[K.PHI]))
-            m[M_RATE] = max(m[M_RATE], abs(xb[K.PR]))
-            m[M_LTR] = max(m[M_LTR], abs(aux[K.A_LTR]))
-            m[M_AY] = max(m[M_AY], abs(aux[K.A_AYCG]))
-            m[M_SPEED] = xb[K.U]
-            m[M_EST] = max(m[M_EST], abs(est[EO_ROLL] - xb[K.PHI]))
-            for i in range(4):
-                m[M_BRAKE] = max(m[M_BRAKE], act[b, i])
-                m[M_SLIP] = min(m[M_SLIP], aux[K.A_SIG + i])
-            m[M_TICKS] = k + 1
-            lift = aux[K.A_LIFT:K.A_LIFT + 4]
-            if (lift[0] > 0.0 and lift[2] > 0.0) or (lift[1] > 0.0 and lift[3] > 0.0):
-                if m[M_LIFT] != m[M_LIFT]:
-                    m[M_LIFT] = t
-                if stop_on_lift:
-                    done[b] = True
-                    break
-            # the car: PWM duty -> torque command (its calibration map), actuator, maneuver, plant
-            n_pwm = int(A[b, AP_NPWM])
-            duty_pts = A[b, AP_DUTY:AP_DUTY + n_pwm]
-            frac_pts = A[b, AP_FRAC:AP_FRAC + n_pwm]
-            for i in range(4):
-                command[i] = np.interp(min(max(duty[i], 0.0), 1.0), duty_pts, frac_pts) * tmax[i]
-            for _ in range(substeps):
-                delta, throttle = K.maneuver_update(Mp[b], mstate[b], t, xb[K.PR], dt_plant)
-                if throttle:
-                    K.cruise_torque(Pb, Mp[b], xb[K.U], td[b])
-                else:
-                    td[b, :] = 0.0
-                K.brake_step(act[b], ring[b, :n_ring], ring_pos[b], command, tmax, Pb[K.TAUB], Pb[K.RATEB], dt_plant)
-                tb[b, :] = act[b]
-                steer[b] = delta
-                K.advance(xb, delta, tb[b], td[b], Pb, dt_plant, ws, scratch, scratch, out)
-                xb[:] = out
-                t += dt_plant
+            if not _lane_act(b, j, timing, P, Mp, A, x, mstate, steer, tb, td, act, ring, ring_pos, aux, est, duty,
+                             metrics, stop_on_lift, ws, scratch, out, command):
+                done[b] = True
+                break
+
+
+@njit(cache=True)
+def _sense_tick(j, r, noise, timing, P, sp, E, x, steer, tb, td, hist, hist_t, ES, calib, g_cal, aux, dx, frame, est,
+                steps, done):
+    """Tick j (row r of the noise block) of every lane up to its controller: a stepping lane's estimate in est,
+    the stepping lanes in steps[:count]; returns count."""
+    count = 0
+    for b in range(x.shape[0]):
+        if done[b]:
+            continue
+        ph = _lane_sense(b, j, noise[b, r], timing, P, sp, E, x, steer, tb, td, hist, hist_t, calib, g_cal, aux[b],
+                         dx[b], frame[b])
+        if ph == 0:
+            done[b] = True
+        elif ph == 2:
+            f = frame[b]
+            estimator_update(E[b], ES[b], f[COL_GYRO:COL_GYRO + 3], f[COL_ACCEL:COL_ACCEL + 3],
+                             f[COL_WHEEL:COL_WHEEL + 4], timing[b, T_PERIOD], est[b])
+            steps[count] = b
+            count += 1
+    return count
+
+
+@njit(cache=True)
+def _act_tick(j, steps, asked, timing, P, Mp, A, x, mstate, steer, tb, td, act, ring, ring_pos, aux, est, metrics,
+              done, stop_on_lift, ws, scratch, out, command, torque, duty):
+    """Tick j of the stepping lanes steps[i] after their controllers asked for asked[i] (N·m, WHEELS order): the
+    safety half of allocation (rig.control.allocation.limit_wheels), then the car and the plant. Returns -1, or
+    (nothing done) the first i whose torques are not all finite and >= 0."""
+    for i in range(asked.shape[0]):
+        for w in range(4):
+            if not (asked[i, w] >= 0.0 and asked[i, w] < np.inf):
+                return i
+    for i in range(asked.shape[0]):
+        b = steps[i]
+        limit_wheels(A[b], asked[i], est[b, EO_SLIP:EO_SLIP + 4], torque, duty)
+        if not _lane_act(b, j, timing, P, Mp, A, x, mstate, steer, tb, td, act, ring, ring_pos, aux[b], est[b], duty,
+                         metrics, stop_on_lift, ws, scratch, out, command):
+            done[b] = True
+    return -1
+
+
+def _is_builtin(controller) -> bool:
+    return isinstance(controller, str) and controller in LAW_NAMES or getattr(controller, "builtin", None) is not None
 
 
 def run_lanes(lanes: Sequence[Lane], stop_at_two_wheel_lift: bool = True, block_ticks: int = 1024,
               progress: Callable[[int], None] | None = None) -> BatchResult:
-    """Every lane's closed-loop run, in lockstep; progress(ticks) is called after each block."""
+    """Every lane's closed-loop run, in lockstep; progress(ticks) is called after each block.
+
+    Lanes of the built-in laws run in the compiled block kernel; lanes of plain-Python controllers (a
+    spec or rig.control.loading.LoadedController as Lane.controller) in lockstep too, the plant,
+    sensors and estimator compiled and each lane's controller called from Python every tick. A lane's
+    numbers are those of its run_sil either way."""
     if not lanes:
         return BatchResult(np.zeros((0, NM)), np.zeros(0))
     if block_ticks < 1:
         raise ValueError(f"block_ticks must be >= 1, got {block_ticks}")
+    python = [i for i, lane in enumerate(lanes) if not _is_builtin(lane.controller)]
+    if not python:
+        return _run_lanes(lanes, stop_at_two_wheel_lift, block_ticks, progress, False)
+    compiled = [i for i in range(len(lanes)) if i not in set(python)]
+    values, speed = np.zeros((len(lanes), NM)), np.zeros(len(lanes))
+    for idx, own in ((compiled, False), (python, True)):
+        if idx:
+            part = _run_lanes([lanes[i] for i in idx], stop_at_two_wheel_lift, block_ticks, progress, own)
+            values[idx], speed[idx] = part.values, part.entry_speed_mps
+    return BatchResult(values, speed)
+
+
+def _run_lanes(lanes, stop_at_two_wheel_lift, block_ticks, progress, python) -> BatchResult:
     pk = _Packed(lanes)
     n = len(lanes)
     mstate = np.zeros((n, 4))
@@ -322,13 +414,12 @@ def run_lanes(lanes: Sequence[Lane], stop_at_two_wheel_lift: bool = True, block_
     rngs = [np.random.default_rng(s) for s in pk.seeds]
     total = int(np.max(pk.timing[:, T_NCAL] + pk.timing[:, T_NTICK]))
     noise = np.zeros((n, block_ticks, NCOL))
+    if python:
+        _python_blocks(lanes, pk, block_ticks, total, noise, rngs, done, mstate, steer, tb, td, act, ring, ring_pos,
+                       hist, hist_t, ES, calib, metrics, stop_at_two_wheel_lift, progress)
+        return BatchResult(metrics, pk.speed)
     for j0 in range(0, total, block_ticks):
-        for b in np.flatnonzero(~done):
-            cols = pk.draw_cols[b]
-            if cols.size == NCOL:
-                rngs[b].standard_normal(out=noise[b])                # every channel noisy: in place
-            elif cols.size:
-                noise[b][:, cols] = rngs[b].standard_normal((block_ticks, cols.size))
+        _draw(pk, rngs, noise, done)
         _sil_block(j0, block_ticks, noise, pk.timing, pk.P, pk.Mp, pk.sp, pk.E, pk.L, pk.A, pk.table, pk.x,
                    mstate, steer, tb, td, act, ring, ring_pos, hist, hist_t, ES, LS, calib, metrics, done,
                    stop_at_two_wheel_lift, G_MPS2)
@@ -338,3 +429,76 @@ def run_lanes(lanes: Sequence[Lane], stop_at_two_wheel_lift: bool = True, block_
             break
     return BatchResult(metrics, pk.speed)
 
+
+def _draw(pk, rngs, noise, done) -> None:
+    """The next block of sensor noise of every lane not done, in the order the scalar sensors draw it."""
+    for b in np.flatnonzero(~done):
+        cols = pk.draw_cols[b]
+        if cols.size == NCOL:
+            rngs[b].standard_normal(out=noise[b])                # every channel noisy: in place
+        elif cols.size:
+            noise[b][:, cols] = rngs[b].standard_normal((noise.shape[1], cols.size))
+
+
+def _python_blocks(lanes, pk, block_ticks, total, noise, rngs, done, mstate, steer, tb, td, act, ring, ring_pos,
+                   hist, hist_t, ES, calib, metrics, stop, progress) -> None:
+    """The lanes of plain-Python controllers: per tick the compiled sensing and estimator for every lane,
+    each lane's controller in Python, then the compiled limits, car and plant."""
+    from rig.control.interface import ControllerEstimate, ControllerFault, check_torques
+    from rig.control.loading import load_controller
+    n = len(lanes)
+    ctrls, names = [], []
+    for lane in lanes:
+        loaded = lane.controller if not isinstance(lane.controller, str) else load_controller(lane.controller)
+        ctrl = loaded.build(lane.params)
+        ctrl.reset()
+        ctrls.append(ctrl)
+        names.append(loaded.name)
+    periods = pk.timing[:, T_PERIOD].tolist()
+    aux, dx, frame, est = np.zeros((n, K.NAUX)), np.zeros((n, K.NX)), np.zeros((n, NCOL)), np.zeros((n, NEO))
+    steps = np.zeros(n, dtype=np.int64)
+    ws, scratch, out = np.empty((6, K.NWS)), np.empty(K.NAUX), np.empty(K.NX)
+    command, torque, duty = np.empty(4), np.empty(4), np.empty(4)
+    new = ControllerEstimate
+    for j0 in range(0, total, block_ticks):
+        _draw(pk, rngs, noise, done)
+        for r in range(block_ticks):
+            j = j0 + r
+            count = _sense_tick(j, r, noise, pk.timing, pk.P, pk.sp, pk.E, pk.x, steer, tb, td, hist, hist_t, ES,
+                                calib, G_MPS2, aux, dx, frame, est, steps, done)
+            if count:
+                lanes_now = steps[:count]
+                rows, frames = est.tolist(), frame.tolist()
+                asked = []
+                for b in lanes_now.tolist():
+                    e, f = rows[b], frames[b]
+                    ce = new(e[0], e[1], e[2], e[3], e[4], e[5], e[6], (e[8], e[9], e[10], e[11]),
+                             (f[0], f[1], f[2]), (f[3], f[4], f[5]), (f[6], f[7], f[8], f[9]))
+                    try:
+                        asked.append(ctrls[b].update(ce, periods[b]))
+                    except Exception as exc:
+                        text = "; ".join(p.strip() for p in str(exc).splitlines() if p.strip())
+                        raise ControllerFault(f"controller {names[b]} raised {type(exc).__name__}: "
+                                              f"{text or '(no message)'} in update (lane {b}, tick {j})") from exc
+                try:
+                    torques = np.array(asked, dtype=float)
+                except (TypeError, ValueError):
+                    torques = None
+                if torques is None or torques.shape != (count, 4):
+                    for b, value in zip(lanes_now.tolist(), asked):
+                        check_torques(names[b], value, np.empty(4))
+                    raise ControllerFault(f"controllers {sorted(set(names))} returned {len(asked)} results that do "
+                                          "not stack to four torques each")
+            else:
+                lanes_now, torques, asked = steps[:0], np.zeros((0, 4)), []
+            bad = _act_tick(j, lanes_now, torques, pk.timing, pk.P, pk.Mp, pk.A, pk.x, mstate, steer, tb, td, act,
+                            ring, ring_pos, aux, est, metrics, done, stop, ws, scratch, out, command, torque, duty)
+            if bad >= 0:
+                b = int(lanes_now[bad])
+                check_torques(names[b], asked[bad], np.empty(4))
+            if done.all():
+                break
+        if progress is not None:
+            progress(min(block_ticks, total - j0))
+        if done.all():
+            break

@@ -54,11 +54,14 @@ def maneuver_for(case: Case):
                               handwheel_03g_rad=hw)
 
 
-def _run_case(job: tuple[Case, ControllerConfig | None, bool]) -> tuple[Case, dict, dict]:
-    """Worker: run one case; returns its metrics and the series needed for paths and plots."""
-    case, config, stop = job
+def _run_case(job: tuple) -> tuple[Case, dict, dict]:
+    """Worker: run one case; returns its metrics and the series needed for paths and plots.
+
+    job: (case, config, stop at lift[, {name: LoadedController} of plain-Python controllers])."""
+    case, config, stop, *custom = job
     params, _ = _car(case.car)
-    run = run_sil(params, maneuver_for(case), case.controller, config=config, seed=case.seed,
+    controller = custom[0].get(case.controller, case.controller) if custom else case.controller
+    run = run_sil(params, maneuver_for(case), controller, config=config, seed=case.seed,
                   stop_at_two_wheel_lift=stop)
     keep = ("t_s", "roll_rad", "ltr", "x_m", "y_m", "speed_mps")
     series = {k: run[k] for k in keep}
@@ -76,17 +79,18 @@ def _run_batched(job: tuple[list[Case], ControllerConfig | None, bool]) -> list[
 
 def run_cases(cases: list[Case], config: ControllerConfig | None = None, processes: int = 2,
               stop_at_two_wheel_lift: bool = True, desc: str = "SIL runs", executor=None,
-              series: bool = True, chunk_size: int = 64) -> list[tuple[Case, dict, dict]]:
+              series: bool = True, chunk_size: int = 64, custom: dict | None = None) -> list[tuple[Case, dict, dict]]:
     """All cases, in the given order, with a progress bar: one run_sil each when the series are needed,
-    else chunks of batched lanes. executor: rig.studies.engine's (default: make_executor(processes))."""
+    else chunks of batched lanes. executor: rig.studies.engine's (default: make_executor(processes)); custom: the
+    plain-Python controllers (rig.control.loading.LoadedController) by the name the cases give."""
     own = executor is None
     executor = executor or make_executor(processes)
     # the bar is progress information: shown when this module logs at INFO (the CLI's default), not under -q
     bar = tqdm(total=len(cases), desc=desc, unit="run", disable=not log.isEnabledFor(logging.INFO))
     try:
         if series:
-            return map_ordered(executor, _run_case, [(c, config, stop_at_two_wheel_lift) for c in cases],
-                               bar.update)
+            return map_ordered(executor, _run_case, [(c, config, stop_at_two_wheel_lift, custom or {})
+                                                     for c in cases], bar.update)
         jobs = [(cases[i:i + chunk_size], config, stop_at_two_wheel_lift) for i in range(0, len(cases), chunk_size)]
         done = map_ordered(executor, _run_batched, jobs, lambda _: None)
         bar.update(len(cases))
@@ -121,11 +125,16 @@ def dimensionless(metrics: dict, params) -> dict[str, float | None]:
 def compare(cars=("suv", "scale10"), maneuvers=("fishhook", "jturn"), speeds_kph=(40.0, 50.0),
             controllers=LAW_NAMES, config: ControllerConfig | None = None, processes: int = 2,
             seed: int = 0, executor=None) -> dict:
-    """Every controller against none on every car, maneuver and speed; rows with reductions in %."""
+    """Every controller against none on every car, maneuver and speed; rows with reductions in %.
+
+    controllers: built-in names and plain-Python controllers (rig.control.loading.LoadedController)."""
+    custom = {k.name: k for k in controllers if not isinstance(k, str)}
+    controllers = tuple(k if isinstance(k, str) else k.name for k in controllers)
     if "none" not in controllers:
         controllers = ("none", *controllers)
     cases = [Case(c, m, s, k, seed) for c in cars for m in maneuvers for s in speeds_kph for k in controllers]
-    results = run_cases(cases, config, processes, stop_at_two_wheel_lift=False, desc="compare", executor=executor)
+    results = run_cases(cases, config, processes, stop_at_two_wheel_lift=False, desc="compare", executor=executor,
+                        custom=custom)
     by_key = {(c.car, c.maneuver, c.speed_kph, c.controller): (m, s) for c, m, s in results}
     rows, traces = [], {}
     for case, metrics, series in results:
@@ -140,7 +149,8 @@ def compare(cars=("suv", "scale10"), maneuvers=("fishhook", "jturn"), speeds_kph
         rows.append(row)
         traces[(case.car, case.maneuver, case.speed_kph, case.controller)] = series
     return {"rows": rows, "traces": traces, "cars": list(cars), "maneuvers": list(maneuvers),
-            "speeds_kph": list(speeds_kph), "controllers": list(controllers)}
+            "speeds_kph": list(speeds_kph), "controllers": list(controllers),
+            "controller_sources": {name: k.source.as_dict() for name, k in custom.items()}}
 
 
 def similitude_mismatch(study: dict, reference: str = "suv") -> list[dict]:

@@ -1,0 +1,67 @@
+"""A plain-Python controller against the built-in compiled law, same run: runs per second.
+
+6 s SUV fishhooks at 50 km/h (plus the 1 s IMU calibration before each), every lane its own noise seed.
+The plain-Python PID-LTR of examples/controllers/pid_ltr.py (written against rig.control.interface)
+runs as Python lanes of the batched SIL (plant, sensors, estimator and limits compiled; the controller
+called from Python every tick) and through the single-run SIL; the built-in `pid-ltr` runs in the
+batched compiled kernel (the baseline) and through the single-run SIL. Both give the same peaks
+(tests/test_user_controller.py). Targets: plain-Python >= 10 runs/s, compiled >= 100 runs/s batched.
+Run: .venv/bin/python bench/bench_user_controller.py [--lanes 64] [--compiled-lanes 512] [--single 2]
+"""
+from __future__ import annotations
+
+import argparse
+import os
+import time
+from pathlib import Path
+
+import sim
+from rig.control.loading import load_controller
+from rig.studies.sil import run_sil
+from rig.studies.sil_batch import Lane, run_lanes
+
+PLAIN_TARGET, COMPILED_TARGET = 10.0, 100.0
+EXAMPLE = Path(__file__).resolve().parent.parent / "examples" / "controllers" / "pid_ltr.py"
+
+
+def _rate(fn, runs: int) -> float:
+    t0 = time.perf_counter()
+    fn()
+    return runs / (time.perf_counter() - t0)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--lanes", type=int, default=64, help="plain-Python lanes")
+    ap.add_argument("--compiled-lanes", type=int, default=512)
+    ap.add_argument("--single", type=int, default=2, help="single runs timed per controller")
+    args = ap.parse_args()
+    car = sim.load_preset("suv")
+    man = sim.fishhook(car, 50 / 3.6, handwheel_03g_rad=sim.delta_03g(car), duration_s=6.0)
+    plain = load_controller(f"{EXAMPLE}:PidLtr")
+    compiled_lanes = [Lane(car, man, "pid-ltr", seed=i) for i in range(args.compiled_lanes)]
+    plain_lanes = [Lane(car, man, plain, seed=i) for i in range(args.lanes)]
+    run_lanes(compiled_lanes[:2] + plain_lanes[:2], stop_at_two_wheel_lift=False)   # load the compiled kernels
+    check = run_lanes([compiled_lanes[0], plain_lanes[0]], stop_at_two_wheel_lift=False)
+    same = abs(check.metrics(0)["peak_abs_ltr"] - check.metrics(1)["peak_abs_ltr"])
+
+    compiled = _rate(lambda: run_lanes(compiled_lanes, stop_at_two_wheel_lift=False), args.compiled_lanes)
+    python = _rate(lambda: run_lanes(plain_lanes, stop_at_two_wheel_lift=False), args.lanes)
+    single_c = _rate(lambda: [run_sil(car, man, "pid-ltr", seed=i, stop_at_two_wheel_lift=False)
+                              for i in range(args.single)], args.single)
+    single_p = _rate(lambda: [run_sil(car, man, plain, seed=i, stop_at_two_wheel_lift=False)
+                              for i in range(args.single)], args.single)
+
+    print(f"load average {os.getloadavg()[0]:.2f} on {os.cpu_count()} cores (other jobs slow every figure)")
+    print(f"peak |LTR| plain-Python vs compiled, same lane: differ by {same:.2g}")
+    print(f"compiled pid-ltr, batched, {args.compiled_lanes} lanes [baseline]: {compiled:.1f} runs/s  "
+          f"(target {COMPILED_TARGET:.0f}: {compiled / COMPILED_TARGET:.2f} of it)")
+    print(f"plain-Python PID-LTR, batched Python lanes, {args.lanes} lanes: {python:.1f} runs/s  "
+          f"({python / compiled:.3f} of the compiled batch; target {PLAIN_TARGET:.0f}: "
+          f"{python / PLAIN_TARGET:.2f} of it)")
+    print(f"single-run SIL: compiled {single_c:.2f} runs/s, plain-Python {single_p:.2f} runs/s "
+          f"({single_p / single_c:.2f} of it)")
+
+
+if __name__ == "__main__":
+    main()
