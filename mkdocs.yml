@@ -43,6 +43,7 @@ nav:
   - Using the rig:
       - Simulation: simulation.md
       - Controllers: controllers.md
+      - Writing your own controller: writing-controllers.md
       - SIL and robustness studies: studies.md
       - The HIL loop: hil-loop.md
       - Validation and identification: validation.md
