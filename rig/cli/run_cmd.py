@@ -13,10 +13,10 @@ import sim
 from rollover.settings import ConfigError, from_mapping
 from rig.hil.busconfig import BusConfig, BusConfigError, BusOpenError
 from rig.hil.car_process import CarProcessError
-from rig.cli import CliError, busargs, sim_cmd
+from rig.cli import CliError, busargs, controller_args, sim_cmd
+from rig.cli.controller_args import SPEC_HELP, controller_spec
 from rig.cli.options import from_field, input_file, number, output_dir, preset_or_file, out_path
 from rig.control.config import load_config
-from rig.control.laws import LAW_NAMES
 from rig.hil.loop import LoopConfig, StopFlag
 from rig.hil.scheduler import RealtimeRequest
 from rig.hil.session import RunSpec, SessionConfig
@@ -77,11 +77,14 @@ def add_emulate_car_argument(p: argparse.ArgumentParser, default: str | None = N
 
 def add_loop_arguments(p: argparse.ArgumentParser) -> None:
     """Controller, loop timing, realtime, record and telemetry options shared by run and demo."""
-    p.add_argument("--controller", choices=LAW_NAMES, default="pid-ltr")
+    p.add_argument("--controller", type=controller_spec, default="pid-ltr", metavar="SPEC",
+                   help=f"the controller: {SPEC_HELP} (default pid-ltr); imported, built and called once "
+                        "before the car is armed")
     p.add_argument("--firmware", choices=("python", "c"), default="python",
                    help="the emulated car's firmware: the Python reference or the C core (firmware_proto/c)")
     p.add_argument("--controller-config", type=input_file, default=None,
-                   help="controller TOML (default: the shipped settings, scaled to the car)")
+                   help="the controller's settings: for a built-in law a controller TOML (default: the shipped "
+                        "settings, scaled to the car), for a plain-Python controller the table its class gets")
     p.add_argument("--car-mode", choices=("process", "thread"), default="process",
                    help="the emulated car in another process (default; on a pty link of its own, or on the "
                         "--bus if it is socketcan) or in a thread of this one (on a virtual bus)")
@@ -225,11 +228,13 @@ def build_spec(args) -> RunSpec:
     loop = loop_config(args, file_cfg)
     session = config_table(SessionConfig, file_cfg, "session", args.config)
     car = sim_cmd.load_car(args.car)
-    try:
-        controller_config = load_config(args.controller_config)
+    loaded = controller_args.load(args.controller, args.controller_config)
+    try:  # a plain-Python controller runs on the shipped estimator, allocation and rate
+        controller_config = load_config(args.controller_config if loaded.builtin else None)
         controller_config.for_car(car)
     except ConfigError as exc:
         raise CliError(str(exc)) from None
+    controller_args.check_for_cars([loaded], [car], controller_config)  # before any bus or car: exit 2
     output_dir(args.runs_dir, "--runs-dir")
     if args.maneuver == "human":
         maneuver, note = None, "human driver"
@@ -241,7 +246,7 @@ def build_spec(args) -> RunSpec:
         maneuver = sim.build_maneuver(args.maneuver, car, speed, **kwargs)
     driven_source = getattr(args, "emulate_car", None) or file_cfg.get("emulator", {}).get("car")
     driven = sim_cmd.load_car(driven_source) if driven_source else None
-    return RunSpec(bus=bus, car=car, maneuver=maneuver, controller=args.controller,
+    return RunSpec(bus=bus, car=car, maneuver=maneuver, controller=loaded.builtin or loaded,
                    controller_config=controller_config, loop=loop, session=session, runs_dir=args.runs_dir,
                    speed_note=note, duration_s=args.duration_s, rerun_connect=args.rerun_connect,
                    rerun_serve_port=args.rerun_serve, car_source=args.car, driven_car=driven,

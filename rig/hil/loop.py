@@ -52,13 +52,14 @@ from rollover.settings import ConfigError, bounded, check_fields
 from firmware_proto.codec import CarState, Codec, RigCommand, RigState
 from rig.hil import scheduler
 from rig.control.controller import RolloverController
+from rig.control.guard import ControllerGuard
 from rig.control.estimation import SensorFrame
-from rig.hil.loop_control import ControlSide, Freshness, StaleGuard
+from rig.hil.loop_control import ControlSide, ControllerAbort, Freshness, StaleGuard
 from rig.hil.loop_rx import IMU_FRAMES, SENSOR_FRAMES, ReceiveSide  # noqa: F401 (re-exported)
 from rig.hil.loop_tx import Sent, TransmitSide
 from rig.hil.record import RunRecorder
 from rig.hil.scheduler import Deadlines, PhaseLock, RealtimeRequest, SlackJobs, now_ns
-from rig.hil.timing import TimingBudget, summarize
+from rig.hil.timing import TimingBudget, distribution, summarize
 from runformat.trace_schema import PHASE_CODES, TraceBuffer, TraceRow  # noqa: F401 (TraceRow: the row's fields)
 
 TIMING_COLUMNS = ("tick", "t_mono_s", "wake_lateness_s", "compute_s", "overrun", "skipped_deadlines",
@@ -274,13 +275,22 @@ class RigLoop:
 
     def _reset_run_state(self) -> None:
         self.rx = ReceiveSide(self.bus, self.codec, self.config.rate_scale, self.clock0_ns, self.recorder)
-        self.control = ControlSide(self.controller, self.rx, self.imu_period_s)
+        self.control = ControlSide(self.controller, self.rx, self.imu_period_s, self._controller_guard(),
+                                   on_event=self._event)
         self.rx.on_sample = self.control.step
         self.guard = StaleGuard(self.stale_limit_ns)
         self.buffer = TraceBuffer(self.batch_rows)
         self.timing_batches: list[dict[str, np.ndarray]] = []
         self.tick = 0
         self._skipped_now = 0
+
+    def _controller_guard(self) -> ControllerGuard | None:
+        """The watch on a plain-Python controller (None for a built-in law: its compiled step is the loop's own)."""
+        if getattr(self.controller, "user", None) is None:
+            return None
+        limits = self.config.budget.resolved(self.period_s)
+        return ControllerGuard(self.controller.name, limits["max_controller_compute_s"],
+                               limits["max_consecutive_controller_overruns"], self.params.brake.torque_max_Nm)
 
     @property
     def car_state(self) -> CarState | None:
@@ -435,7 +445,7 @@ class RigLoop:
             self._run_program(program, deadlines)
             if self.stop.is_set():
                 status = f"aborted: {'E-stop' if self.stop.estop else 'stopped'}: {self.stop.reason}"
-        except SessionAbort as exc:
+        except (SessionAbort, ControllerAbort) as exc:
             status = f"aborted: {exc}"
         except KeyboardInterrupt:
             self.stop.set("interrupted (Ctrl-C)")
@@ -478,7 +488,9 @@ class RigLoop:
             self._event(now_ns(), "record_error", str(exc))
         timing_cols = {k: np.concatenate([b[k] for b in self.timing_batches]) if self.timing_batches
                        else np.zeros(0) for k in TIMING_COLUMNS}
-        timing = summarize(timing_cols, self.period_s, self.config.budget)
+        guard = self.control.guard
+        controller = None if guard is None else {**guard.summary(), "compute_s": distribution(guard.times_s)}
+        timing = summarize(timing_cols, self.period_s, self.config.budget, controller=controller)
         timing["slack_jobs"] = {"ran": self.jobs.ran, "forced": self.jobs.forced,
                                 "cost_us": {k: v / 1e3 for k, v in self.jobs.cost_ns.items()}}
         timing["gc"] = {"paced": self.gc is not None, "collections": self.gc.collections if self.gc else None}

@@ -30,6 +30,7 @@ from rollover.settings import bounded, check_fields
 from rig.hil.busconfig import BusConfig
 from rig.control.config import ControllerConfig, load_config
 from rig.control.controller import RolloverController
+from rig.control.loading import rollover_controller
 from rig.control.estimation import SensorFrame, calibrate
 from rig.hil.loop import LoopConfig, LoopResult, RigLoop, SessionAbort, StopFlag, TickPlan, TickView
 from rig.hil.record import Clock0, RunRecorder, create_run_dir, software_versions
@@ -127,8 +128,9 @@ class Session:
         throw-away copies, so no tick pays for it."""
         if self.maneuver is not None:
             self.maneuver.driver().update(0.0, 0.0, 1e-3)
-        spare = RolloverController(self.params, self.controller.law.name, self.controller.config)
-        spare.step(SensorFrame(np.zeros(3), np.array([0.0, 0.0, 9.81]), np.zeros(4)), 1e-3)
+        if self.controller.law is not None:  # a plain-Python controller warmed its kernels when it was built
+            spare = RolloverController(self.params, self.controller.law.name, self.controller.config)
+            spare.step(SensorFrame(np.zeros(3), np.array([0.0, 0.0, 9.81]), np.zeros(4)), 1e-3)
 
     @property
     def target_mps(self) -> float:
@@ -256,7 +258,8 @@ class RunSpec:
     bus: BusConfig
     car: sim.VehicleParams
     maneuver: sim.Maneuver | None
-    controller: str = "pid-ltr"
+    # a built-in law's name, or a plain-Python controller (rig.control.loading: a spec or LoadedController)
+    controller: object = "pid-ltr"
     controller_config: ControllerConfig | None = None
     loop: LoopConfig = LoopConfig()
     session: SessionConfig = SessionConfig()
@@ -285,6 +288,17 @@ class Outcome:
     emulator_error: BaseException | None = None  # set by callers that ran an emulated car alongside
 
 
+def controller_name(controller) -> str:
+    """What run.json and the run directory call the controller."""
+    return controller if isinstance(controller, str) else getattr(controller, "name", type(controller).__name__)
+
+
+def _source(controller) -> dict:
+    """run.json's settings.controller_source of a plain-Python controller (rig.control.loading.ControllerSource)."""
+    source = getattr(controller, "source", None)
+    return {} if source is None or source.kind == "builtin" else {"controller_source": source.as_dict()}
+
+
 def metadata(spec: RunSpec, controller_config: ControllerConfig, started: dt.datetime) -> RunRecord:
     """run.json as known at the start of a run (runformat.run; the recorder adds the DBC and the files)."""
     man = spec.maneuver
@@ -296,21 +310,21 @@ def metadata(spec: RunSpec, controller_config: ControllerConfig, started: dt.dat
         emulated=spec.emulated,
         maneuver=ManeuverRecord.of(man) if man is not None else None,
         driver="scripted" if man is not None else "human",
-        controller=spec.controller, controller_settings=dataclasses.asdict(controller_config),
+        controller=controller_name(spec.controller), controller_settings=dataclasses.asdict(controller_config),
         speed_note=spec.speed_note,
         started_utc=started.isoformat(timespec="milliseconds").replace("+00:00", "Z"),
         settings={"bus": spec.bus.to_dict(), "rate_hz": spec.loop.rate_hz, "loop": spec.loop.to_dict(),
-                  "session": dataclasses.asdict(spec.session), **spec.extra},
+                  "session": dataclasses.asdict(spec.session), **_source(spec.controller), **spec.extra},
         software=software_versions())
 
 
 def run(spec: RunSpec, bus: can.BusABC | None = None, stop: StopFlag | None = None) -> Outcome:
     """One run on `bus` (opened from spec.bus and shut down here when None); returns where it was recorded."""
     config = (spec.controller_config or load_config()).for_car(spec.car)
-    controller = RolloverController(spec.car, spec.controller, config)
+    controller = rollover_controller(spec.car, spec.controller, config)
     started = dt.datetime.now(dt.timezone.utc)
     maneuver_name = spec.maneuver.name if spec.maneuver is not None else "human"
-    run_dir = create_run_dir(spec.runs_dir, started, spec.car.name, maneuver_name, spec.controller)
+    run_dir = create_run_dir(spec.runs_dir, started, spec.car.name, maneuver_name, controller.name)
     own_bus = bus is None
     bus = spec.bus.open() if own_bus else bus
     try:

@@ -34,6 +34,12 @@ class TimingBudget:
     max_overrun_fraction: float = field(default=0.01, metadata=bounded(0.0, 1.0, "", "a fraction of the ticks"))
     max_consecutive_overruns: int = field(default=5, metadata=bounded(
         0, 1000, "ticks", "a second at 1 kHz: longer is a stalled loop, not a budget"))
+    # a plain-Python controller's update (rig.control.interface): default a quarter of the period, the rest
+    # of the tick is the loop's own; that many overruns in a row release the brakes and end the run
+    max_controller_compute_s: float | None = field(default=None, metadata=bounded(
+        1e-6, 1.0, "s", "a budget between a microsecond and a second"))
+    max_consecutive_controller_overruns: int = field(default=5, metadata=bounded(
+        1, 1000, "steps", "a second at 1 kHz: longer is a stalled controller, not a budget"))
 
     def __post_init__(self) -> None:
         check_fields(self, "loop.budget")
@@ -53,6 +59,8 @@ class TimingBudget:
             "max_p99_latency_s": self.max_p99_latency_s or 1.0 * period_s,
             "max_overrun_fraction": self.max_overrun_fraction,
             "max_consecutive_overruns": self.max_consecutive_overruns,
+            "max_controller_compute_s": self.max_controller_compute_s or 0.25 * period_s,
+            "max_consecutive_controller_overruns": self.max_consecutive_controller_overruns,
         }
 
 
@@ -80,8 +88,12 @@ def longest_run(flags: np.ndarray) -> int:
     return int((np.flatnonzero(edges == -1) - np.flatnonzero(edges == 1)).max())
 
 
-def summarize(trace: Mapping[str, np.ndarray], period_s: float, budget: TimingBudget = TimingBudget()) -> dict:
-    """The timing summary of a run from its per-tick columns, with the budget verdict."""
+def summarize(trace: Mapping[str, np.ndarray], period_s: float, budget: TimingBudget = TimingBudget(),
+              controller: Mapping | None = None) -> dict:
+    """The timing summary of a run from its per-tick columns, with the budget verdict.
+
+    controller: a plain-Python controller's compute record (rig.control.guard.ControllerGuard.summary plus
+    the distribution of its times under "compute_s"), kept as summary["controller"] and held to the budget."""
     lateness = np.asarray(trace["wake_lateness_s"], dtype=float)
     overrun = np.asarray(trace["overrun"], dtype=bool)
     skipped = np.asarray(trace["skipped_deadlines"], dtype=np.int64)
@@ -105,6 +117,8 @@ def summarize(trace: Mapping[str, np.ndarray], period_s: float, budget: TimingBu
     if "t_mono_s" in trace and ticks > 1:
         t = np.asarray(trace["t_mono_s"], dtype=float)
         summary["achieved_rate_hz"] = float((ticks - 1) / (t[-1] - t[0])) if t[-1] > t[0] else None
+    if controller is not None:
+        summary["controller"] = dict(controller)
     limits = budget.resolved(period_s)
     summary["budget"] = {"limits": limits, **verdict(summary, limits)}
     return summary
@@ -123,6 +137,11 @@ def verdict(summary: Mapping, limits: Mapping[str, float]) -> dict:
         broken.append(f"overruns {summary['overrun_fraction']:.2%} of ticks > {limits['max_overrun_fraction']:.2%}")
     if summary["longest_overrun_run"] > limits["max_consecutive_overruns"]:
         broken.append(f"{summary['longest_overrun_run']} consecutive overruns > {limits['max_consecutive_overruns']}")
+    ctrl = summary.get("controller")
+    if ctrl is not None and "max_controller_compute_s" in limits:
+        p99, limit = ctrl["compute_s"]["p99"], limits["max_controller_compute_s"]
+        if p99 is not None and p99 > limit:
+            broken.append(f"p99 compute of controller {ctrl['controller']} {p99 * 1e6:.0f} us > {limit * 1e6:.0f} us")
     return {"within_budget": not broken, "broken": broken}
 
 

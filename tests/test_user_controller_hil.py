@@ -1,0 +1,99 @@
+"""A plain-Python controller on the rig (`rig run`): a fault or repeated overruns release the brakes, disarm the
+car and close the record; torques above the limits are clamped and recorded; its compute time is in the
+timing summary. The emulated 1/10 car in a thread on a virtual bus, at the half rate of tests/test_hil_virtual.py.
+"""
+from __future__ import annotations
+
+import json
+import textwrap
+
+import pytest
+
+from firmware_proto.codec import CarState
+from rig.cli import EXIT_INPUT, main
+from rig.control.loading import load_controller
+from test_hil_virtual import car, fishhook, hil_run  # noqa: F401 (fixtures)
+
+# Brakes like a constant torque on the outer side once the car is running, and misbehaves from step `bad_after`:
+# "nan" returns NaN, "raise" raises, "slow" sleeps 20 ms a step (the half-rate loop's period is 2 ms), "huge" asks
+# far above the limits (clamped, the run goes on).
+CONTROLLER = """
+    import math, time
+    from dataclasses import dataclass
+    from rig.control.interface import setting, settings
+
+    @dataclass(frozen=True)
+    class S:
+        bad_after: int = setting(400, 0, 10**9)
+        mode: str = "nan"
+
+    class Misbehaves:
+        name = "misbehaves"
+        def __init__(self, params, config):
+            self.s = settings(S, config, "misbehaves settings")
+            self.steps = 0
+        def reset(self):
+            self.steps = 0
+        def update(self, est, dt_s):
+            self.steps += 1
+            if self.steps > self.s.bad_after:
+                if self.s.mode == "nan":
+                    return (math.nan, 0.0, 0.0, 0.0)
+                if self.s.mode == "raise":
+                    raise RuntimeError("the model diverged")
+                if self.s.mode == "slow":
+                    time.sleep(0.02)
+                if self.s.mode == "huge":
+                    return (0.0, 1e6, 0.0, 1e6)
+            return (0.0, 0.0, 0.0, 0.0)
+"""
+
+
+def _loaded(tmp_path, **settings):
+    path = tmp_path / "misbehaves.py"
+    path.write_text(textwrap.dedent(CONTROLLER))
+    return load_controller(f"{path}:Misbehaves", settings)
+
+
+@pytest.mark.parametrize("mode,says", [("nan", "returned (nan, 0.0, 0.0, 0.0)"),
+                                       ("raise", "raised RuntimeError: the model diverged"),
+                                       ("slow", "overran its compute budget")])
+def test_a_faulting_controller_releases_the_brakes_disarms_and_closes_the_record(tmp_path, car, fishhook, mode,
+                                                                                  says):
+    loaded = _loaded(tmp_path, mode=mode, bad_after=300)
+    outcome, worker = hil_run(tmp_path, car, fishhook, controller=loaded)
+    result = outcome.result
+    assert result.status.startswith("aborted: controller misbehaves") and says in result.status, result.status
+    assert not result.ok
+    assert worker.car.firmware.state == CarState.DISARMED
+    assert worker.car.brakes.torque_Nm.max() == 0.0
+    meta = json.loads((outcome.run_dir / "run.json").read_text())
+    assert meta["status"] == result.status
+    assert meta["settings"]["controller_source"]["name"] == "misbehaves"
+    assert any(e["event"] == "controller_fault" and says in e["detail"] for e in meta["safety"])
+    assert meta["timing"]["controller"]["steps"] >= 300
+
+
+def test_torques_above_the_limits_are_clamped_and_recorded_once_and_the_run_completes(tmp_path, car, fishhook):
+    loaded = _loaded(tmp_path, mode="huge", bad_after=10)
+    outcome, _ = hil_run(tmp_path, car, fishhook, controller=loaded)
+    result = outcome.result
+    assert result.status == "complete", result.status
+    clamps = [e for e in result.safety if e["event"] == "controller_torque_clamped"]
+    assert len(clamps) == 1 and "1e+06 N·m on wheel fr" in clamps[0]["detail"], clamps
+    ctrl = result.timing["controller"]
+    assert ctrl["clamp_episodes"] == 1 and ctrl["compute_s"]["n"] == ctrl["steps"] > 100
+    assert ctrl["compute_s"]["p99"] < ctrl["limit_s"]
+
+
+def test_rig_run_refuses_a_controller_that_fails_its_trial_call_before_anything_is_armed(tmp_path, monkeypatch,
+                                                                                         capsys):
+    monkeypatch.chdir(tmp_path)
+    (tmp_path / "c.py").write_text(textwrap.dedent(CONTROLLER))
+    (tmp_path / "s.toml").write_text("bad_after = 0\nmode = 'nan'\n")
+    argv = ["run", "--car", "scale10", "--emulate", "--bus", "virtual:refused", "--controller", "c.py:Misbehaves",
+            "--controller-config", "s.toml", "--runs-dir", "runs"]
+    assert main(argv) == EXIT_INPUT
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and "misbehaves" in err and "level car at rest" in err, err
+    assert not (tmp_path / "runs").exists()
