@@ -14,8 +14,8 @@ from rig.cli import EXIT_INPUT, main
 from rig.control.loading import load_controller
 from test_hil_virtual import car, fishhook, hil_run  # noqa: F401 (fixtures)
 
-# Brakes like a constant torque on the outer side once the car is running, and misbehaves from step `bad_after`:
-# "nan" returns NaN, "raise" raises, "slow" sleeps 20 ms a step (the half-rate loop's period is 2 ms), "huge" asks
+# Never brakes, and misbehaves once the estimated roll passes roll_rad (in the fishhook, peak roll 0.06 rad):
+# "nan" returns NaN, "raise" raises, "slow" sleeps 1.5 ms a step (3 times its budget, a quarter of the half-rate loop's 2 ms period), "huge" asks
 # far above the limits (clamped, the run goes on).
 CONTROLLER = """
     import math, time
@@ -24,7 +24,7 @@ CONTROLLER = """
 
     @dataclass(frozen=True)
     class S:
-        bad_after: int = setting(400, 0, 10**9)
+        roll_rad: float = setting(0.03, 0.0, 1.0)  # misbehaves once the estimated roll exceeds this
         mode: str = "nan"
 
     class Misbehaves:
@@ -36,13 +36,13 @@ CONTROLLER = """
             self.steps = 0
         def update(self, est, dt_s):
             self.steps += 1
-            if self.steps > self.s.bad_after:
+            if abs(est.roll_rad) >= self.s.roll_rad:
                 if self.s.mode == "nan":
                     return (math.nan, 0.0, 0.0, 0.0)
                 if self.s.mode == "raise":
                     raise RuntimeError("the model diverged")
                 if self.s.mode == "slow":
-                    time.sleep(0.02)
+                    time.sleep(0.0015)
                 if self.s.mode == "huge":
                     return (0.0, 1e6, 0.0, 1e6)
             return (0.0, 0.0, 0.0, 0.0)
@@ -60,7 +60,7 @@ def _loaded(tmp_path, **settings):
                                        ("slow", "overran its compute budget")])
 def test_a_faulting_controller_releases_the_brakes_disarms_and_closes_the_record(tmp_path, car, fishhook, mode,
                                                                                   says):
-    loaded = _loaded(tmp_path, mode=mode, bad_after=300)
+    loaded = _loaded(tmp_path, mode=mode)
     outcome, worker = hil_run(tmp_path, car, fishhook, controller=loaded)
     result = outcome.result
     assert result.status.startswith("aborted: controller misbehaves") and says in result.status, result.status
@@ -69,20 +69,22 @@ def test_a_faulting_controller_releases_the_brakes_disarms_and_closes_the_record
     assert worker.car.brakes.torque_Nm.max() == 0.0
     meta = json.loads((outcome.run_dir / "run.json").read_text())
     assert meta["status"] == result.status
-    assert meta["settings"]["controller_source"]["name"] == "misbehaves"
+    assert meta["config"]["controller_source"]["name"] == "misbehaves"
     assert any(e["event"] == "controller_fault" and says in e["detail"] for e in meta["safety"])
-    assert meta["timing"]["controller"]["steps"] >= 300
+    assert meta["timing"]["controller"]["steps"] >= 100
 
 
-def test_torques_above_the_limits_are_clamped_and_recorded_once_and_the_run_completes(tmp_path, car, fishhook):
-    loaded = _loaded(tmp_path, mode="huge", bad_after=10)
+def test_torques_above_the_limits_are_clamped_and_recorded_once_an_episode_and_the_run_completes(tmp_path, car, fishhook):
+    loaded = _loaded(tmp_path, mode="huge")
     outcome, _ = hil_run(tmp_path, car, fishhook, controller=loaded)
     result = outcome.result
     assert result.status == "complete", result.status
     clamps = [e for e in result.safety if e["event"] == "controller_torque_clamped"]
-    assert len(clamps) == 1 and "1e+06 N·m on wheel fr" in clamps[0]["detail"], clamps
     ctrl = result.timing["controller"]
-    assert ctrl["clamp_episodes"] == 1 and ctrl["compute_s"]["n"] == ctrl["steps"] > 100
+    # one event per episode (the fishhook's roll passes 0.03 rad once or twice), not one per clamped step
+    assert 1 <= len(clamps) == ctrl["clamp_episodes"] <= 2, clamps
+    assert all("1e+06 N·m on wheel fr" in c["detail"] for c in clamps), clamps
+    assert ctrl["compute_s"]["n"] == ctrl["steps"] > 100
     assert ctrl["compute_s"]["p99"] < ctrl["limit_s"]
 
 
@@ -90,7 +92,7 @@ def test_rig_run_refuses_a_controller_that_fails_its_trial_call_before_anything_
                                                                                          capsys):
     monkeypatch.chdir(tmp_path)
     (tmp_path / "c.py").write_text(textwrap.dedent(CONTROLLER))
-    (tmp_path / "s.toml").write_text("bad_after = 0\nmode = 'nan'\n")
+    (tmp_path / "s.toml").write_text("roll_rad = 0.0\nmode = 'nan'\n")
     argv = ["run", "--car", "scale10", "--emulate", "--bus", "virtual:refused", "--controller", "c.py:Misbehaves",
             "--controller-config", "s.toml", "--runs-dir", "runs"]
     assert main(argv) == EXIT_INPUT

@@ -462,6 +462,8 @@ class RigLoop:
     def _shutdown(self, deadlines: Deadlines, status: str) -> str:
         """Zero brakes and DISARM (ESTOP if requested) for up to shutdown_s, until the car confirms."""
         program = Disarm(estop=self.stop.estop)
+        if self.control.guard is not None:  # a plain-Python controller is not called while the car is disarmed
+            self.control.halted = True
         try:
             deadlines.advance(now_ns())
             ticks = round(self.config.shutdown_s / self.config.rate_scale * self.config.rate_hz)

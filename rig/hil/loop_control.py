@@ -44,7 +44,7 @@ class ControlSide:
         self.controller = controller
         self.guard = guard
         self.on_event = on_event
-        self.faulted = False  # after a fault the controller is not called again (the loop is shutting down)
+        self.halted = False  # after a fault or once the loop shuts down, the controller is not called again
         self.rx = rx
         self.imu_period_s = imu_period_s
         self.last_step: Tick | None = None
@@ -58,7 +58,7 @@ class ControlSide:
     def step(self, t_ns: int) -> None:
         """One controller step on the newest IMU sample, if the sensor data is valid."""
         rx = self.rx
-        if self.faulted or not rx.sensors_valid(t_ns):
+        if self.halted or not rx.sensors_valid(t_ns):
             return
         frame = rx.sensor_frame()
         if frame is None:
@@ -81,7 +81,7 @@ class ControlSide:
             clamped = self.guard.observe(self.controller.last_compute_s, tick.asked_Nm)
         except ControllerFault as exc:
             self.last_step = None  # nothing left to send: zero torque from now until the car is disarmed
-            self.faulted = True
+            self.halted = True
             if self.on_event is not None:
                 self.on_event(start_ns, "controller_fault", str(exc))
             raise ControllerAbort(str(exc)) from exc
