@@ -83,7 +83,7 @@ def test_torques_above_the_limits_are_clamped_and_recorded_once_an_episode_and_t
     ctrl = result.timing["controller"]
     # one event per episode (the fishhook's roll passes 0.03 rad once or twice), not one per clamped step
     assert 1 <= len(clamps) == ctrl["clamp_episodes"] <= 2, clamps
-    assert all("1e+06 N·m on wheel fr" in c["detail"] for c in clamps), clamps
+    assert all("asked 1e+06 N·m on wheel rr" in c["detail"] and "clamped" in c["detail"] for c in clamps), clamps
     assert ctrl["compute_s"]["n"] == ctrl["steps"] > 100
     assert ctrl["compute_s"]["p99"] < ctrl["limit_s"]
 
