@@ -70,14 +70,15 @@ class MassParams:
 class GeometryParams:
     cg_to_front_axle_m: float = q(LENGTH, doc="l_f, total CG to front axle")
     cg_to_rear_axle_m: float = q(LENGTH, doc="l_r, total CG to rear axle")
-    track_front_m: float = q(LENGTH)
-    track_rear_m: float = q(LENGTH)
+    track_front_m: float = q(LENGTH, doc="front track t_f, between the tyres' contact-patch centres")
+    track_rear_m: float = q(LENGTH, doc="rear track t_r, between the tyres' contact-patch centres")
     cg_height_m: float = q(LENGTH, doc="total CG height h_cg")
     sprung_cg_height_m: float = q(LENGTH, doc="sprung CG height above ground h_s")
     roll_axis_height_front_m: float = q(LENGTH, sign="any", doc="front roll centre height h_Rf")
     roll_axis_height_rear_m: float = q(LENGTH, sign="any", doc="rear roll centre height h_Rr")
-    unsprung_cg_height_front_m: float = q(LENGTH)
-    unsprung_cg_height_rear_m: float = q(LENGTH)
+    unsprung_cg_height_front_m: float = q(LENGTH, doc="CG height of the front axle's unsprung mass h_uf "
+                                                      "(about the wheel radius)")
+    unsprung_cg_height_rear_m: float = q(LENGTH, doc="CG height of the rear axle's unsprung mass h_ur")
     tire_slip_point_above_roll_axis_m: float = q(
         LENGTH, sign="any", default=0.0,
         doc="z_t, height above the roll axis of the body point whose lateral velocity v - z_t p enters the "
@@ -121,10 +122,12 @@ class InertiaParams:
 
 @dataclass(frozen=True)
 class SuspensionParams:
-    roll_stiffness_front_Nm_per_rad: float = q(TORQUE)
-    roll_stiffness_rear_Nm_per_rad: float = q(TORQUE)
-    roll_damping_front_Nms_per_rad: float = q(ROLL_DAMPING)
-    roll_damping_rear_Nms_per_rad: float = q(ROLL_DAMPING)
+    roll_stiffness_front_Nm_per_rad: float = q(TORQUE, doc="K_phi,f: roll moment of the front springs and "
+                                                           "anti-roll bar per radian of body roll")
+    roll_stiffness_rear_Nm_per_rad: float = q(TORQUE, doc="K_phi,r: the same at the rear")
+    roll_damping_front_Nms_per_rad: float = q(ROLL_DAMPING, doc="C_phi,f: roll moment of the front dampers per "
+                                                                "rad/s of roll rate")
+    roll_damping_rear_Nms_per_rad: float = q(ROLL_DAMPING, doc="C_phi,r: the same at the rear")
 
     @property
     def roll_stiffness_Nm_per_rad(self) -> float:
@@ -163,12 +166,15 @@ class TireParams:
 @dataclass(frozen=True)
 class BrakeParams:
     time_constant_s: float = q(TIME, doc="first-order lag tau_b")
-    rate_limit_Nm_per_s: float = q(TORQUE_RATE)
-    torque_max_front_Nm: float = q(TORQUE)
-    torque_max_rear_Nm: float = q(TORQUE)
+    rate_limit_Nm_per_s: float = q(TORQUE_RATE, doc="fastest change of one wheel's brake torque")
+    torque_max_front_Nm: float = q(TORQUE, doc="brake torque of one front wheel at full duty")
+    torque_max_rear_Nm: float = q(TORQUE, doc="brake torque of one rear wheel at full duty")
     delay_s: float = q(TIME, sign="nonneg", default=0.0, doc="pure transport delay")
-    pwm_duty_points: tuple[float, ...] = (0.0, 1.0)
-    pwm_torque_fraction_points: tuple[float, ...] = (0.0, 1.0)
+    pwm_duty_points: tuple[float, ...] = field(default=(0.0, 1.0), metadata={
+        "doc": "brake PWM duties of the calibration map, increasing from 0 to 1"})
+    pwm_torque_fraction_points: tuple[float, ...] = field(default=(0.0, 1.0), metadata={
+        "doc": "fraction of the axle's torque_max at each duty, not decreasing from 0 to 1 (a flat start is the "
+               "deadband)"})
 
     @property
     def torque_max_Nm(self) -> np.ndarray:
@@ -194,15 +200,97 @@ class BrakeParams:
 
 @dataclass(frozen=True)
 class SteeringParams:
-    ratio: float = q(NONE, doc="handwheel angle / road-wheel angle i_s")
-    max_road_wheel_rad: float = q(NONE, default=0.6)
+    ratio: float = q(NONE, doc="handwheel angle / road-wheel angle i_s (a maneuver's handwheel input / i_s is "
+                               "what the servo is asked for)")
+    max_road_wheel_rad: float = q(NONE, default=0.6, doc="the servo's lock: the largest road-wheel angle, "
+                                                         "either side")
     max_rate_radps: float = q(RATE, default=10.0, doc="road-wheel servo rate limit")
+    # the servo's calibration: its normalised command (-1 full right .. +1 full left: the PWM pulse 1.0..2.0 ms
+    # about 1.5 ms) against the road-wheel angle it holds on the ground (> 0 left, ISO 8855); empty lists:
+    # linear, +-1 to +-max_road_wheel_rad
+    servo_command_points: tuple[float, ...] = field(default=(), metadata={
+        "doc": "normalised servo commands of the calibration map, increasing from -1 to 1"})
+    servo_road_wheel_angle_points_rad: tuple[float, ...] = field(default=(), metadata={
+        "doc": "road-wheel angle held at each command (> 0 left), increasing, within the lock"})
+
+    def angle_for_command(self, command: float) -> float:
+        """The road-wheel angle (rad, > 0 left) the servo holds at a normalised command -1..1."""
+        c = min(max(float(command), -1.0), 1.0)
+        if not self.servo_command_points:
+            return c * self.max_road_wheel_rad
+        return float(np.interp(c, self.servo_command_points, self.servo_road_wheel_angle_points_rad))
+
+    def command_for_angle(self, angle_rad: float) -> float:
+        """The normalised servo command that holds a road-wheel angle (saturated at the lock)."""
+        if not self.servo_command_points:
+            return min(max(float(angle_rad) / self.max_road_wheel_rad, -1.0), 1.0)
+        angles = self.servo_road_wheel_angle_points_rad
+        a = min(max(float(angle_rad), angles[0]), angles[-1])
+        return float(np.interp(a, angles, self.servo_command_points))
+
+
+@dataclass(frozen=True)
+class ImuParams:
+    """Where the IMU sits on the sprung body and how it is turned (body axes: x forward, y left, z up).
+
+    The offsets put the sensor relative to the total CG (an IMU 3 cm ahead of the CG reads r^2 x 0.03 m/s^2
+    of centripetal acceleration at yaw rate r that the CG does not). The mounting angles turn the sensor's
+    axes into the body's, in the order yaw, pitch, roll (z-y-x, intrinsic): a board fitted upside down is
+    mount_roll_rad = pi, one turned to face backwards mount_yaw_rad = pi."""
+
+    offset_x_m: float = q(LENGTH, sign="any", default=0.0, doc="IMU ahead of the total CG (> 0 forward)")
+    offset_y_m: float = q(LENGTH, sign="any", default=0.0, doc="IMU left of the total CG (> 0 left)")
+    offset_z_m: float = q(LENGTH, sign="any", default=0.0, doc="IMU above the total CG (> 0 up)")
+    mount_roll_rad: float = q(NONE, sign="any", default=0.0, doc="sensor axes' roll about body x, -pi..pi")
+    mount_pitch_rad: float = q(NONE, sign="any", default=0.0, doc="sensor axes' pitch about body y, -pi/2..pi/2")
+    mount_yaw_rad: float = q(NONE, sign="any", default=0.0, doc="sensor axes' yaw about body z, -pi..pi")
+
+    @property
+    def offset_m(self) -> np.ndarray:
+        return np.array([self.offset_x_m, self.offset_y_m, self.offset_z_m])
+
+    @property
+    def body_from_sensor(self) -> np.ndarray:
+        """The rotation taking a vector in the sensor's axes to the body's: Rz(yaw) Ry(pitch) Rx(roll)."""
+        cr, sr = math.cos(self.mount_roll_rad), math.sin(self.mount_roll_rad)
+        cp, sp = math.cos(self.mount_pitch_rad), math.sin(self.mount_pitch_rad)
+        cy, sy = math.cos(self.mount_yaw_rad), math.sin(self.mount_yaw_rad)
+        rz = np.array([[cy, -sy, 0.0], [sy, cy, 0.0], [0.0, 0.0, 1.0]])
+        ry = np.array([[cp, 0.0, sp], [0.0, 1.0, 0.0], [-sp, 0.0, cp]])
+        rx = np.array([[1.0, 0.0, 0.0], [0.0, cr, -sr], [0.0, sr, cr]])
+        return rz @ ry @ rx
+
+    @property
+    def aligned(self) -> bool:
+        """True when the sensor's axes are the body's (no rotation to apply)."""
+        return self.mount_roll_rad == self.mount_pitch_rad == self.mount_yaw_rad == 0.0
+
+
+@dataclass(frozen=True)
+class EscParams:
+    """The ESC and motor: throttle (-1..1, DRIVE_CMD.throttle) to longitudinal acceleration of the car.
+
+    The map gives the fraction of max_drive_accel_mps2 (> 0) or of max_brake_accel_mps2 (< 0, the ESC's
+    drag brake) at each throttle point; a flat part about 0 is the ESC's deadband."""
+
+    max_drive_accel_mps2: float = q((1, 0, -2), default=3.0, doc="full-throttle acceleration on a level floor")
+    max_brake_accel_mps2: float = q((1, 0, -2), default=3.0, doc="full reverse-throttle (drag brake) deceleration")
+    throttle_points: tuple[float, ...] = field(default=(-1.0, 0.0, 1.0), metadata={
+        "doc": "throttle commands of the map, increasing from -1 to 1"})
+    accel_fraction_points: tuple[float, ...] = field(default=(-1.0, 0.0, 1.0), metadata={
+        "doc": "fraction of the drive (> 0) or drag-brake (< 0) acceleration at each throttle, not decreasing "
+               "from -1 to 1, 0 at throttle 0"})
+
+    def accel_mps2(self, throttle: float) -> float:
+        """The acceleration a throttle asks for, through the map (> 0 forward)."""
+        frac = float(np.interp(min(max(throttle, -1.0), 1.0), self.throttle_points, self.accel_fraction_points))
+        return frac * (self.max_drive_accel_mps2 if frac >= 0 else self.max_brake_accel_mps2)
 
 
 @dataclass(frozen=True)
 class AeroParams:
     drag_area_m2: float = q(AREA, sign="nonneg", default=0.0, doc="C_d A")
-    air_density_kgpm3: float = q(DENSITY, default=1.2)
+    air_density_kgpm3: float = q(DENSITY, default=1.2, doc="rho; Froude-scaled presets carry a scaled density")
 
 
 @dataclass(frozen=True)
@@ -222,7 +310,7 @@ MAX_STEP_RANGE_S = (1e-6, 0.01)
 @dataclass(frozen=True)
 class ScaleParams:
     """Where this car stands against its full-size target (spec 8.3, 11.1)."""
-    reference: str = "self"
+    reference: str = field(default="self", metadata={"doc": "the preset this car is scaled from, or self"})
     length_ratio: float = q(NONE, default=1.0, doc="lambda_L")
     mass_ratio: float = q(NONE, default=1.0, doc="lambda_m")
 
@@ -246,6 +334,8 @@ class VehicleParams:
     integration: IntegrationParams
     aero: AeroParams = AeroParams()
     scale: ScaleParams = ScaleParams()
+    imu: ImuParams = ImuParams()
+    esc: EscParams = EscParams()
     description: str = ""
 
     @property
@@ -328,6 +418,62 @@ def validate(p: VehicleParams, source: str = "<params>") -> None:
         raise ConfigError(f"{source}: brake.pwm_duty_points must increase from 0 to 1")
     if np.any(np.diff(f) < 0) or f[0] != 0.0 or f[-1] != 1.0:
         raise ConfigError(f"{source}: brake.pwm_torque_fraction_points must not decrease, from 0 to 1")
+    _validate_maps(p, source)
+
+
+def _map(source: str, xs_key: str, xs, ys_key: str, ys, x_range: tuple[float, float]) -> None:
+    """A calibration map: xs increasing from x_range[0] to x_range[1], ys as many and not decreasing."""
+    if len(xs) != len(ys) or len(xs) < 2:
+        raise ConfigError(f"{source}: {xs_key} and {ys_key} must be lists of equal length >= 2, got "
+                          f"{len(xs)} and {len(ys)}")
+    if np.any(np.diff(xs) <= 0) or xs[0] != x_range[0] or xs[-1] != x_range[1]:
+        raise ConfigError(f"{source}: {xs_key} must increase from {x_range[0]:g} to {x_range[1]:g}, got {list(xs)}")
+    if np.any(np.diff(ys) < 0):
+        raise ConfigError(f"{source}: {ys_key} must not decrease, got {list(ys)}")
+
+
+def _validate_maps(p: VehicleParams, source: str) -> None:
+    """The steering servo's and the ESC's maps and the IMU's pose."""
+    s = p.steering
+    if not 0.05 <= s.max_road_wheel_rad <= 1.2:
+        raise ConfigError(f"{source}: steering.max_road_wheel_rad = {s.max_road_wheel_rad:g}; expected 0.05..1.2 rad "
+                          f"(3..69 deg: a road wheel's lock)")
+    if s.servo_command_points or s.servo_road_wheel_angle_points_rad:
+        _map(source, "steering.servo_command_points", s.servo_command_points,
+             "steering.servo_road_wheel_angle_points_rad", s.servo_road_wheel_angle_points_rad, (-1.0, 1.0))
+        angles = s.servo_road_wheel_angle_points_rad
+        if max(abs(angles[0]), abs(angles[-1])) > s.max_road_wheel_rad + 1e-9:
+            raise ConfigError(f"{source}: steering.servo_road_wheel_angle_points_rad reach "
+                              f"{max(abs(angles[0]), abs(angles[-1])):.4g} rad, beyond the lock "
+                              f"steering.max_road_wheel_rad = {s.max_road_wheel_rad:g}")
+        if not angles[0] < 0.0 < angles[-1]:
+            raise ConfigError(f"{source}: steering.servo_road_wheel_angle_points_rad must go from right (< 0) to "
+                              f"left (> 0), got {list(angles)} (a servo that turns the wrong way: swap its sign "
+                              f"at the firmware, not here)")
+    e = p.esc
+    _map(source, "esc.throttle_points", e.throttle_points, "esc.accel_fraction_points", e.accel_fraction_points,
+         (-1.0, 1.0))
+    at_zero = float(np.interp(0.0, e.throttle_points, e.accel_fraction_points))
+    if e.accel_fraction_points[0] != -1.0 or e.accel_fraction_points[-1] != 1.0 or at_zero != 0.0:
+        raise ConfigError(f"{source}: esc.accel_fraction_points must go from -1 to 1 through 0 at throttle 0, got "
+                          f"{list(e.accel_fraction_points)}")
+    for key, accel in (("esc.max_drive_accel_mps2", e.max_drive_accel_mps2),
+                       ("esc.max_brake_accel_mps2", e.max_brake_accel_mps2)):
+        if not accel <= 50.0:
+            raise ConfigError(f"{source}: {key} = {accel:g}; expected at most 50 m/s^2 (5 g)")
+    i = p.imu
+    reach = p.geometry.wheelbase_m
+    for key, offset in (("imu.offset_x_m", i.offset_x_m), ("imu.offset_y_m", i.offset_y_m),
+                        ("imu.offset_z_m", i.offset_z_m)):
+        if abs(offset) > reach:
+            raise ConfigError(f"{source}: {key} = {offset:g} m; expected within the wheelbase "
+                              f"(+-{reach:.3g} m) of the CG (check the units)")
+    for key, angle, limit in (("imu.mount_roll_rad", i.mount_roll_rad, math.pi),
+                              ("imu.mount_pitch_rad", i.mount_pitch_rad, math.pi / 2),
+                              ("imu.mount_yaw_rad", i.mount_yaw_rad, math.pi)):
+        if abs(angle) > limit + 1e-9:
+            raise ConfigError(f"{source}: {key} = {angle:g} rad; expected -{limit:.4g}..{limit:.4g} rad "
+                              f"(radians, not degrees)")
 
 
 def load_params(path: str | Path) -> VehicleParams:

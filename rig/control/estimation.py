@@ -90,6 +90,66 @@ def calibrate(frames: list[SensorFrame]) -> ImuBias:
     return ImuBias(gyro_radps=gyro / len(frames), accel_mps2=accel / len(frames) - np.array([0.0, 0.0, G_MPS2]))
 
 
+@dataclass(frozen=True)
+class StillLimits:
+    """How still and how level a car must be for its IMU calibration (the car file's mounting assumed).
+
+    A MEMS gyro at rest reads its bias (under 0.02 rad/s) and noise (about 0.001 rad/s rms); a car pushed or
+    held by hand turns at 0.1 rad/s and more. An accelerometer at rest reads g within its bias (about
+    0.1 m/s^2); a hand's push adds 0.5-2 m/s^2. A board mounted 5 deg off what the car file says reads
+    gravity 5 deg off its z axis."""
+
+    max_gyro_rms_radps: float = 0.05
+    max_accel_norm_error_mps2: float = 0.6
+    max_mount_error_rad: float = math.radians(5.0)
+
+
+@dataclass(frozen=True)
+class StillCheck:
+    """What the calibration samples say: how still the car was and where gravity points."""
+
+    samples: int
+    gyro_rms_radps: float
+    accel_norm_rms_error_mps2: float
+    gravity_error_rad: float  # between the measured gravity and the body's z axis (car file's mounting applied)
+    problems: tuple[str, ...]
+
+    @property
+    def ok(self) -> bool:
+        return not self.problems
+
+
+def check_still(frames: list[SensorFrame], limits: StillLimits = StillLimits()) -> StillCheck:
+    """Refuse a calibration on a moving car or a mounting that disagrees with the car file.
+
+    The frames are in body axes (the car file's IMU mounting applied): at rest the mean specific force points
+    along +z with norm g. Moving: the gyro's rms (bias included) or the rms of |a| - g over the samples is
+    over its limit. Mounted otherwise than the car file says: the mean specific force is more than
+    max_mount_error_rad from +z (a car on a slope too: calibrate on a level floor)."""
+    if not frames:
+        return StillCheck(0, math.nan, math.nan, math.nan, ("no IMU samples",))
+    gyro = np.array([f.gyro_radps for f in frames], dtype=float)
+    accel = np.array([f.accel_mps2 for f in frames], dtype=float)
+    gyro_rms = float(np.sqrt(np.mean(np.sum(gyro * gyro, axis=1))))
+    norm_err = float(np.sqrt(np.mean((np.linalg.norm(accel, axis=1) - G_MPS2) ** 2)))
+    mean = accel.mean(axis=0)
+    size = float(np.linalg.norm(mean))
+    tilt = float(math.acos(min(max(mean[2] / size, -1.0), 1.0))) if size > 0 else math.pi
+    problems = []
+    if not gyro_rms <= limits.max_gyro_rms_radps:
+        problems.append(f"the car is moving: gyro rms {gyro_rms:.3f} rad/s, expected at most "
+                        f"{limits.max_gyro_rms_radps:g} rad/s at rest")
+    if not norm_err <= limits.max_accel_norm_error_mps2:
+        problems.append(f"the car is moving: accelerometer norm off g by {norm_err:.2f} m/s^2 rms, expected at most "
+                        f"{limits.max_accel_norm_error_mps2:g}")
+    if not tilt <= limits.max_mount_error_rad:
+        problems.append(f"gravity reads {math.degrees(tilt):.1f} deg from the body's z axis (mean specific force "
+                        f"{', '.join(f'{v:.2f}' for v in mean)} m/s^2), expected at most "
+                        f"{math.degrees(limits.max_mount_error_rad):g} deg: the IMU is not mounted as the car file's "
+                        f"[imu] mount_* angles say, or the floor is not level")
+    return StillCheck(len(frames), gyro_rms, norm_err, tilt, tuple(problems))
+
+
 def roll_inertia_ltr_per_radps2(params) -> float:
     """LTR lost per unit roll acceleration by the quasi-static spec 5.2 estimate fed with CG a_y.
 

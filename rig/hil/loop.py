@@ -274,6 +274,8 @@ class RigLoop:
 
     def _reset_run_state(self) -> None:
         self.rx = ReceiveSide(self.bus, self.codec, self.config.rate_scale, self.clock0_ns, self.recorder)
+        if not self.params.imu.aligned:
+            self.rx.body_from_sensor = self.params.imu.body_from_sensor
         self.control = ControlSide(self.controller, self.rx, self.imu_period_s)
         self.rx.on_sample = self.control.step
         self.guard = StaleGuard(self.stale_limit_ns)

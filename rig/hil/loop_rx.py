@@ -31,6 +31,7 @@ class ReceiveSide:
         self.clock0_ns = clock0_ns
         self._log = recorder.log_frame if recorder is not None else None
         self.on_sample = on_sample
+        self.body_from_sensor: np.ndarray | None = None  # the IMU's mounting rotation, None: aligned with the body
         self.values: dict[str, Mapping[str, float]] = {}  # newest accepted values per frame
         self.counter: dict[str, int] = {}
         self.arrival_ns: dict[str, int] = {}
@@ -111,10 +112,11 @@ class ReceiveSide:
         acc, gyr, whl = v.get("IMU_ACCEL"), v.get("IMU_GYRO"), v.get("WHEEL_SPEED")
         if acc is None or gyr is None or whl is None:
             return None
-        return SensorFrame(
-            gyro_radps=np.array((gyr["gyro_x_radps"], gyr["gyro_y_radps"], gyr["gyro_z_radps"])),
-            accel_mps2=np.array((acc["accel_x_mps2"], acc["accel_y_mps2"], acc["accel_z_mps2"])),
-            wheel_speed_radps=np.array([whl[s] for s in _WHEEL_SIGNALS]))
+        gyro = np.array((gyr["gyro_x_radps"], gyr["gyro_y_radps"], gyr["gyro_z_radps"]))
+        accel = np.array((acc["accel_x_mps2"], acc["accel_y_mps2"], acc["accel_z_mps2"]))
+        if self.body_from_sensor is not None:  # the car file's IMU mounting (sim.ImuParams): sensor -> body axes
+            gyro, accel = self.body_from_sensor @ gyro, self.body_from_sensor @ accel
+        return SensorFrame(gyro_radps=gyro, accel_mps2=accel, wheel_speed_radps=np.array([whl[s] for s in _WHEEL_SIGNALS]))
 
     def take_counts(self) -> tuple[int, int]:
         """Frames received and rejected since the last call (one tick's worth)."""
