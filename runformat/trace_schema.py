@@ -25,7 +25,7 @@ def _wheel(prefix: str, suffix: str) -> list[str]:
 
 
 # Per-tick trace columns: name -> Arrow type. Phases are dictionary-encoded strings.
-SESSION_PHASES = ("connect", "calibrate", "arm", "approach", "maneuver", "stop", "done")
+SESSION_PHASES = ("connect", "calibrate", "arm", "approach", "maneuver", "stop", "done", "brake")  # new ones last: the codes of old traces keep their meaning
 MANEUVER_PHASES = ("none", "wait", "ramp", "dwell", "countersteer", "hold", "return", "done")
 _F, _B = pa.float64(), pa.bool_()
 _DICT = pa.dictionary(pa.int8(), pa.string())

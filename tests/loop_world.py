@@ -145,7 +145,8 @@ def run_world(monkeypatch, seconds: float = 1.0, controller: str = "pid-ltr", fr
         sim.steady_turn(params, speed, steer_rad=0.03, duration_s=seconds)
     rig_loop = loop_mod.RigLoop(WorldBus(world), params, ctrl, loop_mod.LoopConfig(), recorder=sink,
                                 clock0_ns=world.t0)
-    program = session.Session(params, ctrl, maneuver, session.SessionConfig(), None, 1.0)
+    program = session.Session(params, ctrl, maneuver, session.SessionConfig(braked_stop=session.BrakedStopConfig(enabled=False)),
+                              None, 1.0)  # the golden was recorded before the braked stop
     bus = rig_loop.bus
     try:
         result = rig_loop.run(program)

@@ -160,6 +160,7 @@ class TickPlan(NamedTuple):
     start_maneuver: bool = False  # this tick's deadline is the maneuver's t = 0
     send_drive: bool = True  # False: a human drives, the rig sends no DRIVE_CMD
     done: bool = False
+    brake_floor: tuple[float, float, float, float] | None = None  # duties the brakes get at least (a braked stop)
 
 
 class Program(Protocol):
@@ -326,7 +327,10 @@ class RigLoop:
             self.t0_ns = deadline
         active = plan.controller_active and not released and step is not None
         status = rx.car_status
-        sent = self.tx.tick(self.tick, wake, step.command.duty.tolist() if active else _ZERO4, plan.command,
+        duty = step.command.duty.tolist() if active else _ZERO4
+        if plan.brake_floor is not None and not released:  # the braked stop: the controller may ask for more
+            duty = [max(a, b) for a, b in zip(duty, plan.brake_floor)]
+        sent = self.tx.tick(self.tick, wake, duty, plan.command,
                             plan.send_drive, plan.steer_rad, plan.throttle, plan.rig_state, self.stop.estop,
                             session_token=int(status["session_token"]) if status is not None else 0)
         end = now_ns()

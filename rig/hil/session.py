@@ -6,7 +6,10 @@ maneuver with the controller closed, disarm, and leave a complete run directory.
     outcome = run(spec)                 # -> Outcome(run_dir, result: LoopResult, metadata: run.json)
 
 `Session` is the per-tick program of the loop (rig.hil.loop.Program): phases connect -> calibrate -> arm ->
-approach -> maneuver -> stop. The maneuver's steering comes from sim.ManeuverDriver, fed with the
+approach -> maneuver -> brake -> stop. The calibration refuses a moving car or an IMU mounted otherwise than
+the car file says (rig.control.estimation.check_still); arming refuses a low battery; after a scripted
+maneuver the car is braked to a stop on a straight line (BrakedStopConfig) before it is disarmed. The
+maneuver's steering comes from sim.ManeuverDriver, fed with the
 estimated roll rate (the fishhook countersteers on it); the throttle holds the entry speed with a PI law
 on the estimated speed while the maneuver says so. `maneuver=None` follows a human driver: the rig sends
 no DRIVE_CMD and only brakes (the car's firmware must then take steering and throttle from its radio).
@@ -30,13 +33,36 @@ from rollover.settings import bounded, check_fields
 from rig.hil.busconfig import BusConfig
 from rig.control.config import ControllerConfig, load_config
 from rig.control.controller import RolloverController
-from rig.control.estimation import SensorFrame, calibrate
+from rig.control.estimation import SensorFrame, calibrate, check_still
 from rig.hil.loop import LoopConfig, LoopResult, RigLoop, SessionAbort, StopFlag, TickPlan, TickView
 from rig.hil.record import Clock0, RunRecorder, create_run_dir, software_versions
 from rig.hil.scheduler import now_ns
 from runformat.run import CarRecord, ManeuverRecord, RunRecord
 
 log = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class BrakedStopConfig:
+    """The braked stop after a scripted maneuver: wheels straight, throttle off, all four brakes ramped to `duty`
+    until the car is slower than stopped_speed_mps, then DISARM. Without it the car coasted on after DISARM
+    (its firmware releases every brake outside ARMED) for as long as the track allowed.
+
+    At duty 0.25 the scale10 car's brake map gives 21 % of each wheel's torque: about 3.9 m/s^2, under the
+    tyres' grip at every wheel (no wheel locks, so the wheel-speed estimate of the speed holds)."""
+
+    enabled: bool = True
+    duty: float = field(default=0.25, metadata=bounded(
+        0.05, 1.0, "", "a brake PWM duty: under 0.05 is inside every car's deadband"))
+    ramp_full_scale_s: float = field(default=0.5, metadata=bounded(  # x sqrt(lambda_L) on the car
+        0.0, 5.0, "s", "from released to `duty`: a step at once pitches the car; over 5 s it coasts"))
+    stopped_speed_mps: float = field(default=0.05, metadata=bounded(
+        0.001, 2.0, "m/s", "the car's own speed below which it counts as stopped"))
+    timeout_full_scale_s: float = field(default=10.0, metadata=bounded(  # x sqrt(lambda_L) x 1 / rate_scale
+        0.1, 120.0, "s", "a car that is not stopped by then is disarmed anyway (its brakes released)"))
+
+    def __post_init__(self) -> None:
+        check_fields(self, "session.braked_stop")
 
 
 @dataclass(frozen=True)
@@ -66,6 +92,9 @@ class SessionConfig:
         0.01, 10.0, "per m/s^2", "the ESC's drive strength: full throttle between 0.1 and 100 m/s^2"))
     stop_timeout_s: float = field(default=0.3, metadata=bounded(
         0.02, 5.0, "s", "waiting for DISARM to be confirmed: two 10 ms CAR_STATUS periods at least"))
+    min_battery_V: float | None = field(default=None, metadata=bounded(
+        3.0, 20.0, "V", "a 1S pack's 3.0 V floor to a 4S pack's 16.8 V full; the DBC reads up to 20.46 V"))
+    braked_stop: BrakedStopConfig = BrakedStopConfig()
 
     def __post_init__(self) -> None:
         check_fields(self, "session")
@@ -120,7 +149,14 @@ class Session:
         self.settled_since_ns: int | None = None
         self.t0_ns: int | None = None
         self.bias = None
-        self._phase_plans = {p: getattr(self, f"_{p}") for p in ("connect", "calibrate", "arm", "approach", "maneuver", "stop")}
+        self.still = None  # rig.estimation.StillCheck of the calibration
+        self.battery_at_arm_V: float | None = None
+        self.stop_note: str | None = None  # how the braked stop ended
+        stop = config.braked_stop
+        self.brake_ramp_s = stop.ramp_full_scale_s * ts
+        self.brake_timeout_s = stop.timeout_full_scale_s * ts * self.stretch
+        self._phase_plans = {p: getattr(self, f"_{p}") for p in ("connect", "calibrate", "arm", "approach", "maneuver",
+                                                                 "brake", "stop")}
 
     def warm_up(self) -> None:
         """Compile or load every kernel a tick will call (the first maneuver step cost 0.27 s here) on
@@ -163,6 +199,9 @@ class Session:
         if view.fresh and view.frame is not None and view.sensors_valid:
             self.calibration.append(view.frame)
         if self._in_phase_s(view) >= self.calibration_s and self.calibration:
+            self.still = check_still(self.calibration)
+            if not self.still.ok:
+                raise SessionAbort(f"IMU calibration refused: {'; '.join(self.still.problems)}")
             self.bias = calibrate(self.calibration)
             self.controller.reset(self.bias)
             self._enter("arm", view)
@@ -178,6 +217,8 @@ class Session:
             return self._approach(view)
         status = view.car_status or {}
         command = None
+        if self.arm_sent_ns is None:
+            self._check_battery(status)
         if self.arm_sent_ns is None or view.deadline_ns - self.arm_sent_ns > 0.05e9 * self.stretch:
             if self.arm_sent_ns is not None and status.get("fault_arm_refused"):
                 self.arm_refusals += 1
@@ -190,6 +231,17 @@ class Session:
                                    f"faults {flags or 'none'}{hint}")
             command, self.arm_sent_ns = RigCommand.ARM, view.deadline_ns
         return TickPlan(phase="arm", rig_state=RigState.READY, command=command, send_drive=self.driver is not None)
+
+    def _check_battery(self, status) -> None:
+        """Refuse to arm on a low battery: the car's own flag, or below the session's min_battery_V."""
+        battery = status.get("battery_V")
+        self.battery_at_arm_V = float(battery) if battery is not None else None
+        if status.get("fault_low_battery"):
+            raise SessionAbort(f"not armed: the car reports a low battery ({battery:.2f} V): charge or change it")
+        low = self.config.min_battery_V
+        if low is not None and (battery is None or battery < low):
+            shown = f"{battery:.2f} V" if battery is not None else "unknown"
+            raise SessionAbort(f"not armed: battery {shown}, below min_battery_V {low:g} V: charge or change it")
 
     def _check_armed(self, view: TickView) -> None:
         if view.car_state != CarState.ARMED:
@@ -225,6 +277,9 @@ class Session:
         self._check_armed(view)
         t = (view.deadline_ns - self.t0_ns) * 1e-9
         if t >= self.duration_s:
+            if self.driver is not None and self.config.braked_stop.enabled:
+                self._enter("brake", view)
+                return self._brake(view)
             self._enter("stop", view)
             return self._stop(view)
         if self.driver is None:
@@ -235,6 +290,22 @@ class Session:
         return TickPlan(phase="maneuver", steer_rad=steer, throttle=throttle, controller_active=True,
                         rig_state=RigState.RUNNING, maneuver_phase=self.driver.phase,
                         speed_target_mps=self.target_mps if hold else math.nan)
+
+    def _brake(self, view: TickView) -> TickPlan:
+        """The braked stop on a straight line (BrakedStopConfig), then DISARM."""
+        self._check_armed(view)
+        stop = self.config.braked_stop
+        t = self._in_phase_s(view)
+        if view.speed_mps <= stop.stopped_speed_mps or t > self.brake_timeout_s:
+            self.stop_note = (f"stopped in {t:.2f} s" if view.speed_mps <= stop.stopped_speed_mps else
+                              f"not stopped within {self.brake_timeout_s:g} s (at {view.speed_mps:.2f} m/s): disarmed")
+            if t > self.brake_timeout_s:
+                log.warning("braked stop: %s", self.stop_note)
+            self._enter("stop", view)
+            return self._stop(view)
+        duty = stop.duty * (min(1.0, t / self.brake_ramp_s) if self.brake_ramp_s > 0 else 1.0)
+        return TickPlan(phase="brake", steer_rad=0.0, throttle=0.0, controller_active=True,
+                        rig_state=RigState.RUNNING, brake_floor=(duty, duty, duty, duty))
 
     def _stop(self, view: TickView) -> TickPlan:
         done = view.car_state in (CarState.DISARMED, CarState.BOOT)
@@ -339,6 +410,9 @@ def run(spec: RunSpec, bus: can.BusABC | None = None, stop: StopFlag | None = No
             "phase_lock": result.phase_lock,
             "ticks": result.ticks,
             "imu_bias": _bias_dict(session.bias),
+            "imu_still": dataclasses.asdict(session.still) if session.still is not None else None,
+            "battery_V_at_arm": session.battery_at_arm_V,
+            "braked_stop": session.stop_note,
         }
         meta = recorder.close(result.status, final)
     finally:
