@@ -118,9 +118,9 @@ class TraceSink:
 
 
 def run_world(monkeypatch, seconds: float = 1.0, controller: str = "pid-ltr", freeze_ns: int = 0,
-              **world_options):
+              session_config=None, model_car=None, **world_options):
     """One deterministic run (connect, calibrate, arm, approach, a fishhook for `seconds`) on the World;
-    returns (world, sink, result)."""
+    returns (world, sink, result). `model_car`: the rig's parameter set, if not the world car's."""
     from rig.hil import loop as loop_mod, scheduler, session
     from rig.control.config import load_config
     from rig.control.controller import RolloverController
@@ -138,6 +138,7 @@ def run_world(monkeypatch, seconds: float = 1.0, controller: str = "pid-ltr", fr
     original_jobs = scheduler.SlackJobs.__init__
     monkeypatch.setattr(scheduler.SlackJobs, "__init__",
                         lambda self, max_defer_ns, clock=None: original_jobs(self, max_defer_ns, world.clock))
+    params = model_car if model_car is not None else params
     config = load_config().for_car(params)
     ctrl = RolloverController(params, controller, config)
     sink = TraceSink()
@@ -145,8 +146,9 @@ def run_world(monkeypatch, seconds: float = 1.0, controller: str = "pid-ltr", fr
         sim.steady_turn(params, speed, steer_rad=0.03, duration_s=seconds)
     rig_loop = loop_mod.RigLoop(WorldBus(world), params, ctrl, loop_mod.LoopConfig(), recorder=sink,
                                 clock0_ns=world.t0)
-    program = session.Session(params, ctrl, maneuver, session.SessionConfig(braked_stop=session.BrakedStopConfig(enabled=False)),
-                              None, 1.0)  # the golden was recorded before the braked stop
+    if session_config is None:  # the golden was recorded before the braked stop
+        session_config = session.SessionConfig(braked_stop=session.BrakedStopConfig(enabled=False))
+    program = session.Session(params, ctrl, maneuver, session_config, None, 1.0)
     bus = rig_loop.bus
     try:
         result = rig_loop.run(program)
