@@ -62,7 +62,7 @@ def physical(spec) -> list[str]:
     problems = []
     loop, session = spec.loop, spec.session
     numbers = {**{f"loop.{k}": v for k, v in dataclasses.asdict(loop).items() if isinstance(v, (int, float))},
-               **{f"session.{k}": v for k, v in dataclasses.asdict(session).items()}}
+               **{f"session.{k}": v for k, v in dataclasses.asdict(session).items() if isinstance(v, (int, float))}}
     problems += [k for k, v in numbers.items() if not math.isfinite(v)]
     if not 2e-4 <= 1.0 / loop.rate_hz <= 0.2:
         problems.append(f"loop period {1.0 / loop.rate_hz!r} s")

@@ -23,8 +23,13 @@ from rig.hil.session import RunSpec, SessionConfig
 from rig.hil import harness, session as session_mod
 from rig.campaign.demo import validation_report
 from rig.hil.timing import describe
+from rig.hil.bus_capacity import assess
+from rig.hil.check_record import DEFAULT_CHECKS_DIR, require_check
 
 MANEUVERS = ("fishhook", "jturn", "human")
+HUMAN_NEEDS = ("--maneuver human: the car's firmware arms only while it receives valid DRIVE_CMD frames, and a "
+               "human-driven run sends none (the rig would only brake); it needs a car firmware that takes steering "
+               "and throttle from its radio receiver and arms without DRIVE_CMD, which firmware_proto does not have")
 DEFAULT_RT_PRIORITY = 50
 DURATION_S = number(0.0, 3600.0, "s", "a maneuver or a human-driven session of up to an hour", lo_open=True)
 RERUN_SCHEMES = ("rerun", "rerun+http", "rerun+https")
@@ -55,7 +60,7 @@ def register(sub) -> None:
     sim_cmd.add_car_arguments(p)
     p.set_defaults(car="scale10")
     p.add_argument("--maneuver", choices=MANEUVERS, default="fishhook",
-                   help="scripted NHTSA maneuver, or `human`: follow a human driver and only brake")
+                   help="scripted NHTSA maneuver; `human` (follow a human driver, only brake) is refused: the firmware arms only with DRIVE_CMD")
     p.add_argument("--direction", choices=("left", "right"), default="left", help="first steer direction")
     p.add_argument("--duration-s", type=DURATION_S, default=None,
                    help="maneuver length (default: the maneuver's own; human: until Ctrl-C)")
@@ -64,7 +69,23 @@ def register(sub) -> None:
                    help="also run the emulated car (firmware_proto.emulator), in another process (see --car-mode)")
     add_emulate_car_argument(p)
     p.add_argument("--report", action="store_true", help="write the validation report of the run afterwards")
+    add_arming_arguments(p)
     p.set_defaults(func=main)
+
+
+def add_arming_arguments(p: argparse.ArgumentParser) -> None:
+    """--yes, --checks-dir, --skip-check, --min-battery-v: what arming a real car asks (run, campaign)."""
+    g = p.add_argument_group("arming a real car (not --emulate)")
+    g.add_argument("--yes", action="store_true",
+                   help="arm without asking (scripted use); without it a real car is armed only after the operator "
+                        "answers y at the console, and never when stdin is not a terminal")
+    g.add_argument("--checks-dir", type=out_path, default=DEFAULT_CHECKS_DIR,
+                   help=f"where `rig check` wrote the car's check record (default {DEFAULT_CHECKS_DIR})")
+    g.add_argument("--skip-check", action="store_true",
+                   help="arm a real car without a passed check record newer than its car file (recorded in run.json)")
+    g.add_argument("--min-battery-v", type=from_field(SessionConfig, "min_battery_V"), default=None,
+                   help="refuse to arm below this battery voltage, 3 to 20 V for 1S-4S packs (default: the car's own "
+                        "low-battery flag only)")
 
 
 def add_emulate_car_argument(p: argparse.ArgumentParser, default: str | None = None) -> None:
@@ -224,6 +245,8 @@ def build_spec(args) -> RunSpec:
     bus = bus_config(args, file_cfg)
     loop = loop_config(args, file_cfg)
     session = config_table(SessionConfig, file_cfg, "session", args.config)
+    if getattr(args, "min_battery_v", None) is not None:
+        session = dataclasses.replace(session, min_battery_V=args.min_battery_v)
     car = sim_cmd.load_car(args.car)
     try:
         controller_config = load_config(args.controller_config)
@@ -232,7 +255,7 @@ def build_spec(args) -> RunSpec:
         raise CliError(str(exc)) from None
     output_dir(args.runs_dir, "--runs-dir")
     if args.maneuver == "human":
-        maneuver, note = None, "human driver"
+        raise CliError(HUMAN_NEEDS)
     else:
         speed, note = sim_cmd.resolve_speed(car, args.speed_kph, args.speed_basis, *car_speed_limit(car))
         kwargs = {"direction": 1 if args.direction == "left" else -1, "handwheel_03g_rad": sim.delta_03g(car)}
@@ -315,10 +338,52 @@ def print_outcome(outcome: session_mod.Outcome) -> None:
         print(f"  frames also in: {', '.join(others)}")
 
 
+def real_car(spec: RunSpec, emulate: bool) -> bool:
+    """A run that arms a car the rig does not emulate: not --emulate, on a bus other processes reach (python-can
+    `virtual` is this process's own: no car but one started here is on it)."""
+    return not emulate and spec.driven_car is None and spec.bus.interface != "virtual"
+
+
+def prepare_real_car(spec: RunSpec, args, what: str = "run") -> RunSpec:
+    """Before arming a real car: its check record (or --skip-check), the bus's capacity, the operator's yes.
+    Returns the spec with what was decided in run.json's settings."""
+    if args.skip_check:
+        check = "skipped (--skip-check)"
+    else:
+        check = require_check(spec.car, spec.car_source, args.checks_dir)  # CheckRefused: one line, exit 2
+    print(f"  car check: {check}", flush=True)
+    capacity = assess(spec.bus, spec.loop.rate_scale)
+    if not capacity.ok:
+        print(f"  WARNING: {capacity.message}", flush=True)
+    confirm_arming(f"arm the real car {spec.car.name} on {spec.bus.name} and {what}", args.yes)
+    return dataclasses.replace(spec, extra={**spec.extra, "arming": {"check": check, "confirmed": "--yes" if args.yes
+                                                                     else "operator", "bus_capacity": capacity.message
+                                                                     or "ok"}})
+
+
+def confirm_arming(question: str, yes: bool) -> None:
+    """The operator's y before a real car is armed; --yes answers it; no terminal on stdin is a refusal."""
+    import sys
+    if yes:
+        return
+    if not sys.stdin.isatty():
+        raise CliError(f"not arming: {question} needs the operator's y at a terminal, and stdin is not one "
+                       f"(pass --yes for scripted use)")
+    try:
+        answer = input(f"{question}? Clear the track, hand on the E-stop. [y/N] ").strip().lower()
+    except EOFError:
+        answer = ""
+    if answer not in ("y", "yes"):
+        raise CliError(f"not arming: the operator answered {answer or 'nothing'!r} (expected y)")
+
+
 def main(args) -> int:
     spec = build_spec(args)
+    emulate = args.emulate or spec.driven_car is not None
+    if real_car(spec, emulate):
+        spec = prepare_real_car(spec, args, f"drive a {spec.maneuver.name} at {spec.maneuver.speed_mps * 3.6:.1f} km/h")
     speed = spec.maneuver.speed_mps if spec.maneuver is not None else 0.0
-    outcome = execute(spec, emulate=args.emulate or spec.driven_car is not None, emulator_speed_mps=speed,
+    outcome = execute(spec, emulate=emulate, emulator_speed_mps=speed,
                       car_mode=args.car_mode,
                       firmware_core=args.firmware)
     print_outcome(outcome)
