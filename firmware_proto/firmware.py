@@ -91,8 +91,9 @@ class FirmwareConfig:
         _bounded(self.heartbeat_timeout_s, "heartbeat_timeout_s", 0.020, 0.500, "s",
                  "at least 2 RIG_HEARTBEAT periods (10 ms); at most 500 ms, the longest a dead rig may go unnoticed")
         _bounded(self.boot_time_s, "boot_time_s", 0.0, 5.0, "s", "a microcontroller boots in well under 5 s")
-        _bounded(self.low_battery_V, "low_battery_V", 6.0, 8.4, "V",
-                 "a 2S LiPo: 3.0 V per cell is its damage limit, 4.2 V per cell is full")
+        _bounded(self.low_battery_V, "low_battery_V", 3.0, 16.8, "V",
+                 "1S to 4S LiPo packs: 3.0 V per cell is a cell's damage limit, 4.2 V per cell is full (16.8 V "
+                 "for 4S); a 2S pack's 6.6 V is the default")
         _bounded(self.max_delta_counter, "max_delta_counter", 1, 3, "",
                  "BRAKE_CMD at 1 kHz: beyond 3, more than 2 ms of lost brake commands would pass as new data",
                  integer=True)

@@ -71,7 +71,7 @@ class CampaignPlan:
     rate_scale: float | None = None
     rate_hz: float | None = None
     require_timing_budget: bool = True  # a run that broke the loop's timing budget is failed, to be run again
-    min_battery_V: float | None = None  # pre-run check; the car's own low-battery flag is always checked
+    min_battery_V: float | None = None  # pre-run check and arming; a run that starts below it is not done
     check_window_s: float = 0.3  # how long the pre-run check listens to the bus (x 1 / rate scale)
 
     def __post_init__(self) -> None:
@@ -95,8 +95,8 @@ class CampaignPlan:
                 self.rate_scale)
         require(self.rate_hz is None or 10 <= self.rate_hz <= 5000, "rate_hz", "a number in [10, 5000] Hz",
                 self.rate_hz)
-        require(self.min_battery_V is None or 0 < self.min_battery_V < 20, "min_battery_V", "a number in (0, 20) V",
-                self.min_battery_V)
+        require(self.min_battery_V is None or 3.0 <= self.min_battery_V <= 20.0, "min_battery_V",
+                "a number in [3, 20] V (a 1S pack's 3.0 V floor to a 4S pack's 16.8 V full)", self.min_battery_V)
         require(0.05 <= self.check_window_s <= 10, "check_window_s", "a number in [0.05, 10] s", self.check_window_s)
 
     @property

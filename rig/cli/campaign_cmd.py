@@ -15,6 +15,8 @@ from rig.cli import CliError, build_parser, run_cmd
 from rig.cli.options import input_file, output_dir, preset_or_file, out_path
 from rig.hil.loop import StopFlag
 from rollover.settings import ConfigError
+from rig.hil.bus_capacity import assess
+from rig.hil.check_record import DEFAULT_CHECKS_DIR, require_check
 
 
 def register(sub) -> None:
@@ -37,6 +39,14 @@ def register(sub) -> None:
     p.add_argument("--no-report", action="store_true", help="run, but do not write the report")
     p.add_argument("--no-validation", action="store_true",
                    help="report without the model-validation scores (faster)")
+    g = p.add_argument_group("arming a real car (a plan without emulate_car)")
+    g.add_argument("--yes", action="store_true",
+                   help="no prompt between runs (scripted use); without it each run waits for the operator, and a "
+                        "campaign on a real car is refused when stdin is not a terminal")
+    g.add_argument("--checks-dir", type=out_path, default=DEFAULT_CHECKS_DIR,
+                   help=f"where `rig check` wrote the car's check record (default {DEFAULT_CHECKS_DIR})")
+    g.add_argument("--skip-check", action="store_true",
+                   help="run a real car without a passed check record newer than its car file (recorded in run.json)")
     p.set_defaults(func=main)
 
 
@@ -46,7 +56,8 @@ def run_argv(plan: camp.CampaignPlan, loaded: camp.LoadedPlan, entry, runs_dir: 
             "--speed-basis", plan.speed_basis, "--direction", plan.direction, "--controller", entry.controller,
             "--runs-dir", str(runs_dir)]
     for flag, value in (("--duration-s", plan.duration_s), ("--rate-scale", plan.rate_scale),
-                        ("--rate-hz", plan.rate_hz), ("--bus", bus), ("--emulate-car", plan.emulate_car)):
+                        ("--rate-hz", plan.rate_hz), ("--bus", bus), ("--emulate-car", plan.emulate_car),
+                        ("--min-battery-v", plan.min_battery_V)):
         if value is not None:
             argv += [flag, f"{value:g}" if isinstance(value, float) else str(value)]
     if loaded.config_path() is not None:
@@ -75,9 +86,14 @@ def make_execute(plan, loaded, campaign_dir: Path):
         r = outcome.result
         budget_ok = r.timing["budget"]["within_budget"]
         status = r.status + ("" if budget_ok else "; timing budget BROKEN")
+        battery = outcome.metadata.get("battery_V_at_arm")
+        battery_ok = plan.min_battery_V is None or (battery is not None and battery >= plan.min_battery_V)
+        if not battery_ok:  # the session refuses to arm below it; a run that started there anyway is not done
+            shown = f"{battery:.2f} V" if battery is not None else "unknown"
+            status += f"; battery at the start {shown}, below the plan's min_battery_V {plan.min_battery_V:g} V"
         if outcome.emulator_error is not None:
             status += f"; the emulated car stopped: {type(outcome.emulator_error).__name__}: {outcome.emulator_error}"
-        done = (r.ok and outcome.emulator_error is None and not stop.is_set()
+        done = (r.ok and outcome.emulator_error is None and not stop.is_set() and battery_ok
                 and (budget_ok or not plan.require_timing_budget))
         return camp.RunReport(outcome.run_dir, done, status, interrupted=stop.is_set())
     return execute
@@ -113,6 +129,22 @@ def operator_prompt(entry, done: int, total: int, finding) -> str:
         return "q"
 
 
+def arming_gate(plan, loaded, campaign_dir: Path, args) -> None:
+    """Before a campaign arms a real car: its check record (or --skip-check), the bus's capacity, and a terminal
+    for the operator's prompts (or --yes). One line and exit 2 when refused."""
+    import sys
+    probe = camp.Entry("check", plan.maneuvers[0], plan.speeds_kph[0], plan.controllers[0], 0)
+    spec = spec_for(plan, loaded, probe, campaign_dir)
+    check = "skipped (--skip-check)" if args.skip_check else require_check(spec.car, spec.car_source, args.checks_dir)
+    print(f"  car check: {check}", flush=True)
+    capacity = assess(spec.bus, spec.loop.rate_scale)
+    if not capacity.ok:
+        print(f"  WARNING: {capacity.message}", flush=True)
+    if not args.yes and not sys.stdin.isatty():
+        raise CliError(f"not arming: a campaign on the real car {spec.car.name} asks the operator before every run, "
+                       f"and stdin is not a terminal (pass --yes for scripted use)")
+
+
 def default_dir(plan: camp.CampaignPlan) -> Path:
     return Path("runs") / "campaign" / plan.name
 
@@ -129,6 +161,8 @@ def main(args) -> int:
     except ConfigError as exc:
         raise CliError(str(exc)) from None
     counts = manifest.counts()
+    if not plan.emulated and not args.report_only:
+        arming_gate(plan, loaded, out, args)
     where = f"the emulated {plan.emulate_car}" if plan.emulated else "the car"
     print(f"campaign {plan.name}: {len(manifest.entries)} runs ({len(plan.maneuvers)} maneuvers x "
           f"{len(plan.speeds_kph)} speeds x {len(plan.controllers)} controllers x {plan.repeats} repeats, order seed "
@@ -140,7 +174,7 @@ def main(args) -> int:
         try:
             result = camp.run_campaign(manifest, out, execute=make_execute(plan, loaded, out),
                                        check=make_check(plan, loaded, out),
-                                       prompt=None if plan.emulated else operator_prompt,
+                                       prompt=None if plan.emulated or args.yes else operator_prompt,
                                        progress=lambda line: print(line, flush=True))
         except KeyboardInterrupt:  # between runs (a run in progress disarms and is recorded as interrupted)
             counts = camp.read_manifest(out).counts()
