@@ -1,0 +1,198 @@
+"""`rig car`: the car file of a real car -- a commented template, and the parameters a formula gives from bench
+measurements (sim.carfile, sim.measure; docs/car-file.md says how to measure). This module parses and prints:
+each tool prints the car-file lines to paste."""
+from __future__ import annotations
+
+import csv
+import math
+from pathlib import Path
+
+import numpy as np
+
+import sim
+from rig.cli import CliError, sim_cmd
+from rig.cli.options import input_file, number, out_path, output_file, preset_or_file
+from sim import measure as M
+from sim.config import ConfigError
+
+LENGTH = number(1e-4, 10.0, "m", "a 1/10 car's lengths are centimetres", lo_open=False)
+MASS = number(0.0, 1000.0, "kg", "a scale reading")
+PERIOD = number(0.01, 100.0, "s", "a pendulum's period")
+ANGLE_DEG = number(0.1, 89.9, "deg", "a tip angle between flat and vertical")
+SHARE = number(0.0, 1.0, "", "the front axle's share")
+
+
+def register(sub) -> None:
+    p = sub.add_parser("car", help="the car file of a real car: a commented template and parameters from "
+                                   "bench measurements",
+                       description="Write a commented car-file template, or compute car-file parameters from "
+                                   "measurements (docs/car-file.md has the procedures); each tool prints the lines "
+                                   "to paste into the car file.")
+    tools = p.add_subparsers(dest="tool", required=True, metavar="TOOL")
+
+    t = tools.add_parser("template", help="write a commented car file valued from a preset")
+    t.add_argument("--out", type=out_path, required=True, help="the car file to write, e.g. my_car.toml")
+    t.add_argument("--from", dest="preset", default="scale10", choices=sim.preset_names(),
+                   help="the preset whose values fill it (default scale10)")
+    t.add_argument("--force", action="store_true", help="overwrite an existing file")
+    t.set_defaults(func=template_main)
+
+    c = tools.add_parser("cg-height", help="CG position and height from four scales and an axle lift, or a tip angle")
+    c.add_argument("--wheelbase-m", type=LENGTH, help="axle to axle")
+    c.add_argument("--loads-kg", type=MASS, nargs=4, metavar=("FL", "FR", "RL", "RR"),
+                   help="the four scale readings, car level")
+    c.add_argument("--lift-m", type=LENGTH, help="how far the rear wheel centres were raised")
+    c.add_argument("--lifted-front-kg", type=MASS, help="the two front scales' sum with the rear lifted")
+    c.add_argument("--wheel-radius-m", type=LENGTH, help="loaded wheel radius (the axles' height)")
+    c.add_argument("--track-m", type=LENGTH, help="track (with --loads-kg: the CG's lateral offset too)")
+    c.add_argument("--tip-angle-deg", type=ANGLE_DEG, help="instead of a lift: the side tilt at which the car tips")
+    c.set_defaults(func=cg_main)
+
+    i = tools.add_parser("inertia", help="an inertia from a bifilar or trifilar pendulum's period")
+    i.add_argument("method", choices=("bifilar", "trifilar"))
+    i.add_argument("--mass-kg", type=MASS, required=True, help="the suspended car's mass")
+    i.add_argument("--wire-length-m", type=LENGTH, required=True)
+    i.add_argument("--period-s", type=PERIOD, required=True, help="one swing's period (time 20 swings / 20)")
+    i.add_argument("--wire-spacing-m", type=LENGTH, help="bifilar: distance between the two wires")
+    i.add_argument("--radius-m", type=LENGTH, help="trifilar: radius of the wires' circle")
+    i.add_argument("--platform-kg", type=MASS, default=0.0, help="trifilar: the platform's mass")
+    i.add_argument("--platform-period-s", type=PERIOD, help="trifilar: the empty platform's period")
+    i.add_argument("--axis", choices=("yaw", "roll"), default="yaw",
+                   help="yaw: car level; roll: car hung nose up (printed as the whole car's, to reduce with "
+                        "--car to the sprung roll inertia)")
+    i.add_argument("--car", type=preset_or_file, default=None,
+                   help="with --axis roll: the car file whose masses and heights reduce it to inertia.roll_sprung_kgm2")
+    i.set_defaults(func=inertia_main)
+
+    r = tools.add_parser("roll-decay", help="roll stiffness and damping from a free-decay trace (log decrement)")
+    r.add_argument("trace", type=input_file, metavar="TRACE.csv",
+                   help="CSV with a header: time and roll angle (or roll rate) after a push on one side")
+    r.add_argument("--time-column", default="t_s", help="the time column, in s (default t_s)")
+    r.add_argument("--column", default="roll_rad", help="the signal column (default roll_rad; gyro_x_radps works too)")
+    r.add_argument("--car", type=preset_or_file, required=True,
+                   help="the car file giving the sprung mass, roll arm and sprung roll inertia")
+    r.add_argument("--front-share", type=SHARE, default=None,
+                   help="the front axle's share of stiffness and damping (default: the car file's stiffness split)")
+    r.set_defaults(func=decay_main)
+
+
+def _need(args, *names: str, why: str) -> None:
+    missing = [f"--{n.replace('_', '-')}" for n in names if getattr(args, n) is None]
+    if missing:
+        raise CliError(f"rig car {args.tool}: {why} needs {', '.join(missing)}")
+
+
+def template_main(args) -> int:
+    from sim.carfile import template
+    path = output_file(args.out, "--out")
+    if path.exists() and not args.force:
+        raise CliError(f"--out {path}: the file exists (pass --force to overwrite it)")
+    path.write_text(template(args.preset) + "\n", encoding="utf-8")
+    print(f"car file template (values of {args.preset}): {path}")
+    print(f"  edit its numbers, then: rig sim --car {path}; rig check --car {path}")
+    return 0
+
+
+def cg_main(args) -> int:
+    try:
+        if args.tip_angle_deg is not None:
+            _need(args, "track_m", why="a tip angle")
+            h = M.cg_height_from_tip_angle(args.track_m, math.radians(args.tip_angle_deg))
+            print("[geometry]")
+            print(f"cg_height_m = {h:.6g}")
+            return 0
+        _need(args, "wheelbase_m", "loads_kg", why="a CG from the scales")
+        level = M.AxleLoads(*args.loads_kg)
+        cg = M.cg_from_axle_lift(args.wheelbase_m, level, args.wheel_radius_m, args.lifted_front_kg, args.lift_m,
+                                 args.track_m)
+    except ConfigError as exc:
+        raise CliError(str(exc)) from None
+    print(f"# total {cg.total_kg:.4g} kg" + (f", CG {cg.cg_left_of_centre_m * 1e3:+.1f} mm left of the centre line"
+                                              if cg.cg_left_of_centre_m is not None else ""))
+    print("[mass]")
+    print(f"total_kg = {cg.total_kg:.6g}")
+    print("[geometry]")
+    print(f"cg_to_front_axle_m = {cg.cg_to_front_axle_m:.6g}")
+    print(f"cg_to_rear_axle_m = {cg.cg_to_rear_axle_m:.6g}")
+    if cg.cg_height_m is not None:
+        print(f"cg_height_m = {cg.cg_height_m:.6g}")
+    return 0
+
+
+def inertia_main(args) -> int:
+    try:
+        if args.method == "bifilar":
+            _need(args, "wire_spacing_m", why="a bifilar pendulum")
+            inertia = M.bifilar_inertia_kgm2(args.mass_kg, args.wire_spacing_m, args.wire_length_m, args.period_s)
+        else:
+            _need(args, "radius_m", why="a trifilar pendulum")
+            inertia = M.trifilar_inertia_kgm2(args.mass_kg, args.radius_m, args.wire_length_m, args.period_s,
+                                              args.platform_kg, args.platform_period_s)
+        if args.axis == "yaw":
+            print("[inertia]")
+            print(f"yaw_kgm2 = {inertia:.6g}")
+            return 0
+        print(f"# the whole car's roll inertia about its CG: {inertia:.6g} kg m^2")
+        if args.car is None:
+            print("# pass --car CAR_FILE to reduce it to the sprung roll inertia")
+            return 0
+        car = sim_cmd.load_car(args.car)
+        g, m = car.geometry, car.mass
+        ixs = M.sprung_roll_inertia_kgm2(inertia, m.total_kg, g.cg_height_m, m.sprung_kg, g.sprung_cg_height_m,
+                                         car.unsprung_kg, 0.5 * (g.unsprung_cg_height_front_m
+                                                                 + g.unsprung_cg_height_rear_m), g.track_mean_m)
+    except ConfigError as exc:
+        raise CliError(str(exc)) from None
+    print("[inertia]")
+    print(f"roll_sprung_kgm2 = {ixs:.6g}")
+    return 0
+
+
+def read_columns(path: Path, names: tuple[str, ...]) -> dict[str, np.ndarray]:
+    """Named numeric columns of a CSV with a header; one-line errors naming the file, the column or the row."""
+    try:
+        with open(path, newline="", encoding="utf-8") as f:
+            reader = csv.DictReader(f)
+            header = reader.fieldnames or []
+            missing = [n for n in names if n not in header]
+            if missing:
+                raise CliError(f"{path}: no column {missing[0]!r}; the header has {', '.join(header) or 'nothing'}")
+            rows = {n: [] for n in names}
+            for line, row in enumerate(reader, start=2):
+                for n in names:
+                    try:
+                        rows[n].append(float(row[n]))
+                    except (TypeError, ValueError):
+                        raise CliError(f"{path}: line {line}, column {n!r}: expected a number, got {row[n]!r}") \
+                            from None
+    except FileNotFoundError:
+        raise CliError(f"{path}: no such file") from None
+    except UnicodeDecodeError:
+        raise CliError(f"{path}: not UTF-8 text; expected CSV") from None
+    except OSError as exc:
+        raise CliError(f"{path}: cannot read: {exc.strerror or exc}") from None
+    return {n: np.array(v) for n, v in rows.items()}
+
+
+def decay_main(args) -> int:
+    car = sim_cmd.load_car(args.car)
+    cols = read_columns(args.trace, (args.time_column, args.column))
+    s = car.suspension
+    share = args.front_share if args.front_share is not None else \
+        s.roll_stiffness_front_Nm_per_rad / s.roll_stiffness_Nm_per_rad
+    try:
+        decay = M.roll_decay(cols[args.time_column], cols[args.column])
+        roll = M.roll_stiffness_damping(decay, car.mass.sprung_kg, car.geometry.sprung_cg_above_roll_axis_m,
+                                        car.inertia.roll_sprung_kgm2, share)
+    except ConfigError as exc:
+        raise CliError(f"{args.trace}: {exc}") from None
+    print(f"# {decay.peaks} peaks: damped {decay.damped_frequency_hz:.3f} Hz, natural {decay.natural_frequency_hz:.3f} "
+          f"Hz, damping ratio {decay.damping_ratio:.4f} (log decrement {decay.log_decrement:.4f} per period)")
+    print(f"# total roll stiffness {roll.stiffness_Nm_per_rad:.5g} N m/rad, damping {roll.damping_Nms_per_rad:.5g} "
+          f"N m s/rad, front share {share:.3f}")
+    print("[suspension]")
+    print(f"roll_stiffness_front_Nm_per_rad = {roll.front_stiffness:.6g}")
+    print(f"roll_stiffness_rear_Nm_per_rad = {roll.rear_stiffness:.6g}")
+    print(f"roll_damping_front_Nms_per_rad = {roll.front_damping:.6g}")
+    print(f"roll_damping_rear_Nms_per_rad = {roll.rear_damping:.6g}")
+    return 0
