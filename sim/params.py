@@ -175,6 +175,15 @@ class BrakeParams:
     pwm_torque_fraction_points: tuple[float, ...] = field(default=(0.0, 1.0), metadata={
         "doc": "fraction of the axle's torque_max at each duty, not decreasing from 0 to 1 (a flat start is the "
                "deadband)"})
+    # per-wheel maps, on the same duties: a wheel whose brake differs from its axle's (empty: the common map)
+    pwm_torque_fraction_points_fl: tuple[float, ...] = field(default=(), metadata={
+        "doc": "front left's own torque fractions at pwm_duty_points (empty: pwm_torque_fraction_points)"})
+    pwm_torque_fraction_points_fr: tuple[float, ...] = field(default=(), metadata={
+        "doc": "front right's own torque fractions (empty: the common map)"})
+    pwm_torque_fraction_points_rl: tuple[float, ...] = field(default=(), metadata={
+        "doc": "rear left's own torque fractions (empty: the common map)"})
+    pwm_torque_fraction_points_rr: tuple[float, ...] = field(default=(), metadata={
+        "doc": "rear right's own torque fractions (empty: the common map)"})
 
     @property
     def torque_max_Nm(self) -> np.ndarray:
@@ -182,20 +191,36 @@ class BrakeParams:
         f, r = self.torque_max_front_Nm, self.torque_max_rear_Nm
         return np.array([f, f, r, r])
 
+    def wheel_fraction_points(self) -> tuple[tuple[float, ...], ...]:
+        """Each wheel's torque fractions at pwm_duty_points, in WHEELS order (its own map, else the common one)."""
+        own = (self.pwm_torque_fraction_points_fl, self.pwm_torque_fraction_points_fr,
+               self.pwm_torque_fraction_points_rl, self.pwm_torque_fraction_points_rr)
+        return tuple(tuple(w) if w else tuple(self.pwm_torque_fraction_points) for w in own)
+
+    @property
+    def per_wheel_maps(self) -> bool:
+        return any((self.pwm_torque_fraction_points_fl, self.pwm_torque_fraction_points_fr,
+                    self.pwm_torque_fraction_points_rl, self.pwm_torque_fraction_points_rr))
+
     def duty_to_torque_Nm(self, duty) -> np.ndarray:
-        """Brake PWM duty (0..1, per wheel) to torque command via the car's calibration map."""
-        frac = np.interp(np.clip(duty, 0.0, 1.0), self.pwm_duty_points,
-                         self.pwm_torque_fraction_points)
+        """Brake PWM duty (0..1, per wheel) to torque command via the car's calibration map (each wheel's own)."""
+        d = np.clip(duty, 0.0, 1.0)
+        if not self.per_wheel_maps:
+            return np.interp(d, self.pwm_duty_points, self.pwm_torque_fraction_points) * self.torque_max_Nm
+        d = np.broadcast_to(np.asarray(d, dtype=float), (4,))
+        frac = np.array([np.interp(d[i], self.pwm_duty_points, f) for i, f in enumerate(self.wheel_fraction_points())])
         return frac * self.torque_max_Nm
 
     def torque_to_duty(self, torque_Nm) -> np.ndarray:
-        """Inverse of duty_to_torque_Nm: the smallest duty giving the torque (0 for none)."""
+        """Inverse of duty_to_torque_Nm: the smallest duty giving the torque (0 for none), wheel by wheel."""
         frac = np.clip(np.asarray(torque_Nm, dtype=float) / self.torque_max_Nm, 0.0, 1.0)
         duty_pts = np.asarray(self.pwm_duty_points)
-        frac_pts = np.asarray(self.pwm_torque_fraction_points)
-        start = int(np.flatnonzero(frac_pts <= 0.0)[-1])   # end of the deadband
-        duty = np.interp(frac, frac_pts[start:], duty_pts[start:])
-        return np.where(frac > 0.0, duty, 0.0)
+        out = np.zeros(4)
+        for i, points in enumerate(self.wheel_fraction_points()):
+            frac_pts = np.asarray(points)
+            start = int(np.flatnonzero(frac_pts <= 0.0)[-1])   # end of the deadband
+            out[i] = np.interp(frac[i], frac_pts[start:], duty_pts[start:]) if frac[i] > 0.0 else 0.0
+        return out
 
 
 @dataclass(frozen=True)
@@ -418,6 +443,11 @@ def validate(p: VehicleParams, source: str = "<params>") -> None:
         raise ConfigError(f"{source}: brake.pwm_duty_points must increase from 0 to 1")
     if np.any(np.diff(f) < 0) or f[0] != 0.0 or f[-1] != 1.0:
         raise ConfigError(f"{source}: brake.pwm_torque_fraction_points must not decrease, from 0 to 1")
+    for wheel in WHEELS:
+        own = getattr(p.brake, f"pwm_torque_fraction_points_{wheel}")
+        if own and (len(own) != len(d) or np.any(np.diff(own) < 0) or own[0] != 0.0 or own[-1] != 1.0):
+            raise ConfigError(f"{source}: brake.pwm_torque_fraction_points_{wheel} must have one point per "
+                              f"pwm_duty_points ({len(d)}) and not decrease, from 0 to 1; got {list(own)}")
     _validate_maps(p, source)
 
 

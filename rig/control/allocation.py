@@ -56,27 +56,30 @@ class BrakeCommand:
 # ---- packed layout of the compiled allocation (one lane: a row of the batch) -----------------------
 AP_REAR, AP_SOFT, AP_HARD = range(3)
 AP_TMAX = 3                     # 4 entries, WHEELS order
-AP_NPWM, AP_START = 7, 8        # points of the car's PWM map, index of the end of its deadband
-AP_DUTY = 9                     # MAX_PWM_POINTS entries
+AP_NPWM = 7                     # points of the car's PWM map
+AP_START = 8                    # 4 entries, WHEELS order: the end of each wheel's deadband
+AP_DUTY = 12                    # MAX_PWM_POINTS entries, shared by the wheels
 MAX_PWM_POINTS = 32
-AP_FRAC = AP_DUTY + MAX_PWM_POINTS
-NAP = AP_FRAC + MAX_PWM_POINTS
+AP_FRAC = AP_DUTY + MAX_PWM_POINTS  # 4 x MAX_PWM_POINTS: wheel i's torque fractions from AP_FRAC + i x MAX_PWM_POINTS
+NAP = AP_FRAC + 4 * MAX_PWM_POINTS
 
 
 def pack_allocation(brake_params, config: AllocationConfig) -> np.ndarray:
     """Allocation settings, per-wheel limits and the car's PWM calibration map in the compiled layout."""
     duty = np.asarray(brake_params.pwm_duty_points, dtype=float)
-    frac = np.asarray(brake_params.pwm_torque_fraction_points, dtype=float)
-    if not 2 <= duty.size <= MAX_PWM_POINTS or duty.size != frac.size:
-        raise ValueError(f"brake PWM map has {duty.size} duty and {frac.size} torque points; "
-                         f"expected equal counts of 2..{MAX_PWM_POINTS}")
     out = np.zeros(NAP)
     out[[AP_REAR, AP_SOFT, AP_HARD]] = config.rear_share, config.slip_soft, config.slip_hard
     out[AP_TMAX:AP_TMAX + 4] = brake_params.torque_max_Nm
     out[AP_NPWM] = duty.size
-    out[AP_START] = int(np.flatnonzero(frac <= 0.0)[-1])   # the smallest duty that gives torque starts here
     out[AP_DUTY:AP_DUTY + duty.size] = duty
-    out[AP_FRAC:AP_FRAC + frac.size] = frac
+    for i, points in enumerate(brake_params.wheel_fraction_points()):  # each wheel's own map, or the common one
+        frac = np.asarray(points, dtype=float)
+        if not 2 <= duty.size <= MAX_PWM_POINTS or duty.size != frac.size:
+            raise ValueError(f"brake PWM map has {duty.size} duty and {frac.size} torque points; "
+                             f"expected equal counts of 2..{MAX_PWM_POINTS}")
+        out[AP_START + i] = int(np.flatnonzero(frac <= 0.0)[-1])   # the smallest duty that gives torque starts here
+        base = AP_FRAC + i * MAX_PWM_POINTS
+        out[base:base + frac.size] = frac
     return out
 
 
@@ -94,13 +97,14 @@ def allocate(A, torque_Nm, side, slip, out_torque, out_duty):
     if side == 0 or not torque_Nm > 0.0:
         return
     right = side > 0
-    n, start = int(A[AP_NPWM]), int(A[AP_START])
-    frac_pts = A[AP_FRAC + start:AP_FRAC + n]
-    duty_pts = A[AP_DUTY + start:AP_DUTY + n]
+    n = int(A[AP_NPWM])
     band = A[AP_HARD] - A[AP_SOFT]
     for i in range(4):
         if (i % 2 == 1) != right:
             continue                                   # inner wheel
+        start, base = int(A[AP_START + i]), AP_FRAC + i * MAX_PWM_POINTS
+        frac_pts = A[base + start:base + n]
+        duty_pts = A[AP_DUTY + start:AP_DUTY + n]
         share = 1.0 if i < 2 else A[AP_REAR]
         tmax = A[AP_TMAX + i]
         factor = min(max((slip[i] + A[AP_HARD]) / band, 0.0), 1.0)

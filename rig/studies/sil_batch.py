@@ -21,7 +21,7 @@ from numba import njit, prange
 
 import sim
 from firmware_proto.sensors import SensorConfig
-from rig.control.allocation import AP_DUTY, AP_FRAC, AP_NPWM, AP_TMAX, pack_allocation
+from rig.control.allocation import AP_DUTY, AP_FRAC, AP_NPWM, AP_TMAX, MAX_PWM_POINTS, pack_allocation
 from rig.control.config import ControllerConfig, load_config
 from rig.control.controller import controller_step
 from rig.control.fuzzy import surface_table
@@ -280,8 +280,8 @@ def _sil_block(j0, n_block, noise, timing, P, Mp, sp, E, L, A, table, x, mstate,
             # the car: PWM duty -> torque command (its calibration map), actuator, maneuver, plant
             n_pwm = int(A[b, AP_NPWM])
             duty_pts = A[b, AP_DUTY:AP_DUTY + n_pwm]
-            frac_pts = A[b, AP_FRAC:AP_FRAC + n_pwm]
-            for i in range(4):
+            for i in range(4):  # each wheel's own map (the common one unless the car file gives its own)
+                frac_pts = A[b, AP_FRAC + i * MAX_PWM_POINTS:AP_FRAC + i * MAX_PWM_POINTS + n_pwm]
                 command[i] = np.interp(min(max(duty[i], 0.0), 1.0), duty_pts, frac_pts) * tmax[i]
             for _ in range(substeps):
                 delta, throttle = K.maneuver_update(Mp[b], mstate[b], t, xb[K.PR], dt_plant)
