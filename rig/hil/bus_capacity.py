@@ -10,9 +10,11 @@ The car sends 2,510 frames/s at rate scale 1 (IMU_ACCEL and IMU_GYRO 1 kHz each,
 RIG_HEARTBEAT 100 Hz, plus RIG_COMMAND events). slcan is ASCII over a serial line: a standard frame of n
 data bytes is `t` + 3 ID digits + 1 DLC digit + 2n data digits + CR = 2n + 6 characters of 10 bits (8N1), so
 the car's frames need 49,420 characters/s where a 115,200-baud UART moves 11,520 (23 %), and the rig's
-commands need 24,200 the other way (48 %). On top, python-can's slcan parses each received frame in Python,
-about 190 us of CPU a frame on this machine (bench/bench_slcan.py): 0.48 s of CPU per second of the car's
-frames, most of a 1 kHz loop's budget. An USB-CDC slcan adapter (a ttyACM) ignores the baud rate but not
+commands need 24,200 the other way (48 %). On top, python-can's slcan parses each received frame in Python:
+197 us of CPU a frame here, 7.2 times python-can `serial`'s 28 us over the same pty in the same run
+(bench/bench_slcan.py, python-can 4.6.1, load 12 on 2 cores), so 0.48 s of CPU per second of the car's
+frames, most of a 1 kHz loop's budget; the slcan writer on the other end delivered only 20 % of the frames
+in that run. An USB-CDC slcan adapter (a ttyACM) ignores the baud rate but not
 the CPU cost. A gs_usb / candleLight adapter on SocketCAN moves the frames in the kernel (about 20 us per
 frame through python-can's socketcan): it keeps the rate.
 """
@@ -24,7 +26,7 @@ from firmware_proto.codec import Codec
 from rig.busconfig import BusConfig
 
 SLCAN_DEFAULT_BAUD = 115_200  # python-can's slcan `ttyBaudrate` default
-SLCAN_RX_CPU_S = 190e-6  # python-can's slcan: CPU per received frame (bench/bench_slcan.py)
+SLCAN_RX_CPU_S = 190e-6  # python-can's slcan: CPU per received frame, 190-200 us (bench/bench_slcan.py)
 UART_BITS_PER_CHAR = 10  # 8N1
 MAX_CPU_FRACTION = 0.25  # of one core for receiving alone: the rest of a 1 kHz tick needs the other 75 %
 RECOMMENDATION = "use a gs_usb/candleLight adapter on SocketCAN (--bus socketcan:can0)"
