@@ -47,6 +47,8 @@ nav:
       - The HIL loop: hil-loop.md
       - Validation and identification: validation.md
   - The car:
+      - The car file: car-file.md
+      - Bring-up and arming: bring-up.md
       - CAN contract and firmware: firmware.md
       - Safety case: safety.md
   - The model: model.md
