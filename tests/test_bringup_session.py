@@ -72,5 +72,5 @@ def test_calibration_refuses_an_imu_mounted_otherwise_than_the_car_file_says(mon
     turns its frames by the car file's mounting, gravity then reads 180 deg off, and the run is not armed."""
     p = sim.load_preset("scale10")
     upside_down = dataclasses.replace(p, imu=dataclasses.replace(p.imu, mount_roll_rad=math.pi))
-    world, sink, result = run_world(monkeypatch, seconds=0.1, model_car=upside_down)
+    _, _, result = run_world(monkeypatch, seconds=0.1, model_car=upside_down)
     assert not result.ok and "IMU calibration refused" in result.status and "180.0 deg" in result.status

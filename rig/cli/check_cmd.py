@@ -10,6 +10,7 @@ from rig.busconfig import BusOpenError
 from rig.cli import CliError, busargs, sim_cmd
 from rig.cli.options import from_field, out_path, output_dir, preset_or_file
 from rig.hil import check as chk
+from rig.hil.bus_capacity import assess
 from rig.hil.check_record import DEFAULT_CHECKS_DIR, CheckRecord, car_sha256, firmware_identity, utc_now, write_record
 
 EXIT_OK, EXIT_FAILED = 0, 1
@@ -86,6 +87,9 @@ def main(args) -> int:
         raise CliError(f"--emulate: the checked emulated car runs in this process on a virtual bus, got --bus "
                        f"{bus_config.name}")
     driven = sim_cmd.load_car(args.emulate_car) if args.emulate_car else car
+    capacity = assess(bus_config, settings.rate_scale)
+    if not capacity.ok:
+        print(f"  WARNING: {capacity.message}", flush=True)
     print(f"rig check: car {car.name} ({args.car}) on {bus_config.name}" + (" (emulated)" if emulate else ""),
           flush=True)
     try:
@@ -144,14 +148,3 @@ class _Announcing:
 
     def end(self, step) -> None:
         self.hand.end(step)
-
-
-def checks_dir_argument(p, help_suffix: str = "") -> None:
-    """--checks-dir and --skip-check for the commands that arm a real car (run, campaign)."""
-    p.add_argument("--checks-dir", type=out_path, default=DEFAULT_CHECKS_DIR,
-                   help=f"where `rig check` wrote the car's check record (default {DEFAULT_CHECKS_DIR})")
-    p.add_argument("--skip-check", action="store_true",
-                   help="arm a real car without a passed check record newer than its car file (recorded in the "
-                        "run)" + help_suffix)
-
-
