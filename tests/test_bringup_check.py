@@ -92,8 +92,11 @@ def test_judge_names_a_reversed_sign_and_no_motion():
 def test_rig_check_cli_writes_a_record_rig_run_accepts(tmp_path, capsys):
     from rig.cli import main
     from rig.hil.check_record import read_record, record_path, require_check
-    code = main(["check", "--emulate", "--checks-dir", str(tmp_path), "--step-timeout-s", "4"])
+    code = main(["check", "--emulate", "--checks-dir", str(tmp_path), "--step-timeout-s", "4", "--watch-s", "1"])
     out = capsys.readouterr().out
+    live = out[out.index("--- "):out.index("still:")]  # the live table came first: every frame, its DBC rate
+    assert all(f"{name} " in live for name in ("IMU_ACCEL", "IMU_GYRO", "WHEEL_SPEED", "CAR_STATUS", "CAR_DIAG"))
+    assert "(DBC 250)" in live  # IMU at 1 kHz x rate scale 0.25
     record = read_record(record_path(tmp_path, sim.load_preset("scale10")))
     assert "verdict:" in out and "check record:" in out
     assert record.emulated and record.firmware_version and record.car_sha256

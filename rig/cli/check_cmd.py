@@ -4,11 +4,12 @@ and bus -- and write the check record `rig run` and `rig campaign` require befor
 from __future__ import annotations
 
 import sys
+import time
 
 import firmware_proto
 from rig.busconfig import BusOpenError
 from rig.cli import CliError, busargs, sim_cmd
-from rig.cli.options import from_field, out_path, output_dir, preset_or_file
+from rig.cli.options import from_field, number, out_path, output_dir, preset_or_file
 from rig.hil import check as chk
 from rig.hil.bus_capacity import assess
 from rig.hil.check_record import DEFAULT_CHECKS_DIR, CheckRecord, car_sha256, firmware_identity, utc_now, write_record
@@ -39,6 +40,9 @@ def register(sub) -> None:
                         "motion up to --step-timeout-s)")
     p.add_argument("--checks-dir", type=out_path, default=DEFAULT_CHECKS_DIR,
                    help=f"where check records go (default {DEFAULT_CHECKS_DIR}; run and campaign read it)")
+    p.add_argument("--watch-s", type=number(0.0, 3600.0, "s", "up to an hour of live frames"), default=0.0,
+                   help="first show every frame's live rate and values against the DBC, once a second, this long "
+                        "(e.g. while wiring the car)")
     p.add_argument("--min-battery-v", type=from_field(chk.CheckSettings, "min_battery_V"), default=None,
                    help="refuse a battery below this (default: only the car's own low-battery flag)")
     p.add_argument("--step-timeout-s", type=from_field(chk.CheckSettings, "step_timeout_s"), default=None,
@@ -94,12 +98,13 @@ def main(args) -> int:
           flush=True)
     try:
         if emulate:
-            outcome = _check_emulated(car, driven, bus_config, settings)
+            outcome = _check_emulated(car, driven, bus_config, settings, args.watch_s)
         else:
             bus = bus_config.open()
             try:
-                outcome = chk.run_check(chk.Monitor(bus, car, rate_scale=settings.rate_scale),
-                                        ConsoleOperator(wait=not args.yes), settings, progress=_say)
+                monitor = chk.Monitor(bus, car, rate_scale=settings.rate_scale)
+                watch(monitor, args.watch_s)
+                outcome = chk.run_check(monitor, ConsoleOperator(wait=not args.yes), settings, progress=_say)
             finally:
                 bus.shutdown()
     except BusOpenError as exc:
@@ -118,19 +123,31 @@ def main(args) -> int:
     return EXIT_OK if record.passed else EXIT_FAILED
 
 
+def watch(monitor, seconds: float) -> None:
+    """The frames' live rates and values, a table a second, for `seconds`."""
+    end = time.monotonic() + seconds
+    while time.monotonic() < end:
+        monitor.reset_rates()
+        monitor.listen(min(1.0, end - time.monotonic()))
+        print(f"--- {time.strftime('%H:%M:%S')} ---", flush=True)
+        for line in monitor.table():
+            print("  " + line, flush=True)
+
+
 def _say(line: str) -> None:
     print(line, flush=True)
 
 
-def _check_emulated(car, driven, bus_config, settings):
+def _check_emulated(car, driven, bus_config, settings, watch_s: float = 0.0):
     from rig import harness
     from rig.hil.check_emulated import EmulatedHand
     with harness.emulated_car(driven, bus_config, settings.rate_scale) as worker:
         bus = bus_config.open()
         hand = EmulatedHand(worker.car)
         try:
-            return chk.run_check(chk.Monitor(bus, car, rate_scale=settings.rate_scale), _Announcing(hand), settings,
-                                 progress=_say)
+            monitor = chk.Monitor(bus, car, rate_scale=settings.rate_scale)
+            watch(monitor, watch_s)
+            return chk.run_check(monitor, _Announcing(hand), settings, progress=_say)
         finally:
             hand.close()
             bus.shutdown()
