@@ -19,9 +19,9 @@ import can
 
 from firmware_proto.busio import Receiver
 from firmware_proto.codec import Codec
-from rig.busconfig import BusConfig
+from rig.hil.busconfig import BusConfig
 from rig.hil.bus_capacity import load
-from rig.transport import open_pty_bus
+from rig.hil.transport import open_pty_bus
 
 
 def _writer(channel: str, interface: str, seconds: float, go) -> None:

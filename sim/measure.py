@@ -18,7 +18,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .config import ConfigError
+from rollover.settings import ConfigError
 
 G_MPS2 = 9.81
 

@@ -7,8 +7,8 @@ import math
 import pytest
 
 import sim
-from rig import harness
-from rig.busconfig import BusConfig
+from rig.hil import harness
+from rig.hil.busconfig import BusConfig
 from rig.hil import check as chk
 from rig.hil.check_emulated import EmulatedHand
 

@@ -9,7 +9,7 @@ from pathlib import Path
 import pytest
 
 import sim
-from rig.busconfig import BusConfig
+from rig.hil.busconfig import BusConfig
 from rig.cli import main
 from rig.hil import bus_capacity
 from rig.hil.check_record import (CheckItem, CheckRecord, CheckRefused, car_sha256, record_path, require_check,
@@ -129,7 +129,7 @@ def test_slcan_cannot_keep_the_rate_and_socketcan_can():
 
 
 def test_a_campaign_run_that_starts_below_the_plans_battery_is_not_done(tmp_path, monkeypatch):
-    from rig import campaign as camp
+    from rig.campaign import campaign as camp
     from rig.cli import campaign_cmd
     plan_path = tmp_path / "plan.toml"
     plan_path.write_text('name = "b"\ncar = "scale10"\nmaneuvers = ["jturn"]\nspeeds_kph = [40.0]\n'
@@ -167,8 +167,8 @@ def test_a_real_campaign_is_refused_without_a_record_or_a_terminal(tmp_path, cap
 
 
 def test_plan_battery_limits_cover_1s_to_4s():
-    from rig import campaign as camp
-    from sim.config import ConfigError
+    from rig.campaign import campaign as camp
+    from rollover.settings import ConfigError
     base = dict(name="b", car="scale10", maneuvers=("jturn",), speeds_kph=(40.0,), controllers=("none",), repeats=1,
                 seed=1)
     assert camp.CampaignPlan(**base, min_battery_V=3.3).min_battery_V == 3.3  # 1S

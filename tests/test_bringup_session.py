@@ -9,9 +9,9 @@ import pytest
 
 import sim
 from loop_world import run_world
-from rig import session
-from rig.estimation import G_MPS2, SensorFrame, StillLimits, check_still
-from rig.trace_schema import PHASE_CODES
+from rig.hil import session
+from rig.control.estimation import G_MPS2, SensorFrame, StillLimits, check_still
+from runformat.trace_schema import PHASE_CODES
 
 BRAKE, MANEUVER = PHASE_CODES["phase"]["brake"], PHASE_CODES["phase"]["maneuver"]
 

@@ -10,7 +10,7 @@ import pytest
 
 import sim
 from rig.control.allocation import AllocationConfig, allocate, pack_allocation
-from sim.config import ConfigError
+from rollover.settings import ConfigError
 
 CAR = sim.load_preset("scale10")
 

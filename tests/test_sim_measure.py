@@ -7,7 +7,7 @@ import pytest
 
 import sim
 from sim import measure as M
-from sim.config import ConfigError
+from rollover.settings import ConfigError
 
 
 def _loads(total_kg, lf, L, left_share=0.5):

@@ -13,7 +13,7 @@ import sim
 from rig.cli import CliError, sim_cmd
 from rig.cli.options import input_file, number, out_path, output_file, preset_or_file
 from sim import measure as M
-from sim.config import ConfigError
+from rollover.settings import ConfigError
 
 LENGTH = number(1e-4, 10.0, "m", "a 1/10 car's lengths are centimetres", lo_open=False)
 MASS = number(0.0, 1000.0, "kg", "a scale reading")

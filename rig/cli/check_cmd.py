@@ -7,7 +7,7 @@ import sys
 import time
 
 import firmware_proto
-from rig.busconfig import BusOpenError
+from rig.hil.busconfig import BusOpenError
 from rig.cli import CliError, busargs, sim_cmd
 from rig.cli.options import from_field, number, out_path, output_dir, preset_or_file
 from rig.hil import check as chk
@@ -139,7 +139,7 @@ def _say(line: str) -> None:
 
 
 def _check_emulated(car, driven, bus_config, settings, watch_s: float = 0.0):
-    from rig import harness
+    from rig.hil import harness
     from rig.hil.check_emulated import EmulatedHand
     with harness.emulated_car(driven, bus_config, settings.rate_scale) as worker:
         bus = bus_config.open()

@@ -23,7 +23,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 from firmware_proto.codec import Codec
-from rig.busconfig import BusConfig
+from rig.hil.busconfig import BusConfig
 
 SLCAN_DEFAULT_BAUD = 115_200  # python-can's slcan `ttyBaudrate` default
 SLCAN_RX_CPU_S = 190e-6  # python-can's slcan: CPU per received frame, 190-200 us (bench/bench_slcan.py)

@@ -11,7 +11,7 @@ What is checked, in order:
   car      CAR_STATUS says DISARMED (or BOOT) with no fault but a timeout (the rig sends nothing yet), and
            CAR_DIAG names the firmware's version;
   battery  above the car firmware's low-battery flag and `min_battery_V`;
-  still    the IMU calibration's samples (rig.estimation.check_still): the car at rest, gravity where the
+  still    the IMU calibration's samples (rig.control.estimation.check_still): the car at rest, gravity where the
            car file's [imu] mounting puts it;
   guided   the steps a person follows, each with the sign it expects in body axes (x forward, y left, z up,
            the car file's mounting applied): tilt right -> accelerometer roll atan2(a_y, a_z) > 0 and the roll
@@ -38,9 +38,9 @@ import numpy as np
 import sim
 from firmware_proto.codec import CarState, Codec, Fault
 from firmware_proto.rx_check import RxChecker
-from rig.estimation import SensorFrame, StillLimits, check_still
+from rig.control.estimation import SensorFrame, StillLimits, check_still
 from rig.hil.check_record import CheckItem
-from sim.config import bounded, check_fields
+from rollover.settings import bounded, check_fields
 
 log = logging.getLogger(__name__)
 

@@ -104,7 +104,7 @@ def utc_now() -> tuple[str, float]:
 
 
 def record_path(checks_dir: Path, car: sim.VehicleParams) -> Path:
-    from rig.record import _slug  # the run directories' rule for a name taken from data
+    from rig.hil.record import _slug  # the run directories' rule for a name taken from data
     return Path(checks_dir) / f"{_slug(car.name)}.check.json"
 
 

@@ -149,7 +149,7 @@ class Session:
         self.settled_since_ns: int | None = None
         self.t0_ns: int | None = None
         self.bias = None
-        self.still = None  # rig.estimation.StillCheck of the calibration
+        self.still = None  # rig.control.estimation.StillCheck of the calibration
         self.battery_at_arm_V: float | None = None
         self.stop_note: str | None = None  # how the braked stop ended
         stop = config.braked_stop
