@@ -32,7 +32,6 @@ import ctypes
 import ctypes.util
 import gc
 import os
-import threading
 import time
 from collections import deque
 from collections.abc import Callable
