@@ -36,14 +36,14 @@ class EmulatedHand:
         if shake_still:
             self._start(lambda t: {"roll_rate_radps": 1.0 if int(t * 10) % 2 else -1.0})
 
-    def _recorded(self, t_s: float, outputs, steer_angle_rad: float) -> None:
+    def _recorded(self, t_s: float, outputs, steer_angle_rad: float, battery_sag_V: float = 0.0) -> None:
         with self._lock:
             stimulus, t0 = self._stimulus, self._t0
         if stimulus is not None:
             changes = stimulus(time.monotonic() - t0)
             steer_angle_rad = changes.pop("steer_rad", steer_angle_rad)
             outputs = dataclasses.replace(outputs, **changes)
-        self._record(t_s, outputs, steer_angle_rad)
+        self._record(t_s, outputs, steer_angle_rad, battery_sag_V)
 
     def _start(self, stimulus) -> None:
         with self._lock:
