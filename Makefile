@@ -6,12 +6,8 @@ STAMP := $(VENV)/.installed
 
 .PHONY: demo test venv bench docs lint
 
-# Numba's cache checks only the file of each cached function, not the kernels it inlines from other modules
-# (rig/control/controller.py's controller_step compiles rig/control/estimation.py's filter into itself): after an edit
-# there, a cache kept in __pycache__ runs the old machine code. The cache directory is keyed by the packages'
-# sources instead, so any edit starts a fresh one (.ci/run, on a fresh clone, sets its own).
-NUMBA_SOURCES := $(shell find sim rig firmware_proto validation runformat rollover -name '*.py' | LC_ALL=C sort | xargs cat | sha1sum | cut -c1-12)
-export NUMBA_CACHE_DIR ?= $(CURDIR)/.cache/numba/src-$(NUMBA_SOURCES)
+# Numba's cache directory is keyed by the packages' sources inside the package (rollover/numba_cache.py), so
+# every entry point, `make` or not, starts a fresh cache after any edit; an explicit NUMBA_CACHE_DIR is kept.
 
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -54,6 +50,7 @@ lint: $(VENV)/.lint
 .PHONY: test-vcan
 VCAN_VM_ARGS ?= --timeout 900
 test-vcan: export NUMBA_CPU_NAME = generic
+test-vcan: export NUMBA_CACHE_DIR ?= $(shell $(PYTHON) rollover/numba_cache.py)
 test-vcan: $(STAMP)
 	$(VENV)/bin/python tests/vcan/numba_cache_check.py fill
 	tests/vcan-vm $(VCAN_VM_ARGS) -- tests/vcan/guest-suite $(PYTEST_ARGS)

@@ -9,6 +9,7 @@ from __future__ import annotations
 import math
 
 import numpy as np
+import rollover.numba_cache  # noqa: F401  (before numba: keys NUMBA_CACHE_DIR by the sources)
 from numba import njit, prange
 
 from .params import G_MPS2, VehicleParams

@@ -11,6 +11,7 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
+import rollover.numba_cache  # noqa: F401  (before numba: keys NUMBA_CACHE_DIR by the sources)
 from numba import njit
 
 # WHEELS order (fl, fr, rl, rr): share of the request per wheel when the right (side > 0) or left side is outer.

@@ -8,6 +8,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+import rollover.numba_cache  # noqa: F401  (before numba: keys NUMBA_CACHE_DIR by the sources)
 from numba import njit
 
 from rig.control.allocation import NO_BRAKING, BrakeAllocator, BrakeCommand, BrakeRequest, allocate

@@ -11,6 +11,7 @@ from __future__ import annotations
 import functools
 
 import numpy as np
+import rollover.numba_cache  # noqa: F401  (before numba: keys NUMBA_CACHE_DIR by the sources)
 from numba import njit
 
 N_SETS = 7

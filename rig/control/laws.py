@@ -10,6 +10,7 @@ import dataclasses
 import math
 
 import numpy as np
+import rollover.numba_cache  # noqa: F401  (before numba: keys NUMBA_CACHE_DIR by the sources)
 from numba import njit
 
 from rig.control.allocation import NO_BRAKING, BrakeRequest
