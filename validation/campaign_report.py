@@ -32,6 +32,7 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 from scipy import stats  # noqa: E402
 
+from rollover.outdir import make_output_dir  # noqa: E402
 from runformat import read_run  # noqa: E402
 from runformat.campaign import Manifest, read_manifest  # noqa: E402
 from runformat.jsonio import read as read_json, write_atomic  # noqa: E402
@@ -282,7 +283,7 @@ def validation_rows(doc: dict) -> tuple[list[str], list[list[str]]]:
 
 def write_plots(doc: dict, plot_dir: Path) -> list[Path]:
     """Per maneuver and speed: each figure's car mean with its 95 % interval and the repeats, the SIL beside."""
-    plot_dir.mkdir(parents=True, exist_ok=True)
+    make_output_dir(plot_dir)
     out = []
     cases = list(dict.fromkeys((t["maneuver"], t["speed_kph"]) for t in doc["tests"]))
     for maneuver, speed in cases:
@@ -395,7 +396,7 @@ def make_campaign_report(campaign_dir: str | Path, out_dir: str | Path, validate
     runs = sorted(done_runs(campaign_dir, manifest), key=lambda r: (
         plan["maneuvers"].index(r.maneuver), plan["speeds_kph"].index(r.speed_kph),
         plan["controllers"].index(r.controller), r.repeat))  # the plan's order, repeats together
-    out_dir.mkdir(parents=True, exist_ok=True)
+    make_output_dir(out_dir)
     validation = validation_scores(runs, out_dir / "validation") if validate and runs else None
     doc = campaign_document(campaign_dir, manifest, runs, validation)
     plots = write_plots(doc, out_dir / "plots") if runs else []

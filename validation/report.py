@@ -28,6 +28,7 @@ import rerun as rr  # noqa: E402
 import rerun.blueprint as rrb  # noqa: E402
 
 import sim  # noqa: E402
+from rollover.outdir import make_output_dir  # noqa: E402
 from runformat import jsonio  # noqa: E402
 
 from .analysis import RunAnalysis, analyse  # noqa: E402
@@ -75,7 +76,7 @@ def make_report(run_dirs: Sequence[str | Path], out_dir: str | Path, config: Val
     config = config or load_config()
     analyses = analyse_runs(run_dirs, config, car, dbc, reference, car_source)
     out = Path(out_dir)
-    (out / "plots").mkdir(parents=True, exist_ok=True)
+    make_output_dir(out / "plots")
     doc = scores_document(analyses, config, reference)
     plots = write_plots(analyses, config, out / "plots")
     paths = {"scores": out / "scores.json", "html": out / "report.html", "markdown": out / "report.md",

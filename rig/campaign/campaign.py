@@ -36,6 +36,7 @@ from rig.control.laws import LAW_NAMES
 from runformat import sha256_text
 from runformat.campaign import Attempt, Entry, Manifest, manifest_path, read_manifest, write_manifest  # noqa: F401
 from rollover.settings import ConfigError, from_mapping, require
+from rollover.outdir import make_output_dir
 
 log = logging.getLogger(__name__)
 
@@ -176,7 +177,7 @@ def open_campaign(loaded: LoadedPlan, campaign_dir: str | Path) -> Manifest:
     if campaign_dir.exists() and any(campaign_dir.iterdir()):
         raise CampaignError(f"{campaign_dir}: not empty and no {manifest_path(campaign_dir).name}; expected a new "
                             f"or empty directory, or a campaign directory to resume")
-    campaign_dir.mkdir(parents=True, exist_ok=True)
+    make_output_dir(campaign_dir)
     plan = loaded.plan
     manifest = Manifest(name=plan.name, plan=plan.as_table(), plan_sha256=loaded.sha256, emulated=plan.emulated,
                         entries={e.id: e for e in planned_runs(plan)}, created_utc=utc_now())

@@ -13,6 +13,7 @@ import numpy as np
 
 import sim
 from runformat import jsonio
+from rollover.outdir import make_output_dir
 
 
 @dataclass(frozen=True)
@@ -37,7 +38,7 @@ def identify_and_report(run_dirs: list[Path], out_dir: Path, report_before: dict
     from validation.identify import identify
     from validation.report import make_report
     out_dir = Path(out_dir)
-    out_dir.mkdir(parents=True, exist_ok=True)
+    make_output_dir(out_dir)
     result = identify([str(d) for d in run_dirs])
     car_file = out_dir / f"{result.params.name}.toml"
     car_file.write_text(sim.params_to_toml(result.params))

@@ -19,6 +19,8 @@ import stat
 from collections.abc import Callable
 from pathlib import Path
 
+from rollover.errors import InputError
+from rollover.outdir import check_output_dir
 from rollover.settings import Bounded, field_bound
 
 
@@ -115,30 +117,15 @@ def usable_path(text: str) -> Path:
 
 
 def output_dir(path: Path, option: str, create: bool = False) -> Path:
-    """Check, before any work is done, that the output directory exists or can be made, and that this user
-    can write there; create it only if asked (else the writer does, once there is something to write, so
-    a refused input leaves nothing behind). A problem is a CliError naming the option and the path."""
-    path = Path(path)
-    if create:
-        try:
-            path.mkdir(parents=True, exist_ok=True)
-        except (FileExistsError, NotADirectoryError):
-            raise _error(option, path, "expected a directory, but a part of the path is a file") from None
-        except OSError as exc:
-            raise _error(option, path, f"cannot create it: {exc.strerror or exc}") from None
-    try:  # stat may refuse the name itself (ENAMETOOLONG, ELOOP, EACCES on a parent): that is bad input too
-        existing = path
-        while not existing.exists() and existing != existing.parent:
-            if existing.is_symlink():  # a dangling link
-                raise _error(option, path, f"expected a directory, but {existing} is a broken link")
-            existing = existing.parent
-        if not existing.is_dir():
-            raise _error(option, path, f"expected a directory, but {existing} is a file")
-    except OSError as exc:
-        raise _unusable(option, path, exc) from None
-    if not os.access(existing, os.W_OK | os.X_OK):
-        raise _error(option, path, f"expected a directory this user can write to ({existing} is not)")
-    return path
+    """Check, before any work is done, that the output directory can be made and written to (by making it
+    and a probe file: rollover.outdir.check_output_dir); keep it only if asked (else the writer makes it once
+    there is something to write, so a refused input leaves nothing behind). A problem is a CliError naming
+    the option, the path and the reason."""
+    from rig.cli import CliError
+    try:
+        return check_output_dir(path, option, create=create)
+    except InputError as exc:
+        raise CliError(str(exc)) from None
 
 
 def output_file(path: Path, option: str) -> Path:

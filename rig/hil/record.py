@@ -51,6 +51,7 @@ from runformat.trace_schema import (DICTIONARIES, MANEUVER_PHASES, SESSION_PHASE
 from runformat import jsonio
 from runformat import trace as trace_format
 from runformat.run import SCHEMA, FilesRecord, RunFormatError, RunRecord, TwinRecord, write_dbc, write_run  # noqa: F401
+from rollover.outdir import make_output_dir
 
 FILES = {"frames_log": "frames.log", "frames_blf": "frames.blf", "frames_mf4": "frames.mf4", "trace": "trace.arrow",
          "rrd": "run.rrd"}
@@ -74,7 +75,7 @@ def create_run_dir(root: str | Path, started: dt.datetime, car: str, maneuver: s
     """A new runs/<UTC>_<car>_<maneuver>_<controller>/ directory (suffixed -2, -3, ... if taken)."""
     base = f"{utc_stamp(started)}_{_slug(car)}_{_slug(maneuver)}_{_slug(controller)}"
     root = Path(root)
-    root.mkdir(parents=True, exist_ok=True)
+    make_output_dir(root)
     for n in range(1, 1000):
         path = root / (base if n == 1 else f"{base}-{n}")
         try:

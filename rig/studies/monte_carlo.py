@@ -32,6 +32,7 @@ from rig.control.sensors import reference_sensors
 from rig.studies.sil import KPH
 from rig.studies.sil_batch import METRICS, Lane, run_lanes
 from rig.studies.uncertainty import Uncertainty, apply, check_relative
+from rollover.outdir import make_output_dir
 
 log = logging.getLogger(__name__)
 DEG = math.degrees(1.0)
@@ -370,7 +371,7 @@ def plot(table: pa.Table, out: Path) -> list[Path]:
 
 def write_study(table: pa.Table, out: Path) -> list[Path]:
     """runs.parquet, summary.json, summary.md, report.html and the plots in out."""
-    out.mkdir(parents=True, exist_ok=True)
+    make_output_dir(out)
     pq.write_table(table, out / "runs.parquet")
     summary = summarize(table)
     meta = {k.decode(): v.decode() for k, v in (table.schema.metadata or {}).items()}

@@ -19,6 +19,7 @@ import pyarrow.parquet as pq
 from rig.studies.monte_carlo import (PERCENTILES, Study, _Draws, _execute, _html, _metadata, _parameter_columns,
                              _progress, _split, ecdf_step, save_figure, wilson)
 from rig.studies.sil_batch import METRICS
+from rollover.outdir import make_output_dir
 
 _LIFT = METRICS.index("two_wheel_lift_time_s")
 SWEEP_FORMAT = "rig-monte-carlo-sweep/1"
@@ -100,7 +101,7 @@ def write_lift_speeds(table: pa.Table, out: Path) -> list[Path]:
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
-    out.mkdir(parents=True, exist_ok=True)
+    make_output_dir(out)
     pq.write_table(table, out / "lift_speeds.parquet")
     summary = summarize_lift_speeds(table)
     meta = {k.decode(): v.decode() for k, v in table.schema.metadata.items()}

@@ -23,6 +23,7 @@ from rig.control.laws import LAW_NAMES
 from rig.studies.engine import make_executor, map_ordered
 from rig.studies.sil import KPH, path_deviation_m, run_sil
 from rig.studies.sil_batch import Lane, run_lanes
+from rollover.outdir import make_output_dir
 
 log = logging.getLogger(__name__)
 
@@ -250,7 +251,7 @@ def plot_compare(study: dict, out: Path, car: str = "suv") -> list[Path]:
 
 def write_compare(study: dict, out: Path) -> list[Path]:
     """compare.md, compare.json and the plots in `out`."""
-    out.mkdir(parents=True, exist_ok=True)
+    make_output_dir(out)
     (out / "compare.md").write_text(compare_markdown(study))
     doc = {k: v for k, v in study.items() if k != "traces"}
     doc["similitude"] = similitude_mismatch(study)
@@ -338,7 +339,7 @@ def write_sweep(study: dict, out: Path) -> list[Path]:
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
-    out.mkdir(parents=True, exist_ok=True)
+    make_output_dir(out)
     (out / "sweep.md").write_text(sweep_markdown(study))
     (out / "sweep.json").write_text(jsonio.dumps(study))
     maneuvers = sorted({p["maneuver"] for p in study["points"]})
