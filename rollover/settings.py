@@ -9,6 +9,7 @@ ints become floats where a float is wanted, and the class's own `__post_init__` 
 (ValueError) come back as ConfigError with the source and table. Field metadata may add:
   "key":   the TOML key when it differs from the field name (e.g. "pass", a Python keyword);
   "doc":   what the field is, quoted when it is missing;
+  "allow_inf": True (ALLOW_INF) lets a float be +-inf; otherwise every float must be finite (NaN never is);
   "check": a callable(value) -> None when fine, else a phrase like "must be positive"; `bounded(lo, hi,
            unit, why)` makes the usual one (a finite number in a physical range, with the reason), and
            `check_fields(self, table)` in __post_init__ holds dataclasses.replace to the same checks.
@@ -98,6 +99,10 @@ def field_bound(cls: type, name: str) -> Bounded:
     return check
 
 
+ALLOW_INF: Mapping[str, Any] = types.MappingProxyType({"allow_inf": True})
+"""Field metadata for a float setting that may be +-inf (never NaN): field(default=math.inf, metadata=ALLOW_INF)."""
+
+
 def require(condition: bool, what: str, expected: str, got: Any) -> None:
     """Raise ConfigError('what: expected ..., got ...') unless condition holds (for __post_init__ checks)."""
     if not condition:
@@ -137,8 +142,12 @@ def _missing_message(missing: list[tuple[str, dataclasses.Field[Any], Any]]) -> 
     return f"missing {word}{'s' if len(items) > 1 else ''} {', '.join(items)}"
 
 
-def coerce(value: Any, hint: Any, source: str, path: str) -> Any:
-    """value checked against the type hint (and converted: int to float, list to tuple, table to dataclass)."""
+def coerce(value: Any, hint: Any, source: str, path: str, allow_inf: bool = False) -> Any:
+    """value checked against the type hint (and converted: int to float, list to tuple, table to dataclass).
+
+    A float must be finite (TOML spells nan and inf, and one of them in a gain or a limit would reach a
+    division or a timeout): NaN is always refused, +-inf only accepted where the field opts in with
+    metadata ALLOW_INF (a limit whose infinity means "none")."""
     hint = _optional_base(hint)
     if dataclasses.is_dataclass(hint):
         return from_mapping(typing.cast(type, hint), value, source, path)
@@ -148,13 +157,15 @@ def coerce(value: Any, hint: Any, source: str, path: str) -> Any:
             raise TypeError(f"{path}: unsupported setting type {hint!r}; expected tuple[X, ...]")
         if not isinstance(value, (list, tuple)):
             raise ConfigError(f"{source}: {path} must be a list of {_PLURAL.get(item, 'tables')}, got {value!r}")
-        return tuple(coerce(v, item, source, f"{path}[{i}]") for i, v in enumerate(value))
+        return tuple(coerce(v, item, source, f"{path}[{i}]", allow_inf) for i, v in enumerate(value))
     if hint not in _EXPECTED:
         raise TypeError(f"{path}: unsupported setting type {hint!r}")
     ok = (isinstance(value, (int, float) if hint is float else hint)
           and (hint is bool or not isinstance(value, bool)))
     if not ok:
         raise ConfigError(f"{source}: {path} must be {_EXPECTED[hint]}, got {value!r}")
+    if hint is float and not (math.isfinite(value) or (allow_inf and math.isinf(value))):
+        raise ConfigError(f"{source}: {path} must be a finite number{' or inf' if allow_inf else ''}, got {value!r}")
     return float(value) if hint is float else value
 
 
@@ -175,7 +186,7 @@ def from_mapping(cls: type[T], data: Any, source: str = "<config>", prefix: str 
     for key, value in data.items():
         f, hint = fields[key]
         path = _join(prefix, key)
-        values[f.name] = value = coerce(value, hint, source, path)
+        values[f.name] = value = coerce(value, hint, source, path, f.metadata.get("allow_inf", False))
         problem = f.metadata["check"](value) if "check" in f.metadata else None
         if problem:
             raise ConfigError(f"{source}: {path} {problem}, got {value!r}")

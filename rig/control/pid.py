@@ -8,9 +8,10 @@ output is saturated in the direction the error pushes it, and bleeds away while 
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
+from rollover.settings import ALLOW_INF
 import rollover.numba_cache  # noqa: F401  (before numba: keys NUMBA_CACHE_DIR by the sources)
 from numba import njit
 
@@ -25,7 +26,7 @@ class PidGains:
     threshold: float = 0.0
     derivative_filter_n: float = 10.0
     output_min: float = 0.0
-    output_max: float = math.inf
+    output_max: float = field(default=math.inf, metadata=ALLOW_INF)  # inf: no upper limit
     integral_bleed_tau_s: float = 0.1
 
     def __post_init__(self) -> None:
