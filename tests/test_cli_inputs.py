@@ -202,6 +202,7 @@ BAD = [
     _row("run", "--rt-priority", "100", says=("--rt-priority", "100")),
     _row("run", "--cpu", "-1", says=("--cpu", "-1")),
     _row("run", "--cpu", "100000", says=("--cpu", "100000")),
+    _row("run", "--cpu", "1023", says=("--cpu", "1023", "a CPU this process may run on")),  # no such CPU here
     _row("run", "--max-overrun-fraction", "2", says=("--max-overrun-fraction", "2")),
     _row("run", "--max-p99-lateness-us", "nan", says=("--max-p99-lateness-us", "nan")),
     _row("run", "--max-p99-latency-us", "-5", says=("--max-p99-latency-us", "-5")),

@@ -60,6 +60,29 @@ def from_field(cls: type, name: str, scale: float = 1.0, unit: str | None = None
     return bounded_type(field_bound(cls, name), scale, unit, integer)
 
 
+def _ranges(cpus: set[int]) -> str:
+    """{0, 1, 2, 5} -> '0-2, 5'."""
+    out, run = [], []
+    for cpu in sorted(cpus):
+        if run and cpu != run[-1] + 1:
+            out.append(f"{run[0]}-{run[-1]}" if len(run) > 1 else str(run[0]))
+            run = []
+        run.append(cpu)
+    if run:
+        out.append(f"{run[0]}-{run[-1]}" if len(run) > 1 else str(run[0]))
+    return ", ".join(out)
+
+
+def available_cpu(text: str) -> int:
+    """An argparse type for --cpu: a CPU this process may run on (os.sched_getaffinity), not just any number;
+    pinning to a CPU that does not exist (or is outside the cgroup) would otherwise be refused only at run time."""
+    cpu = int(number(0, 1023, "", "Linux's CPU numbers", integer=True)(text))
+    allowed = os.sched_getaffinity(0)
+    if cpu not in allowed:
+        raise argparse.ArgumentTypeError(f"expected a CPU this process may run on ({_ranges(allowed)}), got {text!r}")
+    return cpu
+
+
 MAX_SETTINGS_BYTES = 16 * 1024 * 1024  # a TOML or DBC file is kilobytes; more is not a settings file
 
 

@@ -14,7 +14,7 @@ from rollover.settings import ConfigError, from_mapping
 from rig.hil.busconfig import BusConfig, BusConfigError, BusOpenError
 from rig.hil.car_process import CarProcessError
 from rig.cli import CliError, busargs, sim_cmd
-from rig.cli.options import from_field, input_file, number, output_dir, preset_or_file, out_path
+from rig.cli.options import available_cpu, from_field, input_file, number, output_dir, preset_or_file, out_path
 from rig.control.config import load_config
 from rig.control.laws import LAW_NAMES
 from rig.hil.loop import LoopConfig, StopFlag
@@ -100,7 +100,7 @@ def add_loop_arguments(p: argparse.ArgumentParser) -> None:
     g.add_argument("--rt-priority", type=number(0, 99, "", "SCHED_FIFO's priorities", integer=True), default=None,
                    help=f"SCHED_FIFO priority 1..99 of the loop thread where permitted, 0: off "
                         f"(default {DEFAULT_RT_PRIORITY}; refused without the privilege, and recorded so)")
-    g.add_argument("--cpu", type=number(0, 1023, "", "Linux's CPU numbers", integer=True), default=None,
+    g.add_argument("--cpu", type=available_cpu, default=None,
                    help="pin the loop thread to this CPU")
     budget_us = number(1.0, 1e6, "us", "a timing budget: 1 us to 1 s")
     g.add_argument("--max-p99-lateness-us", type=budget_us, default=None, help="timing budget (default half a period)")
