@@ -46,12 +46,17 @@ class Sender:
         self.last_brake: can.Message | None = None
         self.status = None
         self.states: list[tuple[float, int]] = []
+        self.last_pump_s: float | None = None
+        self.max_gap_s = 0.0  # the longest time between two pumps: how long the machine stalled the sender
 
     def now(self) -> float:
         return time.monotonic() - self.t0
 
     def pump(self) -> None:
         t = self.now()
+        if self.last_pump_s is not None:
+            self.max_gap_s = max(self.max_gap_s, t - self.last_pump_s)
+        self.last_pump_s = t
         for name, due in self.due.items():
             if t < due:
                 continue
@@ -106,6 +111,63 @@ def watch_new_brake_cmds(car: EmulatedCar, every: list[float] | None = None) -> 
     return times
 
 
+class Disturbed(Exception):
+    """The machine stalled a run (the sender, or the car's loop) long enough to starve the car's brake watchdog
+    before the property under test began: the run says nothing about the firmware and is repeated."""
+
+
+ATTEMPTS = 3
+
+
+def undisturbed(make_run, what: str) -> dict:
+    """make_run() -> measurements, repeated while a run reports itself Disturbed (ATTEMPTS at most)."""
+    reasons = []
+    for _ in range(ATTEMPTS):
+        try:
+            return make_run()
+        except Disturbed as exc:
+            reasons.append(str(exc))
+    pytest.fail(f"{what}: no undisturbed run in {ATTEMPTS} attempts ({'; '.join(reasons)})")
+
+
+def full_brake(rig: Sender, car: EmulatedCar, timeout_s: float, stop_car, ready=lambda: True) -> None:
+    """Brake at full duty until the car's torque is up. If it is not in time, the run's own record decides:
+    a sender gap or a car-loop lag at least as long as the car's watchdog less one BRAKE_CMD period (the
+    shortest stall that can starve it) is a Disturbed run; anything else is a failure, as before."""
+    rig.brake = 1.0
+    rig.max_gap_s = 0.0
+    try:
+        rig.wait(lambda: ready() and car.brakes.torque_Nm.min() > 0.5 * PARAMS.brake.torque_max_rear_Nm, timeout_s,
+                 "full brake torque")
+    except AssertionError as exc:
+        starve_s = car.firmware.brake_timeout_s - rig.periods["BRAKE_CMD"]
+        car_lag_s = stop_car()
+        stall_s = max(rig.max_gap_s, car_lag_s)
+        if stall_s >= starve_s:
+            raise Disturbed(f"a {stall_s * 1e3:.1f} ms stall (sender gap {rig.max_gap_s * 1e3:.1f} ms, car lag "
+                            f"{car_lag_s * 1e3:.1f} ms) before full brake torque; {starve_s * 1e3:.1f} ms starve "
+                            f"the watchdog") from None
+        raise AssertionError(f"{exc}; longest sender gap {rig.max_gap_s * 1e3:.1f} ms, car lag "
+                             f"{car_lag_s * 1e3:.1f} ms: not a machine stall") from None
+
+
+def on_virtual_bus(prefix: str, measure, *args, **kwargs) -> dict:
+    """measure(car_bus, rig_bus, ...) on a fresh virtual channel (a repeated attempt starts on an empty bus)."""
+    channel = f"{prefix}-{uuid.uuid4().hex[:8]}"
+    with can.Bus(interface="virtual", channel=channel) as car_bus, \
+            can.Bus(interface="virtual", channel=channel) as rig_bus:
+        return measure(car_bus, rig_bus, *args, **kwargs)
+
+
+def _car_stopper(stop: threading.Event, thread: threading.Thread, out: dict):
+    """stop_car() for full_brake: stop the car's loop and return its largest lag behind its clock (s)."""
+    def stop_car() -> float:
+        stop.set()
+        thread.join(timeout=10)
+        return out["stats"].max_lag_s if "stats" in out else 0.0
+    return stop_car
+
+
 def repeated_brake_cmd(car_bus: can.BusABC, rig_bus: can.BusABC, rate_scale: float,
                        firmware_core: str = "python") -> dict:
     """Arm, brake at full duty, then repeat the last BRAKE_CMD every period for REPEAT_S; measure the fail-safe."""
@@ -133,9 +195,7 @@ def repeated_brake_cmd(car_bus: can.BusABC, rig_bus: can.BusABC, rate_scale: flo
                     raise AssertionError(f"{exc}; the car's reason: {car.firmware.arm_refused!r}") from None
                 seen = len(rig.states)
                 rig.wait(lambda: len(rig.states) > seen + 1, 1.0 * slow, "a CAR_STATUS with the new token")
-        rig.brake = 1.0
-        rig.wait(lambda: car.brakes.torque_Nm.min() > 0.5 * PARAMS.brake.torque_max_rear_Nm, 2.0 * slow,
-                 "full brake torque")
+        full_brake(rig, car, 2.0 * slow, _car_stopper(stop, thread, out))
         rig.frozen = rig.last_brake  # from now on the same frame, byte for byte, every BRAKE_CMD period
         t_freeze = rig.now()
         t_fail = rig.wait(lambda: rig.status["state"] == CarState.FAILSAFE, 1.0 * slow, "CAR_STATUS FAILSAFE")
@@ -177,10 +237,8 @@ def check(m: dict, slack_s: float) -> None:
 
 @pytest.mark.parametrize("firmware_core", ["python", "c"])
 def test_a_brake_cmd_repeated_every_1ms_fails_safe_within_the_watchdog_on_the_virtual_bus(firmware_core):
-    channel = f"repeat-{uuid.uuid4().hex[:8]}"
-    with can.Bus(interface="virtual", channel=channel) as car_bus, \
-            can.Bus(interface="virtual", channel=channel) as rig_bus:
-        m = repeated_brake_cmd(car_bus, rig_bus, rate_scale=1.0, firmware_core=firmware_core)
+    m = undisturbed(lambda: on_virtual_bus("repeat", repeated_brake_cmd, rate_scale=1.0, firmware_core=firmware_core),
+                    "repeated BRAKE_CMD")
     check(m, slack_s=0.25)  # the CAR_STATUS that shows it, on a loaded 2-core machine
     assert np.isfinite(m["age_at_failsafe_s"])
 
@@ -188,9 +246,11 @@ def test_a_brake_cmd_repeated_every_1ms_fails_safe_within_the_watchdog_on_the_vi
 @pytest.mark.socketcan
 @pytest.mark.parametrize("firmware_core", ["python", "c"])
 def test_a_brake_cmd_repeated_every_period_fails_safe_within_the_watchdog_on_vcan(vcan_channel, firmware_core):
-    with can.Bus(interface="socketcan", channel=vcan_channel) as car_bus, \
-            can.Bus(interface="socketcan", channel=vcan_channel) as rig_bus:
-        m = repeated_brake_cmd(car_bus, rig_bus, rate_scale=0.05, firmware_core=firmware_core)
+    def attempt() -> dict:
+        with can.Bus(interface="socketcan", channel=vcan_channel) as car_bus, \
+                can.Bus(interface="socketcan", channel=vcan_channel) as rig_bus:
+            return repeated_brake_cmd(car_bus, rig_bus, rate_scale=0.05, firmware_core=firmware_core)
+    m = undisturbed(attempt, "repeated BRAKE_CMD")
     check(m, slack_s=1.0)  # TCG
 
 
@@ -220,9 +280,7 @@ def replayed_cycle(car_bus: can.BusABC, rig_bus: can.BusABC, cycle: int, firmwar
                     raise AssertionError(f"{exc}; the car's reason: {car.firmware.arm_refused!r}") from None
                 seen = len(rig.states)
                 rig.wait(lambda: len(rig.states) > seen + 1, 1.0, "a CAR_STATUS with the new token")
-        rig.brake = 1.0
-        rig.wait(lambda: len(rig.full_duty) >= cycle and car.brakes.torque_Nm.min() > 0.5 *
-                 PARAMS.brake.torque_max_rear_Nm, 2.0, "full brake torque")
+        full_brake(rig, car, 2.0, _car_stopper(stop, thread, out), ready=lambda: len(rig.full_duty) >= cycle)
         received_before = len(received_s)
         rig.cycle = rig.full_duty[-cycle:]  # from now on the recorded frames again and again, one per period
         t_replay = rig.now()
@@ -249,10 +307,7 @@ def replayed_cycle(car_bus: can.BusABC, rig_bus: can.BusABC, cycle: int, firmwar
 @pytest.mark.parametrize("cycle", [5, 17])
 def test_a_replayed_cycle_of_brake_cmds_fails_safe_on_the_error_score_on_the_virtual_bus(cycle, firmware_core):
     bound = replay_passes_frames(cycle) + 1  # frames, the unit test's bound (k = 5: 42.7, k = 17: 182.3)
-    channel = f"replay-{uuid.uuid4().hex[:8]}"
-    with can.Bus(interface="virtual", channel=channel) as car_bus, \
-            can.Bus(interface="virtual", channel=channel) as rig_bus:
-        m = replayed_cycle(car_bus, rig_bus, cycle, firmware_core)
+    m = undisturbed(lambda: on_virtual_bus("replay", replayed_cycle, cycle, firmware_core), "replayed BRAKE_CMDs")
     assert m["failsafe"], "the car never failed safe"
     # the frames received in the car's tick of the crossing frame, before its update, are counted too: a late
     # car catches up by the receive queue (max lag over one 1 ms period each)
@@ -262,3 +317,17 @@ def test_a_replayed_cycle_of_brake_cmds_fails_safe_on_the_error_score_on_the_vir
     assert m["latched"] <= {"BRAKE_CMD error score", "BRAKE_CMD", "DRIVE_CMD", "RIG_HEARTBEAT"} and m["latched"]
     assert m["armed_after"] == [] and m["state_end"] == CarState.FAILSAFE
     assert m["torque_end_Nm"] < 0.01 * PARAMS.brake.torque_max_rear_Nm
+
+
+def test_full_brake_tells_a_machine_stall_from_a_car_that_never_brakes():
+    """The retry is only for a run the record shows was stalled: a car that never brakes without a stall is
+    still a failure; the same with a car-loop lag of 50 ms (more than the 20 ms watchdog) is Disturbed."""
+    from types import SimpleNamespace
+    car = SimpleNamespace(brakes=SimpleNamespace(torque_Nm=np.zeros(4)),
+                          firmware=SimpleNamespace(brake_timeout_s=0.020))
+    with can.Bus(interface="virtual", channel=f"stall-{uuid.uuid4().hex[:8]}") as bus:
+        rig = Sender(bus, 1.0)
+        with pytest.raises(AssertionError, match="not a machine stall"):
+            full_brake(rig, car, 0.1, lambda: 0.0)
+        with pytest.raises(Disturbed, match="50.0 ms stall"):
+            full_brake(rig, car, 0.1, lambda: 0.050)
