@@ -4,7 +4,7 @@ PYTHON ?= python3
 VENV := .venv
 STAMP := $(VENV)/.installed
 
-.PHONY: demo test venv bench docs lint
+.PHONY: demo test test-fast venv bench docs lint
 
 # Numba's cache directory is keyed by the packages' sources inside the package (rollover/numba_cache.py), so
 # every entry point, `make` or not, starts a fresh cache after any edit; an explicit NUMBA_CACHE_DIR is kept.
@@ -22,6 +22,10 @@ demo: $(STAMP)
 
 test: $(STAMP)
 	$(VENV)/bin/python -m pytest $(PYTEST_ARGS)
+
+# The fast subset (docs/development.md): no real-time HIL loop, no long sweep, no SocketCAN.
+test-fast: $(STAMP)
+	$(VENV)/bin/python -m pytest -m "not slow and not hil and not socketcan" $(PYTEST_ARGS)
 
 # The extras of the docs and lint targets, installed into the same .venv on first use.
 $(VENV)/.docs: pyproject.toml $(STAMP)

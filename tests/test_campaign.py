@@ -179,6 +179,7 @@ def test_the_operator_skips_and_stops(tmp_path):
     assert car.calls[2] == order[1] and read_manifest(out).counts()["done"] == 36
 
 
+@pytest.mark.hil
 def test_a_failed_pre_run_check_fails_the_run_without_running_it_on_the_emulated_car(tmp_path):
     loaded, out, manifest = _campaign(tmp_path)
     bad = camp.CheckResult("ESTOP", 7.4, (), 10, 0, 0, "ACTIVE", None, ("car state ESTOP",))

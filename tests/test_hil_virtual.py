@@ -41,6 +41,8 @@ from rig.hil import session
 
 from car_settings import RELAXED_WATCHDOGS
 
+pytestmark = pytest.mark.hil  # the rig's fixed-rate loop in real time against the emulated car
+
 RATE_SCALE = 0.5
 RATE_HZ = 1000.0 * RATE_SCALE
 MANEUVER_S = 1.0  # the fishhook's peak roll comes at ~0.47 s on the 1/10 car

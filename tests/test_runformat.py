@@ -158,6 +158,7 @@ def test_a_closed_trace_is_an_arrow_ipc_file(tmp_path):
 
 
 @pytest.mark.slow
+@pytest.mark.hil
 def test_a_hil_run_recorded_by_the_rig_is_analysed_by_validation(tmp_path):
     """The rig's loop against the emulated car on a virtual bus, then validation on the run directory it wrote."""
     from rig.hil.busconfig import BusConfig

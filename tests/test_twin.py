@@ -83,6 +83,7 @@ def trace_resimulation(run_dir):
     return record, model, inputs, resimulate_inputs(model, inputs, record.twin.t_start_s, record.twin.t_end_s)
 
 
+@pytest.mark.hil
 def test_twin_series_in_the_rrd_equal_a_resimulation_of_the_runs_inputs(twin_run):
     """Bit for bit: the same grid, input rules and sim.InputRun, whole here and in 100 ms pieces in the writer."""
     record, model, inputs, resim = trace_resimulation(twin_run)
@@ -112,6 +113,7 @@ def test_twin_series_in_the_rrd_equal_a_resimulation_of_the_runs_inputs(twin_run
         assert other.shape == twin_roll.shape and not np.allclose(other, twin_roll, rtol=0, atol=1e-6)
 
 
+@pytest.mark.hil
 def test_twin_and_measured_share_the_timeline_and_the_blueprint_names_both(twin_run):
     t_twin, _ = rrd_series(twin_run / "run.rrd", "/twin/roll_rad")
     t_meas, _ = rrd_series(twin_run / "run.rrd", "/estimate/roll_rad")
@@ -138,6 +140,7 @@ def _batches(run_dir, rows: int):
     return [{k: np.ascontiguousarray(v[i:i + rows]) for k, v in cols.items()} for i in range(0, n, rows)], n
 
 
+@pytest.mark.hil
 def test_a_twin_that_falls_behind_is_dropped_and_every_trace_row_is_written(twin_run, tmp_path):
     """Every batch already waiting when the writer starts: the twin never gets a turn, passes its backlog limit
     and is dropped; all trace rows are written and run.json's twin would say why."""
