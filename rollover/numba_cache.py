@@ -78,7 +78,7 @@ def configure() -> str:
     if "numba" in sys.modules:
         from numba.core import config
 
-        config.reload_config()
+        config.reload_config()  # type: ignore[no-untyped-call]
     return str(directory)
 
 
