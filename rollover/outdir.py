@@ -57,6 +57,7 @@ def check_output_dir(path: os.PathLike[str] | str, what: str = "output directory
         while not probe.exists() and probe != probe.parent:
             missing.append(probe)
             probe = probe.parent
+        existing = os.stat(probe)  # its times are put back: checking writes nothing, not even an mtime
         for directory in reversed(missing):
             directory.mkdir()
             made.append(directory)
@@ -77,6 +78,10 @@ def check_output_dir(path: os.PathLike[str] | str, what: str = "output directory
         raise
     if not create:
         _remove(made)
+        try:
+            os.utime(probe, ns=(existing.st_atime_ns, existing.st_mtime_ns))
+        except OSError:
+            pass
     return path
 
 
