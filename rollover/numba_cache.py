@@ -85,5 +85,11 @@ def configure() -> str:
 CACHE_DIR = configure()
 """The numba cache directory of this process (explicit NUMBA_CACHE_DIR, or the source-keyed one)."""
 
-if __name__ == "__main__":
+
+def main() -> None:
+    """`python rollover/numba_cache.py`: print the cache directory in force (the Makefile's test-vcan uses it)."""
     print(CACHE_DIR)
+
+
+if __name__ == "__main__":
+    main()
