@@ -15,7 +15,8 @@ from rig.hil.busconfig import BusConfig, BusConfigError, BusOpenError
 from rig.hil.car_process import CarProcessError
 from rig.cli import CliError, busargs, controller_args, sim_cmd
 from rig.cli.controller_args import SPEC_HELP, controller_spec
-from rig.cli.options import from_field, input_file, maneuver_name, number, output_dir, out_path, preset_or_file
+from rig.cli.options import (available_cpu, from_field, input_file, maneuver_name, number, output_dir, out_path,
+                             preset_or_file)
 from rig.control.config import load_config
 from rig.hil.loop import LoopConfig, StopFlag
 from rig.hil.scheduler import RealtimeRequest
@@ -130,7 +131,7 @@ def add_loop_arguments(p: argparse.ArgumentParser) -> None:
     g.add_argument("--rt-priority", type=number(0, 99, "", "SCHED_FIFO's priorities", integer=True), default=None,
                    help=f"SCHED_FIFO priority 1..99 of the loop thread where permitted, 0: off "
                         f"(default {DEFAULT_RT_PRIORITY}; refused without the privilege, and recorded so)")
-    g.add_argument("--cpu", type=number(0, 1023, "", "Linux's CPU numbers", integer=True), default=None,
+    g.add_argument("--cpu", type=available_cpu, default=None,
                    help="pin the loop thread to this CPU")
     budget_us = number(1.0, 1e6, "us", "a timing budget: 1 us to 1 s")
     g.add_argument("--max-p99-lateness-us", type=budget_us, default=None, help="timing budget (default half a period)")
