@@ -173,7 +173,10 @@ def start_run(channel: str, runs_dir: Path, controller: str, duration_s: float,
         return subprocess.Popen(
             rig("run", "--bus", f"socketcan:{channel}", "--car", "scale10", "--maneuver", "fishhook",
                 "--speed-kph", str(SPEED_KPH_FULL_SCALE), "--controller", controller, "--rate-scale", str(rate_scale),
-                "--duration-s", str(duration_s), "--rt-priority", "10", "--runs-dir", str(runs_dir)),
+                "--duration-s", str(duration_s), "--rt-priority", "10", "--runs-dir", str(runs_dir),
+                # the car on vcan0 is `rig emulate` in another process: to the rig, a real car, which it arms
+                # only after a check record and the operator's yes; this test is the operator
+                "--skip-check", "--yes"),
             stdout=out, stderr=subprocess.STDOUT, cwd=REPO)
 
 
