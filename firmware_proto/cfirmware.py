@@ -41,11 +41,14 @@ CFLAGS = ("-std=c99", "-O2", "-fPIC", "-shared", "-Wall", "-Wextra", "-Werror", 
 RX_FRAMES = ("RIG_COMMAND", "BRAKE_CMD", "DRIVE_CMD", "RIG_HEARTBEAT")  # enum car_fw_rx
 TX_FRAMES = ("IMU_ACCEL", "IMU_GYRO", "WHEEL_SPEED", "STEER_MEAS", "CAR_STATUS", "CAR_DIAG")  # enum car_fw_tx
 FAULTS = (None, Fault.UNKNOWN_ID, Fault.WRONG_LENGTH, Fault.BAD_CRC, Fault.OUT_OF_RANGE, Fault.COUNTER_REPEATED,
-          Fault.COUNTER_JUMP, Fault.NOT_VALID)  # enum car_fw_fault
+          Fault.COUNTER_JUMP, Fault.NOT_VALID, Fault.STALE_CHALLENGE)  # enum car_fw_fault
 ARM_REFUSED = ("", "repeated RIG_COMMAND", "session token", "state", "heartbeat requests E-stop",
-               "no valid command frames")  # enum car_fw_arm_refused
+               "no valid command frames", "locked out after a wrong session token",
+               "clock did not keep pace with the ticks")  # enum car_fw_arm_refused
+CLEAR_REFUSED = ("", "repeated RIG_COMMAND", "locked out after a wrong session token", "session token",
+                 "heartbeat requests E-stop", "wheels turning", "brake demanded", "throttle demanded")
 CAUSES = ((1, "BRAKE_CMD"), (2, "DRIVE_CMD"), (4, "RIG_HEARTBEAT"), (8, "BRAKE_CMD invalid"),
-          (16, "BRAKE_CMD error score"))
+          (16, "BRAKE_CMD error score"), (32, "clock"))
 SENSOR_SIGNALS = {  # car_fw_sensors_t field order
     "IMU_ACCEL": ("accel_x_mps2", "accel_y_mps2", "accel_z_mps2"),
     "IMU_GYRO": ("gyro_x_radps", "gyro_y_radps", "gyro_z_radps"),
@@ -67,6 +70,8 @@ class CanFrame(ctypes.Structure):
 class Config(ctypes.Structure):
     _fields_ = [("brake_timeout", ctypes.c_uint64), ("drive_timeout", ctypes.c_uint64),
                 ("heartbeat_timeout", ctypes.c_uint64), ("boot_time", ctypes.c_uint64),
+                ("challenge_period", ctypes.c_uint64), ("arm_lockout", ctypes.c_uint64),
+                ("tick_period", ctypes.c_uint64),
                 ("tx_period", ctypes.c_uint64 * len(TX_FRAMES)), ("low_battery_raw", ctypes.c_uint16),
                 ("max_delta_counter", ctypes.c_uint8), ("error_window", ctypes.c_uint8),
                 ("error_budget", ctypes.c_uint8), ("error_leak_frames", ctypes.c_uint8),
@@ -84,7 +89,8 @@ class Sensors_t(ctypes.Structure):
 
 class Counts_t(ctypes.Structure):
     _fields_ = [(name, ctypes.c_uint32) for name in ("accepted", "bad_crc", "wrong_length", "out_of_range",
-                                                     "counter_repeated", "counter_jump", "not_valid")]
+                                                     "counter_repeated", "counter_jump", "not_valid",
+                                                     "stale_challenge")]
 
 
 def cache_dir() -> Path:
@@ -160,6 +166,8 @@ def library(defines: Iterable[str] = ()) -> ctypes.CDLL:
         "car_fw_rx_timed_out": ([P, I, U64], ctypes.c_bool), "car_fw_rejected": ([P], ctypes.c_uint32),
         "car_fw_counts": ([P, I, ctypes.POINTER(Counts_t)], None), "car_fw_unknown": ([P], ctypes.c_uint32),
         "car_fw_latched": ([P], I), "car_fw_arm_refused": ([P], I), "car_fw_brake_score": ([P], ctypes.c_uint16),
+        "car_fw_challenge": ([P], ctypes.c_uint8), "car_fw_clear_refused": ([P], I),
+        "car_fw_clock_ok": ([P], ctypes.c_bool),
     }
     for name, (args, res) in sig.items():
         fn = getattr(lib, name)
@@ -178,6 +186,8 @@ def c_config(config: FirmwareConfig, codec: Codec, time_unit_s: float = 1e-6, ra
     low_raw = next(r for r in range(1025) if not r * scale < config.low_battery_V)
     out = Config(brake_timeout=units(config.brake_timeout_s), drive_timeout=units(config.drive_timeout_s),
                  heartbeat_timeout=units(config.heartbeat_timeout_s), boot_time=units(config.boot_time_s),
+                 challenge_period=units(config.challenge_period_s), arm_lockout=units(config.arm_lockout_s),
+                 tick_period=units(config.tick_s),
                  low_battery_raw=low_raw, max_delta_counter=config.max_delta_counter,
                  error_window=config.error_window, error_budget=config.error_budget,
                  error_leak_frames=config.error_leak_frames, error_leak_budget=config.error_leak_budget)
@@ -247,7 +257,8 @@ class CFirmware:
         self.state_buf = ctypes.create_string_buffer(self.lib.car_fw_sizeof())
         self.host = ctypes.create_string_buffer(self.lib.car_host_sizeof())
         self.lib.car_host_init(self.host)
-        self._random = random.Random(token_seed)
+        # a seeded PRNG only in tests; else the OS's source (os.urandom), as the reference
+        self._random = random.Random(token_seed) if token_seed is not None else random.SystemRandom()
         self._fill_random()
         self.c_config = c_config(config, self.codec, time_unit_s, rate_scale)
         check = self.lib.car_fw_init(self.state_buf, ctypes.byref(self.c_config), self.units(start_s), self.host)
@@ -300,6 +311,30 @@ class CFirmware:
     def brake_score(self) -> int:
         """BRAKE_CMD's long-horizon error score (Firmware.brake_score)."""
         return int(self.lib.car_fw_brake_score(self.state_buf))
+
+    @property
+    def challenge(self) -> int:
+        """The current freshness challenge (IMU_ACCEL.challenge; Firmware.challenge.current)."""
+        return int(self.lib.car_fw_challenge(self.state_buf))
+
+    @property
+    def clock_ok(self) -> bool:
+        return bool(self.lib.car_fw_clock_ok(self.state_buf))
+
+    @property
+    def clear_refused_code(self) -> int:
+        return int(self.lib.car_fw_clear_refused(self.state_buf))
+
+    @property
+    def clear_refused(self) -> str:
+        return CLEAR_REFUSED[self.clear_refused_code]
+
+    def step(self, t_s: float) -> None:
+        """One board tick (car_fw_step) with the host HAL clock at t_s (32-bit HAL units, wrapping): queued
+        frames received, update, the outputs and due frames into the host HAL (Firmware.step's clock check)."""
+        self.lib.car_host_set_time(self.host, self.units(t_s) & 0xFFFFFFFF)
+        self.lib.car_fw_step(self.state_buf)
+        self._after(t_s)
 
     @property
     def arm_refused_code(self) -> int:

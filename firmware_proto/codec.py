@@ -48,6 +48,7 @@ class Fault(str, enum.Enum):
     COUNTER_REPEATED = "counter_repeated"
     COUNTER_JUMP = "counter_jump"
     NOT_VALID = "not_valid"  # intact and in sequence, but the frame's supervision is not VALID (rx_check)
+    STALE_CHALLENGE = "stale_challenge"  # intact, but it echoes none of the receiver's live challenges (rx_check)
 
 
 class FrameError(sim.InputError, ValueError):

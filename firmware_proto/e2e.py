@@ -209,3 +209,64 @@ class Supervision:
         elif self.ok_count >= c.min_ok_invalid and self.error_count <= c.max_error_invalid:
             self.state = SMState.VALID
         return self.state
+
+
+# ---- freshness: the car's challenge, echoed by every BRAKE_CMD ------------------------------------------------
+#
+# A 4-bit counter and a CRC cannot tell a live sender from a recording of one: a replayed cycle of 16 recorded
+# frames is byte for byte a live sender. Freshness therefore comes from the receiver: the car sends a challenge
+# (IMU_ACCEL.challenge, every 1 ms), draws a new one every challenge period, and takes a frame carrying
+# CHALLENGE_SIGNAL (BRAKE_CMD) as new data only if it echoes the current challenge or the one before it (the
+# frames in flight when it changed). A recording made before the live sender stopped echoes challenges that the
+# car has retired; the car never redraws one of its last CHALLENGE_HISTORY, so a recording spanning less than
+# that never matches again (see README, Safety). C twin: car_fw.c (challenge_issue), tied by the differential test.
+
+CHALLENGE_SIGNAL = "challenge"  # the DBC signal of the challenge in IMU_ACCEL and its echo in BRAKE_CMD
+CHALLENGE_NONE = 0  # never issued: what the rig echoes before it has heard a challenge
+CHALLENGE_VALUES = 255  # challenges are 1..255
+CHALLENGE_HISTORY = 64  # a new challenge is never one of the previous 64 issued
+
+
+class Challenge:
+    """The car's freshness challenge: current and previous value, and the history a new draw avoids.
+
+    `draw` returns a random integer 1..65535 (the session token's source: os.urandom on the host, a hardware
+    RNG on a board, a seeded PRNG only in tests). A new challenge is the (draw mod free)-th value of 1..255
+    not among the last CHALLENGE_HISTORY issued: uniform over the free values (bias under 0.3 %), no retry
+    loop, and never a recently retired value.
+    """
+
+    def __init__(self, draw):
+        self._draw = draw
+        self._ring = [CHALLENGE_NONE] * CHALLENGE_HISTORY
+        self._used = [False] * (CHALLENGE_VALUES + 1)
+        self._count = 0
+        self._top = 0
+        self.current = CHALLENGE_NONE
+        self.issue()
+        self.previous = self.current
+
+    def issue(self) -> int:
+        """Draw and return the next challenge; the current one becomes the previous one."""
+        free = CHALLENGE_VALUES - self._count
+        k = self._draw() % free
+        value = 0
+        for v in range(1, CHALLENGE_VALUES + 1):
+            if not self._used[v]:
+                if k == 0:
+                    value = v
+                    break
+                k -= 1
+        if self._count == CHALLENGE_HISTORY:
+            self._used[self._ring[self._top]] = False
+        else:
+            self._count += 1
+        self._ring[self._top] = value
+        self._used[value] = True
+        self._top = (self._top + 1) % CHALLENGE_HISTORY
+        self.previous, self.current = self.current, value
+        return value
+
+    def accepts(self, echo: int) -> bool:
+        """True if `echo` is the current challenge or the previous one."""
+        return echo == self.current or echo == self.previous

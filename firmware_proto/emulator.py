@@ -177,7 +177,7 @@ class EmulatedCar:
                 return self.firmware.frame(name, self.t_s)
             raise KeyError(f"the emulated car has no source for frame {name}")
         if name in FRAME_SIGNALS:
-            values = self.sensors.values(name, self.t_s)
+            values = self.firmware.sensor_values(name, self.sensors.values(name, self.t_s))
         elif name == "CAR_STATUS":
             values = self.firmware.status_values(self.t_s, self.sensors.battery_V(self.t_s))
         elif name == "CAR_DIAG":

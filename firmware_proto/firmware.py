@@ -50,7 +50,8 @@ from dataclasses import dataclass
 
 import can
 
-from firmware_proto.codec import CarState, Codec, RigCommand
+from firmware_proto import e2e
+from firmware_proto.codec import CarState, Codec, RigCommand, round_half_away
 from firmware_proto.e2e import SMState, SupervisionConfig
 from firmware_proto.rx_check import RxChecker, RxResult
 from sim.config import require
@@ -60,6 +61,9 @@ DIAG_MAX = 4095  # the 12-bit counters of CAR_DIAG saturate here
 TOKEN_MAX = 0xFFFF
 BRAKE_INVALID = "BRAKE_CMD invalid"  # the latched cause of an error-budget fail-safe
 BRAKE_SCORE = "BRAKE_CMD error score"  # the latched cause of a long-horizon error-score fail-safe
+CLOCK = "clock"  # the latched cause of a clock that did not advance with the ticks
+CLOCK_WINDOW_TICKS = 16  # the clock is checked over this many ticks: it must advance 1/2..2x their nominal time
+CLEAR_WHEEL_RAW = 20  # CLEAR leaves E-stop only with every wheel at most this raw speed (x 0.05 = 1 rad/s)
 
 
 @dataclass(frozen=True)
@@ -80,6 +84,9 @@ class FirmwareConfig:
     error_budget: int = 4  # more invalid BRAKE_CMD frames than this in the window: fail-safe
     error_leak_frames: int = 64  # D: an invalid BRAKE_CMD adds D to the error score, a new valid one drains 1
     error_leak_budget: int = 8  # B: an error score above B * D while armed: fail-safe
+    challenge_period_s: float = 0.004  # P: a new freshness challenge this often; BRAKE_CMD echoes it
+    arm_lockout_s: float = 0.250  # after an ARM or CLEAR with a wrong token, ARM and CLEAR are ignored this long
+    tick_s: float = 0.001  # the nominal tick (Firmware.step); the clock must keep pace with it
     version: tuple[int, ...] = (0, 1, 0)
 
     def __post_init__(self):
@@ -110,6 +117,14 @@ class FirmwareConfig:
                  "invalid BRAKE_CMD beyond the drain, in units of error_leak_frames: at least 2, as one corrupted "
                  "frame costs two errors (its CRC, then the next frame's counter jump); at most 16, so a replayed "
                  "5-frame cycle fails safe within about 0.1 s", integer=True)
+        _bounded(self.challenge_period_s, "challenge_period_s", 0.002, 0.010, "s",
+                 "at least 2 BRAKE_CMD periods, so the rig's round trip (IMU_ACCEL in, BRAKE_CMD out) fits in one; "
+                 "at most 10 ms, as a recording outlives the live sender by up to 2 periods", )
+        _bounded(self.arm_lockout_s, "arm_lockout_s", 0.050, 2.0, "s",
+                 "at least 50 ms, so blind guessing of the 16-bit token takes at least 55 min on average; at most "
+                 "2 s, the wait a rig with a stale token pays")
+        _bounded(self.tick_s, "tick_s", 0.0005, 0.005, "s",
+                 "the firmware tick: 0.5..5 ms (the BRAKE_CMD period is 1 ms, the fastest watchdog 3 ms)")
         require(len(self.version) == 3 and 0 <= self.version[0] <= 15
                 and all(0 <= v <= 63 for v in self.version[1:]), "version",
                 "[major 0..15, minor 0..63, patch 0..63]", self.version)
@@ -163,26 +178,49 @@ class Firmware:
         self.brake_timeout_s = config.brake_timeout_s / rate_scale
         self.drive_timeout_s = config.drive_timeout_s / rate_scale
         self.heartbeat_timeout_s = config.heartbeat_timeout_s / rate_scale
+        self.challenge_period_s = config.challenge_period_s / rate_scale
+        self.arm_lockout_s = config.arm_lockout_s / rate_scale
+        self.tick_s = config.tick_s / rate_scale
+        # the session token and the challenge from a proper random source: os.urandom, a seed only in tests
+        self._random = random.Random(token_seed) if token_seed is not None else random.SystemRandom()
+        self.token = 0
+        self._new_token()
+        self.challenges = e2e.Challenge(self._draw)  # the freshness challenge BRAKE_CMD must echo
+        self._challenge_next_s = start_s + self.challenge_period_s
         self.rx = RxChecker(self.codec, receiver="CAR", supervision=config.supervision(), rate_scale=rate_scale,
                             timeouts_s={"BRAKE_CMD": self.brake_timeout_s, "DRIVE_CMD": self.drive_timeout_s,
-                                        "RIG_HEARTBEAT": self.heartbeat_timeout_s})
+                                        "RIG_HEARTBEAT": self.heartbeat_timeout_s},
+                            freshness={"BRAKE_CMD": self.challenges})
         self.start_s = start_s
         self.state = CarState.BOOT
         self.transitions: deque[Transition] = deque(maxlen=256)
         self.latched: frozenset[str] = frozenset()  # failsafe causes, kept until FAILSAFE is left
         self.arm_refused = ""  # why the latest ARM was refused ("" if it was not)
+        self.clear_refused = ""  # why the latest CLEAR was refused ("" if it was not)
+        self._lockout_until_s = float("-inf")  # ARM and CLEAR ignored before this (after a wrong token)
+        self._wheel_raw_max: int | None = None  # the largest |wheel speed| of the latest WHEEL_SPEED sent, raw
+        self._wheel_scale = self.codec.db.get_message_by_name("WHEEL_SPEED").signals[-1].scale
+        self.clock_ok = True  # the latest clock window (CLOCK_WINDOW_TICKS ticks of step) was right
+        self._clock_ticks = 0
+        self._clock_ref_s = start_s
         self._rejected_at_status = 0
         self.brake_score = 0  # the long-horizon error score of BRAKE_CMD (a leaky bucket), reset on arming
         self._score_limit = config.error_leak_budget * config.error_leak_frames
-        self._random = random.Random(token_seed)
-        self.token = 0
-        self._new_token()
+
+    @property
+    def challenge(self) -> int:
+        """The current freshness challenge (IMU_ACCEL.challenge)."""
+        return self.challenges.current
+
+    def _draw(self) -> int:
+        """16 random bits, 1..65535 (the host HAL's car_hal_random16 is fed the same draws)."""
+        return self._random.randint(1, TOKEN_MAX)
 
     def _new_token(self) -> None:
         """A session token 1..65535 other than the current one."""
         old = self.token
         while self.token in (0, old):
-            self.token = self._random.randint(1, TOKEN_MAX)
+            self.token = self._draw()
 
     def _go(self, new: CarState, t_s: float, reason: str) -> None:
         if new != self.state:
@@ -233,24 +271,60 @@ class Firmware:
             if self.state in (CarState.ARMED, CarState.FAILSAFE):
                 self._go(CarState.DISARMED, t_s, "DISARM command")
         elif command == RigCommand.CLEAR:
-            if self.state not in (CarState.ESTOP, CarState.FAILSAFE):
-                return
-            if not new or token != self.token:
-                self._new_token()
-            elif self.state == CarState.FAILSAFE or not self._estop_requested():
-                self._go(CarState.DISARMED, t_s, "CLEAR command")
+            if self.state in (CarState.ESTOP, CarState.FAILSAFE):
+                self._clear(token, new, t_s)
         elif command == RigCommand.ARM:
             self._arm(token, new, t_s)
 
+    def _token_refusal(self, token: int, new: bool, t_s: float) -> str:
+        """Why an ARM or CLEAR is refused before its content counts ("" if it is not): repeated, locked out (no
+        token compared, none changed), or a wrong token (which starts the lockout)."""
+        if not new:
+            return "repeated RIG_COMMAND"
+        if t_s < self._lockout_until_s:
+            return "locked out after a wrong session token"
+        if token != self.token:
+            self._lockout_until_s = t_s + self.arm_lockout_s
+            return f"session token {token}, expected the car's current {self.token}"
+        return ""
+
+    def _unsafe_to_clear(self) -> str:
+        """Why E-stop may not be left now ("" if it may): the heartbeat's E-stop bit, wheels turning (or no
+        wheel speed known), a brake or throttle demanded by the newest BRAKE_CMD or DRIVE_CMD."""
+        brake, drive = self.rx.latest("BRAKE_CMD"), self.rx.latest("DRIVE_CMD")
+        if self._estop_requested():
+            return "heartbeat requests E-stop"
+        if self._wheel_raw_max is None or self._wheel_raw_max > CLEAR_WHEEL_RAW:
+            return "wheels turning"
+        if brake is not None and any(brake.values[f"brake_duty_{w}"] != 0 for w in ("fl", "fr", "rl", "rr")):
+            return "brake demanded"
+        if drive is not None and drive.values["throttle"] != 0:
+            return "throttle demanded"
+        return ""
+
+    def _clear(self, token: int, new: bool, t_s: float) -> None:
+        """FAILSAFE or ESTOP -> DISARMED on a new CLEAR with the current token; E-stop only when safe."""
+        why = self._token_refusal(token, new, t_s)
+        if not why and self.state == CarState.ESTOP:
+            why = self._unsafe_to_clear()
+        self.clear_refused = why
+        if not why:
+            self._go(CarState.DISARMED, t_s, "CLEAR command")
+        elif not why.startswith("locked out"):
+            self._new_token()
+
     def _arm(self, token: int, new: bool, t_s: float) -> None:
-        """Arm if allowed, else record why not and change the token."""
+        """Arm if allowed, else record why not and change the token (not while locked out)."""
         if self.state == CarState.ARMED:
             return
         invalid = [name for name in COMMAND_FRAMES if not self.rx.valid(name, t_s)]
-        if not new:
-            self.arm_refused = "repeated RIG_COMMAND"
-        elif token != self.token:
-            self.arm_refused = f"session token {token}, expected the car's current {self.token}"
+        refused = self._token_refusal(token, new, t_s)
+        if refused:
+            self.arm_refused = refused
+            if refused.startswith("locked out"):
+                return
+        elif not self.clock_ok:
+            self.arm_refused = "clock did not keep pace with the ticks"
         elif self.state != CarState.DISARMED:
             self.arm_refused = f"state is {self.state.name}, expected DISARMED"
         elif self._estop_requested():
@@ -263,8 +337,45 @@ class Firmware:
             return
         self._new_token()
 
+    def step(self, t_s: float) -> Demand:
+        """One tick of the board (car_fw_step): the clock check, then update. Every CLOCK_WINDOW_TICKS calls the
+        clock must have advanced half to twice their nominal time (tick_s each), else the clock is wrong (frozen,
+        slowed or running away): armed, the car fails safe (cause CLOCK), and ARM is refused until a window is
+        right again. A frozen clock would otherwise stop every watchdog."""
+        self._clock_ticks += 1
+        if self._clock_ticks >= CLOCK_WINDOW_TICKS:
+            elapsed = t_s - self._clock_ref_s
+            nominal = CLOCK_WINDOW_TICKS * self.tick_s
+            self.clock_ok = nominal / 2 <= elapsed <= 2 * nominal
+            self._clock_ticks, self._clock_ref_s = 0, t_s
+        if not self.clock_ok and self.state == CarState.ARMED:
+            self._go(CarState.FAILSAFE, t_s, f"clock advanced wrongly over {CLOCK_WINDOW_TICKS} ticks")
+            self.latched = frozenset({CLOCK})
+        return self.update(t_s)
+
+    def _rotate_challenge(self, t_s: float) -> None:
+        """A new challenge once per challenge period (one draw however late the tick)."""
+        if t_s >= self._challenge_next_s:
+            self.challenges.issue()
+            late = t_s - self._challenge_next_s
+            self._challenge_next_s = (self._challenge_next_s if late < self.challenge_period_s else t_s) \
+                + self.challenge_period_s
+
+    def sensor_values(self, name: str, values: dict[str, float]) -> dict[str, float]:
+        """The application values of sensor frame `name` as the car sends them: IMU_ACCEL carries the current
+        challenge; WHEEL_SPEED's speeds are noted (CLEAR needs the car stopped)."""
+        values = dict(values)
+        if name == "IMU_ACCEL":
+            values[e2e.CHALLENGE_SIGNAL] = self.challenges.current
+        elif name == "WHEEL_SPEED":
+            lo, hi = self.codec.limits("WHEEL_SPEED", "wheel_speed_fl_radps")
+            self._wheel_raw_max = max(int(round_half_away(abs(min(max(v, lo), hi)) / self._wheel_scale))
+                                      for v in values.values())
+        return values
+
     def update(self, t_s: float) -> Demand:
-        """Run the boot timer, watchdogs and error budget at t_s and return the actuator demand."""
+        """Run the boot timer, watchdogs, error budget and challenge at t_s and return the actuator demand."""
+        self._rotate_challenge(t_s)
         if self.state == CarState.BOOT and t_s - self.start_s >= self.config.boot_time_s:
             self._go(CarState.DISARMED, t_s, "boot complete")
         if self.state == CarState.ARMED:
@@ -300,6 +411,8 @@ class Firmware:
             "fault_rig_heartbeat_timeout": "RIG_HEARTBEAT" in stale,
             "fault_estop_requested": self._estop_requested() or self.state == CarState.ESTOP,
             "fault_arm_refused": bool(self.arm_refused),
+            "fault_clear_refused": bool(self.clear_refused),
+            "fault_clock": not self.clock_ok or CLOCK in self.latched,
             "fault_brake_cmd_invalid": bool({BRAKE_INVALID, BRAKE_SCORE} & stale)
                                        or self.rx.state("BRAKE_CMD") == SMState.INVALID,
         }
@@ -322,6 +435,6 @@ class Firmware:
             "fw_major": major, "fw_minor": minor, "fw_patch": patch,
             "rejected_crc": min(totals.bad_crc, DIAG_MAX),
             "rejected_counter": min(totals.counter_repeated + totals.counter_jump, DIAG_MAX),
-            "rejected_other": min(totals.wrong_length + totals.unknown_id + totals.out_of_range + totals.not_valid,
-                                  DIAG_MAX),
+            "rejected_other": min(totals.wrong_length + totals.unknown_id + totals.out_of_range + totals.not_valid
+                                  + totals.stale_challenge, DIAG_MAX),
         }

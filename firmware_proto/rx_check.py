@@ -20,7 +20,9 @@ the ID at all) for the timeout resets the machine to NODATA at the next frame, k
 reference: a repeated counter is never new data, however long the silence before it, and a sender
 that keeps sending bad frames stays INVALID until its window is clean. An event frame (no DBC
 period, RIG_COMMAND) has no timeout and no window: it is ok unless ERROR or REPEATED, and the
-receiver's own rules (the car's session token) decide what it may do. Every interval between two
+receiver's own rules (the car's session token) decide what it may do. A frame given a freshness check
+(`freshness`: the car's e2e.Challenge for BRAKE_CMD) whose echoed challenge the receiver no longer
+accepts is not intact: status ERROR, fault STALE_CHALLENGE, whatever its counter. Every interval between two
 new valid frames of a cyclic frame longer than GAP_PERIODS periods is recorded as a gap (start, length).
 validation.decode runs the same machine, compiled, over whole logs.
 """
@@ -68,12 +70,14 @@ class RxCounts:
     counter_repeated: int = 0
     counter_jump: int = 0
     unknown_id: int = 0
+    stale_challenge: int = 0  # intact but echoing a retired challenge (status ERROR)
     not_valid: int = 0  # good status but supervision not VALID (starting up, or recovering from errors)
     lost: int = 0  # frames skipped by tolerated counter jumps (OKSOMELOST)
     timeouts: int = 0  # supervision resets after no new valid data for the timeout
     gaps: int = 0  # intervals between new valid frames longer than GAP_PERIODS periods
 
-    REJECTIONS = ("bad_crc", "wrong_length", "out_of_range", "counter_repeated", "counter_jump", "unknown_id")
+    REJECTIONS = ("bad_crc", "wrong_length", "out_of_range", "counter_repeated", "counter_jump", "unknown_id",
+                  "stale_challenge")
 
     @property
     def rejected(self) -> int:
@@ -136,6 +140,7 @@ _FAULT_FIELD = {
     Fault.COUNTER_JUMP: "counter_jump",
     Fault.UNKNOWN_ID: "unknown_id",
     Fault.NOT_VALID: "not_valid",
+    Fault.STALE_CHALLENGE: "stale_challenge",
 }
 
 
@@ -145,8 +150,9 @@ class RxChecker:
     def __init__(self, codec: Codec, receiver: str | None = None, frames: Iterable[str] | None = None, *,
                  timeout_periods: float = 10.0, timeouts_s: Mapping[str, float] | None = None,
                  max_delta_counter: int | None = None, supervision: SupervisionConfig | None = None,
-                 rate_scale: float = 1.0):
-        """Track `frames`, or all frames not sent by `receiver`; timeouts_s overrides per frame.
+                 rate_scale: float = 1.0, freshness: Mapping[str, e2e.Challenge] | None = None):
+        """Track `frames`, or all frames not sent by `receiver`; timeouts_s overrides per frame; `freshness`
+        gives frames (with an e2e.CHALLENGE_SIGNAL) the challenge their echo must match.
 
         `max_delta_counter`, when given, overrides the one in `supervision` (default SupervisionConfig()).
         """
@@ -170,6 +176,10 @@ class RxChecker:
             default = None if scaled is None else timeout_periods * scaled
             self._tracks[name] = _Track(overrides.get(name, default) if scaled is not None else None, scaled, sup)
         self._unknown = RxCounts()
+        self.freshness = dict(freshness or {})
+        for name in self.freshness:
+            if e2e.CHALLENGE_SIGNAL not in codec.spec(name).signals or name not in self._tracks:
+                raise ValueError(f"freshness: {name} is not a tracked frame with a {e2e.CHALLENGE_SIGNAL} signal")
 
     @property
     def frames(self) -> tuple[str, ...]:
@@ -197,6 +207,12 @@ class RxChecker:
         if track is None:
             return self._unknown_frame(decoded.name, f"{decoded.name} is not received by this node")
         self._expire(track, t_s)
+        challenge = self.freshness.get(decoded.name)
+        if challenge is not None and not challenge.accepts(int(decoded.values[e2e.CHALLENGE_SIGNAL])):
+            return self._reject(decoded.name, track, Fault.STALE_CHALLENGE,
+                                f"{decoded.name}: challenge {int(decoded.values[e2e.CHALLENGE_SIGNAL])} is neither "
+                                f"the current {challenge.current} nor the previous {challenge.previous}",
+                                Status.ERROR, None, t_s)
         status = e2e.counter_status(track.reference, decoded.counter, self.max_delta_counter)
         previous = track.reference
         if status != Status.REPEATED:

@@ -22,7 +22,7 @@ from dataclasses import replace
 import can
 
 from firmware_proto import e2e
-from firmware_proto.cfirmware import CFirmware, Sensors_t, to_c_frame
+from firmware_proto.cfirmware import CLEAR_REFUSED, CFirmware, Sensors_t, to_c_frame
 from firmware_proto.codec import Codec, RigCommand, Transmitter
 from firmware_proto.firmware import Firmware, FirmwareConfig
 
@@ -34,7 +34,8 @@ TX = ("IMU_ACCEL", "IMU_GYRO", "WHEEL_SPEED", "STEER_MEAS", "CAR_STATUS", "CAR_D
 FAULTS = ("crc", "dlc", "range", "repeat", "jump", "unknown", "extended", "remote", "error", "car_frame")
 OUT_OF_RANGE = {"BRAKE_CMD": ("brake_duty_rl", 1001, 1023), "DRIVE_CMD": ("steer_cmd_rad", 15001, 32767),
                 "RIG_HEARTBEAT": ("rig_state", 4, 7), "RIG_COMMAND": ("command", 5, 15)}
-ARM_REASONS = ("", "repeated RIG_COMMAND", "session token", "state is", "heartbeat requests E-stop", "no valid")
+ARM_REASONS = ("", "repeated RIG_COMMAND", "session token", "state is", "heartbeat requests E-stop", "no valid",
+               "locked out", "clock")
 
 
 class Mismatch(AssertionError):
@@ -44,6 +45,11 @@ class Mismatch(AssertionError):
 def arm_reason_code(reason: str) -> int:
     """The C core's enum car_fw_arm_refused of a reference Firmware.arm_refused text."""
     return 0 if not reason else next(i for i, p in enumerate(ARM_REASONS) if i and reason.startswith(p))
+
+
+def clear_reason_code(reason: str) -> int:
+    """The C core's enum car_fw_clear_refused of a reference Firmware.clear_refused text."""
+    return 0 if not reason else next(i for i, p in enumerate(CLEAR_REFUSED) if i and reason.startswith(p))
 
 
 def units_of(seconds: float) -> int:
@@ -84,6 +90,10 @@ class Pair:
             self.fail(f"arm refused: reference {py.arm_refused!r}, C {c.arm_refused!r}")
         if py.latched != c.latched:
             self.fail(f"latched: reference {sorted(py.latched)}, C {sorted(c.latched)}")
+        if (py.challenge, clear_reason_code(py.clear_refused), py.clock_ok) != \
+                (c.challenge, c.clear_refused_code, c.clock_ok):
+            want = (py.challenge, py.clear_refused, py.clock_ok)
+            self.fail(f"challenge, CLEAR refused, clock ok: reference {want}, C {c.challenge, c.clear_refused, c.clock_ok}")
         if self.compare_score and py.brake_score != c.brake_score:
             self.fail(f"BRAKE_CMD error score: reference {py.brake_score}, C {c.brake_score}")
         for name in CYCLIC:
@@ -98,6 +108,8 @@ class Pair:
             self.seen.add("score above the limit")
         if py.arm_refused:
             self.seen.add(f"arm refused {arm_reason_code(py.arm_refused)}")
+        if py.clear_refused:
+            self.seen.add(f"clear refused {py.clear_refused.split()[0]}")
         for cause in py.latched:
             self.seen.add(f"latched {cause}")
 
@@ -105,7 +117,8 @@ class Pair:
     def values(self, name: str) -> dict:
         r = self.rng
         if name == "BRAKE_CMD":
-            return {f"brake_duty_{w}": r.choice((0, 1000, r.randrange(1001))) / 1000 for w in ("fl", "fr", "rl", "rr")}
+            duty = {f"brake_duty_{w}": r.choice((0, 1000, r.randrange(1001))) / 1000 for w in ("fl", "fr", "rl", "rr")}
+            return {**duty, "challenge": self.py.challenge}  # the rig echoes the car's newest challenge
         if name == "DRIVE_CMD":
             return {"steer_cmd_rad": r.randrange(-15000, 15001) / 1e4, "throttle": r.randrange(-1000, 1001) / 1e3}
         if name == "RIG_HEARTBEAT":
@@ -162,7 +175,7 @@ class Pair:
             source = {"IMU_ACCEL": raw["accel"], "IMU_GYRO": raw["gyro"], "WHEEL_SPEED": raw["wheel_speed"],
                       "STEER_MEAS": [raw["steer"]]}[name]
             app = [sig for sig in signals if sig.name not in ("crc", "counter")]
-            values = {sig.name: v * sig.scale + sig.offset for sig, v in zip(app, source)}
+            values = self.py.sensor_values(name, {sig.name: v * sig.scale + sig.offset for sig, v in zip(app, source)})
         want = self.car_tx.message(name, values)
         got = self.c.frame_raw(name, self.t, s)
         self.history.append(f"t={self.t} send {name}: {bytes(want.data).hex()}")
@@ -184,6 +197,19 @@ class Pair:
                 if mask & (1 << i):
                     self.feed(self.good(name), f"good {name}")
             self.update()
+
+    def op_stopped(self, n: int) -> None:
+        """The car at rest (a WHEEL_SPEED of zeros sent), then n rounds of released BRAKE_CMD and zero throttle,
+        1 ms apart: what CLEAR needs to leave E-stop."""
+        self.send("WHEEL_SPEED", {"accel": [0] * 3, "gyro": [0] * 3, "wheel_speed": [0] * 4, "steer": 0, "battery": 400})
+        for _ in range(n):
+            self.advance(1049)
+            brake = {f"brake_duty_{w}": 0.0 for w in ("fl", "fr", "rl", "rr")}
+            self.feed(self.good("BRAKE_CMD", {**brake, "challenge": self.py.challenge}), "released BRAKE_CMD")
+            self.feed(self.good("DRIVE_CMD", {"steer_cmd_rad": 0.0, "throttle": 0.0}), "zero-throttle DRIVE_CMD")
+            self.feed(self.good("RIG_HEARTBEAT"), "good RIG_HEARTBEAT")
+            self.update()
+        self.seen.add("stopped")
 
     def op_ahead(self, n: int, ahead: int, mask: int) -> None:
         """n rounds of good frames stamped `ahead` units after the update that follows them (a receive clock
@@ -296,7 +322,9 @@ class Pair:
 def random_op(r: random.Random) -> tuple:
     """One op, weighted so that a stream arms the car and then breaks it in every way."""
     kind = r.choices(("cycle", "command", "fault", "burst", "wait", "wait_to", "send", "estop_beat", "update",
-                      "ahead", "replay"), weights=(30, 14, 20, 6, 4, 5, 10, 2, 3, 4, 2))[0]
+                      "ahead", "replay", "stopped"), weights=(30, 14, 20, 6, 4, 5, 10, 2, 3, 4, 2, 3))[0]
+    if kind == "stopped":
+        return ("stopped", r.randint(1, 300))
     if kind == "replay":
         return ("replay", r.randint(2, 24), r.choice((r.randint(1, 60), r.randint(60, 400))),
                 r.choice((1049, 1049, 1000, r.randint(500, 2000))))
@@ -330,14 +358,16 @@ def random_config(r: random.Random) -> FirmwareConfig:
                           boot_time_s=r.randint(0, 60000) * UNIT_S, low_battery_V=r.uniform(6.0, 8.4),
                           max_delta_counter=r.randint(1, 3), error_window=window,
                           error_budget=r.randint(0, (window - 1) // 2), error_leak_frames=r.randint(17, 96),
-                          error_leak_budget=r.randint(2, 16), version=(r.randint(0, 15), r.randint(0, 63),
+                          error_leak_budget=r.randint(2, 16), challenge_period_s=r.randint(2098, 10485) * UNIT_S,
+                          arm_lockout_s=r.randint(52429, 262144) * UNIT_S, tick_s=1049 * UNIT_S, version=(r.randint(0, 15), r.randint(0, 63),
                                                                                  r.randint(0, 63)))
 
 
 def exact(config: FirmwareConfig) -> FirmwareConfig:
     """The config with its times rounded to whole units."""
     return replace(config, **{k: units_of(getattr(config, k)) * UNIT_S for k in
-                              ("brake_timeout_s", "drive_timeout_s", "heartbeat_timeout_s", "boot_time_s")})
+                              ("brake_timeout_s", "drive_timeout_s", "heartbeat_timeout_s", "boot_time_s",
+                               "challenge_period_s", "arm_lockout_s", "tick_s")})
 
 
 def run_stream(seed: int, ops: int, defines=(), config: FirmwareConfig | None = None) -> Pair:

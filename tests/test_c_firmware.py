@@ -29,7 +29,9 @@ MATRIX = {"state BOOT", "state DISARMED", "state ARMED", "state FAILSAFE", "stat
           "fault counter_jump", "fault unknown_id", "fault not_valid",
           "latched BRAKE_CMD", "latched DRIVE_CMD", "latched RIG_HEARTBEAT", "latched BRAKE_CMD invalid",
           "latched BRAKE_CMD error score", "score above the limit", "replay",
-          "arm refused 1", "arm refused 2", "arm refused 3", "arm refused 5",
+          "arm refused 1", "arm refused 2", "arm refused 3", "arm refused 5", "arm refused 6",
+          "fault stale_challenge", "clear refused locked", "clear refused wheels", "clear refused brake",
+          "clear refused session", "stopped",
           *(f"sent {name}" for name in fp.TX)}
 # arm refused 4 ("heartbeat requests E-stop" while DISARMED) cannot happen in the reference: a new valid
 # heartbeat with estop = 1 sends the car to ESTOP, and CLEAR leaves ESTOP only when no heartbeat requests it.
@@ -39,18 +41,20 @@ SEEDS = range(12)
 def scenario(pair: fp.Pair) -> None:
     """Arm, brake, spend the error budget, clear, E-stop by heartbeat, clear with a stale then the current token."""
     for op in [("cycle", 60, 1049, 7), ("command", 1, "stale", False), ("command", 1, "current", False),
+               ("cycle", 250, 1049, 7), ("command", 1, "current", False),
                ("command", 1, "current", True), ("cycle", 5, 1049, 7), ("burst", "crc", 6, 1049),
                ("command", 4, "current", False), ("cycle", 3, 1049, 7), ("command", 1, "current", False),
                ("cycle", 3, 1049, 3), ("wait_to", "RIG_HEARTBEAT", 0), ("wait_to", "RIG_HEARTBEAT", 1),
                ("command", 2, "random", False), ("estop_beat",), ("command", 4, "stale", False),
-               ("command", 4, "current", False), ("cycle", 3, 1049, 7), ("command", 4, "current", False),
-               ("command", 1, "current", False), ("fault", "RIG_COMMAND", "repeat", 0), ("wait", 30000)]:
+               ("stopped", 250), ("command", 4, "current", False), ("cycle", 3, 1049, 7), ("stopped", 3),
+               ("command", 4, "current", False), ("command", 1, "current", False),
+               ("fault", "RIG_COMMAND", "repeat", 0), ("wait", 30000)]:
         pair.apply(op)
 
 
 def replay_scenario(pair: fp.Pair, k: int = 5) -> None:
-    """Arm, replay a k-cycle of recorded BRAKE_CMD until the error score fails safe, clear, arm again (the score
-    starts at 0 on arming), then live frames with one lost BRAKE_CMD in 100."""
+    """Arm, replay a k-cycle of recorded BRAKE_CMD until the car fails safe (its echoed challenges retire: the
+    window's budget), clear, arm again, then live frames with one lost BRAKE_CMD in 100."""
     for op in [("cycle", 60, 1049, 7), ("command", 1, "current", False), ("replay", k, 400, 1049),
                ("command", 4, "current", False), ("cycle", 20, 1049, 7), ("command", 1, "current", False)]:
         pair.apply(op)
@@ -65,13 +69,34 @@ def test_scenario_agrees_and_arms():
     assert {"state ARMED", "latched BRAKE_CMD invalid", "state ESTOP", "braking"} <= pair.seen
 
 
-@pytest.mark.parametrize("k", [5, 9, 17, 23])
-def test_a_replayed_cycle_agrees_and_fills_the_error_score(k):
-    """The reference and the C core agree while a replayed cycle fills the score to the fail-safe, and after."""
+def lossy_scenario(pair: fp.Pair, every: int = 50) -> None:
+    """Arm, then live frames with one BRAKE_CMD in `every` lost for 3 s: 1 in 50 fills the error score (each loss
+    costs an error and the next frame's data) to the fail-safe after about 1.5 s."""
+    for op in [("cycle", 60, 1049, 7), ("command", 1, "current", False)]:
+        pair.apply(op)
+    for _ in range(3000 // every):
+        pair.apply(("cycle", every - 1, 1049, 7))
+        pair.good("BRAKE_CMD")  # lost: never received
+    for mask in (5, 3):  # then DRIVE_CMD, then the heartbeat falls silent while armed
+        for op in [("command", 4, "current", False), ("cycle", 30, 1049, 7), ("command", 1, "current", False),
+                   ("cycle", 120, 1049, mask)]:
+            pair.apply(op)
+
+
+@pytest.mark.parametrize("k", [5, 9, 16, 17, 23, 32])
+def test_a_replayed_cycle_agrees_and_fails_safe(k):
+    """The reference and the C core agree while a replayed cycle (16 and 32 included: byte for byte a live sender
+    but for the challenge) fails safe, and after."""
     pair = fp.Pair(fp.exact(FirmwareConfig()), seed=k, rng_seed=k)
     replay_scenario(pair, k)
-    assert {"latched BRAKE_CMD error score", "score above the limit"} <= pair.seen
+    assert {"latched BRAKE_CMD invalid", "fault stale_challenge", "state FAILSAFE"} <= pair.seen
     assert pair.py.state == CarState.ARMED and pair.py.brake_score < 64  # re-armed; 1 lost in 100 never trips it
+
+
+def test_a_lossy_link_agrees_and_fills_the_error_score():
+    pair = fp.Pair(fp.exact(FirmwareConfig()), seed=7, rng_seed=7)
+    lossy_scenario(pair)
+    assert {"latched BRAKE_CMD error score", "score above the limit"} <= pair.seen
 
 
 def test_seeded_streams_agree_over_the_fault_matrix():
@@ -81,6 +106,9 @@ def test_seeded_streams_agree_over_the_fault_matrix():
     seen |= pair.seen
     pair = fp.Pair(fp.exact(FirmwareConfig()), seed=6)
     replay_scenario(pair)
+    seen |= pair.seen
+    pair = fp.Pair(fp.exact(FirmwareConfig()), seed=7)
+    lossy_scenario(pair)
     seen |= pair.seen
     for seed in SEEDS:
         seen |= fp.run_stream(seed, 300).seen
@@ -100,7 +128,10 @@ def test_generated_streams_agree(config_seed, token_seed, ops):
 
 @pytest.mark.parametrize("flag, rule", [("CAR_FW_BROKEN_IGNORE_BUDGET", "the error budget"),
                                         ("CAR_FW_BROKEN_REPEAT_IS_NEW", "a repeated counter is never new data"),
-                                        ("CAR_FW_BROKEN_NO_LEAK", "the long-horizon error score")])
+                                        ("CAR_FW_BROKEN_NO_LEAK", "the long-horizon error score"),
+                                        ("CAR_FW_BROKEN_NO_FRESHNESS", "a BRAKE_CMD must echo a live challenge"),
+                                        ("CAR_FW_BROKEN_NO_LOCKOUT", "a wrong token locks ARM and CLEAR out"),
+                                        ("CAR_FW_BROKEN_UNSAFE_CLEAR", "E-stop is cleared only when safe")])
 def test_a_broken_build_is_caught(flag, rule):
     """A C build without one rule differs from the reference in the same streams (else the test proves nothing)."""
     pair = fp.Pair(fp.exact(FirmwareConfig()), seed=5, defines=(flag,))
@@ -111,13 +142,13 @@ def test_a_broken_build_is_caught(flag, rule):
 
 
 def test_the_broken_no_leak_build_is_caught_by_behaviour_alone():
-    """Without comparing the score, the replay scenario still tells the broken build apart: the reference fails
-    safe (state, latched cause, released demand), the broken C core keeps braking."""
+    """Without comparing the score, a lossy link (1 BRAKE_CMD in 50 lost) still tells the broken build apart: the
+    reference fails safe (state, latched cause, released demand), the broken C core keeps braking."""
     pair = fp.Pair(fp.exact(FirmwareConfig()), seed=6, defines=("CAR_FW_BROKEN_NO_LEAK",), compare_score=False)
     with pytest.raises(fp.Mismatch, match="state: reference FAILSAFE, C ARMED|latched|demand"):
-        replay_scenario(pair)
+        lossy_scenario(pair)
     clean = fp.Pair(fp.exact(FirmwareConfig()), seed=6, compare_score=False)
-    replay_scenario(clean)
+    lossy_scenario(clean)
 
 
 def test_step_sends_each_frame_at_its_period_through_the_hal():
@@ -129,7 +160,7 @@ def test_step_sends_each_frame_at_its_period_through_the_hal():
     for ms in range(1, 201):
         lib.car_host_set_time(host, ms * 1000)
         for name, values in (("BRAKE_CMD", {"brake_duty_fl": 0.25, "brake_duty_fr": 0.5, "brake_duty_rl": 0.0,
-                                            "brake_duty_rr": 1.0}),
+                                            "brake_duty_rr": 1.0, "challenge": fw.challenge}),
                              ("DRIVE_CMD", {"steer_cmd_rad": -0.2, "throttle": 0.3}),
                              ("RIG_HEARTBEAT", {"rig_state": 2, "estop": 0})):
             lib.car_host_push_rx(host, ctypes.byref(cfirmware.to_c_frame(tx.message(name, values))))
@@ -217,7 +248,8 @@ def _script_run(core: str, ticks: int = 400):
             car.receive(tx.message("DRIVE_CMD", {"steer_cmd_rad": 0.05, "throttle": 0.0}), car.t_s)
         if k < 300:
             car.receive(tx.message("BRAKE_CMD", dict.fromkeys(("brake_duty_fl", "brake_duty_fr", "brake_duty_rl",
-                                                                "brake_duty_rr"), 0.4)), car.t_s)
+                                                                "brake_duty_rr"), 0.4) | {"challenge": car.firmware.challenge}),
+                                   car.t_s)
         if k == 100:
             car.receive(tx.message("RIG_COMMAND", {"command": int(RigCommand.ARM), "session_token": token}), car.t_s)
         frames = car.tick()
@@ -230,7 +262,8 @@ def _script_run(core: str, ticks: int = 400):
 
 
 def test_the_emulated_car_runs_the_c_core_like_the_reference():
-    """Same script, both cores: the same states, brake torques and frames (CAR_STATUS up to its random token)."""
+    """Same script, both cores: the same states, brake torques and frames (CAR_STATUS and IMU_ACCEL up to their
+    random token and challenge)."""
     py_car, py_frames = _script_run("python")
     c_car, c_frames = _script_run("c")
     assert isinstance(c_car.firmware, CFirmware)
@@ -241,9 +274,11 @@ def test_the_emulated_car_runs_the_c_core_like_the_reference():
     for a_tick, b_tick in zip(py_frames, c_frames):
         assert [m.arbitration_id for m in a_tick] == [m.arbitration_id for m in b_tick]
         for a, b in zip(a_tick, b_tick):
-            if a.arbitration_id == codec.spec("CAR_STATUS").frame_id:
+            random_signal = {codec.spec("CAR_STATUS").frame_id: "session_token",
+                             codec.spec("IMU_ACCEL").frame_id: "challenge"}.get(a.arbitration_id)
+            if random_signal is not None:
                 va, vb = dict(codec.decode(a).values), dict(codec.decode(b).values)
-                va.pop("session_token"), vb.pop("session_token")
+                va.pop(random_signal), vb.pop(random_signal)
                 assert va == vb
             else:
                 assert bytes(a.data) == bytes(b.data)
@@ -265,7 +300,7 @@ def test_the_brake_watchdog_holds_across_the_hal_clock_wrap(silence_from_ms):
         lib.car_host_set_time(host, (start_us + ms * 1000) & 0xFFFFFFFF)
         frames = [("DRIVE_CMD", {"steer_cmd_rad": 0.0, "throttle": 0.0}), ("RIG_HEARTBEAT", {"rig_state": 2, "estop": 0})]
         if ms < silence_from_ms:
-            frames.append(("BRAKE_CMD", full))
+            frames.append(("BRAKE_CMD", {**full, "challenge": fw.challenge}))
         if ms == 20:
             frames.append(("RIG_COMMAND", {"command": int(RigCommand.ARM), "session_token": fw.token}))
         for name, values in frames:

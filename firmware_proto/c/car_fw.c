@@ -41,6 +41,9 @@ int car_fw_config_check(const car_fw_config_t *c)
     if (c->error_leak_budget < 2u || c->error_leak_budget > 16u) {
         return -7;
     }
+    if (c->challenge_period == 0u || c->arm_lockout == 0u || c->tick_period == 0u) {
+        return -8;
+    }
     return 0;
 }
 
@@ -104,6 +107,7 @@ static void count_fault(car_fw_counts_t *c, int fault)
     case CAR_FW_FAULT_OUT_OF_RANGE: c->out_of_range++; break;
     case CAR_FW_FAULT_COUNTER_REPEATED: c->counter_repeated++; break;
     case CAR_FW_FAULT_COUNTER_JUMP: c->counter_jump++; break;
+    case CAR_FW_FAULT_STALE_CHALLENGE: c->stale_challenge++; break;
     default: break;
     }
 }
@@ -206,6 +210,14 @@ static int rx_check(car_fw_t *fw, const car_can_frame_t *frame, uint64_t now, in
     if (!unpack_in_range(rx, frame->data, f)) {
         return reject(fw, t, CAR_FW_FAULT_OUT_OF_RANGE, CAR_E2E_ERROR);
     }
+    /* freshness (RxChecker's freshness check): BRAKE_CMD must echo a live challenge, else it is not intact */
+#ifndef CAR_FW_BROKEN_NO_FRESHNESS /* a deliberately broken build: the differential and replay tests must catch it */
+    if (rx == CAR_FW_RX_BRAKE_CMD && f->brake.challenge != fw->challenge && f->brake.challenge != fw->challenge_prev) {
+#else
+    if (0) {
+#endif
+        return reject(fw, t, CAR_FW_FAULT_STALE_CHALLENGE, CAR_E2E_ERROR);
+    }
     *intact = true;
 #ifdef CAR_FW_BROKEN_REPEAT_IS_NEW /* a deliberately broken build: the differential test must catch it */
     if (status == CAR_E2E_REPEATED) {
@@ -248,6 +260,7 @@ static car_fw_counts_t totals(const car_fw_t *fw)
         sum.counter_repeated += c->counter_repeated;
         sum.counter_jump += c->counter_jump;
         sum.not_valid += c->not_valid;
+        sum.stale_challenge += c->stale_challenge;
     }
     return sum;
 }
@@ -256,7 +269,8 @@ uint32_t car_fw_rejected(const car_fw_t *fw)
 {
     car_fw_counts_t s = totals(fw);
 
-    return s.bad_crc + s.wrong_length + s.out_of_range + s.counter_repeated + s.counter_jump + fw->unknown_id;
+    return s.bad_crc + s.wrong_length + s.out_of_range + s.counter_repeated + s.counter_jump + s.stale_challenge +
+           fw->unknown_id;
 }
 
 /* ---- the state machine (firmware.Firmware) ---------------------------------------------------------- */
@@ -267,6 +281,61 @@ static void new_token(car_fw_t *fw)
 
     while (fw->token == 0u || fw->token == old) {
         fw->token = car_hal_random16(fw->hal);
+    }
+}
+
+/* ---- the freshness challenge (e2e.Challenge) --------------------------------------------------------- */
+
+static bool challenge_used(const car_fw_t *fw, uint32_t v)
+{
+    return (fw->challenge_used[v >> 3] & (uint8_t)(1u << (v & 7u))) != 0u;
+}
+
+static void challenge_mark(car_fw_t *fw, uint32_t v, bool used)
+{
+    if (used) {
+        fw->challenge_used[v >> 3] |= (uint8_t)(1u << (v & 7u));
+    } else {
+        fw->challenge_used[v >> 3] &= (uint8_t)~(1u << (v & 7u));
+    }
+}
+
+/* The (random mod free)-th value of 1..255 not among the last CAR_FW_CHALLENGE_HISTORY issued becomes the
+ * current challenge; the current one becomes the previous one. Bounded: one draw, one pass over 255 values. */
+static void challenge_issue(car_fw_t *fw)
+{
+    uint32_t k = (uint32_t)car_hal_random16(fw->hal) % (CAR_FW_CHALLENGE_VALUES - fw->challenge_count);
+    uint32_t value = 0u;
+    uint32_t v;
+
+    for (v = 1u; v <= CAR_FW_CHALLENGE_VALUES && value == 0u; v++) {
+        if (!challenge_used(fw, v)) {
+            if (k == 0u) {
+                value = v;
+            } else {
+                k--;
+            }
+        }
+    }
+    if (fw->challenge_count == CAR_FW_CHALLENGE_HISTORY) {
+        challenge_mark(fw, fw->challenge_ring[fw->challenge_top], false);
+    } else {
+        fw->challenge_count++;
+    }
+    fw->challenge_ring[fw->challenge_top] = (uint8_t)value;
+    challenge_mark(fw, value, true);
+    fw->challenge_top = (uint8_t)((fw->challenge_top + 1u) % CAR_FW_CHALLENGE_HISTORY);
+    fw->challenge_prev = fw->challenge;
+    fw->challenge = (uint8_t)value;
+}
+
+/* Firmware._rotate_challenge: one draw per challenge period, however late the tick. */
+static void rotate_challenge(car_fw_t *fw, uint64_t now)
+{
+    if (now >= fw->challenge_next) {
+        challenge_issue(fw);
+        fw->challenge_next = (now - fw->challenge_next < fw->config.challenge_period ? fw->challenge_next : now) +
+                             fw->config.challenge_period;
     }
 }
 
@@ -304,19 +373,86 @@ static uint8_t stale(const car_fw_t *fw, uint64_t now)
     return causes;
 }
 
+/* Firmware._token_refusal: repeated, locked out (nothing compared), or a wrong token (starts the lockout);
+ * CAR_FW_ARM_OK if the command's content may count. */
+static uint8_t token_refusal(car_fw_t *fw, uint16_t token, bool is_new, uint64_t now)
+{
+    if (!is_new) {
+        return CAR_FW_ARM_REPEATED;
+    }
+    if (now < fw->lockout_until) {
+        return CAR_FW_ARM_LOCKED;
+    }
+    if (token != fw->token) {
+#ifndef CAR_FW_BROKEN_NO_LOCKOUT /* a deliberately broken build: the differential and lockout tests must catch it */
+        fw->lockout_until = now + fw->config.arm_lockout;
+#endif
+        return CAR_FW_ARM_TOKEN;
+    }
+    return CAR_FW_ARM_OK;
+}
+
+/* Firmware._unsafe_to_clear */
+static uint8_t unsafe_to_clear(const car_fw_t *fw)
+{
+    const car_fw_track_t *brake = &fw->rx[CAR_FW_RX_BRAKE_CMD];
+    const car_fw_track_t *drive = &fw->rx[CAR_FW_RX_DRIVE_CMD];
+
+    if (estop_requested(fw)) {
+        return CAR_FW_CLEAR_ESTOP;
+    }
+    if (!fw->has_wheel || fw->wheel_raw_max > CAR_FW_CLEAR_WHEEL_RAW) {
+        return CAR_FW_CLEAR_WHEELS;
+    }
+    if (brake->has_latest && (fw->brake.brake_duty_fl != 0u || fw->brake.brake_duty_fr != 0u ||
+                              fw->brake.brake_duty_rl != 0u || fw->brake.brake_duty_rr != 0u)) {
+        return CAR_FW_CLEAR_BRAKE;
+    }
+    if (drive->has_latest && fw->drive.throttle != 0) {
+        return CAR_FW_CLEAR_THROTTLE;
+    }
+    return CAR_FW_CLEAR_OK;
+}
+
+/* Firmware._clear: FAILSAFE or ESTOP -> DISARMED on a new CLEAR with the current token; E-stop only when safe. */
+static void clear(car_fw_t *fw, uint16_t token, bool is_new, uint64_t now)
+{
+    static const uint8_t FROM_TOKEN[] = {CAR_FW_CLEAR_OK, CAR_FW_CLEAR_REPEATED, CAR_FW_CLEAR_TOKEN, 0u, 0u, 0u,
+                                         CAR_FW_CLEAR_LOCKED};
+    uint8_t why = FROM_TOKEN[token_refusal(fw, token, is_new, now)];
+
+    if (why == CAR_FW_CLEAR_OK && fw->state == STATE_ESTOP) {
+        why = unsafe_to_clear(fw);
+#ifdef CAR_FW_BROKEN_UNSAFE_CLEAR /* a deliberately broken build: the differential and CLEAR tests must catch it */
+        why = why == CAR_FW_CLEAR_ESTOP ? why : CAR_FW_CLEAR_OK;
+#endif
+    }
+    fw->clear_refused = why;
+    if (why == CAR_FW_CLEAR_OK) {
+        go(fw, STATE_DISARMED);
+    } else if (why != CAR_FW_CLEAR_LOCKED) {
+        new_token(fw);
+    }
+}
+
 static void arm(car_fw_t *fw, uint16_t token, bool is_new, uint64_t now)
 {
     bool all_valid = car_fw_rx_valid(fw, CAR_FW_RX_BRAKE_CMD, now) &&
                      car_fw_rx_valid(fw, CAR_FW_RX_DRIVE_CMD, now) &&
                      car_fw_rx_valid(fw, CAR_FW_RX_RIG_HEARTBEAT, now);
+    uint8_t refused;
 
     if (fw->state == STATE_ARMED) {
         return;
     }
-    if (!is_new) {
-        fw->arm_refused = CAR_FW_ARM_REPEATED;
-    } else if (token != fw->token) {
-        fw->arm_refused = CAR_FW_ARM_TOKEN;
+    refused = token_refusal(fw, token, is_new, now);
+    if (refused != CAR_FW_ARM_OK) {
+        fw->arm_refused = refused;
+        if (refused == CAR_FW_ARM_LOCKED) {
+            return;
+        }
+    } else if (!fw->clock_ok) {
+        fw->arm_refused = CAR_FW_ARM_CLOCK;
     } else if (fw->state != STATE_DISARMED) {
         fw->arm_refused = CAR_FW_ARM_STATE;
     } else if (estop_requested(fw)) {
@@ -343,13 +479,8 @@ static void command(car_fw_t *fw, uint8_t cmd, uint16_t token, bool is_new, uint
         }
         break;
     case CAR_RIG_COMMAND_COMMAND_CLEAR_CHOICE:
-        if (fw->state != STATE_ESTOP && fw->state != STATE_FAILSAFE) {
-            break;
-        }
-        if (!is_new || token != fw->token) {
-            new_token(fw);
-        } else if (fw->state == STATE_FAILSAFE || !estop_requested(fw)) {
-            go(fw, STATE_DISARMED);
+        if (fw->state == STATE_ESTOP || fw->state == STATE_FAILSAFE) {
+            clear(fw, token, is_new, now);
         }
         break;
     case CAR_RIG_COMMAND_COMMAND_ARM_CHOICE:
@@ -403,6 +534,7 @@ int car_fw_receive(car_fw_t *fw, const car_can_frame_t *frame, uint64_t now)
 
 void car_fw_update(car_fw_t *fw, uint64_t now, car_fw_demand_t *demand)
 {
+    rotate_challenge(fw, now);
     if (fw->state == STATE_BOOT && elapsed(now, fw->start) >= (int64_t)fw->config.boot_time) {
         go(fw, STATE_DISARMED);
     }
@@ -472,6 +604,8 @@ static int pack_status(car_fw_t *fw, uint64_t now, int32_t battery, uint8_t *dat
     m.fault_arm_refused = fw->arm_refused != CAR_FW_ARM_OK;
     m.fault_brake_cmd_invalid = (causes & (CAR_FW_CAUSE_BRAKE_INVALID | CAR_FW_CAUSE_BRAKE_SCORE)) != 0u ||
                                 fw->rx[CAR_FW_RX_BRAKE_CMD].sm.state == CAR_E2E_INVALID;
+    m.fault_clear_refused = fw->clear_refused != CAR_FW_CLEAR_OK;
+    m.fault_clock = !fw->clock_ok || (fw->latched & CAR_FW_CAUSE_CLOCK) != 0u;
     m.fault_frame_rejected = rejected != fw->rejected_at_status;
     m.fault_low_battery = battery_raw < (int32_t)fw->config.low_battery_raw;
     m.battery_v = (uint16_t)battery_raw;
@@ -493,8 +627,24 @@ static int pack_diag(car_fw_t *fw, uint8_t *data)
     m.fw_patch = fw->config.version[2];
     m.rejected_crc = saturate_diag(s.bad_crc);
     m.rejected_counter = saturate_diag(s.counter_repeated + s.counter_jump);
-    m.rejected_other = saturate_diag(s.wrong_length + fw->unknown_id + s.out_of_range + s.not_valid);
+    m.rejected_other = saturate_diag(s.wrong_length + fw->unknown_id + s.out_of_range + s.not_valid +
+                                     s.stale_challenge);
     return car_car_diag_pack(data, &m, 8u);
+}
+
+static uint16_t magnitude(int16_t v)
+{
+    return (uint16_t)(v < 0 ? -(int32_t)v : (int32_t)v);
+}
+
+/* Firmware.sensor_values: the largest |wheel speed| of a WHEEL_SPEED frame (CLEAR needs the car stopped). */
+static uint16_t wheel_max(const struct car_wheel_speed_t *m)
+{
+    uint16_t a = magnitude(m->wheel_speed_fl_radps), b = magnitude(m->wheel_speed_fr_radps);
+    uint16_t c = magnitude(m->wheel_speed_rl_radps), d = magnitude(m->wheel_speed_rr_radps);
+    uint16_t ab = a > b ? a : b, cd = c > d ? c : d;
+
+    return ab > cd ? ab : cd;
 }
 
 static int pack_sensor(car_fw_t *fw, int tx, const car_fw_sensors_t *s, uint8_t *data)
@@ -509,6 +659,7 @@ static int pack_sensor(car_fw_t *fw, int tx, const car_fw_sensors_t *s, uint8_t 
         m.accel_x_mps2 = clamp16(s->accel[0], RAW14_MIN, RAW14_MAX);
         m.accel_y_mps2 = clamp16(s->accel[1], RAW14_MIN, RAW14_MAX);
         m.accel_z_mps2 = clamp16(s->accel[2], RAW14_MIN, RAW14_MAX);
+        m.challenge = fw->challenge;
         return car_imu_accel_pack(data, &m, 8u);
     }
     case CAR_FW_TX_IMU_GYRO: {
@@ -528,6 +679,8 @@ static int pack_sensor(car_fw_t *fw, int tx, const car_fw_sensors_t *s, uint8_t 
         m.wheel_speed_fr_radps = clamp16(s->wheel_speed[1], WHEEL_MIN, WHEEL_MAX);
         m.wheel_speed_rl_radps = clamp16(s->wheel_speed[2], WHEEL_MIN, WHEEL_MAX);
         m.wheel_speed_rr_radps = clamp16(s->wheel_speed[3], WHEEL_MIN, WHEEL_MAX);
+        fw->wheel_raw_max = wheel_max(&m);
+        fw->has_wheel = true;
         return car_wheel_speed_pack(data, &m, 8u);
     }
     default: {
@@ -599,6 +752,12 @@ int car_fw_init(car_fw_t *fw, const car_fw_config_t *config, uint64_t now, void 
         fw->tx_next[i] = config->tx_period[i] != 0u ? (now / config->tx_period[i] + 1u) * config->tx_period[i] : 0u;
     }
     new_token(fw);
+    fw->challenge = 0u;
+    challenge_issue(fw);
+    fw->challenge_prev = fw->challenge;
+    fw->challenge_next = now + config->challenge_period;
+    fw->clock_ok = true;
+    fw->clock_ref = now;
     return check;
 }
 
@@ -613,6 +772,20 @@ void car_fw_step(car_fw_t *fw)
 
     fw->now += (uint32_t)(hal_us - fw->last_hal_us); /* wrap-safe: the 32-bit difference */
     fw->last_hal_us = hal_us;
+    /* the clock check (Firmware.step): over CAR_FW_CLOCK_WINDOW_TICKS ticks the clock must advance half to twice
+     * their nominal time; a frozen clock would stop every watchdog, so armed the car fails safe */
+    fw->clock_ticks++;
+    if (fw->clock_ticks >= CAR_FW_CLOCK_WINDOW_TICKS) {
+        uint64_t elapsed = fw->now - fw->clock_ref;
+        uint64_t nominal = (uint64_t)CAR_FW_CLOCK_WINDOW_TICKS * fw->config.tick_period;
+        fw->clock_ok = 2u * elapsed >= nominal && elapsed <= 2u * nominal;
+        fw->clock_ticks = 0u;
+        fw->clock_ref = fw->now;
+    }
+    if (!fw->clock_ok && fw->state == STATE_ARMED) {
+        go(fw, STATE_FAILSAFE);
+        fw->latched = CAR_FW_CAUSE_CLOCK;
+    }
     while (car_hal_can_receive(fw->hal, &frame)) {
         (void)car_fw_receive(fw, &frame, fw->now);
     }
@@ -679,4 +852,19 @@ int car_fw_arm_refused(const car_fw_t *fw)
 uint16_t car_fw_brake_score(const car_fw_t *fw)
 {
     return fw->brake_score;
+}
+
+uint8_t car_fw_challenge(const car_fw_t *fw)
+{
+    return fw->challenge;
+}
+
+int car_fw_clear_refused(const car_fw_t *fw)
+{
+    return fw->clear_refused;
+}
+
+bool car_fw_clock_ok(const car_fw_t *fw)
+{
+    return fw->clock_ok;
 }

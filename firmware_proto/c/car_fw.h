@@ -55,7 +55,8 @@ enum car_fw_fault {
     CAR_FW_FAULT_OUT_OF_RANGE,
     CAR_FW_FAULT_COUNTER_REPEATED,
     CAR_FW_FAULT_COUNTER_JUMP,
-    CAR_FW_FAULT_NOT_VALID
+    CAR_FW_FAULT_NOT_VALID,
+    CAR_FW_FAULT_STALE_CHALLENGE /* intact, but BRAKE_CMD echoes neither the current nor the previous challenge */
 };
 
 /** Why the latest ARM was refused (Firmware.arm_refused); 0 = it was not. */
@@ -65,7 +66,21 @@ enum car_fw_arm_refused {
     CAR_FW_ARM_TOKEN,          /* not the car's current session token */
     CAR_FW_ARM_STATE,          /* not DISARMED */
     CAR_FW_ARM_ESTOP,          /* the heartbeat requests E-stop */
-    CAR_FW_ARM_INVALID         /* a command frame is not valid */
+    CAR_FW_ARM_INVALID,        /* a command frame is not valid */
+    CAR_FW_ARM_LOCKED,         /* within arm_lockout of a wrong token: not even compared */
+    CAR_FW_ARM_CLOCK           /* the latest clock window of car_fw_step was wrong */
+};
+
+/** Why the latest CLEAR was refused (Firmware.clear_refused); 0 = it was not. */
+enum car_fw_clear_refused {
+    CAR_FW_CLEAR_OK = 0,
+    CAR_FW_CLEAR_REPEATED,
+    CAR_FW_CLEAR_LOCKED,
+    CAR_FW_CLEAR_TOKEN,
+    CAR_FW_CLEAR_ESTOP,        /* the heartbeat requests E-stop */
+    CAR_FW_CLEAR_WHEELS,       /* a wheel faster than CAR_FW_CLEAR_WHEEL_RAW, or no WHEEL_SPEED sent yet */
+    CAR_FW_CLEAR_BRAKE,        /* the newest BRAKE_CMD demands a brake */
+    CAR_FW_CLEAR_THROTTLE      /* the newest DRIVE_CMD demands throttle */
 };
 
 /** The received frames, in car.dbc order. */
@@ -94,6 +109,12 @@ enum car_fw_tx {
 #define CAR_FW_CAUSE_HEARTBEAT_TIMEOUT (4u)
 #define CAR_FW_CAUSE_BRAKE_INVALID (8u)
 #define CAR_FW_CAUSE_BRAKE_SCORE (16u) /* the long-horizon error score of BRAKE_CMD */
+#define CAR_FW_CAUSE_CLOCK (32u)       /* the clock did not advance with car_fw_step's ticks */
+
+#define CAR_FW_CHALLENGE_VALUES (255u)   /* challenges are 1..255 (0: none heard yet) */
+#define CAR_FW_CHALLENGE_HISTORY (64u)   /* a new challenge is never one of the previous 64 (e2e.Challenge) */
+#define CAR_FW_CLOCK_WINDOW_TICKS (16u)  /* the clock must advance 1/2..2x tick_period per tick over this many */
+#define CAR_FW_CLEAR_WHEEL_RAW (20)      /* CLEAR leaves E-stop only with every wheel at most 1 rad/s (raw 0.05) */
 
 /** Settings (FirmwareConfig with times in HAL units, already divided by the rate scale). */
 typedef struct {
@@ -101,6 +122,9 @@ typedef struct {
     uint64_t drive_timeout;
     uint64_t heartbeat_timeout;
     uint64_t boot_time;
+    uint64_t challenge_period;           /* a new freshness challenge this often (BRAKE_CMD echoes it) */
+    uint64_t arm_lockout;                /* ARM and CLEAR ignored this long after a wrong token */
+    uint64_t tick_period;                /* car_fw_step's nominal tick, for the clock check */
     uint64_t tx_period[CAR_FW_TX_COUNT]; /* car_fw_step's send schedule; 0 = never sent by car_fw_step */
     uint16_t low_battery_raw;            /* battery below this raw value (0.02 V) is low */
     uint8_t max_delta_counter;           /* 1..3 */
@@ -120,6 +144,7 @@ typedef struct {
     uint32_t counter_repeated;
     uint32_t counter_jump;
     uint32_t not_valid;
+    uint32_t stale_challenge;
 } car_fw_counts_t;
 
 /** Reception state of one frame (rx_check._Track). */
@@ -176,12 +201,26 @@ typedef struct {
     uint8_t transitions;    /* state changes, modulo 256 */
     uint16_t token;
     uint16_t brake_score;   /* BRAKE_CMD's error score (leaky bucket), 0..(error_leak_budget + 1) x error_leak_frames */
+    uint64_t challenge_next;   /* when the next challenge is drawn */
+    uint64_t lockout_until;    /* ARM and CLEAR ignored before this */
+    uint64_t clock_ref;        /* car_fw_step's time at the start of the clock window */
+    uint8_t challenge;         /* the current challenge (IMU_ACCEL), 1..255 */
+    uint8_t challenge_prev;    /* the one before it, still accepted */
+    uint8_t challenge_count;   /* issued challenges in the history, 0..CAR_FW_CHALLENGE_HISTORY */
+    uint8_t challenge_top;     /* the history's next slot */
+    uint8_t challenge_ring[CAR_FW_CHALLENGE_HISTORY];
+    uint8_t challenge_used[32]; /* bit v: challenge v is in the history */
+    uint8_t clear_refused;     /* enum car_fw_clear_refused */
+    uint8_t clock_ticks;
+    bool clock_ok;
+    bool has_wheel;
+    uint16_t wheel_raw_max;    /* the largest |wheel speed| of the latest WHEEL_SPEED sent, raw */
     void *hal;
 } car_fw_t;
 
 /** 0 if the settings are within FirmwareConfig's bounds, else a negative number naming the first bad one:
  *  -1 timeouts, -2 max_delta_counter, -3 error_window, -4 error_budget, -5 version, -6 error_leak_frames,
- *  -7 error_leak_budget. */
+ *  -7 error_leak_budget, -8 challenge_period, arm_lockout or tick_period zero. */
 int car_fw_config_check(const car_fw_config_t *config);
 
 /** Start in BOOT at time `now` (boot_time later DISARMED); `hal` is passed to every car_hal_* call.
@@ -214,6 +253,9 @@ uint32_t car_fw_unknown(const car_fw_t *fw);
 int car_fw_latched(const car_fw_t *fw);
 int car_fw_arm_refused(const car_fw_t *fw);
 uint16_t car_fw_brake_score(const car_fw_t *fw);
+uint8_t car_fw_challenge(const car_fw_t *fw);
+int car_fw_clear_refused(const car_fw_t *fw);
+bool car_fw_clock_ok(const car_fw_t *fw);
 size_t car_fw_sizeof(void);
 
 #ifdef __cplusplus

@@ -5,9 +5,11 @@
  *
  * One car_host_t per firmware instance (the `hal` context of car_fw_init): the clock, a receive queue,
  * a transmit queue, the latest PWM and servo outputs, sensor readings, and a pool of random numbers that
- * Python fills (so a seeded run draws the same session tokens as the Python reference).
+ * Python fills (so a seeded run draws the same session tokens and challenges as the Python reference; unseeded,
+ * Python fills it from the OS's source), and the OS's source (/dev/urandom) when that pool runs dry.
  */
 
+#include <stdio.h>
 #include <string.h>
 
 #include "car_fw.h"
@@ -125,8 +127,15 @@ uint16_t car_hal_random16(void *ctx)
 {
     car_host_t *h = ctx;
     if (h->random_head == h->random_tail) {
+        uint8_t bytes[2] = {0u, 0u};
+        FILE *source = fopen("/dev/urandom", "rb");
+        size_t got = 0u;
         h->random_starved++; /* Python keeps the pool full; this only shows in a test */
-        return (uint16_t)(0x9E37u * (h->random_starved + 1u));
+        if (source != NULL) {
+            got = fread(bytes, 1u, sizeof(bytes), source);
+            (void)fclose(source);
+        }
+        return got == sizeof(bytes) ? (uint16_t)(bytes[0] | (bytes[1] << 8)) : (uint16_t)(0x9E37u * h->random_starved);
     }
     return h->random[h->random_tail++ % HOST_RANDOM];
 }
