@@ -202,7 +202,7 @@ class Firmware:
         self._wheel_scale = self.codec.db.get_message_by_name("WHEEL_SPEED").signals[-1].scale
         self.clock_ok = True  # the latest clock window (CLOCK_WINDOW_TICKS ticks of step) was right
         self._clock_ticks = 0
-        self._clock_ref_s = start_s
+        self._clock_ref_s: float | None = None  # the first step starts the first window
         self._rejected_at_status = 0
         self.brake_score = 0  # the long-horizon error score of BRAKE_CMD (a leaky bucket), reset on arming
         self._score_limit = config.error_leak_budget * config.error_leak_frames
@@ -343,7 +343,9 @@ class Firmware:
         slowed or running away): armed, the car fails safe (cause CLOCK), and ARM is refused until a window is
         right again. A frozen clock would otherwise stop every watchdog."""
         self._clock_ticks += 1
-        if self._clock_ticks >= CLOCK_WINDOW_TICKS:
+        if self._clock_ref_s is None:
+            self._clock_ticks, self._clock_ref_s = 0, t_s
+        elif self._clock_ticks >= CLOCK_WINDOW_TICKS:
             elapsed = t_s - self._clock_ref_s
             nominal = CLOCK_WINDOW_TICKS * self.tick_s
             self.clock_ok = nominal / 2 <= elapsed <= 2 * nominal

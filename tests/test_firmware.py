@@ -8,7 +8,6 @@ from firmware_proto.codec import CarState, Codec, RigCommand, Transmitter
 from firmware_proto.firmware import RELEASED, Firmware, FirmwareConfig
 from sim.config import ConfigError, from_mapping
 
-from car_settings import replay_passes_frames
 
 CODEC = Codec()
 
@@ -21,7 +20,12 @@ class Rig:
         self.tx = Transmitter(CODEC)
 
     def send(self, name, values, t_s):
-        return self.fw.receive(self.tx.message(name, values), t_s)
+        return self.fw.receive(self.tx.message(name, self.echo(name, values)), t_s)
+
+    def echo(self, name, values):
+        """A BRAKE_CMD echoes the car's newest challenge, as the rig reads it from IMU_ACCEL."""
+        return {**values, "challenge": self.fw.challenge} if name == "BRAKE_CMD" and "challenge" not in values \
+            else values
 
     def heartbeat(self, t_s, estop=0):
         return self.send("RIG_HEARTBEAT", {"rig_state": 1, "estop": estop}, t_s)
@@ -37,6 +41,13 @@ class Rig:
         """A RIG_COMMAND echoing the car's current session token (as the rig reads it from CAR_STATUS)."""
         token = self.fw.token if token is None else token
         return self.send("RIG_COMMAND", {"command": int(command), "session_token": token}, t_s)
+
+    def at_rest(self, t_s, wheel_radps=0.0, duty=(0.0, 0.0, 0.0, 0.0), throttle=0.0):
+        """The car's wheels measured at `wheel_radps` (the WHEEL_SPEED it sends), then BRAKE_CMD and DRIVE_CMD
+        demanding `duty` and `throttle`: by default what CLEAR needs to leave E-stop."""
+        self.fw.sensor_values("WHEEL_SPEED", {f"wheel_speed_{w}_radps": wheel_radps for w in ("fl", "fr", "rl", "rr")})
+        self.brake(t_s, duty)
+        self.drive(t_s, 0.0, throttle)
 
     def streams(self, t_s, duty=(0.0, 0.0, 0.0, 0.0), frames=3):
         """Heartbeat, brake and drive commands: `frames` of each (3 take a supervision from NODATA to VALID)."""
@@ -174,7 +185,7 @@ def _corrupt(msg: can.Message) -> can.Message:
 def test_bad_crc_command_is_rejected_counted_never_acted_on():
     fw, rig = armed()
     fw.status_values(0.1, 7.4)
-    bad = _corrupt(rig.tx.message("BRAKE_CMD", {"brake_duty_fl": 1.0, "brake_duty_fr": 1.0,
+    bad = _corrupt(rig.tx.message("BRAKE_CMD", {"challenge": fw.challenge, "brake_duty_fl": 1.0, "brake_duty_fr": 1.0,
                                                 "brake_duty_rl": 1.0, "brake_duty_rr": 1.0}))
     assert not fw.receive(bad, 0.101).ok
     assert fw.update(0.101).brake_duty == (0.0, 0.0, 0.0, 0.0)
@@ -191,7 +202,8 @@ def test_replayed_frame_is_rejected_never_acted_on():
     fw, rig = armed()
     rig.brake(0.101, (0.3, 0.3, 0.3, 0.3))
     stale = CODEC.encode("BRAKE_CMD", {"brake_duty_fl": 1.0, "brake_duty_fr": 1.0, "brake_duty_rl": 1.0,
-                                       "brake_duty_rr": 1.0}, fw.rx.latest("BRAKE_CMD").counter)
+                                       "brake_duty_rr": 1.0, "challenge": fw.challenge},
+                         fw.rx.latest("BRAKE_CMD").counter)
     assert fw.receive(stale, 0.102).fault.value == "counter_repeated"
     assert fw.update(0.102).brake_duty == pytest.approx((0.3, 0.3, 0.3, 0.3))
     assert fw.diag_values()["rejected_counter"] == 1
@@ -209,8 +221,10 @@ def test_estop_by_command_latches_until_clear():
     rig.command(0.102, RigCommand.ARM)
     rig.command(0.103, RigCommand.DISARM)
     assert fw.state == CarState.ESTOP
+    rig.at_rest(0.104)
     rig.command(0.104, RigCommand.CLEAR)
     assert fw.state == CarState.DISARMED
+    rig.streams(0.105)
     rig.command(0.105, RigCommand.ARM)
     assert fw.state == CarState.ARMED
 
@@ -219,8 +233,9 @@ def test_estop_by_heartbeat_bit_blocks_clear_while_set():
     fw, rig = armed()
     rig.heartbeat(0.101, estop=1)
     assert fw.state == CarState.ESTOP and fw.faults(0.101)["fault_estop_requested"]
+    rig.at_rest(0.102)
     rig.command(0.102, RigCommand.CLEAR)
-    assert fw.state == CarState.ESTOP
+    assert fw.state == CarState.ESTOP and fw.clear_refused == "heartbeat requests E-stop"
     rig.heartbeat(0.103, estop=0)
     rig.command(0.104, RigCommand.CLEAR)
     assert fw.state == CarState.DISARMED
@@ -244,7 +259,7 @@ def test_status_and_diag_encode_as_dbc_frames():
 
 def test_diag_counters_saturate():
     fw, rig = booted()
-    bad = _corrupt(rig.tx.message("BRAKE_CMD", {"brake_duty_fl": 0, "brake_duty_fr": 0, "brake_duty_rl": 0,
+    bad = _corrupt(rig.tx.message("BRAKE_CMD", {"challenge": fw.challenge, "brake_duty_fl": 0, "brake_duty_fr": 0, "brake_duty_rl": 0,
                                                 "brake_duty_rr": 0}))
     for k in range(4100):
         fw.receive(bad, 0.1)
@@ -310,7 +325,8 @@ def test_finding_a_brake_cmd_repeated_every_1ms_cannot_keep_the_car_braking():
     full = (1.0, 1.0, 1.0, 1.0)
     rig.brake(0.101, full)
     frozen = rig.tx.codec.encode("BRAKE_CMD", dict(zip(("brake_duty_fl", "brake_duty_fr", "brake_duty_rl",
-                                                        "brake_duty_rr"), full)), fw.rx.latest("BRAKE_CMD").counter)
+                                                        "brake_duty_rr"), full)) | {"challenge": fw.challenge},
+                                 fw.rx.latest("BRAKE_CMD").counter)
     released_at = None
     for k in range(1, 2700):
         t = 0.101 + k * 0.001
@@ -329,7 +345,7 @@ def test_finding_an_armed_car_with_90_percent_bad_crc_brake_commands_fails_safe(
     for k in range(1, 200):
         t = 0.1 + k * 0.001
         msg = rig.tx.message("BRAKE_CMD", {"brake_duty_fl": 0.5, "brake_duty_fr": 0.5, "brake_duty_rl": 0.0,
-                                           "brake_duty_rr": 0.0})
+                                           "brake_duty_rr": 0.0, "challenge": fw.challenge})
         fw.receive(msg if k % 10 == 0 else _corrupt(msg), t)
         _keep_alive(rig, t, k)
         if fw.update(t) == RELEASED and released_at is None:
@@ -345,14 +361,14 @@ def test_finding_an_armed_car_with_90_percent_bad_crc_brake_commands_fails_safe(
 FULL = dict(zip(("brake_duty_fl", "brake_duty_fr", "brake_duty_rl", "brake_duty_rr"), (1.0,) * 4))
 
 
-def _live_sender(core: str, frames: int, deliver) -> tuple[Firmware, int | None]:
+def _live_sender(core: str, frames: int, deliver, defines=()) -> tuple[Firmware, int | None]:
     """An armed car (the Python reference or the C core) and a live rig sending BRAKE_CMD at full duty every 1 ms
     for `frames` frames, heartbeat and DRIVE_CMD live; frame k (1..frames) reaches the car as deliver(k, msg)
     (None: lost, never received). Returns the car and the frame at which it released the brakes (None: never)."""
-    fw, rig = _armed_core(core)
+    fw, rig = _armed_core(core, defines)
     for k in range(1, frames + 1):
         t = 0.1 + k * 0.001
-        msg = deliver(k, rig.tx.message("BRAKE_CMD", FULL))
+        msg = deliver(k, rig.tx.message("BRAKE_CMD", rig.echo("BRAKE_CMD", FULL)))
         if msg is not None:
             fw.receive(msg, t)
         _keep_alive(rig, t, k)
@@ -395,8 +411,9 @@ def test_a_replayed_old_arm_never_arms_the_car():
         old = CODEC.encode("RIG_COMMAND", {"command": int(RigCommand.ARM), "session_token": token}, counter)
         fw.receive(old, 0.2)
         assert fw.state == CarState.DISARMED
-    assert "session token" in fw.arm_refused
-    rig.command(0.201, RigCommand.ARM)  # the rig's new ARM, with the current token: arms
+    assert "session token" in fw.arm_refused or fw.arm_refused.startswith("locked out")
+    rig.streams(0.46)
+    rig.command(0.46, RigCommand.ARM)  # the rig's new ARM, with the current token, after the lockout: arms
     assert fw.state == CarState.ARMED
 
 
@@ -431,12 +448,16 @@ def test_arm_and_clear_need_the_current_token_and_a_new_frame():
                             fw.rx._track("RIG_COMMAND").reference)
     fw.receive(repeated, 0.1)
     assert fw.state == CarState.DISARMED and fw.arm_refused == "repeated RIG_COMMAND"
-    rig.command(0.1, RigCommand.ARM)
+    rig.command(0.1, RigCommand.ARM)  # the current token, but within the lockout of the wrong one
+    assert fw.state == CarState.DISARMED and fw.arm_refused.startswith("locked out")
+    rig.streams(0.36)
+    rig.command(0.36, RigCommand.ARM)
     assert fw.state == CarState.ARMED
-    rig.command(0.101, RigCommand.ESTOP)
-    rig.command(0.102, RigCommand.CLEAR, token=0)
+    rig.command(0.361, RigCommand.ESTOP)
+    rig.at_rest(0.362)
+    rig.command(0.362, RigCommand.CLEAR, token=0)
     assert fw.state == CarState.ESTOP
-    rig.command(0.103, RigCommand.CLEAR)
+    rig.command(0.363 + fw.arm_lockout_s, RigCommand.CLEAR)
     assert fw.state == CarState.DISARMED
 
 
@@ -481,7 +502,7 @@ def _replay_cycle(core: str, cycle: int, replay_s: float = 2.0, defines=()):
     recorded, t = [], 0.1
     for k in range(cycle):
         t += 0.001
-        recorded.append(rig.tx.message("BRAKE_CMD", FULL))
+        recorded.append(rig.tx.message("BRAKE_CMD", rig.echo("BRAKE_CMD", FULL)))
         fw.receive(recorded[-1], t)
         _keep_alive(rig, t, k)
         assert fw.update(t).brake_duty == (1.0,) * 4
@@ -495,58 +516,47 @@ def _replay_cycle(core: str, cycle: int, replay_s: float = 2.0, defines=()):
     return None, fw
 
 
-def score_bound_frames(cycle: int) -> float:
-    """Frames of a replayed `cycle` until the error score fails safe, at most: the passes that fill it, and the
-    update after the error frame that crosses it releases (+ 1 frame)."""
-    return replay_passes_frames(cycle) + 1
+def replay_bound_s(config: FirmwareConfig = FirmwareConfig()) -> float:
+    """How long after the last live BRAKE_CMD a replay may keep the brakes applied, at most: the watchdog, plus two
+    challenge periods (the last live frame's challenge is accepted until the car has drawn two more), plus the
+    update that releases (one tick)."""
+    return config.brake_timeout_s + 2 * config.challenge_period_s + 0.001 + 1e-9
 
 
 @pytest.mark.parametrize("core", ["python", "c"])
-@pytest.mark.parametrize("cycle", [1, 2, 3, 4])
-def test_a_replayed_cycle_of_up_to_4_brake_cmds_fails_safe_within_the_watchdog(core, cycle):
-    """Each pass of the cycle costs one REPEATED or WRONGSEQUENCE status: with at most 4 frames per pass more
-    than error_budget (4) of the window's 20 statuses are errors, so the budget (or the watchdog) releases."""
-    released_after, _ = _replay_cycle(core, cycle)
-    assert released_after is not None and released_after <= FirmwareConfig().brake_timeout_s + 0.001 + 1e-9
-
-
-@pytest.mark.parametrize("core", ["python", "c"])
-@pytest.mark.parametrize("cycle", [c for c in range(5, 41) if c % 16])
-def test_a_replayed_cycle_of_5_to_40_brake_cmds_fails_safe_on_the_error_score(core, cycle):
-    """The audit's known limit, closed: a cycle of k >= 5 costs one error per pass, within the window's budget,
-    but the long-horizon error score gains D - k + 1 per pass and releases the brakes within the bound (k = 5:
-    41 frames, 41 ms at 1 kHz; k = 17: 171 ms; k = 40: 721 ms), with its reason and fault flag."""
+@pytest.mark.parametrize("cycle", [1, 2, 3, 4, 5, 8, 15, 16, 17, 31, 32, 33, 48, 63, 64, 65, 97, 200])
+def test_a_replayed_cycle_of_any_length_fails_safe_within_the_freshness_bound(core, cycle):
+    """A recording replayed in order, one frame per 1 ms (an adapter's multi-frame cyclic buffer, a replayed
+    recording), 16 and its multiples included (byte for byte a live sender but for the challenge: the strict
+    xfail of the 4-bit counter's known limit, now passing): once the car has drawn two challenges after the
+    last live frame, every replayed frame echoes a retired one, is ERROR, and the window's budget releases the
+    brakes at the 5th: within watchdog + 2 challenge periods, whatever the cycle."""
     released_after, fw = _replay_cycle(core, cycle)
     assert released_after is not None, f"a replayed cycle of {cycle} kept the car braking for 2 s"
-    assert released_after <= score_bound_frames(cycle) * 0.001 + 1e-9
-    assert released_after > FirmwareConfig().brake_timeout_s  # the window's budget never fired: the score did
-    assert fw.state == CarState.FAILSAFE and fw.latched == frozenset({"BRAKE_CMD error score"})
-    t = 0.1 + cycle * 0.001 + released_after  # the release: the replayed frames in sequence kept BRAKE_CMD fresh
-    status = fw.status_values(t, 7.4) if core == "python" else CODEC.decode(fw.frame("CAR_STATUS", t)).values
-    assert status["fault_brake_cmd_invalid"] == 1 and status["fault_brake_cmd_timeout"] == 0
+    assert released_after <= replay_bound_s()
+    assert fw.state == CarState.FAILSAFE and "BRAKE_CMD invalid" in fw.latched
+    counts = fw.rx.counts("BRAKE_CMD") if core == "c" else fw.rx.status("BRAKE_CMD", 1.0).counts
+    assert counts.stale_challenge >= 1 or cycle <= 4  # short cycles: their counter errors come first
+
+
+def test_a_broken_c_build_without_the_freshness_check_keeps_the_car_braking():
+    """-DCAR_FW_BROKEN_NO_FRESHNESS accepts any echo: a replayed 16-cycle brakes the whole 2 s (what the replay
+    test guards against; else it proves nothing)."""
+    released_after, fw = _replay_cycle("c", 16, defines=("CAR_FW_BROKEN_NO_FRESHNESS",))
+    assert released_after is None and fw.state == CarState.ARMED
 
 
 def test_the_error_score_fail_safe_names_its_reason():
-    released_after, fw = _replay_cycle("python", 5)
+    fw, released = _corrupt_every(10, 2000)
     assert fw.transitions[-1].new == CarState.FAILSAFE
     assert "BRAKE_CMD error score" in fw.transitions[-1].reason and "above 8 x 64" in fw.transitions[-1].reason
 
 
 def test_a_broken_c_build_without_the_leak_keeps_the_car_braking():
-    """-DCAR_FW_BROKEN_NO_LEAK never adds to the score: the replay test catches it (else it proves nothing)."""
-    released_after, fw = _replay_cycle("c", 5, defines=("CAR_FW_BROKEN_NO_LEAK",))
-    assert released_after is None and fw.state == CarState.ARMED
-
-
-@pytest.mark.xfail(strict=True, reason="known limit (README, Safety): a replayed cycle of 16 (or 32, 48, ...) "
-                   "recorded BRAKE_CMD with a constant payload is byte for byte a live sender (the 4-bit counter "
-                   "wraps with no error at all); only a freshness value the replay cannot reproduce (a longer "
-                   "counter, a per-session value in the CRC) closes it")
-@pytest.mark.parametrize("core", ["python", "c"])
-@pytest.mark.parametrize("cycle", [16, 32])
-def test_known_limit_a_replayed_cycle_of_16_brake_cmds_keeps_the_car_braking(core, cycle):
-    released_after, _ = _replay_cycle(core, cycle)
-    assert released_after is not None
+    """-DCAR_FW_BROKEN_NO_LEAK never adds to the score: the lossy-link test catches it (else it proves nothing)."""
+    fw, released_at = _live_sender("c", 3000, lambda k, msg: None if k % 50 == 0 else msg,
+                                   defines=("CAR_FW_BROKEN_NO_LEAK",))
+    assert released_at is None and fw.state == CarState.ARMED
 
 
 def _lossy_live_sender(core: str, lost, frames: int = 10_000) -> tuple[Firmware, int | None]:
@@ -572,3 +582,161 @@ def test_a_link_losing_1_frame_in_50_fails_safe_on_the_error_score(core):
     """More than 1 in D + 2 = 66 lost (each costs an error of +64 and a frame that does not drain) fails safe."""
     fw, released_at = _lossy_live_sender(core, lambda k: k % 50 == 0)
     assert released_at is not None and fw.latched == frozenset({"BRAKE_CMD error score"})
+
+
+# ---- leaving E-stop: CLEAR only when safe --------------------------------------------------------------------
+
+
+def _in_estop():
+    fw, rig = armed()
+    rig.command(0.101, RigCommand.ESTOP)
+    assert fw.state == CarState.ESTOP
+    return fw, rig
+
+
+@pytest.mark.parametrize("rest, reason", [(dict(wheel_radps=1.05), "wheels turning"),
+                                          (dict(duty=(0.0, 0.2, 0.0, 0.0)), "brake demanded"),
+                                          (dict(throttle=0.1), "throttle demanded"),
+                                          (None, "wheels turning")])
+def test_clear_leaves_estop_only_when_stopped_with_nothing_demanded(rest, reason):
+    """CLEAR with the current token is refused (fault_clear_refused, a new token) while a wheel turns faster than
+    1 rad/s (or no wheel speed was sent yet), a brake or the throttle is demanded; at rest it leaves E-stop."""
+    fw, rig = _in_estop()
+    if rest is not None:
+        rig.at_rest(0.102, **rest)
+    token = fw.token
+    rig.command(0.102, RigCommand.CLEAR)
+    assert fw.state == CarState.ESTOP and fw.clear_refused == reason and fw.token != token
+    assert fw.status_values(0.102, 7.4)["fault_clear_refused"] == 1.0
+    rig.at_rest(0.103, wheel_radps=-1.0)  # 1 rad/s either way counts as stopped
+    rig.command(0.103, RigCommand.CLEAR)
+    assert fw.state == CarState.DISARMED and fw.clear_refused == ""
+    assert fw.status_values(0.104, 7.4)["fault_clear_refused"] == 0.0
+
+
+class _ClearsAnyway(Firmware):
+    """A deliberately broken firmware: CLEAR leaves E-stop whatever the car does."""
+
+    def _unsafe_to_clear(self) -> str:
+        return ""
+
+
+def test_a_broken_firmware_clearing_a_moving_car_is_caught():
+    fw, rig = booted()
+    fw.__class__ = _ClearsAnyway
+    rig.streams(0.1)
+    rig.command(0.1, RigCommand.ESTOP)
+    rig.at_rest(0.102, wheel_radps=5.0)
+    rig.command(0.102, RigCommand.CLEAR)
+    assert fw.state == CarState.DISARMED  # what the test above refuses
+
+
+# ---- blind guessing of the session token: the lockout ---------------------------------------------------------
+
+
+def _blind_arms(fw, rig, attempts: int, period_s: float = 0.001, t0: float = 0.1):
+    """ARM every `period_s` with a token guessed at random (a sender that cannot read CAR_STATUS), streams live;
+    returns how many guesses the car compared with its token (the others were locked out)."""
+    import random
+    rng = random.Random(4)
+    compared = 0
+    for k in range(attempts):
+        t = t0 + k * period_s
+        if k % 5 == 0:
+            rig.streams(t, frames=1)
+        rig.command(t, RigCommand.ARM, token=rng.randint(1, 0xFFFF))
+        compared += fw.arm_refused.startswith("session token")
+        if fw.state == CarState.ARMED:
+            break
+    return compared
+
+
+@pytest.mark.parametrize("core", ["python", "c"])
+def test_a_wrong_token_locks_arm_and_clear_out_so_blind_guessing_takes_hours(core):
+    """After a wrong token the car ignores ARM and CLEAR for arm_lockout_s (250 ms) without comparing (or changing)
+    its token: blind ARMs at 1 per ms get 4 guesses a second, each right with odds 1 in 65,535 (the token is
+    redrawn after each wrong one), so guessing takes 65,535 x 0.25 s = 4.6 h on average (3.2 h median; without
+    the lockout 65 s)."""
+    fw, rig = _armed_core(core)
+    rig.command(0.1, RigCommand.DISARM)
+    compared = _blind_arms(fw, rig, 2000, t0=0.101)  # 2 s of blind ARMs
+    assert fw.state == CarState.DISARMED
+    assert compared == 8  # one guess per 250 ms
+    expected_s = 0xFFFF * FirmwareConfig().arm_lockout_s
+    assert expected_s > 4 * 3600
+
+
+def test_a_broken_c_build_without_the_lockout_compares_every_guess():
+    fw, rig = _armed_core("c", ("CAR_FW_BROKEN_NO_LOCKOUT",))
+    rig.command(0.1, RigCommand.DISARM)
+    assert _blind_arms(fw, rig, 200, t0=0.101) == 200
+
+
+# ---- the clock: frozen or running away ------------------------------------------------------------------------
+
+
+def _stepped_core(core: str):
+    """An armed car (Firmware.step / car_fw_step: the board's tick with its clock check)."""
+    fw, rig = _armed_core(core)
+    return fw, rig
+
+
+@pytest.mark.parametrize("core", ["python", "c"])
+@pytest.mark.parametrize("clock", ["frozen", "runaway", "slow"])
+def test_a_clock_that_stops_keeping_pace_with_the_ticks_fails_safe(core, clock):
+    """From 0.2 s the clock freezes or runs at a third of its speed as the rig stops (a frozen clock stops every
+    watchdog: the car held the brakes for the whole run), or it runs 3x fast with the rig still sending a frame
+    a tick (no watchdog sees it). Every 16 ticks the clock must have advanced half to twice their nominal 1 ms
+    each: armed, the car fails safe (cause clock) within 32 ticks, and refuses ARM while the clock is wrong."""
+    fw, rig = _stepped_core(core)
+    t, tick = 0.1, 0
+    rate = {"frozen": 0.0, "runaway": 3.0, "slow": 1 / 3}[clock]
+    for tick in range(1, 400):
+        if t < 0.2:
+            t += 0.001
+            rig.streams(t, duty=(1.0,) * 4, frames=1)
+        else:
+            t += 0.001 * rate
+            if clock == "runaway":
+                rig.streams(t, duty=(1.0,) * 4, frames=1)
+        fw.step(t)
+        if fw.state != CarState.ARMED:
+            break
+    assert fw.state == CarState.FAILSAFE and "clock" in fw.latched
+    assert tick <= 100 + 2 * 16 + 1
+    assert not fw.clock_ok
+    rig.command(t, RigCommand.DISARM)
+    rig.streams(t)
+    rig.command(t, RigCommand.ARM)
+    assert fw.state == CarState.DISARMED and fw.arm_refused.startswith("clock")
+
+
+@pytest.mark.parametrize("core", ["python", "c"])
+def test_a_clock_keeping_pace_never_trips(core):
+    fw, rig = _stepped_core(core)
+    t = 0.1
+    for _ in range(500):
+        t += 0.001
+        rig.streams(t, duty=(1.0,) * 4, frames=1)
+        fw.step(t)
+    assert fw.state == CarState.ARMED and fw.clock_ok
+
+
+class _NoClockCheck(Firmware):
+    """A deliberately broken firmware: its tick trusts the clock."""
+
+    def step(self, t_s: float):
+        return self.update(t_s)
+
+
+def test_a_broken_firmware_trusting_a_frozen_clock_keeps_braking():
+    """Without the check the frozen clock holds the brakes for good (what the test above guards against)."""
+    fw, rig = _stepped_core("python")
+    fw.__class__ = _NoClockCheck
+    t = 0.1
+    for tick in range(1, 2000):
+        if t < 0.2:
+            t += 0.001
+            rig.streams(t, duty=(1.0,) * 4, frames=1)
+        fw.step(t)
+    assert fw.state == CarState.ARMED and fw.update(t).brake_duty == (1.0,) * 4

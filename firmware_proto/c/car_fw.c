@@ -757,7 +757,6 @@ int car_fw_init(car_fw_t *fw, const car_fw_config_t *config, uint64_t now, void 
     fw->challenge_prev = fw->challenge;
     fw->challenge_next = now + config->challenge_period;
     fw->clock_ok = true;
-    fw->clock_ref = now;
     return check;
 }
 
@@ -775,7 +774,11 @@ void car_fw_step(car_fw_t *fw)
     /* the clock check (Firmware.step): over CAR_FW_CLOCK_WINDOW_TICKS ticks the clock must advance half to twice
      * their nominal time; a frozen clock would stop every watchdog, so armed the car fails safe */
     fw->clock_ticks++;
-    if (fw->clock_ticks >= CAR_FW_CLOCK_WINDOW_TICKS) {
+    if (!fw->clock_started) { /* the first step starts the first window */
+        fw->clock_started = true;
+        fw->clock_ticks = 0u;
+        fw->clock_ref = fw->now;
+    } else if (fw->clock_ticks >= CAR_FW_CLOCK_WINDOW_TICKS) {
         uint64_t elapsed = fw->now - fw->clock_ref;
         uint64_t nominal = (uint64_t)CAR_FW_CLOCK_WINDOW_TICKS * fw->config.tick_period;
         fw->clock_ok = 2u * elapsed >= nominal && elapsed <= 2u * nominal;

@@ -213,6 +213,7 @@ typedef struct {
     uint8_t clear_refused;     /* enum car_fw_clear_refused */
     uint8_t clock_ticks;
     bool clock_ok;
+    bool clock_started;        /* car_fw_step has run once: clock_ref holds */
     bool has_wheel;
     uint16_t wheel_raw_max;    /* the largest |wheel speed| of the latest WHEEL_SPEED sent, raw */
     void *hal;
