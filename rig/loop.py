@@ -326,7 +326,8 @@ class RigLoop:
         status = rx.car_status
         sent = self.tx.tick(self.tick, wake, step.command.duty.tolist() if active else _ZERO4, plan.command,
                             plan.send_drive, plan.steer_rad, plan.throttle, plan.rig_state, self.stop.estop,
-                            session_token=int(status["session_token"]) if status is not None else 0)
+                            session_token=int(status["session_token"]) if status is not None else 0,
+                            challenge=rx.challenge)
         end = now_ns()
         self.tx.log_sent()
         self._record(TickOutcome(deadline_ns=deadline, wake_ns=wake, end_ns=end, plan=plan, valid=valid, freshness=fresh,

@@ -13,6 +13,7 @@ import numpy as np
 import sim
 from firmware_proto.busio import Receiver
 from firmware_proto.codec import CarState, Codec, Fault
+from firmware_proto.e2e import CHALLENGE_NONE, CHALLENGE_SIGNAL
 from firmware_proto.rx_check import RxChecker, RxCounts
 from rig.estimation import SensorFrame
 
@@ -39,6 +40,7 @@ class ReceiveSide:
         self.last_car_frame_ns: int | None = None
         self.car_state: CarState | None = None
         self.car_status: Mapping[str, float] | None = None
+        self.challenge = CHALLENGE_NONE  # the newest IMU_ACCEL challenge, which every BRAKE_CMD echoes
         self.frames_this_tick = 0
         self.rejected_this_tick = 0
         self.discarded_before_start = 0
@@ -62,6 +64,7 @@ class ReceiveSide:
                 self.new_gyro = True
             else:
                 self.new_accel = True
+                self.challenge = int(decoded.values[CHALLENGE_SIGNAL])
             if t_ns > self.newest_imu_ns:
                 self.newest_imu_ns = t_ns
             if self.new_gyro and self.new_accel and self.on_sample is not None:

@@ -17,7 +17,7 @@ from firmware_proto.codec import Codec
 from rig.scheduler import now_ns
 
 
-SIGNALS = {"BRAKE_CMD": ("brake_duty_fl", "brake_duty_fr", "brake_duty_rl", "brake_duty_rr"),
+SIGNALS = {"BRAKE_CMD": ("brake_duty_fl", "brake_duty_fr", "brake_duty_rl", "brake_duty_rr", "challenge"),
            "DRIVE_CMD": ("steer_cmd_rad", "throttle"), "RIG_COMMAND": ("command", "session_token"),
            "RIG_HEARTBEAT": ("rig_state", "estop")}
 
@@ -66,14 +66,16 @@ class TransmitSide:
         return t
 
     def tick(self, tick: int, wake_ns: int, duty, command: int | None, send_drive: bool,
-             steer_rad: float, throttle: float, rig_state: int, estop: bool, session_token: int = 0) -> Sent:
+             steer_rad: float, throttle: float, rig_state: int, estop: bool, session_token: int = 0,
+             challenge: int = 0) -> Sent:
         """One tick's frames: brakes first (`duty`: four numbers, fl fr rl rr, clipped to 0..1 here), then drive, a pending command and the heartbeat when due.
         A RIG_COMMAND echoes `session_token`, the car's newest CAR_STATUS token (ARM and CLEAR need it:
-        see firmware_proto.firmware)."""
+        see firmware_proto.firmware); the BRAKE_CMD echoes `challenge`, the newest IMU_ACCEL challenge (0 before
+        any: the car takes a BRAKE_CMD only with its current or previous one, firmware_proto.e2e.Challenge)."""
         fl, fr, rl, rr = duty
         d = (0.0 if fl < 0.0 else 1.0 if fl > 1.0 else float(fl), 0.0 if fr < 0.0 else 1.0 if fr > 1.0 else float(fr),
              0.0 if rl < 0.0 else 1.0 if rl > 1.0 else float(rl), 0.0 if rr < 0.0 else 1.0 if rr > 1.0 else float(rr))
-        t_brake = self.send("BRAKE_CMD", d)
+        t_brake = self.send("BRAKE_CMD", (*d, challenge))
         if command is not None:
             self.pending_command = int(command)
         if send_drive and tick % self.every_drive == 0:

@@ -353,3 +353,58 @@ def _bias_dict(bias) -> dict | None:
     if bias is None:
         return None
     return {"gyro_radps": [float(v) for v in bias.gyro_radps], "accel_mps2": [float(v) for v in bias.accel_mps2]}
+
+
+# ---- leaving E-stop ------------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class ClearOutcome:
+    """What `clear_estop` saw: the car's state after the CLEAR, and the CAR_STATUS refusal flag."""
+
+    state: CarState
+    refused: bool
+
+
+def clear_estop(bus: can.BusABC, *, timeout_s: float = 1.0, rate_scale: float = 1.0) -> ClearOutcome:
+    """Ask a car in E-stop (or FAILSAFE) to go DISARMED: RIG_COMMAND CLEAR with its current session token.
+
+    For a car left alone by the loop (the CLI's `clear`): for 50 ms (scaled) it sends what the car needs to see
+    before it takes a CLEAR out of E-stop, a heartbeat without the E-stop bit, BRAKE_CMD released (echoing the
+    newest IMU_ACCEL challenge) and DRIVE_CMD at zero throttle, one round per ms; then a NONE and a CLEAR (so one
+    of the two is new whatever counter the car last saw), and waits for CAR_STATUS to leave E-stop. The car
+    itself refuses unless its wheels stand (firmware_proto.firmware: CLEAR). Returns the state seen last;
+    SessionAbort (one line) when no car answers within `timeout_s` (scaled)."""
+    from firmware_proto.busio import Receiver
+    from firmware_proto.codec import Codec, Transmitter
+    from firmware_proto.e2e import CHALLENGE_NONE, CHALLENGE_SIGNAL
+    from firmware_proto.rx_check import RxChecker
+
+    codec = Codec()
+    tx, rx, receiver = Transmitter(codec), RxChecker(codec, receiver="RIG", rate_scale=rate_scale), Receiver(bus)
+    period_s, deadline = 1e-3 / rate_scale, now_ns() + int(timeout_s / rate_scale * 1e9)
+    status, challenge, sent_clear, rounds = None, CHALLENGE_NONE, 0, 0
+    released = dict.fromkeys(("brake_duty_fl", "brake_duty_fr", "brake_duty_rl", "brake_duty_rr"), 0.0)
+    while now_ns() < deadline:
+        wake = now_ns() + int(period_s * 1e9)
+        while (msg := receiver.recv(max(0.0, (wake - now_ns()) * 1e-9))) is not None:
+            result = rx.check(msg, now_ns() * 1e-9)
+            if result.ok and result.name == "IMU_ACCEL":
+                challenge = int(result.decoded.values[CHALLENGE_SIGNAL])
+            elif result.ok and result.name == "CAR_STATUS":
+                status = result.decoded.values
+        if sent_clear and now_ns() - sent_clear > 0.02e9 / rate_scale:  # two CAR_STATUS periods: its answer
+            break
+        if rounds % 10 == 0:
+            tx.send(bus, "RIG_HEARTBEAT", {"rig_state": int(RigState.IDLE), "estop": 0})
+        tx.send(bus, "BRAKE_CMD", {**released, CHALLENGE_SIGNAL: challenge})
+        if rounds % 5 == 0:
+            tx.send(bus, "DRIVE_CMD", {"steer_cmd_rad": 0.0, "throttle": 0.0})
+        rounds += 1
+        if rounds * period_s >= 0.05 / rate_scale and status is not None and not sent_clear:
+            for command in (RigCommand.NONE, RigCommand.CLEAR):
+                tx.send(bus, "RIG_COMMAND", {"command": int(command), "session_token": int(status["session_token"])})
+            sent_clear = now_ns()
+    if status is None:
+        raise SessionAbort(f"no valid CAR_STATUS within {timeout_s / rate_scale:g} s: no car on the bus to clear")
+    return ClearOutcome(CarState(int(status["state"])), bool(status["fault_clear_refused"]) and sent_clear > 0)

@@ -133,7 +133,8 @@ def make_run(run_dir: str | Path, *, true_params: sim.VehicleParams | None = Non
         cyclic(frame, sensed(frame), True)
     cyclic("CAR_STATUS", lambda t_f: [{"state": 2, "battery_V": 7.4, "session_token": 1, **{f: 0 for f in (
         "fault_brake_cmd_timeout", "fault_drive_cmd_timeout", "fault_rig_heartbeat_timeout", "fault_frame_rejected",
-        "fault_low_battery", "fault_estop_requested", "fault_arm_refused", "fault_brake_cmd_invalid")}}
+        "fault_low_battery", "fault_estop_requested", "fault_arm_refused", "fault_brake_cmd_invalid",
+        "fault_clear_refused", "fault_clock")}}
         for _ in t_f], True)
     cyclic("BRAKE_CMD", brk, False, jitter=False)
     cyclic("DRIVE_CMD", drv, False, jitter=False)
@@ -142,7 +143,13 @@ def make_run(run_dir: str | Path, *, true_params: sim.VehicleParams | None = Non
 
     tx = {True: Transmitter(codec), False: Transmitter(codec)}
     messages = []
+    challenge = 0  # the car's challenge (a new one every 4 ms in IMU_ACCEL), echoed by every BRAKE_CMD after it
     for ts, name, values, is_rx in events:
+        if name == "IMU_ACCEL":
+            challenge = 1 + (int(ts / 0.004) * 37) % 255
+            values = {**values, "challenge": challenge}
+        elif name == "BRAKE_CMD":
+            values = {**values, "challenge": challenge}
         msg = tx[is_rx].message(name, values)
         msg.timestamp = t0_epoch_s + ts
         msg.is_rx = is_rx

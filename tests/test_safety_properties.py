@@ -7,9 +7,11 @@ the frames on the wire (not the firmware's internals):
      BRAKE_CMD (intact CRC, a counter different from the previous intact frame's).
   2. The car never arms without a new intact ARM carrying the car's current session token, and a new intact
      heartbeat within heartbeat_timeout_s.
-  3. ESTOP is left only by a new intact CLEAR with the current token (to DISARMED).
-  4. A replayed cycle of k recorded BRAKE_CMD (k = 5..19, 17 for 16: a CAN adapter's multi-frame cyclic buffer)
-     never keeps the brakes applied longer than the error score's bound, B * D * k / (D - k + 1) + k frames.
+  3. ESTOP is left only by a new intact CLEAR with the current token (to DISARMED), with the car at rest.
+  4. Freshness: a brake demand is never applied more than brake_timeout_s + 2 challenge periods + one tick after
+     the live sender's last BRAKE_CMD, whatever recorded or buffered BRAKE_CMD follow it: replayed cycles of any
+     length (1..80, multiples of 16 included) from any phase, at 1 frame per 1..19 ms, a lossy recording (every
+     2nd frame), two buffers interleaved, each under max_delta_counter 1, 2 and 3.
 """
 from __future__ import annotations
 
@@ -25,14 +27,14 @@ from firmware_proto.codec import CarState, Codec, RigCommand
 from firmware_proto.e2e import Status
 from firmware_proto.firmware import Firmware, FirmwareConfig
 
-from car_settings import replay_passes_frames
 
 CODEC = Codec()
 TICK_S = 0.001
 DUTIES = ("brake_duty_fl", "brake_duty_fr", "brake_duty_rl", "brake_duty_rr")
 ACTIONS = ("brake", "brake", "brake", "brake_repeat", "brake_stuck", "brake_corrupt", "brake_jump", "drive",
            "beat", "beat", "beat_repeat", "beat_estop", "arm", "arm", "arm_old", "command_replay", "disarm",
-           "estop", "clear", "clear_old", "silence", "keepalive", "keepalive", "brake_replay")
+           "estop", "clear", "clear_old", "silence", "keepalive", "keepalive", "at_rest", "moving",
+           "brake_replay", "brake_replay_lossy", "brake_replay_interleaved")
 SCENARIOS = st.lists(st.tuples(st.sampled_from(ACTIONS), st.integers(0, 1000)), min_size=30, max_size=200)
 
 
@@ -62,12 +64,6 @@ class Oracle:
         return new, decoded
 
 
-def replay_bound_frames(cycle: int, config: FirmwareConfig) -> int:
-    """The most frames a replayed `cycle` (one error per pass) brakes an armed car, from any phase: the first
-    error within cycle - 1 frames, then the passes that fill the error score."""
-    return int(replay_passes_frames(cycle, config)) + cycle
-
-
 class Scenario:
     """Plays a list of (action, parameter) against one firmware, checking the invariants at every step."""
 
@@ -81,8 +77,15 @@ class Scenario:
         self.oracle = Oracle()
         self.t = firmware.config.boot_time_s  # booted
         self.violations: list[str] = []
+        self.live_brake_s: float | None = None  # the live sender's newest BRAKE_CMD (not a recorded one)
+        self.wheel_radps = None  # what the car was told its wheels do (None: nothing yet)
+        self.fresh_bound_s = firmware.brake_timeout_s + 2 * firmware.challenge_period_s + TICK_S + 1e-9
 
     def frame(self, name: str, values: dict, skip: int = 0) -> can.Message:
+        """The live sender's next frame `name`; a BRAKE_CMD echoes the car's current challenge."""
+        if name == "BRAKE_CMD":
+            values = {**values, "challenge": self.fw.challenge}
+            self.live_brake_s = self.t
         self.counters[name] = (self.counters[name] + skip) % 16
         msg = CODEC.encode(name, values, self.counters[name])
         self.counters[name] = e2e.next_counter(self.counters[name])
@@ -108,6 +111,8 @@ class Scenario:
         if before == CarState.ESTOP and after != CarState.ESTOP:
             if not (cmd == RigCommand.CLEAR and token_ok and after == CarState.DISARMED):
                 self.violations.append(f"t={self.t:.3f}: left ESTOP to {after.name} without a new CLEAR")
+            elif self.wheel_radps is None or abs(self.wheel_radps) > 1.0:
+                self.violations.append(f"t={self.t:.3f}: left ESTOP with the wheels at {self.wheel_radps} rad/s")
 
     def tick(self):
         self.t = round(self.t + TICK_S, 9)
@@ -117,6 +122,10 @@ class Scenario:
             if last is None or self.t - last > self.fw.brake_timeout_s + TICK_S + 1e-9:
                 self.violations.append(f"t={self.t:.3f}: braking {demand.brake_duty} "
                                        f"{'never' if last is None else f'{self.t - last:.4f} s after'} a new BRAKE_CMD")
+            live = self.live_brake_s
+            if live is None or self.t - live > self.fresh_bound_s:
+                self.violations.append(f"t={self.t:.3f}: braking {self.t - live:.4f} s after the live sender's last "
+                                       f"BRAKE_CMD (stale: recorded frames kept it)")
         return demand
 
     def command(self, command: RigCommand, token: int | None = None) -> None:
@@ -158,25 +167,44 @@ class Scenario:
     def do_brake_jump(self, p):
         self.send(self.frame("BRAKE_CMD", dict.fromkeys(DUTIES, p / 1000), skip=2 + p % 13))
 
-    def do_brake_replay(self, p):
-        """An adapter's multi-frame cyclic buffer: k live BRAKE_CMD at full duty recorded, then replayed in order
-        from phase p, DRIVE_CMD and the heartbeat live; past the bound the brakes must be released."""
-        k = 5 + p % 15
-        k = 17 if k == 16 else k  # 16 (a constant payload) is byte for byte a live sender: the known limit
+    def _record(self, n: int) -> list[can.Message]:
+        """n live BRAKE_CMD at full duty, one a tick, each delivered (DRIVE_CMD and the heartbeat live)."""
         recorded = []
-        for i in range(k):
+        for i in range(n):
             recorded.append(self.frame("BRAKE_CMD", dict.fromkeys(DUTIES, 1.0)))
             self.send(recorded[-1])
             self._live(i)
             self.tick()
-        limit = replay_bound_frames(k, self.cfg)
-        for i in range(limit + 3 if self.fw.state == CarState.ARMED else k):
-            self.send(recorded[(p + i) % k])
+        return recorded
+
+    def _replay(self, frames: list[can.Message], phase: int, every_ticks: int, ticks: int = 60) -> None:
+        """`frames` again and again in order from `phase`, one per `every_ticks` ticks, for `ticks` ticks (twice
+        the freshness bound) or until the car is no longer armed: the tick check (invariant 4) sees any brake
+        held past the live sender's last frame + the bound."""
+        for i in range(ticks):
+            if i % every_ticks == 0:
+                self.send(frames[(phase + i // every_ticks) % len(frames)])
             self._live(i)
-            if any(self.tick().brake_duty) and i + 1 > limit:
-                self.violations.append(f"t={self.t:.3f}: braking after {i + 1} frames of a replayed cycle of {k}, "
-                                       f"bound {limit}")
+            self.tick()
+            if self.fw.state != CarState.ARMED:
                 return
+
+    def do_brake_replay(self, p):
+        """An adapter's multi-frame cyclic buffer or a replayed recording: k (1..80, 16 and its multiples
+        included) live BRAKE_CMD recorded, then replayed in order from phase p at 1 frame per 1..19 ms."""
+        k = 1 + p % 80
+        self._replay(self._record(k), p, 1 + (p // 80) % 19)
+
+    def do_brake_replay_lossy(self, p):
+        """A lossy recording: every 2nd of 2k live frames (counter steps of 2: new data under max_delta_counter
+        2 or 3), replayed at 1 frame per ms."""
+        k = 2 + p % 20
+        self._replay(self._record(2 * k)[::2], p, 1)
+
+    def do_brake_replay_interleaved(self, p):
+        """Two 8-frame buffers recorded apart, replayed alternately frame by frame."""
+        a, b = self._record(8), self._record(8)
+        self._replay([f for pair in zip(a, b) for f in pair], p, 1)
 
     def _live(self, i: int) -> None:
         if i % 5 == 0:
@@ -228,20 +256,45 @@ class Scenario:
     def do_keepalive(self, p):
         self.keepalive(p / 1000)
 
+    def do_at_rest(self, p):
+        """The car's WHEEL_SPEED says it stands (within 1 rad/s), the live frames release everything."""
+        self.wheel_radps = (p % 21 - 10) / 10
+        self.fw.sensor_values("WHEEL_SPEED", {f"wheel_speed_{w}_radps": self.wheel_radps for w in ("fl", "fr", "rl", "rr")})
+        self.keepalive(0.0)
 
-def healthy() -> Firmware:
-    fw = Firmware(FirmwareConfig(), CODEC, token_seed=1)
+    def do_moving(self, p):
+        self.wheel_radps = 1.05 + p / 100
+        self.fw.sensor_values("WHEEL_SPEED", {f"wheel_speed_{w}_radps": self.wheel_radps for w in ("fl", "fr", "rl", "rr")})
+
+
+def healthy(max_delta_counter: int = 1) -> Firmware:
+    fw = Firmware(FirmwareConfig(max_delta_counter=max_delta_counter), CODEC, token_seed=1)
     fw.update(fw.config.boot_time_s)
     return fw
 
 
-PROPERTY = settings(max_examples=300, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+PROPERTY = settings(max_examples=100, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 
 
+@pytest.mark.parametrize("max_delta_counter", [1, 2, 3])
 @PROPERTY
-@given(SCENARIOS)
-def test_property_the_firmware_keeps_its_four_safety_invariants(actions):
-    assert Scenario(healthy()).run(actions) == []
+@given(actions=SCENARIOS)
+def test_property_the_firmware_keeps_its_four_safety_invariants(max_delta_counter, actions):
+    assert Scenario(healthy(max_delta_counter)).run(actions) == []
+
+
+@pytest.mark.parametrize("max_delta_counter", [1, 2, 3])
+@pytest.mark.parametrize("action, p", [("brake_replay", k - 1 + 80 * (rate - 1)) for k in (1, 5, 15, 16, 31, 32, 48, 64)
+                                       for rate in (1, 2, 7, 19)]
+                         + [("brake_replay_lossy", p) for p in range(0, 20, 3)]
+                         + [("brake_replay_interleaved", p) for p in range(0, 16, 5)])
+def test_every_replay_of_the_measured_problems_fails_safe_within_the_freshness_bound(max_delta_counter, action, p):
+    """The cases that kept the 4-bit counter's car braking (a lossy recording under max_delta_counter 2 or 3, two
+    alternating 8-frame buffers, a slowed replay, a cycle of 16 or a multiple): armed and braking, each now fails
+    safe within watchdog + 2 challenge periods of the live sender's last frame."""
+    s = Scenario(healthy(max_delta_counter))
+    s.run([("keepalive", 900)] * 3 + [("arm", 0), (action, p)])
+    assert s.violations == [] and s.fw.state == CarState.FAILSAFE
 
 
 def test_the_scenarios_reach_the_interesting_states():
@@ -249,12 +302,13 @@ def test_the_scenarios_reach_the_interesting_states():
     s = Scenario(healthy())
     again = [("keepalive", 0)] * 20 + [("disarm", 0)] + [("keepalive", 0)] * 3 + [("arm", 0)]
     s.run([("keepalive", 0)] * 3 + [("arm", 0)] + [("brake", 800)] * 5 + [("brake_repeat", 0)] * 30
-          + again + [("silence", 30)] + again + [("estop", 0), ("clear", 0)])
+          + again + [("silence", 30)] + again + [("estop", 0), ("moving", 0), ("clear", 0), ("at_rest", 0)]
+          + [("silence", 249)] + [("at_rest", 0), ("clear", 0)])
     s.run([("keepalive", 0)] * 20 + [("disarm", 0)] + [("keepalive", 0)] * 3 + [("arm", 0), ("brake_replay", 0)])
     reasons = [tr.reason for tr in s.fw.transitions]
     assert reasons.count("ARM command") == 4 and "CLEAR command" in reasons
     assert any("invalid BRAKE_CMD" in r for r in reasons) and any("timeout of BRAKE_CMD" in r for r in reasons)
-    assert "BRAKE_CMD error score" in reasons[-1]
+    assert "invalid BRAKE_CMD" in reasons[-1]
     assert s.violations == []
 
 
@@ -294,16 +348,23 @@ class DisarmLeavesEstop(Firmware):
             super()._command(command, token, new, t_s)
 
 
-class NoLeak(Firmware):
-    """The error score never grows (the long-horizon budget gone): only the window's budget and the watchdog."""
+class FreshnessIgnored(Firmware):
+    """Takes any echoed challenge (the counter and CRC alone): what the car was before the challenge."""
 
-    def _score(self, new_valid):
-        if new_valid:
-            super()._score(new_valid)
+    def __init__(self, *args, **kwargs):
+        super().__init__(*args, **kwargs)
+        self.rx.freshness.clear()
 
 
-def _broken(cls) -> Firmware:
-    fw = cls(FirmwareConfig(), CODEC, token_seed=1)
+class ClearsWhileMoving(Firmware):
+    """CLEAR leaves E-stop whatever the wheels do."""
+
+    def _unsafe_to_clear(self):
+        return ""
+
+
+def _broken(cls, max_delta_counter: int = 1) -> Firmware:
+    fw = cls(FirmwareConfig(max_delta_counter=max_delta_counter), CODEC, token_seed=1)
     fw.update(fw.config.boot_time_s)
     return fw
 
@@ -330,7 +391,13 @@ def search(make_firmware, violation: str, context=contextlib.nullcontext) -> lis
 
 
 def test_broken_variant_repeats_accepted_is_caught_by_the_brake_invariant():
-    found = search(healthy, "braking", repeats_accepted)
+    """With the longest challenge period (10 ms) repeats accepted as new data outlive the watchdog + one tick (with
+    4 ms the challenge retires them first: the freshness check is the second line of defence)."""
+    def slow_challenge():
+        fw = Firmware(FirmwareConfig(challenge_period_s=0.010), CODEC, token_seed=1)
+        fw.update(fw.config.boot_time_s)
+        return fw
+    found = search(slow_challenge, "braking", repeats_accepted)
     assert any(action in ("brake_repeat", "brake_stuck") for action, _ in found)
 
 
@@ -344,9 +411,24 @@ def test_broken_variant_disarm_leaving_estop_is_caught_by_the_estop_invariant():
     assert any(action == "disarm" for action, _ in found)
 
 
-def test_broken_variant_no_leak_is_caught_by_the_replay_invariant():
-    found = search(lambda: _broken(NoLeak), "replayed cycle")
-    assert any(action == "brake_replay" for action, _ in found)
+@pytest.mark.parametrize("max_delta_counter", [1, 2, 3])
+def test_broken_variant_freshness_ignored_is_caught_by_the_freshness_invariant(max_delta_counter):
+    found = search(lambda: _broken(FreshnessIgnored, max_delta_counter), "stale")
+    assert any(action.startswith("brake_replay") for action, _ in found)
+
+
+def test_broken_variant_freshness_ignored_keeps_braking_on_the_measured_replays():
+    """Each measured case, on the car without the challenge: braking past the bound (the test above is not vacuous)."""
+    for max_delta, action, p in [(1, "brake_replay", 15), (2, "brake_replay_lossy", 6), (3, "brake_replay_lossy", 6), (1, "brake_replay_interleaved", 0),
+                                 (1, "brake_replay", 4 + 80 * 3)]:
+        s = Scenario(_broken(FreshnessIgnored, max_delta))
+        s.run([("keepalive", 900)] * 3 + [("arm", 0), (action, p)])
+        assert any("stale" in v for v in s.violations), (max_delta, action, p)
+
+
+def test_broken_variant_clearing_while_moving_is_caught_by_the_estop_invariant():
+    found = search(lambda: _broken(ClearsWhileMoving), "wheels")
+    assert any(action == "clear" for action, _ in found)
 
 
 @pytest.mark.parametrize("action", ["brake_repeat", "brake_corrupt", "brake_jump"])

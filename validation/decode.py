@@ -13,6 +13,13 @@ frame's E2EDataID, via a byte table taken from the CRC library cantools uses), a
 value, a repeated counter or a counter jump beyond `max_delta_counter`; after a jump the check
 resynchronises on that frame, and after a gap longer than the frame's timeout any counter is
 accepted. Every drop is counted by reason.
+
+Freshness: the car's challenge (firmware_proto.e2e.Challenge) rides in a frame the car sends (IMU_ACCEL,
+signal e2e.CHALLENGE_SIGNAL) and every frame the rig sends with that signal (BRAKE_CMD) must echo the
+newest challenge the log shows accepted before it, or the one that challenge replaced (the car's own rule:
+its current or previous one). A BRAKE_CMD echoing anything else (a replayed or buffered frame, or one sent
+before any challenge was heard) is dropped as `stale_challenge`, status ERROR, as the car does; a log
+without the challenge frame leaves no BRAKE_CMD verifiable.
 """
 from __future__ import annotations
 
@@ -34,7 +41,8 @@ from firmware_proto.rx_check import GAP_PERIODS, Gap
 from .logs import CanLog
 
 DROP_REASONS = (Fault.WRONG_LENGTH.value, Fault.BAD_CRC.value, Fault.OUT_OF_RANGE.value,
-                Fault.COUNTER_REPEATED.value, Fault.COUNTER_JUMP.value, Fault.NOT_VALID.value)
+                Fault.COUNTER_REPEATED.value, Fault.COUNTER_JUMP.value, Fault.NOT_VALID.value,
+                Fault.STALE_CHALLENGE.value)
 
 
 @dataclass(frozen=True)
@@ -305,19 +313,38 @@ class LogDecoder:
         self._by_id = {m.frame_id: (m, MessageDecoder(m)) for m in db.messages}
 
     def decode(self, log: CanLog, check_e2e: bool = True) -> DecodedLog:
-        """Every DBC message found in the log, checked (unless check_e2e is False) and decoded."""
+        """Every DBC message found in the log, checked (unless check_e2e is False) and decoded; the frames that
+        echo the car's challenge after the frame that carries it."""
         out = {}
         unknown = {}
+        echoing = []
         for fid, frames in log.frames.items():
             entry = self._by_id.get(fid)
             if entry is None:
                 unknown[fid] = len(frames)
                 continue
             message, decoder = entry
+            if check_e2e and self._echoes(message):
+                echoing.append((message, decoder, frames))
+                continue
             out[message.name] = self._decode_one(message, decoder, frames, check_e2e)
+        source = next((m for m in out.values() if self._carries(m.name)), None)
+        for message, decoder, frames in echoing:
+            out[message.name] = self._decode_one(message, decoder, frames, check_e2e, live_challenges(source))
         return DecodedLog(MappingProxyType(out), MappingProxyType(unknown), log)
 
-    def _decode_one(self, message, decoder: MessageDecoder, frames, check_e2e: bool) -> DecodedFrames:
+    def _echoes(self, message) -> bool:
+        """A frame the rig sends that must echo the car's challenge (BRAKE_CMD)."""
+        spec = self.codec.spec(message.name)
+        return spec.sender == "RIG" and e2e.CHALLENGE_SIGNAL in spec.signals
+
+    def _carries(self, name: str) -> bool:
+        """The frame the car sends its challenge in (IMU_ACCEL)."""
+        spec = self.codec.spec(name)
+        return spec.sender == "CAR" and e2e.CHALLENGE_SIGNAL in spec.signals
+
+    def _decode_one(self, message, decoder: MessageDecoder, frames, check_e2e: bool,
+                    challenges: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None) -> DecodedFrames:
         spec = self.codec.spec(message.name)
         n = len(frames)
         dropped = dict.fromkeys(DROP_REASONS, 0)
@@ -334,6 +361,10 @@ class LogDecoder:
                 in_range &= layout.in_range(values[layout.name])
             dropped[Fault.OUT_OF_RANGE.value] = int((keep & ~in_range).sum())
             keep &= in_range
+            if challenges is not None:
+                fresh = echoes_live_challenge(frames.t_s, values[e2e.CHALLENGE_SIGNAL], *challenges)
+                dropped[Fault.STALE_CHALLENGE.value] = int((keep & ~fresh).sum())
+                keep &= fresh
         counter = (frames.data[:, e2e.COUNTER_BYTE] & 0x0F).astype(np.int64)
         if not check_e2e:
             signal_values = {name: v[keep] for name, v in values.items() if name not in ("crc", "counter")}
@@ -353,6 +384,32 @@ class LogDecoder:
         return DecodedFrames(message.name, message.frame_id, frames.t_s[keep], MappingProxyType(signal_values),
                              counter[keep], frames.is_rx[keep], n, MappingProxyType(dropped), int(lost), gaps,
                              status, accepted, int(timeouts))
+
+
+def live_challenges(source: DecodedFrames | None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(times, current, previous) of the car's challenge from its accepted challenge frames: at each, the value it
+    carried and the distinct value before it (itself before any change); empty without a source."""
+    if source is None or source.t_s.size == 0:
+        empty = np.zeros(0)
+        return empty, empty.astype(np.int64), empty.astype(np.int64)
+    current = np.asarray(source[e2e.CHALLENGE_SIGNAL]).astype(np.int64)
+    index = np.arange(current.size)
+    run_start = np.maximum.accumulate(np.where(np.r_[True, current[1:] != current[:-1]], index, 0))
+    previous = np.where(run_start > 0, current[np.maximum(run_start - 1, 0)], current)
+    return np.asarray(source.t_s, dtype=np.float64), current, previous
+
+
+def echoes_live_challenge(t_s: np.ndarray, echo: np.ndarray, t_source: np.ndarray, current: np.ndarray,
+                          previous: np.ndarray) -> np.ndarray:
+    """True where a frame at t_s echoes the newest challenge accepted at or before it, or the one before that
+    (e2e.Challenge.accepts, with the log's view of the car's challenge)."""
+    i = np.searchsorted(t_source, t_s, side="right") - 1
+    seen = i >= 0
+    j = np.maximum(i, 0)
+    echo = np.asarray(echo).astype(np.int64)
+    if current.size == 0:
+        return np.zeros(t_s.shape, dtype=bool)
+    return seen & ((echo == current[j]) | (echo == previous[j]))
 
 
 @dataclass(frozen=True)
