@@ -196,7 +196,7 @@ class FirmwareCar:
         self.fw = Firmware(FirmwareConfig(), self.codec, rate_scale=rate_scale)
         self.dt_ns = round(1e6 / rate_scale)
         w = speed_mps / params.wheel.radius_m
-        values = {"IMU_ACCEL": {"accel_x_mps2": 0.0, "accel_y_mps2": 0.0, "accel_z_mps2": 9.81},
+        values = {"IMU_ACCEL": {"accel_x_mps2": 0.0, "accel_y_mps2": 0.0, "accel_z_mps2": 9.81, "challenge": 1},
                   "IMU_GYRO": {"gyro_x_radps": 0.0, "gyro_y_radps": 0.0, "gyro_z_radps": 0.0},
                   "WHEEL_SPEED": {f"wheel_speed_{k}_radps": w for k in sim.WHEELS},
                   "STEER_MEAS": {"steer_angle_rad": 0.0}}

@@ -5,7 +5,7 @@
     codec = Codec()                                   # the packaged car.dbc
     tx = Transmitter(codec)                           # one rolling counter per frame
     msg = tx.message("BRAKE_CMD", {"brake_duty_fl": 0.3, "brake_duty_fr": 0.0,
-                                   "brake_duty_rl": 0.0, "brake_duty_rr": 0.0})
+                                   "brake_duty_rl": 0.0, "brake_duty_rr": 0.0, "challenge": 17})
     bus.send(msg)                                     # an 11-bit standard frame
     try:
         frame = codec.decode(received)                # -> Decoded(name, values, counter)

@@ -98,7 +98,7 @@ def test_out_of_limit_values_saturate_at_the_dbc_limits(name):
 
 
 def test_encode_rejects_missing_unknown_and_nan_signals():
-    good = {"brake_duty_fl": 0.1, "brake_duty_fr": 0.2, "brake_duty_rl": 0.3, "brake_duty_rr": 0.4}
+    good = {"brake_duty_fl": 0.1, "brake_duty_fr": 0.2, "brake_duty_rl": 0.3, "brake_duty_rr": 0.4, "challenge": 9}
     with pytest.raises(ValueError, match="missing signals \\['brake_duty_rr'\\]"):
         CODEC.encode("BRAKE_CMD", {k: v for k, v in good.items() if k != "brake_duty_rr"}, 0)
     with pytest.raises(ValueError, match="unknown signals \\['bogus'\\]"):

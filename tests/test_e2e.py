@@ -9,8 +9,8 @@ from firmware_proto import e2e
 from firmware_proto.codec import Codec, Fault, FrameError
 
 CODEC = Codec()
-BRAKE = {"brake_duty_fl": 0.25, "brake_duty_fr": 0.5, "brake_duty_rl": 0.0, "brake_duty_rr": 1.0}
-ACCEL = {"accel_x_mps2": 1.0, "accel_y_mps2": -3.5, "accel_z_mps2": 9.81}
+BRAKE = {"brake_duty_fl": 0.25, "brake_duty_fr": 0.5, "brake_duty_rl": 0.0, "brake_duty_rr": 1.0, "challenge": 17}
+ACCEL = {"accel_x_mps2": 1.0, "accel_y_mps2": -3.5, "accel_z_mps2": 9.81, "challenge": 17}
 
 
 def _with(msg: can.Message, **changes) -> can.Message:
@@ -92,9 +92,9 @@ def test_unknown_and_extended_ids_are_refused():
 def test_raw_value_beyond_the_dbc_limit_is_refused_even_with_a_good_crc():
     message = CODEC.db.get_message_by_name("BRAKE_CMD")
     raw = {"crc": 0, "counter": 1, "brake_duty_fl": 1023, "brake_duty_fr": 0, "brake_duty_rl": 0,
-           "brake_duty_rr": 0}  # 1023 * 0.001 = 1.023 > 1.0
+           "brake_duty_rr": 0, "challenge": 0}  # 1023 * 0.001 = 1.023 > 1.0
     data = e2e.apply_crc(message.encode(raw, scaling=False, strict=False), CODEC.spec("BRAKE_CMD").data_id)
-    bad = can.Message(arbitration_id=message.frame_id, is_extended_id=False, dlc=7, data=data)
+    bad = can.Message(arbitration_id=message.frame_id, is_extended_id=False, dlc=8, data=data)
     with pytest.raises(FrameError, match="brake_duty_fl = 1.023"):
         CODEC.decode(bad)
 

@@ -50,7 +50,7 @@ class SteppedRig:
         if drive and k % 5 == 0:
             self.send("DRIVE_CMD", {"steer_cmd_rad": 0.0, "throttle": 0.0})
         if brake is not None:
-            self.send("BRAKE_CMD", dict.fromkeys(DUTIES, brake))
+            self.send("BRAKE_CMD", {**dict.fromkeys(DUTIES, brake), "challenge": self.challenge()})
         if command is not None:
             self.send("RIG_COMMAND", {"command": int(command), "session_token": self.token()})
         for msg in self.car.tick():
@@ -59,6 +59,10 @@ class SteppedRig:
             self.received[result.name] += 1
             if result.ok:
                 self.last[result.name] = result.decoded.values
+
+    def challenge(self) -> int:
+        """The car's newest challenge, from its latest IMU_ACCEL (what a BRAKE_CMD must echo)."""
+        return int(self.last["IMU_ACCEL"]["challenge"]) if "IMU_ACCEL" in self.last else 0
 
     def token(self) -> int:
         """The car's session token, from its latest CAR_STATUS (what a RIG_COMMAND must echo)."""
@@ -208,6 +212,7 @@ class LiveRig:
         self.frames_heard = 0
         self.status = None
         self.accel = None
+        self.challenge = 0  # the car's newest IMU_ACCEL challenge, echoed by every BRAKE_CMD
 
     def now(self) -> float:
         return time.monotonic() - self.t0
@@ -221,7 +226,7 @@ class LiveRig:
                     continue
                 values = {"RIG_HEARTBEAT": {"rig_state": 2, "estop": 0},
                           "DRIVE_CMD": {"steer_cmd_rad": 0.0, "throttle": 0.0},
-                          "BRAKE_CMD": dict.fromkeys(DUTIES, self.brake)}[name]
+                          "BRAKE_CMD": {**dict.fromkeys(DUTIES, self.brake), "challenge": self.challenge}}[name]
                 self.tx.send(self.bus, name, values)
         self.drain(0.0)
 
@@ -234,6 +239,8 @@ class LiveRig:
             if result.name == "IMU_ACCEL":
                 self.imu_times.append(self.now())
                 self.accel = result.decoded.values["accel_x_mps2"] if result.ok else None
+                if result.ok:
+                    self.challenge = int(result.decoded.values["challenge"])
             elif result.name == "CAR_STATUS" and result.ok:
                 self.status = result.decoded.values
             msg = self.bus.recv(timeout=0.0)

@@ -68,9 +68,9 @@ def test_slcan_bus_from_port_at_baud_sends_and_receives_car_frames():
         codec = Codec()
         tx = Transmitter(codec)
         sent = tx.send(bus, "BRAKE_CMD", {"brake_duty_fl": 0.0, "brake_duty_fr": 0.25, "brake_duty_rl": 0.0,
-                                          "brake_duty_rr": 0.125})
+                                          "brake_duty_rr": 0.125, "challenge": 0})
         line = fake.wait_for("t020")
-        assert line == f"t0207{bytes(sent.data).hex().upper()}"
+        assert line == f"t0208{bytes(sent.data).hex().upper()}"
         car = Transmitter(codec)
         gyro = car.message("IMU_GYRO", {"gyro_x_radps": 0.5, "gyro_y_radps": 0.0, "gyro_z_radps": -0.25})
         fake.send_frame(gyro.arbitration_id, bytes(gyro.data))

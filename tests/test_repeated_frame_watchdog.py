@@ -1,7 +1,8 @@
 """Real time: a sender that repeats one BRAKE_CMD frame every period (an adapter's cyclic-send buffer, a hung
 sender) never keeps the car braking; the car fails safe within its watchdog and stays safe. A sender that
-replays a cycle of k recorded BRAKE_CMD in order (a multi-frame cyclic buffer; k = 5, 17) fails safe on the
-error score within its bound in frames (B * D * k / (D - k + 1) + 1), on the virtual bus.
+replays a cycle of k recorded BRAKE_CMD in order (a multi-frame cyclic buffer; k = 5, 16, 17) fails safe on the
+stale challenge within its bound in frames (2 challenge periods of frames, then the window's budget), on the
+virtual bus.
 
 Reproduces issue 10's first finding (the emulated car stayed ARMED at full brake torque for the whole 2.7 s run)
 on python-can's virtual bus (the Python reference and the C core), and on SocketCAN vcan in the QEMU guest (`make test-vcan`; every rate scaled to 5 %
@@ -22,7 +23,6 @@ from firmware_proto.codec import CarState, Codec, RigCommand, Transmitter
 from firmware_proto.emulator import EmulatedCar, EmulatorConfig, run
 from firmware_proto.sensors import SensorConfig
 
-from car_settings import replay_passes_frames
 
 CODEC = Codec()
 PARAMS = sim.load_preset("scale10")
@@ -44,6 +44,7 @@ class Sender:
         self.replayed = 0
         self.full_duty: list[can.Message] = []  # the latest BRAKE_CMDs sent at full duty (for a cycle)
         self.last_brake: can.Message | None = None
+        self.challenge = 0  # the car's newest IMU_ACCEL challenge, echoed by every live BRAKE_CMD
         self.status = None
         self.states: list[tuple[float, int]] = []
 
@@ -61,7 +62,8 @@ class Sender:
                     msg = self.cycle[self.replayed % len(self.cycle)]
                     self.replayed += 1
                 else:
-                    msg = self.frozen or self.tx.message(name, dict.fromkeys(DUTIES, self.brake))
+                    msg = self.frozen or self.tx.message(name, {**dict.fromkeys(DUTIES, self.brake),
+                                                                "challenge": self.challenge})
                 if self.brake == 1.0 and not self.frozen and not self.cycle:
                     self.full_duty = (self.full_duty + [msg])[-64:]
                 self.last_brake = msg
@@ -71,6 +73,8 @@ class Sender:
                           "DRIVE_CMD": {"steer_cmd_rad": 0.0, "throttle": 0.0}}[name]
                 self.tx.send(self.bus, name, values)
         while (msg := self.bus.recv(timeout=0.0)) is not None:
+            if msg.arbitration_id == CODEC.spec("IMU_ACCEL").frame_id:
+                self.challenge = int(CODEC.decode(msg).values["challenge"])
             if msg.arbitration_id == CODEC.spec("CAR_STATUS").frame_id:
                 self.status = CODEC.decode(msg).values
                 self.states.append((self.now(), int(self.status["state"])))
@@ -246,9 +250,13 @@ def replayed_cycle(car_bus: can.BusABC, rig_bus: can.BusABC, cycle: int, firmwar
 
 
 @pytest.mark.parametrize("firmware_core", ["python", "c"])
-@pytest.mark.parametrize("cycle", [5, 17])
-def test_a_replayed_cycle_of_brake_cmds_fails_safe_on_the_error_score_on_the_virtual_bus(cycle, firmware_core):
-    bound = replay_passes_frames(cycle) + 1  # frames, the unit test's bound (k = 5: 42.7, k = 17: 182.3)
+@pytest.mark.parametrize("cycle", [5, 16, 17])
+def test_a_replayed_cycle_of_brake_cmds_fails_safe_on_the_stale_challenge_on_the_virtual_bus(cycle, firmware_core):
+    """The replayed frames echo challenges the car retires within 2 periods (8 frames at 1 per ms); then each is
+    ERROR and the window's budget (4) fails safe at the 5th, plus the update after it: 14 frames (16 included:
+    byte for byte a live sender but for the challenge)."""
+    config = EmulatorConfig().firmware
+    bound = round(2 * config.challenge_period_s / 0.001) + config.error_budget + 2
     channel = f"replay-{uuid.uuid4().hex[:8]}"
     with can.Bus(interface="virtual", channel=channel) as car_bus, \
             can.Bus(interface="virtual", channel=channel) as rig_bus:
@@ -259,6 +267,6 @@ def test_a_replayed_cycle_of_brake_cmds_fails_safe_on_the_error_score_on_the_vir
     late = int(m["stats"].max_lag_s / 0.001) + 2
     assert m["frames_to_failsafe"] <= bound + late, (m["frames_to_failsafe"], bound, late)
     # the error score, or (a sender stall longer than a watchdog on a loaded host) a timeout first: safe as well
-    assert m["latched"] <= {"BRAKE_CMD error score", "BRAKE_CMD", "DRIVE_CMD", "RIG_HEARTBEAT"} and m["latched"]
+    assert m["latched"] <= {"BRAKE_CMD invalid", "BRAKE_CMD", "DRIVE_CMD", "RIG_HEARTBEAT"} and m["latched"]
     assert m["armed_after"] == [] and m["state_end"] == CarState.FAILSAFE
     assert m["torque_end_Nm"] < 0.01 * PARAMS.brake.torque_max_rear_Nm

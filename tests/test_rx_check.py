@@ -11,7 +11,7 @@ from firmware_proto.rx_check import GAP_PERIODS, RxChecker
 from sim.config import ConfigError
 
 CODEC = Codec()
-BRAKE = {"brake_duty_fl": 0.25, "brake_duty_fr": 0.5, "brake_duty_rl": 0.0, "brake_duty_rr": 1.0}
+BRAKE = {"brake_duty_fl": 0.25, "brake_duty_fr": 0.5, "brake_duty_rl": 0.0, "brake_duty_rr": 1.0, "challenge": 17}
 PERIOD = 0.001  # BRAKE_CMD
 WARM = 3  # frames from NODATA to VALID: one leaves NODATA, min_ok_init = 2 more
 
@@ -150,7 +150,7 @@ def test_wrong_length_unknown_id_and_unexpected_sender_are_counted():
     assert rx.check(short, 0.0).fault is Fault.WRONG_LENGTH
     unknown = can.Message(arbitration_id=0x555, is_extended_id=False, dlc=2, data=b"\x00\x00")
     assert rx.check(unknown, 0.0).fault is Fault.UNKNOWN_ID
-    imu = CODEC.encode("IMU_ACCEL", {"accel_x_mps2": 0, "accel_y_mps2": 0, "accel_z_mps2": 9.8}, 0)
+    imu = CODEC.encode("IMU_ACCEL", {"accel_x_mps2": 0, "accel_y_mps2": 0, "accel_z_mps2": 9.8, "challenge": 3}, 0)
     result = rx.check(imu, 0.0)  # a CAR frame arriving at the car: someone else is sending it
     assert result.fault is Fault.UNKNOWN_ID and "not received by this node" in result.detail
     for kind in (dict(is_extended_id=True), dict(is_error_frame=True), dict(is_remote_frame=True)):
