@@ -141,6 +141,7 @@ int main(void)
 {
     static const car_fw_config_t config = {
         .brake_timeout = 20000u, .drive_timeout = 50000u, .heartbeat_timeout = 100000u, .boot_time = 50000u,
+        .challenge_period = 4000u, .arm_lockout = 250000u, .tick_period = 1000u,
         .tx_period = {1000u, 1000u, 5000u, 5000u, 10000u, 100000u}, .low_battery_raw = 330u,
         .max_delta_counter = 1u, .error_window = 20u, .error_budget = 4u,
         .error_leak_frames = 64u, .error_leak_budget = 8u, .version = {0u, 1u, 0u}};

@@ -319,6 +319,7 @@ static car_fw_t fw;
 
 static const car_fw_config_t config = {
     .brake_timeout = 20000u, .drive_timeout = 50000u, .heartbeat_timeout = 100000u, .boot_time = 50000u,
+    .challenge_period = 4000u, .arm_lockout = 250000u, .tick_period = 1000u,
     .tx_period = {1000u * CAR_IMU_ACCEL_CYCLE_TIME_MS, 1000u * CAR_IMU_GYRO_CYCLE_TIME_MS,
                   1000u * CAR_WHEEL_SPEED_CYCLE_TIME_MS, 1000u * CAR_STEER_MEAS_CYCLE_TIME_MS,
                   1000u * CAR_CAR_STATUS_CYCLE_TIME_MS, 1000u * CAR_CAR_DIAG_CYCLE_TIME_MS},
