@@ -26,21 +26,28 @@ requests E-stop. Outside ARMED every brake is released, throttle is zero and the
 The error score is a long-horizon budget for BRAKE_CMD (a leaky bucket, integers only, the same in the
 C core): every BRAKE_CMD that is not new valid data (ERROR for length, CRC or range, REPEATED,
 WRONGSEQUENCE, or not VALID) adds D = error_leak_frames (64), every new valid one drains 1 (not below
-0); it saturates at (B + 1) x D and restarts at 0 on arming. It closes what the window cannot see: a
-replayed cycle of k recorded BRAKE_CMD (an adapter's multi-frame cyclic buffer, a replayed recording)
-costs one error per pass, within the window's budget for k >= 5, but gains D - k + 1 per pass, so it
-fails safe after at most B x D x k / (D - k + 1) + 1 frames (measured, both cores, 1 frame per ms:
-k = 5 in 41 ms, 8 in 65 ms, 15 in 136 ms, 17 in 171 ms, 40 in 721 ms). A cycle of a multiple of 16 is
-error-free (the 4-bit counter wraps: byte for byte a live sender with a constant payload) and one
-longer than D gains nothing: neither is caught. The price: a link that drops more than 1 BRAKE_CMD in
+0); it saturates at (B + 1) x D and restarts at 0 on arming. It closes what the window cannot see on a
+live link: 1 corrupted BRAKE_CMD in 10 stays within the window's budget for ever and fails safe at frame 50.
+The price: a link that drops more than 1 BRAKE_CMD in
 D + 2 = 66 (each drop costs an error and the next frame's data), or corrupts more than 1 in
 2 x D + 2 = 130 (a CRC error and the next frame's counter jump), fails safe too; 1 lost in 100 never
 does (1 in 50: after 1.5 s).
 
+Freshness: the car draws a challenge every challenge_period_s (4 ms; e2e.Challenge, from the token's random
+source) and sends it in IMU_ACCEL; a BRAKE_CMD is intact only if it echoes the current challenge or the one
+before it. A recorded or buffered BRAKE_CMD echoes a challenge drawn before the live sender stopped, retired
+two periods later and not redrawn for 64 periods: whatever its order, rate or loss pattern, and whatever
+max_delta_counter, a replay is ERROR from then on, and the brakes are released within watchdog + 2 periods
+of the live sender's last frame (README, Safety). It replaces the error score against replayed cycles (a
+cycle of 16 recorded frames was byte for byte a live sender).
+
 The session token (CAR_STATUS.session_token, 1..65535) changes on every state change and every
 refused ARM or CLEAR, so a rig session learns it from CAR_STATUS and an old ARM replayed later
 (by an adapter's cyclic buffer, a stale process, a log replay) never arms the car; a new rig
-session needs no counter resync with the car.
+session needs no counter resync with the car. After a wrong token, ARM and CLEAR are ignored for
+arm_lockout_s (250 ms): blind guessing takes 65,535 x 0.25 s = 4.6 h on average. CLEAR leaves ESTOP only
+with every wheel at most 1 rad/s (the latest WHEEL_SPEED sent), no brake or throttle demanded and no
+E-stop bit in the heartbeat. `step` (the board's tick) checks that the clock keeps pace with the ticks.
 """
 from __future__ import annotations
 
