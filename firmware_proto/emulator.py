@@ -94,7 +94,8 @@ class EmulatedCar:
     """Firmware + actuators + plant + sensors of one car, advanced one fixed tick at a time."""
 
     def __init__(self, params: sim.VehicleParams, config: EmulatorConfig = EmulatorConfig(),
-                 codec: Codec | None = None):
+                 codec: Codec | None = None, *, token_seed: int | None = None):
+        """`token_seed` fixes the firmware's session tokens and challenges (deterministic tests only)."""
         self.params = params
         self.config = config
         self.codec = codec if codec is not None else Codec()
@@ -103,9 +104,11 @@ class EmulatedCar:
         self.c_core = config.firmware_core == "c"
         if self.c_core:
             from firmware_proto.cfirmware import CFirmware  # builds the host library on first use
-            self.firmware = CFirmware(config.firmware, self.codec, start_s=0.0, rate_scale=config.rate_scale)
+            self.firmware = CFirmware(config.firmware, self.codec, start_s=0.0, rate_scale=config.rate_scale,
+                                      token_seed=token_seed)
         else:
-            self.firmware = Firmware(config.firmware, self.codec, start_s=0.0, rate_scale=config.rate_scale)
+            self.firmware = Firmware(config.firmware, self.codec, start_s=0.0, rate_scale=config.rate_scale,
+                                     token_seed=token_seed)
         self.brakes = Brakes(params.brake, self.dt_s)
         self.servo = SteeringServo(params.steering, self.dt_s)
         self.drive = Drive(params, config.drive_max_accel_mps2)

@@ -29,11 +29,8 @@ class World:
                  poll_ns: int = 2_000, t0_ns: int = 10_000_000_000, drop_imu_every: int | None = None):
         self.now = t0_ns
         self.t0 = t0_ns
-        self.car = EmulatedCar(params, EmulatorConfig(initial_speed_mps=speed_mps))
-        fw = self.car.firmware  # its session tokens from a fixed seed (the firmware draws them at random)
-        fw._random.seed(17)
-        fw.token = 0
-        fw._new_token()
+        # its session tokens and challenges from a fixed seed (the firmware draws them from the OS's source)
+        self.car = EmulatedCar(params, EmulatorConfig(initial_speed_mps=speed_mps), token_seed=17)
         self.latency_ns = latency_ns
         self.drop_imu_every = drop_imu_every  # a car that misses a sample (both IMU frames) every N ticks
         self.dropped = 0
