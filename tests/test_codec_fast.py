@@ -120,7 +120,7 @@ def test_frame_writer_gives_codec_encode_bytes_frame_after_frame(name, data, rep
 def test_frame_writer_refuses_nan_and_a_wrong_count_like_encode():
     writer = CODEC.writer("BRAKE_CMD")
     with pytest.raises(ValueError, match="NaN"):
-        writer.write((math.nan, 0.0, 0.0, 0.0))
-    with pytest.raises(ValueError, match="expected 4 values"):
-        writer.write((0.0, 0.0, 0.0))
+        writer.write((math.nan, 0.0, 0.0, 0.0, 1))
+    with pytest.raises(ValueError, match="expected 5 values"):
+        writer.write((0.0, 0.0, 0.0, 0.0))
     assert writer.counter == 0  # nothing was sent

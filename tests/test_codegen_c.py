@@ -119,7 +119,7 @@ def test_c_compiles_and_agrees_with_python(tmp_path):
 
 @needs_gcc
 def test_c_crc_rejects_a_corrupted_frame(tmp_path):
-    msg = CODEC.encode("BRAKE_CMD", {f"brake_duty_{w}": 0.5 for w in ("fl", "fr", "rl", "rr")}, 2)
+    msg = CODEC.encode("BRAKE_CMD", {**{f"brake_duty_{w}": 0.5 for w in ("fl", "fr", "rl", "rr")}, "challenge": 7}, 2)
     good = ", ".join(f"0x{x:02x}" for x in msg.data)
     bad_data = bytearray(msg.data)
     bad_data[4] ^= 0x01
@@ -152,7 +152,7 @@ def test_c_receive_machine_agrees_with_python(tmp_path):
             counter = (counter + 1) % 16
         elif kind == "jump":
             counter = (counter + int(rng.integers(2, 16))) % 16
-        msg = CODEC.encode("BRAKE_CMD", {f"brake_duty_{w}": 0.5 for w in ("fl", "fr", "rl", "rr")}, counter)
+        msg = CODEC.encode("BRAKE_CMD", {**{f"brake_duty_{w}": 0.5 for w in ("fl", "fr", "rl", "rr")}, "challenge": 7}, counter)
         data = bytearray(msg.data)
         if kind == "crc":
             data[3] ^= 0x08

@@ -61,9 +61,9 @@ def test_every_single_bit_flip_is_detected(name):
 
 
 def test_payload_under_another_frames_id_fails_its_crc():
-    # IMU_ACCEL, IMU_GYRO and BRAKE_CMD are all 7 bytes: only the data ID tells them apart.
+    # IMU_ACCEL, BRAKE_CMD, WHEEL_SPEED and CAR_DIAG are all 8 bytes: only the data ID tells them apart.
     accel = CODEC.encode("IMU_ACCEL", ACCEL, 3)
-    for other in ("IMU_GYRO", "BRAKE_CMD"):
+    for other in ("BRAKE_CMD", "WHEEL_SPEED", "CAR_DIAG"):
         assert _fault(_with(accel, arbitration_id=CODEC.spec(other).frame_id)) is Fault.BAD_CRC
 
 

@@ -67,7 +67,11 @@ def test_drops_equal_rx_checker_on_the_same_frames(tmp_path):
             continue
         ours = decoded[spec.name]
         theirs = checker.status(spec.name, 0.0).counts
-        assert ours.t_s.size == theirs.accepted, spec.name
+        # the checker has no challenge to compare with: the decoder's stale BRAKE_CMD (sent before the rig's
+        # first accepted IMU_ACCEL, echoing 0) are among the checker's accepted ones
+        stale = ours.dropped["stale_challenge"]
+        assert ours.t_s.size + stale == theirs.accepted, spec.name
+        assert stale <= (3 if spec.name == "BRAKE_CMD" else 0), (spec.name, stale)
         for reason in ("bad_crc", "wrong_length", "out_of_range", "counter_repeated", "counter_jump"):
             assert ours.dropped[reason] == getattr(theirs, reason), (spec.name, reason)
     gyro = decoded["IMU_GYRO"]
@@ -183,3 +187,38 @@ def test_a_short_frame_is_dropped_as_wrong_length():
     assert out.dropped["wrong_length"] == 1 and out.dropped["not_valid"] == 2 and out.t_s.size == 1
     assert list(out.status) == [Status.OK, Status.OK, Status.OK, Status.ERROR, Status.WRONGSEQUENCE]
     assert out["steer_angle_rad"][0] == pytest.approx(0.1)
+
+
+def _replayed_log(tmp_path, check_freshness: bool = True):
+    """A factory run whose BRAKE_CMD from 0.3 s on are the 16 frames before it, replayed in order with their
+    counters (byte for byte a live sender's but for the echoed challenge)."""
+    run = make_run(tmp_path / "replayed", seed=3)
+    path = run / "frames.log"
+    lines = path.read_text().splitlines()
+    brake = [i for i, line in enumerate(lines) if " 020#" in line]
+    t_of = [float(lines[i].split(")")[0].strip("(")) for i in brake]
+    start = next(k for k, i in enumerate(brake) if t_of[k] - t_of[0] >= 0.3)
+    for n, k in enumerate(range(start, len(brake))):
+        source = lines[brake[start - 16 + n % 16]]
+        lines[brake[k]] = lines[brake[k]].split(")")[0] + ")" + source.split(")", 1)[1]
+    path.write_text("\n".join(lines) + "\n")
+    return LogDecoder(firmware_proto.database()).decode(read_log(path)), len(brake) - start
+
+
+def test_a_replayed_brake_cmd_cycle_in_a_log_is_dropped_as_stale(tmp_path):
+    """The decoder tracks the car's challenge from IMU_ACCEL: a replayed 16-cycle of BRAKE_CMD (which the counter
+    alone takes for a live sender) echoes retired challenges and is dropped as stale_challenge, but for the
+    first frames while the last live challenge is still the newest or the one before, and the few that meet a
+    challenge drawn again (the factory's challenges cycle every 255 periods, 1.02 s: 13 of 2862 here)."""
+    decoded, replayed = _replayed_log(tmp_path)
+    brake = decoded["BRAKE_CMD"]
+    assert brake.dropped["stale_challenge"] >= 0.99 * replayed - 8
+    assert brake.dropped["counter_repeated"] == brake.dropped["counter_jump"] == 0  # the counter alone sees nothing
+
+
+def test_a_decoder_without_the_challenge_would_take_the_replay_for_live(tmp_path, monkeypatch):
+    """The deliberately broken decoder (every echo fresh) keeps the replayed frames: the test above can fail."""
+    import validation.decode as decode
+    monkeypatch.setattr(decode, "echoes_live_challenge", lambda t_s, echo, *a: np.ones(np.shape(t_s), dtype=bool))
+    decoded, replayed = _replayed_log(tmp_path)
+    assert decoded["BRAKE_CMD"].dropped["stale_challenge"] == 0
