@@ -264,8 +264,8 @@ class RigLoop:
         self.jobs = SlackJobs(max_defer_ns=round(0.5 * config.batch_s * 1e9))
         self.gc = scheduler.GcPacer() if config.pace_gc else None
         self.tx = TransmitSide(bus, self.codec, config.rate_hz, config.rate_scale, recorder)
-        for name, signals in _TRACE_SIGNALS.items():  # the trace row takes these frames' values in DBC order
-            if self.codec.spec(name).signals != signals:
+        for name, signals in _TRACE_SIGNALS.items():  # the trace row takes these frames' first values in DBC order
+            if self.codec.spec(name).signals[:len(signals)] != signals:
                 raise ValueError(f"frame {name}: the DBC's signals {self.codec.spec(name).signals} are not the "
                                  f"trace's {signals}")
         self.safety: list[dict] = []
@@ -368,7 +368,7 @@ class RigLoop:
             -1 if car_state is None else int(car_state), t.valid, fresh.fresh, active, t.released,
             min(frames, 32767), min(rejected, 32767))
             + (tuple(gyr.values()) if gyr is not None else _NAN3)  # gyro_x, _y, _z
-            + (tuple(acc.values()) if acc is not None else _NAN3)  # accel_x, _y, _z
+            + (tuple(acc.values())[:3] if acc is not None else _NAN3)  # accel_x, _y, _z (not the challenge)
             + (tuple(whl.values()) if whl is not None else _NAN4)  # wheel_speed_fl .. _rr
             + (steer["steer_angle_rad"] if steer is not None else math.nan,)
             + estimate + (request,) + torque + t.sent.duty
