@@ -218,6 +218,7 @@ class LiveRig:
         return time.monotonic() - self.t0
 
     def pump(self):
+        self.drain(0.0)  # first: a BRAKE_CMD echoes the newest challenge (a starved thread's is old)
         t = self.now()
         for name, due in self.due.items():
             if t >= due:

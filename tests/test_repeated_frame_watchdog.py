@@ -52,6 +52,7 @@ class Sender:
         return time.monotonic() - self.t0
 
     def pump(self) -> None:
+        self.receive()  # first: a live BRAKE_CMD echoes the newest challenge (a starved thread's is old)
         t = self.now()
         for name, due in self.due.items():
             if t < due:
@@ -72,6 +73,9 @@ class Sender:
                 values = {"RIG_HEARTBEAT": {"rig_state": 2, "estop": 0},
                           "DRIVE_CMD": {"steer_cmd_rad": 0.0, "throttle": 0.0}}[name]
                 self.tx.send(self.bus, name, values)
+        self.receive()
+
+    def receive(self) -> None:
         while (msg := self.bus.recv(timeout=0.0)) is not None:
             if msg.arbitration_id == CODEC.spec("IMU_ACCEL").frame_id:
                 self.challenge = int(CODEC.decode(msg).values["challenge"])
@@ -151,7 +155,7 @@ def repeated_brake_cmd(car_bus: can.BusABC, rig_bus: can.BusABC, rate_scale: flo
             age_at_failsafe_s=failsafe[0].t_s - max(t for t in new_brake_s if t <= failsafe[0].t_s) if failsafe else None,
             armed_after=[s for t, s in rig.states if t > t_fail and s == CarState.ARMED],
             torque_end_Nm=float(car.brakes.torque_Nm.max()), watchdog_s=fw.brake_timeout_s, tick_s=car.dt_s,
-            status_period_s=CODEC.spec("CAR_STATUS").period_s * slow, repeats=fw.rx.totals().counter_repeated,
+            status_period_s=CODEC.spec("CAR_STATUS").period_s * slow, repeats=fw.rx.totals().counter_repeated + fw.rx.totals().stale_challenge,
             state_end=fw.state, brake_period_s=rig.periods["BRAKE_CMD"])
         print(f"repeated BRAKE_CMD: fail-safe at {out['age_at_failsafe_s'] * 1e3:.1f} ms after the last new frame "
               f"(car clock; watchdog {fw.brake_timeout_s * 1e3:g} ms), seen on the bus after "
@@ -174,7 +178,8 @@ def check(m: dict, slack_s: float) -> None:
     assert m["seen_failsafe_s"] <= m["watchdog_s"] + m["status_period_s"] + slack_s, m["seen_failsafe_s"]
     assert m["armed_after"] == [] and m["state_end"] == CarState.FAILSAFE
     assert m["torque_end_Nm"] < 0.01 * PARAMS.brake.torque_max_rear_Nm
-    # the repeats reached the car and were refused, many times the error budget (a loaded host, or TCG, sends
+    # the repeats reached the car and were refused (REPEATED, then stale once the challenge moved on), many times
+    # the error budget (a loaded host, or TCG, sends
     # fewer than one per period: 1,048-1,289 of 2,700 on a loaded host, 77 of 135 in the guest)
     assert m["repeats"] >= 20
 
