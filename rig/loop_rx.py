@@ -51,6 +51,8 @@ class ReceiveSide:
             self._log(msg, t_ns, True)
         self.frames_this_tick += 1
         result = self.rx.check(msg, (t_ns - self.clock0_ns) * 1e-9)
+        if result.name == "IMU_ACCEL" and result.intact is not None:  # intact is enough: an old one only makes
+            self.challenge = int(result.intact.values[CHALLENGE_SIGNAL])  # the car refuse (the safe side)
         if not result.ok:
             self.rejected_this_tick += result.fault is not Fault.NOT_VALID  # intact, supervision not VALID yet
             return
@@ -64,7 +66,6 @@ class ReceiveSide:
                 self.new_gyro = True
             else:
                 self.new_accel = True
-                self.challenge = int(decoded.values[CHALLENGE_SIGNAL])
             if t_ns > self.newest_imu_ns:
                 self.newest_imu_ns = t_ns
             if self.new_gyro and self.new_accel and self.on_sample is not None:

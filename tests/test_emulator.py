@@ -240,8 +240,8 @@ class LiveRig:
             if result.name == "IMU_ACCEL":
                 self.imu_times.append(self.now())
                 self.accel = result.decoded.values["accel_x_mps2"] if result.ok else None
-                if result.ok:
-                    self.challenge = int(result.decoded.values["challenge"])
+                if result.intact is not None:
+                    self.challenge = int(result.intact.values["challenge"])
             elif result.name == "CAR_STATUS" and result.ok:
                 self.status = result.decoded.values
             msg = self.bus.recv(timeout=0.0)
