@@ -13,6 +13,7 @@ import numpy as np
 import sim
 from firmware_proto.busio import Receiver
 from firmware_proto.codec import CarState, Codec, Fault
+from firmware_proto.e2e import CHALLENGE_NONE, CHALLENGE_SIGNAL
 from firmware_proto.rx_check import RxChecker, RxCounts
 from rig.control.estimation import SensorFrame
 
@@ -40,6 +41,7 @@ class ReceiveSide:
         self.last_car_frame_ns: int | None = None
         self.car_state: CarState | None = None
         self.car_status: Mapping[str, float] | None = None
+        self.challenge = CHALLENGE_NONE  # the newest IMU_ACCEL challenge, which every BRAKE_CMD echoes
         self.frames_this_tick = 0
         self.rejected_this_tick = 0
         self.discarded_before_start = 0
@@ -53,6 +55,8 @@ class ReceiveSide:
         result = self.rx.check(msg, (t_ns - self.clock0_ns) * 1e-9)
         if result.name == "FW_IDENT" and result.intact is not None:
             self.fw_ident = result.intact.values  # identity, not data: any intact one (1 Hz: the first is at 1 s)
+        if result.name == "IMU_ACCEL" and result.intact is not None:  # intact is enough: an old one only makes
+            self.challenge = int(result.intact.values[CHALLENGE_SIGNAL])  # the car refuse (the safe side)
         if not result.ok:
             self.rejected_this_tick += result.fault is not Fault.NOT_VALID  # intact, supervision not VALID yet
             return
