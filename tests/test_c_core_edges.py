@@ -38,7 +38,7 @@ def _armed(fw: CFirmware, tx: Transmitter, ms_to: int = 30) -> None:
     """Live rig frames every 1 ms through car_fw_step; ARM with the current token at 10 ms."""
     for ms in range(1, ms_to + 1):
         fw.lib.car_host_set_time(fw.host, ms * 1000)
-        for name, values in (("BRAKE_CMD", FULL), ("DRIVE_CMD", {"steer_cmd_rad": 0.0, "throttle": 0.0}),
+        for name, values in (("BRAKE_CMD", {**FULL, "challenge": fw.challenge}), ("DRIVE_CMD", {"steer_cmd_rad": 0.0, "throttle": 0.0}),
                              ("RIG_HEARTBEAT", {"rig_state": 2, "estop": 0})):
             _push(fw, tx.message(name, values))
         if ms == 10:
@@ -192,7 +192,7 @@ def test_the_rejected_frame_flag_reports_each_rejection_once():
     fw = CFirmware(FirmwareConfig(boot_time_s=0.0), token_seed=3)
     tx = Transmitter(CODEC)
     assert _status(fw, 1000)["fault_frame_rejected"] == 0
-    msg = tx.message("BRAKE_CMD", FULL)
+    msg = tx.message("BRAKE_CMD", {**FULL, "challenge": fw.challenge})
     msg.data = bytearray([msg.data[0] ^ 1]) + bytearray(msg.data[1:])
     fw.receive(msg, 0.002)
     assert _status(fw, 3000)["fault_frame_rejected"] == 1
@@ -224,7 +224,9 @@ def test_counts_are_kept_per_frame_and_diag_sums_them():
         return msg
 
     beat = {"rig_state": 1, "estop": 0}
-    feed("BRAKE_CMD", FULL, "crc")
+    assert fw.challenge == py.challenge  # one seed: both cores draw the same challenge
+    brake = {**FULL, "challenge": fw.challenge}
+    feed("BRAKE_CMD", brake, "crc")
     for _ in range(2):
         feed("DRIVE_CMD", {"steer_cmd_rad": 0.1, "throttle": 0.0}, "dlc")
     last = feed("RIG_HEARTBEAT", beat)
@@ -232,7 +234,7 @@ def test_counts_are_kept_per_frame_and_diag_sums_them():
         car.receive(last, t[0])  # repeated counter
     for _ in range(3):
         feed("RIG_HEARTBEAT", beat)
-        feed("BRAKE_CMD", FULL)
+        feed("BRAKE_CMD", brake)
     for name in cfirmware.RX_FRAMES:
         assert fw.rx.counts(name) == py.rx.status(name, t[0]).counts, name
     assert fw.rx.counts("BRAKE_CMD").bad_crc == 1 and fw.rx.counts("DRIVE_CMD").wrong_length == 2
@@ -269,7 +271,7 @@ def test_init_starts_from_a_clean_state():
     fw = CFirmware(FirmwareConfig(boot_time_s=0.0), token_seed=2)
     tx = Transmitter(CODEC)
     _armed(fw, tx)
-    msg = tx.message("BRAKE_CMD", FULL)
+    msg = tx.message("BRAKE_CMD", {**FULL, "challenge": fw.challenge})
     msg.data = bytearray([msg.data[0] ^ 1]) + bytearray(msg.data[1:])
     fw.receive(msg, 0.031)
     assert fw.lib.car_fw_init(fw.state_buf, ctypes.byref(fw.c_config), 40_000, fw.host) == 0

@@ -259,7 +259,7 @@ def test_the_cars_fw_ident_goes_into_run_json_software(tmp_path):
     """The rig keeps the car's latest FW_IDENT (ReceiveSide.car_firmware) and the run record merges it into
     run.json's software section at the end (software.car_firmware)."""
     from firmware_proto.codec import Codec, Transmitter
-    from rig.loop_rx import ReceiveSide
+    from rig.hil.loop_rx import ReceiveSide
 
     codec = Codec()
     bus = can.Bus(interface="virtual", channel=f"fw-ident-{os.getpid()}")

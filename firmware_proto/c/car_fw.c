@@ -659,6 +659,8 @@ static int pack_ident(car_fw_t *fw, uint8_t *data)
     m.fw_patch = fw->config.version[2];
     m.source_hash = fw->config.source_hash;
     return car_fw_ident_pack(data, &m, 8u);
+}
+
 static uint16_t magnitude(int16_t v)
 {
     return (uint16_t)(v < 0 ? -(int32_t)v : (int32_t)v);
@@ -901,6 +903,8 @@ uint16_t car_fw_brake_score(const car_fw_t *fw)
 uint32_t car_fw_send_errors(const car_fw_t *fw)
 {
     return fw->send_errors;
+}
+
 uint8_t car_fw_challenge(const car_fw_t *fw)
 {
     return fw->challenge;
