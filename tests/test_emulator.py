@@ -212,7 +212,9 @@ class LiveRig:
         self.frames_heard = 0
         self.status = None
         self.accel = None
-        self.challenge = 0  # the car's newest IMU_ACCEL challenge, echoed by every BRAKE_CMD
+        # the car's newest IMU_ACCEL challenge, echoed by every BRAKE_CMD; None until one is heard: the car refuses
+        # a BRAKE_CMD echoing no challenge of its own as stale and counts it rejected, so none goes out before
+        self.challenge: int | None = None
 
     def now(self) -> float:
         return time.monotonic() - self.t0
@@ -223,7 +225,7 @@ class LiveRig:
         for name, due in self.due.items():
             if t >= due:
                 self.due[name] = max(due + self.periods[name], t)
-                if name == "BRAKE_CMD" and not self.send_brake:
+                if name == "BRAKE_CMD" and (not self.send_brake or self.challenge is None):
                     continue
                 values = {"RIG_HEARTBEAT": {"rig_state": 2, "estop": 0},
                           "DRIVE_CMD": {"steer_cmd_rad": 0.0, "throttle": 0.0},
