@@ -445,6 +445,8 @@ static void clear(car_fw_t *fw, uint16_t token, bool is_new, uint64_t now)
         go(fw, STATE_DISARMED);
     } else if (why != CAR_FW_CLEAR_LOCKED) {
         new_token(fw);
+    } else {
+        /* locked out: no token was compared, so it stays (Firmware._clear) */
     }
 }
 
@@ -669,9 +671,12 @@ static uint16_t magnitude(int16_t v)
 /* Firmware.sensor_values: the largest |wheel speed| of a WHEEL_SPEED frame (CLEAR needs the car stopped). */
 static uint16_t wheel_max(const struct car_wheel_speed_t *m)
 {
-    uint16_t a = magnitude(m->wheel_speed_fl_radps), b = magnitude(m->wheel_speed_fr_radps);
-    uint16_t c = magnitude(m->wheel_speed_rl_radps), d = magnitude(m->wheel_speed_rr_radps);
-    uint16_t ab = a > b ? a : b, cd = c > d ? c : d;
+    uint16_t a = magnitude(m->wheel_speed_fl_radps);
+    uint16_t b = magnitude(m->wheel_speed_fr_radps);
+    uint16_t c = magnitude(m->wheel_speed_rl_radps);
+    uint16_t d = magnitude(m->wheel_speed_rr_radps);
+    uint16_t ab = a > b ? a : b;
+    uint16_t cd = c > d ? c : d;
 
     return ab > cd ? ab : cd;
 }
@@ -823,6 +828,8 @@ void car_fw_step(car_fw_t *fw)
         fw->clock_ok = 2u * elapsed >= nominal && elapsed <= 2u * nominal;
         fw->clock_ticks = 0u;
         fw->clock_ref = fw->now;
+    } else {
+        /* inside a window: the verdict of the last one stands */
     }
     if (!fw->clock_ok && fw->state == STATE_ARMED) {
         go(fw, STATE_FAILSAFE);
