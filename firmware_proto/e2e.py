@@ -219,7 +219,8 @@ class Supervision:
 # CHALLENGE_SIGNAL (BRAKE_CMD) as new data only if it echoes the current challenge or the one before it (the
 # frames in flight when it changed). A recording made before the live sender stopped echoes challenges that the
 # car has retired; the car never redraws one of its last CHALLENGE_HISTORY, so a recording spanning less than
-# that never matches again (see README, Safety). C twin: car_fw.c (challenge_issue), tied by the differential test.
+# that never matches again (docs/safety.md, Freshness). C twin: car_fw.c (challenge_issue), tied by the
+# differential test.
 
 CHALLENGE_SIGNAL = "challenge"  # the DBC signal of the challenge in IMU_ACCEL and its echo in BRAKE_CMD
 CHALLENGE_NONE = 0  # never issued: what the rig echoes before it has heard a challenge

@@ -38,7 +38,7 @@ source) and sends it in IMU_ACCEL; a BRAKE_CMD is intact only if it echoes the c
 before it. A recorded or buffered BRAKE_CMD echoes a challenge drawn before the live sender stopped, retired
 two periods later and not redrawn for 64 periods: whatever its order, rate or loss pattern, and whatever
 max_delta_counter, a replay is ERROR from then on, and the brakes are released within watchdog + 2 periods
-of the live sender's last frame (README, Safety). It replaces the error score against replayed cycles (a
+of the live sender's last frame (docs/safety.md, Freshness). It replaces the error score against replayed cycles (a
 cycle of 16 recorded frames was byte for byte a live sender).
 
 The session token (CAR_STATUS.session_token, 1..65535) changes on every state change and every
