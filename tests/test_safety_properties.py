@@ -418,8 +418,10 @@ def test_broken_variant_freshness_ignored_is_caught_by_the_freshness_invariant(m
 
 
 def test_broken_variant_freshness_ignored_keeps_braking_on_the_measured_replays():
-    """Each measured case, on the car without the challenge: braking past the bound (the test above is not vacuous)."""
-    for max_delta, action, p in [(1, "brake_replay", 15), (2, "brake_replay_lossy", 6), (3, "brake_replay_lossy", 6), (1, "brake_replay_interleaved", 0),
+    """Each measured case, on the car without the challenge: braking past the bound (the test above is not vacuous).
+    Two 8-frame buffers replayed alternately are no such case: their counters jump by 8-9 at every frame, so the
+    window's budget fails safe even without the challenge (every max_delta_counter 1..3, phases 0, 5, 10)."""
+    for max_delta, action, p in [(1, "brake_replay", 15), (2, "brake_replay_lossy", 6), (3, "brake_replay_lossy", 6),
                                  (1, "brake_replay", 4 + 80 * 3)]:
         s = Scenario(_broken(FreshnessIgnored, max_delta))
         s.run([("keepalive", 900)] * 3 + [("arm", 0), (action, p)])
