@@ -5,7 +5,7 @@
     codec = Codec()                                   # the packaged car.dbc
     tx = Transmitter(codec)                           # one rolling counter per frame
     msg = tx.message("BRAKE_CMD", {"brake_duty_fl": 0.3, "brake_duty_fr": 0.0,
-                                   "brake_duty_rl": 0.0, "brake_duty_rr": 0.0})
+                                   "brake_duty_rl": 0.0, "brake_duty_rr": 0.0, "challenge": 17})
     bus.send(msg)                                     # an 11-bit standard frame
     try:
         frame = codec.decode(received)                # -> Decoded(name, values, counter)
@@ -48,6 +48,7 @@ class Fault(str, enum.Enum):
     COUNTER_REPEATED = "counter_repeated"
     COUNTER_JUMP = "counter_jump"
     NOT_VALID = "not_valid"  # intact and in sequence, but the frame's supervision is not VALID (rx_check)
+    STALE_CHALLENGE = "stale_challenge"  # intact, but it echoes none of the receiver's live challenges (rx_check)
 
 
 class FrameError(sim.InputError, ValueError):

@@ -100,7 +100,8 @@ class EmulatedCar:
     """Firmware + actuators + plant + sensors of one car, advanced one fixed tick at a time."""
 
     def __init__(self, params: sim.VehicleParams, config: EmulatorConfig = EmulatorConfig(),
-                 codec: Codec | None = None):
+                 codec: Codec | None = None, *, token_seed: int | None = None):
+        """`token_seed` fixes the firmware's session tokens and challenges (deterministic tests only)."""
         self.params = params
         self.config = config
         self.codec = codec if codec is not None else Codec()
@@ -109,9 +110,11 @@ class EmulatedCar:
         self.c_core = config.firmware_core == "c"
         if self.c_core:
             from firmware_proto.cfirmware import CFirmware  # builds the host library on first use
-            self.firmware = CFirmware(config.firmware, self.codec, start_s=0.0, rate_scale=config.rate_scale)
+            self.firmware = CFirmware(config.firmware, self.codec, start_s=0.0, rate_scale=config.rate_scale,
+                                      token_seed=token_seed)
         else:
-            self.firmware = Firmware(config.firmware, self.codec, start_s=0.0, rate_scale=config.rate_scale)
+            self.firmware = Firmware(config.firmware, self.codec, start_s=0.0, rate_scale=config.rate_scale,
+                                     token_seed=token_seed)
         faults = config.faults
         steering = params.steering
         if faults.servo_lock_rad > 0.0:
@@ -196,7 +199,7 @@ class EmulatedCar:
                 return self.firmware.frame(name, self.t_s)
             raise KeyError(f"the emulated car has no source for frame {name}")
         if name in FRAME_SIGNALS:
-            values = self.sensors.values(name, self.t_s)
+            values = self.firmware.sensor_values(name, self.sensors.values(name, self.t_s))
         elif name == "CAR_STATUS":
             values = self.firmware.status_values(self.t_s, self.sensors.battery_V(self.t_s))
         elif name == "CAR_DIAG":
