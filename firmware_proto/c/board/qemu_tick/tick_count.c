@@ -78,6 +78,7 @@ uint16_t car_hal_random16(void *ctx)
 
 /* ---- the rig's frames ---------------------------------------------------------------------------------- */
 static uint8_t counters[4];
+static car_fw_t fw;
 
 static void push(uint32_t id, uint8_t dlc, uint8_t data_id, int kind, uint16_t arg)
 {
@@ -89,6 +90,7 @@ static void push(uint32_t id, uint8_t dlc, uint8_t data_id, int kind, uint16_t a
         struct car_brake_cmd_t m = {0};
         m.counter = counters[0]++ & 15u;
         m.brake_duty_fl = m.brake_duty_fr = m.brake_duty_rl = m.brake_duty_rr = 400u;
+        m.challenge = fw.challenge; /* the echo of the car's latest challenge, as the rig sends it */
         (void)car_brake_cmd_pack(f->data, &m, 8u);
     } else if (kind == 1) {
         struct car_drive_cmd_t m = {0};
@@ -114,8 +116,6 @@ static void push(uint32_t id, uint8_t dlc, uint8_t data_id, int kind, uint16_t a
 #define DRIVE() push(CAR_DRIVE_CMD_FRAME_ID, CAR_DRIVE_CMD_LENGTH, CAR_DRIVE_CMD_E2E_DATA_ID, 1, 0u)
 #define BEAT() push(CAR_RIG_HEARTBEAT_FRAME_ID, CAR_RIG_HEARTBEAT_LENGTH, CAR_RIG_HEARTBEAT_E2E_DATA_ID, 2, 0u)
 #define ARM(t) push(CAR_RIG_COMMAND_FRAME_ID, CAR_RIG_COMMAND_LENGTH, CAR_RIG_COMMAND_E2E_DATA_ID, 3, (t))
-
-static car_fw_t fw;
 
 static uint32_t counts_of(void (*fn)(void))
 {
