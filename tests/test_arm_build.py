@@ -52,7 +52,7 @@ def test_instructions_per_tick_on_an_emulated_cortex_m4(tmp_path):
     assert 2000 * 25.6 <= calibration <= 2000 * 25.6 + 200  # 25 MHz SysTick at 2^10 ns per instruction
     assert done.stdout.count("state 3,") == 1  # the scripted rig's silence ended in FAILSAFE
     insns = {key: int(lines[key].split()[0]) for key in lines if key.startswith("tick ")}
-    burst = insns["tick burst (k=200, 16 frames in, all 6 frames out)"]
+    burst = insns["tick burst (k=200, 16 frames in, every due frame out)"]
     typical = insns["tick typical (k=151, BRAKE_CMD in, IMU_ACCEL and IMU_GYRO out)"]
     worst = int(lines["tick worst"].split()[0])
     assert 0 < typical < burst <= worst

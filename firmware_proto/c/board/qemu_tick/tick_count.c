@@ -177,7 +177,7 @@ int main(void)
     put("calibration: 2000 instructions = "); put_u32(per_2000); put(" SysTick counts\n");
     put("state "); put_u32(fw.state); put(", frames sent "); put_u32(sent); put("\n");
     put("tick typical (k=151, BRAKE_CMD in, IMU_ACCEL and IMU_GYRO out): "); put_u32((uint32_t)((uint64_t)typical * 2000u / per_2000)); put(" instructions\n");
-    put("tick burst (k=200, 16 frames in, all 6 frames out): "); put_u32((uint32_t)((uint64_t)burst * 2000u / per_2000)); put(" instructions\n");
+    put("tick burst (k=200, 16 frames in, every due frame out): "); put_u32((uint32_t)((uint64_t)burst * 2000u / per_2000)); put(" instructions\n");
     put("tick fail-safe (watchdog trip): "); put_u32((uint32_t)((uint64_t)failsafe * 2000u / per_2000)); put(" instructions\n");
     put("tick worst: "); put_u32((uint32_t)((uint64_t)worst * 2000u / per_2000)); put(" instructions at k="); put_u32(worst_tick); put("\n");
     /* semihosting SYS_EXIT, ADP_Stopped_ApplicationExit */
