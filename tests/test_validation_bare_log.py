@@ -20,9 +20,7 @@ from validation.window import parse_window
 
 PRE_S, POST_S = 1.0, 1.5
 CAR = sim.load_preset("scale10")
-STATUS_FLAGS = ("fault_brake_cmd_timeout", "fault_drive_cmd_timeout", "fault_rig_heartbeat_timeout",
-                "fault_frame_rejected", "fault_low_battery", "fault_estop_requested", "fault_arm_refused",
-                "fault_brake_cmd_invalid")
+STATUS_FLAGS = tuple(s for s in Codec().spec("CAR_STATUS").signals if s.startswith("fault_"))  # from the DBC
 
 
 def _status(state):
@@ -42,7 +40,7 @@ def _around(run_frames: list[can.Message], seed: int = 0) -> list[can.Message]:
     def car_frames(t, wheel, roll_rate, state):
         noise = rng.normal(0, 0.002, 3)
         frames = [("IMU_ACCEL", {"accel_x_mps2": -3.0 * (wheel > 0), "accel_y_mps2": noise[0],
-                                 "accel_z_mps2": 9.81 + noise[1]}),
+                                 "accel_z_mps2": 9.81 + noise[1], "challenge": 1 + (int(t / 0.004) * 37) % 255}),
                   ("IMU_GYRO", {"gyro_x_radps": roll_rate + noise[2], "gyro_y_radps": 0.0, "gyro_z_radps": 0.0})]
         k = int(round((t % 1.0) * 1000))
         if k % 5 == 0:
