@@ -142,12 +142,13 @@ def _missing_message(missing: list[tuple[str, dataclasses.Field[Any], Any]]) -> 
     return f"missing {word}{'s' if len(items) > 1 else ''} {', '.join(items)}"
 
 
-def coerce(value: Any, hint: Any, source: str, path: str, allow_inf: bool = False) -> Any:
+def coerce(value: Any, hint: Any, source: str, path: str, allow_inf: bool = False, finite: bool = True) -> Any:
     """value checked against the type hint (and converted: int to float, list to tuple, table to dataclass).
 
     A float must be finite (TOML spells nan and inf, and one of them in a gain or a limit would reach a
     division or a timeout): NaN is always refused, +-inf only accepted where the field opts in with
-    metadata ALLOW_INF (a limit whose infinity means "none")."""
+    metadata ALLOW_INF (a limit whose infinity means "none"). finite=False leaves that to the caller
+    (from_mapping lets a field's own bound, which names the range, speak first)."""
     hint = _optional_base(hint)
     if dataclasses.is_dataclass(hint):
         return from_mapping(typing.cast(type, hint), value, source, path)
@@ -157,16 +158,24 @@ def coerce(value: Any, hint: Any, source: str, path: str, allow_inf: bool = Fals
             raise TypeError(f"{path}: unsupported setting type {hint!r}; expected tuple[X, ...]")
         if not isinstance(value, (list, tuple)):
             raise ConfigError(f"{source}: {path} must be a list of {_PLURAL.get(item, 'tables')}, got {value!r}")
-        return tuple(coerce(v, item, source, f"{path}[{i}]", allow_inf) for i, v in enumerate(value))
+        return tuple(coerce(v, item, source, f"{path}[{i}]", allow_inf, finite) for i, v in enumerate(value))
     if hint not in _EXPECTED:
         raise TypeError(f"{path}: unsupported setting type {hint!r}")
     ok = (isinstance(value, (int, float) if hint is float else hint)
           and (hint is bool or not isinstance(value, bool)))
     if not ok:
         raise ConfigError(f"{source}: {path} must be {_EXPECTED[hint]}, got {value!r}")
-    if hint is float and not (math.isfinite(value) or (allow_inf and math.isinf(value))):
-        raise ConfigError(f"{source}: {path} must be a finite number{' or inf' if allow_inf else ''}, got {value!r}")
+    if finite:
+        _require_finite(value, hint, source, path, allow_inf)
     return float(value) if hint is float else value
+
+
+def _require_finite(value: Any, hint: Any, source: str, path: str, allow_inf: bool) -> None:
+    """A float (or a tuple of them) that is NaN, or +-inf where the field does not allow it, is refused."""
+    items = value if isinstance(value, tuple) else (value,)
+    for v in items:
+        if isinstance(v, float) and not (math.isfinite(v) or (allow_inf and math.isinf(v))):
+            raise ConfigError(f"{source}: {path} must be a finite number{' or inf' if allow_inf else ''}, got {v!r}")
 
 
 def from_mapping(cls: type[T], data: Any, source: str = "<config>", prefix: str = "") -> T:
@@ -186,10 +195,12 @@ def from_mapping(cls: type[T], data: Any, source: str = "<config>", prefix: str 
     for key, value in data.items():
         f, hint = fields[key]
         path = _join(prefix, key)
-        values[f.name] = value = coerce(value, hint, source, path, f.metadata.get("allow_inf", False))
+        values[f.name] = value = coerce(value, hint, source, path, f.metadata.get("allow_inf", False), finite=False)
         problem = f.metadata["check"](value) if "check" in f.metadata else None
         if problem:
             raise ConfigError(f"{source}: {path} {problem}, got {value!r}")
+        # a non-finite number the field's own bound did not refuse (its message names the range)
+        _require_finite(value, hint, source, path, f.metadata.get("allow_inf", False))
     try:
         return cls(**values)
     except ValueError as exc:  # the class's own range checks (ConfigError included)

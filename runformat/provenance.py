@@ -12,6 +12,8 @@ Standard library only, so the rig's run.json writer can call it too.
 """
 from __future__ import annotations
 
+from typing import Any
+
 import functools
 import importlib.metadata as metadata
 import platform
@@ -42,7 +44,7 @@ class Provenance:
     python: str
     dependencies: dict[str, str | None] = field(default_factory=dict)  # declared name -> installed version
 
-    def as_dict(self) -> dict:
+    def as_dict(self) -> dict[str, Any]:
         return asdict(self)
 
 
@@ -108,7 +110,7 @@ def provenance(root: Path = ROOT) -> Provenance:
     return Provenance(name, version, source_revision(root), platform.python_version(), deps)
 
 
-def describe(doc: dict) -> str:
+def describe(doc: dict[str, Any]) -> str:
     """One line for a report from Provenance.as_dict(): version, commit (dirty or not), Python."""
     src = doc.get("source")
     rev = (f"git {src['commit'][:12]}{' with uncommitted changes' if src['dirty'] else ''}" if src

@@ -40,13 +40,18 @@ class Rig:
         status = self.frames.get("CAR_STATUS")
         return int(status[-1]["session_token"]) if status else 0
 
+    def challenge(self) -> int:
+        """The car's latest freshness challenge (IMU_ACCEL), which every BRAKE_CMD echoes."""
+        accel = self.frames.get("IMU_ACCEL")
+        return int(accel[-1]["challenge"]) if accel else 0
+
     def tick(self, steer=0.0, throttle=0.0, brake=0.0, command=None):
         k = self.car.ticks
         if k % 10 == 0:
             self.send("RIG_HEARTBEAT", {"rig_state": 2, "estop": 0})
         if k % 5 == 0:
             self.send("DRIVE_CMD", {"steer_cmd_rad": steer, "throttle": throttle})
-        self.send("BRAKE_CMD", dict.fromkeys(DUTIES, brake))
+        self.send("BRAKE_CMD", {**dict.fromkeys(DUTIES, brake), "challenge": self.challenge()})
         if command is not None:
             self.send("RIG_COMMAND", {"command": int(command), "session_token": self.token()})
         for msg in self.car.tick():

@@ -281,8 +281,8 @@ def test_config_is_validated():
 
 
 @pytest.mark.parametrize("key, value, expected", [
-    ("brake_timeout_s", float("inf"), r"brake_timeout_s: expected 0.003..0.1 s .*got inf"),
-    ("brake_timeout_s", float("nan"), r"brake_timeout_s: expected 0.003..0.1 s .*got nan"),
+    ("brake_timeout_s", float("inf"), r"brake_timeout_s must be a finite number, got inf"),
+    ("brake_timeout_s", float("nan"), r"brake_timeout_s must be a finite number, got nan"),
     ("brake_timeout_s", 0.101, r"brake_timeout_s: expected 0.003..0.1 s .*got 0.101"),
     ("brake_timeout_s", 0.002, r"brake_timeout_s: .*got 0.002"),
     ("drive_timeout_s", 1.0, r"drive_timeout_s: expected 0.01..0.2 s .*got 1.0"),
@@ -300,7 +300,7 @@ def test_config_is_validated():
     ("error_leak_budget", 17, r"error_leak_budget: expected an integer 2..16 .*5-frame cycle fails safe"),
 ])
 def test_every_firmware_setting_is_bounded_with_its_reason(key, value, expected, tmp_path):
-    """issue 10: `[firmware] brake_timeout_s = inf` turned the watchdog off."""
+    """`[firmware] brake_timeout_s = inf` would turn the watchdog off: every setting is refused out of its range."""
     with pytest.raises(ConfigError, match=expected):
         from_mapping(FirmwareConfig, {key: value}, "fw.toml")
     from firmware_proto.emulator import EmulatorConfig

@@ -4,7 +4,7 @@ non-finite float in every float field of every settings dataclass (only fields m
 The dataclasses are found by walking the project's packages, not listed by hand: every dataclass that
 from_mapping can rebuild from its own defaults (the settings tables) gets NaN, inf and -inf in each of its
 float fields, nested tables and lists included, and the answer must be one ConfigError naming the source,
-the dotted key, the value and "a finite number".
+the dotted key, the value and what was expected ("a finite number", or the field's own range where it has one).
 """
 from __future__ import annotations
 
@@ -123,7 +123,8 @@ def test_a_non_finite_float_in_any_field_is_one_config_error(cls, data):
             message = str(info.value)
             assert message.startswith("bad.toml: ") and "\n" not in message, message
             assert dotted.split(".")[-1] in message and repr(bad) in message, message
-            assert "finite number" in message, message
+            # what was expected: "a finite number", or the field's or the class's own range (which names it)
+            assert any(w in message for w in ("finite number", "expected", "must be")), message
 
 
 def test_coerce_refuses_nan_always_and_inf_unless_the_field_opts_in():

@@ -47,7 +47,7 @@ FAST = ("tests/test_c_firmware.py::test_scenario_agrees_and_arms",
         "tests/test_c_firmware.py::test_c_config_check_rejects_out_of_bounds",
         "tests/test_c_firmware.py::test_error_budget_bound_in_c",
         "tests/test_c_firmware.py::test_the_brake_watchdog_holds_across_the_hal_clock_wrap",
-        "tests/test_c_firmware.py::test_a_replayed_cycle_agrees_and_fills_the_error_score",
+        "tests/test_c_firmware.py::test_a_replayed_cycle_agrees_and_fails_safe",
         "tests/test_codegen_c.py::test_c_receive_machine_agrees_with_python",
         "tests/test_c_firmware.py::test_seeded_streams_agree_over_the_fault_matrix",
         "tests/test_c_core_edges.py")
