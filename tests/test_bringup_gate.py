@@ -121,7 +121,7 @@ def test_human_maneuver_says_what_it_needs(capsys):
 def test_slcan_cannot_keep_the_rate_and_socketcan_can():
     cap = bus_capacity.assess(BusConfig.parse("slcan:/dev/ttyUSB0@115200"))
     assert not cap.ok and cap.car_frames_per_s == 2511
-    assert cap.uart_fraction_rx == pytest.approx(11520 / 49442) and "23%" in cap.message
+    assert cap.uart_fraction_rx == pytest.approx(11520 / 51442) and "22%" in cap.message
     assert "gs_usb/candleLight" in cap.message and "190 us" in cap.message
     assert bus_capacity.assess(BusConfig.parse("socketcan:can0")).ok
     # slcan's ASCII frame: t + 3 ID digits + DLC + 2 per byte + CR

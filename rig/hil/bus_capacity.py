@@ -3,14 +3,14 @@ adapter, and the CPU python-can spends per received frame.
 
     cap = assess(BusConfig.parse("slcan:/dev/ttyUSB0@115200"))
     cap.ok                 # False
-    cap.message            # "slcan at 115200 baud carries 23 % of the car's frames ..."
+    cap.message            # "slcan at 115200 baud carries 22 % of the car's frames ..."
 
 The car sends 2,511 frames/s at rate scale 1 (IMU_ACCEL and IMU_GYRO 1 kHz each, WHEEL_SPEED and STEER_MEAS
 200 Hz, CAR_STATUS 100 Hz, CAR_DIAG 10 Hz, FW_IDENT 1 Hz) and the rig 1,300 (BRAKE_CMD 1 kHz, DRIVE_CMD 200 Hz,
 RIG_HEARTBEAT 100 Hz, plus RIG_COMMAND events). slcan is ASCII over a serial line: a standard frame of n
 data bytes is `t` + 3 ID digits + 1 DLC digit + 2n data digits + CR = 2n + 6 characters of 10 bits (8N1), so
-the car's frames need 49,442 characters/s where a 115,200-baud UART moves 11,520 (23 %), and the rig's
-commands need 24,200 the other way (48 %). On top, python-can's slcan parses each received frame in Python:
+the car's frames need 51,442 characters/s where a 115,200-baud UART moves 11,520 (22 %), and the rig's
+commands need 26,200 the other way (44 %). On top, python-can's slcan parses each received frame in Python:
 197 us of CPU a frame here, 7.2 times python-can `serial`'s 28 us over the same pty in the same run
 (bench/bench_slcan.py, python-can 4.6.1, load 12 on 2 cores), so 0.48 s of CPU per second of the car's
 frames, most of a 1 kHz loop's budget; the slcan writer on the other end delivered only 20 % of the frames

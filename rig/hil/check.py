@@ -167,7 +167,7 @@ class Monitor:
         st.values = values
         for sig, value in values.items():
             lo, hi = self.limits[result.name][sig]
-            if sig.startswith("fault_") or result.name in ("CAR_STATUS", "CAR_DIAG", "FW_IDENT"):
+            if sig.startswith("fault_") or sig == "challenge" or result.name in ("CAR_STATUS", "CAR_DIAG", "FW_IDENT"):
                 continue  # flags, counters and enumerations live at their range's ends by design
             if value <= lo or value >= hi:
                 st.at_limit.add(sig)
