@@ -5,7 +5,7 @@ BRAKE/DRIVE/heartbeat, record frames.log, trace.arrow and run.rrd) against a car
 cyclictest (Debian's rt-tests) measures the machine's own wake-up latency concurrently at the same
 period and scheduling policy. Printed: wake lateness p50/p99/max of both and the ratio, the loop's
 overruns against cyclictest's wake-ups later than one period, and the loop's sensor-frame-to-brake-frame
-latency. Targets (issue 17): p99 lateness <= 1.5x cyclictest's, overruns <= 1.5x cyclictest's late wake-ups
+latency. Targets: p99 lateness <= 1.5x cyclictest's, overruns <= 1.5x cyclictest's late wake-ups
 and <= 0.1 % of ticks, p99 sensor-to-brake < 1 ms; with the firmware car, compute p50 <= 30 us and
 p99 <= 150 us. A stall witness pinned to each CPU (bench/stall_witness.c) tells the overruns during a stall
 of the machine (a vCPU descheduled by the host) from the loop's own, with the rate of chance overlaps.

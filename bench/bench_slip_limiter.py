@@ -1,4 +1,4 @@
-"""What the slip limiter buys, with and without Dugoff's friction fall-off (SIL, SUV, issue 13).
+"""What the slip limiter buys, with and without Dugoff's friction fall-off (SIL, SUV).
 
 Two SIL set-ups through the rig's own pieces (rig.studies.sil, rig.control, rig.control.estimation; read only):
 - straight-line braking from 50 km/h, a full brake request on the right wheels for 1.5 s: the speed

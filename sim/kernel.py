@@ -72,7 +72,7 @@ def pack_params(p: VehicleParams) -> np.ndarray:
 # ---- tire (spec 2.1) ----------------------------------------------------------------------------
 # Dugoff lives here, not in its own module, because numba inlines it into the cached kernels below and a
 # cached function is invalidated only by changes to its own file: an edit to a separate tire module left
-# stale machine code in __pycache__ (seen in issue 13). sim.tire re-exports it.
+# stale machine code in __pycache__. sim.tire re-exports it.
 @njit(cache=True, inline="always")
 def dugoff(fz_N, sigma, tan_alpha, cx_N, calpha_N_per_rad, mu0, kappa, fz0_N,
            eps_r_s_per_m, vwx_mps):
@@ -81,7 +81,7 @@ def dugoff(fz_N, sigma, tan_alpha, cx_N, calpha_N_per_rad, mu0, kappa, fz0_N,
     if fz_N <= 0.0:
         return 0.0, 0.0
     # load sensitivity C(Fz) = C0 (Fz/Fz0)(1 - kappa (Fz/Fz0 - 1)) for every kappa: kappa = 0 is the limit of
-    # small kappa (stiffness proportional to load), not a switch back to constant stiffness (issue 13)
+    # small kappa (stiffness proportional to load), not a switch back to constant stiffness
     load = fz_N / fz0_N
     scale = load * (1.0 - kappa * (load - 1.0))
     if scale < 0.0:

@@ -1,4 +1,4 @@
-"""A hypothesis fuzz pass over the `rig` argument parsers (issue 12).
+"""A hypothesis fuzz pass over the `rig` argument parsers.
 
 Any argv made of a subcommand's own options with hostile values (nan, inf, 1e308, -0, 0x10, text, huge
 integers) must end in one of two ways: argparse refuses it with exit status 2 and one line on stderr, or
@@ -112,7 +112,7 @@ def test_every_parser_answers_hostile_values_with_status_2_or_a_namespace(comman
 
 def test_the_property_catches_an_unbounded_option(monkeypatch):
     """The broken variant: --rate-hz as a bare float and LoopConfig without its field checks (the rig
-    before issue 12) lets `--rate-hz 1e-9` through, and the property says so."""
+    before its bound) lets `--rate-hz 1e-9` through, and the property says so."""
     import rig.hil.loop
     action = next(a for a in COMMANDS["run"]._actions if "--rate-hz" in a.option_strings)
     monkeypatch.setattr(action, "type", float)

@@ -1,4 +1,4 @@
-"""Every bad input to the `rig` command line gets a clear answer (issue 12), one table row per case.
+"""Every bad input to the `rig` command line gets a clear answer, one table row per case.
 
 Each row of BAD runs `rig ...` (rig.cli.main, in this process) in a fresh directory and must end with exit
 status 2, exactly one line on stderr that names what was wrong (the option or file, the value) and says
@@ -750,7 +750,7 @@ def project_exceptions() -> dict[str, type]:
 def test_every_project_exception_derives_from_the_one_base():
     from rollover.errors import InputError, ProjectError, RunFailed
     found = project_exceptions()
-    assert len(found) >= 13, sorted(found)  # the ten of issue 12, the base and its two kinds
+    assert len(found) >= 13, sorted(found)  # the ten bad-output kinds, the base and its two kinds
     assert [n for n, cls in found.items() if not issubclass(cls, ProjectError)] == []
     assert [n for n, cls in found.items() if cls is not ProjectError and not issubclass(cls, (InputError, RunFailed))] == []
 

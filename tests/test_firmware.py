@@ -320,7 +320,7 @@ def _keep_alive(rig: Rig, t_s: float, k: int) -> None:
 
 
 def test_finding_a_brake_cmd_repeated_every_1ms_cannot_keep_the_car_braking():
-    """issue 10: the same BRAKE_CMD re-sent every 1 ms (an adapter's cyclic buffer) kept the car ARMED at full
+    """the same BRAKE_CMD re-sent every 1 ms (an adapter's cyclic buffer) kept the car ARMED at full
     brake for 2.7 s. Now the repeats are never new data: the watchdog fires brake_timeout_s after the last new one."""
     fw, rig = armed()
     full = (1.0, 1.0, 1.0, 1.0)
@@ -340,7 +340,7 @@ def test_finding_a_brake_cmd_repeated_every_1ms_cannot_keep_the_car_braking():
 
 
 def test_finding_an_armed_car_with_90_percent_bad_crc_brake_commands_fails_safe():
-    """issue 10: an armed car ignored its error budget (the same condition refuses ARM)."""
+    """an armed car ignored its error budget (the same condition refuses ARM)."""
     fw, rig = armed()
     released_at = None
     for k in range(1, 200):
@@ -419,7 +419,7 @@ def test_a_replayed_old_arm_never_arms_the_car():
 
 
 def test_a_new_rig_session_arms_a_car_left_running_without_resync():
-    """issue 10: the car left running dropped a new session's first command as a counter jump."""
+    """the car left running dropped a new session's first command as a counter jump."""
     fw, rig = armed()
     for c in range(7):  # the old session's commands moved the car's RIG_COMMAND counter reference
         rig.command(0.1, RigCommand.NONE)
@@ -431,7 +431,7 @@ def test_a_new_rig_session_arms_a_car_left_running_without_resync():
 
 
 def test_a_stray_command_never_makes_the_car_drop_the_next_estop():
-    """issue 10: one stray RIG_COMMAND made the car drop the rig's next ESTOP (a counter jump)."""
+    """one stray RIG_COMMAND made the car drop the rig's next ESTOP (a counter jump)."""
     fw, rig = armed()
     stray = CODEC.encode("RIG_COMMAND", {"command": int(RigCommand.NONE), "session_token": 0}, 9)
     fw.receive(stray, 0.1005)
@@ -474,7 +474,7 @@ def test_token_changes_on_every_state_change_and_is_published():
     assert fw.status_values(0.2, 7.4)["session_token"] == fw.token
 
 
-# ---- a replayed cycle of recorded BRAKE_CMD frames (a reviewer's attack on the watchdog, audit of issue 10) ----
+# ---- a replayed cycle of recorded BRAKE_CMD frames (a reviewer's attack on the watchdog) ----
 
 
 def _armed_core(core: str, defines=()):

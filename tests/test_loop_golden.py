@@ -3,7 +3,7 @@ the emulated car and the loop on one simulated clock) gives the same frames sent
 frames.log calls and the same trace, column by column, as the recorded golden.
 
 The golden (tests/loop_golden.json) was recorded from main at 2f8cb6c, before the hot path was made
-lean (issue 17): every later change to the per-tick code must give the same bytes. A change that means
+lean: every later change to the per-tick code must give the same bytes. A change that means
 to alter behaviour (a control law, a frame's schedule) re-records it on purpose:
     LOOP_GOLDEN_WRITE=1 .venv/bin/python -m pytest tests/test_loop_golden.py
 """

@@ -4,7 +4,7 @@ replays a cycle of k recorded BRAKE_CMD in order (a multi-frame cyclic buffer; k
 stale challenge within its bound in frames (2 challenge periods of frames, then the window's budget), on the
 virtual bus.
 
-Reproduces issue 10's first finding (the emulated car stayed ARMED at full brake torque for the whole 2.7 s run)
+Reproduces a found fault (the emulated car stayed ARMED at full brake torque for the whole 2.7 s run)
 on python-can's virtual bus (the Python reference and the C core), and on SocketCAN vcan in the QEMU guest (`make test-vcan`; every rate scaled to 5 %
 there, as in tests/test_hil_vcan.py, because TCG runs the guest some 40 times slower).
 """

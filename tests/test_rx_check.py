@@ -88,7 +88,7 @@ def test_repeated_counter_is_never_new_data():
 
 
 def test_finding_a_frame_repeated_every_1ms_never_feeds_the_watchdog():
-    """issue 10: after a timeout, the old checker accepted any counter, a repeat included (every ~21 ms)."""
+    """after a timeout, the old checker accepted any counter, a repeat included (every ~21 ms)."""
     rx = car_rx(timeouts_s={"BRAKE_CMD": 0.020})
     feed(rx, range(10))
     last_new = 9 * PERIOD

@@ -205,7 +205,7 @@ def test_step_choice_judged_only_at_the_step_start_makes_a_half_locked_wheel():
     ws, aux, out = np.empty((6, K.NWS)), np.empty(K.NAUX), np.empty(K.NX)
     dt = 0.001
     wrong = 0
-    for scale in (4.33, 5.0, 6.67):                     # the front-right wheel alone (issue 13's case)
+    for scale in (4.33, 5.0, 6.67):                     # the front-right wheel alone
         tb = np.array([0.0, scale * car.brake.torque_max_front_Nm, 0.0, 0.0])
         x = sim.Model(car).initial_state(15.0)
         for _ in range(500):

@@ -1,4 +1,4 @@
-"""The roll mode against CommonRoad's multi-body model (issue 13; sim/README.md, "The roll mode").
+"""The roll mode against CommonRoad's multi-body model (sim/README.md, "The roll mode").
 
 The comparison code is bench/bench_commonroad.py's (one implementation): it maps CommonRoad's vehicle 3 to
 8-DOF terms, runs both models on one road-wheel profile and linearises them about straight running.

@@ -159,7 +159,7 @@ def test_differential_check_catches_a_decoder_that_resets_its_counter_on_timeout
 
 
 def test_finding_a_deleted_stretch_of_imu_frames_is_a_reported_gap(tmp_path):
-    """issue 10: 1,387 IMU frames deleted from a log and the decoder said lost = 0 (it reset after the timeout)."""
+    """1,387 IMU frames deleted from a log and the decoder said lost = 0 (it reset after the timeout)."""
     run = make_run(tmp_path / "gap", seed=3)
     msgs = list(can.LogReader(str(run / "frames.log")))
     t0 = msgs[0].timestamp

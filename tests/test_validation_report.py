@@ -132,7 +132,7 @@ def test_config_errors_name_the_key(tmp_path):
 
 
 def test_finding_a_log_with_imu_frames_deleted_fails_the_verdict_and_shows_the_gap(tmp_path, runs):
-    """issue 10: 0.7 s of IMU frames deleted from a 3.5 s run and `rig report` said PASS, lost = 0."""
+    """0.7 s of IMU frames deleted from a 3.5 s run and `rig report` said PASS, lost = 0."""
     import can
 
     from fault_streams import write_log

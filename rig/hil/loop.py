@@ -16,7 +16,7 @@ DRIVE_CMD, RIG_HEARTBEAT and any RIG_COMMAND at their DBC rates, record the tick
 on deferred work (converting and handing trace batches to the record writer process, flushing
 frames.log, the paced garbage collection: rig.hil.scheduler.GcPacer).
 
-The hot path (issue 17; bench/bench_tick.py by stage, bench/bench_loop.py against cyclictest): compute
+The hot path (bench/bench_tick.py by stage, bench/bench_loop.py against cyclictest): compute
 per tick (wake to the last command frame) with the firmware car was p50 60-67 us / p99 161-246 us on a
 quiet machine. The cuts: frames written into reused messages, packed again only when their values
 change (firmware_proto.codec.FrameWriter: ~3 us a frame, was ~8-14); pyserial's per-call select() off
