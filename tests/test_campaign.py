@@ -306,3 +306,11 @@ def test_run_peaks_read_the_trace_run_json_names(tmp_path):
     doc["files"]["trace"] = "my_trace.arrow"
     (run / "run.json").write_text(json.dumps(doc))
     assert run_peaks(run)["peak_roll_rad"] == pytest.approx(0.05)
+
+
+def test_a_csv_maneuvers_run_id_is_a_file_name_not_a_path():
+    """A plan's CSV steering profile names its runs by the file's stem and a hash of the path: no separator in the id
+    (the id names the run's directory under the campaign's), and two profiles of one stem do not collide."""
+    a, b = camp.run_id("../up/profile.csv", 50, "none", 1), camp.run_id("other/profile.csv", 50, "none", 1)
+    assert "/" not in a and ".." not in a and a.startswith("profile-") and a != b
+    assert camp.run_id("fishhook", 50, "pid-ltr", 2) == "fishhook-50kph-pid-ltr-r2"

@@ -149,6 +149,10 @@ def load_plan(path: str | Path, **overrides) -> LoadedPlan:
 # ---- order ---------------------------------------------------------------------------------------
 
 def run_id(maneuver: str, speed_kph: float, controller: str, repeat: int) -> str:
+    """The run's name in the manifest and its directory's: a CSV steering profile is named by its file's stem and
+    a hash of its path (a path's slashes must not choose where the run is written)."""
+    if sim_maneuvers.is_csv(maneuver):
+        maneuver = f"{Path(maneuver).stem}-{sha256_text(maneuver)[:8]}"
     return f"{maneuver}-{speed_kph:g}kph-{controller}-r{repeat}"
 
 
