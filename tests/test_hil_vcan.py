@@ -217,7 +217,10 @@ def max_brake_duty(run_dir: Path) -> float:
 
 
 def test_loop_and_emulated_car_as_processes_over_vcan(watch, vcan_channel, tmp_path, speed):
-    relaxed = "[firmware]\nbrake_timeout_s = 0.05\ndrive_timeout_s = 0.1\nheartbeat_timeout_s = 0.2\n"
+    # the watchdogs and the freshness challenge's period relaxed for the guest's TCG (the car lags its receive
+    # queue by up to 0.25 s there): a BRAKE_CMD echoes a challenge the car still accepts 2 periods later
+    relaxed = ("[firmware]\nbrake_timeout_s = 0.05\ndrive_timeout_s = 0.1\nheartbeat_timeout_s = 0.2\n"
+               "challenge_period_s = 0.01\n")
     scale = speed.scale_at_most(MAX_RATE_SCALE)
     with running_emulator(vcan_channel, watch, scale, tmp_path / "emulate.out", speed.start_timeout_s,
                           relaxed) as emulator:
