@@ -206,14 +206,25 @@ def run_summary(run_dir: Path) -> str:
     return "\n".join(lines)
 
 
-def max_brake_duty(run_dir: Path) -> float:
-    """The largest brake duty the rig sent in the run's BRAKE_CMD frames (decoded from frames.log)."""
-    from rig.hil.record import read_frames
+def brake_duty(values: dict[str, float]) -> float:
+    """The largest wheel duty of one decoded BRAKE_CMD (its challenge echo is no duty)."""
+    return max(values[f"brake_duty_{w}"] for w in ("fl", "fr", "rl", "rr"))
+
+
+def max_brake_duty(run_dir: Path, phase: str) -> float:
+    """The largest wheel duty the rig commanded in one phase of the run (from trace.arrow), checked against the
+    BRAKE_CMD frames it put on the wire (frames.log): the wire's largest duty is at least the phase's."""
+    from rig.hil.record import read_frames, read_trace
+    trace = read_trace(run_dir / "trace.arrow")
+    in_phase = np.asarray(trace.column("phase").to_pylist()) == phase
+    assert in_phase.any(), f"no {phase} rows in {run_dir / 'trace.arrow'}"
+    commanded = max(float(trace.column(f"brake_duty_{w}").to_numpy()[in_phase].max()) for w in ("fl", "fr", "rl", "rr"))
     brake_id = CODEC.spec("BRAKE_CMD").frame_id
-    duties = [max(CODEC.decode(m).values.values()) for m in read_frames(run_dir / "frames.log")
-              if m.arbitration_id == brake_id]
-    assert duties, f"no BRAKE_CMD in {run_dir / 'frames.log'}"
-    return max(duties)
+    wire = [brake_duty(CODEC.decode(m).values) for m in read_frames(run_dir / "frames.log")
+            if m.arbitration_id == brake_id]
+    assert wire, f"no BRAKE_CMD in {run_dir / 'frames.log'}"
+    assert max(wire) >= commanded - 0.001, (max(wire), commanded)  # 0.001: the signal's resolution
+    return commanded
 
 
 def test_loop_and_emulated_car_as_processes_over_vcan(watch, vcan_channel, tmp_path, speed):
@@ -250,8 +261,9 @@ def run_both_controllers(emulator, vcan_channel: str, tmp_path: Path, rate_scale
     # mode); test_hil_virtual checks it on the host, where these two runs over a cross-process bus cut
     # the peak roll by 12-14 %.
     summaries = "\n".join(run_summary(d) for d in dirs.values())
-    assert max_brake_duty(dirs["none"]) == 0.0, summaries
-    assert max_brake_duty(dirs["pid-ltr"]) > 0.05, summaries
+    # (after the maneuver both runs brake to a stop: only the maneuver's duties tell the controllers apart)
+    assert max_brake_duty(dirs["none"], "maneuver") == 0.0, summaries
+    assert max_brake_duty(dirs["pid-ltr"], "maneuver") > 0.05, summaries
     assert emulator.poll() is None
 
 
@@ -267,7 +279,7 @@ def kill_while_braking(emulator, watch: BusWatch, vcan_channel: str, runs: Path,
     proc = start_run(vcan_channel, runs, "pid-ltr", duration_s=3.0, rate_scale=rate_scale)
     try:
         # readiness: the loop brakes once it has connected, calibrated, armed and reached the maneuver
-        watch.wait_for(lambda f: f[0] > started and f[1] == "BRAKE_CMD" and max(f[2].values()) > 0.05,
+        watch.wait_for(lambda f: f[0] > started and f[1] == "BRAKE_CMD" and brake_duty(f[2]) > 0.05,
                        start_timeout_s + 60 / rate_scale, "a braking BRAKE_CMD from the loop",
                        lambda: f"rig run:\n{run_output(runs)}\nrig emulate:\n{emulator.log_path.read_text()[-3000:]}",
                        alive=(proc, emulator))

@@ -114,7 +114,8 @@ class TapBus:
 
     def send(self, msg, timeout=None):
         if msg.arbitration_id == 0x20:
-            self.brake_duty = max(self.codec.decode(msg).values.values())
+            values = self.codec.decode(msg).values  # the wheels' duties, not the challenge echo
+            self.brake_duty = max(values[f"brake_duty_{w}"] for w in ("fl", "fr", "rl", "rr"))
         self.bus.send(msg, timeout)
 
     def wait_for(self, predicate, timeout_s: float = 60.0) -> None:

@@ -7,11 +7,13 @@ from __future__ import annotations
 import json
 import textwrap
 
+import numpy as np
 import pytest
 
 from firmware_proto.codec import CarState
 from rig.cli import EXIT_INPUT, main
 from rig.control.loading import load_controller
+from rig.hil.record import read_trace
 from test_hil_virtual import car, fishhook, hil_run  # noqa: F401 (fixtures)
 
 # Never brakes, and misbehaves once the estimated roll passes roll_rad (in the fishhook, peak roll 0.06 rad):
@@ -81,8 +83,13 @@ def test_torques_above_the_limits_are_clamped_and_recorded_once_an_episode_and_t
     assert result.status == "complete", result.status
     clamps = [e for e in result.safety if e["event"] == "controller_torque_clamped"]
     ctrl = result.timing["controller"]
-    # one event per episode (the fishhook's roll passes 0.03 rad once or twice), not one per clamped step
-    assert 1 <= len(clamps) == ctrl["clamp_episodes"] <= 2, clamps
+    # one event per episode, not one per clamped step: an episode starts at each step the controller runs with
+    # the estimated roll at or past 0.03 rad after one below it (the maneuver and the braked stop after it)
+    trace = read_trace(outcome.run_dir / "trace.arrow")
+    active = trace.column("controller_active").to_numpy(zero_copy_only=False)
+    over = np.abs(trace.column("roll_est_rad").to_numpy()[active]) >= 0.03
+    episodes = int(over[0]) + int(np.count_nonzero(over[1:] & ~over[:-1]))
+    assert 1 <= len(clamps) == ctrl["clamp_episodes"] == episodes < ctrl["steps"] // 10, (clamps, episodes)
     assert all("asked 1e+06 N·m on wheel rr" in c["detail"] and "clamped" in c["detail"] for c in clamps), clamps
     assert ctrl["compute_s"]["n"] == ctrl["steps"] > 100
     assert ctrl["compute_s"]["p99"] < ctrl["limit_s"]
