@@ -94,6 +94,8 @@ class RunStats:
     state: CarState
     plant_steps: int = 0  # calls of EmulatedCar.tick: a late car catches up several ticks in one step, and
     #                       sends each frame due in them once, so a frame due every tick is sent once a step
+    given_up_s: float = 0.0  # real time the car gave up at its overruns: its clock ran that much behind the wall,
+    #                          so each of its timeouts took up to that much longer in real time
 
 
 class EmulatedCar:
@@ -221,7 +223,7 @@ def run(bus: can.BusABC, car: EmulatedCar, stop_event: threading.Event, *, durat
     rx = Receiver(bus)
     t0 = clock()
     sent = received = send_errors = overruns = plant_steps = 0
-    max_lag = 0.0
+    max_lag = given_up = 0.0
     while not stop_event.is_set() and (duration_s is None or car.t_s < duration_s - 1e-9):
         deadline = t0 + car.t_s + car.dt_s
         late_rx = 0
@@ -253,6 +255,7 @@ def run(bus: can.BusABC, car: EmulatedCar, stop_event: threading.Event, *, durat
         max_lag = max(max_lag, lag)
         if lag > car.config.max_lag_s:
             t0 += lag
+            given_up += lag
             overruns += 1
     return RunStats(car.ticks, car.t_s, sent, received, car.firmware.rx.totals().rejected, send_errors, overruns,
-                    max_lag, car.firmware.state, plant_steps)
+                    max_lag, car.firmware.state, plant_steps, given_up)

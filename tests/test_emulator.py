@@ -376,8 +376,7 @@ def test_rig_emulate_process_on_socketcan(vcan_channel):
             # seen at the next CAR_STATUS (10 ms / rate scale) after the watchdog, plus the guest's lag
             # behind its receive queue (grows as the measured scale shrinks: a slower guest, longer catch-up)
             status_period_s, tcg_lag_s = 0.010 / rate_scale, max(0.5, 0.025 / rate_scale)
-            assert rig.arm_brake_and_lose_brake_commands(timeout_s, rate_scale, duty=0.25) < \
-                timeout_s + status_period_s + tcg_lag_s
+            released_after_s = rig.arm_brake_and_lose_brake_commands(timeout_s, rate_scale, duty=0.25)
             assert rig.rx.totals().rejected == 0
         except AssertionError as exc:
             failure = exc
@@ -396,6 +395,10 @@ def test_rig_emulate_process_on_socketcan(vcan_channel):
             out = "".join(iter(lines.get, ""))
     assert failure is None, f"{failure}\nrig emulate said: {out}"
     assert proc.returncode == 0, out
+    # a guest starved by a busy host: the car's clock gave up real time at its overruns, which stretches its
+    # watchdog in real time by as much (it says how much when it stops)
+    allowed_s = timeout_s + status_period_s + tcg_lag_s + guest_speed.given_up_s(out)
+    assert released_after_s < allowed_s, f"released {released_after_s:.3f} s after, allowed {allowed_s:.3f} s\n{out}"
     assert "state FAILSAFE" in out and "0 rejected" in out
     # not a wall-clock rate (a busy host slows the guest's car below its scaled 50 Hz: 36.5 Hz seen), but
     # the car's own count: one IMU pair a plant step (a late car catches up several ticks in one step and

@@ -270,11 +270,24 @@ def run_both_controllers(emulator, vcan_channel: str, tmp_path: Path, rate_scale
 def test_killing_the_loop_process_makes_the_car_release_its_brakes(watch, vcan_channel, tmp_path, speed):
     scale = speed.scale_at_most(MAX_KILL_RATE_SCALE)
     with running_emulator(vcan_channel, watch, scale, tmp_path / "emulate.out", speed.start_timeout_s) as emulator:
-        kill_while_braking(emulator, watch, vcan_channel, tmp_path / "runs", scale, speed.start_timeout_s)
+        released_after_s = kill_while_braking(emulator, watch, vcan_channel, tmp_path / "runs", scale,
+                                              speed.start_timeout_s)
+    # the watchdog (20 ms / rate scale) fired, seen at the next CAR_STATUS (10 ms / rate scale), give or
+    # take the emulated car's lag behind its receive queue under TCG (0.25 s seen) and the real time a guest
+    # starved by a busy host made the car give up (its clock fell that far behind, which it says when it stops).
+    # Its timing to the tick is tested on the host (test_firmware, test_hil_virtual's pulled bus); here: it
+    # fires, in time. The lag allowance grows as the measured scale shrinks (a slower guest: a longer catch-up)
+    timeout_s, status_period_s, tcg_lag_s = 0.020 / scale, 0.010 / scale, max(0.5, 0.025 / scale)
+    import guest_speed
+    emulate_said = emulator.log_path.read_text()
+    starved_s = guest_speed.given_up_s(emulate_said)
+    assert timeout_s <= released_after_s + 0.01 <= timeout_s + status_period_s + tcg_lag_s + starved_s, \
+        (released_after_s, emulate_said[-500:])
 
 
 def kill_while_braking(emulator, watch: BusWatch, vcan_channel: str, runs: Path, rate_scale: float,
-                       start_timeout_s: float) -> None:
+                       start_timeout_s: float) -> float:
+    """Kill `rig run` while it brakes; returns the time from its last BRAKE_CMD to the car's FAILSAFE."""
     started = time.time()
     proc = start_run(vcan_channel, runs, "pid-ltr", duration_s=3.0, rate_scale=rate_scale)
     try:
@@ -295,13 +308,6 @@ def kill_while_braking(emulator, watch: BusWatch, vcan_channel: str, runs: Path,
     frames = watch.snapshot()
     last_brake = max(t for t, name, _ in frames if name == "BRAKE_CMD" and t <= failsafe[0])
     assert failsafe[2]["fault_brake_cmd_timeout"] == 1.0
-    # the watchdog (20 ms / rate scale) fired, seen at the next CAR_STATUS (10 ms / rate scale), give or
-    # take the emulated car's lag behind its receive queue under TCG (0.25 s seen). Its timing to the
-    # tick is tested on the host (test_firmware, test_hil_virtual's pulled bus); here: it fires, in time.
-    # the lag allowance grows as the measured scale shrinks (a slower guest: a longer catch-up step)
-    timeout_s, status_period_s, tcg_lag_s = 0.020 / rate_scale, 0.010 / rate_scale, max(0.5, 0.025 / rate_scale)
-    released_after_s = failsafe[0] - last_brake
-    assert timeout_s <= released_after_s + 0.01 <= timeout_s + status_period_s + tcg_lag_s, released_after_s
     # the killed run's record is readable up to the kill
     run_dir = only_run_dir(runs)
     meta = json.loads((run_dir / "run.json").read_text())
@@ -320,3 +326,4 @@ def kill_while_braking(emulator, watch: BusWatch, vcan_channel: str, runs: Path,
     trace = read_trace(run_dir / "trace.arrow")
     assert trace.num_rows > 0 and "maneuver" in trace.column("phase").to_pylist()
     assert os.path.getsize(run_dir / "run.rrd") > 0
+    return failsafe[0] - last_brake

@@ -79,7 +79,8 @@ def main(args: argparse.Namespace) -> int:
         bus.shutdown()
     print(f"stopped at {stats.sim_time_s:.3f} s car time, state {stats.state.name}: {stats.ticks} ticks in "
           f"{stats.plant_steps} steps, {stats.frames_sent} frames sent, {stats.frames_received} received ({stats.frames_rejected} rejected), "
-          f"{stats.send_errors} send errors, {stats.overruns} overruns, max lag {1000 * stats.max_lag_s:.2f} ms")
+          f"{stats.send_errors} send errors, {stats.overruns} overruns, max lag {1000 * stats.max_lag_s:.2f} ms, "
+          f"gave up {1000 * stats.given_up_s:.1f} ms of real time at the overruns")
     return 0
 
 
