@@ -1,7 +1,8 @@
 """The maneuvers by name (spec 6 and the standards researchers also run), each defined on the model's own
 response: NHTSA J-turn and roll-rate-feedback fishhook (amplitude a multiple of delta_0.3g, the handwheel
 angle at 0.3 g from a left and a right slowly-increasing-steer run of the same model), FMVSS 126 sine with
-dwell, ISO 7401 step steer, ISO 4138 steady-state circular driving, and from sim.maneuvers the ISO 3888-2
+dwell, ISO 7401 step steer, ISO 4138 steady-state circular driving, a coast-down and straight-line braking
+(with its brake program; neither is in MANEUVERS: their brakes are the rig's, not a steering program), and from sim.maneuvers the ISO 3888-2
 double lane change and any CSV steering profile. `resolve(name_or_path, params, speed_mps)` is the one way
 from a CLI or config name to a Maneuver; `check(name_or_path)` validates a name without building it.
 
@@ -11,6 +12,7 @@ from __future__ import annotations
 
 import inspect
 import math
+from dataclasses import replace
 
 import numpy as np
 
@@ -168,6 +170,41 @@ def steady_circle(params: VehicleParams, speed_mps: float, direction: int = 1, r
                     start_s=0.2 * ts, amplitude_rad=amp, rate_radps=amp / (2.0 * ts), hold_s=1e9,
                     duration_s=duration_s if duration_s is not None else 10.0 * ts,
                     cruise=True, cruise_gain_per_s=2.0 / ts)
+
+
+def coast_down(params: VehicleParams, speed_mps: float, duration_s: float | None = None) -> Maneuver:
+    """Coast-down (SAE J2263's idea, one run): straight at speed_mps with the speed held until start_s (0.5 s,
+    scaled), then the throttle released and the car left to roll out, wheels straight, for 3 s (scaled).
+    What it measures: the road load (rolling resistance, drag) from the wheel speeds' decay."""
+    ts = _ts(params)
+    return Maneuver(name="coast-down", kind="ramp_hold", speed_mps=speed_mps, start_s=0.5 * ts, amplitude_rad=0.0,
+                    hold_s=1e9, duration_s=duration_s if duration_s is not None else 3.5 * ts,
+                    cruise_gain_per_s=2.0 / ts)
+
+
+STRAIGHT_BRAKING_PULSES = ((0.3, 0.6, 0.15), (1.3, 1.6, 0.25), (2.3, 2.6, 0.32))  # (on, off, duty), full-scale s
+
+
+def straight_braking(params: VehicleParams, speed_mps: float, duration_s: float | None = None) -> Maneuver:
+    """Straight-line braking: wheels straight, the throttle released at start_s (0.5 s, scaled), the car coasting
+    while the brake program (straight_braking_duty) pulses all four brakes. The maneuver is the steering and
+    the throttle; the brake program is the duties the rig commands on it."""
+    return replace(coast_down(params, speed_mps, duration_s), name="straight-braking")
+
+
+def straight_braking_duty(params: VehicleParams, t_s, pulses=STRAIGHT_BRAKING_PULSES) -> np.ndarray:
+    """The brake program of straight_braking: (n, 4) duties at maneuver times t_s, all four wheels alike.
+    Three pulses of 0.3 s (scaled) at duties 0.35, 0.6 and 0.8, each starting 0.3 s after the throttle's
+    release or the last pulse's end plus 0.7 s: each step in the duty is a step response of the actuator
+    (its delay and lag), each level a deceleration (the map's gain) over the map's deadband and knee.
+    At speeds of 3-5 m/s on scale10 the highest pulse decelerates ~5 m/s^2 and no wheel locks."""
+    ts = _ts(params)
+    t = np.asarray(t_s, dtype=float)
+    duty = np.zeros((t.size, 4))
+    start = 0.5 * ts
+    for on, off, level in pulses:
+        duty[(t >= start + on * ts) & (t < start + off * ts)] = level
+    return duty
 
 
 MANEUVERS = {"jturn": jturn, "fishhook": fishhook, "sine-with-dwell": sine_with_dwell,
