@@ -58,22 +58,24 @@ class Test:
     brake_duty: Callable[[np.ndarray], np.ndarray] | None = None
 
 
-def tests_of(car: sim.VehicleParams) -> dict[str, Test]:
-    """The catalog's tests on `car` at Froude-scaled speeds: fishhook and J-turn at 50 km/h (full scale), the
-    steady circle (the standard's 100 m radius) at 40 km/h, step steer and sine with dwell at 80 km/h,
-    straight-line braking and coast-down at 50 km/h."""
-    v = math.sqrt(car.scale.length_ratio) / 3.6  # km/h at full scale -> m/s on the car
-    a03 = catalog.delta_03g(car)
-    return {
-        "fishhook": Test("fishhook", catalog.fishhook(car, 50 * v, handwheel_03g_rad=a03)),
-        "jturn": Test("J-turn", catalog.jturn(car, 50 * v, handwheel_03g_rad=a03)),
-        "steady-circle": Test("steady circle", catalog.steady_circle(car, 40 * v)),
-        "step-steer": Test("step steer", catalog.step_steer(car, 80 * v)),
-        "sine-with-dwell": Test("sine with dwell", catalog.sine_with_dwell(car, 80 * v, handwheel_03g_rad=a03)),
-        "straight-braking": Test("straight-line braking", catalog.straight_braking(car, 50 * v),
-                                 lambda t: catalog.straight_braking_duty(car, t)),
-        "coast-down": Test("coast-down", catalog.coast_down(car, 50 * v)),
-    }
+def _speed(car: sim.VehicleParams, kmh_full_scale: float) -> float:
+    return kmh_full_scale / 3.6 * math.sqrt(car.scale.length_ratio)
+
+
+# the catalog's tests at Froude-scaled speeds: fishhook and J-turn at 50 km/h (full scale), the steady circle
+# (the standard's 100 m radius) at 40 km/h, step steer and sine with dwell at 80 km/h, straight-line braking and
+# coast-down at 50 km/h; `a03` is the car's delta_0.3g (sim.catalog.delta_03g)
+TESTS: dict[str, Callable[[sim.VehicleParams, Callable[[], float]], Test]] = {
+    "fishhook": lambda car, a03: Test("fishhook", catalog.fishhook(car, _speed(car, 50), handwheel_03g_rad=a03())),
+    "jturn": lambda car, a03: Test("J-turn", catalog.jturn(car, _speed(car, 50), handwheel_03g_rad=a03())),
+    "steady-circle": lambda car, a03: Test("steady circle", catalog.steady_circle(car, _speed(car, 40))),
+    "step-steer": lambda car, a03: Test("step steer", catalog.step_steer(car, _speed(car, 80))),
+    "sine-with-dwell": lambda car, a03: Test("sine with dwell", catalog.sine_with_dwell(
+        car, _speed(car, 80), handwheel_03g_rad=a03())),
+    "straight-braking": lambda car, a03: Test("straight-line braking", catalog.straight_braking(car, _speed(car, 50)),
+                                              lambda t: catalog.straight_braking_duty(car, t)),
+    "coast-down": lambda car, a03: Test("coast-down", catalog.coast_down(car, _speed(car, 50))),
+}
 
 
 # cumulative test sets, as a rig campaign grows
@@ -189,11 +191,16 @@ def design_table(car: sim.VehicleParams, test_sets=TEST_SETS,
                  groups: Mapping[str, Sequence[str]] | None = None) -> DesignTable:
     """The determination of every group's parameters (all unknown at once) by each cumulative test set."""
     groups = groups or {"lateral": LATERAL, "longitudinal": LONGITUDINAL}
-    tests = tests_of(car)
+    a03: list[float] = []
+
+    def handwheel_03g() -> float:  # computed once, by the first test that needs it
+        if not a03:
+            a03.append(catalog.delta_03g(car))
+        return a03[0]
     jac: dict[tuple[str, str], np.ndarray] = {}
     for _, added in test_sets:
         for key in added:
-            inputs, t0, t1 = run_inputs(car, tests[key])
+            inputs, t0, t1 = run_inputs(car, TESTS[key](car, handwheel_03g))
             for group, names in groups.items():
                 jac[(key, group)] = run_jacobian(car, inputs, t0, t1, group, names)
     rows = []
