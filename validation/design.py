@@ -141,9 +141,11 @@ class Cell:
     std: float  # of ln(value) (log scale) or of the value in its unit (linear)
     determined: bool
 
-    def text(self, scale: str) -> str:
-        if not math.isfinite(self.std) or self.std > (1e3 if scale == "log" else 1.0):
-            return "no (undetermined)"
+    def text(self, scale: str, below: float) -> str:
+        """'**yes** (SE)' or 'no (SE)'; an error over 10 times the bar (100 % on the log scale) as '> that'."""
+        worst = 1.0 if scale == "log" else 10.0 * below
+        if not math.isfinite(self.std) or self.std > worst:
+            return f"no (> {worst:.0%})" if scale == "log" else f"no (> {worst:g})"
         shown = f"{self.std:.2%}" if scale == "log" else f"{self.std:.3g}"
         return f"{'**yes**' if self.determined else 'no'} ({shown})"
 
@@ -160,8 +162,9 @@ class DesignTable:
         head = "| test set | " + " | ".join(f"{n} ({units[n]})" for n in self.parameters) + " |"
         lines = [head, "|" + " --- |" * (len(self.parameters) + 1)]
         for label, cells in self.rows:
-            lines.append(f"| {label} | " + " | ".join(cells[n].text(PARAMETERS[n].scale) for n in self.parameters)
-                         + " |")
+            lines.append(f"| {label} | " + " | ".join(
+                cells[n].text(PARAMETERS[n].scale, DETERMINED_BELOW.get(n, RELATIVE_BELOW)) for n in self.parameters)
+                + " |")
         return "\n".join(lines)
 
 
@@ -187,9 +190,16 @@ def standard_errors(jacobians: Sequence[np.ndarray], n_params: int, shared: int)
     return np.sqrt(np.maximum(np.diag(cov)[:n_params], 0.0))
 
 
+SINGLE_TESTS = tuple((label, (key,)) for key, label in (
+    ("fishhook", "fishhook alone"), ("jturn", "J-turn alone"), ("steady-circle", "steady circle alone"),
+    ("step-steer", "step steer alone"), ("sine-with-dwell", "sine with dwell alone"),
+    ("straight-braking", "straight-line braking alone"), ("coast-down", "coast-down alone")))
+
+
 def design_table(car: sim.VehicleParams, test_sets=TEST_SETS,
-                 groups: Mapping[str, Sequence[str]] | None = None) -> DesignTable:
-    """The determination of every group's parameters (all unknown at once) by each cumulative test set."""
+                 groups: Mapping[str, Sequence[str]] | None = None, cumulative: bool = True) -> DesignTable:
+    """The determination of every group's parameters (all unknown at once) by each test set: each set adds
+    its tests to the ones before (cumulative) or stands alone."""
     groups = groups or {"lateral": LATERAL, "longitudinal": LONGITUDINAL}
     a03: list[float] = []
 
@@ -206,7 +216,7 @@ def design_table(car: sim.VehicleParams, test_sets=TEST_SETS,
     rows = []
     keys: list[str] = []
     for label, added in test_sets:
-        keys += list(added)
+        keys = keys + list(added) if cumulative else list(added)
         cells: dict[str, Cell] = {}
         for group, names in groups.items():
             std = standard_errors([jac[(k, group)] for k in keys], len(names), 1 if group == "lateral" else 0)
@@ -222,7 +232,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("car", nargs="?", default="scale10", help="car preset or TOML file (default scale10)")
     args = parser.parse_args(argv)
     car = sim.load_params(args.car) if args.car.endswith(".toml") else sim.load_preset(args.car)
+    print("Each test set adds its tests to the ones above:\n")
     print(design_table(car).markdown())
+    print("\nEach test alone:\n")
+    print(design_table(car, SINGLE_TESTS, cumulative=False).markdown())
     return 0
 
 

@@ -26,6 +26,19 @@ Newey-West sandwich of before covered 50-88 % (8 data sets, 1 mrad steering nois
 cannot remove (errors in variables): at 1 mrad it biases the cornering stiffnesses and CG height by
 a few tenths of a percent: on the same 16 sets with 1 mrad, front cornering stiffness 87.5 % (README).
 
+Two groups of parameters are fitted apart (Parameter.group, one group per fit). The lateral ones (the
+five above, the yaw inertia and the CG's distance to the front axle) to the IMU channels of steering runs,
+the time offset fitted. The longitudinal ones (the brake delay, the brake map's gain, the rolling
+resistance) to the four wheel speeds of straight runs (sim.catalog.straight_braking with its brake
+program, coast_down), the time offset held at the wheel-speed sensor's 2.5 ms latency: in a straight run
+a fitted offset and the delay move the wheel speeds alike. The delay is fitted on a linear scale
+(value +/- k u), as a continuous shift of the commanded torque (validation.identify_brakes), from the best
+of a 0-100 ms scan (each misaligned pulse edge is a local minimum of the cost). Measured by
+tests/test_identify_brakes_coverage.py (20 cars with delays of 5-40 ms and gains x0.7-1.3, 30 straight-
+braking runs): delay 20 of 20, gain 19 of 20, median half-widths 0.52 ms and 0.25 %; and for the yaw
+inertia and CG position by tests/test_identify_inertia_coverage.py (12 cars, seven parameters, 24
+steering runs): 12 of 12 each. `parameters_for` picks the group from the runs' maneuvers.
+
 Intervals that cover the truth do not say the model is right: a car that differs in structure (mass,
 roll inertia, a brake delay, the CG's position) is fitted as well as the five parameters can, with wide
 intervals. `result.model_structure` (validation.structure) says whether the structure is adequate: the
@@ -538,7 +551,8 @@ METHOD = ("combined standard uncertainty of ln(parameter): (1) statistical, the 
           "errors the channels disagree on), (3) with 2+ runs, a linearised delete-one-run jackknife (what the "
           "runs disagree on: maneuver-specific errors); per-run nuisance parameters (entry speed, roll-rate bias) fitted "
           "alongside; 95 % intervals with the Student t factor at the Welch-Satterthwaite degrees of freedom; "
-          "coverage measured by tests/test_identify_coverage.py")
+          "coverage measured by tests/test_identify_coverage.py, test_identify_inertia_coverage.py and "
+          "test_identify_brakes_coverage.py")
 
 
 LONGITUDINAL_METHOD = ("; longitudinal parameters (Parameter.group): the four wheel speeds fitted, the time offset "
