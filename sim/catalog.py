@@ -1,10 +1,13 @@
 """The maneuvers by name (spec 6 and the standards researchers also run), each defined on the model's own
 response: NHTSA J-turn and roll-rate-feedback fishhook (amplitude a multiple of delta_0.3g, the handwheel
 angle at 0.3 g from a left and a right slowly-increasing-steer run of the same model), FMVSS 126 sine with
-dwell, ISO 7401 step steer, ISO 4138 steady-state circular driving, a coast-down and straight-line braking
-(with its brake program; neither is in MANEUVERS: their brakes are the rig's, not a steering program), and from sim.maneuvers the ISO 3888-2
+dwell, ISO 7401 step steer, ISO 4138 steady-state circular driving, and from sim.maneuvers the ISO 3888-2
 double lane change and any CSV steering profile. `resolve(name_or_path, params, speed_mps)` is the one way
 from a CLI or config name to a Maneuver; `check(name_or_path)` validates a name without building it.
+
+Beside them, for identifying the car's longitudinal parameters: a coast-down, and straight-line braking with
+its brake program (straight_braking_duty). Neither is in MANEUVERS: a name there is a steering test the rig
+drives under any controller, and these two steer nowhere; their runs are told apart by their names.
 
 This module sits above sim.simulate (delta_0.3g and the steady-state searches simulate the model).
 """

@@ -74,6 +74,7 @@ def covered(z: np.ndarray, shrink: float = 1.0) -> int:
     return int(np.sum(z * shrink <= 1.0))
 
 
+@pytest.mark.slow
 def test_brake_delay_and_gain_intervals_cover_the_truth_at_the_claimed_rate(study, capsys):
     z, elapsed, half = study
     with capsys.disabled():
@@ -85,13 +86,15 @@ def test_brake_delay_and_gain_intervals_cover_the_truth_at_the_claimed_rate(stud
     assert all(covered(v) >= MIN_COVERED for v in z.values()), {p: covered(v) for p, v in z.items()}
 
 
+@pytest.mark.slow
 def test_intervals_shrunk_three_times_fail_the_same_check(study):
     z, _, _ = study
     assert all(covered(v, 3.0) < MIN_COVERED for v in z.values()), {p: covered(v, 3.0) for p, v in z.items()}
 
 
+@pytest.mark.slow
 def test_the_intervals_are_narrow_enough_to_be_useful(study):
     """Coverage alone is met by wide intervals: these tell the study's cars apart (delays 5-40 ms, gains
-    0.7-1.3), median half-widths under 1 ms and 1 % (measured: 0.52 ms and 0.25 %)."""
+    0.7-1.3), median half-widths under 1 ms and 1 % (measured: 0.50 ms and 0.25 %)."""
     _, _, half = study
     assert np.median(half["brake_delay"]) < 1e-3 and np.median(half["brake_gain"]) < 0.01, half

@@ -11,8 +11,8 @@ from rollover.errors import InputError
 from runlog_factory import make_run
 from sim.catalog import coast_down, straight_braking, straight_braking_duty
 from validation.design import LONGITUDINAL, design_table
-from validation.identify import (BRAKE_PARAMETERS, DEFAULT_PARAMETERS, PARAMETERS, group_of, identify,
-                                 parameters_for, with_values)
+from validation.identify import (BRAKE_PARAMETERS, DEFAULT_PARAMETERS, PARAMETERS, default_parameters, group_of,
+                                 identify, parameters_for, with_values)
 from validation.identify_brakes import brake_inputs, held_integral, shifted_torque
 from validation.inputs import Inputs, grid_between
 from validation.resim import resimulate_inputs
@@ -129,6 +129,16 @@ def test_rig_identify_fits_the_brakes_of_straight_braking_runs(tmp_path, capsys)
         CAR.brake.torque_max_rear_Nm / CAR.brake.torque_max_front_Nm)
     assert rig_main(["identify", str(run), "--params", "brake_delay,cg_height"]) == 2
     assert "expected one group per fit" in capsys.readouterr().err
+
+
+def test_a_coast_down_fits_the_rolling_resistance(tmp_path):
+    true = with_values(CAR, {"rolling_resistance": 0.015})
+    run = make_run(tmp_path / "run", true_params=true, nominal_params=CAR, maneuver=coast_down(CAR, 4.2),
+                   brake_schedule=lambda t: np.zeros((t.size, 4)), seed=2)
+    names = default_parameters([run])
+    assert names == ("rolling_resistance",)
+    e = identify([run], names, assess_structure=False).estimates["rolling_resistance"]
+    assert e.scale == "linear" and e.ci95[0] < 0.015 < e.ci95[1] and e.ci95[1] - e.ci95[0] < 0.01, e
 
 
 def test_the_design_table_needs_braking_for_the_brakes():

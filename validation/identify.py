@@ -35,7 +35,7 @@ a fitted offset and the delay move the wheel speeds alike. The delay is fitted o
 (value +/- k u), as a continuous shift of the commanded torque (validation.identify_brakes), from the best
 of a 0-100 ms scan (each misaligned pulse edge is a local minimum of the cost). Measured by
 tests/test_identify_brakes_coverage.py (20 cars with delays of 5-40 ms and gains x0.7-1.3, 30 straight-
-braking runs): delay 20 of 20, gain 19 of 20, median half-widths 0.52 ms and 0.25 %; and for the yaw
+braking runs): delay 20 of 20, gain 19 of 20, median half-widths 0.50 ms and 0.25 %; and for the yaw
 inertia and CG position by tests/test_identify_inertia_coverage.py (12 cars, seven parameters, 24
 steering runs): 12 of 12 each. `parameters_for` picks the group from the runs' maneuvers.
 
@@ -153,12 +153,15 @@ PARAMETERS: dict[str, Parameter] = {
     "yaw_inertia": Parameter("yaw_inertia", "kg*m^2", *_field("inertia", "yaw_kgm2")),
     # the brake map's gain: the front wheel's torque at full duty, the rear's scaled alike (factor = map scale)
     "brake_gain": Parameter("brake_gain", "N*m", _brake_gain, _set_brake_gain, group="longitudinal"),
-    # a pure delay's cost has a local minimum for each misaligned pulse edge: the fit starts from a scan
+    # a pure delay's cost has a local minimum for each misaligned pulse edge: the fit starts from a scan. The
+    # scans leave out the lower limit: least_squares' trust region steps a variable at its bound by its distance
+    # to it, so a start there stays there (a delay and a rolling resistance started at 0 were not moved)
     "brake_delay": Parameter("brake_delay", "s", *_field("brake", "delay_s"), scale="linear", step=1e-3,
                              limits=(0.0, 0.2), group="longitudinal",
-                             start_grid=tuple(float(v) for v in np.arange(0.0, 0.1001, 0.0025))),
+                             start_grid=tuple(float(v) for v in np.arange(0.0005, 0.1001, 0.0025))),
     "rolling_resistance": Parameter("rolling_resistance", "1", *_field("wheel", "rolling_resistance"),
-                                    scale="linear", step=1e-3, limits=(0.0, 0.2), group="longitudinal"),
+                                    scale="linear", step=1e-3, limits=(0.0, 0.2), group="longitudinal",
+                                    start_grid=(0.001, 0.005, 0.01, 0.02, 0.04)),
 }
 DEFAULT_PARAMETERS = ("roll_stiffness", "roll_damping", "c_alpha_front", "c_alpha_rear", "cg_height")
 BRAKE_PARAMETERS = ("brake_delay", "brake_gain")  # what straight-line braking runs are fitted for by default
