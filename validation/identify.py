@@ -659,11 +659,10 @@ def identify(run_dirs: Sequence[str | Path], parameters: Sequence[str] = DEFAULT
              for b in before]
     offset = x[n_p] * 1e-3
     half = k95[n_p] * std[n_p] * 1e-3
-    offset_check = OffsetCheck(float(offset), (float(offset - half), float(offset + half)),
-                               float(offset / (std[n_p] * 1e-3)) if std[n_p] > 0 else math.inf,
-                               (0.0, EXPECTED_LATENCY_S if not offset_fixed else WHEEL_LATENCY_S),
-                               bool(offset - half > (EXPECTED_LATENCY_S if not offset_fixed else WHEEL_LATENCY_S)
-                                    or offset + half < 0.0))
+    offset_check = None if offset_fixed else OffsetCheck(  # a held offset is no evidence
+        float(offset), (float(offset - half), float(offset + half)),
+        float(offset / (std[n_p] * 1e-3)) if std[n_p] > 0 else math.inf, (0.0, EXPECTED_LATENCY_S),
+        bool(offset - half > EXPECTED_LATENCY_S or offset + half < 0.0))
     disagreement = {name: float(u_jack[i] / u_hac[i]) if u_hac[i] > 0 else math.inf for i, name in enumerate(parameters)}
     agreement = ChannelAgreement(disagreement, max(disagreement, key=disagreement.get), False)
     structure = (model_structure(problem, x, fit.fun, config, fitted, float(fit.cost), offset_check, agreement)
@@ -681,7 +680,7 @@ def identify(run_dirs: Sequence[str | Path], parameters: Sequence[str] = DEFAULT
 
 
 def model_structure(problem: _Problem, x: np.ndarray, residuals: np.ndarray, config: ValidationConfig,
-                    fitted: sim.VehicleParams, cost: float, offset: OffsetCheck, channels: ChannelAgreement,
+                    fitted: sim.VehicleParams, cost: float, offset: OffsetCheck | None, channels: ChannelAgreement,
                     seed: int = 0) -> ModelStructure:
     """The fit's residuals per run and channel against the noise floor the sensors alone give on the fitted
     model's own output (validation.structure), with the offset's and the channels' evidence."""
