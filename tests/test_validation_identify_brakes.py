@@ -66,6 +66,21 @@ def test_fitting_the_delay_resimulates_the_car_with_its_delay():
     assert np.abs(shifted.series[w] - ring.series[w]).max() < 1e-6 * np.abs(none.series[w] - ring.series[w]).max() + 1e-9
 
 
+def test_the_rings_delay_is_blind_within_a_step_and_the_shift_is_not():
+    """Why the fit shifts the command: through the actuator's ring a 10 us change of the delay moves nothing
+    (a finite-difference Jacobian column of zeros), through the shift it moves the wheel speeds."""
+    t_brake = np.arange(0.0, 0.6, 0.01)
+    duty = np.where((t_brake > 0.1) & (t_brake < 0.3), 0.3, 0.0)[:, None] * np.ones(4)
+    inputs = _inputs(t_brake, duty)
+    w = "wheel_speed_fl_radps"
+    a, b = (with_values(CAR, {"brake_delay": d}) for d in (0.0150, 0.01501))
+    ring = [resimulate_inputs(p, inputs, 0.0, 0.6).series[w] for p in (a, b)]
+    shift = [resimulate_inputs(*brake_inputs(p, inputs, 0.0, 0.6, gain=False, delay=True), 0.0, 0.6).series[w]
+             for p in (a, b)]
+    assert np.array_equal(ring[0], ring[1])
+    assert np.abs(shift[1] - shift[0]).max() > 1e-4
+
+
 def test_the_gain_drives_the_model_through_the_trial_cars_map():
     t_brake = np.arange(0.0, 0.6, 0.01)
     duty = np.full((t_brake.size, 4), 0.3)
