@@ -65,10 +65,10 @@ from runformat.provenance import provenance
 
 from .analysis import RunAnalysis, analyse
 from .config import ValidationConfig, load_config
-from .resim import resimulate
-from .rundir import RunError, load_source
 from .identify_brakes import brake_inputs
 from .measured import WHEEL_CHANNELS
+from .resim import resimulate
+from .rundir import RunError, load_source
 from .structure import (EXPECTED_LATENCY_S, FIT_CHANNELS, LIMITS, WHITENESS_HZ, ChannelAgreement, ModelStructure,
                         OffsetCheck, Target, assess, run_floor, whiteness_of)
 
@@ -167,7 +167,7 @@ DEFAULT_PARAMETERS = ("roll_stiffness", "roll_damping", "c_alpha_front", "c_alph
 BRAKE_PARAMETERS = ("brake_delay", "brake_gain")  # what straight-line braking runs are fitted for by default
 GROUP_CHANNELS = {"lateral": FIT_CHANNELS, "longitudinal": WHEEL_CHANNELS}
 WHEEL_LATENCY_S = SensorConfig().wheel_speed.latency_s  # firmware_proto.sensors' wheel-speed latency, 2.5 ms
-LONGITUDINAL_MANEUVERS = ("straight-braking", "coast-down")  # run.json maneuver names fitted for BRAKE_PARAMETERS
+LONGITUDINAL_MANEUVERS = ("straight-braking", "coast-down")  # run.json maneuver names of straight runs
 
 
 def parameters_for(maneuvers: Mapping[str, str | None]) -> tuple[str, ...]:
