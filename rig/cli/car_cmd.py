@@ -1,6 +1,7 @@
 """`rig car`: the car file of a real car -- a commented template, and the parameters a formula gives from bench
-measurements (sim.carfile, sim.measure; docs/car-file.md says how to measure). This module parses and prints:
-each tool prints the car-file lines to paste."""
+measurements (sim.carfile, sim.measure; docs/car-file.md says how to measure) -- and the car's E-stop CLEAR
+(rig.hil.session.clear_estop), asked for by the operator. This module parses and prints: each tool prints the
+car-file lines to paste."""
 from __future__ import annotations
 
 import csv
@@ -10,7 +11,7 @@ from pathlib import Path
 import numpy as np
 
 import sim
-from rig.cli import CliError, sim_cmd
+from rig.cli import CliError, busargs, sim_cmd
 from rig.cli.options import input_file, number, out_path, output_file, preset_or_file
 from sim import measure as M
 from rollover.settings import ConfigError
@@ -74,6 +75,20 @@ def register(sub) -> None:
     r.add_argument("--front-share", type=SHARE, default=None,
                    help="the front axle's share of stiffness and damping (default: the car file's stiffness split)")
     r.set_defaults(func=decay_main)
+
+    e = tools.add_parser("clear-estop", help="take the car on the bus out of E-stop (it refuses unless it stands)",
+                         description="Sends the car a CLEAR with its session token, after 50 ms of a released "
+                                     "BRAKE_CMD, a zero-throttle DRIVE_CMD and a heartbeat without the E-stop bit "
+                                     "(rig.hil.session.clear_estop). The car leaves E-stop for DISARMED only when "
+                                     "every wheel stands and nothing is demanded; it says so in CAR_STATUS. Asks for "
+                                     "the operator's y first (--yes: no question).")
+    busargs.add_bus_arguments(e)
+    e.add_argument("--yes", action="store_true", help="do not ask for confirmation (scripted use)")
+    e.add_argument("--timeout-s", type=number(0.01, 60.0, "s", "a wait for the car's CAR_STATUS"), default=1.0,
+                   help="how long to wait for the car's CAR_STATUS (default 1)")
+    e.add_argument("--rate-scale", type=number(0.01, 1.0, "", "the car's rate scale", lo_open=False), default=1.0,
+                   help="the car's rate scale (default 1; the emulated car in a slow guest runs at 0.25)")
+    e.set_defaults(func=clear_estop_main)
 
 
 def _need(args, *names: str, why: str) -> None:
@@ -195,4 +210,49 @@ def decay_main(args) -> int:
     print(f"roll_stiffness_rear_Nm_per_rad = {roll.rear_stiffness:.6g}")
     print(f"roll_damping_front_Nms_per_rad = {roll.front_damping:.6g}")
     print(f"roll_damping_rear_Nms_per_rad = {roll.rear_damping:.6g}")
+    return 0
+
+
+CLEAR_RULE = ("the car takes a CLEAR only at rest: every wheel under 1 rad/s, no brake or throttle demanded, no "
+              "E-stop bit in the rig's heartbeat, and its current session token")
+
+
+def confirm(question: str, yes: bool, refusal: str) -> None:
+    """The operator's y; --yes answers it; no terminal on stdin is a refusal (one line, exit 2)."""
+    import sys
+    if yes:
+        return
+    if not sys.stdin.isatty():
+        raise CliError(f"{refusal}: {question} needs the operator's y at a terminal, and stdin is not one "
+                       f"(pass --yes for scripted use)")
+    try:
+        answer = input(f"{question}? [y/N] ").strip().lower()
+    except EOFError:
+        answer = ""
+    if answer not in ("y", "yes"):
+        raise CliError(f"{refusal}: the operator answered {answer or 'nothing'!r} (expected y)")
+
+
+def clear_estop_main(args) -> int:
+    from rig.hil.busconfig import BusOpenError
+    from rig.hil.session import clear_estop
+    bus_config = busargs.bus_config(args)
+    confirm(f"clear the E-stop of the car on {bus_config.name} (stand clear, the car stays DISARMED)", args.yes,
+            "not clearing")
+    try:
+        bus = bus_config.open()
+    except BusOpenError as exc:
+        raise CliError(str(exc)) from None
+    try:
+        outcome = clear_estop(bus, timeout_s=args.timeout_s, rate_scale=args.rate_scale)
+    finally:
+        bus.shutdown()
+    print(f"car state: {outcome.state.name}")
+    if outcome.refused:
+        print(f"the car refused the CLEAR (CAR_STATUS fault_clear_refused): {CLEAR_RULE}; stop the car and "
+              f"clear again")
+        return 1
+    if outcome.state.name in ("ESTOP", "FAILSAFE"):
+        print(f"the car is still in {outcome.state.name}: it did not answer the CLEAR in time")
+        return 1
     return 0
