@@ -127,3 +127,57 @@ def test_calibration_needs_frames():
 def test_bad_config_rejected():
     with pytest.raises(ValueError, match="roll_fusion_tau_s"):
         EstimatorConfig(roll_fusion_tau_s=0.0)
+
+
+@pytest.fixture(scope="module")
+def fishhook_truth():
+    """The scale10 fishhook at 50 km/h full-scale equivalent, the plant at 4 kHz (its stable step)."""
+    car = sim.load_preset("scale10")
+    result = sim.simulate(car, sim.fishhook(car, 50 / 3.6 * math.sqrt(car.scale.length_ratio)), dt_s=DT / 4)
+    wheels = result.wheel("wheel_speed_{w}_radps")
+    rows = [SimpleNamespace(roll_rad=result["roll_rad"][k], roll_rate_radps=result["roll_rate_radps"][k],
+                            yaw_rate_radps=result["yaw_rate_radps"][k], ax_mps2=result["ax_mps2"][k],
+                            ay_mps2=result["ay_mps2"][k], wheel_speed_radps=wheels[k]) for k in range(len(result.t_s))]
+    return car, rows
+
+
+def fishhook_ay(car, rows, imu_offset_m, told_offset_m):
+    """The estimate's a_y through the emulated car's sensor model (firmware_proto.sensors: its IMU at
+    imu_offset_m, the lever arm's w_dot x r + w x (w x r) from the 4 kHz truth) read at 1 kHz, the estimator
+    told the IMU is at told_offset_m."""
+    from firmware_proto.sensors import CarFaults
+    from rig.control.sensors import reference_sensors
+    faults = CarFaults(imu_offset_m=imu_offset_m) if imu_offset_m else None
+    model = Sensors(dataclasses.replace(reference_sensors(car), seed=3), faults=faults)
+    bias = calibrate([sense(model, (k - 500) * DT, rows[0]) for k in range(500)])
+    est = Estimator(car, EstimatorConfig().scaled(car.scale.time_ratio), bias, imu_offset_m=told_offset_m)
+    out = []
+    for k in range(len(rows) // 4):
+        for j in range(1, 4) if k else ():
+            model.record((k - 1) * DT + j * DT / 4, rows[4 * k - 4 + j], 0.0)
+        out.append(est.update(sense(model, k * DT, rows[4 * k]), DT).ay_mps2)
+    return np.array(out)
+
+
+@pytest.mark.parametrize("offset, uncompensated", [((0.0, 0.0, 0.03), 0.5), ((0.03, 0.0, 0.0), 1.0)],
+                         ids=["3cm-above", "3cm-ahead"])
+def test_the_imu_lever_arm_is_compensated_in_a_fishhook(fishhook_truth, offset, uncompensated):
+    """An IMU 3 cm above the CG reads the roll acceleration's -p_dot z in a_y, one 3 cm ahead the yaw
+    acceleration's r_dot x: against the estimate from an IMU at the CG (same noise), the a_y estimate is
+    0.80 and 1.33 m/s^2 off at the fishhook's peaks (7.5 m/s^2) when the estimator is told the IMU is at the CG
+    (the broken variant), 0.09 and 0.07 m/s^2 when told the car file's offset."""
+    car, rows = fishhook_truth
+    at_cg = fishhook_ay(car, rows, (), None)
+    told_wrong = np.max(np.abs(fishhook_ay(car, rows, offset, (0.0, 0.0, 0.0)) - at_cg))
+    told_right = np.max(np.abs(fishhook_ay(car, rows, offset, offset) - at_cg))
+    assert told_wrong > uncompensated
+    assert told_right < 0.15 < told_wrong / 4
+
+
+def test_the_imu_offset_comes_from_the_car_file():
+    """Estimator(params) takes the lever arm from params.imu; the car at the CG gives a zero one."""
+    car = sim.load_preset("scale10")
+    above = dataclasses.replace(car, imu=dataclasses.replace(car.imu, offset_z_m=0.03))
+    from rig.control.estimation import EP_LEVER
+    assert list(Estimator(above).packed[EP_LEVER:EP_LEVER + 3]) == [0.0, 0.0, 0.03]
+    assert list(Estimator(car).packed[EP_LEVER:EP_LEVER + 3]) == [0.0, 0.0, 0.0]

@@ -10,6 +10,13 @@ gaps, against 0.088 deg for the new rate alone; tests/test_estimation.py). LTR i
 the car's own parameters plus the roll-inertia term that 5.2 neglects (from the differentiated roll rate),
 which the quasi-static form misses by ~0.1 at fishhook peaks.
 
+The accelerometer is moved to the total CG before fusion: the car file's [imu] offset r (sim.ImuParams) is
+taken off as a_cg = a_imu - w_dot x r - w x (w x r), with w the body rates and w_dot their difference over
+the step. Uncompensated, an IMU 3 cm above the CG reads the roll acceleration's -p_dot z in a_y and one 3 cm
+ahead the yaw acceleration's r_dot x: the a_y estimate 0.80 and 1.33 m/s^2 off an IMU at the CG's at the
+scale10 fishhook's peaks (7.5 m/s^2); compensated, 0.09 and 0.07 m/s^2 (tests/test_estimation.py). The mounting rotation is applied before the estimator, to
+every IMU frame (rig.hil.loop_rx), so the frames it sees are in body axes.
+
 The filter is one compiled kernel (`estimator_update`) on packed per-lane arrays: the scalar Estimator and
 the rollover controller call it as a batch of one (about 3 us a call from Python, 42 us before as numpy
 code; bench/bench_controllers.py), the batched SIL (rig.studies.sil_batch) lane by lane.
@@ -172,20 +179,28 @@ EP_BIAS_G, EP_BIAS_A = 0, 3
 EP_FUSION_TAU, EP_BIAS_TAU, EP_ACC_TAU, EP_RACC_TAU, EP_SLIP_FLOOR, EP_RADIUS = range(6, 12)
 EP_HALF_TRACK = 12              # 4 entries, WHEELS order
 EP_LTR_RACC, EP_LTR_GAIN, EP_MS, EP_HR, EP_H, EP_MU_HU, EP_G = range(16, 23)
-NEP = 23
-# filter state (ES_STEP: the sample period, the shortest step seen since the reset)
+EP_LEVER = 23                   # 3 entries: the IMU's offset from the total CG in body axes (x, y, z)
+NEP = 26
+# filter state (ES_STEP: the sample period, the shortest step seen since the reset; ES_GYRO: the previous
+# body rates, 3 entries, for the lever arm's w_dot)
 ES_ROLL, ES_GBIAS, ES_AY, ES_RATE, ES_RACC, ES_STEP = range(6)
-NES = 6
+ES_GYRO = 6
+NES = 9
 # one estimate: what the laws see
 EO_ROLL, EO_RATE, EO_RACC, EO_YAW, EO_AY, EO_SPEED, EO_LTR, EO_GBIAS = range(8)
 EO_SLIP = 8                     # 4 entries, WHEELS order
 NEO = 12
 
 
-def pack_estimator(params, config: EstimatorConfig, bias: ImuBias = ImuBias()) -> np.ndarray:
-    """The estimator's parameters for one car in the compiled layout."""
+def pack_estimator(params, config: EstimatorConfig, bias: ImuBias = ImuBias(),
+                   imu_offset_m=None) -> np.ndarray:
+    """The estimator's parameters for one car in the compiled layout.
+
+    imu_offset_m: where the IMU whose frames it fuses sits from the total CG (body axes, m); None: the car
+    file's [imu] offset_*_m. The SIL's sensor model puts its IMU at the CG and passes zeros."""
     g, m = params.geometry, params.mass
     out = np.zeros(NEP)
+    out[EP_LEVER:EP_LEVER + 3] = params.imu.offset_m if imu_offset_m is None else imu_offset_m
     out[EP_BIAS_G:EP_BIAS_G + 3] = bias.gyro_radps
     out[EP_BIAS_A:EP_BIAS_A + 3] = bias.accel_mps2
     out[[EP_FUSION_TAU, EP_BIAS_TAU, EP_ACC_TAU, EP_RACC_TAU, EP_SLIP_FLOOR]] = (
@@ -208,6 +223,7 @@ def initial_state() -> np.ndarray:
     s = np.zeros(NES)
     s[ES_AY] = s[ES_RATE] = math.nan
     s[ES_STEP] = math.inf
+    s[ES_GYRO:ES_GYRO + 3] = math.nan
     return s
 
 
@@ -223,6 +239,20 @@ def estimator_update(P, S, gyro_in, accel_in, wheel, dt, out):
     g2 = gyro_in[2] - P[EP_BIAS_G + 2]
     fy = accel_in[1] - P[EP_BIAS_A + 1]
     fz = accel_in[2] - P[EP_BIAS_A + 2]
+    rx, ry, rz = P[EP_LEVER], P[EP_LEVER + 1], P[EP_LEVER + 2]
+    if rx != 0.0 or ry != 0.0 or rz != 0.0:  # the IMU off the CG: a_cg = a - w_dot x r - w x (w x r)
+        wd0 = wd1 = wd2 = 0.0
+        if S[ES_GYRO] == S[ES_GYRO] and dt > 0.0:
+            wd0 = (g0 - S[ES_GYRO]) / dt
+            wd1 = (g1 - S[ES_GYRO + 1]) / dt
+            wd2 = (g2 - S[ES_GYRO + 2]) / dt
+        S[ES_GYRO] = g0
+        S[ES_GYRO + 1] = g1
+        S[ES_GYRO + 2] = g2
+        w_r = g0 * rx + g1 * ry + g2 * rz
+        w_w = g0 * g0 + g1 * g1 + g2 * g2
+        fy -= wd2 * rx - wd0 * rz + g1 * w_r - ry * w_w
+        fz -= wd0 * ry - wd1 * rx + g2 * w_r - rz * w_w
     roll = S[ES_ROLL]
     sin_r, cos_r = math.sin(roll), math.cos(roll)
     yaw_rate = sin_r * g1 + cos_r * g2
@@ -289,10 +319,11 @@ def estimate_from(out: np.ndarray) -> Estimate:
 class Estimator:
     """Stateful estimator for one car: `update(frame, dt_s) -> Estimate` (the compiled kernel, a lane of one)."""
 
-    def __init__(self, params, config: EstimatorConfig = EstimatorConfig(), bias: ImuBias = ImuBias()) -> None:
+    def __init__(self, params, config: EstimatorConfig = EstimatorConfig(), bias: ImuBias = ImuBias(),
+                 imu_offset_m=None) -> None:
         self.params = params
         self.config = config
-        self.packed = pack_estimator(params, config, bias)
+        self.packed = pack_estimator(params, config, bias, imu_offset_m)
         self.bias = bias
         self.state = initial_state()
         self._out = np.zeros(NEO)

@@ -89,6 +89,14 @@ def path_deviation_m(run: SilRun, baseline: SilRun) -> float:
     return float(np.max(distance))
 
 
+def imu_at_cg(params):
+    """The car with its IMU at the CG (no lever arm to compensate): what the SIL's sensor model simulates."""
+    imu = params.imu
+    if imu.offset_x_m == imu.offset_y_m == imu.offset_z_m == 0.0:
+        return params
+    return replace(params, imu=replace(imu, offset_x_m=0.0, offset_y_m=0.0, offset_z_m=0.0))
+
+
 def run_sil(params, maneuver, controller, config: ControllerConfig | None = None,
             sensors: SensorConfig | None = None, seed: int = 0, rate_hz: float | None = None,
             stop_at_two_wheel_lift: bool = True) -> SilRun:
@@ -107,7 +115,8 @@ def run_sil(params, maneuver, controller, config: ControllerConfig | None = None
     actuator = sim.BrakeActuator(params.brake, dt_plant)
     driver = maneuver.driver()
     sensor = Sensors(replace(sensors or reference_sensors(params), seed=seed))
-    ctrl = rollover_controller(params, controller, config)
+    # the sensor model's IMU sits at the sprung CG: its estimator is told so, whatever the car file's [imu] offset
+    ctrl = rollover_controller(imu_at_cg(params), controller, config)
 
     x = model.initial_state(maneuver.speed_mps)
     inputs = sim.Inputs()

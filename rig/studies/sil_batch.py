@@ -147,7 +147,7 @@ class _Packed:
             self.Mp[b, :len(packed_maneuvers[b])] = packed_maneuvers[b]
             self.x[b] = model.initial_state(lane.maneuver.speed_mps)
             self.speed[b] = lane.maneuver.speed_mps
-            est_rows.append(pack_estimator(p, config.estimator))
+            est_rows.append(pack_estimator(p, config.estimator, imu_offset_m=(0.0, 0.0, 0.0)))  # IMU at the CG
             law = make_law(lane.controller if isinstance(lane.controller, str) and lane.controller in LAW_NAMES
                            else getattr(lane.controller, "builtin", None) or "none", config, p)
             law_rows.append(law.packed)
