@@ -25,7 +25,7 @@ import traceback
 
 from rollover.errors import InputError, ProjectError
 
-COMMANDS = ("sim", "demo", "sil", "tune", "emulate", "check", "run", "campaign", "report", "identify", "car")
+COMMANDS = ("sim", "demo", "sil", "tune", "emulate", "check", "run", "campaign", "report", "identify", "car", "calibrate")
 EXIT_OK, EXIT_FAILED, EXIT_INPUT, EXIT_INTERRUPTED = 0, 1, 2, 130
 EPILOG = ("exit status: 0 done; 1 a run that failed (did not complete, or a report that did not pass); "
           "2 bad input (one line on stderr names the option or file, the value and what was expected); "
