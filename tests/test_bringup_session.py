@@ -74,3 +74,27 @@ def test_calibration_refuses_an_imu_mounted_otherwise_than_the_car_file_says(mon
     upside_down = dataclasses.replace(p, imu=dataclasses.replace(p.imu, mount_roll_rad=math.pi))
     _, _, result = run_world(monkeypatch, seconds=0.1, model_car=upside_down)
     assert not result.ok and "IMU calibration refused" in result.status and "180.0 deg" in result.status
+
+
+def _past_the_maneuver(maneuver):
+    """The session's plan one tick after the maneuver's end, the car ARMED."""
+    from firmware_proto.codec import CarState
+    from rig.hil.loop import TickView
+    car = sim.load_preset("scale10")
+    s = session.Session(car, None, maneuver, duration_s=0.5)
+    view = TickView(tick=0, deadline_ns=10**9, t_mono_s=1.0, period_s=1e-3, car_state=CarState.ARMED,
+                    car_status={}, sensors_valid=True, fresh=True, frame=None, estimate=None, speed_mps=3.0)
+    s.phase, s.phase_start_ns, s.t0_ns = "maneuver", 0, 0
+    return s.plan(view)
+
+
+def test_the_braked_stop_is_for_scripted_maneuvers_a_human_driven_session_is_not_braked():
+    """After a scripted maneuver the rig brakes the car to a stop (it steers and throttles it); a human-driven
+    session (maneuver None: the rig only brakes, the car's radio steers) goes straight to DISARM, sending no
+    DRIVE_CMD: the rig does not take the car from its driver. (`rig run --maneuver human` is refused with this
+    firmware, which arms only on DRIVE_CMD.)"""
+    car = sim.load_preset("scale10")
+    scripted = _past_the_maneuver(sim.fishhook(car, 4.0))
+    assert scripted.phase == "brake" and scripted.brake_floor is not None and scripted.send_drive
+    human = _past_the_maneuver(None)
+    assert human.phase == "stop" and human.brake_floor is None and not human.send_drive
