@@ -84,13 +84,13 @@ def _imu(args, car):
             with harness.emulated_car(car, bus_config, scale):
                 bus = bus_config.open()
                 try:
-                    frames = cal.imu_frames_from_bus(bus, args.seconds, scale)
+                    frames = cal.imu_frames_from_bus(bus, car, args.seconds, scale)
                 finally:
                     bus.shutdown()
         else:
             bus = bus_config.open()
             try:
-                frames = cal.imu_frames_from_bus(bus, args.seconds, scale)
+                frames = cal.imu_frames_from_bus(bus, car, args.seconds, scale)
             finally:
                 bus.shutdown()
     except BusOpenError as exc:
@@ -103,7 +103,7 @@ def main(args) -> int:
     from rig.hil import calibrate as cal
     car = sim_cmd.load_car(args.car)
     out = output_file(args.out, "--out")
-    if str(out) == str(args.car) and not args.force:
+    if Path(args.car).exists() and Path(args.car).resolve() == Path(out).resolve() and not args.force:
         raise CliError(f"--out {out}: the car file itself (pass --force to overwrite it)")
     try:
         if args.what == "brakes":

@@ -25,7 +25,7 @@ import datetime as dt
 import hashlib
 import logging
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -291,11 +291,11 @@ def imu_frames_from_csv(path: Path) -> list[SensorFrame]:
     return out
 
 
-def imu_frames_from_bus(bus, seconds: float, rate_scale: float = 1.0) -> list[SensorFrame]:
+def imu_frames_from_bus(bus, car: sim.VehicleParams, seconds: float, rate_scale: float = 1.0) -> list[SensorFrame]:
     """Listen `seconds` to a DISARMED car (nothing is sent) and keep every IMU sample in the sensor's own axes."""
     from rig.hil.check import Monitor
-    aligned = sim.load_preset("scale10")  # only its (aligned) IMU mounting is used: the samples stay in sensor axes
-    monitor = Monitor(bus, aligned, rate_scale=rate_scale)
+    unmounted = replace(car, imu=ImuParams())  # no mounting applied: the samples stay in the sensor's axes
+    monitor = Monitor(bus, unmounted, rate_scale=rate_scale)
     frames: list[SensorFrame] = []
     monitor.on_sample = lambda s: frames.append(s.frame)
     monitor.listen(seconds)
