@@ -3,19 +3,26 @@ written into a copy of its car file with a record of how they were measured (rig
 docs/car-file.md has the procedures). This module parses and prints."""
 from __future__ import annotations
 
+import argparse
 import math
 from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+import sim
 
 from rig.cli import CliError, busargs, sim_cmd
 from rig.cli.options import input_file, number, out_path, output_file, preset_or_file
 from rollover.settings import ConfigError
+
+if TYPE_CHECKING:
+    from rig.hil.calibrate import Calibration
 
 SECONDS = number(0.1, 60.0, "s", "a still reading of up to a minute")
 TOLERANCE = number(0.0, 0.5, "", "a fraction of full torque", lo_open=False)
 EMULATED_RATE_SCALE = 0.25
 
 
-def _common(p, what: str) -> None:
+def _common(p: argparse.ArgumentParser, what: str) -> None:
     p.add_argument("--car", type=preset_or_file, required=True, help="the car file (or preset) to start from")
     p.add_argument("--out", type=out_path, required=True,
                    help=f"the calibrated car file to write (a copy: the {what} replaced); its record goes beside it "
@@ -23,7 +30,7 @@ def _common(p, what: str) -> None:
     p.add_argument("--force", action="store_true", help="overwrite --out and its record if they exist")
 
 
-def register(sub) -> None:
+def register(sub: Any) -> None:
     p = sub.add_parser("calibrate", help="brake maps, servo map and IMU mounting from measurements, into a copy of "
                                          "the car file",
                        description="Computes a car-file calibration from measurements (docs/car-file.md: Brakes, "
@@ -64,7 +71,7 @@ def register(sub) -> None:
     i.set_defaults(func=main)
 
 
-def _imu(args, car):
+def _imu(args: argparse.Namespace, car: sim.VehicleParams) -> tuple[Calibration, str, str | None]:
     from rig.hil import calibrate as cal
     from rig.hil.busconfig import BusOpenError
     if args.measurements is not None:
@@ -99,12 +106,13 @@ def _imu(args, car):
     return cal.imu_calibration(frames, car, source), source, None
 
 
-def main(args) -> int:
+def main(args: argparse.Namespace) -> int:
     from rig.hil import calibrate as cal
     car = sim_cmd.load_car(args.car)
     out = output_file(args.out, "--out")
     if Path(args.car).exists() and Path(args.car).resolve() == Path(out).resolve() and not args.force:
         raise CliError(f"--out {out}: the car file itself (pass --force to overwrite it)")
+    sha: str | None
     try:
         if args.what == "brakes":
             result = cal.brake_calibration(args.measurements, car, args.tolerance)
@@ -135,7 +143,7 @@ def main(args) -> int:
     return 0
 
 
-def _show(value) -> str:
+def _show(value: Any) -> str:
     if isinstance(value, list):
         return "[" + ", ".join(f"{v:.6g}" for v in value) + "]"
     return f"{value:.6g}"

@@ -29,6 +29,7 @@ from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
+import can
 import numpy as np
 
 import sim
@@ -291,7 +292,7 @@ def imu_frames_from_csv(path: Path) -> list[SensorFrame]:
     return out
 
 
-def imu_frames_from_bus(bus, car: sim.VehicleParams, seconds: float, rate_scale: float = 1.0) -> list[SensorFrame]:
+def imu_frames_from_bus(bus: can.BusABC, car: sim.VehicleParams, seconds: float, rate_scale: float = 1.0) -> list[SensorFrame]:
     """Listen `seconds` to a DISARMED car (nothing is sent) and keep every IMU sample in the sensor's own axes."""
     from rig.hil.check import Monitor
     unmounted = replace(car, imu=ImuParams())  # no mounting applied: the samples stay in the sensor's axes
@@ -322,7 +323,7 @@ def imu_calibration(frames: list[SensorFrame], car: sim.VehicleParams, source: s
                                                               "mount_yaw_rad")},
                            "mount_roll_rad": roll, "mount_pitch_rad": pitch})
 
-    def body(imu):
+    def body(imu: ImuParams) -> list[SensorFrame]:
         r = imu.body_from_sensor
         return [SensorFrame(r @ f.gyro_radps, r @ f.accel_mps2, f.wheel_speed_radps) for f in frames]
     before = check_still(body(car.imu), limits)
