@@ -225,3 +225,16 @@ def test_bad_imu_input_is_a_one_line_error(tmp_path, capsys):
     assert "not both" in _err(capsys)
     assert _run("calibrate", "brakes", tmp_path / "none.csv", "--car", "scale10", "--out", tmp_path / "o.toml") == 2
     assert "none.csv" in _err(capsys)
+
+
+@pytest.mark.parametrize("roll_deg, pitch_deg", [(180.0, 0.0), (-90.0, 0.0), (0.0, 30.0), (3.0, -2.0)])
+def test_the_mounting_is_found_whichever_way_the_board_is_fitted(roll_deg, pitch_deg):
+    """Upside down (roll pi), on its side, pitched: the board's roll and pitch from gravity; the car file's yaw
+    (which gravity does not see) is kept."""
+    car = sim.params_from_dict({**sim.params_to_dict(CAR), "imu": {**sim.params_to_dict(CAR)["imu"],
+                                                                  "mount_yaw_rad": 1.0}})
+    result = cal.imu_calibration(_still(roll=math.radians(roll_deg), pitch=math.radians(pitch_deg)), car, "test")
+    imu = cal.calibrated_car(car, result, "test").imu
+    assert math.degrees(abs(math.remainder(imu.mount_roll_rad - math.radians(roll_deg), 2 * math.pi))) < 0.2
+    assert math.degrees(imu.mount_pitch_rad) == pytest.approx(pitch_deg, abs=0.2)
+    assert imu.mount_yaw_rad == 1.0
