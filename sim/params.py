@@ -260,7 +260,7 @@ class ImuParams:
     """Where the IMU sits on the sprung body and how it is turned (body axes: x forward, y left, z up).
 
     The offsets put the sensor relative to the total CG (an IMU 3 cm ahead of the CG reads r^2 x 0.03 m/s^2
-    of centripetal acceleration at yaw rate r that the CG does not). The mounting angles turn the sensor's
+    of centripetal acceleration at yaw rate r that the CG does not; the rig's estimator takes the lever arm off). The mounting angles turn the sensor's
     axes into the body's, in the order yaw, pitch, roll (z-y-x, intrinsic): a board fitted upside down is
     mount_roll_rad = pi, one turned to face backwards mount_yaw_rad = pi."""
 
