@@ -11,7 +11,7 @@ import pytest
 
 import sim
 from rig.cli import main
-from rig.control.estimation import G_MPS2, SensorFrame, check_still
+from rig.control.estimation import G_MPS2, SensorFrame
 from rig.hil import calibrate as cal
 
 CAR = sim.load_preset("scale10")
@@ -141,10 +141,28 @@ def test_the_imu_mounting_from_still_readings(tmp_path, capsys):
     assert "note:" in capsys.readouterr().out
 
 
+def _imu_still_item(model_car, driven):
+    """rig check's imu_still item (rig.hil.check.run_check, no guided steps) of the emulated car `driven`,
+    judged with `model_car`'s IMU mounting."""
+    from rig.hil import check as chk
+    from rig.hil import harness
+    from rig.hil.busconfig import BusConfig
+    settings = chk.CheckSettings(rate_scale=0.25, rate_tolerance=0.9, listen_s=0.5, still_s=0.3)
+    bus_config = BusConfig.parse(f"virtual:calibrate-check-{id(model_car)}")
+    with harness.emulated_car(driven, bus_config, settings.rate_scale):
+        bus = bus_config.open()
+        try:
+            outcome = chk.run_check(chk.Monitor(bus, model_car, rate_scale=settings.rate_scale), None, settings,
+                                    steps=())
+        finally:
+            bus.shutdown()
+    return next(i for i in outcome.items if i.name == "imu_still")
+
+
 def test_the_imu_calibration_from_the_emulated_car_over_the_bus_mends_a_wrong_mounting(tmp_path):
     """The emulated car's IMU is mounted level; a car file saying it is rolled 0.2 rad (11.5 deg) is the
-    deliberately wrong calibration: the still check of every run refuses the samples turned by it, and the
-    calibration read over the virtual bus puts the mounting back within 0.5 deg of level, which the check passes."""
+    deliberately wrong calibration: rig check's imu_still item (the still check of every run too) refuses it.
+    The calibration read over the virtual bus puts the mounting back within 0.5 deg of level, which it passes."""
     wrong_file = tmp_path / "wrong.toml"
     wrong = sim.params_from_dict({**sim.params_to_dict(CAR), "imu": {**sim.params_to_dict(CAR)["imu"],
                                                                     "mount_roll_rad": 0.2}})
@@ -153,13 +171,11 @@ def test_the_imu_calibration_from_the_emulated_car_over_the_bus_mends_a_wrong_mo
     assert _run("calibrate", "imu", "--emulate", "--seconds", "1.5", "--car", wrong_file, "--out", out) == 0
     mended = sim.load_params(out)
     assert abs(mended.imu.mount_roll_rad) < math.radians(0.5) and abs(mended.imu.mount_pitch_rad) < math.radians(0.5)
-    frames = _still(n=200)  # what the level board reads
-    turned = [SensorFrame(r @ f.gyro_radps, r @ f.accel_mps2, f.wheel_speed_radps) for f in frames
-              for r in (wrong.imu.body_from_sensor,)]
-    assert not check_still(turned).ok and "not mounted as the car file" in check_still(turned).problems[0]
-    fixed = [SensorFrame(r @ f.gyro_radps, r @ f.accel_mps2, f.wheel_speed_radps) for f in frames
-             for r in (mended.imu.body_from_sensor,)]
-    assert check_still(fixed).ok
+    entry, = json.loads((tmp_path / "mended.calibration.json").read_text())["calibrations"]
+    assert entry["measured_from"] == "bus virtual:rig-calibrate (emulated car)" and entry["summary"]["samples"] > 20
+    refused = _imu_still_item(wrong, CAR)
+    assert not refused.ok and "not mounted as the car file" in refused.detail
+    assert _imu_still_item(mended, CAR).ok
 
 
 def _err(capsys) -> str:
@@ -238,3 +254,9 @@ def test_the_mounting_is_found_whichever_way_the_board_is_fitted(roll_deg, pitch
     assert math.degrees(abs(math.remainder(imu.mount_roll_rad - math.radians(roll_deg), 2 * math.pi))) < 0.2
     assert math.degrees(imu.mount_pitch_rad) == pytest.approx(pitch_deg, abs=0.2)
     assert imu.mount_yaw_rad == 1.0
+
+
+def test_no_car_on_the_bus_fails_in_one_line(tmp_path, capsys):
+    assert _run("calibrate", "imu", "--bus", "virtual:calibrate-nobody", "--rate-scale", "1", "--car", "scale10",
+                "--out", tmp_path / "o.toml") == 1
+    assert "no IMU samples within 2 s" in _err(capsys) and not (tmp_path / "o.toml").exists()

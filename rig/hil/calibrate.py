@@ -35,11 +35,14 @@ import numpy as np
 import sim
 from rig.control.estimation import G_MPS2, SensorFrame, StillLimits, check_still
 from sim.params import ImuParams
+from rollover.errors import RunFailed
 from rollover.settings import ConfigError
 
 log = logging.getLogger(__name__)
 
 BRAKE_TORQUE_COLUMNS = ("torque_Nm", "force_N", "force_kg", "decel_mps2")
+FIRST_SAMPLE_S = 2.0  # how long to wait for the car's first IMU sample (at rate scale 1)
+MIN_BUS_SAMPLES = 200  # still samples listened for at least (0.2 s of a real car's 1 kHz IMU)
 LOCK_MARGIN = 0.95  # a deceleration within 5 % of the tyre's grip: the wheel may have locked
 
 
@@ -293,13 +296,22 @@ def imu_frames_from_csv(path: Path) -> list[SensorFrame]:
 
 
 def imu_frames_from_bus(bus: can.BusABC, car: sim.VehicleParams, seconds: float, rate_scale: float = 1.0) -> list[SensorFrame]:
-    """Listen `seconds` to a DISARMED car (nothing is sent) and keep every IMU sample in the sensor's own axes."""
+    """Listen `seconds` to a DISARMED car (nothing is sent) and keep every IMU sample in the sensor's own axes;
+    the time counts from the first sample (waited for up to FIRST_SAMPLE_S / rate_scale: the receive checks
+    take a few frames to trust a sender), and goes on up to 3 x `seconds` longer for MIN_BUS_SAMPLES."""
     from rig.hil.check import Monitor
     unmounted = replace(car, imu=ImuParams())  # no mounting applied: the samples stay in the sensor's axes
     monitor = Monitor(bus, unmounted, rate_scale=rate_scale)
     frames: list[SensorFrame] = []
     monitor.on_sample = lambda s: frames.append(s.frame)
+    monitor.listen(FIRST_SAMPLE_S / rate_scale, until=lambda: bool(frames))
+    if not frames:
+        raise RunFailed(f"no IMU samples within {FIRST_SAMPLE_S / rate_scale:g} s: no car sending IMU_ACCEL, "
+                          f"IMU_GYRO and WHEEL_SPEED on the bus")
+    frames.clear()
     monitor.listen(seconds)
+    if len(frames) < MIN_BUS_SAMPLES:  # a car (or an emulated one on a busy machine) behind its rate: wait on
+        monitor.listen(3.0 * seconds, until=lambda: len(frames) >= MIN_BUS_SAMPLES)  # the samples, not the time
     return frames
 
 
