@@ -25,10 +25,10 @@ SHARE = number(0.0, 1.0, "", "the front axle's share")
 
 def register(sub) -> None:
     p = sub.add_parser("car", help="the car file of a real car: a commented template and parameters from "
-                                   "bench measurements",
+                                   "bench measurements; the car's E-stop CLEAR",
                        description="Write a commented car-file template, or compute car-file parameters from "
-                                   "measurements (docs/car-file.md has the procedures); each tool prints the lines "
-                                   "to paste into the car file.")
+                                   "measurements (docs/car-file.md has the procedures; each tool prints the lines "
+                                   "to paste into the car file), or take the car out of E-stop (clear-estop).")
     tools = p.add_subparsers(dest="tool", required=True, metavar="TOOL")
 
     t = tools.add_parser("template", help="write a commented car file valued from a preset")
