@@ -181,3 +181,16 @@ def test_the_imu_offset_comes_from_the_car_file():
     from rig.control.estimation import EP_LEVER
     assert list(Estimator(above).packed[EP_LEVER:EP_LEVER + 3]) == [0.0, 0.0, 0.03]
     assert list(Estimator(car).packed[EP_LEVER:EP_LEVER + 3]) == [0.0, 0.0, 0.0]
+
+
+def test_the_sil_simulates_its_imu_at_the_cg_whatever_the_car_file_offset():
+    """The SIL's sensor model reads the IMU at the CG, so its estimator is given no lever arm: a car file with
+    the IMU 3 cm up gives the same closed-loop run as the one at the CG (a compensated lever the simulated IMU
+    does not have would bias a_y by as much as an uncompensated one; without it the runs differ)."""
+    from rig.studies.sil import run_sil
+    car = sim.load_preset("scale10")
+    above = dataclasses.replace(car, imu=dataclasses.replace(car.imu, offset_z_m=0.03))
+    maneuver = sim.fishhook(car, 50 / 3.6 * math.sqrt(car.scale.length_ratio), duration_s=0.6)
+    a, b = run_sil(car, maneuver, "pid-ltr"), run_sil(above, maneuver, "pid-ltr")
+    assert np.abs(a["ltr_est"]).max() > 0.3  # the estimate a_y enters
+    assert np.array_equal(a["ltr_est"], b["ltr_est"]) and np.array_equal(a["brake_duty"], b["brake_duty"])
