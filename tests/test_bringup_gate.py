@@ -148,8 +148,7 @@ def test_a_campaign_run_that_starts_below_the_plans_battery_is_not_done(tmp_path
     monkeypatch.setattr(campaign_cmd.harness, "run_with_car", fake_run(7.4))
     assert execute(entry).done
     # and the plan's minimum reaches the run's session, which refuses to arm below it
-    argv = campaign_cmd.run_argv(loaded.plan, loaded, entry, tmp_path, None)
-    assert argv[argv.index("--min-battery-v") + 1] == "7"
+    assert camp.run_spec(loaded, entry, tmp_path).session.min_battery_V == 7.0
 
 
 def test_a_real_campaign_is_refused_without_a_record_or_a_terminal(tmp_path, capsys, monkeypatch):

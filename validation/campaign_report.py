@@ -223,6 +223,7 @@ def campaign_document(campaign_dir: Path, manifest: Manifest, runs: list[Campaig
     return {"schema": SCHEMA, "campaign": manifest.name, "model_car": plan["car"],
             "driven_car": plan.get("emulate_car"), "emulated": manifest.emulated, "counts": manifest.counts(),
             "order_seed": plan["seed"], "tests": tests, "validation": validation,
+            "controllers": plan.get("controller_sources", {}),
             "provenance": provenance().as_dict(),
             "sil_note": "SIL: rig.studies.sil on the rig's model car, the same maneuver and controller settings; figures "
                         "from the controller's estimates, like the car's"}
@@ -343,6 +344,16 @@ def write_plots(doc: dict, plot_dir: Path) -> list[Path]:
     return out
 
 
+def controller_rows(doc: dict) -> tuple[list[str], list[list[str]]]:
+    """Each controller of the campaign: its name, spec, where its code is (module or file relative to the working
+    directory), the SHA-256 of its source file and its settings (manifest.json's plan.controller_sources)."""
+    import json
+    rows = [[name, s["spec"], s["kind"], s["origin"], (s["sha256"] or "-")[:16],
+             json.dumps(s["settings"], sort_keys=True) if s["settings"] else "-"]
+            for name, s in doc["controllers"].items()]
+    return ["controller", "spec", "kind", "source", "SHA-256 (16 of 64)", "settings"], rows
+
+
 INTRO = ("Each cell: the car's mean over the repeats ± the half-width of its 95 % t-interval (none for one run), "
          "and for a controller its effect against `none` in % with the 95 % Welch interval; beside it the SIL's "
          "prediction (and its effect). Figures over the maneuver phase from the rig's estimates.")
@@ -358,6 +369,9 @@ def markdown(doc: dict, plots: list[Path], out_dir: Path) -> str:
              f"Car: {'emulated ' + doc['driven_car'] if doc['emulated'] else 'real car'}; rig model and SIL: "
              f"{doc['model_car']}; runs done {c['done']} of {sum(c.values())}; order seed {doc['order_seed']}.", "",
              INTRO, "", _md_table(_md_escape(table_columns()), table_rows(doc)), ""]
+    if doc.get("controllers"):
+        cols, rows = controller_rows(doc)
+        lines += ["## Controllers", "", _md_table(cols, [_md_escape(r) for r in rows]), ""]
     v = doc["validation"]
     if v:
         cols, rows = validation_rows(doc)
@@ -380,6 +394,8 @@ def html_page(doc: dict, plots: list[Path]) -> str:
              f"<p>Car: {h.escape('emulated ' + doc['driven_car'] if doc['emulated'] else 'real car')}; rig model and "
              f"SIL: {h.escape(doc['model_car'])}; runs done {c['done']} of {sum(c.values())}.</p>",
              f"<p>{h.escape(INTRO)}</p>", _html_table(table_columns(), table_rows(doc))]
+    if doc.get("controllers"):
+        parts += ["<h2>Controllers</h2>", _html_table(*controller_rows(doc))]
     if doc["validation"]:
         cols, rows = validation_rows(doc)
         parts += ["<h2>Model validation over the repeats</h2>",

@@ -14,15 +14,24 @@ the runs not done yet, in order, so each planned run ends done exactly once.
 
 Before each run: the pre-run check (car state, battery, bus health from a short listen on the bus;
 the last run's outcome) and, on a real car, the operator's prompt ("reposition, press Enter; s skips,
-q stops"). How a run is executed is the caller's (`execute`): the CLI builds each run exactly as
-`rig run` would and calls rig.hil.harness; tests inject their own.
+q stops"). How a run is executed is the caller's (`execute`): the CLI builds each run with `run_spec`
+(rig.hil.runspec.build_run_spec, the builder `rig run` uses) and calls rig.hil.harness; tests inject their own.
+
+Controllers are named as everywhere else (`plan_controllers`): a built-in law, FILE.py:Class relative to the
+plan, package.module:Class, an installed controller, or a [controller.NAME] table with its spec and settings
+(`config = "FILE.toml"` or a `settings` table). manifest.json's plan records each one's source (module or
+file path relative to the working directory, SHA-256 of its source file, settings), each run's run.json
+its controller_source, and the report lists them; a campaign whose controller source or settings changed
+since it began is refused on resume.
 """
 from __future__ import annotations
 
 import dataclasses
 import datetime as dt
 import logging
+import os
 import random
+import re
 import time
 import tomllib
 from collections.abc import Callable
@@ -33,8 +42,10 @@ import can
 
 from firmware_proto.codec import CarState, Codec, FrameError
 from rig.control.laws import LAW_NAMES
+from rig.control.loading import LoadedController, installed_controllers, load_controller, read_settings
 from runformat import sha256_text
 from runformat.campaign import Attempt, Entry, Manifest, manifest_path, read_manifest, write_manifest  # noqa: F401
+from rollover.errors import InputError
 from rollover.settings import ConfigError, from_mapping, require
 from rollover.outdir import make_output_dir
 from sim import catalog as sim_maneuvers
@@ -61,7 +72,9 @@ class CampaignPlan:
     car: str = field(metadata={"doc": "the rig's model car: preset or car TOML"})
     maneuvers: tuple[str, ...] = field(metadata={"doc": f"list of {', '.join(MANEUVERS)}"})
     speeds_kph: tuple[float, ...] = field(metadata={"doc": "entry speeds in km/h (see speed_basis)"})
-    controllers: tuple[str, ...] = field(metadata={"doc": f"list of {', '.join(LAW_NAMES)}"})
+    controllers: tuple[str, ...] = field(metadata={"doc": f"list of {', '.join(LAW_NAMES)}, the NAME of a "
+                                                          "[controller.NAME] table, FILE.py:Class (relative to the "
+                                                          "plan), package.module:Class or an installed controller"})
     repeats: int = field(metadata={"doc": "runs of each test"})
     seed: int = field(metadata={"doc": "seed of the run order"})
     speed_basis: str = "auto"  # as `rig run --speed-basis`: auto, car, full-scale (Froude)
@@ -85,9 +98,7 @@ class CampaignPlan:
         _unique(self.speeds_kph, "speeds_kph")
         for s in self.speeds_kph:
             require(0 < s <= 200, "speeds_kph", "each in (0, 200] km/h", s)
-        _unique(self.controllers, "controllers")
-        for c in self.controllers:
-            require(c in LAW_NAMES, "controllers", f"each one of {', '.join(LAW_NAMES)}", c)
+        _unique(self.controllers, "controllers")  # each resolved by load_plan (a law, a table, a spec)
         require(1 <= self.repeats <= 100, "repeats", "an integer 1..100", self.repeats)
         require(self.speed_basis in ("auto", "car", "full-scale"), "speed_basis", "auto, car or full-scale",
                 self.speed_basis)
@@ -113,20 +124,35 @@ class CampaignPlan:
 
 @dataclass(frozen=True)
 class LoadedPlan:
-    """A plan and where it came from (its text's hash identifies it in the manifest)."""
+    """A plan and where it came from (its text's hash identifies it in the manifest), with its controllers
+    loaded: `controllers` maps each name in plan.controllers to its LoadedController (rig.control.loading)."""
 
     plan: CampaignPlan
     path: Path
     sha256: str
+    controllers: dict = field(default_factory=dict)
 
     def config_path(self) -> Path | None:
         """The plan's `config` file, relative to the plan's directory."""
         return None if self.plan.config is None else (self.path.parent / self.plan.config)
 
+    def controller(self, name: str) -> LoadedController:
+        """The plan's controller of that name (a built-in law without settings when the plan has none)."""
+        return self.controllers.get(name) or load_controller(name)
+
+    def sources(self) -> dict[str, dict]:
+        """Each controller's source (name, spec, kind, origin, SHA-256 of its source, settings): manifest.json's
+        plan.controller_sources, which the campaign report shows."""
+        return {name: self.controller(name).source.as_dict() for name in self.plan.controllers}
+
+    def table(self) -> dict:
+        """The plan as manifest.json records it."""
+        return {**self.plan.as_table(), "controller_sources": self.sources()}
+
 
 def load_plan(path: str | Path, **overrides) -> LoadedPlan:
-    """The plan in a TOML file, validated; `overrides` (e.g. emulate_car=...) replace keys before validation.
-    ConfigError names the file, the key, the value and what was expected."""
+    """The plan in a TOML file, validated, its controllers loaded; `overrides` (e.g. emulate_car=...) replace keys
+    before validation. ConfigError names the file, the key, the value and what was expected."""
     path = Path(path)
     try:
         text = path.read_text(encoding="utf-8")
@@ -139,11 +165,104 @@ def load_plan(path: str | Path, **overrides) -> LoadedPlan:
     except tomllib.TOMLDecodeError as exc:
         raise ConfigError(f"{path}: not valid TOML: {exc}") from None
     data.update({k: v for k, v in overrides.items() if v is not None})
+    tables = data.pop("controller", {})
     plan = from_mapping(CampaignPlan, data, str(path))
+    controllers = plan_controllers(plan.controllers, tables, path)
+    plan = dataclasses.replace(plan, controllers=tuple(controllers))
     # the hash covers the plan as it is run (the file's text and any command-line overrides)
     digest = sha256_text(text + "".join(f"\n#override {k}={v!r}" for k, v in sorted(overrides.items())
                                         if v is not None))
-    return LoadedPlan(plan, path, digest)
+    return LoadedPlan(plan, path, digest, controllers)
+
+
+# ---- the plan's controllers -------------------------------------------------------------------------
+
+CONTROLLER_KEYS = ("spec", "config", "settings")
+SAFE_NAME = re.compile(r"[A-Za-z0-9][A-Za-z0-9_.+-]{0,63}")
+
+
+def plan_controllers(names: tuple[str, ...], tables, path: Path) -> dict[str, LoadedController]:
+    """The plan's controllers by the name its runs, run.json and the report give them.
+
+    Each entry of `controllers` is a built-in law (none, pid-ltr, pid-roll, fuzzy), the NAME of a
+    `[controller.NAME]` table, or a spec as `rig run --controller` takes it (FILE.py:Class relative to the
+    plan's directory, package.module:Class, an installed controller's name; named by its class's `name`).
+    A table holds `spec` and the settings: `config = "FILE.toml"` (relative to the plan) or a `settings`
+    table; a built-in law's table is named by the law and its settings are a rig controller file's."""
+    where = f"{path}: "
+    if not isinstance(tables, dict) or not all(isinstance(t, dict) for t in tables.values()):
+        raise ConfigError(f"{where}controller must be tables [controller.NAME] (spec, config or settings), got "
+                          f"{tables!r}")
+    unused = sorted(set(tables) - set(names))
+    if unused:
+        raise ConfigError(f"{where}[controller.{unused[0]}] is not in controllers {list(names)}; expected each "
+                          "[controller.NAME] table's NAME listed there")
+    out: dict[str, LoadedController] = {}
+    for entry in names:
+        table = tables.get(entry)
+        if table is not None:
+            loaded = _table_controller(entry, table, path)
+        elif entry in LAW_NAMES:
+            loaded = load_controller(entry)
+        elif ":" in entry or entry in installed_controllers():
+            loaded = _load(entry, {}, path, f"controllers: {entry!r}")
+        else:
+            raise ConfigError(f"{where}controllers: expected each one of {', '.join(LAW_NAMES)}, got {entry!r}; or the "
+                              "NAME of a [controller.NAME] table, FILE.py:Class (relative to the plan), "
+                              "package.module:Class or an installed controller")
+        name = loaded.name
+        if loaded.builtin is None and name in LAW_NAMES:
+            raise ConfigError(f"{where}controllers: {entry!r} calls itself {name!r}, the name of a built-in law; "
+                              "expected another name (a [controller.NAME] table names it)")
+        if not SAFE_NAME.fullmatch(name):
+            raise ConfigError(f"{where}controllers: {entry!r} is named {name!r}; expected a name of letters, digits "
+                              "and _ . + - (it names the run directories; a [controller.NAME] table names it)")
+        if name in out:
+            raise ConfigError(f"{where}controllers: two controllers are named {name!r}; expected distinct names")
+        out[name] = loaded
+    return out
+
+
+def _table_controller(name: str, table: dict, path: Path) -> LoadedController:
+    what = f"[controller.{name}]"
+    unknown = sorted(set(table) - set(CONTROLLER_KEYS))
+    if unknown:
+        raise ConfigError(f"{path}: {what}: unknown key {unknown[0]}; expected spec and config or settings")
+    spec = table.get("spec", name if name in LAW_NAMES else None)
+    if not isinstance(spec, str) or not spec.strip():
+        raise ConfigError(f"{path}: {what}: spec must be a controller (FILE.py:Class, package.module:Class or an "
+                          f"installed name), got {spec!r}")
+    if "config" in table and "settings" in table:
+        raise ConfigError(f"{path}: {what}: config and settings both given; expected one of them")
+    settings = table.get("settings", {})
+    if not isinstance(settings, dict):
+        raise ConfigError(f"{path}: {what}: settings must be a table, got {settings!r}")
+    if "config" in table:
+        config = table["config"]
+        file = path.parent / config if isinstance(config, str) else None
+        if file is None or not file.is_file():
+            raise ConfigError(f"{path}: {what}: config {config!r}: no such file ({file}); expected a TOML file of "
+                              "the controller's settings, relative to the plan")
+        settings = read_settings(file)
+    if spec in LAW_NAMES:
+        if spec != name:
+            raise ConfigError(f"{path}: {what}: spec {spec!r} is a built-in law; expected its settings in a table "
+                              f"named by it ([controller.{spec}])")
+        return load_controller(spec, settings)
+    loaded = _load(spec, settings, path, what)
+    return dataclasses.replace(loaded, source=dataclasses.replace(loaded.source, name=name))
+
+
+def _load(spec: str, settings: dict, path: Path, what: str) -> LoadedController:
+    """load_controller with a FILE.py:Class taken relative to the plan's directory."""
+    where, sep, attr = spec.rpartition(":")
+    if sep and (where.endswith(".py") or "/" in where or os.sep in where):
+        file = Path(where) if Path(where).is_absolute() else path.parent / where
+        spec = f"{os.path.relpath(file.resolve(), Path.cwd())}:{attr}"
+    try:
+        return load_controller(spec, settings)
+    except InputError as exc:
+        raise ConfigError(f"{path}: {what}: {exc}") from None
 
 
 # ---- order ---------------------------------------------------------------------------------------
@@ -179,16 +298,59 @@ def open_campaign(loaded: LoadedPlan, campaign_dir: str | Path) -> Manifest:
             raise CampaignError(f"{campaign_dir}: its manifest was made from another plan (sha256 "
                                 f"{manifest.plan_sha256[:12]}, this plan {loaded.sha256[:12]}); expected the same "
                                 f"plan to resume, or a new campaign directory")
+        before = manifest.plan.get("controller_sources", {})
+        for name, now in loaded.sources().items():
+            was = before.get(name)
+            if was is not None and (was["sha256"], was["settings"]) != (now["sha256"], now["settings"]):
+                what = "source" if was["sha256"] != now["sha256"] else "settings"
+                raise CampaignError(f"{campaign_dir}: controller {name}'s {what} changed since the campaign began "
+                                    f"({now['origin']}: SHA-256 {str(was['sha256'])[:12]} then, "
+                                    f"{str(now['sha256'])[:12]} now); expected the same controller to resume, or a "
+                                    "new campaign directory")
         return manifest
     if campaign_dir.exists() and any(campaign_dir.iterdir()):
         raise CampaignError(f"{campaign_dir}: not empty and no {manifest_path(campaign_dir).name}; expected a new "
                             f"or empty directory, or a campaign directory to resume")
     make_output_dir(campaign_dir)
     plan = loaded.plan
-    manifest = Manifest(name=plan.name, plan=plan.as_table(), plan_sha256=loaded.sha256, emulated=plan.emulated,
+    manifest = Manifest(name=plan.name, plan=loaded.table(), plan_sha256=loaded.sha256, emulated=plan.emulated,
                         entries={e.id: e for e in planned_runs(plan)}, created_utc=utc_now())
     write_manifest(campaign_dir, manifest)
     return manifest
+
+
+# ---- each run's specification ----------------------------------------------------------------------
+
+def run_request(loaded: LoadedPlan, entry: Entry, runs_dir: Path, bus: str | None = None):
+    """The rig.hil.runspec.RunRequest of a planned run: the plan's keys over its `config` file's tables, as
+    `rig run` reads its options over its --config file. bus: INTERFACE:CHANNEL (default: the plan's `bus`,
+    else the config file's [bus], else virtual:rig)."""
+    from rig.hil import runspec
+    from rig.hil.busconfig import BusConfig
+    from rig.hil.session import SessionConfig
+    plan = loaded.plan
+    source = loaded.config_path()
+    file_cfg = runspec.read_run_config(source)
+    bus = bus or plan.bus
+    bus_config = (BusConfig.parse(bus) if bus is not None else runspec.file_bus(file_cfg, source)
+                  or BusConfig.parse("virtual:rig"))
+    loop = runspec.loop_config(file_cfg, source, runspec.LoopOverrides(rate_scale=plan.rate_scale,
+                                                                        rate_hz=plan.rate_hz))
+    session = runspec.config_table(SessionConfig, file_cfg, "session", source)
+    if plan.min_battery_V is not None:
+        session = dataclasses.replace(session, min_battery_V=plan.min_battery_V)
+    return runspec.RunRequest(
+        car=plan.car, maneuver=entry.maneuver, speed_kph=entry.speed_kph, controller=loaded.controller(entry.controller),
+        controller_settings_source=f"{loaded.path}: controller {entry.controller}", speed_basis=plan.speed_basis,
+        direction=plan.direction, duration_s=plan.duration_s, bus=bus_config, loop=loop, session=session,
+        runs_dir=runs_dir, emulate_car=plan.emulate_car or file_cfg.get("emulator", {}).get("car"))
+
+
+def run_spec(loaded: LoadedPlan, entry: Entry, campaign_dir: Path, bus: str | None = None):
+    """The rig.hil.session.RunSpec of a planned run (rig.hil.runspec.build_run_spec, as `rig run` builds it),
+    recorded under campaign_dir/runs/<run id>/."""
+    from rig.hil.runspec import build_run_spec
+    return build_run_spec(run_request(loaded, entry, Path(campaign_dir) / "runs" / entry.id, bus))
 
 
 # ---- the pre-run check ---------------------------------------------------------------------------
@@ -352,7 +514,7 @@ def run_campaign(manifest: Manifest, campaign_dir: str | Path, execute: Callable
     failed: list[str] = []
     stopped = None
     attempted = 0
-    for n, entry in enumerate(todo):
+    for entry in todo:
         done = sum(e.status == "done" for e in manifest.entries.values())
         progress(f"[{done}/{total} done, {total - done} left, ETA {eta_text(durations, total - done)}] "
                  f"next: {entry.id} (maneuver {entry.maneuver}, {entry.speed_kph:g} km/h, {entry.controller}, "

@@ -1,7 +1,6 @@
 """`rig campaign PLAN.toml`: a whole study, resumable (rig.campaign.campaign), then its report
-(validation.campaign_report). Each run is built exactly as `rig run` builds it: `run_argv` is the
-`rig run` command line the plan implies, parsed by `rig run`'s own parser and built by run_cmd.build_spec.
-This module parses and prints."""
+(validation.campaign_report). Each run is built as `rig run` builds it (rig.campaign.campaign.run_spec over
+rig.hil.runspec.build_run_spec). This module parses and prints."""
 from __future__ import annotations
 
 import contextlib
@@ -11,7 +10,7 @@ from pathlib import Path
 from rig.campaign import campaign as camp
 from rig.hil import harness
 from rig.hil.busconfig import BusOpenError
-from rig.cli import CliError, build_parser, run_cmd
+from rig.cli import CliError, run_cmd
 from rig.cli.options import input_file, output_dir, preset_or_file, out_path
 from rig.hil.loop import StopFlag
 from rollover.settings import ConfigError
@@ -50,27 +49,11 @@ def register(sub) -> None:
     p.set_defaults(func=main)
 
 
-def run_argv(plan: camp.CampaignPlan, loaded: camp.LoadedPlan, entry, runs_dir: Path, bus: str | None) -> list[str]:
-    """The `rig run` command line of one planned run."""
-    argv = ["run", "--car", plan.car, "--maneuver", entry.maneuver, "--speed-kph", f"{entry.speed_kph:g}",
-            "--speed-basis", plan.speed_basis, "--direction", plan.direction, "--controller", entry.controller,
-            "--runs-dir", str(runs_dir)]
-    for flag, value in (("--duration-s", plan.duration_s), ("--rate-scale", plan.rate_scale),
-                        ("--rate-hz", plan.rate_hz), ("--bus", bus), ("--emulate-car", plan.emulate_car),
-                        ("--min-battery-v", plan.min_battery_V)):
-        if value is not None:
-            argv += [flag, f"{value:g}" if isinstance(value, float) else str(value)]
-    if loaded.config_path() is not None:
-        argv += ["--config", str(loaded.config_path())]
-    return argv
-
-
 def spec_for(plan, loaded, entry, campaign_dir: Path):
-    """The RunSpec of a planned run: `rig run`'s own parser and builder (one implementation of a run)."""
+    """The RunSpec of a planned run (rig.campaign.campaign.run_spec: the builder `rig run` uses)."""
     # the emulated car runs in this process: a virtual bus of its own per run (python-can `virtual`)
     bus = f"virtual:campaign-{uuid.uuid4().hex[:8]}" if plan.emulated else plan.bus
-    args = build_parser().parse_args(run_argv(plan, loaded, entry, campaign_dir / "runs" / entry.id, bus))
-    return run_cmd.build_spec(args)
+    return camp.run_spec(loaded, entry, campaign_dir, bus)
 
 
 def make_execute(plan, loaded, campaign_dir: Path):

@@ -6,22 +6,19 @@ import contextlib
 import dataclasses
 import signal
 import threading
-import tomllib
 from pathlib import Path
 
 import sim
-from rollover.settings import ConfigError, from_mapping
+from rollover.settings import ConfigError
 from rig.hil.busconfig import BusConfig, BusConfigError, BusOpenError
 from rig.hil.car_process import CarProcessError
 from rig.cli import CliError, busargs, controller_args, sim_cmd
 from rig.cli.controller_args import SPEC_HELP, controller_spec
-from rig.cli.options import (available_cpu, from_field, input_file, maneuver_name, number, output_dir, out_path,
+from rig.cli.options import (available_cpu, from_field, input_file, maneuver_name, number, out_path,
                              preset_or_file)
-from rig.control.config import load_config
 from rig.hil.loop import LoopConfig, StopFlag
-from rig.hil.scheduler import RealtimeRequest
 from rig.hil.session import RunSpec, SessionConfig
-from rig.hil import harness, session as session_mod
+from rig.hil import harness, runspec, session as session_mod
 from rig.campaign.demo import validation_report
 from rig.hil.timing import describe
 from rig.hil.bus_capacity import assess
@@ -35,7 +32,7 @@ def _maneuver_or_human(text: str) -> str:
 HUMAN_NEEDS = ("--maneuver human: the car's firmware arms only while it receives valid DRIVE_CMD frames, and a "
                "human-driven run sends none (the rig would only brake); it needs a car firmware that takes steering "
                "and throttle from its radio receiver and arms without DRIVE_CMD, which firmware_proto does not have")
-DEFAULT_RT_PRIORITY = 50
+DEFAULT_RT_PRIORITY = runspec.DEFAULT_RT_PRIORITY
 DURATION_S = number(0.0, 3600.0, "s", "a maneuver or a human-driven session of up to an hour", lo_open=True)
 RERUN_SCHEMES = ("rerun", "rerun+http", "rerun+https")
 
@@ -165,84 +162,40 @@ def log_formats(text: str) -> tuple[str, ...]:
 
 def read_config_file(path: Path | None) -> dict:
     """The --config TOML as a dict (empty without a file)."""
-    if path is None:
-        return {}
     try:
-        data = tomllib.loads(path.read_text(encoding="utf-8"))
-    except OSError as exc:
-        raise CliError(f"--config {path}: {exc.strerror or exc}") from None
-    except UnicodeDecodeError as exc:
-        raise CliError(f"--config {path}: expected UTF-8 text (TOML), got byte 0x{exc.object[exc.start]:02x} "
-                       f"at offset {exc.start}") from None
-    except tomllib.TOMLDecodeError as exc:
-        raise CliError(f"--config {path}: not valid TOML ({exc})") from None
-    unknown = sorted(set(data) - {"bus", "loop", "session", "emulator"})
-    if unknown:
-        raise CliError(f"--config {path}: unknown table(s) {unknown}; expected bus, loop, session, emulator")
-    emulator = data.get("emulator", {})
-    bad = sorted(set(emulator) - {"car"}) if isinstance(emulator, dict) else ["(not a table)"]
-    if bad or not isinstance(emulator.get("car", ""), str):
-        raise CliError(f"--config {path}: [emulator] {bad[0] if bad else 'car'!r}: expected only car = "
-                       f"\"PRESET\" or \"car.toml\"")
-    for name, value in data.items():
-        if not isinstance(value, dict):
-            raise CliError(f"--config {path}: {name} must be a table ([{name}]), got {value!r}")
-    return data
+        return runspec.read_run_config(path)
+    except ConfigError as exc:
+        raise CliError(str(exc)) from None
 
 
 def config_table(cls, file_cfg: dict, name: str, source: Path | None):
     """The frozen dataclass cls from the --config file's [name] table (defaults without one), bad keys named."""
     try:
-        return from_mapping(cls, file_cfg.get(name, {}), f"--config {source}" if source else "--config", name)
+        return runspec.config_table(cls, file_cfg, name, source)
     except ConfigError as exc:
         raise CliError(str(exc)) from None
 
 
 def bus_config(args, file_cfg: dict) -> BusConfig:
     """The bus from --bus or -i/-c (or the config file's [bus], or virtual:rig) and the other bus options."""
-    base = None
-    if "bus" in file_cfg:
-        try:
-            base = BusConfig.from_mapping(file_cfg["bus"], f"--config {args.config}: [bus]")
-        except BusConfigError as exc:
-            raise CliError(str(exc)) from None
+    try:
+        base = runspec.file_bus(file_cfg, args.config)
+    except BusConfigError as exc:
+        raise CliError(str(exc)) from None
     return busargs.bus_config(args, base)
 
 
 def loop_config(args, file_cfg: dict) -> LoopConfig:
     """LoopConfig: the config file's [loop], then the command-line overrides."""
-    base = config_table(LoopConfig, file_cfg, "loop", args.config)
-    scale = args.rate_scale if args.rate_scale is not None else base.rate_scale
-    changes = {"rate_scale": scale}
-    if args.rate_hz is not None:
-        changes["rate_hz"] = args.rate_hz
-    elif "rate_hz" not in file_cfg.get("loop", {}):
-        changes["rate_hz"] = 1000.0 * scale
-    if args.spin_us is not None:
-        changes["spin_s"] = args.spin_us * 1e-6
-    if args.phase_guard_us is not None:
-        changes["phase_guard_s"] = args.phase_guard_us * 1e-6
-    if args.no_phase_lock:
-        changes["phase_lock"] = False
-    rt = base.realtime
-    if "realtime" not in file_cfg.get("loop", {}):
-        rt = RealtimeRequest(priority=DEFAULT_RT_PRIORITY)
-    if args.rt_priority is not None or args.cpu is not None:  # both bounded by their options
-        rt = RealtimeRequest(priority=args.rt_priority if args.rt_priority is not None else rt.priority,
-                             cpu=args.cpu if args.cpu is not None else rt.cpu)
-    budget = base.budget
-    overrides = {k: v for k, v in (("max_p99_wake_lateness_s", _us(args.max_p99_lateness_us)),
-                                   ("max_p99_latency_s", _us(args.max_p99_latency_us)),
-                                   ("max_overrun_fraction", args.max_overrun_fraction)) if v is not None}
-    budget = dataclasses.replace(budget, **overrides)  # each override bounded by its option
-    # spin and guard defaults are for 1 kHz: keep them inside a slower or faster period
-    period = 1.0 / changes.get("rate_hz", base.rate_hz)
-    if "spin_s" not in changes and "spin_s" not in file_cfg.get("loop", {}):
-        changes["spin_s"] = min(base.spin_s, 0.25 * period)
-    if "phase_guard_s" not in changes and "phase_guard_s" not in file_cfg.get("loop", {}):
-        changes["phase_guard_s"] = min(base.phase_guard_s, 0.3 * period)
-    # the relative bounds (rate vs rate scale, spin and guard vs the period) are LoopConfig's: ConfigError
-    return dataclasses.replace(base, realtime=rt, budget=budget, **changes)
+    over = runspec.LoopOverrides(
+        rate_scale=args.rate_scale, rate_hz=args.rate_hz, spin_s=_us(args.spin_us),
+        phase_guard_s=_us(args.phase_guard_us), phase_lock=not args.no_phase_lock, rt_priority=args.rt_priority,
+        cpu=args.cpu, max_p99_wake_lateness_s=_us(args.max_p99_lateness_us),
+        max_p99_latency_s=_us(args.max_p99_latency_us), max_overrun_fraction=args.max_overrun_fraction)
+    try:
+        return runspec.loop_config(file_cfg, args.config, over)
+    except ConfigError as exc:
+        raise CliError(str(exc)) from None
 
 
 def _us(value: float | None) -> float | None:
@@ -250,47 +203,31 @@ def _us(value: float | None) -> float | None:
 
 
 def build_spec(args) -> RunSpec:
-    """The run's full specification from the command line (and --config)."""
+    """The run's full specification from the command line (and --config): rig.hil.runspec.build_run_spec."""
     file_cfg = read_config_file(args.config)
     bus = bus_config(args, file_cfg)
     loop = loop_config(args, file_cfg)
     session = config_table(SessionConfig, file_cfg, "session", args.config)
     if getattr(args, "min_battery_v", None) is not None:
         session = dataclasses.replace(session, min_battery_V=args.min_battery_v)
-    car = sim_cmd.load_car(args.car)
     loaded = controller_args.load(args.controller, args.controller_config)
-    try:  # a plain-Python controller runs on the shipped estimator, allocation and rate
-        controller_config = load_config(args.controller_config if loaded.builtin else None)
-        controller_config.for_car(car)
+    if args.maneuver == "human":
+        sim_cmd.load_car(args.car)
+        raise CliError(HUMAN_NEEDS)
+    driven_source = getattr(args, "emulate_car", None) or file_cfg.get("emulator", {}).get("car")
+    request = runspec.RunRequest(
+        car=args.car, maneuver=args.maneuver, speed_kph=args.speed_kph, controller=loaded,
+        controller_settings_source=str(args.controller_config), speed_basis=args.speed_basis,
+        direction=args.direction, duration_s=args.duration_s, bus=bus, loop=loop, session=session,
+        runs_dir=args.runs_dir, emulate_car=driven_source, rerun_connect=args.rerun_connect,
+        rerun_serve_port=args.rerun_serve, twin=args.twin, log_formats=args.log_format)
+    try:
+        return runspec.build_run_spec(request)
     except ConfigError as exc:
         raise CliError(str(exc)) from None
-    controller_args.check_for_cars([loaded], [car], controller_config)  # before any bus or car: exit 2
-    output_dir(args.runs_dir, "--runs-dir")
-    if args.maneuver == "human":
-        raise CliError(HUMAN_NEEDS)
-    else:
-        speed, note = sim_cmd.resolve_speed(car, args.speed_kph, args.speed_basis, *car_speed_limit(car))
-        kwargs = {"direction": 1 if args.direction == "left" else -1, "handwheel_03g_rad": sim.delta_03g(car)}
-        if args.duration_s is not None:
-            kwargs["duration_s"] = args.duration_s
-        maneuver = sim.build_maneuver(args.maneuver, car, speed, **kwargs)
-    driven_source = getattr(args, "emulate_car", None) or file_cfg.get("emulator", {}).get("car")
-    driven = sim_cmd.load_car(driven_source) if driven_source else None
-    return RunSpec(bus=bus, car=car, maneuver=maneuver, controller=loaded.builtin or loaded,
-                   controller_config=controller_config, loop=loop, session=session, runs_dir=args.runs_dir,
-                   speed_note=note, duration_s=args.duration_s, rerun_connect=args.rerun_connect,
-                   rerun_serve_port=args.rerun_serve, car_source=args.car, driven_car=driven,
-                   driven_car_source=driven_source, twin=args.twin, log_formats=args.log_format)
 
 
-def car_speed_limit(car: sim.VehicleParams) -> tuple[float, str]:
-    """The car's own speed limit on the bus: the fastest its WHEEL_SPEED frames can report (the DBC's signal
-    range x the wheel radius; 204.75 rad/s, 25.3 km/h on scale10). Above it the rig cannot measure, so
-    cannot hold, the speed: the approach phase would hold full throttle."""
-    import firmware_proto
-    signal_ = firmware_proto.database().get_message_by_name("WHEEL_SPEED").get_signal_by_name("wheel_speed_fl_radps")
-    return signal_.maximum * car.wheel.radius_m, (f"its WHEEL_SPEED frame reports up to {signal_.maximum:g} rad/s "
-                                                  f"at a wheel radius of {car.wheel.radius_m:g} m")
+car_speed_limit = runspec.car_speed_limit
 
 
 @contextlib.contextmanager
