@@ -292,7 +292,7 @@ def test_read_settings_names_the_file(tmp_path):
     (["--controller", "c.py:Constant", "--controller-config", "s.toml"], "torque_Nm"),
     (["--controller", "c.py:Constant", "--controller-config", "absent.toml"], "absent.toml"),
     (["--controller", "pid-ltr", "--controller-config", "s.toml"], "s.toml"),
-    (["--controller", "c.py:Constant", "--sweep"], "--sweep"),
+    (["--controller", "c.py:Constant", "--controller-config", "s.toml", "--sweep"], "torque_Nm"),
     (["--monte-carlo", "2", "--mc-controllers", "none", "nope"], "unknown controller 'nope'"),
 ])
 def test_rig_sil_refuses_a_bad_controller_before_any_work(argv, says, tmp_path, monkeypatch, capsys):

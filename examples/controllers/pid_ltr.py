@@ -7,6 +7,7 @@ outer side changes. The outer front wheel gets the torque, the outer rear `rear_
 shipped gains it brakes like the compiled law (bench/bench_user_controller.py times the two).
 
     rig sil --car scale10 --controller examples/controllers/pid_ltr.py:PidLtr
+    rig tune --car scale10 --controller examples/controllers/pid_ltr.py:PidLtr   # ZN gains as its settings
 
 Settings (a TOML table; gains at the car's own scale, N·m per unit LTR):
 kp, ki, kd, threshold, derivative_filter_n, integral_bleed_tau_s, rear_share. Without a table the gains
@@ -38,6 +39,7 @@ _SUV = {"kp": 2.0e4, "ki": 2.0e4, "kd": 300.0, "integral_bleed_tau_s": 0.1}
 
 class PidLtr:
     name = "py-pid-ltr"
+    tunable_loop = "ltr"    # `rig tune --controller ...:PidLtr` writes kp, ki, kd for this loop (its settings)
 
     def __init__(self, params, config) -> None:
         s = settings(PidLtrSettings, config, "py-pid-ltr settings")

@@ -191,21 +191,22 @@ def _compare(args, config) -> int:
 
 def _sweep(args, config) -> int:
     from rig.studies.sil_study import sweep, write_sweep
-    if args.loaded.builtin is None:
-        raise CliError(f"--sweep --controller {args.controller}: the sweep runs the built-in laws; expected "
-                       f"--controller one of {', '.join(LAW_NAMES)} (or --sweep --monte-carlo N)")
     if not args.from_kph < args.to_kph:
         raise CliError(f"--from-kph {args.from_kph:g} --to-kph {args.to_kph:g}: expected from < to")
     points = math.floor((args.to_kph - args.from_kph) / args.step_kph + 1e-9) + 1
     if points > MAX_SWEEP_POINTS:
         raise CliError(f"--step-kph {args.step_kph:g}: expected at most {MAX_SWEEP_POINTS} grid points from "
                        f"--from-kph to --to-kph, got {points}")
-    _check_rate(args, config, load_car(args.car))  # the sweep runs at the config's rate
+    car = load_car(args.car)
+    _check_rate(args, config, car)  # the sweep runs at the config's rate
+    loaded = args.loaded
+    check_for_cars([loaded], [car], config)
+    controllers = LAW_NAMES if loaded.builtin else (*LAW_NAMES, loaded)  # a plain-Python one beside the laws
     speeds = tuple(float(s) for s in np.arange(args.from_kph, args.to_kph + 1e-9, args.step_kph))
     out = output_dir(args.out or Path("runs/sil-sweep"), "--out")
     with _executor(args) as executor:
         study = sweep(car=args.car, speeds_kph=speeds, resolution_kph=args.resolution_kph, config=config,
-                      executor=executor)
+                      executor=executor, controllers=controllers)
     written = write_sweep(study, out)
     print((out / "sweep.md").read_text())
     print("wrote " + ", ".join(str(p) for p in written))

@@ -211,3 +211,51 @@ def tune(params, config: ControllerConfig, loop: str, rule: str = "zn-pid", spee
     return ZnResult(loop=loop, rule=rule, ultimate_gain=k_u, ultimate_period_s=t_u, detune=detune,
                     gains=zn_gains(rule, k_u, t_u, detune, template), speed_mps=point.speed_mps,
                     ay_mps2=point.ay_mps2)
+
+
+# ---- plain-Python controllers ------------------------------------------------------------------------
+
+TUNABLE_LOOP = "tunable_loop"   # the class attribute a tunable plain-Python controller declares
+GAIN_KEYS = ("kp", "ki", "kd")
+TUNE_NEEDS = (f"a class attribute {TUNABLE_LOOP} = \"ltr\" or \"roll\" (the PID loop it closes: |LTR| or roll "
+              "angle above a threshold to outer-side brake torque) and settings kp, ki, kd in N·m per unit (of LTR or "
+              "of roll in rad) at the car's own scale (docs/writing-controllers.md, Tuning)")
+
+
+@dataclass(frozen=True)
+class TunedController:
+    """The ZN result for a plain-Python controller and the settings table that applies it."""
+
+    result: ZnResult
+    settings: dict
+
+
+def tunable_loop(loaded) -> str:
+    """The loop a plain-Python controller (rig.control.loading.LoadedController) declares tunable, or a one-line
+    InputError naming what `rig tune` needs."""
+    from rollover.errors import InputError
+    loop = getattr(loaded.cls, TUNABLE_LOOP, None)
+    if loop not in LOOPS:
+        got = "declares none" if loop is None else f"declares {TUNABLE_LOOP} = {loop!r}"
+        raise InputError(f"controller {loaded.name} ({loaded.source.spec}) {got}; rig tune needs {TUNE_NEEDS}")
+    return loop
+
+
+def tune_controller(loaded, params, config: ControllerConfig, rule: str = "zn-pid", detune: float = 0.5,
+                    point: OperatingPoint | None = None) -> TunedController:
+    """ZN gains for a plain-Python controller that declares `tunable_loop` (see TUNE_NEEDS): its settings with
+    kp, ki, kd replaced, checked by building it for the car and calling it once (rig.control.loading.probe).
+
+    The loop is the built-in PID's (rig.control.tuning.linearise) with the controller's outer-rear share: the
+    built instance's `rear_share` attribute when it has one, else the shipped allocation's k_r; the LTR loop
+    reads through the shipped estimator's a_y filter (config.estimator)."""
+    from rig.control.loading import load_controller, probe
+    loop = tunable_loop(loaded)
+    instance = loaded.build(params)
+    share = getattr(instance, "rear_share", None)
+    rear_share = float(share) if isinstance(share, (int, float)) else config.allocation.rear_share
+    config = dataclasses.replace(config, allocation=dataclasses.replace(config.allocation, rear_share=rear_share))
+    result = tune(params, config, loop, rule, point=point, detune=detune)
+    settings = {**loaded.source.settings, **{k: float(getattr(result.gains, k)) for k in GAIN_KEYS}}
+    probe(load_controller(loaded.source.spec, settings), params, 1.0 / config.rate_hz)  # its own ranges
+    return TunedController(result, settings)

@@ -70,10 +70,15 @@ def _run_case(job: tuple) -> tuple[Case, dict, dict]:
     return case, run.metrics(), series
 
 
-def _run_batched(job: tuple[list[Case], ControllerConfig | None, bool]) -> list[tuple[Case, dict, dict]]:
-    """Worker: a chunk of cases as lanes of one batched SIL (peaks only, no series)."""
-    cases, config, stop = job
-    lanes = [Lane(_car(c.car)[0], maneuver_for(c), c.controller, config=config, seed=c.seed) for c in cases]
+def _run_batched(job: tuple) -> list[tuple[Case, dict, dict]]:
+    """Worker: a chunk of cases as lanes of one batched SIL (peaks only, no series); a plain-Python controller's
+    cases run as Python lanes of it (rig.studies.sil_batch).
+
+    job: (cases, config, stop at lift[, {name: LoadedController} of plain-Python controllers])."""
+    cases, config, stop, *custom = job
+    own = custom[0] if custom else {}
+    lanes = [Lane(_car(c.car)[0], maneuver_for(c), own.get(c.controller, c.controller), config=config, seed=c.seed)
+             for c in cases]
     result = run_lanes(lanes, stop_at_two_wheel_lift=stop)
     return [(c, result.metrics(i), {}) for i, c in enumerate(cases)]
 
@@ -92,7 +97,8 @@ def run_cases(cases: list[Case], config: ControllerConfig | None = None, process
         if series:
             return map_ordered(executor, _run_case, [(c, config, stop_at_two_wheel_lift, custom or {})
                                                      for c in cases], bar.update)
-        jobs = [(cases[i:i + chunk_size], config, stop_at_two_wheel_lift) for i in range(0, len(cases), chunk_size)]
+        jobs = [(cases[i:i + chunk_size], config, stop_at_two_wheel_lift, custom or {})
+                for i in range(0, len(cases), chunk_size)]
         done = map_ordered(executor, _run_batched, jobs, lambda _: None)
         bar.update(len(cases))
         return [row for part in done for row in part]
@@ -209,7 +215,7 @@ def compare_markdown(study: dict) -> str:
                   "| path dev.* | worst rel. diff. |", "|---|---|---|---|---|---|---|---|---|---|"]
         for m in mismatch:
             c, s = m["car_values"], m["reference_values"]
-            cell = lambda k, fmt: (f"{c[k]:{fmt}} / {s[k]:{fmt}}" if c[k] is not None else "-")  # noqa: E731
+            cell = lambda k, fmt, c=c, s=s: (f"{c[k]:{fmt}} / {s[k]:{fmt}}" if c[k] is not None else "-")  # noqa: E731
             lines.append(f"| {m['car']} | {m['maneuver']} | {m['speed_kph']:g} | {m['controller']} "
                          f"| {cell('roll_rad', '.5f')} | {cell('roll_rate', '.5f')} | {cell('abs_ltr', '.4f')} "
                          f"| {cell('speed_lost', '.4f')} | {cell('path_deviation', '.4f')} "
@@ -269,26 +275,37 @@ def write_compare(study: dict, out: Path) -> list[Path]:
     return [out / "compare.md", out / "compare.json", *plot_compare(study, out)]
 
 
+SWEEP_SPEEDS_KPH = tuple(float(v) for v in np.arange(30.0, 80.01, 2.5))
+
+
 def sweep(car: str = "suv", maneuvers=("fishhook", "jturn"), controllers=LAW_NAMES,
-          speeds_kph=tuple(np.arange(30.0, 80.01, 2.5)), resolution_kph: float = 0.5,
+          speeds_kph=SWEEP_SPEEDS_KPH, resolution_kph: float = 0.5,
           config: ControllerConfig | None = None, processes: int = 2, executor=None) -> dict:
     """Lowest full-scale-equivalent entry speed with two-wheel lift, per maneuver and controller.
 
     A grid over speeds_kph, then bisection below the first lifting grid speed down to resolution_kph.
+    controllers: built-in names and plain-Python controllers (rig.control.loading.LoadedController, run as
+    Python lanes of the batched SIL; the study's `controller_sources` records where each came from).
     """
+    custom = {k.name: k for k in controllers if not isinstance(k, str)}
+    controllers = tuple(k if isinstance(k, str) else k.name for k in controllers)
+    if "none" not in controllers:
+        controllers = ("none", *controllers)
     own = executor is None
     executor = executor or make_executor(processes)
     try:
-        return _sweep(car, maneuvers, controllers, speeds_kph, resolution_kph, config, executor)
+        study = _sweep(car, maneuvers, controllers, speeds_kph, resolution_kph, config, executor, custom)
     finally:
         if own:
             executor.close()
+    study["controller_sources"] = {name: k.source.as_dict() for name, k in custom.items()}
+    return study
 
 
-def _sweep(car, maneuvers, controllers, speeds_kph, resolution_kph, config, executor) -> dict:
+def _sweep(car, maneuvers, controllers, speeds_kph, resolution_kph, config, executor, custom=None) -> dict:
     combos = [(m, k) for m in maneuvers for k in controllers]
     grid = run_cases([Case(car, m, s, k) for m, k in combos for s in speeds_kph], config, desc="sweep grid",
-                     executor=executor, series=False)
+                     executor=executor, series=False, custom=custom)
     peaks = {(c.maneuver, c.controller, c.speed_kph): m for c, m, _ in grid}
     brackets = {}
     for m, k in combos:
@@ -302,7 +319,7 @@ def _sweep(car, maneuvers, controllers, speeds_kph, resolution_kph, config, exec
         if not todo:
             break
         for case, metrics, _ in run_cases([Case(car, m, s, k) for (m, k), s in todo.items()], config,
-                                          desc="sweep refine", executor=executor, series=False):
+                                          desc="sweep refine", executor=executor, series=False, custom=custom):
             peaks[(case.maneuver, case.controller, case.speed_kph)] = metrics
             lo, hi = brackets[(case.maneuver, case.controller)]
             brackets[(case.maneuver, case.controller)] = [lo, case.speed_kph] if metrics["two_wheel_lift"] \
@@ -341,6 +358,9 @@ def sweep_markdown(study: dict) -> str:
         else:
             raise_ = "beyond the range" if r["rollover_speed_kph"] is None else "-"
         lines.append(f"| {r['maneuver']} | {r['controller']} | {lift} | {safe} | {raise_} |")
+    for name, src in study.get("controller_sources", {}).items():
+        lines += ["", f"{name}: {src['spec']} ({src['kind']} {src['origin']}, SHA-256 {src['sha256']}), settings "
+                      f"{src['settings'] or 'none (its defaults)'}"]
     return "\n".join(lines) + "\n"
 
 
