@@ -10,7 +10,6 @@ from rig.cli import EXIT_INPUT, main
 from rig.control.config import load_config
 from rig.control.loading import load_controller
 from rig.control.tuning import steady_cornering, tune
-import pytest
 
 import sim
 
