@@ -65,6 +65,8 @@ def test_plan_controllers_are_named_like_rig_runs_with_settings_from_a_table_or_
      'settings = {}\n[controller.py-pid-ltr]\nspec = "x"\n', "is not in controllers"),
     ('controllers = ["a", "b"]\n[controller.a]\nspec = "ctl/pid_ltr.py:PidLtr"\n'
      '[controller.b]\nspec = "ctl/pid_ltr.py:PidLtr"\nsettings = 3\n', "settings must be a table"),
+    ('controllers = ["ctl/pid_ltr.py:PidLtr", "py-pid-ltr"]\n[controller.py-pid-ltr]\nspec = "ctl/pid_ltr.py:PidLtr"\n',
+     "two controllers are named 'py-pid-ltr'"),
 ])
 def test_a_bad_plan_controller_is_refused_in_one_line_naming_the_plan(tmp_path, body, message):
     path = _plan(tmp_path, body)
@@ -102,3 +104,11 @@ def test_a_user_controller_campaign_on_the_emulated_car_names_its_source_everywh
     assert "## Controllers" in (out / "report" / "report.md").read_text()
     sil = json.loads((out / "sil_prediction.json").read_text())
     assert [r["controller"] for r in sil["rows"]] == ["soft"]
+
+
+def test_the_shipped_user_controller_plan_loads_its_controllers():
+    loaded = camp.load_plan(Path(__file__).resolve().parent.parent / "campaigns" / "user-controller.toml")
+    assert loaded.plan.controllers == ("none", "pid-ltr", "py-pid", "py-pid-early")
+    sources = loaded.sources()
+    assert sources["py-pid"]["sha256"] == sources["py-pid-early"]["sha256"]
+    assert sources["py-pid-early"]["settings"] == {"threshold": 0.4} and sources["py-pid"]["settings"] == {}
