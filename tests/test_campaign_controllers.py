@@ -112,3 +112,12 @@ def test_the_shipped_user_controller_plan_loads_its_controllers():
     sources = loaded.sources()
     assert sources["py-pid"]["sha256"] == sources["py-pid-early"]["sha256"]
     assert sources["py-pid-early"]["settings"] == {"threshold": 0.4} and sources["py-pid"]["settings"] == {}
+
+
+def test_a_plan_named_controller_keeps_its_name_when_pickled_to_a_worker(tmp_path):
+    import pickle
+    path = _plan(tmp_path, 'controllers = ["soft"]\n[controller.soft]\nspec = "ctl/pid_ltr.py:PidLtr"\n'
+                           'settings = { threshold = 0.45 }\n')
+    loaded = camp.load_plan(path).controller("soft")
+    again = pickle.loads(pickle.dumps(loaded))
+    assert again.name == "soft" and again.source == loaded.source

@@ -22,6 +22,7 @@ it is unpickled (a Dask worker); a file whose SHA-256 changed in between is refu
 """
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import importlib
 import importlib.metadata
@@ -107,6 +108,8 @@ def _reload(source: ControllerSource) -> LoadedController:
         raise ControllerLoadError(f"controller {source.spec}: its source {source.origin} has SHA-256 "
                                   f"{loaded.source.sha256} here; expected {source.sha256}, the file it was "
                                   "loaded from")
+    if loaded.source.name != source.name:  # a name a campaign plan's [controller.NAME] table gave it
+        loaded = LoadedController(dataclasses.replace(loaded.source, name=source.name), loaded.cls)
     return loaded
 
 
