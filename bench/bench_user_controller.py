@@ -6,6 +6,8 @@ runs as Python lanes of the batched SIL (plant, sensors, estimator and limits co
 called from Python every tick) and through the single-run SIL; the built-in `pid-ltr` runs in the
 batched compiled kernel (the baseline) and through the single-run SIL. Both give the same peaks
 (tests/test_user_controller.py). Targets: plain-Python >= 10 runs/s, compiled >= 100 runs/s batched.
+Measured at load 11 on 2 cores (default arguments): compiled 8.6 runs/s, plain-Python 4.4 runs/s (0.51 of it),
+single runs 0.14 / 0.16 runs/s; on a quiet machine the compiled batch made 134 runs/s (128 lanes).
 Run: .venv/bin/python bench/bench_user_controller.py [--lanes 64] [--compiled-lanes 512] [--single 2]
 """
 from __future__ import annotations
@@ -36,6 +38,7 @@ def main() -> None:
     ap.add_argument("--compiled-lanes", type=int, default=512)
     ap.add_argument("--single", type=int, default=2, help="single runs timed per controller")
     args = ap.parse_args()
+    load_before = os.getloadavg()[0]
     car = sim.load_preset("suv")
     man = sim.fishhook(car, 50 / 3.6, handwheel_03g_rad=sim.delta_03g(car), duration_s=6.0)
     plain = load_controller(f"{EXAMPLE}:PidLtr")
@@ -52,7 +55,8 @@ def main() -> None:
     single_p = _rate(lambda: [run_sil(car, man, plain, seed=i, stop_at_two_wheel_lift=False)
                               for i in range(args.single)], args.single)
 
-    print(f"load average {os.getloadavg()[0]:.2f} on {os.cpu_count()} cores (other jobs slow every figure)")
+    print(f"load average {load_before:.2f} before, {os.getloadavg()[0]:.2f} after, on {os.cpu_count()} cores "
+          "(other jobs slow every figure)")
     print(f"peak |LTR| plain-Python vs compiled, same lane: differ by {same:.2g}")
     print(f"compiled pid-ltr, batched, {args.compiled_lanes} lanes [baseline]: {compiled:.1f} runs/s  "
           f"(target {COMPILED_TARGET:.0f}: {compiled / COMPILED_TARGET:.2f} of it)")

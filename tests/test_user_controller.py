@@ -17,7 +17,7 @@ import pytest
 import sim
 from rig.cli import EXIT_FAILED, EXIT_INPUT, main
 from rig.control.config import load_config
-from rig.control.interface import ControllerEstimate, ControllerFault, check_torques, setting, settings
+from rig.control.interface import ControllerFault, check_torques, setting, settings
 from rig.control.loading import (ENTRY_POINT_GROUP, ControllerLoadError, load_controller, probe, read_settings)
 from rig.studies.sil import run_sil
 from rig.studies.sil_batch import Lane, run_lanes
