@@ -48,7 +48,8 @@ def responsibility_graph() -> dict[str, set[str]]:
 
 # The layers: each package (rig by subpackage) and the packages it may import. Bottom to top: the error
 # base; the run format and the vehicle model; the car's side of the wire; validation; the controller;
-# the rig on the bus and the studies in simulation, side by side; campaigns on the car; the CLI.
+# the rig on the bus and the studies in simulation, side by side; campaigns on the car (each run built by the
+# rig's rig.hil.runspec); the CLI.
 ALLOWED = {
     "rollover": set(),
     "runformat": {"rollover"},
@@ -58,7 +59,7 @@ ALLOWED = {
     "rig.control": {"rollover", "sim", "firmware_proto"},
     "rig.hil": {"rollover", "runformat", "sim", "firmware_proto", "validation", "rig.control"},
     "rig.studies": {"rollover", "runformat", "sim", "firmware_proto", "rig.control"},
-    "rig.campaign": {"rollover", "runformat", "sim", "firmware_proto", "validation", "rig.control",
+    "rig.campaign": {"rollover", "runformat", "sim", "firmware_proto", "validation", "rig.control", "rig.hil",
                      "rig.studies"},
     "rig.cli": {"rollover", "runformat", "sim", "firmware_proto", "validation", "rig.control", "rig.hil",
                 "rig.studies", "rig.campaign"},

@@ -6,11 +6,13 @@ import math
 
 import sim
 from rig.cli import CliError
+from rig.hil import entry_speed
+from rollover.settings import ConfigError
 from rig.cli.options import number, output_dir, preset_or_file, out_path, maneuver_name
 
 # entry speeds, full-scale equivalent: NHTSA's rollover maneuvers enter at 35-80 km/h; no road car is
 # tested for rollover above 250 km/h, and 0.1 km/h is a car standing still
-FULL_SCALE_SPEED_KPH = (0.1, 250.0)
+FULL_SCALE_SPEED_KPH = entry_speed.FULL_SCALE_SPEED_KPH
 SPEED_KPH = number(0.0, 1000.0, "km/h", "an entry speed; then held to 0.1-250 km/h full-scale equivalent",
                    lo_open=True)
 DT_MS = number(0.01, 100.0, "ms", "below 0.01 ms a maneuver is millions of steps and gigabytes of series; and at most "
@@ -51,34 +53,11 @@ def load_car(spec: str) -> sim.VehicleParams:
 
 def resolve_speed(car: sim.VehicleParams, speed_kph: float, basis: str,
                   limit_mps: float | None = None, limit_why: str = "") -> tuple[float, str]:
-    """The car's entry speed in m/s and a sentence saying how it was read.
-
-    The speed, as a full-scale equivalent, must be within FULL_SCALE_SPEED_KPH, and on the car within
-    limit_mps when given (rig run: the fastest its wheel-speed frames can report)."""
-    scaled = car.scale.length_ratio != 1.0
-    lo_kph, hi_kph = FULL_SCALE_SPEED_KPH
-    full_kph = speed_kph
-    if basis == "car" or (basis == "auto" and not scaled):
-        full_kph = sim.full_scale_speed_mps(car, speed_kph / 3.6) * 3.6 if scaled else speed_kph
-    if not (math.isfinite(full_kph) and lo_kph <= full_kph <= hi_kph):
-        raise CliError(f"--speed-kph {speed_kph:g}: expected a full-scale-equivalent entry speed in "
-                       f"[{lo_kph:g}, {hi_kph:g}] km/h (NHTSA's rollover maneuvers enter at 35-80 km/h), got "
-                       f"{full_kph:.4g} km/h full-scale equivalent")
-    if basis == "auto":
-        basis = "full-scale" if scaled else "car"
-    if basis == "full-scale":
-        speed = sim.car_speed_mps(car, speed_kph / 3.6)
-        note = (f"{speed_kph:g} km/h full-scale equivalent = {speed * 3.6:.2f} km/h on {car.name} "
-                f"(Froude, lambda_L = {car.scale.length_ratio:g})") if scaled else f"{speed_kph:g} km/h"
-    else:
-        speed = speed_kph / 3.6
-        note = f"{speed_kph:g} km/h on {car.name}"
-        if scaled:
-            note += f" (= {sim.full_scale_speed_mps(car, speed) * 3.6:.1f} km/h full-scale equivalent)"
-    if limit_mps is not None and not speed <= limit_mps:
-        raise CliError(f"--speed-kph {speed_kph:g}: expected an entry speed of {car.name} up to its limit of "
-                       f"{limit_mps * 3.6:.3g} km/h ({limit_why}), got {speed * 3.6:.4g} km/h on the car")
-    return speed, note
+    """The car's entry speed in m/s and a sentence saying how it was read (rig.hil.entry_speed), or a CliError."""
+    try:
+        return entry_speed.resolve_speed(car, speed_kph, basis, limit_mps, limit_why)
+    except ConfigError as exc:
+        raise CliError(str(exc)) from None
 
 
 def peak_rows(pk: dict, car: sim.VehicleParams) -> list[tuple[str, str]]:

@@ -24,9 +24,11 @@ import sim
 from rig.control.config import ControllerConfig, config_from_dict, load_config
 from rig.control.loading import LoadedController, load_controller, probe
 from rig.hil.busconfig import BusConfig
+from rig.hil.entry_speed import resolve_speed
 from rig.hil.loop import LoopConfig
 from rig.hil.scheduler import RealtimeRequest
 from rig.hil.session import RunSpec, SessionConfig
+from rollover.outdir import check_output_dir
 from rollover.settings import ConfigError, from_mapping
 
 DEFAULT_RT_PRIORITY = 50
@@ -165,23 +167,28 @@ class RunRequest:
     log_formats: tuple[str, ...] = ("blf",)
 
 
+def _load_car(source: str, what: str) -> sim.VehicleParams:
+    try:
+        return sim.load_car(source)
+    except sim.ConfigError as exc:
+        raise ConfigError(f"--{what.replace('_', '-')}: {exc}") from None
+
+
 def build_run_spec(req: RunRequest) -> RunSpec:
     """The run's full specification (see the module docstring for what is checked before any work)."""
-    from rig.cli.sim_cmd import load_car, resolve_speed  # the speed rule's one implementation
-    car = load_car(req.car)
+    car = _load_car(req.car, "car")
     loaded = req.controller if isinstance(req.controller, LoadedController) else load_controller(req.controller)
     config = controller_config(loaded, req.controller_settings_source)
     config.for_car(car)  # a rate or scale the car cannot take: ConfigError
     if loaded.builtin is None:
         probe(loaded, car, 1.0 / config.for_car(car).rate_hz)  # before any bus or car: exit 2
-    from rig.cli.options import output_dir
-    output_dir(req.runs_dir, "--runs-dir")
+    check_output_dir(req.runs_dir, "--runs-dir")
     speed, note = resolve_speed(car, req.speed_kph, req.speed_basis, *car_speed_limit(car))
     kwargs: dict = {"direction": 1 if req.direction == "left" else -1, "handwheel_03g_rad": sim.delta_03g(car)}
     if req.duration_s is not None:
         kwargs["duration_s"] = req.duration_s
     maneuver = sim.build_maneuver(req.maneuver, car, speed, **kwargs)
-    driven = load_car(req.emulate_car) if req.emulate_car else None
+    driven = _load_car(req.emulate_car, "emulate_car") if req.emulate_car else None
     return RunSpec(bus=req.bus, car=car, maneuver=maneuver, controller=loaded.builtin or loaded,
                    controller_config=config, loop=req.loop, session=req.session, runs_dir=req.runs_dir,
                    speed_note=note, duration_s=req.duration_s, rerun_connect=req.rerun_connect,
