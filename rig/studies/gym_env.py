@@ -21,7 +21,9 @@ true LTR, not the estimate (a training signal; the policy still sees only the es
 
 RolloverVecEnv is vectorised on the batched plant itself: its lanes are rig.studies.sil_batch lanes, every lane
 advanced by one compiled call per step, each with its own noise stream and its own tick (a lane that ends is
-reset on the next step, gymnasium's NEXT_STEP autoreset). RolloverEnv is one lane as a gymnasium.Env (for
+reset on the next step, gymnasium's NEXT_STEP autoreset); the lanes of a step run one after the other on one core.
+Measured at load 11.5 on 2 cores with zero actions on the 6 s SUV fishhook: 64 lanes step at 569 steps/s (36,000
+lane-ticks/s, 6.1 episodes/s), one lane at 1,714 steps/s. RolloverEnv is one lane as a gymnasium.Env (for
 gymnasium's env checker and single-env libraries). A lane of the environment driven by a controller's
 actions gives the numbers of rig.studies.sil_batch.run_lanes for that controller and seed
 (tests/test_gym_env.py ties them).
