@@ -17,7 +17,7 @@ import pytest
 import sim
 from rig.cli import EXIT_FAILED, EXIT_INPUT, main
 from rig.control.config import load_config
-from rig.control.interface import ControllerEstimate, ControllerFault, check_torques, setting, settings
+from rig.control.interface import ControllerFault, check_torques, setting, settings
 from rig.control.loading import (ENTRY_POINT_GROUP, ControllerLoadError, load_controller, probe, read_settings)
 from rig.studies.sil import run_sil
 from rig.studies.sil_batch import Lane, run_lanes
@@ -292,7 +292,7 @@ def test_read_settings_names_the_file(tmp_path):
     (["--controller", "c.py:Constant", "--controller-config", "s.toml"], "torque_Nm"),
     (["--controller", "c.py:Constant", "--controller-config", "absent.toml"], "absent.toml"),
     (["--controller", "pid-ltr", "--controller-config", "s.toml"], "s.toml"),
-    (["--controller", "c.py:Constant", "--sweep"], "--sweep"),
+    (["--controller", "c.py:Constant", "--controller-config", "s.toml", "--sweep"], "torque_Nm"),
     (["--monte-carlo", "2", "--mc-controllers", "none", "nope"], "unknown controller 'nope'"),
 ])
 def test_rig_sil_refuses_a_bad_controller_before_any_work(argv, says, tmp_path, monkeypatch, capsys):
