@@ -108,9 +108,9 @@ def test_the_first_screen_summarises_every_run_with_its_verdict(tmp_path):
     head = md[:md.index("## Run 1")]
     assert "FAIL: 1 of 2 runs pass" in head and "## Summary" in head
     assert "good: PASS" in head and "bad: FAIL (" in head
-    assert "roll angle peak [deg]" in head and "LTR estimate peak [-]" in head
+    assert "roll angle peak (deg)" in head and "LTR peak (-)" in head
     assert "- **log**: ../good/frames.log" in md
     html_text = paths["html"].read_text()
     assert html_text.index("Summary") < html_text.index("Run 1")
     from validation.report import axis_label
-    assert axis_label("ltr_est", "1") == "LTR estimate [-]" and axis_label("roll_rad", "rad") == "roll angle [deg]"
+    assert axis_label("ltr_est", "1") == "LTR (-)" and axis_label("roll_rad", "rad") == "roll angle (deg)"

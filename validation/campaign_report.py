@@ -40,7 +40,8 @@ from runformat.provenance import provenance  # noqa: E402
 from runformat.run import RunFormatError  # noqa: E402
 from runformat.trace import read_trace  # noqa: E402
 
-from .report import _html_table, _img, _md_table  # noqa: E402
+from .report_html import html_table, img_tag  # noqa: E402
+from .report_markdown import md_table  # noqa: E402
 
 SCHEMA = "rig-campaign-report/1"
 METRICS = {  # key -> (title, display unit, factor from SI)
@@ -250,7 +251,7 @@ def _cell(m: dict, key: str) -> str:
 
 def table_columns() -> list[str]:
     cols = ["maneuver", "speed", "controller", "n"]
-    for key, (title, unit, _) in METRICS.items():
+    for title, unit, _ in METRICS.values():
         cols += [f"{title} [{unit}] car", "SIL"]
     return cols
 
@@ -348,16 +349,12 @@ INTRO = ("Each cell: the car's mean over the repeats ± the half-width of its 95
          "prediction (and its effect). Figures over the maneuver phase from the rig's estimates.")
 
 
-def _md_escape(cells: list[str]) -> list[str]:
-    return [c.replace("|", "\\|") for c in cells]
-
-
 def markdown(doc: dict, plots: list[Path], out_dir: Path) -> str:
     c = doc["counts"]
     lines = [f"# Campaign {doc['campaign']}", "",
              f"Car: {'emulated ' + doc['driven_car'] if doc['emulated'] else 'real car'}; rig model and SIL: "
              f"{doc['model_car']}; runs done {c['done']} of {sum(c.values())}; order seed {doc['order_seed']}.", "",
-             INTRO, "", _md_table(_md_escape(table_columns()), table_rows(doc)), ""]
+             INTRO, "", md_table(table_columns(), table_rows(doc)), ""]
     v = doc["validation"]
     if v:
         cols, rows = validation_rows(doc)
@@ -365,7 +362,7 @@ def markdown(doc: dict, plots: list[Path], out_dir: Path) -> str:
                   f"ISO/TS 18571 R per channel (* key), mean ± 95 % t half-width over each test's repeats. "
                   f"validation.report's own repeat grouping {'agrees' if v['grouping_agrees'] else 'DISAGREES'} "
                   f"with the campaign's. Full report: {Path(v['report']).relative_to(out_dir)}", "",
-                  _md_table(cols, rows), ""]
+                  md_table(cols, rows), ""]
     lines += ["## Plots", ""] + [f"![{p.stem}]({p.relative_to(out_dir)})" for p in plots]
     return "\n".join(lines) + "\n"
 
@@ -379,13 +376,13 @@ def html_page(doc: dict, plots: list[Path]) -> str:
              f"<h1>Campaign {h.escape(doc['campaign'])}</h1>",
              f"<p>Car: {h.escape('emulated ' + doc['driven_car'] if doc['emulated'] else 'real car')}; rig model and "
              f"SIL: {h.escape(doc['model_car'])}; runs done {c['done']} of {sum(c.values())}.</p>",
-             f"<p>{h.escape(INTRO)}</p>", _html_table(table_columns(), table_rows(doc))]
+             f"<p>{h.escape(INTRO)}</p>", html_table(table_columns(), table_rows(doc))]
     if doc["validation"]:
         cols, rows = validation_rows(doc)
         parts += ["<h2>Model validation over the repeats</h2>",
                   f"<p>Repeat grouping of validation.report {'agrees' if doc['validation']['grouping_agrees'] else 'DISAGREES'}"
-                  f" with the campaign's.</p>", _html_table(cols, rows)]
-    parts += ["<h2>Plots</h2>"] + [_img(p) for p in plots]
+                  f" with the campaign's.</p>", html_table(cols, rows)]
+    parts += ["<h2>Plots</h2>"] + [img_tag(p) for p in plots]
     return "\n".join(parts) + "\n"
 
 

@@ -131,3 +131,45 @@ def summarise(runs: Sequence[Mapping[str, ChannelScore]]) -> dict[str, dict[str,
             out[channel][fig] = {"mean": float(np.mean(v)), "std": float(np.std(v, ddof=1)) if v.size > 1 else 0.0,
                                  "min": float(np.min(v)), "max": float(np.max(v))}
     return out
+
+
+@dataclass(frozen=True)
+class CorridorCheck:
+    """Whether the ISO/TS 18571 corridors say anything about a channel's variation.
+
+    The corridors' half-widths are fractions of max|T| (a0 inner, b0 outer), so a signal far from zero
+    relative to its variation (a wheel speed of 100 +/- 5 rad/s) has corridors wider than what it does:
+    with b0 max|T| at or above the measured range (max T - min T), a simulation anywhere within the
+    signal's whole span earns corridor credit, and the grade says little about the dynamics. `offset_ratio`
+    is max|T| / (max T - min T) (0.5 for a signal symmetric about zero, 1 for one from zero to its peak);
+    `flat_r` the rating a constant at the measured mean reaches, the score one gets for nothing."""
+
+    offset_ratio: float
+    outer_over_range: float  # b0 max|T| / (max T - min T)
+    flat_r: float
+    meaningless: bool  # outer_over_range >= 1
+
+    def as_dict(self) -> dict:
+        return {"offset_ratio": self.offset_ratio, "outer_over_range": self.outer_over_range,
+                "flat_r": self.flat_r, "meaningless": self.meaningless}
+
+    def sentence(self) -> str:
+        """What the report prints beside the score ('' when the corridors are meaningful)."""
+        if not self.meaningless:
+            return ""
+        return (f"corridor wider than the signal's variation (max|T| {self.offset_ratio:.1f} x its range; outer "
+                f"corridor {self.outer_over_range:.1f} x the range): a constant at the measured mean scores "
+                f"R = {self.flat_r:.3f}")
+
+
+def corridor_check(t_s: np.ndarray, measured: np.ndarray,
+                   iso_params: iso18571.IsoParams = iso18571.IsoParams()) -> CorridorCheck:
+    """CorridorCheck of a measured channel on its uniform grid t_s."""
+    m = np.asarray(measured, float)
+    span = float(np.max(m) - np.min(m))
+    peak = float(np.max(np.abs(m)))
+    ratio = peak / span if span > 0 else math.inf
+    dt = float(np.mean(np.diff(np.asarray(t_s, float))))
+    flat = iso18571.rate(m, np.full_like(m, float(np.mean(m))), dt, iso_params).overall
+    outer = iso_params.b0 * ratio
+    return CorridorCheck(ratio, outer, float(flat), bool(outer >= 1.0))
