@@ -2,32 +2,62 @@
 
 A model identical to the car still scores below 1: the measured side carries the sensors' white noise and
 quantisation, the roll angle is integrated gyro noise, and the model is driven by a noisy steering
-feedback. Per draw, the car is taken to be the model (the run's model parameters) driven by the measured
-steering plus a draw of its noise; its output goes through the sensors (firmware_proto.sensors, at the
+feedback. The floor's car is the model (the run's model parameters) driven by the measured steering with
+its noise filtered out (smooth_steer); its output goes through the sensors (firmware_proto.sensors, at the
 noise each sensor frame shows on the log's straight segment, the DBC's quantisation, no latency: the
-alignment takes a latency out) at the logged frames' own times, then through validation.measured as the log
-did; the model driven by what that measures is scored against it exactly as the report scores the run
+alignment takes a latency out) at the logged frames' own times, and its steering feedback is that steering
+plus a draw of the feedback's noise (as it shows on the straight segment); then validation.measured as for
+the log. The model driven by what that measures is scored against it exactly as the report scores the run
 (validation.analysis.scored_series: the grid, the low-pass, the rating's parameters). The floor is the mean
 R over FLOOR_DRAWS draws, with their minimum and maximum; the measurement chain's pieces are
-validation.structure's (noise_models, steer_noise, floor_measured), the model-structure verdict's floor.
+validation.structure's (noise_models, steer_noise, floor_measured).
 
-Not in the floor: the logging jitter between a sample and its timestamp, sensor bias drift and latency, and
-any error of the brake inputs; a real car's floor is lower still. A run's R above its floor is chance (the
-draw of noise the log holds is one draw too).
+Measured (tests/test_validation_report_paper.py, the test factory's car reported against itself): the
+perfect model's R within 0.006 of the floor for every IMU channel, at the factory's sensor noise (a_y 0.965
+against 0.966) and at four times it (a_y 0.874 against 0.874, LTR 0.883 against 0.883). Not in the floor:
+the logging jitter between a sample and its timestamp, sensor bias drift and latency, any error of the
+brake inputs; a real car's floor is lower still. A run's R above its floor is chance (the log holds one
+draw of the noise too).
 """
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass, replace
+from types import MappingProxyType
 
 import numpy as np
+from scipy import signal as sps
 
 from .analysis import RunAnalysis, scored_series
 from .config import ValidationConfig
+from .decode import DecodedLog
 from .resim import resimulate_inputs
 from .scores import score_channel
 from .structure import floor_measured, noise_models, steer_noise
 
 FLOOR_DRAWS = 6
+STEER_SMOOTH_HZ = 10.0
+
+
+def smooth_steer(t_s: np.ndarray, steer_rad: np.ndarray, onset_s: float,
+                 corner_hz: float = STEER_SMOOTH_HZ) -> np.ndarray:
+    """The measured steering without its noise, as near as a zero-phase 2nd-order Butterworth low-pass at
+    corner_hz gets it, relative to the straight segment's median and zero before the first steer at onset_s
+    (times relative to t = 0). The model starts driving straight: a constant non-zero angle (the median of a
+    noisy straight segment, 1.5 mrad with 4 mrad of noise) would make it roll on the straight segment the
+    gyro's bias is taken from, and the roll angle integrated from it would drift; the filter alone would
+    move the wheels before the onset for the same effect."""
+    steer = np.asarray(steer_rad, float)
+    rate = (t_s.size - 1) / float(t_s[-1] - t_s[0])
+    out = steer.copy()
+    if t_s.size >= 16 and corner_hz < 0.45 * rate:
+        b, a = sps.butter(2, corner_hz, fs=rate)
+        out = sps.filtfilt(b, a, steer)
+    straight = t_s < onset_s
+    if straight.any():
+        out = out - float(np.median(steer[straight]))
+        out[straight] = 0.0
+    return out
 
 
 @dataclass(frozen=True)
@@ -55,15 +85,21 @@ def noise_floor(a: RunAnalysis, config: ValidationConfig, draws: int = FLOOR_DRA
     models = noise_models(a.decoded, m, t0, a.source.dbc)
     steer = steer_noise(a.decoded, m, t0, a.source.dbc)
     rng = np.random.default_rng(seed)
+    frames = a.decoded["STEER_MEAS"]
+    steer_t = frames.t_s - t0
+    smooth = smooth_steer(steer_t, frames["steer_angle_rad"], m.steer_onset_s)
+    truth = resimulate_inputs(params, replace(m.inputs, steer_t_s=steer_t, steer_rad=smooth,
+                                              speed0_mps=float(a.simulated.result["speed_mps"][0])),
+                              m.t_start_s, m.t_end_s)
     r: dict[str, list[float]] = {name: [] for name in a.scores}
     for _ in range(draws):
-        noisy = m.inputs.steer_rad + rng.normal(0.0, steer.noise_std, m.inputs.steer_rad.shape)
+        noisy = smooth + rng.normal(0.0, steer.noise_std, smooth.shape)
         if steer.resolution > 0:
             noisy = np.round(noisy / steer.resolution) * steer.resolution
-        truth = resimulate_inputs(params, replace(m.inputs, steer_rad=noisy,
-                                                  speed0_mps=float(a.simulated.result["speed_mps"][0])),
-                                  m.t_start_s, m.t_end_s)
-        syn = floor_measured(a.decoded, m, a.source.car, truth.result, truth.t_s, t0, models, periods, rng,
+        decoded = DecodedLog(MappingProxyType({**a.decoded.messages, "STEER_MEAS": dataclasses.replace(
+            frames, values=MappingProxyType({**frames.values, "steer_angle_rad": noisy}))}),
+            a.decoded.unknown_ids, a.decoded.log)
+        syn = floor_measured(decoded, m, a.source.car, truth.result, truth.t_s, t0, models, periods, rng,
                              fusion_time_constant_s=config.roll.fusion_time_constant_s,
                              bias_margin_s=config.roll.bias_margin_s)
         model = resimulate_inputs(params, syn.inputs, m.t_start_s, m.t_end_s)

@@ -68,9 +68,10 @@ class Figure:
 def _save(fig, plot_dir: Path, stem: str, section: str, kind: str, channel: str | None) -> Figure:
     fig.tight_layout()
     paths = {ext: plot_dir / f"{stem}.{ext}" for ext in FORMATS}
-    for ext, path in paths.items():
-        # no creation date in SVG and PDF: the same run gives the same files
-        fig.savefig(path, dpi=PNG_DPI, metadata={"Date": None} if ext in ("svg", "pdf") else None)
+    # text stays text (SVG) and TrueType (PDF), editable in a paper; no creation date: a run gives the same files
+    with matplotlib.rc_context({"svg.fonttype": "none", "pdf.fonttype": 42, "svg.hashsalt": stem}):
+        for ext, path in paths.items():
+            fig.savefig(path, dpi=PNG_DPI, metadata={"Date": None} if ext in ("svg", "pdf") else None)
     plt.close(fig)
     return Figure(stem, section, kind, channel, paths["png"], paths["svg"], paths["pdf"])
 
@@ -92,7 +93,7 @@ def plot_channel(a: RunAnalysis, name: str, config: ValidationConfig, plot_dir: 
     ax.set_title(f"{TITLES.get(name, name)}, {a.source.label}: R = {sc.iso.overall:.3f} ({sc.iso.grade})",
                  fontsize=10)
     ax.set_ylabel(axis_label(name, a.measured[name].unit))
-    ax.legend(fontsize=8, loc="best")
+    ax.legend(fontsize=8, loc="upper right")
     ax.grid(alpha=0.3)
     ax_err.plot(grid, (s - m) * k, color="C2", lw=0.8)
     ax_err.axhline(0, color="0.5", lw=0.6)
@@ -118,7 +119,7 @@ def plot_inputs(a: RunAnalysis, plot_dir: Path, stem: str, section: str) -> Figu
                   label=f"{w} commanded")
         ax_b.plot(t_sim, res[f"brake_torque_{w}_Nm"], color=f"C{i}", lw=0.8, ls="--", label=f"{w} delivered (model)")
     ax_b.set_ylabel("brake torque (N m)")
-    ax_b.legend(fontsize=7, ncol=4, loc="best")
+    ax_b.legend(fontsize=7, ncol=4, loc="upper right")
     radius = a.source.car.wheel.radius_m
     wheels = [a.measured[f"wheel_speed_{w}_radps"] for w in sim.WHEELS]
     ax_v.plot(wheels[0].t_s, np.mean([w.values for w in wheels], axis=0) * radius, color="C0", lw=1.0,
@@ -127,7 +128,7 @@ def plot_inputs(a: RunAnalysis, plot_dir: Path, stem: str, section: str) -> Figu
     ax_v.set_ylabel("speed (m/s)")
     ax_v.set_xlabel(TIME_LABEL)
     for ax in (ax_s, ax_v):
-        ax.legend(fontsize=8, loc="best")
+        ax.legend(fontsize=8, loc="upper right")
     for ax in (ax_s, ax_b, ax_v):
         ax.grid(alpha=0.3)
         ax.set_xlim(a.measured.t_start_s, a.measured.t_end_s)
@@ -152,7 +153,7 @@ def plot_corridor(analyses: Sequence[RunAnalysis], name: str, plot_dir: Path, st
     ax.set_xlabel(TIME_LABEL)
     ax.set_ylabel(axis_label(name, analyses[0].measured[name].unit))
     ax.grid(alpha=0.3)
-    ax.legend(fontsize=8)
+    ax.legend(fontsize=8, loc="upper right")
     return _save(fig, plot_dir, stem, section, "corridor", name)
 
 
