@@ -183,9 +183,10 @@ def test_the_html_report_renders_in_a_headless_browser(report, tmp_path):
     _, paths, _ = report
     page = tmp_path / "probe.html"
     page.write_text(paths["html"].read_text().replace("</body>", PROBE + "</body>"))
+    # its own profile: a second chromium on a shared one hands the page to the first and waits for it
     out = subprocess.run([CHROMIUM, "--headless", "--no-sandbox", "--disable-gpu", "--virtual-time-budget=10000",
-                          "--window-size=1280,900", "--dump-dom", page.as_uri()],
-                         capture_output=True, text=True, timeout=120)
+                          f"--user-data-dir={tmp_path / 'profile'}", "--window-size=1280,900", "--dump-dom",
+                          page.as_uri()], capture_output=True, text=True, timeout=300)
     found = re.search(r'<pre id="probe">([^<]*)</pre>', out.stdout)
     assert found, out.stderr[-2000:]
     probe = json.loads(found.group(1).replace("&quot;", '"').replace("&amp;", "&"))
