@@ -106,8 +106,8 @@ def test_the_corridor_check_tells_an_offset_signal_from_one_about_zero():
     assert offset.meaningless and offset.offset_ratio == pytest.approx(10.5, rel=1e-3)
     assert not about_zero.meaningless and about_zero.offset_ratio == pytest.approx(0.5, rel=1e-3)
     assert not one_sided.meaningless and one_sided.offset_ratio == pytest.approx(1.0, rel=1e-3)
-    # the flat line at the mean earns the offset signal a fair grade for nothing; about zero it is poor
-    assert offset.flat_r > 0.65 > 0.55 > about_zero.flat_r
+    # the flat line at the mean earns the offset signal a "good" grade for nothing; about zero it is poor
+    assert offset.flat_r > 0.85 and about_zero.flat_r < 0.4
 
 
 def _scaled(sensors, k):
