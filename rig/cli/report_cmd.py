@@ -7,10 +7,11 @@ from rig.cli.options import input_file, output_dir, preset_or_file, usable_path,
 
 
 def register(sub) -> None:
-    p = sub.add_parser("report", help="validate the 8-DOF model against logged runs (HTML, Markdown, JSON, rrd)",
+    p = sub.add_parser("report", help="validate the 8-DOF model against logged runs (HTML, Markdown, JSON, CSV/Parquet, rrd)",
                        description="Re-simulate each run with its measured inputs and score the model per channel "
-                                   "(RMSE, peaks, Pearson r, ISO/TS 18571). Several runs of one test give means, "
-                                   "spreads and corridor plots.")
+                                   "(RMSE, peaks, Pearson r, ISO/TS 18571 with each channel's noise floor). Several runs "
+                                   "of one test give means, spreads and corridor plots; figures as PNG, SVG "
+                                   "and PDF, the aligned series as CSV and Parquet.")
     add_source_arguments(p)
     p.add_argument("--out", type=out_path, default=Path("report"), help="output directory (default: ./report)")
     p.add_argument("--reference", choices=("car", "full-scale"), default="car",
@@ -56,5 +57,7 @@ def run(args) -> int:
     doc = json.loads(paths["scores"].read_text())
     for line in summary_lines(doc):
         print(line)
-    print(f"wrote {paths['html']}, {paths['markdown']}, {paths['scores']}, {paths['rrd']}")
+    print(f"wrote {paths['html']}, {paths['markdown']}, {paths['scores']}, {paths['rrd']}, "
+          f"{len(paths['figures'])} figures in {Path(args.out) / 'plots'} (PNG, SVG, PDF), "
+          f"{len(paths['series'])} series tables in {Path(args.out) / 'series'} (CSV, Parquet)")
     return 0 if doc["passed"] else 1
