@@ -114,9 +114,9 @@ def cycles(graph: dict[str, set[str]]) -> list[list[str]]:
 
 def test_cycle_finder_finds_a_planted_circle():
     graph = import_graph()
-    graph["rig.hil.record"] = graph["rig.hil.record"] | {"rig.hil.telemetry"}
-    graph["rig.hil.telemetry"] = graph["rig.hil.telemetry"] | {"rig.hil.record"}  # the circle this module guards against
-    assert ["rig.hil.record", "rig.hil.telemetry"] in cycles(graph)
+    graph["rig.hil.record_writer"] = graph["rig.hil.record_writer"] | {"rig.hil.telemetry"}
+    graph["rig.hil.telemetry"] = graph["rig.hil.telemetry"] | {"rig.hil.record_writer"}  # the circle this module guards against
+    assert ["rig.hil.record_writer", "rig.hil.telemetry"] in cycles(graph)
 
 
 def test_cycle_finder_sees_relative_imports():

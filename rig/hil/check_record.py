@@ -104,8 +104,8 @@ def utc_now() -> tuple[str, float]:
 
 
 def record_path(checks_dir: Path, car: sim.VehicleParams) -> Path:
-    from rig.hil.record import _slug  # the run directories' rule for a name taken from data
-    return Path(checks_dir) / f"{_slug(car.name)}.check.json"
+    from rig.hil.record_dir import slug  # the run directories' rule for a name taken from data
+    return Path(checks_dir) / f"{slug(car.name)}.check.json"
 
 
 def write_record(record: CheckRecord, checks_dir: Path, car: sim.VehicleParams) -> Path:
