@@ -36,6 +36,7 @@ twin and MF4) reads with twin null and no frames_mf4.
 from __future__ import annotations
 
 import dataclasses
+import enum
 import hashlib
 import json
 import math
@@ -57,6 +58,59 @@ TRACE_FORMATS = ("arrow-ipc-file", "arrow-ipc-stream")
 
 class RunFormatError(InputError, ValueError):
     """A run.json (or a value for one) that breaks the contract; the message names the field."""
+
+
+class RunState(enum.StrEnum):
+    """How a run stands. run.json's `status` is the state's value, an aborted run's followed by ": <why>"
+    (RunStatus); a str-valued enum, so the text written is what plain strings gave and a reader may
+    compare the status with "complete"."""
+
+    RUNNING = "running"
+    COMPLETE = "complete"
+    ABORTED = "aborted"
+
+
+@dataclass(frozen=True)
+class RunStatus:
+    """A run's status, typed: its state and, for an aborted run, why (`str()` is run.json's text).
+
+        RunStatus.parse("aborted: lost the car")  ->  RunStatus(RunState.ABORTED, "lost the car")
+        str(RunStatus.aborted("stopped: Ctrl-C"))  ->  "aborted: stopped: Ctrl-C"
+    """
+
+    state: RunState
+    reason: str = ""
+
+    def __post_init__(self) -> None:
+        if (self.state is RunState.ABORTED) != bool(self.reason):
+            raise RunFormatError(f"status: {self.state.value!r} with reason {self.reason!r}; expected a reason "
+                                 "for an aborted run and none otherwise")
+
+    @classmethod
+    def aborted(cls, reason: str) -> RunStatus:
+        return cls(RunState.ABORTED, reason)
+
+    @property
+    def ok(self) -> bool:
+        return self.state is RunState.COMPLETE
+
+    def __str__(self) -> str:
+        return f"{self.state.value}: {self.reason}" if self.reason else self.state.value
+
+    @classmethod
+    def parse(cls, text: Any, where: str = "status") -> RunStatus:
+        """The status of run.json's text. "complete; <why>" (a run whose disarm met a bus error, as rig-run/3
+        and older wrote it) reads as aborted for that reason."""
+        if isinstance(text, str):
+            state, sep, reason = text.partition(": ")
+            if not sep and text in (RunState.RUNNING, RunState.COMPLETE):
+                return cls(RunState(text))
+            if sep and state == RunState.ABORTED and reason:
+                return cls.aborted(reason)
+            state, sep, reason = text.partition("; ")
+            if sep and state == RunState.COMPLETE and reason:
+                return cls.aborted(reason)
+        raise RunFormatError(f"{where}: {text!r}; expected \"running\", \"complete\" or \"aborted: <why>\"")
 
 
 def sha256_text(text: str) -> str:
@@ -259,7 +313,20 @@ class FilesRecord:
 
 _TOP = ("schema", "status", "started_utc", "ended_utc", "t0_epoch_s", "t0_mono_s", "car", "driven_car", "config",
         "dbc", "files", "software", "twin")
-TWIN_STATUSES = ("off", "waiting", "running", "complete", "dropped", "failed")
+
+
+class TwinStatus(enum.StrEnum):
+    """What the model's twin (rig.hil.twin) did: run.json's twin.status (str-valued, so the text is unchanged)."""
+
+    OFF = "off"
+    WAITING = "waiting"
+    RUNNING = "running"
+    COMPLETE = "complete"
+    DROPPED = "dropped"
+    FAILED = "failed"
+
+
+TWIN_STATUSES = tuple(s.value for s in TwinStatus)
 
 
 @dataclass(frozen=True)
@@ -332,6 +399,14 @@ class RunRecord:
     twin: TwinRecord | None = None
     schema: str = SCHEMA
 
+    def __post_init__(self) -> None:
+        RunStatus.parse(self.status)
+
+    @property
+    def run_status(self) -> RunStatus:
+        """`status`, typed (RunStatus.parse)."""
+        return RunStatus.parse(self.status)
+
     def path(self, run_dir: str | Path, name: str) -> Path:
         """A file of this run: run_dir / name, refused if it would leave run_dir."""
         root = Path(run_dir).resolve()
@@ -387,8 +462,10 @@ class RunRecord:
             files = FilesRecord.from_dict(_take(doc, "files", dict, w, False, {}), w + " files")
         except RunFormatError as exc:
             raise RunFormatError(str(exc) if str(exc).startswith(w) else f"{w} {exc}") from None
+        status = _take(doc, "status", str, w)
+        RunStatus.parse(status, f"{w} status")
         return cls(
-            status=_take(doc, "status", str, w), car=CarRecord.from_dict(_take(doc, "car", dict, w), w + " car"),
+            status=status, car=CarRecord.from_dict(_take(doc, "car", dict, w), w + " car"),
             dbc=dbc, driven_car=driven, emulated=emulated,
             maneuver=ManeuverRecord.from_dict(man, w + " config.maneuver") if man is not None else None,
             driver=str(config.get("driver", "scripted")), controller=str(controller_name),

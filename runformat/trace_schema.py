@@ -10,6 +10,7 @@ process stays light.
 """
 from __future__ import annotations
 
+import enum
 from collections.abc import Mapping
 from typing import Any, NamedTuple
 
@@ -24,8 +25,25 @@ def _wheel(prefix: str, suffix: str) -> list[str]:
     return [f"{prefix}_{w}{suffix}" for w in WHEELS]
 
 
+class SessionPhase(enum.StrEnum):
+    """A phase of a run's session (rig.hil.session), as the trace's `phase` column and the loop's TickPlan name it.
+
+    A str-valued enum: its values are the trace's dictionary, so trace.arrow's bytes are what plain strings
+    gave. The order is the dictionary's and a phase's code is its index: a new phase goes last, so the codes
+    of old traces keep their meaning."""
+
+    CONNECT = "connect"
+    CALIBRATE = "calibrate"
+    ARM = "arm"
+    APPROACH = "approach"
+    MANEUVER = "maneuver"
+    STOP = "stop"
+    DONE = "done"
+    BRAKE = "brake"
+
+
 # Per-tick trace columns: name -> Arrow type. Phases are dictionary-encoded strings.
-SESSION_PHASES = ("connect", "calibrate", "arm", "approach", "maneuver", "stop", "done", "brake")  # new ones last: the codes of old traces keep their meaning
+SESSION_PHASES = tuple(p.value for p in SessionPhase)
 MANEUVER_PHASES = ("none", "wait", "ramp", "dwell", "countersteer", "hold", "return", "done")
 _F, _B = pa.float64(), pa.bool_()
 _DICT = pa.dictionary(pa.int8(), pa.string())
@@ -104,6 +122,7 @@ class TraceRow(NamedTuple):
 
 if TraceRow._fields != tuple(TRACE_COLUMNS):
     raise ImportError("runformat.trace_schema: TraceRow's fields must be TRACE_COLUMNS, in order")
+# dictionary value -> code; a SessionPhase finds its code too (a str-valued enum hashes and compares as its value)
 PHASE_CODES = {name: {v: i for i, v in enumerate(values)} for name, values in DICTIONARIES.items()}
 
 

@@ -216,3 +216,38 @@ def test_a_rig_run_2_document_reads_with_no_twin_and_the_twin_record_round_trips
     bad["twin"] = {"status": "complete", "model": "x", "dt_s": 1e-3, "colour": 1}
     with pytest.raises(RunFormatError, match="unknown field 'colour'"):
         RunRecord.from_dict(bad)
+
+
+def test_a_run_status_is_typed_and_its_text_is_run_json_s():
+    from runformat.run import RunState, RunStatus
+    for text in ("running", "complete", "aborted: lost the car: no valid frame for 0.251 s"):
+        assert str(RunStatus.parse(text)) == text
+    assert RunStatus.parse("aborted: stopped: x").reason == "stopped: x" and not RunStatus.parse("aborted: x").ok
+    assert RunStatus.parse("complete").ok and RunStatus.parse("complete") == RunStatus(RunState.COMPLETE)
+    # what rig-run/3 and older wrote when the disarm after a complete run met a bus error: not complete
+    old = RunStatus.parse("complete; bus error while disarming: cable")
+    assert old == RunStatus.aborted("bus error while disarming: cable")
+    assert json.dumps({"status": RunState.COMPLETE}) == '{"status": "complete"}'  # the enum writes its value
+    for bad in ("finished", "aborted", "aborted: ", "Complete", "", None, 3):
+        with pytest.raises(RunFormatError, match="expected \"running\", \"complete\" or \"aborted: <why>\""):
+            RunStatus.parse(bad)
+    with pytest.raises(RunFormatError, match="expected a reason"):
+        RunStatus(RunState.COMPLETE, "why")
+
+
+def test_run_json_with_an_unknown_status_is_refused_naming_the_field(tmp_path):
+    write_run(tmp_path, _record(tmp_path))
+    doc = read_json(tmp_path / "run.json")
+    doc["status"] = "done"
+    (tmp_path / "run.json").write_text(json.dumps(doc))
+    with pytest.raises(RunFormatError, match=r"run.json: status: 'done'; expected"):
+        read_run(tmp_path)
+
+
+def test_session_phases_keep_the_trace_dictionary_s_codes():
+    """The trace stores a phase as its index in SESSION_PHASES: the enum's order is that dictionary, and a
+    code once written keeps its meaning (a new phase goes last, as "brake" did)."""
+    from runformat.trace_schema import PHASE_CODES, SESSION_PHASES, SessionPhase
+    assert SESSION_PHASES == ("connect", "calibrate", "arm", "approach", "maneuver", "stop", "done", "brake")
+    assert [PHASE_CODES["phase"][p] for p in SessionPhase] == list(range(len(SessionPhase)))
+    assert PHASE_CODES["phase"][SessionPhase.BRAKE] == PHASE_CODES["phase"]["brake"] == 7

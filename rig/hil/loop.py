@@ -60,7 +60,8 @@ from rig.hil.loop_tx import Sent, TransmitSide
 from rig.hil.record import RunRecorder
 from rig.hil.scheduler import Deadlines, PhaseLock, RealtimeRequest, SlackJobs, now_ns
 from rig.hil.timing import TimingBudget, distribution, summarize
-from runformat.trace_schema import PHASE_CODES, TraceBuffer, TraceRow  # noqa: F401 (TraceRow: the row's fields)
+from runformat.run import RunState, RunStatus
+from runformat.trace_schema import PHASE_CODES, SessionPhase, TraceBuffer, TraceRow  # noqa: F401 (TraceRow: the row's fields)
 
 TIMING_COLUMNS = ("tick", "t_mono_s", "wake_lateness_s", "compute_s", "overrun", "skipped_deadlines",
                   "sensor_age_s", "sensor_to_brake_s")
@@ -150,7 +151,7 @@ class TickPlan(NamedTuple):
     """What the program asks for at one tick (a NamedTuple: built every tick, ~1 us against ~5 us for a
     frozen dataclass; `plan._replace(...)` for a changed copy)."""
 
-    phase: str
+    phase: SessionPhase
     steer_rad: float = 0.0
     throttle: float = 0.0
     controller_active: bool = False
@@ -201,7 +202,7 @@ class Disarm:
         if not self.sent or (view.tick % 25 == 0 and not confirmed):
             command = RigCommand.ESTOP if self.estop else RigCommand.DISARM
             self.sent = True
-        return TickPlan(phase="stop", rig_state=RigState.FAULT if self.estop else RigState.IDLE,
+        return TickPlan(phase=SessionPhase.STOP, rig_state=RigState.FAULT if self.estop else RigState.IDLE,
                         command=command, done=confirmed)
 
 
@@ -209,7 +210,7 @@ class Disarm:
 class LoopResult:
     """How a run ended and what it measured."""
 
-    status: str  # "complete" or "aborted: <reason>"
+    status: str  # run.json's status: "complete" or "aborted: <reason>" (`outcome` is it typed)
     ticks: int
     timing: dict
     frames: dict
@@ -222,8 +223,12 @@ class LoopResult:
     error: BaseException | None = field(default=None, repr=False)
 
     @property
+    def outcome(self) -> RunStatus:
+        return RunStatus.parse(self.status)
+
+    @property
     def ok(self) -> bool:
-        return self.status == "complete"
+        return self.status == RunState.COMPLETE
 
 
 class TickOutcome(NamedTuple):
@@ -381,7 +386,7 @@ class RigLoop:
             self.tick, math.nan if self.t0_ns is None else (deadline - self.t0_ns) * 1e-9,
             (deadline - self.clock0_ns) * 1e-9, (wake - deadline) * 1e-9, (end - wake) * 1e-9,
             end > deadline + self.period_ns, self._skipped_now, fresh.age_s, latency,
-            _PHASE.get(plan.phase, 0), _MANEUVER_PHASE.get(plan.maneuver_phase, 0),
+            _PHASE[plan.phase], _MANEUVER_PHASE.get(plan.maneuver_phase, 0),
             -1 if car_state is None else int(car_state), t.valid, fresh.fresh, active, t.released,
             min(frames, 32767), min(rejected, 32767))
             + (tuple(gyr.values()) if gyr is not None else _NAN3)  # gyro_x, _y, _z
@@ -448,26 +453,26 @@ class RigLoop:
 
     def _run(self, program: Program, realtime: dict) -> LoopResult:
         deadlines = self.deadlines = Deadlines(self.period_ns, now_ns() + self.period_ns)
-        status, error, bus_ok = "complete", None, True
+        status, error, bus_ok = RunStatus(RunState.COMPLETE), None, True
         try:
             self._run_program(program, deadlines)
             if self.stop.is_set():
-                status = f"aborted: {'E-stop' if self.stop.estop else 'stopped'}: {self.stop.reason}"
+                status = RunStatus.aborted(f"{'E-stop' if self.stop.estop else 'stopped'}: {self.stop.reason}")
         except (SessionAbort, ControllerAbort) as exc:
-            status = f"aborted: {exc}"
+            status = RunStatus.aborted(str(exc))
         except KeyboardInterrupt:
             self.stop.set("interrupted (Ctrl-C)")
-            status = "aborted: interrupted (Ctrl-C)"
+            status = RunStatus.aborted("interrupted (Ctrl-C)")
         except (can.CanError, OSError) as exc:
-            status, bus_ok = f"aborted: bus error: {type(exc).__name__}: {exc}", False
+            status, bus_ok = RunStatus.aborted(f"bus error: {type(exc).__name__}: {exc}"), False
         except Exception as exc:  # noqa: BLE001 - every failure must still disarm the car and close the record
-            status, error = f"aborted: exception: {type(exc).__name__}: {exc}", exc
+            status, error = RunStatus.aborted(f"exception: {type(exc).__name__}: {exc}"), exc
         if bus_ok:
             status = self._shutdown(deadlines, status)
         scheduler.restore_scheduling()
         return self._result(status, error, realtime)
 
-    def _shutdown(self, deadlines: Deadlines, status: str) -> str:
+    def _shutdown(self, deadlines: Deadlines, status: RunStatus) -> RunStatus:
         """Zero brakes and DISARM (ESTOP if requested) for up to shutdown_s, until the car confirms."""
         program = Disarm(estop=self.stop.estop)
         if self.control.guard is not None:  # a plain-Python controller is not called while the car is disarmed
@@ -479,7 +484,8 @@ class RigLoop:
         except KeyboardInterrupt:
             pass
         except (can.CanError, OSError) as exc:
-            return f"{status}; bus error while disarming: {exc}" if status == "complete" else status
+            # a run that had completed did not end well: its car's disarm is unconfirmed
+            return RunStatus.aborted(f"bus error while disarming: {exc}") if status.ok else status
         except SessionAbort:
             pass  # the car is gone: nothing left to disarm
         if self.car_state is not None and self.car_state not in (CarState.DISARMED, CarState.ESTOP, CarState.BOOT,
@@ -487,7 +493,7 @@ class RigLoop:
             self._event(now_ns(), "disarm_unconfirmed", f"car state after shutdown: {self.car_state.name}")
         return status
 
-    def _result(self, status: str, error: BaseException | None, realtime: dict) -> LoopResult:
+    def _result(self, status: RunStatus, error: BaseException | None, realtime: dict) -> LoopResult:
         """Flush the last batch, finish the deferred writes and summarise."""
         self.tx.log_sent()
         if self.buffer.n:
@@ -509,7 +515,7 @@ class RigLoop:
         lock = {"enabled": self.phase_lock is not None, "shifted_us": self.deadlines.shifted_ns * 1e-3,
                 "acquisitions": self.phase_lock.acquisitions if self.phase_lock else 0,
                 "guard_us": self.config.phase_guard_s * 1e6}
-        return LoopResult(status=status, ticks=self.tick, timing=timing, frames=frames, safety=list(self.safety),
+        return LoopResult(status=str(status), ticks=self.tick, timing=timing, frames=frames, safety=list(self.safety),
                           car_state=self.car_state.name if self.car_state is not None else None,
                           t0_mono_ns=self.t0_ns, realtime=realtime, phase_lock=lock,
                           car_firmware=self.rx.car_firmware(), error=error)

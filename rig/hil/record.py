@@ -39,7 +39,7 @@ import can
 import numpy as np
 
 from runformat import jsonio
-from runformat.run import FilesRecord, RunFormatError, RunRecord, TwinRecord, write_dbc, write_run
+from runformat.run import FilesRecord, RunFormatError, RunRecord, RunState, RunStatus, TwinRecord, write_dbc, write_run
 from runformat.trace_schema import WHEELS, TraceBuffer, record_batch, rows_of
 from rig.hil.record_dir import Clock0, create_run_dir, utc_stamp
 from rig.hil.record_frames import (CONVERTERS, LOG_FORMATS, FramesLog, convert_log_to_blf, convert_log_to_mf4,
@@ -85,7 +85,7 @@ class RunRecorder:
             dbc_text = firmware_proto.dbc_text()
         files = FilesRecord(frames_log=FILES["frames_log"], trace=FILES["trace"], trace_format="arrow-ipc-stream",
                             rrd=FILES["rrd"] if telemetry is not None else None)
-        self.record = dataclasses.replace(record, status="running", dbc=write_dbc(self.dir, dbc_text), files=files)
+        self.record = dataclasses.replace(record, status=RunState.RUNNING.value, dbc=write_dbc(self.dir, dbc_text), files=files)
         self._closed = False
         write_run(self.dir, self.record)
         self.frames = FramesLog(self.path(FILES["frames_log"]), channel, clock0)
@@ -122,8 +122,9 @@ class RunRecorder:
         """Hand one batch of trace rows (runformat.trace_schema.TRACE_DTYPE, as TraceBuffer.rows) to the writer."""
         self.writer.send_rows(rows)
 
-    def close(self, status: str, final: Mapping[str, Any], convert_blf: bool = True) -> dict:
-        """Close the files, convert frames.log to BLF, rewrite run.json with the status; returns it as a dict.
+    def close(self, status: str | RunStatus, final: Mapping[str, Any], convert_blf: bool = True) -> dict:
+        """Close the files, convert frames.log to BLF, rewrite run.json with the status (its text, or a RunStatus);
+        returns run.json as a dict.
 
         `final`: ended_utc, t0_epoch_s and t0_mono_s go to their run.json fields, the rest are results."""
         if self._closed:
@@ -156,7 +157,7 @@ class RunRecorder:
         if errors:
             results["record_errors"] = errors
         self.record = dataclasses.replace(
-            self.record, status=status, files=files, results={**self.record.results, **results}, twin=twin,
+            self.record, status=str(status), files=files, results={**self.record.results, **results}, twin=twin,
             software={**self.record.software, **final.get("software", {})},  # the car's FW_IDENT, known at the end
             **{k: final[k] for k in ("ended_utc", "t0_epoch_s", "t0_mono_s") if k in final})
         write_run(self.dir, self.record)

@@ -37,7 +37,10 @@ import numpy as np
 import pyarrow as pa
 
 from runformat import trace as trace_format
+from runformat.run import TwinStatus
 from runformat.trace_schema import TRACE_DTYPE, TRACE_SCHEMA, columns_of, record_batch, rows_from_bytes, warm_up_arrow
+
+_TWIN_GOING = (TwinStatus.WAITING, TwinStatus.RUNNING)  # a twin still fed batches
 
 
 class BatchWriter:
@@ -211,14 +214,14 @@ def _write_batches(reader, report, trace_path: str, telemetry: dict, twin: Mappi
                 tel.send_now(columns)
             except Exception as exc:  # noqa: BLE001 - Rerun trouble must not stop the trace
                 errors.append(f"rerun: {type(exc).__name__}: {exc}")
-        if model is not None and model.status in ("waiting", "running"):
+        if model is not None and model.status in _TWIN_GOING:
             from rig.hil.twin import BACKLOG_BATCHES, twin_columns
             backlog.append(twin_columns(columns))
             backlog_max = max(backlog_max, len(backlog))
             if len(backlog) > BACKLOG_BATCHES:
                 model.drop(f"the twin fell {len(backlog)} trace batches behind the record (limit {BACKLOG_BATCHES})")
                 backlog.clear()
-    while backlog and model.status in ("waiting", "running"):  # the loop has finished: catch up
+    while backlog and model.status in _TWIN_GOING:  # the loop has finished: catch up
         run_twin(backlog.popleft())
     twin_summary = None
     if model is not None:

@@ -39,6 +39,7 @@ from rig.hil.loop import LoopConfig, LoopResult, RigLoop, SessionAbort, StopFlag
 from rig.hil.record import Clock0, RunRecorder, create_run_dir, software_versions
 from rig.hil.scheduler import now_ns
 from runformat.run import CarRecord, ManeuverRecord, RunRecord
+from runformat.trace_schema import SessionPhase as Phase
 
 log = logging.getLogger(__name__)
 
@@ -142,7 +143,7 @@ class Session:
         self.hold = SpeedHold(config.speed_gain_full_scale_per_s / ts, config.speed_integral_full_scale_s * ts,
                               config.throttle_per_mps2)
         self.driver = maneuver.driver() if maneuver is not None else None
-        self.phase = "connect"
+        self.phase: Phase = Phase.CONNECT
         self.phase_start_ns: int | None = None
         self.calibration: list = []
         self.arm_sent_ns: int | None = None
@@ -156,8 +157,9 @@ class Session:
         stop = config.braked_stop
         self.brake_ramp_s = stop.ramp_full_scale_s * ts
         self.brake_timeout_s = stop.timeout_full_scale_s * ts * self.stretch
-        self._phase_plans = {p: getattr(self, f"_{p}") for p in ("connect", "calibrate", "arm", "approach", "maneuver",
-                                                                 "brake", "stop")}
+        self._phase_plans = {p: getattr(self, f"_{p.value}") for p in (Phase.CONNECT, Phase.CALIBRATE, Phase.ARM,
+                                                                       Phase.APPROACH, Phase.MANEUVER, Phase.BRAKE,
+                                                                       Phase.STOP)}
 
     def warm_up(self) -> None:
         """Compile or load every kernel a tick will call (the first maneuver step cost 0.27 s here) on
@@ -172,7 +174,7 @@ class Session:
     def target_mps(self) -> float:
         return self.maneuver.speed_mps if self.maneuver is not None else math.nan
 
-    def _enter(self, phase: str, view: TickView) -> None:
+    def _enter(self, phase: Phase, view: TickView) -> None:
         self.phase, self.phase_start_ns = phase, view.deadline_ns
 
     def _in_phase_s(self, view: TickView) -> float:
@@ -188,14 +190,14 @@ class Session:
         if state == CarState.ESTOP:
             raise SessionAbort("the car is in E-stop: clear it at the car (RIG_COMMAND CLEAR) before a run")
         if state == CarState.DISARMED and view.sensors_valid:
-            self._enter("calibrate", view)
+            self._enter(Phase.CALIBRATE, view)
         elif self._in_phase_s(view) > self.config.connect_timeout_s * self.stretch:
             raise SessionAbort(f"no car on the bus: no valid CAR_STATUS (state DISARMED) and sensor frames within "
                                f"{self.config.connect_timeout_s * self.stretch:g} s (car state: "
                                f"{state.name if state is not None else 'never heard'}, sensors valid: "
                                f"{view.sensors_valid})")
         command = {CarState.FAILSAFE: RigCommand.CLEAR, CarState.ARMED: RigCommand.DISARM}.get(state)
-        return TickPlan(phase="connect", command=command, send_drive=self.driver is not None)
+        return TickPlan(phase=Phase.CONNECT, command=command, send_drive=self.driver is not None)
 
     def _calibrate(self, view: TickView) -> TickPlan:
         if view.fresh and view.frame is not None and view.sensors_valid:
@@ -206,15 +208,15 @@ class Session:
                 raise SessionAbort(f"IMU calibration refused: {'; '.join(self.still.problems)}")
             self.bias = calibrate(self.calibration)
             self.controller.reset(self.bias)
-            self._enter("arm", view)
-        return TickPlan(phase="calibrate", send_drive=self.driver is not None)
+            self._enter(Phase.ARM, view)
+        return TickPlan(phase=Phase.CALIBRATE, send_drive=self.driver is not None)
 
     def _arm(self, view: TickView) -> TickPlan:
         if view.car_state == CarState.ARMED:
-            self._enter("approach" if self.driver is not None else "maneuver", view)
+            self._enter(Phase.APPROACH if self.driver is not None else Phase.MANEUVER, view)
             if self.driver is None:
                 self.t0_ns = view.deadline_ns
-                return TickPlan(phase="maneuver", rig_state=RigState.RUNNING, controller_active=True,
+                return TickPlan(phase=Phase.MANEUVER, rig_state=RigState.RUNNING, controller_active=True,
                                 start_maneuver=True, send_drive=False)
             return self._approach(view)
         status = view.car_status or {}
@@ -232,7 +234,7 @@ class Session:
                                    f"{view.car_state.name if view.car_state is not None else 'unknown'}, "
                                    f"faults {flags or 'none'}{hint}")
             command, self.arm_sent_ns = RigCommand.ARM, view.deadline_ns
-        return TickPlan(phase="arm", rig_state=RigState.READY, command=command, send_drive=self.driver is not None)
+        return TickPlan(phase=Phase.ARM, rig_state=RigState.READY, command=command, send_drive=self.driver is not None)
 
     def _check_battery(self, status) -> None:
         """Refuse to arm on a low battery: the car's own flag, or below the session's min_battery_V."""
@@ -262,7 +264,7 @@ class Session:
                 self.settled_since_ns = view.deadline_ns
             if (view.deadline_ns - self.settled_since_ns) * 1e-9 >= self.settle_s:
                 self.t0_ns = view.deadline_ns
-                self._enter("maneuver", view)
+                self._enter(Phase.MANEUVER, view)
                 plan = self._maneuver(view)
                 return plan._replace(start_maneuver=True)
         else:
@@ -272,7 +274,7 @@ class Session:
         if self._in_phase_s(view) > self.config.approach_timeout_s * self.stretch:
             raise SessionAbort(f"did not reach the entry speed {target * 3.6:.2f} km/h within "
                                f"{self.config.approach_timeout_s * self.stretch:g} s (at {view.speed_mps * 3.6:.2f} km/h)")
-        return TickPlan(phase="approach", throttle=throttle, rig_state=RigState.READY, controller_active=True,
+        return TickPlan(phase=Phase.APPROACH, throttle=throttle, rig_state=RigState.READY, controller_active=True,
                         speed_target_mps=target)
 
     def _maneuver(self, view: TickView) -> TickPlan:
@@ -280,16 +282,16 @@ class Session:
         t = (view.deadline_ns - self.t0_ns) * 1e-9
         if t >= self.duration_s:
             if self.driver is not None and self.config.braked_stop.enabled:
-                self._enter("brake", view)
+                self._enter(Phase.BRAKE, view)
                 return self._brake(view)
-            self._enter("stop", view)
+            self._enter(Phase.STOP, view)
             return self._stop(view)
         if self.driver is None:
-            return TickPlan(phase="maneuver", rig_state=RigState.RUNNING, controller_active=True, send_drive=False)
+            return TickPlan(phase=Phase.MANEUVER, rig_state=RigState.RUNNING, controller_active=True, send_drive=False)
         roll_rate = view.estimate.roll_rate_radps if view.estimate is not None else 0.0
         steer, hold = self.driver.update(t, roll_rate, view.period_s)
         throttle = self.hold.update(self.target_mps, view.speed_mps, view.period_s) if hold else 0.0
-        return TickPlan(phase="maneuver", steer_rad=steer, throttle=throttle, controller_active=True,
+        return TickPlan(phase=Phase.MANEUVER, steer_rad=steer, throttle=throttle, controller_active=True,
                         rig_state=RigState.RUNNING, maneuver_phase=self.driver.phase,
                         speed_target_mps=self.target_mps if hold else math.nan)
 
@@ -303,10 +305,10 @@ class Session:
                               f"not stopped within {self.brake_timeout_s:g} s (at {view.speed_mps:.2f} m/s): disarmed")
             if t > self.brake_timeout_s:
                 log.warning("braked stop: %s", self.stop_note)
-            self._enter("stop", view)
+            self._enter(Phase.STOP, view)
             return self._stop(view)
         duty = stop.duty * (min(1.0, t / self.brake_ramp_s) if self.brake_ramp_s > 0 else 1.0)
-        return TickPlan(phase="brake", steer_rad=0.0, throttle=0.0, controller_active=True,
+        return TickPlan(phase=Phase.BRAKE, steer_rad=0.0, throttle=0.0, controller_active=True,
                         rig_state=RigState.RUNNING, brake_floor=(duty, duty, duty, duty))
 
     def _stop(self, view: TickView) -> TickPlan:
@@ -315,7 +317,7 @@ class Session:
             raise SessionAbort(f"the car did not confirm DISARM within {self.config.stop_timeout_s * self.stretch:g} s "
                                f"(state {view.car_state.name if view.car_state is not None else 'unknown'})")
         command = RigCommand.DISARM if view.car_state == CarState.ARMED else None
-        return TickPlan(phase="stop" if not done else "done", command=command, rig_state=RigState.IDLE,
+        return TickPlan(phase=Phase.STOP if not done else Phase.DONE, command=command, rig_state=RigState.IDLE,
                         done=done, send_drive=self.driver is not None)
 
 
