@@ -1,5 +1,5 @@
 """The per-tick trace's schema: its columns (name -> Arrow type), the typed row the loop fills each tick
-(`TraceRow`, one field per column, in column order), phase dictionaries, the batch (a numpy structured
+(`TraceRow`, one field per column, in column order; `TraceRowSlots`, filled by column name), phase dictionaries, the batch (a numpy structured
 array of TRACE_DTYPE: each tick's row one C-level assignment after the tick's commands, ~1.6 us, where
 filling 47 column arrays by name cost ~20 us; it crosses to the record writer as the array's bytes, split
 into columns there) and the Arrow record batch the writer appends to trace.arrow.
@@ -11,6 +11,7 @@ process stays light.
 from __future__ import annotations
 
 import enum
+import keyword
 from collections.abc import Mapping
 from typing import Any, NamedTuple
 
@@ -122,6 +123,33 @@ class TraceRow(NamedTuple):
 
 if TraceRow._fields != tuple(TRACE_COLUMNS):
     raise ImportError("runformat.trace_schema: TraceRow's fields must be TRACE_COLUMNS, in order")
+
+
+def _compiled_values() -> Any:
+    """TraceRowSlots.values, compiled from TRACE_COLUMNS as namedtuple compiles its methods: one tuple display
+    of the slots in column order (~2 us less than operator.attrgetter over 47 slots, whose C calls are not
+    specialised as the display's slot loads are)."""
+    bad = [n for n in TRACE_COLUMNS if not n.isidentifier() or keyword.iskeyword(n)]
+    if bad:
+        raise ImportError(f"runformat.trace_schema: column {bad[0]!r} is not a Python identifier")
+    source = "def values(self):\n    return (" + ", ".join(f"self.{n}" for n in TRACE_COLUMNS) + ",)\n"
+    namespace: dict[str, Any] = {}
+    exec(compile(source, "<runformat.trace_schema: TraceRowSlots.values>", "exec"), namespace)  # noqa: S102
+    return namespace["values"]
+
+
+class TraceRowSlots:
+    """One tick's row, filled by column name: `row.tick = ...`, a slot per TRACE_COLUMNS column.
+
+    The loop takes a fresh row each tick, fills every column by its name and appends `row.values()`, the
+    values in column order: the order is the schema's, never a hand-kept tuple's, and a column left
+    unfilled is an AttributeError naming it at the first tick, never last tick's value.
+    bench/bench_trace_row.py measures the per-tick cost against the positional tuple it replaced."""
+
+    __slots__ = tuple(TRACE_COLUMNS)
+    values = _compiled_values()  # (self) -> the row's values as a tuple in TRACE_COLUMNS (TraceRow's) order
+
+
 # dictionary value -> code; a SessionPhase finds its code too (a str-valued enum hashes and compares as its value)
 PHASE_CODES = {name: {v: i for i, v in enumerate(values)} for name, values in DICTIONARIES.items()}
 

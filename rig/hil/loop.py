@@ -5,7 +5,8 @@
 
 Its parts: timing and deadlines (rig.hil.scheduler: Deadlines, PhaseLock, wait_until, SlackJobs), the
 receive side (rig.hil.loop_rx), the controller side (rig.hil.loop_control), the transmit side (rig.hil.loop_tx) and
-the trace row (runformat.trace_schema.TraceRow); RigLoop ties them into ticks, the run and its shutdown.
+the trace row (runformat.trace_schema.TraceRowSlots, filled by column name); RigLoop ties them into ticks, the
+run and its shutdown.
 
 Between ticks the loop waits in the bus's receive until just before the deadline (rig.hil.scheduler), so
 every frame is stamped with the monotonic clock as it arrives, checked (ID, length, CRC, range, counter:
@@ -21,8 +22,10 @@ per tick (wake to the last command frame) with the firmware car was p50 60-67 us
 quiet machine. The cuts: frames written into reused messages, packed again only when their values
 change (firmware_proto.codec.FrameWriter: ~3 us a frame, was ~8-14); pyserial's per-call select() off
 the pty link's writes and reads (rig.hil.transport.lean_serial: a BRAKE_CMD send 11 us at the median, was
-32-44 us at load 2-4); the trace row a plain tuple, assigned into the batch's structured array after
-the tick's commands (~1.6 us), the full batch handed to the record writer as the array's bytes, its
+32-44 us at load 2-4); the trace row filled by column name into a slotted row whose values come out in
+the schema's order by one compiled tuple display (bench/bench_trace_row.py, the old positional tuple as
+the baseline in the same run: by name / positional 0.91 per row, 0.97 per tick, on a loaded machine),
+assigned into the batch's structured array after the tick's commands (~1.6 us), the full batch handed to the record writer as the array's bytes, its
 columns split in the writer's process (the slack job ~90 us at the median at load 2.5-3, was 0.7 ms:
 converting and pickling 47 columns there was forced past its deadline in 40 % of batches and made the
 next wake late: p99 wake lateness 620-630 us against 16-130 us after, 140-146 overruns in 20 s against
@@ -61,15 +64,16 @@ from rig.hil.record import RunRecorder
 from rig.hil.scheduler import Deadlines, PhaseLock, RealtimeRequest, SlackJobs, now_ns
 from rig.hil.timing import TimingBudget, distribution, summarize
 from runformat.run import RunState, RunStatus
-from runformat.trace_schema import PHASE_CODES, SessionPhase, TraceBuffer, TraceRow  # noqa: F401 (TraceRow: the row's fields)
+from runformat.trace_schema import PHASE_CODES, SessionPhase, TraceBuffer, TraceRowSlots
 
 TIMING_COLUMNS = ("tick", "t_mono_s", "wake_lateness_s", "compute_s", "overrun", "skipped_deadlines",
                   "sensor_age_s", "sensor_to_brake_s")
 _ZERO4 = (0.0,) * 4
-_NAN3, _NAN4, _NAN6 = (math.nan,) * 3, (math.nan,) * 4, (math.nan,) * 6
+# the frames whose signals are trace columns of the same names, and their values before the first frame
 _TRACE_SIGNALS = {"IMU_GYRO": ("gyro_x_radps", "gyro_y_radps", "gyro_z_radps"),
                   "IMU_ACCEL": ("accel_x_mps2", "accel_y_mps2", "accel_z_mps2"),
                   "WHEEL_SPEED": tuple(f"wheel_speed_{w}_radps" for w in sim.WHEELS)}
+_NAN_SIGNALS = {frame: dict.fromkeys(signals, math.nan) for frame, signals in _TRACE_SIGNALS.items()}
 _PHASE = PHASE_CODES["phase"]
 _MANEUVER_PHASE = PHASE_CODES["maneuver_phase"]
 
@@ -272,10 +276,11 @@ class RigLoop:
         self.jobs = SlackJobs(max_defer_ns=round(0.5 * config.batch_s * 1e9))
         self.gc = scheduler.GcPacer() if config.pace_gc else None
         self.tx = TransmitSide(bus, self.codec, config.rate_hz, config.rate_scale, recorder)
-        for name, signals in _TRACE_SIGNALS.items():  # the trace row takes these frames' first values in DBC order
-            if self.codec.spec(name).signals[:len(signals)] != signals:
-                raise ValueError(f"frame {name}: the DBC's signals {self.codec.spec(name).signals} are not the "
-                                 f"trace's {signals}")
+        for name, signals in _TRACE_SIGNALS.items():  # the trace row takes these frames' values by signal name
+            missing = [s for s in signals if s not in self.codec.spec(name).signals]
+            if missing:
+                raise ValueError(f"frame {name}: the DBC has no signal {missing[0]!r}, a trace column of that name "
+                                 f"(its signals: {', '.join(self.codec.spec(name).signals)})")
         self.safety: list[dict] = []
         self.t0_ns: int | None = None
         self._reset_run_state()
@@ -359,42 +364,81 @@ class RigLoop:
         return plan
 
     def _record(self, t: TickOutcome) -> None:
-        """The tick's trace row, a plain tuple in TraceRow's field order built from C-level tuples of the
-        newest frames' values (DBC order = the schema's), the estimate and the commands (~3 us, where a
-        TraceRow by keyword cost ~20 us); a full batch goes to the slack jobs. tests/test_loop_golden.py
-        holds every column to the values of the keyword-built row it replaced."""
+        """The tick's trace row, filled by column name (runformat.trace_schema.TraceRowSlots: a fresh row, every
+        column set by its name, its values taken in the schema's order) from the newest
+        frames' values (the DBC's signal names are the columns'), the estimate and the commands; a full
+        batch goes to the slack jobs. tests/test_loop_golden.py holds every column to the recorded values;
+        bench/bench_trace_row.py measures the per-tick cost against the positional tuple this replaced."""
         deadline, wake, end, plan, active = t.deadline_ns, t.wake_ns, t.end_ns, t.plan, t.active
         step = self.control.last_step
         rx = self.rx
+        fresh = t.freshness
+        car_state = rx.car_state
+        frames, rejected = rx.take_counts()
         v = rx.values
-        gyr, acc, whl, steer = v.get("IMU_GYRO"), v.get("IMU_ACCEL"), v.get("WHEEL_SPEED"), v.get("STEER_MEAS")
+        gyr = v.get("IMU_GYRO") or _NAN_SIGNALS["IMU_GYRO"]
+        acc = v.get("IMU_ACCEL") or _NAN_SIGNALS["IMU_ACCEL"]
+        whl = v.get("WHEEL_SPEED") or _NAN_SIGNALS["WHEEL_SPEED"]
+        steer = v.get("STEER_MEAS")
+        row = TraceRowSlots()
+        row.tick = self.tick
+        row.t_s = math.nan if self.t0_ns is None else (deadline - self.t0_ns) * 1e-9
+        row.t_mono_s = (deadline - self.clock0_ns) * 1e-9
+        row.wake_lateness_s = (wake - deadline) * 1e-9
+        row.compute_s = (end - wake) * 1e-9
+        row.overrun = end > deadline + self.period_ns
+        row.skipped_deadlines = self._skipped_now
+        row.sensor_age_s = fresh.age_s
+        row.phase = _PHASE[plan.phase]
+        row.maneuver_phase = _MANEUVER_PHASE.get(plan.maneuver_phase, 0)
+        row.car_state = -1 if car_state is None else int(car_state)
+        row.sensors_valid = t.valid
+        row.sensors_fresh = fresh.fresh
+        row.controller_active = active
+        row.brakes_released_by_safety = t.released
+        row.rx_frames = min(frames, 32767)
+        row.rx_rejected = min(rejected, 32767)
+        row.gyro_x_radps = gyr["gyro_x_radps"]
+        row.gyro_y_radps = gyr["gyro_y_radps"]
+        row.gyro_z_radps = gyr["gyro_z_radps"]
+        row.accel_x_mps2 = acc["accel_x_mps2"]
+        row.accel_y_mps2 = acc["accel_y_mps2"]
+        row.accel_z_mps2 = acc["accel_z_mps2"]
+        row.wheel_speed_fl_radps = whl["wheel_speed_fl_radps"]
+        row.wheel_speed_fr_radps = whl["wheel_speed_fr_radps"]
+        row.wheel_speed_rl_radps = whl["wheel_speed_rl_radps"]
+        row.wheel_speed_rr_radps = whl["wheel_speed_rr_radps"]
+        row.steer_meas_rad = steer["steer_angle_rad"] if steer is not None else math.nan
         if step is not None:
-            est, req = step.estimate, step.request
-            estimate = (est.roll_rad, est.roll_rate_radps, est.yaw_rate_radps, est.ay_mps2, est.speed_mps, est.ltr)
-            request = req.torque_Nm * req.side if active else 0.0
-            torque = tuple(step.command.torque_Nm.tolist()) if active else _ZERO4
+            est = step.estimate
+            row.roll_est_rad = est.roll_rad
+            row.roll_rate_est_radps = est.roll_rate_radps
+            row.yaw_rate_est_radps = est.yaw_rate_radps
+            row.ay_est_mps2 = est.ay_mps2
+            row.speed_est_mps = est.speed_mps
+            row.ltr_est = est.ltr
             # the latency of a brake frame that carries a new decision: on a tick without a fresh sample (the
             # car sent none in time) the frame repeats the last one, and its age is the car's lateness, which
             # sensors_fresh and sensor_age_s record (rig.hil.timing: samples_missed)
-            latency = (t.sent.brake_ns - self.control.last_step_imu_ns) * 1e-9 if t.freshness.fresh else math.nan
+            row.sensor_to_brake_s = ((t.sent.brake_ns - self.control.last_step_imu_ns) * 1e-9 if fresh.fresh
+                                     else math.nan)
         else:
-            estimate, request, torque, latency = _NAN6, 0.0, _ZERO4, math.nan
-        frames, rejected = rx.take_counts()
-        car_state = rx.car_state
-        fresh = t.freshness
-        self.buffer.append((  # TraceRow's fields, in order
-            self.tick, math.nan if self.t0_ns is None else (deadline - self.t0_ns) * 1e-9,
-            (deadline - self.clock0_ns) * 1e-9, (wake - deadline) * 1e-9, (end - wake) * 1e-9,
-            end > deadline + self.period_ns, self._skipped_now, fresh.age_s, latency,
-            _PHASE[plan.phase], _MANEUVER_PHASE.get(plan.maneuver_phase, 0),
-            -1 if car_state is None else int(car_state), t.valid, fresh.fresh, active, t.released,
-            min(frames, 32767), min(rejected, 32767))
-            + (tuple(gyr.values()) if gyr is not None else _NAN3)  # gyro_x, _y, _z
-            + (tuple(acc.values())[:3] if acc is not None else _NAN3)  # accel_x, _y, _z (not the challenge)
-            + (tuple(whl.values()) if whl is not None else _NAN4)  # wheel_speed_fl .. _rr
-            + (steer["steer_angle_rad"] if steer is not None else math.nan,)
-            + estimate + (request,) + torque + t.sent.duty
-            + (plan.steer_rad, plan.throttle, plan.speed_target_mps))
+            row.roll_est_rad = row.roll_rate_est_radps = row.yaw_rate_est_radps = math.nan
+            row.ay_est_mps2 = row.speed_est_mps = row.ltr_est = row.sensor_to_brake_s = math.nan
+        if step is not None and active:
+            req = step.request
+            row.brake_request_Nm = req.torque_Nm * req.side
+            (row.brake_torque_cmd_fl_Nm, row.brake_torque_cmd_fr_Nm, row.brake_torque_cmd_rl_Nm,
+             row.brake_torque_cmd_rr_Nm) = step.command.torque_Nm.tolist()
+        else:
+            row.brake_request_Nm = 0.0
+            row.brake_torque_cmd_fl_Nm = row.brake_torque_cmd_fr_Nm = 0.0
+            row.brake_torque_cmd_rl_Nm = row.brake_torque_cmd_rr_Nm = 0.0
+        row.brake_duty_fl, row.brake_duty_fr, row.brake_duty_rl, row.brake_duty_rr = t.sent.duty
+        row.steer_cmd_rad = plan.steer_rad
+        row.throttle_cmd = plan.throttle
+        row.speed_target_mps = plan.speed_target_mps
+        self.buffer.append(row.values())
         if self.buffer.full:
             self._queue_batch()
 
