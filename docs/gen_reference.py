@@ -35,12 +35,14 @@ CONFIG_PAGE = "reference/config.md"
 # The settings files and the dataclass each is read into, found by class name anywhere in these packages
 # (so a module moving inside its package changes nothing here). (title, how it is given, class, table
 # prefix, tables of the class to leave out).
-PACKAGES = ("sim", "firmware_proto", "rig", "validation")
+PACKAGES = ("sim", "firmware_proto", "rig", "validation", "runformat")
 SETTINGS_FILES: tuple[tuple[str, str, str, str], ...] = (
     ("Car file", "`--car FILE.toml` of `rig sim`, `rig sil`, `rig run`, `rig report`, ...; the presets in "
      "`sim/presets/`", "VehicleParams", ""),
     ("Loop settings: `[loop]`", "the `[loop]` table of `rig run --config` / `rig demo --config`", "LoopConfig", "loop"),
     ("Session settings: `[session]`", "the `[session]` table of `rig run --config`", "SessionConfig", "session"),
+    ("Run metadata: `[metadata]`", "the `[metadata]` table of `rig run --config` (and `--note TEXT`, repeatable): "
+     "run.json's `metadata`", "RunMetadata", "metadata"),
     ("Bus settings: `[bus]`", "the `[bus]` table of `rig run --config` (also `--bus`, `-i`, `-c`, ...)", "BusConfig",
      "bus"),
     ("Emulated car and firmware", "`rig emulate --config FILE.toml`", "EmulatorConfig", ""),

@@ -8,7 +8,8 @@ runs from (the source actually running), else from the installed distribution's 
 revision is the git commit and whether tracked files differ from it, when the package runs from a git
 checkout (a worktree counts) and git is on the PATH; None otherwise (an installed wheel, a tarball).
 Each dependency, core and optional, gets its installed version, None where it is not installed.
-Standard library only, so the rig's run.json writer can call it too.
+Standard library only, so the rig's run.json writer can call it too: run.json's "provenance" is as_dict() at
+the start of the run (read back typed with Provenance.from_dict).
 """
 from __future__ import annotations
 
@@ -46,6 +47,29 @@ class Provenance:
 
     def as_dict(self) -> dict[str, Any]:
         return asdict(self)
+
+    @classmethod
+    def from_dict(cls, doc: Any) -> Provenance:
+        """Back from as_dict() (run.json's "provenance"); ValueError naming the key that is wrong."""
+        if not isinstance(doc, dict):
+            raise ValueError(f"expected an object, got {doc!r}")
+        unknown = sorted(set(doc) - {"project", "version", "source", "python", "dependencies"})
+        if unknown:
+            raise ValueError(f"unknown key {unknown[0]!r}; expected project, version, source, python, dependencies")
+        for key, optional in (("project", False), ("version", True), ("python", False)):
+            value = doc.get(key)
+            if not (isinstance(value, str) or (optional and value is None)):
+                raise ValueError(f"{key}: expected a string{' or null' if optional else ''}, got {value!r}")
+        src = doc.get("source")
+        if src is not None and not (isinstance(src, dict) and set(src) == {"commit", "dirty"}
+                                    and isinstance(src["commit"], str) and isinstance(src["dirty"], bool)):
+            raise ValueError(f"source: expected null or {{commit: string, dirty: true/false}}, got {src!r}")
+        deps = doc.get("dependencies", {})
+        if not (isinstance(deps, dict) and all(isinstance(k, str) and (v is None or isinstance(v, str))
+                                               for k, v in deps.items())):
+            raise ValueError(f"dependencies: expected an object of name -> version string or null, got {deps!r}")
+        return cls(doc["project"], doc.get("version"), SourceRevision(src["commit"], src["dirty"]) if src else None,
+                   doc["python"], dict(deps))
 
 
 def _requirement_name(spec: str) -> str | None:

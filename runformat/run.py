@@ -1,4 +1,4 @@
-"""run.json, the written contract of a run directory (schema "rig-run/3"), and the files it names.
+"""run.json, the written contract of a run directory (schema "rig-run/4"), and the files it names.
 
     record = RunRecord(status="running", car=CarRecord.of(params_dict, source="scale10"), ...)
     write_run(run_dir, record)                  # run.json, atomically, strict JSON
@@ -9,8 +9,9 @@ One module writes and reads it: the rig's recorder, the test factory and validat
 `RunRecord.to_dict` / `RunRecord.from_dict`, so a field cannot mean one thing to the writer and
 another to the reader. Layout of run.json (every time in seconds, every angle in radians, SI):
 
-    schema         "rig-run/3"
-    status         "running" while the run goes, then "complete" or "aborted: <why>"
+    schema         "rig-run/4"
+    status         "running" while the run goes, then "complete" or "aborted: <why>" (RunStatus: a RunState and
+                   the reason; RunRecord.run_status reads it typed, any other text is refused)
     started_utc, ended_utc, t0_epoch_s (epoch time of the maneuver's t = 0), t0_mono_s
     car            the rig's model car: {name, source, sha256, params} (params: sim.params_to_dict)
     driven_car     the car that was driven, when known: the emulated car's parameter set ({emulated: true,
@@ -20,7 +21,11 @@ another to the reader. Layout of run.json (every time in seconds, every angle in
     dbc            {file, sha256}: the DBC the run used, copied into the run directory at start
     files          {frames_log, frames_blf, frames_mf4, trace, trace_format, rrd}: names relative to the run
                    directory (frames_blf / frames_mf4: the frames.log converted when the run closed, if asked for)
-    software       versions
+    software       {car_firmware: the car's FW_IDENT (version and source hash), heard during the run}
+    provenance     the rig's software at the start (runformat.provenance.Provenance.as_dict): project, version,
+                   source {commit, dirty} or null, python, dependencies {name: installed version or null}
+    metadata       the operator's (RunMetadata): {site, surface, temperature_C, tires, notes}, from the run
+                   config's [metadata] table and `rig run --note`
     twin           the model's twin (rig.hil.twin) or null (none ran): {status (off | waiting | running |
                    complete | dropped | failed), model (the car's name), dt_s, t_start_s, t_end_s, speed0_mps,
                    samples, model_s, compute_s, max_batch_compute_s, batches, dropped_at_s, reason,
@@ -31,7 +36,10 @@ Paths in `files` and `dbc.file` are plain relative names inside the run director
 or one with `..` is refused when written and when read. NaN is written as null (strict JSON).
 A "rig-run/1" document (before the DBC copy and the driven car) is read too: its DBC is the
 packaged one if the hashes agree, and its driven car is unknown. A "rig-run/2" document (before the
-twin and MF4) reads with twin null and no frames_mf4.
+twin and MF4) reads with twin null and no frames_mf4. A "rig-run/3" document (before the provenance and
+the metadata; its `software` held the rig's library versions as well) reads with provenance None and empty
+metadata. The version goes up when a field of its own is added: a reader of the older version would take
+the new field for a result, so it is told instead that it cannot read the document.
 """
 from __future__ import annotations
 
@@ -46,11 +54,13 @@ from pathlib import Path, PurePosixPath
 from typing import Any
 
 from rollover.errors import InputError
+from rollover.settings import ConfigError, bounded, check_fields
 
 from . import jsonio
+from .provenance import Provenance
 
-SCHEMA = "rig-run/3"
-READABLE_SCHEMAS = ("rig-run/1", "rig-run/2", SCHEMA)
+SCHEMA = "rig-run/4"
+READABLE_SCHEMAS = ("rig-run/1", "rig-run/2", "rig-run/3", SCHEMA)
 RUN_JSON = "run.json"
 DBC_FILE = "car.dbc"
 TRACE_FORMATS = ("arrow-ipc-file", "arrow-ipc-stream")
@@ -312,7 +322,7 @@ class FilesRecord:
 
 
 _TOP = ("schema", "status", "started_utc", "ended_utc", "t0_epoch_s", "t0_mono_s", "car", "driven_car", "config",
-        "dbc", "files", "software", "twin")
+        "dbc", "files", "software", "twin", "provenance", "metadata")
 
 
 class TwinStatus(enum.StrEnum):
@@ -375,6 +385,49 @@ class TwinRecord:
 
 
 @dataclass(frozen=True)
+class RunMetadata:
+    """What the operator says of a run's conditions: run.json's "metadata", from the run config's [metadata]
+    table and `rig run --note` (informative: validation reports it, no score depends on it)."""
+
+    site: str = ""  # where the car ran: a lab, a track
+    surface: str = ""  # what it ran on: "dry asphalt", "carpet"
+    temperature_C: float | None = field(default=None, metadata=bounded(
+        -40.0, 60.0, "degC", "the air or track temperature at the run; the car's LiPo pack is not driven outside it"))
+    tires: str = ""  # which tyres, their wear
+    notes: tuple[str, ...] = ()  # free text, one note an item (the config file's first, then each --note)
+
+    def __post_init__(self) -> None:
+        for name in ("site", "surface", "tires"):
+            if not isinstance(getattr(self, name), str):
+                raise ConfigError(f"metadata.{name}: expected a string, got {getattr(self, name)!r}")
+        if not isinstance(self.notes, tuple) or not all(isinstance(n, str) for n in self.notes):
+            raise ConfigError(f"metadata.notes: expected a list of strings, got {self.notes!r}")
+        if isinstance(self.temperature_C, bool) or not isinstance(self.temperature_C, (int, float, type(None))):
+            raise ConfigError(f"metadata.temperature_C: expected a number, got {self.temperature_C!r}")
+        check_fields(self, "metadata")
+
+    def to_dict(self) -> dict[str, Any]:
+        out: dict[str, Any] = jsonio.to_jsonable(dataclasses.asdict(self))
+        return out
+
+    @classmethod
+    def from_dict(cls, doc: Mapping[str, Any], where: str) -> RunMetadata:
+        names = _fields_of(cls, doc, where, "key")
+        values: dict[str, Any] = {}
+        for name in names:
+            if name == "temperature_C":
+                values[name] = _number(doc, name, where)
+            elif name == "notes":
+                values[name] = tuple(_take(doc, name, list, where, False, []))
+            else:
+                values[name] = _take(doc, name, str, where, False, "")
+        try:
+            return cls(**values)
+        except ConfigError as exc:
+            raise RunFormatError(f"{where}: {exc}") from None
+
+
+@dataclass(frozen=True)
 class RunRecord:
     """Everything run.json says (see the module docstring)."""
 
@@ -394,9 +447,11 @@ class RunRecord:
     t0_mono_s: float | None = None
     files: FilesRecord = field(default_factory=FilesRecord)
     settings: Mapping[str, Any] = field(default_factory=dict)  # bus, rate_hz, loop, session: informative
-    software: Mapping[str, str] = field(default_factory=dict)
+    software: Mapping[str, str] = field(default_factory=dict)  # car_firmware: the car's FW_IDENT
     results: Mapping[str, Any] = field(default_factory=dict)  # timing, safety, frames, ...: informative
     twin: TwinRecord | None = None
+    provenance: Provenance | None = None  # the rig's software (None: a rig-run/3 or older run.json)
+    metadata: RunMetadata = field(default_factory=RunMetadata)
     schema: str = SCHEMA
 
     def __post_init__(self) -> None:
@@ -428,7 +483,9 @@ class RunRecord:
                "ended_utc": self.ended_utc, "t0_epoch_s": self.t0_epoch_s, "t0_mono_s": self.t0_mono_s,
                "car": self.car.to_dict(), "driven_car": driven, "config": config,
                "dbc": {"file": self.dbc.file, "sha256": self.dbc.sha256}, "files": self.files.to_dict(),
-               "software": dict(self.software), "twin": self.twin.to_dict() if self.twin is not None else None}
+               "software": dict(self.software), "twin": self.twin.to_dict() if self.twin is not None else None,
+               "provenance": self.provenance.as_dict() if self.provenance is not None else None,
+               "metadata": self.metadata.to_dict()}
         clash = sorted(set(self.results) & set(doc))
         if clash:
             raise RunFormatError(f"results key {clash[0]!r} is a run.json field of its own")
@@ -456,7 +513,14 @@ class RunRecord:
             driven = CarRecord.from_dict(driven_doc, w + " driven_car")
         dbc_doc = _take(doc, "dbc", dict, w, schema == SCHEMA, {"file": DBC_FILE, "sha256": ""})
         twin_doc = _take(doc, "twin", dict, w, False)
+        provenance = None
+        if doc.get("provenance") is not None:
+            try:
+                provenance = Provenance.from_dict(doc["provenance"])
+            except ValueError as exc:
+                raise RunFormatError(f"{w} provenance: {exc}") from None
         try:
+            metadata = RunMetadata.from_dict(_take(doc, "metadata", dict, w, False, {}), w + " metadata")
             twin = TwinRecord.from_dict(twin_doc, w + " twin") if twin_doc is not None else None
             dbc = DbcRecord(_take(dbc_doc, "file", str, w + " dbc"), _take(dbc_doc, "sha256", str, w + " dbc"))
             files = FilesRecord.from_dict(_take(doc, "files", dict, w, False, {}), w + " files")
@@ -474,7 +538,8 @@ class RunRecord:
             t0_epoch_s=_number(doc, "t0_epoch_s", w), t0_mono_s=_number(doc, "t0_mono_s", w), files=files,
             settings={k: v for k, v in config.items() if k not in ("maneuver", "controller", "driver", "speed_note")},
             software=_take(doc, "software", dict, w, False, {}),
-            results={k: v for k, v in doc.items() if k not in _TOP}, twin=twin, schema=schema)
+            results={k: v for k, v in doc.items() if k not in _TOP}, twin=twin, provenance=provenance,
+            metadata=metadata, schema=schema)
 
 
 def write_run(run_dir: str | Path, record: RunRecord) -> Path:

@@ -35,6 +35,7 @@ from rig.control.config import load_config
 from rig.control.controller import RolloverController
 from rig.hil.loop import LoopConfig, RigLoop, StopFlag
 from rig.hil.record import read_frames, read_trace, run_json
+from runformat.run import SCHEMA
 from rig.hil.scheduler import RealtimeRequest
 from rig.hil.timing import longest_run
 from rig.hil import session
@@ -280,10 +281,13 @@ def test_closed_loop_fishhook_with_the_c_firmware_core(tmp_path, open_and_closed
 def test_run_directory_has_every_file_readable(open_and_closed):
     out = open_and_closed["pid-ltr"]
     meta = run_json(out.run_dir)
-    assert meta["schema"] == "rig-run/3" and meta["status"] == "complete"
+    assert meta["schema"] == SCHEMA and meta["status"] == "complete"
     assert meta["car"]["name"] == "scale10" and meta["config"]["maneuver"]["name"] == "fishhook"
     assert meta["config"]["controller"]["name"] == "pid-ltr" and len(meta["dbc"]["sha256"]) == 64
-    assert {"python", "numpy", "python-can", "cantools", "rerun-sdk"} <= set(meta["software"])
+    prov = meta["provenance"]  # the rig's software; the car's firmware identity (FW_IDENT) beside it
+    assert prov["project"] == "rollover-hil-rig" and prov["python"] and prov["source"]["commit"]
+    assert {"numpy", "python-can", "cantools", "rerun-sdk"} <= {k for k, v in prov["dependencies"].items() if v}
+    assert meta["software"]["car_firmware"] and meta["metadata"]["notes"] == []
     assert meta["t0_epoch_s"] > 1.6e9 and meta["ended_utc"]
     log = read_frames(out.run_dir / "frames.log")
     blf = read_frames(out.run_dir / "frames.blf")

@@ -154,7 +154,8 @@ def test_a_closed_trace_is_an_arrow_ipc_file(tmp_path):
     assert pyarrow.feather.read_table(str(tmp_path / "trace.arrow")).num_rows == 7
     assert read_trace(tmp_path / "trace.arrow").num_rows == 7
     assert read_run(tmp_path).files.trace_format == "arrow-ipc-file"
-    assert read_json(tmp_path / "run.json")["schema"] == "rig-run/3"
+    doc = read_json(tmp_path / "run.json")
+    assert doc["schema"] == "rig-run/4" and doc["provenance"]["project"] == "rollover-hil-rig"  # the recorder's
 
 
 @pytest.mark.slow
@@ -184,6 +185,7 @@ def test_a_hil_run_recorded_by_the_rig_is_analysed_by_validation(tmp_path):
     assert outcome.result.status == "complete", outcome.result.status
     record = read_run(outcome.run_dir)
     assert record.status == "complete" and record.emulated and record.driven_car.sha256 == record.car.sha256
+    assert record.provenance is not None and record.software["car_firmware"]  # the rig's and the car's software
     assert record.files.trace_format == "arrow-ipc-file" and record.maneuver == ManeuverRecord.of(man)
     source = load_source(outcome.run_dir)
     assert source.dbc_path == outcome.run_dir / "car.dbc" and source.maneuver == man
@@ -196,13 +198,13 @@ def test_a_hil_run_recorded_by_the_rig_is_analysed_by_validation(tmp_path):
 
 
 def test_a_rig_run_2_document_reads_with_no_twin_and_the_twin_record_round_trips(tmp_path):
-    """Backwards readable: a rig-run/2 run.json (no twin, no frames_mf4) reads; a rig-run/3 twin comes back typed,
+    """Backwards readable: a rig-run/2 run.json (no twin, no frames_mf4) reads; a twin (rig-run/3 on) comes back typed,
     and a bad twin field is named."""
     from runformat.run import RunFormatError, RunRecord, TwinRecord, write_dbc
     car = CarRecord.of(sim.params_to_dict(sim.load_preset("scale10")), "scale10")
     record = RunRecord(status="complete", car=car, dbc=write_dbc(tmp_path, "VERSION \"\"\n"))
     doc = record.to_dict()
-    assert doc["schema"] == "rig-run/3" and doc["twin"] is None
+    assert doc["schema"] == "rig-run/4" and doc["twin"] is None
     old = {k: v for k, v in doc.items() if k != "twin"} | {"schema": "rig-run/2"}
     back = RunRecord.from_dict(old)
     assert back.twin is None and back.files.frames_mf4 is None and back.schema == "rig-run/2"
@@ -251,3 +253,78 @@ def test_session_phases_keep_the_trace_dictionary_s_codes():
     assert SESSION_PHASES == ("connect", "calibrate", "arm", "approach", "maneuver", "stop", "done", "brake")
     assert [PHASE_CODES["phase"][p] for p in SessionPhase] == list(range(len(SessionPhase)))
     assert PHASE_CODES["phase"][SessionPhase.BRAKE] == PHASE_CODES["phase"]["brake"] == 7
+
+
+def test_run_json_records_provenance_and_operator_metadata_and_reads_rig_run_3(tmp_path):
+    """rig-run/4 adds "provenance" (runformat.provenance, as validation's reports) and "metadata" (the
+    operator's); a rig-run/3 run.json, which has neither, still reads: no provenance, empty metadata."""
+    from runformat.provenance import provenance
+    from runformat.run import RunMetadata
+    meta = RunMetadata(site="lab", surface="carpet", temperature_C=21.5, tires="stock", notes=("new pack",))
+    write_run(tmp_path, _record(tmp_path, provenance=provenance(), metadata=meta))
+    doc = read_json(tmp_path / "run.json")
+    assert doc["schema"] == "rig-run/4" and doc["metadata"]["notes"] == ["new pack"]
+    assert doc["provenance"] == provenance().as_dict() and "provenance" not in doc.get("results", {})
+    back = read_run(tmp_path)
+    assert back.provenance == provenance() and back.metadata == meta and back.to_dict() == doc
+    old = {k: v for k, v in doc.items() if k not in ("provenance", "metadata")}
+    old["schema"] = "rig-run/3"
+    (tmp_path / "run.json").write_text(json.dumps(old))
+    back = read_run(tmp_path)
+    assert back.provenance is None and back.metadata == RunMetadata() and back.schema == "rig-run/3"
+    run = make_run(tmp_path / "run", seed=3)  # validation reads a new run directory and an old one alike
+    assert load_source(run).status == "complete" and read_run(run).schema == "rig-run/4"
+    old_run = {k: v for k, v in read_json(run / "run.json").items() if k not in ("provenance", "metadata")}
+    (run / "run.json").write_text(json.dumps({**old_run, "schema": "rig-run/3"}))
+    assert load_source(run).status == "complete" and read_run(run).provenance is None
+    for key, value, message in (("metadata", {"site": "lab", "wind": 3}, "metadata: unknown key 'wind'"),
+                                ("metadata", {"temperature_C": 99}, r"temperature_C must be a finite number in \[-40, 60\]"),
+                                ("provenance", {**doc["provenance"], "commit": "x"}, "provenance: unknown key 'commit'"),
+                                ("provenance", {**doc["provenance"], "python": 3}, "provenance: python: expected a string")):
+        (tmp_path / "run.json").write_text(json.dumps({**doc, key: value}))
+        with pytest.raises(RunFormatError, match=message):
+            read_run(tmp_path)
+
+
+def test_rig_run_takes_metadata_from_its_config_and_notes_and_refuses_unknown_keys(tmp_path, capsys):
+    import argparse
+
+    from rig.cli import CliError, main, run_cmd
+    from runformat.run import RunMetadata
+    parser = argparse.ArgumentParser()
+    run_cmd.register(parser.add_subparsers())
+    cfg = tmp_path / "rig.toml"
+    cfg.write_text('[metadata]\nsite = "lab"\nsurface = "carpet"\ntemperature_C = 21\ntires = "stock"\n'
+                   'notes = ["new pack"]\n')
+    args = parser.parse_args(["run", "--config", str(cfg), "--note", "first", "--note", "second: after a crash",
+                              "--runs-dir", str(tmp_path / "runs")])
+    spec = run_cmd.build_spec(args)
+    assert spec.run_metadata == RunMetadata("lab", "carpet", 21.0, "stock", ("new pack", "first", "second: after a crash"))
+    assert run_cmd.build_spec(parser.parse_args(["run", "--runs-dir", str(tmp_path)])).run_metadata == RunMetadata()
+    cfg.write_text('[metadata]\nsite = "lab"\nwind_mps = 3\n')
+    with pytest.raises(CliError, match=r"--config .*rig.toml: unknown key metadata.wind_mps; expected one of notes, "
+                                       r"site, surface, temperature_C, tires$"):
+        run_cmd.build_spec(parser.parse_args(["run", "--config", str(cfg)]))
+    assert main(["run", "--config", str(cfg), "--runs-dir", str(tmp_path / "r")]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "unknown key metadata.wind_mps" in err[0]
+    assert main(["run", "--note", "", "--runs-dir", str(tmp_path / "r")]) == 2
+    assert "expected a note of one line of text" in capsys.readouterr().err
+
+
+def test_a_trace_row_is_filled_by_column_name_and_a_missed_column_is_named():
+    """TraceRowSlots: one slot per schema column, its values in the schema's order; a column the loop forgot to
+    fill is an AttributeError naming it (at the first tick), a name that is no column cannot be set."""
+    from runformat.trace_schema import TRACE_COLUMNS, TraceBuffer, TraceRow, TraceRowSlots
+    row = TraceRowSlots()
+    for i, name in reversed(list(enumerate(TRACE_COLUMNS))):  # the filling order is free
+        setattr(row, name, i)
+    assert row.values() == tuple(TraceRow(*range(len(TRACE_COLUMNS))))
+    buffer = TraceBuffer(2)
+    buffer.append(row.values())
+    assert buffer.rows()["speed_target_mps"][0] == len(TRACE_COLUMNS) - 1 and buffer.rows()["t_s"][0] == 1.0
+    del row.ltr_est
+    with pytest.raises(AttributeError, match="ltr_est"):
+        row.values()
+    with pytest.raises(AttributeError):
+        row.ltr_estimate = 0.0

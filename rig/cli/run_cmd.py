@@ -21,6 +21,7 @@ from rig.control.config import load_config
 from rig.hil.loop import LoopConfig, StopFlag
 from rig.hil.scheduler import RealtimeRequest
 from rig.hil.session import RunSpec, SessionConfig
+from runformat.run import RunMetadata
 from rig.hil import harness, session as session_mod
 from rig.campaign.demo import validation_report
 from rig.hil.timing import describe
@@ -117,7 +118,8 @@ def add_loop_arguments(p: argparse.ArgumentParser) -> None:
                    help="the emulated car in another process (default; on a pty link of its own, or on the "
                         "--bus if it is socketcan) or in a thread of this one (on a virtual bus)")
     p.add_argument("--config", type=input_file, default=None,
-                   help="TOML with optional [bus], [loop] (with [loop.realtime], [loop.budget]) and [session] tables")
+                   help="TOML with optional [bus], [loop] (with [loop.realtime], [loop.budget]), [session] and "
+                        "[metadata] (site, surface, temperature_C, tires, notes: recorded in run.json) tables")
     g = p.add_argument_group("loop timing")
     g.add_argument("--rate-hz", type=from_field(LoopConfig, "rate_hz"), default=None,
                    help="loop rate, at least 250 x rate scale (default 1000 x rate scale)")
@@ -150,6 +152,9 @@ def add_loop_arguments(p: argparse.ArgumentParser) -> None:
                         "blf,mf4 (default blf)")
     g.add_argument("--no-twin", dest="twin", action="store_false",
                    help="do not run the model's twin alongside the run (run.rrd's /twin/; rig.hil.twin)")
+    g.add_argument("--note", dest="notes", action="append", type=note_text, default=[], metavar="TEXT",
+                   help="a note on the run, recorded in run.json's metadata.notes after the --config file's "
+                        "[metadata] notes (repeatable)")
 
 
 def log_formats(text: str) -> tuple[str, ...]:
@@ -161,6 +166,13 @@ def log_formats(text: str) -> tuple[str, ...]:
         raise argparse.ArgumentTypeError(f"log format {(bad or [text])[0]!r}; expected a comma-separated list of "
                                          f"{', '.join(LOG_FORMATS)} (frames.log, candump, is always written)")
     return names
+
+
+def note_text(text: str) -> str:
+    """--note: one line of text (run.json's metadata.notes)."""
+    if not text.strip() or any(ord(c) < 32 for c in text):
+        raise argparse.ArgumentTypeError(f"expected a note of one line of text, got {text!r}")
+    return text
 
 
 def read_config_file(path: Path | None) -> dict:
@@ -176,9 +188,9 @@ def read_config_file(path: Path | None) -> dict:
                        f"at offset {exc.start}") from None
     except tomllib.TOMLDecodeError as exc:
         raise CliError(f"--config {path}: not valid TOML ({exc})") from None
-    unknown = sorted(set(data) - {"bus", "loop", "session", "emulator"})
+    unknown = sorted(set(data) - {"bus", "loop", "session", "emulator", "metadata"})
     if unknown:
-        raise CliError(f"--config {path}: unknown table(s) {unknown}; expected bus, loop, session, emulator")
+        raise CliError(f"--config {path}: unknown table(s) {unknown}; expected bus, loop, session, emulator, metadata")
     emulator = data.get("emulator", {})
     bad = sorted(set(emulator) - {"car"}) if isinstance(emulator, dict) else ["(not a table)"]
     if bad or not isinstance(emulator.get("car", ""), str):
@@ -255,6 +267,8 @@ def build_spec(args) -> RunSpec:
     bus = bus_config(args, file_cfg)
     loop = loop_config(args, file_cfg)
     session = config_table(SessionConfig, file_cfg, "session", args.config)
+    run_metadata = config_table(RunMetadata, file_cfg, "metadata", args.config)
+    run_metadata = dataclasses.replace(run_metadata, notes=run_metadata.notes + tuple(getattr(args, "notes", ())))
     if getattr(args, "min_battery_v", None) is not None:
         session = dataclasses.replace(session, min_battery_V=args.min_battery_v)
     car = sim_cmd.load_car(args.car)
@@ -280,7 +294,8 @@ def build_spec(args) -> RunSpec:
                    controller_config=controller_config, loop=loop, session=session, runs_dir=args.runs_dir,
                    speed_note=note, duration_s=args.duration_s, rerun_connect=args.rerun_connect,
                    rerun_serve_port=args.rerun_serve, car_source=args.car, driven_car=driven,
-                   driven_car_source=driven_source, twin=args.twin, log_formats=args.log_format)
+                   driven_car_source=driven_source, twin=args.twin, log_formats=args.log_format,
+                   run_metadata=run_metadata)
 
 
 def car_speed_limit(car: sim.VehicleParams) -> tuple[float, str]:

@@ -10,7 +10,7 @@ the run format: docs/run-format.md, written and read by runformat (run.json: run
 runformat.trace and runformat.trace_schema). This package fills it in, one concern a module:
 
     rig.hil.record_dir      the directory's name and creation, the run's time origin (Clock0)
-    rig.hil.record_meta     what run.json says of the software that recorded the run
+    rig.hil.record_meta     which of the rig's values go to which run.json field, at the start and the end
     rig.hil.record_frames   frames.log as frames pass; its BLF and MF4 copies at close
     rig.hil.record_writer   the trace writer process: trace.arrow and Rerun (rig.hil.telemetry)
     rig.hil.record_read     reading a run directory back (trace, frames, run.json)
@@ -39,18 +39,18 @@ import can
 import numpy as np
 
 from runformat import jsonio
-from runformat.run import FilesRecord, RunFormatError, RunRecord, RunState, RunStatus, TwinRecord, write_dbc, write_run
+from runformat.run import FilesRecord, RunFormatError, RunRecord, RunStatus, TwinRecord, write_dbc, write_run
 from runformat.trace_schema import WHEELS, TraceBuffer, record_batch, rows_of
 from rig.hil.record_dir import Clock0, create_run_dir, utc_stamp
 from rig.hil.record_frames import (CONVERTERS, LOG_FORMATS, FramesLog, convert_log_to_blf, convert_log_to_mf4,
                                    log_channel_name)
-from rig.hil.record_meta import software_versions
+from rig.hil.record_meta import finished, results_of, started
 from rig.hil.record_read import read_frames, read_trace, run_json
 from rig.hil.record_writer import BatchWriter, writer_main
 
 __all__ = ["FILES", "RunRecorder", "write_json_atomic", "Clock0", "create_run_dir", "utc_stamp", "CONVERTERS",
            "LOG_FORMATS", "FramesLog", "convert_log_to_blf", "convert_log_to_mf4", "log_channel_name",
-           "software_versions", "read_frames", "read_trace", "run_json", "BatchWriter", "writer_main", "WHEELS",
+           "read_frames", "read_trace", "run_json", "BatchWriter", "writer_main", "WHEELS",
            "TraceBuffer", "record_batch"]
 
 FILES = {"frames_log": "frames.log", "frames_blf": "frames.blf", "frames_mf4": "frames.mf4", "trace": "trace.arrow",
@@ -85,7 +85,7 @@ class RunRecorder:
             dbc_text = firmware_proto.dbc_text()
         files = FilesRecord(frames_log=FILES["frames_log"], trace=FILES["trace"], trace_format="arrow-ipc-stream",
                             rrd=FILES["rrd"] if telemetry is not None else None)
-        self.record = dataclasses.replace(record, status=RunState.RUNNING.value, dbc=write_dbc(self.dir, dbc_text), files=files)
+        self.record = started(record, write_dbc(self.dir, dbc_text), files)
         self._closed = False
         write_run(self.dir, self.record)
         self.frames = FramesLog(self.path(FILES["frames_log"]), channel, clock0)
@@ -135,7 +135,7 @@ class RunRecorder:
         errors.extend(writer_report.get("errors", []))
         files = dataclasses.replace(self.record.files, trace_format=writer_report.get("trace_format",
                                                                                       self.record.files.trace_format))
-        results = {k: v for k, v in final.items() if k not in ("ended_utc", "t0_epoch_s", "t0_mono_s", "software")}
+        results = results_of(final)
         for fmt in self.log_formats if convert_blf else ():
             key, convert = f"frames_{fmt}", CONVERTERS[fmt]
             started = time.perf_counter()
@@ -156,9 +156,6 @@ class RunRecorder:
             errors.append("twin: the record writer sent no summary")
         if errors:
             results["record_errors"] = errors
-        self.record = dataclasses.replace(
-            self.record, status=str(status), files=files, results={**self.record.results, **results}, twin=twin,
-            software={**self.record.software, **final.get("software", {})},  # the car's FW_IDENT, known at the end
-            **{k: final[k] for k in ("ended_utc", "t0_epoch_s", "t0_mono_s") if k in final})
+        self.record = finished(self.record, status, final, files, results, twin)
         write_run(self.dir, self.record)
         return self.metadata

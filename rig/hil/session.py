@@ -36,9 +36,9 @@ from rig.control.controller import RolloverController
 from rig.control.estimation import SensorFrame, calibrate, check_still
 from rig.control.loading import rollover_controller
 from rig.hil.loop import LoopConfig, LoopResult, RigLoop, SessionAbort, StopFlag, TickPlan, TickView
-from rig.hil.record import Clock0, RunRecorder, create_run_dir, software_versions
+from rig.hil.record import Clock0, RunRecorder, create_run_dir
 from rig.hil.scheduler import now_ns
-from runformat.run import CarRecord, ManeuverRecord, RunRecord
+from runformat.run import CarRecord, ManeuverRecord, RunMetadata, RunRecord
 from runformat.trace_schema import SessionPhase as Phase
 
 log = logging.getLogger(__name__)
@@ -349,6 +349,7 @@ class RunSpec:
     driven_car: sim.VehicleParams | None = None
     driven_car_source: str | None = None
     emulated: bool = False
+    run_metadata: RunMetadata = RunMetadata()  # the operator's: run.json's "metadata" ([metadata], --note)
 
 
 @dataclass
@@ -388,7 +389,7 @@ def metadata(spec: RunSpec, controller_config: ControllerConfig, started: dt.dat
         started_utc=started.isoformat(timespec="milliseconds").replace("+00:00", "Z"),
         settings={"bus": spec.bus.to_dict(), "rate_hz": spec.loop.rate_hz, "loop": spec.loop.to_dict(),
                   "session": dataclasses.asdict(spec.session), **_source(spec.controller), **spec.extra},
-        software=software_versions())
+        metadata=spec.run_metadata)  # the provenance is the recorder's (rig.hil.record_meta.started)
 
 
 def run(spec: RunSpec, bus: can.BusABC | None = None, stop: StopFlag | None = None) -> Outcome:
