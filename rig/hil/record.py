@@ -7,7 +7,7 @@
 
 The directory's contract (its files, run.json's fields, the trace's columns and the format's version) is
 the run format: docs/run-format.md, written and read by runformat (run.json: runformat.run, trace.arrow:
-runformat.trace and runformat.trace_schema). This package fills it in, one concern a module:
+runformat.trace and runformat.trace_schema). These modules fill it in, one concern each:
 
     rig.hil.record_dir      the directory's name and creation, the run's time origin (Clock0)
     rig.hil.record_meta     which of the rig's values go to which run.json field, at the start and the end

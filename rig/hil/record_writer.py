@@ -12,8 +12,8 @@ Rerun (rig.hil.telemetry), optionally runs the model's twin (rig.hil.twin) behin
 rewrites the stream as an IPC file (runformat.trace). The file's contract is docs/run-format.md.
 
 The child is a fresh interpreter running this module (`writer_main`), which imports numpy, pyarrow and
-runformat only (python-can is the recorder's, not the writer's): it starts in ~0.9 s against ~1.4 s
-importing the whole recorder, measured on a loaded 2-core machine.
+runformat only (python-can is the recorder's, not the writer's): its imports take 0.64-0.78 of the whole
+recorder's (0.90 s against 1.40 s, and 2.96 s against 3.80 s, best of 3, on a loaded 2-core machine).
 """
 from __future__ import annotations
 
