@@ -24,7 +24,7 @@ change (firmware_proto.codec.FrameWriter: ~3 us a frame, was ~8-14); pyserial's 
 the pty link's writes and reads (rig.hil.transport.lean_serial: a BRAKE_CMD send 11 us at the median, was
 32-44 us at load 2-4); the trace row filled by column name into a slotted row whose values come out in
 the schema's order by one compiled tuple display (bench/bench_trace_row.py, the old positional tuple as
-the baseline in the same run: by name / positional 0.91 per row, 0.97 per tick, on a loaded machine),
+the baseline in the same run: by name / positional 0.91 per row, 0.96-0.97 per tick, at load 9-20),
 assigned into the batch's structured array after the tick's commands (~1.6 us), the full batch handed to the record writer as the array's bytes, its
 columns split in the writer's process (the slack job ~90 us at the median at load 2.5-3, was 0.7 ms:
 converting and pickling 47 columns there was forced past its deadline in 40 % of batches and made the
