@@ -28,8 +28,8 @@ the baseline in the same run: by name / positional 0.91 per row, 0.96-0.97 per t
 assigned into the batch's structured array after the tick's commands (~1.6 us), the full batch handed to
 the record writer as the array's bytes, its columns split in the writer's process (the slack job ~90 us
 at the median at load 2.5-3, was 0.7 ms: converting and pickling 47 columns there was forced past its
-deadline in 40 % of batches and made the next wake late: p99 wake lateness 620-630 us against 16-130 us after, 140-146 overruns in 20 s against
-33-54, alternated at load 2.4-7); the session's phase plans bound once; garbage collection in the slack.
+deadline in 40 % of batches and made the next wake late: p99 wake lateness 620-630 us against 16-130 us
+after, 140-146 overruns in 20 s against 33-54, alternated at load 2.4-7); the session's phase plans bound once; garbage collection in the slack.
 Measured at load 2-5 (another session's QEMU guest and a busy loop on the 2 cores): compute p50
 32-41 us (main, same conditions: 57-85 us). tests/test_loop_golden.py holds the frames and the trace
 bit for bit to main's for the same inputs.
