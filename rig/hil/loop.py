@@ -29,7 +29,8 @@ assigned into the batch's structured array after the tick's commands (~1.6 us), 
 the record writer as the array's bytes, its columns split in the writer's process (the slack job ~90 us
 at the median at load 2.5-3, was 0.7 ms: converting and pickling 47 columns there was forced past its
 deadline in 40 % of batches and made the next wake late: p99 wake lateness 620-630 us against 16-130 us
-after, 140-146 overruns in 20 s against 33-54, alternated at load 2.4-7); the session's phase plans bound once; garbage collection in the slack.
+after, 140-146 overruns in 20 s against 33-54, alternated at load 2.4-7); the session's phase plans bound
+once; garbage collection in the slack.
 Measured at load 2-5 (another session's QEMU guest and a busy loop on the 2 cores): compute p50
 32-41 us (main, same conditions: 57-85 us). tests/test_loop_golden.py holds the frames and the trace
 bit for bit to main's for the same inputs.
@@ -366,7 +367,8 @@ class RigLoop:
     def _record(self, t: TickOutcome) -> None:
         """The tick's trace row, filled by column name (runformat.trace_schema.TraceRowSlots: a fresh row, every
         column set by its name, its values taken in the schema's order) from the newest frames' values (the
-        DBC's signal names are the columns'), the estimate and the commands; a full batch goes to the slack jobs. tests/test_loop_golden.py holds every column to the recorded values;
+        DBC's signal names are the columns'), the estimate and the commands; a full batch goes to the slack
+        jobs. tests/test_loop_golden.py holds every column to the recorded values;
         bench/bench_trace_row.py measures the per-tick cost against the positional tuple this replaced."""
         deadline, wake, end, plan, active = t.deadline_ns, t.wake_ns, t.end_ns, t.plan, t.active
         step = self.control.last_step

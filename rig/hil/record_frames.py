@@ -8,7 +8,8 @@
 frames.log is the run's crash-safe primary (docs/run-format.md): a line per frame in candump -L format
 (python-can's CanutilsLogWriter), which survives the process dying up to the last flush. The copies are
 made from it at close, never live: a frame-at-a-time BLF or MF4 writer beside a 1 kHz loop costs more than
-its slack (MF4 one frame at a time: ~270 us a frame here). Imports python-can, which the trace writer process (rig.hil.record_writer) never needs.
+its slack (MF4 one frame at a time: ~270 us a frame here). Imports python-can, which the trace writer
+process (rig.hil.record_writer) never needs.
 """
 from __future__ import annotations
 
