@@ -1,8 +1,8 @@
 """The per-tick trace's schema: its columns (name -> Arrow type), the typed row the loop fills each tick
 (`TraceRow`, one field per column, in column order; `TraceRowSlots`, filled by column name), phase
 dictionaries, the batch (a numpy structured array of TRACE_DTYPE: each tick's row one C-level assignment
-after the tick's commands, ~1.6 us, where filling 47 column arrays by name cost ~20 us; it crosses to the record writer as the array's bytes, split
-into columns there) and the Arrow record batch the writer appends to trace.arrow.
+after the tick's commands, ~1.6 us, where filling 47 column arrays by name cost ~20 us; it crosses to the
+record writer as the array's bytes, split into columns there) and the Arrow record batch the writer appends to trace.arrow.
 
 Part of the run format: imported by the loop (it fills rows), the record writer process (it writes
 batches) and rig.hil.telemetry (it plots columns); it imports none of the rig, nor sim, so the writer
