@@ -2,7 +2,8 @@
 (`TraceRow`, one field per column, in column order; `TraceRowSlots`, filled by column name), phase
 dictionaries, the batch (a numpy structured array of TRACE_DTYPE: each tick's row one C-level assignment
 after the tick's commands, ~1.6 us, where filling 47 column arrays by name cost ~20 us; it crosses to the
-record writer as the array's bytes, split into columns there) and the Arrow record batch the writer appends to trace.arrow.
+record writer as the array's bytes, split into columns there) and the Arrow record batch the writer
+appends to trace.arrow.
 
 Part of the run format: imported by the loop (it fills rows), the record writer process (it writes
 batches) and rig.hil.telemetry (it plots columns); it imports none of the rig, nor sim, so the writer
@@ -157,7 +158,8 @@ PHASE_CODES = {name: {v: i for i, v in enumerate(values)} for name, values in DI
 class TraceBuffer:
     """One batch of ticks in a numpy structured array of TRACE_DTYPE: the loop appends a row's values per tick
     (TraceRowSlots.values(), or a TraceRow: a tuple in the columns' order) after the tick's commands are sent
-    (one C-level row assignment, ~1.6 us); a full batch travels to the record writer as the array's bytes (`rows`), split
+    (one C-level row assignment, ~1.6 us); a full batch travels to the record writer as the array's bytes
+    (`rows`), split
     into columns in that process (`columns_of`). Converting and pickling 47 columns in the loop's slack
     cost 0.3-1.1 ms a batch, more than the slack: the job was forced past its deadline (bench_loop:
     756 of 1806 jobs forced in 60 s) and made the next wake late. `columns` are writable views."""

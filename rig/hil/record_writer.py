@@ -68,7 +68,8 @@ class BatchWriter:
         args = json.dumps({"data_fd": data_r, "report_fd": report_w, "trace_path": str(trace_path),
                            "telemetry": dict(telemetry or {}), "twin": dict(twin) if twin else None})
         # a fresh interpreter (not multiprocessing, whose spawn re-runs the caller's main script)
-        self.process = subprocess.Popen([sys.executable, "-c", "import rig.hil.record_writer as w; w.writer_main()", args],
+        main = "import rig.hil.record_writer as w; w.writer_main()"
+        self.process = subprocess.Popen([sys.executable, "-c", main, args],
                                         pass_fds=(data_r, report_w), stdin=subprocess.DEVNULL)
         os.close(data_r)
         os.close(report_w)
