@@ -159,9 +159,8 @@ class TraceBuffer:
     """One batch of ticks in a numpy structured array of TRACE_DTYPE: the loop appends a row's values per tick
     (TraceRowSlots.values(), or a TraceRow: a tuple in the columns' order) after the tick's commands are sent
     (one C-level row assignment, ~1.6 us); a full batch travels to the record writer as the array's bytes
-    (`rows`), split
-    into columns in that process (`columns_of`). Converting and pickling 47 columns in the loop's slack
-    cost 0.3-1.1 ms a batch, more than the slack: the job was forced past its deadline (bench_loop:
+    (`rows`), split into columns in that process (`columns_of`). Converting and pickling 47 columns in the
+    loop's slack cost 0.3-1.1 ms a batch, more than the slack: the job was forced past its deadline (bench_loop:
     756 of 1806 jobs forced in 60 s) and made the next wake late. `columns` are writable views."""
 
     def __init__(self, rows: int):
