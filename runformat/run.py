@@ -1,4 +1,4 @@
-"""run.json, the written contract of a run directory (schema "rig-run/3"), and the files it names.
+"""run.json, the written contract of a run directory (schema "rig-run/4"), and the files it names.
 
     record = RunRecord(status="running", car=CarRecord.of(params_dict, source="scale10"), ...)
     write_run(run_dir, record)                  # run.json, atomically, strict JSON
@@ -9,8 +9,9 @@ One module writes and reads it: the rig's recorder, the test factory and validat
 `RunRecord.to_dict` / `RunRecord.from_dict`, so a field cannot mean one thing to the writer and
 another to the reader. Layout of run.json (every time in seconds, every angle in radians, SI):
 
-    schema         "rig-run/3"
-    status         "running" while the run goes, then "complete" or "aborted: <why>"
+    schema         "rig-run/4"
+    status         "running" while the run goes, then "complete" or "aborted: <why>" (RunStatus: a RunState and
+                   the reason; RunRecord.run_status reads it typed, any other text is refused)
     started_utc, ended_utc, t0_epoch_s (epoch time of the maneuver's t = 0), t0_mono_s
     car            the rig's model car: {name, source, sha256, params} (params: sim.params_to_dict)
     driven_car     the car that was driven, when known: the emulated car's parameter set ({emulated: true,
@@ -20,7 +21,11 @@ another to the reader. Layout of run.json (every time in seconds, every angle in
     dbc            {file, sha256}: the DBC the run used, copied into the run directory at start
     files          {frames_log, frames_blf, frames_mf4, trace, trace_format, rrd}: names relative to the run
                    directory (frames_blf / frames_mf4: the frames.log converted when the run closed, if asked for)
-    software       versions
+    software       {car_firmware: the car's FW_IDENT (version and source hash), heard during the run}
+    provenance     the rig's software at the start (runformat.provenance.Provenance.as_dict): project, version,
+                   source {commit, dirty} or null, python, dependencies {name: installed version or null}
+    metadata       the operator's (RunMetadata): {site, surface, temperature_C, tires, notes}, from the run
+                   config's [metadata] table and `rig run --note`
     twin           the model's twin (rig.hil.twin) or null (none ran): {status (off | waiting | running |
                    complete | dropped | failed), model (the car's name), dt_s, t_start_s, t_end_s, speed0_mps,
                    samples, model_s, compute_s, max_batch_compute_s, batches, dropped_at_s, reason,
@@ -31,11 +36,15 @@ Paths in `files` and `dbc.file` are plain relative names inside the run director
 or one with `..` is refused when written and when read. NaN is written as null (strict JSON).
 A "rig-run/1" document (before the DBC copy and the driven car) is read too: its DBC is the
 packaged one if the hashes agree, and its driven car is unknown. A "rig-run/2" document (before the
-twin and MF4) reads with twin null and no frames_mf4.
+twin and MF4) reads with twin null and no frames_mf4. A "rig-run/3" document (before the provenance and
+the metadata; its `software` held the rig's library versions as well) reads with provenance None and empty
+metadata. The version goes up when a field of its own is added: a reader of the older version would take
+the new field for a result, so it is told instead that it cannot read the document.
 """
 from __future__ import annotations
 
 import dataclasses
+import enum
 import hashlib
 import json
 import math
@@ -45,11 +54,13 @@ from pathlib import Path, PurePosixPath
 from typing import Any
 
 from rollover.errors import InputError
+from rollover.settings import ConfigError, bounded, check_fields
 
 from . import jsonio
+from .provenance import Provenance
 
-SCHEMA = "rig-run/3"
-READABLE_SCHEMAS = ("rig-run/1", "rig-run/2", SCHEMA)
+SCHEMA = "rig-run/4"
+READABLE_SCHEMAS = ("rig-run/1", "rig-run/2", "rig-run/3", SCHEMA)
 RUN_JSON = "run.json"
 DBC_FILE = "car.dbc"
 TRACE_FORMATS = ("arrow-ipc-file", "arrow-ipc-stream")
@@ -57,6 +68,59 @@ TRACE_FORMATS = ("arrow-ipc-file", "arrow-ipc-stream")
 
 class RunFormatError(InputError, ValueError):
     """A run.json (or a value for one) that breaks the contract; the message names the field."""
+
+
+class RunState(enum.StrEnum):
+    """How a run stands. run.json's `status` is the state's value, an aborted run's followed by ": <why>"
+    (RunStatus); a str-valued enum, so the text written is what plain strings gave and a reader may
+    compare the status with "complete"."""
+
+    RUNNING = "running"
+    COMPLETE = "complete"
+    ABORTED = "aborted"
+
+
+@dataclass(frozen=True)
+class RunStatus:
+    """A run's status, typed: its state and, for an aborted run, why (`str()` is run.json's text).
+
+        RunStatus.parse("aborted: lost the car")  ->  RunStatus(RunState.ABORTED, "lost the car")
+        str(RunStatus.aborted("stopped: Ctrl-C"))  ->  "aborted: stopped: Ctrl-C"
+    """
+
+    state: RunState
+    reason: str = ""
+
+    def __post_init__(self) -> None:
+        if (self.state is RunState.ABORTED) != bool(self.reason):
+            raise RunFormatError(f"status: {self.state.value!r} with reason {self.reason!r}; expected a reason "
+                                 "for an aborted run and none otherwise")
+
+    @classmethod
+    def aborted(cls, reason: str) -> RunStatus:
+        return cls(RunState.ABORTED, reason)
+
+    @property
+    def ok(self) -> bool:
+        return self.state is RunState.COMPLETE
+
+    def __str__(self) -> str:
+        return f"{self.state.value}: {self.reason}" if self.reason else self.state.value
+
+    @classmethod
+    def parse(cls, text: Any, where: str = "status") -> RunStatus:
+        """The status of run.json's text. "complete; <why>" (a run whose disarm met a bus error, as rig-run/3
+        and older wrote it) reads as aborted for that reason."""
+        if isinstance(text, str):
+            state, sep, reason = text.partition(": ")
+            if not sep and text in (RunState.RUNNING, RunState.COMPLETE):
+                return cls(RunState(text))
+            if sep and state == RunState.ABORTED and reason:
+                return cls.aborted(reason)
+            state, sep, reason = text.partition("; ")
+            if sep and state == RunState.COMPLETE and reason:
+                return cls.aborted(reason)
+        raise RunFormatError(f"{where}: {text!r}; expected \"running\", \"complete\" or \"aborted: <why>\"")
 
 
 def sha256_text(text: str) -> str:
@@ -258,8 +322,21 @@ class FilesRecord:
 
 
 _TOP = ("schema", "status", "started_utc", "ended_utc", "t0_epoch_s", "t0_mono_s", "car", "driven_car", "config",
-        "dbc", "files", "software", "twin")
-TWIN_STATUSES = ("off", "waiting", "running", "complete", "dropped", "failed")
+        "dbc", "files", "software", "twin", "provenance", "metadata")
+
+
+class TwinStatus(enum.StrEnum):
+    """What the model's twin (rig.hil.twin) did: run.json's twin.status (str-valued, so the text is unchanged)."""
+
+    OFF = "off"
+    WAITING = "waiting"
+    RUNNING = "running"
+    COMPLETE = "complete"
+    DROPPED = "dropped"
+    FAILED = "failed"
+
+
+TWIN_STATUSES = tuple(s.value for s in TwinStatus)
 
 
 @dataclass(frozen=True)
@@ -308,6 +385,49 @@ class TwinRecord:
 
 
 @dataclass(frozen=True)
+class RunMetadata:
+    """What the operator says of a run's conditions: run.json's "metadata", from the run config's [metadata]
+    table and `rig run --note` (informative: validation reports it, no score depends on it)."""
+
+    site: str = ""  # where the car ran: a lab, a track
+    surface: str = ""  # what it ran on: "dry asphalt", "carpet"
+    temperature_C: float | None = field(default=None, metadata=bounded(
+        -40.0, 60.0, "degC", "the air or track temperature at the run; the car's LiPo pack is not driven outside it"))
+    tires: str = ""  # which tyres, their wear
+    notes: tuple[str, ...] = ()  # free text, one note an item (the config file's first, then each --note)
+
+    def __post_init__(self) -> None:
+        for name in ("site", "surface", "tires"):
+            if not isinstance(getattr(self, name), str):
+                raise ConfigError(f"metadata.{name}: expected a string, got {getattr(self, name)!r}")
+        if not isinstance(self.notes, tuple) or not all(isinstance(n, str) for n in self.notes):
+            raise ConfigError(f"metadata.notes: expected a list of strings, got {self.notes!r}")
+        if isinstance(self.temperature_C, bool) or not isinstance(self.temperature_C, (int, float, type(None))):
+            raise ConfigError(f"metadata.temperature_C: expected a number, got {self.temperature_C!r}")
+        check_fields(self, "metadata")
+
+    def to_dict(self) -> dict[str, Any]:
+        out: dict[str, Any] = jsonio.to_jsonable(dataclasses.asdict(self))
+        return out
+
+    @classmethod
+    def from_dict(cls, doc: Mapping[str, Any], where: str) -> RunMetadata:
+        names = _fields_of(cls, doc, where, "key")
+        values: dict[str, Any] = {}
+        for name in names:
+            if name == "temperature_C":
+                values[name] = _number(doc, name, where)
+            elif name == "notes":
+                values[name] = tuple(_take(doc, name, list, where, False, []))
+            else:
+                values[name] = _take(doc, name, str, where, False, "")
+        try:
+            return cls(**values)
+        except ConfigError as exc:
+            raise RunFormatError(f"{where}: {exc}") from None
+
+
+@dataclass(frozen=True)
 class RunRecord:
     """Everything run.json says (see the module docstring)."""
 
@@ -327,10 +447,20 @@ class RunRecord:
     t0_mono_s: float | None = None
     files: FilesRecord = field(default_factory=FilesRecord)
     settings: Mapping[str, Any] = field(default_factory=dict)  # bus, rate_hz, loop, session: informative
-    software: Mapping[str, str] = field(default_factory=dict)
+    software: Mapping[str, str] = field(default_factory=dict)  # car_firmware: the car's FW_IDENT
     results: Mapping[str, Any] = field(default_factory=dict)  # timing, safety, frames, ...: informative
     twin: TwinRecord | None = None
+    provenance: Provenance | None = None  # the rig's software (None: a rig-run/3 or older run.json)
+    metadata: RunMetadata = field(default_factory=RunMetadata)
     schema: str = SCHEMA
+
+    def __post_init__(self) -> None:
+        RunStatus.parse(self.status)
+
+    @property
+    def run_status(self) -> RunStatus:
+        """`status`, typed (RunStatus.parse)."""
+        return RunStatus.parse(self.status)
 
     def path(self, run_dir: str | Path, name: str) -> Path:
         """A file of this run: run_dir / name, refused if it would leave run_dir."""
@@ -353,7 +483,9 @@ class RunRecord:
                "ended_utc": self.ended_utc, "t0_epoch_s": self.t0_epoch_s, "t0_mono_s": self.t0_mono_s,
                "car": self.car.to_dict(), "driven_car": driven, "config": config,
                "dbc": {"file": self.dbc.file, "sha256": self.dbc.sha256}, "files": self.files.to_dict(),
-               "software": dict(self.software), "twin": self.twin.to_dict() if self.twin is not None else None}
+               "software": dict(self.software), "twin": self.twin.to_dict() if self.twin is not None else None,
+               "provenance": self.provenance.as_dict() if self.provenance is not None else None,
+               "metadata": self.metadata.to_dict()}
         clash = sorted(set(self.results) & set(doc))
         if clash:
             raise RunFormatError(f"results key {clash[0]!r} is a run.json field of its own")
@@ -381,14 +513,23 @@ class RunRecord:
             driven = CarRecord.from_dict(driven_doc, w + " driven_car")
         dbc_doc = _take(doc, "dbc", dict, w, schema == SCHEMA, {"file": DBC_FILE, "sha256": ""})
         twin_doc = _take(doc, "twin", dict, w, False)
+        provenance = None
+        if doc.get("provenance") is not None:
+            try:
+                provenance = Provenance.from_dict(doc["provenance"])
+            except ValueError as exc:
+                raise RunFormatError(f"{w} provenance: {exc}") from None
         try:
+            metadata = RunMetadata.from_dict(_take(doc, "metadata", dict, w, False, {}), w + " metadata")
             twin = TwinRecord.from_dict(twin_doc, w + " twin") if twin_doc is not None else None
             dbc = DbcRecord(_take(dbc_doc, "file", str, w + " dbc"), _take(dbc_doc, "sha256", str, w + " dbc"))
             files = FilesRecord.from_dict(_take(doc, "files", dict, w, False, {}), w + " files")
         except RunFormatError as exc:
             raise RunFormatError(str(exc) if str(exc).startswith(w) else f"{w} {exc}") from None
+        status = _take(doc, "status", str, w)
+        RunStatus.parse(status, f"{w} status")
         return cls(
-            status=_take(doc, "status", str, w), car=CarRecord.from_dict(_take(doc, "car", dict, w), w + " car"),
+            status=status, car=CarRecord.from_dict(_take(doc, "car", dict, w), w + " car"),
             dbc=dbc, driven_car=driven, emulated=emulated,
             maneuver=ManeuverRecord.from_dict(man, w + " config.maneuver") if man is not None else None,
             driver=str(config.get("driver", "scripted")), controller=str(controller_name),
@@ -397,7 +538,8 @@ class RunRecord:
             t0_epoch_s=_number(doc, "t0_epoch_s", w), t0_mono_s=_number(doc, "t0_mono_s", w), files=files,
             settings={k: v for k, v in config.items() if k not in ("maneuver", "controller", "driver", "speed_note")},
             software=_take(doc, "software", dict, w, False, {}),
-            results={k: v for k, v in doc.items() if k not in _TOP}, twin=twin, schema=schema)
+            results={k: v for k, v in doc.items() if k not in _TOP}, twin=twin, provenance=provenance,
+            metadata=metadata, schema=schema)
 
 
 def write_run(run_dir: str | Path, record: RunRecord) -> Path:

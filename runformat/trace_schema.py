@@ -1,8 +1,9 @@
 """The per-tick trace's schema: its columns (name -> Arrow type), the typed row the loop fills each tick
-(`TraceRow`, one field per column, in column order), phase dictionaries, the batch (a numpy structured
-array of TRACE_DTYPE: each tick's row one C-level assignment after the tick's commands, ~1.6 us, where
-filling 47 column arrays by name cost ~20 us; it crosses to the record writer as the array's bytes, split
-into columns there) and the Arrow record batch the writer appends to trace.arrow.
+(`TraceRow`, one field per column, in column order; `TraceRowSlots`, filled by column name), phase
+dictionaries, the batch (a numpy structured array of TRACE_DTYPE: each tick's row one C-level assignment
+after the tick's commands, ~1.6 us, where filling 47 column arrays by name cost ~20 us; it crosses to the
+record writer as the array's bytes, split into columns there) and the Arrow record batch the writer
+appends to trace.arrow.
 
 Part of the run format: imported by the loop (it fills rows), the record writer process (it writes
 batches) and rig.hil.telemetry (it plots columns); it imports none of the rig, nor sim, so the writer
@@ -10,6 +11,8 @@ process stays light.
 """
 from __future__ import annotations
 
+import enum
+import keyword
 from collections.abc import Mapping
 from typing import Any, NamedTuple
 
@@ -24,8 +27,25 @@ def _wheel(prefix: str, suffix: str) -> list[str]:
     return [f"{prefix}_{w}{suffix}" for w in WHEELS]
 
 
+class SessionPhase(enum.StrEnum):
+    """A phase of a run's session (rig.hil.session), as the trace's `phase` column and the loop's TickPlan name it.
+
+    A str-valued enum: its values are the trace's dictionary, so trace.arrow's bytes are what plain strings
+    gave. The order is the dictionary's and a phase's code is its index: a new phase goes last, so the codes
+    of old traces keep their meaning."""
+
+    CONNECT = "connect"
+    CALIBRATE = "calibrate"
+    ARM = "arm"
+    APPROACH = "approach"
+    MANEUVER = "maneuver"
+    STOP = "stop"
+    DONE = "done"
+    BRAKE = "brake"
+
+
 # Per-tick trace columns: name -> Arrow type. Phases are dictionary-encoded strings.
-SESSION_PHASES = ("connect", "calibrate", "arm", "approach", "maneuver", "stop", "done", "brake")  # new ones last: the codes of old traces keep their meaning
+SESSION_PHASES = tuple(p.value for p in SessionPhase)
 MANEUVER_PHASES = ("none", "wait", "ramp", "dwell", "countersteer", "hold", "return", "done")
 _F, _B = pa.float64(), pa.bool_()
 _DICT = pa.dictionary(pa.int8(), pa.string())
@@ -104,15 +124,43 @@ class TraceRow(NamedTuple):
 
 if TraceRow._fields != tuple(TRACE_COLUMNS):
     raise ImportError("runformat.trace_schema: TraceRow's fields must be TRACE_COLUMNS, in order")
+
+
+def _compiled_values() -> Any:
+    """TraceRowSlots.values, compiled from TRACE_COLUMNS as namedtuple compiles its methods: one tuple display
+    of the slots in column order (~2 us less than operator.attrgetter over 47 slots, whose C calls are not
+    specialised as the display's slot loads are)."""
+    bad = [n for n in TRACE_COLUMNS if not n.isidentifier() or keyword.iskeyword(n)]
+    if bad:
+        raise ImportError(f"runformat.trace_schema: column {bad[0]!r} is not a Python identifier")
+    source = "def values(self):\n    return (" + ", ".join(f"self.{n}" for n in TRACE_COLUMNS) + ",)\n"
+    namespace: dict[str, Any] = {}
+    exec(compile(source, "<runformat.trace_schema: TraceRowSlots.values>", "exec"), namespace)  # noqa: S102
+    return namespace["values"]
+
+
+class TraceRowSlots:
+    """One tick's row, filled by column name: `row.tick = ...`, a slot per TRACE_COLUMNS column.
+
+    The loop takes a fresh row each tick, fills every column by its name and appends `row.values()`, the
+    values in column order: the order is the schema's, never a hand-kept tuple's, and a column left
+    unfilled is an AttributeError naming it at the first tick, never last tick's value.
+    bench/bench_trace_row.py measures the per-tick cost against the positional tuple it replaced."""
+
+    __slots__ = tuple(TRACE_COLUMNS)
+    values = _compiled_values()  # (self) -> the row's values as a tuple in TRACE_COLUMNS (TraceRow's) order
+
+
+# dictionary value -> code; a SessionPhase finds its code too (a str-valued enum hashes and compares as its value)
 PHASE_CODES = {name: {v: i for i, v in enumerate(values)} for name, values in DICTIONARIES.items()}
 
 
 class TraceBuffer:
-    """One batch of ticks in a numpy structured array of TRACE_DTYPE: the loop appends a TraceRow (or a
-    plain tuple in TraceRow's field order) per tick after the tick's commands are sent (one C-level row
-    assignment, ~1.6 us); a full batch travels to the record writer as the array's bytes (`rows`), split
-    into columns in that process (`columns_of`). Converting and pickling 47 columns in the loop's slack
-    cost 0.3-1.1 ms a batch, more than the slack: the job was forced past its deadline (bench_loop:
+    """One batch of ticks in a numpy structured array of TRACE_DTYPE: the loop appends a row's values per tick
+    (TraceRowSlots.values(), or a TraceRow: a tuple in the columns' order) after the tick's commands are sent
+    (one C-level row assignment, ~1.6 us); a full batch travels to the record writer as the array's bytes
+    (`rows`), split into columns in that process (`columns_of`). Converting and pickling 47 columns in the
+    loop's slack cost 0.3-1.1 ms a batch, more than the slack: the job was forced past its deadline (bench_loop:
     756 of 1806 jobs forced in 60 s) and made the next wake late. `columns` are writable views."""
 
     def __init__(self, rows: int):

@@ -339,11 +339,14 @@ def run_request(loaded: LoadedPlan, entry: Entry, runs_dir: Path, bus: str | Non
     session = runspec.config_table(SessionConfig, file_cfg, "session", source)
     if plan.min_battery_V is not None:
         session = dataclasses.replace(session, min_battery_V=plan.min_battery_V)
+    from runformat.run import RunMetadata
+    metadata = runspec.config_table(RunMetadata, file_cfg, "metadata", source)  # site, surface, ... into run.json
     return runspec.RunRequest(
         car=plan.car, maneuver=entry.maneuver, speed_kph=entry.speed_kph, controller=loaded.controller(entry.controller),
         controller_settings_source=f"{loaded.path}: controller {entry.controller}", speed_basis=plan.speed_basis,
         direction=plan.direction, duration_s=plan.duration_s, bus=bus_config, loop=loop, session=session,
-        runs_dir=runs_dir, emulate_car=plan.emulate_car or file_cfg.get("emulator", {}).get("car"))
+        runs_dir=runs_dir, emulate_car=plan.emulate_car or file_cfg.get("emulator", {}).get("car"),
+        run_metadata=metadata)
 
 
 def run_spec(loaded: LoadedPlan, entry: Entry, campaign_dir: Path, bus: str | None = None):

@@ -18,6 +18,7 @@ from rig.cli.options import (available_cpu, from_field, input_file, maneuver_nam
                              preset_or_file)
 from rig.hil.loop import LoopConfig, StopFlag
 from rig.hil.session import RunSpec, SessionConfig
+from runformat.run import RunMetadata
 from rig.hil import harness, runspec, session as session_mod
 from rig.campaign.demo import validation_report
 from rig.hil.timing import describe
@@ -114,7 +115,8 @@ def add_loop_arguments(p: argparse.ArgumentParser) -> None:
                    help="the emulated car in another process (default; on a pty link of its own, or on the "
                         "--bus if it is socketcan) or in a thread of this one (on a virtual bus)")
     p.add_argument("--config", type=input_file, default=None,
-                   help="TOML with optional [bus], [loop] (with [loop.realtime], [loop.budget]) and [session] tables")
+                   help="TOML with optional [bus], [loop] (with [loop.realtime], [loop.budget]), [session] and "
+                        "[metadata] (site, surface, temperature_C, tires, notes: recorded in run.json) tables")
     g = p.add_argument_group("loop timing")
     g.add_argument("--rate-hz", type=from_field(LoopConfig, "rate_hz"), default=None,
                    help="loop rate, at least 250 x rate scale (default 1000 x rate scale)")
@@ -147,6 +149,9 @@ def add_loop_arguments(p: argparse.ArgumentParser) -> None:
                         "blf,mf4 (default blf)")
     g.add_argument("--no-twin", dest="twin", action="store_false",
                    help="do not run the model's twin alongside the run (run.rrd's /twin/; rig.hil.twin)")
+    g.add_argument("--note", dest="notes", action="append", type=note_text, default=[], metavar="TEXT",
+                   help="a note on the run, recorded in run.json's metadata.notes after the --config file's "
+                        "[metadata] notes (repeatable)")
 
 
 def log_formats(text: str) -> tuple[str, ...]:
@@ -158,6 +163,13 @@ def log_formats(text: str) -> tuple[str, ...]:
         raise argparse.ArgumentTypeError(f"log format {(bad or [text])[0]!r}; expected a comma-separated list of "
                                          f"{', '.join(LOG_FORMATS)} (frames.log, candump, is always written)")
     return names
+
+
+def note_text(text: str) -> str:
+    """--note: one line of text (run.json's metadata.notes)."""
+    if not text.strip() or any(ord(c) < 32 for c in text):
+        raise argparse.ArgumentTypeError(f"expected a note of one line of text, got {text!r}")
+    return text
 
 
 def read_config_file(path: Path | None) -> dict:
@@ -208,6 +220,8 @@ def build_spec(args) -> RunSpec:
     bus = bus_config(args, file_cfg)
     loop = loop_config(args, file_cfg)
     session = config_table(SessionConfig, file_cfg, "session", args.config)
+    run_metadata = config_table(RunMetadata, file_cfg, "metadata", args.config)
+    run_metadata = dataclasses.replace(run_metadata, notes=run_metadata.notes + tuple(getattr(args, "notes", ())))
     if getattr(args, "min_battery_v", None) is not None:
         session = dataclasses.replace(session, min_battery_V=args.min_battery_v)
     loaded = controller_args.load(args.controller, args.controller_config)
@@ -220,7 +234,7 @@ def build_spec(args) -> RunSpec:
         controller_settings_source=str(args.controller_config), speed_basis=args.speed_basis,
         direction=args.direction, duration_s=args.duration_s, bus=bus, loop=loop, session=session,
         runs_dir=args.runs_dir, emulate_car=driven_source, rerun_connect=args.rerun_connect,
-        rerun_serve_port=args.rerun_serve, twin=args.twin, log_formats=args.log_format)
+        rerun_serve_port=args.rerun_serve, twin=args.twin, log_formats=args.log_format, run_metadata=run_metadata)
     try:
         return runspec.build_run_spec(request)
     except ConfigError as exc:

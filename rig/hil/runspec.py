@@ -28,11 +28,12 @@ from rig.hil.entry_speed import resolve_speed
 from rig.hil.loop import LoopConfig
 from rig.hil.scheduler import RealtimeRequest
 from rig.hil.session import RunSpec, SessionConfig
+from runformat.run import RunMetadata
 from rollover.outdir import check_output_dir
 from rollover.settings import ConfigError, from_mapping
 
 DEFAULT_RT_PRIORITY = 50
-CONFIG_TABLES = ("bus", "loop", "session", "emulator")
+CONFIG_TABLES = ("bus", "loop", "session", "emulator", "metadata")
 
 
 @dataclass(frozen=True)
@@ -68,7 +69,7 @@ def read_run_config(path: Path | None) -> dict:
         raise ConfigError(f"--config {path}: not valid TOML ({exc})") from None
     unknown = sorted(set(data) - set(CONFIG_TABLES))
     if unknown:
-        raise ConfigError(f"--config {path}: unknown table(s) {unknown}; expected bus, loop, session, emulator")
+        raise ConfigError(f"--config {path}: unknown table(s) {unknown}; expected bus, loop, session, emulator, metadata")
     emulator = data.get("emulator", {})
     bad = sorted(set(emulator) - {"car"}) if isinstance(emulator, dict) else ["(not a table)"]
     if bad or not isinstance(emulator.get("car", ""), str):
@@ -165,6 +166,7 @@ class RunRequest:
     rerun_serve_port: int | None = None
     twin: bool = True
     log_formats: tuple[str, ...] = ("blf",)
+    run_metadata: RunMetadata = RunMetadata()  # the operator's [metadata] and notes, into run.json
 
 
 def _load_car(source: str, what: str) -> sim.VehicleParams:
@@ -193,4 +195,5 @@ def build_run_spec(req: RunRequest) -> RunSpec:
                    controller_config=config, loop=req.loop, session=req.session, runs_dir=req.runs_dir,
                    speed_note=note, duration_s=req.duration_s, rerun_connect=req.rerun_connect,
                    rerun_serve_port=req.rerun_serve_port, car_source=req.car, driven_car=driven,
-                   driven_car_source=req.emulate_car, twin=req.twin, log_formats=req.log_formats)
+                   driven_car_source=req.emulate_car, twin=req.twin, log_formats=req.log_formats,
+                   run_metadata=req.run_metadata)
