@@ -176,6 +176,7 @@ class ManeuverRecord:
     cruise: bool = False
     cruise_gain_per_s: float = 2.0
     steer_table: tuple[tuple[float, float], ...] = ()  # (t_s, road-wheel angle rad) of a table maneuver
+    brake_program: tuple[tuple[float, float, float], ...] = ()  # (on_s, off_s, duty) pulses played open loop
 
     @classmethod
     def of(cls, maneuver: Any) -> ManeuverRecord:
@@ -213,6 +214,12 @@ class ManeuverRecord:
                         isinstance(v, (int, float)) and not isinstance(v, bool) for v in row) for row in rows):
                     raise RunFormatError(f"{where}.steer_table: expected a list of [t_s, steer_rad] pairs")
                 values[name] = tuple((float(t), float(a)) for t, a in rows)
+            elif name == "brake_program":
+                rows = _take(doc, name, (list, tuple), where, False, [])
+                if not all(isinstance(row, (list, tuple)) and len(row) == 3 and all(
+                        isinstance(v, (int, float)) and not isinstance(v, bool) for v in row) for row in rows):
+                    raise RunFormatError(f"{where}.brake_program: expected a list of [on_s, off_s, duty] triples")
+                values[name] = tuple((float(on), float(off), float(d)) for on, off, d in rows)
             elif name in doc and doc[name] is not None:
                 v = _number(doc, name, where)
                 values[name] = None if (v is None or not math.isfinite(v)) else v

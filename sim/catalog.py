@@ -5,9 +5,9 @@ dwell, ISO 7401 step steer, ISO 4138 steady-state circular driving, and from sim
 double lane change and any CSV steering profile. `resolve(name_or_path, params, speed_mps)` is the one way
 from a CLI or config name to a Maneuver; `check(name_or_path)` validates a name without building it.
 
-Beside them, for identifying the car's longitudinal parameters: a coast-down, and straight-line braking with
-its brake program (straight_braking_duty). Neither is in MANEUVERS: a name there is a steering test the rig
-drives under any controller, and these two steer nowhere; their runs are told apart by their names.
+For identifying the car's longitudinal parameters: `coast-down`, and `straight-braking` with its brake program
+(Maneuver.brake_program, three pulses of STRAIGHT_BRAKING_PULSES) that the rig, SIL and sim.simulate play
+open loop on all four brakes; validation.identify tells their runs apart by these names.
 
 This module sits above sim.simulate (delta_0.3g and the steady-state searches simulate the model).
 """
@@ -19,7 +19,7 @@ from dataclasses import replace
 
 import numpy as np
 
-from .maneuvers import (DEG, Maneuver, ManeuverError, _ts, double_lane_change, is_csv,
+from .maneuvers import (DEG, Maneuver, ManeuverError, _ts, double_lane_change, is_csv, program_duty,
                         slowly_increasing_steer, steady_turn, steering_from_csv, understeer_gradient_rad_per_mps2)
 from .params import G_MPS2, VehicleParams
 from .simulate import simulate
@@ -190,28 +190,32 @@ STRAIGHT_BRAKING_PULSES = ((0.3, 0.6, 0.15), (1.3, 1.6, 0.25), (2.3, 2.6, 0.32))
 
 def straight_braking(params: VehicleParams, speed_mps: float, duration_s: float | None = None) -> Maneuver:
     """Straight-line braking: wheels straight, the throttle released at start_s (0.5 s, scaled), the car coasting
-    while the brake program (straight_braking_duty) pulses all four brakes. The maneuver is the steering and
-    the throttle; the brake program is the duties the rig commands on it."""
-    return replace(coast_down(params, speed_mps, duration_s), name="straight-braking")
+    while the brake program (Maneuver.brake_program, from STRAIGHT_BRAKING_PULSES) pulses all four brakes. The
+    rig, SIL and sim.simulate command at least the program's duty; a controller may ask for more."""
+    return replace(coast_down(params, speed_mps, duration_s), name="straight-braking",
+                   brake_program=_brake_program(params, STRAIGHT_BRAKING_PULSES))
+
+
+def _brake_program(params: VehicleParams, pulses) -> tuple[tuple[float, float, float], ...]:
+    """Full-scale (on, off, duty) pulses after the throttle's release to maneuver-time pulses on this car."""
+    ts = _ts(params)
+    start = 0.5 * ts
+    return tuple((start + on * ts, start + off * ts, level) for on, off, level in pulses)
 
 
 def straight_braking_duty(params: VehicleParams, t_s, pulses=STRAIGHT_BRAKING_PULSES) -> np.ndarray:
     """The brake program of straight_braking: (n, 4) duties at maneuver times t_s, all four wheels alike.
-    Three pulses of 0.3 s (scaled) at duties 0.35, 0.6 and 0.8, each starting 0.3 s after the throttle's
+    Three pulses of 0.3 s (scaled) at duties 0.15, 0.25 and 0.32, each starting 0.3 s after the throttle's
     release or the last pulse's end plus 0.7 s: each step in the duty is a step response of the actuator
     (its delay and lag), each level a deceleration (the map's gain) over the map's deadband and knee.
     At speeds of 3-5 m/s on scale10 the highest pulse decelerates ~5 m/s^2 and no wheel locks."""
-    ts = _ts(params)
-    t = np.asarray(t_s, dtype=float)
-    duty = np.zeros((t.size, 4))
-    start = 0.5 * ts
-    for on, off, level in pulses:
-        duty[(t >= start + on * ts) & (t < start + off * ts)] = level
-    return duty
+    duty = program_duty(_brake_program(params, pulses), np.ravel(np.asarray(t_s, dtype=float)))
+    return np.repeat(duty[:, None], 4, axis=1)
 
 
 MANEUVERS = {"jturn": jturn, "fishhook": fishhook, "sine-with-dwell": sine_with_dwell,
-             "double-lane-change": double_lane_change, "step-steer": step_steer, "steady-circle": steady_circle}
+             "double-lane-change": double_lane_change, "step-steer": step_steer, "steady-circle": steady_circle,
+             "straight-braking": straight_braking, "coast-down": coast_down}
 NAMES = tuple(sorted(MANEUVERS))
 
 

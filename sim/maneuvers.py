@@ -52,6 +52,9 @@ class Maneuver:
     # kind "table": (t_s, road-wheel angle rad) breakpoints, linearly interpolated, times increasing; the
     # angle is multiplied by direction. Kind "sine_dwell" reads rate_radps as the sine's 2 pi f.
     steer_table: tuple[tuple[float, float], ...] = ()
+    # the brake program played open loop beside the steering: (on_s, off_s, duty) pulses in maneuver time, all
+    # four wheels at duty while on_s <= t < off_s; the rig and SIL command at least this, the controller may ask more
+    brake_program: tuple[tuple[float, float, float], ...] = ()
 
     def __post_init__(self):
         if self.kind not in KINDS:
@@ -71,6 +74,16 @@ class Maneuver:
                 raise ValueError("a table maneuver's times must increase and every value be finite")
         elif self.steer_table:
             raise ValueError(f"steer_table is for kind 'table', not {self.kind!r}")
+        object.__setattr__(self, "brake_program",
+                           tuple((float(on), float(off), float(d)) for on, off, d in self.brake_program))
+        for on, off, d in self.brake_program:
+            if not (math.isfinite(on) and math.isfinite(off) and on < off and 0.0 <= d <= 1.0):
+                raise ValueError(f"brake_program pulse ({on:g}, {off:g}, {d:g}): expected on_s < off_s and a duty "
+                                 "in 0..1")
+
+    def brake_duty(self, t_s):
+        """The brake program's duty at maneuver time(s) t_s (the same shape; 0 outside every pulse)."""
+        return program_duty(self.brake_program, t_s)
 
     def pack(self) -> np.ndarray:
         """The kernel layout: NM header entries, then a table's times and angles (kernel.K_TABLE)."""
@@ -92,6 +105,16 @@ class Maneuver:
 
     def driver(self) -> "ManeuverDriver":
         return ManeuverDriver(self)
+
+
+def program_duty(program: tuple[tuple[float, float, float], ...], t_s):
+    """Duty of a brake program of (on_s, off_s, duty) pulses at time(s) t_s: the highest pulse on at t_s, else 0.
+    The one reading of a brake program, for the rig's loop, SIL and sim.simulate alike."""
+    t = np.asarray(t_s, dtype=float)
+    duty = np.zeros(t.shape)
+    for on, off, level in program:
+        duty = np.where((t >= on) & (t < off), np.maximum(duty, level), duty)
+    return float(duty) if duty.ndim == 0 else duty
 
 
 class ManeuverDriver:

@@ -54,7 +54,8 @@ def scale_maneuver(maneuver: Maneuver, length_ratio: float) -> Maneuver:
                    trigger_roll_rate_radps=maneuver.trigger_roll_rate_radps / ts,
                    dwell_s=maneuver.dwell_s * ts, hold_s=maneuver.hold_s * ts,
                    return_s=maneuver.return_s * ts, cruise_gain_per_s=maneuver.cruise_gain_per_s / ts,
-                   steer_table=tuple((t * ts, a) for t, a in maneuver.steer_table))
+                   steer_table=tuple((t * ts, a) for t, a in maneuver.steer_table),
+                   brake_program=tuple((on * ts, off * ts, d) for on, off, d in maneuver.brake_program))
 
 
 def full_scale_speed_mps(params: VehicleParams, speed_mps: float) -> float:

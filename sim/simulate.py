@@ -122,12 +122,16 @@ def simulate(params: VehicleParams, maneuver: Maneuver, dt_s: float | None = Non
              brake_command_Nm: np.ndarray | None = None) -> Result:
     """Run a maneuver open loop (or with a brake-command schedule, one row per step).
 
-    until_ay_mps2 ends the run early once |a_y| passes it (used by the SIS).
+    A maneuver's brake program (Maneuver.brake_program) is commanded through the car's PWM map when no
+    schedule is given. until_ay_mps2 ends the run early once |a_y| passes it (used by the SIS).
     """
     dt = float(dt_s if dt_s is not None else params.integration.max_step_s)
     if dt > params.integration.max_step_s * (1 + 1e-9):
         raise ValueError(f"dt_s {dt} exceeds the car's stable step {params.integration.max_step_s}")
     n = _steps(maneuver.duration_s, dt)
+    if brake_command_Nm is None and maneuver.brake_program:
+        duty = maneuver.brake_duty(np.arange(n) * dt)
+        brake_command_Nm = np.array([params.brake.duty_to_torque_Nm(np.full(4, d)) for d in duty])
     brake = np.zeros((0, 4)) if brake_command_Nm is None else np.ascontiguousarray(brake_command_Nm, float)
     if brake.shape[0] not in (0, n):
         raise ValueError(f"brake_command_Nm needs {n} rows (one per step), got {brake.shape[0]}")

@@ -34,8 +34,8 @@ def plan_file(tmp_path, text=PLAN, name="plan.toml"):
 @pytest.mark.parametrize("change, message", [
     ('controllers = ["none", "pid"]', "controllers: expected each one of none, pid-ltr, pid-roll, fuzzy, got 'pid'"),
     ('maneuvers = ["fishhook", "fishhook"]', "maneuvers: expected no value twice"),
-    ('maneuvers = ["human"]', "maneuvers: expected each one of double-lane-change, fishhook, jturn, sine-with-dwell, "
-                               "steady-circle, step-steer or a FILE.csv, got 'human'"),
+    ('maneuvers = ["human"]', "maneuvers: expected each one of coast-down, double-lane-change, fishhook, jturn, "
+                               "sine-with-dwell, steady-circle, step-steer, straight-braking or a FILE.csv, got 'human'"),
     ("repeats = 0", "repeats: expected an integer 1..100, got 0"),
     ('repeats = "3"', "repeats must be an integer"),
     ("speeds_kph = [-5.0]", r"speeds_kph: expected each in \(0, 200\] km/h, got -5.0"),

@@ -144,9 +144,9 @@ def test_a_bad_csv_line_is_one_line_naming_file_line_and_value(tmp_path, text, m
 def test_a_missing_csv_and_an_unknown_name_are_named(tmp_path):
     with pytest.raises(sim.ManeuverError, match=r"nope\.csv: cannot read the steering profile"):
         C.resolve(str(tmp_path / "nope.csv"), SUV, 20.0)
-    with pytest.raises(sim.ManeuverError, match=r"unknown maneuver 'moose'; expected one of double-lane-change, "
-                                                 r"fishhook, jturn, sine-with-dwell, steady-circle, step-steer "
-                                                 r"or a FILE\.csv"):
+    with pytest.raises(sim.ManeuverError, match=r"unknown maneuver 'moose'; expected one of coast-down, "
+                                                 r"double-lane-change, fishhook, jturn, sine-with-dwell, "
+                                                 r"steady-circle, step-steer, straight-braking or a FILE\.csv"):
         C.check("moose")
     assert sim.build_maneuver("jturn", SUV, 20.0, handwheel_03g_rad=0.3) == C.jturn(SUV, 20.0, handwheel_03g_rad=0.3)
 

@@ -289,9 +289,11 @@ class Session:
         roll_rate = view.estimate.roll_rate_radps if view.estimate is not None else 0.0
         steer, hold = self.driver.update(t, roll_rate, view.period_s)
         throttle = self.hold.update(self.target_mps, view.speed_mps, view.period_s) if hold else 0.0
+        duty = self.maneuver.brake_duty(t) if self.maneuver.brake_program else 0.0  # its brake program, open loop
         return TickPlan(phase="maneuver", steer_rad=steer, throttle=throttle, controller_active=True,
                         rig_state=RigState.RUNNING, maneuver_phase=self.driver.phase,
-                        speed_target_mps=self.target_mps if hold else math.nan)
+                        speed_target_mps=self.target_mps if hold else math.nan,
+                        brake_floor=(duty, duty, duty, duty) if duty > 0.0 else None)
 
     def _brake(self, view: TickView) -> TickPlan:
         """The braked stop on a straight line (BrakedStopConfig), then DISARM."""

@@ -131,6 +131,9 @@ def run_sil(params, maneuver, controller, config: ControllerConfig | None = None
         t = k * period
         y = model.outputs(x, inputs)
         tick = ctrl.step(sense(sensor, t, y, inputs.steer_rad), period)
+        if maneuver.brake_program:  # the brake program open loop, as the rig's loop plays it: the law may ask more
+            tick = replace(tick, command=replace(tick.command, duty=np.maximum(tick.command.duty,
+                                                                                maneuver.brake_duty(t))))
         _record(rec, t, inputs, y, tick, actuator.torque_Nm)
         lifted = y.wheel_lifted
         if (lifted[0] and lifted[2]) or (lifted[1] and lifted[3]):

@@ -114,6 +114,10 @@ class _Packed:
 
     def __init__(self, lanes: Sequence[Lane]) -> None:
         n = len(lanes)
+        for lane in lanes:  # the compiled lanes have no brake program: run_sil plays one
+            if lane.maneuver.brake_program:
+                raise sim.ManeuverError(f"maneuver {lane.maneuver.name!r} has a brake program, which the batched "
+                                        "SIL does not play; expected a steering maneuver (run_sil plays it)")
         packed_maneuvers = [lane.maneuver.pack() for lane in lanes]   # a steering table makes a row longer
         width = max(len(m) for m in packed_maneuvers)
         self.P, self.Mp, self.x = np.zeros((n, K.NP)), np.zeros((n, width)), np.zeros((n, K.NX))
