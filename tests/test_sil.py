@@ -112,3 +112,18 @@ def test_gains_scale_to_the_small_car():
     with pytest.raises(ConfigError, match="declares no scale"):
         load_config().for_car(dataclasses.replace(car, name="other", scale=dataclasses.replace(car.scale,
                                                                                             reference="self")))
+
+
+def test_sil_plays_the_brake_program_of_straight_braking_as_the_rig_does():
+    """run_sil commands at least the maneuver's brake program on all four wheels (the law "none" asks nothing);
+    the batched SIL, whose compiled lanes have no brake program, refuses the maneuver in one line."""
+    from rig.studies.sil_batch import Lane, run_lanes
+    car = sim.load_preset("scale10")
+    man = sim.catalog.resolve("straight-braking", car, 4.2)
+    run = run_sil(car, man, "none", stop_at_two_wheel_lift=False)
+    want = man.brake_duty(run["t_s"])
+    assert set(np.round(np.unique(want), 6)) == {0.0, 0.15, 0.25, 0.32}
+    np.testing.assert_array_equal(run["brake_duty"], np.repeat(want[:, None], 4, axis=1))
+    assert run["speed_mps"][-1] < 0.9 * man.speed_mps
+    with pytest.raises(sim.ManeuverError, match="'straight-braking' has a brake program"):
+        run_lanes([Lane(car, man, "none")])

@@ -180,3 +180,29 @@ def test_a_table_with_bad_rows_is_refused():
         sim.Maneuver(**base, steer_table=((0.0, 0.0), (0.0, 1.0)))
     with pytest.raises(ValueError, match="steer_table is for kind 'table'"):
         dataclasses.replace(C.jturn(SUV, 20.0, handwheel_03g_rad=0.3), steer_table=((0.0, 0.0), (1.0, 0.0)))
+
+
+def test_straight_braking_carries_its_brake_program_into_the_record_the_scaling_and_simulate():
+    """The brake program travels on the Maneuver: run.json round-trips it, Froude scaling stretches its times,
+    and sim.simulate commands it through the car's map exactly as an explicit schedule of the same duties."""
+    m = C.resolve("straight-braking", SMALL, 4.2)
+    assert C.resolve("coast-down", SMALL, 4.2).brake_program == ()
+    assert [d for _, _, d in m.brake_program] == [0.15, 0.25, 0.32]
+    t = np.arange(0.0, m.duration_s, 1e-3)
+    np.testing.assert_array_equal(C.straight_braking_duty(SMALL, t), np.repeat(m.brake_duty(t)[:, None], 4, axis=1))
+    back = ManeuverRecord.from_dict(json_roundtrip(ManeuverRecord.of(m).to_dict()), "maneuver")
+    assert sim.Maneuver(**back.kwargs()) == m
+    with pytest.raises(Exception, match=r"maneuver\.brake_program: expected a list of \[on_s, off_s, duty\]"):
+        ManeuverRecord.from_dict({**ManeuverRecord.of(m).to_dict(), "brake_program": [[0.0, 1.0]]}, "maneuver")
+    with pytest.raises(ValueError, match="brake_program pulse"):
+        dataclasses.replace(m, brake_program=((1.0, 0.5, 0.2),))
+    big = sim.scale_maneuver(m, 10.0)
+    np.testing.assert_allclose(np.array(big.brake_program)[:, :2], np.array(m.brake_program)[:, :2] * math.sqrt(10))
+    dt = SMALL.integration.max_step_s
+    n = int(round(m.duration_s / dt)) + 1
+    held = SMALL.brake.duty_to_torque_Nm(C.straight_braking_duty(SMALL, np.arange(n) * dt))
+    played = sim.simulate(SMALL, m, stop_at_two_wheel_lift=False)
+    explicit = sim.simulate(SMALL, m, stop_at_two_wheel_lift=False, brake_command_Nm=held[:len(played["t_s"])])
+    np.testing.assert_array_equal(played["speed_mps"], explicit["speed_mps"])
+    coasting = sim.simulate(SMALL, dataclasses.replace(m, brake_program=()), stop_at_two_wheel_lift=False)
+    assert played["speed_mps"][-1] < coasting["speed_mps"][-1] - 0.3
