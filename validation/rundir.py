@@ -1,4 +1,4 @@
-"""What to analyse: a run directory of the loop (runformat: run.json "rig-run/3", /2, /1) or a bare CAN log with a car file.
+"""What to analyse: a run directory of the loop (runformat: run.json "rig-run/4", /3, /2, /1) or a bare CAN log with a car file.
 
 A run directory supplies, through run.json (read by runformat.run, the rig's own writer's
 reader), the model car's parameters, the driven car's when it was emulated, the maneuver and t0;

@@ -417,7 +417,7 @@ def listen_check(bus: can.BusABC, window_s: float, last_run: str | None = None,
     if status is None:
         problems.append(f"no valid CAR_STATUS within {window_s:g} s")
     elif state not in ("DISARMED", "BOOT"):
-        problems.append(f"car state {state}, expected DISARMED (clear an E-stop or fail-safe at the car)")
+        problems.append(f"car state {state}, expected DISARMED (`rig car clear-estop` clears an E-stop or a fail-safe)")
     if "fault_low_battery" in faults:
         problems.append(f"the car reports a low battery ({battery:.2f} V)")
     elif battery is not None and min_battery_V is not None and battery < min_battery_V:

@@ -425,7 +425,7 @@ def car_items(monitor: Monitor, settings: CheckSettings) -> tuple[list[CheckItem
                     and k != "fault_low_battery")
     problems = []
     if state not in ("DISARMED", "BOOT"):
-        problems.append(f"state {state}, expected DISARMED (clear an E-stop or fail-safe at the car)")
+        problems.append(f"state {state}, expected DISARMED (`rig car clear-estop` clears an E-stop or a fail-safe)")
     if faults:
         problems.append(f"faults {', '.join(faults)}")
     if version is None:

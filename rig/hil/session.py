@@ -188,7 +188,7 @@ class Session:
     def _connect(self, view: TickView) -> TickPlan:
         state = view.car_state
         if state == CarState.ESTOP:
-            raise SessionAbort("the car is in E-stop: clear it at the car (RIG_COMMAND CLEAR) before a run")
+            raise SessionAbort("the car is in E-stop: clear it with `rig car clear-estop` (a confirmed CLEAR) before a run")
         if state == CarState.DISARMED and view.sensors_valid:
             self._enter(Phase.CALIBRATE, view)
         elif self._in_phase_s(view) > self.config.connect_timeout_s * self.stretch:

@@ -26,6 +26,7 @@ from dataclasses import dataclass
 import numpy as np
 
 import sim
+from runformat.run import TwinStatus
 from validation.inputs import brake_torque_on, entry_speed_mps, fill_forward, grid_between, steer_on
 
 WHEELS = sim.WHEELS
@@ -53,7 +54,7 @@ class Twin:
     def __init__(self, params: sim.VehicleParams):
         self.params = params
         self.dt_s = params.integration.max_step_s
-        self.status = "waiting"
+        self.status = TwinStatus.WAITING
         self.reason = ""
         self.run: sim.InputRun | None = None
         self.t_start_s: float | None = None
@@ -76,13 +77,13 @@ class Twin:
 
     def feed(self, columns: Mapping[str, np.ndarray]) -> TwinStep | None:
         """Advance over the batch's ticks of the maneuver (t_s finite); None if no new grid sample is due."""
-        if self.status not in ("waiting", "running"):
+        if self.status not in (TwinStatus.WAITING, TwinStatus.RUNNING):
             return None
         started = time.perf_counter()
         try:
             return self._feed(columns)
         except Exception as exc:  # a model failure ends the twin, never the record
-            self.status, self.reason = "failed", f"{type(exc).__name__}: {exc}"
+            self.status, self.reason = TwinStatus.FAILED, f"{type(exc).__name__}: {exc}"
             return None
         finally:
             spent = time.perf_counter() - started
@@ -107,7 +108,7 @@ class Twin:
             self.t_start_s = float(t[0])
             self.t0_mono_s = float(np.asarray(columns["t_mono_s"])[sel][0] - t[0])
             self.run = sim.InputRun(self.params, self.speed0_mps, self.dt_s, t0_s=self.t_start_s)
-            self.status = "running"
+            self.status = TwinStatus.RUNNING
             steer = fill_forward(steer)
         else:
             ct, cs, cq = self._carry
@@ -125,13 +126,13 @@ class Twin:
 
     def drop(self, reason: str) -> None:
         """Stop the twin for the rest of the run (it fell behind); the trace goes on."""
-        if self.status in ("waiting", "running"):
-            self.status, self.reason = "dropped", reason
+        if self.status in (TwinStatus.WAITING, TwinStatus.RUNNING):
+            self.status, self.reason = TwinStatus.DROPPED, reason
             self.dropped_at_s = self.t_end_s
 
     def finish(self) -> None:
-        if self.status == "running":
-            self.status = "complete"
+        if self.status == TwinStatus.RUNNING:
+            self.status = TwinStatus.COMPLETE
 
     def summary(self) -> dict:
         """run.json's "twin" (runformat.run.TwinRecord's fields)."""
