@@ -237,18 +237,19 @@ class Challenge:
     loop, and never a recently retired value.
     """
 
-    def __init__(self, draw):
+    def __init__(self, draw, t_s: float = 0.0):
         self._draw = draw
         self._ring = [CHALLENGE_NONE] * CHALLENGE_HISTORY
         self._used = [False] * (CHALLENGE_VALUES + 1)
         self._count = 0
         self._top = 0
         self.current = CHALLENGE_NONE
-        self.issue()
+        self.issued_s = t_s  # when the current challenge was issued (the previous one stopped being current)
+        self.issue(t_s)
         self.previous = self.current
 
-    def issue(self) -> int:
-        """Draw and return the next challenge; the current one becomes the previous one."""
+    def issue(self, t_s: float = 0.0) -> int:
+        """Draw and return the next challenge at time t_s; the current one becomes the previous one."""
         free = CHALLENGE_VALUES - self._count
         k = self._draw() % free
         value = 0
@@ -266,8 +267,17 @@ class Challenge:
         self._used[value] = True
         self._top = (self._top + 1) % CHALLENGE_HISTORY
         self.previous, self.current = self.current, value
+        self.issued_s = t_s
         return value
 
     def accepts(self, echo: int) -> bool:
         """True if `echo` is the current challenge or the previous one."""
         return echo == self.current or echo == self.previous
+
+    def fresh_as_of(self, echo: int, t_s: float) -> float:
+        """How fresh an accepted frame received at t_s with this echo is, for the watchdog: t_s if it echoes the
+        current challenge; if it echoes only the previous one, no later than when that one stopped being
+        current (issued_s). A frame can so never be fresher than the moment its challenge was superseded: the
+        newest challenge any recording holds is superseded at most one period after the live sender stops,
+        which bounds a replay's hold on the brakes to watchdog + one period (docs/safety.md, Freshness)."""
+        return t_s if echo == self.current else min(t_s, self.issued_s)

@@ -201,7 +201,7 @@ class Firmware:
         self._random = random.Random(token_seed) if token_seed is not None else random.SystemRandom()
         self.token = 0
         self._new_token()
-        self.challenges = e2e.Challenge(self._draw)  # the freshness challenge BRAKE_CMD must echo
+        self.challenges = e2e.Challenge(self._draw, start_s)  # the freshness challenge BRAKE_CMD must echo
         self._challenge_next_s = start_s + self.challenge_period_s
         self.rx = RxChecker(self.codec, receiver="CAR", supervision=config.supervision(), rate_scale=rate_scale,
                             timeouts_s={"BRAKE_CMD": self.brake_timeout_s, "DRIVE_CMD": self.drive_timeout_s,
@@ -374,7 +374,7 @@ class Firmware:
     def _rotate_challenge(self, t_s: float) -> None:
         """A new challenge once per challenge period (one draw however late the tick)."""
         if t_s >= self._challenge_next_s:
-            self.challenges.issue()
+            self.challenges.issue(t_s)
             late = t_s - self._challenge_next_s
             self._challenge_next_s = (self._challenge_next_s if late < self.challenge_period_s else t_s) \
                 + self.challenge_period_s

@@ -22,7 +22,8 @@ that keeps sending bad frames stays INVALID until its window is clean. An event 
 period, RIG_COMMAND) has no timeout and no window: it is ok unless ERROR or REPEATED, and the
 receiver's own rules (the car's session token) decide what it may do. A frame given a freshness check
 (`freshness`: the car's e2e.Challenge for BRAKE_CMD) whose echoed challenge the receiver no longer
-accepts is not intact: status ERROR, fault STALE_CHALLENGE, whatever its counter. Every interval between two
+accepts is not intact: status ERROR, fault STALE_CHALLENGE, whatever its counter; one echoing only the previous
+challenge feeds the watchdog as of the moment that challenge was superseded (e2e.Challenge.fresh_as_of). Every interval between two
 new valid frames of a cyclic frame longer than GAP_PERIODS periods is recorded as a gap (start, length).
 validation.decode runs the same machine, compiled, over whole logs.
 """
@@ -123,13 +124,14 @@ class _Track:
         self.sm = Supervision(supervision) if timeout_s is not None else None
         self.reference = e2e.NO_REFERENCE
         self.last_ok_s: float | None = None
+        self.fresh_s: float | None = None  # the watchdog's time of the latest new valid data (e2e.Challenge.fresh_as_of)
         self.last_frame_s: float | None = None  # the latest frame of this ID, whatever its status
         self.last_status = Status.NONEWDATA
         self.latest: Decoded | None = None
         self.gaps: list[Gap] = []
 
     def timed_out(self, t_s: float) -> bool:
-        return self.timeout_s is not None and (self.last_ok_s is None or t_s - self.last_ok_s > self.timeout_s)
+        return self.timeout_s is not None and (self.fresh_s is None or t_s - self.fresh_s > self.timeout_s)
 
 
 _FAULT_FIELD = {
@@ -208,7 +210,10 @@ class RxChecker:
             return self._unknown_frame(decoded.name, f"{decoded.name} is not received by this node")
         self._expire(track, t_s)
         challenge = self.freshness.get(decoded.name)
-        if challenge is not None and not challenge.accepts(int(decoded.values[e2e.CHALLENGE_SIGNAL])):
+        fresh_s = t_s  # the watchdog's time of this frame: its reception, or when its challenge was superseded
+        if challenge is not None and challenge.accepts(int(decoded.values[e2e.CHALLENGE_SIGNAL])):
+            fresh_s = challenge.fresh_as_of(int(decoded.values[e2e.CHALLENGE_SIGNAL]), t_s)
+        elif challenge is not None:
             return self._reject(decoded.name, track, Fault.STALE_CHALLENGE,
                                 f"{decoded.name}: challenge {int(decoded.values[e2e.CHALLENGE_SIGNAL])} is neither "
                                 f"the current {challenge.current} nor the previous {challenge.previous}",
@@ -243,6 +248,7 @@ class RxChecker:
                 track.counts.lost += e2e.counter_delta(previous, decoded.counter) - 1
         track.last_status = status
         track.last_ok_s = t_s
+        track.fresh_s = fresh_s
         track.latest = decoded
         track.counts.accepted += 1
         return RxResult(decoded.name, None, "", decoded, status, state, decoded)

@@ -313,3 +313,58 @@ def test_frames_without_a_tx_slot_are_counted():
     queued = len(_sent(fw))
     due = 200 * 2 + 40 * 2 + 20 + 2  # IMU_ACCEL, IMU_GYRO every 1 ms, WHEEL_SPEED, STEER_MEAS every 5, STATUS 10, DIAG 100
     assert queued == 256 and fw.lib.car_fw_send_errors(fw.state_buf) == due - 256
+
+
+def test_a_late_tick_sends_each_frame_once_in_its_period_slot():
+    """After a tick exactly one period late and after a longer stall, car_fw_step's next due time is the first
+    multiple of the period after now: CAR_STATUS (10 ms) at 10, 20, 30, then 50 (late by exactly its period) and 60,
+    then 85 (a 25 ms stall) and 90, never twice in one slot (kills the next-due time's `+ 1u` set to `+ 0u` and
+    the late-step rule `<` set to `<=`, each of which sends the frame again on the tick after the late one)."""
+    fw = CFirmware(FirmwareConfig(boot_time_s=0.0), token_seed=1)
+    status = CODEC.spec("CAR_STATUS").frame_id
+    sent = []
+    for ms in [*range(1, 31), *range(50, 61), *range(85, 91)]:
+        fw.lib.car_host_set_time(fw.host, ms * 1000)
+        fw.lib.car_fw_step(fw.state_buf)
+        sent += [ms for m in _sent(fw) if m.arbitration_id == status]
+    assert sent == [10, 20, 30, 50, 60, 85, 90]
+
+
+@pytest.mark.parametrize("core", ["python", "c"])
+def test_a_challenge_drawn_exactly_one_period_late_restarts_the_period_from_then(core):
+    """The first update 8 ms after start (its 4 ms challenge due at 4 ms: exactly one period late) draws once and
+    the next challenge is due 4 ms later, at 12 ms, not at once (kills rotate_challenge's late-step rule `<` set to
+    `<=`, which would draw again at 9 ms); both cores alike."""
+    config = FirmwareConfig()
+    fw = CFirmware(config, token_seed=3) if core == "c" else Firmware(config, CODEC, token_seed=3)
+    changes, last = [], fw.challenge
+    for ms in range(8, 21):
+        fw.update(ms / 1000)
+        if fw.challenge != last:
+            changes.append(ms)
+            last = fw.challenge
+    assert changes == [8, 12, 16, 20]
+
+
+@pytest.mark.parametrize("core", ["python", "c"])
+@pytest.mark.parametrize("echo", ["current", "previous"])
+def test_an_echo_of_the_previous_challenge_feeds_the_watchdog_as_of_its_superseding(core, echo):
+    """A BRAKE_CMD that arrives 2 ms after the car drew a new challenge (at 4 ms) and echoes the one before is new
+    valid data, but fresh only as of 4 ms: its watchdog (20 ms) runs out after 24 ms; one echoing the current
+    challenge at the same moment is fresh until 26 ms (e2e.Challenge.fresh_as_of; kills a deleted or inverted
+    rule in car_fw.c's receive check and a rotation that does not note its time)."""
+    config = FirmwareConfig(boot_time_s=0.0)
+    fw = CFirmware(config, token_seed=4) if core == "c" else Firmware(config, CODEC, token_seed=4)
+    tx = Transmitter(CODEC)
+    for ms in (1, 2, 3):
+        fw.receive(tx.message("BRAKE_CMD", {**FULL, "challenge": fw.challenge}), ms / 1000)
+        fw.update(ms / 1000)
+    old = fw.challenge
+    fw.update(0.004)
+    assert fw.challenge != old  # drawn at 4 ms
+    fw.update(0.005)
+    result = fw.receive(tx.message("BRAKE_CMD", {**FULL, "challenge": old if echo == "previous" else fw.challenge}),
+                        0.006)
+    assert (result.fault if core == "python" else result) is None  # new valid data either way
+    until_s = 0.024 if echo == "previous" else 0.026
+    assert not fw.rx.timed_out("BRAKE_CMD", until_s - 0.0001) and fw.rx.timed_out("BRAKE_CMD", until_s + 0.0001)

@@ -518,10 +518,11 @@ def _replay_cycle(core: str, cycle: int, replay_s: float = 2.0, defines=()):
 
 
 def replay_bound_s(config: FirmwareConfig = FirmwareConfig()) -> float:
-    """How long after the last live BRAKE_CMD a replay may keep the brakes applied, at most: the watchdog, plus two
-    challenge periods (the last live frame's challenge is accepted until the car has drawn two more), plus the
+    """How long after the last live BRAKE_CMD a replay may keep the brakes applied, at most: the watchdog, plus one
+    challenge period (a recorded frame feeds the watchdog no later than when its challenge was superseded, and the
+    newest challenge any recording holds is superseded at most one period after the last live frame), plus the
     update that releases (one tick)."""
-    return config.brake_timeout_s + 2 * config.challenge_period_s + 0.001 + 1e-9
+    return config.brake_timeout_s + config.challenge_period_s + 0.001 + 1e-9
 
 
 @pytest.mark.parametrize("core", ["python", "c"])
@@ -531,7 +532,7 @@ def test_a_replayed_cycle_of_any_length_fails_safe_within_the_freshness_bound(co
     recording), 16 and its multiples included (byte for byte a live sender but for the challenge: the strict
     xfail of the 4-bit counter's known limit, now passing): once the car has drawn two challenges after the
     last live frame, every replayed frame echoes a retired one, is ERROR, and the window's budget releases the
-    brakes at the 5th: within watchdog + 2 challenge periods, whatever the cycle."""
+    brakes at the 5th: within watchdog + one challenge period, whatever the cycle."""
     released_after, fw = _replay_cycle(core, cycle)
     assert released_after is not None, f"a replayed cycle of {cycle} kept the car braking for 2 s"
     assert released_after <= replay_bound_s()

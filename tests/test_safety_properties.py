@@ -8,10 +8,14 @@ the frames on the wire (not the firmware's internals):
   2. The car never arms without a new intact ARM carrying the car's current session token, and a new intact
      heartbeat within heartbeat_timeout_s.
   3. ESTOP is left only by a new intact CLEAR with the current token (to DISARMED), with the car at rest.
-  4. Freshness: a brake demand is never applied more than brake_timeout_s + 2 challenge periods + one tick after
+  4. Freshness: a brake demand is never applied more than brake_timeout_s + one challenge period + one tick after
      the live sender's last BRAKE_CMD, whatever recorded or buffered BRAKE_CMD follow it: replayed cycles of any
      length (1..80, multiples of 16 included) from any phase, at 1 frame per 1..19 ms, a lossy recording (every
-     2nd frame), two buffers interleaved, each under max_delta_counter 1, 2 and 3.
+     2nd frame), two buffers interleaved, the recording's tail after a pause (its frames echoing the newest
+     challenge, delivered after the car superseded it), each under max_delta_counter 1, 2 and 3.
+
+The Python reference runs every generated scenario; the C core (firmware_proto.cfirmware) runs the same
+properties on fewer examples and the measured replays, each core with its own broken build.
 """
 from __future__ import annotations
 
@@ -22,7 +26,8 @@ import can
 import pytest
 from hypothesis import HealthCheck, Phase, given, settings, strategies as st
 
-from firmware_proto import e2e
+from firmware_proto import cfirmware, e2e
+from firmware_proto.cfirmware import CFirmware
 from firmware_proto.codec import CarState, Codec, RigCommand
 from firmware_proto.e2e import Status
 from firmware_proto.firmware import Firmware, FirmwareConfig
@@ -34,7 +39,7 @@ DUTIES = ("brake_duty_fl", "brake_duty_fr", "brake_duty_rl", "brake_duty_rr")
 ACTIONS = ("brake", "brake", "brake", "brake_repeat", "brake_stuck", "brake_corrupt", "brake_jump", "drive",
            "beat", "beat", "beat_repeat", "beat_estop", "arm", "arm", "arm_old", "command_replay", "disarm",
            "estop", "clear", "clear_old", "silence", "keepalive", "keepalive", "at_rest", "moving",
-           "brake_replay", "brake_replay_lossy", "brake_replay_interleaved")
+           "brake_replay", "brake_replay_lossy", "brake_replay_interleaved", "brake_replay_tail")
 SCENARIOS = st.lists(st.tuples(st.sampled_from(ACTIONS), st.integers(0, 1000)), min_size=30, max_size=200)
 
 
@@ -79,7 +84,7 @@ class Scenario:
         self.violations: list[str] = []
         self.live_brake_s: float | None = None  # the live sender's newest BRAKE_CMD (not a recorded one)
         self.wheel_radps = None  # what the car was told its wheels do (None: nothing yet)
-        self.fresh_bound_s = firmware.brake_timeout_s + 2 * firmware.challenge_period_s + TICK_S + 1e-9
+        self.fresh_bound_s = firmware.brake_timeout_s + firmware.config.challenge_period_s + TICK_S + 1e-9
 
     def frame(self, name: str, values: dict, skip: int = 0) -> can.Message:
         """The live sender's next frame `name`; a BRAKE_CMD echoes the car's current challenge."""
@@ -206,6 +211,21 @@ class Scenario:
         a, b = self._record(8), self._record(8)
         self._replay([f for pair in zip(a, b) for f in pair], p, 1)
 
+    def do_brake_replay_tail(self, p):
+        """The recording's last 2..4 frames (those echoing the newest challenges), in order, after a pause of
+        0..7 ms: the first jumps the counter back (WRONGSEQUENCE moves the reference), the rest are in sequence
+        and may arrive after the car superseded their challenge, still accepted as the previous one."""
+        frames = self._record(2 + p % 30)
+        for i in range((p // 30) % 8):
+            self._live(i)
+            self.tick()
+        self._replay(frames[-(2 + (p // 240) % 3):], 0, 1, ticks=2 + (p // 240) % 3)
+        for i in range(30):  # then silence of BRAKE_CMD: the tick check sees any hold past the bound
+            self._live(i)
+            self.tick()
+            if self.fw.state != CarState.ARMED:
+                return
+
     def _live(self, i: int) -> None:
         if i % 5 == 0:
             self.send(self.frame("DRIVE_CMD", {"steer_cmd_rad": 0.0, "throttle": 0.0}))
@@ -267,8 +287,21 @@ class Scenario:
         self.fw.sensor_values("WHEEL_SPEED", {f"wheel_speed_{w}_radps": self.wheel_radps for w in ("fl", "fr", "rl", "rr")})
 
 
-def healthy(max_delta_counter: int = 1) -> Firmware:
-    fw = Firmware(FirmwareConfig(max_delta_counter=max_delta_counter), CODEC, token_seed=1)
+class CCar(CFirmware):
+    """The C core with the two calls of the reference's interface the scenarios make that it names otherwise."""
+
+    def sensor_values(self, name: str, values: dict) -> None:
+        self.frame(name, 0.0, values)  # packing WHEEL_SPEED notes its largest speed, as Firmware.sensor_values
+
+
+NO_CC = cfirmware.shutil.which("cc") is None and cfirmware.shutil.which("gcc") is None
+CORES = ["python", pytest.param("c", marks=pytest.mark.skipif(NO_CC, reason="no C compiler"))]
+
+
+def healthy(max_delta_counter: int = 1, core: str = "python", defines: tuple[str, ...] = ()) -> Firmware:
+    config = FirmwareConfig(max_delta_counter=max_delta_counter)
+    fw = Firmware(config, CODEC, token_seed=1) if core == "python" else CCar(config, CODEC, token_seed=1,
+                                                                               defines=defines)
     fw.update(fw.config.boot_time_s)
     return fw
 
@@ -284,17 +317,72 @@ def test_property_the_firmware_keeps_its_four_safety_invariants(max_delta_counte
 
 
 @pytest.mark.parametrize("max_delta_counter", [1, 2, 3])
+@settings(max_examples=25, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(actions=SCENARIOS)
+@pytest.mark.skipif(NO_CC, reason="no C compiler")
+def test_property_the_c_core_keeps_its_four_safety_invariants(max_delta_counter, actions):
+    assert Scenario(healthy(max_delta_counter, "c")).run(actions) == []
+
+
+@pytest.mark.parametrize("core", CORES)
+@pytest.mark.parametrize("max_delta_counter", [1, 2, 3])
 @pytest.mark.parametrize("action, p", [("brake_replay", k - 1 + 80 * (rate - 1)) for k in (1, 5, 15, 16, 31, 32, 48, 64)
                                        for rate in (1, 2, 7, 19)]
                          + [("brake_replay_lossy", p) for p in range(0, 20, 3)]
                          + [("brake_replay_interleaved", p) for p in range(0, 16, 5)])
-def test_every_replay_of_the_measured_problems_fails_safe_within_the_freshness_bound(max_delta_counter, action, p):
+def test_every_replay_of_the_measured_problems_fails_safe_within_the_freshness_bound(core, max_delta_counter, action,
+                                                                                      p):
     """The cases that kept the 4-bit counter's car braking (a lossy recording under max_delta_counter 2 or 3, two
     alternating 8-frame buffers, a slowed replay, a cycle of 16 or a multiple): armed and braking, each now fails
-    safe within watchdog + 2 challenge periods of the live sender's last frame."""
-    s = Scenario(healthy(max_delta_counter))
+    safe within watchdog + one challenge period of the live sender's last frame."""
+    s = Scenario(healthy(max_delta_counter, core))
     s.run([("keepalive", 900)] * 3 + [("arm", 0), (action, p)])
     assert s.violations == [] and s.fw.state == CarState.FAILSAFE
+
+
+def tail_replay(fw, pause_ms: int) -> Scenario:
+    """The sharpest replay of the freshness bound, built on purpose: armed and braking, the live sender stops one
+    tick after the car drew a challenge (its last two frames echo it), then after `pause_ms` its last two frames
+    again: the first jumps the counter back (WRONGSEQUENCE, the reference moves), the second is in sequence and,
+    from 3 ms after the live sender's last frame, echoes a challenge the car has superseded but still accepts as
+    the previous one. It may feed the watchdog only as of that superseding (last live frame + 3 ms): released by
+    watchdog + 3 ms + one tick = 24 ms, within the bound of 25 ms. At pause 4 it arrives 6 ms after the last live
+    frame: counted from its arrival it would hold the brakes 26 ms (from pause 5 the challenge is retired, the
+    frame stale)."""
+    s = Scenario(fw)
+    s.run([("keepalive", 900)] * 3 + [("arm", 0)])
+    echo = []
+    frames: list[can.Message] = []
+    while len(echo) < 3 or not (echo[-1] == echo[-2] != echo[-3]):
+        frames += s._record(1)
+        echo.append(int(CODEC.decode(frames[-1]).values[e2e.CHALLENGE_SIGNAL]))
+    for i in range(pause_ms):
+        s._live(i)
+        s.tick()
+    s._replay(frames[-2:], 0, 1, ticks=2)
+    for i in range(40):
+        s._live(i)
+        s.tick()
+    return s
+
+
+@pytest.mark.parametrize("core", CORES)
+@pytest.mark.parametrize("pause_ms", range(0, 8))
+def test_the_recordings_tail_after_the_challenge_was_superseded_fails_safe_within_the_bound(core, pause_ms):
+    s = tail_replay(healthy(1, core), pause_ms)
+    assert s.violations == [] and s.fw.state == CarState.FAILSAFE
+
+
+@pytest.mark.parametrize("core", CORES)
+@pytest.mark.parametrize("pause_ms", [4])
+def test_broken_variant_previous_challenge_fresh_on_arrival_is_caught_by_the_freshness_invariant(core, pause_ms):
+    """A car that feeds the watchdog with an echo of the previous challenge as of its arrival (the rule before the
+    bound was one period: it then held for 2 periods) brakes past watchdog + one period + one tick on the tail
+    replay: the bound is sharp, not slack. Python: PreviousFreshOnArrival; C: -DCAR_FW_BROKEN_PREVIOUS_FRESH_NOW."""
+    fw = _broken(PreviousFreshOnArrival) if core == "python" else healthy(
+        1, "c", defines=("CAR_FW_BROKEN_PREVIOUS_FRESH_NOW",))
+    s = tail_replay(fw, pause_ms)
+    assert any("stale" in v for v in s.violations), s.violations
 
 
 def test_the_scenarios_reach_the_interesting_states():
@@ -354,6 +442,14 @@ class FreshnessIgnored(Firmware):
     def __init__(self, *args, **kwargs):
         super().__init__(*args, **kwargs)
         self.rx.freshness.clear()
+
+
+class PreviousFreshOnArrival(Firmware):
+    """Takes an echo of the previous challenge as fresh when it arrives, not when that challenge was superseded."""
+
+    def __init__(self, *args, **kwargs):
+        super().__init__(*args, **kwargs)
+        self.challenges.fresh_as_of = lambda echo, t_s: t_s
 
 
 class ClearsWhileMoving(Firmware):

@@ -203,6 +203,7 @@ static int rx_check(car_fw_t *fw, const car_can_frame_t *frame, uint64_t now, in
     car_fw_track_t *t;
     uint8_t reference;
     car_e2e_status_t status;
+    uint64_t fresh;
 
     *intact = false;
     *rx_out = rx;
@@ -231,6 +232,14 @@ static int rx_check(car_fw_t *fw, const car_can_frame_t *frame, uint64_t now, in
 #endif
         return reject(fw, t, CAR_FW_FAULT_STALE_CHALLENGE, CAR_E2E_ERROR);
     }
+    /* an echo of the previous challenge only is fresh no later than when that one was superseded
+     * (e2e.Challenge.fresh_as_of): a replay holds the brakes at most watchdog + one period */
+    fresh = now;
+#ifndef CAR_FW_BROKEN_PREVIOUS_FRESH_NOW /* a deliberately broken build: the freshness-bound tests must catch it */
+    if (rx == CAR_FW_RX_BRAKE_CMD && f->brake.challenge != fw->challenge && fw->challenge_at < now) {
+        fresh = fw->challenge_at;
+    }
+#endif
     *intact = true;
 #ifdef CAR_FW_BROKEN_REPEAT_IS_NEW /* a deliberately broken build: the differential test must catch it */
     if (status == CAR_E2E_REPEATED) {
@@ -250,7 +259,7 @@ static int rx_check(car_fw_t *fw, const car_can_frame_t *frame, uint64_t now, in
         return CAR_FW_FAULT_NOT_VALID;
     }
     t->last_status = (uint8_t)status;
-    t->last_ok = now;
+    t->last_ok = fresh;
     t->has_ok = true;
     t->has_latest = true;
     keep_latest(fw, rx, f);
@@ -347,6 +356,7 @@ static void rotate_challenge(car_fw_t *fw, uint64_t now)
 {
     if (now >= fw->challenge_next) {
         challenge_issue(fw);
+        fw->challenge_at = now;
         fw->challenge_next = (now - fw->challenge_next < fw->config.challenge_period ? fw->challenge_next : now) +
                              fw->config.challenge_period;
     }
@@ -798,6 +808,7 @@ int car_fw_init(car_fw_t *fw, const car_fw_config_t *config, uint64_t now, void 
     fw->challenge = 0u;
     challenge_issue(fw);
     fw->challenge_prev = fw->challenge;
+    /* challenge_at is set at the first rotation: until then the previous challenge is the current one */
     fw->challenge_next = now + config->challenge_period;
     fw->clock_ok = true;
     return check;

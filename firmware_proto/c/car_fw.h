@@ -154,7 +154,8 @@ typedef struct {
     car_e2e_sm_t sm;         /* unused for the event frame RIG_COMMAND */
     car_fw_counts_t counts;
     uint64_t timeout;      /* 0 for the event frame */
-    uint64_t last_ok;      /* valid if has_ok */
+    uint64_t last_ok;      /* valid if has_ok: the latest new valid data's time (an echo of the previous
+                            * challenge only: no later than challenge_at when it arrived) */
     uint64_t last_frame;   /* valid if has_frame */
     uint8_t reference;     /* counter reference, CAR_E2E_NO_REFERENCE = none yet */
     uint8_t last_status;   /* car_e2e_status_t */
@@ -204,6 +205,7 @@ typedef struct {
     uint16_t token;
     uint16_t brake_score;   /* BRAKE_CMD's error score (leaky bucket), 0..(error_leak_budget + 1) x error_leak_frames */
     uint64_t challenge_next;   /* when the next challenge is drawn */
+    uint64_t challenge_at;     /* when the current challenge was drawn (the previous one superseded) */
     uint64_t lockout_until;    /* ARM and CLEAR ignored before this */
     uint64_t clock_ref;        /* car_fw_step's time at the start of the clock window */
     uint8_t challenge;         /* the current challenge (IMU_ACCEL), 1..255 */
