@@ -217,7 +217,9 @@ class Supervision:
 # frames is byte for byte a live sender. Freshness therefore comes from the receiver: the car sends a challenge
 # (IMU_ACCEL.challenge, every 1 ms), draws a new one every challenge period, and takes a frame carrying
 # CHALLENGE_SIGNAL (BRAKE_CMD) as new data only if it echoes the current challenge or the one before it (the
-# frames in flight when it changed). A recording made before the live sender stopped echoes challenges that the
+# frames in flight when it changed; such a frame is fresh for the watchdog only as of the moment its challenge was
+# superseded, so a replay holds the brakes at most watchdog + one period). A recording made before the live
+# sender stopped echoes challenges that the
 # car has retired; the car never redraws one of its last CHALLENGE_HISTORY, so a recording spanning less than
 # that never matches again (docs/safety.md, Freshness). C twin: car_fw.c (challenge_issue), tied by the
 # differential test.

@@ -35,10 +35,12 @@ does (1 in 50: after 1.5 s).
 
 Freshness: the car draws a challenge every challenge_period_s (4 ms; e2e.Challenge, from the token's random
 source) and sends it in IMU_ACCEL; a BRAKE_CMD is intact only if it echoes the current challenge or the one
-before it. A recorded or buffered BRAKE_CMD echoes a challenge drawn before the live sender stopped, retired
-two periods later and not redrawn for 64 periods: whatever its order, rate or loss pattern, and whatever
-max_delta_counter, a replay is ERROR from then on, and the brakes are released within watchdog + 2 periods
-of the live sender's last frame (docs/safety.md, Freshness). It replaces the error score against replayed cycles (a
+before it; one echoing only the previous challenge feeds the watchdog as of the moment that challenge was
+superseded (e2e.Challenge.fresh_as_of). A recorded or buffered BRAKE_CMD echoes a challenge drawn before the live
+sender stopped, superseded at most one period after it, retired one period later and not redrawn for 64
+periods: whatever its order, rate or loss pattern, and whatever max_delta_counter, a replay is ERROR from then
+on, and the brakes are released within watchdog + one period + one tick (25 ms) of the live sender's last frame
+(docs/safety.md, Freshness). It replaces the error score against replayed cycles (a
 cycle of 16 recorded frames was byte for byte a live sender).
 
 The session token (CAR_STATUS.session_token, 1..65535) changes on every state change and every
@@ -133,7 +135,7 @@ class FirmwareConfig:
                  "5-frame cycle fails safe within about 0.1 s", integer=True)
         _bounded(self.challenge_period_s, "challenge_period_s", 0.002, 0.010, "s",
                  "at least 2 BRAKE_CMD periods, so the rig's round trip (IMU_ACCEL in, BRAKE_CMD out) fits in one; "
-                 "at most 10 ms, as a recording outlives the live sender by up to 2 periods", )
+                 "at most 10 ms, as a replay may hold the brakes up to one period past the watchdog", )
         _bounded(self.arm_lockout_s, "arm_lockout_s", 0.050, 2.0, "s",
                  "at least 50 ms, so blind guessing of the 16-bit token takes at least 55 min on average; at most "
                  "2 s, the wait a rig with a stale token pays")

@@ -12,7 +12,9 @@ also relaxes the car's watchdogs (brake 50 ms instead of 20 ms at full rate): a 
 would otherwise put the car in fail-safe mid-run; the watchdog test keeps them. Behaviour only, waiting on
 readiness (frames on the bus, a process's exit), never on a fixed sleep: both runs complete, the closed
 loop brakes over the wire and the open loop does not, and a loop process killed with SIGKILL while
-braking is caught by the car's own brake watchdog; the killed run's record stays readable.
+braking is caught by the car's own brake watchdog; the killed run's record stays readable; and a live
+BRAKE_CMD sender that stops and is followed by a replay of its recorded frames (a cycle of 16, one per BRAKE_CMD
+period) leaves the emulated car braking no longer than the freshness bound (docs/safety.md, Freshness).
 """
 import contextlib
 import json
@@ -28,7 +30,7 @@ import can
 import numpy as np
 import pytest
 
-from firmware_proto.codec import CarState, Codec
+from firmware_proto.codec import CarState, Codec, RigCommand
 
 pytestmark = pytest.mark.socketcan
 
@@ -136,8 +138,9 @@ def watch(vcan_channel):
 
 @contextlib.contextmanager
 def running_emulator(channel: str, watch: BusWatch, rate_scale: float, log: Path, start_timeout_s: float,
-                     config_toml: str = ""):
-    """`rig emulate` on the channel at rate_scale, rolling at the entry speed, until the block ends."""
+                     config_toml: str = "", firmware: str = "python"):
+    """`rig emulate` on the channel at rate_scale, rolling at the entry speed, with the firmware core `firmware`,
+    until the block ends."""
     import sim
     car = sim.load_preset("scale10")
     speed_kph = sim.car_speed_mps(car, SPEED_KPH_FULL_SCALE / 3.6) * 3.6
@@ -148,6 +151,7 @@ def running_emulator(channel: str, watch: BusWatch, rate_scale: float, log: Path
     started = time.time()
     with open(log, "w") as out:
         proc = subprocess.Popen(rig("emulate", "--bus", f"socketcan:{channel}", "--car", "scale10", *config,
+                                    "--firmware", firmware,
                                     "--rate-scale", str(rate_scale), "--speed-kph", f"{speed_kph:.3f}"),
                                 stdout=out, stderr=subprocess.STDOUT, cwd=REPO)
     proc.log_path = log
@@ -320,3 +324,79 @@ def kill_while_braking(emulator, watch: BusWatch, vcan_channel: str, runs: Path,
     trace = read_trace(run_dir / "trace.arrow")
     assert trace.num_rows > 0 and "maneuver" in trace.column("phase").to_pylist()
     assert os.path.getsize(run_dir / "run.rrd") > 0
+
+
+REPLAY_CYCLE = 16  # byte for byte a live sender under the 4-bit counter but for the challenge
+
+
+@pytest.mark.parametrize("firmware", ["python", "c"])
+def test_a_replayed_cycle_of_brake_cmds_makes_the_emulated_car_fail_safe_within_the_freshness_bound(
+        watch, vcan_channel, speed, tmp_path, firmware):
+    scale = speed.scale_at_most(MAX_KILL_RATE_SCALE)
+    with running_emulator(vcan_channel, watch, scale, tmp_path / "emulate.out", speed.start_timeout_s,
+                          firmware=firmware) as emulator:
+        replay_after_the_live_sender(emulator, watch, vcan_channel, scale)
+
+
+def replay_after_the_live_sender(emulator, watch: BusWatch, channel: str, rate_scale: float) -> None:
+    """The test is the rig (heartbeat, DRIVE_CMD and BRAKE_CMD at their scaled rates, echoing the car's newest
+    challenge): it arms the car, brakes at full duty, then stops the live BRAKE_CMD and replays its last 16 frames
+    in order, one per BRAKE_CMD period (1 ms of the contract: 1 / rate_scale ms here), the other streams live.
+    The car's FAILSAFE must show on the bus within the bound, watchdog + one challenge period + one tick, of the
+    last live BRAKE_CMD (kernel timestamps), scaled and allowed the next CAR_STATUS and the TCG lag as the kill
+    test is; and the car must not arm again."""
+    from test_repeated_frame_watchdog import Sender
+    slow = 1.0 / rate_scale
+    context = lambda: f"rig emulate:\n{emulator.log_path.read_text()[-3000:]}"  # noqa: E731
+    with can.Bus(interface="socketcan", channel=channel) as bus:
+        rig_side = Sender(bus, rate_scale)
+
+        def statuses(k: int, what: str) -> None:  # k more CAR_STATUS frames received
+            seen = len(rig_side.states)
+            rig_side.wait(lambda: len(rig_side.states) >= seen + k, 2.0 * slow, what)
+        rig_side.wait(lambda: rig_side.status is not None and rig_side.status["state"] == CarState.DISARMED,
+                      60.0 * slow, "car DISARMED")
+        started = rig_side.now()
+        rig_side.wait(lambda: rig_side.now() > started + 0.1 * slow, 1.0 * slow, "streams")
+        for _ in range(5):  # a guest stall longer than a watchdog before the replay: arm again (CLEAR first)
+            if rig_side.status["state"] == CarState.FAILSAFE:
+                rig_side.brake = 0.0
+                rig_side.full_duty = []
+                rig_side.command(RigCommand.CLEAR)
+                rig_side.wait(lambda: rig_side.status["state"] == CarState.DISARMED, 2.0 * slow, "car DISARMED")
+            statuses(2, "a CAR_STATUS with the token")
+            rig_side.command(RigCommand.ARM)
+            try:
+                rig_side.wait(lambda: rig_side.status["state"] == CarState.ARMED, 2.0 * slow, "car ARMED")
+            except AssertionError:
+                continue
+            rig_side.brake = 1.0
+            rig_side.wait(lambda: len(rig_side.full_duty) >= REPLAY_CYCLE
+                          or rig_side.status["state"] != CarState.ARMED, 2.0 * slow, "16 full-duty BRAKE_CMD")
+            statuses(1, "a CAR_STATUS while braking")
+            if rig_side.status["state"] == CarState.ARMED:
+                break
+        else:
+            pytest.fail(f"the car never stayed ARMED while braking live; {context()}")
+        rig_side.cycle = rig_side.full_duty[-REPLAY_CYCLE:]  # from the next BRAKE_CMD on: the recording
+        switched = time.time()  # every live frame was sent before this (the same thread sends them all)
+        t_replay = rig_side.now()
+        rig_side.wait(lambda: rig_side.status["state"] == CarState.FAILSAFE, 10.0 * slow, "CAR_STATUS FAILSAFE")
+        rig_side.wait(lambda: rig_side.now() > t_replay + 0.5 * slow, 1.0 * slow, "more replays")
+    frames = watch.snapshot()
+    last_live = max(t for t, name, _ in frames if name == "BRAKE_CMD" and t <= switched)
+    failsafe = next(f for f in frames if f[1] == "CAR_STATUS" and f[0] > last_live
+                    and int(f[2]["state"]) == CarState.FAILSAFE)
+    replayed = sum(1 for t, name, _ in frames if name == "BRAKE_CMD" and last_live < t <= failsafe[0])
+    assert rig_side.replayed > replayed >= 1, (rig_side.replayed, replayed)
+    assert failsafe[2]["fault_brake_cmd_invalid"] == 1.0 or failsafe[2]["fault_brake_cmd_timeout"] == 1.0
+    bound_s = (0.020 + 0.004 + 0.001) / rate_scale  # watchdog + one challenge period + one tick, scaled
+    status_period_s, tcg_lag_s = 0.010 / rate_scale, max(0.5, 0.025 / rate_scale)
+    released_after_s = failsafe[0] - last_live
+    print(f"replayed cycle of {REPLAY_CYCLE} over vcan at scale {rate_scale:g}: FAILSAFE on the bus "
+          f"{released_after_s * 1e3:.0f} ms after the last live BRAKE_CMD ({replayed} replayed frames before it; "
+          f"bound {bound_s * 1e3:.0f} ms + status {status_period_s * 1e3:.0f} ms + TCG lag {tcg_lag_s * 1e3:.0f} ms)")
+    assert released_after_s <= bound_s + status_period_s + tcg_lag_s, released_after_s
+    after = [int(f[2]["state"]) for f in frames if f[1] == "CAR_STATUS" and f[0] > failsafe[0]]
+    assert after and CarState.ARMED not in after, after
+    assert emulator.poll() is None
