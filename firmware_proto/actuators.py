@@ -69,3 +69,21 @@ class Drive:
     def torque_Nm(self, throttle: float) -> np.ndarray:
         """Drive torque per wheel for a throttle in -1..1 (clamped)."""
         return np.full(4, min(max(float(throttle), -1.0), 1.0) * self.torque_max_per_wheel_Nm)
+
+
+def servo_map_settings(params: SteeringParams) -> dict[str, tuple[float, ...]]:
+    """The firmware's servo map (FirmwareConfig.servo_angle_points_rad / servo_command_points) from the car file's
+    [steering] calibration: its points turned round (angle -> command), or, without a calibration, the linear map
+    to the lock (+-max_road_wheel_rad <-> +-1). A calibration the firmware cannot hold (more than MAP_POINTS
+    points, or two points at the same angle) is refused in one line."""
+    from firmware_proto.firmware import MAP_POINTS
+    from rollover.settings import require
+    if not params.servo_command_points:
+        lock = params.max_road_wheel_rad
+        return {"servo_angle_points_rad": (-lock, 0.0, lock), "servo_command_points": (-1.0, 0.0, 1.0)}
+    angles = tuple(float(a) for a in params.servo_road_wheel_angle_points_rad)
+    require(len(angles) <= MAP_POINTS and all(b - a >= 0.001 for a, b in zip(angles, angles[1:])),
+            "steering.servo_road_wheel_angle_points_rad",
+            f"at most {MAP_POINTS} angles increasing by at least 1 mrad (the firmware's servo map)", angles)
+    return {"servo_angle_points_rad": angles,
+            "servo_command_points": tuple(float(c) for c in params.servo_command_points)}

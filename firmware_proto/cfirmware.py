@@ -27,7 +27,7 @@ from pathlib import Path
 import can
 
 from firmware_proto.codec import CarState, Codec, Fault, round_half_away
-from firmware_proto.firmware import Demand, FirmwareConfig, Transition
+from firmware_proto.firmware import MAP_POINTS, Demand, FirmwareConfig, Transition
 from firmware_proto.rx_check import RxCounts
 from firmware_proto.e2e import SMState
 from rollover.settings import ConfigError, require
@@ -83,11 +83,15 @@ class Config(ctypes.Structure):
                 ("max_delta_counter", ctypes.c_uint8), ("error_window", ctypes.c_uint8),
                 ("error_budget", ctypes.c_uint8), ("error_leak_frames", ctypes.c_uint8),
                 ("error_leak_budget", ctypes.c_uint8), ("version", ctypes.c_uint8 * 3),
-                ("source_hash", ctypes.c_uint32)]
+                ("source_hash", ctypes.c_uint32), ("servo_angle_raw", ctypes.c_int16 * MAP_POINTS),
+                ("servo_command", ctypes.c_int16 * MAP_POINTS), ("servo_points", ctypes.c_uint8),
+                ("servo_neutral_us", ctypes.c_uint16), ("servo_travel_us", ctypes.c_uint16),
+                ("esc_neutral_us", ctypes.c_uint16), ("esc_travel_us", ctypes.c_uint16)]
 
 
 class Demand_t(ctypes.Structure):
-    _fields_ = [("brake_duty", ctypes.c_uint16 * 4), ("steer_raw", ctypes.c_int16), ("throttle_raw", ctypes.c_int16)]
+    _fields_ = [("brake_duty", ctypes.c_uint16 * 4), ("steer_raw", ctypes.c_int16), ("throttle_raw", ctypes.c_int16),
+                ("servo_pulse_us", ctypes.c_uint16), ("esc_pulse_us", ctypes.c_uint16)]
 
 
 class Sensors_t(ctypes.Structure):
@@ -162,8 +166,8 @@ def library(defines: Iterable[str] = ()) -> ctypes.CDLL:
         "car_host_init": ([P], None), "car_host_set_time": ([P, ctypes.c_uint32], None),
         "car_host_push_rx": ([P, ctypes.POINTER(CanFrame)], I), "car_host_pop_tx": ([P, ctypes.POINTER(CanFrame)], I),
         "car_host_set_sensors": ([P, ctypes.POINTER(Sensors_t)], None),
-        "car_host_outputs": ([P, ctypes.POINTER(ctypes.c_uint16), ctypes.POINTER(ctypes.c_int16),
-                              ctypes.POINTER(ctypes.c_int16)], None),
+        "car_host_outputs": ([P, ctypes.POINTER(ctypes.c_uint16), ctypes.POINTER(ctypes.c_uint16),
+                              ctypes.POINTER(ctypes.c_uint16)], None),
         "car_host_random_room": ([P], ctypes.c_uint32), "car_host_push_random": ([P, ctypes.c_uint16], I),
         "car_host_random_starved": ([P], ctypes.c_uint32),
         "car_fw_config_check": ([ctypes.POINTER(Config)], I),
@@ -206,6 +210,11 @@ def c_config(config: FirmwareConfig, codec: Codec, time_unit_s: float = 1e-6, ra
     for i, name in enumerate(TX_FRAMES):
         out.tx_period[i] = units(codec.spec(name).period_s)
     out.version[:] = list(config.version)
+    angles, commands = config.servo_map_raw()
+    out.servo_angle_raw[:len(angles)], out.servo_command[:len(commands)] = list(angles), list(commands)
+    out.servo_points = len(angles)
+    out.servo_neutral_us, out.servo_travel_us = config.servo_neutral_us, config.servo_travel_us
+    out.esc_neutral_us, out.esc_travel_us = config.esc_neutral_us, config.esc_travel_us
     return out
 
 
@@ -373,7 +382,8 @@ class CFirmware:
 
     def update(self, t_s: float) -> Demand:
         d = self.update_raw(self.units(t_s))
-        return Demand(tuple(v * 0.001 for v in d.brake_duty), d.steer_raw * 0.0001, d.throttle_raw * 0.001)
+        return Demand(tuple(v * 0.001 for v in d.brake_duty), d.steer_raw * 0.0001, d.throttle_raw * 0.001,
+                      d.servo_pulse_us, d.esc_pulse_us)
 
     def frame_raw(self, name: str, t: int, sensors: Sensors_t | None = None) -> can.Message:
         """The next frame `name` at HAL time t, from raw sensor readings."""

@@ -103,6 +103,16 @@ class FirmwareConfig:
     tick_s: float = 0.001  # the nominal tick (Firmware.step); the clock must keep pace with it
     version: tuple[int, ...] = VERSION
     source_hash: int = 0  # FW_IDENT's build identity: 32 bits of the sources' SHA-256 (0: a build without one)
+    # the steering servo's map: the road-wheel angle DRIVE_CMD asks for (> 0 left) -> the normalised servo
+    # command (-1..1) that holds it on the ground, piecewise linear; the first and last angles are the lock
+    # (an angle beyond them is held there). The car file's [steering] map, inverted (sim.SteeringParams).
+    servo_angle_points_rad: tuple[float, ...] = (-0.6, 0.0, 0.6)
+    servo_command_points: tuple[float, ...] = (-1.0, 0.0, 1.0)
+    # the PWM pulses (50 Hz): servo neutral_us + command x travel_us, ESC neutral_us + throttle x travel_us
+    servo_neutral_us: int = 1500
+    servo_travel_us: int = 500
+    esc_neutral_us: int = 1500
+    esc_travel_us: int = 500
 
     def __post_init__(self):
         _bounded(self.brake_timeout_s, "brake_timeout_s", 0.003, 0.100, "s",
@@ -146,6 +156,28 @@ class FirmwareConfig:
                 "[major 0..15, minor 0..63, patch 0..63]", self.version)
         require(isinstance(self.source_hash, int) and 0 <= self.source_hash <= 0xFFFFFFFF, "source_hash",
                 "an integer 0..2^32-1", self.source_hash)
+        angles, commands = tuple(self.servo_angle_points_rad), tuple(self.servo_command_points)
+        require(2 <= len(angles) <= MAP_POINTS and len(commands) == len(angles), "servo_command_points",
+                f"as many points as servo_angle_points_rad, 2..{MAP_POINTS}", commands)
+        require(all(isinstance(a, (int, float)) and -1.2 <= a <= 1.2 for a in angles)
+                and all(b - a >= 0.001 for a, b in zip(angles, angles[1:])), "servo_angle_points_rad",
+                "road-wheel angles within +-1.2 rad (a steering lock), increasing by at least 1 mrad", angles)
+        require(all(isinstance(c, (int, float)) and -1.0 <= c <= 1.0 for c in commands)
+                and all(b >= a for a, b in zip(commands, commands[1:])), "servo_command_points",
+                "normalised servo commands within -1..1, not decreasing", commands)
+        for name in ("servo", "esc"):
+            neutral, travel = getattr(self, f"{name}_neutral_us"), getattr(self, f"{name}_travel_us")
+            _bounded(neutral, f"{name}_neutral_us", 1000, 2000, "us", "a hobby servo's or ESC's neutral pulse",
+                     integer=True)
+            _bounded(travel, f"{name}_travel_us", 100, 1000, "us", "the pulse's swing either side of neutral at "
+                     "full command", integer=True)
+            require(500 <= neutral - travel and neutral + travel <= 2500, f"{name}_travel_us",
+                    f"neutral +- travel within 500..2500 us (a 50 Hz servo pulse), with neutral {neutral} us", travel)
+
+    def servo_map_raw(self) -> tuple[tuple[int, ...], tuple[int, ...]]:
+        """The servo map in the C core's units: angles in 0.0001 rad (DRIVE_CMD's raw unit), commands per mille."""
+        return (tuple(int(round_half_away(a * 1e4)) for a in self.servo_angle_points_rad),
+                tuple(int(round_half_away(c * 1e3)) for c in self.servo_command_points))
 
     def supervision(self) -> SupervisionConfig:
         """The E2E supervision of the car's received frames: this window and budget, strict INIT."""
@@ -153,6 +185,29 @@ class FirmwareConfig:
                                  min_ok_init=2, max_error_init=0, max_error_valid=self.error_budget,
                                  min_ok_invalid=max(1, self.error_window // 2),
                                  max_error_invalid=min(1, self.error_budget))
+
+
+MAP_POINTS = 8  # the servo map's largest number of points (CAR_FW_MAP_POINTS)
+
+
+def servo_command_permille(angles_raw, commands_permille, angle_raw: int) -> int:
+    """The servo command (per mille) for a road-wheel angle (0.0001 rad) through the map, held at the lock; the
+    integer arithmetic of car_fw.c (servo_command), rounded half up: every term is non-negative."""
+    if angle_raw <= angles_raw[0]:
+        return commands_permille[0]
+    if angle_raw >= angles_raw[-1]:
+        return commands_permille[-1]
+    i = 1
+    while i < len(angles_raw) - 1 and angle_raw > angles_raw[i]:
+        i += 1
+    a0, a1, c0, c1 = angles_raw[i - 1], angles_raw[i], commands_permille[i - 1], commands_permille[i]
+    return c0 + ((c1 - c0) * (angle_raw - a0) + (a1 - a0) // 2) // (a1 - a0)
+
+
+def pulse_us(neutral_us: int, travel_us: int, permille: int) -> int:
+    """neutral + permille / 1000 x travel, rounded half away from zero (car_fw.c's pulse)."""
+    offset = permille * travel_us
+    return neutral_us + ((offset + 500) // 1000 if offset >= 0 else -((-offset + 500) // 1000))
 
 
 def _bounded(value, key: str, low: float, high: float, unit: str, why: str, integer: bool = False) -> None:
@@ -169,6 +224,8 @@ class Demand:
     brake_duty: tuple[float, float, float, float]  # fl, fr, rl, rr, 0..1
     steer_rad: float
     throttle: float
+    servo_pulse_us: int = 1500  # the steering servo's PWM pulse: steer_rad through the servo map
+    esc_pulse_us: int = 1500  # the ESC's PWM pulse: throttle through its travel
 
 
 RELEASED = Demand((0.0, 0.0, 0.0, 0.0), 0.0, 0.0)
@@ -224,6 +281,9 @@ class Firmware:
         self._rejected_at_status = 0
         self.brake_score = 0  # the long-horizon error score of BRAKE_CMD (a leaky bucket), reset on arming
         self._score_limit = config.error_leak_budget * config.error_leak_frames
+        self._servo_map = config.servo_map_raw()
+        # not ARMED: brakes released, throttle zero, the road wheels held straight (the map's command at 0 rad)
+        self._released = Demand(RELEASED.brake_duty, 0.0, 0.0, *self._pulses(0, 0))
 
     @property
     def challenge(self) -> int:
@@ -416,11 +476,20 @@ class Firmware:
                 self._go(CarState.FAILSAFE, t_s, reason)
                 self.latched = frozenset(causes)
         if self.state != CarState.ARMED:
-            return RELEASED
+            return self._released
         brake = self.rx.latest("BRAKE_CMD").values
         drive = self.rx.latest("DRIVE_CMD").values
         duty = tuple(float(brake[f"brake_duty_{w}"]) for w in ("fl", "fr", "rl", "rr"))
-        return Demand(duty, float(drive["steer_cmd_rad"]), float(drive["throttle"]))
+        steer_rad, throttle = float(drive["steer_cmd_rad"]), float(drive["throttle"])
+        return Demand(duty, steer_rad, throttle, *self._pulses(int(round_half_away(steer_rad * 1e4)),
+                                                               int(round_half_away(throttle * 1e3))))
+
+    def _pulses(self, steer_raw: int, throttle_raw: int) -> tuple[int, int]:
+        """The servo's and the ESC's pulses (us) for DRIVE_CMD's raw steer (0.0001 rad) and throttle (0.001)."""
+        c = self.config
+        return (pulse_us(c.servo_neutral_us, c.servo_travel_us,
+                         servo_command_permille(*self._servo_map, steer_raw)),
+                pulse_us(c.esc_neutral_us, c.esc_travel_us, throttle_raw))
 
     def faults(self, t_s: float) -> dict[str, bool]:
         """Fault flags of CAR_STATUS (except fault_frame_rejected): live conditions or latched causes."""

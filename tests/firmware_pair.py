@@ -152,10 +152,12 @@ class Pair:
         self.history.append(f"t={self.t} update")
         want = self.py.update(ts)
         got = self.c.update_raw(self.t)
-        want_raw = ([round(v * 1000) for v in want.brake_duty], round(want.steer_rad * 1e4), round(want.throttle * 1e3))
-        got_raw = (list(got.brake_duty), got.steer_raw, got.throttle_raw)
+        want_raw = ([round(v * 1000) for v in want.brake_duty], round(want.steer_rad * 1e4), round(want.throttle * 1e3),
+                    want.servo_pulse_us, want.esc_pulse_us)
+        got_raw = (list(got.brake_duty), got.steer_raw, got.throttle_raw, got.servo_pulse_us, got.esc_pulse_us)
         if want_raw != got_raw:
-            self.fail(f"demand (brake per mille, steer 1e-4 rad, throttle 1e-3): reference {want_raw}, C {got_raw}")
+            self.fail(f"demand (brake per mille, steer 1e-4 rad, throttle 1e-3, servo and ESC pulses in us): "
+                      f"reference {want_raw}, C {got_raw}")
         if any(want.brake_duty):
             self.seen.add("braking")
         self.check()

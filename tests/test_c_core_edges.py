@@ -9,6 +9,7 @@ from __future__ import annotations
 import ctypes
 
 import can
+import numpy as np
 import pytest
 
 from firmware_proto import cfirmware, e2e
@@ -368,3 +369,153 @@ def test_an_echo_of_the_previous_challenge_feeds_the_watchdog_as_of_its_supersed
     assert (result.fault if core == "python" else result) is None  # new valid data either way
     until_s = 0.024 if echo == "previous" else 0.026
     assert not fw.rx.timed_out("BRAKE_CMD", until_s - 0.0001) and fw.rx.timed_out("BRAKE_CMD", until_s + 0.0001)
+
+
+# ---- the steering servo's map and the ESC's travel: from the settings, both cores alike ----------------------
+
+SERVO_MAP = FirmwareConfig(boot_time_s=0.0, servo_angle_points_rad=(-0.42, -0.1, 0.0, 0.2, 0.45),
+                           servo_command_points=(-1.0, -0.3, 0.05, 0.5, 1.0), servo_neutral_us=1520,
+                           servo_travel_us=480, esc_neutral_us=1490, esc_travel_us=400)
+
+
+def _armed_core(core: str, config: FirmwareConfig):
+    """Either core, armed at 10 ms by live frames every 1 ms (the same frames and times for both)."""
+    fw = CFirmware(config, token_seed=6) if core == "c" else Firmware(config, CODEC, token_seed=6)
+    tx = Transmitter(CODEC)
+    for ms in range(1, 21):
+        t = ms / 1000
+        _live(fw, tx, t, 0.0, 0.0)
+        if ms == 10:
+            fw.receive(tx.message("RIG_COMMAND", {"command": int(RigCommand.ARM), "session_token": fw.token}), t)
+        fw.update(t)
+    assert fw.state == CarState.ARMED
+    return fw, tx
+
+
+def _live(fw, tx: Transmitter, t: float, steer_rad: float, throttle: float) -> None:
+    for name, values in (("BRAKE_CMD", {**dict.fromkeys(FULL, 0.0), "challenge": fw.challenge}),
+                         ("DRIVE_CMD", {"steer_cmd_rad": steer_rad, "throttle": throttle}),
+                         ("RIG_HEARTBEAT", {"rig_state": 2, "estop": 0})):
+        fw.receive(tx.message(name, values), t)
+
+
+def _pulses_over_a_sweep(core: str, config: FirmwareConfig) -> list[tuple[float, float, int, int]]:
+    fw, tx = _armed_core(core, config)
+    out = []
+    steers = [round(-0.6 + 0.013 * k, 4) for k in range(93)]  # -0.6 .. 0.596 rad: past both locks
+    for k, steer in enumerate(steers):
+        throttle = round(-1.0 + 2.0 * k / (len(steers) - 1), 3)
+        t = 0.021 + k / 1000
+        _live(fw, tx, t, steer, throttle)
+        d = fw.update(t)
+        out.append((steer, throttle, d.servo_pulse_us, d.esc_pulse_us))
+    assert fw.state == CarState.ARMED
+    return out
+
+
+def test_the_servo_and_esc_pulses_come_from_the_settings_and_both_cores_agree():
+    """A non-linear servo map with trim (0.05 of travel at 0 rad), an asymmetric lock (-0.42 / +0.45 rad) and its
+    own neutral and travel, an ESC with its own: the C core's pulses equal the reference's bit for bit over a sweep
+    of steer -0.6..0.6 rad and throttle -1..1, and follow the map (within 1 us of its real-valued interpolation),
+    held at the lock beyond it."""
+    python, c = _pulses_over_a_sweep("python", SERVO_MAP), _pulses_over_a_sweep("c", SERVO_MAP)
+    assert c == python
+    for steer, throttle, servo_us, esc_us in c:
+        clamped = min(max(steer, -0.42), 0.45)
+        command = float(np.interp(clamped, SERVO_MAP.servo_angle_points_rad, SERVO_MAP.servo_command_points))
+        assert abs(servo_us - (1520 + 480 * command)) <= 1.0, (steer, servo_us)
+        assert abs(esc_us - (1490 + 400 * throttle)) <= 0.5, (throttle, esc_us)
+    assert c[0][2] == 1520 - 480 and c[-1][2] == 1520 + 480  # the locks
+    assert (c[0][3], c[-1][3]) == (1090, 1890)
+
+
+@pytest.mark.parametrize("core", ["python", "c"])
+def test_not_armed_the_servo_holds_the_road_wheels_straight_and_the_esc_neutral(core):
+    """Outside ARMED the servo's pulse is the map's command at 0 rad (the trim), not its neutral; the ESC's is
+    neutral."""
+    fw = CFirmware(SERVO_MAP, token_seed=1) if core == "c" else Firmware(SERVO_MAP, CODEC, token_seed=1)
+    d = fw.update(0.001)
+    assert (d.servo_pulse_us, d.esc_pulse_us) == (1520 + 24, 1490)  # 0.05 x 480 us
+
+
+def test_step_drives_the_hal_with_the_settings_pulses():
+    """car_fw_step hands the HAL the pulses (car_hal_steer_drive): what a board writes to its timer."""
+    fw, tx = _armed_core("c", SERVO_MAP)
+    _live(fw, tx, 0.0215, 0.2, 0.5)
+    fw.lib.car_host_set_time(fw.host, 21500)
+    fw.lib.car_fw_step(fw.state_buf)
+    brake = (ctypes.c_uint16 * 4)()
+    servo_us, esc_us = ctypes.c_uint16(), ctypes.c_uint16()
+    fw.lib.car_host_outputs(fw.host, brake, ctypes.byref(servo_us), ctypes.byref(esc_us))
+    assert (servo_us.value, esc_us.value) == (1520 + 240, 1490 + 200)
+
+
+@pytest.mark.parametrize("changes, says", [
+    ({"servo_angle_points_rad": (-0.6, 0.6), "servo_command_points": (-1.0, 0.0, 1.0)}, "as many points"),
+    ({"servo_angle_points_rad": (0.1,), "servo_command_points": (0.0,)}, "as many points"),
+    ({"servo_angle_points_rad": tuple(k / 10 - 0.45 for k in range(9)), "servo_command_points": tuple(
+        k / 4 - 1 for k in range(9))}, "2..8"),
+    ({"servo_angle_points_rad": (-1.3, 0.6), "servo_command_points": (-1.0, 1.0)}, r"within \+-1.2 rad"),
+    ({"servo_angle_points_rad": (-0.6, -0.6, 0.6)}, "increasing"),
+    ({"servo_command_points": (-1.0, 0.5, 0.4)}, "not decreasing"),
+    ({"servo_command_points": (-1.1, 0.0, 1.0)}, "within -1..1"),
+    ({"servo_neutral_us": 2100}, "servo_neutral_us"),
+    ({"servo_travel_us": 50}, "servo_travel_us"),
+    ({"esc_neutral_us": 1900, "esc_travel_us": 700}, r"neutral \+- travel within 500..2500 us"),
+    ({"esc_neutral_us": 1500.5}, "esc_neutral_us"),
+])
+def test_a_servo_map_or_pulse_out_of_bounds_is_refused_in_one_line(changes, says):
+    from rollover.settings import ConfigError
+    base = dict(servo_angle_points_rad=(-0.6, 0.0, 0.6), servo_command_points=(-1.0, 0.0, 1.0))
+    with pytest.raises(ConfigError, match=says) as info:
+        FirmwareConfig(**{**base, **changes})
+    assert "\n" not in str(info.value)
+
+
+@pytest.mark.parametrize("changes, code", [
+    ({"servo_points": 1}, -9), ({"servo_points": 9}, -9),
+    ({("servo_angle_raw", 0): -12001}, -9), ({("servo_angle_raw", 2): 12001}, -9),
+    ({("servo_angle_raw", 1): -5991}, -9),  # 9 raw (0.9 mrad) above the point before it
+    ({("servo_angle_raw", 1): -5990}, 0),
+    ({("servo_command", 0): -1001}, -9), ({("servo_command", 2): 1001}, -9), ({("servo_command", 1): -1000}, 0),
+    ({("servo_command", 1): 1001}, -9), ({("servo_command", 2): -1}, -9),
+    ({"servo_neutral_us": 999}, -10), ({"servo_neutral_us": 2001}, -10),
+    ({"servo_travel_us": 99}, -10), ({"servo_travel_us": 1001}, -10),
+    ({"esc_neutral_us": 999}, -10), ({"esc_travel_us": 1001}, -10),
+    ({"esc_neutral_us": 1000, "esc_travel_us": 501}, -10), ({"esc_neutral_us": 2000, "esc_travel_us": 501}, -10),
+    ({"servo_neutral_us": 1000, "servo_travel_us": 500}, 0), ({"servo_neutral_us": 2000, "servo_travel_us": 500}, 0),
+    ({"esc_neutral_us": 1500, "esc_travel_us": 1000}, 0), ({"esc_travel_us": 100}, 0),
+])
+def test_the_c_settings_check_bounds_the_servo_map_and_the_pulses(changes, code):
+    """car_fw_config_check -9 (the servo map) and -10 (a pulse), each bound on its own, the bounds themselves
+    allowed (a board's own settings table is checked as the reference checks FirmwareConfig)."""
+    config = cfirmware.c_config(FirmwareConfig(), CODEC)
+    for field, value in changes.items():
+        if isinstance(field, tuple):
+            getattr(config, field[0])[field[1]] = value
+        else:
+            setattr(config, field, value)
+    assert cfirmware.library().car_fw_config_check(ctypes.byref(config)) == code
+
+
+def test_the_firmware_servo_map_is_the_car_files_turned_round():
+    """firmware_proto.actuators.servo_map_settings: the car file's [steering] calibration (command -> angle) as the
+    firmware's map (angle -> command); without one, linear to the lock; a map the firmware cannot hold refused."""
+    import dataclasses
+
+    import sim
+    from firmware_proto.actuators import servo_map_settings
+    from rollover.settings import ConfigError
+    steering = sim.load_preset("scale10").steering
+    assert servo_map_settings(steering) == {"servo_angle_points_rad": (-0.6, 0.0, 0.6),
+                                            "servo_command_points": (-1.0, 0.0, 1.0)}
+    measured = dataclasses.replace(steering, servo_command_points=(-1.0, 0.0, 1.0),
+                                   servo_road_wheel_angle_points_rad=(-0.40, 0.02, 0.44))
+    config = FirmwareConfig(**servo_map_settings(measured))
+    fw = Firmware(config, CODEC, token_seed=1)
+    # straight road wheels need the command at which the servo holds 0 rad: -0.02 / 0.42 of the left half
+    assert fw.update(0.001).servo_pulse_us == 1500 - round(500 * 0.02 / 0.42)
+    flat = dataclasses.replace(steering, servo_command_points=(-1.0, -0.1, 0.1, 1.0),
+                               servo_road_wheel_angle_points_rad=(-0.5, 0.0, 0.0, 0.5))
+    with pytest.raises(ConfigError, match="servo_road_wheel_angle_points_rad"):
+        servo_map_settings(flat)

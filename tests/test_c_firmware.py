@@ -173,9 +173,11 @@ def test_step_sends_each_frame_at_its_period_through_the_hal():
             sent.append((ms, frame.id, cfirmware.from_c_frame(frame)))
     assert fw.state == CarState.ARMED
     brake = (ctypes.c_uint16 * 4)()
-    steer, throttle = ctypes.c_int16(), ctypes.c_int16()
-    lib.car_host_outputs(host, brake, ctypes.byref(steer), ctypes.byref(throttle))
-    assert list(brake) == [250, 500, 0, 1000] and (steer.value, throttle.value) == (-2000, 300)
+    servo_us, esc_us = ctypes.c_uint16(), ctypes.c_uint16()
+    lib.car_host_outputs(host, brake, ctypes.byref(servo_us), ctypes.byref(esc_us))
+    # -0.2 rad through the default servo map (linear to the 0.6 rad lock): command -0.333, 1500 - 167 us; throttle
+    # 0.3: 1500 + 150 us
+    assert list(brake) == [250, 500, 0, 1000] and (servo_us.value, esc_us.value) == (1333, 1650)
     codec = Codec()
     for spec in codec.sent_by("CAR"):
         times = [ms for ms, fid, _ in sent if fid == spec.frame_id]
@@ -310,8 +312,8 @@ def test_the_brake_watchdog_holds_across_the_hal_clock_wrap(silence_from_ms):
         while lib.car_host_pop_tx(host, ctypes.byref(frame)):
             pass
         brake = (ctypes.c_uint16 * 4)()
-        steer, throttle = ctypes.c_int16(), ctypes.c_int16()
-        lib.car_host_outputs(host, brake, ctypes.byref(steer), ctypes.byref(throttle))
+        servo_us, esc_us = ctypes.c_uint16(), ctypes.c_uint16()
+        lib.car_host_outputs(host, brake, ctypes.byref(servo_us), ctypes.byref(esc_us))
         states[ms] = (fw.state, list(brake))
     last_brake_ms = silence_from_ms - 1
     assert all(states[ms] == (CarState.ARMED, [1000] * 4) for ms in range(21, last_brake_ms + 21)), states

@@ -18,6 +18,31 @@
 
 /* ---- settings (FirmwareConfig.__post_init__, the integer bounds) ----------------------------------- */
 
+/* the servo map: 2..CAR_FW_MAP_POINTS points, angles within +-1.2 rad increasing by >= 1 mrad, commands
+ * within -1..1 not decreasing */
+static bool servo_map_ok(const car_fw_config_t *c)
+{
+    uint32_t i;
+    bool ok = (c->servo_points >= 2u) && (c->servo_points <= CAR_FW_MAP_POINTS);
+
+    for (i = 0u; ok && (i < c->servo_points); i++) {
+        ok = (c->servo_angle_raw[i] >= -12000) && (c->servo_angle_raw[i] <= 12000) && (c->servo_command[i] >= -1000) &&
+             (c->servo_command[i] <= 1000) &&
+             ((i == 0u) || (((int32_t)c->servo_angle_raw[i] - (int32_t)c->servo_angle_raw[i - 1u] >= 10) &&
+                            (c->servo_command[i] >= c->servo_command[i - 1u])));
+    }
+    return ok;
+}
+
+/* a pulse's neutral 1000..2000 us and travel 100..1000 us, neutral +- travel within 500..2500 us */
+static bool pulse_ok(uint16_t neutral, uint16_t travel)
+{
+    uint32_t n = neutral;
+    uint32_t t = travel;
+
+    return (n >= 1000u) && (n <= 2000u) && (t >= 100u) && (t <= 1000u) && (n >= (t + 500u)) && ((n + t) <= 2500u);
+}
+
 int car_fw_config_check(const car_fw_config_t *c)
 {
     if (c->brake_timeout == 0u || c->drive_timeout == 0u || c->heartbeat_timeout == 0u) {
@@ -43,6 +68,12 @@ int car_fw_config_check(const car_fw_config_t *c)
     }
     if (c->challenge_period == 0u || c->arm_lockout == 0u || c->tick_period == 0u) {
         return -8;
+    }
+    if (!servo_map_ok(c)) {
+        return -9;
+    }
+    if (!pulse_ok(c->servo_neutral_us, c->servo_travel_us) || !pulse_ok(c->esc_neutral_us, c->esc_travel_us)) {
+        return -10;
     }
     return 0;
 }
@@ -560,6 +591,43 @@ int car_fw_receive(car_fw_t *fw, const car_can_frame_t *frame, uint64_t now)
     return fault;
 }
 
+/* firmware.servo_command_permille: the servo command (per mille) for a road-wheel angle (0.0001 rad) through the
+ * settings' map, held at the lock; rounded half up, every term non-negative (the map increases) */
+static int32_t servo_command(const car_fw_config_t *c, int32_t angle)
+{
+    uint32_t last = (uint32_t)c->servo_points - 1u;
+    uint32_t i = 1u;
+    int32_t out;
+
+    if (angle <= c->servo_angle_raw[0]) {
+        out = c->servo_command[0];
+    } else if (angle >= c->servo_angle_raw[last]) {
+        out = c->servo_command[last]; /* the lock */
+    } else {
+        int32_t a0;
+        int32_t a1;
+        int32_t c0;
+        while ((i < last) && (angle > c->servo_angle_raw[i])) {
+            i++;
+        }
+        a0 = c->servo_angle_raw[i - 1u];
+        a1 = c->servo_angle_raw[i];
+        c0 = c->servo_command[i - 1u];
+        out = c0 + ((((int32_t)c->servo_command[i] - c0) * (angle - a0)) + ((a1 - a0) / 2)) / (a1 - a0);
+    }
+    return out;
+}
+
+/* firmware.pulse_us: neutral + per_mille / 1000 x travel (us), rounded half away from zero */
+static uint16_t pulse(uint16_t neutral, uint16_t travel, int32_t per_mille)
+{
+    int32_t offset = per_mille * (int32_t)travel;
+    int32_t us = (offset >= 0) ? ((offset + 500) / 1000) : -((500 - offset) / 1000);
+    int32_t sum = (int32_t)neutral + us;
+
+    return (uint16_t)sum;
+}
+
 void car_fw_update(car_fw_t *fw, uint64_t now, car_fw_demand_t *demand)
 {
     rotate_challenge(fw, now);
@@ -584,15 +652,19 @@ void car_fw_update(car_fw_t *fw, uint64_t now, car_fw_demand_t *demand)
         }
     }
     if (fw->state != STATE_ARMED) {
+        /* brakes released, throttle zero, the road wheels held straight (the map's command at 0 rad) */
         (void)memset(demand, 0, sizeof(*demand));
-        return;
+    } else {
+        demand->brake_duty[0] = fw->brake.brake_duty_fl;
+        demand->brake_duty[1] = fw->brake.brake_duty_fr;
+        demand->brake_duty[2] = fw->brake.brake_duty_rl;
+        demand->brake_duty[3] = fw->brake.brake_duty_rr;
+        demand->steer_raw = fw->drive.steer_cmd_rad;
+        demand->throttle_raw = fw->drive.throttle;
     }
-    demand->brake_duty[0] = fw->brake.brake_duty_fl;
-    demand->brake_duty[1] = fw->brake.brake_duty_fr;
-    demand->brake_duty[2] = fw->brake.brake_duty_rl;
-    demand->brake_duty[3] = fw->brake.brake_duty_rr;
-    demand->steer_raw = fw->drive.steer_cmd_rad;
-    demand->throttle_raw = fw->drive.throttle;
+    demand->servo_pulse_us = pulse(fw->config.servo_neutral_us, fw->config.servo_travel_us,
+                                   servo_command(&fw->config, demand->steer_raw));
+    demand->esc_pulse_us = pulse(fw->config.esc_neutral_us, fw->config.esc_travel_us, demand->throttle_raw);
 }
 
 /* ---- the frames the car sends (EmulatedCar._frame, Firmware.status_values / diag_values) ------------ */
@@ -851,7 +923,7 @@ void car_fw_step(car_fw_t *fw)
     }
     car_fw_update(fw, fw->now, &demand);
     car_hal_brake_pwm(fw->hal, demand.brake_duty);
-    car_hal_steer_drive(fw->hal, demand.steer_raw, demand.throttle_raw);
+    car_hal_steer_drive(fw->hal, demand.servo_pulse_us, demand.esc_pulse_us);
     for (tx = 0; tx < CAR_FW_TX_COUNT; tx++) {
         uint64_t period = fw->config.tx_period[tx];
         if (period == 0u || fw->now < fw->tx_next[tx]) {

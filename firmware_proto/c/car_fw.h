@@ -11,7 +11,7 @@
  * The Python reference is the specification; tests/test_c_firmware.py drives both side by side and
  * compares states, demands and every sent frame bit for bit.
  *
- * No heap, no OS, fixed-size state (sizeof(car_fw_t), 912 bytes on Cortex-M4), no floating point: every value is an
+ * No heap, no OS, fixed-size state (sizeof(car_fw_t), 1136 bytes on Cortex-M4), no floating point: every value is an
  * integer in its DBC signal's raw units, every time an unsigned 64-bit count of HAL time units
  * (microseconds on a board). The generated car.c's encode/decode helpers (double) are not called; a
  * board build with -ffunction-sections -Wl,--gc-sections drops them (the ARM build checks no soft-float
@@ -42,6 +42,7 @@ extern "C" {
 
 #define CAR_FW_WINDOW_MAX CAR_E2E_WINDOW_MAX /* largest error_window (FirmwareConfig's bound) */
 #define CAR_FW_DIAG_MAX (4095u)  /* CAR_DIAG's 12-bit counters saturate here */
+#define CAR_FW_MAP_POINTS (8u)   /* the servo map's largest number of points (firmware.MAP_POINTS) */
 
 /* Check statuses (CAR_E2E_OK .. CAR_E2E_ERROR) and supervision states (CAR_E2E_NODATA .. CAR_E2E_INVALID)
  * are car_e2e.h's: the one C receive machine of firmware_proto/e2e.py, which this core runs per frame. */
@@ -135,6 +136,16 @@ typedef struct {
     uint8_t error_leak_budget;           /* 2..16: a score above this x error_leak_frames while ARMED fails safe */
     uint8_t version[3];                  /* major 0..15, minor 0..63, patch 0..63 */
     uint32_t source_hash;                /* FW_IDENT's build identity (board Makefile: fw_ident.h); 0 = none */
+    /* the steering servo's map (FirmwareConfig.servo_*): road-wheel angle (0.0001 rad, DRIVE_CMD's raw unit,
+     * increasing by at least 10, within +-12000) -> normalised command (per mille, -1000..1000, not decreasing),
+     * piecewise linear; the first and last angles are the lock */
+    int16_t servo_angle_raw[CAR_FW_MAP_POINTS];
+    int16_t servo_command[CAR_FW_MAP_POINTS];
+    uint8_t servo_points;                /* 2..CAR_FW_MAP_POINTS */
+    uint16_t servo_neutral_us;           /* 1000..2000: the servo's pulse at command 0 */
+    uint16_t servo_travel_us;            /* 100..1000: the pulse's swing at full command (neutral +- travel in 500..2500) */
+    uint16_t esc_neutral_us;             /* 1000..2000: the ESC's pulse at throttle 0 */
+    uint16_t esc_travel_us;              /* 100..1000: at full throttle (neutral +- travel in 500..2500) */
 } car_fw_config_t;
 
 /** Counts of one received frame (RxCounts, the part the firmware reports). */
@@ -170,6 +181,8 @@ typedef struct {
     uint16_t brake_duty[4]; /* fl, fr, rl, rr, 0..1000 */
     int16_t steer_raw;      /* 0.0001 rad */
     int16_t throttle_raw;   /* 0.001 */
+    uint16_t servo_pulse_us; /* the steering servo's PWM pulse: steer_raw through the settings' servo map */
+    uint16_t esc_pulse_us;   /* the ESC's PWM pulse: throttle_raw through its travel */
 } car_fw_demand_t;
 
 /** Sensor readings in raw DBC units (clamped to the DBC ranges when packed). */
@@ -225,7 +238,8 @@ typedef struct {
 
 /** 0 if the settings are within FirmwareConfig's bounds, else a negative number naming the first bad one:
  *  -1 timeouts, -2 max_delta_counter, -3 error_window, -4 error_budget, -5 version, -6 error_leak_frames,
- *  -7 error_leak_budget, -8 challenge_period, arm_lockout or tick_period zero. */
+ *  -7 error_leak_budget, -8 challenge_period, arm_lockout or tick_period zero, -9 the servo map, -10 a servo or ESC
+ *  pulse (neutral, travel). */
 int car_fw_config_check(const car_fw_config_t *config);
 
 /** Start in BOOT at time `now` (boot_time later DISARMED); `hal` is passed to every car_hal_* call.

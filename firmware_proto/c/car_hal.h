@@ -57,7 +57,7 @@ bool car_hal_can_send(void *ctx, const car_can_frame_t *frame);
 void car_hal_brake_pwm(void *ctx, const uint16_t duty_permille[4]);
 
 /** Steering servo command (0.0001 rad) and ESC throttle (0.001 of full, signed). */
-void car_hal_steer_drive(void *ctx, int16_t steer_raw, int16_t throttle_raw);
+void car_hal_steer_drive(void *ctx, uint16_t servo_pulse_us, uint16_t esc_pulse_us);
 
 /** IMU specific force (x, y, z, 0.005 m/s^2) and angular rate (x, y, z, 0.002 rad/s), body axes. */
 void car_hal_read_imu(void *ctx, int32_t accel_raw[3], int32_t gyro_raw[3]);

@@ -24,7 +24,7 @@ typedef struct {
     car_can_frame_t tx[HOST_QUEUE];
     uint32_t tx_head, tx_tail;
     uint16_t brake[4];
-    int16_t steer, throttle;
+    uint16_t servo_us, esc_us; /* the latest servo and ESC pulses */
     car_fw_sensors_t sensors;
     uint16_t random[HOST_RANDOM];
     uint32_t random_head, random_tail;
@@ -53,11 +53,11 @@ int car_host_pop_tx(car_host_t *h, car_can_frame_t *f)
 
 void car_host_set_sensors(car_host_t *h, const car_fw_sensors_t *s) { h->sensors = *s; }
 
-void car_host_outputs(const car_host_t *h, uint16_t brake[4], int16_t *steer, int16_t *throttle)
+void car_host_outputs(const car_host_t *h, uint16_t brake[4], uint16_t *servo_us, uint16_t *esc_us)
 {
     memcpy(brake, h->brake, sizeof(h->brake));
-    *steer = h->steer;
-    *throttle = h->throttle;
+    *servo_us = h->servo_us;
+    *esc_us = h->esc_us;
 }
 
 /** Room left in the random pool. */
@@ -97,11 +97,11 @@ void car_hal_brake_pwm(void *ctx, const uint16_t duty_permille[4])
     memcpy(((car_host_t *)ctx)->brake, duty_permille, 4u * sizeof(uint16_t));
 }
 
-void car_hal_steer_drive(void *ctx, int16_t steer_raw, int16_t throttle_raw)
+void car_hal_steer_drive(void *ctx, uint16_t servo_pulse_us, uint16_t esc_pulse_us)
 {
     car_host_t *h = ctx;
-    h->steer = steer_raw;
-    h->throttle = throttle_raw;
+    h->servo_us = servo_pulse_us;
+    h->esc_us = esc_pulse_us;
 }
 
 void car_hal_read_imu(void *ctx, int32_t accel_raw[3], int32_t gyro_raw[3])

@@ -61,7 +61,7 @@ bool car_hal_can_receive(void *ctx, car_can_frame_t *f)
 }
 bool car_hal_can_send(void *ctx, const car_can_frame_t *f) { (void)ctx; (void)f; sent++; return true; }
 void car_hal_brake_pwm(void *ctx, const uint16_t d[4]) { (void)ctx; (void)d; }
-void car_hal_steer_drive(void *ctx, int16_t s, int16_t t) { (void)ctx; (void)s; (void)t; }
+void car_hal_steer_drive(void *ctx, uint16_t s, uint16_t t) { (void)ctx; (void)s; (void)t; }
 void car_hal_read_imu(void *ctx, int32_t a[3], int32_t g[3])
 {
     (void)ctx;

@@ -15,7 +15,8 @@
  * the FIFO 0 interrupt copies each frame into a single-producer single-consumer ring that
  * car_hal_can_receive() drains (the interrupt writes only the head, the main loop only the tail).
  * Brakes: TIM3 CH1..CH4 (PA6, PA7, PB0, PB1) at 20 kHz, duty 0..1000 per mille. Steering servo and ESC:
- * TIM4 CH1, CH2 (PB6, PB7) at 50 Hz, 1.5 ms +- 0.5 ms pulses. Entropy: the RNG peripheral.
+ * TIM4 CH1, CH2 (PB6, PB7) at 50 Hz, the pulses the core computes from its settings (servo map, ESC travel).
+ * Entropy: the RNG peripheral.
  * Sensors: an ICM-42688-P IMU on SPI2 (imu_icm42688.c) and four wheel encoders on TIM5's input captures
  * (wheel_encoder.c), both run from the main loop, so `board_sensors` is written and read in one context.
  *
@@ -278,17 +279,13 @@ void car_hal_brake_pwm(void *ctx, const uint16_t duty_permille[4])
     }
 }
 
-static uint32_t servo_pulse_us(int32_t value, int32_t full) /* -full..full -> 1000..2000 us */
-{
-    int32_t v = value < -full ? -full : (value > full ? full : value);
-    return (uint32_t)(1500 + v * 500 / full);
-}
-
-void car_hal_steer_drive(void *ctx, int16_t steer_raw, int16_t throttle_raw)
+/* The pulses come from the core (car_fw_demand_t): the servo's through the settings' servo map (road-wheel angle
+ * to command, with its lock), the ESC's through its travel; both bounded by car_fw_config_check. */
+void car_hal_steer_drive(void *ctx, uint16_t servo_pulse_us, uint16_t esc_pulse_us)
 {
     (void)ctx;
-    TIM_CCR(TIM4_BASE, 0u) = servo_pulse_us(steer_raw, 15000); /* +-1.5 rad at full travel: calibrate per car */
-    TIM_CCR(TIM4_BASE, 1u) = servo_pulse_us(throttle_raw, 1000);
+    TIM_CCR(TIM4_BASE, 0u) = servo_pulse_us; /* TIM4 counts microseconds (SERVO_ARR: 20 ms) */
+    TIM_CCR(TIM4_BASE, 1u) = esc_pulse_us;
 }
 
 void car_hal_read_imu(void *ctx, int32_t accel_raw[3], int32_t gyro_raw[3])
@@ -459,7 +456,11 @@ static const car_fw_config_t config = {
     .max_delta_counter = 1u, .error_window = 20u, .error_budget = 4u,
     .error_leak_frames = 64u, .error_leak_budget = 8u,
     .version = {FW_VERSION_MAJOR, FW_VERSION_MINOR, FW_VERSION_PATCH}, /* fw_ident.h, from firmware_proto/c/VERSION */
-    .source_hash = FW_SOURCE_HASH};
+    .source_hash = FW_SOURCE_HASH,
+    /* the steering servo's map and the pulses (FirmwareConfig's defaults, the scale10 car: a linear map to the
+     * 0.6 rad lock): calibrate per car from its car file's [steering] map (docs/firmware.md) */
+    .servo_angle_raw = {-6000, 0, 6000}, .servo_command = {-1000, 0, 1000}, .servo_points = 3u,
+    .servo_neutral_us = 1500u, .servo_travel_us = 500u, .esc_neutral_us = 1500u, .esc_travel_us = 500u};
 
 /* Build identity, readable by a debugger or `strings` in the image: version and the source hash. */
 __attribute__((used, section(".fw_ident"))) const char board_fw_ident[] = FW_IDENT_STRING;
