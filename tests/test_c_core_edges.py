@@ -7,6 +7,8 @@ kills; the fast subset of the mutation run is this file plus the differential sc
 from __future__ import annotations
 
 import ctypes
+import math
+from fractions import Fraction
 
 import can
 import numpy as np
@@ -375,7 +377,9 @@ def test_an_echo_of_the_previous_challenge_feeds_the_watchdog_as_of_its_supersed
 
 SERVO_MAP = FirmwareConfig(boot_time_s=0.0, servo_angle_points_rad=(-0.42, -0.1, 0.0, 0.2, 0.45),
                            servo_command_points=(-1.0, -0.3, 0.05, 0.5, 1.0), servo_neutral_us=1520,
-                           servo_travel_us=480, esc_neutral_us=1490, esc_travel_us=400)
+                           servo_travel_us=479, esc_neutral_us=1490, esc_travel_us=401)
+# odd travels, prime to 1000: over the sweep's commands the offsets (command x travel / 1000) take every
+# remainder, the rounding's edges (.499, .5, .501) included
 
 
 def _armed_core(core: str, config: FirmwareConfig):
@@ -402,9 +406,8 @@ def _live(fw, tx: Transmitter, t: float, steer_rad: float, throttle: float) -> N
 def _pulses_over_a_sweep(core: str, config: FirmwareConfig) -> list[tuple[float, float, int, int]]:
     fw, tx = _armed_core(core, config)
     out = []
-    steers = [round(-0.6 + 0.013 * k, 4) for k in range(93)]  # -0.6 .. 0.596 rad: past both locks
-    for k, steer in enumerate(steers):
-        throttle = round(-1.0 + 2.0 * k / (len(steers) - 1), 3)
+    for k in range(2001):  # steer -0.6..0.6 rad (past both locks) in 0.6 mrad steps, throttle -1..1 in 0.001
+        steer, throttle = round(-0.6 + 0.0006 * k, 4), round(-1.0 + 0.001 * k, 3)
         t = 0.021 + k / 1000
         _live(fw, tx, t, steer, throttle)
         d = fw.update(t)
@@ -416,17 +419,18 @@ def _pulses_over_a_sweep(core: str, config: FirmwareConfig) -> list[tuple[float,
 def test_the_servo_and_esc_pulses_come_from_the_settings_and_both_cores_agree():
     """A non-linear servo map with trim (0.05 of travel at 0 rad), an asymmetric lock (-0.42 / +0.45 rad) and its
     own neutral and travel, an ESC with its own: the C core's pulses equal the reference's bit for bit over a sweep
-    of steer -0.6..0.6 rad and throttle -1..1, and follow the map (within 1 us of its real-valued interpolation),
-    held at the lock beyond it."""
+    of steer -0.6..0.6 rad and throttle -1..1 (every raw throttle), and follow the map (within 1 us of its
+    real-valued interpolation), held at the lock beyond it; the ESC's rounds half away from zero."""
     python, c = _pulses_over_a_sweep("python", SERVO_MAP), _pulses_over_a_sweep("c", SERVO_MAP)
     assert c == python
     for steer, throttle, servo_us, esc_us in c:
         clamped = min(max(steer, -0.42), 0.45)
         command = float(np.interp(clamped, SERVO_MAP.servo_angle_points_rad, SERVO_MAP.servo_command_points))
-        assert abs(servo_us - (1520 + 480 * command)) <= 1.0, (steer, servo_us)
-        assert abs(esc_us - (1490 + 400 * throttle)) <= 0.5, (throttle, esc_us)
-    assert c[0][2] == 1520 - 480 and c[-1][2] == 1520 + 480  # the locks
-    assert (c[0][3], c[-1][3]) == (1090, 1890)
+        assert abs(servo_us - (1520 + 479 * command)) <= 1.0, (steer, servo_us)
+        exact = Fraction(round(throttle * 1000) * 401, 1000)
+        assert esc_us == 1490 + (math.floor(exact + Fraction(1, 2)) if exact >= 0 else -math.floor(-exact + Fraction(1, 2)))
+    assert c[0][2] == 1520 - 479 and c[-1][2] == 1520 + 479  # the locks
+    assert (c[0][3], c[-1][3]) == (1089, 1891)
 
 
 @pytest.mark.parametrize("core", ["python", "c"])
@@ -435,7 +439,7 @@ def test_not_armed_the_servo_holds_the_road_wheels_straight_and_the_esc_neutral(
     neutral."""
     fw = CFirmware(SERVO_MAP, token_seed=1) if core == "c" else Firmware(SERVO_MAP, CODEC, token_seed=1)
     d = fw.update(0.001)
-    assert (d.servo_pulse_us, d.esc_pulse_us) == (1520 + 24, 1490)  # 0.05 x 480 us
+    assert (d.servo_pulse_us, d.esc_pulse_us) == (1520 + 24, 1490)  # 0.05 x 479 us = 23.95
 
 
 def test_step_drives_the_hal_with_the_settings_pulses():
@@ -447,7 +451,7 @@ def test_step_drives_the_hal_with_the_settings_pulses():
     brake = (ctypes.c_uint16 * 4)()
     servo_us, esc_us = ctypes.c_uint16(), ctypes.c_uint16()
     fw.lib.car_host_outputs(fw.host, brake, ctypes.byref(servo_us), ctypes.byref(esc_us))
-    assert (servo_us.value, esc_us.value) == (1520 + 240, 1490 + 200)
+    assert (servo_us.value, esc_us.value) == (1520 + 240, 1490 + 201)  # 239.5 and 200.5 us, away from 0
 
 
 @pytest.mark.parametrize("changes, says", [
@@ -473,7 +477,9 @@ def test_a_servo_map_or_pulse_out_of_bounds_is_refused_in_one_line(changes, says
 
 
 @pytest.mark.parametrize("changes, code", [
-    ({"servo_points": 1}, -9), ({"servo_points": 9}, -9),
+    ({"servo_points": 1}, -9), ({"servo_points": 9}, -9), ({"servo_points": 2}, 0),
+    ({"servo_points": 8, "servo_angle_raw": [-7000 + 2000 * k for k in range(8)], "servo_command": [
+        -1000 + 250 * k for k in range(8)]}, 0),
     ({("servo_angle_raw", 0): -12001}, -9), ({("servo_angle_raw", 2): 12001}, -9),
     ({("servo_angle_raw", 1): -5991}, -9),  # 9 raw (0.9 mrad) above the point before it
     ({("servo_angle_raw", 1): -5990}, 0),
@@ -493,6 +499,8 @@ def test_the_c_settings_check_bounds_the_servo_map_and_the_pulses(changes, code)
     for field, value in changes.items():
         if isinstance(field, tuple):
             getattr(config, field[0])[field[1]] = value
+        elif isinstance(value, list):
+            getattr(config, field)[:] = value
         else:
             setattr(config, field, value)
     assert cfirmware.library().car_fw_config_check(ctypes.byref(config)) == code
