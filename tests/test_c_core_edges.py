@@ -527,3 +527,36 @@ def test_the_firmware_servo_map_is_the_car_files_turned_round():
                                servo_road_wheel_angle_points_rad=(-0.5, 0.0, 0.0, 0.5))
     with pytest.raises(ConfigError, match="servo_road_wheel_angle_points_rad"):
         servo_map_settings(flat)
+
+
+@pytest.mark.parametrize("core", ["python", "c"])
+@pytest.mark.parametrize("wheel", ["fl", "fr", "rl", "rr", None])
+def test_clear_leaves_estop_only_with_every_wheels_brake_released(core, wheel):
+    """In E-stop with the car at rest, a CLEAR with the current token is refused while the newest BRAKE_CMD demands
+    any one wheel's brake (each wheel alone: kills a `||` of the four duties set to `&&`) and leaves E-stop when all
+    four are released; both cores alike."""
+    config = FirmwareConfig(boot_time_s=0.0)
+    fw = CFirmware(config, token_seed=7) if core == "c" else Firmware(config, CODEC, token_seed=7)
+    tx = Transmitter(CODEC)
+    still = {f"wheel_speed_{w}_radps": 0.0 for w in ("fl", "fr", "rl", "rr")}
+    for ms in range(1, 6):
+        _live(fw, tx, ms / 1000, 0.0, 0.0)
+        fw.update(ms / 1000)
+    fw.receive(tx.message("RIG_COMMAND", {"command": int(RigCommand.ESTOP), "session_token": 0}), 0.006)
+    assert fw.state == CarState.ESTOP
+    duties = {**dict.fromkeys(FULL, 0.0), **({f"brake_duty_{wheel}": 0.3} if wheel else {})}
+    for ms in range(7, 12):
+        t = ms / 1000
+        fw.receive(tx.message("BRAKE_CMD", {**duties, "challenge": fw.challenge}), t)
+        fw.receive(tx.message("DRIVE_CMD", {"steer_cmd_rad": 0.0, "throttle": 0.0}), t)
+        fw.receive(tx.message("RIG_HEARTBEAT", {"rig_state": 2, "estop": 0}), t)
+        if core == "c":
+            fw.frame("WHEEL_SPEED", t, still)
+        else:
+            fw.sensor_values("WHEEL_SPEED", still)
+        fw.update(t)
+    fw.receive(tx.message("RIG_COMMAND", {"command": int(RigCommand.CLEAR), "session_token": fw.token}), 0.012)
+    if wheel is None:
+        assert fw.state == CarState.DISARMED and fw.clear_refused == ""
+    else:
+        assert fw.state == CarState.ESTOP and "brake" in fw.clear_refused
