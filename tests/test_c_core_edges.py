@@ -560,3 +560,41 @@ def test_clear_leaves_estop_only_with_every_wheels_brake_released(core, wheel):
         assert fw.state == CarState.DISARMED and fw.clear_refused == ""
     else:
         assert fw.state == CarState.ESTOP and "brake" in fw.clear_refused
+
+
+@pytest.mark.parametrize("core", ["python", "c"])
+def test_the_event_frames_validity_follows_its_latest_frame(core):
+    """RIG_COMMAND (an event frame: no window, no timeout) is valid while its latest frame was ok: after a good
+    one, not after a corrupt or a repeated one, again after the next good one (kills car_fw_rx_valid's status
+    test inverted and rx_check's accepted status not noted); both cores alike."""
+    fw = CFirmware(token_seed=8) if core == "c" else Firmware(FirmwareConfig(), CODEC, token_seed=8)
+    tx = Transmitter(CODEC)
+    command = {"command": int(RigCommand.DISARM), "session_token": 1}
+    seen = []
+    good = tx.message("RIG_COMMAND", command)
+    fw.receive(good, 0.001)
+    seen.append(fw.rx.valid("RIG_COMMAND", 0.001))
+    fw.receive(good, 0.002)  # repeated
+    seen.append(fw.rx.valid("RIG_COMMAND", 0.002))
+    fw.receive(tx.message("RIG_COMMAND", command), 0.003)
+    seen.append(fw.rx.valid("RIG_COMMAND", 0.003))
+    bad = tx.message("RIG_COMMAND", command)
+    bad.data = bytearray([bad.data[0] ^ 1]) + bytearray(bad.data[1:])
+    fw.receive(bad, 0.004)  # corrupt
+    seen.append(fw.rx.valid("RIG_COMMAND", 0.004))
+    fw.receive(tx.message("RIG_COMMAND", command), 0.005)
+    seen.append(fw.rx.valid("RIG_COMMAND", 0.005))
+    assert seen == [True, False, True, False, True]
+
+
+@pytest.mark.parametrize("core", ["python", "c"])
+@pytest.mark.parametrize("tick_us, ok", [(500, True), (499, False), (2000, True), (2001, False)])
+def test_the_first_clock_window_is_16_ticks_after_the_first_step(core, tick_us, ok):
+    """The first step starts the clock check's first window; 16 steps later the clock must have advanced half to
+    twice 16 nominal ticks: at exactly half (500 us a tick) and twice (2000 us) it is right, just beyond wrong
+    (kills a first window counted from 1, which ends a tick early and judges 500 us a tick too slow)."""
+    config = FirmwareConfig()
+    fw = CFirmware(config, token_seed=1) if core == "c" else Firmware(config, CODEC, token_seed=1)
+    for k in range(17):
+        fw.step(k * tick_us * 1e-6)
+    assert fw.clock_ok == ok
