@@ -470,10 +470,11 @@ class Caught(Exception):
 
 
 def search(make_firmware, violation: str, context=contextlib.nullcontext) -> list:
-    """The first generated scenario (no shrinking: the search only has to show one exists) that violates."""
+    """The first generated scenario (no shrinking: the search only has to show one exists) that violates;
+    derandomized, so a broken variant is caught on every run or on none."""
     found = []
 
-    @settings(max_examples=1000, deadline=None, database=None, phases=[Phase.generate],
+    @settings(max_examples=1000, deadline=None, database=None, phases=[Phase.generate], derandomize=True,
               suppress_health_check=list(HealthCheck))
     @given(SCENARIOS)
     def run(actions):
