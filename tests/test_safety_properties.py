@@ -471,10 +471,11 @@ class Caught(Exception):
 
 def search(make_firmware, violation: str, context=contextlib.nullcontext) -> list:
     """The first generated scenario (no shrinking: the search only has to show one exists) that violates;
-    derandomized, so a broken variant is caught on every run or on none."""
+    derandomized and long (a broken variant shows within a few hundred examples; 5000 leave a margin whatever
+    else the session imported, which changes the derandomized draws)."""
     found = []
 
-    @settings(max_examples=1000, deadline=None, database=None, phases=[Phase.generate], derandomize=True,
+    @settings(max_examples=5000, deadline=None, database=None, phases=[Phase.generate], derandomize=True,
               suppress_health_check=list(HealthCheck))
     @given(SCENARIOS)
     def run(actions):
