@@ -357,7 +357,7 @@ def replay_after_the_live_sender(emulator, watch: BusWatch, channel: str, rate_s
     The car's FAILSAFE must show on the bus within the bound, watchdog + one challenge period + one tick, of the
     last live BRAKE_CMD (kernel timestamps), scaled and allowed the next CAR_STATUS and the TCG lag as the kill
     test is; and the car must not arm again. Returns the time to FAILSAFE and that allowance."""
-    from test_repeated_frame_watchdog import Sender
+    from brake_sender import Sender
     slow = 1.0 / rate_scale
     context = lambda: f"rig emulate:\n{emulator.log_path.read_text()[-3000:]}"  # noqa: E731
     with can.Bus(interface="socketcan", channel=channel) as bus:
