@@ -41,9 +41,9 @@ DOCS_SITE ?= build/site
 docs: $(VENV)/.docs
 	NO_MKDOCS_2_WARNING=1 $(VENV)/bin/mkdocs build --strict --quiet -d $(DOCS_SITE)
 
-# ruff on LINT_PATHS (the paths that pass today; `make lint LINT_PATHS=.` checks the whole tree), mypy strict
-# on the packages annotated throughout ([tool.mypy] in pyproject.toml).
-LINT_PATHS ?= rollover runformat sim bench docs
+# ruff on the whole tree (pyproject's [tool.ruff] excludes .cache, build, site), mypy strict on the packages
+# annotated throughout ([tool.mypy] in pyproject.toml).
+LINT_PATHS ?= .
 MYPY_PATHS ?= runformat rollover
 lint: $(VENV)/.lint
 	$(VENV)/bin/ruff check $(LINT_PATHS)

@@ -160,28 +160,28 @@ def library(defines: Iterable[str] = ()) -> ctypes.CDLL:
     if key in _LIBRARIES:
         return _LIBRARIES[key]
     lib = ctypes.CDLL(str(build(key)))
-    P, U64, I = ctypes.c_void_p, ctypes.c_uint64, ctypes.c_int
+    P, U64, INT = ctypes.c_void_p, ctypes.c_uint64, ctypes.c_int
     sig = {
         "car_fw_sizeof": ([], ctypes.c_size_t), "car_host_sizeof": ([], ctypes.c_size_t),
         "car_host_init": ([P], None), "car_host_set_time": ([P, ctypes.c_uint32], None),
-        "car_host_push_rx": ([P, ctypes.POINTER(CanFrame)], I), "car_host_pop_tx": ([P, ctypes.POINTER(CanFrame)], I),
+        "car_host_push_rx": ([P, ctypes.POINTER(CanFrame)], INT), "car_host_pop_tx": ([P, ctypes.POINTER(CanFrame)], INT),
         "car_host_set_sensors": ([P, ctypes.POINTER(Sensors_t)], None),
         "car_host_outputs": ([P, ctypes.POINTER(ctypes.c_uint16), ctypes.POINTER(ctypes.c_uint16),
                               ctypes.POINTER(ctypes.c_uint16)], None),
-        "car_host_random_room": ([P], ctypes.c_uint32), "car_host_push_random": ([P, ctypes.c_uint16], I),
+        "car_host_random_room": ([P], ctypes.c_uint32), "car_host_push_random": ([P, ctypes.c_uint16], INT),
         "car_host_random_starved": ([P], ctypes.c_uint32),
-        "car_fw_config_check": ([ctypes.POINTER(Config)], I),
-        "car_fw_init": ([P, ctypes.POINTER(Config), U64, P], I),
-        "car_fw_receive": ([P, ctypes.POINTER(CanFrame), U64], I),
+        "car_fw_config_check": ([ctypes.POINTER(Config)], INT),
+        "car_fw_init": ([P, ctypes.POINTER(Config), U64, P], INT),
+        "car_fw_receive": ([P, ctypes.POINTER(CanFrame), U64], INT),
         "car_fw_update": ([P, U64, ctypes.POINTER(Demand_t)], None),
-        "car_fw_frame": ([P, I, U64, ctypes.POINTER(Sensors_t), ctypes.POINTER(CanFrame)], None),
-        "car_fw_step": ([P], None), "car_fw_state": ([P], I), "car_fw_token": ([P], ctypes.c_uint16),
-        "car_fw_rx_state": ([P, I], I), "car_fw_rx_valid": ([P, I, U64], ctypes.c_bool),
-        "car_fw_rx_timed_out": ([P, I, U64], ctypes.c_bool), "car_fw_rejected": ([P], ctypes.c_uint32),
-        "car_fw_counts": ([P, I, ctypes.POINTER(Counts_t)], None), "car_fw_unknown": ([P], ctypes.c_uint32),
-        "car_fw_latched": ([P], I), "car_fw_arm_refused": ([P], I), "car_fw_brake_score": ([P], ctypes.c_uint16),
+        "car_fw_frame": ([P, INT, U64, ctypes.POINTER(Sensors_t), ctypes.POINTER(CanFrame)], None),
+        "car_fw_step": ([P], None), "car_fw_state": ([P], INT), "car_fw_token": ([P], ctypes.c_uint16),
+        "car_fw_rx_state": ([P, INT], INT), "car_fw_rx_valid": ([P, INT, U64], ctypes.c_bool),
+        "car_fw_rx_timed_out": ([P, INT, U64], ctypes.c_bool), "car_fw_rejected": ([P], ctypes.c_uint32),
+        "car_fw_counts": ([P, INT, ctypes.POINTER(Counts_t)], None), "car_fw_unknown": ([P], ctypes.c_uint32),
+        "car_fw_latched": ([P], INT), "car_fw_arm_refused": ([P], INT), "car_fw_brake_score": ([P], ctypes.c_uint16),
         "car_fw_send_errors": ([P], ctypes.c_uint32),
-        "car_fw_challenge": ([P], ctypes.c_uint8), "car_fw_clear_refused": ([P], I),
+        "car_fw_challenge": ([P], ctypes.c_uint8), "car_fw_clear_refused": ([P], INT),
         "car_fw_clock_ok": ([P], ctypes.c_bool),
     }
     for name, (args, res) in sig.items():

@@ -145,7 +145,7 @@ _CRC8_TABLE = e2e.crc8_table()  # the one table, from the published CRC-8/AUTOSA
 
 def fast_crc(payload: bytes, data_id: int) -> int:
     """e2e.crc (AUTOSAR CRC-8 0x2F, init and final XOR 0xFF, over bytes 1.. and the data ID), table-driven:
-    cantools' crccheck costs ~10 us a frame in Python. tests/test_codec_fast.py ties it to e2e.crc."""
+    cantools' crccheck costs ~10 us a frame in Python. tests/firmware_proto/test_codec_fast.py ties it to e2e.crc."""
     c = 0xFF
     t = _CRC8_TABLE
     for b in payload[1:]:
@@ -156,7 +156,7 @@ def fast_crc(payload: bytes, data_id: int) -> int:
 class _Layout:
     """One frame's signals as (bit position, width, sign, scale, offset, limits) for packing and unpacking
     integers directly; built only for frames cantools would pack the same way (little-endian integer
-    signals, no multiplexing). tests/test_codec_fast.py ties both directions to cantools."""
+    signals, no multiplexing). tests/firmware_proto/test_codec_fast.py ties both directions to cantools."""
 
     __slots__ = ("signals", "app", "length", "frame_id", "data_id", "counter_shift")
 
@@ -181,7 +181,7 @@ def _pack(layout: _Layout, values) -> int | None:
     """The application signals (physical values in the layout's order) clamped, rounded half away from
     zero as the generated C code rounds, and packed into the frame's integer, without counter and CRC;
     None for a NaN (Codec.encode_reference names it). The one packing rule of Codec.encode and
-    FrameWriter; tests/test_codec_fast.py ties it to cantools."""
+    FrameWriter; tests/firmware_proto/test_codec_fast.py ties it to cantools."""
     raw = 0
     for (_, start, mask, _, _, scale, offset, minimum, maximum, _, _), value in zip(layout.app, values):
         value = float(value)
@@ -373,7 +373,7 @@ class FrameWriter:
     the packed signals and the 16 frames (one per counter value) are kept while the values repeat (a
     released brake sends zeros for seconds), and the message object and its data are reused: the caller must be done with the returned message (sent, and
     logged) before the next `write`. ~2 us a frame here against ~8 us for Transmitter.message.
-    tests/test_codec_fast.py ties it to Codec.encode.
+    tests/firmware_proto/test_codec_fast.py ties it to Codec.encode.
     """
 
     __slots__ = ("codec", "name", "signals", "counter", "msg", "_layout", "_key", "_raw", "_bytes", "_shift",

@@ -21,7 +21,7 @@ command and lock, the reported voltage and the ESC's torque). The default is a h
 
 `firmware_core` picks the firmware: "python" (firmware.Firmware, the reference) or "c" (the C core of
 firmware_proto/c/car_fw.c through firmware_proto.cfirmware, built on first use): the same frames in, the
-same decisions and frames out (tests/test_c_firmware.py), so the car on the bus runs what is flashed.
+same decisions and frames out (tests/firmware_proto/test_c_firmware.py), so the car on the bus runs what is flashed.
 """
 from __future__ import annotations
 

@@ -7,7 +7,7 @@ says how to take each measurement).
     decay = roll_decay(t_s, roll_rad)                                   # free decay after a push
     roll = roll_stiffness_damping(decay, sprung_kg, roll_arm_m, roll_inertia_kgm2)
 
-Every function is a closed form in SI units; tests/test_sim_measure.py holds each to the physics it inverts
+Every function is a closed form in SI units; tests/sim/test_sim_measure.py holds each to the physics it inverts
 (a synthetic pendulum, a synthetic decay). Bad input (a non-positive length, a lift higher than the
 wheelbase, a trace without two peaks) is a ConfigError naming the value.
 """

@@ -211,7 +211,7 @@ class InputRun:
     grid, from the state the previous piece ended in; the brake actuator's state (lag, rate limit,
     delay ring) is carried too (kernel.brake_series, run_one's own actuator step, then run_one applies
     the delivered torques). So n pieces give the same samples as one call, bit for bit
-    (tests/test_sim_model.py: test_input_run_in_pieces_equals_one_run)."""
+    (tests/sim/test_sim_model.py: test_input_run_in_pieces_equals_one_run)."""
 
     def __init__(self, params: VehicleParams, speed0_mps: float, dt_s: float | None = None, *,
                  through_actuator: bool = True, t0_s: float = 0.0):

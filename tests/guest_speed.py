@@ -62,7 +62,7 @@ def measure(car_share: float = 0.2, ticks: int = 200, max_scale: float = 0.1,
 def given_up_s(emulate_output: str) -> float:
     """The real time `rig emulate` says its car gave up at its overruns (its last line), 0 if it did not say:
     a starved car's clock falls that far behind the wall, and each of its timeouts takes up to that much
-    longer in real time (the car's own time is tick-exact; tests/test_firmware.py checks it there)."""
+    longer in real time (the car's own time is tick-exact; tests/firmware_proto/test_firmware.py checks it there)."""
     import re
     said = re.findall(r"gave up ([0-9.]+) ms of real time", emulate_output)
     return float(said[-1]) / 1000.0 if said else 0.0

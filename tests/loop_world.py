@@ -5,7 +5,7 @@ The clock moves only when the loop waits on the bus: `recv(timeout)` delivers th
 the clock reaches its arrival (car tick time + `latency_ns`), or moves the clock by the timeout (a poll,
 timeout 0, costs `poll_ns`). Reading the clock inside a tick does not move it, so the same loop logic
 gives the same frames, the same trace and the same timing columns however many times it reads the
-clock: a refactor of the hot path that keeps the rules keeps every byte (tests/test_loop_golden.py).
+clock: a refactor of the hot path that keeps the rules keeps every byte (tests/rig/hil/test_loop_golden.py).
 """
 from __future__ import annotations
 

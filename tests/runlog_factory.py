@@ -111,7 +111,7 @@ def make_run(run_dir: str | Path, *, true_params: sim.VehicleParams | None = Non
         t_frames = np.arange(0.0, t_grid[-1] + 1e-12, period[name])
         rows = values_at(t_frames)
         jit = rng.uniform(0, jitter_s, t_frames.size) if jitter and jitter_s else 0.0
-        for t, ts, row in zip(t_frames, t_frames + jit, rows):
+        for _t, ts, row in zip(t_frames, t_frames + jit, rows):
             events.append((float(ts), name, row, is_rx))
 
     def sensed(frame: str):

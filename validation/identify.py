@@ -20,7 +20,7 @@ over hac_window_s within each run, the four channels' score terms summed per ins
 delete-one-channel jackknife (one Gauss-Newton step without each channel: measurement-chain errors
 the channels disagree on, which the residuals of one fit cannot show); with 2+ runs a linearised
 delete-one-run jackknife. The 95 % factor is Student's t at their Welch-Satterthwaite degrees of
-freedom (HAC ~3 T / M, jackknives G - 1). Measured by tests/test_identify_coverage.py on 16
+freedom (HAC ~3 T / M, jackknives G - 1). Measured by tests/validation/test_identify_coverage.py on 16
 synthetic data sets (1-5 runs, fishhooks and J-turns): 93.8-100 % per parameter, where the plain
 Newey-West sandwich of before covered 50-88 % (8 data sets, 1 mrad steering noise). Noise on the steering is an input error the fit
 cannot remove (errors in variables): at 1 mrad it biases the cornering stiffnesses and CG height by
@@ -34,9 +34,9 @@ program, coast_down), the time offset held at the wheel-speed sensor's 2.5 ms la
 a fitted offset and the delay move the wheel speeds alike. The delay is fitted on a linear scale
 (value +/- k u), as a continuous shift of the commanded torque (validation.identify_brakes), from the best
 of a 0-100 ms scan (each misaligned pulse edge is a local minimum of the cost). Measured by
-tests/test_identify_brakes_coverage.py (20 cars with delays of 5-40 ms and gains x0.7-1.3, 30 straight-
+tests/validation/test_identify_brakes_coverage.py (20 cars with delays of 5-40 ms and gains x0.7-1.3, 30 straight-
 braking runs): delay 20 of 20, gain 19 of 20, median half-widths 0.50 ms and 0.25 %; and for the yaw
-inertia and CG position by tests/test_identify_inertia_coverage.py (12 cars, seven parameters, 24
+inertia and CG position by tests/validation/test_identify_inertia_coverage.py (12 cars, seven parameters, 24
 steering runs): 12 of 12 each. `parameters_for` picks the group from the runs' maneuvers.
 
 Intervals that cover the truth do not say the model is right: a car that differs in structure (mass,
@@ -554,7 +554,7 @@ METHOD = ("combined standard uncertainty of ln(parameter): (1) statistical, the 
           "errors the channels disagree on), (3) with 2+ runs, a linearised delete-one-run jackknife (what the "
           "runs disagree on: maneuver-specific errors); per-run nuisance parameters (entry speed, roll-rate bias) fitted "
           "alongside; 95 % intervals with the Student t factor at the Welch-Satterthwaite degrees of freedom; "
-          "coverage measured by tests/test_identify_coverage.py, test_identify_inertia_coverage.py and "
+          "coverage measured by tests/validation/test_identify_coverage.py, test_identify_inertia_coverage.py and "
           "test_identify_brakes_coverage.py")
 
 

@@ -12,7 +12,7 @@ the log. The model driven by what that measures is scored against it exactly as 
 R over FLOOR_DRAWS draws, with their minimum and maximum; the measurement chain's pieces are
 validation.structure's (noise_models, steer_noise, floor_measured).
 
-Measured (tests/test_validation_report_paper.py, the test factory's car reported against itself): the
+Measured (tests/validation/test_validation_report_paper.py, the test factory's car reported against itself): the
 perfect model's R within 0.006 of the floor for every IMU channel, at the factory's sensor noise (a_y 0.965
 against 0.966) and at four times it (a_y 0.874 against 0.874, LTR 0.883 against 0.883). Not in the floor:
 the logging jitter between a sample and its timestamp, sensor bias drift and latency, any error of the

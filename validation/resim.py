@@ -12,7 +12,7 @@ The same rules drive the rig's live twin (rig.hil.twin): `trace_inputs` reads a 
 trace.arrow columns (steer_meas_rad, brake_duty_*, wheel speeds) instead of its frames, and the twin
 advances the same grid (`grid_between`), the same input shaping (`steer_on`, `brake_torque_on`) and
 the same model run (sim.InputRun, which sim.simulate_inputs is) piece by piece as batches arrive;
-tests/test_twin.py checks that the twin's series in run.rrd equal `resimulate_inputs` of the trace.
+tests/rig/hil/test_twin.py checks that the twin's series in run.rrd equal `resimulate_inputs` of the trace.
 """
 from __future__ import annotations
 

@@ -5,14 +5,13 @@ reader), the model car's parameters, the driven car's when it was emulated, the 
 its DBC is the copy in the run directory, checked against the SHA-256 run.json recorded; its frames
 come from frames.log (written while the run goes, so a crashed run still has it) or, failing that,
 frames.blf, then frames.mf4 (the copies made when the run closed; validation.logs reads all three to the
-same arrays, tests/test_validation_logs.py). Every file name run.json gives must stay inside the run directory. A bare log needs the
+same arrays, tests/validation/test_validation_logs.py). Every file name run.json gives must stay inside the run directory. A bare log needs the
 car given separately; its t = 0 and window are then found from the log itself (validation.window: the rig's
 session frames, the car's ARM to DISARM, or the steering).
 """
 from __future__ import annotations
 
 import hashlib
-import math
 from dataclasses import dataclass
 from pathlib import Path
 

@@ -63,7 +63,7 @@ def main(args: argparse.Namespace) -> int:
     config = emulator_config(args)
     params = sim_cmd.load_car(args.car)
     # not held to the car's WHEEL_SPEED limit as rig run's entry speed is: a test car may start beyond what
-    # its frames report (tests/test_emulator.py's watchdog test on vcan starts scale10 at 28.8 km/h)
+    # its frames report (tests/firmware_proto/test_emulator.py's watchdog test on vcan starts scale10 at 28.8 km/h)
     car = EmulatedCar(params, config)  # a bad combination of settings is a ConfigError: rig.cli answers it
     bus = bus_cfg.open()  # a BusOpenError names interface and channel: bad input, exit 2
     stop = threading.Event()

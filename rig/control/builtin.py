@@ -5,7 +5,7 @@ and spreads the one-sided request over the wheels with the allocation's distribu
 (rig.control.allocation.distribute: outer front, k_r on the outer rear). Run by name, a built-in law
 takes the compiled path instead (rig.control.controller.controller_step, the batched SIL); run as a
 class (`--controller rig.control.builtin:PidLtr`) it takes the path of any plain-Python controller.
-tests/test_user_controller.py checks that the two give the same peaks.
+tests/rig/control/test_user_controller.py checks that the two give the same peaks.
 
 Settings: the rig's controller file as a mapping (the layout of rig/control/defaults.toml, designed on
 its reference car and moved to the car by similitude), a ControllerConfig, or None (or an empty table) for the shipped file.

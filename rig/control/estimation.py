@@ -6,7 +6,7 @@ never on the model's states. Roll fuses the integrated roll-rate gyro (fast) wit
 PI complementary filter does the fusion and tracks the roll-gyro bias; a level, straight calibration
 before the run removes the initial biases. A step over lost samples integrates the roll rate along the line
 between the samples either side (40 ms gaps across a 1.5 Hz roll swing: 0.020 deg worst error, as without
-gaps, against 0.088 deg for the new rate alone; tests/test_estimation.py). LTR is the spec 5.2 estimate from
+gaps, against 0.088 deg for the new rate alone; tests/rig/control/test_estimation.py). LTR is the spec 5.2 estimate from
 the car's own parameters plus the roll-inertia term that 5.2 neglects (from the differentiated roll rate),
 which the quasi-static form misses by ~0.1 at fishhook peaks.
 
@@ -14,7 +14,7 @@ The accelerometer is moved to the total CG before fusion: the car file's [imu] o
 taken off as a_cg = a_imu - w_dot x r - w x (w x r), with w the body rates and w_dot their difference over
 the step. Uncompensated, an IMU 3 cm above the CG reads the roll acceleration's -p_dot z in a_y and one 3 cm
 ahead the yaw acceleration's r_dot x: the a_y estimate 0.80 and 1.33 m/s^2 off an IMU at the CG's at the
-scale10 fishhook's peaks (7.5 m/s^2); compensated, 0.09 and 0.07 m/s^2 (tests/test_estimation.py). The mounting rotation is applied before the estimator, to
+scale10 fishhook's peaks (7.5 m/s^2); compensated, 0.09 and 0.07 m/s^2 (tests/rig/control/test_estimation.py). The mounting rotation is applied before the estimator, to
 every IMU frame (rig.hil.loop_rx), so the frames it sees are in body axes.
 
 The filter is one compiled kernel (`estimator_update`) on packed per-lane arrays: the scalar Estimator and
@@ -281,7 +281,7 @@ def estimator_update(P, S, gyro_in, accel_in, wheel, dt, out):
     # taken on the straight line from the previous sample to this one, each integrated as above, which is
     # dt * rate less (dt - h) / 2 * (rate - previous rate). Without it the new rate alone stands for the
     # whole gap: a 46 ms gap at the fishhook's first roll peak left the roll estimate 0.015 rad (22 % of
-    # the peak) off for the rest of the run (tests/test_estimation.py). One sample period: no change.
+    # the peak) off for the rest of the run (tests/rig/control/test_estimation.py). One sample period: no change.
     h = min(S[ES_STEP], dt)
     S[ES_STEP] = h
     if dt > h and S[ES_RATE] == S[ES_RATE]:

@@ -59,7 +59,7 @@ file, the key, the value and the range.
 
 The built-in laws (none, pid-ltr, pid-roll, fuzzy) implement this interface too
 (rig.control.builtin), as adapters around their compiled kernel; run by name, they take the compiled
-path, which tests/test_user_controller.py ties to the adapter (the same run gives the same peaks).
+path, which tests/rig/control/test_user_controller.py ties to the adapter (the same run gives the same peaks).
 """
 from __future__ import annotations
 

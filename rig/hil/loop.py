@@ -32,7 +32,7 @@ deadline in 40 % of batches and made the next wake late: p99 wake lateness 620-6
 after, 140-146 overruns in 20 s against 33-54, alternated at load 2.4-7); the session's phase plans bound
 once; garbage collection in the slack.
 Measured at load 2-5 (another session's QEMU guest and a busy loop on the 2 cores): compute p50
-32-41 us (main, same conditions: 57-85 us). tests/test_loop_golden.py holds the frames and the trace
+32-41 us (main, same conditions: 57-85 us). tests/rig/hil/test_loop_golden.py holds the frames and the trace
 bit for bit to main's for the same inputs.
 
 Safety: sensor data stale or invalid for more than `stale_ticks` sensor periods releases the brakes
@@ -368,7 +368,7 @@ class RigLoop:
         """The tick's trace row, filled by column name (runformat.trace_schema.TraceRowSlots: a fresh row, every
         column set by its name, its values taken in the schema's order) from the newest frames' values (the
         DBC's signal names are the columns'), the estimate and the commands; a full batch goes to the slack
-        jobs. tests/test_loop_golden.py holds every column to the recorded values;
+        jobs. tests/rig/hil/test_loop_golden.py holds every column to the recorded values;
         bench/bench_trace_row.py measures the per-tick cost against the positional tuple this replaced."""
         deadline, wake, end, plan, active = t.deadline_ns, t.wake_ns, t.end_ns, t.plan, t.active
         step = self.control.last_step

@@ -7,7 +7,7 @@ grid (its max_step_s), driven by the measured road-wheel angle (steer_meas_rad, 
 the commanded brake duties through the car's PWM map (held between ticks, through the model's brake
 actuator) and the entry speed from the first tick's wheel speeds. Those rules are validation.inputs,
 the re-simulation's own, and sim.InputRun is what sim.simulate_inputs runs: so the twin's series are
-`validation.resim.resimulate_inputs` of the trace, bit for bit (tests/test_twin.py reads them back from
+`validation.resim.resimulate_inputs` of the trace, bit for bit (tests/rig/hil/test_twin.py reads them back from
 run.rrd). The twin never runs in the loop's interpreter.
 
 The writer runs the twin only when no trace batch is waiting; a twin more than `BACKLOG_BATCHES`

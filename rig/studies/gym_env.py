@@ -26,7 +26,7 @@ Measured at load 11.5 on 2 cores with zero actions on the 6 s SUV fishhook: 64 l
 lane-ticks/s, 6.1 episodes/s), one lane at 1,714 steps/s. RolloverEnv is one lane as a gymnasium.Env (for
 gymnasium's env checker and single-env libraries). A lane of the environment driven by a controller's
 actions gives the numbers of rig.studies.sil_batch.run_lanes for that controller and seed
-(tests/test_gym_env.py ties them).
+(tests/rig/studies/test_gym_env.py ties them).
 """
 from __future__ import annotations
 

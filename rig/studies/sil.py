@@ -5,7 +5,7 @@ sprung mass and wheel encoders with latency, bias, seeded noise and quantisation
 sensors of rig.control.sensors, Froude-scaled to the car. It is calibrated on a level, straight warm-up before the
 maneuver, and commands PWM duties that the car turns into torque through its calibration map and the
 brake actuator model. The plant runs at its own stable step between ticks. rig.studies.sil_batch runs many such
-runs in lockstep through compiled kernels and gives the same numbers (tests/test_sil_batch.py).
+runs in lockstep through compiled kernels and gives the same numbers (tests/rig/studies/test_sil_batch.py).
 """
 from __future__ import annotations
 

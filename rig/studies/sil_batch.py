@@ -4,7 +4,7 @@ Each lane is one `run_sil` (rig.studies.sil): its own car, maneuver, law, sensor
 together, a block of controller ticks at a time, in one compiled kernel parallel over the lanes. Per tick
 and lane it does what run_sil does in Python: plant outputs, the sensor error model of
 firmware_proto.sensors (latency, bias, seeded noise, quantisation: a compiled twin, tied to the original by
-tests/test_sil_batch.py), the controller's one compiled step (rig.control.controller.controller_step:
+tests/rig/studies/test_sil_batch.py), the controller's one compiled step (rig.control.controller.controller_step:
 estimator, law, allocation), the car's PWM map and brake actuator, the maneuver's driver and the plant's
 RK4 steps. Noise comes from each lane's own numpy Generator, drawn block by block in the order the
 scalar sensors draw it, so a lane gives the single run's numbers (peaks within 1e-9 relative, the same

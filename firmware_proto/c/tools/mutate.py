@@ -41,19 +41,19 @@ EQUIVALENT = Path(__file__).resolve().parent / "mutation_equivalent.txt"
 # inspection, not safety: a debugger's and the tests' read-outs
 SKIP_FUNCTIONS = {"car_fw_state", "car_fw_token", "car_fw_sizeof", "car_fw_unknown", "car_fw_latched",
                   "car_fw_arm_refused", "car_fw_brake_score", "car_fw_send_errors"}
-FAST = ("tests/test_c_firmware.py::test_scenario_agrees_and_arms",
-        "tests/test_c_firmware.py::test_step_sends_each_frame_at_its_period_through_the_hal",
-        "tests/test_c_firmware.py::test_sent_frames_decode_and_clamp",
-        "tests/test_c_firmware.py::test_c_config_check_rejects_out_of_bounds",
-        "tests/test_c_firmware.py::test_error_budget_bound_in_c",
-        "tests/test_c_firmware.py::test_the_brake_watchdog_holds_across_the_hal_clock_wrap",
-        "tests/test_c_firmware.py::test_a_replayed_cycle_agrees_and_fails_safe",
-        "tests/test_codegen_c.py::test_c_receive_machine_agrees_with_python",
-        "tests/test_c_firmware.py::test_seeded_streams_agree_over_the_fault_matrix",
-        "tests/test_c_core_edges.py")
+FAST = ("tests/firmware_proto/test_c_firmware.py::test_scenario_agrees_and_arms",
+        "tests/firmware_proto/test_c_firmware.py::test_step_sends_each_frame_at_its_period_through_the_hal",
+        "tests/firmware_proto/test_c_firmware.py::test_sent_frames_decode_and_clamp",
+        "tests/firmware_proto/test_c_firmware.py::test_c_config_check_rejects_out_of_bounds",
+        "tests/firmware_proto/test_c_firmware.py::test_error_budget_bound_in_c",
+        "tests/firmware_proto/test_c_firmware.py::test_the_brake_watchdog_holds_across_the_hal_clock_wrap",
+        "tests/firmware_proto/test_c_firmware.py::test_a_replayed_cycle_agrees_and_fails_safe",
+        "tests/firmware_proto/test_codegen_c.py::test_c_receive_machine_agrees_with_python",
+        "tests/firmware_proto/test_c_firmware.py::test_seeded_streams_agree_over_the_fault_matrix",
+        "tests/firmware_proto/test_c_core_edges.py")
 # The tests added for the mutation run run last, so the first failure tells whether the older differential
 # tests alone would have killed a mutant: the report gives both scores from one run.
-NEW_TESTS = "tests/test_c_core_edges.py"
+NEW_TESTS = "tests/firmware_proto/test_c_core_edges.py"
 HOST_FLAGS = ("-std=c99", "-O0", "-fsyntax-only", "-Wall", "-Wextra", "-Werror", "-pedantic")
 
 

@@ -14,6 +14,7 @@ from rig.campaign import campaign as camp
 from runformat.campaign import read_manifest
 from rollover.settings import ConfigError
 from validation.campaign_report import Interval, estimate_peaks, welch_difference
+from repo_paths import REPO
 
 PLAN = """name = "t"
 car = "scale10"
@@ -60,8 +61,7 @@ def test_a_missing_key_and_a_missing_file_are_named(tmp_path):
 
 
 def test_the_shipped_seed_study_is_the_seed_reports_study():
-    from pathlib import Path
-    loaded = camp.load_plan(Path(__file__).parent.parent / "campaigns" / "seed-study.toml")
+    loaded = camp.load_plan(REPO / "campaigns" / "seed-study.toml")
     plan = loaded.plan
     assert (plan.car, plan.maneuvers, plan.speeds_kph, plan.speed_basis) == (
         "scale10", ("fishhook", "jturn"), (40.0, 50.0), "full-scale")

@@ -176,7 +176,7 @@ def test_finding_a_deleted_stretch_of_imu_frames_is_a_reported_gap(tmp_path):
 def test_a_short_frame_is_dropped_as_wrong_length():
     db = firmware_proto.database()
     codec = Codec(db)
-    msg = codec.encode("STEER_MEAS", {"steer_angle_rad": 0.1}, 0)
+    codec.encode("STEER_MEAS", {"steer_angle_rad": 0.1}, 0)
     from validation.logs import CanLog, FrameArrays
     data = np.zeros((5, 8), np.uint8)
     for k in range(5):

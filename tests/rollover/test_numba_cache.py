@@ -11,8 +11,9 @@ import sys
 from pathlib import Path
 
 from rollover import numba_cache
+from repo_paths import REPO
 
-ROOT = Path(__file__).resolve().parent.parent
+ROOT = REPO
 
 
 def _copy_tree(tmp_path: Path) -> Path:

@@ -5,13 +5,12 @@ frames.log calls and the same trace, column by column, as the recorded golden.
 The golden (tests/loop_golden.json) was recorded from main at 2f8cb6c, before the hot path was made
 lean: every later change to the per-tick code must give the same bytes. A change that means
 to alter behaviour (a control law, a frame's schedule) re-records it on purpose:
-    LOOP_GOLDEN_WRITE=1 .venv/bin/python -m pytest tests/test_loop_golden.py
+    LOOP_GOLDEN_WRITE=1 .venv/bin/python -m pytest tests/rig/hil/test_loop_golden.py
 """
 import json
 import os
 from pathlib import Path
 
-import pytest
 
 from loop_world import digest, run_world
 

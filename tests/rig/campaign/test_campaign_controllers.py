@@ -14,8 +14,9 @@ from rig.control.loading import LoadedController
 from runformat.campaign import read_manifest
 from runformat.run import read_run
 from rollover.settings import ConfigError
+from repo_paths import REPO
 
-EXAMPLE = Path(__file__).resolve().parent.parent / "examples" / "controllers" / "pid_ltr.py"
+EXAMPLE = REPO / "examples" / "controllers" / "pid_ltr.py"
 HEAD = """name = "user"
 car = "scale10"
 maneuvers = ["jturn"]
@@ -107,7 +108,7 @@ def test_a_user_controller_campaign_on_the_emulated_car_names_its_source_everywh
 
 
 def test_the_shipped_user_controller_plan_loads_its_controllers():
-    loaded = camp.load_plan(Path(__file__).resolve().parent.parent / "campaigns" / "user-controller.toml")
+    loaded = camp.load_plan(REPO / "campaigns" / "user-controller.toml")
     assert loaded.plan.controllers == ("none", "pid-ltr", "py-pid", "py-pid-early")
     sources = loaded.sources()
     assert sources["py-pid"]["sha256"] == sources["py-pid-early"]["sha256"]

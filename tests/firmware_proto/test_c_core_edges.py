@@ -112,7 +112,8 @@ def test_step_sends_the_hal_readings():
         for m in _sent(fw):
             d = CODEC.decode(m)
             got[d.name] = d.values
-    raw = lambda name, sig: round(got[name][sig] / CODEC.db.get_message_by_name(name).get_signal_by_name(sig).scale)
+    def raw(name, sig):
+        return round(got[name][sig] / CODEC.db.get_message_by_name(name).get_signal_by_name(sig).scale)
     assert [raw("IMU_ACCEL", f"accel_{a}_mps2") for a in "xyz"] == [11, -22, 1962]
     assert [raw("IMU_GYRO", f"gyro_{a}_radps") for a in "xyz"] == [-5, 6, -7]
     assert [raw("WHEEL_SPEED", f"wheel_speed_{w}_radps") for w in ("fl", "fr", "rl", "rr")] == [100, 101, -102, 103]

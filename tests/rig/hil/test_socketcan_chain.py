@@ -5,14 +5,14 @@ import subprocess
 import sys
 import threading
 import time
-from pathlib import Path
 
 import can
 import pytest
+from repo_paths import TESTS
 
 pytestmark = pytest.mark.socketcan
 
-PEER = Path(__file__).parent / "vcan" / "can_peer.py"
+PEER = TESTS / "vcan" / "can_peer.py"
 PROBE_ID = 0x001
 STOP_ID = 0x7FF
 Frame = tuple[int, bool, bytes]  # (arbitration id, extended, data)

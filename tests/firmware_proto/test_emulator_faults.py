@@ -1,5 +1,5 @@
 """A real car's faults on the emulated car ([faults] of its settings): each changes what the car reports on the
-bus the way that fault would, and a healthy car (the default) is the car of tests/test_emulator.py."""
+bus the way that fault would, and a healthy car (the default) is the car of tests/firmware_proto/test_emulator.py."""
 from __future__ import annotations
 
 import math

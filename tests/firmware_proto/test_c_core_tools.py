@@ -9,7 +9,9 @@ from pathlib import Path
 
 import pytest
 
-TOOLS = Path(__file__).resolve().parent.parent / "firmware_proto" / "c" / "tools"
+from repo_paths import REPO
+
+TOOLS = REPO / "firmware_proto" / "c" / "tools"
 sys.path.insert(0, str(TOOLS))
 import misra_check  # noqa: E402
 import mutate  # noqa: E402

@@ -22,8 +22,9 @@ from rig.control.loading import (ENTRY_POINT_GROUP, ControllerLoadError, load_co
 from rig.studies.sil import run_sil
 from rig.studies.sil_batch import Lane, run_lanes
 from rollover.settings import ConfigError
+from repo_paths import REPO
 
-ROOT = Path(__file__).resolve().parent.parent
+ROOT = REPO
 EXAMPLES = ROOT / "examples" / "controllers"
 SUV = sim.load_preset("suv")
 SMALL = sim.load_preset("scale10")

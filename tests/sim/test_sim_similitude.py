@@ -1,7 +1,6 @@
 """Froude similitude: a scaled run reproduces the full-scale dimensionless peaks (spec 8.3)."""
 import math
 
-import numpy as np
 import pytest
 
 import sim

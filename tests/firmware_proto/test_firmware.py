@@ -261,7 +261,7 @@ def test_diag_counters_saturate():
     fw, rig = booted()
     bad = _corrupt(rig.tx.message("BRAKE_CMD", {"challenge": fw.challenge, "brake_duty_fl": 0, "brake_duty_fr": 0, "brake_duty_rl": 0,
                                                 "brake_duty_rr": 0}))
-    for k in range(4100):
+    for _k in range(4100):
         fw.receive(bad, 0.1)
     assert fw.diag_values()["rejected_crc"] == 4095
 
@@ -421,7 +421,7 @@ def test_a_replayed_old_arm_never_arms_the_car():
 def test_a_new_rig_session_arms_a_car_left_running_without_resync():
     """the car left running dropped a new session's first command as a counter jump."""
     fw, rig = armed()
-    for c in range(7):  # the old session's commands moved the car's RIG_COMMAND counter reference
+    for _c in range(7):  # the old session's commands moved the car's RIG_COMMAND counter reference
         rig.command(0.1, RigCommand.NONE)
     rig.command(0.101, RigCommand.DISARM)
     new = Rig(fw)  # a new rig process: its counters start at 0
@@ -693,7 +693,7 @@ def test_a_clock_that_stops_keeping_pace_with_the_ticks_fails_safe(core, clock):
     fw, rig = _stepped_core(core)
     t, tick = 0.1, 0
     rate = {"frozen": 0.0, "runaway": 3.0, "slow": 1 / 3}[clock]
-    for tick in range(1, 400):
+    for tick in range(1, 400):  # noqa: B007 (the tick it broke at is asserted after the loop)
         if t < 0.2:
             t += 0.001
             rig.streams(t, duty=(1.0,) * 4, frames=1)
@@ -736,7 +736,7 @@ def test_a_broken_firmware_trusting_a_frozen_clock_keeps_braking():
     fw, rig = _stepped_core("python")
     fw.__class__ = _NoClockCheck
     t = 0.1
-    for tick in range(1, 2000):
+    for _tick in range(1, 2000):
         if t < 0.2:
             t += 0.001
             rig.streams(t, duty=(1.0,) * 4, frames=1)

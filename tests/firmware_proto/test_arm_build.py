@@ -8,11 +8,11 @@ from __future__ import annotations
 
 import shutil
 import subprocess
-from pathlib import Path
 
 import pytest
+from repo_paths import REPO
 
-BOARD = Path(__file__).resolve().parent.parent / "firmware_proto" / "c" / "board" / "stm32f4"
+BOARD = REPO / "firmware_proto" / "c" / "board" / "stm32f4"
 TOOLS = ("arm-none-eabi-gcc", "arm-none-eabi-size", "arm-none-eabi-nm", "make")
 missing = [t for t in TOOLS if shutil.which(t) is None]
 pytestmark = pytest.mark.skipif(bool(missing), reason=f"no {', '.join(missing)} (firmware_proto/c/board/install-deps)")

@@ -1,6 +1,6 @@
 """A plain-Python controller on the rig (`rig run`): a fault or repeated overruns release the brakes, disarm the
 car and close the record; torques above the limits are clamped and recorded; its compute time is in the
-timing summary. The emulated 1/10 car in a thread on a virtual bus, at the half rate of tests/test_hil_virtual.py.
+timing summary. The emulated 1/10 car in a thread on a virtual bus, at the half rate of tests/rig/hil/test_hil_virtual.py.
 """
 from __future__ import annotations
 
@@ -14,7 +14,10 @@ from firmware_proto.codec import CarState
 from rig.cli import EXIT_INPUT, main
 from rig.control.loading import load_controller
 from rig.hil.record import read_trace
-from test_hil_virtual import car, fishhook, hil_run  # noqa: F401 (fixtures)
+import test_hil_virtual
+from test_hil_virtual import hil_run
+
+car, fishhook = test_hil_virtual.car, test_hil_virtual.fishhook  # its module-scoped fixtures, shared
 
 # Never brakes, and misbehaves once the estimated roll passes roll_rad (in the fishhook, peak roll 0.06 rad):
 # "nan" returns NaN, "raise" raises, "slow" sleeps 1.5 ms a step (3 times its budget, a quarter of the half-rate loop's 2 ms period), "huge" asks

@@ -18,6 +18,7 @@ from rig.cli import EXIT_INPUT, main
 from rollover.errors import InputError
 from rollover.outdir import check_output_dir
 from runlog_factory import make_run
+from repo_paths import REPO
 
 COMMANDS = {  # subcommand -> argv with {out} for the output directory (or {out}/x.toml for a file)
     "sim": ["sim", "--out", "{out}"],
@@ -37,7 +38,7 @@ KINDS = {  # how the output path fails -> (path template, a word the message mus
     "in /proc": ("/proc/rollover-out-check/x", "/proc"),
     "in /sys": ("/sys/rollover-out-check", "/sys"),
 }
-PLAN = Path(__file__).resolve().parent.parent / "campaigns" / "seed-study.toml"
+PLAN = REPO / "campaigns" / "seed-study.toml"
 
 
 @pytest.fixture(scope="module")

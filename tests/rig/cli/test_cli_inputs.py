@@ -26,8 +26,9 @@ import pytest
 
 from rig.cli import EXIT_INPUT, build_parser, main
 from runlog_factory import make_run
+from repo_paths import REPO
 
-PLAN = Path(__file__).resolve().parent.parent / "campaigns" / "seed-study.toml"  # a valid campaign plan
+PLAN = REPO / "campaigns" / "seed-study.toml"  # a valid campaign plan
 ROW_TIMEOUT_S = 60.0  # in-process rows answer in well under a second; the margin is for a loaded machine
 HANG_TIMEOUT_S = 90.0  # subprocess rows: start-up (numpy, numba, scipy) on a busy 2-core machine
 
@@ -522,7 +523,6 @@ def test_bus_options_become_the_bus_config(tmp_path):
 # ---- library code logs, the CLI prints ---------------------------------------------------------------------
 
 LIBRARY = ("sim", "firmware_proto", "validation", "rig", "runformat", "rollover")
-REPO = Path(__file__).resolve().parents[1]
 
 
 def prints_outside_main(source: str) -> list[int]:

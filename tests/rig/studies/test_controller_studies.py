@@ -4,7 +4,6 @@ declares `tunable_loop`, the same gains it gives the built-in law it mirrors, an
 import json
 import textwrap
 import tomllib
-from pathlib import Path
 
 from rig.cli import EXIT_INPUT, main
 from rig.control.config import load_config
@@ -12,8 +11,9 @@ from rig.control.loading import load_controller
 from rig.control.tuning import steady_cornering, tune
 
 import sim
+from repo_paths import REPO
 
-EXAMPLE = Path(__file__).resolve().parent.parent / "examples" / "controllers" / "pid_ltr.py"
+EXAMPLE = REPO / "examples" / "controllers" / "pid_ltr.py"
 
 
 def test_the_sweep_runs_a_plain_python_pid_beside_the_compiled_one_and_finds_the_same_lift_speed(tmp_path, capsys):

@@ -6,14 +6,14 @@ The comparison code is bench/bench_commonroad.py's (one implementation): it maps
 import importlib.util
 import math
 from dataclasses import replace
-from pathlib import Path
 
 import pytest
 
 import sim
+from repo_paths import REPO
 
 _spec = importlib.util.spec_from_file_location(
-    "bench_commonroad", Path(__file__).resolve().parents[1] / "bench" / "bench_commonroad.py")
+    "bench_commonroad", REPO / "bench" / "bench_commonroad.py")
 bench = importlib.util.module_from_spec(_spec)
 _spec.loader.exec_module(bench)
 

@@ -6,7 +6,7 @@ virtual bus.
 
 Reproduces a found fault (the emulated car stayed ARMED at full brake torque for the whole 2.7 s run)
 on python-can's virtual bus (the Python reference and the C core), and on SocketCAN vcan in the QEMU guest (`make test-vcan`; every rate scaled to 5 %
-there, as in tests/test_hil_vcan.py, because TCG runs the guest some 40 times slower).
+there, as in tests/rig/hil/test_hil_vcan.py, because TCG runs the guest some 40 times slower).
 """
 from __future__ import annotations
 
@@ -131,7 +131,7 @@ def repeated_brake_cmd(car_bus: can.BusABC, rig_bus: can.BusABC, rate_scale: flo
                 if attempt == 2:
                     raise AssertionError(f"{exc}; the car's reason: {car.firmware.arm_refused!r}") from None
                 seen = len(rig.states)
-                rig.wait(lambda: len(rig.states) > seen + 1, 1.0 * slow, "a CAR_STATUS with the new token")
+                rig.wait(lambda seen=seen: len(rig.states) > seen + 1, 1.0 * slow, "a CAR_STATUS with the new token")
         full_brake(rig, car, 2.0 * slow, _car_stopper(stop, thread, out))
         rig.frozen = rig.last_brake  # from now on the same frame, byte for byte, every BRAKE_CMD period
         t_freeze = rig.now()
@@ -217,7 +217,7 @@ def replayed_cycle(car_bus: can.BusABC, rig_bus: can.BusABC, cycle: int, firmwar
                 if attempt == 2:
                     raise AssertionError(f"{exc}; the car's reason: {car.firmware.arm_refused!r}") from None
                 seen = len(rig.states)
-                rig.wait(lambda: len(rig.states) > seen + 1, 1.0, "a CAR_STATUS with the new token")
+                rig.wait(lambda seen=seen: len(rig.states) > seen + 1, 1.0, "a CAR_STATUS with the new token")
         full_brake(rig, car, 2.0, _car_stopper(stop, thread, out), ready=lambda: len(rig.full_duty) >= cycle)
         received_before = len(received_s)
         rig.cycle = rig.full_duty[-cycle:]  # from now on the recorded frames again and again, one per period

@@ -241,7 +241,7 @@ def test_a_stalled_maneuver_is_told_apart(tmp_path, open_and_closed):
 @pytest.fixture(scope="module")
 def open_and_closed(tmp_path_factory, car, fishhook):
     root = tmp_path_factory.mktemp("hil")
-    return {name: undisturbed(lambda attempt: process_run(root / f"{name}-{attempt}", car, fishhook, name)[0],
+    return {name: undisturbed(lambda attempt, name=name: process_run(root / f"{name}-{attempt}", car, fishhook, name)[0],
                               f"the {name} fishhook")
             for name in ("none", "pid-ltr")}
 
@@ -348,7 +348,7 @@ def test_bad_frames_are_counted_and_never_acted_on(tmp_path, car, fishhook):
         try:
             wait_for_phase(worker, after_s=0.1)
             counter = 0
-            for k in range(6):
+            for _k in range(6):
                 good = tx.message("IMU_GYRO", forged)
                 bad = bytearray(good.data)
                 bad[0] ^= 0x5A

@@ -198,7 +198,8 @@ def test_timeouts_overridden_and_scaled():
 
 def test_event_frame_is_ok_unless_error_or_repeated_and_stays_valid():
     rx = car_rx()
-    cmd = lambda c: CODEC.encode("RIG_COMMAND", {"command": 1, "session_token": 7}, c)
+    def cmd(c):
+        return CODEC.encode("RIG_COMMAND", {"command": 1, "session_token": 7}, c)
     assert rx.check(cmd(0), 0.0).ok
     assert rx.valid("RIG_COMMAND", 100.0)
     assert rx.check(cmd(9), 100.0).ok and rx.check(cmd(9), 100.1).status is Status.REPEATED

@@ -4,7 +4,7 @@ all four brakes, and `rig identify` (validation.identify) fits the brake actuato
 run directory. The emulated car's brakes are the truth: scale10's with a 20 ms pure delay and the map's gain
 x1.15, while the run names plain scale10 (delay 0, gain 0.507 N*m), the start of the fit.
 
-The loop runs at half rate (500 Hz, the contract's rates and timeouts scaled by 0.5), as tests/test_hil_virtual.py
+The loop runs at half rate (500 Hz, the contract's rates and timeouts scaled by 0.5), as tests/rig/hil/test_hil_virtual.py
 does, so it keeps its timing on a shared 2-core machine."""
 import uuid
 

@@ -1,7 +1,6 @@
 """Parameter sets: loading, validation errors that name the key, presets, round trips."""
 import math
 import re
-import tomllib
 
 import numpy as np
 import pytest

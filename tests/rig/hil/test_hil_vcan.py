@@ -31,13 +31,13 @@ import numpy as np
 import pytest
 
 from firmware_proto.codec import CarState, Codec, RigCommand
+from repo_paths import REPO
 
 pytestmark = pytest.mark.socketcan
 
 MAX_RATE_SCALE = 0.1
 MAX_KILL_RATE_SCALE = 0.05  # the brake watchdog test: twice the headroom for a starved guest
 SPEED_KPH_FULL_SCALE = 50.0
-REPO = Path(__file__).resolve().parents[1]
 CODEC = Codec()
 WATCHED = ("BRAKE_CMD", "CAR_STATUS")
 

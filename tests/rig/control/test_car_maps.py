@@ -11,6 +11,7 @@ import pytest
 import sim
 from rig.control.allocation import AllocationConfig, allocate, pack_allocation
 from rollover.settings import ConfigError
+from repo_paths import REPO
 
 CAR = sim.load_preset("scale10")
 
@@ -98,8 +99,7 @@ def test_presets_load_unchanged_and_round_trip_with_the_new_sections():
 
 def test_the_car_file_guide_names_every_parameter():
     """docs/car-file.md's tables list every key of every section (a new parameter needs its row)."""
-    from pathlib import Path
-    text = (Path(__file__).resolve().parents[1] / "docs" / "car-file.md").read_text()
+    text = (REPO / "docs" / "car-file.md").read_text()
     for section in dataclasses.fields(CAR):
         value = getattr(CAR, section.name)
         if dataclasses.is_dataclass(value):
