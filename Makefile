@@ -41,10 +41,10 @@ DOCS_SITE ?= build/site
 docs: $(VENV)/.docs
 	NO_MKDOCS_2_WARNING=1 $(VENV)/bin/mkdocs build --strict --quiet -d $(DOCS_SITE)
 
-# ruff on the whole tree (pyproject's [tool.ruff] excludes .cache, build, site), mypy strict on the packages
-# annotated throughout ([tool.mypy] in pyproject.toml).
+# ruff on the whole tree (pyproject's [tool.ruff] excludes .cache, build, site), mypy strict on the code
+# annotated throughout: runformat, rollover, sim and rig/control/interface.py ([tool.mypy] in pyproject.toml).
 LINT_PATHS ?= .
-MYPY_PATHS ?= runformat rollover
+MYPY_PATHS ?= runformat rollover sim rig/control/interface.py
 lint: $(VENV)/.lint
 	$(VENV)/bin/ruff check $(LINT_PATHS)
 	$(VENV)/bin/mypy $(MYPY_PATHS)

@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import numpy as np
+import numpy.typing as npt
 
 from . import kernel as K
 from .params import BrakeParams
@@ -29,7 +30,7 @@ class BrakeActuator:
         self._pos[:] = 0
         self._torque[:] = 0.0
 
-    def step(self, command_Nm) -> np.ndarray:
+    def step(self, command_Nm: npt.ArrayLike) -> np.ndarray:
         """Advance one dt_s with the commanded torques; returns the delivered torques."""
         cmd = np.ascontiguousarray(command_Nm, dtype=np.float64)
         if cmd.shape != (4,):

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+from collections.abc import Callable
 
 from . import params as P
 
@@ -87,7 +88,7 @@ def _unit(name: str) -> str:
     return "1"
 
 
-def _value(v) -> str:
+def _value(v: object) -> str:
     if isinstance(v, bool):
         return "true" if v else "false"
     if isinstance(v, str):
@@ -137,7 +138,7 @@ def template(preset: str = "scale10") -> str:
     return "\n".join(out)
 
 
-def _accepts(check, sign: str) -> bool:
+def _accepts(check: Callable[[float], str | None], sign: str) -> bool:
     """Which sign rule a field's check is (sim.params._sign_check): probe it."""
     zero, negative = check(0.0) is None, check(-1.0) is None
     return {"positive": not zero, "nonneg": zero and not negative, "any": negative}[sign]

@@ -15,9 +15,12 @@ from __future__ import annotations
 
 import inspect
 import math
+from collections.abc import Callable
 from dataclasses import replace
+from typing import Any, cast
 
 import numpy as np
+import numpy.typing as npt
 
 from .maneuvers import (DEG, Maneuver, ManeuverError, _ts, double_lane_change, is_csv, program_duty,
                         slowly_increasing_steer, steady_turn, steering_from_csv, understeer_gradient_rad_per_mps2)
@@ -102,8 +105,8 @@ def steady_steer_rad(params: VehicleParams, speed_mps: float, *, ay_mps2: float 
         target, what = 1.0 / radius_m, f"a path of radius {radius_m:g} m"
         guess = (wb + k_us * speed_mps ** 2) * target
     else:
-        target, what = ay_mps2, f"a_y {ay_mps2:g} m/s^2"
-        guess = (wb + k_us * speed_mps ** 2) * ay_mps2 / speed_mps ** 2
+        target, what = cast(float, ay_mps2), f"a_y {ay_mps2:g} m/s^2"  # the caller gives one of the two
+        guess = (wb + k_us * speed_mps ** 2) * target / speed_mps ** 2
     lock = params.steering.max_road_wheel_rad
     d0, f0 = guess, measure(guess) - target
     d1 = guess * (1.0 + 0.05)
@@ -196,14 +199,15 @@ def straight_braking(params: VehicleParams, speed_mps: float, duration_s: float 
                    brake_program=_brake_program(params, STRAIGHT_BRAKING_PULSES))
 
 
-def _brake_program(params: VehicleParams, pulses) -> tuple[tuple[float, float, float], ...]:
+def _brake_program(params: VehicleParams, pulses: tuple[tuple[float, float, float], ...]) -> tuple[tuple[float, float, float], ...]:
     """Full-scale (on, off, duty) pulses after the throttle's release to maneuver-time pulses on this car."""
     ts = _ts(params)
     start = 0.5 * ts
     return tuple((start + on * ts, start + off * ts, level) for on, off, level in pulses)
 
 
-def straight_braking_duty(params: VehicleParams, t_s, pulses=STRAIGHT_BRAKING_PULSES) -> np.ndarray:
+def straight_braking_duty(params: VehicleParams, t_s: npt.ArrayLike,
+                          pulses: tuple[tuple[float, float, float], ...] = STRAIGHT_BRAKING_PULSES) -> np.ndarray:
     """The brake program of straight_braking: (n, 4) duties at maneuver times t_s, all four wheels alike.
     Three pulses of 0.3 s (scaled) at duties 0.15, 0.25 and 0.32, each starting 0.3 s after the throttle's
     release or the last pulse's end plus 0.7 s: each step in the duty is a step response of the actuator
@@ -213,7 +217,7 @@ def straight_braking_duty(params: VehicleParams, t_s, pulses=STRAIGHT_BRAKING_PU
     return np.repeat(duty[:, None], 4, axis=1)
 
 
-MANEUVERS = {"jturn": jturn, "fishhook": fishhook, "sine-with-dwell": sine_with_dwell,
+MANEUVERS: dict[str, Callable[..., Maneuver]] = {"jturn": jturn, "fishhook": fishhook, "sine-with-dwell": sine_with_dwell,
              "double-lane-change": double_lane_change, "step-steer": step_steer, "steady-circle": steady_circle,
              "straight-braking": straight_braking, "coast-down": coast_down}
 NAMES = tuple(sorted(MANEUVERS))
@@ -230,13 +234,13 @@ def check(name_or_path: str) -> str:
                         f"or a FILE.csv steering profile (t_s,steer_rad)")
 
 
-def resolve(name_or_path: str, params: VehicleParams, speed_mps: float, **kwargs) -> Maneuver:
+def resolve(name_or_path: str, params: VehicleParams, speed_mps: float, **kwargs: Any) -> Maneuver:
     """The maneuver a CLI or config names: a registry name or a CSV steering file, at speed_mps.
 
     Keywords a builder does not take are dropped (callers pass handwheel_03g_rad, direction and
     duration_s to every maneuver; the lane change and the CSV file have no use for delta_0.3g)."""
     check(name_or_path)
-    build = steering_from_csv if is_csv(name_or_path) else MANEUVERS[name_or_path]
+    build: Callable[..., Maneuver] = steering_from_csv if is_csv(name_or_path) else MANEUVERS[name_or_path]
     accepted = inspect.signature(build).parameters
     kw = {k: v for k, v in kwargs.items() if k in accepted or k not in _COMMON_KEYWORDS}
     if is_csv(name_or_path):
@@ -244,6 +248,6 @@ def resolve(name_or_path: str, params: VehicleParams, speed_mps: float, **kwargs
     return build(params, speed_mps, **kw)
 
 
-def build_maneuver(name: str, params: VehicleParams, speed_mps: float, **kwargs) -> Maneuver:
+def build_maneuver(name: str, params: VehicleParams, speed_mps: float, **kwargs: Any) -> Maneuver:
     """A maneuver by CLI name or CSV path (see resolve)."""
     return resolve(name, params, speed_mps, **kwargs)

@@ -9,10 +9,14 @@ from __future__ import annotations
 import math
 
 import numpy as np
+import numpy.typing as npt
 import rollover.numba_cache  # noqa: F401  (before numba: keys NUMBA_CACHE_DIR by the sources)
 from numba import njit, prange
 
 from .params import G_MPS2, VehicleParams
+
+FloatArray = npt.NDArray[np.float64]
+IntArray = npt.NDArray[np.int64]
 
 # ---- packed vehicle parameters -------------------------------------------------------------
 M, MS, MUF, MUR, LF, LR, TF, TR, HCG, H, HRF, HRR, HUF, HUR = range(14)
@@ -74,8 +78,8 @@ def pack_params(p: VehicleParams) -> np.ndarray:
 # cached function is invalidated only by changes to its own file: an edit to a separate tire module left
 # stale machine code in __pycache__. sim.tire re-exports it.
 @njit(cache=True, inline="always")
-def dugoff(fz_N, sigma, tan_alpha, cx_N, calpha_N_per_rad, mu0, kappa, fz0_N,
-           eps_r_s_per_m, vwx_mps):
+def dugoff(fz_N: float, sigma: float, tan_alpha: float, cx_N: float, calpha_N_per_rad: float, mu0: float,
+           kappa: float, fz0_N: float, eps_r_s_per_m: float, vwx_mps: float) -> tuple[float, float]:
     """Wheel-frame (Fx, Fy) of one tire from slip ratio and tan(slip angle); Rajamani signs
     (sigma < 0 braking, alpha > 0 gives Fy > 0)."""
     if fz_N <= 0.0:
@@ -110,7 +114,7 @@ def dugoff(fz_N, sigma, tan_alpha, cx_N, calpha_N_per_rad, mu0, kappa, fz0_N,
 
 
 @njit(cache=True)
-def _clip_axle(left, right):
+def _clip_axle(left: float, right: float) -> tuple[float, float]:
     """Keep both loads >= 0 with the axle total preserved (wheel lift, spec 3)."""
     if left < 0.0:
         return 0.0, max(left + right, 0.0)
@@ -120,13 +124,14 @@ def _clip_axle(left, right):
 
 
 @njit(cache=True)
-def steer_trig(delta):
+def steer_trig(delta: float) -> tuple[float, float, float]:
     """(cos, sin, tan) of the front road-wheel angle."""
     return math.cos(delta), math.sin(delta), math.tan(delta)
 
 
 @njit(cache=True)
-def eval_dynamics(x, steer, tb, td, P, dx, aux):
+def eval_dynamics(x: FloatArray, steer: tuple[float, float, float], tb: FloatArray, td: FloatArray,
+                  P: FloatArray, dx: FloatArray, aux: FloatArray) -> None:
     """State derivative dx and outputs aux at state x; steer = steer_trig(road-wheel angle)."""
     u, v, r, phi, p = x[U], x[V], x[R], x[PHI], x[PR]
     m, ms, g = P[M], P[MS], P[GRAV]
@@ -215,7 +220,8 @@ def eval_dynamics(x, steer, tb, td, P, dx, aux):
 
 
 @njit(cache=True)
-def rk4_step(x, delta, tb, td, P, dt, ws, aux, out):
+def rk4_step(x: FloatArray, delta: float, tb: FloatArray, td: FloatArray, P: FloatArray, dt: float,
+             ws: FloatArray, aux: FloatArray, out: FloatArray) -> None:
     """One RK4 step from x into out; aux holds the outputs at x (the k1 evaluation).
 
     Normal forces use the frame accelerations stored in the state (one-step lag, spec 1.5);
@@ -244,7 +250,7 @@ RK4_STABLE = 1.5    # h * |lambda| kept below this (RK4's real-axis limit is 2.7
 
 
 @njit(cache=True)
-def stable_step(x, tb, td, P, dt):
+def stable_step(x: FloatArray, tb: FloatArray, td: FloatArray, P: FloatArray, dt: float) -> float:
     """The largest RK4 step the stiff wheel-spin modes allow anywhere in the next dt (spec 1.5).
 
     A wheel's eigenvalue is about -(R_w^2 C_x / max(|v_x|, |R_w omega|, v_eps) + (T_b + R_w f_rr F_z)
@@ -274,11 +280,12 @@ def stable_step(x, tb, td, P, dt):
             li += (tb[i] + rw * P[FRR] * fz_max) * (1.0 - th * th) / weps
         lam = max(lam, li)
     lam /= iw
-    return min(P[MAXSTEP], RK4_STABLE / lam) if lam > 0.0 else P[MAXSTEP]
+    return min(P[MAXSTEP], RK4_STABLE / lam) if lam > 0.0 else P[MAXSTEP]  # type: ignore[no-any-return]  # numpy scalar indexing is Any
 
 
 @njit(cache=True)
-def advance(x, delta, tb, td, P, dt, ws, aux, scratch, out):
+def advance(x: FloatArray, delta: float, tb: FloatArray, td: FloatArray, P: FloatArray, dt: float,
+            ws: FloatArray, aux: FloatArray, scratch: FloatArray, out: FloatArray) -> None:
     """Advance x by dt in equal RK4 sub-steps no longer than stable_step; aux gets the outputs at x."""
     n = max(1, int(math.ceil(dt / stable_step(x, tb, td, P, dt) - 1e-9)))
     h = dt / n
@@ -288,7 +295,8 @@ def advance(x, delta, tb, td, P, dt, ws, aux, scratch, out):
 
 
 @njit(cache=True)
-def step_substeps(x, delta, tb, td, P, dt, out):
+def step_substeps(x: FloatArray, delta: float, tb: FloatArray, td: FloatArray, P: FloatArray, dt: float,
+                  out: FloatArray) -> FloatArray:
     """Model.step: advance x by dt into out; returns the outputs at x."""
     ws = np.empty((6, NWS))
     aux = np.empty(NAUX)
@@ -298,7 +306,8 @@ def step_substeps(x, delta, tb, td, P, dt, out):
 
 
 @njit(cache=True)
-def outputs_at(x, delta, tb, td, P):
+def outputs_at(x: FloatArray, delta: float, tb: FloatArray, td: FloatArray,
+               P: FloatArray) -> tuple[FloatArray, FloatArray]:
     dx = np.empty(NX)
     aux = np.empty(NAUX)
     eval_dynamics(x, steer_trig(delta), tb, td, P, dx, aux)
@@ -307,7 +316,8 @@ def outputs_at(x, delta, tb, td, P):
 
 # ---- brake actuator (spec 7.2): delay, first-order lag, rate limit, saturation ----------------
 @njit(cache=True)
-def brake_step(torque, ring, ring_pos, command, tmax, tau, rate, dt):
+def brake_step(torque: FloatArray, ring: FloatArray, ring_pos: IntArray, command: FloatArray,
+               tmax: FloatArray, tau: float, rate: float, dt: float) -> None:
     """Advance the actuator torques in place; ring holds delayed commands (len = delay steps)."""
     nd = ring.shape[0]
     if nd > 0:
@@ -327,7 +337,8 @@ def brake_step(torque, ring, ring_pos, command, tmax, tau, rate, dt):
 
 
 @njit(cache=True)
-def brake_series(commands, torque, ring, ring_pos, tmax, tau, rate, dt, out):
+def brake_series(commands: FloatArray, torque: FloatArray, ring: FloatArray, ring_pos: IntArray,
+                 tmax: FloatArray, tau: float, rate: float, dt: float, out: FloatArray) -> None:
     """brake_step once per row of commands (n, 4), in place on the actuator state; out (n, 4) gets the
     delivered torques. run_one's actuator path, resumable (sim.simulate.InputRun carries the state)."""
     for k in range(commands.shape[0]):
@@ -347,14 +358,15 @@ PH_WAIT, PH_RAMP1, PH_DWELL, PH_RAMP2, PH_HOLD, PH_RETURN, PH_DONE = range(7)
 
 
 @njit(cache=True)
-def _toward(value, target, max_change):
+def _toward(value: float, target: float, max_change: float) -> float:
     if value < target:
         return min(value + max_change, target)
     return max(value - max_change, target)
 
 
 @njit(cache=True)
-def maneuver_update(Mp, mstate, t, roll_rate, dt):
+def maneuver_update(Mp: FloatArray, mstate: FloatArray, t: float, roll_rate: float,
+                    dt: float) -> tuple[float, bool]:
     """Advance the steering state machine by dt; returns (road-wheel angle, throttle held)."""
     if Mp[MK_KIND] == K_SINE_DWELL:
         return _sine_dwell_update(Mp, mstate, t)
@@ -398,7 +410,7 @@ def maneuver_update(Mp, mstate, t, roll_rate, dt):
 
 
 @njit(cache=True)
-def _sine_dwell_update(Mp, mstate, t):
+def _sine_dwell_update(Mp: FloatArray, mstate: FloatArray, t: float) -> tuple[float, bool]:
     """FMVSS 126 sine with dwell: d A sin(w tau) up to the second peak (tau = 3/4 period), held there for the
     dwell, then the last quarter period back to zero; tau = t - t0, w = MK_RATE (rad/s)."""
     d, amp, w, dwell = Mp[MK_DIR], Mp[MK_AMP], Mp[MK_RATE], Mp[MK_DWELL]
@@ -423,7 +435,7 @@ def _sine_dwell_update(Mp, mstate, t):
 
 
 @njit(cache=True)
-def _table_update(Mp, mstate, t):
+def _table_update(Mp: FloatArray, mstate: FloatArray, t: float) -> tuple[float, bool]:
     """A steering table: d x the road-wheel angle linearly interpolated in (times, angles), the first angle
     before the first time and the last after the last (phases wait, ramp, done)."""
     n = int(Mp[MK_NTAB])
@@ -445,7 +457,7 @@ def _table_update(Mp, mstate, t):
 
 
 @njit(cache=True)
-def cruise_torque(P, Mp, u, td):
+def cruise_torque(P: FloatArray, Mp: FloatArray, u: float, td: FloatArray) -> None:
     """Equal drive torque on all wheels holding the maneuver's speed (before the first steer)."""
     total = P[M] * Mp[MK_CGAIN] * (Mp[MK_SPEED] - u) * P[RW]
     total += P[DRAG] * u * abs(u) * P[RW] + P[FRR] * P[M] * P[GRAV] * P[RW]
@@ -464,8 +476,9 @@ NPK = 10
 
 
 @njit(cache=True)
-def run_one(P, Mp, x0, dt, n_steps, steer_in, brake_in, drive_in, use_actuator,
-            rec, rec_every, peaks, stop_on_lift):
+def run_one(P: FloatArray, Mp: FloatArray, x0: FloatArray, dt: float, n_steps: int, steer_in: FloatArray,
+            brake_in: FloatArray, drive_in: FloatArray, use_actuator: bool, rec: FloatArray, rec_every: int,
+            peaks: FloatArray, stop_on_lift: bool) -> tuple[int, FloatArray]:
     """Integrate one run; records every rec_every steps into rec (if it has rows) and fills peaks."""
     x = x0.copy()
     out = np.empty(NX)
@@ -544,7 +557,8 @@ def run_one(P, Mp, x0, dt, n_steps, steer_in, brake_in, drive_in, use_actuator,
 
 
 @njit(cache=True, parallel=True)
-def run_batch(Pmat, Mp, x0mat, dt, n_steps, peaks_out, stop_on_lift):
+def run_batch(Pmat: FloatArray, Mp: FloatArray, x0mat: FloatArray, dt: float, n_steps: int,
+              peaks_out: FloatArray, stop_on_lift: bool) -> None:
     """Run many parameter variants of one maneuver in parallel; only peaks are kept."""
     n = Pmat.shape[0]
     none2 = np.zeros((0, 4))

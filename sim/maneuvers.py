@@ -15,8 +15,10 @@ import csv
 import math
 from dataclasses import dataclass, replace
 from pathlib import Path
+from typing import overload
 
 import numpy as np
+import numpy.typing as npt
 
 from rollover.errors import InputError
 
@@ -56,7 +58,7 @@ class Maneuver:
     # four wheels at duty while on_s <= t < off_s; the rig and SIL command at least this, the controller may ask more
     brake_program: tuple[tuple[float, float, float], ...] = ()
 
-    def __post_init__(self):
+    def __post_init__(self) -> None:
         if self.kind not in KINDS:
             raise ValueError(f"maneuver kind {self.kind!r}; expected one of {', '.join(KINDS)}")
         if self.direction not in (1, -1):
@@ -81,7 +83,11 @@ class Maneuver:
                 raise ValueError(f"brake_program pulse ({on:g}, {off:g}, {d:g}): expected on_s < off_s and a duty "
                                  "in 0..1")
 
-    def brake_duty(self, t_s):
+    @overload
+    def brake_duty(self, t_s: float) -> float: ...
+    @overload
+    def brake_duty(self, t_s: np.ndarray) -> npt.NDArray[np.float64]: ...
+    def brake_duty(self, t_s: float | np.ndarray) -> float | npt.NDArray[np.float64]:
         """The brake program's duty at maneuver time(s) t_s (the same shape; 0 outside every pulse)."""
         return program_duty(self.brake_program, t_s)
 
@@ -107,7 +113,13 @@ class Maneuver:
         return ManeuverDriver(self)
 
 
-def program_duty(program: tuple[tuple[float, float, float], ...], t_s):
+@overload
+def program_duty(program: tuple[tuple[float, float, float], ...], t_s: float) -> float: ...
+@overload
+def program_duty(program: tuple[tuple[float, float, float], ...],
+                 t_s: np.ndarray) -> npt.NDArray[np.float64]: ...
+def program_duty(program: tuple[tuple[float, float, float], ...], t_s: float | np.ndarray,
+                 ) -> float | npt.NDArray[np.float64]:
     """Duty of a brake program of (on_s, off_s, duty) pulses at time(s) t_s: the highest pulse on at t_s, else 0.
     The one reading of a brake program, for the rig's loop, SIL and sim.simulate alike."""
     t = np.asarray(t_s, dtype=float)

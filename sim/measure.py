@@ -17,6 +17,7 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
+import numpy.typing as npt
 
 from rollover.settings import ConfigError
 
@@ -165,7 +166,7 @@ class Decay:
         return self.damped_frequency_hz / math.sqrt(1.0 - self.damping_ratio ** 2)
 
 
-def roll_decay(t_s, signal, min_peaks: int = 2) -> Decay:
+def roll_decay(t_s: npt.ArrayLike, signal: npt.ArrayLike, min_peaks: int = 2) -> Decay:
     """Damping ratio and frequency of a free decay (roll angle or roll rate after the body is pushed down on
     one side and let go, the wheels on the ground): the positive peaks of the signal about its final value
     (each positive lobe's largest sample; the release itself is not one, its slope is not zero),

@@ -1,12 +1,15 @@
 """Rollover indices (spec 5): LTR from normal forces, the a_y/roll LTR estimate, SSF."""
 from __future__ import annotations
 
+from typing import Any
+
 import numpy as np
+import numpy.typing as npt
 
 from .params import G_MPS2, VehicleParams
 
 
-def ltr_from_normal_forces(fz_N) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def ltr_from_normal_forces(fz_N: npt.ArrayLike) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """(overall, front, rear) LTR from per-wheel loads (..., 4) in fl, fr, rl, rr order; > 0: right loaded."""
     fz = np.asarray(fz_N, float)
     fl, fr, rl, rr = fz[..., 0], fz[..., 1], fz[..., 2], fz[..., 3]
@@ -14,7 +17,7 @@ def ltr_from_normal_forces(fz_N) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     return overall, (fr - fl) / (fr + fl), (rr - rl) / (rr + rl)
 
 
-def ltr_estimate(params: VehicleParams, ay_mps2, roll_rad):
+def ltr_estimate(params: VehicleParams, ay_mps2: npt.ArrayLike, roll_rad: npt.ArrayLike) -> Any:
     """Spec 5.2 LTR estimate from lateral acceleration and roll, with the unsprung term."""
     g = params.geometry
     m, ms = params.mass.total_kg, params.mass.sprung_kg

@@ -10,9 +10,11 @@ import math
 from dataclasses import dataclass, field
 from importlib import resources
 from pathlib import Path
+from collections.abc import Callable
 from typing import Any
 
 import numpy as np
+import numpy.typing as npt
 
 from rollover.settings import ConfigError, from_mapping, load_resource, load_toml
 
@@ -20,7 +22,7 @@ G_MPS2 = 9.81
 WHEELS = ("fl", "fr", "rl", "rr")
 
 
-def _sign_check(sign: str):
+def _sign_check(sign: str) -> Callable[[float], str | None]:
     """The loader's check of a number field: finite, and positive / not negative / any sign."""
     def check(value: float) -> str | None:
         if not math.isfinite(value):
@@ -34,7 +36,7 @@ def _sign_check(sign: str):
 
 
 def q(dim: tuple[int | float, int | float, int | float], *, sign: str = "positive",
-      default: float | None = None, doc: str = ""):
+      default: float | None = None, doc: str = "") -> Any:
     """A physical quantity field with dimension (L, M, T) exponents; sign: positive, nonneg or any."""
     if sign not in ("positive", "nonneg", "any"):
         raise ValueError(f"sign must be positive, nonneg or any, got {sign!r}")
@@ -203,16 +205,16 @@ class BrakeParams:
         return any((self.pwm_torque_fraction_points_fl, self.pwm_torque_fraction_points_fr,
                     self.pwm_torque_fraction_points_rl, self.pwm_torque_fraction_points_rr))
 
-    def duty_to_torque_Nm(self, duty) -> np.ndarray:
+    def duty_to_torque_Nm(self, duty: npt.ArrayLike) -> npt.NDArray[np.float64]:
         """Brake PWM duty (0..1, per wheel) to torque command via the car's calibration map (each wheel's own)."""
         d = np.clip(duty, 0.0, 1.0)
         if not self.per_wheel_maps:
-            return np.interp(d, self.pwm_duty_points, self.pwm_torque_fraction_points) * self.torque_max_Nm
+            return np.interp(d, self.pwm_duty_points, self.pwm_torque_fraction_points) * self.torque_max_Nm  # type: ignore[no-any-return]  # np.interp of ArrayLike is Any
         d = np.broadcast_to(np.asarray(d, dtype=float), (4,))
         frac = np.array([np.interp(d[i], self.pwm_duty_points, f) for i, f in enumerate(self.wheel_fraction_points())])
-        return frac * self.torque_max_Nm
+        return frac * self.torque_max_Nm  # type: ignore[no-any-return]  # array of np.interp scalars is Any
 
-    def torque_to_duty(self, torque_Nm) -> np.ndarray:
+    def torque_to_duty(self, torque_Nm: npt.ArrayLike) -> npt.NDArray[np.float64]:
         """Inverse of duty_to_torque_Nm: the smallest duty giving the torque (0 for none), wheel by wheel."""
         frac = np.clip(np.asarray(torque_Nm, dtype=float) / self.torque_max_Nm, 0.0, 1.0)
         duty_pts = np.asarray(self.pwm_duty_points)
@@ -284,7 +286,7 @@ class ImuParams:
         rz = np.array([[cy, -sy, 0.0], [sy, cy, 0.0], [0.0, 0.0, 1.0]])
         ry = np.array([[cp, 0.0, sp], [0.0, 1.0, 0.0], [-sp, 0.0, cp]])
         rx = np.array([[1.0, 0.0, 0.0], [0.0, cr, -sr], [0.0, sr, cr]])
-        return rz @ ry @ rx
+        return rz @ ry @ rx  # type: ignore[no-any-return]  # matmul of float arrays is Any to numpy stubs
 
     @property
     def aligned(self) -> bool:
@@ -401,7 +403,7 @@ class VehicleParams:
             2 * math.sqrt(k * (self.inertia.roll_sprung_kgm2 + ms * h * h)))
 
 
-def params_from_dict(data: dict, source: str = "<dict>") -> VehicleParams:
+def params_from_dict(data: dict[str, Any], source: str = "<dict>") -> VehicleParams:
     """Build and validate a VehicleParams from a TOML-shaped dict."""
     params = from_mapping(VehicleParams, data, source)
     validate(params, source)
@@ -452,7 +454,8 @@ def validate(p: VehicleParams, source: str = "<params>") -> None:
     _validate_maps(p, source)
 
 
-def _map(source: str, xs_key: str, xs, ys_key: str, ys, x_range: tuple[float, float]) -> None:
+def _map(source: str, xs_key: str, xs: tuple[float, ...], ys_key: str, ys: tuple[float, ...],
+         x_range: tuple[float, float]) -> None:
     """A calibration map: xs increasing from x_range[0] to x_range[1], ys as many and not decreasing."""
     if len(xs) != len(ys) or len(xs) < 2:
         raise ConfigError(f"{source}: {xs_key} and {ys_key} must be lists of equal length >= 2, got "
@@ -531,7 +534,7 @@ def load_car(spec: str) -> VehicleParams:
     return load_preset(spec)
 
 
-def params_to_dict(p: VehicleParams) -> dict:
+def params_to_dict(p: VehicleParams) -> dict[str, Any]:
     """The TOML-shaped dict of a parameter set (inverse of params_from_dict)."""
     out: dict[str, Any] = {"name": p.name}
     if p.description:

@@ -9,18 +9,19 @@ from __future__ import annotations
 import dataclasses
 import math
 from dataclasses import dataclass, replace
+from typing import Any
 
 from .maneuvers import Maneuver
 from .params import G_MPS2, ScaleParams, VehicleParams
 
 
-def factor(dim, length_ratio: float, mass_ratio: float) -> float:
+def factor(dim: tuple[float, float, float], length_ratio: float, mass_ratio: float) -> float:
     a, b, c = dim
-    return length_ratio ** a * mass_ratio ** b * math.sqrt(length_ratio) ** c
+    return length_ratio ** a * mass_ratio ** b * math.sqrt(length_ratio) ** c  # type: ignore[no-any-return]  # float ** float is Any in typeshed
 
 
-def _scale_section(section, length_ratio: float, mass_ratio: float):
-    changes = {}
+def _scale_section(section: Any, length_ratio: float, mass_ratio: float) -> Any:
+    changes: dict[str, float] = {}
     for f in dataclasses.fields(section):
         dim = f.metadata.get("dim")
         if dim is not None and any(dim):

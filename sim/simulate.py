@@ -6,8 +6,10 @@ import json
 import math
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
+import numpy.typing as npt
 
 from . import kernel as K
 from .maneuvers import Maneuver
@@ -75,7 +77,7 @@ class Result:
     def two_wheel_lift_time_s(self) -> float:
         return float(self.peak_values[K.PK_LIFT2])
 
-    def peaks(self) -> dict[str, float | bool]:
+    def peaks(self) -> dict[str, float | bool | None]:
         return peaks_dict(self.peak_values, self.maneuver.speed_mps if self.maneuver else self["speed_mps"][0])
 
     def to_csv(self, path: str | Path) -> None:
@@ -86,13 +88,13 @@ class Result:
             w.writerow(names)
             w.writerows(np.round(self.data[:, cols], 9).tolist())
 
-    def peaks_to_json(self, path: str | Path, extra: dict | None = None) -> None:
+    def peaks_to_json(self, path: str | Path, extra: dict[str, Any] | None = None) -> None:
         doc = {"car": self.params.name, "maneuver": self.maneuver.name if self.maneuver else None,
                "dt_s": self.dt_s, "peaks": self.peaks(), **(extra or {})}
         Path(path).write_text(json.dumps(doc, indent=2, allow_nan=False, default=_json_default) + "\n")
 
 
-def _json_default(obj):
+def _json_default(obj: object) -> Any:
     if isinstance(obj, (np.floating, np.integer, np.bool_)):
         return obj.item()
     raise TypeError(type(obj).__name__)
@@ -100,7 +102,7 @@ def _json_default(obj):
 
 def peaks_dict(pk: np.ndarray, speed0_mps: float) -> dict[str, float | bool | None]:
     """Peak figures of a run from the kernel's peaks vector (SI units; None where absent)."""
-    def opt(v):
+    def opt(v: float) -> float | None:
         return None if math.isnan(v) else float(v)
     return {
         "peak_roll_rad": float(pk[K.PK_PHI]), "peak_roll_rate_radps": float(pk[K.PK_P]),
@@ -154,7 +156,8 @@ def _angles(rec: np.ndarray) -> np.ndarray:
     return rec
 
 
-def _steps_until_ay(P, maneuver, x0, dt, n, ay_limit):
+def _steps_until_ay(P: np.ndarray, maneuver: Maneuver, x0: np.ndarray, dt: float, n: int,
+                    ay_limit: float) -> int:
     rec = np.zeros((n, K.NREC))
     pk = np.zeros(K.NPK)
     k_rec, _ = K.run_one(P, maneuver.pack(), x0, dt, n, np.zeros(0), np.zeros((0, 4)),
@@ -186,12 +189,12 @@ def simulate_inputs(params: VehicleParams, t_s: np.ndarray, steer_rad: np.ndarra
     grid = t_s[0] + np.arange(_steps(t_s[-1] - t_s[0], dt)) * dt
     grid = grid[grid <= t_s[-1] + 1e-12]
 
-    def resample(a, name):
+    def resample(a: npt.ArrayLike, name: str) -> np.ndarray:
         a = np.asarray(a, float)
         if a.shape[0] != t_s.size:
             raise ValueError(f"{name} has {a.shape[0]} samples, t_s has {t_s.size}")
         if a.ndim == 1:
-            return np.interp(grid, t_s, a)
+            return np.interp(grid, t_s, a)  # type: ignore[no-any-return]  # np.interp is Any
         return np.ascontiguousarray(np.stack([np.interp(grid, t_s, a[:, i]) for i in range(a.shape[1])], 1))
 
     steer = resample(steer_rad, "steer_rad")
@@ -258,7 +261,7 @@ class InputRun:
 
 
 def simulate_batch(variants: list[VehicleParams], maneuver: Maneuver, dt_s: float | None = None,
-                   stop_at_two_wheel_lift: bool = True) -> list[dict]:
+                   stop_at_two_wheel_lift: bool = True) -> list[dict[str, float | bool | None]]:
     """Peaks of one maneuver over many parameter variants, run in parallel on all cores."""
     if not variants:
         return []

@@ -27,6 +27,7 @@ import math
 from dataclasses import dataclass, field
 
 import numpy as np
+import numpy.typing as npt
 import rollover.numba_cache  # noqa: F401  (before numba: keys NUMBA_CACHE_DIR by the sources)
 from numba import njit
 
@@ -158,7 +159,7 @@ def check_still(frames: list[SensorFrame], limits: StillLimits = StillLimits()) 
     return StillCheck(len(frames), gyro_rms, norm_err, tilt, tuple(problems))
 
 
-def roll_inertia_ltr_per_radps2(params) -> float:
+def roll_inertia_ltr_per_radps2(params: sim.VehicleParams) -> float:
     """LTR lost per unit roll acceleration by the quasi-static spec 5.2 estimate fed with CG a_y.
 
     The exact load transfer is K φ + C p + (m_s h_R + m_u h_u) a_y, and the roll equation turns K φ + C p
@@ -192,8 +193,8 @@ EO_SLIP = 8                     # 4 entries, WHEELS order
 NEO = 12
 
 
-def pack_estimator(params, config: EstimatorConfig, bias: ImuBias = ImuBias(),
-                   imu_offset_m=None) -> np.ndarray:
+def pack_estimator(params: sim.VehicleParams, config: EstimatorConfig, bias: ImuBias = ImuBias(),
+                   imu_offset_m: npt.ArrayLike | None = None) -> np.ndarray:
     """The estimator's parameters for one car in the compiled layout.
 
     imu_offset_m: where the IMU whose frames it fuses sits from the total CG (body axes, m); None: the car
@@ -228,7 +229,8 @@ def initial_state() -> np.ndarray:
 
 
 @njit(cache=True)
-def estimator_update(P, S, gyro_in, accel_in, wheel, dt, out):
+def estimator_update(P: np.ndarray, S: np.ndarray, gyro_in: np.ndarray, accel_in: np.ndarray, wheel: np.ndarray,
+                     dt: float, out: np.ndarray) -> None:
     """Fuse one sensor frame taken dt after the previous one into S; the estimate goes to out (EO_ layout).
 
     The one implementation of the estimator: the scalar Estimator, the controller step and the batched
@@ -319,8 +321,8 @@ def estimate_from(out: np.ndarray) -> Estimate:
 class Estimator:
     """Stateful estimator for one car: `update(frame, dt_s) -> Estimate` (the compiled kernel, a lane of one)."""
 
-    def __init__(self, params, config: EstimatorConfig = EstimatorConfig(), bias: ImuBias = ImuBias(),
-                 imu_offset_m=None) -> None:
+    def __init__(self, params: sim.VehicleParams, config: EstimatorConfig = EstimatorConfig(),
+                 bias: ImuBias = ImuBias(), imu_offset_m: npt.ArrayLike | None = None) -> None:
         self.params = params
         self.config = config
         self.packed = pack_estimator(params, config, bias, imu_offset_m)

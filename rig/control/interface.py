@@ -95,7 +95,7 @@ class ControllerEstimate:
     wheel_speed_radps: tuple[float, float, float, float]  # the wheel encoders, WHEELS order
 
 
-def estimate_of(row: np.ndarray, gyro, accel, wheel) -> ControllerEstimate:
+def estimate_of(row: np.ndarray, gyro: np.ndarray, accel: np.ndarray, wheel: np.ndarray) -> ControllerEstimate:
     """The ControllerEstimate of one estimator output row X and its frame."""
     from rig.control.estimation import EO_SLIP
     v = row.tolist()
@@ -129,7 +129,7 @@ def settings(cls: type[T], mapping: Mapping[str, Any] | None, source: str = "con
     return from_mapping(cls, _plain(data), source)
 
 
-def _plain(data: Mapping) -> dict:
+def _plain(data: Mapping[str, Any]) -> dict[str, Any]:
     return {k: _plain(v) if isinstance(v, Mapping) else v for k, v in data.items()}
 
 
