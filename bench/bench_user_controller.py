@@ -6,8 +6,8 @@ runs as Python lanes of the batched SIL (plant, sensors, estimator and limits co
 called from Python every tick) and through the single-run SIL; the built-in `pid-ltr` runs in the
 batched compiled kernel (the baseline) and through the single-run SIL. Both give the same peaks
 (tests/rig/control/test_user_controller.py). Targets: plain-Python >= 10 runs/s, compiled >= 100 runs/s batched.
-Measured at load 11 on 2 cores (default arguments): compiled 8.6 runs/s, plain-Python 4.4 runs/s (0.51 of it),
-single runs 0.14 / 0.16 runs/s; on a quiet machine the compiled batch made 134 runs/s (128 lanes).
+Measured at load 1.7-2.3 on 2 cores (default arguments): compiled 42.1 runs/s, plain-Python 19.4 runs/s (0.46 of
+it), single runs 1.26 / 1.05 runs/s; at load 11: 8.6 and 4.4 runs/s.
 Run: .venv/bin/python bench/bench_user_controller.py [--lanes 64] [--compiled-lanes 512] [--single 2]
 """
 from __future__ import annotations
