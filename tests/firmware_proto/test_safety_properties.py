@@ -56,12 +56,16 @@ class Oracle:
     last_counter: dict = field(default_factory=dict)
     last_new_s: dict = field(default_factory=dict)
 
-    def saw(self, msg: can.Message, t_s: float) -> tuple[bool, object]:
-        """(new and intact, decoded or None) of a frame going to the car."""
+    def saw(self, msg: can.Message, t_s: float, fresh_challenges: tuple[int, ...] = ()) -> tuple[bool, object]:
+        """(new and intact, decoded or None) of a frame going to the car. A BRAKE_CMD echoing none of
+        fresh_challenges (the two newest the car published in IMU_ACCEL) is not intact to the car: its counter
+        is not taken, as a frame failing its CRC is not."""
         try:
             decoded = CODEC.decode(msg)
         except Exception:  # noqa: BLE001 - not intact
             return False, None
+        if decoded.name == "BRAKE_CMD" and int(decoded.values["challenge"]) not in fresh_challenges:
+            return False, decoded
         new = self.last_counter.get(decoded.name) != decoded.counter
         self.last_counter[decoded.name] = decoded.counter
         if new:
@@ -85,6 +89,7 @@ class Scenario:
         self.live_brake_s: float | None = None  # the live sender's newest BRAKE_CMD (not a recorded one)
         self.wheel_radps = None  # what the car was told its wheels do (None: nothing yet)
         self.fresh_bound_s = firmware.brake_timeout_s + firmware.config.challenge_period_s + TICK_S + 1e-9
+        self.published = [firmware.challenge]  # the challenges the car has put in IMU_ACCEL, newest last
 
     def frame(self, name: str, values: dict, skip: int = 0) -> can.Message:
         """The live sender's next frame `name`; a BRAKE_CMD echoes the car's current challenge."""
@@ -98,7 +103,7 @@ class Scenario:
 
     def send(self, msg: can.Message, command_token: int | None = None) -> None:
         before, token_before = self.fw.state, self.fw.token
-        new, decoded = self.oracle.saw(msg, self.t)
+        new, decoded = self.oracle.saw(msg, self.t, tuple(self.published[-2:]))
         self.fw.receive(msg, self.t)
         if decoded is not None:
             self.last_sent[decoded.name] = msg
@@ -122,6 +127,8 @@ class Scenario:
     def tick(self):
         self.t = round(self.t + TICK_S, 9)
         demand = self.fw.update(self.t)
+        if self.fw.challenge != self.published[-1]:
+            self.published.append(self.fw.challenge)
         if any(d > 0 for d in demand.brake_duty):
             last = self.oracle.last_new_s.get("BRAKE_CMD")
             if last is None or self.t - last > self.fw.brake_timeout_s + TICK_S + 1e-9:
