@@ -5,8 +5,8 @@ on the car next to the SIL's prediction, and the model's validation scores over 
     paths["html"], paths["markdown"], paths["json"], paths["plots"], paths["table"]
 
 Reads manifest.json (runformat.campaign), each done run's run.json and trace.arrow (runformat), and
-sil_prediction.json (written by `rig campaign` before the runs); imports nothing of the rig. Repeats
-are the manifest's entries of one test (maneuver, entry speed, controller); each run's run.json must
+sil_prediction.json (runformat.sil_prediction, written by `rig campaign` before the runs); imports nothing of
+the rig. Repeats are the manifest's entries of one test (maneuver, entry speed, controller); each run's run.json must
 agree with its entry (controller, maneuver, speed), else the report refuses to group it.
 
 Per test: the mean over the repeats of the maneuver phase's peak |roll|, peak |LTR|, peak |roll rate|
@@ -38,13 +38,14 @@ from runformat.campaign import Manifest, read_manifest  # noqa: E402
 from runformat.jsonio import read as read_json, write_atomic  # noqa: E402
 from runformat.provenance import provenance  # noqa: E402
 from runformat.run import RunFormatError  # noqa: E402
+from runformat.sil_prediction import SilPrediction, SilTest, read as read_sil_prediction  # noqa: E402
 from runformat.trace import read_trace  # noqa: E402
 
 from .report_html import html_table, img_tag  # noqa: E402
 from .report_markdown import md_table  # noqa: E402
 
 SCHEMA = "rig-campaign-report/1"
-METRICS = {  # key -> (title, display unit, factor from SI)
+METRICS = {  # key (a field of runformat.sil_prediction.Peaks) -> (title, display unit, factor from SI)
     "peak_roll_rad": ("peak roll", "deg", 180.0 / math.pi),
     "peak_abs_ltr": ("peak |LTR|", "1", 1.0),
     "peak_roll_rate_radps": ("peak roll rate", "deg/s", 180.0 / math.pi),
@@ -156,11 +157,11 @@ def done_runs(campaign_dir: Path, manifest: Manifest) -> list[CampaignRun]:
     return runs
 
 
-def _sil_rows(campaign_dir: Path, manifest: Manifest) -> dict:
+def sil_prediction(campaign_dir: Path, manifest: Manifest) -> SilPrediction | None:
+    """The campaign's SIL prediction (runformat.sil_prediction), or None when the campaign has none yet."""
     if not manifest.sil_prediction or not (campaign_dir / manifest.sil_prediction).exists():
-        return {}
-    doc = read_json(campaign_dir / manifest.sil_prediction)
-    return {(r["maneuver"], float(r["speed_kph"]), r["controller"]): r for r in doc["rows"]}
+        return None
+    return read_sil_prediction(campaign_dir / manifest.sil_prediction)
 
 
 def validation_scores(runs: list[CampaignRun], out_dir: Path) -> dict:
@@ -189,7 +190,11 @@ def validation_scores(runs: list[CampaignRun], out_dir: Path) -> dict:
 
 def campaign_document(campaign_dir: Path, manifest: Manifest, runs: list[CampaignRun], validation: dict | None) -> dict:
     """The whole campaign_report.json (SI units)."""
-    sil = _sil_rows(campaign_dir, manifest)
+    prediction = sil_prediction(campaign_dir, manifest)
+
+    def sil(maneuver: str, speed_kph: float, controller: str) -> SilTest | None:
+        return prediction.test(maneuver, speed_kph, controller) if prediction else None
+
     groups: dict[tuple, list[CampaignRun]] = {}
     for r in runs:
         groups.setdefault((r.maneuver, r.speed_kph, r.controller), []).append(r)
@@ -198,10 +203,10 @@ def campaign_document(campaign_dir: Path, manifest: Manifest, runs: list[Campaig
     for maneuver in plan["maneuvers"]:
         for speed in plan["speeds_kph"]:
             base = groups.get((maneuver, float(speed), "none"), [])
-            base_sil = sil.get((maneuver, float(speed), "none"))
+            base_sil = sil(maneuver, float(speed), "none")
             for controller in plan["controllers"]:
                 g = groups.get((maneuver, float(speed), controller), [])
-                pred = sil.get((maneuver, float(speed), controller))
+                pred = sil(maneuver, float(speed), controller)
                 row = {"maneuver": maneuver, "speed_kph": float(speed), "controller": controller,
                        "runs": [r.id for r in sorted(g, key=lambda r: r.repeat)],
                        "run_dirs": [str(r.run_dir.relative_to(campaign_dir)) for r in sorted(g, key=lambda r: r.repeat)],
@@ -209,7 +214,7 @@ def campaign_document(campaign_dir: Path, manifest: Manifest, runs: list[Campaig
                 for key in METRICS:
                     values = [r.peaks[key] for r in g]
                     m = {"car": Interval.of(values).as_dict(), "values": values,
-                         "sil": _f(pred["estimate"][key]) if pred else None}
+                         "sil": _f(getattr(pred.estimate, key)) if pred else None}
                     if controller != "none" and g and base:
                         bvals = [r.peaks[key] for r in base]
                         d = welch_difference(values, bvals)
@@ -217,8 +222,9 @@ def campaign_document(campaign_dir: Path, manifest: Manifest, runs: list[Campaig
                         m["effect_vs_none"] = {**d, "pct": 100.0 * d["difference"] / bm if bm else None,
                                                "pct_ci95": [100.0 * x / bm for x in d["ci95"]]
                                                if d["ci95"] and bm else None}
-                    if controller != "none" and pred and base_sil and base_sil["estimate"][key]:
-                        m["sil_effect_pct"] = 100.0 * (pred["estimate"][key] / base_sil["estimate"][key] - 1.0)
+                    if controller != "none" and pred and base_sil and getattr(base_sil.estimate, key):
+                        m["sil_effect_pct"] = 100.0 * (getattr(pred.estimate, key) / getattr(base_sil.estimate, key)
+                                                       - 1.0)
                     row["metrics"][key] = m
                 tests.append(row)
     return {"schema": SCHEMA, "campaign": manifest.name, "model_car": plan["car"],

@@ -45,6 +45,7 @@ from rig.control.laws import LAW_NAMES
 from rig.control.loading import LoadedController, installed_controllers, load_controller, read_settings
 from runformat import sha256_text
 from runformat.campaign import Attempt, Entry, Manifest, manifest_path, read_manifest, write_manifest  # noqa: F401
+from runformat.sil_prediction import SIL_PREDICTION, Peaks, SilPrediction, SilTest, write as write_sil_prediction
 from rollover.errors import InputError
 from rollover.settings import ConfigError, from_mapping, require
 from rollover.outdir import make_output_dir
@@ -571,16 +572,13 @@ def run_campaign(manifest: Manifest, campaign_dir: str | Path, execute: Callable
 
 # ---- the SIL's prediction ------------------------------------------------------------------------
 
-SIL_PREDICTION = "sil_prediction.json"
-
-
 def ensure_sil_prediction(manifest: Manifest, campaign_dir: str | Path, spec_for: Callable[[Entry], object],
                           progress: Callable[[str], None] = log.info) -> Path:
-    """The SIL's prediction of every test of the campaign (once; kept in sil_prediction.json): the rig's model
-    car, the run's own maneuver (same speed, direction, duration) and controller settings, rig.studies.sil.run_sil,
-    and the same maneuver-phase peaks of the controller's estimates as the car's runs get in the report."""
+    """The SIL's prediction of every test of the campaign (once; kept in sil_prediction.json, written through
+    runformat.sil_prediction): the rig's model car, the run's own maneuver (same speed, direction, duration)
+    and controller settings, rig.studies.sil.run_sil, and the same maneuver-phase peaks of the controller's
+    estimates as the car's runs get in the report."""
     from rig.studies.sil import run_sil
-    from runformat.jsonio import write_atomic
     from validation.campaign_report import estimate_peaks
     campaign_dir = Path(campaign_dir)
     path = campaign_dir / SIL_PREDICTION
@@ -598,13 +596,12 @@ def ensure_sil_prediction(manifest: Manifest, campaign_dir: str | Path, spec_for
                                speed_mps=s["speed_est_mps"])
         truth = estimate_peaks(roll_rad=s["roll_rad"], ltr=s["ltr"], roll_rate_radps=s["roll_rate_radps"],
                                speed_mps=s["speed_mps"])
-        rows.append({"maneuver": maneuver, "speed_kph": speed_kph, "controller": controller,
-                     "car": spec.car.name, "speed_mps": spec.maneuver.speed_mps,
-                     "duration_s": spec.maneuver.duration_s, "rate_hz": sil.rate_hz,
-                     "estimate": peaks, "truth": truth,
-                     "two_wheel_lift": sil.two_wheel_lift_time_s is not None})
-    write_atomic(path, {"schema": "rig-sil-prediction/1", "model_car": manifest.plan["car"], "rows": rows,
-                        "seed": manifest.plan["seed"]})
+        rows.append(SilTest(maneuver=maneuver, speed_kph=speed_kph, controller=controller, car=spec.car.name,
+                            speed_mps=spec.maneuver.speed_mps, duration_s=spec.maneuver.duration_s,
+                            rate_hz=sil.rate_hz, estimate=Peaks(**peaks), truth=Peaks(**truth),
+                            two_wheel_lift=sil.two_wheel_lift_time_s is not None))
+    write_sil_prediction(path, SilPrediction(model_car=manifest.plan["car"], rows=tuple(rows),
+                                             seed=manifest.plan["seed"]))
     progress(f"SIL prediction of {len(tests)} tests in {time.monotonic() - t0:.1f} s: {path}")
     manifest.sil_prediction = SIL_PREDICTION
     write_manifest(campaign_dir, manifest)
