@@ -11,7 +11,6 @@ itself; accelerations (in g) are the same at every scale.
 """
 from __future__ import annotations
 
-import csv
 import math
 from dataclasses import dataclass, replace
 from pathlib import Path
@@ -20,6 +19,7 @@ from typing import overload
 import numpy as np
 import numpy.typing as npt
 
+from rollover.csvtable import CsvError, read_table
 from rollover.errors import InputError
 
 from . import kernel as K
@@ -264,39 +264,22 @@ def steering_from_csv(path: str | Path, params: VehicleParams, speed_mps: float,
     line number, the value and what was expected."""
     path = Path(path)
     try:
-        text = path.read_text(encoding="utf-8")
-    except (OSError, UnicodeDecodeError) as exc:
-        raise ManeuverError(f"{path}: cannot read the steering profile ({exc.__class__.__name__}: "
-                            f"{getattr(exc, 'strerror', None) or exc}); expected a CSV file t_s,steer_rad") from None
-    rows = [(n, r) for n, r in enumerate(csv.reader(text.splitlines()), start=1) if any(c.strip() for c in r)]
-    if not rows or tuple(c.strip() for c in rows[0][1]) != CSV_HEADER:
-        got = ",".join(rows[0][1]) if rows else "an empty file"
-        line = rows[0][0] if rows else 1
-        raise ManeuverError(f"{path}:{line}: header {got!r}; expected {','.join(CSV_HEADER)}")
-    table: list[tuple[float, float]] = []
-    for n, row in rows[1:]:
-        if len(row) != 2:
-            raise ManeuverError(f"{path}:{n}: {','.join(row)!r} has {len(row)} fields; expected 2 (t_s,steer_rad)")
-        values = []
-        for name, cell in zip(CSV_HEADER, row):
-            try:
-                v = float(cell)
-            except ValueError:
-                v = math.nan
-            if not math.isfinite(v):
-                raise ManeuverError(f"{path}:{n}: {name} = {cell.strip()!r}; expected a finite number")
-            values.append(v)
-        t, a = values
-        if not table and t < 0:
-            raise ManeuverError(f"{path}:{n}: t_s = {t:g}; expected >= 0 (s since the maneuver's start)")
-        if table and t <= table[-1][0]:
-            raise ManeuverError(f"{path}:{n}: t_s = {t:g}; expected more than the previous row's {table[-1][0]:g} "
-                                f"(times must increase)")
-        if abs(a) > math.pi / 2:
-            raise ManeuverError(f"{path}:{n}: steer_rad = {a:g}; expected a road-wheel angle within +-pi/2")
-        table.append((t, a))
-    if len(table) < 2:
-        raise ManeuverError(f"{path}: {len(table)} data rows; expected at least 2")
+        csv_table = read_table(path, CSV_HEADER, exact=True, min_rows=2,
+                               what=f"a steering profile: a CSV file {','.join(CSV_HEADER)}")
+        table: list[tuple[float, float]] = []
+        for row in csv_table.rows:
+            t, a = (csv_table.number(row, name) for name in CSV_HEADER)
+            where = f"{path}: line {row.line}, column"
+            if not table and t < 0:
+                raise ManeuverError(f"{where} 't_s': {t:g}; expected >= 0 (s since the maneuver's start)")
+            if table and t <= table[-1][0]:
+                raise ManeuverError(f"{where} 't_s': {t:g}; expected more than the previous row's {table[-1][0]:g} "
+                                    f"(times must increase)")
+            if abs(a) > math.pi / 2:
+                raise ManeuverError(f"{where} 'steer_rad': {a:g}; expected a road-wheel angle within +-pi/2")
+            table.append((t, a))
+    except CsvError as exc:  # a profile that cannot be read is a maneuver that cannot be built
+        raise ManeuverError(str(exc)) from None
     ts = _ts(params)
     return Maneuver(name=path.stem, kind="table", speed_mps=speed_mps, direction=direction,
                     start_s=table[0][0], steer_table=tuple(table),

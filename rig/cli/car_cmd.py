@@ -4,9 +4,7 @@ measurements (sim.carfile, sim.measure; docs/car-file.md says how to measure) --
 car-file lines to paste."""
 from __future__ import annotations
 
-import csv
 import math
-from pathlib import Path
 
 import numpy as np
 
@@ -14,6 +12,7 @@ import sim
 from rig.cli import CliError, busargs, sim_cmd
 from rig.cli.options import input_file, number, out_path, output_file, preset_or_file
 from sim import measure as M
+from rollover.csvtable import read_table
 from rollover.settings import ConfigError
 
 LENGTH = number(1e-4, 10.0, "m", "a 1/10 car's lengths are centimetres", lo_open=False)
@@ -163,35 +162,11 @@ def inertia_main(args) -> int:
     return 0
 
 
-def read_columns(path: Path, names: tuple[str, ...]) -> dict[str, np.ndarray]:
-    """Named numeric columns of a CSV with a header; one-line errors naming the file, the column or the row."""
-    try:
-        with open(path, newline="", encoding="utf-8") as f:
-            reader = csv.DictReader(f)
-            header = reader.fieldnames or []
-            missing = [n for n in names if n not in header]
-            if missing:
-                raise CliError(f"{path}: no column {missing[0]!r}; the header has {', '.join(header) or 'nothing'}")
-            rows = {n: [] for n in names}
-            for line, row in enumerate(reader, start=2):
-                for n in names:
-                    try:
-                        rows[n].append(float(row[n]))
-                    except (TypeError, ValueError):
-                        raise CliError(f"{path}: line {line}, column {n!r}: expected a number, got {row[n]!r}") \
-                            from None
-    except FileNotFoundError:
-        raise CliError(f"{path}: no such file") from None
-    except UnicodeDecodeError:
-        raise CliError(f"{path}: not UTF-8 text; expected CSV") from None
-    except OSError as exc:
-        raise CliError(f"{path}: cannot read: {exc.strerror or exc}") from None
-    return {n: np.array(v) for n, v in rows.items()}
-
-
 def decay_main(args) -> int:
     car = sim_cmd.load_car(args.car)
-    cols = read_columns(args.trace, (args.time_column, args.column))
+    trace = read_table(args.trace, (args.time_column, args.column),
+                       what=f"a CSV file with a header: {args.time_column}, {args.column}")
+    cols = {name: np.asarray(trace.column(name)) for name in (args.time_column, args.column)}
     s = car.suspension
     share = args.front_share if args.front_share is not None else \
         s.roll_stiffness_front_Nm_per_rad / s.roll_stiffness_Nm_per_rad

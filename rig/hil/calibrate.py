@@ -20,7 +20,6 @@ file itself takes no extra table: its loader refuses unknown keys, so a car file
 """
 from __future__ import annotations
 
-import csv
 import datetime as dt
 import hashlib
 import logging
@@ -35,6 +34,7 @@ import numpy as np
 import sim
 from rig.control.estimation import G_MPS2, SensorFrame, StillLimits, check_still
 from sim.params import ImuParams
+from rollover.csvtable import CsvTable, read_table
 from rollover.errors import RunFailed
 from rollover.settings import ConfigError
 
@@ -58,41 +58,9 @@ class Calibration:
     summary: dict[str, Any] = field(default_factory=dict)
 
 
-def read_csv(path: Path) -> tuple[list[str], list[tuple[int, dict[str, str]]]]:
-    """A CSV with a header: (header, [(line, row)]); one-line errors naming the file."""
-    try:
-        with open(path, newline="", encoding="utf-8") as f:
-            reader = csv.DictReader(f)
-            header = [h.strip() for h in (reader.fieldnames or [])]
-            rows = [(line, {k.strip(): (v or "").strip() for k, v in row.items() if k is not None})
-                    for line, row in enumerate(reader, start=2)]
-    except FileNotFoundError:
-        raise ConfigError(f"{path}: no such file") from None
-    except UnicodeDecodeError:
-        raise ConfigError(f"{path}: not UTF-8 text; expected CSV") from None
-    except OSError as exc:
-        raise ConfigError(f"{path}: cannot read: {exc.strerror or exc}") from None
-    if not rows:
-        raise ConfigError(f"{path}: no measurements (expected a header and one row per reading)")
-    return header, rows
-
-
-def _number(path: Path, line: int, row: dict[str, str], column: str, lo: float = -math.inf, hi: float = math.inf,
-            allow_inf: bool = False) -> float:
-    text = row.get(column, "")
-    try:
-        value = float(text)
-    except ValueError:
-        raise ConfigError(f"{path}: line {line}, column {column!r}: expected a number, got {text!r}") from None
-    if math.isnan(value) or (math.isinf(value) and not allow_inf) or not lo <= value <= hi:
-        raise ConfigError(f"{path}: line {line}, column {column!r}: expected {lo:g}..{hi:g}, got {text!r}")
-    return value
-
-
-def _need(path: Path, header: list[str], *columns: str) -> None:
-    missing = [c for c in columns if c not in header]
-    if missing:
-        raise ConfigError(f"{path}: no column {missing[0]!r}; the header has {', '.join(header) or 'nothing'}")
+def read_csv(path: Path) -> CsvTable:
+    """A calibration CSV: a header, then one row per reading (rollover.csvtable, the project's one CSV reader)."""
+    return read_table(path, what="a CSV file: a header, then one row per reading")
 
 
 # ---- brakes ----------------------------------------------------------------------------------------------
@@ -102,34 +70,35 @@ def brake_torques(path: Path, car: sim.VehicleParams) -> tuple[str, dict[str, di
     """(method, {wheel: {duty: torque N m}}) from a CSV with columns wheel, duty and one of torque_Nm,
     force_N + arm_m, force_kg + arm_m (a spring scale in kg), decel_mps2 (the car's deceleration with that wheel
     braked, duty-0 rows its coast-down). Repeated readings of a wheel and duty are averaged."""
-    header, rows = read_csv(path)
-    _need(path, header, "wheel", "duty")
+    table = read_csv(path)
+    header = table.header
+    table.need("wheel", "duty")
     kinds = [c for c in BRAKE_TORQUE_COLUMNS if c in header]
     if len(kinds) != 1:
         raise ConfigError(f"{path}: expected one of the columns {', '.join(BRAKE_TORQUE_COLUMNS)} (with force_N or "
                           f"force_kg also arm_m), got {', '.join(header)}")
     kind = kinds[0]
     if kind in ("force_N", "force_kg"):
-        _need(path, header, "arm_m")
+        table.need("arm_m")
     readings: dict[str, dict[float, list[float]]] = {}
     coast: list[float] = []
-    for line, row in rows:
-        wheel = row.get("wheel", "").lower()
+    for row in table.rows:
+        wheel = row.cells["wheel"].lower()
         if wheel not in sim.WHEELS:
-            raise ConfigError(f"{path}: line {line}, column 'wheel': expected one of {', '.join(sim.WHEELS)}, "
-                              f"got {row.get('wheel')!r}")
-        duty = _number(path, line, row, "duty", 0.0, 1.0)
+            raise ConfigError(f"{path}: line {row.line}, column 'wheel': expected one of {', '.join(sim.WHEELS)}, "
+                              f"got {row.cells['wheel']!r}")
+        duty = table.number(row, "duty", 0.0, 1.0)
         if kind == "torque_Nm":
-            torque = _number(path, line, row, "torque_Nm", 0.0, 1e3)
+            torque = table.number(row, "torque_Nm", 0.0, 1e3)
         elif kind == "decel_mps2":
-            decel = _number(path, line, row, "decel_mps2", 0.0, 50.0)
+            decel = table.number(row, "decel_mps2", 0.0, 50.0)
             if duty == 0.0:
                 coast.append(decel)
                 continue
             torque = decel  # turned into a torque below, once the coast-down is known
         else:
-            force = _number(path, line, row, kind, 0.0, 1e4) * (G_MPS2 if kind == "force_kg" else 1.0)
-            torque = force * _number(path, line, row, "arm_m", 1e-3, 10.0)
+            force = table.number(row, kind, 0.0, 1e4) * (G_MPS2 if kind == "force_kg" else 1.0)
+            torque = force * table.number(row, "arm_m", 1e-3, 10.0)
         readings.setdefault(wheel, {}).setdefault(duty, []).append(torque)
     torques = {w: {d: float(np.mean(v)) for d, v in sorted(by.items())} for w, by in readings.items()}
     if kind != "decel_mps2":
@@ -224,12 +193,13 @@ def steering_calibration(path: Path, car: sim.VehicleParams) -> Calibration:
     """The servo map from a CSV: command (-1 full right .. +1 full left) and angle_deg or angle_rad (the road
     wheels' mean, > 0 left), or angle_left_deg and angle_right_deg (each front wheel's), or radius_m (a steady
     circle at walking pace, > 0 a left turn, inf straight: delta = atan(wheelbase / R))."""
-    header, rows = read_csv(path)
-    _need(path, header, "command")
+    table = read_csv(path)
+    header = table.header
+    table.need("command")
     if "radius_m" in header:
         method, column = "steady circle at walking pace (delta = atan(L / R))", "radius_m"
     elif "angle_left_deg" in header or "angle_right_deg" in header:
-        _need(path, header, "angle_left_deg", "angle_right_deg")
+        table.need("angle_left_deg", "angle_right_deg")
         method, column = "protractor, both front wheels", "angle_left_deg"
     elif "angle_deg" in header or "angle_rad" in header:
         method, column = "protractor", "angle_deg" if "angle_deg" in header else "angle_rad"
@@ -238,21 +208,21 @@ def steering_calibration(path: Path, car: sim.VehicleParams) -> Calibration:
                           f"radius_m beside command, got {', '.join(header)}")
     wheelbase = car.geometry.wheelbase_m
     readings: dict[float, list[float]] = {}
-    for line, row in rows:
-        command = _number(path, line, row, "command", -1.0, 1.0)
+    for row in table.rows:
+        command = table.number(row, "command", -1.0, 1.0)
         if column == "radius_m":
-            radius = _number(path, line, row, "radius_m", allow_inf=True)
+            radius = table.number(row, "radius_m", allow_inf=True)
             if abs(radius) < wheelbase:
-                raise ConfigError(f"{path}: line {line}, column 'radius_m': {radius:g} m is tighter than the "
+                raise ConfigError(f"{path}: line {row.line}, column 'radius_m': {radius:g} m is tighter than the "
                                   f"wheelbase {wheelbase:.3g} m: expected a circle's radius in metres")
             angle = math.atan(wheelbase / radius)
         elif column == "angle_left_deg":
-            angle = math.radians(0.5 * (_number(path, line, row, "angle_left_deg", -89.0, 89.0)
-                                        + _number(path, line, row, "angle_right_deg", -89.0, 89.0)))
+            angle = math.radians(0.5 * (table.number(row, "angle_left_deg", -89.0, 89.0)
+                                        + table.number(row, "angle_right_deg", -89.0, 89.0)))
         elif column == "angle_deg":
-            angle = math.radians(_number(path, line, row, "angle_deg", -89.0, 89.0))
+            angle = math.radians(table.number(row, "angle_deg", -89.0, 89.0))
         else:
-            angle = _number(path, line, row, "angle_rad", -1.55, 1.55)
+            angle = table.number(row, "angle_rad", -1.55, 1.55)
         readings.setdefault(command, []).append(angle)
     commands = sorted(readings)
     angles = [float(np.mean(readings[c])) for c in commands]
@@ -286,11 +256,11 @@ IMU_COLUMNS = ("gyro_x_radps", "gyro_y_radps", "gyro_z_radps", "accel_x_mps2", "
 
 def imu_frames_from_csv(path: Path) -> list[SensorFrame]:
     """Still readings in the sensor's own axes (the IMU_GYRO and IMU_ACCEL signals' names as columns)."""
-    header, rows = read_csv(path)
-    _need(path, header, *IMU_COLUMNS)
+    table = read_csv(path)
+    table.need(*IMU_COLUMNS)
     out = []
-    for line, row in rows:
-        v = [_number(path, line, row, c, -100.0, 100.0) for c in IMU_COLUMNS]
+    for row in table.rows:
+        v = [table.number(row, c, -100.0, 100.0) for c in IMU_COLUMNS]
         out.append(SensorFrame(np.array(v[:3]), np.array(v[3:]), np.zeros(4)))
     return out
 

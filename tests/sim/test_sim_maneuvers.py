@@ -119,17 +119,20 @@ def test_a_csv_profile_is_interpolated_linearly(tmp_path):
 
 
 BAD = [
-    ("time,angle\n0,0\n1,0.1\n", r"steer\.csv:1: header 'time,angle'; expected t_s,steer_rad"),
-    ("", r"steer\.csv:1: header 'an empty file'; expected t_s,steer_rad"),
-    ("t_s,steer_rad\n0,0\n1,0.1\n1,0.2\n", r"steer\.csv:4: t_s = 1; expected more than the previous row's 1"),
-    ("t_s,steer_rad\n0,0\n2,0.1\n1,0.2\n", r"steer\.csv:4: t_s = 1; expected more than the previous row's 2"),
-    ("t_s,steer_rad\n0,0\n1,nan\n", r"steer\.csv:3: steer_rad = 'nan'; expected a finite number"),
-    ("t_s,steer_rad\n0,0\ninf,0.1\n", r"steer\.csv:3: t_s = 'inf'; expected a finite number"),
-    ("t_s,steer_rad\n0,0\n1,0.1x\n", r"steer\.csv:3: steer_rad = '0.1x'; expected a finite number"),
-    ("t_s,steer_rad\n0,0\n1,0.1,3\n", r"steer\.csv:3: '1,0.1,3' has 3 fields; expected 2"),
-    ("t_s,steer_rad\n-1,0\n1,0.1\n", r"steer\.csv:2: t_s = -1; expected >= 0"),
-    ("t_s,steer_rad\n0,0\n1,2.0\n", r"steer\.csv:3: steer_rad = 2; expected a road-wheel angle within"),
+    ("time,angle\n0,0\n1,0.1\n", r"steer\.csv: line 1: header 'time,angle'; expected t_s,steer_rad"),
+    ("", r"steer\.csv: empty; expected a steering profile: a CSV file t_s,steer_rad"),
+    ("t_s,steer_rad\n0,0\n1,0.1\n1,0.2\n", r"steer\.csv: line 4, column 't_s': 1; expected more than the previous "
+                                         r"row's 1"),
+    ("t_s,steer_rad\n0,0\n2,0.1\n1,0.2\n", r"steer\.csv: line 4, column 't_s': 1; expected more than the previous "
+                                         r"row's 2"),
+    ("t_s,steer_rad\n0,0\n1,nan\n", r"steer\.csv: line 3, column 'steer_rad': expected a finite number, got 'nan'"),
+    ("t_s,steer_rad\n0,0\ninf,0.1\n", r"steer\.csv: line 3, column 't_s': expected a finite number, got 'inf'"),
+    ("t_s,steer_rad\n0,0\n1,0.1x\n", r"steer\.csv: line 3, column 'steer_rad': expected a number, got '0.1x'"),
+    ("t_s,steer_rad\n0,0\n1,0.1,3\n", r"steer\.csv: line 3: '1,0.1,3' has 3 fields; expected 2"),
+    ("t_s,steer_rad\n-1,0\n1,0.1\n", r"steer\.csv: line 2, column 't_s': -1; expected >= 0"),
+    ("t_s,steer_rad\n0,0\n1,2.0\n", r"steer\.csv: line 3, column 'steer_rad': 2; expected a road-wheel angle within"),
     ("t_s,steer_rad\n0,0\n", r"steer\.csv: 1 data rows; expected at least 2"),
+    ("t_s,steer_rad\n\n0,0\n\n1,x\n", r"steer\.csv: line 5, column 'steer_rad': expected a number, got 'x'"),
 ]
 
 
@@ -142,7 +145,7 @@ def test_a_bad_csv_line_is_one_line_naming_file_line_and_value(tmp_path, text, m
 
 
 def test_a_missing_csv_and_an_unknown_name_are_named(tmp_path):
-    with pytest.raises(sim.ManeuverError, match=r"nope\.csv: cannot read the steering profile"):
+    with pytest.raises(sim.ManeuverError, match=r"nope\.csv: no such file; expected a steering profile"):
         C.resolve(str(tmp_path / "nope.csv"), SUV, 20.0)
     with pytest.raises(sim.ManeuverError, match=r"unknown maneuver 'moose'; expected one of coast-down, "
                                                  r"double-lane-change, fishhook, jturn, sine-with-dwell, "

@@ -195,7 +195,9 @@ GOOD = [(w, d, t) for w, points in _torques().items() for d, t in points]
     (BRAKE_HEADER, [("xx", 1, 0.5)], "column 'wheel': expected one of fl, fr, rl, rr, got 'xx'"),
     (BRAKE_HEADER, [("fl", 1.5, 0.5)], "column 'duty': expected 0..1, got '1.5'"),
     (BRAKE_HEADER, [("fl", 1, "lots")], "column 'torque_Nm': expected a number, got 'lots'"),
-    (BRAKE_HEADER, [("fl", 1, "nan")], "column 'torque_Nm': expected 0..1000"),
+    (BRAKE_HEADER, [("fl", 1, "nan")], "column 'torque_Nm': expected a finite number, got 'nan'"),
+    (BRAKE_HEADER, [("fl", 1, "2000")], "column 'torque_Nm': expected 0..1000, got '2000'"),
+    (BRAKE_HEADER, [("fl", 1, 0.5, 7)], "line 2: 'fl,1,0.5,7' has 4 fields; expected 3 (wheel,duty,torque_Nm)"),
     (BRAKE_HEADER, [r for r in GOOD if r[0] != "rr"], "no readings of wheel rr"),
     (BRAKE_HEADER, [r for r in GOOD if r[:2] != ("fr", 0.5)], "expected the same duties for every wheel"),
     (BRAKE_HEADER, [r for r in GOOD if r[1] != 1.0], "no reading at duty 1"),
@@ -203,7 +205,7 @@ GOOD = [(w, d, t) for w, points in _torques().items() for d, t in points]
     (BRAKE_HEADER, [(w, d, 0.5 * t if (w, d) == ("fl", 1.0) else t) for w, d, t in GOOD], "torque falls from"),
     (("wheel", "duty", "decel_mps2"), [(w, 1.0, 3.0) for w in sim.WHEELS], "needs duty-0 rows"),
     (("wheel", "duty", "decel_mps2"), [(w, d, 12.0 * d) for w in sim.WHEELS for d in (0.0, 1.0)], "the wheel locks"),
-    (("wheel", "duty", "torque_Nm"), [], "no measurements"),
+    (("wheel", "duty", "torque_Nm"), [], "0 data rows; expected at least 1 after the header"),
 ])
 def test_bad_brake_measurements_are_one_line_errors(tmp_path, capsys, header, rows, says):
     path = _write(tmp_path / "b.csv", header, rows)
