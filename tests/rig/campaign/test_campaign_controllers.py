@@ -13,6 +13,7 @@ from rig.cli import main
 from rig.control.loading import LoadedController
 from runformat.campaign import read_manifest
 from runformat.run import read_run
+from runformat.sil_prediction import read as read_sil_prediction
 from rollover.settings import ConfigError
 from repo_paths import REPO
 
@@ -103,8 +104,8 @@ def test_a_user_controller_campaign_on_the_emulated_car_names_its_source_everywh
     report = json.loads((out / "report" / "campaign_report.json").read_text())
     assert report["controllers"]["soft"]["sha256"] == source["sha256"]
     assert "## Controllers" in (out / "report" / "report.md").read_text()
-    sil = json.loads((out / "sil_prediction.json").read_text())
-    assert [r["controller"] for r in sil["rows"]] == ["soft"]
+    sil = read_sil_prediction(out / "sil_prediction.json")
+    assert [r.controller for r in sil.rows] == ["soft"]
 
 
 def test_the_shipped_user_controller_plan_loads_its_controllers():

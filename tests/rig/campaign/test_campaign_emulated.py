@@ -136,3 +136,20 @@ def test_a_run_filed_under_another_test_is_refused_not_averaged(killed_and_resum
     write_manifest(out, m)
     with pytest.raises(RunFormatError, match="its campaign entry fishhook-50kph-none-r1 expected fishhook with none"):
         make_campaign_report(out, out / "report", validate=False)
+
+
+def test_a_damaged_sil_prediction_stops_the_report_in_one_line_naming_the_field(killed_and_resumed, tmp_path):
+    import json
+    import shutil
+
+    from runformat.run import RunFormatError
+    from validation.campaign_report import make_campaign_report
+    out = tmp_path / "copy"
+    shutil.copytree(killed_and_resumed["out"], out, ignore=shutil.ignore_patterns("report"))
+    path = out / "sil_prediction.json"
+    doc = json.loads(path.read_text())
+    doc["rows"][0]["estimate"]["peak_abs_ltr"] = None  # a NaN, as strict JSON writes it
+    path.write_text(json.dumps(doc))
+    with pytest.raises(RunFormatError) as err:
+        make_campaign_report(out, out / "report", validate=False)
+    assert str(err.value) == f"{path}: rows[0].estimate.peak_abs_ltr: null; expected a finite number"
