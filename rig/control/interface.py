@@ -160,6 +160,74 @@ def _shown(value: Any) -> str:
     return text if len(text) <= 80 else text[:77] + "..."
 
 
+# ---- the compiled form ------------------------------------------------------------------------------------
+# The packed estimate a compiled update reads (`est`, float64, NCE columns): the ControllerEstimate's fields.
+CE_ROLL, CE_RATE, CE_RACC, CE_YAW, CE_AY, CE_SPEED, CE_LTR = range(7)
+CE_SLIP = 7      # 4 columns, WHEELS order; < 0 braking
+CE_GYRO = 11     # 3 columns: the IMU's body-frame rates, bias not removed
+CE_ACCEL = 14    # 3 columns: the IMU's body-frame specific force
+CE_WHEEL = 17    # 4 columns: the wheel encoders, WHEELS order
+NCE = 21
+
+
+def pack_estimate(estimate: ControllerEstimate, out: np.ndarray) -> np.ndarray:
+    """estimate in the packed layout (CE_* columns) in out (float64, NCE)."""
+    e = estimate
+    out[:CE_SLIP] = (e.roll_rad, e.roll_rate_radps, e.roll_accel_radps2, e.yaw_rate_radps, e.ay_mps2, e.speed_mps,
+                     e.ltr)
+    out[CE_SLIP:CE_GYRO] = e.slip_ratio
+    out[CE_GYRO:CE_ACCEL] = e.gyro_radps
+    out[CE_ACCEL:CE_WHEEL] = e.accel_mps2
+    out[CE_WHEEL:NCE] = e.wheel_speed_radps
+    return out
+
+
+class CompiledController:
+    """A controller whose law is one numba function, run compiled inside the batched SIL's kernel.
+
+    The class names an `@njit` function as its `compiled_update`:
+
+        update(params, state, est, dt_s, torque_out) -> None
+
+    params (float64[:]): the controller's constants, from `packed_params()`, read-only; state (float64[:]): its
+    memory, from `initial_state()` at every reset, updated in place; est (float64[:]): the estimate in the
+    CE_* column layout; dt_s: the time since the previous sample; torque_out (float64[4]): zeros on entry,
+    the four brake torques in N·m (WHEELS order) on return. The class gives `packed_params()` and
+    `initial_state()` (1-D float arrays) from what its constructor computed from the car and its settings.
+
+    This mixin's reset() and update(estimate, dt_s) call the same function, so `rig sil`, `rig run` and a
+    batch's Python lanes run the one implementation the batched kernel runs (rig.studies.sil_batch).
+    """
+
+    compiled_update: Any = None
+
+    def packed_params(self) -> np.ndarray:
+        """The law's constants (1-D float64), passed as `params` on every call."""
+        raise NotImplementedError(f"{type(self).__name__} must define packed_params()")
+
+    def initial_state(self) -> np.ndarray:
+        """The law's memory at the start of a run (1-D float64), passed as `state` and updated in place."""
+        return np.zeros(0)
+
+    def compiled_arrays(self) -> tuple[np.ndarray, np.ndarray]:
+        """(params, initial state) as contiguous float64 vectors."""
+        return (np.ascontiguousarray(self.packed_params(), dtype=np.float64).ravel(),
+                np.ascontiguousarray(self.initial_state(), dtype=np.float64).ravel().copy())
+
+    def reset(self) -> None:
+        self._cc_params, self._cc_state = self.compiled_arrays()
+        self._cc_est, self._cc_out = np.zeros(NCE), np.zeros(4)
+
+    def update(self, estimate: ControllerEstimate, dt_s: float) -> np.ndarray:
+        if not hasattr(self, "_cc_state"):
+            self.reset()
+        out = self._cc_out
+        out[:] = 0.0
+        type(self).compiled_update(self._cc_params, self._cc_state, pack_estimate(estimate, self._cc_est),
+                                   float(dt_s), out)
+        return out.copy()
+
+
 # A car standing level: what the trial call before a run (rig.control.loading.probe) passes.
 REST_ESTIMATE = ControllerEstimate(0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, (0.0,) * 4, (0.0,) * 3, (0.0, 0.0, 9.81),
                                    (0.0,) * 4)

@@ -12,6 +12,7 @@ two-wheel-lift flags). Only the peaks are kept. Measured with bench/bench_sil_ba
 """
 from __future__ import annotations
 
+import dataclasses
 import math
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
@@ -27,6 +28,7 @@ from rig.control.allocation import (AP_DUTY, AP_FRAC, AP_NPWM, AP_TMAX, MAX_PWM_
 from rig.control.config import ControllerConfig, load_config
 from rig.control.controller import controller_step
 from rig.control.fuzzy import surface_table
+from rig.control.interface import CE_GYRO, CE_SLIP, NCE
 from rig.control.laws import LAW_NAMES, NLS, initial_law_state, make_law
 from rig.control.estimation import (EP_BIAS_A, EP_BIAS_G, EO_ROLL, EO_SLIP, G_MPS2, NEO, NES, estimator_update,
                             initial_state, pack_estimator)
@@ -45,6 +47,8 @@ NSP = 23
 # truth / noise columns: gyro 0-2, accel 3-5, wheel speeds 6-9 (the order the SIL's sensors are read in)
 COL_GYRO, COL_ACCEL, COL_WHEEL = 0, 3, 6
 NCOL = 10
+# a compiled update's packed estimate (rig.control.interface CE_*): the estimator's first columns, its slips, the frame
+assert (CE_SLIP, CE_GYRO - CE_SLIP, NCE - CE_GYRO) == (EO_SLIP - 1, 4, NCOL)
 _CHANNELS = (("gyro", SP_GYRO, COL_GYRO, 3), ("accel", SP_ACCEL, COL_ACCEL, 3),
              ("wheel_speed", SP_WHEEL, COL_WHEEL, 4))
 _TOLERANCE_S = 1e-9                         # firmware_proto.sensors: a sample this close after the cutoff counts
@@ -334,6 +338,71 @@ def _sil_block(j0, n_block, noise, timing, P, Mp, sp, E, L, A, table, x, mstate,
                 break
 
 
+@njit(parallel=True)  # not cache=True: numba keys a dispatcher argument by its identity, so each process compiles
+def _compiled_block(update, j0, n_block, noise, timing, P, Mp, sp, E, A, x, mstate, steer, tb, td, act, ring,
+                    ring_pos, hist, hist_t, ES, CP, CS, calib, metrics, done, fault, fault_Nm, stop_on_lift, g_cal):
+    """_sil_block with a controller's compiled update (rig.control.interface.CompiledController) in the law's
+    place: the estimator, update(CP[b], CS[b], est, dt, asked), the safety half of allocation
+    (rig.control.allocation.limit_wheels), the car and the plant. A lane whose update asks for torques that are
+    not all finite and >= 0 stops there: fault[b] = the tick, fault_Nm[b] = what it asked.
+
+    numba specialises the kernel for each update (a dispatcher argument) once per process: measured 19 s of
+    compilation at load 6 on 2 cores (the on-disk cache writes an entry for a dispatcher argument but never
+    finds it again in another process, so it is not used)."""
+    n = x.shape[0]
+    for b in prange(n):
+        if done[b]:
+            continue
+        aux = np.empty(K.NAUX)
+        dx = np.empty(K.NX)
+        ws = np.empty((6, K.NWS))
+        scratch = np.empty(K.NAUX)
+        out = np.empty(K.NX)
+        frame = np.empty(NCOL)
+        est = np.empty(NEO)
+        packed = np.empty(NCE)
+        asked = np.empty(4)
+        torque = np.empty(4)
+        duty = np.empty(4)
+        command = np.empty(4)
+        period = timing[b, T_PERIOD]
+        for r in range(n_block):
+            j = j0 + r
+            phase = _lane_sense(b, j, noise[b, r], timing, P, sp, E, x, steer, tb, td, hist, hist_t, calib, g_cal,
+                                aux, dx, frame)
+            if phase == 0:
+                done[b] = True
+                break
+            if phase == 1:
+                continue
+            estimator_update(E[b], ES[b], frame[COL_GYRO:COL_GYRO + 3], frame[COL_ACCEL:COL_ACCEL + 3],
+                             frame[COL_WHEEL:COL_WHEEL + 4], period, est)
+            for c in range(CE_SLIP):
+                packed[c] = est[c]
+            for c in range(4):
+                packed[CE_SLIP + c] = est[EO_SLIP + c]
+            for c in range(NCOL):
+                packed[CE_GYRO + c] = frame[c]
+            for w in range(4):
+                asked[w] = 0.0
+            update(CP[b], CS[b], packed, period, asked)
+            ok = True
+            for w in range(4):
+                if not (asked[w] >= 0.0 and asked[w] < np.inf):
+                    ok = False
+            if not ok:
+                fault[b] = j
+                for w in range(4):
+                    fault_Nm[b, w] = asked[w]
+                done[b] = True
+                break
+            limit_wheels(A[b], asked, est[EO_SLIP:EO_SLIP + 4], torque, duty)
+            if not _lane_act(b, j, timing, P, Mp, A, x, mstate, steer, tb, td, act, ring, ring_pos, aux, est, duty,
+                             metrics, stop_on_lift, ws, scratch, out, command):
+                done[b] = True
+                break
+
+
 @njit(cache=True)
 def _sense_tick(j, r, noise, timing, P, sp, E, x, steer, tb, td, hist, hist_t, ES, calib, g_cal, aux, dx, frame, est,
                 steps, done):
@@ -379,31 +448,50 @@ def _is_builtin(controller) -> bool:
     return isinstance(controller, str) and controller in LAW_NAMES or getattr(controller, "builtin", None) is not None
 
 
+def compiled_update(controller):
+    """The @njit update of a loaded controller that provides the compiled form
+    (rig.control.interface.CompiledController), else None."""
+    from rig.control.interface import CompiledController
+    cls = getattr(controller, "cls", None)
+    if isinstance(cls, type) and issubclass(cls, CompiledController):
+        return cls.compiled_update
+    return None
+
+
 def run_lanes(lanes: Sequence[Lane], stop_at_two_wheel_lift: bool = True, block_ticks: int = 1024,
               progress: Callable[[int], None] | None = None) -> BatchResult:
     """Every lane's closed-loop run, in lockstep; progress(ticks) is called after each block.
 
-    Lanes of the built-in laws run in the compiled block kernel; lanes of plain-Python controllers (a
-    spec or rig.control.loading.LoadedController as Lane.controller) in lockstep too, the plant,
-    sensors and estimator compiled and each lane's controller called from Python every tick. A lane's
-    numbers are those of its run_sil either way."""
+    Lanes of the built-in laws run in the compiled block kernel; lanes of a controller that provides a
+    compiled update (rig.control.interface.CompiledController) in a compiled block kernel with that update in
+    the law's place, one kernel per controller; lanes of plain-Python controllers (a spec or
+    rig.control.loading.LoadedController as Lane.controller) in lockstep too, the plant, sensors and
+    estimator compiled and each lane's controller called from Python every tick. A lane's numbers are those
+    of its run_sil either way."""
     if not lanes:
         return BatchResult(np.zeros((0, NM)), np.zeros(0))
     if block_ticks < 1:
         raise ValueError(f"block_ticks must be >= 1, got {block_ticks}")
-    python = [i for i, lane in enumerate(lanes) if not _is_builtin(lane.controller)]
-    if not python:
-        return _run_lanes(lanes, stop_at_two_wheel_lift, block_ticks, progress, False)
-    compiled = [i for i in range(len(lanes)) if i not in set(python)]
+    from rig.control.loading import load_controller
+    lanes = [lane if _is_builtin(lane.controller) or not isinstance(lane.controller, str)
+             else dataclasses.replace(lane, controller=load_controller(lane.controller)) for lane in lanes]
+    groups: dict[object, list[int]] = {}
+    for i, lane in enumerate(lanes):
+        update = None if _is_builtin(lane.controller) else compiled_update(lane.controller)
+        key = "builtin" if _is_builtin(lane.controller) else "python" if update is None else update
+        groups.setdefault(key, []).append(i)
+    if list(groups) == ["builtin"]:
+        return _run_lanes(lanes, stop_at_two_wheel_lift, block_ticks, progress, None)
     values, speed = np.zeros((len(lanes), NM)), np.zeros(len(lanes))
-    for idx, own in ((compiled, False), (python, True)):
-        if idx:
-            part = _run_lanes([lanes[i] for i in idx], stop_at_two_wheel_lift, block_ticks, progress, own)
-            values[idx], speed[idx] = part.values, part.entry_speed_mps
+    for key, idx in groups.items():
+        mode = None if key == "builtin" else key
+        part = _run_lanes([lanes[i] for i in idx], stop_at_two_wheel_lift, block_ticks, progress, mode)
+        values[idx], speed[idx] = part.values, part.entry_speed_mps
     return BatchResult(values, speed)
 
 
-def _run_lanes(lanes, stop_at_two_wheel_lift, block_ticks, progress, python) -> BatchResult:
+def _run_lanes(lanes, stop_at_two_wheel_lift, block_ticks, progress, mode) -> BatchResult:
+    """mode: None (built-in laws), "python" (plain-Python controllers) or a compiled update."""
     pk = _Packed(lanes)
     n = len(lanes)
     mstate = np.zeros((n, 4))
@@ -422,9 +510,13 @@ def _run_lanes(lanes, stop_at_two_wheel_lift, block_ticks, progress, python) -> 
     rngs = [np.random.default_rng(s) for s in pk.seeds]
     total = int(np.max(pk.timing[:, T_NCAL] + pk.timing[:, T_NTICK]))
     noise = np.zeros((n, block_ticks, NCOL))
-    if python:
+    if mode == "python":
         _python_blocks(lanes, pk, block_ticks, total, noise, rngs, done, mstate, steer, tb, td, act, ring, ring_pos,
                        hist, hist_t, ES, calib, metrics, stop_at_two_wheel_lift, progress)
+        return BatchResult(metrics, pk.speed)
+    if mode is not None:
+        _compiled_blocks(mode, lanes, pk, block_ticks, total, noise, rngs, done, mstate, steer, tb, td, act, ring,
+                         ring_pos, hist, hist_t, ES, calib, metrics, stop_at_two_wheel_lift, progress)
         return BatchResult(metrics, pk.speed)
     for j0 in range(0, total, block_ticks):
         _draw(pk, rngs, noise, done)
@@ -436,6 +528,46 @@ def _run_lanes(lanes, stop_at_two_wheel_lift, block_ticks, progress, python) -> 
         if done.all():
             break
     return BatchResult(metrics, pk.speed)
+
+
+def _compiled_blocks(update, lanes, pk, block_ticks, total, noise, rngs, done, mstate, steer, tb, td, act, ring,
+                     ring_pos, hist, hist_t, ES, calib, metrics, stop, progress) -> None:
+    """The lanes of one compiled controller: every lane's instance gives its params and initial state, then
+    the compiled block kernel runs them all with that update; a fault code becomes a ControllerFault."""
+    from rig.control.interface import ControllerFault, check_torques
+    n = len(lanes)
+    rows, names = [], []
+    for lane in lanes:
+        ctrl = lane.controller.build(lane.params)
+        rows.append(ctrl.compiled_arrays())
+        names.append(lane.controller.name)
+    width_p, width_s = max(1, max(r[0].size for r in rows)), max(1, max(r[1].size for r in rows))
+    CP, CS = np.zeros((n, width_p)), np.zeros((n, width_s))   # short rows padded with trailing zeros
+    for b, (params, state) in enumerate(rows):
+        CP[b, :params.size], CS[b, :state.size] = params, state
+    fault, fault_Nm = np.full(n, -1, dtype=np.int64), np.zeros((n, 4))
+    for j0 in range(0, total, block_ticks):
+        _draw(pk, rngs, noise, done)
+        try:
+            _compiled_block(update, j0, block_ticks, noise, pk.timing, pk.P, pk.Mp, pk.sp, pk.E, pk.A, pk.x, mstate,
+                            steer, tb, td, act, ring, ring_pos, hist, hist_t, ES, CP, CS, calib, metrics, done, fault,
+                            fault_Nm, stop, G_MPS2)
+        except Exception as exc:
+            text = "; ".join(p.strip() for p in str(exc).splitlines() if p.strip())
+            raise ControllerFault(f"controller {names[0]} raised {type(exc).__name__}: {text or '(no message)'} "
+                                  f"in its compiled update (one of lanes 0-{n - 1}, ticks {j0}-{j0 + block_ticks - 1})") from exc
+        bad = np.flatnonzero(fault >= 0)
+        if bad.size:
+            b = int(bad[np.argmin(fault[bad])])
+            try:
+                check_torques(names[b], fault_Nm[b], np.empty(4))
+            except ControllerFault as exc:
+                raise ControllerFault(f"{exc} in its compiled update (lane {b}, tick {int(fault[b])})") from None
+            raise AssertionError("a fault code for torques that pass the check")  # pragma: no cover
+        if progress is not None:
+            progress(min(block_ticks, total - j0))
+        if done.all():
+            break
 
 
 def _draw(pk, rngs, noise, done) -> None:
