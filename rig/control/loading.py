@@ -13,7 +13,10 @@ Settings come from `--controller-config FILE.toml` (the whole file is the mappin
 built-in law, the rig's controller file). Bad input, each a one-line InputError (exit 2) found before any
 work: an unknown name, a missing file, a module that fails to import (its exception quoted), a class
 without callable reset and update, and (when `probe` builds it for the car) settings the class refuses or
-a first update that does not return four finite torques >= 0.
+a first update that does not return four finite torques >= 0. A class of the compiled form
+(rig.control.interface.CompiledController) whose compiled_update is not an @njit function of
+(params, state, est, dt_s, torque_out), does not compile for float64 vectors, or returns a value is
+refused at load (its first compilation happens there).
 
 Provenance: every LoadedController carries a ControllerSource (name, spec, module or file path relative to
 the working directory, SHA-256 of the source file, settings) that run.json, the SIL's metrics and the
@@ -38,7 +41,7 @@ from typing import Any
 
 import numpy as np
 
-from rig.control.interface import REST_ESTIMATE, ControllerFault, check_torques
+from rig.control.interface import REST_ESTIMATE, CompiledController, ControllerFault, check_torques
 from rig.control.laws import LAW_NAMES
 from rollover.errors import InputError
 
@@ -259,6 +262,43 @@ def _check_class(spec: str, cls) -> None:
     if missing:
         raise ControllerLoadError(f"controller {spec!r}: class {cls.__name__} has no {' or '.join(missing)} "
                                   "method; expected reset() and update(estimate, dt_s) (rig.control.interface)")
+    if issubclass(cls, CompiledController):
+        _check_compiled(spec, cls)
+
+
+COMPILED_ARGS = ("params", "state", "est", "dt_s", "torque_out")
+
+
+def _check_compiled(spec: str, cls) -> None:
+    """A CompiledController's compiled_update: an @njit function of (params, state, est, dt_s, torque_out)
+    that compiles for float64 vectors and a float and returns None; else a one-line ControllerLoadError."""
+    from numba import types
+    from numba.core.dispatcher import Dispatcher
+    update = cls.__dict__.get("compiled_update", getattr(cls, "compiled_update", None))
+    update = update.__func__ if isinstance(update, staticmethod) else update
+    where = f"controller {spec!r}: {cls.__name__}.compiled_update"
+    expected = ("expected an @njit function update(params, state, est, dt_s, torque_out) -> None "
+                "(rig.control.interface.CompiledController)")
+    if not isinstance(update, Dispatcher):
+        raise ControllerLoadError(f"{where} is {type(update).__name__} {_short(update)}; {expected}")
+    try:
+        params = inspect.signature(update.py_func).parameters.values()
+    except (TypeError, ValueError):  # pragma: no cover - a dispatcher always has a Python function
+        params = ()
+    positional = [p for p in params if p.kind in (p.POSITIONAL_ONLY, p.POSITIONAL_OR_KEYWORD)]
+    if len(positional) != len(COMPILED_ARGS) or len(positional) != len(params):
+        got = ", ".join(p.name for p in params)
+        raise ControllerLoadError(f"{where} takes ({got}); {expected}")
+    vec = types.float64[::1]
+    try:
+        update.compile((vec, vec, vec, types.float64, vec))
+    except Exception as exc:
+        first = next((p.strip() for p in str(exc).splitlines() if p.strip()), type(exc).__name__)
+        raise ControllerLoadError(f"{where} does not compile for float64 vectors and a float "
+                                  f"({type(exc).__name__}: {first[:160]}); {expected}") from None
+    returns = update.overloads[(vec, vec, vec, types.float64, vec)].signature.return_type
+    if returns != types.none:
+        raise ControllerLoadError(f"{where} returns {returns}; {expected}: the torques go into torque_out")
 
 
 def _short(obj) -> str:

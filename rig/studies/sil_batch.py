@@ -485,13 +485,14 @@ def run_lanes(lanes: Sequence[Lane], stop_at_two_wheel_lift: bool = True, block_
     values, speed = np.zeros((len(lanes), NM)), np.zeros(len(lanes))
     for key, idx in groups.items():
         mode = None if key == "builtin" else key
-        part = _run_lanes([lanes[i] for i in idx], stop_at_two_wheel_lift, block_ticks, progress, mode)
+        part = _run_lanes([lanes[i] for i in idx], stop_at_two_wheel_lift, block_ticks, progress, mode, idx)
         values[idx], speed[idx] = part.values, part.entry_speed_mps
     return BatchResult(values, speed)
 
 
-def _run_lanes(lanes, stop_at_two_wheel_lift, block_ticks, progress, mode) -> BatchResult:
-    """mode: None (built-in laws), "python" (plain-Python controllers) or a compiled update."""
+def _run_lanes(lanes, stop_at_two_wheel_lift, block_ticks, progress, mode, index=None) -> BatchResult:
+    """mode: None (built-in laws), "python" (plain-Python controllers) or a compiled update; index: the
+    lanes' numbers in the caller's batch (for a fault's message)."""
     pk = _Packed(lanes)
     n = len(lanes)
     mstate = np.zeros((n, 4))
@@ -516,7 +517,8 @@ def _run_lanes(lanes, stop_at_two_wheel_lift, block_ticks, progress, mode) -> Ba
         return BatchResult(metrics, pk.speed)
     if mode is not None:
         _compiled_blocks(mode, lanes, pk, block_ticks, total, noise, rngs, done, mstate, steer, tb, td, act, ring,
-                         ring_pos, hist, hist_t, ES, calib, metrics, stop_at_two_wheel_lift, progress)
+                         ring_pos, hist, hist_t, ES, calib, metrics, stop_at_two_wheel_lift, progress,
+                         index or list(range(n)))
         return BatchResult(metrics, pk.speed)
     for j0 in range(0, total, block_ticks):
         _draw(pk, rngs, noise, done)
@@ -531,7 +533,7 @@ def _run_lanes(lanes, stop_at_two_wheel_lift, block_ticks, progress, mode) -> Ba
 
 
 def _compiled_blocks(update, lanes, pk, block_ticks, total, noise, rngs, done, mstate, steer, tb, td, act, ring,
-                     ring_pos, hist, hist_t, ES, calib, metrics, stop, progress) -> None:
+                     ring_pos, hist, hist_t, ES, calib, metrics, stop, progress, index) -> None:
     """The lanes of one compiled controller: every lane's instance gives its params and initial state, then
     the compiled block kernel runs them all with that update; a fault code becomes a ControllerFault."""
     from rig.control.interface import ControllerFault, check_torques
@@ -555,14 +557,14 @@ def _compiled_blocks(update, lanes, pk, block_ticks, total, noise, rngs, done, m
         except Exception as exc:
             text = "; ".join(p.strip() for p in str(exc).splitlines() if p.strip())
             raise ControllerFault(f"controller {names[0]} raised {type(exc).__name__}: {text or '(no message)'} "
-                                  f"in its compiled update (one of lanes 0-{n - 1}, ticks {j0}-{j0 + block_ticks - 1})") from exc
+                                  f"in its compiled update (one of lanes {index}, ticks {j0}-{j0 + block_ticks - 1})") from exc
         bad = np.flatnonzero(fault >= 0)
         if bad.size:
             b = int(bad[np.argmin(fault[bad])])
             try:
                 check_torques(names[b], fault_Nm[b], np.empty(4))
             except ControllerFault as exc:
-                raise ControllerFault(f"{exc} in its compiled update (lane {b}, tick {int(fault[b])})") from None
+                raise ControllerFault(f"{exc} in its compiled update (lane {index[b]}, tick {int(fault[b])})") from None
             raise AssertionError("a fault code for torques that pass the check")  # pragma: no cover
         if progress is not None:
             progress(min(block_ticks, total - j0))
