@@ -1,13 +1,20 @@
-"""A plain-Python controller against the built-in compiled law, same run: runs per second.
+"""A user's controller against the built-in compiled law, same run: runs per second.
 
 6 s SUV fishhooks at 50 km/h (plus the 1 s IMU calibration before each), every lane its own noise seed.
-The plain-Python PID-LTR of examples/controllers/pid_ltr.py (written against rig.control.interface)
-runs as Python lanes of the batched SIL (plant, sensors, estimator and limits compiled; the controller
-called from Python every tick) and through the single-run SIL; the built-in `pid-ltr` runs in the
-batched compiled kernel (the baseline) and through the single-run SIL. Both give the same peaks
-(tests/rig/control/test_user_controller.py). Targets: plain-Python >= 10 runs/s, compiled >= 100 runs/s batched.
-Measured at load 1.7-2.3 on 2 cores (default arguments): compiled 42.1 runs/s, plain-Python 19.4 runs/s (0.46 of
-it), single runs 1.26 / 1.05 runs/s; at load 11: 8.6 and 4.4 runs/s.
+Four paths, one law (PID on |LTR|):
+  - the built-in `pid-ltr` in the batched compiled kernel (the baseline) and through the single-run SIL;
+  - the compiled form, examples/controllers/pid_ltr_compiled.py (a user's @njit update,
+    rig.control.interface.CompiledController), inside the batched compiled kernel in the law's place;
+  - the plain-Python PID-LTR, examples/controllers/pid_ltr.py, as Python lanes of the batched SIL (plant,
+    sensors, estimator and limits compiled; the controller called from Python every tick) and through the
+    single-run SIL.
+All give the same peaks (tests/rig/control/test_user_controller.py, test_compiled_controller.py). Targets:
+plain-Python >= 10 runs/s; compiled (built-in and the compiled form) >= 100 runs/s batched.
+Measured at load 6.0-6.9 on 2 cores (default arguments): built-in 15.7 runs/s, the compiled form 19.1 runs/s
+(1.22 of it: the same speed, within the load's noise), plain-Python 8.3 runs/s (0.53), single runs 0.49 / 0.40
+runs/s; the kernel's specialisation for the compiled form took 15.2 s (once per process). At load 1.7-2.3 an
+earlier run gave built-in 42.1 and plain-Python 19.4 runs/s; bench/bench_sil_batch.py gives the built-in
+102 runs/s at load 1.0.
 Run: .venv/bin/python bench/bench_user_controller.py [--lanes 64] [--compiled-lanes 512] [--single 2]
 """
 from __future__ import annotations
@@ -24,6 +31,7 @@ from rig.studies.sil_batch import Lane, run_lanes
 
 PLAIN_TARGET, COMPILED_TARGET = 10.0, 100.0
 EXAMPLE = Path(__file__).resolve().parent.parent / "examples" / "controllers" / "pid_ltr.py"
+COMPILED_EXAMPLE = EXAMPLE.with_name("pid_ltr_compiled.py")
 
 
 def _rate(fn, runs: int) -> float:
@@ -42,13 +50,22 @@ def main() -> None:
     car = sim.load_preset("suv")
     man = sim.fishhook(car, 50 / 3.6, handwheel_03g_rad=sim.delta_03g(car), duration_s=6.0)
     plain = load_controller(f"{EXAMPLE}:PidLtr")
+    t0 = time.perf_counter()
+    user = load_controller(f"{COMPILED_EXAMPLE}:PidLtrCompiled")   # compiles its update
+    t_load = time.perf_counter() - t0
     compiled_lanes = [Lane(car, man, "pid-ltr", seed=i) for i in range(args.compiled_lanes)]
+    user_lanes = [Lane(car, man, user, seed=i) for i in range(args.compiled_lanes)]
     plain_lanes = [Lane(car, man, plain, seed=i) for i in range(args.lanes)]
     run_lanes(compiled_lanes[:2] + plain_lanes[:2], stop_at_two_wheel_lift=False)   # load the compiled kernels
-    check = run_lanes([compiled_lanes[0], plain_lanes[0]], stop_at_two_wheel_lift=False)
+    t0 = time.perf_counter()
+    run_lanes(user_lanes[:2], stop_at_two_wheel_lift=False)       # specialise the kernel for the update
+    t_kernel = time.perf_counter() - t0
+    check = run_lanes([compiled_lanes[0], plain_lanes[0], user_lanes[0]], stop_at_two_wheel_lift=False)
     same = abs(check.metrics(0)["peak_abs_ltr"] - check.metrics(1)["peak_abs_ltr"])
+    same_user = abs(check.metrics(0)["peak_abs_ltr"] - check.metrics(2)["peak_abs_ltr"])
 
     compiled = _rate(lambda: run_lanes(compiled_lanes, stop_at_two_wheel_lift=False), args.compiled_lanes)
+    compiled_user = _rate(lambda: run_lanes(user_lanes, stop_at_two_wheel_lift=False), args.compiled_lanes)
     python = _rate(lambda: run_lanes(plain_lanes, stop_at_two_wheel_lift=False), args.lanes)
     single_c = _rate(lambda: [run_sil(car, man, "pid-ltr", seed=i, stop_at_two_wheel_lift=False)
                               for i in range(args.single)], args.single)
@@ -57,9 +74,15 @@ def main() -> None:
 
     print(f"load average {load_before:.2f} before, {os.getloadavg()[0]:.2f} after, on {os.cpu_count()} cores "
           "(other jobs slow every figure)")
-    print(f"peak |LTR| plain-Python vs compiled, same lane: differ by {same:.2g}")
-    print(f"compiled pid-ltr, batched, {args.compiled_lanes} lanes [baseline]: {compiled:.1f} runs/s  "
+    print(f"peak |LTR| against the built-in, same lane: plain-Python differs by {same:.2g}, compiled form by "
+          f"{same_user:.2g}")
+    print(f"compiled form: loading (its update compiled) {t_load:.1f} s, the kernel specialised for it "
+          f"{t_kernel:.1f} s (once per process)")
+    print(f"built-in pid-ltr, batched, {args.compiled_lanes} lanes [baseline]: {compiled:.1f} runs/s  "
           f"(target {COMPILED_TARGET:.0f}: {compiled / COMPILED_TARGET:.2f} of it)")
+    print(f"compiled-form PID-LTR (a user's @njit update), batched kernel, {args.compiled_lanes} lanes: "
+          f"{compiled_user:.1f} runs/s  ({compiled_user / compiled:.3f} of the built-in; target "
+          f"{COMPILED_TARGET:.0f}: {compiled_user / COMPILED_TARGET:.2f} of it)")
     print(f"plain-Python PID-LTR, batched Python lanes, {args.lanes} lanes: {python:.1f} runs/s  "
           f"({python / compiled:.3f} of the compiled batch; target {PLAIN_TARGET:.0f}: "
           f"{python / PLAIN_TARGET:.2f} of it)")

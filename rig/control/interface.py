@@ -57,6 +57,15 @@ every key must be a field of the frozen dataclass Cls, every value of the field'
 its `setting(default, lo, hi, unit, why)` declares, else a one-line ConfigError (exit 2) naming the
 file, the key, the value and the range.
 
+The compiled form (CompiledController): a class that names one numba @njit function
+`update(params, state, est, dt_s, torque_out)` as its compiled_update, with its constants from
+packed_params() and its memory from initial_state(), gets reset() and update() from the mixin, which call
+that function; the batched SIL (rig.studies.sil_batch) runs it inside its compiled kernel instead, parallel
+over the lanes, with the same estimator, limits and fault checks. est is the estimate packed in the CE_*
+columns below. rig.control.loading refuses a compiled_update that is not @njit, takes other arguments,
+does not compile for float64 vectors or returns a value. examples/controllers/pid_ltr_compiled.py is the
+PID-LTR in this form; docs/writing-controllers.md (section 13) has the measured speed.
+
 The built-in laws (none, pid-ltr, pid-roll, fuzzy) implement this interface too
 (rig.control.builtin), as adapters around their compiled kernel; run by name, they take the compiled
 path, which tests/rig/control/test_user_controller.py ties to the adapter (the same run gives the same peaks).
