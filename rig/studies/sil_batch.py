@@ -338,13 +338,26 @@ def _sil_block(j0, n_block, noise, timing, P, Mp, sp, E, L, A, table, x, mstate,
                 break
 
 
+@njit
+def _guarded(update, params, state, est, dt, asked):
+    """update(...) in a try: False if it raised (numba cannot carry an exception out of a parallel loop; a try
+    in the loop itself would stop numba parallelising it)."""
+    try:
+        update(params, state, est, dt, asked)
+    except Exception:  # noqa: BLE001 - nopython mode catches any exception or none
+        return False
+    return True
+
+
 @njit(parallel=True)  # not cache=True: numba keys a dispatcher argument by its identity, so each process compiles
 def _compiled_block(update, j0, n_block, noise, timing, P, Mp, sp, E, A, x, mstate, steer, tb, td, act, ring,
-                    ring_pos, hist, hist_t, ES, CP, CS, calib, metrics, done, fault, fault_Nm, stop_on_lift, g_cal):
+                    ring_pos, hist, hist_t, ES, CP, CS, calib, metrics, done, fault, fault_Nm, raised, stop_on_lift,
+                    g_cal):
     """_sil_block with a controller's compiled update (rig.control.interface.CompiledController) in the law's
     place: the estimator, update(CP[b], CS[b], est, dt, asked), the safety half of allocation
     (rig.control.allocation.limit_wheels), the car and the plant. A lane whose update asks for torques that are
-    not all finite and >= 0 stops there: fault[b] = the tick, fault_Nm[b] = what it asked.
+    not all finite and >= 0 stops there: fault[b] = the tick, fault_Nm[b] = what it asked; one whose update
+    raised the same, with raised[b] set.
 
     numba specialises the kernel for each update (a dispatcher argument) once per process: measured 19 s of
     compilation at load 6 on 2 cores (the on-disk cache writes an entry for a dispatcher argument but never
@@ -385,8 +398,8 @@ def _compiled_block(update, j0, n_block, noise, timing, P, Mp, sp, E, A, x, msta
                 packed[CE_GYRO + c] = frame[c]
             for w in range(4):
                 asked[w] = 0.0
-            update(CP[b], CS[b], packed, period, asked)
-            ok = True
+            ok = _guarded(update, CP[b], CS[b], packed, period, asked)
+            raised[b] = not ok
             for w in range(4):
                 if not (asked[w] >= 0.0 and asked[w] < np.inf):
                     ok = False
@@ -547,13 +560,13 @@ def _compiled_blocks(update, lanes, pk, block_ticks, total, noise, rngs, done, m
     CP, CS = np.zeros((n, width_p)), np.zeros((n, width_s))   # short rows padded with trailing zeros
     for b, (params, state) in enumerate(rows):
         CP[b, :params.size], CS[b, :state.size] = params, state
-    fault, fault_Nm = np.full(n, -1, dtype=np.int64), np.zeros((n, 4))
+    fault, fault_Nm, raised = np.full(n, -1, dtype=np.int64), np.zeros((n, 4)), np.zeros(n, dtype=np.bool_)
     for j0 in range(0, total, block_ticks):
         _draw(pk, rngs, noise, done)
         try:
             _compiled_block(update, j0, block_ticks, noise, pk.timing, pk.P, pk.Mp, pk.sp, pk.E, pk.A, pk.x, mstate,
                             steer, tb, td, act, ring, ring_pos, hist, hist_t, ES, CP, CS, calib, metrics, done, fault,
-                            fault_Nm, stop, G_MPS2)
+                            fault_Nm, raised, stop, G_MPS2)
         except Exception as exc:
             text = "; ".join(p.strip() for p in str(exc).splitlines() if p.strip())
             raise ControllerFault(f"controller {names[0]} raised {type(exc).__name__}: {text or '(no message)'} "
@@ -561,10 +574,15 @@ def _compiled_blocks(update, lanes, pk, block_ticks, total, noise, rngs, done, m
         bad = np.flatnonzero(fault >= 0)
         if bad.size:
             b = int(bad[np.argmin(fault[bad])])
+            where = f"in its compiled update (lane {index[b]}, tick {int(fault[b])})"
+            if raised[b]:
+                raise ControllerFault(f"controller {names[b]} raised an exception {where}; numba does not carry it "
+                                      "out of the batch's kernel: run_sil (rig sil) of this lane calls the same "
+                                      "update through Python and names it")
             try:
                 check_torques(names[b], fault_Nm[b], np.empty(4))
             except ControllerFault as exc:
-                raise ControllerFault(f"{exc} in its compiled update (lane {index[b]}, tick {int(fault[b])})") from None
+                raise ControllerFault(f"{exc} {where}") from None
             raise AssertionError("a fault code for torques that pass the check")  # pragma: no cover
         if progress is not None:
             progress(min(block_ticks, total - j0))

@@ -64,13 +64,16 @@ def asks(params, state, est, dt_s, torque_out):
         torque_out[w] = params[0]
     if state[0] > params[1]:
         torque_out[0] = params[2]
+        if params[3] > 0.0:
+            torque_out[0] = 1.0 / (params[1] - params[1])   # ZeroDivisionError (numba's Python error model)
 
 class Asks(CompiledController):
     name = "asks-compiled"
     compiled_update = asks
     def __init__(self, params, config):
         config = config or {}
-        self.p = np.array([config.get("torque_Nm", 0.0), config.get("after", 1e12), config.get("bad", 0.0)])
+        self.p = np.array([config.get("torque_Nm", 0.0), config.get("after", 1e12), config.get("bad", 0.0),
+                           config.get("divide", 0.0)])
     def packed_params(self):
         return self.p
     def initial_state(self):
@@ -137,6 +140,19 @@ def test_a_compiled_update_asking_a_bad_torque_is_a_fault_naming_it_the_lane_and
     n_cal = round(sil_batch.CALIBRATION_FULL_SCALE_S * SUV.scale.time_ratio * 1000.0)
     assert f"(lane 1, tick {n_cal + 500})" in text   # the batch's lane 1; its 501st controller tick
     with pytest.raises(ControllerFault, match="controller asks-compiled returned"):
+        run_sil(SUV, maneuver, loaded)
+
+
+def test_an_exception_in_a_compiled_update_is_a_fault_naming_the_controller(tmp_path):
+    loaded = load_controller(f"{_write(tmp_path, 'asks.py', ASKS)}:Asks", {"after": 300.0, "divide": 1.0})
+    maneuver = _fishhook(50.0, 1.0)
+    with pytest.raises(ControllerFault) as err:
+        run_lanes([Lane(SUV, maneuver, loaded, seed=1)], stop_at_two_wheel_lift=False)
+    text = str(err.value)
+    n_cal = round(sil_batch.CALIBRATION_FULL_SCALE_S * SUV.scale.time_ratio * 1000.0)
+    assert f"controller asks-compiled raised an exception in its compiled update (lane 0, tick {n_cal + 300})" in text
+    assert "\n" not in text
+    with pytest.raises(ControllerFault, match="controller asks-compiled raised ZeroDivisionError"):
         run_sil(SUV, maneuver, loaded)
 
 
