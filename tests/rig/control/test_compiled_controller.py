@@ -81,12 +81,16 @@ class Asks(CompiledController):
 """
 
 
-def test_the_compiled_pid_example_gives_the_builtin_pid_ltr_peaks_in_the_kernel_and_in_run_sil():
+def test_the_compiled_pid_example_gives_the_builtin_pid_ltr_peaks_in_the_kernel_and_in_run_sil(tmp_path):
     maneuver = _fishhook(55.0, 2.0)
     compiled = load_controller(f"{EXAMPLE}:PidLtrCompiled")
+    other = load_controller(f"{_write(tmp_path, 'asks.py', ASKS)}:Asks", {"torque_Nm": 300.0})
     assert sil_batch.compiled_update(compiled) is not None
     batch = run_lanes([Lane(SUV, maneuver, "pid-ltr", seed=3), Lane(SUV, maneuver, compiled, seed=3),
-                       Lane(SUV, maneuver, "none", seed=3)], stop_at_two_wheel_lift=False, block_ticks=97)
+                       Lane(SUV, maneuver, "none", seed=3), Lane(SUV, maneuver, other, seed=4)],
+                      stop_at_two_wheel_lift=False, block_ticks=97)
+    # two compiled controllers in one batch: each group in its own kernel, each lane its own run
+    _same(batch.metrics(3), run_sil(SUV, maneuver, other, seed=4, stop_at_two_wheel_lift=False).metrics())
     single = run_sil(SUV, maneuver, compiled, seed=3, stop_at_two_wheel_lift=False)
     assert single.controller == "pid-ltr-compiled"
     builtin = batch.metrics(0)
