@@ -203,6 +203,7 @@ class CompiledController:
     CE_* column layout; dt_s: the time since the previous sample; torque_out (float64[4]): zeros on entry,
     the four brake torques in N·m (WHEELS order) on return. The class gives `packed_params()` and
     `initial_state()` (1-D float arrays) from what its constructor computed from the car and its settings.
+    In a batch whose lanes' vectors differ in length, the shorter ones arrive with trailing zeros.
 
     This mixin's reset() and update(estimate, dt_s) call the same function, so `rig sil`, `rig run` and a
     batch's Python lanes run the one implementation the batched kernel runs (rig.studies.sil_batch).

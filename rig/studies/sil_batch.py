@@ -568,9 +568,10 @@ def _compiled_blocks(update, lanes, pk, block_ticks, total, noise, rngs, done, m
                             steer, tb, td, act, ring, ring_pos, hist, hist_t, ES, CP, CS, calib, metrics, done, fault,
                             fault_Nm, raised, stop, G_MPS2)
         except Exception as exc:
-            text = "; ".join(p.strip() for p in str(exc).splitlines() if p.strip())
-            raise ControllerFault(f"controller {names[0]} raised {type(exc).__name__}: {text or '(no message)'} "
-                                  f"in its compiled update (one of lanes {index}, ticks {j0}-{j0 + block_ticks - 1})") from exc
+            text = "; ".join(p.strip() for p in str(exc).splitlines() if p.strip()) or "(no message)"
+            text = text if len(text) <= 240 else text[:237] + "..."
+            raise ControllerFault(f"controller {names[0]} raised {type(exc).__name__}: {text} in its compiled update "
+                                  f"(one of its {n} lanes, ticks {j0}-{j0 + block_ticks - 1})") from exc
         bad = np.flatnonzero(fault >= 0)
         if bad.size:
             b = int(bad[np.argmin(fault[bad])])
