@@ -10,11 +10,11 @@ Four paths, one law (PID on |LTR|):
     single-run SIL.
 All give the same peaks (tests/rig/control/test_user_controller.py, test_compiled_controller.py). Targets:
 plain-Python >= 10 runs/s; compiled (built-in and the compiled form) >= 100 runs/s batched.
-Measured at load 6.0-6.9 on 2 cores (default arguments): built-in 15.7 runs/s, the compiled form 19.1 runs/s
-(1.22 of it: the same speed, within the load's noise), plain-Python 8.3 runs/s (0.53), single runs 0.49 / 0.40
-runs/s; the kernel's specialisation for the compiled form took 15.2 s (once per process). At load 1.7-2.3 an
-earlier run gave built-in 42.1 and plain-Python 19.4 runs/s; bench/bench_sil_batch.py gives the built-in
-102 runs/s at load 1.0.
+Measured at load 3.9-4.1 on 2 cores (default arguments): built-in 33.0 runs/s, the compiled form 35.8 runs/s
+(1.08 of it: the same speed, within the load's noise; 1.22 at load 6), plain-Python 17.1 runs/s (0.52), single
+runs 1.02 / 0.75 runs/s; the kernel's specialisation for the compiled form took 10.1 s (once per process).
+At load 1.7-2.3 an earlier run gave built-in 42.1 and plain-Python 19.4 runs/s; bench/bench_sil_batch.py
+gives the built-in 102 runs/s at load 1.0.
 Run: .venv/bin/python bench/bench_user_controller.py [--lanes 64] [--compiled-lanes 512] [--single 2]
 """
 from __future__ import annotations

@@ -359,8 +359,8 @@ def _compiled_block(update, j0, n_block, noise, timing, P, Mp, sp, E, A, x, msta
     not all finite and >= 0 stops there: fault[b] = the tick, fault_Nm[b] = what it asked; one whose update
     raised the same, with raised[b] set.
 
-    numba specialises the kernel for each update (a dispatcher argument) once per process: measured 19 s of
-    compilation at load 6 on 2 cores (the on-disk cache writes an entry for a dispatcher argument but never
+    numba specialises the kernel for each update (a dispatcher argument) once per process: measured 10 s of
+    compilation at load 4 on 2 cores (15 s at load 6) (the on-disk cache writes an entry for a dispatcher argument but never
     finds it again in another process, so it is not used)."""
     n = x.shape[0]
     for b in prange(n):
