@@ -9,6 +9,11 @@ estimator, law, allocation), the car's PWM map and brake actuator, the maneuver'
 RK4 steps. Noise comes from each lane's own numpy Generator, drawn block by block in the order the
 scalar sensors draw it, so a lane gives the single run's numbers (peaks within 1e-9 relative, the same
 two-wheel-lift flags). Only the peaks are kept. Measured with bench/bench_sil_batch.py.
+
+A controller of the compiled form (rig.control.interface.CompiledController) runs in a twin kernel with its
+@njit update in the law's place (the same sensing, estimator, limit_wheels and car), at the built-in law's
+speed (bench/bench_user_controller.py); tests/rig/control/test_compiled_controller.py ties its lanes to
+run_sil's plain path. Plain-Python controllers run as Python lanes (the controller called every tick).
 """
 from __future__ import annotations
 
