@@ -17,6 +17,7 @@ import misra_check  # noqa: E402
 import mutate  # noqa: E402
 
 
+@pytest.mark.slow
 @pytest.mark.skipif(shutil.which("cppcheck") is None or importlib.util.find_spec("cppcheckdata") is None
                     and not Path("/usr/lib/x86_64-linux-gnu/cppcheck/addons/misra.py").exists(),
                     reason="no cppcheck with its misra addon (apt-get install cppcheck)")

@@ -99,6 +99,7 @@ def test_a_lossy_link_agrees_and_fills_the_error_score():
     assert {"latched BRAKE_CMD error score", "score above the limit"} <= pair.seen
 
 
+@pytest.mark.slow
 def test_seeded_streams_agree_over_the_fault_matrix():
     seen: set[str] = set()
     pair = fp.Pair(fp.exact(FirmwareConfig()), seed=5)
@@ -115,6 +116,7 @@ def test_seeded_streams_agree_over_the_fault_matrix():
     assert MATRIX <= seen, f"not covered: {sorted(MATRIX - seen)}"
 
 
+@pytest.mark.slow
 @settings(max_examples=150, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 @given(config_seed=st.integers(0, 2**32 - 1), token_seed=st.integers(0, 2**16),
        ops=st.lists(st.integers(0, 2**32 - 1), min_size=1, max_size=60))

@@ -135,6 +135,7 @@ def test_c_crc_rejects_a_corrupted_frame(tmp_path):
     assert subprocess.run([str(tmp_path / "t")], capture_output=True, text=True).stdout.split() == ["1", "0", "0"]
 
 
+@pytest.mark.slow
 @needs_gcc
 def test_c_receive_machine_agrees_with_python(tmp_path):
     """car_e2e_check and the C supervision state machine against firmware_proto.e2e, on generated sequences."""

@@ -283,6 +283,7 @@ class LiveRig:
         self.tx.send(self.bus, "RIG_COMMAND", {"command": int(command), "session_token": token})
 
 
+@pytest.mark.hil
 def test_emulated_car_in_real_time_on_a_virtual_bus():
     channel = f"test-emulator-{uuid.uuid4().hex}"
     timeout_s = 0.05  # relaxed for a shared CPU; the 20 ms default is checked tick-exactly above

@@ -173,6 +173,7 @@ def check(m: dict, slack_s: float) -> None:
     assert m["repeats"] >= 20
 
 
+@pytest.mark.hil
 @pytest.mark.parametrize("firmware_core", ["python", "c"])
 def test_a_brake_cmd_repeated_every_1ms_fails_safe_within_the_watchdog_on_the_virtual_bus(firmware_core):
     m = undisturbed(lambda: on_virtual_bus("repeat", repeated_brake_cmd, rate_scale=1.0, firmware_core=firmware_core),
@@ -241,6 +242,7 @@ def replayed_cycle(car_bus: can.BusABC, rig_bus: can.BusABC, cycle: int, firmwar
     return out
 
 
+@pytest.mark.hil
 @pytest.mark.parametrize("firmware_core", ["python", "c"])
 @pytest.mark.parametrize("cycle", [5, 16, 17])
 def test_a_replayed_cycle_of_brake_cmds_fails_safe_on_the_stale_challenge_on_the_virtual_bus(cycle, firmware_core):

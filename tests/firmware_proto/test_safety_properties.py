@@ -495,6 +495,7 @@ def search(make_firmware, violation: str, context=contextlib.nullcontext) -> lis
     return found[0]
 
 
+@pytest.mark.slow
 def test_broken_variant_repeats_accepted_is_caught_by_the_brake_invariant():
     """With the longest challenge period (10 ms) repeats accepted as new data outlive the watchdog + one tick (with
     4 ms the challenge retires them first: the freshness check is the second line of defence)."""

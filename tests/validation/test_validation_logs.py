@@ -104,6 +104,7 @@ def _flat(doc, path=""):
         yield path, doc
 
 
+@pytest.mark.slow
 def test_rig_report_is_the_same_from_candump_blf_and_mf4(run_dir, tmp_path):
     """A run whose frames are only in frames.log, only in frames.blf or only in frames.mf4: the same scores.json
     (but the file names, the report's time and how long each step took). MF4 keeps candump's timestamps exactly;

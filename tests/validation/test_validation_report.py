@@ -59,6 +59,7 @@ def test_a_perturbed_car_scores_lower(tmp_path, runs):
     assert not verdict.passed and any("roll_rad" in f for f in verdict.failures)
 
 
+@pytest.mark.slow
 def test_report_files_exist_and_contain_the_scores(report):
     paths, out = report
     for key in ("html", "markdown", "scores", "rrd"):
@@ -81,6 +82,7 @@ def test_report_files_exist_and_contain_the_scores(report):
         assert f"({p.relative_to(out)})" in md
 
 
+@pytest.mark.slow
 def test_rrd_reads_back_with_both_signal_sets(report):
     paths, _ = report
     columns = {}
@@ -94,6 +96,7 @@ def test_rrd_reads_back_with_both_signal_sets(report):
                 assert columns.get(f"/{side}/{name}/{label}", 0) > 100, (side, name, label)
 
 
+@pytest.mark.slow
 def test_rig_report_cli_on_a_run_and_on_a_bare_log(runs, tmp_path, capsys):
     assert rig_main(["report", str(runs[0]), "--out", str(tmp_path / "one")]) == 0
     assert "PASS" in capsys.readouterr().out
@@ -105,12 +108,14 @@ def test_rig_report_cli_on_a_run_and_on_a_bare_log(runs, tmp_path, capsys):
     assert "needs a car parameter file" in capsys.readouterr().err
 
 
+@pytest.mark.slow
 def test_single_run_rrd_uses_the_plain_entity_paths(runs, tmp_path):
     paths = make_report([runs[1]], tmp_path)
     entities = {str(c.entity_path) for c in rerun.chunk.RrdReader(str(paths["rrd"])).stream()}
     assert {"/measured/roll_rad", "/simulated/roll_rad"} <= entities
 
 
+@pytest.mark.slow
 def test_full_scale_reference_uses_the_scaled_suv(runs, tmp_path):
     paths = make_report([runs[0]], tmp_path, reference="full-scale")
     doc = json.loads(paths["scores"].read_text())
@@ -130,6 +135,7 @@ def test_config_errors_name_the_key(tmp_path):
         load_source(tmp_path)
 
 
+@pytest.mark.slow
 def test_finding_a_log_with_imu_frames_deleted_fails_the_verdict_and_shows_the_gap(tmp_path, runs):
     """0.7 s of IMU frames deleted from a 3.5 s run and `rig report` said PASS, lost = 0."""
     import can

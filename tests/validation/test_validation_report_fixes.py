@@ -16,6 +16,7 @@ from validation.scores import same_lobe_peak, score_channel
 CAR = sim.load_preset("scale10")
 
 
+@pytest.mark.slow
 def test_a_fishhook_and_a_jturn_are_reported_side_by_side(tmp_path):
     hook = make_run(tmp_path / "hook", seed=41)
     jturn = make_run(tmp_path / "jturn", seed=42,
@@ -50,6 +51,7 @@ def test_the_alignment_sentence_follows_the_sign():
     assert "moved 1.20 ms earlier" in early and "leads" in early
 
 
+@pytest.mark.slow
 def test_received_counts_only_frames_from_the_car_and_a_cut_log_warns(tmp_path):
     import can
     whole = make_run(tmp_path / "whole", seed=44)
@@ -73,6 +75,7 @@ def test_importing_the_rating_alone_stays_light():
     assert out.stdout.strip() == "[]"
 
 
+@pytest.mark.slow
 def test_the_report_names_the_identified_car_file_it_used_with_its_hash(tmp_path):
     """`rig report --car X_identified.toml`: the report says which car file (path and parameter SHA-256)."""
     from rig.cli import main as rig_main
@@ -91,6 +94,7 @@ def test_the_report_names_the_identified_car_file_it_used_with_its_hash(tmp_path
     assert nominal["name"] == "scale10" and nominal["sha256"] != digest
 
 
+@pytest.mark.slow
 def test_the_first_screen_summarises_every_run_with_its_verdict(tmp_path):
     """A report of a passing and a failing run: its first section is the summary across runs with each run's
     verdict; the per-run sections come after it, the log path relative to the report, the LTR axis named."""

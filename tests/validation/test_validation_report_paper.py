@@ -39,6 +39,7 @@ def report(tmp_path_factory):
     return run, paths, base / "report"
 
 
+@pytest.mark.slow
 def test_every_figure_is_a_png_an_svg_and_a_pdf_with_named_axes(report):
     _, paths, out = report
     figures = paths["figures"]
@@ -60,6 +61,7 @@ def test_every_figure_is_a_png_an_svg_and_a_pdf_with_named_axes(report):
     assert str(out) not in md
 
 
+@pytest.mark.slow
 def test_the_aligned_series_are_exported_as_csv_and_parquet(report):
     run, paths, out = report
     a = analyse(load_source(run), CONFIG)
@@ -81,6 +83,7 @@ def test_the_aligned_series_are_exported_as_csv_and_parquet(report):
     assert "series/run1_1000Hz.parquet" in paths["markdown"].read_text()
 
 
+@pytest.mark.slow
 def test_wheel_speeds_far_from_zero_carry_the_corridor_caveat(report):
     _, paths, _ = report
     doc = json.loads(paths["scores"].read_text())
@@ -138,6 +141,7 @@ def test_the_noise_floor_is_what_a_perfect_model_scores_and_falls_with_the_noise
             assert scores[k][name].iso.overall == pytest.approx(floors[k][name].r_mean, abs=0.015), (name, k)
 
 
+@pytest.mark.slow
 def test_a_failing_multi_run_report_says_fail_first(tmp_path):
     man = sim.fishhook(CAR, 4.39, handwheel_03g_rad=HANDWHEEL_03G_RAD, duration_s=1.5)
     good = make_run(tmp_path / "good", maneuver=man, seed=1)
@@ -177,6 +181,7 @@ window.addEventListener("load", () => {
 </script>"""
 
 
+@pytest.mark.slow
 @pytest.mark.skipif(CHROMIUM is None, reason="no chromium on PATH (apt-get install chromium): the HTML report is "
                                              "rendered in a headless browser only where one is installed")
 def test_the_html_report_renders_in_a_headless_browser(report, tmp_path):

@@ -210,6 +210,7 @@ def test_progress_counts_down_with_an_eta(tmp_path):
 
 # ---- the pre-run check on a bus ------------------------------------------------------------------
 
+@pytest.mark.hil
 def test_the_pre_run_check_reads_the_cars_state_battery_and_the_bus():
     import sim
     from firmware_proto.codec import Codec

@@ -20,6 +20,8 @@ import pytest
 from runformat.campaign import read_manifest
 from runformat.run import read_run
 
+pytestmark = pytest.mark.hil  # `rig campaign` runs the emulated car in real time over the virtual bus
+
 PLAN = """name = "small"
 car = "scale10"
 maneuvers = ["fishhook", "jturn"]

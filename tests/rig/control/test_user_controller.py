@@ -85,6 +85,7 @@ def test_a_builtin_law_gives_the_same_peaks_compiled_and_through_its_adapter(law
     _same(got, compiled, 1e-12)
 
 
+@pytest.mark.slow
 def test_the_batched_python_lanes_give_run_sil_peaks_and_the_compiled_lanes_numbers():
     maneuver = _fishhook(SUV, 55.0, 2.0)
     adapter = load_controller("rig.control.builtin:PidLtr")

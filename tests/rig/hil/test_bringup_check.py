@@ -39,6 +39,7 @@ def car():
     return sim.load_preset("scale10")
 
 
+@pytest.mark.hil
 def test_the_emulated_car_passes_every_check(car):
     outcome = _check(car)
     items = _items(outcome)
@@ -51,6 +52,7 @@ def test_the_emulated_car_passes_every_check(car):
     assert any(line.startswith("IMU_GYRO") for line in outcome.frames)
 
 
+@pytest.mark.hil
 def test_an_imu_turned_otherwise_than_the_car_file_says_reverses_the_signs(car):
     """The car file says the board faces backwards (yaw pi); the emulated IMU is upright and forward: gravity
     still reads along z (the calibration cannot see a yaw), but tilting right reads left: the check names it."""
@@ -62,17 +64,20 @@ def test_an_imu_turned_otherwise_than_the_car_file_says_reverses_the_signs(car):
     assert not items["tilt_right_gyro"].ok and "sign is reversed" in items["tilt_right_gyro"].detail
 
 
+@pytest.mark.hil
 def test_an_upside_down_mounting_fails_the_calibration(car):
     flipped = dataclasses.replace(car, imu=dataclasses.replace(car.imu, mount_roll_rad=math.pi))
     items = _items(_check(flipped, driven=car, steps=()))
     assert not items["imu_still"].ok and "180.0 deg" in items["imu_still"].detail
 
 
+@pytest.mark.hil
 def test_a_car_moved_during_the_calibration_is_refused(car):
     items = _items(_check(car, hand_options={"shake_still": True}, steps=()))
     assert not items["imu_still"].ok and "the car is moving" in items["imu_still"].detail
 
 
+@pytest.mark.hil
 def test_a_skipped_step_and_no_operator_fail_the_check(car):
     steps = tuple(s for s in chk.guided_steps(SETTINGS) if s.name == "steer_left")
     outcome = _check(car, hand_options={"skip": frozenset({"steer_left"})}, steps=steps)
@@ -89,6 +94,7 @@ def test_judge_names_a_reversed_sign_and_no_motion():
     assert not still.ok and "no motion" in still.detail
 
 
+@pytest.mark.hil
 def test_rig_check_cli_writes_a_record_rig_run_accepts(tmp_path, capsys):
     from rig.cli import main
     from rig.hil.check_record import read_record, record_path, require_check

@@ -159,6 +159,7 @@ def _imu_still_item(model_car, driven):
     return next(i for i in outcome.items if i.name == "imu_still")
 
 
+@pytest.mark.hil
 def test_the_imu_calibration_from_the_emulated_car_over_the_bus_mends_a_wrong_mounting(tmp_path):
     """The emulated car's IMU is mounted level; a car file saying it is rolled 0.2 rad (11.5 deg) is the
     deliberately wrong calibration: rig check's imu_still item (the still check of every run too) refuses it.

@@ -18,6 +18,8 @@ from firmware_proto.sensors import SensorConfig
 from rig.cli import main
 from rig.hil.session import clear_estop
 
+pytestmark = pytest.mark.hil  # the emulated car in real time on the virtual bus
+
 PARAMS = sim.load_preset("scale10")
 
 

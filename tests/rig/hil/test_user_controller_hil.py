@@ -60,6 +60,7 @@ def _loaded(tmp_path, **settings):
     return load_controller(f"{path}:Misbehaves", settings)
 
 
+@pytest.mark.hil
 @pytest.mark.parametrize("mode,says", [("nan", "returned (nan, 0.0, 0.0, 0.0)"),
                                        ("raise", "raised RuntimeError: the model diverged"),
                                        ("slow", "overran its compute budget")])
@@ -79,6 +80,7 @@ def test_a_faulting_controller_releases_the_brakes_disarms_and_closes_the_record
     assert meta["timing"]["controller"]["steps"] >= 100
 
 
+@pytest.mark.hil
 def test_torques_above_the_limits_are_clamped_and_recorded_once_an_episode_and_the_run_completes(tmp_path, car, fishhook):
     loaded = _loaded(tmp_path, mode="huge")
     outcome, _ = hil_run(tmp_path, car, fishhook, controller=loaded)

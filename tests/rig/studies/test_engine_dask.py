@@ -94,6 +94,7 @@ def test_a_killed_worker_has_its_chunk_rerun(engine, reference):
     assert killer.killed not in engine.worker_processes.values()
 
 
+@pytest.mark.slow
 def test_compare_and_sweep_cases_run_on_the_cluster(engine):
     """rig sil --compare (run_sil per case, with series) and --sweep (batched chunks) through Dask."""
     from rig.studies.sil_study import Case, run_cases
