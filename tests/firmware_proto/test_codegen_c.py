@@ -72,6 +72,7 @@ def test_committed_c_matches_the_dbc():
     assert codegen.stale_sources() == [], "run: python -m firmware_proto.codegen"
 
 
+@pytest.mark.slow
 def test_one_command_regenerates_identical_files(tmp_path):
     for out in (tmp_path / "a", tmp_path / "b"):
         done = subprocess.run([sys.executable, "-m", "firmware_proto.codegen", "--out", str(out)],

@@ -316,14 +316,16 @@ def healthy(max_delta_counter: int = 1, core: str = "python", defines: tuple[str
 PROPERTY = settings(max_examples=100, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 
 
-@pytest.mark.parametrize("max_delta_counter", [1, 2, 3])
+@pytest.mark.parametrize("max_delta_counter", [pytest.param(1, marks=pytest.mark.slow), 2,
+                                               pytest.param(3, marks=pytest.mark.slow)])
 @PROPERTY
 @given(actions=SCENARIOS)
 def test_property_the_firmware_keeps_its_four_safety_invariants(max_delta_counter, actions):
     assert Scenario(healthy(max_delta_counter)).run(actions) == []
 
 
-@pytest.mark.parametrize("max_delta_counter", [1, 2, 3])
+@pytest.mark.parametrize("max_delta_counter", [pytest.param(1, marks=pytest.mark.slow), 2,
+                                               pytest.param(3, marks=pytest.mark.slow)])
 @settings(max_examples=25, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 @given(actions=SCENARIOS)
 @pytest.mark.skipif(NO_CC, reason="no C compiler")

@@ -136,6 +136,7 @@ def test_a_window_by_hand_is_seconds_from_the_logs_first_frame(recorded, run_ana
             parse_window(bad)
 
 
+@pytest.mark.slow
 def test_the_report_prints_the_window_and_counts_senders_by_the_dbc(recorded, tmp_path):
     _, logs = recorded
     paths = make_report([logs[".log"]], tmp_path / "r", car=CAR, car_source="scale10")

@@ -38,6 +38,7 @@ def test_a_git_checkout_gives_its_commit_and_dirty_flag(tmp_path):
     assert "git " in describe(clean.as_dict()) and "uncommitted" not in describe(clean.as_dict())
 
 
+@pytest.mark.slow
 def test_the_running_checkout_and_what_validation_writes(tmp_path):
     from runlog_factory import make_run
     from validation.report import make_report

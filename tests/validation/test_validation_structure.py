@@ -82,6 +82,7 @@ def test_a_car_differing_in_structure_is_not_adequate(tmp_path, name, true, cont
     assert result.as_dict()["model_structure"]["adequate"] is False and ms.reasons
 
 
+@pytest.mark.slow
 def test_the_report_gives_the_verdict_for_the_model_as_given(control, tmp_path):
     run, _ = control
     config = load_config()

@@ -257,6 +257,7 @@ def test_the_mounting_is_found_whichever_way_the_board_is_fitted(roll_deg, pitch
     assert imu.mount_yaw_rad == 1.0
 
 
+@pytest.mark.hil
 def test_no_car_on_the_bus_fails_in_one_line(tmp_path, capsys):
     assert _run("calibrate", "imu", "--bus", "virtual:calibrate-nobody", "--rate-scale", "1", "--car", "scale10",
                 "--out", tmp_path / "o.toml") == 1

@@ -145,6 +145,7 @@ def test_lean_serial_write_on_a_full_pty_falls_back_to_pyserial_and_keeps_frames
     assert [(m.arbitration_id, bytes(m.data)) for m in got[:n]] == [(m.arbitration_id, bytes(m.data)) for m in sent[:n]]
 
 
+@pytest.mark.slow
 def test_a_car_that_stops_reading_makes_the_rig_s_send_fail_not_hang(pty_link):
     """Without a write timeout pyserial blocks for good once the pty is full: the loop would hang with no
     car-lost check and no closed record. The rig's end has one (rig.hil.transport.WRITE_TIMEOUT_S): the send

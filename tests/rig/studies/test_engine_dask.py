@@ -47,6 +47,7 @@ def _listening_addresses(pids):
     return out
 
 
+@pytest.mark.slow
 def test_local_cluster_gives_the_in_process_table(engine, reference):
     assert len(engine.worker_processes) == 2
     table = run_study(STUDY, engine, chunk_size=2, progress=False)
@@ -54,6 +55,7 @@ def test_local_cluster_gives_the_in_process_table(engine, reference):
     assert table.schema.metadata == reference.schema.metadata
 
 
+@pytest.mark.slow
 def test_cluster_listens_on_loopback_only(engine):
     pids = [os.getpid(), *engine.worker_processes.values()]
     pids += [p for p in engine.client.run(os.getppid).values()]  # the nannies
@@ -82,6 +84,7 @@ class KillOneWorker:
         self.seen = seen
 
 
+@pytest.mark.slow
 def test_a_killed_worker_has_its_chunk_rerun(engine, reference):
     killer = KillOneWorker(engine)
     table = run_study(STUDY, killer, chunk_size=2, progress=False)
@@ -122,6 +125,7 @@ def test_a_malformed_scheduler_address_is_one_input_error(address, says):
         DaskEngine(environ={"DASK_SCHEDULER_ADDRESS": address})
 
 
+@pytest.mark.slow
 def test_a_scheduler_that_does_not_answer_is_one_input_error():
     """Was an OSError traceback ('Timed out trying to connect') after the timeout."""
     from rollover.errors import InputError

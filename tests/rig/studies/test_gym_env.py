@@ -35,6 +35,7 @@ def _fishhook(duration_s=1.5):
     return sim.fishhook(SUV, 55 / 3.6, handwheel_03g_rad=sim.delta_03g(SUV), duration_s=duration_s)
 
 
+@pytest.mark.slow
 @pytest.mark.filterwarnings("ignore::UserWarning")  # the checker's notes: an unbounded Box, no spec for render modes
 def test_gymnasiums_checker_passes_and_make_finds_the_env():
     from gymnasium.utils.env_checker import check_env
