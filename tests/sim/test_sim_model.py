@@ -182,7 +182,8 @@ def _straight_brake(car, torque_Nm, dt_s, seconds=0.5, speed_mps=15.0):
 BRAKE_SCALES = np.linspace(1.0, 10.0, 37)
 
 
-@pytest.mark.parametrize("preset", ["suv", pytest.param("scale10", marks=pytest.mark.slow)])  # scale10: 13 s
+@pytest.mark.slow  # 16 braking runs at a 50x finer step per preset
+@pytest.mark.parametrize("preset", ["suv", "scale10"])
 def test_locked_wheel_state_does_not_depend_on_the_step(preset):
     """Brake torque up to 10x the preset maximum: the locked wheel at the car's max step equals a 50x finer step."""
     car = sim.load_preset(preset)

@@ -55,6 +55,7 @@ def test_commonroad_mapping_with_slip_at_cg_rates_above_0p9_and_peaks_within_10_
     assert own["roll_rad"][0] < rows["roll_rad"][0] - 0.05
 
 
+@pytest.mark.slow
 def test_commonroad_roll_mode_drops_to_the_8dof_one_with_slip_at_the_wheels(commonroad):
     p, _ = commonroad
     mb_hz, _ = bench.mb_roll_mode(p, 0.5)

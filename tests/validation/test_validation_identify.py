@@ -45,6 +45,7 @@ def test_identification_recovers_the_true_parameters(truth_and_run):
             assert row["R_after"] > row["R_before"], row
 
 
+@pytest.mark.slow
 def test_rig_identify_writes_a_loadable_car_file(truth_and_run, tmp_path, capsys):
     true, run = truth_and_run
     out = tmp_path / "car.toml"

@@ -120,6 +120,7 @@ def _scaled(sensors, k):
                    steer=s(sensors.steer))
 
 
+@pytest.mark.slow
 def test_the_noise_floor_is_what_a_perfect_model_scores_and_falls_with_the_noise(tmp_path):
     """The car is the model: its R sits at the floor (measured: within 0.006 at the factory's noise and at 4x it,
     a_y 0.874 against a floor of 0.874 at 4x); more sensor noise, a lower floor; none, a floor near 1. A floor

@@ -382,11 +382,11 @@ def one_line_input_error(proc: subprocess.Popen, cwd: Path) -> str:
     return err
 
 
-# a child `rig` each (about 2 s): one row of each of these three tests is in the fast subset, the others slow
+# a child `rig` each (2-3 s): a device and Ctrl-C have a row in the fast subset, the other rows are slow
 SLOW_ROW = pytest.mark.slow
 
 
-@pytest.mark.parametrize("args", [["run", "--rate-hz", "1e-9"],
+@pytest.mark.parametrize("args", [pytest.param(["run", "--rate-hz", "1e-9"], marks=SLOW_ROW),
                                   pytest.param(["sil", "--rate-hz", "1e9"], marks=SLOW_ROW),
                                   pytest.param(["sil", "--rate-hz", "1e-6"], marks=SLOW_ROW),
                                   pytest.param(["emulate", "--bus", "virtual:h", "--duration-s", "-1"], marks=SLOW_ROW)],
@@ -706,6 +706,7 @@ def test_a_controller_file_rate_is_bounded_for_every_command(rate, argv, says, t
     assert sorted(p.name for p in tmp_path.iterdir()) == ["ctrl.toml"]
 
 
+@pytest.mark.slow
 def test_a_run_that_fails_exits_1_not_2(tmp_path, monkeypatch, capsys):
     """No car on the bus: good input, a failed run (exit 1), and its record is kept."""
     import uuid

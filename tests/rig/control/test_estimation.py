@@ -159,8 +159,8 @@ def fishhook_ay(car, rows, imu_offset_m, told_offset_m):
     return np.array(out)
 
 
-@pytest.mark.parametrize("offset, uncompensated", [((0.0, 0.0, 0.03), 0.5),
-                                                   pytest.param((0.03, 0.0, 0.0), 1.0, marks=pytest.mark.slow)],
+@pytest.mark.slow  # a fishhook and an estimator run per row; test_imu_lever_hil.py keeps a lever arm test fast
+@pytest.mark.parametrize("offset, uncompensated", [((0.0, 0.0, 0.03), 0.5), ((0.03, 0.0, 0.0), 1.0)],
                          ids=["3cm-above", "3cm-ahead"])
 def test_the_imu_lever_arm_is_compensated_in_a_fishhook(fishhook_truth, offset, uncompensated):
     """An IMU 3 cm above the CG reads the roll acceleration's -p_dot z in a_y, one 3 cm ahead the yaw

@@ -307,6 +307,7 @@ def test_rig_sil_refuses_a_bad_controller_before_any_work(argv, says, tmp_path, 
     assert not (tmp_path / "out").exists() and not (tmp_path / "runs").exists()
 
 
+@pytest.mark.slow
 def test_rig_sil_runs_a_file_controller_and_records_its_source(tmp_path, monkeypatch, capsys):
     import json
     monkeypatch.chdir(tmp_path)

@@ -5,6 +5,8 @@ import json
 import textwrap
 import tomllib
 
+import pytest
+
 from rig.cli import EXIT_INPUT, main
 from rig.control.config import load_config
 from rig.control.loading import load_controller
@@ -16,6 +18,7 @@ from repo_paths import REPO
 EXAMPLE = REPO / "examples" / "controllers" / "pid_ltr.py"
 
 
+@pytest.mark.slow
 def test_the_sweep_runs_a_plain_python_pid_beside_the_compiled_one_and_finds_the_same_lift_speed(tmp_path, capsys):
     argv = ["sil", "--sweep", "--car", "suv", "--controller", f"{EXAMPLE}:PidLtr", "--from-kph", "50",
             "--to-kph", "80", "--step-kph", "30", "--resolution-kph", "10", "--processes", "1", "--out", str(tmp_path)]

@@ -73,7 +73,8 @@ def batched():
     return by_stop
 
 
-@pytest.mark.parametrize("index", range(len(CASES)))
+@pytest.mark.parametrize("index", [i if i in (0, len(CASES) - 1) else pytest.param(i, marks=pytest.mark.slow)
+                                   for i in range(len(CASES))])  # the first and last lane in the fast subset
 def test_batched_lane_matches_the_single_run(batched, index):
     lane, stop = CASES[index]
     single = _single(lane, stop).metrics()

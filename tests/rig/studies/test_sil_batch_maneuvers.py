@@ -41,7 +41,8 @@ def batched(lanes):
     return run_lanes(lanes, stop_at_two_wheel_lift=True, block_ticks=97)
 
 
-@pytest.mark.parametrize("index", range(7))
+@pytest.mark.parametrize("index", [i if i in (0, 6) else pytest.param(i, marks=pytest.mark.slow)
+                                   for i in range(7)])  # the first and last lane in the fast subset
 def test_a_lane_of_the_batch_is_the_single_run(lanes, batched, index):
     lane = lanes[index]
     single = run_sil(lane.params, lane.maneuver, lane.controller, seed=lane.seed).metrics()
