@@ -23,7 +23,8 @@ demo: $(STAMP)
 test: $(STAMP)
 	$(VENV)/bin/python -m pytest $(PYTEST_ARGS)
 
-# The fast subset (docs/development.md): no real-time HIL loop, no long sweep, no SocketCAN.
+# The fast subset (docs/development.md, its measured time there): no test of the emulated car in real time (hil),
+# none of seconds of computation (slow), no SocketCAN. `make test` runs every test.
 test-fast: $(STAMP)
 	$(VENV)/bin/python -m pytest -m "not slow and not hil and not socketcan" $(PYTEST_ARGS)
 

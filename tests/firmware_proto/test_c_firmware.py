@@ -94,6 +94,7 @@ def test_a_replayed_cycle_agrees_and_fails_safe(k):
     assert pair.py.state == CarState.ARMED and pair.py.brake_score < 64  # re-armed; 1 lost in 100 never trips it
 
 
+@pytest.mark.slow
 def test_a_lossy_link_agrees_and_fills_the_error_score():
     pair = fp.Pair(fp.exact(FirmwareConfig()), seed=7, rng_seed=7)
     lossy_scenario(pair)
@@ -144,6 +145,7 @@ def test_a_broken_build_is_caught(flag, rule):
             fp.run_stream(seed, 300, defines=(flag,))
 
 
+@pytest.mark.slow
 def test_the_broken_no_leak_build_is_caught_by_behaviour_alone():
     """Without comparing the score, a lossy link (1 BRAKE_CMD in 50 lost) still tells the broken build apart: the
     reference fails safe (state, latched cause, released demand), the broken C core keeps braking."""

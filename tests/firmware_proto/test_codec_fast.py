@@ -42,7 +42,12 @@ def same_encoding(codec: Codec, name: str, values: dict, counter: int) -> bool:
         (bytes(b.data), b.arbitration_id, b.dlc, b.is_extended_id)
 
 
-@pytest.mark.parametrize("name", NAMES)
+def brake_cmd_fast(names):
+    """BRAKE_CMD's row in the fast subset, the other frames' rows slow (150 examples each: 0.5-1 s a frame)."""
+    return [n if n == "BRAKE_CMD" else pytest.param(n, marks=pytest.mark.slow) for n in names]
+
+
+@pytest.mark.parametrize("name", brake_cmd_fast(NAMES))
 @settings(max_examples=150, deadline=None)
 @given(data=st.data(), counter=st.integers(0, 15))
 def test_fast_encode_matches_cantools(name, data, counter):
@@ -63,7 +68,7 @@ def test_fast_decode_matches_cantools_on_any_payload(name, payload, fix_crc, dlc
     assert outcome(CODEC.decode, msg) == outcome(CODEC.decode_reference, msg)
 
 
-@pytest.mark.parametrize("name", NAMES)
+@pytest.mark.parametrize("name", brake_cmd_fast(NAMES))
 @settings(max_examples=60, deadline=None)
 @given(data=st.data(), counter=st.integers(0, 15))
 def test_fast_decode_of_encoded_frames_matches_cantools(name, data, counter):
@@ -98,7 +103,7 @@ def test_nan_and_unknown_signals_keep_their_errors():
 RIG_FRAMES = [s.name for s in CODEC.sent_by("RIG")]
 
 
-@pytest.mark.parametrize("name", RIG_FRAMES)
+@pytest.mark.parametrize("name", brake_cmd_fast(RIG_FRAMES))
 @settings(max_examples=60, deadline=None)
 @given(data=st.data(), repeats=st.lists(st.booleans(), min_size=1, max_size=20))
 def test_frame_writer_gives_codec_encode_bytes_frame_after_frame(name, data, repeats):

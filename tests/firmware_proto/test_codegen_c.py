@@ -91,6 +91,7 @@ def test_generated_code_uses_rounding():
     assert "round(value / 0.001)" in codegen.generate_sources()["car.c"]
 
 
+@pytest.mark.slow
 @needs_gcc
 def test_c_compiles_and_agrees_with_python(tmp_path):
     cases = []

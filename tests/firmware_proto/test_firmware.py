@@ -567,7 +567,7 @@ def _lossy_live_sender(core: str, lost, frames: int = 10_000) -> tuple[Firmware,
 
 
 @pytest.mark.parametrize("core", ["python", "c"])
-@pytest.mark.parametrize("pattern", ["every 100th", "1 % at random"])
+@pytest.mark.parametrize("pattern", ["every 100th", pytest.param("1 % at random", marks=pytest.mark.slow)])
 def test_a_live_sender_losing_1_frame_in_100_never_fails_safe(core, pattern):
     """Each lost frame costs one WRONGSEQUENCE (the next frame's counter jumps by 2) and that frame's data:
     +64 and 98 drained per 100 frames, so the score stays near 0 for good (10 s at 1 kHz)."""

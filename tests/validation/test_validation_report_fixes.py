@@ -68,6 +68,7 @@ def test_received_counts_only_frames_from_the_car_and_a_cut_log_warns(tmp_path):
     assert "WARNING: the log ends in a cut line" in (tmp_path / "report" / "report.md").read_text()
 
 
+@pytest.mark.slow
 def test_importing_the_rating_alone_stays_light():
     code = ("import sys, validation.iso18571; "
             "print(sorted(m for m in ('matplotlib', 'rerun', 'validation.report') if m in sys.modules))")

@@ -99,7 +99,8 @@ def test_rig_run_options_never_make_an_unphysical_run(argv):
     assert check_run(argv) == [], argv
 
 
-@pytest.mark.parametrize("command", ["sim", "sil", "tune", "emulate", "demo", "report", "identify"])
+@pytest.mark.parametrize("command", ["sim", "sil"] + [pytest.param(c, marks=pytest.mark.slow)  # the other parsers slow
+                                                      for c in ("tune", "emulate", "demo", "report", "identify")])
 def test_every_parser_answers_hostile_values_with_status_2_or_a_namespace(command):
     @FUZZ
     @given(argv=argv_for(command))

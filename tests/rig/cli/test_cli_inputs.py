@@ -382,7 +382,7 @@ def one_line_input_error(proc: subprocess.Popen, cwd: Path) -> str:
     return err
 
 
-# a child `rig` each (2-3 s): a device and Ctrl-C have a row in the fast subset, the other rows are slow
+# a child `rig` each (2-3 s): one Ctrl-C row is in the fast subset, the other rows are slow
 SLOW_ROW = pytest.mark.slow
 
 
@@ -395,7 +395,7 @@ def test_former_hangs_answer_within_a_bounded_time(args, tmp_path):
     one_line_input_error(rig_process(args, tmp_path), tmp_path)
 
 
-@pytest.mark.parametrize("args, option", [(["sim", "--car", "/dev/zero"], "--car"),
+@pytest.mark.parametrize("args, option", [pytest.param(["sim", "--car", "/dev/zero"], "--car", marks=SLOW_ROW),
                                           pytest.param(["run", "--config", "/dev/zero"], "--config", marks=SLOW_ROW),
                                           pytest.param(["report", "/dev/zero"], "RUN", marks=SLOW_ROW),
                                           pytest.param(["campaign", "/dev/urandom"], "PLAN.toml", marks=SLOW_ROW)],
@@ -597,6 +597,7 @@ def _car_named(name: str):
     return dataclasses.replace(sim.load_preset("scale10"), name=name)
 
 
+@pytest.mark.slow
 def test_identify_names_its_output_after_a_safe_car_name(tmp_path, monkeypatch, capsys):
     """A run.json whose car is named '../../x' used to write ../../x_identified.toml."""
     run = make_run(tmp_path / "runs" / "run1", nominal_params=_car_named("../../x"))

@@ -184,6 +184,7 @@ def test_cli_monte_carlo_writes_its_outputs_in_the_folder(tmp_path, capsys):
     assert sorted(p.name for p in tmp_path.iterdir()) == ["mc"]
 
 
+@pytest.mark.slow
 def test_executor_choice_follows_the_scheduler_variable():
     from rig.studies.engine import InProcess, make_executor
     assert isinstance(make_executor(1, environ={}), InProcess)

@@ -76,6 +76,7 @@ def test_slip_limiter_prevents_lock():
     assert _brake_straight(AllocationConfig()) > -0.3
 
 
+@pytest.mark.slow
 def test_scale_car_matches_suv_in_dimensionless_terms(fishhook50):
     car = sim.load_preset("scale10")
     maneuver = sim.fishhook(car, sim.car_speed_mps(car, 50 / 3.6), handwheel_03g_rad=sim.delta_03g(car))
