@@ -69,7 +69,9 @@ def test_without_the_noise_floor_the_adequate_control_would_look_coloured(contro
 
 
 @pytest.mark.parametrize("name, true", [
-    ("brake delay +5 ms", replace(PARAMS_ONLY, brake=replace(PARAMS_ONLY.brake, delay_s=PARAMS_ONLY.brake.delay_s + 0.005))),
+    pytest.param("brake delay +5 ms",  # slow: the roll inertia row keeps the broken variant in the fast subset
+                 replace(PARAMS_ONLY, brake=replace(PARAMS_ONLY.brake, delay_s=PARAMS_ONLY.brake.delay_s + 0.005)),
+                 marks=pytest.mark.slow),
     ("roll inertia x1.2", replace(PARAMS_ONLY, inertia=replace(PARAMS_ONLY.inertia,
                                                                roll_sprung_kgm2=PARAMS_ONLY.inertia.roll_sprung_kgm2 * 1.2))),
 ])

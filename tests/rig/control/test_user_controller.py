@@ -334,6 +334,7 @@ def test_rig_sil_a_controller_that_faults_mid_run_fails_with_one_line(tmp_path, 
 
 # ---- the examples ------------------------------------------------------------------------------------------
 
+@pytest.mark.slow
 @pytest.mark.parametrize("spec", ["lqr.py:LqrRollYaw", "sliding_mode.py:SlidingModeLtr"])
 def test_each_example_cuts_the_suv_fishhooks_peak_ltr(spec):
     maneuver = _fishhook(SUV, 55.0, 3.0)
