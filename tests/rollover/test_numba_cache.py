@@ -10,6 +10,8 @@ import subprocess
 import sys
 from pathlib import Path
 
+import pytest
+
 from rollover import numba_cache
 from repo_paths import REPO
 
@@ -52,12 +54,14 @@ def _numba_cache_dir_in_child(env_updates: dict[str, str | None], numba_first: b
     return out.stdout.strip()
 
 
+@pytest.mark.slow
 def test_explicit_numba_cache_dir_is_respected(tmp_path):
     chosen = str(tmp_path / "mine")
     for numba_first in (False, True):
         assert _numba_cache_dir_in_child({"NUMBA_CACHE_DIR": chosen}, numba_first) == chosen
 
 
+@pytest.mark.slow
 def test_unset_numba_cache_dir_gets_the_keyed_directory_even_if_numba_loaded_first(tmp_path):
     expected = str(tmp_path / "xdg" / numba_cache.APP_NAME / f"numba-{numba_cache.source_key(ROOT)}")
     for numba_first in (False, True):

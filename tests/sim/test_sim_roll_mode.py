@@ -42,6 +42,7 @@ def commonroad():
     return p, bench.commonroad_run(p, 50 / 3.6, amplitude, seconds=3.0)
 
 
+@pytest.mark.slow
 def test_commonroad_mapping_with_slip_at_cg_rates_above_0p9_and_peaks_within_10_percent(commonroad):
     p, cr = commonroad
     cars = bench.mapped_cars(p)

@@ -131,6 +131,7 @@ def test_streaming_and_vectorised_receivers_agree_on_every_fault_kind(tmp_path):
     assert totals.timeouts and totals.gaps and totals.unknown_id and totals.not_valid
 
 
+@pytest.mark.slow
 @settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
 @given(ops=st.lists(st.sampled_from(FAULT_KINDS), max_size=40), seed=st.integers(0, 2**16))
 def test_property_streaming_and_vectorised_receivers_agree_frame_by_frame(ops, seed, tmp_path):

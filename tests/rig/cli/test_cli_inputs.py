@@ -382,24 +382,20 @@ def one_line_input_error(proc: subprocess.Popen, cwd: Path) -> str:
     return err
 
 
-# a child `rig` each (2-3 s): one Ctrl-C row is in the fast subset, the other rows are slow
-SLOW_ROW = pytest.mark.slow
-
-
-@pytest.mark.parametrize("args", [pytest.param(["run", "--rate-hz", "1e-9"], marks=SLOW_ROW),
-                                  pytest.param(["sil", "--rate-hz", "1e9"], marks=SLOW_ROW),
-                                  pytest.param(["sil", "--rate-hz", "1e-6"], marks=SLOW_ROW),
-                                  pytest.param(["emulate", "--bus", "virtual:h", "--duration-s", "-1"], marks=SLOW_ROW)],
+# slow: a child `rig` each (2-3 s), as the device and Ctrl-C rows below
+@pytest.mark.slow
+@pytest.mark.parametrize("args", [["run", "--rate-hz", "1e-9"], ["sil", "--rate-hz", "1e9"],
+                                  ["sil", "--rate-hz", "1e-6"], ["emulate", "--bus", "virtual:h", "--duration-s", "-1"]],
                          ids=" ".join)
 def test_former_hangs_answer_within_a_bounded_time(args, tmp_path):
     one_line_input_error(rig_process(args, tmp_path), tmp_path)
 
 
-@pytest.mark.parametrize("args, option", [pytest.param(["sim", "--car", "/dev/zero"], "--car", marks=SLOW_ROW),
-                                          pytest.param(["run", "--config", "/dev/zero"], "--config", marks=SLOW_ROW),
-                                          pytest.param(["report", "/dev/zero"], "RUN", marks=SLOW_ROW),
-                                          pytest.param(["campaign", "/dev/urandom"], "PLAN.toml", marks=SLOW_ROW)],
-                         ids=lambda v: str(v))
+@pytest.mark.slow
+@pytest.mark.parametrize("args, option", [(["sim", "--car", "/dev/zero"], "--car"),
+                                          (["run", "--config", "/dev/zero"], "--config"),
+                                          (["report", "/dev/zero"], "RUN"),
+                                          (["campaign", "/dev/urandom"], "PLAN.toml")], ids=lambda v: str(v))
 def test_a_device_is_refused_not_read(args, option, tmp_path):
     """/dev/zero never ends: reading it as a settings file filled the memory (MemoryError after gigabytes). The
     child runs under a 3 GiB address-space limit, so a regression fails this row instead of the machine."""
@@ -421,8 +417,8 @@ def wait_for_interpreter(proc: subprocess.Popen, timeout_s: float = HANG_TIMEOUT
         time.sleep(0.002)
 
 
-@pytest.mark.parametrize("after_s", [pytest.param(t, marks=SLOW_ROW) if t != 0.6 else t
-                                     for t in (0.0, 0.1, 0.3, 0.6, 0.8, 1.5)])
+@pytest.mark.slow
+@pytest.mark.parametrize("after_s", [0.0, 0.1, 0.3, 0.6, 0.8, 1.5])
 def test_ctrl_c_early_in_a_command_is_a_clean_exit(after_s, tmp_path):
     proc = rig_process(["sim", "--car", "suv", "--speed-kph", "60"], tmp_path)
     wait_for_interpreter(proc)
@@ -443,6 +439,7 @@ def test_ctrl_c_early_in_a_command_is_a_clean_exit(after_s, tmp_path):
 codes: list[int] = []
 
 
+@pytest.mark.slow  # with the rows above
 def test_ctrl_c_rows_did_interrupt():
     """The rows above are no proof if every child had finished (or ignored SIGINT) before it came."""
     if len(codes) < 6:

@@ -131,6 +131,7 @@ def test_summary_counts_lifts():
     assert chunks(study, 4)[-1].count == 2
 
 
+@pytest.mark.slow
 def test_lift_speed_sweep_brackets_each_variants_threshold(tmp_path):
     from rig.studies.monte_carlo_sweep import lift_speeds, write_lift_speeds
     from rig.studies.sil_batch import Lane, run_lanes
