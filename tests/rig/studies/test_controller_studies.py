@@ -32,6 +32,7 @@ def test_the_sweep_runs_a_plain_python_pid_beside_the_compiled_one_and_finds_the
     assert study["controller_sources"]["py-pid-ltr"]["sha256"] and "py-pid-ltr" in capsys.readouterr().out
 
 
+@pytest.mark.slow
 def test_tune_writes_a_plain_python_pids_settings_with_the_builtin_laws_gains(tmp_path, capsys):
     out = tmp_path / "py.toml"
     assert main(["tune", "--car", "scale10", "--controller", f"{EXAMPLE}:PidLtr", "--out", str(out)]) == 0

@@ -99,6 +99,7 @@ def test_wilson_interval():
         wilson(0, 0)
 
 
+@pytest.mark.slow
 def test_table_does_not_depend_on_the_chunking(tmp_path):
     study = small_study()
     a = run_study(study, chunk_size=3, progress=False)
@@ -195,6 +196,7 @@ def test_executor_choice_follows_the_scheduler_variable():
         make_executor(2, environ={"DASK_SCHEDULER_ADDRESS": "tcp://127.0.0.1:9"}, connect_timeout_s=2)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("quiet", [False, True])
 def test_progress_bars_follow_the_cli_verbosity(quiet, tmp_path, capsys):
     """-q silences the Monte Carlo bar (it used to draw regardless); the default shows it."""
