@@ -4,8 +4,9 @@ emulated car in real time: such a test carries the `hil` mark (or `socketcan`, r
 Read from the sources, not by running them: a test runs the car in real time when it, a fixture it takes or a
 function it calls (of its own module, or one imported from a helper module in tests/) uses one of the real-time
 runners of the emulated car, `rig.hil.harness`'s `emulated_car`, `process_car` and `run_with_car`, or
-`firmware_proto.emulator.run` (unless it replaces the runner with a fake by `monkeypatch.setattr`). The rig's command line reached through `main([...])` or a subprocess is not
-followed: its tests are marked by what the command does (docs/development.md)."""
+`firmware_proto.emulator.run`, unless it replaces the runner with a fake (`monkeypatch.setattr`). The rig's
+command line reached through `main([...])` or a subprocess is not followed: those tests are marked by what the
+command does (`rig check --emulate`, `rig calibrate imu --emulate`: docs/development.md)."""
 from __future__ import annotations
 
 import ast

@@ -16,7 +16,8 @@ BOARD = REPO / "firmware_proto" / "c" / "board" / "stm32f4"
 TOOLS = ("arm-none-eabi-gcc", "arm-none-eabi-size", "arm-none-eabi-nm", "make")
 missing = [t for t in TOOLS if shutil.which(t) is None]
 pytestmark = [pytest.mark.slow,  # a cross-compile of the board port
-              pytest.mark.skipif(bool(missing), reason=f"no {', '.join(missing)} (firmware_proto/c/board/install-deps)")]
+              pytest.mark.skipif(bool(missing),
+                                 reason=f"no {', '.join(missing)} (firmware_proto/c/board/install-deps)")]
 FLASH_BUDGET = 16 * 1024  # bytes: the core, codec and port fit in the smallest STM32F4's 128 KiB many times over
 RAM_BUDGET = 8 * 1024
 

@@ -84,7 +84,7 @@ def lossy_scenario(pair: fp.Pair, every: int = 50) -> None:
 
 
 @pytest.mark.parametrize("k", [k if k in (16, 17) else pytest.param(k, marks=pytest.mark.slow)
-                               for k in (5, 9, 16, 17, 23, 32)])  # 16 (as a live sender but its challenge) and 17 fast
+                               for k in (5, 9, 16, 17, 23, 32)])  # rows 16 and 17 in the fast subset
 def test_a_replayed_cycle_agrees_and_fails_safe(k):
     """The reference and the C core agree while a replayed cycle (16 and 32 included: byte for byte a live sender
     but for the challenge) fails safe, and after."""
