@@ -100,6 +100,7 @@ def run_analysis(recorded):
     return analyse(load_source(recorded[0]), load_config())
 
 
+@pytest.mark.slow
 def test_a_logger_recording_around_the_run_scores_as_the_run_directory(recorded, run_analysis):
     _, logs = recorded
     config = load_config()
@@ -113,6 +114,7 @@ def test_a_logger_recording_around_the_run_scores_as_the_run_directory(recorded,
         assert bare.measured.t_end_s == pytest.approx(run_analysis.measured.t_end_s, abs=0.02)
 
 
+@pytest.mark.slow
 def test_without_the_window_the_tail_after_disarm_fails_the_log(recorded, run_analysis):
     """The broken variant: scored from the maneuver's start to the log's last frame, the same log scores far worse."""
     _, logs = recorded
@@ -123,6 +125,7 @@ def test_without_the_window_the_tail_after_disarm_fails_the_log(recorded, run_an
         analyse(load_source(logs[".log"], CAR), load_config(), log_window_s=(0.0, 1e9))  # the car standing
 
 
+@pytest.mark.slow
 def test_a_window_by_hand_is_seconds_from_the_logs_first_frame(recorded, run_analysis):
     _, logs = recorded
     end = PRE_S + run_analysis.measured.t_end_s

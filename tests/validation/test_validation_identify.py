@@ -23,6 +23,7 @@ def truth_and_run(tmp_path_factory):
     return true, make_run(tmp_path_factory.mktemp("ident") / "run", seed=0, true_params=true, sensors=sensors)
 
 
+@pytest.mark.slow
 def test_identification_recovers_the_true_parameters(truth_and_run):
     true, run = truth_and_run
     result = identify([run], FITTED)

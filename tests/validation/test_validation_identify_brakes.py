@@ -123,6 +123,7 @@ def test_straight_braking_brakes_all_four_wheels_without_locking_one():
     assert coast_down(CAR, 4.0).name == "coast-down"
 
 
+@pytest.mark.slow
 def test_rig_identify_fits_the_brakes_of_straight_braking_runs(tmp_path, capsys):
     true = with_values(CAR, {"brake_delay": 0.02, "brake_gain": CAR.brake.torque_max_front_Nm * 1.15})
     run = make_run(tmp_path / "run", true_params=true, nominal_params=CAR, maneuver=straight_braking(CAR, 4.2),

@@ -48,6 +48,7 @@ def test_ljung_box_tells_white_from_correlated():
     assert ljung_box(ar) > 10 * stats.chi2.ppf(0.95, LB_LAGS)
 
 
+@pytest.mark.slow
 def test_a_car_differing_only_in_the_fitted_parameters_is_adequate(control):
     _, result = control
     ms = result.model_structure
@@ -60,6 +61,7 @@ def test_a_car_differing_only_in_the_fitted_parameters_is_adequate(control):
     assert any(line.startswith("model structure adequate") for line in result.summary_lines())
 
 
+@pytest.mark.slow
 def test_without_the_noise_floor_the_adequate_control_would_look_coloured(control):
     """The broken variant: Q against chi-square (white residuals) instead of the measurement chain's floor
     flags the control's roll residuals, which integrated gyro noise colours for any model."""
@@ -68,10 +70,9 @@ def test_without_the_noise_floor_the_adequate_control_would_look_coloured(contro
     assert roll.q > 5 * stats.chi2.ppf(0.95, LB_LAGS) and roll.ratio < 1.5
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("name, true", [
-    pytest.param("brake delay +5 ms",  # slow: the roll inertia row keeps the broken variant in the fast subset
-                 replace(PARAMS_ONLY, brake=replace(PARAMS_ONLY.brake, delay_s=PARAMS_ONLY.brake.delay_s + 0.005)),
-                 marks=pytest.mark.slow),
+    ("brake delay +5 ms", replace(PARAMS_ONLY, brake=replace(PARAMS_ONLY.brake, delay_s=PARAMS_ONLY.brake.delay_s + 0.005))),
     ("roll inertia x1.2", replace(PARAMS_ONLY, inertia=replace(PARAMS_ONLY.inertia,
                                                                roll_sprung_kgm2=PARAMS_ONLY.inertia.roll_sprung_kgm2 * 1.2))),
 ])
