@@ -5,6 +5,8 @@ Every import counts, also one inside a function (a lazy import is still a depend
 import ast
 from pathlib import Path
 
+import pytest
+
 ROOT = Path(__file__).resolve().parents[1]
 PACKAGES = ("rig", "firmware_proto", "sim", "validation", "runformat", "rollover")
 
@@ -113,6 +115,7 @@ def cycles(graph: dict[str, set[str]]) -> list[list[str]]:
     return out
 
 
+@pytest.mark.slow
 def test_cycle_finder_finds_a_planted_circle():
     graph = import_graph()
     graph["rig.hil.record_writer"] = graph["rig.hil.record_writer"] | {"rig.hil.telemetry"}
@@ -120,6 +123,7 @@ def test_cycle_finder_finds_a_planted_circle():
     assert ["rig.hil.record_writer", "rig.hil.telemetry"] in cycles(graph)
 
 
+@pytest.mark.slow
 def test_cycle_finder_sees_relative_imports():
     # sim.simulate reads sim.maneuvers by a relative import; sim.catalog, above both, is what simulates SIS
     graph = responsibility_graph()
@@ -143,6 +147,7 @@ def test_every_module_has_a_layer():
     assert sorted({layer(m) for m in import_graph()} - set(ALLOWED) - {"rig"}) == []
 
 
+@pytest.mark.slow
 def test_layer_check_finds_a_planted_upward_import():
     graph = import_graph()
     graph["rig.control.tuning"] = graph["rig.control.tuning"] | {"rig.studies.sil"}  # control reading a study

@@ -80,6 +80,7 @@ def _mf4_run_copy(run_dir, dest, keep: str):
     return dest
 
 
+@pytest.mark.slow
 def test_mf4_gives_the_same_frames_as_the_candump_log(run_dir, tmp_path):
     from rig.hil.record import convert_log_to_mf4
     assert convert_log_to_mf4(run_dir / "frames.log", tmp_path / "frames.mf4") > 10_000
@@ -131,6 +132,7 @@ def test_rig_report_is_the_same_from_candump_blf_and_mf4(run_dir, tmp_path):
             assert docs["blf"][key] == value, key
 
 
+@pytest.mark.slow
 def test_a_truncated_or_corrupt_mf4_is_a_one_line_error_naming_the_file(run_dir, tmp_path, capsys):
     from rig.cli import main as rig_main
     from rig.hil.record import convert_log_to_mf4
