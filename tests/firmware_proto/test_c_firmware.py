@@ -83,7 +83,8 @@ def lossy_scenario(pair: fp.Pair, every: int = 50) -> None:
             pair.apply(op)
 
 
-@pytest.mark.parametrize("k", [5, 9, 16, 17, 23, 32])
+@pytest.mark.parametrize("k", [k if k in (16, 17) else pytest.param(k, marks=pytest.mark.slow)
+                               for k in (5, 9, 16, 17, 23, 32)])  # rows 16 and 17 in the fast subset
 def test_a_replayed_cycle_agrees_and_fails_safe(k):
     """The reference and the C core agree while a replayed cycle (16 and 32 included: byte for byte a live sender
     but for the challenge) fails safe, and after."""
@@ -93,12 +94,14 @@ def test_a_replayed_cycle_agrees_and_fails_safe(k):
     assert pair.py.state == CarState.ARMED and pair.py.brake_score < 64  # re-armed; 1 lost in 100 never trips it
 
 
+@pytest.mark.slow
 def test_a_lossy_link_agrees_and_fills_the_error_score():
     pair = fp.Pair(fp.exact(FirmwareConfig()), seed=7, rng_seed=7)
     lossy_scenario(pair)
     assert {"latched BRAKE_CMD error score", "score above the limit"} <= pair.seen
 
 
+@pytest.mark.slow
 def test_seeded_streams_agree_over_the_fault_matrix():
     seen: set[str] = set()
     pair = fp.Pair(fp.exact(FirmwareConfig()), seed=5)
@@ -115,6 +118,7 @@ def test_seeded_streams_agree_over_the_fault_matrix():
     assert MATRIX <= seen, f"not covered: {sorted(MATRIX - seen)}"
 
 
+@pytest.mark.slow
 @settings(max_examples=150, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 @given(config_seed=st.integers(0, 2**32 - 1), token_seed=st.integers(0, 2**16),
        ops=st.lists(st.integers(0, 2**32 - 1), min_size=1, max_size=60))
@@ -141,6 +145,7 @@ def test_a_broken_build_is_caught(flag, rule):
             fp.run_stream(seed, 300, defines=(flag,))
 
 
+@pytest.mark.slow
 def test_the_broken_no_leak_build_is_caught_by_behaviour_alone():
     """Without comparing the score, a lossy link (1 BRAKE_CMD in 50 lost) still tells the broken build apart: the
     reference fails safe (state, latched cause, released demand), the broken C core keeps braking."""

@@ -72,6 +72,7 @@ def test_committed_c_matches_the_dbc():
     assert codegen.stale_sources() == [], "run: python -m firmware_proto.codegen"
 
 
+@pytest.mark.slow
 def test_one_command_regenerates_identical_files(tmp_path):
     for out in (tmp_path / "a", tmp_path / "b"):
         done = subprocess.run([sys.executable, "-m", "firmware_proto.codegen", "--out", str(out)],
@@ -90,6 +91,7 @@ def test_generated_code_uses_rounding():
     assert "round(value / 0.001)" in codegen.generate_sources()["car.c"]
 
 
+@pytest.mark.slow
 @needs_gcc
 def test_c_compiles_and_agrees_with_python(tmp_path):
     cases = []
@@ -135,6 +137,7 @@ def test_c_crc_rejects_a_corrupted_frame(tmp_path):
     assert subprocess.run([str(tmp_path / "t")], capture_output=True, text=True).stdout.split() == ["1", "0", "0"]
 
 
+@pytest.mark.slow
 @needs_gcc
 def test_c_receive_machine_agrees_with_python(tmp_path):
     """car_e2e_check and the C supervision state machine against firmware_proto.e2e, on generated sequences."""

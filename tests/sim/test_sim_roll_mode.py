@@ -42,6 +42,7 @@ def commonroad():
     return p, bench.commonroad_run(p, 50 / 3.6, amplitude, seconds=3.0)
 
 
+@pytest.mark.slow
 def test_commonroad_mapping_with_slip_at_cg_rates_above_0p9_and_peaks_within_10_percent(commonroad):
     p, cr = commonroad
     cars = bench.mapped_cars(p)
@@ -55,6 +56,7 @@ def test_commonroad_mapping_with_slip_at_cg_rates_above_0p9_and_peaks_within_10_
     assert own["roll_rad"][0] < rows["roll_rad"][0] - 0.05
 
 
+@pytest.mark.slow
 def test_commonroad_roll_mode_drops_to_the_8dof_one_with_slip_at_the_wheels(commonroad):
     p, _ = commonroad
     mb_hz, _ = bench.mb_roll_mode(p, 0.5)

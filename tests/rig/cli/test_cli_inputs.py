@@ -382,6 +382,8 @@ def one_line_input_error(proc: subprocess.Popen, cwd: Path) -> str:
     return err
 
 
+# slow: a child `rig` each (2-3 s), as the device and Ctrl-C rows below
+@pytest.mark.slow
 @pytest.mark.parametrize("args", [["run", "--rate-hz", "1e-9"], ["sil", "--rate-hz", "1e9"],
                                   ["sil", "--rate-hz", "1e-6"], ["emulate", "--bus", "virtual:h", "--duration-s", "-1"]],
                          ids=" ".join)
@@ -389,6 +391,7 @@ def test_former_hangs_answer_within_a_bounded_time(args, tmp_path):
     one_line_input_error(rig_process(args, tmp_path), tmp_path)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("args, option", [(["sim", "--car", "/dev/zero"], "--car"),
                                           (["run", "--config", "/dev/zero"], "--config"),
                                           (["report", "/dev/zero"], "RUN"),
@@ -414,6 +417,7 @@ def wait_for_interpreter(proc: subprocess.Popen, timeout_s: float = HANG_TIMEOUT
         time.sleep(0.002)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("after_s", [0.0, 0.1, 0.3, 0.6, 0.8, 1.5])
 def test_ctrl_c_early_in_a_command_is_a_clean_exit(after_s, tmp_path):
     proc = rig_process(["sim", "--car", "suv", "--speed-kph", "60"], tmp_path)
@@ -435,6 +439,7 @@ def test_ctrl_c_early_in_a_command_is_a_clean_exit(after_s, tmp_path):
 codes: list[int] = []
 
 
+@pytest.mark.slow  # with the rows above
 def test_ctrl_c_rows_did_interrupt():
     """The rows above are no proof if every child had finished (or ignored SIGINT) before it came."""
     if len(codes) < 6:
@@ -589,6 +594,7 @@ def _car_named(name: str):
     return dataclasses.replace(sim.load_preset("scale10"), name=name)
 
 
+@pytest.mark.slow
 def test_identify_names_its_output_after_a_safe_car_name(tmp_path, monkeypatch, capsys):
     """A run.json whose car is named '../../x' used to write ../../x_identified.toml."""
     run = make_run(tmp_path / "runs" / "run1", nominal_params=_car_named("../../x"))
@@ -698,6 +704,7 @@ def test_a_controller_file_rate_is_bounded_for_every_command(rate, argv, says, t
     assert sorted(p.name for p in tmp_path.iterdir()) == ["ctrl.toml"]
 
 
+@pytest.mark.slow
 def test_a_run_that_fails_exits_1_not_2(tmp_path, monkeypatch, capsys):
     """No car on the bus: good input, a failed run (exit 1), and its record is kept."""
     import uuid

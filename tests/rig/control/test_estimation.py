@@ -159,6 +159,7 @@ def fishhook_ay(car, rows, imu_offset_m, told_offset_m):
     return np.array(out)
 
 
+@pytest.mark.slow  # a fishhook and an estimator run per row; test_imu_lever_hil.py keeps a lever arm test fast
 @pytest.mark.parametrize("offset, uncompensated", [((0.0, 0.0, 0.03), 0.5), ((0.03, 0.0, 0.0), 1.0)],
                          ids=["3cm-above", "3cm-ahead"])
 def test_the_imu_lever_arm_is_compensated_in_a_fishhook(fishhook_truth, offset, uncompensated):

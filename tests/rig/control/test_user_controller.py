@@ -85,6 +85,7 @@ def test_a_builtin_law_gives_the_same_peaks_compiled_and_through_its_adapter(law
     _same(got, compiled, 1e-12)
 
 
+@pytest.mark.slow
 def test_the_batched_python_lanes_give_run_sil_peaks_and_the_compiled_lanes_numbers():
     maneuver = _fishhook(SUV, 55.0, 2.0)
     adapter = load_controller("rig.control.builtin:PidLtr")
@@ -306,6 +307,7 @@ def test_rig_sil_refuses_a_bad_controller_before_any_work(argv, says, tmp_path, 
     assert not (tmp_path / "out").exists() and not (tmp_path / "runs").exists()
 
 
+@pytest.mark.slow
 def test_rig_sil_runs_a_file_controller_and_records_its_source(tmp_path, monkeypatch, capsys):
     import json
     monkeypatch.chdir(tmp_path)
@@ -332,6 +334,7 @@ def test_rig_sil_a_controller_that_faults_mid_run_fails_with_one_line(tmp_path, 
 
 # ---- the examples ------------------------------------------------------------------------------------------
 
+@pytest.mark.slow
 @pytest.mark.parametrize("spec", ["lqr.py:LqrRollYaw", "sliding_mode.py:SlidingModeLtr"])
 def test_each_example_cuts_the_suv_fishhooks_peak_ltr(spec):
     maneuver = _fishhook(SUV, 55.0, 3.0)

@@ -159,6 +159,7 @@ def _imu_still_item(model_car, driven):
     return next(i for i in outcome.items if i.name == "imu_still")
 
 
+@pytest.mark.hil
 def test_the_imu_calibration_from_the_emulated_car_over_the_bus_mends_a_wrong_mounting(tmp_path):
     """The emulated car's IMU is mounted level; a car file saying it is rolled 0.2 rad (11.5 deg) is the
     deliberately wrong calibration: rig check's imu_still item (the still check of every run too) refuses it.
@@ -258,6 +259,7 @@ def test_the_mounting_is_found_whichever_way_the_board_is_fitted(roll_deg, pitch
     assert imu.mount_yaw_rad == 1.0
 
 
+@pytest.mark.hil
 def test_no_car_on_the_bus_fails_in_one_line(tmp_path, capsys):
     assert _run("calibrate", "imu", "--bus", "virtual:calibrate-nobody", "--rate-scale", "1", "--car", "scale10",
                 "--out", tmp_path / "o.toml") == 1

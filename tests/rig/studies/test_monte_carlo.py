@@ -99,6 +99,7 @@ def test_wilson_interval():
         wilson(0, 0)
 
 
+@pytest.mark.slow
 def test_table_does_not_depend_on_the_chunking(tmp_path):
     study = small_study()
     a = run_study(study, chunk_size=3, progress=False)
@@ -131,6 +132,7 @@ def test_summary_counts_lifts():
     assert chunks(study, 4)[-1].count == 2
 
 
+@pytest.mark.slow
 def test_lift_speed_sweep_brackets_each_variants_threshold(tmp_path):
     from rig.studies.monte_carlo_sweep import lift_speeds, write_lift_speeds
     from rig.studies.sil_batch import Lane, run_lanes
@@ -184,6 +186,7 @@ def test_cli_monte_carlo_writes_its_outputs_in_the_folder(tmp_path, capsys):
     assert sorted(p.name for p in tmp_path.iterdir()) == ["mc"]
 
 
+@pytest.mark.slow
 def test_executor_choice_follows_the_scheduler_variable():
     from rig.studies.engine import InProcess, make_executor
     assert isinstance(make_executor(1, environ={}), InProcess)
@@ -193,6 +196,7 @@ def test_executor_choice_follows_the_scheduler_variable():
         make_executor(2, environ={"DASK_SCHEDULER_ADDRESS": "tcp://127.0.0.1:9"}, connect_timeout_s=2)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("quiet", [False, True])
 def test_progress_bars_follow_the_cli_verbosity(quiet, tmp_path, capsys):
     """-q silences the Monte Carlo bar (it used to draw regardless); the default shows it."""
