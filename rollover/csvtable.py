@@ -79,6 +79,8 @@ def read_table(path: str | Path, columns: Sequence[str] = (), *, exact: bool = F
     """The CSV file at `path`: its header must hold `columns` (exactly them, in order, if `exact`), every data row
     as many fields as the header, and at least `min_rows` data rows; `what` says what the file should be."""
     path = Path(path)
+    if "\0" in str(path):
+        raise CsvError(f"{str(path)!r}: not a usable file name (it holds a NUL byte); expected {what}")
     header: tuple[str, ...] | None = None
     rows: list[CsvRow] = []
     try:

@@ -90,8 +90,10 @@ def _special(text: str, max_bytes: int | None) -> str | None:
     """Why the existing path `text` must not be read (None: fine, or missing, or a directory: the reader says)."""
     try:
         st = os.stat(text)
-    except (FileNotFoundError, NotADirectoryError, ValueError):
-        return None  # the reader names a missing file (or it is a preset name); ValueError: a NUL byte
+    except (FileNotFoundError, NotADirectoryError):
+        return None  # the reader names a missing file (or it is a preset name)
+    except ValueError:  # a NUL byte: no system call takes the name
+        return f"expected a path this system can use, got {_shown(repr(text))}: it holds a NUL byte"
     except OSError as exc:
         return f"expected a path this system can use, got {_shown(text)}: {exc.strerror or exc}"
     if stat.S_ISDIR(st.st_mode):
@@ -141,6 +143,9 @@ def out_path(text: str) -> Path:
     unset would otherwise write into the current directory)."""
     if not text.strip():
         raise argparse.ArgumentTypeError(f"expected a path, got {text!r}")
+    if "\0" in text:
+        raise argparse.ArgumentTypeError(f"expected a path this system can use, got {_shown(repr(text))}: it "
+                                         "holds a NUL byte")
     return Path(text)
 
 

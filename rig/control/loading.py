@@ -144,6 +144,9 @@ def read_settings(path: str | Path | None) -> dict:
     except (OSError, UnicodeDecodeError) as exc:
         raise ControllerLoadError(f"--controller-config {path}: cannot read it ({exc}); expected a UTF-8 "
                                   "TOML file") from None
+    except ValueError as exc:  # a name no system call takes, e.g. with a NUL byte
+        raise ControllerLoadError(f"--controller-config {str(path)!r}: not a usable file name ({exc}); expected "
+                                  "a path to a TOML file of the controller's settings") from None
     try:
         return tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:

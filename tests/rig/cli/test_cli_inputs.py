@@ -489,6 +489,32 @@ def test_every_subcommand_has_the_common_options():
         assert {"-v", "-q", "--debug"} <= options, name
 
 
+def _path_arguments():
+    """(command, option or None for a positional, its shown name) of every argument the parsers read as a path."""
+    from rig.cli import options
+    kinds = {options.input_file, options.preset_or_file, options.usable_path, options.out_path,
+             options.maneuver_name}
+    sub = next(a for a in build_parser()._actions if a.dest == "command")
+    for name, p in sub.choices.items():
+        for a in p._actions:
+            if a.type in kinds:
+                yield name, (a.option_strings[0] if a.option_strings else None), a.metavar or a.dest.upper()
+
+
+def test_a_nul_byte_in_any_path_argument_is_one_line_and_exit_2(tmp_path, monkeypatch, capsys):
+    """A name no system call takes (a NUL byte) is refused by the argument's own type, for every path
+    argument of every command, before any work starts, in one line naming the argument."""
+    monkeypatch.chdir(tmp_path)
+    found = list(_path_arguments())
+    assert len(found) >= 15 and {c for c, _, _ in found} >= {"run", "sil", "sim", "report", "campaign"}
+    for command, option, shown in found:
+        argv = [command, option, "a\0b.csv"] if option else [command, "a\0b.csv"]
+        assert main(argv) == EXIT_INPUT, argv
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and "NUL byte" in err[0] and (option or shown) in err[0], (argv, err)
+    assert not any(tmp_path.iterdir())
+
+
 # ---- the bus options are python-can's ------------------------------------------------------------------------
 
 
