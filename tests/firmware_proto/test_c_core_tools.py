@@ -42,3 +42,14 @@ def test_mutants_are_named_uniquely_and_every_equivalent_is_one():
     m = next(m for m in mutants if m.operator == "&&" and m.function == "rx_ok")
     line = m.apply(sources[m.file])[m.line]
     assert "||" in line and "&&" not in line
+
+
+def test_the_mutation_report_names_the_killing_test_file_of_every_fast_entry():
+    """The report's killer (and the score without NEW_TESTS) comes from pytest's output: each FAST file,
+    tests/<package>/test_*.py, is found in a failure summary and in a faulthandler traceback."""
+    for entry in mutate.FAST:
+        path = entry.split("::")[0]
+        said = f"FAILED {entry}::x - AssertionError\n"
+        assert mutate.KILLER.findall(said) == [path]
+        assert mutate.KILLER.findall(f'  File "/tmp/ci/{path}", line 12 in test_x\n') == [path]
+    assert mutate.KILLER.findall("1 failed in 3.2 s") == []

@@ -12,7 +12,10 @@ deleted. A copy of firmware_proto/c with the edit is built by the host build (cf
 $RIG_FIRMWARE_C_DIR) and the fast subset of the C-core tests runs against it (FAST: the edge tests, the
 differential scenarios and seeded streams, the E2E receive machine's differential test), stopping at the first
 failure. A mutant that does not compile with the host flags is stillborn (not counted); one the tests fail on
-(or crash, or run past the timeout) is killed; one they pass is a survivor. Mutants judged equivalent (no
+(or crash, or run past the timeout) is killed; one they pass is a survivor. The timeout is TIMEOUT_FACTOR times the
+unmutated core's time on the same subset, measured first in the same run (28.6 s with one core of two kept busy:
+86 s), so a hung mutant costs that rather than a fixed 180 s, and a survivor slowed down by a loaded machine is
+slowed down as much as that baseline and still not taken for a hang; --timeout sets it in seconds instead. Mutants judged equivalent (no
 input can tell them from the original) are listed with the reason in mutation_equivalent.txt and not run.
 
 The score is killed / (killed + survived), printed with each survivor; --min-score makes the exit status 1
@@ -199,7 +202,12 @@ def compiles(path: Path, include: Path) -> bool:
     return subprocess.run([cc, *HOST_FLAGS, f"-I{include}", str(path)], capture_output=True).returncode == 0
 
 
-KILLER = re.compile(r"(?:FAILED |ERROR |File \"[^\"]*/)(tests/test_\w+\.py)")
+TIMEOUT_FACTOR = 3.0  # a mutant's timeout: this many times the unmutated core's time on the subset
+MIN_TIMEOUT_S = 60.0
+BASELINE_TIMEOUT_S = 180.0  # the unmutated run's timeout is 5 times this
+
+# the test file that failed, from pytest's summary or faulthandler's traceback (tests/<package>/test_*.py)
+KILLER = re.compile(r"(?:FAILED |ERROR |File \"[^\"]*/)(tests/(?:\w+/)*test_\w+\.py)")
 
 
 def run_tests(c_copy: Path, cache: Path, timeout_s: float, tests: tuple[str, ...]) -> tuple[str, float, str]:
@@ -233,7 +241,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--sample", type=int, default=0, help="run this many mutants drawn at random (0: all)")
     ap.add_argument("--seed", type=int, default=0, help="seed of the sample")
     ap.add_argument("--min-score", type=float, default=0.0, help="exit 1 if the score (%%) is below this")
-    ap.add_argument("--timeout", type=float, default=180.0, help="seconds per mutant before it counts as killed")
+    ap.add_argument("--timeout", type=float, default=0.0,
+                    help=f"seconds per mutant before it counts as killed (0: {TIMEOUT_FACTOR:g} x the unmutated "
+                         f"core's time, at least {MIN_TIMEOUT_S:g} s)")
     ap.add_argument("--only", default="", help="run only mutants whose name contains this text")
     ap.add_argument("--keys-from", type=Path, help="run only the mutants named in this file (one a line, as "
                                                    "--list or a run's report prints them)")
@@ -272,12 +282,14 @@ def main(argv: list[str] | None = None) -> int:
         c_copy, cache = work / "c", work / "cache"
         shutil.copytree(C_DIR, c_copy, ignore=shutil.ignore_patterns("tools", "board"))
         tests = tuple(t for t in FAST if t not in args.without)
-        verdict, elapsed, _ = run_tests(c_copy, cache, args.timeout * 5, tests)  # a loaded machine: generous
+        # a loaded machine: generous (it timed out at two fixed mutant timeouts of 180 s with load 20)
+        verdict, elapsed, _ = run_tests(c_copy, cache, 5 * (args.timeout or BASELINE_TIMEOUT_S), tests)
         if verdict != "survived":
             print(f"mutate.py: the unmutated core fails the fast subset ({verdict}); nothing measured",
                   file=sys.stderr)
             return 2
-        print(f"unmutated: passes the fast subset in {elapsed:.1f} s", flush=True)
+        timeout_s = args.timeout or max(MIN_TIMEOUT_S, TIMEOUT_FACTOR * elapsed)
+        print(f"unmutated: passes the fast subset in {elapsed:.1f} s; a mutant's timeout {timeout_s:.0f} s", flush=True)
         tally: dict[str, int] = {}
         only_new = 0  # killed, but only by NEW_TESTS
         survivors = []
@@ -289,7 +301,7 @@ def main(argv: list[str] | None = None) -> int:
             if not compiles(c_copy / m.file, c_copy):
                 verdict, elapsed = "stillborn", 0.0
             else:
-                verdict, elapsed, killer = run_tests(c_copy, cache, args.timeout, tests)
+                verdict, elapsed, killer = run_tests(c_copy, cache, timeout_s, tests)
             only_new += killer == NEW_TESTS
             (c_copy / m.file).write_text("\n".join(sources[m.file]))
             shutil.rmtree(cache, ignore_errors=True)
