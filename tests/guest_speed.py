@@ -36,7 +36,8 @@ class GuestSpeed:
 def measure(car_share: float = 0.2, ticks: int = 200, max_scale: float = 0.1,
             import_s: float | None = None) -> GuestSpeed:
     """Time the emulated car's tick and a fresh import (unless import_s is given: it varies less and costs
-    a fresh interpreter), pick the rate scale (see the module docstring).
+    a fresh interpreter; fresh_import_s measures it once per interpreter), pick the rate scale (see the module
+    docstring).
 
     car_share 0.2: with 0.3 the scale measured at a module's start (tick 3.9 ms, load ~5, scale 0.05) was
     too fast for the same guest minutes later at load ~8 (car frames 100-120 ms apart, the approach never
@@ -50,13 +51,25 @@ def measure(car_share: float = 0.2, ticks: int = 200, max_scale: float = 0.1,
         car.tick()
     tick_cost = (time.perf_counter() - start) / ticks
     if import_s is None:
-        start = time.perf_counter()
-        subprocess.run([sys.executable, "-c", "import can, sim, rig.hil.session, rig.cli"], check=True)
-        import_s = time.perf_counter() - start
+        import_s = fresh_import_s()
     plant_hz = EmulatorConfig().plant_rate_hz
     wanted = car_share / (tick_cost * plant_hz)  # the scale at which the car uses car_share of a CPU
     scale = next((s for s in LADDER if s <= min(wanted, max_scale)), LADDER[-1])
     return GuestSpeed(tick_cost, import_s, scale)
+
+
+_FIRST_IMPORT_S: list[float] = []
+
+
+def fresh_import_s() -> float:
+    """The time a fresh interpreter takes to import the rig, measured once per interpreter: the first import is the
+    slowest (nothing of the venv in the guest's page cache yet), so later tests keep its longer timeouts; each one
+    more costs its time again (`import can` and `import numba` alone: 4.6 s and 9.1 s in a quiet guest)."""
+    if not _FIRST_IMPORT_S:
+        start = time.perf_counter()
+        subprocess.run([sys.executable, "-c", "import can, sim, rig.hil.session, rig.cli"], check=True)
+        _FIRST_IMPORT_S.append(time.perf_counter() - start)
+    return _FIRST_IMPORT_S[0]
 
 
 def given_up_s(emulate_output: str) -> float:

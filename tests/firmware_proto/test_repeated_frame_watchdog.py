@@ -5,7 +5,8 @@ stale challenge within its bound in frames (2 challenge periods of frames, then 
 virtual bus.
 
 Reproduces a found fault (the emulated car stayed ARMED at full brake torque for the whole 2.7 s run)
-on python-can's virtual bus (the Python reference and the C core), and on SocketCAN vcan in the QEMU guest (`make test-vcan`; every rate scaled to 5 %
+on python-can's virtual bus (the Python reference and the C core), and on SocketCAN vcan in the QEMU guest (the C
+core, `make test-vcan`; every rate scaled to 5 %
 there, as in tests/rig/hil/test_hil_vcan.py, because TCG runs the guest some 40 times slower).
 """
 from __future__ import annotations
@@ -182,8 +183,15 @@ def test_a_brake_cmd_repeated_every_1ms_fails_safe_within_the_watchdog_on_the_vi
 
 
 @pytest.mark.socketcan
-@pytest.mark.parametrize("firmware_core", ["python", "c"])
-def test_a_brake_cmd_repeated_every_period_fails_safe_within_the_watchdog_on_vcan(vcan_channel, firmware_core):
+def test_a_brake_cmd_repeated_every_period_fails_safe_within_the_watchdog_on_vcan(vcan_channel):
+    """The C core only, the one the car runs. The rule itself is each core's, and both are held to it on the
+    virtual bus above; the Python reference is tied to the C core by the differential tests
+    (tests/firmware_proto/test_c_firmware.py) and runs on vcan in the guest's other tests (rig emulate's default
+    core: test_emulator's process test, test_hil_vcan's loop and kill tests). What vcan adds is the SocketCAN
+    path under the rule (kernel queues, timestamps, two sockets), which is the same for either core
+    (tests/vcan/README.md, One firmware core per rule)."""
+    firmware_core = "c"
+
     def attempt() -> dict:
         with can.Bus(interface="socketcan", channel=vcan_channel) as car_bus, \
                 can.Bus(interface="socketcan", channel=vcan_channel) as rig_bus:

@@ -14,7 +14,7 @@ readiness (frames on the bus, a process's exit), never on a fixed sleep: both ru
 loop brakes over the wire and the open loop does not, and a loop process killed with SIGKILL while
 braking is caught by the car's own brake watchdog; the killed run's record stays readable; and a live
 BRAKE_CMD sender that stops and is followed by a replay of its recorded frames (a cycle of 16, one per BRAKE_CMD
-period) leaves the emulated car braking no longer than the freshness bound (docs/safety.md, Freshness).
+period) leaves the emulated car (the C core) braking no longer than the freshness bound (docs/safety.md, Freshness).
 """
 import contextlib
 import json
@@ -336,9 +336,14 @@ def kill_while_braking(emulator, watch: BusWatch, vcan_channel: str, runs: Path,
 REPLAY_CYCLE = 16  # byte for byte a live sender under the 4-bit counter but for the challenge
 
 
-@pytest.mark.parametrize("firmware", ["python", "c"])
 def test_a_replayed_cycle_of_brake_cmds_makes_the_emulated_car_fail_safe_within_the_freshness_bound(
-        watch, vcan_channel, speed, tmp_path, firmware):
+        watch, vcan_channel, speed, tmp_path):
+    """`rig emulate --firmware c`: the core the car runs. The freshness rule is each core's and both are held
+    to it on python-can's virtual bus (tests/firmware_proto/test_repeated_frame_watchdog.py, cycles 5, 16, 17),
+    and the differential tests tie the Python reference to the C core (tests/firmware_proto/test_c_firmware.py);
+    the Python core runs on vcan in the loop and kill tests above. What vcan adds, a second process and the
+    kernel's queues and timestamps between the replaying sender and the car, is the same for either core."""
+    firmware = "c"
     scale = speed.scale_at_most(MAX_KILL_RATE_SCALE)
     with running_emulator(vcan_channel, watch, scale, tmp_path / "emulate.out", speed.start_timeout_s,
                           firmware=firmware) as emulator:
