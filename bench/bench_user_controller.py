@@ -10,11 +10,10 @@ Four paths, one law (PID on |LTR|):
     single-run SIL.
 All give the same peaks (tests/rig/control/test_user_controller.py, test_compiled_controller.py). Targets:
 plain-Python >= 10 runs/s; compiled (built-in and the compiled form) >= 100 runs/s batched.
-Measured at load 3.9-4.1 on 2 cores (default arguments): built-in 33.0 runs/s, the compiled form 35.8 runs/s
-(1.08 of it: the same speed, within the load's noise; 1.22 at load 6), plain-Python 17.1 runs/s (0.52), single
-runs 1.02 / 0.75 runs/s; the kernel's specialisation for the compiled form took 10.1 s (once per process).
-At load 1.7-2.3 an earlier run gave built-in 42.1 and plain-Python 19.4 runs/s; bench/bench_sil_batch.py
-gives the built-in 102 runs/s at load 1.0.
+Measured at load 1.1-1.3 on 2 cores (default arguments, warm numba cache): built-in 56.4 runs/s, the compiled
+form 57.3 runs/s (1.02 of it: the same speed), plain-Python 15.8 runs/s (0.28), single runs 0.99 / 0.65 runs/s;
+the kernel's specialisation for the compiled form took 10.6 s (once per process). bench/bench_sil_batch.py, run
+right after, gave the built-in 77.8 runs/s at load 1.3 (102 at load 1.0 in a quieter hour).
 Run: .venv/bin/python bench/bench_user_controller.py [--lanes 64] [--compiled-lanes 512] [--single 2]
 """
 from __future__ import annotations
