@@ -81,6 +81,7 @@ class Asks(CompiledController):
 """
 
 
+@pytest.mark.slow  # the batched kernel is specialised for the update: ~10 s a process
 def test_the_compiled_pid_example_gives_the_builtin_pid_ltr_peaks_in_the_kernel_and_in_run_sil(tmp_path):
     maneuver = _fishhook(55.0, 2.0)
     compiled = load_controller(f"{EXAMPLE}:PidLtrCompiled")
@@ -116,6 +117,7 @@ def _no_limits_kernel():
                                                   fn.__closure__))
 
 
+@pytest.mark.slow  # the batched kernel is specialised for the update: ~10 s a process
 def test_the_kernel_applies_the_cars_limits_and_the_slip_limiter_as_run_sil_does(tmp_path, monkeypatch):
     """Full braking asked on every wheel: the slip limiter derates it. A kernel without limit_wheels (a
     deliberately broken variant) no longer gives run_sil's numbers."""
@@ -132,6 +134,7 @@ def test_the_kernel_applies_the_cars_limits_and_the_slip_limiter_as_run_sil_does
         _same(broken, single)
 
 
+@pytest.mark.slow  # the batched kernel is specialised for the update: ~10 s a process
 @pytest.mark.parametrize("bad,says", [(math.nan, "finite"), (-5.0, ">= 0"), (math.inf, "finite")])
 def test_a_compiled_update_asking_a_bad_torque_is_a_fault_naming_it_the_lane_and_the_tick(bad, says, tmp_path):
     loaded = load_controller(f"{_write(tmp_path, 'asks.py', ASKS)}:Asks", {"after": 500.0, "bad": bad})
@@ -147,6 +150,7 @@ def test_a_compiled_update_asking_a_bad_torque_is_a_fault_naming_it_the_lane_and
         run_sil(SUV, maneuver, loaded)
 
 
+@pytest.mark.slow  # the batched kernel is specialised for the update: ~10 s a process
 def test_an_exception_in_a_compiled_update_is_a_fault_naming_the_controller(tmp_path):
     loaded = load_controller(f"{_write(tmp_path, 'asks.py', ASKS)}:Asks", {"after": 300.0, "divide": 1.0})
     maneuver = _fishhook(50.0, 1.0)
@@ -189,6 +193,7 @@ class Asks(CompiledController):
     assert "\n" not in text
 
 
+@pytest.mark.slow  # the batched kernel is specialised for the update: ~10 s a process
 def test_a_monte_carlo_runs_a_compiled_controller_and_its_rows_name_it():
     from rig.studies.monte_carlo import Study, run_study
     from rig.studies.uncertainty import default_uncertainty
