@@ -343,6 +343,15 @@ def _sil_block(j0, n_block, noise, timing, P, Mp, sp, E, L, A, table, x, mstate,
                 break
 
 
+@njit(cache=True)
+def _valid_torques(asked):
+    """Whether all four asked torques are finite and >= 0 (what limit_wheels may be given)."""
+    for w in range(4):
+        if not (asked[w] >= 0.0 and asked[w] < np.inf):
+            return False
+    return True
+
+
 @njit
 def _guarded(update, params, state, est, dt, asked):
     """update(...) in a try: False if it raised (numba cannot carry an exception out of a parallel loop; a try
@@ -405,10 +414,7 @@ def _compiled_block(update, j0, n_block, noise, timing, P, Mp, sp, E, A, x, msta
                 asked[w] = 0.0
             ok = _guarded(update, CP[b], CS[b], packed, period, asked)
             raised[b] = not ok
-            for w in range(4):
-                if not (asked[w] >= 0.0 and asked[w] < np.inf):
-                    ok = False
-            if not ok:
+            if not (ok and _valid_torques(asked)):
                 fault[b] = j
                 for w in range(4):
                     fault_Nm[b, w] = asked[w]
@@ -450,9 +456,8 @@ def _act_tick(j, steps, asked, timing, P, Mp, A, x, mstate, steer, tb, td, act, 
     safety half of allocation (rig.control.allocation.limit_wheels), then the car and the plant. Returns -1, or
     (nothing done) the first i whose torques are not all finite and >= 0."""
     for i in range(asked.shape[0]):
-        for w in range(4):
-            if not (asked[i, w] >= 0.0 and asked[i, w] < np.inf):
-                return i
+        if not _valid_torques(asked[i]):
+            return i
     for i in range(asked.shape[0]):
         b = steps[i]
         limit_wheels(A[b], asked[i], est[b, EO_SLIP:EO_SLIP + 4], torque, duty)
