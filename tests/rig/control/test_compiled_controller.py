@@ -23,23 +23,14 @@ from rig.studies import sil_batch
 from rig.studies.sil import run_sil
 from rig.studies.sil_batch import Lane, run_lanes
 from repo_paths import REPO
+from same_peaks import assert_same_peaks
 
 EXAMPLE = REPO / "examples" / "controllers" / "pid_ltr_compiled.py"
 SUV = sim.load_preset("suv")
-PEAKS = ("peak_roll_rad", "peak_roll_rate_radps", "peak_abs_ltr", "peak_ay_mps2", "speed_lost_mps",
-         "peak_brake_torque_Nm", "min_slip_ratio", "peak_roll_est_error_rad", "two_wheel_lift_time_s")
 
 
 def _fishhook(kph, duration_s):
     return sim.fishhook(SUV, kph / 3.6, handwheel_03g_rad=sim.delta_03g(SUV), duration_s=duration_s)
-
-
-def _same(got, want, rel=1e-9):
-    for key in PEAKS:
-        if want[key] is None or got[key] is None:
-            assert got[key] is want[key] is None, key
-        else:
-            assert got[key] == pytest.approx(want[key], rel=rel, abs=1e-15), key
 
 
 def _write(tmp_path: Path, name: str, body: str) -> Path:
@@ -91,13 +82,13 @@ def test_the_compiled_pid_example_gives_the_builtin_pid_ltr_peaks_in_the_kernel_
                        Lane(SUV, maneuver, "none", seed=3), Lane(SUV, maneuver, other, seed=4)],
                       stop_at_two_wheel_lift=False, block_ticks=97)
     # two compiled controllers in one batch: each group in its own kernel, each lane its own run
-    _same(batch.metrics(3), run_sil(SUV, maneuver, other, seed=4, stop_at_two_wheel_lift=False).metrics())
+    assert_same_peaks(batch.metrics(3), run_sil(SUV, maneuver, other, seed=4, stop_at_two_wheel_lift=False).metrics())
     single = run_sil(SUV, maneuver, compiled, seed=3, stop_at_two_wheel_lift=False)
     assert single.controller == "pid-ltr-compiled"
     builtin = batch.metrics(0)
     assert builtin["peak_brake_torque_Nm"] > 0.0          # the law brakes: the comparison has teeth
-    _same(batch.metrics(1), builtin)                       # the kernel's lane == the built-in law
-    _same(single.metrics(), batch.metrics(1))              # == its plain path (the mixin's update)
+    assert_same_peaks(batch.metrics(1), builtin)                       # the kernel's lane == the built-in law
+    assert_same_peaks(single.metrics(), batch.metrics(1))              # == its plain path (the mixin's update)
     assert batch.metrics(2)["peak_abs_ltr"] > builtin["peak_abs_ltr"] + 0.02   # none differs: not a copied lane
 
 
@@ -126,12 +117,12 @@ def test_the_kernel_applies_the_cars_limits_and_the_slip_limiter_as_run_sil_does
     maneuver = _fishhook(50.0, 1.0)
     single = run_sil(SUV, maneuver, loaded, seed=2, stop_at_two_wheel_lift=False).metrics()
     lane = run_lanes([Lane(SUV, maneuver, loaded, seed=2)], stop_at_two_wheel_lift=False).metrics(0)
-    _same(lane, single)
+    assert_same_peaks(lane, single)
     assert lane["peak_brake_torque_Nm"] <= max(SUV.brake.torque_max_Nm) + 1e-9
     monkeypatch.setattr(sil_batch, "_compiled_block", _no_limits_kernel())
     broken = run_lanes([Lane(SUV, maneuver, loaded, seed=2)], stop_at_two_wheel_lift=False).metrics(0)
     with pytest.raises(AssertionError):   # full torque whatever the slip: the run differs
-        _same(broken, single)
+        assert_same_peaks(broken, single)
 
 
 @pytest.mark.slow  # the batched kernel is specialised for the update: ~10 s a process

@@ -23,27 +23,17 @@ from rig.studies.sil import run_sil
 from rig.studies.sil_batch import Lane, run_lanes
 from rollover.settings import ConfigError
 from repo_paths import REPO
+from same_peaks import assert_same_peaks
 
 ROOT = REPO
 EXAMPLES = ROOT / "examples" / "controllers"
 SUV = sim.load_preset("suv")
 SMALL = sim.load_preset("scale10")
-PEAKS = ("peak_roll_rad", "peak_roll_rate_radps", "peak_abs_ltr", "peak_ay_mps2", "speed_lost_mps",
-         "peak_brake_torque_Nm", "min_slip_ratio", "peak_roll_est_error_rad", "two_wheel_lift_time_s")
 
 
 def _fishhook(car, kph, duration_s):
     return sim.fishhook(car, sim.car_speed_mps(car, kph / 3.6), handwheel_03g_rad=sim.delta_03g(car),
                         duration_s=duration_s * car.scale.time_ratio)
-
-
-def _same(got, want, rel):
-    """Every peak of PEAKS equal within rel (a lift time: both None, or equal)."""
-    for key in PEAKS:
-        if want[key] is None or got[key] is None:
-            assert got[key] is want[key] is None, key
-        else:
-            assert got[key] == pytest.approx(want[key], rel=rel, abs=1e-15), key
 
 
 def _write(tmp_path: Path, name: str, text: str) -> Path:
@@ -82,7 +72,7 @@ def test_a_builtin_law_gives_the_same_peaks_compiled_and_through_its_adapter(law
     assert through.controller == adapter
     got = through.metrics()
     assert compiled["peak_brake_torque_Nm"] > 0.0  # the law brakes in this run: the comparison has teeth
-    _same(got, compiled, 1e-12)
+    assert_same_peaks(got, compiled, 1e-12)
 
 
 @pytest.mark.slow
@@ -96,8 +86,8 @@ def test_the_batched_python_lanes_give_run_sil_peaks_and_the_compiled_lanes_numb
     single = run_sil(SUV, maneuver, adapter, seed=3, stop_at_two_wheel_lift=False).metrics()
     compiled = batch.metrics(0)
     for i in (1, 2):
-        _same(batch.metrics(i), compiled, 1e-9)
-        _same(batch.metrics(i), single, 1e-9)
+        assert_same_peaks(batch.metrics(i), compiled, 1e-9)
+        assert_same_peaks(batch.metrics(i), single, 1e-9)
     assert batch.metrics(3)["peak_abs_ltr"] > compiled["peak_abs_ltr"] + 0.02  # none differs: not a copied lane
 
 
