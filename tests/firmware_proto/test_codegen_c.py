@@ -191,5 +191,10 @@ def test_c_receive_machine_agrees_with_python(tmp_path):
                 if status != e2e.Status.REPEATED:
                     ref = e2e.counter(data)
             want.append((ci, int(status), int(sm.add(status))))
-    assert got == want
+    # the first difference, not `got == want`: pytest's explanation of two unequal 3,000-row lists is a difflib
+    # diff that ran past 300 s under CI=true (pytest shows full diffs on CI)
+    first = next((i for i, (g, w) in enumerate(zip(got, want)) if g != w), None)
+    assert first is None and len(got) == len(want), \
+        (f"C and Python part at row {first} (config, status, state): C {got[first]}, Python {want[first]}"
+         if first is not None else f"C printed {len(got)} rows, Python made {len(want)}")
     assert {s for _, s, _ in want} >= {0, 2, 3, 5} and {st for *_, st in want} >= {1, 2, 3}
