@@ -10,6 +10,7 @@ import uuid
 
 import numpy as np
 import pytest
+from scipy import stats
 
 import sim
 from rig.hil import session
@@ -61,6 +62,11 @@ def test_rig_run_plays_the_brake_program_on_all_four_wheels(braking_run):
     assert default_parameters([run_dir]) == BRAKE_PARAMETERS
 
 
+def widening_to_999(estimate) -> float:
+    """The 99.9 % interval's half-width in half-widths of the 95 % one, at the estimate's degrees of freedom."""
+    return float(stats.t.ppf(0.9995, estimate.dof) / stats.t.ppf(0.975, estimate.dof))
+
+
 def test_rig_identify_covers_the_emulated_cars_brakes(braking_run):
     car, truth, _, run_dir = braking_run
     result = identify([run_dir], BRAKE_PARAMETERS, assess_structure=False)
@@ -68,7 +74,14 @@ def test_rig_identify_covers_the_emulated_cars_brakes(braking_run):
     print(f"\nbrake_delay {delay.value * 1e3:.2f} ms, 95 % {delay.ci95[0] * 1e3:.2f}..{delay.ci95[1] * 1e3:.2f} ms "
           f"(truth {TRUE_DELAY_S * 1e3:.0f} ms); brake_gain {gain.value:.4f} N*m, 95 % "
           f"{gain.ci95[0]:.4f}..{gain.ci95[1]:.4f} (truth {truth.brake.torque_max_front_Nm:.4f})")
-    assert delay.ci95[0] < TRUE_DELAY_S < delay.ci95[1], delay
-    assert gain.ci95[0] < truth.brake.torque_max_front_Nm < gain.ci95[1], gain
-    # the fit moved off the run's nominal car (delay 0, gain 0.507 N*m) to the truth
+    # One run's 95 % interval misses the truth in one run of 20 by design (a real-time run differs each time: 20.01..
+    # 20.86 ms was seen); how often the intervals cover is validation's coverage study's claim
+    # (tests/validation/test_identify_brakes_coverage.py). Here, one run: the truth within the 99.9 % interval of the
+    # same t distribution, which a calibrated fit misses once in 1,000 runs.
+    assert delay.half_widths_off(TRUE_DELAY_S) <= widening_to_999(delay), delay
+    assert gain.half_widths_off(truth.brake.torque_max_front_Nm) <= widening_to_999(gain), gain
+    # the fit moved off the run's nominal car (delay 0, gain 0.507 N*m) to the truth, by more than the widened bound:
+    # the bound still tells the nominal car from the truth
     assert not gain.ci95[0] < car.brake.torque_max_front_Nm < gain.ci95[1]
+    assert delay.half_widths_off(0.0) > widening_to_999(delay), delay
+    assert gain.half_widths_off(car.brake.torque_max_front_Nm) > widening_to_999(gain), gain
