@@ -20,8 +20,19 @@ venv: $(STAMP)
 demo: $(STAMP)
 	$(VENV)/bin/rig demo
 
+# `make test` runs every test in two passes: first those that do not run the emulated car in real time, spread
+# over TEST_WORKERS processes (pytest-xdist; auto: one per core), then the real-time ones (marked hil) in one
+# process, one at a time, so that no test of this suite competes with them for the CPU. TEST_MARKS narrows both
+# passes (CI: "not socketcan"); PYTEST_ARGS goes to both. Fails if either pass fails (a pass that selects no
+# test is not a failure).
+TEST_WORKERS ?= auto
+TEST_MARKS ?=
+marks_and = $(if $(strip $(TEST_MARKS)), and ($(TEST_MARKS)))
 test: $(STAMP)
-	$(VENV)/bin/python -m pytest $(PYTEST_ARGS)
+	@rc=0; \
+	$(VENV)/bin/python -m pytest -n $(TEST_WORKERS) -m "not hil$(marks_and)" $(PYTEST_ARGS) || [ $$? -eq 5 ] || rc=1; \
+	$(VENV)/bin/python -m pytest -m "hil$(marks_and)" $(PYTEST_ARGS) || [ $$? -eq 5 ] || rc=1; \
+	exit $$rc
 
 # The fast subset (docs/development.md, its measured time there): no test of the emulated car in real time (hil),
 # none of seconds of computation (slow), no SocketCAN. `make test` runs every test.
