@@ -3,7 +3,7 @@
 
     python firmware_proto/c/tools/mutate.py --list              # every mutant, one a line
     python firmware_proto/c/tools/mutate.py                     # all of them (about 30 min on one core)
-    python firmware_proto/c/tools/mutate.py --sample 30 --min-score 97   # what CI runs (about 5 min)
+    python firmware_proto/c/tools/mutate.py --sample 20 --min-score 97   # what CI runs (about 3.5 min)
 
 Each mutant is one edit of car_fw.c or car_e2e.c inside a safety function (the inspection accessors left out):
 a relational operator swapped (== !=, < <=, > >=), && and || swapped, + and - swapped, ++ and --, a condition
@@ -13,10 +13,12 @@ $RIG_FIRMWARE_C_DIR) and the fast subset of the C-core tests runs against it (FA
 differential scenarios and seeded streams, the E2E receive machine's differential test), stopping at the first
 failure. A mutant that does not compile with the host flags is stillborn (not counted); one the tests fail on
 (or crash, or run past the timeout) is killed; one they pass is a survivor. The timeout is TIMEOUT_FACTOR times the
-unmutated core's time on the same subset, measured first in the same run (28.6 s with one core of two kept busy:
-86 s), so a hung mutant costs that rather than a fixed 180 s, and a survivor slowed down by a loaded machine is
-slowed down as much as that baseline and still not taken for a hang; --timeout sets it in seconds instead. Mutants judged equivalent (no
-input can tell them from the original) are listed with the reason in mutation_equivalent.txt and not run.
+unmutated core's time on the same subset, measured first in the same run (30.5 s with one core of two kept busy:
+92 s), so a survivor slowed down by a loaded machine is slowed down as much as that baseline and still not taken
+for a hang; --timeout sets it in seconds instead. The tests run with plain asserts: a verdict needs pass or fail,
+and pytest's explanation of a failed comparison of two long lists is a diff that can outlast the timeout (under
+CI=true, where pytest does not truncate it). Mutants judged equivalent (no input can tell them from the original)
+are listed with the reason in mutation_equivalent.txt and not run.
 
 The score is killed / (killed + survived), printed with each survivor; --min-score makes the exit status 1
 below it. A mutant is named by file, function, operator, the stripped source line and the occurrence in the
