@@ -35,9 +35,9 @@ test: $(STAMP)
 	exit $$rc
 
 # The fast subset (docs/development.md, its measured time there): no test of the emulated car in real time (hil),
-# none of seconds of computation (slow), no SocketCAN. `make test` runs every test.
+# none of seconds of computation (slow), no SocketCAN; on one worker per core. `make test` runs every test.
 test-fast: $(STAMP)
-	$(VENV)/bin/python -m pytest -m "not slow and not hil and not socketcan" $(PYTEST_ARGS)
+	$(VENV)/bin/python -m pytest -n $(TEST_WORKERS) -m "not slow and not hil and not socketcan" $(PYTEST_ARGS)
 
 # The extras of the docs and lint targets, installed into the same .venv on first use.
 $(VENV)/.docs: pyproject.toml $(STAMP)
