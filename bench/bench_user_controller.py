@@ -10,10 +10,10 @@ Four paths, one law (PID on |LTR|):
     single-run SIL.
 All give the same peaks (tests/rig/control/test_user_controller.py, test_compiled_controller.py). Targets:
 plain-Python >= 10 runs/s; compiled (built-in and the compiled form) >= 100 runs/s batched.
-Measured at load 1.1-1.3 on 2 cores (default arguments, warm numba cache): built-in 56.4 runs/s, the compiled
-form 57.3 runs/s (1.02 of it: the same speed), plain-Python 15.8 runs/s (0.28), single runs 0.99 / 0.65 runs/s;
-the kernel's specialisation for the compiled form took 10.6 s (once per process). bench/bench_sil_batch.py, run
-right after, gave the built-in 77.8 runs/s at load 1.3 (102 at load 1.0 in a quieter hour).
+Measured at load 1.4-1.5 on 2 cores (default arguments, warm numba cache): built-in 80.9 runs/s, the compiled
+form 89.6 runs/s (1.11 of it: the same speed, as a 512-lane batch varies by about 10 % from call to call),
+plain-Python 22.3 runs/s (0.28), single runs 1.44 / 1.05 runs/s; the kernel's specialisation for the compiled
+form took 6.2 s (once per process). bench/bench_sil_batch.py, run right after, gave the built-in 103.8 runs/s.
 Run: .venv/bin/python bench/bench_user_controller.py [--lanes 64] [--compiled-lanes 512] [--single 2]
 """
 from __future__ import annotations
