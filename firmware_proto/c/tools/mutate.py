@@ -215,8 +215,7 @@ KILLER = re.compile(r"(?:FAILED |ERROR |File \"[^\"]*/)(tests/(?:\w+/)*test_\w+\
 def run_tests(c_copy: Path, cache: Path, timeout_s: float, tests: tuple[str, ...]) -> tuple[str, float, str]:
     env = dict(os.environ, RIG_FIRMWARE_C_DIR=str(c_copy), RIG_FIRMWARE_CACHE=str(cache), PYTHONPATH=str(ROOT),
                PYTHONDONTWRITEBYTECODE="1")
-    # --assert=plain: a verdict needs pass or fail, not pytest's explanation of a failed comparison, which for two
-    # long lists is a difflib diff that ran past 300 s under CI=true (pytest shows full diffs on CI)
+    # --assert=plain: see the module docstring (a verdict needs pass or fail, not pytest's diff)
     cmd = [sys.executable, "-m", "pytest", "-x", "-q", "--assert=plain", "-p", "no:cacheprovider", "-p", "no:randomly",
            *tests]
     t0 = time.monotonic()

@@ -63,8 +63,9 @@ def test_rig_run_plays_the_brake_program_on_all_four_wheels(braking_run):
 
 
 def widening_to_999(estimate) -> float:
-    """The 99.9 % interval's half-width in half-widths of the 95 % one, at the estimate's degrees of freedom."""
-    return float(stats.t.ppf(0.9995, estimate.dof) / stats.t.ppf(0.975, estimate.dof))
+    """The 99.9 % interval's half-width in half-widths of the 95 % one (the estimate's own coverage factor), at
+    the estimate's degrees of freedom."""
+    return float(stats.t.ppf(0.9995, estimate.dof) / estimate.coverage_factor)
 
 
 def test_rig_identify_covers_the_emulated_cars_brakes(braking_run):
